@@ -1,0 +1,3 @@
+from slipviz.cli import main
+
+main()

@@ -1,0 +1,57 @@
+"""The Typer application and the one place errors become one-line messages."""
+
+from __future__ import annotations
+
+import sys
+import warnings
+
+import typer
+from rich.console import Console
+
+from slipviz.recordings.errors import RecordingWarning, SlipvizError
+
+app = typer.Typer(
+    name="slipviz",
+    help="Object-slip detection workbench: recordings, detector, Rerun review, labels.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+err = Console(stderr=True, highlight=False)
+out = Console(highlight=False)
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    if issubclass(category, RecordingWarning):
+        err.print(f"[yellow]warning:[/] {message}", markup=True, soft_wrap=True)
+    else:  # library chatter stays one line too
+        err.print(f"warning: {category.__name__}: {message}", markup=False, soft_wrap=True)
+
+
+def run(argv: list[str] | None = None) -> int:
+    """Run the CLI; SlipvizError becomes one line on stderr and exit code 2."""
+    warnings.showwarning = _show_warning
+    try:
+        app(args=argv, standalone_mode=False)
+    except SlipvizError as exc:
+        err.print(f"error: {exc}", markup=False, soft_wrap=True)
+        return 2
+    except KeyboardInterrupt:
+        err.print("interrupted", markup=False)
+        return 130
+    except SystemExit as exc:  # typer.Exit inside commands
+        return int(exc.code or 0)
+    except Exception as exc:  # click usage errors and the like
+        import click
+
+        if isinstance(exc, click.exceptions.ClickException):
+            exc.show()
+            return exc.exit_code
+        if isinstance(exc, click.exceptions.Abort):
+            return 1
+        raise
+    return 0
+
+
+def main() -> None:
+    sys.exit(run())

@@ -1,0 +1,1 @@
+"""Commands over recordings: inspect, synth."""

@@ -1,0 +1,1 @@
+"""Generator of synthetic HSR slip trials."""

@@ -1,0 +1,196 @@
+"""Plain data types shared by every source of recordings.
+
+A *recording* is one trial: a ROS 1 / ROS 2 bag, one of the authors' trial
+folders, or a generated trial. Sources implement the :class:`Recording`
+protocol; everything above this layer (features, viewer, labels) only sees it.
+
+Conventions
+- Times are int64 nanoseconds on the ROS clock (header stamp when it is set,
+  the bag's receive time otherwise). Series are sorted by time, duplicates removed.
+- Colour images are RGB uint8 (h, w, 3), whatever the encoding on the wire.
+- Depth images are float32 metres (h, w), NaN where the sensor saw nothing.
+- Wrench columns are fx, fy, fz [N], tx, ty, tz [N m].
+- Audio samples are float32 in [-1, 1], shape (n, channels).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+#: Roles a topic profile maps to topics.
+ROLES: tuple[str, ...] = (
+    "head_rgb",
+    "head_depth",
+    "hand_rgb",
+    "wrench",
+    "audio",
+    "audio_info",
+    "joint_states",
+    "gripper_command",
+)
+IMAGE_ROLES: tuple[str, ...] = ("head_rgb", "head_depth", "hand_rgb")
+
+#: Where a drop time came from, most trusted first.
+DROP_SOURCES: tuple[str, ...] = ("manual", "gripper_command", "hand_motor_joint", "ft_weight", "table", "none")
+
+#: The paper's eight objects and their weights in grams.
+OBJECTS: dict[str, float] = {
+    "cracker_box": 421.0,
+    "cookies": 30.0,
+    "furry_toy": 102.0,
+    "book": 214.0,
+    "metal_cup": 118.0,
+    "plastic_plate": 38.0,
+    "eraser": 10.0,
+    "plastic_bottle": 423.0,
+}
+PATTERNS: tuple[str, ...] = ("forward", "backward", "sideways", "rotation")
+CONDITIONS: tuple[str, ...] = ("standing", "moving", "disturbance")
+
+
+@dataclass(frozen=True)
+class StreamInfo:
+    """One role's stream inside a recording."""
+
+    role: str
+    topic: str
+    msgtype: str
+    count: int
+    stamps_ns: np.ndarray  # int64, sorted, unique
+
+    @property
+    def rate_hz(self) -> float:
+        if len(self.stamps_ns) < 2:
+            return 0.0
+        span = (self.stamps_ns[-1] - self.stamps_ns[0]) / 1e9
+        return (len(self.stamps_ns) - 1) / span if span > 0 else 0.0
+
+    @property
+    def max_gap_s(self) -> float:
+        if len(self.stamps_ns) < 2:
+            return 0.0
+        return float(np.diff(self.stamps_ns).max() / 1e9)
+
+
+@dataclass(frozen=True)
+class ImageFrame:
+    stamp_ns: int
+    image: np.ndarray  # RGB uint8 (h, w, 3) or depth float32 metres (h, w)
+    encoding: str  # as on the wire: rgb8, bgr8, mono8, 16UC1, 32FC1, jpeg, png, compressedDepth png
+    jpeg: bytes | None = None  # the original JPEG bytes when the source held them (pass-through to Rerun)
+
+
+@dataclass(frozen=True)
+class WrenchSeries:
+    stamps_ns: np.ndarray  # int64 (n,)
+    values: np.ndarray  # float64 (n, 6): fx fy fz tx ty tz
+    frame_id: str = ""
+
+    def weight_grams(self) -> np.ndarray:
+        """The authors' scalar: |F(t) - F(t0)| * 1000 / 9.81, force only, F(t0) = first reading."""
+        if len(self.values) == 0:
+            return np.zeros(0)
+        force = self.values[:, :3]
+        return np.linalg.norm(force - force[0], axis=1) * 1000.0 / 9.81
+
+
+@dataclass(frozen=True)
+class ScalarSeries:
+    """A single scalar over time (the authors' weight log)."""
+
+    stamps_ns: np.ndarray
+    values: np.ndarray
+
+
+@dataclass(frozen=True)
+class AudioClip:
+    samples: np.ndarray  # float32 (n, channels) in [-1, 1]
+    rate: int
+    start_ns: int  # stamp of the first sample
+    #: stamps of the chunks as received and their sample offsets: lets online code replay arrival order
+    chunk_stamps_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    chunk_offsets: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    @property
+    def duration_s(self) -> float:
+        return len(self.samples) / self.rate if self.rate else 0.0
+
+    def mono(self) -> np.ndarray:
+        return self.samples.mean(axis=1) if self.samples.ndim == 2 else self.samples
+
+
+@dataclass(frozen=True)
+class JointSeries:
+    stamps_ns: np.ndarray
+    names: tuple[str, ...]
+    position: np.ndarray  # (n, j), NaN where a message lacked the joint
+    effort: np.ndarray  # (n, j)
+
+    def joint(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """(position, effort) of one joint; KeyError when absent."""
+        j = self.names.index(name)
+        return self.position[:, j], self.effort[:, j]
+
+
+@dataclass(frozen=True)
+class TrialMeta:
+    """What is known about a trial, beside its sensor data."""
+
+    trial_id: str  # stable across machines: derived from content, never from the path
+    source: str  # path as given
+    format: str  # ros1, ros2-mcap, ros2-sqlite3, authors-folder, authors-table
+    start_ns: int
+    end_ns: int
+    object: str | None = None
+    pattern: str | None = None
+    condition: str | None = None
+    drop_ns: int | None = None
+    drop_source: str = "none"
+    gripper_open_ns: int | None = None  # when the gripper was commanded / seen to open
+    #: generator ground truth, when the recording is synthetic (true drop, failed flag, seed...)
+    truth: dict = field(default_factory=dict)
+
+    @property
+    def duration_s(self) -> float:
+        return (self.end_ns - self.start_ns) / 1e9
+
+    @property
+    def drop_s(self) -> float | None:
+        """Drop time in seconds from the start of the recording."""
+        return None if self.drop_ns is None else (self.drop_ns - self.start_ns) / 1e9
+
+
+@runtime_checkable
+class Recording(Protocol):
+    """One trial, decoded lazily: nothing heavy is read until asked for."""
+
+    path: Path
+    meta: TrialMeta
+    streams: dict[str, StreamInfo]  # role -> stream, only the roles present and usable
+    warnings: list[str]  # one line each: skipped topics, dropped messages
+
+    def has(self, role: str) -> bool: ...
+
+    def stamps(self, role: str) -> np.ndarray: ...
+
+    def images(self, role: str, indices: Sequence[int] | None = None) -> Iterator[ImageFrame]:
+        """Decoded frames of an image role, in time order; only `indices` when given."""
+        ...
+
+    def wrench(self) -> WrenchSeries: ...
+
+    def weight(self) -> ScalarSeries:
+        """The authors' weight scalar in grams (from the wrench, or read directly)."""
+        ...
+
+    def audio(self) -> AudioClip: ...
+
+    def joints(self) -> JointSeries: ...
+
+    def gripper_commands(self) -> ScalarSeries:
+        """Commanded hand_motor_joint positions [rad] over time (empty when absent)."""
+        ...
