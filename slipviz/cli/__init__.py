@@ -3,6 +3,13 @@
 from slipviz.cli.app import app, main, run
 
 # Importing the modules registers their commands on `app`.
-from slipviz.cli import recordings_cmd  # noqa: F401,E402
+from slipviz.cli import (  # noqa: F401,E402
+    detector_cmd,
+    label_cmd,
+    online_cmd,
+    recordings_cmd,
+    synth_cmd,
+    view_cmd,
+)
 
 __all__ = ["app", "main", "run"]

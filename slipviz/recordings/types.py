@@ -35,7 +35,7 @@ ROLES: tuple[str, ...] = (
 IMAGE_ROLES: tuple[str, ...] = ("head_rgb", "head_depth", "hand_rgb")
 
 #: Where a drop time came from, most trusted first.
-DROP_SOURCES: tuple[str, ...] = ("manual", "gripper_command", "hand_motor_joint", "ft_weight", "table", "none")
+DROP_SOURCES: tuple[str, ...] = ("manual", "gripper_command", "hand_motor_joint", "ft_weight", "authors_csv", "none")
 
 #: The paper's eight objects and their weights in grams.
 OBJECTS: dict[str, float] = {
@@ -162,6 +162,21 @@ class TrialMeta:
     def drop_s(self) -> float | None:
         """Drop time in seconds from the start of the recording."""
         return None if self.drop_ns is None else (self.drop_ns - self.start_ns) / 1e9
+
+
+@dataclass(frozen=True)
+class TrialLabel:
+    """An engineer's decision about one trial; it overrides what was detected.
+
+    The label store (labels layer) persists these; datasets take them as a plain
+    mapping trial_id -> TrialLabel, so layers below never import the store.
+    """
+
+    trial_id: str
+    drop_ns: int | None = None  # None: keep the detected drop time
+    excluded: bool = False
+    reason: str = ""
+    source: str = "manual"
 
 
 @runtime_checkable

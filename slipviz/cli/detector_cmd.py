@@ -1,0 +1,1 @@
+"""CLI commands (detector_cmd)."""

@@ -1,0 +1,1 @@
+"""CLI commands (label_cmd)."""

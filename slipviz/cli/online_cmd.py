@@ -1,0 +1,1 @@
+"""CLI commands (online_cmd)."""

@@ -1,0 +1,1 @@
+"""CLI commands (synth_cmd)."""

@@ -1,0 +1,1 @@
+"""CLI commands (view_cmd)."""
