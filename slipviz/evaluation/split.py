@@ -1,0 +1,98 @@
+"""Train / validation / test splits.
+
+`by_trial` (the default) keeps every trial whole in one split, stratified by
+object, pattern and condition: neighbouring frames of a trial are nearly
+identical, so splitting per sample (the `paper` protocol, kept to reproduce the
+published numbers) puts near-copies of test rows into training.
+
+Both return boolean row masks. The autoencoder trains on normal rows only, the
+threshold comes from normal validation rows; the test split holds everything
+else the protocol gives it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+PROTOCOLS = ("trial", "paper")
+
+
+@dataclass(frozen=True)
+class Split:
+    train: np.ndarray  # bool masks over the table's rows
+    val: np.ndarray
+    test: np.ndarray
+    protocol: str
+    seed: int
+
+    def describe(self, label: np.ndarray) -> dict:
+        return {
+            name: {"rows": int(m.sum()), "abnormal": int(label[m].sum())}
+            for name, m in (("train", self.train), ("val", self.val), ("test", self.test))
+        }
+
+
+def _assign_fractions(n: int, fractions: tuple[float, float, float], offset: float) -> np.ndarray:
+    """0/1/2 for n items, in proportions `fractions`, spread evenly (systematic sampling)."""
+    edges = np.cumsum(fractions) / sum(fractions)
+    position = (np.arange(n) + offset) / max(n, 1)
+    return np.searchsorted(edges, position % 1.0, side="right").clip(0, 2)
+
+
+def by_trial(
+    trial_id: np.ndarray,
+    strata: np.ndarray,
+    label: np.ndarray,
+    fractions: tuple[float, float, float] = (0.6, 0.2, 0.2),
+    seed: int = 0,
+) -> Split:
+    """Whole trials to train / val / test, stratified by `strata` (one key per row).
+
+    Trials are shuffled within each stratum and dealt out in the given
+    proportions; the running position carries across strata, so small strata
+    (one or two trials) still add up to the right proportions overall.
+    """
+    rng = np.random.default_rng(seed)
+    trials, first = np.unique(trial_id, return_index=True)
+    trial_strata = strata[first]
+    order: list[str] = []
+    for key in sorted(set(trial_strata.tolist())):
+        members = trials[trial_strata == key]
+        order.extend(rng.permutation(members).tolist())
+    which = _assign_fractions(len(order), fractions, offset=rng.random())
+    split_of = dict(zip(order, which.tolist()))
+    row_split = np.array([split_of[t] for t in trial_id]) if len(trial_id) else np.zeros(0, int)
+    normal = label == 0
+    return Split(
+        train=(row_split == 0) & normal,
+        val=(row_split == 1) & normal,
+        test=row_split == 2,
+        protocol="trial",
+        seed=seed,
+    )
+
+
+def per_sample(label: np.ndarray, fractions: tuple[float, float, float] = (0.6, 0.2, 0.2), seed: int = 0) -> Split:
+    """The paper's protocol: normal rows shuffled 60/20/20, the test split also gets every abnormal row."""
+    rng = np.random.default_rng(seed)
+    normal = np.flatnonzero(label == 0)
+    shuffled = rng.permutation(normal)
+    cuts = (np.cumsum(fractions)[:2] / sum(fractions) * len(shuffled)).astype(int)
+    parts = np.split(shuffled, cuts)
+    masks = [np.zeros(len(label), bool) for _ in range(3)]
+    for mask, rows in zip(masks, parts):
+        mask[rows] = True
+    masks[2] |= label == 1
+    return Split(train=masks[0], val=masks[1], test=masks[2], protocol="paper", seed=seed)
+
+
+def make_split(table, protocol: str = "trial", seed: int = 0) -> Split:
+    """Split a FeatureTable by the named protocol."""
+    if protocol == "trial":
+        strata = np.array([f"{o}|{p}|{c}" for o, p, c in zip(table.object, table.pattern, table.condition)])
+        return by_trial(table.trial_id, strata, table.label, seed=seed)
+    if protocol == "paper":
+        return per_sample(table.label, seed=seed)
+    raise ValueError(f"unknown protocol {protocol!r}; use one of {PROTOCOLS}")

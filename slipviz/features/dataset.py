@@ -1,0 +1,311 @@
+"""Datasets: features of many recordings, cached on disk, labels applied last.
+
+Decoding bags is the slow part, so each recording's full-grid features are
+cached under a key made of the recording's files (names, sizes, mtimes) and the
+feature version. Labels (drop times, exclusions) are applied when the table is
+assembled: a relabel never decodes a bag again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from slipviz.features.extract import (
+    PAPER_MODALITIES,
+    TrialFeatures,
+    extract_trial,
+    scale_depth,
+)
+from slipviz.features.sync import ABNORMAL_WINDOW_NS, slip_labels
+from slipviz.recordings.errors import RecordingError, SlipvizError, warn
+from slipviz.recordings.types import TrialLabel, TrialMeta
+
+FEATURES_VERSION = 1
+FT_MODES = ("weight", "wrench")
+
+
+class DatasetError(SlipvizError):
+    pass
+
+
+# ---------------------------------------------------------------- cache
+
+
+def recording_fingerprint(path: Path) -> str:
+    """Changes whenever a file of the recording changes (name, size, mtime)."""
+    path = Path(path)
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    h = hashlib.sha1(f"v{FEATURES_VERSION}".encode())
+    for f in files:
+        st = f.stat()
+        h.update(f"{f.relative_to(path.parent)}|{st.st_size}|{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()[:20]
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write to a temporary file beside `path`, fsync, then rename over it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _save_npz(path: Path, arrays: dict[str, np.ndarray], header: dict) -> None:
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, __header__=np.frombuffer(json.dumps(header).encode(), np.uint8), **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _load_npz(path: Path) -> tuple[dict[str, np.ndarray], dict]:
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files if k != "__header__"}
+        header = json.loads(bytes(data["__header__"]).decode())
+    return arrays, header
+
+
+class FeatureCache:
+    """One .npz per recording under `root`, keyed by its fingerprint."""
+
+    def __init__(self, root: Path | str):
+        self.root = Path(root)
+
+    def _file(self, key: str) -> Path:
+        return self.root / f"{key}.npz"
+
+    def get(self, key: str) -> TrialFeatures | None:
+        path = self._file(key)
+        if not path.exists():
+            return None
+        try:
+            arrays, header = _load_npz(path)
+        except Exception:  # a damaged cache entry is only a cache miss
+            path.unlink(missing_ok=True)
+            return None
+        meta = TrialMeta(**header["meta"])
+        stale = {k[len("stale__") :]: v for k, v in arrays.items() if k.startswith("stale__")}
+        data = {k: v for k, v in arrays.items() if not k.startswith("stale__") and k != "ticks_ns"}
+        return TrialFeatures(meta=meta, ticks_ns=arrays["ticks_ns"], arrays=data, stale=stale)
+
+    def put(self, key: str, trial: TrialFeatures) -> None:
+        arrays = dict(trial.arrays)
+        arrays["ticks_ns"] = trial.ticks_ns
+        arrays.update({f"stale__{k}": v for k, v in trial.stale.items()})
+        _save_npz(self._file(key), arrays, {"meta": dataclasses.asdict(trial.meta), "version": FEATURES_VERSION})
+
+
+def load_trials(
+    paths: Iterable[Path],
+    cache_dir: Path | str | None = None,
+    profile=None,
+    on_progress: Callable[[str], None] | None = None,
+) -> list[TrialFeatures]:
+    """Full-grid features of each recording, from the cache when it is current.
+
+    A recording that cannot be used is skipped with a warning; none usable -> DatasetError.
+    """
+    from slipviz.recordings.source import open_recording  # lazy: the reader pulls rosbags in
+
+    cache = FeatureCache(cache_dir) if cache_dir else None
+    trials: list[TrialFeatures] = []
+    paths = list(paths)
+    for path in paths:
+        path = Path(path)
+        key = recording_fingerprint(path) if path.exists() else None
+        trial = cache.get(key) if cache and key else None
+        if trial is None:
+            try:
+                kwargs = {"profile": profile} if profile is not None else {}
+                recording = open_recording(path, **kwargs)
+                trial = extract_trial(recording)
+            except RecordingError as exc:
+                warn(path, f"skipped: {exc.problem}", exc.fix)
+                trial = None
+            if trial is not None and cache and key:
+                cache.put(key, trial)
+        if trial is not None:
+            trials.append(trial)
+        if on_progress:
+            on_progress(path.name)
+    if not trials:
+        raise DatasetError(f"none of the {len(paths)} recordings is usable; run `slipviz inspect` on them")
+    return trials
+
+
+# ---------------------------------------------------------------- table
+
+
+@dataclass
+class FeatureTable:
+    """One row per 10 Hz sample of the used trials: model inputs, labels and where each row came from."""
+
+    features: dict[str, np.ndarray]  # modality -> float32 (n, ...), images in [0, 1]
+    trial_id: np.ndarray  # str (n,)
+    object: np.ndarray
+    pattern: np.ndarray
+    condition: np.ndarray
+    stamp_ns: np.ndarray  # int64
+    t_s: np.ndarray  # seconds since the trial's first tick
+    t_drop_s: np.ndarray  # seconds since the drop (NaN when the trial has none)
+    label: np.ndarray  # int8, 1 = slip window
+    stale: np.ndarray  # bool (n, len(modalities))
+    modalities: tuple[str, ...]
+    ft_mode: str = "weight"
+    excluded: dict[str, str] = field(default_factory=dict)  # trial -> reason, for reports
+
+    def __len__(self) -> int:
+        return len(self.label)
+
+    def select(self, mask: np.ndarray) -> "FeatureTable":
+        mask = np.asarray(mask)
+        rows = {
+            f.name: getattr(self, f.name)[mask]
+            for f in dataclasses.fields(self)
+            if f.name not in ("features", "modalities", "ft_mode", "excluded")
+        }
+        return FeatureTable(
+            features={k: v[mask] for k, v in self.features.items()},
+            modalities=self.modalities,
+            ft_mode=self.ft_mode,
+            excluded=self.excluded,
+            **rows,
+        )
+
+    def trials(self) -> list[str]:
+        return list(dict.fromkeys(self.trial_id.tolist()))
+
+    def with_modalities(self, modalities: Sequence[str]) -> "FeatureTable":
+        missing = [m for m in modalities if m not in self.features]
+        if missing:
+            raise DatasetError(f"modalities {missing} are not in this dataset (it has {list(self.features)})")
+        keep = [self.modalities.index(m) for m in modalities]
+        return dataclasses.replace(
+            self, features={m: self.features[m] for m in modalities}, modalities=tuple(modalities),
+            stale=self.stale[:, keep],
+        )
+
+    def save(self, path: Path | str) -> None:
+        arrays = {f"feature__{k}": v for k, v in self.features.items()}
+        for name in ("trial_id", "object", "pattern", "condition"):
+            arrays[name] = getattr(self, name).astype(str)
+        for name in ("stamp_ns", "t_s", "t_drop_s", "label", "stale"):
+            arrays[name] = getattr(self, name)
+        header = {"modalities": list(self.modalities), "ft_mode": self.ft_mode, "excluded": self.excluded,
+                  "version": FEATURES_VERSION}
+        _save_npz(Path(path), arrays, header)
+
+    @classmethod
+    def load(cls, path: Path | str) -> "FeatureTable":
+        path = Path(path)
+        try:
+            arrays, header = _load_npz(path)
+        except FileNotFoundError:
+            raise DatasetError(f"{path}: dataset not found; build it with `slipviz dataset build`") from None
+        except Exception as exc:
+            raise DatasetError(f"{path}: not a slipviz dataset ({exc}); rebuild it with `slipviz dataset build`") from None
+        features = {k[len("feature__") :]: v for k, v in arrays.items() if k.startswith("feature__")}
+        rest = {k: v for k, v in arrays.items() if not k.startswith("feature__")}
+        return cls(features=features, modalities=tuple(header["modalities"]), ft_mode=header["ft_mode"],
+                   excluded=header.get("excluded", {}), **rest)
+
+
+def _inputs(trial: TrialFeatures, modality: str, ft_mode: str, rows: slice | np.ndarray) -> np.ndarray:
+    a = trial.arrays
+    if modality in ("hand_rgb", "head_rgb"):
+        return a[modality][rows].astype(np.float32) / 255.0
+    if modality == "head_depth":
+        return scale_depth(a["head_depth"][rows])
+    if modality == "ft":
+        if ft_mode == "wrench":
+            if "wrench" not in a:
+                raise KeyError("wrench")
+            return a["wrench"][rows].astype(np.float32)
+        return a["weight"][rows].astype(np.float32)
+    return a[modality][rows].astype(np.float32)
+
+
+def assemble(
+    trials: Sequence[TrialFeatures],
+    labels: Mapping[str, TrialLabel] | None = None,
+    modalities: Sequence[str] = PAPER_MODALITIES,
+    ft_mode: str = "weight",
+) -> FeatureTable:
+    """Rows of the usable trials, cropped at drop + 0.5 s, with slip labels.
+
+    Labels override detected drop times and exclude trials. A trial lacking a
+    requested modality is left out with a warning.
+    """
+    if ft_mode not in FT_MODES:
+        raise DatasetError(f"ft mode {ft_mode!r} unknown; use one of {FT_MODES}")
+    labels = labels or {}
+    modalities = tuple(modalities)
+    parts: list[dict] = []
+    excluded: dict[str, str] = {}
+    for trial in trials:
+        meta = trial.meta
+        label = labels.get(meta.trial_id)
+        if label is not None and label.excluded:
+            excluded[meta.trial_id] = label.reason or "excluded"
+            continue
+        missing = [m for m in modalities if m not in trial.modalities or (m == "ft" and ft_mode == "wrench" and "wrench" not in trial.arrays)]
+        if missing:
+            warn(meta.source, f"trial {meta.trial_id} lacks {missing}", "left out of this dataset; check its topics")
+            excluded[meta.trial_id] = f"missing {missing}"
+            continue
+        drop_ns = label.drop_ns if label is not None and label.drop_ns is not None else meta.drop_ns
+        ticks = trial.ticks_ns
+        rows = ticks <= drop_ns + ABNORMAL_WINDOW_NS if drop_ns is not None else np.ones(len(ticks), bool)
+        ticks = ticks[rows]
+        n = len(ticks)
+        parts.append(
+            {
+                "features": {m: _inputs(trial, m, ft_mode, rows) for m in modalities},
+                "trial_id": np.full(n, meta.trial_id, dtype=object),
+                "object": np.full(n, meta.object or "unknown", dtype=object),
+                "pattern": np.full(n, meta.pattern or "unknown", dtype=object),
+                "condition": np.full(n, meta.condition or "unknown", dtype=object),
+                "stamp_ns": ticks,
+                "t_s": (ticks - trial.ticks_ns[0]) / 1e9,
+                "t_drop_s": (ticks - drop_ns) / 1e9 if drop_ns is not None else np.full(n, np.nan),
+                "label": slip_labels(ticks, drop_ns),
+                "stale": np.stack(
+                    [trial.stale.get(m, np.zeros(len(trial.ticks_ns), bool))[rows] for m in modalities], axis=1
+                ),
+            }
+        )
+    if not parts:
+        raise DatasetError("no trial is left after labels and modality checks; see the warnings above")
+    cat = lambda key: np.concatenate([p[key] for p in parts])  # noqa: E731
+    return FeatureTable(
+        features={m: np.concatenate([p["features"][m] for p in parts]) for m in modalities},
+        trial_id=cat("trial_id").astype(str),
+        object=cat("object").astype(str),
+        pattern=cat("pattern").astype(str),
+        condition=cat("condition").astype(str),
+        stamp_ns=cat("stamp_ns").astype(np.int64),
+        t_s=cat("t_s"),
+        t_drop_s=cat("t_drop_s"),
+        label=cat("label").astype(np.int8),
+        stale=cat("stale"),
+        modalities=modalities,
+        ft_mode=ft_mode,
+        excluded=excluded,
+    )

@@ -1,0 +1,67 @@
+"""MFCCs per 0.1 s audio frame, computed the same way offline and online.
+
+The paper resampled to 22,050 Hz and took one 2205-sample frame per 0.1 s with
+128 mel bands and 13 coefficients. Here each tick t gets the audio window
+[t - 0.1 s, t) at the recording's own rate, with mel filters limited to
+11,025 Hz (the band a 22,050 Hz resample keeps): the same spectrum without a
+resampler whose edge effects would differ between a whole clip and a rolling
+buffer. The dB reference is fixed (1.0, full scale) instead of the trial's
+maximum, which the authors used and which needs the future; min-max scaling on
+the training split happens in the model.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import librosa
+import numpy as np
+
+N_MFCC = 13
+N_MELS = 128
+WINDOW_S = 0.1
+PAPER_NYQUIST_HZ = 11_025.0
+#: power floor before the log: -100 dB below full scale (silence in a window)
+AMIN = 1e-10
+
+
+@lru_cache(maxsize=8)
+def _filters(rate: int) -> tuple[np.ndarray, np.ndarray]:
+    n_fft = int(round(rate * WINDOW_S))
+    mel = librosa.filters.mel(sr=rate, n_fft=n_fft, n_mels=N_MELS, fmax=min(rate / 2, PAPER_NYQUIST_HZ))
+    window = np.hanning(n_fft + 1)[:-1].astype(np.float32)  # periodic Hann, as librosa uses
+    return mel.astype(np.float32), window
+
+
+def window_length(rate: int) -> int:
+    return int(round(rate * WINDOW_S))
+
+
+def mfcc_windows(windows: np.ndarray, rate: int) -> np.ndarray:
+    """MFCCs of audio windows (n, window_length(rate)) of mono float samples -> (n, 13) float32."""
+    mel, window = _filters(rate)
+    if windows.ndim != 2 or windows.shape[1] != len(window):
+        raise ValueError(f"expected windows of {len(window)} samples at {rate} Hz, got {windows.shape}")
+    if len(windows) == 0:
+        return np.zeros((0, N_MFCC), np.float32)
+    spectrum = np.fft.rfft(windows.astype(np.float32) * window, axis=1)
+    power = (spectrum.real**2 + spectrum.imag**2).astype(np.float32)
+    log_mel = librosa.power_to_db(power @ mel.T, ref=1.0, amin=AMIN, top_db=None)
+    return librosa.feature.mfcc(S=log_mel.T, n_mfcc=N_MFCC).T.astype(np.float32)
+
+
+def tick_windows(mono: np.ndarray, rate: int, start_ns: int, ticks_ns: np.ndarray):
+    """Slice the window [t - 0.1 s, t) for each tick out of a mono clip.
+
+    Returns (windows (n, L), stale (n,) bool): a window that reaches before
+    the clip's first sample or past its last is zero-filled there and stale.
+    """
+    length = window_length(rate)
+    end = np.floor((ticks_ns - start_ns) * rate / 1e9).astype(np.int64)  # exclusive sample index of t
+    begin = end - length
+    idx = begin[:, None] + np.arange(length)[None, :]
+    inside = (idx >= 0) & (idx < len(mono))
+    windows = np.zeros(idx.shape, np.float32)
+    windows[inside] = mono[idx[inside]]
+    stale = ~inside.all(axis=1)
+    return windows, stale
