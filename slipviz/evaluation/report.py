@@ -1,0 +1,215 @@
+"""Evaluation reports: the paper's Table II shape, per-group metrics, figures.
+
+A result is one trained model's test scores plus what produced it. Reports
+collect results into rows = sensor sets, columns = condition x metric, and
+write them as Markdown, CSV and JSON beside PNG figures.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from slipviz.evaluation.metrics import event_summary, frame_metrics, trial_events
+
+#: sensor sets in the paper's Table II order, with their row names
+SENSOR_SETS: dict[str, tuple[str, ...]] = {
+    "multimodal": ("hand_rgb", "head_depth", "ft", "mic"),
+    "force-torque": ("ft",),
+    "RGB": ("hand_rgb",),
+    "depth": ("head_depth",),
+    "microphone": ("mic",),
+}
+METRICS = ("auroc", "auprc_ap", "f1")
+METRIC_TITLES = {"auroc": "AUROC", "auprc_ap": "AUPRC (AP)", "auprc_trapezoid": "AUPRC (trapezoid)", "f1": "F1"}
+
+#: Table II of the paper (book only): sensor set -> condition -> (AUROC, AUPRC, F1)
+PAPER_TABLE_II: dict[str, dict[str, tuple[float, float, float]]] = {
+    "multimodal": {"standing": (0.9904, 0.9883, 0.8940), "moving": (0.9323, 0.8276, 0.8188), "disturbance": (0.9199, 0.7865, 0.8342)},
+    "force-torque": {"standing": (0.9867, 0.9832, 0.8891), "moving": (0.6589, 0.4006, 0.2032), "disturbance": (0.6681, 0.4107, 0.2173)},
+    "RGB": {"standing": (0.9580, 0.9096, 0.8729), "moving": (0.8762, 0.7236, 0.6559), "disturbance": (0.7826, 0.6616, 0.5826)},
+    "depth": {"standing": (0.9309, 0.9105, 0.7747), "moving": (0.8456, 0.7747, 0.7571), "disturbance": (0.5207, 0.3565, 0.2227)},
+    "microphone": {"standing": (0.9188, 0.8884, 0.7970), "moving": (0.7264, 0.6508, 0.5486), "disturbance": (0.6490, 0.4884, 0.3662)},
+}
+
+
+def sensor_set_name(modalities: Sequence[str]) -> str:
+    for name, mods in SENSOR_SETS.items():
+        if tuple(modalities) == mods:
+            return name
+    return "+".join(modalities)
+
+
+@dataclass
+class Result:
+    """Test scores of one model, with the rows' context."""
+
+    modalities: tuple[str, ...]
+    condition: str  # the condition the model was trained and tested on, or "all"
+    protocol: str
+    threshold: float
+    score: np.ndarray
+    label: np.ndarray
+    trial_id: np.ndarray
+    object: np.ndarray
+    pattern: np.ndarray
+    row_condition: np.ndarray
+    t_drop_s: np.ndarray
+    extra: dict = field(default_factory=dict)  # sap / recon scores, training summary
+
+    @property
+    def sensor_set(self) -> str:
+        return sensor_set_name(self.modalities)
+
+    def metrics(self, mask: np.ndarray | None = None, score: np.ndarray | None = None) -> dict:
+        s = self.score if score is None else score
+        m = np.ones(len(s), bool) if mask is None else mask
+        return frame_metrics(self.label[m], s[m], self.threshold).as_dict()
+
+    def events(self) -> dict:
+        return event_summary(trial_events(self.trial_id, self.t_drop_s, self.label, self.score > self.threshold))
+
+    def summary(self) -> dict:
+        by = {}
+        for key, column in (("object", self.object), ("pattern", self.pattern), ("condition", self.row_condition)):
+            by[key] = {str(v): self.metrics(column == v) for v in sorted(set(column.tolist()))}
+        scores = {"nap": self.metrics()}
+        for kind, values in self.extra.get("scores", {}).items():
+            scores[kind] = {k: v for k, v in frame_metrics(self.label, values, np.inf).as_dict().items() if k.startswith("au")}
+        return {
+            "sensor_set": self.sensor_set,
+            "modalities": list(self.modalities),
+            "condition": self.condition,
+            "protocol": self.protocol,
+            "threshold": self.threshold,
+            "overall": self.metrics(),
+            "scores": scores,
+            "events": self.events(),
+            "by": by,
+            **{k: v for k, v in self.extra.items() if k != "scores"},
+        }
+
+
+def table_ii(results: Sequence[Result], protocol: str, conditions: Sequence[str]) -> list[dict]:
+    """Rows = sensor sets, one column per condition x metric, for one protocol."""
+    rows = []
+    for name in SENSOR_SETS:
+        row: dict = {"sensors": name}
+        for cond in conditions:
+            match = [r for r in results if r.protocol == protocol and r.sensor_set == name and r.condition == cond]
+            m = match[0].metrics() if match else {}
+            for metric in METRICS:
+                row[f"{cond}:{metric}"] = m.get(metric, float("nan"))
+        rows.append(row)
+    return rows
+
+
+def _fmt(x: float) -> str:
+    return "—" if x is None or (isinstance(x, float) and np.isnan(x)) else f"{x:.4f}".lstrip("0") if x < 1 else f"{x:.3f}"
+
+
+def table_markdown(results: Sequence[Result], conditions: Sequence[str], protocols: Sequence[str]) -> str:
+    """Markdown: for each sensor set, our numbers per protocol beside the paper's."""
+    head = ["sensors", "source"] + [f"{METRIC_TITLES[m]} {c}" for m in METRICS for c in conditions]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name in SENSOR_SETS:
+        for protocol in protocols:
+            rows = {r["sensors"]: r for r in table_ii(results, protocol, conditions)}
+            row = rows[name]
+            label = {"trial": "slipviz, split by trial", "paper": "slipviz, paper protocol"}.get(protocol, protocol)
+            cells = [name, label] + [_fmt(row[f"{c}:{m}"]) for m in METRICS for c in conditions]
+            lines.append("| " + " | ".join(cells) + " |")
+        paper = PAPER_TABLE_II.get(name, {})
+        cells = [name, "paper (book only)"] + [
+            _fmt(paper[c][i]) if c in paper else "—" for i, _ in enumerate(METRICS) for c in conditions
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def table_csv(results: Sequence[Result], conditions: Sequence[str], protocols: Sequence[str]) -> str:
+    buf = io.StringIO()
+    fields = ["protocol", "sensors"] + [f"{c}:{m}" for c in conditions for m in METRICS]
+    writer = csv.DictWriter(buf, fieldnames=fields)
+    writer.writeheader()
+    for protocol in protocols:
+        for row in table_ii(results, protocol, conditions):
+            writer.writerow({"protocol": protocol, **row})
+    return buf.getvalue()
+
+
+def write_report(results: Sequence[Result], out_dir: Path | str, conditions: Sequence[str] | None = None) -> dict[str, Path]:
+    """report.md, report.csv, report.json and figures/*.png under out_dir; returns the paths."""
+    from slipviz.recordings.errors import SlipvizError
+
+    if not results:
+        raise SlipvizError("no results to report; train or ablate first")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    conditions = list(conditions or dict.fromkeys(r.condition for r in results))
+    protocols = list(dict.fromkeys(r.protocol for r in results))
+    from slipviz.features.dataset import atomic_write_bytes
+
+    md = "# slipviz evaluation\n\nTable II shape: rows = sensors, columns = metric x condition. " \
+         "AUPRC is average precision; the authors' trapezoid AUPRC is in report.json. " \
+         "F1 at the threshold (90 % quantile of validation NAP).\n\n" + table_markdown(results, conditions, protocols)
+    paths = {"md": out / "report.md", "csv": out / "report.csv", "json": out / "report.json"}
+    atomic_write_bytes(paths["md"], md.encode())
+    atomic_write_bytes(paths["csv"], table_csv(results, conditions, protocols).encode())
+    summary = {"results": [r.summary() for r in results], "paper_table_ii": PAPER_TABLE_II}
+    atomic_write_bytes(paths["json"], json.dumps(summary, indent=2, default=float).encode())
+    paths.update(write_figures(results, out / "figures"))
+    return paths
+
+
+def write_figures(results: Sequence[Result], out_dir: Path) -> dict[str, Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from sklearn.metrics import roc_curve
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    main = next((r for r in results if r.sensor_set == "multimodal"), results[0])
+
+    fig, ax = plt.subplots(figsize=(6, 5))
+    for obj in sorted(set(main.object.tolist())):
+        m = main.object == obj
+        if 0 < main.label[m].sum() < m.sum():
+            fpr, tpr, _ = roc_curve(main.label[m], main.score[m])
+            ax.plot(fpr, tpr, label=f"{obj} ({main.metrics(m)['auroc']:.3f})")
+    ax.plot([0, 1], [0, 1], "k:", lw=0.8)
+    ax.set(xlabel="false positive rate", ylabel="true positive rate", title=f"ROC per object ({main.sensor_set}, {main.protocol})")
+    ax.legend(fontsize=7)
+    paths["roc"] = out_dir / "roc_per_object.png"
+    fig.savefig(paths["roc"], dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    log = np.log10(np.maximum(main.score, 1e-12))
+    ax.hist(log[main.label == 0], bins=50, alpha=0.6, density=True, label="normal")
+    ax.hist(log[main.label == 1], bins=50, alpha=0.6, density=True, label="slip")
+    ax.axvline(np.log10(max(main.threshold, 1e-12)), color="k", ls="--", label="threshold")
+    ax.set(xlabel="log10 NAP score", ylabel="density", title="score distributions")
+    ax.legend()
+    paths["scores"] = out_dir / "score_distributions.png"
+    fig.savefig(paths["scores"], dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    sets = [r for r in results if r.protocol == main.protocol]
+    names = list(dict.fromkeys(r.sensor_set for r in sets))
+    data = [[r.metrics()["auroc"] for r in sets if r.sensor_set == n] for n in names]
+    ax.boxplot(data, tick_labels=names)
+    ax.set(ylabel="AUROC", title="AUROC by sensor (over conditions)")
+    paths["box"] = out_dir / "auroc_by_sensor.png"
+    fig.savefig(paths["box"], dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return paths
