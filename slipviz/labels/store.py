@@ -1,0 +1,485 @@
+"""The label store: one human-readable TOML file per dataset, every change journaled first.
+
+Write protocol, under the `<store>.lock` file lock:
+1. read the store and roll forward any journal entries newer than its
+   `journal_seq` (a writer killed between its two writes);
+2. append the new changes to `<store>.journal.jsonl` and fsync;
+3. write the whole store to a temp file beside it, fsync, os.replace, fsync the dir.
+A reader therefore always finds the old or the new store, and the journal
+alone can rebuild it (`recover`).
+"""
+
+from __future__ import annotations
+
+import getpass
+import math
+import os
+import tomllib
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Callable, Iterator, Mapping
+
+import tomli_w
+
+from slipviz.labels.atomic import atomic_write_bytes, remove_stale_temps
+from slipviz.labels.errors import RECOVER_FIX, LabelError
+from slipviz.labels.journal import Change, Journal, replay
+from slipviz.labels.lock import StoreLock
+from slipviz.labels.record import LabelRecord
+from slipviz.recordings.errors import warn
+from slipviz.recordings.types import DROP_SOURCES, TrialLabel, TrialMeta
+
+FORMAT = "slipviz-labels"
+VERSION = 1
+DEFAULT_STORE = Path("labels.toml")
+#: a drop given both as seconds and as a stamp must agree this closely
+CONSISTENCY_NS = 1_000_000
+
+
+def current_user() -> str:
+    """SLIPVIZ_USER, else the login name; "unknown" where neither exists (containers)."""
+    name = os.environ.get("SLIPVIZ_USER")
+    if name:
+        return name
+    try:
+        return getpass.getuser()
+    except (KeyError, OSError):
+        return "unknown"
+
+
+def utc_now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+@dataclass
+class _State:
+    trials: dict[str, LabelRecord]
+    seq: int  # last journal entry reflected in `trials`
+    exists: bool
+    rolled_forward: int = 0
+
+
+@dataclass
+class _Transaction:
+    state: _State
+    next_seq: int
+    batch: str | None
+    changes: list[Change] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class RecoverResult:
+    trials: int  # in the rebuilt store
+    changes: int  # journal entries replayed
+    kept_aside: Path | None  # where the previous store file went, when it was replaced
+    already_consistent: bool
+
+
+class LabelStore:
+    """Engineers' labels of one dataset; every method is one locked, journaled transaction.
+
+    `with store.batch(): ...` groups several changes into one transaction that
+    `undo` reverts as a whole.
+    """
+
+    def __init__(self, path: Path | str = DEFAULT_STORE, lock_timeout_s: float = 30.0, user: str | None = None):
+        self.path = Path(path)
+        self.journal = Journal(self.path.with_name(self.path.name + ".journal.jsonl"))
+        self.lock = StoreLock(self.path, lock_timeout_s)
+        self.user = user or current_user()
+        self._txn: _Transaction | None = None
+
+    def __repr__(self) -> str:
+        return f"LabelStore({str(self.path)!r})"
+
+    # ----------------------------------------------------------------- reading
+
+    def get(self, trial_id: str) -> LabelRecord | None:
+        return self.all().get(trial_id)
+
+    def all(self) -> dict[str, LabelRecord]:
+        """Every stored record, sorted by trial id."""
+        if self._txn is not None:
+            return dict(sorted(self._txn.state.trials.items()))
+        with self.lock.hold(for_write=False):
+            state = self._load()
+        return dict(sorted(state.trials.items()))
+
+    def __contains__(self, trial_id: str) -> bool:
+        return self.get(trial_id) is not None
+
+    def overrides(self, start_ns: Mapping[str, int] | None = None) -> dict[str, TrialLabel]:
+        """What the dataset builder applies: trials with a drop time or an exclusion.
+
+        A drop known only in seconds becomes a stamp through the record's start, or
+        through `start_ns[trial_id]` when the caller knows the recording's start.
+        """
+        starts = start_ns or {}
+        return {
+            tid: record.to_label(starts.get(tid))
+            for tid, record in self.all().items()
+            if record.has_drop or record.excluded
+        }
+
+    def history(self, trial_id: str | None = None) -> list[Change]:
+        """Journaled changes, oldest first; only one trial's when given."""
+        with self.lock.hold(for_write=False):
+            changes = self.journal.read()
+        return [c for c in changes if trial_id is None or c.trial_id == trial_id]
+
+    # ----------------------------------------------------------------- changes
+
+    def set_drop(
+        self,
+        trial_id: str,
+        drop_s: float | None = None,
+        stamp_ns: int | None = None,
+        start_ns: int | None = None,
+        source: str = "manual",
+        note: str | None = None,
+        meta: TrialMeta | None = None,
+    ) -> Change | None:
+        """Set the drop time, in seconds from the start and/or as a ROS stamp.
+
+        The other form is derived when the recording start is known (argument,
+        `meta.start_ns`, or stored). Returns None when nothing changed.
+        """
+        _check_source(self.path, source)
+        if drop_s is None and stamp_ns is None:
+            raise LabelError(self.path, f"trial {trial_id!r}: no drop time given", "give seconds from the start or a stamp")
+        if drop_s is not None and (not math.isfinite(drop_s) or drop_s < 0):
+            raise LabelError(self.path, f"trial {trial_id!r}: drop time {drop_s} s is not a time after the start",
+                             "give seconds >= 0 from the recording start")
+        if stamp_ns is not None and stamp_ns < 0:
+            raise LabelError(self.path, f"trial {trial_id!r}: stamp {stamp_ns} is negative", "give a ROS stamp in ns")
+
+        def change(before: LabelRecord | None) -> LabelRecord:
+            base = before or LabelRecord(trial_id=trial_id)
+            base = _with_meta(base, meta)
+            start = start_ns if start_ns is not None else (meta.start_ns if meta is not None else base.start_ns)
+            new_s, new_ns = drop_s, stamp_ns
+            if start is not None:
+                if new_ns is not None and new_s is not None:
+                    if abs(new_ns - (start + new_s * 1e9)) > CONSISTENCY_NS:
+                        raise LabelError(
+                            self.path,
+                            f"trial {trial_id!r}: drop {new_s} s and stamp {new_ns} disagree by "
+                            f"{(new_ns - start) / 1e9 - new_s:+.3f} s for start {start}",
+                            "give only one of them",
+                        )
+                elif new_ns is not None:
+                    new_s = (new_ns - start) / 1e9
+                    if new_s < 0:
+                        raise LabelError(self.path, f"trial {trial_id!r}: stamp {new_ns} is before the start {start}",
+                                         "check the stamp (ROS time in ns)")
+                else:
+                    new_ns = start + round(new_s * 1e9)
+            return replace(
+                base,
+                drop_s=None if new_s is None else float(new_s),
+                drop_ns=new_ns,
+                start_ns=start,
+                source=source,
+                note=base.note if note is None else note,
+            )
+
+        return self._change(trial_id, "set_drop", change)
+
+    def exclude(self, trial_id: str, reason: str) -> Change | None:
+        """Leave a trial out of datasets (a failed trial); the drop time is kept."""
+        if not reason.strip():
+            raise LabelError(self.path, f"trial {trial_id!r}: no reason given for excluding it",
+                             "say why, e.g. --reason 'toy caught in the gripper'")
+        return self._change(
+            trial_id, "exclude",
+            lambda before: replace(before or LabelRecord(trial_id=trial_id), excluded=True, reason=reason.strip()),
+        )
+
+    def include(self, trial_id: str) -> Change | None:
+        """Undo an exclusion (None when the trial was not excluded)."""
+
+        def change(before: LabelRecord | None) -> LabelRecord:
+            if before is None:
+                raise LabelError(self.path, f"trial {trial_id!r} has no label", "see `slipviz label list` for the trial ids")
+            return replace(before, excluded=False, reason="")
+
+        return self._change(trial_id, "include", change)
+
+    def set_meta(
+        self,
+        trial_id: str,
+        object: str | None = None,
+        pattern: str | None = None,
+        condition: str | None = None,
+        start_ns: int | None = None,
+        note: str | None = None,
+    ) -> Change | None:
+        """Set what the trial was; a new start stamp completes a drop known in one form only."""
+
+        def change(before: LabelRecord | None) -> LabelRecord:
+            base = before or LabelRecord(trial_id=trial_id)
+            updates = {k: v for k, v in
+                       dict(object=object, pattern=pattern, condition=condition, note=note).items() if v is not None}
+            if start_ns is not None and start_ns != base.start_ns:
+                if base.start_ns is not None and base.has_drop:
+                    raise LabelError(
+                        self.path,
+                        f"trial {trial_id!r}: start {start_ns} differs from the stored start {base.start_ns}",
+                        "the trial id may name another recording; set the drop again with `slipviz label set`",
+                    )
+                updates["start_ns"] = start_ns
+                if base.drop_ns is None and base.drop_s is not None:
+                    updates["drop_ns"] = start_ns + round(base.drop_s * 1e9)
+                elif base.drop_s is None and base.drop_ns is not None:
+                    updates["drop_s"] = (base.drop_ns - start_ns) / 1e9
+            return replace(base, **updates)
+
+        return self._change(trial_id, "set_meta", change)
+
+    def remove(self, trial_id: str) -> Change | None:
+        """Forget a trial's label entirely (journaled, so `undo` brings it back)."""
+        return self._change(trial_id, "remove", lambda before: None)
+
+    def undo(self) -> list[Change]:
+        """Revert the latest change not yet undone (a whole batch at once); the undo is journaled too."""
+        if self._txn is not None:
+            raise LabelError(self.path, "undo inside a batch", "undo after the batch has been written")
+        with self._transaction(batch=None) as txn:
+            history = self.journal.read(quiet=True)
+            undone = {c.undoes for c in history if c.op == "undo"}
+            open_changes = [c for c in history if c.op != "undo" and c.seq not in undone]
+            if not open_changes:
+                raise LabelError(self.path, "nothing to undo", "see `slipviz label history`")
+            target = open_changes[-1]
+            group = [target] if target.batch is None else [c for c in open_changes if c.batch == target.batch]
+            if len(group) > 1:
+                txn.batch = str(txn.next_seq)
+            for old in reversed(group):
+                restored = old.record_before(self.journal.path)
+                if restored is not None:
+                    restored = replace(restored, who=self.user, when=utc_now())
+                self._record(txn, old.trial_id, "undo", restored, undoes=old.seq)
+            return list(txn.changes)
+
+    @contextmanager
+    def batch(self) -> Iterator[LabelStore]:
+        """Hold the lock and write once for many changes; `undo` reverts them together."""
+        if self._txn is not None:
+            yield self
+            return
+        with self._transaction(batch="pending") as txn:
+            txn.batch = str(txn.next_seq)
+            self._txn = txn
+            try:
+                yield self
+            finally:
+                self._txn = None
+
+    def recover(self) -> RecoverResult:
+        """Rebuild the store from its journal; a store that differs is kept aside first."""
+        with self.lock.hold():
+            remove_stale_temps(self.path)
+            self.journal.repair_tail()
+            changes = self.journal.read()
+            try:
+                current: _State | None = self._load(quiet=True)
+                problem = None
+            except LabelError as exc:
+                current, problem = None, exc
+            if not changes:
+                if problem is None:
+                    trials = len(current.trials) if current else 0
+                    return RecoverResult(trials, 0, None, already_consistent=True)
+                raise LabelError(
+                    self.path, f"cannot rebuild: the journal {self.journal.path.name} is missing or empty",
+                    "restore the store from version control or a backup",
+                )
+            rebuilt = replay(changes, self.journal.path)
+            last = changes[-1].seq
+            if current is not None and current.exists and current.rolled_forward == 0 and current.seq == last \
+                    and current.trials == rebuilt:
+                return RecoverResult(len(rebuilt), len(changes), None, already_consistent=True)
+            kept_aside = None
+            if self.path.exists() and not (current is not None and _store_matches_prefix(current, changes, self)):
+                tag = "corrupt" if problem is not None else "before-recover"
+                stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+                kept_aside = self.path.with_name(f"{self.path.name}.{tag}-{stamp}")
+                os.replace(self.path, kept_aside)
+            self._write(rebuilt, last)
+            return RecoverResult(len(rebuilt), len(changes), kept_aside, already_consistent=False)
+
+    # ----------------------------------------------------------------- internals
+
+    def _change(self, trial_id: str, op: str, make: Callable[[LabelRecord | None], LabelRecord | None]) -> Change | None:
+        _check_trial_id(self.path, trial_id)
+        if self._txn is not None:
+            return self._apply(self._txn, trial_id, op, make)
+        with self._transaction(batch=None) as txn:
+            return self._apply(txn, trial_id, op, make)
+
+    def _apply(self, txn: _Transaction, trial_id: str, op: str,
+               make: Callable[[LabelRecord | None], LabelRecord | None]) -> Change | None:
+        before = txn.state.trials.get(trial_id)
+        after = make(before)
+        if after is None and before is None:
+            return None
+        if after is not None:
+            if after.same_label(before):
+                return None
+            after = replace(after, who=self.user, when=utc_now())
+        return self._record(txn, trial_id, op, after)
+
+    def _record(self, txn: _Transaction, trial_id: str, op: str, after: LabelRecord | None,
+                undoes: int | None = None) -> Change:
+        before = txn.state.trials.get(trial_id)
+        when = after.when if after is not None and after.when else utc_now()
+        change = Change(
+            seq=txn.next_seq,
+            op=op,
+            trial_id=trial_id,
+            before=None if before is None else before.to_dict(),
+            after=None if after is None else after.to_dict(),
+            who=self.user,
+            when=when,
+            batch=txn.batch,
+            undoes=undoes,
+        )
+        txn.next_seq += 1
+        txn.changes.append(change)
+        if after is None:
+            txn.state.trials.pop(trial_id, None)
+        else:
+            txn.state.trials[trial_id] = after
+        return change
+
+    @contextmanager
+    def _transaction(self, batch: str | None) -> Iterator[_Transaction]:
+        with self.lock.hold():
+            remove_stale_temps(self.path)
+            self.journal.repair_tail()
+            state = self._load()
+            journal_seq = self.journal.last_seq()
+            if journal_seq < state.seq:
+                warn(self.journal.path, f"the journal ends at change {journal_seq} but the store is at {state.seq}",
+                     "history before this change is incomplete; restore the journal from a backup if you have one")
+            txn = _Transaction(state=state, next_seq=max(journal_seq, state.seq) + 1, batch=batch)
+            yield txn  # an exception here leaves both files untouched
+            if txn.changes:
+                self.journal.append(txn.changes)
+                self._write(state.trials, txn.changes[-1].seq)
+            elif state.rolled_forward:
+                self._write(state.trials, state.seq)
+
+    def _load(self, quiet: bool = False) -> _State:
+        state = self._read_store()
+        pending = self.journal.changes_after(state.seq)
+        if pending:
+            if not quiet:
+                what = "is missing" if not state.exists else f"is {len(pending)} change(s) behind its journal"
+                warn(self.path, f"the store {what} (an interrupted write); replayed from {self.journal.path.name}",
+                     "the next change saves it, or run `slipviz label recover`")
+            for change in pending:
+                record = change.record_after(self.journal.path)
+                if record is None:
+                    state.trials.pop(change.trial_id, None)
+                else:
+                    state.trials[change.trial_id] = record
+            state.seq = pending[-1].seq
+            state.rolled_forward = len(pending)
+        return state
+
+    def _read_store(self) -> _State:
+        try:
+            raw = self.path.read_bytes()
+        except FileNotFoundError:
+            return _State(trials={}, seq=0, exists=False)
+        except IsADirectoryError as exc:
+            raise LabelError(self.path, "is a directory, not a label store", "give a .toml file with --store") from exc
+        except OSError as exc:
+            raise LabelError(self.path, f"cannot be read ({exc.strerror})", "check its permissions") from exc
+        return _parse_store(self.path, raw)
+
+    def _write(self, trials: Mapping[str, LabelRecord], seq: int) -> None:
+        atomic_write_bytes(self.path, render_store(trials, seq, self.journal.path.name))
+
+
+def render_store(trials: Mapping[str, LabelRecord], seq: int, journal_name: str) -> bytes:
+    ordered = {tid: trials[tid].to_dict() for tid in sorted(trials)}
+    body = tomli_w.dumps({
+        "format": FORMAT,
+        "version": VERSION,
+        "journal_seq": seq,
+        "trials": ordered,
+        # Last in the file: a store cut short anywhere loses it, so truncation is detected.
+        "summary": {"trials": len(ordered), "complete": True},
+    })
+    header = (
+        "# slipviz label store: one table per trial, sorted by trial id.\n"
+        f"# Change it with `slipviz label ...`: every change is journaled in {journal_name}.\n"
+    )
+    return (header + body).encode("utf-8")
+
+
+def _parse_store(path: Path, raw: bytes) -> _State:
+    if not raw.strip():
+        raise LabelError(path, "is empty (truncated)", RECOVER_FIX)
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise LabelError(path, f"is not UTF-8 text (bad byte at offset {exc.start})", RECOVER_FIX) from exc
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise LabelError(path, f"is not valid TOML ({exc})", RECOVER_FIX) from exc
+    if data.get("format") != FORMAT:
+        raise LabelError(path, f"is not a slipviz label store (no format = \"{FORMAT}\")",
+                         "give the right file with --store, or " + RECOVER_FIX)
+    version = data.get("version")
+    if not isinstance(version, int) or version > VERSION:
+        raise LabelError(path, f"has store version {version!r}, this slipviz reads {VERSION}", "update slipviz")
+    summary = data.get("summary")
+    if not isinstance(summary, dict) or summary.get("complete") is not True:
+        raise LabelError(path, "is truncated (its closing [summary] table is missing)", RECOVER_FIX)
+    seq = data.get("journal_seq")
+    if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
+        raise LabelError(path, "has no valid journal_seq", RECOVER_FIX)
+    tables = data.get("trials", {})
+    if not isinstance(tables, dict):
+        raise LabelError(path, "has a [trials] entry that is not a table", RECOVER_FIX)
+    trials = {tid: LabelRecord.from_dict(tid, table, path) for tid, table in tables.items()}
+    return _State(trials=trials, seq=seq, exists=True)
+
+
+def _store_matches_prefix(current: _State, changes: list[Change], store: LabelStore) -> bool:
+    """True when the store file is just the journal replayed up to its seq (behind, not divergent)."""
+    if not current.exists:
+        return True
+    try:
+        on_disk = store._read_store()
+    except LabelError:
+        return False
+    return on_disk.trials == replay([c for c in changes if c.seq <= on_disk.seq], store.journal.path)
+
+
+def _with_meta(record: LabelRecord, meta: TrialMeta | None) -> LabelRecord:
+    if meta is None:
+        return record
+    return replace(
+        record,
+        object=meta.object if meta.object is not None else record.object,
+        pattern=meta.pattern if meta.pattern is not None else record.pattern,
+        condition=meta.condition if meta.condition is not None else record.condition,
+    )
+
+
+def _check_source(path: Path, source: str) -> None:
+    allowed = [s for s in DROP_SOURCES if s != "none"]
+    if source not in allowed:
+        raise LabelError(path, f"unknown drop source {source!r}", f"use one of {', '.join(allowed)}")
+
+
+def _check_trial_id(path: Path, trial_id: str) -> None:
+    if not isinstance(trial_id, str) or not trial_id.strip() or any(ord(ch) < 32 for ch in trial_id):
+        raise LabelError(path, f"bad trial id {trial_id!r}", "give the id that `slipviz label list` or the recording shows")
