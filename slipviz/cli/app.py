@@ -21,6 +21,12 @@ err = Console(stderr=True, highlight=False)
 out = Console(highlight=False)
 
 
+@app.callback()
+def _root() -> None:
+    """Object-slip detection workbench: recordings, detector, Rerun review, labels."""
+    # a callback keeps `slipviz <command>` a command group even while only one command is registered
+
+
 def _show_warning(message, category, filename, lineno, file=None, line=None):
     if issubclass(category, RecordingWarning):
         err.print(f"[yellow]warning:[/] {message}", markup=True, soft_wrap=True)
@@ -32,7 +38,7 @@ def run(argv: list[str] | None = None) -> int:
     """Run the CLI; SlipvizError becomes one line on stderr and exit code 2."""
     warnings.showwarning = _show_warning
     try:
-        app(args=argv, standalone_mode=False)
+        code = app(args=argv, standalone_mode=False)
     except SlipvizError as exc:
         err.print(f"error: {exc}", markup=False, soft_wrap=True)
         return 2
@@ -50,8 +56,29 @@ def run(argv: list[str] | None = None) -> int:
         if isinstance(exc, click.exceptions.Abort):
             return 1
         raise
-    return 0
+    return code if isinstance(code, int) else 0  # typer.Exit(n) comes back as a return value here
 
 
 def main() -> None:
     sys.exit(run())
+
+
+class progress_bar:
+    """`with progress_bar("Decoding", total) as step: step(name)` — a rich bar on stderr."""
+
+    def __init__(self, description: str, total: int):
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self._progress = Progress(
+            TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+            TextColumn("{task.fields[item]}"), console=err, transient=False,
+        )
+        self._task = self._progress.add_task(description, total=total, item="")
+
+    def __enter__(self):
+        self._progress.start()
+        return lambda item="": self._progress.update(self._task, advance=1, item=str(item))
+
+    def __exit__(self, *exc):
+        self._progress.stop()
+        return False
