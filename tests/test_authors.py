@@ -13,11 +13,13 @@ import pytest
 
 from slipviz.recordings.authors import (
     AuthorsTrialFolder,
+    find_trial_folders,
+    is_authors_trial_folder,
     parse_datetime_ns,
     parse_trial_name,
     read_authors_table,
 )
-from slipviz.recordings.authors_export import write_synced_table, write_trial_folder
+from slipviz.recordings.authors_export import write_recording_as_trial_folder, write_synced_table, write_trial_folder
 from slipviz.recordings.errors import RecordingError, RecordingWarning
 from slipviz.recordings.types import Recording
 
@@ -283,3 +285,64 @@ def test_table_load_images_matches_cv2_resize(tmp_path: Path):
     bgr = cv2.imread(str(trial / "data" / "img" / "hand" / "2.png"))
     want = cv2.resize(bgr, (8, 8), interpolation=cv2.INTER_AREA)[:, :, ::-1].transpose(2, 0, 1) / 255.0
     np.testing.assert_allclose(hand[2], want, atol=1e-6)
+
+
+def test_find_trial_folders(tmp_path: Path):
+    a = _write(tmp_path / "set" / "book_forward_1")
+    b = _write(tmp_path / "set" / "sub" / "eraser_rotation_2", audio=None)
+    assert find_trial_folders(tmp_path) == [a, b]
+    assert find_trial_folders(a / "data") == [a]
+    assert is_authors_trial_folder(a) and is_authors_trial_folder(a / "data") and not is_authors_trial_folder(tmp_path)
+    with pytest.warns(RecordingWarning, match="output.wav is missing"):
+        rec = AuthorsTrialFolder(b)
+    assert "audio" not in rec.streams and rec.audio().samples.shape == (0, 2)
+
+
+@pytest.mark.parametrize(
+    ("column", "value", "want"),
+    [("label", "2", "0 or 1"), ("cur_hand_id", "1.5", "an integer"), ("now_timegap", "inf", "a number"),
+     ("now_timegap", "", "a number")],
+)
+def test_table_bad_cells(tmp_path: Path, column: str, value: str, want: str):
+    lines = _csv_lines(tmp_path)
+    j = lines[0].split(",").index(column)
+    cells = lines[2].split(",")
+    cells[j] = value
+    lines[2] = ",".join(cells)
+    path = tmp_path / "bad.csv"
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(RecordingError, match=rf"line 3, column '{column}': .* is not {want}"):
+        read_authors_table(path)
+
+
+def test_table_empty_and_missing(tmp_path: Path):
+    with pytest.raises(RecordingError, match="not found"):
+        read_authors_table(tmp_path / "none.csv")
+    path = tmp_path / "empty.csv"
+    path.write_text(_csv_lines(tmp_path)[0] + "\n")
+    with pytest.raises(RecordingError, match="no rows"):
+        read_authors_table(path)
+
+
+def test_table_uint8_depth_and_progress(tmp_path: Path):
+    _write(tmp_path / "book_forward_3", depth_png="uint8")
+    arrays = _table_arrays()
+    arrays["data_dir"] = ["book_forward_3"] * 6
+    arrays["hand_id"] = np.array([0, 1, 2, 3, 4, 5])
+    table = read_authors_table(write_synced_table(tmp_path / "t.csv", **arrays))
+    calls = []
+    _, depth = table.load_images(tmp_path, size=4, progress=lambda done, total: calls.append((done, total)))
+    assert calls == [(1, 1)]
+    assert depth[0, 0, 2, 2] == pytest.approx(round(255 / 5.0) / 255, abs=1e-6)  # 1.0 m over a 5 m range
+
+
+def test_export_any_recording(trial: Path, tmp_path: Path):
+    rec = AuthorsTrialFolder(trial)
+    copy = AuthorsTrialFolder(write_recording_as_trial_folder(rec, tmp_path / "copy" / "book_forward_3"))
+    for role in ("hand_rgb", "head_depth", "audio"):
+        np.testing.assert_array_equal(copy.stamps(role), rec.stamps(role))
+    assert copy.meta.start_ns == rec.meta.start_ns and copy.meta.drop_ns == rec.meta.drop_ns
+    assert copy.drop_end_ns == rec.meta.drop_ns + 500_000_000
+    np.testing.assert_array_equal(next(copy.images("hand_rgb")).image, next(rec.images("hand_rgb")).image)
+    np.testing.assert_array_equal(copy.audio().samples, rec.audio().samples)
+    np.testing.assert_allclose(copy.weight().values, rec.weight().values)

@@ -164,6 +164,20 @@ def _row_stamp(row: dict[str, str], start_ns: int) -> int | None:
     return None if gap is None else start_ns + int(round(gap * 1e9))
 
 
+def is_authors_trial_folder(path: Path | str) -> bool:
+    """True for ``<trial>`` or ``<trial>/data`` holding hand.csv (cheap: for source dispatch)."""
+    path = Path(path)
+    return (path / "data" / "hand.csv").is_file() or (path.name == "data" and (path / "hand.csv").is_file())
+
+
+def find_trial_folders(root: Path | str) -> list[Path]:
+    """Every trial folder at or below `root`, sorted by path (the authors kept one folder per trial)."""
+    root = Path(root)
+    if is_authors_trial_folder(root):
+        return [root.parent if root.name == "data" else root]
+    return sorted(hand.parent.parent for hand in root.rglob("data/hand.csv"))
+
+
 def _trial_start_ns(hand: _Csv) -> int:
     for _, row in hand.rows:
         stamp, gap = parse_datetime_ns(row.get("datetime", "")), _float(row.get("timegap", ""))
@@ -677,12 +691,11 @@ def read_authors_table(path: Path | str) -> AuthorsTable:
             texts = ["nan" if t == "" else t for t in texts]
         try:
             values = np.asarray(texts, dtype=np.float64)
-        except ValueError:
-            values = None
-        bad = np.flatnonzero(~np.isfinite(values) & ~(empty_ok & np.isnan(values))) if values is not None else []
-        if values is None or len(bad):
-            i = bad[0] if len(bad) else next(i for i, t in enumerate(texts) if _float(t) is None
-                                              and not (empty_ok and t.lower() == "nan"))
+            allowed = np.isfinite(values) | (empty_ok & np.isnan(values))
+        except ValueError:  # some cell is no number at all: look for it cell by cell
+            allowed = np.array([_float(t) is not None or (empty_ok and t.lower() == "nan") for t in texts])
+        if not allowed.all():
+            i = int(np.flatnonzero(~allowed)[0])
             raise _table_error(path, lines[i], column, table.rows[i][1][column], "a number")
         return values
 

@@ -22,6 +22,7 @@ import numpy as np
 import soundfile
 
 from slipviz.recordings.errors import RecordingError
+from slipviz.recordings.types import Recording
 
 #: 8-bit depth PNGs map 0..255 to 0..DEFAULT_DEPTH_RANGE_M metres (the reader uses the same default).
 DEFAULT_DEPTH_RANGE_M = 5.0
@@ -104,6 +105,7 @@ def write_trial_folder(
     depth_range_m: float = DEFAULT_DEPTH_RANGE_M,
     microphone_log: bool = True,
     mic_chunk: int = DEFAULT_MIC_CHUNK,
+    audio_start_s: float = 0.0,
 ) -> Path:
     """Write one trial in the authors' layout under ``out_dir/data/``; returns ``out_dir``.
 
@@ -113,7 +115,8 @@ def write_trial_folder(
     audio: (float32 (n, channels) in [-1, 1], rate) for sound/output.wav as int16, or None.
     start_datetime: wall clock of t = 0 (naive = UTC); None writes no datetime column,
     so readers fall back to timegaps from an epoch-0 start. drop_format picks whether
-    drop_time.csv holds timegaps or datetimes.
+    drop_time.csv holds timegaps or datetimes. audio_start_s: stamp of the WAV's first
+    sample (Microphone.csv carries it; without the log readers assume 0).
     """
     trial = Path(out_dir)
     data = trial / "data"
@@ -158,7 +161,7 @@ def write_trial_folder(
             # one line per chunk, stamped at the chunk's first sample; `samples` is an extra
             # column the reader must tolerate (the real file's columns are undocumented)
             offsets = range(0, len(samples), mic_chunk)
-            rows = [[i, *stamp_cols(off / rate), min(mic_chunk, len(samples) - off)] for i, off in enumerate(offsets)]
+            rows = [[i, *stamp_cols(audio_start_s + off / rate), min(mic_chunk, len(samples) - off)] for i, off in enumerate(offsets)]
             atomic_write_bytes(data / "Microphone.csv", _csv_bytes(["index", *time_header, "samples"], rows))
 
     if drop_start_s is not None or drop_end_s is not None:
@@ -173,6 +176,44 @@ def write_trial_folder(
             _csv_bytes(["index", "drop_end", "drop_start"], [[0, drop_text(drop_end_s), drop_text(drop_start_s)]]),
         )
     return trial
+
+
+def write_recording_as_trial_folder(
+    recording: Recording,
+    out_dir: Path | str,
+    *,
+    depth_png: Literal["uint16", "uint8"] = "uint16",
+    release_window_s: float = 0.5,
+) -> Path:
+    """Export any Recording (a bag, a generated trial) in the authors' folder layout.
+
+    Times become seconds since meta.start_ns; the wall clock of the start goes into the
+    datetime columns. drop_end is drop_start + release_window_s (the protocol's 500 ms).
+    """
+    meta = recording.meta
+    start = datetime(1970, 1, 1, tzinfo=timezone.utc) + timedelta(microseconds=meta.start_ns // 1000)
+    start_ns = (meta.start_ns // 1000) * 1000  # the datetime columns hold microseconds
+
+    def rel(stamp_ns: int) -> float:
+        return (stamp_ns - start_ns) / 1e9
+
+    hand = [(rel(f.stamp_ns), f.image) for f in recording.images("hand_rgb")] if recording.has("hand_rgb") else []
+    depth = [(rel(f.stamp_ns), f.image) for f in recording.images("head_depth")] if recording.has("head_depth") else []
+    weight = recording.weight()
+    audio = recording.audio() if recording.has("audio") else None
+    drop_s = None if meta.drop_ns is None else rel(meta.drop_ns)
+    return write_trial_folder(
+        out_dir,
+        hand_frames=hand,
+        depth_frames=depth,
+        weight=(np.array([rel(int(t)) for t in weight.stamps_ns]), weight.values),
+        audio=None if audio is None or len(audio.samples) == 0 else (audio.samples, audio.rate),
+        audio_start_s=0.0 if audio is None else rel(audio.start_ns),
+        drop_start_s=drop_s,
+        drop_end_s=None if drop_s is None else drop_s + release_window_s,
+        start_datetime=start,
+        depth_png=depth_png,
+    )
 
 
 def _cell(value: float, fmt: str) -> str:
