@@ -50,10 +50,13 @@ def run(argv: list[str] | None = None) -> int:
     except Exception as exc:  # click usage errors and the like
         import click
 
-        if isinstance(exc, click.exceptions.ClickException):
+        # typer >= 0.29 raises its vendored click's exceptions (typer._click), not click's
+        if isinstance(exc, click.exceptions.ClickException) or (
+            callable(getattr(exc, "show", None)) and isinstance(getattr(exc, "exit_code", None), int)
+        ):
             exc.show()
             return exc.exit_code
-        if isinstance(exc, click.exceptions.Abort):
+        if isinstance(exc, (click.exceptions.Abort, typer.Abort)):
             return 1
         raise
     return code if isinstance(code, int) else 0  # typer.Exit(n) comes back as a return value here
