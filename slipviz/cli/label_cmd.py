@@ -1,1 +1,216 @@
-"""CLI commands (label_cmd)."""
+"""`slipviz label ...`: set, exclude, include, list, undo, history, recover, auto."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.table import Table
+
+from slipviz.cli.app import app, err, out
+from slipviz.labels.errors import LabelError
+from slipviz.labels.journal import Change
+from slipviz.labels.store import DEFAULT_STORE, LabelStore
+
+label_app = typer.Typer(
+    name="label",
+    help="Engineers' drop times and exclusions: a TOML store with a journal (undo, history, recover).",
+    no_args_is_help=True,
+)
+app.add_typer(label_app, name="label")
+
+StoreOption = Annotated[
+    Path,
+    typer.Option("--store", envvar="SLIPVIZ_LABELS", help="Label store file (env SLIPVIZ_LABELS; default ./labels.toml)."),
+]
+TrialArg = Annotated[str, typer.Argument(help="Stable trial id (as `slipviz inspect` or `slipviz label list` shows).")]
+
+
+def _describe(change: Change | None, what: str) -> None:
+    if change is None:
+        out.print(f"{what}: unchanged", markup=False)
+    else:
+        out.print(f"{what} (change {change.seq})", markup=False)
+
+
+def _fmt_s(value: float | None) -> str:
+    return "" if value is None else f"{value:.3f}"
+
+
+@label_app.command("set")
+def set_drop(
+    trial: TrialArg,
+    drop_at: Annotated[Optional[float], typer.Option("--drop-at", help="Drop time in seconds from the recording start.")] = None,
+    stamp: Annotated[Optional[int], typer.Option("--stamp", help="Drop time as a ROS stamp in nanoseconds.")] = None,
+    recording: Annotated[Optional[Path], typer.Option("--recording", help="The trial's recording: gives the start stamp (and object, pattern, condition).")] = None,
+    note: Annotated[Optional[str], typer.Option("--note", help="Free text kept with the label.")] = None,
+    store: StoreOption = DEFAULT_STORE,
+) -> None:
+    """Set a trial's drop time by hand (source "manual")."""
+    labels = LabelStore(store)
+    meta = None
+    if recording is not None:
+        from slipviz.recordings.source import open_recording
+
+        meta = open_recording(recording).meta
+        if meta.trial_id != trial:
+            raise LabelError(store, f"{recording} is trial {meta.trial_id!r}, not {trial!r}", "give the matching trial id or recording")
+    change = labels.set_drop(trial, drop_s=drop_at, stamp_ns=stamp, meta=meta, note=note)
+    record = labels.get(trial)
+    _describe(change, f"{trial}: drop at {_fmt_s(record.drop_s) or '?'} s, stamp {record.drop_ns if record.drop_ns is not None else '?'}")
+    if record.drop_ns is None:
+        err.print(
+            f"warning: {store}: {trial} has no start stamp, so the drop is kept in seconds only; "
+            "datasets need the stamp: pass --recording or run `slipviz label auto PATH --apply`",
+            markup=False, soft_wrap=True,
+        )
+
+
+@label_app.command()
+def exclude(
+    trial: TrialArg,
+    reason: Annotated[str, typer.Option("--reason", help="Why the trial is unusable (e.g. 'toy caught in the gripper').")],
+    store: StoreOption = DEFAULT_STORE,
+) -> None:
+    """Leave a trial out of datasets (its drop time is kept)."""
+    _describe(LabelStore(store).exclude(trial, reason), f"{trial}: excluded")
+
+
+@label_app.command()
+def include(trial: TrialArg, store: StoreOption = DEFAULT_STORE) -> None:
+    """Take an excluded trial back into datasets."""
+    _describe(LabelStore(store).include(trial), f"{trial}: included")
+
+
+@label_app.command("list")
+def list_labels(
+    object_name: Annotated[Optional[str], typer.Option("--object", help="Only this object.")] = None,
+    condition: Annotated[Optional[str], typer.Option("--condition", help="Only this condition.")] = None,
+    pattern: Annotated[Optional[str], typer.Option("--pattern", help="Only this motion pattern.")] = None,
+    excluded: Annotated[bool, typer.Option("--excluded", help="Only excluded trials.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print a JSON object trial id -> label instead of a table.")] = False,
+    store: StoreOption = DEFAULT_STORE,
+) -> None:
+    """Show the stored labels."""
+    records = [
+        r for r in LabelStore(store).all().values()
+        if (object_name is None or r.object == object_name)
+        and (condition is None or r.condition == condition)
+        and (pattern is None or r.pattern == pattern)
+        and (not excluded or r.excluded)
+    ]
+    if as_json:
+        print(json.dumps({r.trial_id: r.to_dict() for r in records}, indent=2))
+        return
+    table = Table(title=f"{store}: {len(records)} trial(s)")
+    for column in ("trial", "drop s", "stamp ns", "source", "object", "pattern", "condition", "excluded", "who", "when"):
+        table.add_column(column, justify="right" if column in ("drop s", "stamp ns") else "left")
+    for r in records:
+        table.add_row(
+            r.trial_id, _fmt_s(r.drop_s), "" if r.drop_ns is None else str(r.drop_ns), r.source,
+            r.object or "", r.pattern or "", r.condition or "", r.reason if r.excluded else "", r.who, r.when,
+        )
+    out.print(table)
+
+
+@label_app.command()
+def undo(store: StoreOption = DEFAULT_STORE) -> None:
+    """Revert the latest change not yet undone (a whole `auto --apply` at once)."""
+    for change in LabelStore(store).undo():
+        out.print(f"undid change {change.undoes} of {change.trial_id} (change {change.seq})", markup=False)
+
+
+@label_app.command()
+def history(
+    trial: Annotated[Optional[str], typer.Argument(help="Only this trial.")] = None,
+    limit: Annotated[int, typer.Option("--limit", min=0, help="Show the latest N changes (0: all).")] = 50,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON lines as journaled.")] = False,
+    store: StoreOption = DEFAULT_STORE,
+) -> None:
+    """Show the journaled changes, oldest first."""
+    changes = LabelStore(store).history(trial)
+    if limit:
+        changes = changes[-limit:]
+    if as_json:
+        for change in changes:
+            print(change.to_json())
+        return
+    table = Table(title=f"{store}: {len(changes)} change(s)")
+    for column in ("seq", "when", "who", "op", "trial", "before", "after"):
+        table.add_column(column)
+    for c in changes:
+        op = f"undo {c.undoes}" if c.op == "undo" else c.op
+        table.add_row(str(c.seq), c.when, c.who, op, c.trial_id, _summary(c.before), _summary(c.after))
+    out.print(table)
+
+
+def _summary(side: dict | None) -> str:
+    if side is None:
+        return "-"
+    parts = []
+    if "drop_s" in side or "drop_ns" in side:
+        drop = f"{side['drop_s']:.3f} s" if "drop_s" in side else f"@{side['drop_ns']}"
+        parts.append(f"drop {drop} ({side.get('source', '?')})")
+    if side.get("excluded"):
+        parts.append(f"excluded: {side.get('reason', '')}")
+    for key in ("object", "pattern", "condition"):
+        if key in side:
+            parts.append(str(side[key]))
+    return ", ".join(parts) or "(empty)"
+
+
+@label_app.command()
+def recover(store: StoreOption = DEFAULT_STORE) -> None:
+    """Rebuild the store from its journal (a differing store file is kept aside)."""
+    result = LabelStore(store).recover()
+    if result.already_consistent:
+        out.print(f"{store}: consistent with its journal ({result.trials} trial(s)); nothing to do", markup=False)
+        return
+    aside = f"; the previous file is kept as {result.kept_aside}" if result.kept_aside else ""
+    out.print(f"{store}: rebuilt {result.trials} trial(s) from {result.changes} journaled change(s){aside}", markup=False)
+
+
+@label_app.command()
+def auto(
+    paths: Annotated[list[Path], typer.Argument(help="Recordings (bags, authors' trial folders) or folders holding them.")],
+    apply: Annotated[bool, typer.Option("--apply", help="Write the proposed drops (one undoable change).")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Also overwrite manual labels and drops from more trusted sources.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the proposals as JSON.")] = False,
+    store: StoreOption = DEFAULT_STORE,
+) -> None:
+    """Propose drop times detected in recordings and show how they differ from the stored labels."""
+    from slipviz.labels.auto import apply as apply_proposals
+    from slipviz.labels.auto import open_metas, propose
+
+    labels = LabelStore(store)
+    metas, problems = open_metas(paths)
+    for line in problems:
+        err.print(f"error: {line}", markup=False, soft_wrap=True)
+    proposals = propose(metas, labels.all(), force=force)
+    if as_json:
+        print(json.dumps([
+            {"trial": p.trial_id, "path": p.meta.source, "action": p.action, "proposed_s": p.meta.drop_s,
+             "proposed_ns": p.meta.drop_ns, "source": p.meta.drop_source,
+             "stored_s": p.stored.drop_s if p.stored else None,
+             "stored_source": p.stored.source if p.stored else None, "difference_s": p.difference_s}
+            for p in proposals
+        ], indent=2))
+    else:
+        table = Table(title=f"drop times proposed for {store}")
+        for column in ("trial", "proposed s", "source", "stored s", "stored source", "difference s", "action"):
+            table.add_column(column, justify="right" if column.endswith(" s") else "left")
+        for p in proposals:
+            diff = "" if p.difference_s is None else f"{p.difference_s:+.3f}"
+            table.add_row(p.trial_id, _fmt_s(p.meta.drop_s), p.meta.drop_source,
+                          _fmt_s(p.stored.drop_s) if p.stored else "", p.stored.source if p.stored else "", diff, p.action)
+        out.print(table)
+    note = err if as_json else out  # keep stdout pure JSON
+    if apply:
+        changes = apply_proposals(labels, proposals)
+        note.print(f"{store}: wrote {len(changes)} change(s); `slipviz label undo` reverts them", markup=False)
+    elif any(p.writes_drop for p in proposals):
+        note.print("nothing written: add --apply to store the new/update rows", markup=False)
+    if problems:
+        raise typer.Exit(2)

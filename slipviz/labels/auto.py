@@ -1,0 +1,117 @@
+"""Drop times proposed from recordings, compared with the stored labels.
+
+Detection lives in the recordings layer (gripper command, hand joint, F/T
+weight, the authors' CSV); this module only compares and, when asked, writes
+the proposals as one undoable batch. A manual label is never overwritten
+unless forced,
+nor a drop from a more trusted source (DROP_SOURCES order).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Mapping, Sequence
+
+from slipviz.labels.journal import Change
+from slipviz.labels.record import LabelRecord
+from slipviz.labels.store import LabelStore
+from slipviz.recordings.errors import SlipvizError
+from slipviz.recordings.types import DROP_SOURCES, TrialMeta
+
+#: closer than this, a proposal agrees with the stored drop
+SAME_TOLERANCE_S = 0.001
+
+#: new/update write the drop; keep: the stored drop is manual or from a more trusted source
+ACTIONS = ("new", "update", "same", "keep", "no-drop")
+
+
+@dataclass(frozen=True)
+class Proposal:
+    meta: TrialMeta
+    stored: LabelRecord | None
+    action: str  # one of ACTIONS: what --apply does
+    difference_s: float | None  # proposed minus stored drop, seconds; None when either is unknown
+
+    @property
+    def trial_id(self) -> str:
+        return self.meta.trial_id
+
+    @property
+    def writes_drop(self) -> bool:
+        return self.action in ("new", "update")
+
+
+def propose(
+    metas: Iterable[TrialMeta],
+    stored: Mapping[str, LabelRecord],
+    force: bool = False,
+    tolerance_s: float = SAME_TOLERANCE_S,
+) -> list[Proposal]:
+    """One proposal per recording, in the order given."""
+    out = []
+    for meta in metas:
+        record = stored.get(meta.trial_id)
+        difference = None
+        if meta.drop_ns is None or meta.drop_source not in DROP_SOURCES or meta.drop_source == "none":
+            action = "no-drop"
+        elif record is None or not record.has_drop:
+            action = "new"
+        else:
+            stored_ns = record.resolved_drop_ns(meta.start_ns)
+            if stored_ns is not None:
+                difference = (meta.drop_ns - stored_ns) / 1e9
+            trusted_more = DROP_SOURCES.index(record.source) < DROP_SOURCES.index(meta.drop_source)
+            if difference is not None and abs(difference) <= tolerance_s and (
+                    record.source == meta.drop_source or trusted_more):
+                action = "same"
+            elif (record.source == "manual" or trusted_more) and not force:
+                action = "keep"
+            else:
+                action = "update"
+        out.append(Proposal(meta=meta, stored=record, action=action, difference_s=difference))
+    return out
+
+
+def apply(store: LabelStore, proposals: Sequence[Proposal]) -> list[Change]:
+    """Write the drops of new/update proposals and fill missing trial facts, as one batch."""
+    changes: list[Change] = []
+    with store.batch():
+        for proposal in proposals:
+            meta = proposal.meta
+            change = None
+            if proposal.writes_drop:
+                change = store.set_drop(meta.trial_id, stamp_ns=meta.drop_ns, start_ns=meta.start_ns,
+                                        source=meta.drop_source, meta=meta)
+            elif proposal.stored is not None:
+                # Keep the drop, but complete what the recording knows and the label lacks.
+                record = proposal.stored
+                change = store.set_meta(
+                    meta.trial_id,
+                    object=meta.object if record.object is None else None,
+                    pattern=meta.pattern if record.pattern is None else None,
+                    condition=meta.condition if record.condition is None else None,
+                    start_ns=meta.start_ns if record.start_ns is None else None,
+                )
+            if change is not None:
+                changes.append(change)
+    return changes
+
+
+def open_metas(paths: Iterable[Path | str]) -> tuple[list[TrialMeta], list[str]]:
+    """TrialMeta of each recording (folders expand); one that cannot be opened gives an error line and is skipped."""
+    from slipviz.recordings.source import find_recordings, open_recording
+
+    metas: list[TrialMeta] = []
+    problems: list[str] = []
+    for path in find_recordings(paths):
+        try:
+            recording = open_recording(path)
+        except SlipvizError as exc:
+            problems.append(str(exc))
+            continue
+        metas.append(recording.meta)
+        close = getattr(recording, "close", None)
+        if callable(close):
+            close()
+    return metas, problems
