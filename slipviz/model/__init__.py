@@ -1,1 +1,18 @@
-"""model layer."""
+"""Model layer: integration network, autoencoder, RaPP NAP scores, detectors and their file format."""
+
+from .detector import NAPDetector
+from .errors import ModelError
+from .integration import MODALITY_ORDER, PAPER_MODALITIES, IntegrationNetwork
+from .io import load_model, read_header
+from .pipeline import SlipDetector
+
+__all__ = [
+    "MODALITY_ORDER",
+    "PAPER_MODALITIES",
+    "IntegrationNetwork",
+    "ModelError",
+    "NAPDetector",
+    "SlipDetector",
+    "load_model",
+    "read_header",
+]

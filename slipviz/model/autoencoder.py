@@ -1,0 +1,185 @@
+"""Symmetric fully connected autoencoder of the paper, and its BatchNorm-folded form.
+
+Widths interpolate linearly from the input width to the bottleneck (truncated
+to integers): 1728-1402-1076-751-425-100 and the mirror. A hidden block is
+Linear -> LeakyReLU -> BatchNorm1d; the bottleneck and the output layer are
+plain Linear.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+def layer_widths(n_features: int, bottleneck: int = 100, n_layers: int = 5) -> list[int]:
+    """Encoder widths from the input to the bottleneck, inclusive (n_layers + 1 values)."""
+    return [int(w) for w in np.linspace(n_features, bottleneck, n_layers + 1)]
+
+
+def _seeded_linear(in_features: int, out_features: int, generator: torch.Generator) -> nn.Linear:
+    """nn.Linear with PyTorch's default init drawn from our generator (not the global RNG)."""
+    layer = nn.Linear(in_features, out_features)
+    with torch.no_grad():
+        nn.init.kaiming_uniform_(layer.weight, a=math.sqrt(5), generator=generator)
+        bound = 1.0 / math.sqrt(in_features)
+        nn.init.uniform_(layer.bias, -bound, bound, generator=generator)
+    return layer
+
+
+class HiddenBlock(nn.Module):
+    def __init__(self, linear: nn.Linear, negative_slope: float):
+        super().__init__()
+        self.linear = linear
+        self.negative_slope = negative_slope
+        self.norm = nn.BatchNorm1d(linear.out_features)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.norm(F.leaky_relu(self.linear(x), self.negative_slope))
+
+
+class Autoencoder(nn.Module):
+    """The paper's AE; ``encode_layers`` gives the encoder layer outputs RaPP needs."""
+
+    def __init__(
+        self,
+        n_features: int,
+        bottleneck: int = 100,
+        n_layers: int = 5,
+        negative_slope: float = 0.2,
+        seed: int = 0,
+    ):
+        super().__init__()
+        if n_layers < 1 or bottleneck < 1 or n_features < 1:
+            raise ValueError("n_features, bottleneck and n_layers must be positive")
+        self.widths = layer_widths(n_features, bottleneck, n_layers)
+        self.negative_slope = float(negative_slope)
+        generator = torch.Generator().manual_seed(int(seed))
+        w = self.widths
+        encoder: list[nn.Module] = []
+        for i in range(n_layers):
+            linear = _seeded_linear(w[i], w[i + 1], generator)
+            encoder.append(linear if i == n_layers - 1 else HiddenBlock(linear, negative_slope))
+        decoder: list[nn.Module] = []
+        for i in range(n_layers, 0, -1):
+            linear = _seeded_linear(w[i], w[i - 1], generator)
+            decoder.append(linear if i == 1 else HiddenBlock(linear, negative_slope))
+        self.encoder = nn.ModuleList(encoder)
+        self.decoder = nn.ModuleList(decoder)
+
+    def encode_layers(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """Outputs H_1 .. H_L of every encoder layer (the last one is the code)."""
+        outputs = []
+        for layer in self.encoder:
+            x = layer(x)
+            outputs.append(x)
+        return outputs
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        for layer in self.decoder:
+            z = layer(z)
+        return z
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.decode(self.encode_layers(x)[-1])
+
+
+@dataclass(frozen=True)
+class FoldedLayer:
+    """y = x @ weight_t + bias, then LeakyReLU when ``activation``."""
+
+    weight_t: torch.Tensor  # (in, out), contiguous for x @ W
+    bias: torch.Tensor
+    activation: bool
+
+
+@dataclass(frozen=True)
+class FoldedAutoencoder:
+    """Eval-mode AE with each BatchNorm folded into the Linear that follows it.
+
+    BatchNorm comes after the activation, so it cannot go into its own Linear;
+    in eval mode it is affine, BN(h) = h * scale + shift, which the next Linear
+    absorbs exactly. The encoder taps are then the pre-BN activations;
+    ``tap_scales[l]`` maps their differences to differences of the true layer
+    outputs (the shift cancels in H_l(x) - H_l(x_hat)).
+    """
+
+    encoder: tuple[FoldedLayer, ...]
+    decoder: tuple[FoldedLayer, ...]
+    tap_scales: tuple[torch.Tensor, ...]  # one per encoder layer; ones for the code
+    tap_shifts: tuple[torch.Tensor, ...]
+    negative_slope: float
+
+    def _run(self, layers: tuple[FoldedLayer, ...], x: torch.Tensor, taps: list | None) -> torch.Tensor:
+        for layer in layers:
+            x = torch.addmm(layer.bias, x, layer.weight_t)
+            if layer.activation:
+                x = F.leaky_relu(x, self.negative_slope)
+            if taps is not None:
+                taps.append(x)
+        return x
+
+    def encode_taps(self, x: torch.Tensor) -> list[torch.Tensor]:
+        taps: list[torch.Tensor] = []
+        self._run(self.encoder, x, taps)
+        return taps
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        return self._run(self.decoder, z, None)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.decode(self.encode_taps(x)[-1])
+
+    def encode_layers(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """True layer outputs (BN applied), for checks against the module."""
+        taps = self.encode_taps(x)
+        return [t * s + b for t, s, b in zip(taps, self.tap_scales, self.tap_shifts)]
+
+
+def _bn_affine(norm: nn.BatchNorm1d) -> tuple[torch.Tensor, torch.Tensor]:
+    scale = norm.weight / torch.sqrt(norm.running_var + norm.eps)
+    return scale, norm.bias - norm.running_mean * scale
+
+
+def fold_batchnorm(model: Autoencoder) -> FoldedAutoencoder:
+    """Exact eval-mode equivalent of ``model`` with BatchNorm folded away (float32)."""
+    with torch.no_grad():
+        layers = list(model.encoder) + list(model.decoder)
+        folded: list[FoldedLayer] = []
+        tap_scales: list[torch.Tensor] = []
+        tap_shifts: list[torch.Tensor] = []
+        pending: tuple[torch.Tensor, torch.Tensor] | None = None  # BN of the previous block
+        for layer in layers:
+            linear = layer.linear if isinstance(layer, HiddenBlock) else layer
+            weight = linear.weight.detach().clone()
+            bias = linear.bias.detach().clone()
+            if pending is not None:
+                scale, shift = pending
+                bias = bias + weight @ shift
+                weight = weight * scale[None, :]
+            if isinstance(layer, HiddenBlock):
+                pending = _bn_affine(layer.norm)
+            else:
+                pending = None
+            folded.append(FoldedLayer(weight.t().contiguous(), bias.contiguous(), isinstance(layer, HiddenBlock)))
+            if len(folded) <= len(model.encoder):
+                if pending is not None:
+                    tap_scales.append(pending[0].clone())
+                    tap_shifts.append(pending[1].clone())
+                else:
+                    tap_scales.append(torch.ones(linear.out_features))
+                    tap_shifts.append(torch.zeros(linear.out_features))
+        n_enc = len(model.encoder)
+        result = FoldedAutoencoder(
+            encoder=tuple(folded[:n_enc]),
+            decoder=tuple(folded[n_enc:]),
+            tap_scales=tuple(tap_scales),
+            tap_shifts=tuple(tap_shifts),
+            negative_slope=model.negative_slope,
+        )
+        return result

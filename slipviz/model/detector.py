@@ -1,0 +1,315 @@
+"""NAPDetector: the paper's autoencoder + RaPP score as a scikit-learn-style estimator.
+
+Works on any (n, d) float array. Training: Adam on the summed squared error
+of each batch (the authors' loss; Adam is insensitive to the scale), losses
+reported as mean squared error summed over features, per sample. The epoch
+with the lowest validation loss is kept; training stops after ``patience``
+epochs without improvement. NAP statistics come from the training rows, the
+threshold is a quantile of the validation scores.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .autoencoder import Autoencoder, fold_batchnorm
+from .errors import ModelError
+from .io import read_model_file, write_model_file
+from .nap import (
+    SCORE_KINDS,
+    FusedScorer,
+    NAPStatistics,
+    block_bounds,
+    difference_matrix,
+    fit_nap,
+    pack_factor,
+    unpack_factor,
+    whitening_factor,
+)
+
+SCORE_BATCH = 2048
+
+
+def as_matrix(X: Any, name: str = "X", n_features: int | None = None) -> np.ndarray:
+    """Validated float32 (n, d) copy-free view of X; ModelError otherwise."""
+    try:
+        array = np.asarray(X, dtype=np.float32)
+    except (TypeError, ValueError):
+        raise ModelError(f"model input: {name} is not a numeric array; pass an (n, d) float array") from None
+    if array.ndim != 2 or array.shape[0] == 0:
+        raise ModelError(f"model input: {name} has shape {array.shape}, expected (n, d) with n >= 1; reshape it")
+    if n_features is not None and array.shape[1] != n_features:
+        raise ModelError(
+            f"model input: {name} has {array.shape[1]} features but the model was fitted on {n_features}; "
+            "use the same feature layout as in training"
+        )
+    if not np.isfinite(array).all():
+        raise ModelError(f"model input: {name} contains NaN or infinite values; clean or drop those rows")
+    return np.ascontiguousarray(array)
+
+
+class NAPDetector:
+    """Autoencoder + RaPP anomaly scores; higher score = more anomalous, predict 1 = slip."""
+
+    def __init__(
+        self,
+        bottleneck: int = 100,
+        n_layers: int = 5,
+        negative_slope: float = 0.2,
+        lr: float = 1e-3,
+        batch_size: int = 7000,
+        max_epochs: int = 20,
+        patience: int = 5,
+        score: str = "nap",
+        threshold_quantile: float = 0.9,
+        seed: int = 0,
+        nap_rtol: float | None = None,
+        nap_components: int | None = None,
+        verbose: bool = False,
+    ):
+        self.bottleneck = bottleneck
+        self.n_layers = n_layers
+        self.negative_slope = negative_slope
+        self.lr = lr
+        self.batch_size = batch_size
+        self.max_epochs = max_epochs
+        self.patience = patience
+        self.score = score
+        self.threshold_quantile = threshold_quantile
+        self.seed = seed
+        self.nap_rtol = nap_rtol
+        self.nap_components = nap_components
+        self.verbose = verbose
+
+    # -- scikit-learn style -------------------------------------------------
+    def get_params(self) -> dict[str, Any]:
+        return {
+            name: getattr(self, name)
+            for name in (
+                "bottleneck", "n_layers", "negative_slope", "lr", "batch_size", "max_epochs", "patience",
+                "score", "threshold_quantile", "seed", "nap_rtol", "nap_components", "verbose",
+            )
+        }
+
+    def _check_params(self) -> None:
+        if self.score not in SCORE_KINDS:
+            raise ModelError(f"model settings: score={self.score!r} is not one of {SCORE_KINDS}; pick one")
+        if not 0.0 < self.threshold_quantile < 1.0:
+            raise ModelError(f"model settings: threshold_quantile={self.threshold_quantile} must lie in (0, 1)")
+        if self.batch_size < 2 or self.max_epochs < 1 or self.patience < 1:
+            raise ModelError("model settings: batch_size >= 2, max_epochs >= 1 and patience >= 1 are required")
+
+    def fit(self, X: Any, X_val: Any | None = None) -> "NAPDetector":
+        self._check_params()
+        X = as_matrix(X)
+        rng = np.random.default_rng(self.seed)
+        if X_val is None:
+            order = rng.permutation(len(X))
+            n_val = max(1, int(round(0.1 * len(X))))
+            X_val, X = X[np.sort(order[:n_val])], X[np.sort(order[n_val:])]
+        else:
+            X_val = as_matrix(X_val, "X_val", X.shape[1])
+        if len(X) < 2:
+            raise ModelError(f"model input: {len(X)} training row(s) after the validation split; give at least 3 rows")
+        self.n_features_in_ = X.shape[1]
+        model = Autoencoder(X.shape[1], self.bottleneck, self.n_layers, self.negative_slope, seed=self.seed)
+        started = time.perf_counter()
+        self._train(model, X, X_val, rng)
+        self.autoencoder_ = model.eval()
+        self.training_seconds_ = time.perf_counter() - started
+        stats = fit_nap(difference_matrix(model, X), rtol=self.nap_rtol, n_components=self.nap_components)
+        self._set_nap(stats)
+        self.n_train_, self.n_val_ = len(X), len(X_val)
+        self.validation_scores_ = self.score_samples(X_val)
+        self.threshold_ = float(np.quantile(self.validation_scores_, self.threshold_quantile))
+        self.threshold_history_ = [
+            {"value": self.threshold_, "source": f"quantile {self.threshold_quantile} of validation {self.score}",
+             "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        ]
+        return self
+
+    def _train(self, model: Autoencoder, X: np.ndarray, X_val: np.ndarray, rng: np.random.Generator) -> None:
+        optimizer = torch.optim.Adam(model.parameters(), lr=self.lr)
+        train = torch.from_numpy(X)
+        val = torch.from_numpy(X_val)
+        n_batches = math.ceil(len(X) / min(self.batch_size, len(X)))
+        best_loss, best_state, waited = math.inf, copy.deepcopy(model.state_dict()), 0
+        self.train_loss_, self.val_loss_, self.best_epoch_ = [], [], 0
+        progress = _progress(self.verbose, self.max_epochs)
+        with progress:
+            task = progress.add_task("training autoencoder", total=self.max_epochs)
+            for epoch in range(self.max_epochs):
+                model.train()
+                total, seen = 0.0, 0
+                # Near-equal batches: never a 1-row batch, which BatchNorm cannot train on.
+                for index in np.array_split(rng.permutation(len(X)), n_batches):
+                    batch = train[torch.from_numpy(index)]
+                    loss = (model(batch) - batch).square().sum()
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    optimizer.step()
+                    total += float(loss.detach())
+                    seen += len(index)
+                self.train_loss_.append(total / seen)
+                val_loss = _mean_loss(model, val)
+                self.val_loss_.append(val_loss)
+                progress.update(task, advance=1, description=f"epoch {epoch + 1}: val loss {val_loss:.4g}")
+                if val_loss < best_loss:
+                    best_loss, best_state, waited, self.best_epoch_ = val_loss, copy.deepcopy(model.state_dict()), 0, epoch
+                else:
+                    waited += 1
+                    if waited >= self.patience:
+                        break
+        self.n_epochs_ = len(self.train_loss_)
+        model.load_state_dict(best_state)
+
+    def _set_nap(self, stats: NAPStatistics, packed: np.ndarray | None = None, bounds: list[int] | None = None) -> None:
+        self.nap_ = stats
+        dim = stats.mean.shape[0]
+        if packed is None:
+            bounds = block_bounds(len(stats.singular_values))
+            # Rounded to float32 once: the saved file then rebuilds the very same scorer.
+            packed = pack_factor(whitening_factor(stats), bounds).astype(np.float32)
+        self.nap_factor_, self.nap_bounds_ = packed, list(bounds)
+        blocks = [b.astype(np.float64) for b in unpack_factor(packed, self.nap_bounds_, dim)]
+        self._scorer = FusedScorer(fold_batchnorm(self.autoencoder_), stats.mean, blocks, self.nap_bounds_)
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "_scorer"):
+            raise ModelError("model: this detector is not fitted; call fit(...) or load a saved model first")
+
+    def score_samples(self, X: Any, kind: str | None = None) -> np.ndarray:
+        """Anomaly scores (float64, higher = more anomalous) of kind "nap", "sap" or "recon"."""
+        self._check_fitted()
+        kind = self.score if kind is None else kind
+        if kind not in SCORE_KINDS:
+            raise ModelError(f"model input: score kind {kind!r} is not one of {SCORE_KINDS}")
+        X = as_matrix(X, n_features=self.n_features_in_)
+        out = np.empty(len(X), dtype=np.float64)
+        with torch.inference_mode():
+            for start in range(0, len(X), SCORE_BATCH):
+                batch = torch.from_numpy(X[start : start + SCORE_BATCH])
+                out[start : start + len(batch)] = self._scorer.score(batch, kind).numpy()
+        return out
+
+    def predict(self, X: Any) -> np.ndarray:
+        """1 where the score exceeds threshold_ (slip), else 0 (int8)."""
+        return (self.score_samples(X) > self.threshold_).astype(np.int8)
+
+    def set_threshold(self, value: float, source: str = "manual") -> None:
+        """Replace threshold_, keeping the previous ones in threshold_history_."""
+        self._check_fitted()
+        value = float(value)
+        if not math.isfinite(value):
+            raise ModelError(f"model: threshold {value} is not a finite number")
+        self.threshold_ = value
+        self.threshold_history_.append({"value": value, "source": source, "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+
+    # -- persistence ----------------------------------------------------------
+    def _state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        self._check_fitted()
+        header = {
+            "params": self.get_params(),
+            "n_features_in": self.n_features_in_,
+            "threshold": self.threshold_,
+            "threshold_history": self.threshold_history_,
+            "training": {
+                "n_epochs": self.n_epochs_, "best_epoch": self.best_epoch_, "train_loss": self.train_loss_,
+                "val_loss": self.val_loss_, "n_train": self.n_train_, "n_val": self.n_val_, "seed": self.seed,
+                "seconds": self.training_seconds_,
+            },
+            "nap": {"n_samples": self.nap_.n_samples, "n_dropped": self.nap_.n_dropped, "bounds": self.nap_bounds_},
+        }
+        tensors = {f"ae.{k}": v.detach().numpy() for k, v in self.autoencoder_.state_dict().items()}
+        tensors.update({
+            "nap.mean": self.nap_.mean,
+            "nap.singular_values": self.nap_.singular_values,
+            "nap.components": self.nap_.components.astype(np.float32),
+            "nap.factor": self.nap_factor_,
+            "validation_scores": self.validation_scores_,
+        })
+        return header, tensors
+
+    @classmethod
+    def _restore(cls, header: dict[str, Any], tensors: dict[str, np.ndarray], prefix: str = "") -> "NAPDetector":
+        params = dict(header["params"])
+        det = cls(**params)
+        det.n_features_in_ = int(header["n_features_in"])
+        model = Autoencoder(det.n_features_in_, det.bottleneck, det.n_layers, det.negative_slope, seed=det.seed)
+        ae_state = {k[len(prefix) + 3 :]: torch.from_numpy(v.copy()) for k, v in tensors.items() if k.startswith(prefix + "ae.")}
+        model.load_state_dict(ae_state)
+        det.autoencoder_ = model.eval()
+        training = header["training"]
+        det.n_epochs_, det.best_epoch_ = training["n_epochs"], training["best_epoch"]
+        det.train_loss_, det.val_loss_ = list(training["train_loss"]), list(training["val_loss"])
+        det.n_train_, det.n_val_, det.training_seconds_ = training["n_train"], training["n_val"], training["seconds"]
+        nap = header["nap"]
+        stats = NAPStatistics(
+            mean=tensors[prefix + "nap.mean"],
+            singular_values=tensors[prefix + "nap.singular_values"],
+            components=tensors[prefix + "nap.components"].astype(np.float64),
+            n_samples=int(nap["n_samples"]),
+            n_dropped=int(nap["n_dropped"]),
+        )
+        det._set_nap(stats, tensors[prefix + "nap.factor"], nap["bounds"])
+        det.validation_scores_ = tensors[prefix + "validation_scores"]
+        det.threshold_ = float(header["threshold"])
+        det.threshold_history_ = list(header["threshold_history"])
+        return det
+
+    def save(self, path: Path | str) -> None:
+        """Atomically write one safetensors file (no pickle)."""
+        header, tensors = self._state()
+        write_model_file(path, type(self).__name__, header, tensors)
+
+    @classmethod
+    def _from_file(cls, path: Path | str, header: dict[str, Any], tensors: dict[str, np.ndarray]) -> "NAPDetector":
+        try:
+            return cls._restore(header, tensors)
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise ModelError(f"{path}: model file is incomplete or inconsistent ({exc.__class__.__name__}); retrain it") from None
+
+    @classmethod
+    def load(cls, path: Path | str) -> "NAPDetector":
+        header, tensors = read_model_file(path, expected_class=cls.__name__)
+        return cls._from_file(path, header, tensors)
+
+
+def _mean_loss(model: Autoencoder, X: torch.Tensor) -> float:
+    """Per-sample summed squared error in eval mode."""
+    model.eval()
+    total = 0.0
+    with torch.inference_mode():
+        for start in range(0, len(X), SCORE_BATCH):
+            batch = X[start : start + SCORE_BATCH]
+            total += float((model(batch) - batch).square().sum())
+    return total / len(X)
+
+
+class _NoProgress:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def add_task(self, *args, **kwargs):
+        return 0
+
+    def update(self, *args, **kwargs):
+        pass
+
+
+def _progress(verbose: bool, total: int):
+    if not verbose:
+        return _NoProgress()
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())

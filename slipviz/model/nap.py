@@ -1,0 +1,193 @@
+"""RaPP scores (Kim et al., ICLR 2020): NAP, SAP and the plain reconstruction error.
+
+d(x) = [x - x_hat, H_1(x) - H_1(x_hat), ..., H_L(x) - H_L(x_hat)], the
+differences at the input and after every encoder layer (5482 values for a
+1728-wide input). NAP(x) = ||(d(x) - mu)^T V S^-1||^2 with mu, V, S from the
+SVD of the centred training differences (the paper's formula). The authors'
+code divides each rotated coordinate by its training standard deviation
+(s_j / sqrt(n)) and averages over components: that is NAP * n / k, the same
+ranking. SAP(x) = ||d(x)||^2.
+
+Inference uses exact algebra: the Gram form V S^-2 V^T is factored as R^T R
+with R upper trapezoidal (QR of (V S^-1)^T), so ||R (d - mu)||^2 needs about
+half the multiply-adds and memory of the dense rotation, and R is stored by
+row blocks that skip the zero lower part.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .autoencoder import Autoencoder, FoldedAutoencoder
+
+SCORE_KINDS: tuple[str, ...] = ("nap", "sap", "recon")
+
+
+def default_rtol(n_samples: int, n_dims: int) -> float:
+    """Relative cut-off for singular values: max(n, dim) * float32 eps.
+
+    numpy's matrix_rank rule, with the eps of float32 because the differences
+    are computed in float32: directions below it are rounding noise, and
+    dividing by their singular values would blow that noise up. The centred
+    training matrix has rank <= n - 1, so this matters whenever n <= dim.
+    """
+    return max(n_samples, n_dims) * float(np.finfo(np.float32).eps)
+
+
+def differences(model: Autoencoder, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Reference d(x) from the module itself (eval mode expected) and x_hat."""
+    hidden = model.encode_layers(x)
+    x_hat = model.decode(hidden[-1])
+    hidden_hat = model.encode_layers(x_hat)
+    parts = [x - x_hat] + [h - g for h, g in zip(hidden, hidden_hat)]
+    return torch.cat(parts, dim=1), x_hat
+
+
+def difference_matrix(model: Autoencoder, x: np.ndarray, batch_size: int = 4096) -> np.ndarray:
+    """d(x) for every row, float32 (n, dim), in batches under inference_mode."""
+    model.eval()
+    rows = []
+    with torch.inference_mode():
+        for start in range(0, len(x), batch_size):
+            batch = torch.from_numpy(np.ascontiguousarray(x[start : start + batch_size], dtype=np.float32))
+            rows.append(differences(model, batch)[0].numpy())
+    return np.concatenate(rows, axis=0)
+
+
+@dataclass(frozen=True)
+class NAPStatistics:
+    """Training statistics: mean of d, retained singular values and right singular vectors."""
+
+    mean: np.ndarray  # (dim,) float64
+    singular_values: np.ndarray  # (k,) float64, descending, all above the cut-off
+    components: np.ndarray  # (dim, k) float64, columns = V
+    n_samples: int
+    n_dropped: int  # components removed by the tiny-singular-value guard (or the opt-in truncation)
+
+    def score_reference(self, d: np.ndarray) -> np.ndarray:
+        """The paper's formula on the dense rotation (slow; for checks)."""
+        z = (np.asarray(d, dtype=np.float64) - self.mean) @ self.components / self.singular_values
+        return np.einsum("ij,ij->i", z, z)
+
+
+def fit_nap(
+    d: np.ndarray,
+    rtol: float | None = None,
+    n_components: int | None = None,
+    chunk_rows: int = 8192,
+) -> NAPStatistics:
+    """SVD statistics of training differences ``d`` (n, dim).
+
+    n >= dim: eigen-decomposition of the float64 Gram matrix accumulated in
+    chunks (no n x dim float64 copy); n < dim: thin SVD of the centred rows.
+    Components with s <= max(s) * rtol are dropped (``default_rtol`` when None).
+    ``n_components`` additionally keeps only the largest ones: an approximation,
+    opt-in.
+    """
+    n, dim = d.shape
+    if n < 2:
+        raise ValueError("NAP needs at least 2 training rows")
+    mean = d.mean(axis=0, dtype=np.float64)
+    if n >= dim:
+        gram = np.zeros((dim, dim), dtype=np.float64)
+        for start in range(0, n, chunk_rows):
+            block = d[start : start + chunk_rows].astype(np.float64) - mean
+            gram += block.T @ block
+        eigenvalues, vectors = np.linalg.eigh(gram)
+        order = np.argsort(eigenvalues)[::-1]
+        singular = np.sqrt(np.clip(eigenvalues[order], 0.0, None))
+        vectors = vectors[:, order]
+    else:
+        _, singular, vt = np.linalg.svd(d.astype(np.float64) - mean, full_matrices=False)
+        vectors = vt.T
+    cutoff = singular[0] * (default_rtol(n, dim) if rtol is None else rtol)
+    keep = int(np.count_nonzero(singular > cutoff))
+    if n_components is not None:
+        keep = min(keep, int(n_components))
+    if keep < 1:
+        raise ValueError("all singular values of the training differences are ~0 (constant data?)")
+    return NAPStatistics(
+        mean=mean,
+        singular_values=singular[:keep].copy(),
+        components=np.ascontiguousarray(vectors[:, :keep]),
+        n_samples=n,
+        n_dropped=len(singular) - keep,
+    )
+
+
+def whitening_factor(stats: NAPStatistics) -> np.ndarray:
+    """R (k, dim), upper trapezoidal, with R^T R = V S^-2 V^T (QR of (V S^-1)^T)."""
+    projection = stats.components / stats.singular_values  # (dim, k)
+    r = np.linalg.qr(projection.T, mode="r")
+    return np.triu(r)
+
+
+def block_bounds(n_rows: int, block_rows: int | None = None) -> list[int]:
+    """Row boundaries of the stored blocks of R (about 16 blocks, at least 64 rows each)."""
+    size = block_rows or max(64, math.ceil(n_rows / 16))
+    return list(range(0, n_rows, size)) + [n_rows]
+
+
+def pack_factor(r: np.ndarray, bounds: list[int]) -> np.ndarray:
+    """Flat float64 concatenation of the blocks R[a:b, a:] (the zeros are not stored)."""
+    return np.concatenate([r[a:b, a:].ravel() for a, b in zip(bounds[:-1], bounds[1:])])
+
+
+def unpack_factor(packed: np.ndarray, bounds: list[int], n_dims: int) -> list[np.ndarray]:
+    blocks, offset = [], 0
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        size = (b - a) * (n_dims - a)
+        blocks.append(packed[offset : offset + size].reshape(b - a, n_dims - a))
+        offset += size
+    if offset != packed.size:
+        raise ValueError("packed NAP factor has the wrong size")
+    return blocks
+
+
+class FusedScorer:
+    """Fast exact scores: folded AE in float32 and the block-triangular NAP factor.
+
+    The BatchNorm scales of the encoder taps are folded into the columns of R
+    and R mu is precomputed, so NAP(x) = sum_blocks ||R_b d_pre(x)[a_b:] - c_b||^2.
+    """
+
+    def __init__(self, folded: FoldedAutoencoder, mean: np.ndarray, blocks: list[np.ndarray], bounds: list[int]):
+        self.folded = folded
+        self.tap_scale = torch.cat([torch.ones(folded.decoder[-1].bias.shape[0]), *folded.tap_scales]).double()
+        scale = self.tap_scale.numpy()
+        self.starts = bounds[:-1]
+        self.blocks: list[torch.Tensor] = []
+        self.offsets: list[torch.Tensor] = []
+        for a, block in zip(self.starts, blocks):
+            # R d_post - R mu with d_post = scale * d_pre  ->  (R diag(scale)) d_pre - R mu
+            scaled = block * scale[None, a:]
+            self.blocks.append(torch.from_numpy(np.ascontiguousarray(scaled.T, dtype=np.float32)))
+            self.offsets.append(torch.from_numpy((block @ mean[a:]).astype(np.float32)))
+        self.tap_scale_f32 = self.tap_scale.float()
+
+    def differences_pre(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(d with pre-BatchNorm taps, x - x_hat)."""
+        taps = self.folded.encode_taps(x)
+        x_hat = self.folded.decode(taps[-1])
+        taps_hat = self.folded.encode_taps(x_hat)
+        residual = x - x_hat
+        return torch.cat([residual] + [t - u for t, u in zip(taps, taps_hat)], dim=1), residual
+
+    def score(self, x: torch.Tensor, kind: str = "nap") -> torch.Tensor:
+        """Scores of a float32 batch (n, n_features) as float64 (n,)."""
+        if kind == "recon":
+            taps = self.folded.encode_taps(x)
+            residual = x - self.folded.decode(taps[-1])
+            return residual.double().square().sum(dim=1)
+        d, _ = self.differences_pre(x)
+        if kind == "sap":
+            return (d * self.tap_scale_f32).double().square().sum(dim=1)
+        total = torch.zeros(x.shape[0], dtype=torch.float64)
+        for a, block_t, offset in zip(self.starts, self.blocks, self.offsets):
+            z = d[:, a:] @ block_t - offset
+            total += z.double().square().sum(dim=1)
+        return total
