@@ -7,6 +7,7 @@ import warnings
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from slipviz.recordings.errors import RecordingWarning, SlipvizError
 
@@ -29,7 +30,8 @@ def _root() -> None:
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):
     if issubclass(category, RecordingWarning):
-        err.print(f"[yellow]warning:[/] {message}", markup=True, soft_wrap=True)
+        # escape: topic names like "[/hsrb/...]" in the text would read as closing markup tags
+        err.print(f"[yellow]warning:[/] {escape(str(message))}", markup=True, soft_wrap=True)
     else:  # library chatter stays one line too
         err.print(f"warning: {category.__name__}: {message}", markup=False, soft_wrap=True)
 
