@@ -30,9 +30,9 @@ TrialArg = Annotated[str, typer.Argument(help="Stable trial id (as `slipviz insp
 
 def _describe(change: Change | None, what: str) -> None:
     if change is None:
-        out.print(f"{what}: unchanged", markup=False)
+        out.print(f"{what}: unchanged", markup=False, soft_wrap=True)
     else:
-        out.print(f"{what} (change {change.seq})", markup=False)
+        out.print(f"{what} (change {change.seq})", markup=False, soft_wrap=True)
 
 
 def _fmt_s(value: float | None) -> str:
@@ -104,14 +104,16 @@ def list_labels(
     if as_json:
         print(json.dumps({r.trial_id: r.to_dict() for r in records}, indent=2))
         return
+    # stamps and times stay in --json: the table is for reading at a glance
     table = Table(title=f"{store}: {len(records)} trial(s)")
-    for column in ("trial", "drop s", "stamp ns", "source", "object", "pattern", "condition", "excluded", "who", "when"):
-        table.add_column(column, justify="right" if column in ("drop s", "stamp ns") else "left")
+    table.add_column("trial", no_wrap=True)
+    table.add_column("drop s", justify="right")
+    for column in ("source", "object", "pattern", "condition", "excluded", "who"):
+        table.add_column(column)
     for r in records:
-        table.add_row(
-            r.trial_id, _fmt_s(r.drop_s), "" if r.drop_ns is None else str(r.drop_ns), r.source,
-            r.object or "", r.pattern or "", r.condition or "", r.reason if r.excluded else "", r.who, r.when,
-        )
+        drop = _fmt_s(r.drop_s) or ("@stamp" if r.drop_ns is not None else "")
+        table.add_row(r.trial_id, drop, r.source, r.object or "", r.pattern or "", r.condition or "",
+                      r.reason if r.excluded else "", r.who)
     out.print(table)
 
 
@@ -119,7 +121,7 @@ def list_labels(
 def undo(store: StoreOption = DEFAULT_STORE) -> None:
     """Revert the latest change not yet undone (a whole `auto --apply` at once)."""
     for change in LabelStore(store).undo():
-        out.print(f"undid change {change.undoes} of {change.trial_id} (change {change.seq})", markup=False)
+        out.print(f"undid change {change.undoes} of {change.trial_id} (change {change.seq})", markup=False, soft_wrap=True)
 
 
 @label_app.command()
@@ -166,10 +168,10 @@ def recover(store: StoreOption = DEFAULT_STORE) -> None:
     """Rebuild the store from its journal (a differing store file is kept aside)."""
     result = LabelStore(store).recover()
     if result.already_consistent:
-        out.print(f"{store}: consistent with its journal ({result.trials} trial(s)); nothing to do", markup=False)
+        out.print(f"{store}: consistent with its journal ({result.trials} trial(s)); nothing to do", markup=False, soft_wrap=True)
         return
     aside = f"; the previous file is kept as {result.kept_aside}" if result.kept_aside else ""
-    out.print(f"{store}: rebuilt {result.trials} trial(s) from {result.changes} journaled change(s){aside}", markup=False)
+    out.print(f"{store}: rebuilt {result.trials} trial(s) from {result.changes} journaled change(s){aside}", markup=False, soft_wrap=True)
 
 
 @label_app.command()
@@ -209,8 +211,8 @@ def auto(
     note = err if as_json else out  # keep stdout pure JSON
     if apply:
         changes = apply_proposals(labels, proposals)
-        note.print(f"{store}: wrote {len(changes)} change(s); `slipviz label undo` reverts them", markup=False)
+        note.print(f"{store}: wrote {len(changes)} change(s); `slipviz label undo` reverts them", markup=False, soft_wrap=True)
     elif any(p.writes_drop for p in proposals):
-        note.print("nothing written: add --apply to store the new/update rows", markup=False)
+        note.print("nothing written: add --apply to store the new/update rows", markup=False, soft_wrap=True)
     if problems:
         raise typer.Exit(2)
