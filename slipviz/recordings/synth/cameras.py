@@ -1,0 +1,338 @@
+"""Hand camera and head RGB-D camera renderers.
+
+Cheap 2.5-D scenes drawn with numpy/cv2: periodic background textures that
+scroll with the robot's motion (so the view wraps around for long rotations),
+the arm and fingers fixed to the robot, the object as a pre-rendered sprite
+that falls out of the fingers under gravity, and in the disturbance condition
+a monitor with changing video-like content and people walking past. Depth is
+composed from the same layers (wall, floor by geometry, people, arm, object)
+with sensor noise and invalid (0) pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from slipviz.recordings.synth.params import TrialSpec
+from slipviz.recordings.synth.scene import GRAVITY, Motion, ObjectModel, TrialTiming
+
+HAND_DISTANCE_M = 0.1  # object centre to the hand camera
+HEAD_DISTANCE_M = 0.65  # gripper to the head camera
+NOISE_BANK = 6  # pre-drawn noise frames, picked at random per frame (drawing fresh noise costs more than the scene)
+
+
+def _periodic_noise(rng: np.random.Generator, h: int, w: int, cutoff: float) -> np.ndarray:
+    """Smooth noise in [0, 1] that tiles seamlessly (FFT low-pass of white noise)."""
+    spec = np.fft.rfft2(rng.standard_normal((h, w)))
+    fy = np.fft.fftfreq(h)[:, None]
+    fx = np.fft.rfftfreq(w)[None, :]
+    spec *= np.exp(-(fx * fx + fy * fy) / (2 * cutoff * cutoff))
+    out = np.fft.irfft2(spec, s=(h, w))
+    out -= out.min()
+    return out / max(float(out.max()), 1e-9)
+
+
+def _texture(rng: np.random.Generator, h: int, w: int, base: np.ndarray, kind: str) -> np.ndarray:
+    """A periodic RGB uint8 texture: wall (posters, doors), floor (planks) or room (furniture)."""
+    smooth = _periodic_noise(rng, h, w, 0.02)[..., None]
+    fine = _periodic_noise(rng, h, w, 0.25)[..., None]
+    img = base[None, None, :] * (0.75 + 0.35 * smooth + 0.12 * (fine - 0.5))
+    if kind == "floor":
+        planks = max(4, w // 12)
+        img[:, ::planks] *= 0.7
+        img *= (1 + 0.08 * np.sin(np.arange(w) * 2 * np.pi / planks * 0.5))[None, :, None]
+    count = 3 if kind == "floor" else 6
+    for _ in range(count):  # posters, doors, furniture: strong edges that make motion visible
+        cw, ch = int(rng.uniform(0.08, 0.25) * w), int(rng.uniform(0.15, 0.6) * h)
+        x0, y0 = int(rng.integers(0, w)), int(rng.integers(0, max(1, h - ch)))
+        color = rng.uniform(30, 230, 3)
+        xs = np.arange(x0, x0 + cw) % w
+        img[y0 : y0 + ch, xs] = img[y0 : y0 + ch, xs] * 0.3 + color * 0.7
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def render_sprite(obj: ObjectModel, width_px: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The object as RGB float32 (h, w, 3) and alpha float32 (h, w), `width_px` wide, slightly rotated."""
+    ow, oh = obj.size_m
+    w = max(4, int(width_px))
+    h = max(4, int(round(width_px * oh / ow)))
+    pad = max(2, int(0.15 * max(w, h)))
+    H, W = h + 2 * pad, w + 2 * pad
+    color = np.zeros((H, W, 3), np.float32)
+    alpha = np.zeros((H, W), np.float32)
+    base = np.array(obj.color, np.float32)
+    accent = np.array(obj.accent, np.float32)
+    x0, y0, x1, y1 = pad, pad, pad + w, pad + h
+    fine = _periodic_noise(rng, H, W, 0.3)
+    if obj.shape in ("box", "bar", "bag"):
+        cv2.rectangle(alpha, (x0, y0), (x1 - 1, y1 - 1), 1.0, -1)
+        color[:] = base
+        if obj.shape == "box":  # a label and lines of print
+            cv2.rectangle(color, (x0 + w // 6, y0 + h // 5), (x1 - w // 6, y0 + h // 2), accent.tolist(), -1)
+            for k in range(3):
+                y = y0 + int(h * (0.6 + 0.1 * k))
+                cv2.line(color, (x0 + w // 5, y), (x1 - w // 4, y), (accent * 0.6).tolist(), max(1, h // 40))
+        elif obj.shape == "bar":  # eraser: felt at the bottom
+            cv2.rectangle(color, (x0, y0 + int(h * 0.6)), (x1 - 1, y1 - 1), accent.tolist(), -1)
+        else:  # cookie bag: stripes and crinkles
+            for k in range(0, w, max(2, w // 6)):
+                cv2.line(color, (x0 + k, y0), (x0 + k, y1 - 1), accent.tolist(), max(1, w // 24))
+            color *= (0.8 + 0.4 * fine)[..., None]
+    elif obj.shape == "blob":  # furry toy: soft round body, fur noise
+        cv2.ellipse(alpha, (((x0 + x1) / 2, (y0 + y1) / 2), (w, h), 0), 1.0, -1)
+        color[:] = base
+        color *= (0.6 + 0.8 * fine)[..., None]
+        cv2.circle(color, (x0 + w // 3, y0 + h // 4), max(1, w // 14), (10, 10, 10), -1)
+        cv2.circle(color, (x1 - w // 3, y0 + h // 4), max(1, w // 14), (10, 10, 10), -1)
+    elif obj.shape == "cylinder":  # cup, bottle: shading across the round surface
+        cv2.rectangle(alpha, (x0, y0), (x1 - 1, y1 - 1), 1.0, -1)
+        shade = 0.55 + 0.6 * np.sin(np.linspace(0.15, np.pi - 0.15, W))
+        color[:] = base[None, None, :] * shade[None, :, None]
+        band = (y0 + int(h * 0.35), y0 + int(h * 0.6))
+        cv2.rectangle(color, (x0, band[0]), (x1 - 1, band[1]), accent.tolist(), -1)
+    else:  # plate: an ellipse seen at an angle, with a rim
+        cv2.ellipse(alpha, (((x0 + x1) / 2, (y0 + y1) / 2), (w, int(h * 0.55)), 0), 1.0, -1)
+        color[:] = base
+        cv2.ellipse(color, (((x0 + x1) / 2, (y0 + y1) / 2), (int(w * 0.7), int(h * 0.35)), 0), accent.tolist(), max(1, w // 20))
+    alpha = cv2.GaussianBlur(alpha, (3, 3), 0)
+    angle = rng.normal(0.0, 6.0)
+    m = cv2.getRotationMatrix2D((W / 2, H / 2), angle, 1.0)
+    color = cv2.warpAffine(color, m, (W, H), flags=cv2.INTER_LINEAR)
+    alpha = cv2.warpAffine(alpha, m, (W, H), flags=cv2.INTER_LINEAR)
+    return color, alpha
+
+
+def _composite(frame: np.ndarray, sprite: np.ndarray, alpha: np.ndarray, cx: float, cy: float) -> tuple[slice, slice, np.ndarray] | None:
+    """Alpha-blend a sprite centred at (cx, cy) into `frame` in place; returns where, for the depth layer."""
+    sh, sw = alpha.shape
+    x0, y0 = int(round(cx - sw / 2)), int(round(cy - sh / 2))
+    fh, fw = frame.shape[:2]
+    fx0, fy0, fx1, fy1 = max(x0, 0), max(y0, 0), min(x0 + sw, fw), min(y0 + sh, fh)
+    if fx0 >= fx1 or fy0 >= fy1:
+        return None
+    a = alpha[fy0 - y0 : fy1 - y0, fx0 - x0 : fx1 - x0]
+    s = sprite[fy0 - y0 : fy1 - y0, fx0 - x0 : fx1 - x0]
+    region = frame[fy0:fy1, fx0:fx1].astype(np.float32)
+    frame[fy0:fy1, fx0:fx1] = (region * (1 - a[..., None]) + s * a[..., None]).astype(np.uint8)
+    return slice(fy0, fy1), slice(fx0, fx1), a
+
+
+@dataclass
+class _Person:
+    start_s: float
+    speed: float  # image widths per second, signed
+    depth_m: float
+    shirt: tuple
+    pants: tuple
+
+
+class CameraRig:
+    """Renders the hand and head cameras of one trial; frames must be asked for in time order."""
+
+    def __init__(self, spec: TrialSpec, obj: ObjectModel, timing: TrialTiming, motion: Motion):
+        p = spec.params
+        self.p, self.obj, self.timing, self.motion, self.spec = p, obj, timing, motion, spec
+        self.W, self.H = p.width, p.height
+        W, H = self.W, self.H
+        rng = spec.rng("cameras")
+        self.rng = rng
+        self.gain = 1.0 + rng.uniform(-p.lighting_jitter, p.lighting_jitter)
+        self.tint = 1.0 + rng.normal(0, 0.04, 3)
+        # noise banks: a few pre-drawn frames reused at random offsets
+        self.color_noise = rng.normal(0, p.image_noise, (NOISE_BANK, H, W, 3)).astype(np.float32)
+        # structured-light depth noise is blocky (correlation windows), not per pixel
+        coarse = rng.normal(0, 1.0, (NOISE_BANK, max(1, H // 6), max(1, W // 6))).astype(np.float32)
+        self.depth_noise = np.stack([cv2.resize(c, (W, H), interpolation=cv2.INTER_NEAREST) for c in coarse])
+        holes = (rng.random((NOISE_BANK, max(1, H // 3), max(1, W // 3))) < p.depth_hole_fraction).astype(np.uint8)
+        self.holes = np.stack([cv2.resize(h, (W, H), interpolation=cv2.INTER_NEAREST) for h in holes]).astype(bool)
+
+        # hand camera: the room ahead of the gripper, the object between the fingers
+        self.hand_bg = _texture(rng, 2 * H, 2 * W, rng.uniform(90, 190, 3), "room")
+        hand_px = float(np.clip(W * 0.6 * obj.size_m[0] / HAND_DISTANCE_M, 0.35 * W, 0.7 * W))
+        self.hand_sprite = render_sprite(obj, int(hand_px * rng.uniform(0.9, 1.1)), rng)
+        self.hand_obj_xy = (W / 2 + rng.normal(0, 0.04 * W), H * 0.55 + rng.normal(0, 0.05 * H))
+        self.hand_px_per_m = W * 0.6 / HAND_DISTANCE_M
+        self.hand_half_grip = hand_px / 2
+
+        # head camera: wall above the horizon, floor below, arm from the right
+        self.horizon = int(H * rng.uniform(0.3, 0.4))
+        self.wall = _texture(rng, H, 3 * W, rng.uniform(150, 220, 3), "wall")
+        self.floor = _texture(rng, 2 * H, 3 * W, rng.uniform(80, 150, 3), "floor")
+        self.wall_depth_m = rng.uniform(2.6, 3.4)
+        rows = np.arange(H, dtype=np.float32)
+        # flat floor seen from ~1 m height: depth grows towards the horizon
+        below = np.maximum(rows - self.horizon, 1.0) / (H - self.horizon)
+        self.floor_depth = np.minimum(0.9 / below ** 0.9, self.wall_depth_m).astype(np.float32)
+        self.head_obj_px = max(4, int(W * 0.9 * obj.size_m[0] / HEAD_DISTANCE_M))
+        self.head_sprite = render_sprite(obj, self.head_obj_px, rng)
+        self.grip_xy = (W * rng.uniform(0.45, 0.55), H * rng.uniform(0.38, 0.48))
+        land_row = H * rng.uniform(0.8, 0.9)
+        self.land_xy = (self.grip_xy[0] + rng.normal(0, 0.03 * W), land_row)
+        self.arm_depth_m = HEAD_DISTANCE_M + rng.uniform(-0.03, 0.05)
+        self.disturbance = spec.condition == "disturbance"
+        self.monitor = (int(rng.integers(0, 3 * W)), int(H * 0.05), int(W * 0.35), int(H * 0.26))
+        n_people = int(rng.integers(p.people[0], p.people[1] + 1)) if self.disturbance else 0
+        self.people = [
+            _Person(
+                rng.uniform(-1.0, timing.duration_s - 1.0),
+                rng.choice([-1, 1]) * rng.uniform(0.25, 0.6),
+                rng.uniform(1.4, 2.3),
+                tuple(rng.uniform(20, 230, 3).tolist()),
+                tuple(rng.uniform(10, 90, 3).tolist()),
+            )
+            for _ in range(n_people)
+        ]
+        self._monitor_frame = -1
+        self._monitor_img = None
+
+    # -- shared geometry ------------------------------------------------------------------
+
+    def _opening(self, t: float) -> float:
+        """0 closed .. 1 fully open."""
+        return float(np.clip((t - self.timing.gripper_open_s) / self.p.gripper_open_time_s, 0.0, 1.0))
+
+    def _fall(self, t: float) -> float:
+        """Metres the object has fallen below the fingers (a failed trial slips a little and stays)."""
+        since = t - self.timing.release_s
+        if since <= 0:
+            return 0.0
+        if self.timing.failed:
+            return 0.012 * min(1.0, since / 0.1)
+        return min(0.5 * GRAVITY * since * since, self.timing.fall_height_m)
+
+    def _shifts(self, t: float, px_per_m: float) -> tuple[float, float]:
+        """Background scroll (dx, dy) in pixels from the robot's travel and turning."""
+        x, y, yaw = self.motion.at(np.array([t]), "pose")[0]
+        dx = (-y * px_per_m + yaw * self.p.rotation_px_per_rad * self.W)
+        dy = x * px_per_m
+        if self.motion.moving:
+            shake = self.motion.at(np.array([t]), "vibration")[0] * self.p.camera_shake_px * self.W / 160 * 0.6
+            dx, dy = dx + shake[1], dy + shake[0]
+        return dx, dy
+
+    def _finish(self, frame: np.ndarray) -> np.ndarray:
+        noisy = frame.astype(np.float32) * (self.gain * self.tint) + self.color_noise[self.rng.integers(NOISE_BANK)]
+        return np.clip(noisy, 0, 255).astype(np.uint8)
+
+    # -- hand camera ------------------------------------------------------------------------
+
+    def hand(self, t: float) -> np.ndarray:
+        """RGB uint8 (H, W, 3)."""
+        W, H = self.W, self.H
+        dx, dy = self._shifts(t, self.p.hand_background_px_per_m * W)
+        bh, bw = self.hand_bg.shape[:2]
+        ys = (np.arange(H) + int(round(dy)) + H // 2) % bh
+        xs = (np.arange(W) + int(round(dx)) + W // 2) % bw
+        frame = np.ascontiguousarray(self.hand_bg[ys][:, xs])
+        cx, cy = self.hand_obj_xy
+        fall_px = self._fall(t) * self.hand_px_per_m
+        drift = 0.0
+        if self.timing.failed and t > self.timing.release_s:
+            drift = 0.08 * W * min(1.0, (t - self.timing.release_s) / 0.15)
+        sprite, alpha = self.hand_sprite
+        _composite(frame, sprite, alpha, cx + drift, cy + fall_px)
+        # fingers: dark pads from the bottom corners, moving apart as the hand opens
+        gap = self.hand_half_grip + 2 + self._opening(t) * 0.3 * W
+        for side in (-1, 1):
+            inner = cx + side * gap
+            outer = inner + side * 0.25 * W
+            pts = np.array([[inner, H * 0.25], [outer, H * 0.2], [outer, H], [inner, H]], np.int32)
+            cv2.fillConvexPoly(frame, pts, (45, 45, 50))
+        return self._finish(frame)
+
+    # -- head RGB-D -------------------------------------------------------------------------
+
+    def _monitor_content(self, t: float, w: int, h: int) -> np.ndarray:
+        frame_no = int(t * 8)  # the video changes shots/contents at ~8 Hz
+        if frame_no != self._monitor_frame:
+            grid = self.rng.uniform(0, 255, (3, 4, 3)).astype(np.float32)
+            self._monitor_img = cv2.resize(grid, (w, h), interpolation=cv2.INTER_LINEAR)
+            self._monitor_frame = frame_no
+        sweep = (0.7 + 0.3 * np.sin(np.linspace(0, 6.28, w)[None, :, None] + t * 5)).astype(np.float32)
+        return np.clip(self._monitor_img * sweep, 0, 255).astype(np.uint8)
+
+    def head(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """RGB uint8 (H, W, 3) and depth uint16 millimetres (H, W), 0 = no reading."""
+        W, H, hz = self.W, self.H, self.horizon
+        dx, dy = self._shifts(t, self.p.head_background_px_per_m * W)
+        xs = (np.arange(W) + int(round(dx))) % self.wall.shape[1]
+        frame = np.empty((H, W, 3), np.uint8)
+        frame[:hz] = self.wall[:hz][:, xs]
+        fy = (np.arange(hz, H) - int(round(dy))) % self.floor.shape[0]
+        frame[hz:] = self.floor[fy][:, xs]
+        x_travel = float(self.motion.at(np.array([t]), "pose")[0][0])
+        depth = np.empty((H, W), np.float32)
+        depth[:hz] = max(self.wall_depth_m - x_travel, 1.0)
+        depth[hz:] = self.floor_depth[hz:, None]
+
+        if self.disturbance:
+            mx, my, mw, mh = self.monitor
+            sx = int((mx - dx) % self.wall.shape[1])
+            if sx > self.wall.shape[1] - mw:
+                sx -= self.wall.shape[1]
+            x0, x1 = max(sx, 0), min(sx + mw, W)
+            if x0 < x1:
+                content = self._monitor_content(t, mw, mh)
+                cv2.rectangle(frame, (x0 - 2, my - 2), (x1 + 1, my + mh + 1), (15, 15, 15), -1)
+                frame[my : my + mh, x0:x1] = content[:, x0 - sx : x1 - sx]
+                depth[my : my + mh, x0:x1] -= 0.06
+                depth[my : my + mh // 4, x0 : x0 + (x1 - x0) // 3] = 0.0  # glossy screen: no IR return
+            for person in self.people:
+                px = ((t - person.start_s) * person.speed * W) % (2 * W) - W / 2 - dx * 0.3
+                if person.speed < 0:
+                    px = W - px
+                scale = 1.8 / person.depth_m
+                bw, bh = int(0.07 * W * scale), int(0.24 * H * scale)
+                top = int(hz - 0.25 * H * scale)
+                centre = (int(px), top + bh // 2 + int(0.05 * H * scale))
+                for img, value_body, value_legs, value_head in (
+                    (frame, person.shirt, person.pants, (200, 160, 140)),
+                    (depth, person.depth_m, person.depth_m, person.depth_m),
+                ):
+                    cv2.rectangle(img, (centre[0] - bw // 2, centre[1]), (centre[0] + bw // 2, centre[1] + bh), value_legs, -1)
+                    cv2.ellipse(img, centre, (bw // 2 + 1, bh // 2), 0, 0, 360, value_body, -1)
+                    cv2.circle(img, (centre[0], top), max(2, bw // 3), value_head, -1)
+
+        # the arm and the gripper (fixed to the robot, swaying a little)
+        sway = self.motion.at(np.array([t]), "vibration")[0] * 0.3 if self.motion.moving else np.zeros(3)
+        gx, gy = self.grip_xy[0] + sway[1], self.grip_xy[1] + sway[0]
+        half = self.head_obj_px / 2 + 1 + self._opening(t) * 0.12 * W
+        arm = np.array([[W, gy - 0.16 * H], [gx + half, gy - 0.12 * H], [gx + half, gy - 0.02 * H], [W, gy + 0.14 * H]], np.int32)
+        cv2.fillConvexPoly(frame, arm, (215, 215, 215))
+        cv2.fillConvexPoly(depth, arm, float(self.arm_depth_m + 0.1))
+        # object: held between the fingers, then falling to the floor (where it stays, world-fixed)
+        fall_m = self._fall(t)
+        if self.timing.failed:  # caught: slips a few pixels and hangs there
+            fallen = 0.0
+            ox, oy = gx, gy + fall_m * 0.9 * W / HEAD_DISTANCE_M
+        else:
+            fallen = fall_m / max(self.timing.fall_height_m, 1e-6)
+            ox = gx + (self.land_xy[0] - gx) * fallen
+            oy = gy + (self.land_xy[1] - gy) * fallen
+        if not self.timing.failed and t > self.timing.impact_s:
+            ddx, ddy = self._shifts(self.timing.impact_s, self.p.head_background_px_per_m * W)
+            ox, oy = ox - (dx - ddx), oy + (dy - ddy)
+        sprite, alpha = self.head_sprite
+        where = _composite(frame, sprite, alpha, ox, oy)
+        if where is not None:
+            rows, cols, a = where
+            obj_depth = self.arm_depth_m + (self.floor_depth[min(int(oy), H - 1)] - self.arm_depth_m) * fallen
+            region = depth[rows, cols]
+            depth[rows, cols] = np.where(a > 0.5, obj_depth, region)
+            shadow = max(cols.start - 2, 0)  # IR shadow on the object's left edge
+            depth[rows, shadow : cols.start + 1] = 0.0
+        for side in (-1, 1):  # fingertips
+            fx = int(gx + side * half)
+            cv2.rectangle(frame, (fx - 2, int(gy - 0.08 * H)), (fx + 2, int(gy + 0.06 * H)), (40, 40, 40), -1)
+            cv2.rectangle(depth, (fx - 2, int(gy - 0.08 * H)), (fx + 2, int(gy + 0.06 * H)), float(self.arm_depth_m), -1)
+
+        k = self.rng.integers(NOISE_BANK)
+        noisy = depth * (1.0 + 0.004 * depth * self.depth_noise[k])
+        step = 0.0028 * noisy * noisy  # disparity quantisation: steps grow with the square of the range
+        noisy = np.round(noisy / np.maximum(step, 1e-3)) * np.maximum(step, 1e-3)
+        noisy[self.holes[k]] = 0.0
+        depth_mm = np.clip(noisy * 1000.0, 0, 65535).astype(np.uint16)
+        return self._finish(frame), depth_mm

@@ -1,0 +1,365 @@
+"""Trial specs, one trial's bag, and whole sets in parallel with a manifest.
+
+`plan_trials` spreads N trials over objects x patterns x conditions so every
+prefix stays balanced; `write_trial` renders one trial into a bag; `generate_set`
+runs them on worker processes and writes `manifest.json` atomically. Each trial
+draws only from its own seed (set seed + trial id), so results do not depend on
+the worker count or the order.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import heapq
+import itertools
+import json
+import multiprocessing
+import os
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable, Iterable, Iterator, Sequence
+
+import cv2
+import numpy as np
+
+from slipviz.recordings.errors import SlipvizError
+from slipviz.recordings.profile import GRIPPER_JOINT, HSR_TOPICS
+from slipviz.recordings.synth import audio as audio_mod
+from slipviz.recordings.synth import cameras, forcetorque, joints
+from slipviz.recordings.synth.params import GENERATOR_VERSION, SynthParams, TrialSpec
+from slipviz.recordings.synth.scene import OBJECT_MODELS, make_motion, make_timing
+from slipviz.recordings.synth.writer import FORMATS, AtomicBag, Messages, bag_name
+from slipviz.recordings.typestore import AUDIO_DATA_STAMPED, AUDIO_INFO, TRIAL_INFO_TOPIC, TRIAL_INFO_TYPE
+from slipviz.recordings.types import CONDITIONS, OBJECTS, PATTERNS
+
+HAND_TOPIC = HSR_TOPICS["hand_rgb"][0]
+HEAD_RGB_TOPIC = HSR_TOPICS["head_rgb"][0]
+HEAD_DEPTH_TOPIC = HSR_TOPICS["head_depth"][0]
+WRENCH_TOPIC = HSR_TOPICS["wrench"][0]
+AUDIO_TOPIC = HSR_TOPICS["audio"][0]
+AUDIO_INFO_TOPIC = HSR_TOPICS["audio_info"][0]
+JOINTS_TOPIC = HSR_TOPICS["joint_states"][0]
+GRIPPER_TOPIC = HSR_TOPICS["gripper_command"][0]
+
+HAND_FRAME = "hand_camera_frame"
+HEAD_RGB_FRAME = "head_rgbd_sensor_rgb_frame"
+MB = 1024 * 1024
+
+
+class SynthError(SlipvizError):
+    """Bad generator settings (one line: what is wrong, what to do)."""
+
+
+@dataclass(frozen=True)
+class TrialResult:
+    trial_id: str
+    object: str
+    pattern: str
+    condition: str
+    index: int
+    seed: int
+    format: str
+    path: str  # relative to the output folder
+    files: list  # [{path, bytes, sha256}] relative to the output folder
+    truth: dict
+    messages: int
+
+
+def _check(values: Sequence[str], allowed: Sequence[str], what: str) -> None:
+    bad = [v for v in values if v not in allowed]
+    if bad or not values:
+        raise SynthError(f"unknown {what} {', '.join(bad) or '(none given)'}; use some of: {', '.join(allowed)}")
+
+
+def plan_trials(
+    n_trials: int,
+    objects: Sequence[str] = tuple(OBJECTS),
+    patterns: Sequence[str] = PATTERNS,
+    conditions: Sequence[str] = CONDITIONS,
+    seed: int = 0,
+    failed_fraction: float = 0.0,
+    params: SynthParams | None = None,
+) -> list[TrialSpec]:
+    """N trial specs cycling over the combinations; greedy order keeps every factor balanced.
+
+    With the full 8 x 4 x 3 grid, 24 trials cover each object 3 times, each
+    pattern 6 times and each condition 8 times; 960 trials are 10 repeats of all 96.
+    """
+    _check(objects, tuple(OBJECTS), "object")
+    _check(patterns, PATTERNS, "pattern")
+    _check(conditions, CONDITIONS, "condition")
+    if n_trials < 1:
+        raise SynthError(f"--trials must be at least 1, got {n_trials}")
+    if not 0.0 <= failed_fraction <= 1.0:
+        raise SynthError(f"--failed-fraction must be within 0..1, got {failed_fraction}")
+    params = params or SynthParams()
+    combos = list(itertools.product(objects, patterns, conditions))
+    order: list[tuple[str, str, str]] = []
+    counts: dict[str, int] = {}
+    remaining = list(combos)
+    while remaining:  # pick the combination whose levels are used least so far (ties: first in grid order)
+        best = min(remaining, key=lambda c: (sum(counts.get(f"{i}:{v}", 0) for i, v in enumerate(c)), remaining.index(c)))
+        remaining.remove(best)
+        order.append(best)
+        for i, v in enumerate(best):
+            counts[f"{i}:{v}"] = counts.get(f"{i}:{v}", 0) + 1
+    n_failed = int(round(failed_fraction * n_trials))
+    # failed trials spread evenly over the set, chosen from the seed
+    failed_at = set(np.random.default_rng(seed).choice(n_trials, size=n_failed, replace=False).tolist()) if n_failed else set()
+    specs = []
+    repeats: dict[tuple, int] = {}
+    for k in range(n_trials):
+        combo = order[k % len(order)]
+        index = repeats.get(combo, 0)
+        repeats[combo] = index + 1
+        specs.append(TrialSpec(*combo, index=index, seed=seed, ordinal=k, failed=k in failed_at, params=params))
+    return specs
+
+
+def _stamps(rate_hz: float, duration_s: float, rng: np.random.Generator, jitter_s: float) -> np.ndarray:
+    """Sample times of a free-running stream: random phase, small jitter, strictly increasing."""
+    period = 1.0 / rate_hz
+    t = rng.uniform(0, period) + np.arange(int(duration_s * rate_hz) + 1) * period
+    t = t + np.clip(rng.normal(0, jitter_s, len(t)), -0.3 * period, 0.3 * period)
+    return t[(t >= 0) & (t < duration_s)]
+
+
+def _ns(start_ns: int, t_s: float) -> int:
+    return start_ns + int(round(t_s * 1e9))
+
+
+def _encode_depth_png(depth_mm: np.ndarray) -> bytes:
+    """compressed_depth_image_transport payload: 12-byte ConfigHeader (format, depthQuantA, depthQuantB) + PNG."""
+    ok, png = cv2.imencode(".png", depth_mm, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    header = np.array([0], "<i4").tobytes() + np.array([0.0, 0.0], "<f4").tobytes()
+    return header + png.tobytes()
+
+
+def trial_info(spec: TrialSpec, timing) -> dict:
+    truth = timing.truth()
+    truth["weight_g"] = OBJECTS[spec.object]
+    return {
+        "trial_id": spec.trial_id,
+        "object": spec.object,
+        "pattern": spec.pattern,
+        "condition": spec.condition,
+        "index": spec.index,
+        "seed": spec.seed,
+        "generator": GENERATOR_VERSION,
+        "start_ns": spec.start_ns,
+        "truth": truth,
+        "audio_stamp": "first_sample",  # chunk header stamps are the time of the chunk's first sample
+    }
+
+
+def _message_streams(spec: TrialSpec, msgs: Messages) -> tuple[list[tuple[str, str]], list[Iterator]]:
+    """(topic, type) list and one time-ordered iterator of (receive_ns, topic_index, bytes) per topic."""
+    p = spec.params
+    obj = OBJECT_MODELS[spec.object]
+    timing = make_timing(spec)
+    motion = make_motion(spec, timing)
+    start = spec.start_ns
+    rng = spec.rng("clock")
+    topics: list[tuple[str, str]] = []
+    streams: list[Iterator] = []
+
+    def add(topic: str, msgtype: str, gen: Iterable) -> None:
+        topics.append((topic, msgtype))
+        streams.append(gen)
+
+    k_info = 0
+    info = json.dumps(trial_info(spec, timing), sort_keys=True)
+    add(TRIAL_INFO_TOPIC, TRIAL_INFO_TYPE, iter([(start, k_info, msgs.serialize(msgs.string(info), TRIAL_INFO_TYPE))]))
+
+    # wrist wrench ~100 Hz
+    ft_t = _stamps(p.ft_rate_hz, timing.duration_s, rng, p.rate_jitter_s)
+    values = forcetorque.wrench(spec, obj, timing, motion, ft_t)
+    k_ft = len(topics)
+
+    def ft_gen():
+        for t, v in zip(ft_t, values):
+            stamp = _ns(start, t)
+            yield stamp + 1_500_000, k_ft, msgs.serialize(msgs.wrench(WRENCH_TOPIC, stamp, forcetorque.FRAME_ID, v), "geometry_msgs/msg/WrenchStamped")
+
+    add(WRENCH_TOPIC, "geometry_msgs/msg/WrenchStamped", ft_gen())
+
+    # joints ~50 Hz and the gripper command
+    js_t = _stamps(p.joint_rate_hz, timing.duration_s, rng, p.rate_jitter_s)
+    pos, vel, eff = joints.joint_states(spec, obj, timing, motion, js_t)
+    k_js = len(topics)
+
+    def js_gen():
+        for i, t in enumerate(js_t):
+            stamp = _ns(start, t)
+            msg = msgs.joint_state(JOINTS_TOPIC, stamp, joints.JOINT_NAMES, pos[i], vel[i], eff[i])
+            yield stamp + 1_000_000, k_js, msgs.serialize(msg, "sensor_msgs/msg/JointState")
+
+    add(JOINTS_TOPIC, "sensor_msgs/msg/JointState", js_gen())
+    k_cmd = len(topics)
+    cmd_stamp = _ns(start, timing.gripper_open_s)
+    cmd = msgs.trajectory(GRIPPER_TOPIC, cmd_stamp, GRIPPER_JOINT, joints.OPEN_RAD, int(p.gripper_open_time_s * 1e9))
+    add(GRIPPER_TOPIC, "trajectory_msgs/msg/JointTrajectory", iter([(cmd_stamp, k_cmd, msgs.serialize(cmd, "trajectory_msgs/msg/JointTrajectory"))]))
+
+    # microphone: info once, then chunks stamped with their first sample's time
+    samples = audio_mod.microphone(spec, obj, timing, motion)
+    chunks = audio_mod.encode_chunks(samples, p.audio_rate, p.audio_chunk_frames, p.audio_coding)
+    k_ai = len(topics)
+    bitrate = 128 if p.audio_coding == "mp3" else p.audio_rate * 16 * p.audio_channels // 1000
+    ai = msgs.audio_info(p.audio_channels, p.audio_rate, p.audio_coding, bitrate)
+    add(AUDIO_INFO_TOPIC, AUDIO_INFO, iter([(start + 500_000, k_ai, msgs.serialize(ai, AUDIO_INFO))]))
+    k_au = len(topics)
+
+    def audio_gen():
+        for offset, payload in chunks:
+            stamp = start + int(round(offset / p.audio_rate * 1e9))
+            latency = int((p.audio_chunk_frames / p.audio_rate) * 1e9) + 2_000_000  # published once the chunk is full
+            yield stamp + latency, k_au, msgs.serialize(msgs.audio_chunk(AUDIO_TOPIC, stamp, payload), AUDIO_DATA_STAMPED)
+
+    add(AUDIO_TOPIC, AUDIO_DATA_STAMPED, audio_gen())
+
+    # cameras
+    rig = cameras.CameraRig(spec, obj, timing, motion)
+    compressed = p.compressed
+    jpeg = [cv2.IMWRITE_JPEG_QUALITY, int(p.jpeg_quality)]
+    hand_t = _stamps(p.hand_rate_hz, timing.duration_s, rng, p.rate_jitter_s)
+    head_t = _stamps(p.head_rate_hz, timing.duration_s, rng, p.rate_jitter_s)
+    hand_topic = HAND_TOPIC + ("/compressed" if compressed else "")
+    head_topic = HEAD_RGB_TOPIC + ("/compressed" if compressed else "")
+    depth_topic = HEAD_DEPTH_TOPIC + ("/compressedDepth" if compressed else "")
+    image_type = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
+    k_hand = len(topics)
+
+    def hand_gen():
+        for t in hand_t:
+            stamp = _ns(start, t)
+            rgb = rig.hand(float(t))
+            bgr = rgb[..., ::-1]  # the HSR hand camera publishes bgr8
+            if compressed:
+                msg = msgs.compressed(hand_topic, stamp, HAND_FRAME, cv2.imencode(".jpg", bgr, jpeg)[1].tobytes(), "bgr8; jpeg compressed bgr8")
+            else:
+                msg = msgs.image(hand_topic, stamp, HAND_FRAME, bgr, "bgr8")
+            yield stamp + 25_000_000, k_hand, msgs.serialize(msg, image_type)
+
+    add(hand_topic, image_type, hand_gen())
+    k_head, k_depth = len(topics), len(topics) + 1
+    topics.append((head_topic, image_type))
+    topics.append((depth_topic, image_type))
+
+    def head_gen():
+        for t in head_t:
+            stamp = _ns(start, t)
+            rgb, depth = rig.head(float(t))
+            if compressed:
+                rgb_msg = msgs.compressed(head_topic, stamp, HEAD_RGB_FRAME, cv2.imencode(".jpg", rgb[..., ::-1], jpeg)[1].tobytes(), "rgb8; jpeg compressed bgr8")
+                depth_msg = msgs.compressed(depth_topic, stamp, HEAD_RGB_FRAME, _encode_depth_png(depth), "16UC1; compressedDepth png")
+            else:
+                rgb_msg = msgs.image(head_topic, stamp, HEAD_RGB_FRAME, rgb, "rgb8")
+                depth_msg = msgs.image(depth_topic, stamp, HEAD_RGB_FRAME, depth, "16UC1")
+            yield stamp + 33_000_000, k_head, msgs.serialize(rgb_msg, image_type)
+            yield stamp + 34_000_000, k_depth, msgs.serialize(depth_msg, image_type)
+
+    streams.append(head_gen())  # one generator feeds both head topics (rendered together)
+    return topics, streams
+
+
+def write_trial(spec: TrialSpec, out_dir: Path | str, fmt: str = "ros2-mcap") -> TrialResult:
+    """Render one trial and write it as a bag in `out_dir`; returns what the manifest records."""
+    out_dir = Path(out_dir)
+    msgs = Messages(fmt)
+    topics, streams = _message_streams(spec, msgs)
+    count = 0
+    with AtomicBag(out_dir, spec.trial_id, fmt) as bag:
+        conns = [bag.connection(topic, msgtype) for topic, msgtype in topics]
+        for t_ns, k, data in heapq.merge(*streams, key=lambda item: item[0]):
+            bag.write(conns[k], t_ns, data)
+            count += 1
+    final = out_dir / bag_name(spec.trial_id, fmt)
+    files = [final] if final.is_file() else sorted(p for p in final.rglob("*") if p.is_file())
+    timing = make_timing(spec)
+    truth = trial_info(spec, timing)["truth"]
+    return TrialResult(
+        trial_id=spec.trial_id,
+        object=spec.object,
+        pattern=spec.pattern,
+        condition=spec.condition,
+        index=spec.index,
+        seed=spec.seed,
+        format=fmt,
+        path=final.name,
+        files=[{"path": str(f.relative_to(out_dir)), "bytes": f.stat().st_size, "sha256": _sha256(f)} for f in files],
+        truth=truth,
+        messages=count,
+    )
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(MB), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _work(job: tuple[TrialSpec, str, str]) -> TrialResult:
+    spec, out_dir, fmt = job
+    cv2.setNumThreads(1)  # one process per core already
+    return write_trial(spec, out_dir, fmt)
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as handle:
+            json.dump(data, handle, indent=1, sort_keys=False)
+            handle.write("\n")
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def generate_set(
+    out_dir: Path | str,
+    specs: Sequence[TrialSpec],
+    fmt: str = "ros2-mcap",
+    workers: int | None = None,
+    on_trial: Callable[[TrialResult], None] | None = None,
+    command: str = "",
+) -> dict:
+    """Write every trial of `specs` into `out_dir` (in parallel) and a manifest.json; returns the manifest."""
+    if fmt not in FORMATS:
+        raise SynthError(f"unknown format {fmt!r}; use one of {', '.join(FORMATS)}")
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise SynthError(f"{out_dir}: exists and is not a folder; give a folder for the generated bags")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    workers = max(1, min(workers or os.cpu_count() or 1, len(specs)))
+    jobs = [(spec, str(out_dir), fmt) for spec in specs]
+    results: list[TrialResult] = []
+    if workers == 1:
+        for job in jobs:
+            results.append(_work(job))
+            if on_trial:
+                on_trial(results[-1])
+    else:
+        with multiprocessing.get_context("fork").Pool(workers) as pool:
+            for result in pool.imap_unordered(_work, jobs, chunksize=1):
+                results.append(result)
+                if on_trial:
+                    on_trial(result)
+    order = {spec.trial_id: spec.ordinal for spec in specs}
+    results.sort(key=lambda r: order[r.trial_id])
+    params = specs[0].params if specs else SynthParams()
+    manifest = {
+        "generator": GENERATOR_VERSION,
+        "command": command,
+        "format": fmt,
+        "params": asdict(params),
+        "trials": [asdict(r) for r in results],
+        "total_bytes": sum(f["bytes"] for r in results for f in r.files),
+    }
+    write_json_atomic(out_dir / "manifest.json", manifest)
+    return manifest

@@ -1,0 +1,118 @@
+"""Every knob of the generator in one place.
+
+`SynthParams` holds the strengths of the slip evidence and of its maskers per
+modality, so the detector's behaviour on generated data can be calibrated
+against the paper (multimodal > single sensors, motion and disturbance hurt,
+light objects hardest) without touching the signal code. `TrialSpec` names one
+trial; everything random in it comes from its own seed.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+GENERATOR_VERSION = "slipviz-synth 1"
+
+#: 2020-09-13 ROS time: generated stamps look like a real recording session.
+BASE_EPOCH_NS = 1_600_000_000 * 1_000_000_000
+#: Clock gap between consecutive trials of a set (a trial plus resetting the robot).
+TRIAL_CLOCK_GAP_NS = 60 * 1_000_000_000
+
+
+@dataclass(frozen=True)
+class SynthParams:
+    # --- timing (paper protocol: move, open at ~5 s, stop 0.5 s later) ---
+    duration_s: float = 5.5  # nominal recording length
+    post_open_s: float = 0.5  # recording continues this long after the gripper command
+    open_jitter_s: float = 0.2  # +- on the opening time
+    gripper_open_time_s: float = 0.3  # hand_motor_joint travel closed -> open
+    release_delay_s: tuple[float, float] = (0.03, 0.08)  # command -> object leaves the fingers
+    drop_height_m: tuple[float, float] = (0.68, 0.76)  # gripper height above the floor
+
+    # --- motion (moving and disturbance conditions) ---
+    speed_mps: tuple[float, float] = (0.12, 0.25)  # base translation speed
+    yaw_rate_rps: tuple[float, float] = (0.25, 0.5)  # in-place rotation
+    ramp_s: tuple[float, float] = (0.6, 1.0)  # acceleration phase
+    speed_wobble: float = 0.15  # relative low-frequency speed variation
+    gripper_radius_m: float = 0.55  # gripper distance from the base's rotation axis
+
+    # --- force-torque ---
+    ft_noise_n: float = 0.18  # white sensor noise (N), torques scaled by 0.02 m
+    ft_bias_n: tuple[float, float, float] = (2.1, -1.4, 5.6)  # raw sensor offset
+    hand_mass_kg: float = 0.58  # the hand's own weight on the raw wrench
+    ft_vibration_mps2: float = 0.9  # RMS acceleration of base/motor vibration while moving
+    ft_standing_vibration_mps2: float = 0.05
+    ft_inertia_gain: float = 2.5  # arm compliance amplifies base accelerations at the wrist
+    ft_drift_n: float = 0.08  # slow thermal drift over a trial
+    release_fall_s: tuple[float, float] = (0.02, 0.06)  # load falls off over tens of ms
+    ringing_hz: tuple[float, float] = (12.0, 22.0)  # arm ringing after the load leaves
+    ringing_gain: float = 0.35  # ringing amplitude as a fraction of the load step
+    ringing_decay_s: float = 0.08
+    failed_load_kept: tuple[float, float] = (0.8, 0.97)  # share of the load a failed trial keeps
+
+    # --- audio ---
+    audio_rate: int = 16_000
+    audio_channels: int = 1
+    audio_chunk_frames: int = 1024
+    audio_coding: str = "wave"  # wave (S16LE PCM) or mp3 (audio_capture's default)
+    room_tone_rms: float = 0.004
+    motor_hum_rms: float = 0.012  # base motors / wheels while moving (scaled by speed)
+    standing_hum_rms: float = 0.002  # servo hum while holding still
+    gripper_whir_rms: float = 0.01  # hand motor during opening
+    impact_gain: float = 1.0  # global loudness of floor impacts
+    speech_rms: tuple[float, float] = (0.03, 0.08)  # people talking (disturbance)
+    music_rms: tuple[float, float] = (0.02, 0.06)  # monitor playing videos (disturbance)
+    household_rms: float = 0.01  # kitchen / cafe noise (disturbance)
+
+    # --- cameras ---
+    width: int = 160
+    height: int = 120
+    hand_rate_hz: float = 30.0
+    head_rate_hz: float = 30.0
+    jpeg_quality: int = 85
+    compressed: bool = True  # JPEG colour, compressedDepth PNG depth
+    hand_background_px_per_m: float = 1.6  # background shift per metre travelled, in image widths
+    head_background_px_per_m: float = 0.5
+    rotation_px_per_rad: float = 0.9  # in image widths
+    camera_shake_px: float = 1.2  # vibration of the view while moving (at 160 px width)
+    image_noise: float = 2.5  # sensor noise, grey levels
+    lighting_jitter: float = 0.12  # per-trial relative brightness variation
+    monitor_on: bool = True  # disturbance: monitor with video-like content
+    people: tuple[int, int] = (1, 3)  # disturbance: people walking past
+    depth_hole_fraction: float = 0.01  # random invalid depth pixels
+
+    # --- joints ---
+    joint_rate_hz: float = 50.0
+    ft_rate_hz: float = 100.0
+    rate_jitter_s: float = 0.0015  # stamp jitter of every stream
+
+    def with_(self, **changes) -> "SynthParams":
+        return replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    object: str
+    pattern: str
+    condition: str
+    index: int  # repeat index within (object, pattern, condition)
+    seed: int  # the set's seed; the trial's own stream derives from it and the names
+    ordinal: int = 0  # position in the set: spaces the trials on the clock
+    failed: bool = False
+    params: SynthParams = field(default_factory=SynthParams)
+
+    @property
+    def trial_id(self) -> str:
+        return f"{self.object}-{self.pattern}-{self.condition}-{self.index:03d}-s{self.seed}"
+
+    @property
+    def start_ns(self) -> int:
+        return BASE_EPOCH_NS + self.ordinal * TRIAL_CLOCK_GAP_NS
+
+    def rng(self, stream: str) -> np.random.Generator:
+        """An independent generator per signal, so changing one modality leaves the others as they were."""
+        key = zlib.crc32(f"{self.trial_id}/{stream}".encode())
+        return np.random.default_rng(np.random.SeedSequence([self.seed & 0xFFFFFFFF, key]))
