@@ -426,3 +426,18 @@ def test_find_recordings(tmp_path):
     write_bag(tmp_path / "x" / "b_mcap", trial_messages(duration_s=1, drop_s=0.5, audio=False), "mcap")
     found = find_recordings([tmp_path / "x", tmp_path / "missing.bag"])
     assert found == [tmp_path / "x" / "a.bag", tmp_path / "x" / "b_mcap", tmp_path / "missing.bag"]
+
+
+def test_force_step_ignores_transients():
+    from slipviz.recordings.drop import force_step
+
+    rng = np.random.default_rng(1)
+    stamps = T0 + np.arange(300) * 10_000_000
+    force = np.zeros((300, 6))
+    force[:, 2] = -5.0 + rng.normal(0, 0.01, 300)
+    force[80:90, 2] -= 2.0  # a 0.1 s bump of about 200 g while moving
+    only_bump = force_step(stamps, force)
+    assert only_bump is None
+    force[200:, 2] += 1.0  # the object (about 100 g) leaves at 2.0 s
+    onset, step, noise = force_step(stamps, force)
+    assert abs((onset - T0) / 1e9 - 2.0) < 0.03 and step == pytest.approx(102, abs=5) and noise < 2

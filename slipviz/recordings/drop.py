@@ -92,24 +92,33 @@ def force_step(stamps_ns: np.ndarray, force: np.ndarray) -> tuple[int, float, fl
         return None
     diffs = np.diff(grams, axis=0)
     noise = float(np.linalg.norm(1.4826 * np.median(np.abs(diffs - np.median(diffs, axis=0)), axis=0)) / np.sqrt(2))
-    lo_before = np.searchsorted(t, t - BEFORE_S)
-    lo_after = np.searchsorted(t, t + SETTLE_S)
-    hi_after = np.searchsorted(t, t + SETTLE_S + AFTER_S)
-    steps = np.zeros(len(t))
-    valid = (t >= BEFORE_S) & (t <= t[-1] - SETTLE_S - AFTER_S)
-    for i in np.flatnonzero(valid):
-        before = np.median(grams[lo_before[i] : i + 1], axis=0)
-        after = np.median(grams[lo_after[i] : max(hi_after[i], lo_after[i] + 1)], axis=0)
-        steps[i] = np.linalg.norm(after - before)
-    best = int(np.argmax(steps))
-    step = float(steps[best])
+    # windows in samples from the median sample interval: vectorised rolling medians, no per-sample loop
+    dt = float(np.median(np.diff(t)))
+    if dt <= 0:
+        return None
+    n_before = max(1, int(round(BEFORE_S / dt)))
+    n_settle = max(1, int(round(SETTLE_S / dt)))
+    n_after = max(1, int(round(AFTER_S / dt)))
+    n = len(t)
+    if n < n_before + n_settle + n_after:
+        return None
+    windows = np.lib.stride_tricks.sliding_window_view
+    before_med = np.median(windows(grams, n_before, axis=0), axis=-1)  # row k: samples k .. k+n_before-1
+    after_med = np.median(windows(grams, n_after, axis=0), axis=-1)
+    # candidate i (last sample "before"): before window ends at i, after window starts at i + n_settle
+    first, last = n_before - 1, n - n_settle - n_after
+    candidates = np.arange(first, last + 1)
+    steps = np.linalg.norm(after_med[candidates + n_settle] - before_med[candidates - n_before + 1], axis=1)
+    best_k = int(np.argmax(steps))
+    best = int(candidates[best_k])
+    step = float(steps[best_k])
     if step < max(MIN_STEP_GRAMS, STEP_NOISE_FACTOR * noise):
         return None
     # onset: first sample near the best candidate whose smoothed force moved half the step away
-    before = np.median(grams[lo_before[best] : best + 1], axis=0)
+    before = before_med[best - n_before + 1]
     kernel = 5
     pad = np.pad(grams, ((kernel // 2, kernel // 2), (0, 0)), mode="edge")
-    smooth = np.stack([np.median(pad[i : i + kernel], axis=0) for i in range(len(grams))])
+    smooth = np.median(windows(pad, kernel, axis=0), axis=-1)
     moved = np.linalg.norm(smooth - before, axis=1) > step / 2
     window = (t >= t[best] - BEFORE_S) & (t <= t[best] + SETTLE_S + AFTER_S)
     hits = np.flatnonzero(moved & window)
