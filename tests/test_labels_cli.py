@@ -11,6 +11,7 @@ import pytest
 
 from slipviz.cli import run
 from slipviz.labels import LabelStore
+from slipviz.recordings.errors import RecordingWarning
 
 
 @pytest.fixture
@@ -138,3 +139,21 @@ def test_auto_proposes_and_applies(store: Path, tmp_path: Path, capsys):
     code, out, _ = _run(capsys, "label", "auto", str(trial), "--apply", "--force", "--json", "--store", str(store))
     assert json.loads(out)[0]["difference_s"] == pytest.approx(-0.15, abs=1e-6)
     assert LabelStore(store).get(tid).drop_s == pytest.approx(0.4, abs=1e-6)
+
+
+def test_set_with_recording_takes_its_start(store: Path, tmp_path: Path, capsys):
+    pytest.importorskip("slipviz.recordings.authors")
+    from slipviz.recordings.source import open_recording
+
+    trial = _authors_trial(tmp_path / "book_forward_2", 0.4)
+    with pytest.warns(RecordingWarning):  # the test trial has no audio
+        meta = open_recording(trial).meta
+    code, _, err = _run(capsys, "label", "set", meta.trial_id, "--drop-at", "0.5", "--recording", str(trial),
+                        "--store", str(store))
+    assert code == 0 and "no start stamp" not in err
+    record = LabelStore(store).get(meta.trial_id)
+    assert record.drop_ns == meta.start_ns + 500_000_000 and record.object == meta.object == "book"
+
+    code, _, err = _run(capsys, "label", "set", "other", "--drop-at", "0.5", "--recording", str(trial),
+                        "--store", str(store))
+    assert code == 2 and "not 'other'" in _error_lines(err)[0]
