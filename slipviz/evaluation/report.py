@@ -213,3 +213,51 @@ def write_figures(results: Sequence[Result], out_dir: Path) -> dict[str, Path]:
     fig.savefig(paths["box"], dpi=110, bbox_inches="tight")
     plt.close(fig)
     return paths
+
+
+# ---------------------------------------------------------------- results on disk
+
+_RESULT_ARRAYS = ("score", "label", "trial_id", "object", "pattern", "row_condition", "t_drop_s")
+
+
+def save_result(result: Result, path: Path | str) -> None:
+    """One result as .npz (no pickle): arrays + a JSON header."""
+    from slipviz.features.dataset import _save_npz
+
+    arrays = {name: np.asarray(getattr(result, name)) for name in _RESULT_ARRAYS}
+    for name in ("trial_id", "object", "pattern", "row_condition"):
+        arrays[name] = arrays[name].astype(str)
+    for kind, values in result.extra.get("scores", {}).items():
+        arrays[f"score__{kind}"] = np.asarray(values)
+    header = {
+        "modalities": list(result.modalities),
+        "condition": result.condition,
+        "protocol": result.protocol,
+        "threshold": result.threshold,
+        "extra": {k: v for k, v in result.extra.items() if k != "scores"},
+    }
+    _save_npz(Path(path), arrays, json.loads(json.dumps(header, default=float)))
+
+
+def load_result(path: Path | str) -> Result:
+    from slipviz.features.dataset import _load_npz
+    from slipviz.recordings.errors import SlipvizError
+
+    try:
+        arrays, header = _load_npz(Path(path))
+    except Exception as exc:
+        raise SlipvizError(f"{path}: not a slipviz result file ({exc}); rerun `slipviz ablate` or `slipviz train`") from None
+    extra = dict(header.get("extra", {}))
+    extra["scores"] = {k[len("score__") :]: v for k, v in arrays.items() if k.startswith("score__")}
+    return Result(
+        modalities=tuple(header["modalities"]),
+        condition=header["condition"],
+        protocol=header["protocol"],
+        threshold=float(header["threshold"]),
+        extra=extra,
+        **{name: arrays[name] for name in _RESULT_ARRAYS},
+    )
+
+
+def result_filename(result: Result) -> str:
+    return f"{result.protocol}__{result.condition}__{result.sensor_set}.npz".replace("/", "_")

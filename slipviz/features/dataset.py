@@ -270,7 +270,11 @@ def assemble(
             warn(meta.source, f"trial {meta.trial_id} lacks {missing}", "left out of this dataset; check its topics")
             excluded[meta.trial_id] = f"missing {missing}"
             continue
-        drop_ns = label.drop_ns if label is not None and label.drop_ns is not None else meta.drop_ns
+        drop_ns = meta.drop_ns
+        if label is not None and label.drop_ns is not None:
+            drop_ns = label.drop_ns
+        elif label is not None and label.drop_s is not None:  # a drop stored in seconds from the start
+            drop_ns = meta.start_ns + int(round(label.drop_s * 1e9))
         ticks = trial.ticks_ns
         rows = ticks <= drop_ns + ABNORMAL_WINDOW_NS if drop_ns is not None else np.ones(len(ticks), bool)
         ticks = ticks[rows]

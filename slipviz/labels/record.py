@@ -53,6 +53,7 @@ class LabelRecord:
         return TrialLabel(
             trial_id=self.trial_id,
             drop_ns=self.resolved_drop_ns(start_ns),
+            drop_s=self.drop_s,
             excluded=self.excluded,
             reason=self.reason,
             source=self.source,

@@ -1,0 +1,127 @@
+"""Train and evaluate detectors on a FeatureTable: one run, or the ablation grid.
+
+A run = a split of the table (by trial, or the paper's per-sample protocol),
+a SlipDetector fitted on the normal training rows with the normal validation
+rows for early stopping and the threshold, and the test rows scored. Nothing
+of the test rows reaches the fit: min-max scaling, NAP statistics and the
+threshold all come from training / validation rows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from slipviz.evaluation.report import SENSOR_SETS, Result
+from slipviz.evaluation.split import Split, make_split
+from slipviz.features.dataset import DatasetError, FeatureTable
+from slipviz.model.pipeline import SlipDetector
+
+
+@dataclass
+class TrainConfig:
+    """Everything that shapes a training run; all of it is stored with the model."""
+
+    seed: int = 0
+    protocol: str = "trial"
+    max_epochs: int = 20
+    patience: int = 5
+    batch_size: int = 7000
+    lr: float = 1e-3
+    threshold_quantile: float = 0.9
+    extra: dict = field(default_factory=dict)  # further SlipDetector keyword arguments
+
+    def detector_kwargs(self) -> dict:
+        return dict(
+            seed=self.seed,
+            max_epochs=self.max_epochs,
+            patience=self.patience,
+            batch_size=self.batch_size,
+            lr=self.lr,
+            threshold_quantile=self.threshold_quantile,
+            **self.extra,
+        )
+
+
+def fit_detector(
+    table: FeatureTable, split: Split, config: TrainConfig, modalities: Sequence[str] | None = None, verbose=False
+) -> SlipDetector:
+    modalities = tuple(modalities or table.modalities)
+    sub = table.with_modalities(modalities)
+    if split.train.sum() < 2 or split.val.sum() < 1:
+        raise DatasetError(
+            f"too few rows to train (train {int(split.train.sum())}, validation {int(split.val.sum())}); "
+            "add recordings or use fewer exclusions"
+        )
+    detector = SlipDetector(modalities=modalities, ft_mode=table.ft_mode, verbose=verbose, **config.detector_kwargs())
+    train = {m: v[split.train] for m, v in sub.features.items()}
+    val = {m: v[split.val] for m, v in sub.features.items()}
+    detector.fit(train, val)
+    return detector
+
+
+def score_rows(detector: SlipDetector, table: FeatureTable, mask: np.ndarray, condition: str, protocol: str,
+               extra_scores: bool = True) -> Result:
+    sub = table.with_modalities(detector.modalities).select(mask)
+    score = detector.score_samples(sub.features)
+    extra = {}
+    if extra_scores:
+        extra["scores"] = {k: detector.score_samples(sub.features, kind=k) for k in ("sap", "recon")}
+    return Result(
+        modalities=tuple(detector.modalities),
+        condition=condition,
+        protocol=protocol,
+        threshold=float(detector.threshold_),
+        score=score,
+        label=sub.label,
+        trial_id=sub.trial_id,
+        object=sub.object,
+        pattern=sub.pattern,
+        row_condition=sub.condition,
+        t_drop_s=sub.t_drop_s,
+        extra=extra,
+    )
+
+
+def run(
+    table: FeatureTable,
+    config: TrainConfig,
+    modalities: Sequence[str] | None = None,
+    condition: str = "all",
+    verbose: bool = False,
+) -> tuple[SlipDetector, Result, Split]:
+    """Split, fit, score the test rows: one model."""
+    if condition != "all":
+        table = table.select(table.condition == condition)
+        if len(table) == 0:
+            raise DatasetError(f"no rows of condition {condition!r} in this dataset")
+    split = make_split(table, config.protocol, config.seed)
+    detector = fit_detector(table, split, config, modalities, verbose=verbose)
+    result = score_rows(detector, table, split.test, condition, config.protocol)
+    result.extra["split"] = split.describe(table.label)
+    result.extra["training"] = detector.training_summary()
+    return detector, result, split
+
+
+def ablate(
+    table: FeatureTable,
+    config: TrainConfig,
+    sensor_sets: Sequence[str] = tuple(SENSOR_SETS),
+    conditions: Sequence[str] | None = None,
+    protocols: Sequence[str] = ("trial", "paper"),
+    on_progress: Callable[[str], None] | None = None,
+) -> list[Result]:
+    """One model per sensor set x condition x protocol (the paper's Table II grid)."""
+    conditions = list(conditions or sorted(set(table.condition.tolist())))
+    results = []
+    for protocol in protocols:
+        for condition in conditions:
+            for name in sensor_sets:
+                cfg = TrainConfig(**{**config.__dict__, "protocol": protocol})
+                _, result, _ = run(table, cfg, SENSOR_SETS[name], condition)
+                results.append(result)
+                if on_progress:
+                    on_progress(f"{protocol}/{condition}/{name}")
+    return results

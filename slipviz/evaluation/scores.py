@@ -1,0 +1,49 @@
+"""Per-frame score tables (CSV or Parquet)."""
+
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+
+import numpy as np
+
+from slipviz.features.dataset import FeatureTable, atomic_write_bytes
+
+
+def score_table(detector, table: FeatureTable) -> dict[str, np.ndarray]:
+    """Columns: trial, stamp, times, label, NAP / SAP / reconstruction scores, alarm."""
+    sub = table.with_modalities(detector.modalities)
+    nap = detector.score_samples(sub.features)
+    return {
+        "trial_id": sub.trial_id,
+        "stamp_ns": sub.stamp_ns,
+        "t_s": sub.t_s,
+        "t_drop_s": sub.t_drop_s,
+        "object": sub.object,
+        "pattern": sub.pattern,
+        "condition": sub.condition,
+        "label": sub.label,
+        "nap": nap,
+        "sap": detector.score_samples(sub.features, kind="sap"),
+        "recon": detector.score_samples(sub.features, kind="recon"),
+        "threshold": np.full(len(nap), detector.threshold_),
+        "alarm": (nap > detector.threshold_).astype(np.int8),
+    }
+
+
+def write_scores(columns: dict[str, np.ndarray], path: Path | str) -> None:
+    path = Path(path)
+    if path.suffix == ".parquet":
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        buf = pa.BufferOutputStream()
+        pq.write_table(pa.table({k: np.asarray(v) for k, v in columns.items()}), buf)
+        atomic_write_bytes(path, buf.getvalue().to_pybytes())
+        return
+    text = io.StringIO()
+    writer = csv.writer(text)
+    writer.writerow(columns)
+    writer.writerows(zip(*(np.asarray(v).tolist() for v in columns.values())))
+    atomic_write_bytes(path, text.getvalue().encode())
