@@ -20,8 +20,8 @@ def _stream_row(stream: StreamInfo) -> dict:
         "topic": stream.topic,
         "type": stream.msgtype,
         "count": int(stream.count),
-        "rate_hz": round(stream.rate_hz, 3),
-        "max_gap_s": round(stream.max_gap_s, 4),
+        "rate_hz": round(float(stream.rate_hz), 3),
+        "max_gap_s": round(float(stream.max_gap_s), 4),
     }
 
 
