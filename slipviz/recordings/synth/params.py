@@ -45,6 +45,7 @@ class SynthParams:
     hand_mass_kg: float = 0.58  # the hand's own weight on the raw wrench
     ft_vibration_mps2: float = 0.9  # RMS acceleration of base/motor vibration while moving
     ft_standing_vibration_mps2: float = 0.05
+    ft_sway_mps2: float = 1.2  # RMS low-frequency arm sway while moving (0.3-3 Hz): masks the load step
     ft_inertia_gain: float = 2.5  # arm compliance amplifies base accelerations at the wrist
     ft_drift_n: float = 0.08  # slow thermal drift over a trial
     release_fall_s: tuple[float, float] = (0.02, 0.06)  # load falls off over tens of ms
@@ -59,7 +60,7 @@ class SynthParams:
     audio_chunk_frames: int = 1024
     audio_coding: str = "wave"  # wave (S16LE PCM) or mp3 (audio_capture's default)
     room_tone_rms: float = 0.004
-    motor_hum_rms: float = 0.012  # base motors / wheels while moving (scaled by speed)
+    motor_hum_rms: float = 0.03  # base motors / wheels while moving (scaled by speed)
     standing_hum_rms: float = 0.002  # servo hum while holding still
     gripper_whir_rms: float = 0.01  # hand motor during opening
     impact_gain: float = 1.0  # global loudness of floor impacts

@@ -156,4 +156,6 @@ def make_motion(spec: TrialSpec, timing: TrialTiming) -> Motion:
     activity = np.clip(np.hypot(np.hypot(velocity[:, 0], velocity[:, 1]), velocity[:, 2] * r) / ref_speed, 0, 1)
     level = p.ft_vibration_mps2 * activity + p.ft_standing_vibration_mps2
     vibration = _band_noise(rng, n, 4.0, 45.0, MOTION_RATE, 3) * level[:, None] * np.array([1.0, 0.8, 1.2])
+    # the compliant arm sways slowly while the base drives: the main masker of the load step
+    vibration += _band_noise(rng, n, 0.3, 3.0, MOTION_RATE, 3) * (p.ft_sway_mps2 * activity)[:, None] * np.array([1.0, 1.0, 0.7])
     return Motion(t, pose, velocity, gripper_accel * p.ft_inertia_gain, vibration, activity, moving)

@@ -1,0 +1,215 @@
+"""The synthetic trial generator: real bags written with rosbags, read back with AnyReader and the project reader."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from rosbags.highlevel import AnyReader
+
+from slipviz.cli import run
+from slipviz.recordings.synth import audio, cameras, forcetorque
+from slipviz.recordings.synth.generate import SynthError, generate_set, plan_trials, write_trial
+from slipviz.recordings.synth.params import SynthParams, TrialSpec
+from slipviz.recordings.synth.scene import OBJECT_MODELS, make_motion, make_timing
+from slipviz.recordings.synth.writer import AtomicBag, bag_name
+from slipviz.recordings.typestore import TRIAL_INFO_TOPIC, ros2_typestore
+from slipviz.recordings.types import CONDITIONS, OBJECTS, PATTERNS
+
+TINY = SynthParams(width=64, height=48, duration_s=2.0)
+
+
+def _spec(obj="book", pattern="forward", condition="standing", index=0, seed=7, failed=False, params=TINY) -> TrialSpec:
+    return TrialSpec(obj, pattern, condition, index=index, seed=seed, failed=failed, params=params)
+
+
+def _bag_paths(out: Path, trial_id: str, fmt: str) -> list[Path]:
+    return [out / bag_name(trial_id, fmt)]
+
+
+def _read_all(paths: list[Path]) -> list[tuple[str, str, int, bytes]]:
+    with AnyReader(paths, default_typestore=ros2_typestore()) as reader:
+        return [(c.topic, c.msgtype, t, bytes(raw)) for c, t, raw in reader.messages()]
+
+
+def test_plan_is_balanced_and_ids_are_stable():
+    specs = plan_trials(24, seed=3, failed_fraction=1 / 12)
+    assert len({s.trial_id for s in specs}) == 24
+    assert set(Counter(s.object for s in specs).values()) == {3}
+    assert set(Counter(s.pattern for s in specs).values()) == {6}
+    assert set(Counter(s.condition for s in specs).values()) == {8}
+    assert sum(s.failed for s in specs) == 2
+    assert specs[0].trial_id == f"{specs[0].object}-{specs[0].pattern}-{specs[0].condition}-000-s3"
+    full = plan_trials(960)
+    assert len(set((s.object, s.pattern, s.condition) for s in full)) == 96
+    assert max(s.index for s in full) == 9
+    with pytest.raises(SynthError, match="unknown object"):
+        plan_trials(2, objects=["teapot"])
+
+
+@pytest.mark.parametrize("fmt", ["ros1", "ros2-mcap", "ros2-sqlite3"])
+def test_formats_open_with_anyreader_with_expected_topics_and_rates(tmp_path, fmt):
+    spec = _spec(condition="disturbance")
+    result = write_trial(spec, tmp_path, fmt)
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp")]
+    messages = _read_all(_bag_paths(tmp_path, spec.trial_id, fmt))
+    assert len(messages) == result.messages
+    types = {topic: msgtype for topic, msgtype, _, _ in messages}
+    assert types == {
+        TRIAL_INFO_TOPIC: "std_msgs/msg/String",
+        "/hsrb/wrist_wrench/raw": "geometry_msgs/msg/WrenchStamped",
+        "/hsrb/joint_states": "sensor_msgs/msg/JointState",
+        "/hsrb/gripper_controller/command": "trajectory_msgs/msg/JointTrajectory",
+        "/audio/audio_info": "audio_common_msgs/msg/AudioInfo",
+        "/audio/audio_stamped": "audio_common_msgs/msg/AudioDataStamped",
+        "/hsrb/hand_camera/image_raw/compressed": "sensor_msgs/msg/CompressedImage",
+        "/hsrb/head_rgbd_sensor/rgb/image_rect_color/compressed": "sensor_msgs/msg/CompressedImage",
+        "/hsrb/head_rgbd_sensor/depth_registered/image_rect_raw/compressedDepth": "sensor_msgs/msg/CompressedImage",
+    }
+    stamps = defaultdict(list)
+    for topic, _, t, _ in messages:
+        stamps[topic].append(t)
+    duration = make_timing(spec).duration_s
+    for topic, rate in (("/hsrb/wrist_wrench/raw", 100), ("/hsrb/joint_states", 50), ("/hsrb/hand_camera/image_raw/compressed", 30)):
+        assert abs(len(stamps[topic]) / duration - rate) < 0.1 * rate, topic
+    ts = [t for _, _, t, _ in messages]
+    assert ts == sorted(ts) and ts[0] >= spec.start_ns
+    assert 1_577_836_800 < spec.start_ns / 1e9 < 1_640_995_200  # a 2020-ish clock
+
+
+def test_same_seed_gives_byte_identical_bags_other_seed_differs(tmp_path):
+    spec = _spec(condition="moving")
+    a = write_trial(spec, tmp_path / "a", "ros2-mcap")
+    b = write_trial(spec, tmp_path / "b", "ros2-mcap")
+    assert [f["sha256"] for f in a.files] == [f["sha256"] for f in b.files]
+    c = write_trial(_spec(condition="moving", seed=8), tmp_path / "c", "ros2-mcap")
+    assert a.files[0]["sha256"] != c.files[0]["sha256"]
+    # and worker count does not matter
+    specs = plan_trials(2, seed=1, params=TINY)
+    m1 = generate_set(tmp_path / "w1", specs, "ros1", workers=1)
+    m2 = generate_set(tmp_path / "w2", specs, "ros1", workers=2)
+    assert [t["files"] for t in m1["trials"]] == [t["files"] for t in m2["trials"]]
+
+
+def _weight_step(obj: str, failed=False, condition="standing") -> tuple[float, float]:
+    """(mean drop of fx, the gravity axis of the hand frame, after release in N; pre-release std of fx)."""
+    spec = _spec(obj, condition=condition, failed=failed, params=SynthParams())
+    timing, motion = make_timing(spec), make_motion(spec, make_timing(spec))
+    t = np.arange(0.0, timing.duration_s, 0.01)
+    values = forcetorque.wrench(spec, OBJECT_MODELS[obj], timing, motion, t)
+    norm = values[:, 0]
+    before = norm[(t > timing.release_s - 1.0) & (t < timing.release_s)]
+    after = norm[t > timing.release_s + 0.15]
+    return float(before.mean() - after.mean()), float(before.std())
+
+
+def test_ft_step_on_release_scales_with_weight():
+    steps = {obj: _weight_step(obj)[0] for obj in ("eraser", "book", "plastic_bottle")}
+    for obj, step in steps.items():  # the load's weight leaves the sensor (within sensor tilt and noise)
+        assert step == pytest.approx(OBJECTS[obj] / 1000 * 9.81, abs=0.12), obj
+    step, noise = _weight_step("eraser")
+    assert step < 2 * noise + 0.05  # a 10 g eraser is nearly invisible
+    _, noise_moving = _weight_step("book", condition="moving")
+    assert noise_moving > 2 * _weight_step("book")[1]  # motion inertia masks the step
+
+
+def test_failed_trial_keeps_most_of_the_load():
+    step, _ = _weight_step("plastic_bottle", failed=True)
+    assert step < 0.25 * OBJECTS["plastic_bottle"] / 1000 * 9.81
+
+
+def _mic(spec):
+    timing = make_timing(spec)
+    samples = audio.microphone(spec, OBJECT_MODELS[spec.object], timing, make_motion(spec, timing))
+    return samples[:, 0], spec.params.audio_rate, timing
+
+
+def test_audio_impact_is_after_release_and_scales_by_object():
+    loudness = {}
+    for obj in ("book", "furry_toy"):
+        mono, rate, timing = _mic(_spec(obj))
+        hop = rate // 100
+        energy = np.array([np.sqrt(np.mean(mono[i : i + hop] ** 2)) for i in range(0, len(mono) - hop, hop)])
+        peak_s = int(np.argmax(energy)) * hop / rate
+        if obj == "book":
+            assert timing.release_s < peak_s and abs(peak_s - timing.impact_s) < 0.03
+            assert 0.3 < timing.impact_s - timing.release_s < 0.45  # sqrt(2h/g) from ~0.7 m
+            assert timing.impact_s < timing.duration_s
+        loudness[obj] = energy[int(timing.impact_s * 100) : int(timing.impact_s * 100) + 5].max()
+    assert loudness["book"] > 10 * loudness["furry_toy"]
+    mono, rate, timing = _mic(_spec("book", failed=True))
+    late = mono[int((timing.gripper_open_s + 0.35) * rate) :]
+    assert np.abs(late).max() < 0.1  # no impact when the object stays in the gripper
+
+
+def test_images_change_when_the_object_falls():
+    spec = _spec("book", condition="standing", params=SynthParams(width=64, height=48))
+    timing = make_timing(spec)
+    rig = cameras.CameraRig(spec, OBJECT_MODELS["book"], timing, make_motion(spec, timing))
+    t0, t1, t2 = timing.release_s - 0.5, timing.release_s - 0.1, timing.release_s + 0.25
+    hand = [rig.hand(t).astype(float) for t in (t0, t1, t2)]
+    heads = [rig.head(t) for t in (t0, t1, timing.impact_s + 0.02)]
+    assert np.abs(hand[2] - hand[1]).mean() > 5 * np.abs(hand[1] - hand[0]).mean()
+    rgb = [h[0].astype(float) for h in heads]
+    assert np.abs(rgb[2] - rgb[1]).mean() > 3 * np.abs(rgb[1] - rgb[0]).mean()
+    depth = heads[2][1]
+    assert depth.dtype == np.uint16 and (depth == 0).any() and 500 < np.median(depth[depth > 0]) < 4000
+
+
+def test_round_trip_through_the_project_reader(tmp_path):
+    from slipviz.recordings.source import open_recording
+
+    spec = _spec("metal_cup", condition="disturbance", failed=False)
+    write_trial(spec, tmp_path, "ros1")
+    rec = open_recording(tmp_path / bag_name(spec.trial_id, "ros1"))
+    timing = make_timing(spec)
+    assert rec.meta.trial_id == spec.trial_id and rec.meta.object == "metal_cup"
+    assert rec.meta.truth["release_s"] == pytest.approx(timing.release_s, abs=1e-5)
+    assert rec.meta.drop_ns == pytest.approx(spec.start_ns + timing.gripper_open_s * 1e9, abs=2e6)
+    assert {"head_rgb", "head_depth", "hand_rgb", "wrench", "audio", "joint_states", "gripper_command"} <= set(rec.streams)
+    assert rec.warnings == []
+    clip = rec.audio()
+    assert clip.rate == 16000 and abs(clip.duration_s - timing.duration_s) < 0.1
+    frame = next(rec.images("hand_rgb"))
+    assert frame.image.shape == (48, 64, 3)
+
+
+def test_raw_images_and_mp3_audio(tmp_path):
+    from slipviz.recordings.source import open_recording
+
+    params = SynthParams(width=64, height=48, duration_s=2.0, compressed=False, audio_coding="mp3")
+    spec = _spec(params=params)
+    write_trial(spec, tmp_path, "ros2-sqlite3")
+    rec = open_recording(tmp_path / spec.trial_id)
+    assert rec.streams["hand_rgb"].topic == "/hsrb/hand_camera/image_raw"
+    depth = next(rec.images("head_depth"))
+    assert depth.encoding == "16UC1" and depth.image.dtype == np.float32
+    clip = rec.audio()
+    assert abs(clip.duration_s - make_timing(spec).duration_s) < 0.2
+
+
+def test_failed_write_leaves_nothing(tmp_path):
+    with pytest.raises(RuntimeError):
+        with AtomicBag(tmp_path, "broken", "ros2-mcap") as bag:
+            bag.connection("/x", "std_msgs/msg/String")
+            raise RuntimeError("boom")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_writes_bags_and_manifest(tmp_path, capsys):
+    out = tmp_path / "set"
+    code = run(["synth", str(out), "--trials", "2", "--resolution", "64x48", "--duration", "2", "--workers", "1", "--format", "ros1", "--seed", "4"])
+    assert code == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert len(manifest["trials"]) == 2 and manifest["format"] == "ros1"
+    for trial in manifest["trials"]:
+        for f in trial["files"]:
+            assert (out / f["path"]).stat().st_size == f["bytes"]
+    assert run(["synth", str(out), "--format", "ros3"]) == 2
+    assert run(["synth", str(out), "--resolution", "big"]) == 2
+    assert run(["synth", str(out), "--conditions", "raining"]) == 2
+    assert "Traceback" not in capsys.readouterr().err
