@@ -91,7 +91,8 @@ def _print_result(result) -> None:
         f"{result.sensor_set} [{result.protocol} split, {result.condition}]: AUROC {m['auroc']:.4f}  "
         f"AUPRC(AP) {m['auprc_ap']:.4f}  AUPRC(trapezoid) {m['auprc_trapezoid']:.4f}  F1 {m['f1']:.4f}  | "
         f"detected {ev['detected']}/{ev['trials']} trials, median delay {ev['delay_median_s']:.2f} s, "
-        f"{ev['false_alarms_per_min']:.2f} false alarms/min"
+        f"{ev['false_alarms_per_min']:.2f} false alarms/min",
+        markup=False,
     )
 
 

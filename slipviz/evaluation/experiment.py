@@ -17,6 +17,7 @@ import numpy as np
 from slipviz.evaluation.report import SENSOR_SETS, Result
 from slipviz.evaluation.split import Split, make_split
 from slipviz.features.dataset import DatasetError, FeatureTable
+from slipviz.features.extract import PAPER_MODALITIES
 from slipviz.model.pipeline import SlipDetector
 
 
@@ -45,10 +46,29 @@ class TrainConfig:
         )
 
 
+def training_summary(detector: SlipDetector) -> dict:
+    ae = detector.detector_
+    return {
+        "n_train": ae.n_train_,
+        "n_val": ae.n_val_,
+        "epochs": ae.n_epochs_,
+        "best_epoch": ae.best_epoch_,
+        "best_val_loss": float(min(ae.val_loss_)) if ae.val_loss_ else float("nan"),
+        "seconds": ae.training_seconds_,
+        "input_dim": detector.n_features_in_,
+    }
+
+
+def default_modalities(table: FeatureTable) -> tuple[str, ...]:
+    """The paper's four sensors where the table has them, else everything it has."""
+    paper = tuple(m for m in PAPER_MODALITIES if m in table.modalities)
+    return paper or table.modalities
+
+
 def fit_detector(
     table: FeatureTable, split: Split, config: TrainConfig, modalities: Sequence[str] | None = None, verbose=False
 ) -> SlipDetector:
-    modalities = tuple(modalities or table.modalities)
+    modalities = tuple(modalities or default_modalities(table))
     sub = table.with_modalities(modalities)
     if split.train.sum() < 2 or split.val.sum() < 1:
         raise DatasetError(
@@ -101,7 +121,7 @@ def run(
     detector = fit_detector(table, split, config, modalities, verbose=verbose)
     result = score_rows(detector, table, split.test, condition, config.protocol)
     result.extra["split"] = split.describe(table.label)
-    result.extra["training"] = detector.training_summary()
+    result.extra["training"] = training_summary(detector)
     return detector, result, split
 
 
