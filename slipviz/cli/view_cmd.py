@@ -1,1 +1,53 @@
-"""CLI commands (view_cmd)."""
+"""Rerun commands: `view` (review trials). The lead adds `demo` here."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from slipviz.cli.app import app, err, out, progress_bar
+
+
+@app.command("view")
+def view_command(
+    paths: Annotated[list[Path], typer.Argument(help="Recordings: bags, ROS 2 bag folders, trial folders, or folders of them.")],
+    model: Annotated[
+        Optional[list[Path]],
+        typer.Option("--model", "-m", help="Trained detector (.safetensors); repeat for several (e.g. one per unimodal model). Adds NAP lanes."),
+    ] = None,
+    labels: Annotated[Optional[Path], typer.Option("--labels", help="Label store: drop times and exclusions override the detected ones.")] = None,
+    save: Annotated[
+        Optional[Path],
+        typer.Option("--save", help="Write .rrd: a file for one trial, else a folder with one <trial_id>.rrd each (open with `rerun DIR/*.rrd`)."),
+    ] = None,
+    spawn: Annotated[bool, typer.Option("--spawn", help="Stream to a native Rerun viewer (started if none runs).")] = False,
+    serve_web: Annotated[bool, typer.Option("--serve-web", help="Serve a web viewer and keep serving until Ctrl-C.")] = False,
+    compare: Annotated[
+        bool, typer.Option("--compare", help="Line trials up on the drop: drop_time timeline, plus a 'compare' recording overlaying every trial.")
+    ] = False,
+    no_images: Annotated[bool, typer.Option("--no-images", help="Leave the camera streams out (smaller, faster).")] = False,
+    no_audio: Annotated[bool, typer.Option("--no-audio", help="Leave audio playback and MFCC out.")] = False,
+) -> None:
+    """Review trials in Rerun: cameras, F/T, gripper, MFCC, NAP scores with threshold and alarms, label lanes."""
+    from slipviz.viz.view import plan_view, run_view
+
+    plan = plan_view(paths, model or (), labels=labels, save=save, spawn=spawn, serve_web=serve_web)
+    with progress_bar("Logging trials", len(plan.found)) as step:
+        result = run_view(plan, compare=compare, images=not no_images, audio=not no_audio, progress=step)
+    for summary in result.summaries:
+        drop = "no drop" if summary.drop_ns is None else "drop known"
+        out.print(f"{summary.trial_id}: {sum(summary.rows.values())} rows in {len(summary.rows)} entities, {drop}, {summary.seconds:.2f} s", markup=False, soft_wrap=True)
+    for path in result.files:
+        out.print(f"wrote {path}", markup=False, soft_wrap=True)
+    if result.skipped:
+        err.print(f"{len(result.skipped)} recording(s) skipped", markup=False)
+    if serve_web:
+        out.print(f"serving {result.url} to the web viewer; Ctrl-C stops", markup=False)
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass

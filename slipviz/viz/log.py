@@ -1,0 +1,365 @@
+"""Log one trial into a Rerun recording stream: sensors, MFCC, labels, detector scores, events.
+
+Every stream keeps its own stamps and is logged on two timelines: `ros_time`
+(the ROS stamp as a timestamp) and `drop_time` (seconds relative to the drop,
+so several trials line up when compared). Scalar streams go in one
+`send_columns` call each; images in small column batches (one giant batch is
+slower, one call per frame is slower still). A stream the recording cannot
+deliver is skipped with a warning and an /events line; the rest is logged.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from dataclasses import dataclass, field
+from typing import Iterable, Sequence
+
+import numpy as np
+import rerun as rr
+
+from slipviz.recordings.errors import SlipvizError, warn
+from slipviz.recordings.types import IMAGE_ROLES, Recording, TrialLabel
+from slipviz.viz import entities as E
+
+ABNORMAL_WINDOW_NS = 500_000_000  # the paper's slip window: the 0.5 s after the drop
+MFCC_HISTORY_TICKS = 30  # the scrolling MFCC image shows the last 3 s
+TICK_NS = 100_000_000
+
+#: label lane states and their colours (RGBA)
+STATE_COLORS: dict[str, int] = {
+    "holding": 0x4CAF50FF,
+    "slip window": 0xEF5350FF,
+    "after": 0x9E9E9EFF,
+    "excluded": 0x795548FF,
+    "no drop known": 0x607D8BFF,
+}
+FORCE_COLORS = np.array([0xE53935FF, 0x43A047FF, 0x1E88E5FF], np.uint32)  # uint32: a list of 3 ints reads as one RGB
+MODEL_COLORS = [0x8E24AAFF, 0xFB8C00FF, 0x00897BFF, 0x3949ABFF, 0xC0CA33FF, 0x6D4C41FF]
+ALARM_COLOR = 0xD50000FF
+THRESHOLD_COLOR = 0xB71C1CFF
+
+
+@dataclass(frozen=True)
+class ScoreTrack:
+    """One model's scores over a trial's 10 Hz ticks."""
+
+    name: str
+    stamps_ns: np.ndarray  # int64 (n,)
+    nap: np.ndarray  # float (n,)
+    threshold: float
+
+    @property
+    def alarm(self) -> np.ndarray:
+        return self.nap > self.threshold
+
+
+@dataclass
+class LogSummary:
+    """What was logged: entity -> rows, and what was skipped (one line each)."""
+
+    trial_id: str
+    drop_ns: int | None
+    rows: dict[str, int] = field(default_factory=dict)
+    skipped: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+@dataclass(frozen=True)
+class TrialClock:
+    """Turns ROS stamps into the two timelines' columns."""
+
+    reference_ns: int  # the drop, or the start when no drop is known
+
+    def columns(self, stamps_ns: np.ndarray) -> list[rr.TimeColumn]:
+        stamps_ns = np.asarray(stamps_ns, np.int64)
+        return [
+            # datetime64[ns]: an int64 array here would silently become nulls (REFERENCE 5)
+            rr.TimeColumn(E.ROS_TIME, timestamp=stamps_ns.astype("datetime64[ns]")),
+            rr.TimeColumn(E.DROP_TIME, duration=(stamps_ns - self.reference_ns) / 1e9),
+        ]
+
+    def set(self, rec: rr.RecordingStream, stamp_ns: int) -> None:
+        rec.set_time(E.ROS_TIME, timestamp=np.datetime64(int(stamp_ns), "ns"))
+        rec.set_time(E.DROP_TIME, duration=(int(stamp_ns) - self.reference_ns) / 1e9)
+
+
+def effective_drop(recording: Recording, label: TrialLabel | None) -> tuple[int | None, str]:
+    """The drop stamp and where it came from: a label's drop overrides the detected one."""
+    if label is not None and label.drop_ns is not None:
+        return int(label.drop_ns), label.source or "manual"
+    meta = recording.meta
+    return meta.drop_ns, meta.drop_source
+
+
+def log_recording(
+    rec: rr.RecordingStream,
+    recording: Recording,
+    *,
+    scores: Sequence[ScoreTrack] | None = None,
+    label: TrialLabel | None = None,
+    images: bool = True,
+    audio: bool = True,
+    mfcc: bool = True,
+    image_batch: int = 30,
+) -> LogSummary:
+    """Log one trial into `rec` (already connected to its sink) and return what was logged."""
+    started = time.perf_counter()
+    meta = recording.meta
+    drop_ns, drop_source = effective_drop(recording, label)
+    clock = TrialClock(drop_ns if drop_ns is not None else meta.start_ns)
+    summary = LogSummary(meta.trial_id, drop_ns)
+    events: list[tuple[int, str, str]] = []  # (stamp, level, text)
+
+    rec.send_recording_name(_recording_name(recording))
+    rec.send_recording_start_time_nanos(int(meta.start_ns))
+    _log_styles(rec, scores or ())
+
+    def attempt(what: str, fn, *args) -> None:
+        try:
+            fn(*args)
+        except (SlipvizError, KeyError, ValueError) as exc:
+            text = warn(meta.source, f"{what} not logged ({exc})", "the other streams are shown")
+            summary.skipped.append(text)
+            events.append((meta.start_ns, "WARN", f"{what} not logged: {exc}"))
+
+    if images:
+        for role in IMAGE_ROLES:
+            if recording.has(role):
+                attempt(role, _log_images, rec, recording, role, clock, summary, image_batch)
+    if recording.has("wrench"):
+        attempt("wrench", _log_wrench, rec, recording, clock, summary)
+    elif hasattr(recording, "weight"):
+        attempt("weight", _log_weight_only, rec, recording, clock, summary)
+    attempt("gripper", _log_gripper, rec, recording, clock, summary)
+    if recording.has("audio") and (audio or mfcc):
+        attempt("audio", _log_audio, rec, recording, clock, summary, audio, mfcc)
+    _log_labels(rec, recording, clock, summary, drop_ns, drop_source, label, events)
+    for i, track in enumerate(scores or ()):
+        attempt(f"scores of {track.name}", _log_scores, rec, track, clock, summary, drop_ns, events)
+    for text in recording.warnings:
+        events.append((meta.start_ns, "WARN", text))
+    _log_events(rec, clock, summary, events)
+    summary.seconds = time.perf_counter() - started
+    return summary
+
+
+# ---------------------------------------------------------------- pieces
+
+
+def _recording_name(recording: Recording) -> str:
+    meta = recording.meta
+    parts = [meta.trial_id] + [p for p in (meta.object, meta.pattern, meta.condition) if p]
+    return " · ".join(parts)
+
+
+def _log_styles(rec: rr.RecordingStream, scores: Sequence[ScoreTrack]) -> None:
+    """Series names and colours, static once (they do not change over time)."""
+    rec.log(E.FORCE, rr.SeriesLines(names=["fx [N]", "fy [N]", "fz [N]"], colors=FORCE_COLORS), static=True)
+    rec.log(E.TORQUE, rr.SeriesLines(names=["tx [N m]", "ty [N m]", "tz [N m]"], colors=FORCE_COLORS), static=True)
+    rec.log(E.WEIGHT, rr.SeriesLines(names=["weight [g]"], colors=[0x6D4C41FF]), static=True)
+    rec.log(E.GRIPPER_POSITION, rr.SeriesLines(names=["hand_motor_joint [rad]"], colors=[0x1E88E5FF]), static=True)
+    rec.log(E.GRIPPER_EFFORT, rr.SeriesLines(names=["effort"], colors=[0x90A4AEFF]), static=True)
+    rec.log(E.GRIPPER_COMMAND, rr.SeriesPoints(names=["command [rad]"], colors=[0xFB8C00FF], markers=["diamond"], marker_sizes=[5.0]), static=True)
+    rec.log(E.MIC_LEVEL, rr.SeriesLines(names=["level [dBFS]"], colors=[0x00897BFF]), static=True)
+    rec.log(E.LABEL_STATE, rr.StateConfiguration(values=list(STATE_COLORS), colors=list(STATE_COLORS.values())), static=True)
+    for i, track in enumerate(scores):
+        color = MODEL_COLORS[i % len(MODEL_COLORS)]
+        rec.log(E.detector_entity(track.name, "nap"), rr.SeriesLines(names=[f"{track.name} NAP"], colors=[color]), static=True)
+        rec.log(E.detector_entity(track.name, "threshold"),
+                rr.SeriesLines(names=[f"{track.name} threshold"], colors=[THRESHOLD_COLOR], widths=[1.0]), static=True)
+        rec.log(E.detector_entity(track.name, "alarm"),
+                rr.SeriesPoints(names=[f"{track.name} alarm"], colors=[ALARM_COLOR], markers=["cross"], marker_sizes=[6.0]), static=True)
+
+
+def _image_columns(frames: list) -> list[tuple[str, object]]:
+    """Column batches for frames of one kind: JPEG bytes pass through, raw pixels as Image/DepthImage."""
+    out = []
+    jpeg = [f for f in frames if f.jpeg is not None]
+    raw = [f for f in frames if f.jpeg is None]
+    if jpeg:
+        out.append(([f.stamp_ns for f in jpeg],
+                    rr.EncodedImage.columns(blob=[f.jpeg for f in jpeg], media_type=["image/jpeg"] * len(jpeg))))
+    depth = [f for f in raw if f.image.ndim == 2]
+    colour = [f for f in raw if f.image.ndim == 3]
+    if depth:
+        # float metres, meter=1; NaN (no return) becomes 0, Rerun's "no depth"
+        buffers = [np.nan_to_num(f.image, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32, copy=False) for f in depth]
+        formats = [rr.components.ImageFormat(width=b.shape[1], height=b.shape[0], color_model="L", channel_datatype="F32") for b in buffers]
+        out.append(([f.stamp_ns for f in depth],
+                    rr.DepthImage.columns(buffer=[b.reshape(-1).view(np.uint8) for b in buffers], format=formats, meter=[1.0] * len(depth))))
+    if colour:
+        formats = [rr.components.ImageFormat(width=f.image.shape[1], height=f.image.shape[0], color_model="RGB", channel_datatype="U8") for f in colour]
+        out.append(([f.stamp_ns for f in colour],
+                    rr.Image.columns(buffer=[np.ascontiguousarray(f.image).reshape(-1) for f in colour], format=formats)))
+    return out
+
+
+def _log_images(rec, recording: Recording, role: str, clock: TrialClock, summary: LogSummary, batch: int) -> None:
+    entity = E.IMAGE_ENTITIES[role]
+    pending: list = []
+    count = 0
+
+    def flush() -> None:
+        for stamps, columns in _image_columns(pending):
+            rec.send_columns(entity, indexes=clock.columns(np.asarray(stamps, np.int64)), columns=columns)
+        pending.clear()
+
+    for frame in recording.images(role):
+        pending.append(frame)
+        count += 1
+        if len(pending) >= batch:
+            flush()
+    flush()
+    summary.rows[entity] = count
+
+
+def _send_scalars(rec, entity: str, stamps: np.ndarray, values: np.ndarray, clock: TrialClock, summary: LogSummary) -> None:
+    if len(stamps) == 0:
+        return
+    rec.send_columns(entity, indexes=clock.columns(stamps), columns=rr.Scalars.columns(scalars=np.asarray(values, np.float64)))
+    summary.rows[entity] = len(stamps)
+
+
+def _log_wrench(rec, recording: Recording, clock: TrialClock, summary: LogSummary) -> None:
+    wrench = recording.wrench()
+    _send_scalars(rec, E.FORCE, wrench.stamps_ns, wrench.values[:, :3], clock, summary)
+    _send_scalars(rec, E.TORQUE, wrench.stamps_ns, wrench.values[:, 3:], clock, summary)
+    _send_scalars(rec, E.WEIGHT, wrench.stamps_ns, wrench.weight_grams(), clock, summary)
+
+
+def _log_weight_only(rec, recording: Recording, clock: TrialClock, summary: LogSummary) -> None:
+    weight = recording.weight()  # authors' folders: a weight log, no wrench
+    _send_scalars(rec, E.WEIGHT, weight.stamps_ns, weight.values, clock, summary)
+
+
+def _log_gripper(rec, recording: Recording, clock: TrialClock, summary: LogSummary) -> None:
+    joints = recording.joints()
+    joint = getattr(getattr(recording, "profile", None), "gripper_joint", "hand_motor_joint")
+    if joint in joints.names:
+        position, effort = joints.joint(joint)
+        for entity, values in ((E.GRIPPER_POSITION, position), (E.GRIPPER_EFFORT, effort)):
+            keep = np.isfinite(values)
+            _send_scalars(rec, entity, joints.stamps_ns[keep], values[keep], clock, summary)
+    commands = recording.gripper_commands()
+    _send_scalars(rec, E.GRIPPER_COMMAND, commands.stamps_ns, commands.values, clock, summary)
+
+
+def _colormap(x: np.ndarray) -> np.ndarray:
+    """Values in [0, 1] -> RGB uint8 along a viridis-like ramp (no matplotlib import at log time)."""
+    anchors = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], np.float32)
+    pos = np.clip(x, 0.0, 1.0) * (len(anchors) - 1)
+    lo = np.minimum(pos.astype(np.int64), len(anchors) - 2)
+    frac = (pos - lo)[..., None]
+    return (anchors[lo] * (1 - frac) + anchors[lo + 1] * frac).astype(np.uint8)
+
+
+def mfcc_history_images(coefficients: np.ndarray, history: int = MFCC_HISTORY_TICKS) -> np.ndarray:
+    """(n, 13) MFCCs -> (n, 13, history, 3) RGB images, newest column on the right, c0 at the bottom.
+
+    Each coefficient is scaled by its own range over the trial (display only:
+    c0 would otherwise swamp the rest).
+    """
+    n, k = coefficients.shape
+    lo = coefficients.min(axis=0)
+    span = np.maximum(coefficients.max(axis=0) - lo, 1e-6)
+    scaled = (coefficients - lo) / span  # (n, k)
+    # NaN before the first tick: drawn black, so the image fills from the right as time runs
+    padded = np.concatenate([np.full((history - 1, k), np.nan, np.float32), scaled.astype(np.float32)])
+    idx = np.arange(n)[:, None] + np.arange(history)[None, :]  # window i covers padded[i : i + history]
+    images = padded[idx].transpose(0, 2, 1)[:, ::-1, :]  # (n, k, history), c0 at the bottom row
+    rgb = _colormap(np.nan_to_num(images, nan=0.0))
+    rgb[np.isnan(images)] = 0
+    return np.ascontiguousarray(rgb)
+
+
+def _log_audio(rec, recording: Recording, clock: TrialClock, summary: LogSummary, playback: bool, mfcc: bool) -> None:
+    clip = recording.audio()
+    if len(clip.samples) == 0:
+        return
+    if playback:
+        import soundfile as sf
+
+        buffer = io.BytesIO()
+        sf.write(buffer, clip.samples, clip.rate, format="WAV", subtype="PCM_16")
+        clock.set(rec, clip.start_ns)  # playback starts where the audio starts
+        rec.log(E.AUDIO, rr.AssetAudio(contents=buffer.getvalue(), media_type="audio/wav"))
+        summary.rows[E.AUDIO] = 1
+    if mfcc:
+        from slipviz.features import mfcc as mfcc_mod
+        from slipviz.features.sync import grid
+
+        end_ns = clip.start_ns + int(clip.duration_s * 1e9)
+        ticks = grid(clip.start_ns + TICK_NS, end_ns)
+        if len(ticks) == 0:
+            return
+        windows, _ = mfcc_mod.tick_windows(clip.mono(), clip.rate, clip.start_ns, ticks)
+        coefficients = mfcc_mod.mfcc_windows(windows, clip.rate)
+        level = 10 * np.log10(np.maximum(np.mean(windows.astype(np.float64) ** 2, axis=1), 1e-10))
+        _send_scalars(rec, E.MIC_LEVEL, ticks, level, clock, summary)
+        images = mfcc_history_images(coefficients)
+        h, w = images.shape[1:3]
+        fmt = rr.components.ImageFormat(width=w, height=h, color_model="RGB", channel_datatype="U8")
+        rec.send_columns(E.MFCC, indexes=clock.columns(ticks),
+                         columns=rr.Image.columns(buffer=list(images.reshape(len(images), -1)), format=[fmt] * len(images)))
+        summary.rows[E.MFCC] = len(ticks)
+
+
+def _log_labels(rec, recording: Recording, clock: TrialClock, summary: LogSummary, drop_ns: int | None,
+                drop_source: str, label: TrialLabel | None, events: list) -> None:
+    meta = recording.meta
+    if label is not None and label.excluded:
+        states = [(meta.start_ns, "excluded")]
+        events.append((meta.start_ns, "WARN", f"trial excluded: {label.reason or 'no reason given'}"))
+    elif drop_ns is None:
+        states = [(meta.start_ns, "no drop known")]
+        events.append((meta.start_ns, "WARN", "no drop time known: drop_time counts from the start of the recording"))
+    else:
+        states = [(min(meta.start_ns, drop_ns), "holding"), (drop_ns, "slip window"), (drop_ns + ABNORMAL_WINDOW_NS, "after")]
+    stamps = np.array([s for s, _ in states], np.int64)
+    rec.send_columns(E.LABEL_STATE, indexes=clock.columns(stamps), columns=rr.StateChange.columns(state=[s for _, s in states]))
+    summary.rows[E.LABEL_STATE] = len(states)
+    if drop_ns is not None:
+        # the drop as its own lane: a short mark that names its source, then a gap
+        clock.set(rec, drop_ns)
+        rec.log(E.LABEL_DROP, rr.StateChange(state=f"drop ({drop_source})"))
+        clock.set(rec, drop_ns + TICK_NS)
+        rec.log(E.LABEL_DROP, rr.StateChange.cleared())
+        summary.rows[E.LABEL_DROP] = 1
+        events.append((drop_ns, "INFO", f"drop at {(drop_ns - meta.start_ns) / 1e9:.3f} s from the start (source: {drop_source})"))
+    if meta.gripper_open_ns is not None:
+        events.append((meta.gripper_open_ns, "INFO", "gripper opened"))
+
+
+def _log_scores(rec, track: ScoreTrack, clock: TrialClock, summary: LogSummary, drop_ns: int | None, events: list) -> None:
+    stamps = np.asarray(track.stamps_ns, np.int64)
+    nap = np.asarray(track.nap, np.float64)
+    _send_scalars(rec, E.detector_entity(track.name, "nap"), stamps, nap, clock, summary)
+    _send_scalars(rec, E.detector_entity(track.name, "threshold"), stamps, np.full(len(stamps), float(track.threshold)), clock, summary)
+    alarm = nap > track.threshold
+    if alarm.any():
+        _send_scalars(rec, E.detector_entity(track.name, "alarm"), stamps[alarm], nap[alarm], clock, summary)
+    if drop_ns is None:
+        if alarm.any():
+            events.append((int(stamps[alarm][0]), "WARN", f"{track.name}: alarm (no drop known)"))
+        return
+    before = alarm & (stamps < drop_ns)
+    after = alarm & (stamps >= drop_ns)
+    if before.any():
+        events.append((int(stamps[before][0]), "WARN",
+                       f"{track.name}: false alarm {(drop_ns - stamps[before][0]) / 1e9:.2f} s before the drop ({int(before.sum())} ticks above threshold before it)"))
+    if after.any():
+        t = int(stamps[after][0])
+        events.append((t, "INFO", f"{track.name}: alarm {(t - drop_ns) / 1e9 * 1000:.0f} ms after the drop"))
+    else:
+        events.append((drop_ns, "WARN", f"{track.name}: missed: no alarm after the drop"))
+
+
+def _log_events(rec, clock: TrialClock, summary: LogSummary, events: Iterable[tuple[int, str, str]]) -> None:
+    ordered = sorted(events, key=lambda e: e[0])
+    if not ordered:
+        return
+    stamps = np.array([e[0] for e in ordered], np.int64)
+    rec.send_columns(E.EVENTS, indexes=clock.columns(stamps),
+                     columns=rr.TextLog.columns(text=[e[2] for e in ordered], level=[e[1] for e in ordered]))
+    summary.rows[E.EVENTS] = len(ordered)

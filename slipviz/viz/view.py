@@ -1,0 +1,376 @@
+"""Review trials in Rerun: each trial its own recording of the application "slipviz".
+
+Sinks: `save` writes .rrd files (one trial: the given file; several trials: a
+folder with one <trial_id>.rrd each, open them together with `rerun DIR/*.rrd`),
+`spawn` streams to a native viewer, `serve_web` serves a web viewer. Each
+recording stream is flushed and disconnected after its trial, and the trial
+closed, so memory stays flat over hundreds of trials.
+
+`compare=True` adds one more recording, "compare", in which every trial's
+weight, NAP scores and label lanes are overlaid on the `drop_time` timeline.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from slipviz.recordings.errors import RecordingError, SlipvizError, warn
+from slipviz.recordings.types import Recording, TrialLabel
+from slipviz.viz import entities as E
+from slipviz.viz.blueprint import cursor_window, review_blueprint
+from slipviz.viz.log import ABNORMAL_WINDOW_NS, STATE_COLORS, LogSummary, ScoreTrack, TrialClock, effective_drop, log_recording
+
+APPLICATION_ID = "slipviz"
+COMPARE_RECORDING_ID = "compare"
+
+
+class ViewError(SlipvizError):
+    """A view request that cannot be carried out (bad output path, no trial)."""
+
+
+@dataclass(frozen=True)
+class NamedDetector:
+    name: str
+    detector: object  # slipviz.model.pipeline.SlipDetector (duck-typed: modalities, ft_mode, threshold_, score_samples)
+
+
+@dataclass
+class ViewResult:
+    summaries: list[LogSummary] = field(default_factory=list)
+    files: list[Path] = field(default_factory=list)
+    url: str | None = None
+    skipped: list[str] = field(default_factory=list)  # trials that could not be opened, one line each
+    server: rr.RecordingStream | None = None  # --serve-web: the stream that owns the gRPC server
+
+
+# ---------------------------------------------------------------- inputs
+
+
+def load_detectors(paths: Sequence[Path | str]) -> list[NamedDetector]:
+    """Models by path; each named after its file (made unique when two share a stem)."""
+    from slipviz.model.pipeline import SlipDetector
+
+    out: list[NamedDetector] = []
+    used: set[str] = set()
+    for path in paths:
+        path = Path(path)
+        name = E.safe_name(path.stem)
+        k = 2
+        while name in used:
+            name, k = f"{E.safe_name(path.stem)}_{k}", k + 1
+        used.add(name)
+        out.append(NamedDetector(name, SlipDetector.load(path)))
+    return out
+
+
+def load_labels(path: Path | str | None):
+    """Label records by trial id (empty without a store)."""
+    if path is None:
+        return {}
+    from slipviz.labels.store import LabelStore
+
+    return LabelStore(path).all()
+
+
+def label_for(records: Mapping[str, object], recording: Recording) -> TrialLabel | None:
+    record = records.get(recording.meta.trial_id)
+    if record is None or not (record.has_drop or record.excluded):
+        return None
+    return record.to_label(recording.meta.start_ns)
+
+
+def score_tracks(recording: Recording, detectors: Sequence[NamedDetector], label: TrialLabel | None = None) -> list[ScoreTrack]:
+    """NAP scores of each detector over the whole trial (not cropped at drop + 0.5 s, excluded trials too)."""
+    if not detectors:
+        return []
+    from slipviz.features.dataset import assemble
+    from slipviz.features.extract import extract_trial
+
+    trial = extract_trial(recording)
+    # no drop: assemble keeps every tick instead of cropping after the slip window
+    trial = replace(trial, meta=replace(trial.meta, drop_ns=None))
+    tracks = []
+    for named in detectors:
+        det = named.detector
+        try:
+            table = assemble([trial], None, det.modalities, ft_mode=getattr(det, "ft_mode", "weight"))
+        except SlipvizError as exc:
+            warn(recording.meta.source, f"model {named.name} cannot score this trial ({exc})", "its NAP lane is left out")
+            continue
+        nap = np.asarray(det.score_samples(table.features), np.float64)
+        tracks.append(ScoreTrack(named.name, table.stamp_ns, nap, float(det.threshold_)))
+    return tracks
+
+
+# ---------------------------------------------------------------- sinks
+
+
+def new_stream(recording_id: str) -> rr.RecordingStream:
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
+    rec.set_log_tick_enabled(False)  # only ros_time and drop_time: no log_tick/log_time clutter
+    rec.set_log_time_enabled(False)
+    return rec
+
+
+def _temp_rrd(target: Path) -> Path:
+    fd, name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    os.close(fd)
+    return Path(name)
+
+
+def _commit(temp: Path, target: Path) -> None:
+    with open(temp, "rb+") as fh:
+        os.fsync(fh.fileno())
+    os.replace(temp, target)
+
+
+def save_trial(recording: Recording, path: Path | str, *, scores: Sequence[ScoreTrack] = (), label: TrialLabel | None = None,
+               blueprint: rrb.Blueprint | None = None, **log_options) -> LogSummary:
+    """Write one trial to an .rrd file atomically (temp file in the same folder, fsync, rename)."""
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    temp = _temp_rrd(target)
+    rec = new_stream(recording.meta.trial_id)
+    try:
+        rec.save(temp, default_blueprint=blueprint or review_blueprint())
+        summary = log_recording(rec, recording, scores=scores, label=label, **log_options)
+        rec.flush()
+        rec.disconnect()
+        _commit(temp, target)
+    except BaseException:
+        rec.disconnect()
+        temp.unlink(missing_ok=True)
+        raise
+    return summary
+
+
+# ---------------------------------------------------------------- compare
+
+
+def log_comparison(rec: rr.RecordingStream, recordings: Sequence[tuple[Recording, TrialLabel | None, Sequence[ScoreTrack]]]) -> None:
+    """Every trial's weight, NAP and label lane overlaid on drop_time (one recording)."""
+    for recording, label, tracks in recordings:
+        tid = E.safe_name(recording.meta.trial_id)
+        drop_ns, _ = effective_drop(recording, label)
+        if drop_ns is None:
+            continue  # nothing to line up on
+        clock = TrialClock(drop_ns)
+
+        def send(entity: str, stamps: np.ndarray, values: np.ndarray) -> None:
+            if len(stamps):
+                rec.send_columns(entity, indexes=clock.columns(stamps)[1:], columns=rr.Scalars.columns(scalars=values))
+
+        if recording.has("wrench") or hasattr(recording, "weight"):
+            try:
+                weight = recording.weight()
+                send(f"/compare/weight/{tid}", weight.stamps_ns, weight.values)
+            except (SlipvizError, KeyError):
+                pass
+        for track in tracks:
+            send(f"/compare/nap/{E.safe_name(track.name)}/{tid}", np.asarray(track.stamps_ns), np.asarray(track.nap))
+        state = "excluded" if label is not None and label.excluded else None
+        stamps = np.array([recording.meta.start_ns, drop_ns, drop_ns + ABNORMAL_WINDOW_NS], np.int64)
+        states = [state or "holding", state or "slip window", state or "after"]
+        rec.send_columns(f"/compare/labels/{tid}", indexes=clock.columns(stamps)[1:], columns=rr.StateChange.columns(state=states))
+        rec.log(f"/compare/labels/{tid}", rr.StateConfiguration(values=list(STATE_COLORS), colors=list(STATE_COLORS.values())), static=True)
+
+
+def compare_blueprint() -> rrb.Blueprint:
+    window = cursor_window((-3.0, 1.0))
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.TimeSeriesView(origin="/compare/weight", name="weight [g] by trial", time_ranges=window),
+            rrb.TimeSeriesView(origin="/compare/nap", name="NAP by trial", time_ranges=window),
+            rrb.StateTimelineView(origin="/compare/labels", name="labels by trial", time_ranges=window),
+        ),
+        rrb.TimePanel(timeline=E.DROP_TIME, expanded=True),
+    )
+
+
+# ---------------------------------------------------------------- the call
+
+
+@dataclass
+class ViewPlan:
+    """Checked inputs of a view: recordings found, models loaded, labels read, output validated."""
+
+    found: list[Path]
+    detectors: list[NamedDetector]
+    records: dict
+    save: Path | None
+    spawn: bool
+    serve_web: bool
+
+
+def plan_view(
+    paths: Sequence[Path | str],
+    models: Sequence[Path | str] = (),
+    *,
+    labels: Path | str | None = None,
+    save: Path | str | None = None,
+    spawn: bool = False,
+    serve_web: bool = False,
+) -> ViewPlan:
+    """Everything that can fail before logging starts, so bad input fails fast with one line."""
+    from slipviz.recordings.source import find_recordings
+
+    if sum(bool(x) for x in (save, spawn, serve_web)) != 1:
+        raise ViewError("choose exactly one output: --save OUT, --spawn or --serve-web")
+    found = find_recordings(paths)
+    if not found:
+        raise ViewError(f"no recording found under {', '.join(str(p) for p in paths)}; pass bags or trial folders")
+    missing = [p for p in found if not p.exists()]
+    if missing:
+        raise RecordingError(missing[0], "path does not exist", "check the path")
+    if save is not None:
+        save = Path(save)
+        if save.suffix == ".rrd" and len(found) > 1:
+            raise ViewError(f"{save}: {len(found)} trials do not fit one .rrd file; give a folder for --save (one <trial_id>.rrd each)")
+        if save.suffix != ".rrd" and save.exists() and not save.is_dir():
+            raise ViewError(f"{save}: exists and is not a folder; give a folder or a new path for --save")
+    return ViewPlan(found, load_detectors(models), load_labels(labels), save, spawn, serve_web)
+
+
+def view(
+    paths: Sequence[Path | str],
+    models: Sequence[Path | str] = (),
+    *,
+    labels: Path | str | None = None,
+    save: Path | str | None = None,
+    spawn: bool = False,
+    serve_web: bool = False,
+    compare: bool = False,
+    images: bool = True,
+    audio: bool = True,
+    progress: Callable[[str], None] | None = None,
+    open_recording: Callable[[Path], Recording] | None = None,
+) -> ViewResult:
+    """Log every trial under `paths` (folders expand) to the chosen sink; see the module doc."""
+    plan = plan_view(paths, models, labels=labels, save=save, spawn=spawn, serve_web=serve_web)
+    return run_view(plan, compare=compare, images=images, audio=audio, progress=progress, open_recording=open_recording)
+
+
+def run_view(
+    plan: ViewPlan,
+    *,
+    compare: bool = False,
+    images: bool = True,
+    audio: bool = True,
+    progress: Callable[[str], None] | None = None,
+    open_recording: Callable[[Path], Recording] | None = None,
+) -> ViewResult:
+    """Log a planned view: one recording stream per trial, flushed and closed as it is done."""
+    from slipviz.recordings.source import open_recording as default_open
+
+    opener = open_recording or default_open
+    found, detectors, records = plan.found, plan.detectors, plan.records
+    save, spawn, serve_web = plan.save, plan.spawn, plan.serve_web
+    result = ViewResult()
+    timeline = E.DROP_TIME if compare else E.ROS_TIME
+    blueprint = review_blueprint(timeline=timeline, audio=audio)
+    url = None
+    if serve_web:
+        # one gRPC server for all trials; each trial's stream connects to it
+        result.server = new_stream("_server")  # kept alive by the result: the server lives as long as it
+        url = result.server.serve_grpc(default_blueprint=blueprint)
+        result.url = url
+    if save is not None and save.suffix != ".rrd":
+        save.mkdir(parents=True, exist_ok=True)
+    kept_for_compare = []
+    ids_seen: list[str] = []
+    for path in found:
+        try:
+            recording = opener(path)
+        except SlipvizError as exc:
+            if len(found) == 1:
+                raise
+            result.skipped.append(str(exc))
+            warn(path, f"not viewed ({exc})", "the other trials are shown")
+            continue
+        try:
+            tid = recording.meta.trial_id
+            if tid in ids_seen:  # same content twice (a copy): both would land in one recording
+                warn(path, f"trial id {tid} seen before", "its data merges with the earlier trial's in the viewer")
+            ids_seen.append(tid)
+            label = label_for(records, recording)
+            tracks = score_tracks(recording, detectors, label)
+            options = dict(images=images, audio=audio)
+            if save is not None:
+                target = save if save.suffix == ".rrd" else save / f"{E.safe_name(tid)}.rrd"
+                summary = save_trial(recording, target, scores=tracks, label=label, blueprint=blueprint, **options)
+                result.files.append(target)
+            else:
+                rec = new_stream(tid)
+                if spawn:
+                    rec.spawn(default_blueprint=blueprint)
+                else:
+                    rec.connect_grpc(url, default_blueprint=blueprint)
+                summary = log_recording(rec, recording, scores=tracks, label=label, **options)
+                rec.flush()
+                rec.disconnect()
+            result.summaries.append(summary)
+            if compare:
+                kept_for_compare.append((_LightTrial.of(recording), label, tracks))
+        finally:
+            close = getattr(recording, "close", None)
+            if close is not None:
+                close()
+        if progress is not None:
+            progress(tid)
+    if compare and kept_for_compare:
+        rec = new_stream(COMPARE_RECORDING_ID)
+        target = None
+        if save is not None:
+            target = (save.parent if save.suffix == ".rrd" else save) / "compare.rrd"
+            temp = _temp_rrd(target)
+            rec.save(temp, default_blueprint=compare_blueprint())
+        elif spawn:
+            rec.spawn(default_blueprint=compare_blueprint())
+        else:
+            rec.connect_grpc(url, default_blueprint=compare_blueprint())
+        rec.send_recording_name(f"compare {len(kept_for_compare)} trials on drop_time")
+        log_comparison(rec, kept_for_compare)
+        rec.flush()
+        rec.disconnect()
+        if target is not None:
+            _commit(temp, target)
+            result.files.append(target)
+    if not result.summaries:
+        raise ViewError(f"none of the {len(found)} recordings could be opened; see the warnings above")
+    if serve_web:
+        rr.serve_web_viewer(connect_to=url, open_browser=False)
+    return result
+
+
+@dataclass
+class _LightTrial:
+    """What the comparison needs of a trial, kept after the recording itself is closed."""
+
+    meta: object
+    _weight: object | None
+    streams: dict = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, recording: Recording) -> "_LightTrial":
+        weight = None
+        try:
+            weight = recording.weight()
+        except (SlipvizError, KeyError, AttributeError):
+            pass
+        return cls(recording.meta, weight)
+
+    def has(self, role: str) -> bool:
+        return role == "wrench" and self._weight is not None
+
+    def weight(self):
+        if self._weight is None:
+            raise KeyError("weight")
+        return self._weight

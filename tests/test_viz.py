@@ -1,0 +1,216 @@
+"""Rerun logging of a trial: write a real bag, log it to .rrd, read it back and compare."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+import rerun as rr
+from rerun.chunk import RrdReader
+
+from slipviz.cli import run
+from slipviz.recordings.errors import RecordingError
+from slipviz.recordings.source import open_recording
+from slipviz.recordings.types import TrialLabel
+from slipviz.viz import entities as E
+from slipviz.viz.blueprint import review_blueprint
+from slipviz.viz.log import ScoreTrack, mfcc_history_images
+from slipviz.viz.view import save_trial, view
+
+sys.path.insert(0, str(Path(__file__).parent))
+from viz_trial import TrialShape, write_trial  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def strict():
+    rr.set_strict_mode(True)  # a logging error raises instead of warning
+    yield
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory) -> Path:
+    return write_trial(tmp_path_factory.mktemp("bags") / "trial.bag")
+
+
+@pytest.fixture(scope="module")
+def saved(bag, tmp_path_factory):
+    rr.set_strict_mode(True)
+    recording = open_recording(bag)
+    ticks = np.arange(recording.meta.start_ns, recording.meta.end_ns, 100_000_000)
+    nap = np.where(ticks >= recording.meta.drop_ns + 200_000_000, 5.0, 0.5)
+    nap[2] = 3.0  # one false alarm before the drop
+    track = ScoreTrack("multimodal", ticks, nap, 1.0)
+    path = tmp_path_factory.mktemp("rrd") / "trial.rrd"
+    summary = save_trial(recording, path, scores=[track])
+    return recording, path, summary, track
+
+
+def chunks(path: Path, entity: str, static: bool = False) -> pa.Table:
+    batches = [c.to_record_batch() for c in RrdReader(path).stream().filter(content=entity, is_static=static).to_chunks()]
+    batches = [b for b in batches if b.schema.metadata[b"rerun:entity_path"].decode() == entity]
+    assert batches, f"nothing logged at {entity}"
+    return pa.concat_tables([pa.Table.from_batches([b]) for b in batches], promote_options="default")
+
+
+def ros_ns(table: pa.Table) -> np.ndarray:
+    return table.column(E.ROS_TIME).cast(pa.int64()).to_numpy()
+
+
+def drop_s(table: pa.Table) -> np.ndarray:
+    return table.column(E.DROP_TIME).cast(pa.int64()).to_numpy() / 1e9
+
+
+def test_entity_tree_and_rrd_verifies(saved):
+    _, path, summary, _ = saved
+    assert not summary.skipped
+    logged = set(summary.rows)
+    for entity in (E.HEAD_RGB, E.HEAD_DEPTH, E.HAND_CAMERA, E.FORCE, E.TORQUE, E.WEIGHT, E.GRIPPER_POSITION,
+                   E.GRIPPER_EFFORT, E.GRIPPER_COMMAND, E.AUDIO, E.MFCC, E.MIC_LEVEL, E.LABEL_STATE, E.LABEL_DROP, E.EVENTS,
+                   "/detector/multimodal/nap", "/detector/multimodal/threshold", "/detector/multimodal/alarm"):
+        assert entity in logged, entity
+    done = subprocess.run(["rerun", "rrd", "verify", str(path)], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stdout + done.stderr
+
+
+def test_wrench_rows_stamps_and_values_match_the_bag(saved):
+    recording, path, _, _ = saved
+    wrench = recording.wrench()
+    force = chunks(path, E.FORCE)
+    assert force.num_rows == len(wrench.stamps_ns) == 200
+    order = np.argsort(ros_ns(force))
+    np.testing.assert_array_equal(ros_ns(force)[order], wrench.stamps_ns)
+    np.testing.assert_allclose(drop_s(force)[order], (wrench.stamps_ns - recording.meta.drop_ns) / 1e9)
+    values = np.array(force.column("Scalars:scalars").to_pylist())[order]
+    np.testing.assert_allclose(values, wrench.values[:, :3])
+    weight = np.array(chunks(path, E.WEIGHT).column("Scalars:scalars").to_pylist())[:, 0]
+    np.testing.assert_allclose(np.sort(weight), np.sort(wrench.weight_grams()))
+
+
+def test_images_each_at_their_own_stamps_jpeg_passed_through(saved):
+    recording, path, _, _ = saved
+    hand = chunks(path, E.HAND_CAMERA)
+    frames = list(recording.images("hand_rgb"))
+    assert hand.num_rows == len(frames) == 20
+    np.testing.assert_array_equal(np.sort(ros_ns(hand)), recording.stamps("hand_rgb"))
+    blobs = [bytes(np.asarray(b, np.uint8)) for b in hand.column("EncodedImage:blob").to_pylist()]
+    assert set(blobs) == {f.jpeg for f in frames}  # the bag's JPEG bytes, not re-encoded
+    depth = chunks(path, E.HEAD_DEPTH)
+    assert depth.num_rows == 20 and all(m == [1.0] for m in depth.column("DepthImage:meter").to_pylist())
+    np.testing.assert_array_equal(np.sort(ros_ns(depth)), recording.stamps("head_depth"))
+    first = np.frombuffer(bytes(np.asarray(depth.column("DepthImage:buffer").to_pylist()[int(np.argmin(ros_ns(depth)))], np.uint8)), np.float32)
+    assert first[0] == 0.0 and first[1] == pytest.approx(0.8)  # NaN (no return) logged as 0, metres kept
+    rgb = chunks(path, E.HEAD_RGB)
+    np.testing.assert_array_equal(np.sort(ros_ns(rgb)), recording.stamps("head_rgb"))
+    assert not set(recording.stamps("head_rgb")) & set(recording.stamps("hand_rgb"))  # distinct stamps per camera
+
+
+def test_labels_scores_alarms_and_events(saved):
+    recording, path, _, track = saved
+    drop = recording.meta.drop_ns
+    states = chunks(path, E.LABEL_STATE)
+    order = np.argsort(ros_ns(states))
+    assert [s[0] for s in np.array(states.column("StateChange:state").to_pylist(), dtype=object)[order]] == ["holding", "slip window", "after"]
+    np.testing.assert_allclose(drop_s(states)[order][1:], [0.0, 0.5])
+    nap = chunks(path, "/detector/multimodal/nap")
+    assert nap.num_rows == len(track.stamps_ns)
+    alarm = chunks(path, "/detector/multimodal/alarm")
+    assert alarm.num_rows == int((track.nap > 1.0).sum())
+    threshold = np.array(chunks(path, "/detector/multimodal/threshold").column("Scalars:scalars").to_pylist())
+    assert np.all(threshold == 1.0)
+    text = " | ".join(t[0] if isinstance(t, list) else t for t in chunks(path, E.EVENTS).column("TextLog:text").to_pylist())
+    assert "drop at 1.200 s" in text and "gripper opened" in text
+    first_after = track.stamps_ns[(track.stamps_ns >= drop) & (track.nap > 1.0)][0]
+    assert f"alarm {(first_after - drop) / 1e6:.0f} ms after the drop" in text and "false alarm" in text
+
+
+def test_mfcc_scrolls_newest_on_the_right():
+    coefficients = np.tile(np.arange(13, dtype=np.float32), (5, 1)) + np.arange(5)[:, None]
+    images = mfcc_history_images(coefficients, history=4)
+    assert images.shape == (5, 13, 4, 3) and images.dtype == np.uint8
+    assert np.all(images[0, :, :3] == 0) and images[0, :, 3].any()  # before the first tick: black
+    assert np.array_equal(images[4, :, 2], images[3, :, 3])  # the image moved one column left
+
+
+def test_label_override_moves_drop_time_and_exclusion(bag, tmp_path):
+    recording = open_recording(bag)
+    moved = recording.meta.drop_ns + 300_000_000
+    summary = save_trial(recording, tmp_path / "a.rrd", label=TrialLabel(recording.meta.trial_id, drop_ns=moved))
+    assert summary.drop_ns == moved
+    force = chunks(tmp_path / "a.rrd", E.FORCE)
+    np.testing.assert_allclose(np.sort(drop_s(force)), np.sort((recording.wrench().stamps_ns - moved) / 1e9))
+    save_trial(recording, tmp_path / "b.rrd", label=TrialLabel(recording.meta.trial_id, excluded=True, reason="toy caught"),
+               images=False, audio=False, mfcc=False)
+    states = chunks(tmp_path / "b.rrd", E.LABEL_STATE).column("StateChange:state").to_pylist()
+    assert states == [["excluded"]]
+    text = str(chunks(tmp_path / "b.rrd", E.EVENTS).column("TextLog:text").to_pylist())
+    assert "trial excluded: toy caught" in text
+    assert not (tmp_path / "b.rrd").with_suffix(".tmp").exists() and sorted(p.name for p in tmp_path.iterdir()) == ["a.rrd", "b.rrd"]
+
+
+class BrokenAudio:
+    """A real recording whose audio cannot be decoded: the rest must still be logged."""
+
+    def __init__(self, recording):
+        self._r = recording
+
+    def __getattr__(self, name):
+        return getattr(self._r, name)
+
+    def audio(self):
+        raise RecordingError(self._r.path, "audio cannot be decoded (test)", "check the audio_info format", "/audio/audio_stamped")
+
+
+def test_broken_stream_is_skipped_with_a_warning(bag, tmp_path):
+    recording = BrokenAudio(open_recording(bag))
+    with pytest.warns(UserWarning, match="audio not logged"):
+        summary = save_trial(recording, tmp_path / "c.rrd", images=False)
+    assert len(summary.skipped) == 1 and E.AUDIO not in summary.rows and E.FORCE in summary.rows
+    assert "\n" not in summary.skipped[0]
+
+
+def test_view_cli_several_trials_into_a_folder_with_compare(tmp_path, capsys):
+    bags = [write_trial(tmp_path / f"t{i}.bag", TrialShape(trial_id=f"cmp-{i}", drop_s=1.0 + 0.2 * i, duration_s=1.6)) for i in range(2)]
+    code = run(["view", str(bags[0]), str(bags[1]), "--save", str(tmp_path / "out"), "--compare", "--no-images"])
+    assert code == 0, capsys.readouterr().err
+    names = sorted(p.name for p in (tmp_path / "out").iterdir())
+    assert names == ["cmp-0.rrd", "cmp-1.rrd", "compare.rrd"]
+    weight = [c for c in RrdReader(tmp_path / "out" / "compare.rrd").stream().filter(content="/compare/weight/**", is_static=False).to_chunks()]
+    assert {c.to_record_batch().schema.metadata[b"rerun:entity_path"].decode() for c in weight} == {"/compare/weight/cmp-0", "/compare/weight/cmp-1"}
+
+
+def test_view_bad_input_is_one_line(tmp_path, bag, capsys):
+    twin = tmp_path / "twin.bag"
+    twin.write_bytes(bag.read_bytes())
+    for argv, needle in [
+        (["view", str(tmp_path / "missing.bag"), "--save", str(tmp_path / "x.rrd")], "does not exist"),
+        (["view", str(bag), str(twin), "--save", str(tmp_path / "x.rrd")], "do not fit one .rrd"),
+        (["view", str(bag)], "choose exactly one output"),
+        (["view", str(bag), "--save", str(tmp_path / "y.rrd"), "--model", str(tmp_path / "none.safetensors")], ""),
+    ]:
+        code = run(argv)
+        errors = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(errors) == 1 and errors[0].startswith("error:") and needle in errors[0], (argv, errors)
+
+
+def test_view_with_a_real_model_adds_nap_lanes(bag, tmp_path):
+    from slipviz.features.extract import extract_trial
+    from slipviz.model.pipeline import SlipDetector
+
+    trial = extract_trial(open_recording(bag))
+    feats = {"ft": trial.arrays["weight"], "mic": trial.arrays["mic"]}
+    model = SlipDetector(modalities=("ft", "mic"), bottleneck=8, max_epochs=2, patience=2).fit(feats, feats)
+    model.save(tmp_path / "ftmic.slipviz")
+    result = view([bag], [tmp_path / "ftmic.slipviz"], save=tmp_path / "m.rrd", images=False)
+    nap = chunks(tmp_path / "m.rrd", "/detector/ftmic/nap")
+    assert nap.num_rows == len(trial.ticks_ns)  # the whole trial, not cropped at drop + 0.5 s
+    assert result.summaries[0].rows["/detector/ftmic/threshold"] == nap.num_rows
+
+
+def test_blueprint_is_one_declaration_with_cursor_window():
+    bp = review_blueprint()
+    assert isinstance(bp, rr.blueprint.Blueprint)
