@@ -18,8 +18,9 @@ DEMO = {
     "fmt": "ros2-mcap",
     "resolution": "160x120",
     "camera_rate": 15.0,
+    "head_rate": 10.0,
     "failed_fraction": 1 / 12,
-    "jpeg_quality": 70,
+    "jpeg_quality": 60,
 }
 
 
@@ -56,7 +57,8 @@ def synth(
     compressed: Annotated[bool, typer.Option("--compressed/--raw", help="JPEG colour + compressedDepth PNG depth, or raw Image messages.")] = True,
     workers: Annotated[int, typer.Option("--workers", "-j", help="Worker processes (0 = one per CPU core).")] = 0,
     duration: Annotated[float, typer.Option("--duration", help="Trial length in seconds; the gripper opens 0.5 s before the end.")] = 5.5,
-    camera_rate: Annotated[float, typer.Option("--camera-rate", help="Hand and head camera rate in Hz.")] = 30.0,
+    camera_rate: Annotated[float, typer.Option("--camera-rate", help="Hand camera rate in Hz (and head RGB-D unless --head-rate).")] = 30.0,
+    head_rate: Annotated[Optional[float], typer.Option("--head-rate", help="Head RGB-D rate in Hz (default: --camera-rate).")] = None,
     audio_rate: Annotated[int, typer.Option("--audio-rate", help="Microphone sample rate in Hz (16000, or 44100 like the authors).")] = 16000,
     audio_channels: Annotated[int, typer.Option("--audio-channels", help="Microphone channels (the authors recorded 2).")] = 1,
     audio_coding: Annotated[str, typer.Option("--audio-coding", help="wave (S16LE PCM) or mp3 (audio_capture's default).")] = "wave",
@@ -76,7 +78,8 @@ def synth(
 
     if demo:
         trials, seed, fmt, resolution = DEMO["trials"], DEMO["seed"], DEMO["fmt"], DEMO["resolution"]
-        camera_rate, failed_fraction, jpeg_quality = DEMO["camera_rate"], DEMO["failed_fraction"], DEMO["jpeg_quality"]
+        camera_rate, head_rate, failed_fraction = DEMO["camera_rate"], DEMO["head_rate"], DEMO["failed_fraction"]
+        jpeg_quality = DEMO["jpeg_quality"]
         compressed, duration, audio_rate, audio_channels, audio_coding = True, 5.5, 16000, 1, "wave"
         objects = patterns = conditions = None
     if fmt not in FORMATS:
@@ -85,8 +88,9 @@ def synth(
         raise SynthError(f"unknown --audio-coding {audio_coding!r}; use wave or mp3")
     if not 1.5 <= duration <= 60:
         raise SynthError(f"--duration {duration} is out of range; use 1.5..60 s")
-    if not 1 <= camera_rate <= 60:
-        raise SynthError(f"--camera-rate {camera_rate} is out of range; use 1..60 Hz")
+    head_rate = camera_rate if head_rate is None else head_rate
+    if not (1 <= camera_rate <= 60 and 1 <= head_rate <= 60):
+        raise SynthError(f"--camera-rate {camera_rate} / --head-rate {head_rate} is out of range; use 1..60 Hz")
     if audio_rate not in (8000, 16000, 22050, 32000, 44100, 48000) or not 1 <= audio_channels <= 2:
         raise SynthError("--audio-rate must be one of 8000, 16000, 22050, 32000, 44100, 48000 and --audio-channels 1 or 2")
     width, height = _resolution(resolution)
@@ -95,7 +99,8 @@ def synth(
         width=width,
         height=height,
         hand_rate_hz=camera_rate,
-        head_rate_hz=camera_rate,
+        head_rate_hz=head_rate,
+        depth_png_level=6 if demo else 1,
         compressed=compressed,
         jpeg_quality=max(10, min(100, jpeg_quality)),
         audio_rate=audio_rate,

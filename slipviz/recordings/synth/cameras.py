@@ -173,7 +173,8 @@ class CameraRig:
         self.land_xy = (self.grip_xy[0] + rng.normal(0, 0.03 * W), land_row)
         self.arm_depth_m = HEAD_DISTANCE_M + rng.uniform(-0.03, 0.05)
         self.disturbance = spec.condition == "disturbance"
-        self.monitor = (int(rng.integers(0, 3 * W)), int(H * 0.05), int(W * 0.35), int(H * 0.26))
+        # in view at the start (the robot faces the monitor, as in the paper); motion may scroll it away
+        self.monitor = (int(rng.integers(0, int(W * 0.6))), int(H * 0.05), int(W * 0.35), int(H * 0.26))
         n_people = int(rng.integers(p.people[0], p.people[1] + 1)) if self.disturbance else 0
         self.people = [
             _Person(

@@ -98,12 +98,23 @@ def plan_trials(
     order: list[tuple[str, str, str]] = []
     counts: dict[str, int] = {}
     remaining = list(combos)
-    while remaining:  # pick the combination whose levels are used least so far (ties: first in grid order)
-        best = min(remaining, key=lambda c: (sum(counts.get(f"{i}:{v}", 0) for i, v in enumerate(c)), remaining.index(c)))
+
+    def keys(combo: tuple[str, str, str]) -> tuple[list[str], list[str]]:
+        singles = [f"{i}:{v}" for i, v in enumerate(combo)]
+        pairs = [f"{a}|{b}" for a, b in itertools.combinations(singles, 2)]
+        return singles, pairs
+
+    def cost(combo: tuple[str, str, str]) -> tuple[int, int, int]:
+        singles, pairs = keys(combo)
+        return (sum(counts.get(k, 0) for k in singles), sum(counts.get(k, 0) for k in pairs), remaining.index(combo))
+
+    # greedy: the combination whose levels, then level pairs, are used least so far (ties: grid order)
+    while remaining:
+        best = min(remaining, key=cost)
         remaining.remove(best)
         order.append(best)
-        for i, v in enumerate(best):
-            counts[f"{i}:{v}"] = counts.get(f"{i}:{v}", 0) + 1
+        for key in sum(keys(best), []):
+            counts[key] = counts.get(key, 0) + 1
     n_failed = int(round(failed_fraction * n_trials))
     # failed trials spread evenly over the set, chosen from the seed
     failed_at = set(np.random.default_rng(seed).choice(n_trials, size=n_failed, replace=False).tolist()) if n_failed else set()
@@ -129,9 +140,9 @@ def _ns(start_ns: int, t_s: float) -> int:
     return start_ns + int(round(t_s * 1e9))
 
 
-def _encode_depth_png(depth_mm: np.ndarray) -> bytes:
+def _encode_depth_png(depth_mm: np.ndarray, level: int = 1) -> bytes:
     """compressed_depth_image_transport payload: 12-byte ConfigHeader (format, depthQuantA, depthQuantB) + PNG."""
-    ok, png = cv2.imencode(".png", depth_mm, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    ok, png = cv2.imencode(".png", depth_mm, [cv2.IMWRITE_PNG_COMPRESSION, int(level)])
     header = np.array([0], "<i4").tobytes() + np.array([0.0, 0.0], "<f4").tobytes()
     return header + png.tobytes()
 
@@ -252,7 +263,7 @@ def _message_streams(spec: TrialSpec, msgs: Messages) -> tuple[list[tuple[str, s
             rgb, depth = rig.head(float(t))
             if compressed:
                 rgb_msg = msgs.compressed(head_topic, stamp, HEAD_RGB_FRAME, cv2.imencode(".jpg", rgb[..., ::-1], jpeg)[1].tobytes(), "rgb8; jpeg compressed bgr8")
-                depth_msg = msgs.compressed(depth_topic, stamp, HEAD_RGB_FRAME, _encode_depth_png(depth), "16UC1; compressedDepth png")
+                depth_msg = msgs.compressed(depth_topic, stamp, HEAD_RGB_FRAME, _encode_depth_png(depth, p.depth_png_level), "16UC1; compressedDepth png")
             else:
                 rgb_msg = msgs.image(head_topic, stamp, HEAD_RGB_FRAME, rgb, "rgb8")
                 depth_msg = msgs.image(depth_topic, stamp, HEAD_RGB_FRAME, depth, "16UC1")

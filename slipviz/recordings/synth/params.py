@@ -74,6 +74,7 @@ class SynthParams:
     hand_rate_hz: float = 30.0
     head_rate_hz: float = 30.0
     jpeg_quality: int = 85
+    depth_png_level: int = 1  # zlib level of compressedDepth PNGs: 1 is fast, 6+ saves ~10 % for the demo set
     compressed: bool = True  # JPEG colour, compressedDepth PNG depth
     hand_background_px_per_m: float = 1.6  # background shift per metre travelled, in image widths
     head_background_px_per_m: float = 0.5
