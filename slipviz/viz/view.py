@@ -12,8 +12,6 @@ weight, NAP scores and label lanes are overlaid on the `drop_time` timeline.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
@@ -25,6 +23,7 @@ import rerun.blueprint as rrb
 from slipviz.recordings.errors import RecordingError, SlipvizError, warn
 from slipviz.recordings.types import Recording, TrialLabel
 from slipviz.viz import entities as E
+from slipviz.viz.rrdfile import commit, temp_beside
 from slipviz.viz.blueprint import cursor_window, review_blueprint
 from slipviz.viz.log import ABNORMAL_WINDOW_NS, STATE_COLORS, LogSummary, ScoreTrack, TrialClock, effective_drop, log_recording
 
@@ -120,31 +119,19 @@ def new_stream(recording_id: str) -> rr.RecordingStream:
     return rec
 
 
-def _temp_rrd(target: Path) -> Path:
-    fd, name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(fd)
-    return Path(name)
-
-
-def _commit(temp: Path, target: Path) -> None:
-    with open(temp, "rb+") as fh:
-        os.fsync(fh.fileno())
-    os.replace(temp, target)
-
-
 def save_trial(recording: Recording, path: Path | str, *, scores: Sequence[ScoreTrack] = (), label: TrialLabel | None = None,
                blueprint: rrb.Blueprint | None = None, **log_options) -> LogSummary:
     """Write one trial to an .rrd file atomically (temp file in the same folder, fsync, rename)."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    temp = _temp_rrd(target)
+    temp = temp_beside(target)
     rec = new_stream(recording.meta.trial_id)
     try:
         rec.save(temp, default_blueprint=blueprint or review_blueprint())
         summary = log_recording(rec, recording, scores=scores, label=label, **log_options)
         rec.flush()
         rec.disconnect()
-        _commit(temp, target)
+        commit(temp, target)
     except BaseException:
         rec.disconnect()
         temp.unlink(missing_ok=True)
@@ -330,7 +317,7 @@ def run_view(
         target = None
         if save is not None:
             target = (save.parent if save.suffix == ".rrd" else save) / "compare.rrd"
-            temp = _temp_rrd(target)
+            temp = temp_beside(target)
             rec.save(temp, default_blueprint=compare_blueprint())
         elif spawn:
             rec.spawn(default_blueprint=compare_blueprint())
@@ -341,7 +328,7 @@ def run_view(
         rec.flush()
         rec.disconnect()
         if target is not None:
-            _commit(temp, target)
+            commit(temp, target)
             result.files.append(target)
     if not result.summaries:
         raise ViewError(f"none of the {len(found)} recordings could be opened; see the warnings above")
