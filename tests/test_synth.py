@@ -213,3 +213,19 @@ def test_cli_writes_bags_and_manifest(tmp_path, capsys):
     assert run(["synth", str(out), "--resolution", "big"]) == 2
     assert run(["synth", str(out), "--conditions", "raining"]) == 2
     assert "Traceback" not in capsys.readouterr().err
+
+
+def test_committed_demo_set_matches_the_generator(tmp_path):
+    from slipviz.recordings.synth.generate import DEMO_FORMAT, demo_plan
+
+    manifest_path = Path(__file__).resolve().parents[1] / "recordings" / "demo" / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    specs = demo_plan()
+    assert [t["trial_id"] for t in manifest["trials"]] == [s.trial_id for s in specs]
+    assert {t["object"] for t in manifest["trials"]} == set(OBJECTS)
+    assert {t["pattern"] for t in manifest["trials"]} == set(PATTERNS)
+    assert {t["condition"] for t in manifest["trials"]} == set(CONDITIONS)
+    assert manifest["total_bytes"] < 26e6
+    for spec, recorded in zip(specs[:1], manifest["trials"]):
+        result = write_trial(spec, tmp_path, DEMO_FORMAT)
+        assert result.files == recorded["files"]  # byte-identical to the committed bag

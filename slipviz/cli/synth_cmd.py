@@ -11,19 +11,6 @@ import typer
 
 from slipviz.cli.app import app, out
 
-#: The committed demo set (recordings/README.md): 24 trials cover every object 3x, pattern 6x, condition 8x.
-DEMO = {
-    "trials": 24,
-    "seed": 2021,
-    "fmt": "ros2-mcap",
-    "resolution": "160x120",
-    "camera_rate": 15.0,
-    "head_rate": 10.0,
-    "failed_fraction": 1 / 12,
-    "jpeg_quality": 60,
-}
-
-
 def _names(values: Optional[list[str]]) -> list[str] | None:
     """Accept `--objects a,b` as well as `--objects a --objects b`."""
     if not values:
@@ -72,16 +59,10 @@ def synth(
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from slipviz.recordings.synth.generate import FORMATS, SynthError, generate_set, plan_trials
+    from slipviz.recordings.synth.generate import DEMO_FORMAT, FORMATS, SynthError, demo_plan, generate_set, plan_trials
     from slipviz.recordings.synth.params import SynthParams
     from slipviz.recordings.types import CONDITIONS, OBJECTS, PATTERNS
 
-    if demo:
-        trials, seed, fmt, resolution = DEMO["trials"], DEMO["seed"], DEMO["fmt"], DEMO["resolution"]
-        camera_rate, head_rate, failed_fraction = DEMO["camera_rate"], DEMO["head_rate"], DEMO["failed_fraction"]
-        jpeg_quality = DEMO["jpeg_quality"]
-        compressed, duration, audio_rate, audio_channels, audio_coding = True, 5.5, 16000, 1, "wave"
-        objects = patterns = conditions = None
     if fmt not in FORMATS:
         raise SynthError(f"unknown --format {fmt!r}; use one of {', '.join(FORMATS)}")
     if audio_coding not in ("wave", "mp3"):
@@ -100,22 +81,24 @@ def synth(
         height=height,
         hand_rate_hz=camera_rate,
         head_rate_hz=head_rate,
-        depth_png_level=6 if demo else 1,
         compressed=compressed,
         jpeg_quality=max(10, min(100, jpeg_quality)),
         audio_rate=audio_rate,
         audio_channels=audio_channels,
         audio_coding=audio_coding,
     )
-    specs = plan_trials(
-        trials,
-        _names(objects) or tuple(OBJECTS),
-        _names(patterns) or PATTERNS,
-        _names(conditions) or CONDITIONS,
-        seed=seed,
-        failed_fraction=failed_fraction,
-        params=params,
-    )
+    if demo:
+        specs, fmt = demo_plan(), DEMO_FORMAT
+    else:
+        specs = plan_trials(
+            trials,
+            _names(objects) or tuple(OBJECTS),
+            _names(patterns) or PATTERNS,
+            _names(conditions) or CONDITIONS,
+            seed=seed,
+            failed_fraction=failed_fraction,
+            params=params,
+        )
     command = "slipviz synth " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["synth"] else ""
     with Progress(
         TextColumn("[bold]synth[/]"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), TextColumn("{task.description}"),

@@ -128,6 +128,16 @@ def plan_trials(
     return specs
 
 
+#: The committed demo set (recordings/README.md): 24 trials cover every object 3x, pattern 6x, condition 8x.
+DEMO_FORMAT = "ros2-mcap"
+DEMO_PARAMS = SynthParams(hand_rate_hz=15.0, head_rate_hz=10.0, jpeg_quality=60, depth_png_level=6)
+
+
+def demo_plan() -> list[TrialSpec]:
+    """The specs of `slipviz synth recordings/demo --demo`."""
+    return plan_trials(24, seed=2021, failed_fraction=1 / 12, params=DEMO_PARAMS)
+
+
 def _stamps(rate_hz: float, duration_s: float, rng: np.random.Generator, jitter_s: float) -> np.ndarray:
     """Sample times of a free-running stream: random phase, small jitter, strictly increasing."""
     period = 1.0 / rate_hz
