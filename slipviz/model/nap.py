@@ -28,14 +28,19 @@ SCORE_KINDS: tuple[str, ...] = ("nap", "sap", "recon")
 
 
 def default_rtol(n_samples: int, n_dims: int) -> float:
-    """Relative cut-off for singular values: max(n, dim) * float32 eps.
+    """Relative cut-off for singular values: float32 eps * sqrt(max(n, dim)).
 
-    numpy's matrix_rank rule, with the eps of float32 because the differences
-    are computed in float32: directions below it are rounding noise, and
-    dividing by their singular values would blow that noise up. The centred
-    training matrix has rank <= n - 1, so this matters whenever n <= dim.
+    The differences are computed in float32, so D carries a rounding-noise
+    matrix whose largest singular value grows like eps * (sqrt(n) + sqrt(dim))
+    (random-matrix bound). Measured on the paper's shapes (1500 x 5482, a
+    float64 copy of the same AE) that noise was 4e-8 * max(s); this cut-off is
+    about 200x above it and below the genuine spectrum (all 1499 real
+    components were > 1e-5 * max(s)). numpy's matrix_rank rule,
+    max(n, dim) * eps, dropped a third of the real components there. Exactly
+    degenerate directions are certain: the code layer is a linear function of
+    layer 4, so rank(D) <= dim - bottleneck, and rank <= n - 1 when n <= dim.
     """
-    return max(n_samples, n_dims) * float(np.finfo(np.float32).eps)
+    return float(np.finfo(np.float32).eps) * math.sqrt(max(n_samples, n_dims))
 
 
 def differences(model: Autoencoder, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -188,6 +193,6 @@ class FusedScorer:
             return (d * self.tap_scale_f32).double().square().sum(dim=1)
         total = torch.zeros(x.shape[0], dtype=torch.float64)
         for a, block_t, offset in zip(self.starts, self.blocks, self.offsets):
-            z = d[:, a:] @ block_t - offset
-            total += z.double().square().sum(dim=1)
+            z = torch.addmm(offset, d[:, a:], block_t, alpha=1.0, beta=-1.0)
+            total += z.square().sum(dim=1, dtype=torch.float64)
         return total
