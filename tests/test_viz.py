@@ -178,7 +178,7 @@ def test_view_cli_several_trials_into_a_folder_with_compare(tmp_path, capsys):
     code = run(["view", str(bags[0]), str(bags[1]), "--save", str(tmp_path / "out"), "--compare", "--no-images"])
     assert code == 0, capsys.readouterr().err
     names = sorted(p.name for p in (tmp_path / "out").iterdir())
-    assert names == ["cmp-0.rrd", "cmp-1.rrd", "compare.rrd"]
+    assert names == ["cmp-0.rrd", "cmp-1.rrd", "compare.rrd", "slipviz.rbl"]
     weight = [c for c in RrdReader(tmp_path / "out" / "compare.rrd").stream().filter(content="/compare/weight/**", is_static=False).to_chunks()]
     assert {c.to_record_batch().schema.metadata[b"rerun:entity_path"].decode() for c in weight} == {"/compare/weight/cmp-0", "/compare/weight/cmp-1"}
 

@@ -21,7 +21,7 @@ def view_command(
     labels: Annotated[Optional[Path], typer.Option("--labels", help="Label store: drop times and exclusions override the detected ones.")] = None,
     save: Annotated[
         Optional[Path],
-        typer.Option("--save", help="Write .rrd: a file for one trial, else a folder with one <trial_id>.rrd each (open with `rerun DIR/*.rrd`)."),
+        typer.Option("--save", help="Write .rrd: a file for one trial, else a folder with one <trial_id>.rrd each and slipviz.rbl (open with `rerun DIR/*.rrd DIR/slipviz.rbl`)."),
     ] = None,
     spawn: Annotated[bool, typer.Option("--spawn", help="Stream to a native Rerun viewer (started if none runs).")] = False,
     serve_web: Annotated[bool, typer.Option("--serve-web", help="Serve a web viewer and keep serving until Ctrl-C.")] = False,

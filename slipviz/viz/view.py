@@ -1,12 +1,14 @@
 """Review trials in Rerun: each trial its own recording of the application "slipviz".
 
-Sinks: `save` writes .rrd files (one trial: the given file; several trials: a
-folder with one <trial_id>.rrd each, open them together with `rerun DIR/*.rrd`),
+Sinks: `save` writes .rrd files (one trial: the given file, blueprint embedded;
+several trials: a folder with one <trial_id>.rrd each plus slipviz.rbl, the
+shared blueprint; open them together with `rerun DIR/*.rrd DIR/slipviz.rbl`),
 `spawn` streams to a native viewer, `serve_web` serves a web viewer. Each
 recording stream is flushed and disconnected after its trial, and the trial
 closed, so memory stays flat over hundreds of trials.
 
-`compare=True` adds one more recording, "compare", in which every trial's
+`compare=True` adds one more recording, "compare" (application
+"slipviz-compare", so it keeps its own layout), in which every trial's
 weight, NAP scores and label lanes are overlaid on the `drop_time` timeline.
 """
 
@@ -29,6 +31,9 @@ from slipviz.viz.log import ABNORMAL_WINDOW_NS, STATE_COLORS, LogSummary, ScoreT
 
 APPLICATION_ID = "slipviz"
 COMPARE_RECORDING_ID = "compare"
+#: blueprints belong to an application: the comparison has its own layout, so its own application id
+COMPARE_APPLICATION_ID = "slipviz-compare"
+BLUEPRINT_FILE = "slipviz.rbl"  # a folder of saved trials shares one blueprint file
 
 
 class ViewError(SlipvizError):
@@ -112,22 +117,53 @@ def score_tracks(recording: Recording, detectors: Sequence[NamedDetector], label
 # ---------------------------------------------------------------- sinks
 
 
-def new_stream(recording_id: str) -> rr.RecordingStream:
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
+def new_stream(recording_id: str, application_id: str = APPLICATION_ID) -> rr.RecordingStream:
+    rec = rr.RecordingStream(application_id, recording_id=recording_id)
     rec.set_log_tick_enabled(False)  # only ros_time and drop_time: no log_tick/log_time clutter
     rec.set_log_time_enabled(False)
     return rec
 
 
+def save_blueprint(blueprint: rrb.Blueprint, path: Path) -> Path:
+    """The blueprint alone as an .rbl file (atomically); it applies to every recording of the application."""
+    temp = temp_beside(path)
+    try:
+        blueprint.save(APPLICATION_ID, temp)
+        commit(temp, path)
+    except BaseException:
+        temp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def release_streams() -> None:
+    """Free the native side of dropped recording streams now.
+
+    rerun 0.41 keeps a dropped stream's native recording until the next
+    sweep (rr.init does one); without this, saving many trials in one process
+    grows by about 1.4 MiB per trial (measured in benchmarks/bench_viz.py).
+    """
+    import rerun_bindings
+
+    cleanup = getattr(rerun_bindings, "flush_and_cleanup_orphaned_recordings", None)
+    if cleanup is not None:
+        cleanup()
+
+
 def save_trial(recording: Recording, path: Path | str, *, scores: Sequence[ScoreTrack] = (), label: TrialLabel | None = None,
-               blueprint: rrb.Blueprint | None = None, **log_options) -> LogSummary:
-    """Write one trial to an .rrd file atomically (temp file in the same folder, fsync, rename)."""
+               blueprint: rrb.Blueprint | None = None, embed_blueprint: bool = True, **log_options) -> LogSummary:
+    """Write one trial to an .rrd file atomically (temp file in the same folder, fsync, rename).
+
+    `embed_blueprint=False` leaves the blueprint out: many trials then share one
+    .rbl file (see save_blueprint), because every embedded blueprint costs
+    rerun 0.41 about 1.3 MiB of memory that is never given back.
+    """
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     temp = temp_beside(target)
     rec = new_stream(recording.meta.trial_id)
     try:
-        rec.save(temp, default_blueprint=blueprint or review_blueprint())
+        rec.save(temp, default_blueprint=(blueprint or review_blueprint()) if embed_blueprint else None)
         summary = log_recording(rec, recording, scores=scores, label=label, **log_options)
         rec.flush()
         rec.disconnect()
@@ -136,6 +172,9 @@ def save_trial(recording: Recording, path: Path | str, *, scores: Sequence[Score
         rec.disconnect()
         temp.unlink(missing_ok=True)
         raise
+    finally:
+        del rec
+        release_streams()
     return summary
 
 
@@ -269,8 +308,10 @@ def run_view(
         result.server = new_stream("_server")  # kept alive by the result: the server lives as long as it
         url = result.server.serve_grpc(default_blueprint=blueprint)
         result.url = url
-    if save is not None and save.suffix != ".rrd":
+    folder = save is not None and save.suffix != ".rrd"
+    if folder:
         save.mkdir(parents=True, exist_ok=True)
+        result.files.append(save_blueprint(blueprint, save / BLUEPRINT_FILE))
     kept_for_compare = []
     ids_seen: list[str] = []
     for path in found:
@@ -292,17 +333,21 @@ def run_view(
             options = dict(images=images, audio=audio)
             if save is not None:
                 target = save if save.suffix == ".rrd" else save / f"{E.safe_name(tid)}.rrd"
-                summary = save_trial(recording, target, scores=tracks, label=label, blueprint=blueprint, **options)
+                summary = save_trial(recording, target, scores=tracks, label=label, blueprint=blueprint,
+                                     embed_blueprint=not folder, **options)
                 result.files.append(target)
             else:
                 rec = new_stream(tid)
+                first = not result.summaries  # the viewer keeps the application's blueprint: send it once
                 if spawn:
-                    rec.spawn(default_blueprint=blueprint)
+                    rec.spawn(default_blueprint=blueprint if first else None)
                 else:
-                    rec.connect_grpc(url, default_blueprint=blueprint)
+                    rec.connect_grpc(url, default_blueprint=blueprint if first else None)
                 summary = log_recording(rec, recording, scores=tracks, label=label, **options)
                 rec.flush()
                 rec.disconnect()
+                del rec
+                release_streams()
             result.summaries.append(summary)
             if compare:
                 kept_for_compare.append((_LightTrial.of(recording), label, tracks))
@@ -313,7 +358,7 @@ def run_view(
         if progress is not None:
             progress(tid)
     if compare and kept_for_compare:
-        rec = new_stream(COMPARE_RECORDING_ID)
+        rec = new_stream(COMPARE_RECORDING_ID, COMPARE_APPLICATION_ID)
         target = None
         if save is not None:
             target = (save.parent if save.suffix == ".rrd" else save) / "compare.rrd"
