@@ -63,11 +63,14 @@ def review_blueprint(
         series(E.GRIPPER, "gripper"),
         series(E.DETECTOR, "NAP score vs threshold"),
         rrb.StateTimelineView(origin=E.LABELS, name="labels", time_ranges=window),
-        row_shares=[1, 1, 1, 1, 1.5, 0.8],
+        row_shares=[1, 1, 1, 1, 1.5, 1.2],
         name="time series",
     )
     return rrb.Blueprint(
         rrb.Horizontal(cameras, plots, column_shares=[1, 1.3]),
         rrb.TimePanel(timeline=timeline, expanded=True),
+        # the side panels would take a third of the screen from the views
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
         collapse_panels=collapse_panels,
     )
