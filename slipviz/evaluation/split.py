@@ -34,11 +34,19 @@ class Split:
         }
 
 
+_GOLDEN = 0.6180339887498949
+
+
 def _assign_fractions(n: int, fractions: tuple[float, float, float], offset: float) -> np.ndarray:
-    """0/1/2 for n items, in proportions `fractions`, spread evenly (systematic sampling)."""
-    edges = np.cumsum(fractions) / sum(fractions)
-    position = (np.arange(n) + offset) / max(n, 1)
-    return np.searchsorted(edges, position % 1.0, side="right").clip(0, 2)
+    """0/1/2 for n items in proportions `fractions`, spread evenly along the order.
+
+    Item i goes by frac(offset + i * golden ratio), a low-discrepancy sequence:
+    every run of consecutive items (one stratum, or neighbouring strata) gets
+    close to the right proportions, not just the whole list.
+    """
+    edges = np.cumsum(fractions)[:2] / sum(fractions)
+    position = (offset + np.arange(n) * _GOLDEN) % 1.0
+    return np.searchsorted(edges, position, side="right")
 
 
 def by_trial(
@@ -50,9 +58,10 @@ def by_trial(
 ) -> Split:
     """Whole trials to train / val / test, stratified by `strata` (one key per row).
 
-    Trials are shuffled within each stratum and dealt out in the given
-    proportions; the running position carries across strata, so small strata
-    (one or two trials) still add up to the right proportions overall.
+    Trials are shuffled within each stratum, strata are laid end to end, and
+    the trials are dealt out along that order with a low-discrepancy sequence,
+    so small strata (one or two trials each) still add up to the right
+    proportions per object, per pattern and overall.
     """
     rng = np.random.default_rng(seed)
     trials, first = np.unique(trial_id, return_index=True)
