@@ -4,6 +4,7 @@ from slipviz.cli.app import app, main, run
 
 # Importing the modules registers their commands on `app`.
 from slipviz.cli import (  # noqa: F401,E402
+    demo_cmd,
     detector_cmd,
     label_cmd,
     online_cmd,

@@ -1,0 +1,65 @@
+"""`slipviz demo`: the README's main job."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from slipviz.cli.app import app, err, out
+
+
+@app.command()
+def demo(
+    recordings: Annotated[Optional[Path], typer.Option(help="Recordings to run on; default: the committed recordings/demo.")] = None,
+    out_dir: Annotated[Path, typer.Option("--out", "-o", help="Where demo.rrd is written.")] = Path("out"),
+    work_dir: Annotated[Path, typer.Option(help="Feature cache and trained models.")] = Path(".slipviz"),
+    seed: Annotated[int, typer.Option(help="Seed of split, network and training.")] = 0,
+    epochs: Annotated[int, typer.Option(help="Maximum training epochs.")] = 20,
+    viewer: Annotated[bool, typer.Option("--viewer/--no-viewer", help="Open the Rerun viewer on the result when a display is there.")] = True,
+) -> None:
+    """Build the dataset, train (or reuse) the detector, score every trial, print the evaluation, write out/demo.rrd."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from slipviz.demo import run_demo
+
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=err) as bar:
+        tasks: dict[str, int] = {}
+
+        def progress(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task({"features": "Features", "review": "Review .rrd"}.get(stage, stage), total=total)
+            bar.update(tasks[stage], completed=done)
+
+        res = run_demo(recordings, out_dir, work_dir, seed, epochs, on_progress=progress)
+    for note in res.notes:
+        err.print(note, markup=False)
+    r = res.result
+    m, ev = r.metrics(), r.events()
+    lines = [
+        f"recordings: {res.recordings} ({res.n_trials} trials used, {len(res.excluded)} excluded: "
+        + ", ".join(f"{t} ({why})" for t, why in res.excluded.items()) + ")",
+        f"model: {res.model_path} ({'reused' if res.model_cached else 'trained'}), threshold {r.threshold:.4g} "
+        f"(90 % of validation NAP); split by trial: {res.split}",
+        f"test frames: AUROC {m['auroc']:.3f}  AUPRC(AP) {m['auprc_ap']:.3f}  F1 {m['f1']:.3f}  "
+        f"precision {m['precision']:.3f}  recall {m['recall']:.3f}",
+        f"test trials: {ev['detected']}/{ev['trials']} slips detected, median delay {ev['delay_median_s']:.2f} s, "
+        f"{ev['false_alarms_per_min']:.1f} false alarms per minute of normal operation",
+    ]
+    for cond in ("standing", "moving", "disturbance"):
+        mask = r.row_condition == cond
+        if mask.any():
+            cm = r.metrics(mask)
+            lines.append(f"  {cond:<12} AUROC {cm['auroc']:.3f}  AUPRC {cm['auprc_ap']:.3f}  F1 {cm['f1']:.3f}")
+    for line in lines:
+        out.print(line, markup=False, soft_wrap=True)
+    if res.rrd:
+        out.print(f"review: {res.rrd}  (open with `rerun {res.rrd}`)", markup=False)
+        if viewer and os.environ.get("DISPLAY"):
+            import subprocess
+            import shutil
+
+            if shutil.which("rerun"):
+                subprocess.Popen(["rerun", str(res.rrd)], start_new_session=True)

@@ -1,0 +1,161 @@
+"""The main job on the embedded default: `slipviz demo`.
+
+Committed synthetic recordings -> cached features -> a detector trained on the
+normal rows of the training trials (or the one trained before, when nothing it
+depends on changed) -> the held-out trials scored and evaluated -> one review
+.rrd with every trial, its sensors, labels and NAP lane.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from slipviz import __version__
+from slipviz.evaluation.experiment import TrainConfig, fit_detector, score_rows
+from slipviz.evaluation.report import Result
+from slipviz.evaluation.split import make_split
+from slipviz.features.dataset import FEATURES_VERSION, assemble, load_trials, recording_fingerprint
+from slipviz.features.extract import PAPER_MODALITIES
+from slipviz.model.pipeline import SlipDetector
+from slipviz.recordings.errors import SlipvizError
+from slipviz.recordings.source import find_recordings
+
+DEMO_RECORDINGS = Path("recordings/demo")
+LABELS_NAME = "labels.toml"
+
+
+@dataclass
+class DemoResult:
+    recordings: Path
+    n_trials: int
+    excluded: dict[str, str]
+    model_path: Path
+    model_cached: bool
+    result: Result
+    rrd: Path | None
+    split: dict = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+
+def ensure_recordings(recordings: Path | None, work_dir: Path, notes: list[str]) -> Path:
+    """The committed demo set, or (outside a checkout) the same set generated into work_dir."""
+    if recordings is not None:
+        if not Path(recordings).exists():
+            raise SlipvizError(f"{recordings}: no such folder; give the recordings to run the demo on")
+        return Path(recordings)
+    if DEMO_RECORDINGS.exists():
+        return DEMO_RECORDINGS
+    from slipviz.recordings.synth.generate import demo_plan, generate_set
+
+    target = work_dir / "demo-recordings"
+    if not (target / "manifest.json").exists():
+        notes.append(f"{DEMO_RECORDINGS} not found here: generated the demo set into {target}")
+        generate_set(target, demo_plan(), "ros2-mcap", workers=0, command=f"slipviz synth {target} --demo")
+    return target
+
+
+def model_key(paths: list[Path], labels: Path | None, config: TrainConfig) -> str:
+    """Changes when a recording, the labels, the training settings or slipviz change."""
+    h = hashlib.sha1(f"{__version__}|{FEATURES_VERSION}|{json.dumps(config.__dict__, sort_keys=True)}".encode())
+    for p in paths:
+        h.update(recording_fingerprint(p).encode())
+    if labels is not None and labels.exists():
+        h.update(labels.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def merge_rrd(files: list[Path], out: Path) -> Path:
+    """Several .rrd/.rbl files -> one .rrd holding each recording (rerun's own merge), written atomically."""
+    rerun_bin = shutil.which("rerun")
+    if rerun_bin is None:
+        raise SlipvizError("the `rerun` command is missing from this environment; reinstall rerun-sdk")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".rrd", dir=out.parent)
+    os.close(fd)
+    try:
+        done = subprocess.run([rerun_bin, "rrd", "merge", *map(str, files), "-o", tmp], capture_output=True, text=True)
+        if done.returncode != 0:
+            raise SlipvizError(f"{out}: rerun rrd merge failed ({done.stderr.strip().splitlines()[-1:]})")
+        os.replace(tmp, out)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+    return out
+
+
+def run_demo(
+    recordings: Path | None = None,
+    out_dir: Path = Path("out"),
+    work_dir: Path = Path(".slipviz"),
+    seed: int = 0,
+    epochs: int = 20,
+    write_rrd: bool = True,
+    on_progress: Callable[[str, int, int], None] | None = None,
+) -> DemoResult:
+    """Run the demo; on_progress(stage, done, total) reports each step."""
+    notes: list[str] = []
+    recordings = ensure_recordings(recordings, work_dir, notes)
+    paths = find_recordings([recordings])
+    if not paths:
+        raise SlipvizError(f"{recordings}: no recordings inside; regenerate with `slipviz synth {recordings} --demo`")
+    labels_path = recordings / LABELS_NAME
+    labels = {}
+    if labels_path.exists():
+        from slipviz.labels.store import LabelStore
+
+        labels = LabelStore(labels_path).overrides()
+
+    done = 0
+
+    def step(_name: str = "") -> None:
+        nonlocal done
+        done += 1
+        if on_progress:
+            on_progress("features", done, len(paths))
+
+    trials = load_trials(paths, cache_dir=work_dir / "cache", on_progress=step)
+    table = assemble(trials, labels, PAPER_MODALITIES)
+    config = TrainConfig(seed=seed, max_epochs=epochs)
+    split = make_split(table, "trial", seed)
+    model_path = work_dir / f"demo-model-{model_key(paths, labels_path, config)}.slipviz"
+    cached = model_path.exists()
+    if cached:
+        detector = SlipDetector.load(model_path)
+    else:
+        detector = fit_detector(table, split, config, PAPER_MODALITIES, verbose=on_progress is not None)
+        detector.save(model_path)
+    result = score_rows(detector, table, split.test, "all", "trial")
+    rrd = None
+    if write_rrd:
+        rrd = write_review(paths, model_path, labels_path if labels_path.exists() else None, out_dir, on_progress)
+    return DemoResult(
+        recordings=recordings, n_trials=len(table.trials()), excluded=table.excluded, model_path=model_path,
+        model_cached=cached, result=result, rrd=rrd, split=split.describe(table.label), notes=notes,
+    )
+
+
+def write_review(paths, model_path: Path, labels: Path | None, out_dir: Path, on_progress=None) -> Path:
+    """Every trial with its NAP lane into out_dir/demo.rrd (one recording per trial, one blueprint)."""
+    from slipviz.viz.view import view
+
+    count = 0
+
+    def step(_name: str = "") -> None:
+        nonlocal count
+        count += 1
+        if on_progress:
+            on_progress("review", count, len(paths))
+
+    with tempfile.TemporaryDirectory(prefix="slipviz-demo-") as tmp:
+        res = view(paths, [model_path], labels=labels, save=Path(tmp) / "trials", progress=step)
+        files = sorted(Path(tmp, "trials").glob("*.rrd")) + sorted(Path(tmp, "trials").glob("*.rbl"))
+        if not files:
+            raise SlipvizError("no trial could be logged for review; see the warnings above")
+        return merge_rrd(files, out_dir / "demo.rrd")
