@@ -1,0 +1,37 @@
+"""Shared fixtures: a small set of real generated bags, its features and a quickly trained model."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from slipviz.recordings.synth.generate import plan_trials, write_trial
+from slipviz.recordings.synth.params import SynthParams
+
+#: small and short: 64x48 cameras, 2.5 s trials (the gripper opens at about 2 s)
+TINY_PARAMS = SynthParams(width=64, height=48, duration_s=2.5, hand_rate_hz=15.0, head_rate_hz=10.0)
+
+
+@pytest.fixture(scope="session")
+def tiny_bags(tmp_path_factory) -> list[Path]:
+    """12 real ROS 2 MCAP trials over 4 objects x 3 conditions, one failed."""
+    out = tmp_path_factory.mktemp("tiny_bags")
+    specs = plan_trials(
+        12, objects=["book", "eraser", "metal_cup", "plastic_bottle"], seed=5, failed_fraction=1 / 12, params=TINY_PARAMS
+    )
+    return [out / write_trial(spec, out, "ros2-mcap").path for spec in specs]
+
+
+@pytest.fixture(scope="session")
+def tiny_trials(tiny_bags):
+    from slipviz.features.dataset import load_trials
+
+    return load_trials(tiny_bags)
+
+
+@pytest.fixture(scope="session")
+def tiny_table(tiny_trials):
+    from slipviz.features.dataset import assemble
+
+    return assemble(tiny_trials)

@@ -1,0 +1,119 @@
+"""Splits, metrics, the experiment runner and reports."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from sklearn.metrics import auc, average_precision_score, precision_recall_curve, roc_auc_score
+
+from slipviz.evaluation import metrics, report
+from slipviz.evaluation.experiment import TrainConfig, run
+from slipviz.evaluation.split import by_trial, make_split, per_sample
+
+FAST = dict(max_epochs=2, patience=1, batch_size=256)
+
+
+def _rows(n_trials=40, per_trial=10):
+    trial = np.repeat([f"t{i:02d}" for i in range(n_trials)], per_trial)
+    obj = np.repeat([f"o{i % 8}" for i in range(n_trials)], per_trial)
+    label = np.tile([0] * (per_trial - 2) + [1, 1], n_trials)
+    return trial, obj, label
+
+
+def test_trial_split_keeps_trials_whole_and_is_stratified():
+    trial, obj, label = _rows()
+    split = by_trial(trial, obj, label, seed=3)
+    train_trials = set(trial[split.train])
+    val_trials = set(trial[split.val])
+    test_trials = set(trial[split.test])
+    assert not (train_trials & val_trials) and not (train_trials & test_trials) and not (val_trials & test_trials)
+    assert len(train_trials) + len(val_trials) + len(test_trials) == 40
+    assert 20 <= len(train_trials) <= 28 and 5 <= len(test_trials) <= 11
+    # train and validation are normal rows only; test keeps its slips
+    assert label[split.train].sum() == 0 and label[split.val].sum() == 0 and label[split.test].sum() > 0
+    # every object (5 trials each) has training trials
+    for o in set(obj):
+        assert (split.train & (obj == o)).any()
+    # seeded
+    again = by_trial(trial, obj, label, seed=3)
+    assert (again.test == split.test).all()
+    assert not (by_trial(trial, obj, label, seed=4).test == split.test).all()
+
+
+def test_paper_protocol_splits_per_sample():
+    trial, _, label = _rows()
+    split = per_sample(label, seed=0)
+    assert split.test[label == 1].all()
+    normal = label == 0
+    assert split.train.sum() == pytest.approx(0.6 * normal.sum(), abs=1)
+    assert not (split.train & split.test).any() and not (split.train & split.val).any()
+    # the leak the paper's protocol has: one trial in train and test
+    assert set(trial[split.train]) & set(trial[split.test])
+
+
+def test_metrics_against_sklearn_and_event_level():
+    rng = np.random.default_rng(0)
+    label = (rng.random(300) < 0.2).astype(int)
+    score = rng.normal(size=300) + 1.5 * label
+    m = metrics.frame_metrics(label, score, threshold=1.0)
+    assert m.auroc == pytest.approx(roc_auc_score(label, score))
+    assert m.auprc_ap == pytest.approx(average_precision_score(label, score))
+    p, r, _ = precision_recall_curve(label, score)
+    assert m.auprc_trapezoid == pytest.approx(auc(r, p))
+    single = metrics.frame_metrics(np.zeros(5, int), np.arange(5.0), 1.0)
+    assert np.isnan(single.auroc)
+    # one trial: alarm onsets at t=-1.0 (false) and +0.2 (hit), 10 s of normal operation
+    t = np.round(np.arange(-10.0, 0.51, 0.1), 2)
+    lab = (t >= 0).astype(int)
+    alarm = np.zeros(len(t), bool)
+    alarm[(t == -1.0) | (t == -0.9)] = True
+    alarm[t >= 0.2] = True
+    (event,) = metrics.trial_events(np.full(len(t), "a"), t, lab, alarm)
+    assert event.detected and event.delay_s == pytest.approx(0.2) and event.false_alarms == 1
+    summary = metrics.event_summary([event])
+    assert summary["false_alarms_per_min"] == pytest.approx(1 / (event.normal_s / 60))
+
+
+def test_normalisation_never_sees_test_rows(tiny_table):
+    table = tiny_table
+    split = make_split(table, "trial", 0)
+    poisoned = table.select(np.ones(len(table), bool))
+    poisoned.features = {k: v.copy() for k, v in table.features.items()}
+    poisoned.features["ft"][split.test] = 1e6  # absurd values only in test rows
+    poisoned.features["mic"][split.test] = -1e6
+    detector, result, split2 = run(poisoned, TrainConfig(seed=0, **FAST), ["ft", "mic"])
+    assert (split2.test == split.test).all()
+    train = split.train
+    for modality in ("ft", "mic"):
+        lo = table.features[modality][train].reshape(train.sum(), -1).min(axis=0)
+        np.testing.assert_allclose(np.ravel(detector.scaler_min_[modality]), lo, rtol=1e-6)
+    assert np.isfinite(result.score).all()
+
+
+def test_run_scores_test_rows_and_is_seeded(tiny_table):
+    _, a, _ = run(tiny_table, TrainConfig(seed=1, **FAST), ["ft", "mic"])
+    _, b, _ = run(tiny_table, TrainConfig(seed=1, **FAST), ["ft", "mic"])
+    np.testing.assert_array_equal(a.score, b.score)
+    assert a.metrics()["n"] == len(a.score)
+    assert set(a.extra["scores"]) == {"sap", "recon"}
+    assert a.extra["training"]["n_train"] > 0
+
+
+def test_report_files(tiny_table, tmp_path):
+    results = []
+    for mods in (("ft",), ("mic",)):
+        _, res, _ = run(tiny_table, TrainConfig(seed=0, **FAST), mods)
+        results.append(res)
+    for res in results:
+        report.save_result(res, tmp_path / report.result_filename(res))
+    loaded = [report.load_result(p) for p in sorted(tmp_path.glob("*.npz"))]
+    np.testing.assert_array_equal(sorted(r.score.sum() for r in loaded), sorted(r.score.sum() for r in results))
+    paths = report.write_report(loaded, tmp_path / "rep", ["all"])
+    md = paths["md"].read_text()
+    assert "| force-torque | slipviz, split by trial |" in md and "paper (book only)" in md
+    data = json.loads(paths["json"].read_text())
+    assert {r["sensor_set"] for r in data["results"]} == {"force-torque", "microphone"}
+    for key in ("roc", "scores", "box"):
+        assert paths[key].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
