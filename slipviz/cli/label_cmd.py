@@ -216,3 +216,28 @@ def auto(
         note.print("nothing written: add --apply to store the new/update rows", markup=False, soft_wrap=True)
     if problems:
         raise typer.Exit(2)
+
+
+@label_app.command()
+def review(
+    paths: Annotated[list[Path], typer.Argument(help="Recordings (bags, authors' trial folders) or folders holding them.")],
+    model: Annotated[Optional[list[Path]], typer.Option("--model", "-m", help="Detector model(s): adds NAP lanes to each trial.")] = None,
+    connect: Annotated[Optional[str], typer.Option("--connect", help="Drive a viewer that already runs (rerun+http://HOST:PORT/proxy) instead of spawning one.")] = None,
+    no_viewer: Annotated[bool, typer.Option("--no-viewer", help="No viewer: type each drop time in seconds from the start.")] = False,
+    no_images: Annotated[bool, typer.Option("--no-images", help="Leave the camera streams out (faster to load).")] = False,
+    store: StoreOption = DEFAULT_STORE,
+) -> None:
+    """Label trials in the viewer: scrub to the moment the object leaves the gripper, press d.
+
+    Keys: d drop at the time cursor, x exclude (asks why), n / p next / previous
+    trial, u undo, q quit. From a pipe, one key or answer per line.
+    """
+    from slipviz.viz.review import review as run_review
+
+    if no_viewer and connect:
+        raise LabelError(store, "--no-viewer and --connect exclude each other", "give one of them")
+    viewer = None if no_viewer else (connect or "spawn")
+    result = run_review(paths, store, viewer=viewer, models=model or (), images=not no_images,
+                        say=lambda line: err.print(line, markup=False, soft_wrap=True))
+    out.print(f"{store}: {result.changes} change(s) in this review ({result.viewer}); `slipviz label undo` reverts the latest",
+              markup=False, soft_wrap=True)
