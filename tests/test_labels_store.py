@@ -67,7 +67,9 @@ def test_exclude_include_undo_history(store: LabelStore):
     store.set_drop("t1", drop_s=5.0, start_ns=START)
     store.exclude("t1", "toy caught in the gripper")
     assert store.get("t1").excluded and store.get("t1").drop_s == 5.0  # the drop survives exclusion
-    assert store.overrides()["t1"] == TrialLabel("t1", START + 5_000_000_000, True, "toy caught in the gripper", "manual")
+    assert store.overrides()["t1"] == TrialLabel(
+        "t1", START + 5_000_000_000, True, "toy caught in the gripper", "manual", drop_s=5.0
+    )
     store.include("t1")
     assert not store.get("t1").excluded and store.get("t1").reason == ""
     assert store.include("t1") is None  # nothing to change: not journaled
@@ -192,7 +194,8 @@ def test_torn_journal_line_is_ignored_and_cut(store: LabelStore):
 def test_overrides_resolve_seconds_with_given_starts(store: LabelStore):
     store.set_drop("s", drop_s=2.0)
     store.set_meta("m", object="book")  # facts only: no override
-    assert store.overrides() == {"s": TrialLabel("s", None, False, "", "manual")}
+    # without a start the drop stays in seconds: the dataset resolves it with the recording's start
+    assert store.overrides() == {"s": TrialLabel("s", None, False, "", "manual", drop_s=2.0)}
     assert store.overrides({"s": START})["s"].drop_ns == START + 2_000_000_000
 
 

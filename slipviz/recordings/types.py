@@ -174,10 +174,10 @@ class TrialLabel:
 
     trial_id: str
     drop_ns: int | None = None  # None: keep the detected drop time
-    drop_s: float | None = None  # seconds from the recording's start, used when drop_ns is unknown
     excluded: bool = False
     reason: str = ""
     source: str = "manual"
+    drop_s: float | None = None  # seconds from the recording's start, used when drop_ns is unknown
 
 
 @runtime_checkable
