@@ -241,3 +241,21 @@ def review(
                         say=lambda line: err.print(line, markup=False, soft_wrap=True))
     out.print(f"{store}: {result.changes} change(s) in this review ({result.viewer}); `slipviz label undo` reverts the latest",
               markup=False, soft_wrap=True)
+
+
+@label_app.command()
+def sidecar(
+    trial: Annotated[str, typer.Argument(help="Trial id, or the trial's recording (bag / trial folder).")],
+    rrd: Annotated[Path, typer.Option("--rrd", help="The trial's .rrd saved by `slipviz view --save` (left untouched).")],
+    out_path: Annotated[Path, typer.Option("--out", "-o", help="Sidecar .rrd to write: new label lanes, drop mark, events, thresholds.")],
+    model: Annotated[Optional[list[Path]], typer.Option("--model", "-m", help="Model(s) whose current threshold to draw (named as in the saved file).")] = None,
+    store: StoreOption = DEFAULT_STORE,
+) -> None:
+    """A small .rrd that updates a saved trial in the viewer: open both, `rerun SAVED.rrd SIDE.rrd`."""
+    from slipviz.viz.sidecar import trial_sidecar
+
+    result = trial_sidecar(trial, rrd, out_path, store=store if store.exists() else None, models=model or ())
+    parts = [f"{entity} {rows} rows" for entity, rows in result.lanes.items()]
+    parts += [f"{name} threshold {value:.6g} ({alarms} alarm ticks)" for name, (value, alarms) in result.thresholds.items()]
+    out.print(f"{out_path}: sidecar of recording {result.recording_id}: {', '.join(parts)}; view with `rerun {rrd} {out_path}`",
+              markup=False, soft_wrap=True)

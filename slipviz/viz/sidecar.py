@@ -283,3 +283,51 @@ def write_sidecar(
 
         release_streams()
     return result
+
+
+def trial_sidecar(
+    trial: str | Path,
+    saved_rrd: Path | str,
+    out: Path | str,
+    *,
+    store: Path | str | None = None,
+    models: Sequence[Path | str] = (),
+) -> SidecarResult:
+    """The stored label of `trial` (an id, or its recording) and the models' thresholds, as a sidecar of `saved_rrd`.
+
+    Without a label in the store (or no store) only the thresholds are written.
+    """
+    from slipviz.viz.view import load_detectors
+
+    saved = read_saved(saved_rrd)
+    meta = None
+    if Path(trial).exists():
+        from slipviz.recordings.source import open_recording
+
+        recording = open_recording(Path(trial))
+        meta = recording.meta
+        close = getattr(recording, "close", None)
+        if close is not None:
+            close()
+        trial_id = meta.trial_id
+    else:
+        trial_id = str(trial)
+    if trial_id != saved.recording_id:
+        raise SidecarError(f"{saved_rrd}: is recording {saved.recording_id!r}, not trial {trial_id!r}; "
+                           "give the .rrd saved from that trial")
+    label = None
+    who = ""
+    if store is not None:
+        from slipviz.labels.store import LabelStore
+
+        record = LabelStore(store).get(trial_id)
+        if record is not None and (record.has_drop or record.excluded):
+            start = meta.start_ns if meta is not None else (record.start_ns if record.start_ns is not None else saved.start_ns)
+            label = LaneLabel.of(start, record.to_label(start),
+                                 meta.drop_ns if meta is not None else None, meta.drop_source if meta is not None else "none")
+            who = record.who
+        elif not models:
+            raise SidecarError(f"{store}: trial {trial_id!r} has no drop time or exclusion; "
+                               "label it (`slipviz label set` / `label review`) or give --model for a threshold")
+    thresholds = {named.name: float(named.detector.threshold_) for named in load_detectors(models)}
+    return write_sidecar(saved_rrd, out, label=label, thresholds=thresholds, who=who)
