@@ -8,6 +8,7 @@ from pathlib import Path
 import slipviz
 
 LEVELS = {
+    "atomic": -1,  # file-writing primitives every layer uses
     "recordings": 0,
     "features": 1,
     "model": 2,

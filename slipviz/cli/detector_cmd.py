@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated, Optional
 
-import numpy as np
 import typer
 
-from slipviz.cli.app import app, err, out, progress_bar
+from slipviz.cli.app import app, out, progress_bar
 from slipviz.recordings.errors import SlipvizError
 
 dataset_app = typer.Typer(help="Feature datasets built from recordings (cached).", no_args_is_help=True)

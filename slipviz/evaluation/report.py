@@ -154,7 +154,7 @@ def write_report(results: Sequence[Result], out_dir: Path | str, conditions: Seq
     out.mkdir(parents=True, exist_ok=True)
     conditions = list(conditions or dict.fromkeys(r.condition for r in results))
     protocols = list(dict.fromkeys(r.protocol for r in results))
-    from slipviz.features.dataset import atomic_write_bytes
+    from slipviz.atomic import atomic_write_bytes
 
     md = "# slipviz evaluation\n\nTable II shape: rows = sensors, columns = metric x condition. " \
          "AUPRC is average precision; the authors' trapezoid AUPRC is in report.json. " \

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from slipviz.features.dataset import FeatureTable, atomic_write_bytes
+from slipviz.atomic import atomic_write_bytes
+from slipviz.features.dataset import FeatureTable
 
 
 def score_table(detector, table: FeatureTable) -> dict[str, np.ndarray]:

@@ -11,8 +11,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Mapping, Sequence
@@ -28,6 +26,7 @@ from slipviz.features.extract import (
 from slipviz.features.sync import ABNORMAL_WINDOW_NS, slip_labels
 from slipviz.recordings.errors import RecordingError, SlipvizError, warn
 from slipviz.recordings.types import TrialLabel, TrialMeta
+from slipviz.atomic import atomic_write_bytes
 
 FEATURES_VERSION = 1
 FT_MODES = ("weight", "wrench")
@@ -51,20 +50,6 @@ def recording_fingerprint(path: Path) -> str:
     return h.hexdigest()[:20]
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write to a temporary file beside `path`, fsync, then rename over it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _save_npz(path: Path, arrays: dict[str, np.ndarray], header: dict) -> None:

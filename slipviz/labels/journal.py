@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
 
-from slipviz.labels.atomic import append_durably
+from slipviz.atomic import append_durably
 from slipviz.labels.errors import LabelError
 from slipviz.labels.record import LabelRecord
 from slipviz.recordings.errors import warn

@@ -23,7 +23,7 @@ from typing import Callable, Iterator, Mapping
 
 import tomli_w
 
-from slipviz.labels.atomic import atomic_write_bytes, remove_stale_temps
+from slipviz.atomic import atomic_write_bytes, remove_stale_temps
 from slipviz.labels.errors import RECOVER_FIX, LabelError
 from slipviz.labels.journal import Change, Journal, replay
 from slipviz.labels.lock import StoreLock

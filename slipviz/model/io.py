@@ -8,8 +8,6 @@ the training summary; tensors hold every weight and statistic.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -21,26 +19,13 @@ from safetensors.numpy import save as safetensors_bytes
 from slipviz import __version__
 
 from .errors import ModelError
+from slipviz.atomic import atomic_write_bytes
 
 FORMAT_NAME = "slipviz-model"
 FORMAT_VERSION = 1
 HEADER_KEY = "slipviz"
 
 
-def atomic_write_bytes(path: Path | str, payload: bytes) -> None:
-    """Write via a temp file in the same directory, fsync, then os.replace."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(payload)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def write_model_file(path: Path | str, class_name: str, header: dict[str, Any], tensors: dict[str, np.ndarray]) -> None:

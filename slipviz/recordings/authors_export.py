@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import csv
 import io
-import os
-import tempfile
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
 from typing import Literal, Sequence
@@ -23,6 +21,7 @@ import soundfile
 
 from slipviz.recordings.errors import RecordingError
 from slipviz.recordings.types import Recording
+from slipviz.atomic import atomic_write_bytes
 
 #: 8-bit depth PNGs map 0..255 to 0..DEFAULT_DEPTH_RANGE_M metres (the reader uses the same default).
 DEFAULT_DEPTH_RANGE_M = 5.0
@@ -31,23 +30,6 @@ DATETIME_FORMAT = "%Y-%m-%d %H:%M:%S.%f"  # what str(datetime) wrote in the auth
 DEFAULT_MIC_CHUNK = 4410
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write `data` to `path` so readers see either the old file or the whole new one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 def _csv_bytes(header: Sequence[str], rows: Sequence[Sequence[object]]) -> bytes:

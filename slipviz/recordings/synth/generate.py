@@ -15,7 +15,6 @@ import itertools
 import json
 import multiprocessing
 import os
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Sequence
@@ -32,6 +31,7 @@ from slipviz.recordings.synth.scene import OBJECT_MODELS, make_motion, make_timi
 from slipviz.recordings.synth.writer import FORMATS, AtomicBag, Messages, bag_name
 from slipviz.recordings.typestore import AUDIO_DATA_STAMPED, AUDIO_INFO, TRIAL_INFO_TOPIC, TRIAL_INFO_TYPE
 from slipviz.recordings.types import CONDITIONS, OBJECTS, PATTERNS
+from slipviz.atomic import atomic_write_bytes
 
 HAND_TOPIC = HSR_TOPICS["hand_rgb"][0]
 HEAD_RGB_TOPIC = HSR_TOPICS["head_rgb"][0]
@@ -329,17 +329,7 @@ def _work(job: tuple[TrialSpec, str, str]) -> TrialResult:
 
 
 def write_json_atomic(path: Path, data: dict) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as handle:
-            json.dump(data, handle, indent=1, sort_keys=False)
-            handle.write("\n")
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(path, (json.dumps(data, indent=1, sort_keys=False) + "\n").encode())
 
 
 def generate_set(

@@ -1,4 +1,8 @@
-"""Crash-safe file replacement and appends: a reader sees the old or the new bytes, never a mix."""
+"""Crash-safe file replacement and appends: a reader sees the old or the new bytes, never a mix.
+
+The one place every layer writes files through (labels, models, caches,
+reports, bags, .rrd files); it belongs to no layer and imports nothing of slipviz.
+"""
 
 from __future__ import annotations
 
@@ -28,6 +32,7 @@ def temp_prefix(path: Path) -> str:
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write `data` to a temp file beside `path`, fsync it, os.replace it over `path`, fsync the dir."""
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{temp_prefix(path)}{os.getpid()}-{secrets.token_hex(4)}")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
     try:
@@ -68,3 +73,20 @@ def append_durably(path: Path, data: bytes) -> None:
         os.close(fd)
     if created:
         _fsync_dir(path.parent)
+
+
+def temp_beside(target: Path) -> Path:
+    """An empty temp file in the same folder as `target`, for writers that need a path (so the rename is atomic)."""
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f"{temp_prefix(target)}{os.getpid()}-{secrets.token_hex(4)}")
+    os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644))
+    return tmp
+
+
+def commit(temp: Path, target: Path) -> None:
+    """fsync a finished temp file, then replace `target` with it."""
+    with open(temp, "rb+") as fh:
+        os.fsync(fh.fileno())
+    os.replace(temp, target)
+    _fsync_dir(Path(target).parent)
