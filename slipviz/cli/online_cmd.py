@@ -1,1 +1,107 @@
-"""CLI commands (online_cmd)."""
+"""`slipviz replay`: bags through the online detector in real time, live to Rerun."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.table import Table
+
+from slipviz.cli.app import app, err, out, progress_bar
+from slipviz.recordings.errors import SlipvizError
+
+
+class ReplayOptionError(SlipvizError):
+    pass
+
+
+def _labels(path: Path | None) -> dict:
+    if path is None:
+        return {}
+    from slipviz.labels.store import LabelStore
+
+    return {tid: rec.to_label() for tid, rec in LabelStore(path).all().items() if rec.has_drop or rec.excluded}
+
+
+def _alarm_line(onset) -> str:
+    if onset.after_drop_s is None:
+        return f"{onset.trial_id}: ALARM (NAP {onset.score:.3g}), no drop known"
+    if onset.after_drop_s >= 0:
+        return f"{onset.trial_id}: ALARM {onset.after_drop_s * 1000:.0f} ms after the drop (NAP {onset.score:.3g})"
+    return f"{onset.trial_id}: false alarm {-onset.after_drop_s:.2f} s before the drop (NAP {onset.score:.3g})"
+
+
+def _ms(value: float) -> str:
+    return "-" if math.isnan(value) else f"{value:.2f}"
+
+
+@app.command("replay")
+def replay_command(
+    paths: Annotated[list[Path], typer.Argument(help="Bags (ROS 1 .bag, ROS 2 folders / .mcap / .db3) or folders of them.")],
+    model: Annotated[Path, typer.Option("--model", "-m", help="Trained detector file (slipviz detector train / slipviz demo).")],
+    speed: Annotated[float, typer.Option("--speed", help="Bag time per wall time: 1.0 is real time, 2.0 twice as fast.")] = 1.0,
+    fast: Annotated[bool, typer.Option("--as-fast-as-possible", help="No pacing: play each bag as fast as it can be read and scored.")] = False,
+    spawn: Annotated[bool, typer.Option("--spawn", help="Stream live to a native Rerun viewer (started if none runs).")] = False,
+    save: Annotated[
+        Optional[Path],
+        typer.Option("--save", help="Write .rrd: a file for one trial, else a folder with one <trial_id>.rrd each and slipviz.rbl."),
+    ] = None,
+    labels: Annotated[Optional[Path], typer.Option("--labels", help="Label store: labelled drops override the detected ones.")] = None,
+    no_images: Annotated[bool, typer.Option("--no-images", help="Leave the camera streams out of the viewer.")] = False,
+) -> None:
+    """Play bags through the online detector (no look-ahead) and stream sensors, NAP and alarms as they come."""
+    from slipviz.model.pipeline import SlipDetector
+    from slipviz.online.replay import replay
+    from slipviz.recordings.source import find_recordings
+
+    if spawn and save is not None:
+        raise ReplayOptionError("choose one output: --spawn or --save OUT, not both")
+    if not fast and not speed > 0:
+        raise ReplayOptionError(f"--speed {speed} must be above 0; use --as-fast-as-possible for no pacing")
+    detector = SlipDetector.load(model)
+    records = _labels(labels)
+    found = find_recordings(paths)
+    sink = None
+    if spawn or save is not None:
+        from slipviz.viz.live import LiveRerunSink
+
+        sink = LiveRerunSink(save=save, spawn=spawn, model_name=model.stem, images=not no_images, several=len(found) > 1)
+    with progress_bar("Replaying", len(found)) as step:
+        results = replay(
+            found or paths, detector, None if fast else speed, sink, labels=records,
+            on_alarm=lambda onset: out.print(_alarm_line(onset), markup=False, soft_wrap=True),
+            on_trial=lambda result: step(result.trial_id),
+        )
+    table = Table(title="online replay", title_justify="left")
+    for column in ("trial", "detected", "delay ms", "false alarms/min", "ticks", "stale", "latency med/p99/max ms"):
+        table.add_column(column, justify="left" if column == "trial" else "right")
+    for r in results:
+        event, lat = r.event, r.latency
+        detected = "excluded" if r.excluded else ("no drop" if r.drop_ns is None else ("yes" if event.detected else "no"))
+        table.add_row(
+            r.trial_id, detected, "-" if math.isnan(event.delay_s) else f"{event.delay_s * 1000:.0f}",
+            _ms(r.false_alarms_per_min), str(len(r.ticks)), str(r.counters.stale_ticks),
+            f"{_ms(lat['median_ms'])}/{_ms(lat['p99_ms'])}/{_ms(lat['max_ms'])}",
+        )
+    out.print(table)
+    from slipviz.online.detector import latency_percentiles
+
+    every = latency_percentiles([t.latency_ns for r in results for t in r.ticks])
+    kept = [r for r in results if not r.excluded]
+    used = [r for r in kept if r.drop_ns is not None]
+    detected = sum(r.event.detected for r in used)
+    normal_min = sum(r.event.normal_s for r in kept) / 60.0
+    alarms = sum(r.event.false_alarms for r in kept)
+    out.print(
+        f"{detected}/{len(used)} slips detected; {alarms / normal_min if normal_min else float('nan'):.2f} false alarms per minute; "
+        f"latency median {_ms(every['median_ms'])} ms, p99 {_ms(every['p99_ms'])} ms, max {_ms(every['max_ms'])} ms "
+        f"over {every['count']} ticks",
+        markup=False, soft_wrap=True,
+    )
+    if sink is not None:
+        for path in sink.files:
+            out.print(f"wrote {path}", markup=False, soft_wrap=True)
+    if sum(r.counters.backwards + r.counters.invalid for r in results):
+        err.print("some messages were dropped (stamps going back or undecodable); see the counters in the library result", markup=False)

@@ -1,0 +1,417 @@
+"""Replay bags through the online detector as if they were live.
+
+Each bag's messages come out of rosbags' AnyReader in bag-time (receive)
+order, are decoded one by one (slipviz/recordings/decoders.py, the stamp
+rule of the bag reader: header stamp, else receive time) and pushed into an
+OnlineDetector. With `speed` set, the loop sleeps so that bag time runs at
+`speed` x wall time; `speed=None` plays as fast as possible.
+
+Latency per tick is measured inside the loop: from the moment the message
+that completed the tick came out of the reader (before it was deserialised
+and decoded) to the moment its score was ready.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Protocol, Sequence
+
+import numpy as np
+
+from slipviz.evaluation.metrics import TrialEvent, trial_events
+from slipviz.features.sync import slip_labels
+from slipviz.online.detector import FEATURE_ROLES, AudioChunk, OnlineCounters, OnlineDetector, TickScore, latency_percentiles
+from slipviz.recordings import decoders as dec
+from slipviz.recordings.errors import DecodeError, SlipvizError, warn
+from slipviz.recordings.profile import HSR, TopicProfile
+from slipviz.recordings.types import TrialLabel, TrialMeta
+
+IMAGE = "sensor_msgs/msg/Image"
+#: MP3 is re-decoded from its start as bytes arrive; the newest samples wait for the next frames
+#: (a decoder's last output frames change once more data follows)
+MP3_HOLDBACK_FRAMES = 2304
+
+
+class ReplayError(SlipvizError):
+    pass
+
+
+# ---------------------------------------------------------------- audio
+
+
+class AudioStreamDecoder:
+    """Audio chunks -> float32 (n, channels) samples as they arrive (the same samples as decode_audio on all)."""
+
+    def __init__(self, fmt: dec.AudioFormat):
+        fmt.validate()
+        self.fmt = fmt
+        self._rest = b""
+        self._mp3 = bytearray()
+        self._emitted = 0
+        self._first_ns: int | None = None
+
+    def feed(self, chunk: bytes, stamp_ns: int) -> tuple[int, np.ndarray]:
+        """(stamp of the first sample returned, samples); samples may be empty.
+
+        PCM keeps the chunk's stamp. MP3 output does not line up with chunks:
+        its samples are stamped from the first chunk's stamp and their position,
+        the offline reader's convention.
+        """
+        if self._first_ns is None:
+            self._first_ns = int(stamp_ns)
+        if self.fmt.coding_format == "mp3":
+            self._mp3 += chunk
+            start = self._emitted
+            return self._stamp_of(start), self._mp3_samples(final=False)
+        data = self._rest + chunk
+        usable = len(data) - len(data) % self.fmt.frame_bytes
+        self._rest = data[usable:]
+        if usable == 0:
+            return int(stamp_ns), np.zeros((0, self.fmt.channels), np.float32)
+        return int(stamp_ns), dec.decode_audio([data[:usable]], self.fmt)
+
+    def finish(self) -> tuple[int, np.ndarray]:
+        start = self._emitted
+        if self.fmt.coding_format == "mp3" and self._mp3:
+            return self._stamp_of(start), self._mp3_samples(final=True)
+        return self._stamp_of(start), np.zeros((0, self.fmt.channels), np.float32)
+
+    def _stamp_of(self, position: int) -> int:
+        return (self._first_ns or 0) + int(round(position * 1e9 / self.fmt.sample_rate))
+
+    def _mp3_samples(self, final: bool) -> np.ndarray:
+        try:
+            samples = dec.decode_audio([bytes(self._mp3)], self.fmt)
+        except DecodeError:
+            return np.zeros((0, self.fmt.channels), np.float32)  # too few bytes for a frame yet
+        upto = len(samples) if final else max(self._emitted, len(samples) - MP3_HOLDBACK_FRAMES)
+        out = samples[self._emitted : upto]
+        self._emitted = upto
+        return out
+
+
+# ---------------------------------------------------------------- results
+
+
+@dataclass(frozen=True)
+class AlarmOnset:
+    trial_id: str
+    stamp_ns: int
+    score: float
+    after_drop_s: float | None  # negative: before the drop (a false alarm); None: no drop known
+
+
+@dataclass
+class TrialReplay:
+    """One trial played through the online detector."""
+
+    trial_id: str
+    path: str
+    meta: TrialMeta
+    drop_ns: int | None
+    drop_source: str
+    excluded: bool
+    modalities: tuple[str, ...]
+    threshold: float
+    ticks: list[TickScore] = field(default_factory=list)
+    onsets: list[AlarmOnset] = field(default_factory=list)
+    counters: OnlineCounters = field(default_factory=OnlineCounters)
+    messages: int = 0
+    wall_s: float = 0.0
+    bag_s: float = 0.0
+    speed: float | None = None
+
+    @property
+    def stamps_ns(self) -> np.ndarray:
+        return np.array([t.stamp_ns for t in self.ticks], np.int64)
+
+    @property
+    def scores(self) -> np.ndarray:
+        return np.array([t.score for t in self.ticks], np.float64)
+
+    @property
+    def alarms(self) -> np.ndarray:
+        return np.array([t.alarm for t in self.ticks], bool)
+
+    @property
+    def stale(self) -> np.ndarray:
+        """bool (n, len(modalities))."""
+        return np.array([[t.stale[m] for m in self.modalities] for t in self.ticks], bool).reshape(-1, len(self.modalities))
+
+    @property
+    def latency(self) -> dict[str, float]:
+        return latency_percentiles([t.latency_ns for t in self.ticks])
+
+    @property
+    def event(self) -> TrialEvent:
+        stamps = self.stamps_ns
+        t_drop = (stamps - self.drop_ns) / 1e9 if self.drop_ns is not None else np.full(len(stamps), np.nan)
+        label = slip_labels(stamps, self.drop_ns)
+        return trial_events(np.full(len(stamps), self.trial_id), t_drop, label, self.alarms)[0]
+
+    @property
+    def false_alarms_per_min(self) -> float:
+        event = self.event
+        return event.false_alarms / (event.normal_s / 60.0) if event.normal_s > 0 else math.nan
+
+
+class ReplaySink(Protocol):
+    """Where a replay streams to (the live Rerun logger implements it)."""
+
+    def begin(self, recording, replay: TrialReplay) -> None: ...
+
+    def message(self, role: str, stamp_ns: int, data: Any, jpeg: bytes | None) -> None: ...
+
+    def tick(self, tick: TickScore) -> None: ...
+
+    def alarm(self, onset: AlarmOnset) -> None: ...
+
+    def end(self, replay: TrialReplay) -> None: ...
+
+
+# ---------------------------------------------------------------- decoding
+
+
+def _decode(role: str, msg):
+    """(data, jpeg bytes or None) of one message; DecodeError when it cannot be used."""
+    if role == "wrench":
+        return dec.decode_wrench(msg), None
+    if hasattr(msg, "encoding"):  # sensor_msgs/Image
+        image, encoding = dec.decode_image(msg)
+        if (encoding in dec.DEPTH_ENCODINGS) != (role == "head_depth"):
+            raise DecodeError(f"role {role} got a {encoding} image")
+        return image, None
+    if role == "head_depth":
+        return dec.decode_compressed_depth(msg)[0], None
+    image, _, jpeg = dec.decode_compressed_image(msg)
+    return image, jpeg
+
+
+def _audio_format(recording) -> dec.AudioFormat | None:
+    if not recording.has("audio"):
+        return None
+    fmt = recording.audio_format()
+    if fmt is None:
+        # the bag reader's own guess, so online and offline decode the same samples
+        from slipviz.recordings.bag import _sniff_audio_format
+
+        fmt = _sniff_audio_format(recording._require("audio").payloads)
+    return fmt
+
+
+def effective_drop(meta: TrialMeta, label: TrialLabel | None) -> tuple[int | None, str]:
+    """A label's drop (ns, or seconds from the start) overrides the detected one."""
+    if label is not None and label.drop_ns is not None:
+        return int(label.drop_ns), label.source or "manual"
+    if label is not None and label.drop_s is not None:
+        return meta.start_ns + int(round(label.drop_s * 1e9)), label.source or "manual"
+    return meta.drop_ns, meta.drop_source
+
+
+# ---------------------------------------------------------------- the loop
+
+
+def replay_recording(
+    path: Path | str,
+    detector,
+    *,
+    speed: float | None = None,
+    sink: ReplaySink | None = None,
+    label: TrialLabel | None = None,
+    labels: Mapping[str, TrialLabel] | None = None,
+    profile: TopicProfile = HSR,
+    on_alarm: Callable[[AlarmOnset], None] | None = None,
+    keep_features: bool = False,
+    **online_options,
+) -> TrialReplay:
+    """Play one bag through a fresh OnlineDetector; see the module doc.
+
+    `label` (or the entry of `labels` for the bag's trial id) overrides the detected drop.
+    """
+    from slipviz.recordings.bag import BagRecording
+
+    if speed is not None and not speed > 0:
+        raise ReplayError(f"speed {speed} must be above 0 (or None: as fast as possible)")
+    recording = BagRecording(path, profile)
+    try:
+        meta = recording.meta
+        if label is None and labels:
+            label = labels.get(meta.trial_id)
+        drop_ns, drop_source = effective_drop(meta, label)
+        present = [r for r in FEATURE_ROLES if recording.has(r)]
+        online = OnlineDetector(detector, start_roles=present, keep_features=keep_features, **online_options)
+        missing = [r for r in online.used_roles if r not in present]
+        if missing:
+            warn(path, f"trial {meta.trial_id} has no {', '.join(missing)} stream", "those modalities stay stale (zeros) in the replay")
+        result = TrialReplay(
+            trial_id=meta.trial_id, path=str(path), meta=meta, drop_ns=drop_ns, drop_source=drop_source,
+            excluded=bool(label is not None and label.excluded), modalities=online.modalities,
+            threshold=online.threshold, speed=speed,
+        )
+        fmt = _audio_format(recording)
+        audio = AudioStreamDecoder(fmt) if fmt is not None else None
+        decode_roles = set(present) if sink is not None else set(online.used_roles)
+        if sink is not None:
+            sink.begin(recording, result)
+        try:
+            _play(recording, online=online, result=result, sink=sink, speed=speed,
+                  present=present, audio=audio, decode_roles=decode_roles, drop_ns=drop_ns, on_alarm=on_alarm)
+        except BaseException:
+            abort = getattr(sink, "abort", None)
+            if abort is not None:
+                abort()
+            raise
+        result.counters = online.counters
+        if sink is not None:
+            sink.end(result)
+        return result
+    finally:
+        recording.close()
+
+
+def _play(recording, *, online, result, sink, speed, present, audio, decode_roles, drop_ns, on_alarm) -> None:
+    """The timed loop: read, pace, decode, push, collect."""
+    meta = recording.meta
+    previous_alarm = False
+
+    def take(ticks: list[TickScore]) -> None:
+        nonlocal previous_alarm
+        for tick in ticks:
+            result.ticks.append(tick)
+            if sink is not None:
+                sink.tick(tick)
+            if tick.alarm and not previous_alarm:
+                after = (tick.stamp_ns - drop_ns) / 1e9 if drop_ns is not None else None
+                onset = AlarmOnset(meta.trial_id, tick.stamp_ns, tick.score, after)
+                result.onsets.append(onset)
+                if sink is not None:
+                    sink.alarm(onset)
+                if on_alarm is not None:
+                    on_alarm(onset)
+            previous_alarm = tick.alarm
+
+    wall0 = time.perf_counter()
+
+    def pace(bag_time: int, bag0: int) -> int:
+        if speed is not None:
+            ahead = (bag_time - bag0) / 1e9 / speed - (time.perf_counter() - wall0)
+            if ahead > 0:
+                time.sleep(ahead)
+        return time.perf_counter_ns()
+
+    first = last = None
+    for message in decoded_messages(recording, present, audio, decode_roles, pace):
+        first = message.bag_ns if first is None else first
+        last = message.bag_ns
+        result.messages += 1
+        if message.data is None and message.role == "audio" and message.empty:
+            continue  # a partial PCM frame or MP3 held back: nothing new to hear yet
+        if sink is not None and message.data is not None:
+            sink.message(message.role, message.stamp_ns, message.data, message.jpeg)
+        take(online.push(message.role, message.stamp_ns, message.data, message.arrival_ns))
+    if audio is not None:
+        tail_stamp, tail = audio.finish()
+        if len(tail):
+            take(online.push("audio", tail_stamp, AudioChunk(tail, audio.fmt.sample_rate)))
+    take(online.flush())
+    result.wall_s = time.perf_counter() - wall0
+    result.bag_s = (last - first) / 1e9 if last is not None else 0.0
+
+
+@dataclass(frozen=True)
+class DecodedMessage:
+    role: str
+    stamp_ns: int  # header stamp, else receive time (the bag reader's rule)
+    bag_ns: int  # receive time
+    arrival_ns: int  # perf_counter_ns when it came out of the reader, before decoding
+    data: Any  # decoded payload; None when it could not be decoded (or was not asked for)
+    jpeg: bytes | None = None
+    empty: bool = False  # audio that decoded to no new samples yet
+
+
+def decoded_messages(recording, roles: Sequence[str], audio: AudioStreamDecoder | None = None,
+                     decode_roles: set[str] | None = None, pace: Callable[[int, int], int] | None = None):
+    """The recording's messages of `roles` in bag-time order, decoded one by one.
+
+    `pace(bag_ns, first_bag_ns)` runs before each message is decoded (sleep there
+    to replay in real time) and returns its arrival time (perf_counter_ns).
+    """
+    from slipviz.recordings.bag import open_reader
+
+    decode_roles = set(roles) if decode_roles is None else decode_roles
+    reader = open_reader(recording.paths)
+    try:
+        wanted = {(recording.streams[r].topic, recording.streams[r].msgtype): r for r in roles}
+        conns = [c for c in reader.connections if (c.topic, c.msgtype) in wanted]
+        role_of = {id(c): wanted[(c.topic, c.msgtype)] for c in conns}
+        bag0 = None
+        for conn, bag_time, raw in reader.messages(connections=conns):
+            bag0 = bag_time if bag0 is None else bag0
+            arrival = pace(bag_time, bag0) if pace is not None else time.perf_counter_ns()
+            role = role_of[id(conn)]
+            data = jpeg = None
+            empty = False
+            stamp = int(bag_time)
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+                stamp = dec.header_stamp_ns(msg) or stamp
+                if role == "audio" and audio is not None:
+                    stamp, samples = audio.feed(dec.audio_data_bytes(msg), stamp)
+                    empty = len(samples) == 0
+                    data = None if empty else AudioChunk(samples, audio.fmt.sample_rate)
+                elif role in decode_roles:
+                    data, jpeg = _decode(role, msg)
+            except Exception:  # an undecodable message: the detector counts and skips it
+                data = None
+            yield DecodedMessage(role, int(stamp), int(bag_time), int(arrival), data, jpeg, empty)
+    finally:
+        reader.close()
+
+
+def replay(
+    paths: Sequence[Path | str],
+    model,
+    speed: float | None = 1.0,
+    sink: ReplaySink | None = None,
+    *,
+    labels: Mapping[str, TrialLabel] | None = None,
+    profile: TopicProfile = HSR,
+    on_alarm: Callable[[AlarmOnset], None] | None = None,
+    on_trial: Callable[[TrialReplay], None] | None = None,
+    **online_options,
+) -> list[TrialReplay]:
+    """Replay every bag under `paths` (folders expand) through the detector `model` (a SlipDetector or its file).
+
+    A bag that cannot be opened is skipped with a warning when there are others.
+    """
+    from slipviz.recordings.source import find_recordings, is_authors_trial
+
+    detector = model
+    if isinstance(model, (str, Path)):
+        from slipviz.model.pipeline import SlipDetector
+
+        detector = SlipDetector.load(model)
+    found = [p for p in find_recordings(paths) if not is_authors_trial(p)]
+    if not found:
+        raise ReplayError(f"no bag found under {', '.join(str(p) for p in paths)}; pass ROS 1 / ROS 2 bags or folders of them")
+    labels = labels or {}
+    results: list[TrialReplay] = []
+    for path in found:
+        try:
+            result = replay_recording(path, detector, speed=speed, sink=sink, labels=labels, profile=profile,
+                                      on_alarm=on_alarm, **online_options)
+        except SlipvizError as exc:
+            if len(found) == 1:
+                raise
+            warn(path, f"not replayed ({exc})", "the other trials are replayed")
+            continue
+        results.append(result)
+        if on_trial is not None:
+            on_trial(result)
+    if not results:
+        raise ReplayError(f"none of the {len(found)} bags could be replayed; see the warnings above")
+    return results

@@ -1,0 +1,184 @@
+"""Stream an online replay to Rerun as it plays: sensors, NAP, threshold and alarms tick by tick.
+
+One recording stream per trial (application "slipviz", recording id = trial
+id), the entity paths and the blueprint of the offline view, so a live trial
+and its offline review look alike and merge in the viewer. Every message is
+logged at its own stamp (`set_time` per message, on ros_time and drop_time);
+scores as they are computed. Sinks: a native viewer (`spawn`) or .rrd files
+(`save`: a file for one trial, a folder with one <trial_id>.rrd each and the
+shared slipviz.rbl for several), written atomically.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rerun as rr
+
+from slipviz.online.detector import AudioChunk, TickScore
+from slipviz.online.replay import AlarmOnset, TrialReplay
+from slipviz.recordings.errors import SlipvizError
+from slipviz.recordings.types import TrialLabel
+from slipviz.viz import entities as E
+from slipviz.viz.blueprint import review_blueprint
+from slipviz.viz.log import (
+    LogSummary,
+    ScoreTrack,
+    TrialClock,
+    _log_labels,
+    _log_styles,
+)
+from slipviz.viz.rrdfile import commit, temp_beside
+from slipviz.viz.view import BLUEPRINT_FILE, new_stream, release_streams, save_blueprint
+
+
+class LiveError(SlipvizError):
+    pass
+
+
+class LiveRerunSink:
+    """A ReplaySink (slipviz.online.replay) that logs each trial to Rerun while it plays."""
+
+    def __init__(
+        self,
+        *,
+        save: Path | str | None = None,
+        spawn: bool = False,
+        model_name: str = "online",
+        images: bool = True,
+        several: bool = False,
+    ):
+        if (save is not None) == bool(spawn):
+            raise LiveError("choose one output for the live view: --save OUT or --spawn")
+        self.save = Path(save) if save is not None else None
+        self.spawn = spawn
+        self.model_name = E.safe_name(model_name)
+        self.images = images
+        self.blueprint = review_blueprint(timeline=E.ROS_TIME)
+        self.folder = self.save is not None and (self.save.suffix != ".rrd")
+        if self.save is not None and self.save.suffix == ".rrd" and several:
+            raise LiveError(f"{self.save}: several trials do not fit one .rrd file; give a folder for --save (one <trial_id>.rrd each)")
+        if self.save is not None and self.folder and self.save.exists() and not self.save.is_dir():
+            raise LiveError(f"{self.save}: exists and is not a folder; give a folder or a new path for --save")
+        self.files: list[Path] = []
+        self._rec: rr.RecordingStream | None = None
+        self._temp: Path | None = None
+        self._target: Path | None = None
+        self._clock: TrialClock | None = None
+        self._force0: np.ndarray | None = None
+        self._stale: tuple[str, ...] = ()
+        self._trials = 0
+        if self.folder:
+            self.save.mkdir(parents=True, exist_ok=True)
+            self.files.append(save_blueprint(self.blueprint, self.save / BLUEPRINT_FILE))
+
+    # ------------------------------------------------------------ ReplaySink
+
+    def begin(self, recording, replay: TrialReplay) -> None:
+        meta = recording.meta
+        rec = new_stream(meta.trial_id)
+        if self.save is not None:
+            self._target = self.save / f"{E.safe_name(meta.trial_id)}.rrd" if self.folder else self.save
+            self._temp = temp_beside(self._target)
+            rec.save(self._temp, default_blueprint=None if self.folder else self.blueprint)
+        else:
+            rec.spawn(default_blueprint=self.blueprint if self._trials == 0 else None)  # the viewer keeps it
+        self._rec = rec
+        self._trials += 1
+        self._clock = TrialClock(replay.drop_ns if replay.drop_ns is not None else meta.start_ns)
+        self._force0 = None
+        self._stale = ()
+        self._threshold = float(replay.threshold)
+        parts = [meta.trial_id] + [p for p in (meta.object, meta.pattern, meta.condition) if p]
+        rec.send_recording_name(" · ".join(parts) + " (online)")
+        rec.send_recording_start_time_nanos(int(meta.start_ns))
+        _log_styles(rec, [ScoreTrack(self.model_name, np.zeros(0, np.int64), np.zeros(0), replay.threshold)])
+        label = None
+        if replay.excluded or replay.drop_source in ("manual",):
+            label = TrialLabel(meta.trial_id, drop_ns=replay.drop_ns, excluded=replay.excluded, source=replay.drop_source)
+        events: list[tuple[int, str, str]] = []
+        _log_labels(rec, recording, self._clock, LogSummary(meta.trial_id, replay.drop_ns), replay.drop_ns,
+                    replay.drop_source, label, events)
+        for stamp, level, text in events:
+            self._event(stamp, level, text)
+
+    def message(self, role: str, stamp_ns: int, data: Any, jpeg: bytes | None) -> None:
+        rec, clock = self._rec, self._clock
+        clock.set(rec, stamp_ns)
+        if role in E.IMAGE_ENTITIES:
+            if not self.images:
+                return
+            entity = E.IMAGE_ENTITIES[role]
+            if jpeg is not None:  # pass the JPEG through: by far the cheapest
+                rec.log(entity, rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
+            elif role == "head_depth":
+                rec.log(entity, rr.DepthImage(np.nan_to_num(np.asarray(data, np.float32), nan=0.0), meter=1.0))
+            else:
+                rec.log(entity, rr.Image(data, color_model="RGB"))
+        elif role == "wrench":
+            values = np.asarray(data, np.float64)
+            if self._force0 is None:
+                self._force0 = values[:3].copy()
+            rec.log(E.FORCE, rr.Scalars(values[:3]))
+            rec.log(E.TORQUE, rr.Scalars(values[3:]))
+            rec.log(E.WEIGHT, rr.Scalars([np.linalg.norm(values[:3] - self._force0) * 1000.0 / 9.81]))
+        elif role == "audio" and isinstance(data, AudioChunk) and len(data.samples):
+            power = float(np.mean(np.asarray(data.samples, np.float64) ** 2))
+            rec.log(E.MIC_LEVEL, rr.Scalars([10 * np.log10(max(power, 1e-10))]))
+
+    def tick(self, tick: TickScore) -> None:
+        rec = self._rec
+        self._clock.set(rec, tick.stamp_ns)
+        rec.log(E.detector_entity(self.model_name, "nap"), rr.Scalars([tick.score]))
+        rec.log(E.detector_entity(self.model_name, "threshold"), rr.Scalars([self._threshold]))
+        if tick.alarm:
+            rec.log(E.detector_entity(self.model_name, "alarm"), rr.Scalars([tick.score]))
+        stale = tuple(m for m, s in tick.stale.items() if s)
+        if stale != self._stale:  # log changes only: a stalled camera is one line, not one per tick
+            text = f"stale: {', '.join(stale)}" if stale else "all modalities fresh again"
+            self._event(tick.stamp_ns, "WARN" if stale else "INFO", text)
+            self._stale = stale
+
+    def alarm(self, onset: AlarmOnset) -> None:
+        if onset.after_drop_s is None:
+            text = f"{self.model_name}: alarm (no drop known)"
+        elif onset.after_drop_s >= 0:
+            text = f"{self.model_name}: alarm {onset.after_drop_s * 1000:.0f} ms after the drop"
+        else:
+            text = f"{self.model_name}: false alarm {-onset.after_drop_s:.2f} s before the drop"
+        self._event(onset.stamp_ns, "WARN" if onset.after_drop_s is None or onset.after_drop_s < 0 else "INFO", text)
+
+    def end(self, replay: TrialReplay) -> None:
+        rec = self._rec
+        lat = replay.latency
+        stamp = int(replay.ticks[-1].stamp_ns) if replay.ticks else int(replay.meta.end_ns)
+        self._event(stamp, "INFO", f"online latency median {lat['median_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms, "
+                                   f"max {lat['max_ms']:.2f} ms over {lat['count']} ticks")
+        try:
+            rec.flush()
+            rec.disconnect()
+            if self._temp is not None:
+                commit(self._temp, self._target)
+                self.files.append(self._target)
+        finally:
+            self._rec = None
+            self._temp = None
+            del rec
+            release_streams()
+
+    def abort(self) -> None:
+        """Drop a trial that failed part-way: its temp file is removed."""
+        if self._rec is not None:
+            self._rec.disconnect()
+            self._rec = None
+        if self._temp is not None:
+            self._temp.unlink(missing_ok=True)
+            self._temp = None
+
+    # ------------------------------------------------------------ helpers
+
+    def _event(self, stamp_ns: int, level: str, text: str) -> None:
+        self._clock.set(self._rec, stamp_ns)
+        self._rec.log(E.EVENTS, rr.TextLog(text, level=level))
