@@ -49,17 +49,13 @@ def run(argv: list[str] | None = None) -> int:
         return 130
     except SystemExit as exc:  # typer.Exit inside commands
         return int(exc.code or 0)
-    except Exception as exc:  # click usage errors and the like
-        import click
-
-        # typer >= 0.29 raises its vendored click's exceptions (typer._click), not click's
-        if isinstance(exc, click.exceptions.ClickException) or (
-            callable(getattr(exc, "show", None)) and isinstance(getattr(exc, "exit_code", None), int)
-        ):
+    except typer.Abort:
+        return 1
+    except Exception as exc:  # usage errors (bad option values, unknown commands)
+        # typer >= 0.29 raises its vendored click's exceptions; plain click may be absent
+        if callable(getattr(exc, "show", None)) and isinstance(getattr(exc, "exit_code", None), int):
             exc.show()
             return exc.exit_code
-        if isinstance(exc, (click.exceptions.Abort, typer.Abort)):
-            return 1
         raise
     return code if isinstance(code, int) else 0  # typer.Exit(n) comes back as a return value here
 
