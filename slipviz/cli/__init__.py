@@ -10,6 +10,7 @@ from slipviz.cli import (  # noqa: F401,E402
     online_cmd,
     recordings_cmd,
     synth_cmd,
+    threshold_cmd,
     view_cmd,
 )
 

@@ -1,0 +1,313 @@
+"""Threshold analysis: what a detector's alarm threshold costs and buys, and choosing a new one.
+
+Rows (explicit, because the answer depends on them):
+
+- the split is the training split again: `make_split(table, protocol, seed)`
+  with the model's seed (stored in its parameters) and the protocol given,
+  default "trial" (the model file does not record it);
+- **tuning rows** = the validation split: its normal rows, plus, with the
+  trial split, the labelled slip rows of the validation trials (the trial
+  split keeps slip rows out of every mask, so they belong to no fit). The
+  paper's per-sample split puts every slip row in test, so there validation
+  has normal rows only: quantile and false-positive-rate choices still work,
+  precision / recall / F1 / delay of the candidates cannot be known, and
+  best-F1 tuning is refused;
+- **test rows** = the test split, used only to report the chosen threshold,
+  never to choose it.
+
+Candidates: quantiles 0.5 .. 0.999 of the validation normal scores, the
+model's current threshold and the chosen one, each with frame precision,
+recall and F1, false alarms per minute of normal operation and the median
+detection delay (slipviz.evaluation.metrics: event level per trial).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from slipviz.evaluation.metrics import event_summary, trial_events
+from slipviz.evaluation.split import PROTOCOLS, Split, make_split
+from slipviz.features.dataset import FeatureTable, atomic_write_bytes
+from slipviz.recordings.errors import SlipvizError
+
+QUANTILES: tuple[float, ...] = (0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.975, 0.99, 0.995, 0.999)
+METHODS = ("quantile", "fpr", "best_f1")
+CURVE_POINTS = 80
+
+
+class ThresholdError(SlipvizError):
+    """A threshold request that cannot be answered (bad quantile, no slip rows, no threshold)."""
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One threshold and what it gives on one set of rows."""
+
+    threshold: float
+    quantile: float  # fraction of the validation normal scores at or below it
+    name: str  # "q0.9", "current", "chosen", "test"
+    precision: float
+    recall: float
+    f1: float
+    frame_fpr: float  # normal rows over the threshold
+    false_alarms_per_min: float
+    delay_median_s: float
+    detected: int
+    trials: int  # trials with slip rows
+
+
+@dataclass(frozen=True)
+class Rows:
+    """Which rows a set of numbers came from."""
+
+    name: str
+    normal: int
+    slip: int
+    trials: int
+    description: str
+
+
+@dataclass
+class ThresholdAnalysis:
+    method: str  # how the chosen threshold was picked, in words
+    split: str  # e.g. "trial split, seed 0"
+    current: Candidate
+    chosen: Candidate
+    candidates: list[Candidate]  # sorted by threshold
+    curve: list[Candidate]  # a dense sweep, for the plot
+    tuning: Rows
+    test: Candidate | None = None  # the chosen threshold on the test rows
+    test_current: Candidate | None = None
+    test_rows: Rows | None = None
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def source(self) -> str:
+        """What `SlipDetector.set_threshold` records as the new threshold's origin."""
+        return f"slipviz threshold: {self.method} ({self.split})"
+
+
+# ---------------------------------------------------------------- rows
+
+
+@dataclass(frozen=True)
+class _Scored:
+    score: np.ndarray
+    label: np.ndarray
+    trial_id: np.ndarray
+    t_drop_s: np.ndarray
+
+    def select(self, mask: np.ndarray) -> "_Scored":
+        return _Scored(self.score[mask], self.label[mask], self.trial_id[mask], self.t_drop_s[mask])
+
+
+def tuning_and_test_masks(table: FeatureTable, split: Split) -> tuple[np.ndarray, np.ndarray]:
+    """(tuning, test) row masks; see the module doc. Rows stay in table order (time order per trial)."""
+    val_trials = np.unique(table.trial_id[split.val])
+    slip_of_val_trials = (table.label == 1) & np.isin(table.trial_id, val_trials) & ~split.test & ~split.train
+    return split.val | slip_of_val_trials, split.test.copy()
+
+
+def _rows(name: str, scored: _Scored, description: str) -> Rows:
+    return Rows(name, int((scored.label == 0).sum()), int((scored.label == 1).sum()),
+                len(np.unique(scored.trial_id)), description)
+
+
+# ---------------------------------------------------------------- metrics
+
+
+def evaluate(scored: _Scored, threshold: float, normal_scores: np.ndarray, name: str, events: bool = True) -> Candidate:
+    """Frame and event metrics of one threshold on some rows (alarm = score > threshold)."""
+    alarm = scored.score > threshold
+    slip = scored.label == 1
+    tp = int((alarm & slip).sum())
+    fp = int((alarm & ~slip).sum())
+    fn = int((~alarm & slip).sum())
+    nan = float("nan")
+    precision = tp / (tp + fp) if tp + fp else 0.0
+    recall = tp / (tp + fn) if tp + fn else nan
+    f1 = 2 * tp / (2 * tp + fp + fn) if slip.any() else nan
+    n_normal = int((~slip).sum())
+    fa_min = delay = nan
+    detected = trials = 0
+    if events:
+        summary = event_summary(trial_events(scored.trial_id, scored.t_drop_s, scored.label, alarm))
+        fa_min, delay = summary["false_alarms_per_min"], summary["delay_median_s"]
+        detected, trials = summary["detected"], summary["trials"]
+    quantile = float(np.mean(normal_scores <= threshold)) if len(normal_scores) else nan
+    return Candidate(
+        threshold=float(threshold), quantile=quantile, name=name,
+        precision=float(precision) if slip.any() else nan, recall=float(recall), f1=float(f1),
+        frame_fpr=fp / n_normal if n_normal else nan,
+        false_alarms_per_min=float(fa_min), delay_median_s=float(delay), detected=int(detected), trials=int(trials),
+    )
+
+
+def best_f1_threshold(score: np.ndarray, label: np.ndarray) -> float:
+    """The threshold with the highest frame F1 (alarm = score > threshold); ties go to the higher one."""
+    slip = np.sort(score[label == 1])
+    normal = np.sort(score[label == 0])
+    values = np.unique(score)
+    # every distinct score, and just below the lowest (everything alarms)
+    thresholds = np.concatenate([[np.nextafter(values[0], -np.inf)], values])
+    tp = len(slip) - np.searchsorted(slip, thresholds, side="right")
+    fp = len(normal) - np.searchsorted(normal, thresholds, side="right")
+    fn = len(slip) - tp
+    f1 = 2 * tp / np.maximum(2 * tp + fp + fn, 1)
+    best = np.flatnonzero(f1 == f1.max())[-1]
+    return float(thresholds[best])
+
+
+def fpr_threshold(normal_scores: np.ndarray, fpr: float) -> float:
+    """The lowest threshold with at most `fpr` of the normal scores above it (an interpolated quantile can exceed it)."""
+    ordered = np.sort(normal_scores)
+    allowed = int(math.floor(fpr * len(ordered) + 1e-9))
+    return float(ordered[len(ordered) - allowed - 1])
+
+
+# ---------------------------------------------------------------- the analysis
+
+
+def model_split(table: FeatureTable, detector, protocol: str | None = None, seed: int | None = None) -> tuple[Split, list[str]]:
+    """The training split again: the model's seed, the given protocol (default trial)."""
+    notes = []
+    protocol = protocol or "trial"
+    if protocol not in PROTOCOLS:
+        raise ThresholdError(f"unknown split protocol {protocol!r}; use one of {', '.join(PROTOCOLS)}")
+    seed = int(getattr(detector, "seed", 0) if seed is None else seed)
+    split = make_split(table, protocol, seed)
+    n_val = getattr(getattr(detector, "detector_", None), "n_val_", None)
+    if n_val is not None and int(split.val.sum()) != int(n_val):
+        notes.append(
+            f"the {protocol} split with seed {seed} has {int(split.val.sum())} validation rows but the model was "
+            f"validated on {n_val}: it was trained on another dataset, split or condition (pass --protocol, --seed, --condition)"
+        )
+    return split, notes
+
+
+def analyse(
+    detector,
+    table: FeatureTable,
+    *,
+    quantile: float | None = None,
+    fpr: float | None = None,
+    best_f1_on: str | None = None,
+    protocol: str | None = None,
+    seed: int | None = None,
+    condition: str | None = None,
+    quantiles: Sequence[float] = QUANTILES,
+) -> ThresholdAnalysis:
+    """Candidates and one chosen threshold; exactly one of quantile / fpr / best_f1_on picks it."""
+    chosen_by = [name for name, value in (("--quantile", quantile), ("--fpr", fpr), ("--best-f1-on", best_f1_on)) if value is not None]
+    if len(chosen_by) != 1:
+        raise ThresholdError("choose the threshold one way: --quantile Q, --fpr F or --best-f1-on validation")
+    if quantile is not None and not (0.0 < quantile < 1.0):
+        raise ThresholdError(f"quantile {quantile} must lie strictly between 0 and 1 (0.9 is the paper's)")
+    if fpr is not None and not (0.0 < fpr < 1.0):
+        raise ThresholdError(f"false-positive rate {fpr} must lie strictly between 0 and 1 (e.g. 0.05)")
+    if best_f1_on is not None and best_f1_on != "validation":
+        raise ThresholdError(f"--best-f1-on {best_f1_on!r}: only 'validation' is allowed (tuning on test rows would "
+                             "make the reported test metrics optimistic)")
+    current = float(getattr(detector, "threshold_", float("nan")))
+    if not math.isfinite(current):
+        raise ThresholdError("the model has no threshold; train it with `slipviz train` (it sets one) first")
+    if condition not in (None, "all"):
+        table = table.select(table.condition == condition)
+        if len(table) == 0:
+            raise ThresholdError(f"no rows of condition {condition!r} in this dataset")
+    split, warnings = model_split(table, detector, protocol, seed)
+    sub = table.with_modalities(detector.modalities)
+    tuning_mask, test_mask = tuning_and_test_masks(sub, split)
+    if not tuning_mask.any() or not split.val.any():
+        raise ThresholdError("the split leaves no validation rows in this dataset; add trials or check --protocol")
+    rows = tuning_mask | test_mask
+    scores = np.full(len(sub), np.nan)
+    scores[rows] = detector.score_samples({m: v[rows] for m, v in sub.features.items()})
+    scored = _Scored(scores, sub.label, sub.trial_id, sub.t_drop_s)
+    tuning = scored.select(tuning_mask)
+    normal = np.sort(tuning.score[tuning.label == 0])
+    whole_trials = split.protocol == "trial"
+    if not whole_trials:
+        warnings.append("the paper split scatters each trial's rows over train, validation and test: "
+                        "event metrics (false alarms per minute, delay) are left out")
+
+    if quantile is not None:
+        value, method = float(np.quantile(normal, quantile)), f"quantile {quantile:g} of the validation normal scores"
+    elif fpr is not None:
+        value, method = fpr_threshold(normal, fpr), f"frame false-positive rate <= {fpr:g} on validation normal rows"
+    else:
+        if not (tuning.label == 1).any():
+            raise ThresholdError(f"the {split.protocol} split has no slip rows in validation (the paper split puts them all "
+                                 "in test); use --quantile or --fpr, or the trial split")
+        value, method = best_f1_threshold(tuning.score, tuning.label), "best frame F1 on the validation rows"
+
+    def at(threshold: float, name: str, on: _Scored = tuning) -> Candidate:
+        return evaluate(on, threshold, normal, name, events=whole_trials)
+
+    candidates = [at(float(np.quantile(normal, q)), f"q{q:g}") for q in quantiles]
+    candidates += [at(current, "current"), at(value, "chosen")]
+    candidates.sort(key=lambda c: (c.threshold, c.name))
+    sweep = np.unique(np.quantile(normal, np.linspace(min(quantiles), max(quantiles), CURVE_POINTS)))
+    curve = [at(float(t), "curve") for t in np.union1d(sweep, [value, current])]
+    description = "validation normal rows" + (" + the slip rows of the validation trials" if (tuning.label == 1).any() else
+                                              " only (no slip rows: precision, recall and F1 unknown)")
+    analysis = ThresholdAnalysis(
+        method=method, split=f"{split.protocol} split, seed {split.seed}",
+        current=at(current, "current"), chosen=at(value, "chosen"),
+        candidates=candidates, curve=curve, tuning=_rows("validation", tuning, description), warnings=warnings,
+    )
+    if test_mask.any():
+        test = scored.select(test_mask)
+        analysis.test = evaluate(test, value, normal, "test", events=whole_trials)
+        analysis.test_current = evaluate(test, current, normal, "test", events=whole_trials)
+        analysis.test_rows = _rows("test", test, "the test split (reported only, never used to choose)")
+    return analysis
+
+
+def apply(detector, analysis: ThresholdAnalysis, model_path: Path | str) -> None:
+    """Set the chosen threshold (the previous one stays in threshold_history_) and save the model atomically."""
+    detector.set_threshold(analysis.chosen.threshold, source=analysis.source)
+    detector.save(model_path)
+
+
+# ---------------------------------------------------------------- the plot
+
+
+def plot(analysis: ThresholdAnalysis, path: Path | str) -> Path:
+    """PNG: precision / recall / F1 and false alarms per minute against the threshold (atomic write)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    curve = analysis.curve
+    x = np.array([c.threshold for c in curve])
+    fig, (top, bottom) = plt.subplots(2, 1, sharex=True, figsize=(7, 5.5), constrained_layout=True)
+    for attr, colour in (("precision", "#1E88E5"), ("recall", "#43A047"), ("f1", "#8E24AA")):
+        top.plot(x, [getattr(c, attr) for c in curve], label=attr if attr != "f1" else "F1", color=colour)
+    top.set_ylim(-0.02, 1.02)
+    top.set_ylabel("frame metric")
+    top.set_title(f"threshold vs metrics on {analysis.tuning.description}\n({analysis.split})", fontsize=9)
+    bottom.plot(x, [c.false_alarms_per_min for c in curve], color="#E53935", label="false alarms / min")
+    bottom.plot(x, [c.frame_fpr * 100 for c in curve], color="#FB8C00", linestyle=":", label="frame FPR [%]")
+    bottom.set_ylabel("per minute / %")
+    bottom.set_xlabel("NAP threshold")
+    if x.min() > 0 and x.max() / x.min() > 20:
+        bottom.set_xscale("log")
+    for ax in (top, bottom):
+        ax.axvline(analysis.current.threshold, color="#607D8B", linestyle="--", label="current")
+        ax.axvline(analysis.chosen.threshold, color="#B71C1C", label="chosen")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="best")
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(path, buffer.getvalue())
+    return path
