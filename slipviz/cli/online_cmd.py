@@ -61,6 +61,10 @@ def replay_command(
     if not fast and not speed > 0:
         raise ReplayOptionError(f"--speed {speed} must be above 0; use --as-fast-as-possible for no pacing")
     detector = SlipDetector.load(model)
+    import torch
+
+    # one row per tick: more intra-op threads only add synchronisation (tens of times slower on a busy machine)
+    torch.set_num_threads(1)
     records = _labels(labels)
     found = find_recordings(paths)
     sink = None

@@ -27,6 +27,8 @@ Robustness (never raises on data; every case has a counter in `counters`):
   are stale.
 - an audio chunk stamped more than 50 ms after the end of the previous one
   (a gap) is placed at its stamp; the gap is zero-filled and its windows stale.
+- stream time (what max_wait counts on) is the second newest stream's stamp
+  once three streams run, so one stream leaping ahead forces nothing.
 - a forward clock jump: ticks inside it are emitted stale up to `jump_ns`;
   beyond that the grid re-anchors on its own phase just before the new time
   (the skipped ticks are counted, not emitted). When the newest stamp falls
@@ -339,12 +341,18 @@ class OnlineDetector:
     # ------------------------------------------------------------ ticks
 
     def _now(self) -> int:
-        """Newest stream time among the streams in use (audio: the end of its samples)."""
-        now = max((self._last[r] for r in self.used_roles if r in self._last and r != "audio"), default=None)
+        """Stream time: the newest stamp among the streams in use (audio: the end of its samples).
+
+        With three or more streams it is the second newest, so one stream whose
+        clock leaps ahead (a bad stamp) does not force every tick out stale.
+        """
+        times = [self._last[r] for r in self.used_roles if r in self._last and r != "audio"]
         if self._audio is not None:
-            audio_end = self._audio.start_ns + int(self._audio.total * 1e9 / self._audio.rate)
-            now = audio_end if now is None else max(now, audio_end)
-        return now if now is not None else 0
+            times.append(self._audio.start_ns + int(self._audio.total * 1e9 / self._audio.rate))
+        if not times:
+            return 0
+        times.sort()
+        return times[-2] if len(times) >= 3 else times[-1]
 
     def _start(self, force: bool = False) -> bool:
         missing = [r for r in self.grid_roles if r not in self._first]

@@ -1,0 +1,232 @@
+"""Online detection on real generated bags: equal to offline, robust to stalls, gaps, lag and clock jumps."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from slipviz.features.dataset import assemble, load_trials
+from slipviz.model.pipeline import SlipDetector
+from slipviz.online import AudioChunk, OnlineDetector, replay, replay_recording
+from slipviz.online.replay import AudioStreamDecoder, _audio_format, decoded_messages
+from slipviz.recordings import decoders as dec
+from slipviz.recordings.bag import BagRecording
+from slipviz.recordings.synth.generate import plan_trials, write_trial
+from slipviz.recordings.synth.params import SynthParams
+
+#: 64x48 cameras, 2.5 s: about 24 ticks a trial
+PARAMS = SynthParams(width=64, height=48, duration_s=2.5, hand_rate_hz=15.0, head_rate_hz=10.0)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Batch-of-1 scoring on a shared 2-core machine: extra torch threads only spin (30x slower under load)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory) -> list[Path]:
+    out = tmp_path_factory.mktemp("online_bags")
+    specs = plan_trials(3, objects=["book", "metal_cup"], seed=3, params=PARAMS)
+    return [out / write_trial(spec, out, "ros2-mcap").path for spec in specs]
+
+
+@pytest.fixture(scope="module")
+def trials(bags):
+    return load_trials(bags)
+
+
+@pytest.fixture(scope="module")
+def model(trials) -> SlipDetector:
+    table = assemble(trials)
+    return SlipDetector(bottleneck=8, max_epochs=2, patience=2).fit(table.features, table.features)
+
+
+def _offline(trial, model):
+    table = assemble([replace(trial, meta=replace(trial.meta, drop_ns=None))], None, model.modalities)
+    return table, model.score_samples(table.features)
+
+
+def _messages(path: Path, model) -> list:
+    """Every feature message of a bag in arrival order, decoded as the replay does."""
+    recording = BagRecording(path)
+    try:
+        roles = [r for r in ("head_rgb", "head_depth", "hand_rgb", "wrench", "audio") if recording.has(r)]
+        fmt = _audio_format(recording)
+        return [m for m in decoded_messages(recording, roles, AudioStreamDecoder(fmt)) if not m.empty]
+    finally:
+        recording.close()
+
+
+def _feed(online: OnlineDetector, messages) -> list:
+    ticks = []
+    for m in messages:
+        ticks += online.push(m.role, m.stamp_ns, m.data)
+    return ticks + online.flush()
+
+
+def test_online_scores_equal_offline_on_every_tick(bags, trials, model):
+    result = replay_recording(bags[0], model, speed=None, keep_features=True)
+    table, offline = _offline(trials[0], model)
+    assert np.array_equal(result.stamps_ns, table.stamp_ns)
+    np.testing.assert_allclose(result.scores, offline, rtol=1e-4, atol=1e-6)
+    assert np.array_equal(result.stale, table.stale)
+    for m in model.modalities:
+        online = np.concatenate([t.features[m] for t in result.ticks])
+        online = online.astype(np.float32) / 255.0 if online.dtype == np.uint8 else online
+        np.testing.assert_allclose(online, table.features[m], rtol=1e-5, atol=1e-4)
+    assert result.counters.backwards == result.counters.invalid == 0
+    lat = result.latency
+    assert lat["count"] == len(result.ticks) and 0 < lat["median_ms"] <= lat["p99_ms"] <= lat["max_ms"]
+    assert result.alarms.dtype == bool and result.event.trial_id == result.trial_id
+
+
+def test_replay_of_several_trials_and_real_time_pacing(bags, model):
+    results = replay(bags[:2], model, speed=None)
+    assert [len(r.ticks) for r in results] == [len(r.ticks) for r in results if r.ticks] and len(results) == 2
+    # paced at 20x: a 2.5 s trial takes at least 2.4 s / 20 of wall time
+    paced = replay_recording(bags[1], model, speed=20.0)
+    assert paced.wall_s >= paced.bag_s / 20.0 * 0.95
+    np.testing.assert_allclose(paced.scores, results[1].scores, rtol=1e-6)
+
+
+def test_stalled_camera_and_audio_gap_give_scores_and_stale_flags(bags, model):
+    messages = _messages(bags[0], model)
+    t0 = messages[0].stamp_ns
+    stall = lambda m: m.role == "hand_rgb" and t0 + 0.8e9 <= m.stamp_ns < t0 + 1.8e9  # noqa: E731
+    gap = lambda m: m.role == "audio" and t0 + 0.6e9 <= m.stamp_ns < t0 + 1.0e9  # noqa: E731
+    full = _feed(OnlineDetector(model, start_roles=["head_rgb"]), messages)
+    online = OnlineDetector(model, start_roles=["head_rgb"])
+    ticks = _feed(online, [m for m in messages if not stall(m) and not gap(m)])
+    assert [t.stamp_ns for t in ticks] == [t.stamp_ns for t in full]
+    assert all(np.isfinite(t.score) for t in ticks)
+    stamps = np.array([t.stamp_ns for t in ticks])
+    hand_stale = np.array([t.stale["hand_rgb"] for t in ticks])
+    mic_stale = np.array([t.stale["mic"] for t in ticks])
+    inside = (stamps >= t0 + 0.95e9) & (stamps < t0 + 1.8e9)
+    assert hand_stale[inside].all() and not hand_stale[stamps >= t0 + 2.0e9].any()
+    assert mic_stale[(stamps >= t0 + 0.7e9) & (stamps < t0 + 1.0e9)].all()
+    assert online.counters.audio_gaps == 1
+    assert not mic_stale[stamps >= t0 + 1.3e9][:-1].any()  # fresh again once the audio is back (the last tick runs past the clip)
+
+
+def test_wrench_lag_is_waited_for_then_forced(bags, model):
+    messages = _messages(bags[0], model)
+    # the wrench arrives 150 ms late: within max_wait the ticks wait for it and stay exact
+    lagged = sorted(messages, key=lambda m: m.bag_ns + (150_000_000 if m.role == "wrench" else 0))
+    base = _feed(OnlineDetector(model, start_roles=["head_rgb"]), messages)
+    waited = _feed(OnlineDetector(model, start_roles=["head_rgb"]), lagged)
+    np.testing.assert_allclose([t.score for t in waited], [t.score for t in base], rtol=1e-6)
+    # with a short max_wait the detector does not wait: ticks are forced, ft marked stale
+    impatient = OnlineDetector(model, max_wait_ns=50_000_000, start_roles=["head_rgb"])
+    forced = _feed(impatient, lagged)
+    assert len(forced) == len(base) and impatient.counters.forced_ticks > 0
+    assert any(t.forced and t.stale["ft"] for t in forced)
+
+
+def test_clock_jumps_nan_and_bad_payloads_do_not_crash(bags, model):
+    messages = _messages(bags[0], model)
+    t0 = messages[0].stamp_ns
+    online = OnlineDetector(model, start_roles=["head_rgb"])
+    ticks = []
+    injected = False
+    for m in messages:
+        ticks += online.push(m.role, m.stamp_ns, m.data)
+        if not injected and m.role == "wrench" and m.stamp_ns > t0 + 1.0e9:
+            injected = True
+            ticks += online.push("wrench", m.stamp_ns - 300_000_000, m.data)  # backwards: dropped
+            ticks += online.push("wrench", m.stamp_ns + 1_000_000, np.full(6, np.nan))  # NaN: dropped
+            ticks += online.push("hand_rgb", m.stamp_ns, np.zeros((4, 4)))  # wrong shape: dropped
+            ticks += online.push("wrench", m.stamp_ns + 30_000_000_000, m.data)  # one stamp 30 s ahead
+    ticks += online.flush()
+    c = online.counters
+    assert c.backwards >= 1 and c.invalid >= 2
+    # the 30 s stamp is one stream's outlier: nothing is forced or skipped, and once the
+    # wrench's stamps keep coming from the old clock the stream adopts it again
+    assert c.resyncs == 1 and c.skipped_ticks == 0
+    assert all(np.isfinite(t.score) for t in ticks)
+    stamps = np.array([t.stamp_ns for t in ticks])
+    assert stamps.max() < t0 + 5e9  # the outlier did not drag the grid 30 s ahead for good
+    assert len(ticks) >= 20
+
+
+def test_a_whole_clock_jump_forward_reanchors(model):
+    online = OnlineDetector(model, max_wait_ns=100_000_000)
+    rate, t = 16_000, 1_000_000_000
+    ticks = []
+    image = np.zeros((48, 64, 3), np.uint8)
+    depth = np.ones((48, 64), np.float32)
+    for k in range(40):
+        if k == 20:
+            t += 60_000_000_000  # every stream jumps 60 s
+        stamp = t + k * 50_000_000
+        ticks += online.push("hand_rgb", stamp, image)
+        ticks += online.push("head_depth", stamp, depth)
+        ticks += online.push("wrench", stamp, np.arange(6.0))
+        ticks += online.push("audio", stamp, AudioChunk(np.zeros((800, 1), np.float32), rate))
+    ticks += online.flush()
+    stamps = np.array([t.stamp_ns for t in ticks])
+    assert online.counters.skipped_ticks > 500 and len(ticks) < 40
+    assert np.all(np.diff(stamps) > 0) and np.all((np.diff(stamps) % 100_000_000) == 0)
+
+
+def test_a_stream_that_never_starts_does_not_block(model):
+    online = OnlineDetector(model, start_wait_ns=500_000_000)
+    ticks = []
+    for k in range(30):  # no camera at all
+        stamp = 1_000_000_000 + k * 50_000_000
+        ticks += online.push("wrench", stamp, np.zeros(6))
+        ticks += online.push("audio", stamp, AudioChunk(np.zeros(800, np.float32), 16_000))
+        ticks += online.push("head_depth", stamp, np.full((8, 8), np.nan, np.float32))  # NaN depth is "no return"
+    ticks += online.flush()
+    assert ticks and all(t.stale["hand_rgb"] for t in ticks)
+    assert online.counters.started_without == ["hand_rgb"]
+
+
+def test_pcm_stream_decoder_matches_whole_clip_decoding():
+    fmt = dec.AudioFormat(channels=2, sample_rate=8000)
+    pcm = (np.arange(2 * 1001, dtype=np.int16) * 7).tobytes()
+    decoder = AudioStreamDecoder(fmt)
+    parts = [decoder.feed(pcm[i : i + 333], 0)[1] for i in range(0, len(pcm), 333)]  # cuts through frames
+    np.testing.assert_array_equal(np.concatenate(parts), dec.decode_audio([pcm], fmt))
+
+
+def test_cli_replay_saves_an_rrd_with_nap_rows(bags, model, tmp_path, capsys):
+    import rerun as rr
+    from rerun.chunk import RrdReader
+
+    from slipviz.cli import run
+    from slipviz.viz import entities as E
+
+    rr.set_strict_mode(True)
+    model_path = tmp_path / "m.slipviz"
+    model.save(model_path)
+    target = tmp_path / "live.rrd"
+    code = run(["replay", str(bags[0]), "--model", str(model_path), "--as-fast-as-possible", "--save", str(target)])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert target.exists() and "latency median" in captured.out and "false alarms per minute" in captured.out
+    nap = E.detector_entity("m", "nap")
+    chunks = RrdReader(target).stream().filter(content=nap, is_static=False).to_chunks()
+    rows = sum(c.to_record_batch().num_rows for c in chunks)
+    assert rows == len(replay_recording(bags[0], model, speed=None).ticks)
+    images = RrdReader(target).stream().filter(content=E.HAND_CAMERA, is_static=False).to_chunks()
+    assert sum(c.to_record_batch().num_rows for c in images) > 0
+
+
+def test_cli_bad_input_is_one_line(bags, tmp_path, capsys):
+    from slipviz.cli import run
+
+    code = run(["replay", str(bags[0]), "--model", str(tmp_path / "missing.slipviz"), "--as-fast-as-possible"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "Traceback" not in err
+    code = run(["replay", str(bags[0]), "--model", "x", "--speed", "0"])
+    assert code == 2
