@@ -5,7 +5,7 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
-from slipviz.recordings.errors import RecordingWarning
+from slipviz.recordings.errors import RecordingWarning, warn
 from slipviz.recordings.profile import HSR, TopicProfile
 from slipviz.recordings.types import StreamInfo
 
@@ -52,7 +52,9 @@ def inspect_recording(path: Path | str, profile: TopicProfile = HSR) -> dict:
                 topics.append({"role": "-", "topic": topic, "type": msgtype, "count": int(count), "rate_hz": None, "max_gap_s": None})
         result_warnings = list(recording.warnings)
         if not recording.streams:
-            result_warnings.append(f"{path}: no topic of profile {profile.name!r} found; pass a --profile naming this bag's topics")
+            result_warnings.append(
+                warn(path, f"no topic of profile {profile.name!r} found", "pass a --profile naming this bag's topics")
+            )
         return {
             "path": str(path),
             "format": meta.format,
