@@ -74,3 +74,16 @@ def review_blueprint(
         rrb.SelectionPanel(state="collapsed"),
         collapse_panels=collapse_panels,
     )
+
+
+def compare_blueprint() -> rrb.Blueprint:
+    """The `--compare` recording: every trial's weight, NAP and labels overlaid on the drop timeline."""
+    window = cursor_window((-3.0, 1.0))
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.TimeSeriesView(origin="/compare/weight", name="weight [g] by trial", time_ranges=window),
+            rrb.TimeSeriesView(origin="/compare/nap", name="NAP by trial", time_ranges=window),
+            rrb.StateTimelineView(origin="/compare/labels", name="labels by trial", time_ranges=window),
+        ),
+        rrb.TimePanel(timeline=E.DROP_TIME, expanded=True),
+    )

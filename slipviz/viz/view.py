@@ -26,7 +26,7 @@ from slipviz.recordings.errors import RecordingError, SlipvizError, warn
 from slipviz.recordings.types import Recording, TrialLabel
 from slipviz.viz import entities as E
 from slipviz.viz.rrdfile import commit, temp_beside
-from slipviz.viz.blueprint import cursor_window, review_blueprint
+from slipviz.viz.blueprint import compare_blueprint, review_blueprint
 from slipviz.viz.log import ABNORMAL_WINDOW_NS, STATE_COLORS, LogSummary, ScoreTrack, TrialClock, effective_drop, log_recording
 
 APPLICATION_ID = "slipviz"
@@ -208,17 +208,6 @@ def log_comparison(rec: rr.RecordingStream, recordings: Sequence[tuple[Recording
         rec.send_columns(f"/compare/labels/{tid}", indexes=clock.columns(stamps)[1:], columns=rr.StateChange.columns(state=states))
         rec.log(f"/compare/labels/{tid}", rr.StateConfiguration(values=list(STATE_COLORS), colors=list(STATE_COLORS.values())), static=True)
 
-
-def compare_blueprint() -> rrb.Blueprint:
-    window = cursor_window((-3.0, 1.0))
-    return rrb.Blueprint(
-        rrb.Vertical(
-            rrb.TimeSeriesView(origin="/compare/weight", name="weight [g] by trial", time_ranges=window),
-            rrb.TimeSeriesView(origin="/compare/nap", name="NAP by trial", time_ranges=window),
-            rrb.StateTimelineView(origin="/compare/labels", name="labels by trial", time_ranges=window),
-        ),
-        rrb.TimePanel(timeline=E.DROP_TIME, expanded=True),
-    )
 
 
 # ---------------------------------------------------------------- the call
