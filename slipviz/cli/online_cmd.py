@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.table import Table
 
 from slipviz.cli.app import app, err, out, progress_bar
 from slipviz.recordings.errors import SlipvizError
@@ -78,18 +77,21 @@ def replay_command(
             on_alarm=lambda onset: out.print(_alarm_line(onset), markup=False, soft_wrap=True),
             on_trial=lambda result: step(result.trial_id),
         )
-    table = Table(title="online replay", title_justify="left")
-    for column in ("trial", "detected", "delay ms", "false alarms/min", "ticks", "stale", "latency med/p99/max ms"):
-        table.add_column(column, justify="left" if column == "trial" else "right")
+    width = max(len(r.trial_id) for r in results)
     for r in results:
         event, lat = r.event, r.latency
-        detected = "excluded" if r.excluded else ("no drop" if r.drop_ns is None else ("yes" if event.detected else "no"))
-        table.add_row(
-            r.trial_id, detected, "-" if math.isnan(event.delay_s) else f"{event.delay_s * 1000:.0f}",
-            _ms(r.false_alarms_per_min), str(len(r.ticks)), str(r.counters.stale_ticks),
-            f"{_ms(lat['median_ms'])}/{_ms(lat['p99_ms'])}/{_ms(lat['max_ms'])}",
+        if r.excluded:
+            verdict = "excluded"
+        elif r.drop_ns is None:
+            verdict = "no drop known"
+        else:
+            verdict = f"detected {event.delay_s * 1000:.0f} ms after the drop" if event.detected else "missed"
+        out.print(
+            f"{r.trial_id:{width}}  {verdict:32} {_ms(r.false_alarms_per_min):>6} false alarms/min  "
+            f"{len(r.ticks)} ticks ({r.counters.stale_ticks} stale)  "
+            f"latency {_ms(lat['median_ms'])} / {_ms(lat['p99_ms'])} / {_ms(lat['max_ms'])} ms (median / p99 / max)",
+            markup=False, soft_wrap=True,
         )
-    out.print(table)
     from slipviz.online.detector import latency_percentiles
 
     every = latency_percentiles([t.latency_ns for r in results for t in r.ticks])

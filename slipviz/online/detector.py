@@ -235,6 +235,23 @@ class OnlineDetector:
         self._origin: int | None = None  # the grid's first tick
         self._end = 0  # newest stamp of any grid role (the grid's end at flush)
 
+    def warm_up(self, audio_rate: int | None = None) -> None:
+        """Run the model and the MFCC once (librosa compiles on its first call: ~2 s) before data flows."""
+        features = {}
+        for modality in self.modalities:
+            if modality in ("hand_rgb", "head_rgb"):
+                features[modality] = np.zeros((1, 3, 32, 32), np.uint8)
+            elif modality == "head_depth":
+                features[modality] = np.zeros((1, 1, 32, 32), np.float32)
+            elif modality == "ft":
+                features[modality] = np.zeros((1, 6 if self.ft_mode == "wrench" else 1), np.float32)
+            else:
+                width = tuple(getattr(self.detector, "feature_shapes_", {}).get("mic", (mfcc_mod.N_MFCC,)))
+                features[modality] = np.zeros((1, *width), np.float32)
+        self.detector.score_samples(features)
+        if audio_rate:
+            mfcc_mod.mfcc_windows(np.zeros((1, mfcc_mod.window_length(audio_rate)), np.float32), audio_rate)
+
     # ------------------------------------------------------------ input
 
     @property

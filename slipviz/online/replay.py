@@ -254,6 +254,7 @@ def replay_recording(
         )
         fmt = _audio_format(recording)
         audio = AudioStreamDecoder(fmt) if fmt is not None else None
+        online.warm_up(fmt.sample_rate if fmt is not None else None)  # outside the timed loop
         decode_roles = set(present) if sink is not None else set(online.used_roles)
         if sink is not None:
             sink.begin(recording, result)
