@@ -143,3 +143,32 @@ def test_label_review_cli_no_viewer_from_stdin(bags, tmp_path, monkeypatch, caps
     assert run(["label", "review", str(tmp_path / "missing.bag"), "--store", str(store), "--no-viewer"]) == 2
     errors = capsys.readouterr().err.strip().splitlines()
     assert len(errors) == 1 and errors[-1].startswith("error:")
+
+
+def test_terminal_keys_single_keypress_from_a_tty():
+    import os
+    import pty
+
+    master, slave = pty.openpty()
+    with os.fdopen(slave, "r", buffering=1) as tty_in:
+        keys = TerminalKeys(tty_in, echo=io.StringIO())
+        os.write(master, b"x")  # no Enter: cbreak mode hands over the one key
+        assert keys.key("> ") == "x"
+        os.write(master, b"caught in the gripper\n")
+        assert keys.line("reason: ") == "caught in the gripper"
+    os.close(master)
+
+
+def test_no_viewer_control_says_so_in_one_line_and_falls_back(bags, tmp_path, monkeypatch):
+    a, _ = _metas(bags)
+    for name in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
+        monkeypatch.delenv(name, raising=False)
+    lines: list[str] = []
+    result = review(bags[:1], tmp_path / "l.toml", key_source=["d", "0.5", "q"], viewer="spawn", say=lines.append)
+    assert lines[0].startswith("no viewer control (") and "seconds from the start" in lines[0]
+    assert result.viewer == "no viewer"
+    assert LabelStore(tmp_path / "l.toml").get(a.trial_id).drop_ns == a.start_ns + 500_000_000
+    from slipviz.viz.review import ReviewError
+
+    with pytest.raises(ReviewError, match="not a rerun\\+http"):
+        review(bags[:1], tmp_path / "l.toml", key_source=["q"], viewer="http://localhost:1")

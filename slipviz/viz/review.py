@@ -21,6 +21,7 @@ from the start instead.
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -171,6 +172,10 @@ class ViewerCursor:
         ok, why = vulkan_available()
         if not ok:
             raise ViewerUnavailable(why)
+        if not headless and sys.platform.startswith("linux") and not (
+                os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or os.environ.get("WAYLAND_SOCKET")):
+            # the viewer would fail only after a 5 s wait for its port
+            raise ViewerUnavailable("no display (DISPLAY / WAYLAND_DISPLAY unset); use --connect URL for a viewer elsewhere")
         headless_env()
         from rerun.experimental import ViewerClient
 
