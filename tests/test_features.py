@@ -24,7 +24,9 @@ def test_grid_and_causal_nearest_rule():
     index, stale = latest_at(stamps, ticks)
     # the latest sample at or before each tick, never one from the future
     assert index.tolist() == [0, 1, 2, 2, 3, 3]
-    assert stale.tolist() == [False, False, False, True, False, True]
+    # stale once the latest sample is 150 ms old or older
+    assert stale.tolist() == [False, False, False, True, False, False]
+    assert latest_at(stamps, ticks, tolerance_ns=100 * MS)[1].tolist() == [False, False, False, True, False, True]
     index, stale = latest_at(np.array([150 * MS]), ticks)
     assert index[:2].tolist() == [-1, -1] and stale[:2].all()
 

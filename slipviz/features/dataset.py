@@ -28,7 +28,7 @@ from slipviz.recordings.errors import RecordingError, SlipvizError, warn
 from slipviz.recordings.types import TrialLabel, TrialMeta
 from slipviz.atomic import atomic_write_bytes
 
-FEATURES_VERSION = 1
+FEATURES_VERSION = 2  # 2: stale after 150 ms instead of 100 ms
 FT_MODES = ("weight", "wrench")
 
 

@@ -18,7 +18,8 @@ from __future__ import annotations
 import numpy as np
 
 TICK_NS = 100_000_000  # 10 Hz, as in the paper
-DEFAULT_TOLERANCE_NS = TICK_NS
+#: a sample older than 1.5 ticks is stale: a 10 Hz camera with stamp jitter is not, a stalled one is
+DEFAULT_TOLERANCE_NS = TICK_NS * 3 // 2
 ABNORMAL_WINDOW_NS = 500_000_000  # the 0.5 s after the drop are labelled slip
 
 
