@@ -229,3 +229,37 @@ def test_committed_demo_set_matches_the_generator(tmp_path):
     for spec, recorded in zip(specs[:1], manifest["trials"]):
         result = write_trial(spec, tmp_path, DEMO_FORMAT)
         assert result.files == recorded["files"]  # byte-identical to the committed bag
+
+
+def test_one_lab_per_set_small_per_trial_changes():
+    """Trials of a set share the room (the paper recorded in one lab); another seed is another room."""
+    params = SynthParams(width=64, height=48)
+
+    def head(obj, index, seed):
+        spec = _spec(obj, condition="standing", index=index, seed=seed, params=params)
+        timing = make_timing(spec)
+        rig = cameras.CameraRig(spec, OBJECT_MODELS[obj], timing, make_motion(spec, timing))
+        return rig.head(1.0)[0][:14].astype(float)  # the wall band above the arm and object
+
+    same_set = np.abs(head("book", 0, 7) - head("cookies", 1, 7)).mean()
+    other_set = np.abs(head("book", 0, 7) - head("book", 0, 8)).mean()
+    assert other_set > 3 * same_set
+
+
+def test_light_objects_cling_and_fall_slower():
+    from slipviz.recordings.synth.scene import fall_time
+
+    delays = {obj: np.mean([(lambda t: t.release_s - t.gripper_open_s)(make_timing(_spec(obj, index=i))) for i in range(8)])
+              for obj in ("eraser", "plastic_plate", "book")}
+    assert delays["eraser"] > delays["plastic_plate"] > delays["book"] + 0.05  # no weight to pull them off the pads
+    assert fall_time(OBJECT_MODELS["plastic_plate"], 0.72) > fall_time(OBJECT_MODELS["book"], 0.72) + 0.02  # air drag
+    assert fall_time(OBJECT_MODELS["book"], 0.72) == pytest.approx(np.sqrt(2 * 0.72 / 9.81), abs=0.01)
+
+
+def test_people_stand_on_the_floor_in_depth():
+    spec = _spec("book", condition="disturbance", params=SynthParams(width=64, height=48, people=(3, 3), people_depth_m=(1.0, 1.0)))
+    timing = make_timing(spec)
+    rig = cameras.CameraRig(spec, OBJECT_MODELS["book"], timing, make_motion(spec, timing))
+    # somebody 1 m away covers the lower image rows (the floor where objects land) at some time
+    low = [rig.head(t)[1][40:44] for t in np.arange(0.2, 2.0, 0.1)]
+    assert any(((d > 900) & (d < 1100)).mean() > 0.05 for d in low)

@@ -3,15 +3,15 @@ rosbag2_bagfile_information:
   compression_mode: ''
   custom_data: null
   duration:
-    nanoseconds: 5442000000
+    nanoseconds: 5378000000
   files:
   - duration:
-      nanoseconds: 5442000000
-    message_count: 1083
+      nanoseconds: 5378000000
+    message_count: 1081
     path: book-sideways-moving-000-s2021.mcap
     starting_time:
       nanoseconds_since_epoch: 1600000660000000000
-  message_count: 1083
+  message_count: 1081
   relative_file_paths:
   - book-sideways-moving-000-s2021.mcap
   ros_distro: rosbags
@@ -27,7 +27,7 @@ rosbag2_bagfile_information:
       type: std_msgs/msg/String
       type_description_hash: 
         RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18
-  - message_count: 538
+  - message_count: 537
     topic_metadata:
       name: /hsrb/wrist_wrench/raw
       offered_qos_profiles: []
@@ -59,7 +59,7 @@ rosbag2_bagfile_information:
       type: audio_common_msgs/msg/AudioInfo
       type_description_hash: 
         RIHS01_b3494d204e513d2cceefae1888e5be3da7c8c8ca31eb277f7b5b62f364bcb1fb
-  - message_count: 85
+  - message_count: 84
     topic_metadata:
       name: /audio/audio_stamped
       offered_qos_profiles: []

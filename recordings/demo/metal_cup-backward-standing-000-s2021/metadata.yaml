@@ -7,11 +7,11 @@ rosbag2_bagfile_information:
   files:
   - duration:
       nanoseconds: 5378000000
-    message_count: 1078
+    message_count: 1072
     path: metal_cup-backward-standing-000-s2021.mcap
     starting_time:
       nanoseconds_since_epoch: 1600000720000000000
-  message_count: 1078
+  message_count: 1072
   relative_file_paths:
   - metal_cup-backward-standing-000-s2021.mcap
   ros_distro: rosbags
@@ -27,7 +27,7 @@ rosbag2_bagfile_information:
       type: std_msgs/msg/String
       type_description_hash: 
         RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18
-  - message_count: 537
+  - message_count: 533
     topic_metadata:
       name: /hsrb/wrist_wrench/raw
       offered_qos_profiles: []
@@ -35,7 +35,7 @@ rosbag2_bagfile_information:
       type: geometry_msgs/msg/WrenchStamped
       type_description_hash: 
         RIHS01_8dc3deaf06b2ab281f9f9a742a8961c328ca7cec16e3fd6586d3a5c83fa78f77
-  - message_count: 268
+  - message_count: 266
     topic_metadata:
       name: /hsrb/joint_states
       offered_qos_profiles: []

@@ -7,11 +7,11 @@ rosbag2_bagfile_information:
   files:
   - duration:
       nanoseconds: 5698000000
-    message_count: 1136
+    message_count: 1135
     path: plastic_bottle-backward-disturbance-000-s2021.mcap
     starting_time:
       nanoseconds_since_epoch: 1600001260000000000
-  message_count: 1136
+  message_count: 1135
   relative_file_paths:
   - plastic_bottle-backward-disturbance-000-s2021.mcap
   ros_distro: rosbags
@@ -27,7 +27,7 @@ rosbag2_bagfile_information:
       type: std_msgs/msg/String
       type_description_hash: 
         RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18
-  - message_count: 565
+  - message_count: 564
     topic_metadata:
       name: /hsrb/wrist_wrench/raw
       offered_qos_profiles: []

@@ -27,7 +27,7 @@ rosbag2_bagfile_information:
       type: std_msgs/msg/String
       type_description_hash: 
         RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18
-  - message_count: 535
+  - message_count: 533
     topic_metadata:
       name: /hsrb/wrist_wrench/raw
       offered_qos_profiles: []
@@ -75,7 +75,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/CompressedImage
       type_description_hash: 
         RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a
-  - message_count: 53
+  - message_count: 54
     topic_metadata:
       name: /hsrb/head_rgbd_sensor/rgb/image_rect_color/compressed
       offered_qos_profiles: []
@@ -83,7 +83,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/CompressedImage
       type_description_hash: 
         RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a
-  - message_count: 53
+  - message_count: 54
     topic_metadata:
       name: 
         /hsrb/head_rgbd_sensor/depth_registered/image_rect_raw/compressedDepth

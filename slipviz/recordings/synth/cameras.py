@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from slipviz.recordings.synth.params import TrialSpec
-from slipviz.recordings.synth.scene import GRAVITY, Motion, ObjectModel, TrialTiming
+from slipviz.recordings.synth.scene import Motion, ObjectModel, TrialTiming, fall_distance
 
 HAND_DISTANCE_M = 0.1  # object centre to the hand camera
 HEAD_DISTANCE_M = 0.65  # gripper to the head camera
@@ -54,8 +54,10 @@ def _texture(rng: np.random.Generator, h: int, w: int, base: np.ndarray, kind: s
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
-def render_sprite(obj: ObjectModel, width_px: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """The object as RGB float32 (h, w, 3) and alpha float32 (h, w), `width_px` wide, slightly rotated."""
+def render_sprite(
+    obj: ObjectModel, width_px: int, rng: np.random.Generator, angle_deg: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The object as RGB float32 (h, w, 3) and alpha float32 (h, w), `width_px` wide, rotated by `angle_deg` (random when None)."""
     ow, oh = obj.size_m
     w = max(4, int(width_px))
     h = max(4, int(round(width_px * oh / ow)))
@@ -98,7 +100,7 @@ def render_sprite(obj: ObjectModel, width_px: int, rng: np.random.Generator) -> 
         color[:] = base
         cv2.ellipse(color, (((x0 + x1) / 2, (y0 + y1) / 2), (int(w * 0.7), int(h * 0.35)), 0), accent.tolist(), max(1, w // 20))
     alpha = cv2.GaussianBlur(alpha, (3, 3), 0)
-    angle = rng.normal(0.0, 6.0)
+    angle = rng.normal(0.0, 6.0) if angle_deg is None else angle_deg
     m = cv2.getRotationMatrix2D((W / 2, H / 2), angle, 1.0)
     color = cv2.warpAffine(color, m, (W, H), flags=cv2.INTER_LINEAR)
     alpha = cv2.warpAffine(alpha, m, (W, H), flags=cv2.INTER_LINEAR)
@@ -137,10 +139,12 @@ class CameraRig:
         self.p, self.obj, self.timing, self.motion, self.spec = p, obj, timing, motion, spec
         self.W, self.H = p.width, p.height
         W, H = self.W, self.H
-        rng = spec.rng("cameras")
+        rng = spec.rng("cameras")  # this trial: noise, pose, grasp, lighting, people
+        scene = spec.scene_rng("cameras")  # the lab: the same for every trial of the set
+        look = spec.scene_rng(f"object/{spec.object}")  # the object: the same across its trials
         self.rng = rng
         self.gain = 1.0 + rng.uniform(-p.lighting_jitter, p.lighting_jitter)
-        self.tint = 1.0 + rng.normal(0, 0.04, 3)
+        self.tint = 1.0 + rng.normal(0, p.tint_jitter, 3)
         # noise banks: a few pre-drawn frames reused at random offsets
         self.color_noise = rng.normal(0, p.image_noise, (NOISE_BANK, H, W, 3)).astype(np.float32)
         # structured-light depth noise is blocky (correlation windows), not per pixel
@@ -148,39 +152,53 @@ class CameraRig:
         self.depth_noise = np.stack([cv2.resize(c, (W, H), interpolation=cv2.INTER_NEAREST) for c in coarse])
         holes = (rng.random((NOISE_BANK, max(1, H // 3), max(1, W // 3))) < p.depth_hole_fraction).astype(np.uint8)
         self.holes = np.stack([cv2.resize(h, (W, H), interpolation=cv2.INTER_NEAREST) for h in holes]).astype(bool)
+        # the robot is put back at the start spot by hand: a few cm and degrees off each time
+        self.start_offset = (rng.normal(0, p.pose_jitter_m), rng.normal(0, p.pose_jitter_m), rng.normal(0, p.pose_jitter_rad))
 
         # hand camera: the room ahead of the gripper, the object between the fingers
-        self.hand_bg = _texture(rng, 2 * H, 2 * W, rng.uniform(90, 190, 3), "room")
+        self.hand_bg = _texture(scene, 2 * H, 2 * W, scene.uniform(90, 190, 3), "room")
         hand_px = float(np.clip(W * 0.6 * obj.size_m[0] / HAND_DISTANCE_M, 0.35 * W, 0.7 * W))
-        self.hand_sprite = render_sprite(obj, int(hand_px * rng.uniform(0.9, 1.1)), rng)
-        self.hand_obj_xy = (W / 2 + rng.normal(0, 0.04 * W), H * 0.55 + rng.normal(0, 0.05 * H))
+        self.hand_sprite = render_sprite(obj, int(hand_px * look.uniform(0.95, 1.05)), look, rng.normal(0.0, 4.0))
+        self.hand_obj_xy = (W / 2 + rng.normal(0, p.grasp_jitter * W), H * 0.55 + rng.normal(0, p.grasp_jitter * H))
         self.hand_px_per_m = W * 0.6 / HAND_DISTANCE_M
         self.hand_half_grip = hand_px / 2
 
-        # head camera: wall above the horizon, floor below, arm from the right
-        self.horizon = int(H * rng.uniform(0.3, 0.4))
-        self.wall = _texture(rng, H, 3 * W, rng.uniform(150, 220, 3), "wall")
-        self.floor = _texture(rng, 2 * H, 3 * W, rng.uniform(80, 150, 3), "floor")
-        self.wall_depth_m = rng.uniform(2.6, 3.4)
+        # head camera: wall above the horizon, floor below, furniture, arm from the right
+        self.horizon = int(H * scene.uniform(0.3, 0.4))
+        self.wall = _texture(scene, H, 3 * W, scene.uniform(150, 220, 3), "wall")
+        self.floor = _texture(scene, 2 * H, 3 * W, scene.uniform(80, 150, 3), "floor")
+        self.wall_depth_m = scene.uniform(2.6, 3.4)
         rows = np.arange(H, dtype=np.float32)
         # flat floor seen from ~1 m height: depth grows towards the horizon
         below = np.maximum(rows - self.horizon, 1.0) / (H - self.horizon)
         self.floor_depth = np.minimum(0.9 / below ** 0.9, self.wall_depth_m).astype(np.float32)
+        # tables, shelves, chairs standing on the floor: depth edges that scroll when the robot moves
+        self.furniture = [
+            (
+                scene.uniform(0, 3 * W),  # centre on the periodic strip
+                scene.uniform(0.08, 0.3) * W,  # width
+                scene.uniform(0.05, 0.3) * H,  # height above the horizon
+                scene.uniform(1.3, self.wall_depth_m - 0.3),  # distance
+                tuple(scene.uniform(30, 200, 3).tolist()),
+            )
+            for _ in range(int(scene.integers(p.furniture[0], p.furniture[1] + 1)))
+        ]
         self.head_obj_px = max(4, int(W * 0.9 * obj.size_m[0] / HEAD_DISTANCE_M))
-        self.head_sprite = render_sprite(obj, self.head_obj_px, rng)
-        self.grip_xy = (W * rng.uniform(0.45, 0.55), H * rng.uniform(0.38, 0.48))
-        land_row = H * rng.uniform(0.8, 0.9)
+        self.head_sprite = render_sprite(obj, self.head_obj_px, look, rng.normal(0.0, 4.0))
+        grip = (W * scene.uniform(0.45, 0.55), H * scene.uniform(0.38, 0.48))
+        self.grip_xy = (grip[0] + rng.normal(0, 0.01 * W), grip[1] + rng.normal(0, 0.01 * H))
+        land_row = H * scene.uniform(0.8, 0.9) + rng.normal(0, 0.02 * H)
         self.land_xy = (self.grip_xy[0] + rng.normal(0, 0.03 * W), land_row)
-        self.arm_depth_m = HEAD_DISTANCE_M + rng.uniform(-0.03, 0.05)
+        self.arm_depth_m = HEAD_DISTANCE_M + scene.uniform(-0.03, 0.05) + rng.normal(0, 0.005)
         self.disturbance = spec.condition == "disturbance"
         # in view at the start (the robot faces the monitor, as in the paper); motion may scroll it away
-        self.monitor = (int(rng.integers(0, int(W * 0.6))), int(H * 0.05), int(W * 0.35), int(H * 0.26))
+        self.monitor = (int(scene.integers(0, int(W * 0.6))), int(H * 0.05), int(W * 0.35), int(H * 0.26))
         n_people = int(rng.integers(p.people[0], p.people[1] + 1)) if self.disturbance else 0
         self.people = [
             _Person(
                 rng.uniform(-1.0, timing.duration_s - 1.0),
                 rng.choice([-1, 1]) * rng.uniform(0.25, 0.6),
-                rng.uniform(1.4, 2.3),
+                rng.uniform(*p.people_depth_m),
                 tuple(rng.uniform(20, 230, 3).tolist()),
                 tuple(rng.uniform(10, 90, 3).tolist()),
             )
@@ -202,11 +220,11 @@ class CameraRig:
             return 0.0
         if self.timing.failed:
             return 0.012 * min(1.0, since / 0.1)
-        return min(0.5 * GRAVITY * since * since, self.timing.fall_height_m)
+        return min(float(fall_distance(self.obj, since)), self.timing.fall_height_m)
 
     def _shifts(self, t: float, px_per_m: float) -> tuple[float, float]:
         """Background scroll (dx, dy) in pixels from the robot's travel and turning."""
-        x, y, yaw = self.motion.at(np.array([t]), "pose")[0]
+        x, y, yaw = self.motion.at(np.array([t]), "pose")[0] + np.asarray(self.start_offset)
         dx = (-y * px_per_m + yaw * self.p.rotation_px_per_rad * self.W)
         dy = x * px_per_m
         if self.motion.moving:
@@ -268,6 +286,20 @@ class CameraRig:
         depth = np.empty((H, W), np.float32)
         depth[:hz] = max(self.wall_depth_m - x_travel, 1.0)
         depth[hz:] = self.floor_depth[hz:, None]
+        strip = self.wall.shape[1]
+        for centre, width, above, distance, colour in self.furniture:
+            d = max(distance - x_travel, 0.8)
+            # it stands on the floor: its foot is the floor row at its distance
+            foot = hz + (H - hz) * (0.9 / d) ** (1 / 0.9)
+            top = hz - above * 1.8 / d
+            sx = (centre - dx) % strip
+            for x in (sx, sx - strip):
+                x0, x1 = int(x - width / 2), int(x + width / 2)
+                if x1 < 0 or x0 >= W:
+                    continue
+                cv2.rectangle(frame, (x0, int(top)), (x1, int(foot)), colour, -1)
+                cv2.rectangle(frame, (x0, int(top)), (x1, int(top) + 2), tuple(c * 0.6 for c in colour), -1)
+                cv2.rectangle(depth, (x0, int(top)), (x1, int(foot)), float(d), -1)
 
         if self.disturbance:
             mx, my, mw, mh = self.monitor
@@ -285,17 +317,21 @@ class CameraRig:
                 px = ((t - person.start_s) * person.speed * W) % (2 * W) - W / 2 - dx * 0.3
                 if person.speed < 0:
                     px = W - px
-                scale = 1.8 / person.depth_m
-                bw, bh = int(0.07 * W * scale), int(0.24 * H * scale)
-                top = int(hz - 0.25 * H * scale)
-                centre = (int(px), top + bh // 2 + int(0.05 * H * scale))
+                # people stand on the floor: feet on the floor row at their distance, the horizon
+                # at camera height (~1 m), so a 1.7 m person rises 0.7 of that span above it
+                metre = (H - hz) * (0.9 / person.depth_m) ** (1 / 0.9)
+                foot = hz + metre
+                top = hz - 0.7 * metre
+                bw = int(0.45 * metre)
+                hip = int(hz + 0.1 * metre)
+                head_r = max(2, int(0.11 * metre))
                 for img, value_body, value_legs, value_head in (
                     (frame, person.shirt, person.pants, (200, 160, 140)),
                     (depth, person.depth_m, person.depth_m, person.depth_m),
                 ):
-                    cv2.rectangle(img, (centre[0] - bw // 2, centre[1]), (centre[0] + bw // 2, centre[1] + bh), value_legs, -1)
-                    cv2.ellipse(img, centre, (bw // 2 + 1, bh // 2), 0, 0, 360, value_body, -1)
-                    cv2.circle(img, (centre[0], top), max(2, bw // 3), value_head, -1)
+                    cv2.rectangle(img, (int(px) - bw // 3, hip), (int(px) + bw // 3, int(foot)), value_legs, -1)
+                    cv2.rectangle(img, (int(px) - bw // 2, int(top) + 2 * head_r), (int(px) + bw // 2, hip), value_body, -1)
+                    cv2.circle(img, (int(px), int(top) + head_r), head_r, value_head, -1)
 
         # the arm and the gripper (fixed to the robot, swaying a little)
         sway = self.motion.at(np.array([t]), "vibration")[0] * 0.3 if self.motion.moving else np.zeros(3)

@@ -130,7 +130,7 @@ def plan_trials(
 
 #: The committed demo set (recordings/README.md): 24 trials cover every object 3x, pattern 6x, condition 8x.
 DEMO_FORMAT = "ros2-mcap"
-DEMO_PARAMS = SynthParams(hand_rate_hz=15.0, head_rate_hz=10.0, jpeg_quality=60, depth_png_level=6)
+DEMO_PARAMS = SynthParams(hand_rate_hz=15.0, head_rate_hz=10.0, jpeg_quality=55, depth_png_level=6)
 
 
 def demo_plan() -> list[TrialSpec]:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-GENERATOR_VERSION = "slipviz-synth 1"
+GENERATOR_VERSION = "slipviz-synth 2"
 
 #: 2020-09-13 ROS time: generated stamps look like a real recording session.
 BASE_EPOCH_NS = 1_600_000_000 * 1_000_000_000
@@ -31,6 +31,8 @@ class SynthParams:
     gripper_open_time_s: float = 0.3  # hand_motor_joint travel closed -> open
     release_delay_s: tuple[float, float] = (0.03, 0.08)  # command -> object leaves the fingers
     drop_height_m: tuple[float, float] = (0.68, 0.76)  # gripper height above the floor
+    cling_below_g: float = 60.0  # objects lighter than this cling to the finger pads after the opening ...
+    cling_s: tuple[float, float] = (0.05, 0.3)  # ... for up to this long (scaled by how light they are)
 
     # --- motion (moving and disturbance conditions) ---
     speed_mps: tuple[float, float] = (0.12, 0.25)  # base translation speed
@@ -62,7 +64,7 @@ class SynthParams:
     room_tone_rms: float = 0.004
     motor_hum_rms: float = 0.03  # base motors / wheels while moving (scaled by speed)
     standing_hum_rms: float = 0.002  # servo hum while holding still
-    gripper_whir_rms: float = 0.01  # hand motor during opening
+    gripper_whir_rms: float = 0.03  # hand motor during opening: HSR's hand is clearly audible in a quiet room
     impact_gain: float = 1.0  # global loudness of floor impacts
     speech_rms: tuple[float, float] = (0.03, 0.08)  # people talking (disturbance)
     music_rms: tuple[float, float] = (0.02, 0.06)  # monitor playing videos (disturbance)
@@ -81,7 +83,13 @@ class SynthParams:
     rotation_px_per_rad: float = 0.9  # in image widths
     camera_shake_px: float = 1.2  # vibration of the view while moving (at 160 px width)
     image_noise: float = 2.5  # sensor noise, grey levels
-    lighting_jitter: float = 0.12  # per-trial relative brightness variation
+    lighting_jitter: float = 0.05  # per-trial relative brightness variation (one lab, lights on)
+    tint_jitter: float = 0.015  # per-trial white-balance variation per channel
+    pose_jitter_m: float = 0.03  # the robot is put back at the start spot within a few cm ...
+    pose_jitter_rad: float = 0.03  # ... and a few degrees: the whole view shifts a little per trial
+    grasp_jitter: float = 0.03  # object position in the hand, in image widths
+    furniture: tuple[int, int] = (4, 7)  # pieces standing in the room (depth structure that motion scrolls)
+    people_depth_m: tuple[float, float] = (1.0, 2.2)  # disturbance: how far people walk from the head camera
     monitor_on: bool = True  # disturbance: monitor with video-like content
     people: tuple[int, int] = (1, 3)  # disturbance: people walking past
     depth_hole_fraction: float = 0.01  # random invalid depth pixels
@@ -113,6 +121,16 @@ class TrialSpec:
     @property
     def start_ns(self) -> int:
         return BASE_EPOCH_NS + self.ordinal * TRIAL_CLOCK_GAP_NS
+
+    def scene_rng(self, stream: str) -> np.random.Generator:
+        """A generator shared by every trial of the set: the lab (room, camera poses) and each object's look.
+
+        The paper recorded every trial in one lab with the same objects, so the
+        room must not change from trial to trial, only the robot's start pose,
+        the grasp and the lighting a little (drawn from `rng`).
+        """
+        key = zlib.crc32(f"scene/{stream}".encode())
+        return np.random.default_rng(np.random.SeedSequence([self.seed & 0xFFFFFFFF, key]))
 
     def rng(self, stream: str) -> np.random.Generator:
         """An independent generator per signal, so changing one modality leaves the others as they were."""

@@ -14,6 +14,8 @@ from slipviz.recordings.synth.params import SynthParams, TrialSpec
 from slipviz.recordings.types import OBJECTS
 
 GRAVITY = 9.81
+AIR_DENSITY = 1.2  # kg/m^3
+DRAG_COEFFICIENT = 1.0  # a flat face falling
 #: Internal simulation rate of the motion (s^-1): every sensor interpolates from it.
 MOTION_RATE = 1000
 
@@ -37,6 +39,25 @@ class ObjectModel:
     @property
     def mass_kg(self) -> float:
         return self.weight_g / 1000.0
+
+    @property
+    def terminal_mps(self) -> float:
+        """Terminal fall speed, flat face down: sqrt(2 m g / (rho Cd A)); light, wide objects (plate, bag) fall slower."""
+        area = self.size_m[0] * self.size_m[1]
+        return float(np.sqrt(2 * self.mass_kg * GRAVITY / (AIR_DENSITY * DRAG_COEFFICIENT * area)))
+
+
+def fall_distance(obj: ObjectModel, since_s):
+    """Metres fallen `since_s` after release, with quadratic air drag."""
+    v = obj.terminal_mps
+    since = np.maximum(since_s, 0.0)
+    return v * v / GRAVITY * np.log(np.cosh(GRAVITY * since / v))
+
+
+def fall_time(obj: ObjectModel, height_m: float) -> float:
+    """Seconds to fall `height_m` with quadratic air drag (inverse of fall_distance)."""
+    v = obj.terminal_mps
+    return float(v / GRAVITY * np.arccosh(np.exp(height_m * GRAVITY / (v * v))))
 
 
 _OBJECT_LOOKS = {
@@ -81,9 +102,12 @@ def make_timing(spec: TrialSpec) -> TrialTiming:
     p, rng = spec.params, spec.rng("timing")
     jitter = min(p.open_jitter_s, 0.2 * p.duration_s)
     open_s = p.duration_s - p.post_open_s + rng.uniform(-jitter, jitter)
-    release_s = open_s + rng.uniform(*p.release_delay_s)
+    obj = OBJECT_MODELS[spec.object]
+    # light objects cling to the soft finger pads: too little weight to pull them free at once
+    lightness = float(np.clip((p.cling_below_g - obj.weight_g) / p.cling_below_g, 0.0, 1.0))
+    release_s = open_s + rng.uniform(*p.release_delay_s) + lightness * rng.uniform(*p.cling_s)
     height = rng.uniform(*p.drop_height_m)
-    impact_s = release_s + np.sqrt(2 * height / GRAVITY)
+    impact_s = release_s + fall_time(obj, height)
     # the recording stops ~0.5 s after the command, a little later when the impact would be cut off
     end_s = max(open_s + p.post_open_s, impact_s + 0.03) + rng.uniform(0.0, 0.05)
     return TrialTiming(float(end_s), float(open_s), float(release_s), float(impact_s), float(height), spec.failed)

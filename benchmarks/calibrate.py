@@ -1,0 +1,141 @@
+"""Calibrate the synthetic generator against the paper: generate, build, ablate, compare with Table II.
+
+    python benchmarks/calibrate.py /tmp/calib --trials 96 --seed 7 --protocols trial --epochs 10
+    python benchmarks/calibrate.py /tmp/paper --trials 288 --seed 2021 --protocols trial,paper
+
+Runs the project's own commands (so the figures are what a user gets), times
+each step, and prints AUROC per sensor set x condition beside the paper's book
+numbers, per-object multimodal AUROC and the goal checks of the calibration:
+multimodal beats every single sensor, standing is easiest, disturbance hurts
+depth and microphone more than motion, light objects are hardest.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+SENSORS = ("multimodal", "force-torque", "RGB", "depth", "microphone")
+CONDITIONS = ("standing", "moving", "disturbance")
+LIGHT = ("eraser", "cookies", "plastic_plate")
+HEAVY = ("cracker_box", "plastic_bottle", "book")
+PAPER_AUROC = {  # Table II, book only
+    "multimodal": (0.9904, 0.9323, 0.9199),
+    "force-torque": (0.9867, 0.6589, 0.6681),
+    "RGB": (0.9580, 0.8762, 0.7826),
+    "depth": (0.9309, 0.8456, 0.5207),
+    "microphone": (0.9188, 0.7264, 0.6490),
+}
+
+
+def step(name: str, args: list[str], timings: dict) -> None:
+    command = ["slipviz", *args]
+    print(f"$ {shlex.join(command)}", flush=True)
+    start = time.perf_counter()
+    done = subprocess.run(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    timings[name] = time.perf_counter() - start
+    if done.returncode:
+        sys.exit(f"{name} failed ({done.returncode}): {done.stderr.strip().splitlines()[-1:]}")
+    print(f"  {name}: {timings[name]:.0f} s", flush=True)
+
+
+def table(report: dict, protocol: str) -> dict:
+    """(sensor, condition) -> result entry of one protocol."""
+    return {(r["sensor_set"], r["condition"]): r for r in report["results"] if r["protocol"] == protocol}
+
+
+def summarise(report: dict, protocols: list[str]) -> list[str]:
+    lines = []
+    for protocol in protocols:
+        cells = table(report, protocol)
+        lines.append(f"\nAUROC, split by {protocol} (paper, book only, in brackets)")
+        lines.append(f"{'sensors':13s}" + "".join(f"{c:>22s}" for c in CONDITIONS))
+        for sensor in SENSORS:
+            row = ""
+            for k, condition in enumerate(CONDITIONS):
+                r = cells.get((sensor, condition))
+                value = f"{r['overall']['auroc']:.3f}" if r else "  -  "
+                row += f"{value:>13s} ({PAPER_AUROC[sensor][k]:.3f})"
+            lines.append(f"{sensor:13s}{row}")
+        objects = sorted({o for r in cells.values() for o in r["by"]["object"]})
+        lines.append(f"\nper-object AUROC ({protocol}), mean over conditions")
+        lines.append(f"{'object':15s}" + "".join(f"{s[:10]:>11s}" for s in SENSORS))
+        means = {}
+        for obj in objects:
+            row = ""
+            for sensor in SENSORS:
+                values = [cells[(sensor, c)]["by"]["object"][obj]["auroc"] for c in CONDITIONS
+                          if (sensor, c) in cells and obj in cells[(sensor, c)]["by"]["object"]]
+                values = [v for v in values if v is not None]
+                means[(sensor, obj)] = sum(values) / len(values) if values else float("nan")
+                row += f"{means[(sensor, obj)]:11.3f}"
+            lines.append(f"{obj:15s}{row}")
+        multi = [means[("multimodal", o)] for o in objects]
+        lines.append(f"mean multimodal AUROC over objects: {sum(multi) / len(multi):.3f} (paper .833)")
+        lines.extend(goal_checks(cells, means, objects))
+    return lines
+
+
+def goal_checks(cells: dict, means: dict, objects: list[str]) -> list[str]:
+    auc = {key: r["overall"]["auroc"] for key, r in cells.items()}
+    out = []
+    for c in CONDITIONS:
+        singles = {s: auc.get((s, c), 0.0) for s in SENSORS[1:]}
+        best = max(singles, key=singles.get)
+        ok = auc.get(("multimodal", c), 0.0) > singles[best]
+        out.append(f"[{'ok' if ok else '--'}] {c}: multimodal {auc.get(('multimodal', c), 0):.3f} vs best single {best} {singles[best]:.3f}")
+    ok = all(auc.get(("multimodal", "standing"), 0) >= auc.get(("multimodal", c), 1) for c in CONDITIONS[1:])
+    out.append(f"[{'ok' if ok else '--'}] standing is the multimodal model's easiest condition")
+    for s in ("depth", "microphone"):
+        ok = auc.get((s, "disturbance"), 1) < auc.get((s, "moving"), 0)
+        out.append(f"[{'ok' if ok else '--'}] disturbance hurts {s} more than moving")
+    light = [means[("multimodal", o)] for o in objects if o in LIGHT]
+    rest = [means[("multimodal", o)] for o in objects if o not in LIGHT]
+    if light and rest:
+        ok = sum(light) / len(light) < sum(rest) / len(rest)
+        out.append(f"[{'ok' if ok else '--'}] light objects hardest: {sum(light) / len(light):.3f} vs others {sum(rest) / len(rest):.3f}")
+    ft_heavy = [means[("force-torque", o)] for o in objects if o in HEAVY]
+    ft_light = [means[("force-torque", o)] for o in objects if o in LIGHT]
+    if ft_heavy and ft_light:
+        ok = sum(ft_heavy) / len(ft_heavy) > sum(ft_light) / len(ft_light)
+        out.append(f"[{'ok' if ok else '--'}] F/T strong for heavy objects: {sum(ft_heavy) / len(ft_heavy):.3f} vs light {sum(ft_light) / len(ft_light):.3f}")
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("out", type=Path, help="work folder (bags, cache, dataset, results, report)")
+    parser.add_argument("--trials", type=int, default=96)
+    parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--resolution", default="160x120")
+    parser.add_argument("--protocols", default="trial")
+    parser.add_argument("--epochs", type=int, default=20)
+    parser.add_argument("--workers", type=int, default=0)
+    parser.add_argument("--keep-bags", action="store_true", help="keep the generated bags (large) when done")
+    args = parser.parse_args()
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    bags, cache, dataset, results, report = out / "bags", out / "cache", out / "ds.npz", out / "abl", out / "rep"
+    step("synth", ["synth", str(bags), "--trials", str(args.trials), "--seed", str(args.seed),
+                   "--resolution", args.resolution, "--workers", str(args.workers)], timings)
+    step("dataset", ["dataset", "build", str(bags), "-o", str(dataset), "--cache", str(cache)], timings)
+    if not args.keep_bags:  # the cache holds the features: the bags are not needed any more
+        subprocess.run(["rm", "-rf", str(bags), str(cache)], check=True)
+    step("ablate", ["ablate", str(dataset), "-o", str(results), "--protocols", args.protocols,
+                    "--epochs", str(args.epochs), "--seed", "0"], timings)
+    step("evaluate", ["evaluate", str(results), "-o", str(report)], timings)
+    lines = summarise(json.loads((report / "report.json").read_text()), args.protocols.split(","))
+    lines.append("\nseconds: " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()))
+    text = "\n".join(lines)
+    print(text)
+    (out / "calibration.txt").write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
