@@ -119,7 +119,7 @@ class FoldedAutoencoder:
         for layer in layers:
             x = torch.addmm(layer.bias, x, layer.weight_t)
             if layer.activation:
-                x = F.leaky_relu(x, self.negative_slope)
+                x = F.leaky_relu(x, self.negative_slope, inplace=True)  # x is addmm's fresh output
             if taps is not None:
                 taps.append(x)
         return x
@@ -134,6 +134,11 @@ class FoldedAutoencoder:
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.decode(self.encode_taps(x)[-1])
+
+    def to(self, dtype: torch.dtype) -> "FoldedAutoencoder":
+        """Copy with weights and biases cast to ``dtype`` (bfloat16 is an approximation)."""
+        cast = lambda layers: tuple(FoldedLayer(l.weight_t.to(dtype), l.bias.to(dtype), l.activation) for l in layers)
+        return FoldedAutoencoder(cast(self.encoder), cast(self.decoder), self.tap_scales, self.tap_shifts, self.negative_slope)
 
     def encode_layers(self, x: torch.Tensor) -> list[torch.Tensor]:
         """True layer outputs (BN applied), for checks against the module."""

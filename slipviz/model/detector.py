@@ -23,6 +23,7 @@ from .autoencoder import Autoencoder, fold_batchnorm
 from .errors import ModelError
 from .io import read_model_file, write_model_file
 from .nap import (
+    INFERENCE_DTYPES,
     SCORE_KINDS,
     FusedScorer,
     NAPStatistics,
@@ -72,6 +73,7 @@ class NAPDetector:
         seed: int = 0,
         nap_rtol: float | None = None,
         nap_components: int | None = None,
+        inference_dtype: str = "float32",
         verbose: bool = False,
     ):
         self.bottleneck = bottleneck
@@ -86,6 +88,7 @@ class NAPDetector:
         self.seed = seed
         self.nap_rtol = nap_rtol
         self.nap_components = nap_components
+        self.inference_dtype = inference_dtype
         self.verbose = verbose
 
     # -- scikit-learn style -------------------------------------------------
@@ -94,7 +97,7 @@ class NAPDetector:
             name: getattr(self, name)
             for name in (
                 "bottleneck", "n_layers", "negative_slope", "lr", "batch_size", "max_epochs", "patience",
-                "score", "threshold_quantile", "seed", "nap_rtol", "nap_components", "verbose",
+                "score", "threshold_quantile", "seed", "nap_rtol", "nap_components", "inference_dtype", "verbose",
             )
         }
 
@@ -103,6 +106,11 @@ class NAPDetector:
             raise ModelError(f"model settings: score={self.score!r} is not one of {SCORE_KINDS}; pick one")
         if not 0.0 < self.threshold_quantile < 1.0:
             raise ModelError(f"model settings: threshold_quantile={self.threshold_quantile} must lie in (0, 1)")
+        if self.inference_dtype not in INFERENCE_DTYPES:
+            raise ModelError(
+                f"model settings: inference_dtype={self.inference_dtype!r} is not one of {tuple(INFERENCE_DTYPES)}; "
+                "float32 is exact, bfloat16 is a faster approximation"
+            )
         if self.batch_size < 2 or self.max_epochs < 1 or self.patience < 1:
             raise ModelError("model settings: batch_size >= 2, max_epochs >= 1 and patience >= 1 are required")
 
@@ -179,7 +187,23 @@ class NAPDetector:
             packed = pack_factor(whitening_factor(stats), bounds).astype(np.float32)
         self.nap_factor_, self.nap_bounds_ = packed, list(bounds)
         blocks = [b.astype(np.float64) for b in unpack_factor(packed, self.nap_bounds_, dim)]
-        self._scorer = FusedScorer(fold_batchnorm(self.autoencoder_), stats.mean, blocks, self.nap_bounds_)
+        self._blocks = blocks
+        self._build_scorer()
+
+    def _build_scorer(self) -> None:
+        dtype = INFERENCE_DTYPES[self.inference_dtype]
+        self._scorer = FusedScorer(fold_batchnorm(self.autoencoder_), self.nap_.mean, self._blocks, self.nap_bounds_, dtype)
+
+    def set_inference_dtype(self, name: str) -> None:
+        """Switch a fitted detector between exact float32 and opt-in bfloat16 scoring."""
+        self._check_fitted()
+        previous, self.inference_dtype = self.inference_dtype, name
+        try:
+            self._check_params()
+        except ModelError:
+            self.inference_dtype = previous
+            raise
+        self._build_scorer()
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "_scorer"):

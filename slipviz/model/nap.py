@@ -25,6 +25,10 @@ import torch
 from .autoencoder import Autoencoder, FoldedAutoencoder
 
 SCORE_KINDS: tuple[str, ...] = ("nap", "sap", "recon")
+#: Inference precisions. float32 is exact (the default); bfloat16 (AMX / AVX512-BF16 matmuls)
+#: is an opt-in approximation for batch throughput: it rounds the differences d(x), which
+#: the whitening amplifies in the low-variance directions (see benchmarks/bench_detector.py).
+INFERENCE_DTYPES: dict[str, torch.dtype] = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 
 def default_rtol(n_samples: int, n_dims: int) -> float:
@@ -160,8 +164,18 @@ class FusedScorer:
     and R mu is precomputed, so NAP(x) = sum_blocks ||R_b d_pre(x)[a_b:] - c_b||^2.
     """
 
-    def __init__(self, folded: FoldedAutoencoder, mean: np.ndarray, blocks: list[np.ndarray], bounds: list[int]):
-        self.folded = folded
+    def __init__(
+        self,
+        folded: FoldedAutoencoder,
+        mean: np.ndarray,
+        blocks: list[np.ndarray],
+        bounds: list[int],
+        dtype: torch.dtype = torch.float32,
+    ):
+        if dtype not in INFERENCE_DTYPES.values():
+            raise ValueError(f"inference dtype must be one of {tuple(INFERENCE_DTYPES)}, got {dtype}")
+        self.dtype = dtype
+        self.folded = folded if dtype == torch.float32 else folded.to(dtype)
         self.tap_scale = torch.cat([torch.ones(folded.decoder[-1].bias.shape[0]), *folded.tap_scales]).double()
         scale = self.tap_scale.numpy()
         self.starts = bounds[:-1]
@@ -170,8 +184,8 @@ class FusedScorer:
         for a, block in zip(self.starts, blocks):
             # R d_post - R mu with d_post = scale * d_pre  ->  (R diag(scale)) d_pre - R mu
             scaled = block * scale[None, a:]
-            self.blocks.append(torch.from_numpy(np.ascontiguousarray(scaled.T, dtype=np.float32)))
-            self.offsets.append(torch.from_numpy((block @ mean[a:]).astype(np.float32)))
+            self.blocks.append(torch.from_numpy(np.ascontiguousarray(scaled.T, dtype=np.float32)).to(dtype))
+            self.offsets.append(torch.from_numpy((block @ mean[a:]).astype(np.float32)).to(dtype))
         self.tap_scale_f32 = self.tap_scale.float()
 
     def differences_pre(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -184,15 +198,25 @@ class FusedScorer:
 
     def score(self, x: torch.Tensor, kind: str = "nap") -> torch.Tensor:
         """Scores of a float32 batch (n, n_features) as float64 (n,)."""
+        x = x.to(self.dtype)
         if kind == "recon":
             taps = self.folded.encode_taps(x)
             residual = x - self.folded.decode(taps[-1])
             return residual.double().square().sum(dim=1)
         d, _ = self.differences_pre(x)
         if kind == "sap":
-            return (d * self.tap_scale_f32).double().square().sum(dim=1)
-        total = torch.zeros(x.shape[0], dtype=torch.float64)
-        for a, block_t, offset in zip(self.starts, self.blocks, self.offsets):
-            z = torch.addmm(offset, d[:, a:], block_t, alpha=1.0, beta=-1.0)
-            total += z.square().sum(dim=1, dtype=torch.float64)
-        return total
+            return (d.float() * self.tap_scale_f32).double().square().sum(dim=1)
+        return self.nap(d)
+
+    def nap(self, d: torch.Tensor) -> torch.Tensor:
+        """NAP of pre-BatchNorm differences: one addmm per stored block of R, one reduction.
+
+        Squares are taken in float32 and summed in float64, as before; a single
+        reduction over the concatenated blocks saves ~3 small ops per block,
+        which is most of the per-frame cost that is not memory traffic.
+        """
+        z = torch.cat(
+            [torch.addmm(offset, d[:, a:], block_t, beta=-1.0) for a, block_t, offset in zip(self.starts, self.blocks, self.offsets)],
+            dim=1,
+        )
+        return z.float().square().sum(dim=1, dtype=torch.float64)

@@ -135,6 +135,12 @@ class SlipDetector:
     def threshold_history_(self) -> list[dict[str, Any]]:
         return self.detector_.threshold_history_
 
+    def set_inference_dtype(self, name: str) -> None:
+        """"float32" (exact, default) or "bfloat16" (opt-in approximation, faster in large batches)."""
+        self._check_fitted()
+        self.detector_.set_inference_dtype(name)
+        self.detector_params["inference_dtype"] = name
+
     def set_threshold(self, value: float, source: str = "manual") -> None:
         self._check_fitted()
         self.detector_.set_threshold(value, source)
