@@ -1,26 +1,38 @@
 """Detector latency, throughput and training-time benchmark (prints a table; not a test).
 
-    PYTHONPATH=. python benchmarks/bench_detector.py [--n-train 6000] [--frames 300] [--skip-paper-scale]
+    PYTHONPATH=. python benchmarks/bench_detector.py [--frames 200] [--runs 3] [--skip-training]
 
-A SlipDetector is trained briefly on random data of the paper's four
-modalities (1728 integrated inputs, 5482 NAP differences). Every figure is
-compared with a straightforward version of the authors' approach timed in the
-same run: one frame at a time through the unfused modules in eval mode, and
-the dense SVD rotation with every component in float64, (d - mu) @ V / s,
-then the mean of squares.
+Latency and throughput use a detector with the paper's shapes (1728 integrated
+inputs, AE 1728-1402-1076-751-425-100, 5482 NAP differences, 5382 NAP
+components: the rank at 30.8K training rows) built without training: the cost
+of these steps does not depend on the weight values, and training first would
+take minutes on this machine. Exactness of the fast paths is checked by
+tests/test_model*.py, not here.
+
+Every figure is compared with a straightforward version of the authors'
+approach timed in the same run, interleaved with ours: one frame at a time
+through the unfused modules in eval mode (BatchNorm as a separate op), float64
+differences, the dense SVD rotation with every component, (d - mu) @ V / std,
+then the mean of squares. For the NAP fit the baseline is the SVD of the tall
+centred matrix. Each figure is the median over --runs runs.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 
-from slipviz.model import SlipDetector
+from slipviz.model import NAPDetector, SlipDetector
 from slipviz.model.autoencoder import Autoencoder
-from slipviz.model.nap import FusedScorer, NAPStatistics, block_bounds, difference_matrix, differences, fit_nap, whitening_factor
+from slipviz.model.integration import IntegrationNetwork
+from slipviz.model.nap import NAPStatistics, block_bounds, difference_matrix, differences, fit_nap, whitening_factor
+
+DIM, COMPONENTS = 5482, 5382
 
 
 def random_features(n: int, seed: int) -> dict[str, np.ndarray]:
@@ -33,29 +45,35 @@ def random_features(n: int, seed: int) -> dict[str, np.ndarray]:
     }
 
 
-def frame(features: dict[str, np.ndarray], i: int) -> dict[str, np.ndarray]:
-    return {k: v[i : i + 1] for k, v in features.items()}
-
-
-def timed(fn, repeats: int) -> np.ndarray:
-    for _ in range(min(10, repeats)):
-        fn(0)
-    out = np.empty(repeats)
-    for i in range(repeats):
-        start = time.perf_counter()
-        fn(i)
-        out[i] = time.perf_counter() - start
-    return out * 1e3
+def paper_shaped_detector(seed: int = 0) -> SlipDetector:
+    """A SlipDetector with paper shapes and untrained weights (timing only)."""
+    rng = np.random.default_rng(seed)
+    model = SlipDetector(seed=seed)
+    model.integration_ = IntegrationNetwork(seed=seed)
+    model.scaler_min_ = {"ft": np.zeros(1, np.float32), "mic": np.full(13, -60, np.float32)}
+    model.scaler_range_ = {"ft": np.full(1, 400, np.float32), "mic": np.full(13, 80, np.float32)}
+    model.n_features_in_ = 1728
+    det = NAPDetector(seed=seed)
+    det.n_features_in_ = 1728
+    det.autoencoder_ = Autoencoder(1728, seed=seed).eval()
+    stats = NAPStatistics(rng.normal(size=DIM), np.ones(COMPONENTS), np.zeros((DIM, 1)), 30_800, DIM - COMPONENTS)
+    bounds = block_bounds(COMPONENTS)
+    size = sum((b - a) * (DIM - a) for a, b in zip(bounds[:-1], bounds[1:]))
+    det._set_nap(stats, rng.standard_normal(size, dtype=np.float32) * 0.01, bounds)
+    det.threshold_, det.threshold_history_ = 1.0, []
+    model.detector_ = det
+    return model
 
 
 class AuthorsStyle:
-    """Unfused modules per frame, dense float64 rotation with all components, mean of squares."""
+    """Per frame: unfused modules, float64 d, dense rotation with all components, mean of squares."""
 
-    def __init__(self, model: SlipDetector, d_train: np.ndarray):
+    def __init__(self, model: SlipDetector, seed: int = 1):
         self.model = model
-        full = fit_nap(d_train, rtol=0.0)  # no guard, as in their code
-        z = (d_train.astype(np.float64) - full.mean) @ full.components
-        self.mean, self.rotation, self.std = full.mean, full.components, z.std(axis=0)
+        rng = np.random.default_rng(seed)
+        self.mean = rng.normal(size=DIM)
+        self.rotation = rng.normal(size=(DIM, COMPONENTS))  # dense float64, same shape as their V
+        self.std = rng.random(COMPONENTS) + 0.5
 
     def integrate(self, single: dict[str, np.ndarray]) -> torch.Tensor:
         scaled = self.model._scaled(self.model._arrays(single, "frame"))
@@ -73,130 +91,161 @@ class AuthorsStyle:
         return self.nap(self.differences(self.integrate(single)))
 
 
+def frame(features: dict[str, np.ndarray], i: int) -> dict[str, np.ndarray]:
+    return {k: v[i : i + 1] for k, v in features.items()}
+
+
+def timed_ms(fn, n: int) -> np.ndarray:
+    for i in range(min(5, n)):
+        fn(i)
+    out = np.empty(n)
+    for i in range(n):
+        start = time.perf_counter()
+        fn(i)
+        out[i] = time.perf_counter() - start
+    return out * 1e3
+
+
+def load() -> str:
+    return "/".join(f"{v:.2f}" for v in os.getloadavg())
+
+
 def row(name: str, ours: float, base: float | None, unit: str, better: str = "lower") -> str:
     ratio = "" if base is None else f"{(base / ours if better == 'lower' else ours / base):8.1f}x"
     base_text = "" if base is None else f"{base:12.2f}"
-    return f"{name:<44}{ours:12.2f}{base_text:>12} {unit:<9}{ratio}"
+    return f"{name:<48}{ours:12.2f}{base_text:>12} {unit:<9}{ratio}"
+
+
+def latency(model: SlipDetector, authors: AuthorsStyle, frames: int, runs: int) -> list[str]:
+    test = random_features(frames, 2)
+    scorer = model.detector_._scorer
+    torch.set_num_threads(1)
+    limit = threadpool_limits(1)  # numpy's BLAS too: the baseline's rotation is a numpy matmul
+    keys = ("integration", "autoencoder d(x)", "NAP", "total dict -> score")
+    ours: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    base: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    with torch.inference_mode():
+        x1 = [torch.from_numpy(model.transform(frame(test, i))) for i in range(frames)]
+        d1 = [scorer.differences_pre(x)[0] for x in x1]
+        da = [authors.differences(x) for x in x1]
+        for _ in range(runs):  # interleaved: load changes hit both sides
+            ours["integration"].append(timed_ms(lambda i: model.transform(frame(test, i)), frames))
+            base["integration"].append(timed_ms(lambda i: authors.integrate(frame(test, i)), frames))
+            ours["autoencoder d(x)"].append(timed_ms(lambda i: scorer.differences_pre(x1[i]), frames))
+            base["autoencoder d(x)"].append(timed_ms(lambda i: authors.differences(x1[i]), frames))
+            ours["NAP"].append(timed_ms(lambda i: scorer.nap(d1[i]), frames))
+            base["NAP"].append(timed_ms(lambda i: authors.nap(da[i]), frames))
+            ours["total dict -> score"].append(timed_ms(lambda i: model.score_samples(frame(test, i)), frames))
+            base["total dict -> score"].append(timed_ms(lambda i: authors.score(frame(test, i)), frames))
+    lines = [f"{'per frame, batch 1, 1 thread':<48}{'slipviz':>12}{'authors':>12} {'unit':<9}speed-up"]
+    for key in keys:
+        for stat, q in (("p50", 50), ("p99", 99)):
+            mine = np.median([np.percentile(a, q) for a in ours[key]])
+            theirs = np.median([np.percentile(a, q) for a in base[key]])
+            lines.append(row(f"  {key} {stat}", mine, theirs, "ms"))
+    limit.restore_original_limits()
+    # Same frames on both cores: the memory bandwidth of one core is the limit at batch 1.
+    torch.set_num_threads(2)
+    with torch.inference_mode():
+        two = [np.median(timed_ms(lambda i: model.score_samples(frame(test, i)), frames)) for _ in range(runs)]
+    lines.append(row("  total p50 on 2 threads (for reference)", float(np.median(two)), None, "ms"))
+    return lines
+
+
+def throughput(model: SlipDetector, authors: AuthorsStyle, runs: int) -> list[str]:
+    torch.set_num_threads(2)
+    test = random_features(4096, 3)
+    lines = [f"{'throughput, 2 threads (dict -> score)':<48}"]
+    loop_n = 100
+    base_fps = []
+    with torch.inference_mode():
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            for i in range(loop_n):
+                authors.score(frame(test, i))
+            base_fps.append(loop_n / (time.perf_counter() - t0))
+    base = float(np.median(base_fps))
+    lines.append(row("  authors-style per-frame loop", base, base, "frames/s", "higher"))
+    for dtype in ("float32", "bfloat16"):
+        model.set_inference_dtype(dtype)
+        for batch in (256, 1024, 4096):
+            chunk = {k: v[:batch] for k, v in test.items()}
+            model.score_samples(chunk)
+            fps = []
+            for _ in range(runs):
+                t0 = time.perf_counter()
+                model.score_samples(chunk)
+                fps.append(batch / (time.perf_counter() - t0))
+            tag = "" if dtype == "float32" else " (opt-in bf16, approx.)"
+            lines.append(row(f"  batch {batch} {dtype}{tag}", float(np.median(fps)), base, "frames/s", "higher"))
+    model.set_inference_dtype("float32")
+    return lines
+
+
+def authors_nap_fit(d: np.ndarray) -> None:
+    centred = d.astype(np.float64) - d.mean(axis=0)
+    _, s, vt = np.linalg.svd(centred, full_matrices=False)
+    (centred @ vt.T).std(axis=0)
+
+
+def training(fit_rows: int, paper_baseline: bool) -> list[str]:
+    torch.set_num_threads(2)
+    lines = [f"{'training, 2 threads':<48}"]
+    n_paper, epochs = 30_800, 20
+    rng = np.random.default_rng(3)
+    X = rng.random((n_paper, 1728), dtype=np.float32)
+    det = NAPDetector(max_epochs=1, seed=0)
+    ae = Autoencoder(1728, seed=0)
+    t0 = time.perf_counter()
+    det._train(ae, X, X[:2000], np.random.default_rng(0))
+    epoch_s = time.perf_counter() - t0
+    lines.append(row("  one epoch at 30.8K x 1728, batch 7000", epoch_s, epoch_s, "s"))
+    ae.eval()
+
+    d_small = difference_matrix(ae, X[:fit_rows])
+    t0 = time.perf_counter()
+    whitening_factor(fit_nap(d_small))
+    ours_small = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    authors_nap_fit(d_small)
+    base_small = time.perf_counter() - t0
+    lines.append(row(f"  NAP statistics at {fit_rows} x {DIM} (gram+eigh+QR vs SVD)", ours_small, base_small, "s"))
+    del d_small
+
+    t0 = time.perf_counter()
+    d = difference_matrix(ae, X)
+    stats = fit_nap(d)
+    whitening_factor(stats)
+    nap_s = time.perf_counter() - t0
+    base_nap = None
+    if paper_baseline:
+        t0 = time.perf_counter()
+        authors_nap_fit(difference_matrix(ae, X))
+        base_nap = time.perf_counter() - t0
+    lines.append(row("  NAP fit at 30.8K (d(x) + gram + eigh + QR)", nap_s, base_nap, "s"))
+    lines.append(row(f"  20 epochs + NAP fit (extrapolated from 1 epoch)", epochs * epoch_s + nap_s,
+                     None if base_nap is None else epochs * epoch_s + base_nap, "s"))
+    return lines
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--n-train", type=int, default=6000)
-    parser.add_argument("--frames", type=int, default=300)
-    parser.add_argument("--skip-paper-scale", action="store_true")
+    parser.add_argument("--frames", type=int, default=200)
+    parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--fit-rows", type=int, default=8000, help="rows for the NAP-fit comparison (> 5482: gram path)")
+    parser.add_argument("--skip-training", action="store_true")
+    parser.add_argument("--paper-baseline", action="store_true", help="also time the tall SVD at 30.8K rows (minutes)")
     args = parser.parse_args()
-    torch.set_num_threads(2)
-    lines = []
-
-    train, val, test = random_features(args.n_train, 0), random_features(1000, 1), random_features(2048, 2)
-    t0 = time.perf_counter()
-    model = SlipDetector(max_epochs=2).fit(train, val)
-    fit_s = time.perf_counter() - t0
-    det = model.detector_
-    X_train = model.transform(train)
-    d_train = difference_matrix(det.autoencoder_, X_train)
-    kept = len(det.nap_.singular_values)
-    print(f"trained on {args.n_train} random frames in {fit_s:.1f} s; NAP keeps {kept} of {d_train.shape[1]} components")
-
-    t0 = time.perf_counter()
-    fit_nap(d_train)
-    whitening_factor(det.nap_)
-    ours_nap_fit = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    np.linalg.svd(d_train.astype(np.float64) - d_train.mean(axis=0), full_matrices=False)
-    base_nap_fit = time.perf_counter() - t0
-
-    authors = AuthorsStyle(model, d_train)
-    scorer = det._scorer
-    torch.set_num_threads(1)
-    with torch.inference_mode():
-        x1 = [torch.from_numpy(model.transform(frame(test, i))) for i in range(args.frames)]
-        d1 = [scorer.differences_pre(x)[0] for x in x1]
-        ours = {
-            "integration": timed(lambda i: model.transform(frame(test, i)), args.frames),
-            "autoencoder (d(x))": timed(lambda i: scorer.differences_pre(x1[i]), args.frames),
-            "NAP": timed(lambda i: nap_only(scorer, d1[i]), args.frames),
-            "total (dict -> score)": timed(lambda i: model.score_samples(frame(test, i)), args.frames),
-        }
-        da = [authors.differences(x) for x in x1]
-        base = {
-            "integration": timed(lambda i: authors.integrate(frame(test, i)), args.frames),
-            "autoencoder (d(x))": timed(lambda i: authors.differences(x1[i]), args.frames),
-            "NAP": timed(lambda i: authors.nap(da[i]), args.frames),
-            "total (dict -> score)": timed(lambda i: authors.score(frame(test, i)), args.frames),
-        }
-    lines.append(f"{'per frame, batch 1, 1 thread':<44}{'slipviz':>12}{'authors':>12} {'unit':<9}speed-up")
-    for key in ours:
-        for stat, fn in (("p50", np.median), ("p99", lambda a: np.percentile(a, 99))):
-            lines.append(row(f"  {key} {stat}", fn(ours[key]), fn(base[key]), "ms"))
-
-    # Opt-in approximation: keep only the largest components.
-    for k in (1000, 2000):
-        if k < kept:
-            stats = det.nap_
-            cut = NAPStatistics(stats.mean, stats.singular_values[:k], stats.components[:, :k], stats.n_samples, 0)
-            bounds = block_bounds(k)
-            r = whitening_factor(cut)
-            approx = FusedScorer(scorer.folded, stats.mean, [r[a:b, a:] for a, b in zip(bounds[:-1], bounds[1:])], bounds)
-            X_test = model.transform(test)
-            with torch.inference_mode():
-                t = timed(lambda i: nap_only(approx, d1[i]), args.frames)
-                exact_s = scorer.score(torch.from_numpy(X_test)).numpy()
-                approx_s = approx.score(torch.from_numpy(X_test)).numpy()
-            rho = np.corrcoef(np.argsort(np.argsort(exact_s)), np.argsort(np.argsort(approx_s)))[0, 1]
-            lines.append(row(f"  NAP p50, opt-in top {k} comps (rank rho {rho:.3f})", np.median(t), np.median(base["NAP"]), "ms"))
-
-    torch.set_num_threads(2)
-    lines.append(f"{'throughput, 2 threads':<44}")
-    loop_n = 200
-    t0 = time.perf_counter()
-    with torch.inference_mode():
-        for i in range(loop_n):
-            authors.score(frame(test, i))
-    base_fps = loop_n / (time.perf_counter() - t0)
-    for batch in (256, 1024):
-        chunk = {k: v[:batch] for k, v in test.items()}
-        model.score_samples(chunk)
-        t0 = time.perf_counter()
-        reps = 3
-        for _ in range(reps):
-            model.score_samples(chunk)
-        fps = reps * batch / (time.perf_counter() - t0)
-        lines.append(row(f"  batch {batch} (dict -> score) vs per-frame loop", fps, base_fps, "frames/s", "higher"))
-
-    lines.append(f"{'training':<44}")
-    lines.append(row(f"  NAP fit at n={args.n_train} (gram+eigh+QR vs SVD)", ours_nap_fit, base_nap_fit, "s"))
-    if not args.skip_paper_scale:
-        n_paper, epochs = 30_800, 20
-        X = np.random.default_rng(3).random((n_paper, 1728), dtype=np.float32)
-        ae = Autoencoder(1728, seed=0)
-        opt = torch.optim.Adam(ae.parameters(), lr=1e-3)
-        t0 = time.perf_counter()
-        ae.train()
-        data = torch.from_numpy(X)
-        for index in np.array_split(np.random.default_rng(0).permutation(n_paper), 5):
-            batch = data[torch.from_numpy(index)]
-            loss = (ae(batch) - batch).square().sum()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-        epoch_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        stats = fit_nap(difference_matrix(ae.eval(), X))
-        whitening_factor(stats)
-        nap_s = time.perf_counter() - t0
-        total = epochs * epoch_s + nap_s
-        lines.append(row(f"  one epoch at 30.8K x 1728 (batch 7000)", epoch_s, None, "s"))
-        lines.append(row(f"  NAP fit at 30.8K (d(x) + gram + eigh + QR)", nap_s, None, "s"))
-        lines.append(row(f"  estimated 20 epochs + NAP fit (measured 1 epoch)", total, None, "s"))
+    start_load = load()
+    print(f"load average at start (1/5/15 min): {start_load}; torch {torch.__version__}, {os.cpu_count()} CPUs")
+    model = paper_shaped_detector()
+    authors = AuthorsStyle(model)
+    lines = latency(model, authors, args.frames, args.runs)
+    lines += throughput(model, authors, args.runs)
+    if not args.skip_training:
+        lines += training(args.fit_rows, args.paper_baseline)
     print("\n".join(lines))
-
-
-def nap_only(scorer: FusedScorer, d: torch.Tensor) -> torch.Tensor:
-    total = torch.zeros(d.shape[0], dtype=torch.float64)
-    for a, block_t, offset in zip(scorer.starts, scorer.blocks, scorer.offsets):
-        total += torch.addmm(offset, d[:, a:], block_t, alpha=1.0, beta=-1.0).square().sum(dim=1, dtype=torch.float64)
-    return total
+    print(f"load average at end (1/5/15 min): {load()}")
 
 
 if __name__ == "__main__":

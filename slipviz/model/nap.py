@@ -106,7 +106,8 @@ def fit_nap(
         for start in range(0, n, chunk_rows):
             block = d[start : start + chunk_rows].astype(np.float64) - mean
             gram += block.T @ block
-        eigenvalues, vectors = np.linalg.eigh(gram)
+        # torch's LAPACK (MKL) is faster here than numpy's OpenBLAS; same float64 algebra.
+        eigenvalues, vectors = (t.numpy() for t in torch.linalg.eigh(torch.from_numpy(gram)))
         order = np.argsort(eigenvalues)[::-1]
         singular = np.sqrt(np.clip(eigenvalues[order], 0.0, None))
         vectors = vectors[:, order]
@@ -131,7 +132,8 @@ def fit_nap(
 def whitening_factor(stats: NAPStatistics) -> np.ndarray:
     """R (k, dim), upper trapezoidal, with R^T R = V S^-2 V^T (QR of (V S^-1)^T)."""
     projection = stats.components / stats.singular_values  # (dim, k)
-    r = np.linalg.qr(projection.T, mode="r")
+    # MKL's QR via torch: ~3x numpy's at these sizes; R^T R is the same whatever the row signs.
+    r = torch.linalg.qr(torch.from_numpy(np.ascontiguousarray(projection.T)), mode="r")[1].numpy()
     return np.triu(r)
 
 
