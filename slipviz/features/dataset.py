@@ -25,7 +25,7 @@ from slipviz.features.extract import (
 )
 from slipviz.features.sync import ABNORMAL_WINDOW_NS, slip_labels
 from slipviz.recordings.errors import RecordingError, SlipvizError, warn
-from slipviz.recordings.types import TrialLabel, TrialMeta
+from slipviz.recordings.types import TrialLabel, TrialMeta, effective_drop
 from slipviz.atomic import atomic_write_bytes
 
 FEATURES_VERSION = 2  # 2: stale after 150 ms instead of 100 ms
@@ -255,11 +255,7 @@ def assemble(
             warn(meta.source, f"trial {meta.trial_id} lacks {missing}", "left out of this dataset; check its topics")
             excluded[meta.trial_id] = f"missing {missing}"
             continue
-        drop_ns = meta.drop_ns
-        if label is not None and label.drop_ns is not None:
-            drop_ns = label.drop_ns
-        elif label is not None and label.drop_s is not None:  # a drop stored in seconds from the start
-            drop_ns = meta.start_ns + int(round(label.drop_s * 1e9))
+        drop_ns, _ = effective_drop(meta, label)
         ticks = trial.ticks_ns
         rows = ticks <= drop_ns + ABNORMAL_WINDOW_NS if drop_ns is not None else np.ones(len(ticks), bool)
         ticks = ticks[rows]

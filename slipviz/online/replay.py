@@ -13,7 +13,6 @@ and decoded) to the moment its score was ready.
 
 from __future__ import annotations
 
-import io
 import math
 import time
 from dataclasses import dataclass, field
@@ -28,7 +27,7 @@ from slipviz.online.detector import FEATURE_ROLES, AudioChunk, OnlineCounters, O
 from slipviz.recordings import decoders as dec
 from slipviz.recordings.errors import DecodeError, SlipvizError, warn
 from slipviz.recordings.profile import HSR, TopicProfile
-from slipviz.recordings.types import TrialLabel, TrialMeta
+from slipviz.recordings.types import TrialLabel, TrialMeta, effective_drop
 
 IMAGE = "sensor_msgs/msg/Image"
 #: MP3 is re-decoded from its start as bytes arrive; the newest samples wait for the next frames
@@ -194,22 +193,9 @@ def _decode(role: str, msg):
 def _audio_format(recording) -> dec.AudioFormat | None:
     if not recording.has("audio"):
         return None
-    fmt = recording.audio_format()
-    if fmt is None:
-        # the bag reader's own guess, so online and offline decode the same samples
-        from slipviz.recordings.bag import _sniff_audio_format
+    # the bag reader's own guess when audio_info is missing, so online and offline decode the same samples
+    return recording.audio_format(guess=True)
 
-        fmt = _sniff_audio_format(recording._require("audio").payloads)
-    return fmt
-
-
-def effective_drop(meta: TrialMeta, label: TrialLabel | None) -> tuple[int | None, str]:
-    """A label's drop (ns, or seconds from the start) overrides the detected one."""
-    if label is not None and label.drop_ns is not None:
-        return int(label.drop_ns), label.source or "manual"
-    if label is not None and label.drop_s is not None:
-        return meta.start_ns + int(round(label.drop_s * 1e9)), label.source or "manual"
-    return meta.drop_ns, meta.drop_source
 
 
 # ---------------------------------------------------------------- the loop

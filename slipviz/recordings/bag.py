@@ -481,9 +481,12 @@ class BagRecording:
         index = self._index["gripper_command"]
         return ScalarSeries(index.stamps.copy(), np.asarray(index.payloads, dtype=np.float64))
 
-    def audio_format(self) -> dec.AudioFormat | None:
+    def audio_format(self, guess: bool = False) -> dec.AudioFormat | None:
+        """The audio_info format; without one, None, or with `guess` what the payload looks like."""
         if "audio_info" in self._index:
             return self._index["audio_info"].payloads[0]
+        if guess and "audio" in self._index:
+            return _sniff_audio_format(self._index["audio"].payloads)
         return None
 
     def audio(self) -> AudioClip:

@@ -180,6 +180,15 @@ class TrialLabel:
     drop_s: float | None = None  # seconds from the recording's start, used when drop_ns is unknown
 
 
+def effective_drop(meta: TrialMeta, label: TrialLabel | None) -> tuple[int | None, str]:
+    """The drop stamp and where it came from: a label's drop (ns, or seconds from the start) overrides the detected one."""
+    if label is not None and label.drop_ns is not None:
+        return int(label.drop_ns), label.source or "manual"
+    if label is not None and label.drop_s is not None:
+        return meta.start_ns + int(round(label.drop_s * 1e9)), label.source or "manual"
+    return meta.drop_ns, meta.drop_source
+
+
 @runtime_checkable
 class Recording(Protocol):
     """One trial, decoded lazily: nothing heavy is read until asked for."""

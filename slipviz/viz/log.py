@@ -19,7 +19,7 @@ import numpy as np
 import rerun as rr
 
 from slipviz.recordings.errors import SlipvizError, warn
-from slipviz.recordings.types import IMAGE_ROLES, Recording, TrialLabel
+from slipviz.recordings.types import IMAGE_ROLES, Recording, TrialLabel, effective_drop
 from slipviz.viz import entities as E
 
 ABNORMAL_WINDOW_NS = 500_000_000  # the paper's slip window: the 0.5 s after the drop
@@ -84,13 +84,6 @@ class TrialClock:
         rec.set_time(E.DROP_TIME, duration=(int(stamp_ns) - self.reference_ns) / 1e9)
 
 
-def effective_drop(recording: Recording, label: TrialLabel | None) -> tuple[int | None, str]:
-    """The drop stamp and where it came from: a label's drop overrides the detected one."""
-    if label is not None and label.drop_ns is not None:
-        return int(label.drop_ns), label.source or "manual"
-    meta = recording.meta
-    return meta.drop_ns, meta.drop_source
-
 
 def log_recording(
     rec: rr.RecordingStream,
@@ -106,7 +99,7 @@ def log_recording(
     """Log one trial into `rec` (already connected to its sink) and return what was logged."""
     started = time.perf_counter()
     meta = recording.meta
-    drop_ns, drop_source = effective_drop(recording, label)
+    drop_ns, drop_source = effective_drop(recording.meta, label)
     clock = TrialClock(drop_ns if drop_ns is not None else meta.start_ns)
     summary = LogSummary(meta.trial_id, drop_ns)
     events: list[tuple[int, str, str]] = []  # (stamp, level, text)

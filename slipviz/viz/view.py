@@ -23,11 +23,11 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from slipviz.recordings.errors import RecordingError, SlipvizError, warn
-from slipviz.recordings.types import Recording, TrialLabel
+from slipviz.recordings.types import Recording, TrialLabel, effective_drop
 from slipviz.viz import entities as E
 from slipviz.viz.rrdfile import commit, temp_beside
 from slipviz.viz.blueprint import compare_blueprint, review_blueprint
-from slipviz.viz.log import ABNORMAL_WINDOW_NS, STATE_COLORS, LogSummary, ScoreTrack, TrialClock, effective_drop, log_recording
+from slipviz.viz.log import ABNORMAL_WINDOW_NS, STATE_COLORS, LogSummary, ScoreTrack, TrialClock, log_recording
 
 APPLICATION_ID = "slipviz"
 COMPARE_RECORDING_ID = "compare"
@@ -185,7 +185,7 @@ def log_comparison(rec: rr.RecordingStream, recordings: Sequence[tuple[Recording
     """Every trial's weight, NAP and label lane overlaid on drop_time (one recording)."""
     for recording, label, tracks in recordings:
         tid = E.safe_name(recording.meta.trial_id)
-        drop_ns, _ = effective_drop(recording, label)
+        drop_ns, _ = effective_drop(recording.meta, label)
         if drop_ns is None:
             continue  # nothing to line up on
         clock = TrialClock(drop_ns)
