@@ -35,7 +35,8 @@ from .nap import (
     whitening_factor,
 )
 
-SCORE_BATCH = 2048
+#: Rows per scoring batch: 1024 beat 256 and 4096 on 2 cores (fp32, bench_detector.py).
+SCORE_BATCH = 1024
 
 
 def as_matrix(X: Any, name: str = "X", n_features: int | None = None) -> np.ndarray:

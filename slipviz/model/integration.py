@@ -130,9 +130,16 @@ class IntegrationNetwork(nn.Module):
             grids.append(grid)
         return torch.cat(grids, dim=1).reshape(grids[0].shape[0], -1)
 
-    def transform(self, inputs: Mapping[str, np.ndarray], batch_size: int = 2048) -> np.ndarray:
-        """Integrate numpy feature arrays in batches; returns float32 (n, output_dim)."""
+    def transform(self, inputs: Mapping[str, np.ndarray], batch_size: int = 1024) -> np.ndarray:
+        """Integrate numpy feature arrays in batches; returns float32 (n, output_dim).
+
+        1024 rows per batch: the fastest size measured on 2 cores (benchmarks/bench_detector.py).
+        """
         n = len(inputs[self.modalities[0]])
+        if n <= batch_size:  # one batch (every online tick): no output buffer and copy
+            with torch.inference_mode():
+                batch = {m: torch.from_numpy(np.ascontiguousarray(inputs[m], dtype=np.float32)) for m in self.modalities}
+                return self.forward(batch).numpy()
         out = np.empty((n, self.output_dim), dtype=np.float32)
         with torch.inference_mode():
             for start in range(0, n, batch_size):
