@@ -93,7 +93,8 @@ class TerminalKeys:
         fd = self.stream.fileno()
         saved = termios.tcgetattr(fd)
         try:
-            tty.setcbreak(fd)  # one key, no Enter; Ctrl-C still interrupts
+            # one key, no Enter; Ctrl-C still interrupts. TCSANOW: TCSAFLUSH (the default) drops keys typed early
+            tty.setcbreak(fd, termios.TCSANOW)
             char = self.stream.read(1)
         finally:
             termios.tcsetattr(fd, termios.TCSADRAIN, saved)
