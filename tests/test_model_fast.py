@@ -70,3 +70,27 @@ def test_slip_detector_inference_dtype_round_trip(tmp_path):
     assert loaded.detector_.inference_dtype == "bfloat16"
     loaded.set_inference_dtype("float32")
     np.testing.assert_allclose(loaded.score_samples(val), exact, rtol=1e-6)
+
+
+def test_paper_width_fast_path_equals_the_formula():
+    """1728 integrated inputs (the paper's width): fused float32 scores vs the dense float64 formula."""
+    from slipviz.model.nap import default_rtol
+    from test_model import manual_differences
+
+    train, val = random_features(160), random_features(12, seed=1)
+    model = SlipDetector(bottleneck=16, max_epochs=1).fit(train, val)
+    det = model.detector_
+    D = manual_differences(det.autoencoder_, model.transform(train)[det_rows(det)])
+    mu = D.mean(axis=0)
+    _, s, vt = np.linalg.svd(D - mu, full_matrices=False)
+    keep = s > s[0] * default_rtol(*D.shape)
+    d_val = manual_differences(det.autoencoder_, model.transform(val))
+    expected = np.sum(((d_val - mu) @ vt[keep].T / s[keep]) ** 2, axis=1)
+    np.testing.assert_allclose(model.score_samples(val), expected, rtol=1e-5)
+    single = np.array([model.score_samples({k: v[i : i + 1] for k, v in val.items()})[0] for i in range(4)])
+    np.testing.assert_allclose(single, expected[:4], rtol=1e-5)
+
+
+def det_rows(det: NAPDetector) -> slice:
+    """fit(X, X_val) with X_val given trains (and fits NAP) on every row of X."""
+    return slice(0, det.n_train_)
