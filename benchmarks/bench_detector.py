@@ -228,12 +228,40 @@ def training(fit_rows: int, paper_baseline: bool) -> list[str]:
     return lines
 
 
+def bf16_auroc(dataset: str, seeds: tuple[int, ...] = (0, 1)) -> list[str]:
+    """AUROC / AP of the opt-in bfloat16 scores against float32, same fitted detectors, test rows."""
+    from sklearn.metrics import average_precision_score, roc_auc_score
+
+    from slipviz.evaluation.experiment import TrainConfig, run
+    from slipviz.features.dataset import FeatureTable
+
+    torch.set_num_threads(2)
+    table = FeatureTable.load(dataset)
+    lines = [f"{'bfloat16 cost on ' + dataset + ' (test rows)':<48}{'float32':>12}{'bfloat16':>12}"]
+    for seed in seeds:
+        model, _, split = run(table, TrainConfig(seed=seed))
+        sub = table.with_modalities(model.modalities).select(split.test)
+        exact = model.score_samples(sub.features)
+        model.set_inference_dtype("bfloat16")
+        approx = model.score_samples(sub.features)
+        model.set_inference_dtype("float32")
+        ranks = lambda v: np.argsort(np.argsort(v))
+        rho = np.corrcoef(ranks(exact), ranks(approx))[0, 1]
+        n_comp = len(model.detector_.nap_.singular_values)
+        lines.append(f"{f'  seed {seed} AUROC ({n_comp} NAP comps, rank rho {rho:.4f})':<48}"
+                     f"{roc_auc_score(sub.label, exact):12.4f}{roc_auc_score(sub.label, approx):12.4f}")
+        lines.append(f"{f'  seed {seed} AP':<48}{average_precision_score(sub.label, exact):12.4f}"
+                     f"{average_precision_score(sub.label, approx):12.4f}")
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=200)
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--fit-rows", type=int, default=8000, help="rows for the NAP-fit comparison (> 5482: gram path)")
     parser.add_argument("--skip-training", action="store_true")
+    parser.add_argument("--auroc", metavar="DATASET.npz", help="also measure the bfloat16 AUROC cost on a dataset")
     parser.add_argument("--paper-baseline", action="store_true", help="also time the tall SVD at 30.8K rows (minutes)")
     args = parser.parse_args()
     start_load = load()
@@ -244,6 +272,8 @@ def main() -> None:
     lines += throughput(model, authors, args.runs)
     if not args.skip_training:
         lines += training(args.fit_rows, args.paper_baseline)
+    if args.auroc:
+        lines += bf16_auroc(args.auroc)
     print("\n".join(lines))
     print(f"load average at end (1/5/15 min): {load()}")
 

@@ -160,7 +160,10 @@ def unpack_factor(packed: np.ndarray, bounds: list[int], n_dims: int) -> list[np
 
 
 class FusedScorer:
-    """Fast exact scores: folded AE in float32 and the block-triangular NAP factor.
+    """Fast scores: folded AE and the block-triangular NAP factor, exact in float32 (default).
+
+    ``dtype=torch.bfloat16`` (opt-in) runs every matmul in bfloat16 (AMX): several
+    times the batch throughput, an approximation of the scores.
 
     The BatchNorm scales of the encoder taps are folded into the columns of R
     and R mu is precomputed, so NAP(x) = sum_blocks ||R_b d_pre(x)[a_b:] - c_b||^2.
@@ -213,9 +216,10 @@ class FusedScorer:
     def nap(self, d: torch.Tensor) -> torch.Tensor:
         """NAP of pre-BatchNorm differences: one addmm per stored block of R, one reduction.
 
-        Squares are taken in float32 and summed in float64, as before; a single
-        reduction over the concatenated blocks saves ~3 small ops per block,
-        which is most of the per-frame cost that is not memory traffic.
+        Squares are taken in float32 and summed in float64, as before; one
+        reduction over the concatenated blocks instead of three small ops per
+        block. At batch 1 the cost is reading R (~64 MB float32 at the paper's
+        shapes): memory bandwidth, not arithmetic.
         """
         z = torch.cat(
             [torch.addmm(offset, d[:, a:], block_t, beta=-1.0) for a, block_t, offset in zip(self.starts, self.blocks, self.offsets)],
