@@ -117,3 +117,15 @@ def test_report_files(tiny_table, tmp_path):
     assert {r["sensor_set"] for r in data["results"]} == {"force-torque", "microphone"}
     for key in ("roc", "scores", "box"):
         assert paths[key].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_model_file_remembers_its_split(tiny_table, tmp_path):
+    from slipviz.evaluation.threshold import model_split
+    from slipviz.model.pipeline import SlipDetector
+
+    detector, _, split = run(tiny_table, TrainConfig(seed=2, protocol="paper", **FAST), ["ft"])
+    detector.save(tmp_path / "m.slipviz")
+    loaded = SlipDetector.load(tmp_path / "m.slipviz")
+    assert loaded.training_context_ == {"protocol": "paper", "seed": 2, "condition": "all"}
+    again, notes = model_split(tiny_table, loaded)  # no --protocol / --seed needed
+    assert again.protocol == "paper" and (again.val == split.val).all() and not notes

@@ -66,7 +66,12 @@ def default_modalities(table: FeatureTable) -> tuple[str, ...]:
 
 
 def fit_detector(
-    table: FeatureTable, split: Split, config: TrainConfig, modalities: Sequence[str] | None = None, verbose=False
+    table: FeatureTable,
+    split: Split,
+    config: TrainConfig,
+    modalities: Sequence[str] | None = None,
+    verbose=False,
+    condition: str = "all",
 ) -> SlipDetector:
     modalities = tuple(modalities or default_modalities(table))
     sub = table.with_modalities(modalities)
@@ -79,6 +84,8 @@ def fit_detector(
     train = {m: v[split.train] for m, v in sub.features.items()}
     val = {m: v[split.val] for m, v in sub.features.items()}
     detector.fit(train, val)
+    # what the split was, so `slipviz threshold` can rebuild it from the model file alone
+    detector.training_context_ = {"protocol": split.protocol, "seed": split.seed, "condition": condition}
     return detector
 
 
@@ -118,7 +125,7 @@ def run(
         if len(table) == 0:
             raise DatasetError(f"no rows of condition {condition!r} in this dataset")
     split = make_split(table, config.protocol, config.seed)
-    detector = fit_detector(table, split, config, modalities, verbose=verbose)
+    detector = fit_detector(table, split, config, modalities, verbose=verbose, condition=condition)
     result = score_rows(detector, table, split.test, condition, config.protocol)
     result.extra["split"] = split.describe(table.label)
     result.extra["training"] = training_summary(detector)

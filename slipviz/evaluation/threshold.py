@@ -175,9 +175,12 @@ def fpr_threshold(normal_scores: np.ndarray, fpr: float) -> float:
 
 
 def model_split(table: FeatureTable, detector, protocol: str | None = None, seed: int | None = None) -> tuple[Split, list[str]]:
-    """The training split again: the model's seed, the given protocol (default trial)."""
+    """The training split again: the given protocol and seed, else those stored in the model (default trial, 0)."""
     notes = []
-    protocol = protocol or "trial"
+    context = getattr(detector, "training_context_", {}) or {}
+    protocol = protocol or context.get("protocol") or "trial"
+    if seed is None and "seed" in context:
+        seed = context["seed"]
     if protocol not in PROTOCOLS:
         raise ThresholdError(f"unknown split protocol {protocol!r}; use one of {', '.join(PROTOCOLS)}")
     seed = int(getattr(detector, "seed", 0) if seed is None else seed)
@@ -217,6 +220,8 @@ def analyse(
     current = float(getattr(detector, "threshold_", float("nan")))
     if not math.isfinite(current):
         raise ThresholdError("the model has no threshold; train it with `slipviz train` (it sets one) first")
+    if condition is None:
+        condition = (getattr(detector, "training_context_", {}) or {}).get("condition")
     if condition not in (None, "all"):
         table = table.select(table.condition == condition)
         if len(table) == 0:

@@ -157,6 +157,7 @@ class SlipDetector:
             "n_features_in": self.n_features_in_,
             "threshold": self.detector_.threshold_,
             "detector": det_header,
+            "training_context": getattr(self, "training_context_", {}),
         }
         tensors = {f"detector.{k}": v for k, v in det_tensors.items()}
         tensors.update({f"integration.{k}": v.numpy() for k, v in self.integration_.state_dict().items()})
@@ -180,6 +181,7 @@ class SlipDetector:
             model.scaler_min_ = {m: tensors[f"scaler.{m}.min"] for m in SCALED_MODALITIES if f"scaler.{m}.min" in tensors}
             model.scaler_range_ = {m: tensors[f"scaler.{m}.range"] for m in model.scaler_min_}
             model.n_features_in_ = int(header["n_features_in"])
+            model.training_context_ = dict(header.get("training_context") or {})
             model.detector_ = NAPDetector._restore(header["detector"], tensors, prefix="detector.")
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             raise ModelError(f"{path}: model file is incomplete or inconsistent ({exc.__class__.__name__}); retrain it") from None
