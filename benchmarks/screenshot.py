@@ -1,5 +1,8 @@
-"""Screenshot of the review blueprint in a real headless viewer: `python benchmarks/screenshot.py [OUT.png]`.
+"""Screenshot of the review blueprint in a real headless viewer.
 
+    python benchmarks/screenshot.py [OUT.png] [--rrd SAVED.rrd ...] [--at SECONDS]
+
+Without --rrd:
 Writes a small trial as a bag, logs it (with a NAP lane), opens it in a
 headless Rerun viewer (lavapipe), moves the cursor to 0.2 s after the drop on
 `drop_time`, prints every view's reports and saves the PNG (default
@@ -34,9 +37,17 @@ def make_rrd(folder: Path) -> Path:
 
 
 def main() -> int:
-    out = Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT / "out" / "screenshot.png"
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("out", nargs="?", type=Path, default=ROOT / "out" / "screenshot.png")
+    parser.add_argument("--rrd", type=Path, nargs="*", help="saved trial .rrd (and .rbl) files to show instead of the built-in trial")
+    parser.add_argument("--at", type=float, default=0.2, help="cursor on drop_time, seconds after the drop")
+    args = parser.parse_args()
+    out = args.out
     with tempfile.TemporaryDirectory() as tmp:
-        shot = snapshot([make_rrd(Path(tmp))], timeline="drop_time", at=0.2)
+        files = args.rrd or [make_rrd(Path(tmp))]
+        shot = snapshot(files, timeline="drop_time", at=args.at)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_bytes(shot.png)
     for view in shot.views:
