@@ -82,3 +82,41 @@ def test_demo_trains_then_reuses_its_model(built, tmp_path, capsys):
     # the same numbers from the reused model
     pick = lambda text: [line for line in text.splitlines() if line.startswith("test frames")]  # noqa: E731
     assert pick(first) == pick(second)
+
+
+def test_authors_synchronised_table_is_a_dataset_source(tmp_path, capsys):
+    from test_authors import _table_arrays, _write
+
+    from slipviz.features.dataset import FeatureTable
+    from slipviz.recordings.authors_export import write_synced_table
+
+    # with frames: the trial folder that exists gives images, the missing one's rows are left out
+    _write(tmp_path / "book_forward_3")
+    csv_path = write_synced_table(tmp_path / "t.csv", **_table_arrays())
+    assert run(["dataset", "build", str(csv_path), "--frames", str(tmp_path), "-o", str(tmp_path / "a.npz")]) == 0
+    table = FeatureTable.load(tmp_path / "a.npz")
+    assert table.modalities == ("hand_rgb", "head_depth", "ft", "mic")
+    # rows 0-1 kept; row 2 has an empty weight cell, row 3 a missing frame, rows 4-5 a missing trial folder
+    assert len(table) == 2 and set(table.trial_id) == {"book_forward_3"} and set(table.object) == {"book"}
+    assert "left out" in capsys.readouterr().err
+    # without frames, a table large enough to train on: F/T + MFCC
+    rng = np.random.default_rng(0)
+    n_trials, per = 30, 12
+    label = np.tile([0] * (per - 3) + [1, 1, 1], n_trials)
+    big = write_synced_table(
+        tmp_path / "big.csv",
+        mfcc=rng.normal(size=(n_trials * per, 13)) + 3 * label[:, None],
+        depth_id=np.tile(np.arange(per), n_trials),
+        hand_id=np.tile(np.arange(per), n_trials),
+        weight=np.where(label == 1, 5.0, 200.0) + rng.normal(size=n_trials * per),
+        data_dir=np.repeat([f"book_forward_{i}" for i in range(n_trials)], per),
+        t_s=np.tile(np.arange(per) * 0.1, n_trials),
+        label=label,
+    )
+    assert run(["dataset", "build", str(big), "-o", str(tmp_path / "b.npz")]) == 0
+    table = FeatureTable.load(tmp_path / "b.npz")
+    assert table.modalities == ("ft", "mic") and int(table.label.sum()) == 3 * n_trials
+    np.testing.assert_allclose(table.t_drop_s[table.label == 1][:3], [0.0, 0.1, 0.2])
+    capsys.readouterr()
+    assert run(["train", str(tmp_path / "b.npz"), "-o", str(tmp_path / "m.slipviz"), "--epochs", "2"]) == 0
+    assert "AUROC" in capsys.readouterr().out

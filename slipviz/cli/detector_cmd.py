@@ -40,10 +40,16 @@ def _modalities(text: str | None) -> tuple[str, ...] | None:
     return mods
 
 
-def build_table(paths, cache: Path, labels: Path | None, modalities=None, ft_mode="weight"):
-    """Recordings -> FeatureTable, with a progress bar over recordings."""
-    from slipviz.features.dataset import assemble, load_trials
+def build_table(paths, cache: Path, labels: Path | None, modalities=None, ft_mode="weight", frames: Path | None = None):
+    """Recordings (or the authors' synchronised table CSVs) -> FeatureTable, with a progress bar over recordings."""
+    from slipviz.features.dataset import assemble, load_trials, table_from_authors
     from slipviz.recordings.source import find_recordings
+
+    if paths and all(Path(p).suffix.lower() == ".csv" for p in paths):
+        if len(paths) != 1:
+            raise SlipvizError("give one synchronised table CSV at a time")
+        table = table_from_authors(paths[0], frames)
+        return table.with_modalities(modalities) if modalities else table
 
     found = find_recordings(paths)
     if not found:
@@ -66,9 +72,13 @@ def dataset_build(
     labels: LabelsOpt = None,
     modalities: Annotated[Optional[str], typer.Option(help="Comma-separated modalities; default: all the trials share.")] = None,
     ft: Annotated[str, typer.Option(help="F/T as the paper's 'weight' scalar or the full 6-axis 'wrench'.")] = "weight",
+    frames: Annotated[Optional[Path], typer.Option(help="With an authors' table CSV: the folder holding its trial folders (PNG frames).")] = None,
 ) -> None:
-    """Decode recordings into 10 Hz features with labels; cached, so only changed recordings are decoded again."""
-    table = build_table(paths, cache, labels, _modalities(modalities), ft)
+    """Decode recordings into 10 Hz features with labels; cached, so only changed recordings are decoded again.
+
+    An authors' synchronised table CSV (id, mfcc00.., cur_hand_weight, data_dir, now_timegap, label) is read as it is.
+    """
+    table = build_table(paths, cache, labels, _modalities(modalities), ft, frames)
     table.save(out_path)
     out.print(
         f"{out_path}: {len(table)} samples ({int(table.label.sum())} slip) from {len(table.trials())} trials, "

@@ -294,3 +294,56 @@ def assemble(
         ft_mode=ft_mode,
         excluded=excluded,
     )
+
+
+# ---------------------------------------------------------------- the authors' synchronised tables
+
+
+def table_from_authors(path: Path | str, frames_root: Path | str | None = None) -> FeatureTable:
+    """The authors' synchronised table CSV as a FeatureTable.
+
+    Its rows are already on a 10 Hz grid with labels, MFCCs (computed the
+    authors' way: per-trial max reference, joined by row) and the weight
+    scalar. Images come from the trial folders under `frames_root` when given;
+    rows whose frames are missing are left out with a warning.
+    """
+    from slipviz.recordings.authors import parse_trial_name, read_authors_table
+
+    table = read_authors_table(path)
+    n = len(table)
+    features: dict[str, np.ndarray] = {
+        "ft": table.weight.astype(np.float32)[:, None],
+        "mic": table.mfcc.astype(np.float32),
+    }
+    keep = np.isfinite(features["ft"][:, 0]) & np.isfinite(features["mic"]).all(axis=1)
+    if frames_root is not None:
+        hand, depth = table.load_images(frames_root)
+        features = {"hand_rgb": hand, "head_depth": depth, **features}
+        keep &= np.isfinite(hand).all(axis=(1, 2, 3)) & np.isfinite(depth).all(axis=(1, 2, 3))
+    if not keep.all():
+        warn(path, f"{int((~keep).sum())} of {n} rows lack a frame or a value", "left out; check the trial folders")
+    modalities = tuple(m for m in ("hand_rgb", "head_depth", "ft", "mic") if m in features)
+    names = [parse_trial_name(d) for d in table.data_dir]
+    t_drop = np.full(n, np.nan)
+    for trial in table.trials():
+        rows = table.rows_of(trial)
+        slip = rows[table.label[rows] == 1]
+        if len(slip):
+            t_drop[rows] = table.t_s[rows] - table.t_s[slip[0]]
+    full = FeatureTable(
+        features=features,
+        trial_id=table.data_dir.astype(str),
+        object=np.array([o or "unknown" for o, _, _ in names]),
+        pattern=np.array([p or "unknown" for _, p, _ in names]),
+        condition=np.array([c or "unknown" for _, _, c in names]),
+        stamp_ns=np.round(table.t_s * 1e9).astype(np.int64),
+        t_s=table.t_s.astype(float),
+        t_drop_s=t_drop,
+        label=table.label.astype(np.int8),
+        stale=np.zeros((n, len(modalities)), bool),
+        modalities=modalities,
+        ft_mode="weight",
+    )
+    if not keep.any():
+        raise DatasetError(f"{path}: no usable row; check the table and the trial folders")
+    return full.select(keep)
