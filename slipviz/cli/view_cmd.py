@@ -16,7 +16,7 @@ def view_command(
     paths: Annotated[list[Path], typer.Argument(help="Recordings: bags, ROS 2 bag folders, trial folders, or folders of them.")],
     model: Annotated[
         Optional[list[Path]],
-        typer.Option("--model", "-m", help="Trained detector (.safetensors); repeat for several (e.g. one per unimodal model). Adds NAP lanes."),
+        typer.Option("--model", "-m", help="Trained detector (model file from `slipviz train`); repeat for several (e.g. one per unimodal model). Adds NAP lanes."),
     ] = None,
     labels: Annotated[Optional[Path], typer.Option("--labels", help="Label store: drop times and exclusions override the detected ones.")] = None,
     save: Annotated[
