@@ -31,7 +31,8 @@ from slipviz.viz.log import (
     _log_styles,
 )
 from slipviz.viz.rrdfile import commit, temp_beside
-from slipviz.viz.view import BLUEPRINT_FILE, new_stream, release_streams, save_blueprint
+from slipviz.viz.rrdfile import new_stream, release_streams
+from slipviz.viz.view import BLUEPRINT_FILE, save_blueprint
 
 
 class LiveError(SlipvizError):

@@ -16,7 +16,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from slipviz.viz import entities as E
-from slipviz.viz.rrdfile import commit, temp_beside
+from slipviz.viz.rrdfile import saved_stream
 
 FPR_TIMELINE = "fpr_permille"
 REPORT_RECORDING_ID = "report"
@@ -128,23 +128,13 @@ def report_blueprint(results: Sequence) -> rrb.Blueprint:
 
 def log_report(results: Sequence, path: Path | str) -> Path:
     """Write evaluation results as an .rrd (atomically) and return its path."""
-    from slipviz.viz.view import ViewError, new_stream
+    from slipviz.viz.view import ViewError
 
     results = list(results)
     if not results:
         raise ViewError(f"{path}: no evaluation results to report; run `slipviz ablate` first")
     target = Path(path)
-    temp = temp_beside(target)
-    rec = new_stream(REPORT_RECORDING_ID)
-    try:
-        rec.save(temp, default_blueprint=report_blueprint(results))
+    with saved_stream(target, REPORT_RECORDING_ID, blueprint=report_blueprint(results)) as rec:
         rec.send_recording_name(f"evaluation report ({len(results)} models)")
         log_results(rec, results)
-        rec.flush()
-        rec.disconnect()
-        commit(temp, target)
-    except BaseException:
-        rec.disconnect()
-        temp.unlink(missing_ok=True)
-        raise
     return target

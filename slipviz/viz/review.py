@@ -35,7 +35,8 @@ from slipviz.recordings.types import Recording, TrialMeta
 from slipviz.viz import entities as E
 from slipviz.viz.log import TrialClock, log_recording
 from slipviz.viz.sidecar import LaneLabel, label_event, lane_points, log_events, log_label_lanes
-from slipviz.viz.view import APPLICATION_ID, load_detectors, new_stream, release_streams, score_tracks
+from slipviz.viz.rrdfile import APPLICATION_ID, new_stream, release_streams
+from slipviz.viz.view import load_detectors, score_tracks
 
 KEY_HELP = "d drop at cursor · x exclude · n next · p previous · u undo · q quit"
 WAIT_FOR_VIEWER_S = 15.0

@@ -31,7 +31,7 @@ from slipviz.recordings.errors import SlipvizError
 from slipviz.recordings.types import TrialLabel
 from slipviz.viz import entities as E
 from slipviz.viz.log import ABNORMAL_WINDOW_NS, STATE_COLORS, TICK_NS, TrialClock
-from slipviz.viz.rrdfile import commit, temp_beside
+from slipviz.viz.rrdfile import saved_stream
 
 LANE_ENTITIES: tuple[str, str] = (E.LABEL_STATE, E.LABEL_DROP)
 
@@ -252,12 +252,8 @@ def write_sidecar(
             raise SidecarError(f"model {name!r}: threshold {value} is not a finite number; set a threshold first")
     result = SidecarResult(out, saved.recording_id)
     clock = saved.clock()
-    rec = rr.RecordingStream(saved.application_id, recording_id=saved.recording_id)
-    rec.set_log_tick_enabled(False)
-    rec.set_log_time_enabled(False)
-    temp = temp_beside(out)
-    try:
-        rec.save(temp)  # no blueprint: the saved file's layout stays in charge
+    # no blueprint: the saved file's layout stays in charge
+    with saved_stream(out, saved.recording_id, application_id=saved.application_id) as rec:
         events: list[tuple[int, str, str]] = []
         if label is not None:
             written = log_label_lanes(rec, clock, label, overwrite=saved.lane_stamps)
@@ -270,18 +266,6 @@ def write_sidecar(
             events.append((int(stamps[0]) if len(stamps) else saved.start_ns, "INFO",
                            f"{name}: threshold now {value:.6g} ({alarms} ticks over it)"))
         log_events(rec, clock, events)
-        rec.flush()
-        rec.disconnect()
-        commit(temp, out)
-    except BaseException:
-        rec.disconnect()
-        temp.unlink(missing_ok=True)
-        raise
-    finally:
-        del rec
-        from slipviz.viz.view import release_streams
-
-        release_streams()
     return result
 
 

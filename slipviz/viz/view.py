@@ -25,11 +25,10 @@ import rerun.blueprint as rrb
 from slipviz.recordings.errors import RecordingError, SlipvizError, warn
 from slipviz.recordings.types import Recording, TrialLabel, effective_drop
 from slipviz.viz import entities as E
-from slipviz.viz.rrdfile import commit, temp_beside
+from slipviz.viz.rrdfile import APPLICATION_ID, commit, new_stream, release_streams, saved_stream, temp_beside
 from slipviz.viz.blueprint import compare_blueprint, review_blueprint
 from slipviz.viz.log import ABNORMAL_WINDOW_NS, STATE_COLORS, LogSummary, ScoreTrack, TrialClock, log_recording
 
-APPLICATION_ID = "slipviz"
 COMPARE_RECORDING_ID = "compare"
 #: blueprints belong to an application: the comparison has its own layout, so its own application id
 COMPARE_APPLICATION_ID = "slipviz-compare"
@@ -117,11 +116,6 @@ def score_tracks(recording: Recording, detectors: Sequence[NamedDetector], label
 # ---------------------------------------------------------------- sinks
 
 
-def new_stream(recording_id: str, application_id: str = APPLICATION_ID) -> rr.RecordingStream:
-    rec = rr.RecordingStream(application_id, recording_id=recording_id)
-    rec.set_log_tick_enabled(False)  # only ros_time and drop_time: no log_tick/log_time clutter
-    rec.set_log_time_enabled(False)
-    return rec
 
 
 def save_blueprint(blueprint: rrb.Blueprint, path: Path) -> Path:
@@ -136,18 +130,6 @@ def save_blueprint(blueprint: rrb.Blueprint, path: Path) -> Path:
     return path
 
 
-def release_streams() -> None:
-    """Free the native side of dropped recording streams now.
-
-    rerun 0.41 keeps a dropped stream's native recording until the next
-    sweep (rr.init does one); without this, saving many trials in one process
-    grows by about 1.4 MiB per trial (measured in benchmarks/bench_viz.py).
-    """
-    import rerun_bindings
-
-    cleanup = getattr(rerun_bindings, "flush_and_cleanup_orphaned_recordings", None)
-    if cleanup is not None:
-        cleanup()
 
 
 def save_trial(recording: Recording, path: Path | str, *, scores: Sequence[ScoreTrack] = (), label: TrialLabel | None = None,
@@ -158,23 +140,9 @@ def save_trial(recording: Recording, path: Path | str, *, scores: Sequence[Score
     .rbl file (see save_blueprint), because every embedded blueprint costs
     rerun 0.41 about 1.3 MiB of memory that is never given back.
     """
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    temp = temp_beside(target)
-    rec = new_stream(recording.meta.trial_id)
-    try:
-        rec.save(temp, default_blueprint=(blueprint or review_blueprint()) if embed_blueprint else None)
+    blueprint = (blueprint or review_blueprint()) if embed_blueprint else None
+    with saved_stream(path, recording.meta.trial_id, blueprint=blueprint) as rec:
         summary = log_recording(rec, recording, scores=scores, label=label, **log_options)
-        rec.flush()
-        rec.disconnect()
-        commit(temp, target)
-    except BaseException:
-        rec.disconnect()
-        temp.unlink(missing_ok=True)
-        raise
-    finally:
-        del rec
-        release_streams()
     return summary
 
 
