@@ -90,6 +90,19 @@ def merge_rrd(files: list[Path], out: Path) -> Path:
     return out
 
 
+def _stage(stage: str, total: int, on_progress) -> Callable[[str], None]:
+    """A per-item callback reporting (stage, done, total) to on_progress."""
+    done = 0
+
+    def step(_item: str = "") -> None:
+        nonlocal done
+        done += 1
+        if on_progress:
+            on_progress(stage, done, total)
+
+    return step
+
+
 def run_demo(
     recordings: Path | None = None,
     out_dir: Path = Path("out"),
@@ -112,15 +125,7 @@ def run_demo(
 
         labels = LabelStore(labels_path).overrides()
 
-    done = 0
-
-    def step(_name: str = "") -> None:
-        nonlocal done
-        done += 1
-        if on_progress:
-            on_progress("features", done, len(paths))
-
-    trials = load_trials(paths, cache_dir=work_dir / "cache", on_progress=step)
+    trials = load_trials(paths, cache_dir=work_dir / "cache", on_progress=_stage("features", len(paths), on_progress))
     table = assemble(trials, labels, PAPER_MODALITIES)
     config = TrainConfig(seed=seed, max_epochs=epochs)
     split = make_split(table, "trial", seed)
@@ -145,16 +150,9 @@ def write_review(paths, model_path: Path, labels: Path | None, out_dir: Path, on
     """Every trial with its NAP lane into out_dir/demo.rrd (one recording per trial, one blueprint)."""
     from slipviz.viz.view import view
 
-    count = 0
-
-    def step(_name: str = "") -> None:
-        nonlocal count
-        count += 1
-        if on_progress:
-            on_progress("review", count, len(paths))
-
+    step = _stage("review", len(paths), on_progress)
     with tempfile.TemporaryDirectory(prefix="slipviz-demo-") as tmp:
-        res = view(paths, [model_path], labels=labels, save=Path(tmp) / "trials", progress=step)
+        view(paths, [model_path], labels=labels, save=Path(tmp) / "trials", progress=step)
         files = sorted(Path(tmp, "trials").glob("*.rrd")) + sorted(Path(tmp, "trials").glob("*.rbl"))
         if not files:
             raise SlipvizError("no trial could be logged for review; see the warnings above")
