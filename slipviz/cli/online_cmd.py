@@ -39,7 +39,7 @@ def _ms(value: float) -> str:
 @app.command("replay")
 def replay_command(
     paths: Annotated[list[Path], typer.Argument(help="Bags (ROS 1 .bag, ROS 2 folders / .mcap / .db3) or folders of them.")],
-    model: Annotated[Path, typer.Option("--model", "-m", help="Trained detector file (slipviz detector train / slipviz demo).")],
+    model: Annotated[Path, typer.Option("--model", "-m", help="Trained detector file (from `slipviz train` or `slipviz demo`).")],
     speed: Annotated[float, typer.Option("--speed", help="Bag time per wall time: 1.0 is real time, 2.0 twice as fast.")] = 1.0,
     fast: Annotated[bool, typer.Option("--as-fast-as-possible", help="No pacing: play each bag as fast as it can be read and scored.")] = False,
     spawn: Annotated[bool, typer.Option("--spawn", help="Stream live to a native Rerun viewer (started if none runs).")] = False,

@@ -48,7 +48,7 @@ def read_model_file(
     """(header, tensors) of a slipviz model file; ModelError for anything unusable."""
     path = Path(path)
     if not path.is_file():
-        raise ModelError(f"{path}: no such model file; train one with `slipviz detector train` or check the path")
+        raise ModelError(f"{path}: no such model file; train one with `slipviz train` or check the path")
     try:
         with safe_open(str(path), framework="np") as handle:
             metadata = handle.metadata() or {}
