@@ -243,10 +243,12 @@ def load_result(path: Path | str) -> Result:
     from slipviz.features.dataset import _load_npz
     from slipviz.recordings.errors import SlipvizError
 
+    if not Path(path).exists():
+        raise SlipvizError(f"{path}: no such result file or folder; run `slipviz ablate` or `slipviz train --result` first")
     try:
         arrays, header = _load_npz(Path(path))
-    except Exception as exc:
-        raise SlipvizError(f"{path}: not a slipviz result file ({exc}); rerun `slipviz ablate` or `slipviz train`") from None
+    except Exception:
+        raise SlipvizError(f"{path}: not a slipviz result file; rerun `slipviz ablate` or `slipviz train --result`") from None
     extra = dict(header.get("extra", {}))
     extra["scores"] = {k[len("score__") :]: v for k, v in arrays.items() if k.startswith("score__")}
     return Result(

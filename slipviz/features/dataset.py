@@ -204,8 +204,8 @@ class FeatureTable:
             arrays, header = _load_npz(path)
         except FileNotFoundError:
             raise DatasetError(f"{path}: dataset not found; build it with `slipviz dataset build`") from None
-        except Exception as exc:
-            raise DatasetError(f"{path}: not a slipviz dataset ({exc}); rebuild it with `slipviz dataset build`") from None
+        except Exception:
+            raise DatasetError(f"{path}: not a slipviz dataset file; rebuild it with `slipviz dataset build`") from None
         features = {k[len("feature__") :]: v for k, v in arrays.items() if k.startswith("feature__")}
         rest = {k: v for k, v in arrays.items() if not k.startswith("feature__")}
         return cls(features=features, modalities=tuple(header["modalities"]), ft_mode=header["ft_mode"],
