@@ -21,7 +21,7 @@ def _labels(path: Path | None) -> dict:
         return {}
     from slipviz.labels.store import LabelStore
 
-    return {tid: rec.to_label() for tid, rec in LabelStore(path).all().items() if rec.has_drop or rec.excluded}
+    return LabelStore(path).overrides()
 
 
 def _alarm_line(onset) -> str:
