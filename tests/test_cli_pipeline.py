@@ -120,3 +120,19 @@ def test_authors_synchronised_table_is_a_dataset_source(tmp_path, capsys):
     capsys.readouterr()
     assert run(["train", str(tmp_path / "b.npz"), "-o", str(tmp_path / "m.slipviz"), "--epochs", "2"]) == 0
     assert "AUROC" in capsys.readouterr().out
+
+
+def test_bad_requests_fail_before_any_training(built, capsys):
+    work = built
+    ds = str(work / "ds.npz")
+    for args, expected in (
+        (["train", ds, "--protocol", "bogus"], "unknown split protocol 'bogus'"),
+        (["ablate", ds, "-o", str(work / "x"), "--protocols", "trial,bogus"], "unknown split protocol 'bogus'"),
+        (["ablate", ds, "-o", str(work / "x"), "--conditions", "standnig"], "no rows of condition 'standnig'"),
+        (["evaluate", ds], "not a slipviz result file"),  # an .npz, but a dataset
+        (["train", str(work / "r.npz")], "not a slipviz dataset file"),  # an .npz, but a result
+    ):
+        assert run(args) == 2, args
+        err = capsys.readouterr().err
+        assert expected in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert not (work / "x").exists() or not list((work / "x").glob("*.npz"))

@@ -95,13 +95,24 @@ def _load_table(path: Path):
 def _print_result(result) -> None:
     m = result.metrics()
     ev = result.events()
+    events = (
+        "events need whole trials (split by trial)" if ev is None else
+        f"detected {ev['detected']}/{ev['trials']} trials, median delay {ev['delay_median_s']:.2f} s, "
+        f"{ev['false_alarms_per_min']:.2f} false alarms/min"
+    )
     out.print(
         f"{result.sensor_set} [{result.protocol} split, {result.condition}]: AUROC {m['auroc']:.4f}  "
-        f"AUPRC(AP) {m['auprc_ap']:.4f}  AUPRC(trapezoid) {m['auprc_trapezoid']:.4f}  F1 {m['f1']:.4f}  | "
-        f"detected {ev['detected']}/{ev['trials']} trials, median delay {ev['delay_median_s']:.2f} s, "
-        f"{ev['false_alarms_per_min']:.2f} false alarms/min",
+        f"AUPRC(AP) {m['auprc_ap']:.4f}  AUPRC(trapezoid) {m['auprc_trapezoid']:.4f}  F1 {m['f1']:.4f}  | {events}",
         markup=False,
     )
+
+
+def _check_protocols(protocols) -> None:
+    from slipviz.evaluation.split import PROTOCOLS
+
+    bad = [p for p in protocols if p not in PROTOCOLS]
+    if bad:
+        raise SlipvizError(f"unknown split protocol {bad[0]!r}; use one of {', '.join(PROTOCOLS)}")
 
 
 @app.command()
@@ -121,6 +132,7 @@ def train(
     from slipviz.evaluation.experiment import TrainConfig, run
     from slipviz.evaluation.report import save_result
 
+    _check_protocols([protocol])
     table = _load_table(dataset)
     config = TrainConfig(seed=seed, protocol=protocol, max_epochs=epochs, patience=patience, threshold_quantile=quantile)
     detector, result, _ = run(table, config, _modalities(modalities), condition, verbose=True)
@@ -160,16 +172,26 @@ def ablate(
     from slipviz.evaluation.experiment import TrainConfig, ablate as run_ablation
     from slipviz.evaluation.report import SENSOR_SETS, result_filename, save_result
 
-    table = _load_table(dataset)
-    conds = [c for c in (conditions or "").split(",") if c] or sorted(set(table.condition.tolist()))
     protos = [p for p in protocols.split(",") if p]
+    _check_protocols(protos)
+    table = _load_table(dataset)
+    known = sorted(set(table.condition.tolist()))
+    conds = [c for c in (conditions or "").split(",") if c] or known
+    unknown = [c for c in conds if c != "all" and c not in known]
+    if unknown:
+        raise SlipvizError(f"no rows of condition {unknown[0]!r} in {dataset}; it has {', '.join(known)} (or 'all')")
+    lacking = [name for name, mods in SENSOR_SETS.items() if not set(mods) <= set(table.modalities)]
+    if lacking:
+        raise SlipvizError(f"{dataset} lacks the modalities of {', '.join(lacking)}; build it with all four paper sensors")
     out_dir.mkdir(parents=True, exist_ok=True)
     total = len(conds) * len(protos) * len(SENSOR_SETS)
+
+    def keep(result) -> None:  # saved as soon as it exists: a later failure loses nothing finished
+        save_result(result, out_dir / result_filename(result))
+
     with progress_bar("Ablation", total) as step:
         results = run_ablation(table, TrainConfig(seed=seed, max_epochs=epochs), conditions=conds, protocols=protos,
-                               on_progress=step)
-    for result in results:
-        save_result(result, out_dir / result_filename(result))
+                               on_progress=step, on_result=keep)
     for result in results:
         _print_result(result)
     out.print(f"{len(results)} results in {out_dir}; `slipviz evaluate {out_dir}` writes the report")
@@ -190,7 +212,9 @@ def evaluate(
     if not files:
         raise SlipvizError(f"no result files in {', '.join(map(str, results))}; run `slipviz ablate` first")
     loaded = [load_result(f) for f in files]
-    conditions = [c for c in ("standing", "moving", "disturbance", "all") if any(r.condition == c for r in loaded)]
+    order = ["standing", "moving", "disturbance", "all"]
+    found = list(dict.fromkeys(r.condition for r in loaded))
+    conditions = [c for c in order if c in found] + [c for c in found if c not in order]
     paths = write_report(loaded, out_dir, conditions)
     out.print(paths["md"].read_text())
     if rerun_out:

@@ -139,8 +139,9 @@ def ablate(
     conditions: Sequence[str] | None = None,
     protocols: Sequence[str] = ("trial", "paper"),
     on_progress: Callable[[str], None] | None = None,
+    on_result: Callable[[Result], None] | None = None,
 ) -> list[Result]:
-    """One model per sensor set x condition x protocol (the paper's Table II grid)."""
+    """One model per sensor set x condition x protocol (the paper's Table II grid); on_result gets each as it is done."""
     conditions = list(conditions or sorted(set(table.condition.tolist())))
     results = []
     for protocol in protocols:
@@ -149,6 +150,8 @@ def ablate(
                 cfg = TrainConfig(**{**config.__dict__, "protocol": protocol})
                 _, result, _ = run(table, cfg, SENSOR_SETS[name], condition)
                 results.append(result)
+                if on_result:
+                    on_result(result)
                 if on_progress:
                     on_progress(f"{protocol}/{condition}/{name}")
     return results

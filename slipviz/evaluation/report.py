@@ -72,7 +72,11 @@ class Result:
         m = np.ones(len(s), bool) if mask is None else mask
         return frame_metrics(self.label[m], s[m], self.threshold).as_dict()
 
-    def events(self) -> dict:
+    def events(self) -> dict | None:
+        """Per-trial detection, delay and false alarms; None under the per-sample protocol, whose test rows
+        are a sample of each trial's frames (onsets across the gaps would mean nothing)."""
+        if self.protocol == "paper":
+            return None
         return event_summary(trial_events(self.trial_id, self.t_drop_s, self.label, self.score > self.threshold))
 
     def summary(self) -> dict:
@@ -177,6 +181,17 @@ def write_figures(results: Sequence[Result], out_dir: Path) -> dict[str, Path]:
 
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {}
+
+    def save(fig, path: Path) -> None:  # through a buffer: no half-written PNG under the final name
+        import io
+
+        from slipviz.atomic import atomic_write_bytes
+
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+        atomic_write_bytes(path, buf.getvalue())
+        plt.close(fig)
+
     main = next((r for r in results if r.sensor_set == "multimodal"), results[0])
 
     fig, ax = plt.subplots(figsize=(6, 5))
@@ -189,8 +204,7 @@ def write_figures(results: Sequence[Result], out_dir: Path) -> dict[str, Path]:
     ax.set(xlabel="false positive rate", ylabel="true positive rate", title=f"ROC per object ({main.sensor_set}, {main.protocol})")
     ax.legend(fontsize=7)
     paths["roc"] = out_dir / "roc_per_object.png"
-    fig.savefig(paths["roc"], dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    save(fig, paths["roc"])
 
     fig, ax = plt.subplots(figsize=(6, 4))
     log = np.log10(np.maximum(main.score, 1e-12))
@@ -200,8 +214,7 @@ def write_figures(results: Sequence[Result], out_dir: Path) -> dict[str, Path]:
     ax.set(xlabel="log10 NAP score", ylabel="density", title="score distributions")
     ax.legend()
     paths["scores"] = out_dir / "score_distributions.png"
-    fig.savefig(paths["scores"], dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    save(fig, paths["scores"])
 
     fig, ax = plt.subplots(figsize=(7, 4))
     sets = [r for r in results if r.protocol == main.protocol]
@@ -210,8 +223,7 @@ def write_figures(results: Sequence[Result], out_dir: Path) -> dict[str, Path]:
     ax.boxplot(data, tick_labels=names)
     ax.set(ylabel="AUROC", title="AUROC by sensor (over conditions)")
     paths["box"] = out_dir / "auroc_by_sensor.png"
-    fig.savefig(paths["box"], dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    save(fig, paths["box"])
     return paths
 
 
@@ -249,16 +261,19 @@ def load_result(path: Path | str) -> Result:
         arrays, header = _load_npz(Path(path))
     except Exception:
         raise SlipvizError(f"{path}: not a slipviz result file; rerun `slipviz ablate` or `slipviz train --result`") from None
-    extra = dict(header.get("extra", {}))
-    extra["scores"] = {k[len("score__") :]: v for k, v in arrays.items() if k.startswith("score__")}
-    return Result(
-        modalities=tuple(header["modalities"]),
-        condition=header["condition"],
-        protocol=header["protocol"],
-        threshold=float(header["threshold"]),
-        extra=extra,
-        **{name: arrays[name] for name in _RESULT_ARRAYS},
-    )
+    try:
+        extra = dict(header.get("extra", {}))
+        extra["scores"] = {k[len("score__") :]: v for k, v in arrays.items() if k.startswith("score__")}
+        return Result(
+            modalities=tuple(header["modalities"]),
+            condition=header["condition"],
+            protocol=header["protocol"],
+            threshold=float(header["threshold"]),
+            extra=extra,
+            **{name: arrays[name] for name in _RESULT_ARRAYS},
+        )
+    except (KeyError, TypeError, ValueError):
+        raise SlipvizError(f"{path}: not a slipviz result file; rerun `slipviz ablate` or `slipviz train --result`") from None
 
 
 def result_filename(result: Result) -> str:

@@ -39,11 +39,11 @@ class DatasetError(SlipvizError):
 # ---------------------------------------------------------------- cache
 
 
-def recording_fingerprint(path: Path) -> str:
-    """Changes whenever a file of the recording changes (name, size, mtime)."""
+def recording_fingerprint(path: Path, profile=None) -> str:
+    """Changes whenever a file of the recording changes (name, size, mtime), or the topic profile does."""
     path = Path(path)
     files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
-    h = hashlib.sha1(f"v{FEATURES_VERSION}".encode())
+    h = hashlib.sha1(f"v{FEATURES_VERSION}|{profile!r}".encode())
     for f in files:
         st = f.stat()
         h.update(f"{f.relative_to(path.parent)}|{st.st_size}|{st.st_mtime_ns}\n".encode())
@@ -82,19 +82,22 @@ class FeatureCache:
             return None
         try:
             arrays, header = _load_npz(path)
-        except Exception:  # a damaged cache entry is only a cache miss
+            meta = TrialMeta(**header["meta"])
+            stale = {k[len("stale__") :]: v for k, v in arrays.items() if k.startswith("stale__")}
+            data = {k: v for k, v in arrays.items() if not k.startswith("stale__") and k != "ticks_ns"}
+            return TrialFeatures(meta=meta, ticks_ns=arrays["ticks_ns"], arrays=data, stale=stale)
+        except Exception:  # a damaged or foreign cache entry is only a cache miss
             path.unlink(missing_ok=True)
             return None
-        meta = TrialMeta(**header["meta"])
-        stale = {k[len("stale__") :]: v for k, v in arrays.items() if k.startswith("stale__")}
-        data = {k: v for k, v in arrays.items() if not k.startswith("stale__") and k != "ticks_ns"}
-        return TrialFeatures(meta=meta, ticks_ns=arrays["ticks_ns"], arrays=data, stale=stale)
 
     def put(self, key: str, trial: TrialFeatures) -> None:
         arrays = dict(trial.arrays)
         arrays["ticks_ns"] = trial.ticks_ns
         arrays.update({f"stale__{k}": v for k, v in trial.stale.items()})
-        _save_npz(self._file(key), arrays, {"meta": dataclasses.asdict(trial.meta), "version": FEATURES_VERSION})
+        try:
+            _save_npz(self._file(key), arrays, {"meta": dataclasses.asdict(trial.meta), "version": FEATURES_VERSION})
+        except OSError as exc:  # a cache that cannot be written only costs speed
+            warn(self.root, f"feature cache not written ({exc.strerror or exc})", "check the folder's permissions and free space")
 
 
 def load_trials(
@@ -114,7 +117,7 @@ def load_trials(
     paths = list(paths)
     for path in paths:
         path = Path(path)
-        key = recording_fingerprint(path) if path.exists() else None
+        key = recording_fingerprint(path, profile) if path.exists() else None
         trial = cache.get(key) if cache and key else None
         if trial is None:
             try:
@@ -208,8 +211,11 @@ class FeatureTable:
             raise DatasetError(f"{path}: not a slipviz dataset file; rebuild it with `slipviz dataset build`") from None
         features = {k[len("feature__") :]: v for k, v in arrays.items() if k.startswith("feature__")}
         rest = {k: v for k, v in arrays.items() if not k.startswith("feature__")}
-        return cls(features=features, modalities=tuple(header["modalities"]), ft_mode=header["ft_mode"],
-                   excluded=header.get("excluded", {}), **rest)
+        try:
+            return cls(features=features, modalities=tuple(header["modalities"]), ft_mode=header["ft_mode"],
+                       excluded=header.get("excluded", {}), **rest)
+        except (KeyError, TypeError):  # an .npz, but not one of ours (a result file, another tool's)
+            raise DatasetError(f"{path}: not a slipviz dataset file; rebuild it with `slipviz dataset build`") from None
 
 
 def _inputs(trial: TrialFeatures, modality: str, ft_mode: str, rows: slice | np.ndarray) -> np.ndarray:

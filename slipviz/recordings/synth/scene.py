@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slipviz.recordings.synth.params import SynthParams, TrialSpec
+from slipviz.recordings.synth.params import TrialSpec
 from slipviz.recordings.types import OBJECTS
 
 GRAVITY = 9.81
