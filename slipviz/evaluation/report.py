@@ -234,7 +234,7 @@ _RESULT_ARRAYS = ("score", "label", "trial_id", "object", "pattern", "row_condit
 
 def save_result(result: Result, path: Path | str) -> None:
     """One result as .npz (no pickle): arrays + a JSON header."""
-    from slipviz.features.dataset import _save_npz
+    from slipviz.features.dataset import save_npz
 
     arrays = {name: np.asarray(getattr(result, name)) for name in _RESULT_ARRAYS}
     for name in ("trial_id", "object", "pattern", "row_condition"):
@@ -248,17 +248,17 @@ def save_result(result: Result, path: Path | str) -> None:
         "threshold": result.threshold,
         "extra": {k: v for k, v in result.extra.items() if k != "scores"},
     }
-    _save_npz(Path(path), arrays, json.loads(json.dumps(header, default=float)))
+    save_npz(Path(path), arrays, json.loads(json.dumps(header, default=float)))
 
 
 def load_result(path: Path | str) -> Result:
-    from slipviz.features.dataset import _load_npz
+    from slipviz.features.dataset import load_npz
     from slipviz.recordings.errors import SlipvizError
 
     if not Path(path).exists():
         raise SlipvizError(f"{path}: no such result file or folder; run `slipviz ablate` or `slipviz train --result` first")
     try:
-        arrays, header = _load_npz(Path(path))
+        arrays, header = load_npz(Path(path))
     except Exception:
         raise SlipvizError(f"{path}: not a slipviz result file; rerun `slipviz ablate` or `slipviz train --result`") from None
     try:

@@ -52,7 +52,8 @@ def recording_fingerprint(path: Path, profile=None) -> str:
 
 
 
-def _save_npz(path: Path, arrays: dict[str, np.ndarray], header: dict) -> None:
+def save_npz(path: Path, arrays: dict[str, np.ndarray], header: dict) -> None:
+    """Arrays plus a JSON header in one .npz, written atomically; read back without pickle (load_npz)."""
     import io
 
     buf = io.BytesIO()
@@ -60,7 +61,7 @@ def _save_npz(path: Path, arrays: dict[str, np.ndarray], header: dict) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def _load_npz(path: Path) -> tuple[dict[str, np.ndarray], dict]:
+def load_npz(path: Path) -> tuple[dict[str, np.ndarray], dict]:
     with np.load(path, allow_pickle=False) as data:
         arrays = {k: data[k] for k in data.files if k != "__header__"}
         header = json.loads(bytes(data["__header__"]).decode())
@@ -81,7 +82,7 @@ class FeatureCache:
         if not path.exists():
             return None
         try:
-            arrays, header = _load_npz(path)
+            arrays, header = load_npz(path)
             meta = TrialMeta(**header["meta"])
             stale = {k[len("stale__") :]: v for k, v in arrays.items() if k.startswith("stale__")}
             data = {k: v for k, v in arrays.items() if not k.startswith("stale__") and k != "ticks_ns"}
@@ -95,7 +96,7 @@ class FeatureCache:
         arrays["ticks_ns"] = trial.ticks_ns
         arrays.update({f"stale__{k}": v for k, v in trial.stale.items()})
         try:
-            _save_npz(self._file(key), arrays, {"meta": dataclasses.asdict(trial.meta), "version": FEATURES_VERSION})
+            save_npz(self._file(key), arrays, {"meta": dataclasses.asdict(trial.meta), "version": FEATURES_VERSION})
         except OSError as exc:  # a cache that cannot be written only costs speed
             warn(self.root, f"feature cache not written ({exc.strerror or exc})", "check the folder's permissions and free space")
 
@@ -198,13 +199,13 @@ class FeatureTable:
             arrays[name] = getattr(self, name)
         header = {"modalities": list(self.modalities), "ft_mode": self.ft_mode, "excluded": self.excluded,
                   "version": FEATURES_VERSION}
-        _save_npz(Path(path), arrays, header)
+        save_npz(Path(path), arrays, header)
 
     @classmethod
     def load(cls, path: Path | str) -> "FeatureTable":
         path = Path(path)
         try:
-            arrays, header = _load_npz(path)
+            arrays, header = load_npz(path)
         except FileNotFoundError:
             raise DatasetError(f"{path}: dataset not found; build it with `slipviz dataset build`") from None
         except Exception:
