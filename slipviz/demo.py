@@ -25,7 +25,7 @@ from slipviz.evaluation.split import make_split
 from slipviz.features.dataset import FEATURES_VERSION, assemble, load_trials, recording_fingerprint
 from slipviz.features.extract import PAPER_MODALITIES
 from slipviz.model.pipeline import SlipDetector
-from slipviz.recordings.errors import SlipvizError
+from slipviz.errors import SlipvizError
 from slipviz.recordings.source import find_recordings
 
 DEMO_RECORDINGS = Path("recordings/demo")

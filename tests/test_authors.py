@@ -20,7 +20,7 @@ from slipviz.recordings.authors import (
     read_authors_table,
 )
 from slipviz.recordings.authors_export import write_recording_as_trial_folder, write_synced_table, write_trial_folder
-from slipviz.recordings.errors import RecordingError, RecordingWarning
+from slipviz.errors import RecordingError, RecordingWarning
 from slipviz.recordings.types import Recording
 
 H, W = 12, 16
@@ -277,7 +277,7 @@ def test_table_load_images(tmp_path: Path):
     assert any("missing or unreadable" in str(w.message) for w in caught)
 
 
-@pytest.mark.filterwarnings("ignore::slipviz.recordings.errors.RecordingWarning")
+@pytest.mark.filterwarnings("ignore::slipviz.errors.RecordingWarning")
 def test_table_load_images_matches_cv2_resize(tmp_path: Path):
     trial = _write(tmp_path / "book_forward_3")
     table = read_authors_table(write_synced_table(tmp_path / "t.csv", **_table_arrays()))

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from slipviz.recordings.bag import BagRecording
-from slipviz.recordings.errors import RecordingError, RecordingWarning
+from slipviz.errors import RecordingError, RecordingWarning
 from slipviz.recordings.profile import TopicProfile
 from slipviz.recordings.source import find_recordings, open_recording
 from slipviz.recordings.types import Recording

@@ -11,7 +11,7 @@ import pytest
 import soundfile as sf
 
 from slipviz.recordings import decoders as dec
-from slipviz.recordings.errors import DecodeError
+from slipviz.errors import DecodeError
 from slipviz.recordings.typestore import ros2_typestore
 
 TS = ros2_typestore()

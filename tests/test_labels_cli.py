@@ -11,7 +11,7 @@ import pytest
 
 from slipviz.cli import run
 from slipviz.labels import LabelStore
-from slipviz.recordings.errors import RecordingWarning
+from slipviz.errors import RecordingWarning
 
 
 @pytest.fixture

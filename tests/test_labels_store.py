@@ -12,7 +12,7 @@ import pytest
 from slipviz.labels import LabelError, LabelStore
 from slipviz.labels.auto import apply, propose
 from slipviz.labels.journal import replay
-from slipviz.recordings.errors import RecordingWarning
+from slipviz.errors import RecordingWarning
 from slipviz.recordings.types import TrialLabel, TrialMeta
 
 START = 1_700_000_000_000_000_000

@@ -8,6 +8,7 @@ from pathlib import Path
 import slipviz
 
 LEVELS = {
+    "errors": -2,  # the root error and the warnings every layer raises
     "atomic": -1,  # file-writing primitives every layer uses
     "recordings": 0,
     "features": 1,

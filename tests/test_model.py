@@ -11,7 +11,7 @@ import torch
 from slipviz.model import IntegrationNetwork, ModelError, NAPDetector, SlipDetector, load_model, read_header
 from slipviz.model.autoencoder import Autoencoder, fold_batchnorm, layer_widths
 from slipviz.model.nap import default_rtol
-from slipviz.recordings.errors import SlipvizError
+from slipviz.errors import SlipvizError
 
 SMALL = dict(bottleneck=8, max_epochs=4, patience=2)
 

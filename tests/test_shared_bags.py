@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from slipviz.recordings.bag import BagRecording
-from slipviz.recordings.errors import RecordingError, RecordingWarning
+from slipviz.errors import RecordingError, RecordingWarning
 from slipviz.recordings.inspect import inspect_recording
 from slipviz.recordings.profile import TopicProfile
 

@@ -14,7 +14,7 @@ import rerun as rr
 from rerun.chunk import RrdReader
 
 from slipviz.cli import run
-from slipviz.recordings.errors import RecordingError
+from slipviz.errors import RecordingError
 from slipviz.recordings.source import open_recording
 from slipviz.recordings.types import TrialLabel
 from slipviz.viz import entities as E

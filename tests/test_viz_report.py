@@ -68,7 +68,7 @@ def test_roc_grid_one_class_is_none():
 
 
 def test_empty_results_one_line(tmp_path):
-    from slipviz.recordings.errors import SlipvizError
+    from slipviz.errors import SlipvizError
 
     with pytest.raises(SlipvizError, match="no evaluation results"):
         log_report([], tmp_path / "r.rrd")

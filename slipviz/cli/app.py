@@ -9,7 +9,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from slipviz.recordings.errors import RecordingWarning, SlipvizError
+from slipviz.errors import RecordingWarning, SlipvizError
 
 app = typer.Typer(
     name="slipviz",

@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from slipviz.cli.app import app, out, progress_bar
-from slipviz.recordings.errors import SlipvizError
+from slipviz.errors import SlipvizError
 
 dataset_app = typer.Typer(help="Feature datasets built from recordings (cached).", no_args_is_help=True)
 app.add_typer(dataset_app, name="dataset")

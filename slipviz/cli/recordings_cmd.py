@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 import typer
 
 from slipviz.cli.app import app, err, out
-from slipviz.recordings.errors import SlipvizError
+from slipviz.errors import SlipvizError
 
 
 @app.command()

@@ -150,7 +150,7 @@ def table_csv(results: Sequence[Result], conditions: Sequence[str], protocols: S
 
 def write_report(results: Sequence[Result], out_dir: Path | str, conditions: Sequence[str] | None = None) -> dict[str, Path]:
     """report.md, report.csv, report.json and figures/*.png under out_dir; returns the paths."""
-    from slipviz.recordings.errors import SlipvizError
+    from slipviz.errors import SlipvizError
 
     if not results:
         raise SlipvizError("no results to report; train or ablate first")
@@ -253,7 +253,7 @@ def save_result(result: Result, path: Path | str) -> None:
 
 def load_result(path: Path | str) -> Result:
     from slipviz.features.dataset import load_npz
-    from slipviz.recordings.errors import SlipvizError
+    from slipviz.errors import SlipvizError
 
     if not Path(path).exists():
         raise SlipvizError(f"{path}: no such result file or folder; run `slipviz ablate` or `slipviz train --result` first")

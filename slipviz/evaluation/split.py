@@ -104,6 +104,6 @@ def make_split(table, protocol: str = "trial", seed: int = 0) -> Split:
         return by_trial(table.trial_id, strata, table.label, seed=seed)
     if protocol == "paper":
         return per_sample(table.label, seed=seed)
-    from slipviz.recordings.errors import SlipvizError
+    from slipviz.errors import SlipvizError
 
     raise SlipvizError(f"unknown split protocol {protocol!r}; use one of {', '.join(PROTOCOLS)}")

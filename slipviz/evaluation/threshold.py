@@ -34,7 +34,7 @@ import numpy as np
 from slipviz.evaluation.metrics import event_summary, trial_events
 from slipviz.evaluation.split import PROTOCOLS, Split, make_split
 from slipviz.features.dataset import FeatureTable, atomic_write_bytes
-from slipviz.recordings.errors import SlipvizError
+from slipviz.errors import SlipvizError
 
 QUANTILES: tuple[float, ...] = (0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.975, 0.99, 0.995, 0.999)
 METHODS = ("quantile", "fpr", "best_f1")

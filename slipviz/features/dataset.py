@@ -24,7 +24,7 @@ from slipviz.features.extract import (
     scale_depth,
 )
 from slipviz.features.sync import ABNORMAL_WINDOW_NS, slip_labels
-from slipviz.recordings.errors import RecordingError, SlipvizError, warn
+from slipviz.errors import RecordingError, SlipvizError, warn
 from slipviz.recordings.types import TrialLabel, TrialMeta, effective_drop
 from slipviz.atomic import atomic_write_bytes
 

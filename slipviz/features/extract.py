@@ -18,7 +18,7 @@ import numpy as np
 
 from slipviz.features import mfcc as mfcc_mod
 from slipviz.features.sync import DEFAULT_TOLERANCE_NS, grid, latest_at
-from slipviz.recordings.errors import RecordingError
+from slipviz.errors import RecordingError
 from slipviz.recordings.types import Recording, ScalarSeries, TrialMeta
 
 IMAGE_SIZE = 32

@@ -16,7 +16,7 @@ from typing import Iterable, Mapping, Sequence
 from slipviz.labels.journal import Change
 from slipviz.labels.record import LabelRecord
 from slipviz.labels.store import LabelStore
-from slipviz.recordings.errors import SlipvizError
+from slipviz.errors import SlipvizError
 from slipviz.recordings.types import DROP_SOURCES, TrialMeta
 
 #: closer than this, a proposal agrees with the stored drop

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from slipviz.recordings.errors import SlipvizError, format_problem
+from slipviz.errors import SlipvizError, format_problem
 
 RECOVER_FIX = "run `slipviz label recover` to rebuild it from its journal"
 

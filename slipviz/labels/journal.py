@@ -17,7 +17,7 @@ from typing import Any, Iterable
 from slipviz.atomic import append_durably
 from slipviz.labels.errors import LabelError
 from slipviz.labels.record import LabelRecord
-from slipviz.recordings.errors import warn
+from slipviz.errors import warn
 
 OPS = ("set_drop", "exclude", "include", "set_meta", "undo", "remove")
 

@@ -28,7 +28,7 @@ from slipviz.labels.errors import RECOVER_FIX, LabelError
 from slipviz.labels.journal import Change, Journal, replay
 from slipviz.labels.lock import StoreLock
 from slipviz.labels.record import LabelRecord
-from slipviz.recordings.errors import warn
+from slipviz.errors import warn
 from slipviz.recordings.types import DROP_SOURCES, TrialLabel, TrialMeta
 
 FORMAT = "slipviz-labels"

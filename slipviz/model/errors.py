@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from slipviz.recordings.errors import SlipvizError
+from slipviz.errors import SlipvizError
 
 
 class ModelError(SlipvizError):

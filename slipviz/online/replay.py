@@ -25,7 +25,7 @@ from slipviz.evaluation.metrics import TrialEvent, trial_events
 from slipviz.features.sync import slip_labels
 from slipviz.online.detector import FEATURE_ROLES, AudioChunk, OnlineCounters, OnlineDetector, TickScore, latency_percentiles
 from slipviz.recordings import decoders as dec
-from slipviz.recordings.errors import DecodeError, SlipvizError, warn
+from slipviz.errors import DecodeError, SlipvizError, warn
 from slipviz.recordings.profile import HSR, TopicProfile
 from slipviz.recordings.types import TrialLabel, TrialMeta, effective_drop
 

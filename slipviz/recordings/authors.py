@@ -41,7 +41,7 @@ import cv2
 import numpy as np
 import soundfile
 
-from slipviz.recordings.errors import RecordingError, warn
+from slipviz.errors import RecordingError, warn
 from slipviz.recordings.types import (
     OBJECTS,
     AudioClip,

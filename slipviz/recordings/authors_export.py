@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 import soundfile
 
-from slipviz.recordings.errors import RecordingError
+from slipviz.errors import RecordingError
 from slipviz.recordings.types import Recording
 from slipviz.atomic import atomic_write_bytes
 

@@ -19,7 +19,7 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from slipviz.recordings import decoders as dec
-from slipviz.recordings.errors import DecodeError, RecordingError, warn
+from slipviz.errors import DecodeError, RecordingError, warn
 from slipviz.recordings.profile import HSR, TopicProfile
 from slipviz.recordings.typestore import TRIAL_INFO_TOPIC, ros2_typestore
 from slipviz.recordings.types import (

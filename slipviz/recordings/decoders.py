@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slipviz.recordings.errors import DecodeError
+from slipviz.errors import DecodeError
 
 #: Raw image encodings we decode, with (dtype, channels).
 _RAW_LAYOUTS: dict[str, tuple[str, int]] = {

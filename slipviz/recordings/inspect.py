@@ -5,7 +5,7 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
-from slipviz.recordings.errors import RecordingWarning, warn
+from slipviz.errors import RecordingWarning, warn
 from slipviz.recordings.profile import HSR, TopicProfile
 from slipviz.recordings.types import StreamInfo
 

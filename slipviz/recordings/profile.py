@@ -18,7 +18,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from slipviz.recordings.errors import RecordingError
+from slipviz.errors import RecordingError
 from slipviz.recordings.types import ROLES
 
 HSR_TOPICS: dict[str, tuple[str, ...]] = {

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Iterable, Sequence
 
-from slipviz.recordings.errors import RecordingError
+from slipviz.errors import RecordingError
 from slipviz.recordings.profile import HSR, TopicProfile
 from slipviz.recordings.types import Recording
 

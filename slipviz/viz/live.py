@@ -19,7 +19,7 @@ import rerun as rr
 
 from slipviz.online.detector import AudioChunk, TickScore
 from slipviz.online.replay import AlarmOnset, TrialReplay
-from slipviz.recordings.errors import SlipvizError
+from slipviz.errors import SlipvizError
 from slipviz.recordings.types import TrialLabel
 from slipviz.viz import entities as E
 from slipviz.viz.blueprint import review_blueprint

@@ -18,7 +18,7 @@ from typing import Iterable, Sequence
 import numpy as np
 import rerun as rr
 
-from slipviz.recordings.errors import SlipvizError, warn
+from slipviz.errors import SlipvizError, warn
 from slipviz.recordings.types import IMAGE_ROLES, Recording, TrialLabel, effective_drop
 from slipviz.viz import entities as E
 

@@ -30,7 +30,7 @@ from typing import Callable, Iterable, Iterator, Protocol, Sequence, TextIO
 
 import rerun as rr
 
-from slipviz.recordings.errors import SlipvizError
+from slipviz.errors import SlipvizError
 from slipviz.recordings.types import Recording, TrialMeta
 from slipviz.viz import entities as E
 from slipviz.viz.log import TrialClock, log_recording

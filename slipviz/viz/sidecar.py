@@ -27,7 +27,7 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 
-from slipviz.recordings.errors import SlipvizError
+from slipviz.errors import SlipvizError
 from slipviz.recordings.types import TrialLabel
 from slipviz.viz import entities as E
 from slipviz.viz.log import ABNORMAL_WINDOW_NS, STATE_COLORS, TICK_NS, TrialClock

@@ -22,7 +22,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from slipviz.recordings.errors import RecordingError, SlipvizError, warn
+from slipviz.errors import RecordingError, SlipvizError, warn
 from slipviz.recordings.types import Recording, TrialLabel, effective_drop
 from slipviz.viz import entities as E
 from slipviz.viz.rrdfile import APPLICATION_ID, commit, new_stream, release_streams, saved_stream, temp_beside

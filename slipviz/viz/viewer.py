@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
-from slipviz.recordings.errors import SlipvizError
+from slipviz.errors import SlipvizError
 
 
 class ViewerUnavailable(SlipvizError):

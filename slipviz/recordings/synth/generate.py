@@ -22,7 +22,7 @@ from typing import Callable, Iterable, Iterator, Sequence
 import cv2
 import numpy as np
 
-from slipviz.recordings.errors import SlipvizError
+from slipviz.errors import SlipvizError
 from slipviz.recordings.profile import GRIPPER_JOINT, HSR_TOPICS
 from slipviz.recordings.synth import audio as audio_mod
 from slipviz.recordings.synth import cameras, forcetorque, joints

@@ -1,4 +1,4 @@
-"""Errors and warnings of the recordings layer.
+"""The root error and the warnings of slipviz, on the ground floor: every layer imports them from here.
 
 Every message is one line naming the file, the topic (when there is one), what
 is wrong and what to do, so the CLI can print it as it is.
