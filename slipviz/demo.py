@@ -24,7 +24,7 @@ from slipviz.evaluation.report import Result
 from slipviz.evaluation.split import make_split
 from slipviz.features.dataset import FEATURES_VERSION, assemble, load_trials, recording_fingerprint
 from slipviz.features.extract import PAPER_MODALITIES
-from slipviz.model.pipeline import SlipDetector
+from slipviz.model.contract import load_model
 from slipviz.errors import SlipvizError
 from slipviz.recordings.source import find_recordings
 
@@ -132,7 +132,7 @@ def run_demo(
     model_path = work_dir / f"demo-model-{model_key(paths, labels_path, config)}.slipviz"
     cached = model_path.exists()
     if cached:
-        detector = SlipDetector.load(model_path)
+        detector = load_model(model_path)
     else:
         detector = fit_detector(table, split, config, PAPER_MODALITIES, verbose=on_progress is not None)
         detector.save(model_path)

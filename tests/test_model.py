@@ -218,7 +218,7 @@ def test_save_load_scores_identical(fitted, tmp_path):
     assert loaded.threshold_ == det.threshold_ and loaded.get_params() == det.get_params()
     header = read_header(path)
     assert header["format"] == "slipviz-model" and header["format_version"] == 1 and header["class"] == "NAPDetector"
-    assert header["training"]["n_train"] == 300 and isinstance(load_model(path), NAPDetector)
+    assert header["training"]["n_train"] == 300 and isinstance(load_model(path, expect=None), NAPDetector)
     assert [p.name for p in tmp_path.iterdir()] == ["det.slipviz"]  # no temp file left
 
 

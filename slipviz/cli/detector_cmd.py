@@ -151,9 +151,9 @@ def score(
 ) -> None:
     """Score every frame of a dataset: NAP, SAP, reconstruction error and the alarm."""
     from slipviz.evaluation.scores import score_table, write_scores
-    from slipviz.model.pipeline import SlipDetector
+    from slipviz.model.contract import load_model
 
-    detector = SlipDetector.load(model)
+    detector = load_model(model)
     frame = score_table(detector, _load_table(dataset))
     write_scores(frame, out_path)
     out.print(f"{out_path}: {len(frame['nap'])} frames, {int(frame['alarm'].sum())} over the threshold")

@@ -51,7 +51,7 @@ def replay_command(
     no_images: Annotated[bool, typer.Option("--no-images", help="Leave the camera streams out of the viewer.")] = False,
 ) -> None:
     """Play bags through the online detector (no look-ahead) and stream sensors, NAP and alarms as they come."""
-    from slipviz.model.pipeline import SlipDetector
+    from slipviz.model.contract import load_model
     from slipviz.online.replay import replay
     from slipviz.recordings.source import find_recordings
 
@@ -59,7 +59,7 @@ def replay_command(
         raise ReplayOptionError("choose one output: --spawn or --save OUT, not both")
     if not fast and not speed > 0:
         raise ReplayOptionError(f"--speed {speed} must be above 0; use --as-fast-as-possible for no pacing")
-    detector = SlipDetector.load(model)
+    detector = load_model(model)
     import torch
 
     # one row per tick: more intra-op threads only add synchronisation (tens of times slower on a busy machine)

@@ -37,9 +37,9 @@ def threshold_command(
     """Show what thresholds cost (false alarms per minute) and buy (recall, delay); choose and optionally apply one."""
     from slipviz.evaluation.threshold import analyse, apply as apply_threshold, plot as write_plot
     from slipviz.features.dataset import FeatureTable
-    from slipviz.model.pipeline import SlipDetector
+    from slipviz.model.contract import load_model
 
-    detector = SlipDetector.load(model)
+    detector = load_model(model)
     table = FeatureTable.load(dataset)
     result = analyse(detector, table, quantile=quantile, fpr=fpr, best_f1_on=best_f1_on, protocol=protocol, seed=seed,
                      condition=condition)

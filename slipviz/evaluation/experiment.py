@@ -83,9 +83,8 @@ def fit_detector(
     detector = SlipDetector(modalities=modalities, ft_mode=table.ft_mode, verbose=verbose, **config.detector_kwargs())
     train = {m: v[split.train] for m, v in sub.features.items()}
     val = {m: v[split.val] for m, v in sub.features.items()}
-    detector.fit(train, val)
     # what the split was, so `slipviz threshold` can rebuild it from the model file alone
-    detector.training_context_ = {"protocol": split.protocol, "seed": split.seed, "condition": condition}
+    detector.fit(train, val, context={"protocol": split.protocol, "seed": split.seed, "condition": condition})
     return detector
 
 

@@ -69,7 +69,7 @@ def read_model_file(
         )
     if expected_class is not None and header.get("class") != expected_class:
         raise ModelError(
-            f"{path}: holds a {header.get('class')}, not a {expected_class}; load it with slipviz.model.load_model"
+            f"{path}: holds a {header.get('class')}, not a {expected_class}; load it with slipviz.model.load_model(path, expect=None)"
         )
     return header, tensors
 
@@ -77,16 +77,3 @@ def read_model_file(
 def read_header(path: Path | str) -> dict[str, Any]:
     """Only the JSON header (cheap: tensors are not read)."""
     return read_model_file(path, with_tensors=False)[0]
-
-
-def load_model(path: Path | str):
-    """Load a NAPDetector or SlipDetector, whichever the file holds."""
-    from .detector import NAPDetector
-    from .pipeline import SlipDetector
-
-    header, tensors = read_model_file(path)
-    classes = {"NAPDetector": NAPDetector, "SlipDetector": SlipDetector}
-    cls = classes.get(header.get("class"))
-    if cls is None:
-        raise ModelError(f"{path}: unknown model class {header.get('class')!r}; upgrade slipviz")
-    return cls._from_file(path, header, tensors)

@@ -87,7 +87,19 @@ class SlipDetector:
         return out
 
     # -- estimator ------------------------------------------------------------
-    def fit(self, features: Mapping[str, Any], val_features: Mapping[str, Any] | None = None) -> "SlipDetector":
+    def fit(
+        self,
+        features: Mapping[str, Any],
+        val_features: Mapping[str, Any] | None = None,
+        *,
+        context: Mapping[str, Any] | None = None,
+    ) -> "SlipDetector":
+        """Fit on normal rows; ``val_features`` (normal too) drive early stopping and the threshold.
+
+        ``context`` records the split the rows came from (protocol, seed,
+        condition) as ``training_context_``, so `slipviz threshold` can rebuild it.
+        """
+        self.training_context_ = dict(context or {})
         try:
             self.integration_ = IntegrationNetwork(self.modalities, self.ft_mode, self.seed)
         except ValueError as exc:
@@ -157,7 +169,7 @@ class SlipDetector:
             "n_features_in": self.n_features_in_,
             "threshold": self.detector_.threshold_,
             "detector": det_header,
-            "training_context": getattr(self, "training_context_", {}),
+            "training_context": self.training_context_,
         }
         tensors = {f"detector.{k}": v for k, v in det_tensors.items()}
         tensors.update({f"integration.{k}": v.numpy() for k, v in self.integration_.state_dict().items()})

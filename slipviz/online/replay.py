@@ -379,9 +379,9 @@ def replay(
 
     detector = model
     if isinstance(model, (str, Path)):
-        from slipviz.model.pipeline import SlipDetector
+        from slipviz.model.contract import load_model
 
-        detector = SlipDetector.load(model)
+        detector = load_model(model)
     found = [p for p in find_recordings(paths) if not is_authors_trial(p)]
     if not found:
         raise ReplayError(f"no bag found under {', '.join(str(p) for p in paths)}; pass ROS 1 / ROS 2 bags or folders of them")

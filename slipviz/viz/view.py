@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 
 import numpy as np
 import rerun as rr
@@ -27,6 +27,8 @@ from slipviz.recordings.types import Recording, TrialLabel, effective_drop
 from slipviz.viz import entities as E
 from slipviz.viz.rrdfile import APPLICATION_ID, commit, new_stream, release_streams, saved_stream, temp_beside
 from slipviz.viz.blueprint import compare_blueprint, review_blueprint
+if TYPE_CHECKING:  # the model layer (torch) is imported only when a model is given
+    from slipviz.model.contract import FrameDetector
 from slipviz.viz.log import ABNORMAL_WINDOW_NS, STATE_COLORS, LogSummary, ScoreTrack, TrialClock, log_recording
 
 COMPARE_RECORDING_ID = "compare"
@@ -42,7 +44,7 @@ class ViewError(SlipvizError):
 @dataclass(frozen=True)
 class NamedDetector:
     name: str
-    detector: object  # slipviz.model.pipeline.SlipDetector (duck-typed: modalities, ft_mode, threshold_, score_samples)
+    detector: FrameDetector
 
 
 @dataclass
@@ -59,7 +61,7 @@ class ViewResult:
 
 def load_detectors(paths: Sequence[Path | str]) -> list[NamedDetector]:
     """Models by path; each named after its file (made unique when two share a stem)."""
-    from slipviz.model.pipeline import SlipDetector
+    from slipviz.model.contract import load_model
 
     out: list[NamedDetector] = []
     used: set[str] = set()
@@ -70,7 +72,7 @@ def load_detectors(paths: Sequence[Path | str]) -> list[NamedDetector]:
         while name in used:
             name, k = f"{E.safe_name(path.stem)}_{k}", k + 1
         used.add(name)
-        out.append(NamedDetector(name, SlipDetector.load(path)))
+        out.append(NamedDetector(name, load_model(path)))
     return out
 
 
