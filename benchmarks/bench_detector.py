@@ -29,7 +29,8 @@ from threadpoolctl import threadpool_limits
 
 from slipviz.model import NAPDetector, SlipDetector
 from slipviz.model.autoencoder import Autoencoder
-from slipviz.model.integration import IntegrationNetwork
+from slipviz.features.modalities import PAPER_MODALITIES
+from slipviz.model.pipeline import integration_network
 from slipviz.model.nap import NAPStatistics, block_bounds, difference_matrix, differences, fit_nap, whitening_factor
 
 DIM, COMPONENTS = 5482, 5382
@@ -49,7 +50,7 @@ def paper_shaped_detector(seed: int = 0) -> SlipDetector:
     """A SlipDetector with paper shapes and untrained weights (timing only)."""
     rng = np.random.default_rng(seed)
     model = SlipDetector(seed=seed)
-    model.integration_ = IntegrationNetwork(seed=seed)
+    model.integration_ = integration_network(PAPER_MODALITIES, seed=seed)
     model.scaler_min_ = {"ft": np.zeros(1, np.float32), "mic": np.full(13, -60, np.float32)}
     model.scaler_range_ = {"ft": np.full(1, 400, np.float32), "mic": np.full(13, 80, np.float32)}
     model.n_features_in_ = 1728

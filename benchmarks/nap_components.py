@@ -21,7 +21,7 @@ from slipviz.evaluation.experiment import TrainConfig, fit_detector
 from slipviz.evaluation.metrics import frame_metrics
 from slipviz.evaluation.split import make_split
 from slipviz.features.dataset import FeatureTable
-from slipviz.features.extract import PAPER_MODALITIES
+from slipviz.features.modalities import PAPER_MODALITIES
 from slipviz.model.nap import difference_matrix, fit_nap
 
 

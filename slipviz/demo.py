@@ -23,7 +23,7 @@ from slipviz.evaluation.experiment import TrainConfig, fit_detector, score_rows
 from slipviz.evaluation.report import Result
 from slipviz.evaluation.split import make_split
 from slipviz.features.dataset import FEATURES_VERSION, assemble, load_trials, recording_fingerprint
-from slipviz.features.extract import PAPER_MODALITIES
+from slipviz.features.modalities import PAPER_MODALITIES
 from slipviz.model.contract import load_model
 from slipviz.errors import SlipvizError
 from slipviz.recordings.source import find_recordings

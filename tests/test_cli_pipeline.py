@@ -43,7 +43,7 @@ def test_train_score_and_errors(built, capsys):
     err = capsys.readouterr().err
     assert "dataset not found" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert run(["train", str(work / "ds.npz"), "--modalities", "thermal"]) == 2
-    assert "unknown modalities" in capsys.readouterr().err
+    assert "unknown modality" in capsys.readouterr().err
     assert run(["score", str(work / "s.csv"), str(work / "ds.npz")]) == 2
 
 

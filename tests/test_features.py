@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from slipviz.features import dataset as ds
-from slipviz.features.extract import PAPER_MODALITIES, extract_trial
+from slipviz.features.extract import extract_trial
+from slipviz.features.modalities import PAPER_MODALITIES
 from slipviz.features.mfcc import N_MFCC, mfcc_windows, tick_windows, window_length
 from slipviz.features.sync import TICK_NS, grid, latest_at, slip_labels
 from slipviz.recordings.source import open_recording

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from slipviz.model import IntegrationNetwork, ModelError, NAPDetector, SlipDetector, load_model, read_header
+from slipviz.features.modalities import PAPER_MODALITIES
+from slipviz.model import ModelError, NAPDetector, SlipDetector, integration_network, load_model, read_header
 from slipviz.model.autoencoder import Autoencoder, fold_batchnorm, layer_widths
 from slipviz.model.nap import default_rtol
 from slipviz.errors import SlipvizError
@@ -73,17 +74,17 @@ def manual_differences(model: Autoencoder, x: np.ndarray) -> np.ndarray:
     ],
 )
 def test_integration_output_sizes(modalities, ft_width, size):
-    net = IntegrationNetwork(modalities, ft_mode="wrench" if ft_width == 6 else "weight", seed=0)
+    net = integration_network(modalities, ft_mode="wrench" if ft_width == 6 else "weight", seed=0)
     out = net.transform(random_features(3, modalities, ft_width))
     assert net.output_dim == size and out.shape == (3, size) and out.dtype == np.float32
 
 
 def test_integration_is_seeded_order_fixed_and_batch_independent():
     feats = random_features(5)
-    a = IntegrationNetwork(("mic", "ft", "head_depth", "hand_rgb"), seed=3)
+    a = integration_network(("mic", "ft", "head_depth", "hand_rgb"), seed=3)
     assert a.modalities == ("hand_rgb", "head_depth", "ft", "mic")
-    b = IntegrationNetwork(seed=3)
-    c = IntegrationNetwork(seed=4)
+    b = integration_network(PAPER_MODALITIES, seed=3)
+    c = integration_network(PAPER_MODALITIES, seed=4)
     np.testing.assert_array_equal(a.transform(feats), b.transform(feats))
     assert not np.allclose(a.transform(feats), c.transform(feats))
     np.testing.assert_allclose(a.transform(feats, batch_size=2), a.transform(feats), rtol=1e-6, atol=1e-7)
@@ -288,5 +289,5 @@ def test_slip_detector_wrench_mode_and_input_errors():
     ]:
         with pytest.raises(ModelError, match=pattern):
             model.score_samples(bad)
-    with pytest.raises(ModelError, match="subset"):
+    with pytest.raises(ModelError, match="unknown modality"):
         SlipDetector(modalities=("sonar",)).fit(feats)

@@ -65,9 +65,13 @@ def main() -> None:
 
 
 class progress_bar:
-    """`with progress_bar("Decoding", total) as step: step(name)` — a rich bar on stderr."""
+    """`with progress_bar("Decoding", total) as step: step(name)` — a rich bar on stderr.
 
-    def __init__(self, description: str, total: int):
+    The library's progress callbacks are `(item, total)`: one more done, of `total`
+    (known only once the work is listed, so it may come with the first step).
+    """
+
+    def __init__(self, description: str, total: int | None = None):
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
         self._progress = Progress(
@@ -78,7 +82,12 @@ class progress_bar:
 
     def __enter__(self):
         self._progress.start()
-        return lambda item="": self._progress.update(self._task, advance=1, item=str(item))
+        def step(item="", total: int | None = None) -> None:
+            if total is not None:
+                self._progress.update(self._task, total=total)
+            self._progress.update(self._task, advance=1, item=str(item))
+
+        return step
 
     def __exit__(self, *exc):
         self._progress.stop()

@@ -31,37 +31,9 @@ def _labels(path: Path | None):
 def _modalities(text: str | None) -> tuple[str, ...] | None:
     if not text:
         return None
-    from slipviz.features.extract import ALL_MODALITIES
+    from slipviz.features.modalities import parse_modalities
 
-    mods = tuple(m.strip() for m in text.split(",") if m.strip())
-    bad = [m for m in mods if m not in ALL_MODALITIES]
-    if bad:
-        raise SlipvizError(f"unknown modalities {bad}; choose from {', '.join(ALL_MODALITIES)}")
-    return mods
-
-
-def build_table(paths, cache: Path, labels: Path | None, modalities=None, ft_mode="weight", frames: Path | None = None):
-    """Recordings (or the authors' synchronised table CSVs) -> FeatureTable, with a progress bar over recordings."""
-    from slipviz.features.dataset import assemble, load_trials, table_from_authors
-    from slipviz.recordings.source import find_recordings
-
-    if paths and all(Path(p).suffix.lower() == ".csv" for p in paths):
-        if len(paths) != 1:
-            raise SlipvizError("give one synchronised table CSV at a time")
-        table = table_from_authors(paths[0], frames)
-        return table.with_modalities(modalities) if modalities else table
-
-    found = find_recordings(paths)
-    if not found:
-        raise SlipvizError(f"no recordings found under {', '.join(map(str, paths))}; give bags or trial folders")
-    with progress_bar("Features", len(found)) as step:
-        trials = load_trials(found, cache_dir=cache, on_progress=step)
-    if modalities is None:  # every modality all trials share
-        common = set.intersection(*(set(t.modalities) for t in trials))
-        from slipviz.features.extract import ALL_MODALITIES
-
-        modalities = tuple(m for m in ALL_MODALITIES if m in common)
-    return assemble(trials, _labels(labels), modalities, ft_mode)
+    return parse_modalities(text) or None
 
 
 @dataset_app.command("build")
@@ -78,7 +50,11 @@ def dataset_build(
 
     An authors' synchronised table CSV (id, mfcc00.., cur_hand_weight, data_dir, now_timegap, label) is read as it is.
     """
-    table = build_table(paths, cache, labels, _modalities(modalities), ft, frames)
+    from slipviz.features.dataset import build_dataset
+
+    with progress_bar("Features", None) as step:
+        table = build_dataset(paths, cache_dir=cache, labels=_labels(labels), modalities=_modalities(modalities),
+                              ft_mode=ft, frames_root=frames, on_progress=step)
     table.save(out_path)
     out.print(
         f"{out_path}: {len(table)} samples ({int(table.label.sum())} slip) from {len(table.trials())} trials, "

@@ -17,7 +17,7 @@ import numpy as np
 from slipviz.evaluation.report import SENSOR_SETS, Result
 from slipviz.evaluation.split import Split, make_split
 from slipviz.features.dataset import DatasetError, FeatureTable
-from slipviz.features.extract import PAPER_MODALITIES
+from slipviz.features.modalities import PAPER_MODALITIES
 from slipviz.model.pipeline import SlipDetector
 
 

@@ -17,11 +17,14 @@ from typing import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from slipviz.features.extract import (
+from slipviz.features.extract import TrialFeatures, extract_trial
+from slipviz.features.modalities import (
+    ALL_MODALITIES,
+    FT_MODES,
     PAPER_MODALITIES,
-    TrialFeatures,
-    extract_trial,
-    scale_depth,
+    default_dataset_modalities,
+    modality,
+    ordered,
 )
 from slipviz.features.sync import ABNORMAL_WINDOW_NS, slip_labels
 from slipviz.errors import RecordingError, SlipvizError, warn
@@ -29,7 +32,6 @@ from slipviz.recordings.types import TrialLabel, TrialMeta, effective_drop
 from slipviz.atomic import atomic_write_bytes
 
 FEATURES_VERSION = 2  # 2: stale after 150 ms instead of 100 ms
-FT_MODES = ("weight", "wrench")
 
 
 class DatasetError(SlipvizError):
@@ -43,7 +45,8 @@ def recording_fingerprint(path: Path, profile=None) -> str:
     """Changes whenever a file of the recording changes (name, size, mtime), or the topic profile does."""
     path = Path(path)
     files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
-    h = hashlib.sha1(f"v{FEATURES_VERSION}|{profile!r}".encode())
+    # the modality table is part of the key: a newly registered modality is extracted on the next build
+    h = hashlib.sha1(f"v{FEATURES_VERSION}|{profile!r}|{','.join(ALL_MODALITIES)}".encode())
     for f in files:
         st = f.stat()
         h.update(f"{f.relative_to(path.parent)}|{st.st_size}|{st.st_mtime_ns}\n".encode())
@@ -219,21 +222,6 @@ class FeatureTable:
             raise DatasetError(f"{path}: not a slipviz dataset file; rebuild it with `slipviz dataset build`") from None
 
 
-def _inputs(trial: TrialFeatures, modality: str, ft_mode: str, rows: slice | np.ndarray) -> np.ndarray:
-    a = trial.arrays
-    if modality in ("hand_rgb", "head_rgb"):
-        return a[modality][rows].astype(np.float32) / 255.0
-    if modality == "head_depth":
-        return scale_depth(a["head_depth"][rows])
-    if modality == "ft":
-        if ft_mode == "wrench":
-            if "wrench" not in a:
-                raise KeyError("wrench")
-            return a["wrench"][rows].astype(np.float32)
-        return a["weight"][rows].astype(np.float32)
-    return a[modality][rows].astype(np.float32)
-
-
 def assemble(
     trials: Sequence[TrialFeatures],
     labels: Mapping[str, TrialLabel] | None = None,
@@ -257,7 +245,7 @@ def assemble(
         if label is not None and label.excluded:
             excluded[meta.trial_id] = label.reason or "excluded"
             continue
-        missing = [m for m in modalities if m not in trial.modalities or (m == "ft" and ft_mode == "wrench" and "wrench" not in trial.arrays)]
+        missing = [m for m in modalities if not modality(m).available(trial.arrays, ft_mode)]
         if missing:
             warn(meta.source, f"trial {meta.trial_id} lacks {missing}", "left out of this dataset; check its topics")
             excluded[meta.trial_id] = f"missing {missing}"
@@ -269,7 +257,7 @@ def assemble(
         n = len(ticks)
         parts.append(
             {
-                "features": {m: _inputs(trial, m, ft_mode, rows) for m in modalities},
+                "features": {m: modality(m).inputs(trial.arrays, rows, ft_mode) for m in modalities},
                 "trial_id": np.full(n, meta.trial_id, dtype=object),
                 "object": np.full(n, meta.object or "unknown", dtype=object),
                 "pattern": np.full(n, meta.pattern or "unknown", dtype=object),
@@ -303,6 +291,40 @@ def assemble(
     )
 
 
+def build_dataset(
+    paths: Sequence[Path | str],
+    *,
+    cache_dir: Path | str | None = None,
+    labels: Mapping[str, TrialLabel] | None = None,
+    modalities: Sequence[str] | None = None,
+    ft_mode: str = "weight",
+    frames_root: Path | str | None = None,
+    profile=None,
+    on_progress: Callable[[str, int], None] | None = None,
+) -> FeatureTable:
+    """What `slipviz dataset build` does: recordings (or the authors' table CSVs) -> one FeatureTable.
+
+    `modalities` default: every modality all trials share (opt-in ones only
+    when named). `on_progress(name, total)` runs after each recording.
+    """
+    from slipviz.recordings.source import find_recordings  # lazy: the reader pulls rosbags in
+
+    paths = [Path(p) for p in paths]
+    if paths and all(p.suffix.lower() == ".csv" for p in paths):
+        if len(paths) != 1:
+            raise DatasetError("give one synchronised table CSV at a time")
+        table = table_from_authors(paths[0], frames_root)
+        return table.with_modalities(modalities) if modalities else table
+    found = find_recordings(paths)
+    if not found:
+        raise DatasetError(f"no recordings found under {', '.join(map(str, paths))}; give bags or trial folders")
+    step = (lambda name: on_progress(name, len(found))) if on_progress else None
+    trials = load_trials(found, cache_dir=cache_dir, profile=profile, on_progress=step)
+    if modalities is None:
+        modalities = default_dataset_modalities(set.intersection(*(set(t.modalities) for t in trials)))
+    return assemble(trials, labels, modalities, ft_mode)
+
+
 # ---------------------------------------------------------------- the authors' synchronised tables
 
 
@@ -318,18 +340,14 @@ def table_from_authors(path: Path | str, frames_root: Path | str | None = None) 
 
     table = read_authors_table(path)
     n = len(table)
-    features: dict[str, np.ndarray] = {
-        "ft": table.weight.astype(np.float32)[:, None],
-        "mic": table.mfcc.astype(np.float32),
-    }
-    keep = np.isfinite(features["ft"][:, 0]) & np.isfinite(features["mic"]).all(axis=1)
-    if frames_root is not None:
-        hand, depth = table.load_images(frames_root)
-        features = {"hand_rgb": hand, "head_depth": depth, **features}
-        keep &= np.isfinite(hand).all(axis=(1, 2, 3)) & np.isfinite(depth).all(axis=(1, 2, 3))
+    features = table.feature_arrays(frames_root)
+    keep = np.ones(n, bool)
+    for values in features.values():
+        keep &= np.isfinite(values.reshape(n, -1)).all(axis=1)
     if not keep.all():
         warn(path, f"{int((~keep).sum())} of {n} rows lack a frame or a value", "left out; check the trial folders")
-    modalities = tuple(m for m in ("hand_rgb", "head_depth", "ft", "mic") if m in features)
+    modalities = ordered(features)
+    features = {m: features[m] for m in modalities}
     names = [parse_trial_name(d) for d in table.data_dir]
     t_drop = np.full(n, np.nan)
     for trial in table.trials():

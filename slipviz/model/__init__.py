@@ -2,20 +2,19 @@
 
 from .detector import NAPDetector
 from .errors import ModelError
-from .integration import MODALITY_ORDER, PAPER_MODALITIES, IntegrationNetwork
+from .integration import IntegrationNetwork
 from .contract import MODEL_CLASSES, FrameDetector, load_model
 from .io import read_header
-from .pipeline import SlipDetector
+from .pipeline import SlipDetector, integration_network
 
 __all__ = [
-    "MODALITY_ORDER",
-    "PAPER_MODALITIES",
     "FrameDetector",
     "IntegrationNetwork",
     "MODEL_CLASSES",
     "ModelError",
     "NAPDetector",
     "SlipDetector",
+    "integration_network",
     "load_model",
     "read_header",
 ]

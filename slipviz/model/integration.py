@@ -1,7 +1,8 @@
 """The paper's integration network: a fixed, seeded, never-trained random CNN.
 
-Each modality is compressed to channels of an 8x8 grid; the grids are
-concatenated on channels in a fixed order and flattened. The weights belong to
+Each modality is compressed to channels of an 8x8 grid (its branch, described
+by the modality table); the grids are concatenated on channels in the table's
+order and flattened. The weights belong to
 the saved model, so inference runs exactly the network seen in training (the
 authors re-created it on every call, with other random weights).
 """
@@ -15,35 +16,9 @@ import numpy as np
 import torch
 from torch import nn
 
-#: Concatenation order of the modalities (only the chosen subset is used).
-MODALITY_ORDER: tuple[str, ...] = ("hand_rgb", "head_depth", "ft", "mic", "head_rgb")
-#: The four modalities of the paper.
-PAPER_MODALITIES: tuple[str, ...] = ("hand_rgb", "head_depth", "ft", "mic")
-FT_MODES: tuple[str, ...] = ("weight", "wrench")
-IMAGE_SIZE = 32
+from slipviz.features.modalities.spec import BRANCH_KINDS, Branch
+
 GRID = 8
-#: MFCC widths whose 1-D branch ends in exactly one step (16 values).
-MFCC_WIDTHS = range(9, 27)
-
-
-def input_shape(modality: str, ft_mode: str = "weight") -> tuple[int, ...]:
-    """Per-sample shape expected for a modality (without the batch axis)."""
-    if modality == "hand_rgb" or modality == "head_rgb":
-        return (3, IMAGE_SIZE, IMAGE_SIZE)
-    if modality == "head_depth":
-        return (1, IMAGE_SIZE, IMAGE_SIZE)
-    if modality == "ft":
-        return (1,) if ft_mode == "weight" else (6,)
-    if modality == "mic":
-        return (13,)
-    raise ValueError(f"unknown modality {modality!r}")
-
-
-def output_channels(modality: str, ft_mode: str = "weight") -> int:
-    """Channels of the 8x8 grid a modality contributes."""
-    return {"hand_rgb": 16, "head_rgb": 16, "head_depth": 8, "mic": 2}.get(
-        modality, 1 if ft_mode == "weight" else 6
-    )
 
 
 def _image_branch(in_channels: int, channels: int) -> nn.Sequential:
@@ -79,32 +54,33 @@ def _seeded_init(module: nn.Module, generator: torch.Generator) -> None:
 class IntegrationNetwork(nn.Module):
     """Random conv encoder of the chosen modalities into one flat vector.
 
-    Inputs are float32 arrays scaled to [0, 1]: "hand_rgb"/"head_rgb" (n,3,32,32),
-    "head_depth" (n,1,32,32), "ft" (n,1) weight or (n,6) wrench, "mic" (n,13) MFCC.
-    Output width: 1024 per RGB, 512 depth, 64 weight (384 wrench), 128 MFCC;
-    1728 for the paper's four.
+    ``branches`` say per modality how it is compressed (kind, input channels or
+    width, grid channels: the modality table's `Branch`), in concatenation
+    order. Inputs are float32 arrays scaled to [0, 1]; "conv2d" takes
+    (n, c, 32, 32) images, "tile" (n, w) values repeated over the 8x8 grid,
+    "conv1d" (n, w) MFCCs. The paper's four give 1024 + 512 + 64 + 128 = 1728.
+    Weights are drawn from one generator seeded with ``seed``, branch by branch
+    in this order, so a modality's weights depend only on the seed and the subset.
     """
 
-    def __init__(self, modalities: Sequence[str] = PAPER_MODALITIES, ft_mode: str = "weight", seed: int = 0):
+    def __init__(self, branches: Sequence[Branch], seed: int = 0):
         super().__init__()
-        unknown = [m for m in modalities if m not in MODALITY_ORDER]
-        if unknown or not modalities or len(set(modalities)) != len(modalities):
-            raise ValueError(f"modalities must be a non-empty subset of {MODALITY_ORDER}, got {tuple(modalities)}")
-        if ft_mode not in FT_MODES:
-            raise ValueError(f"ft_mode must be one of {FT_MODES}, got {ft_mode!r}")
-        self.modalities = tuple(m for m in MODALITY_ORDER if m in modalities)
-        self.ft_mode = ft_mode
+        names = [b.name for b in branches]
+        if not branches or len(set(names)) != len(names):
+            raise ValueError(f"branches must name distinct modalities, got {tuple(names)}")
+        bad = [b.name for b in branches if b.kind not in BRANCH_KINDS]
+        if bad:
+            raise ValueError(f"unknown branch kind for {bad}; kinds are {BRANCH_KINDS}")
+        self.branch_specs = tuple(branches)
+        self.modalities = tuple(names)
         self.seed = int(seed)
         self.branches = nn.ModuleDict()
-        for name in self.modalities:
-            if name in ("hand_rgb", "head_rgb"):
-                self.branches[name] = _image_branch(3, 16)
-            elif name == "head_depth":
-                self.branches[name] = _image_branch(1, 8)
-            elif name == "mic":
-                self.branches[name] = _mfcc_branch()
+        for branch in self.branch_specs:
+            if branch.kind == "conv2d":
+                self.branches[branch.name] = _image_branch(branch.in_channels, branch.channels)
+            elif branch.kind == "conv1d":
+                self.branches[branch.name] = _mfcc_branch()
         generator = torch.Generator().manual_seed(self.seed)
-        # Fixed order so a modality's weights depend only on the seed and the subset.
         for name in self.modalities:
             if name in self.branches:
                 _seeded_init(self.branches[name], generator)
@@ -113,20 +89,20 @@ class IntegrationNetwork(nn.Module):
 
     @property
     def output_dim(self) -> int:
-        return sum(output_channels(m, self.ft_mode) for m in self.modalities) * GRID * GRID
+        return sum(b.channels for b in self.branch_specs) * GRID * GRID
 
     def forward(self, inputs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         grids = []
-        for name in self.modalities:
-            x = inputs[name]
+        for branch in self.branch_specs:
+            x = inputs[branch.name]
             n = x.shape[0]
-            if name == "ft":
+            if branch.kind == "tile":
                 grid = x.reshape(n, -1, 1, 1).expand(n, x.shape[1], GRID, GRID)
-            elif name == "mic":
-                code = self.branches[name](x.reshape(n, 1, -1))  # (n, 16, 1)
-                grid = code.reshape(n, 2, GRID, 1).expand(n, 2, GRID, GRID)
+            elif branch.kind == "conv1d":
+                code = self.branches[branch.name](x.reshape(n, 1, -1))  # (n, 16, 1)
+                grid = code.reshape(n, branch.channels, GRID, -1).expand(n, branch.channels, GRID, GRID)
             else:
-                grid = self.branches[name](x)
+                grid = self.branches[branch.name](x)
             grids.append(grid)
         return torch.cat(grids, dim=1).reshape(grids[0].shape[0], -1)
 

@@ -8,23 +8,42 @@ from typing import Any
 
 import numpy as np
 
+from slipviz.errors import SlipvizError
+from slipviz.features.modalities import FT_MODES, MODALITIES, PAPER_MODALITIES, modality, ordered
+
 from .detector import NAPDetector
 from .errors import ModelError
-from .integration import MFCC_WIDTHS, PAPER_MODALITIES, IntegrationNetwork, input_shape
+from .integration import IntegrationNetwork
 from .io import read_model_file, write_model_file
 
-#: Modalities scaled by min-max statistics of the training features (images come in [0, 1]).
-SCALED_MODALITIES: tuple[str, ...] = ("ft", "mic")
+
+def integration_network(
+    modalities: Sequence[str], ft_mode: str = "weight", seed: int = 0,
+    feature_shapes: Mapping[str, Sequence[int]] | None = None,
+) -> IntegrationNetwork:
+    """The seeded integration network of a modality subset, its branches taken from the modality table."""
+    try:
+        names = ordered(modalities)
+    except SlipvizError as exc:
+        raise ModelError(f"model settings: {exc}") from None
+    if not names or len(names) != len(tuple(modalities)):
+        raise ModelError(f"model settings: modalities must be a non-empty set of distinct names, got {tuple(modalities)}")
+    if ft_mode not in FT_MODES:
+        raise ModelError(f"model settings: ft_mode must be one of {FT_MODES}, got {ft_mode!r}")
+    shapes = feature_shapes or {}
+    branches = [modality(m).branch(ft_mode, tuple(shapes[m]) if m in shapes else None) for m in names]
+    return IntegrationNetwork(branches, seed)
 
 
 class SlipDetector:
     """The paper's multimodal slip detector on feature dicts.
 
-    ``features`` maps modality names to float arrays with one row per 10 Hz
-    sample: "hand_rgb"/"head_rgb" (n,3,32,32) and "head_depth" (n,1,32,32) in
-    [0, 1] (uint8 is divided by 255), "ft" (n,1) weight or (n,6) wrench,
-    "mic" (n,13) MFCC. Other keys are ignored. ``detector_params`` go to
-    NAPDetector (seed is shared with the integration network).
+    ``features`` maps modality names (the modality table,
+    slipviz.features.modalities) to float arrays with one row per 10 Hz sample,
+    each of its spec's ``row_shape``: images in [0, 1] (uint8 is divided by
+    255), the rest raw and min-max scaled here on the training rows. Other keys
+    are ignored. ``detector_params`` go to NAPDetector (seed is shared with the
+    integration network).
     """
 
     def __init__(
@@ -72,10 +91,11 @@ class SlipDetector:
             raise ModelError(f"model input: {name} has no rows")
         return arrays
 
-    def _expected_shape(self, modality: str) -> tuple[int, ...]:
-        if modality == "mic" and hasattr(self, "feature_shapes_"):
-            return tuple(self.feature_shapes_["mic"])
-        return input_shape(modality, self.ft_mode)
+    def _expected_shape(self, name: str) -> tuple[int, ...]:
+        fitted = getattr(self, "feature_shapes_", {})
+        if name in fitted:
+            return tuple(fitted[name])
+        return modality(name).row_shape(self.ft_mode)
 
     def _scaled(self, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         out = {}
@@ -100,23 +120,29 @@ class SlipDetector:
         condition) as ``training_context_``, so `slipviz threshold` can rebuild it.
         """
         self.training_context_ = dict(context or {})
-        try:
-            self.integration_ = IntegrationNetwork(self.modalities, self.ft_mode, self.seed)
-        except ValueError as exc:
-            raise ModelError(f"model settings: {exc}") from None
-        if "mic" in self.integration_.modalities and "mic" in features:
-            width = np.shape(features["mic"])[1:]
-            if len(width) != 1 or width[0] not in MFCC_WIDTHS:
-                raise ModelError(f"model input: features['mic'] has {width} MFCC values per row, expected 9..26 (13 in the paper)")
-            self.feature_shapes_ = {"mic": width}
+        shapes: dict[str, tuple[int, ...]] = {}
+        for name in self.modalities:
+            spec = MODALITIES.get(name) if name in features else None
+            if spec is not None and spec.flexible_width is not None:
+                width = np.shape(features[name])[1:]
+                if len(width) != 1 or width[0] not in spec.flexible_width:
+                    allowed = spec.flexible_width
+                    raise ModelError(
+                        f"model input: features[{name!r}] has {width} values per row, "
+                        f"expected {allowed.start}..{allowed.stop - 1} ({spec.row_shape()[0]} in the paper)"
+                    )
+                shapes[name] = width
+        self.integration_ = integration_network(self.modalities, self.ft_mode, self.seed, shapes)
+        if shapes:
+            self.feature_shapes_ = shapes
         arrays = self._arrays(features, "features")
         self.scaler_min_, self.scaler_range_ = {}, {}
-        for modality in SCALED_MODALITIES:
-            if modality in arrays:
-                low, high = arrays[modality].min(axis=0), arrays[modality].max(axis=0)
+        for name, array in arrays.items():
+            if modality(name).scaling == "minmax":
+                low, high = array.min(axis=0), array.max(axis=0)
                 span = high - low
-                self.scaler_min_[modality] = low.astype(np.float32)
-                self.scaler_range_[modality] = np.where(span > 0, span, 1.0).astype(np.float32)  # constant column -> 0
+                self.scaler_min_[name] = low.astype(np.float32)
+                self.scaler_range_[name] = np.where(span > 0, span, 1.0).astype(np.float32)  # constant column -> 0
         X = self.integration_.transform(self._scaled(arrays))
         X_val = None if val_features is None else self.transform(val_features, "val_features")
         self.n_features_in_ = X.shape[1]
@@ -184,13 +210,14 @@ class SlipDetector:
 
         try:
             model = cls(**header["params"])
-            model.integration_ = IntegrationNetwork(model.modalities, model.ft_mode, model.seed)
+            shapes = {k: tuple(v) for k, v in (header.get("feature_shapes") or {}).items()}
+            model.integration_ = integration_network(model.modalities, model.ft_mode, model.seed, shapes)
             model.integration_.load_state_dict(
                 {k[len("integration."):]: torch.from_numpy(v.copy()) for k, v in tensors.items() if k.startswith("integration.")}
             )
             if header.get("feature_shapes"):
                 model.feature_shapes_ = {k: tuple(v) for k, v in header["feature_shapes"].items()}
-            model.scaler_min_ = {m: tensors[f"scaler.{m}.min"] for m in SCALED_MODALITIES if f"scaler.{m}.min" in tensors}
+            model.scaler_min_ = {m: tensors[f"scaler.{m}.min"] for m in model.modalities if f"scaler.{m}.min" in tensors}
             model.scaler_range_ = {m: tensors[f"scaler.{m}.range"] for m in model.scaler_min_}
             model.n_features_in_ = int(header["n_features_in"])
             model.training_context_ = dict(header.get("training_context") or {})

@@ -42,22 +42,21 @@ from __future__ import annotations
 
 import math
 import time
-from collections import deque
 from dataclasses import asdict, dataclass, field
-from typing import Any, Iterable, Sequence
+from typing import TYPE_CHECKING, Any, Iterable, Sequence
 
 import numpy as np
 
 from slipviz.features import mfcc as mfcc_mod
-from slipviz.features.extract import MODALITY_ROLES, resize_depth, resize_rgb, scale_depth
+from slipviz.features.modalities import FEATURE_ROLES, GRID_ROLES, OnlineContext, OnlineStream, modality
 from slipviz.features.sync import DEFAULT_TOLERANCE_NS, TICK_NS
+
+if TYPE_CHECKING:
+    from slipviz.model.contract import FrameDetector
 
 DEFAULT_MAX_WAIT_NS = 300_000_000
 DEFAULT_JUMP_NS = 2_000_000_000
 DEFAULT_START_WAIT_NS = 1_000_000_000
-#: an audio chunk starting this much later than the previous one ended is a gap
-AUDIO_GAP_S = 0.05
-FEATURE_ROLES: tuple[str, ...] = tuple(dict.fromkeys(MODALITY_ROLES.values()))
 
 
 @dataclass(frozen=True)
@@ -98,109 +97,21 @@ class OnlineCounters:
         return asdict(self)
 
 
-class _Samples:
-    """Samples of one stream that a pending tick may still need: latest <= t lookups."""
-
-    def __init__(self) -> None:
-        self.items: deque[tuple[int, Any]] = deque()
-
-    def add(self, stamp_ns: int, value: Any) -> None:
-        self.items.append((stamp_ns, value))
-
-    def at(self, t_ns: int) -> tuple[int, Any] | None:
-        found = None
-        for item in self.items:
-            if item[0] > t_ns:
-                break
-            found = item
-        return found
-
-    def prune(self, lower_ns: int) -> None:
-        """Forget samples no tick >= lower can take: keep the latest <= lower and all after it."""
-        items = self.items
-        while len(items) >= 2 and items[1][0] <= lower_ns:
-            items.popleft()
-
-    def clear(self) -> None:
-        self.items.clear()
-
-
-class _AudioBuffer:
-    """Rolling mono buffer; positions count samples from the first chunk's stamp (offline: clip.start_ns)."""
-
-    def __init__(self, rate: int, start_ns: int):
-        self.rate = rate
-        self.start_ns = start_ns
-        self.total = 0  # samples received (gaps zero-filled), i.e. the next absolute position
-        self.base = 0  # absolute position of buf[0]
-        self.buf = np.zeros(0, np.float32)
-        self.bad: list[tuple[int, int]] = []  # absolute [begin, end) zero-filled: gaps, NaN
-        self.length = mfcc_mod.window_length(rate)
-
-    def end_position(self, t_ns: int) -> int:
-        # the same float expression as mfcc.tick_windows, so the windows are the offline ones
-        return int(np.floor((np.int64(t_ns) - np.int64(self.start_ns)) * self.rate / 1e9))
-
-    def stamp_position(self, stamp_ns: int) -> int:
-        return int(round((stamp_ns - self.start_ns) * self.rate / 1e9))
-
-    def add(self, stamp_ns: int, mono: np.ndarray) -> bool:
-        """Append a chunk; returns True when a gap before it was zero-filled."""
-        gap = False
-        expected = self.stamp_position(stamp_ns)
-        if expected - self.total > AUDIO_GAP_S * self.rate:
-            self._append(np.zeros(expected - self.total, np.float32), bad=True)
-            gap = True
-        finite = np.isfinite(mono)
-        if not finite.all():
-            mono = np.where(finite, mono, 0.0).astype(np.float32)
-            self._append(mono, bad=True)
-        else:
-            self._append(mono, bad=False)
-        return gap
-
-    def _append(self, mono: np.ndarray, bad: bool) -> None:
-        if bad and len(mono):
-            self.bad.append((self.total, self.total + len(mono)))
-        self.buf = np.concatenate([self.buf, mono.astype(np.float32, copy=False)])
-        self.total += len(mono)
-
-    def ready(self, t_ns: int) -> bool:
-        return self.total >= self.end_position(t_ns)
-
-    def window(self, t_ns: int) -> tuple[np.ndarray, bool]:
-        end = self.end_position(t_ns)
-        begin = end - self.length
-        out = np.zeros(self.length, np.float32)
-        lo, hi = max(begin, self.base), min(end, self.total)
-        if hi > lo:
-            out[lo - begin : hi - begin] = self.buf[lo - self.base : hi - self.base]
-        stale = begin < 0 or end > self.total or begin < self.base
-        stale = stale or any(b < end and e > begin for b, e in self.bad)
-        return out, stale
-
-    def prune(self, lower_ns: int) -> None:
-        keep_from = max(0, self.end_position(lower_ns) - self.length)
-        if keep_from > self.base:
-            cut = min(keep_from - self.base, len(self.buf))
-            self.buf = self.buf[cut:]
-            self.base += cut
-        self.bad = [(b, e) for b, e in self.bad if e > self.base]
-
-
 class OnlineDetector:
-    """Feeds a fitted SlipDetector from a live message stream (see the module doc for every rule).
+    """Feeds a fitted FrameDetector from a live message stream (see the module doc for every rule).
 
+    Each modality the detector uses keeps its own stream state, built by its
+    spec in the modality table (the same per-message steps as offline).
     `start_roles` are further roles that gate the grid's start and end as
-    offline, where the grid spans every feature stream a recording has (pass
-    the roles of the bag to reproduce the offline ticks exactly). Unused
+    offline, where the grid spans every grid-defining stream a recording has
+    (pass the roles of the bag to reproduce the offline ticks exactly). Unused
     roles may be pushed with data=None: only their stamps are looked at.
     `arrival_ns` is on the time.perf_counter_ns clock (default: now).
     """
 
     def __init__(
         self,
-        detector,
+        detector: FrameDetector,
         tolerance_ns: int = DEFAULT_TOLERANCE_NS,
         max_wait_ns: int = DEFAULT_MAX_WAIT_NS,
         *,
@@ -209,6 +120,7 @@ class OnlineDetector:
         start_wait_ns: int = DEFAULT_START_WAIT_NS,
         resync_after: int = 10,
         keep_features: bool = False,
+        profile: Any = None,
     ):
         integration = getattr(detector, "integration_", None)
         self.detector = detector
@@ -221,34 +133,26 @@ class OnlineDetector:
         self.start_wait_ns = int(start_wait_ns)
         self.resync_after = int(resync_after)
         self.keep_features = keep_features
-        self.used_roles: tuple[str, ...] = tuple(dict.fromkeys(MODALITY_ROLES[m] for m in self.modalities))
-        extra = [r for r in start_roles if r in FEATURE_ROLES and r not in self.used_roles]
-        self.grid_roles: tuple[str, ...] = self.used_roles + tuple(dict.fromkeys(extra))
+        self.context = OnlineContext(self.ft_mode, getattr(detector, "feature_shapes_", None), profile)
+        specs = [modality(m) for m in self.modalities]
+        self.used_roles: tuple[str, ...] = tuple(dict.fromkeys(spec.role for spec in specs))
+        grid_used = [spec.role for spec in specs if spec.defines_grid]
+        extra = [r for r in start_roles if r in GRID_ROLES and r not in grid_used]
+        self.grid_roles: tuple[str, ...] = tuple(dict.fromkeys(grid_used + extra))
         self.counters = OnlineCounters()
         self._first: dict[str, int] = {}
         self._last: dict[str, int] = {}  # last accepted stamp per role
         self._back_run: dict[str, int] = {}
-        self._samples: dict[str, _Samples] = {r: _Samples() for r in self.used_roles if r != "audio"}
-        self._audio: _AudioBuffer | None = None
-        self._force0: np.ndarray | None = None  # the first wrench reading: the weight's reference
+        self._streams: dict[str, OnlineStream] = {spec.name: spec.online_stream(self.context, self.tolerance_ns) for spec in specs}
+        self._role_streams: dict[str, list[OnlineStream]] = {r: [] for r in self.used_roles}
+        for spec in specs:
+            self._role_streams[spec.role].append(self._streams[spec.name])
         self._next: int | None = None  # next tick to emit
-        self._origin: int | None = None  # the grid's first tick
         self._end = 0  # newest stamp of any grid role (the grid's end at flush)
 
     def warm_up(self, audio_rate: int | None = None) -> None:
         """Run the model and the MFCC once (librosa compiles on its first call: ~2 s) before data flows."""
-        features = {}
-        for modality in self.modalities:
-            if modality in ("hand_rgb", "head_rgb"):
-                features[modality] = np.zeros((1, 3, 32, 32), np.uint8)
-            elif modality == "head_depth":
-                features[modality] = np.zeros((1, 1, 32, 32), np.float32)
-            elif modality == "ft":
-                features[modality] = np.zeros((1, 6 if self.ft_mode == "wrench" else 1), np.float32)
-            else:
-                width = tuple(getattr(self.detector, "feature_shapes_", {}).get("mic", (mfcc_mod.N_MFCC,)))
-                features[modality] = np.zeros((1, *width), np.float32)
-        self.detector.score_samples(features)
+        self.detector.score_samples({m: modality(m).empty_row(self.context) for m in self.modalities})
         if audio_rate:
             mfcc_mod.mfcc_windows(np.zeros((1, mfcc_mod.window_length(audio_rate)), np.float32), audio_rate)
 
@@ -258,15 +162,11 @@ class OnlineDetector:
     def started(self) -> bool:
         return self._next is not None
 
-    @property
-    def grid_start_ns(self) -> int | None:
-        return self._origin
-
     def push(self, role: str, stamp_ns: int, data: Any = None, arrival_ns: int | None = None) -> list[TickScore]:
         """Take one decoded message; return the ticks it completed (often none)."""
         arrival = time.perf_counter_ns() if arrival_ns is None else int(arrival_ns)
         stamp = int(stamp_ns)
-        if role not in self.grid_roles:
+        if role not in self.grid_roles and role not in self.used_roles:
             self.counters.unused += 1
             return []
         last = self._last.get(role)
@@ -277,16 +177,14 @@ class OnlineDetector:
                 self.counters.backwards += 1
                 return []
             self._resync(role)
-        if role in self.used_roles and data is not None and not self._accept(role, stamp, data):
-            self.counters.invalid += 1
-            return []
-        if role in self.used_roles and data is None:
+        if role in self.used_roles and (data is None or not self._accept(role, stamp, data)):
             self.counters.invalid += 1
             return []
         self._back_run[role] = 0
         self._last[role] = stamp
         self._first.setdefault(role, stamp)
-        self._end = max(self._end, stamp)
+        if role in self.grid_roles:
+            self._end = max(self._end, stamp)
         self.counters.messages += 1
         if self._next is not None and role in self.used_roles and stamp < self._next - self.tolerance_ns:
             self.counters.late += 1
@@ -304,56 +202,21 @@ class OnlineDetector:
     def _resync(self, role: str) -> None:
         self.counters.resyncs += 1
         self._last.pop(role, None)
-        self._end = max(self._last.values(), default=0)  # the outlier stamp no longer marks the end
-        if role in self._samples:
-            self._samples[role].clear()
-        if role == "audio":
-            self._audio = None
+        # the outlier stamp no longer marks the end
+        self._end = max((v for r, v in self._last.items() if r in self.grid_roles), default=0)
+        for stream in self._role_streams.get(role, ()):
+            stream.reset()
 
     def _accept(self, role: str, stamp: int, data: Any) -> bool:
-        """Validate and keep a message's payload; False drops it."""
+        """Hand a payload to every stream of its role; False (dropped) unless all of them take it."""
+        streams = self._role_streams[role]
+        gaps = sum(getattr(s, "gaps", 0) for s in streams)
         try:
-            if role == "wrench":
-                values = np.asarray(data, np.float64).reshape(-1)
-                if values.shape != (6,) or not np.isfinite(values).all():
-                    return False
-                if self._force0 is None:
-                    self._force0 = values[:3].copy()
-                self._samples[role].add(stamp, values)
-            elif role == "head_depth":
-                depth = np.asarray(data)
-                if depth.ndim != 2 or depth.size == 0:
-                    return False
-                self._samples[role].add(stamp, resize_depth(depth))
-            elif role in ("hand_rgb", "head_rgb"):
-                image = np.asarray(data)
-                if image.ndim != 3 or image.shape[2] != 3 or image.size == 0:
-                    return False
-                if image.dtype != np.uint8:
-                    image = np.clip(np.nan_to_num(image, nan=0.0), 0, 255).astype(np.uint8)
-                self._samples[role].add(stamp, resize_rgb(image))
-            elif role == "audio":
-                return self._accept_audio(stamp, data)
+            accepted = all([stream.accept(stamp, data) for stream in streams])
         except (ValueError, TypeError):
-            return False
-        return True
-
-    def _accept_audio(self, stamp: int, data: Any) -> bool:
-        if isinstance(data, AudioChunk):
-            samples, rate = data.samples, data.rate
-        else:
-            samples, rate = data
-        samples = np.asarray(samples, np.float32)
-        if samples.ndim not in (1, 2) or len(samples) == 0 or int(rate) <= 0:
-            return False
-        mono = samples.mean(axis=1) if samples.ndim == 2 else samples
-        if self._audio is None:
-            self._audio = _AudioBuffer(int(rate), stamp)
-        elif int(rate) != self._audio.rate:
-            return False
-        if self._audio.add(stamp, mono):
-            self.counters.audio_gaps += 1
-        return True
+            accepted = False
+        self.counters.audio_gaps += sum(getattr(s, "gaps", 0) for s in streams) - gaps
+        return accepted
 
     # ------------------------------------------------------------ ticks
 
@@ -363,9 +226,11 @@ class OnlineDetector:
         With three or more streams it is the second newest, so one stream whose
         clock leaps ahead (a bad stamp) does not force every tick out stale.
         """
-        times = [self._last[r] for r in self.used_roles if r in self._last and r != "audio"]
-        if self._audio is not None:
-            times.append(self._audio.start_ns + int(self._audio.total * 1e9 / self._audio.rate))
+        times = []
+        for streams in self._role_streams.values():
+            reach = streams[0].reaches_ns()
+            if reach is not None:
+                times.append(reach)
         if not times:
             return 0
         times.sort()
@@ -378,18 +243,17 @@ class OnlineDetector:
             if not firsts or not (force or self._now() - max(firsts) >= self.start_wait_ns):
                 return False
             self.counters.started_without = missing
-        self._origin = max(self._first[r] for r in self.grid_roles if r in self._first)
-        self._next = self._origin
+        starts = [self._first[r] for r in self.grid_roles if r in self._first]
+        if not starts:  # only streams that do not bound the grid have spoken: wait for one that does
+            return False
+        self._next = max(starts)
         return True
 
     def _ready(self, role: str, t: int) -> bool:
-        if role == "audio":
-            return self._audio is not None and self._audio.ready(t)
-        last = self._last.get(role)
-        return last is not None and last >= t
+        return all(stream.ready(t) for stream in self._role_streams[role])
 
     def _advance(self, arrival: int, final: bool = False) -> list[TickScore]:
-        if self._next is None and not self._start():
+        if self._next is None and not self._start(force=final):
             return []
         out: list[TickScore] = []
         now = self._now()
@@ -419,22 +283,16 @@ class OnlineDetector:
 
     def _prune(self) -> None:
         lower = self._next if self._next is not None else max(self._first.values(), default=0)
-        for samples in self._samples.values():
-            samples.prune(lower)
-        if self._audio is not None:
-            self._audio.prune(lower)
+        for stream in self._streams.values():
+            stream.prune(lower)
 
     def _emit(self, t: int, lagging: Sequence[str], arrival: int) -> TickScore:
         stale: dict[str, bool] = {}
         features: dict[str, np.ndarray] = {}
-        for modality in self.modalities:
-            role = MODALITY_ROLES[modality]
-            if role == "audio":
-                value, is_stale = self._mic(t)
-            else:
-                value, is_stale = self._value(modality, role, t)
-            stale[modality] = bool(is_stale or role in lagging)
-            features[modality] = value
+        for name, stream in self._streams.items():
+            value, is_stale = stream.row(t)
+            stale[name] = bool(is_stale or modality(name).role in lagging)
+            features[name] = value
         score = float(self.detector.score_samples(features)[0])
         if lagging:
             self.counters.forced_ticks += 1
@@ -445,30 +303,6 @@ class OnlineDetector:
             stamp_ns=int(t), score=score, alarm=bool(score > self.threshold), stale=stale, latency_ns=int(latency),
             forced=bool(lagging), features=features if self.keep_features else None,
         )
-
-    def _value(self, modality: str, role: str, t: int) -> tuple[np.ndarray, bool]:
-        sample = self._samples[role].at(t)
-        stale = sample is None or t - sample[0] >= self.tolerance_ns
-        if modality in ("hand_rgb", "head_rgb"):
-            image = sample[1] if sample is not None else np.zeros((3, 32, 32), np.uint8)
-            return image[None], stale
-        if modality == "head_depth":
-            depth = sample[1] if sample is not None else np.zeros((1, 32, 32), np.float32)
-            return scale_depth(depth[None]), stale
-        if sample is None:  # ft before the first reading
-            width = 6 if self.ft_mode == "wrench" else 1
-            return np.zeros((1, width), np.float32), True
-        values = sample[1]
-        if self.ft_mode == "wrench":
-            return values.astype(np.float32)[None], stale
-        weight = np.linalg.norm(values[:3] - self._force0) * 1000.0 / 9.81
-        return np.array([[weight]], np.float32), stale
-
-    def _mic(self, t: int) -> tuple[np.ndarray, bool]:
-        if self._audio is None:
-            return np.zeros((1, mfcc_mod.N_MFCC), np.float32), True
-        window, stale = self._audio.window(t)
-        return mfcc_mod.mfcc_windows(window[None], self._audio.rate), stale
 
 
 def latency_percentiles(latencies_ns: Sequence[int]) -> dict[str, float]:

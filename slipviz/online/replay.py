@@ -23,10 +23,11 @@ import numpy as np
 
 from slipviz.evaluation.metrics import TrialEvent, trial_events
 from slipviz.features.sync import slip_labels
-from slipviz.online.detector import FEATURE_ROLES, AudioChunk, OnlineCounters, OnlineDetector, TickScore, latency_percentiles
+from slipviz.online.detector import AudioChunk, OnlineCounters, OnlineDetector, TickScore, latency_percentiles
 from slipviz.recordings import decoders as dec
 from slipviz.errors import DecodeError, SlipvizError, warn
-from slipviz.recordings.profile import HSR, TopicProfile
+from slipviz.features.modalities import FEATURE_ROLES, GRID_ROLES
+from slipviz.recordings.profile import HSR, ROLE_KINDS, TopicProfile
 from slipviz.recordings.types import TrialLabel, TrialMeta, effective_drop
 
 IMAGE = "sensor_msgs/msg/Image"
@@ -176,15 +177,18 @@ class ReplaySink(Protocol):
 
 
 def _decode(role: str, msg):
-    """(data, jpeg bytes or None) of one message; DecodeError when it cannot be used."""
-    if role == "wrench":
+    """(data, jpeg bytes or None) of one message, by what its role carries; DecodeError when it cannot be used."""
+    kind = ROLE_KINDS.get(role)
+    if kind == "wrench":
         return dec.decode_wrench(msg), None
+    if kind == "joints":
+        return dec.decode_joint_state(msg), None
     if hasattr(msg, "encoding"):  # sensor_msgs/Image
         image, encoding = dec.decode_image(msg)
-        if (encoding in dec.DEPTH_ENCODINGS) != (role == "head_depth"):
+        if (encoding in dec.DEPTH_ENCODINGS) != (kind == "depth"):
             raise DecodeError(f"role {role} got a {encoding} image")
         return image, None
-    if role == "head_depth":
+    if kind == "depth":
         return dec.decode_compressed_depth(msg)[0], None
     image, _, jpeg = dec.decode_compressed_image(msg)
     return image, jpeg
@@ -228,8 +232,10 @@ def replay_recording(
         if label is None and labels:
             label = labels.get(meta.trial_id)
         drop_ns, drop_source = effective_drop(meta, label)
-        present = [r for r in FEATURE_ROLES if recording.has(r)]
-        online = OnlineDetector(detector, start_roles=present, keep_features=keep_features, **online_options)
+        # as offline: the grid spans every grid-defining stream the bag has; other streams only when the model reads them
+        online = OnlineDetector(detector, start_roles=[r for r in GRID_ROLES if recording.has(r)],
+                                keep_features=keep_features, profile=profile, **online_options)
+        present = [r for r in FEATURE_ROLES if recording.has(r) and (r in GRID_ROLES or r in online.used_roles)]
         missing = [r for r in online.used_roles if r not in present]
         if missing:
             warn(path, f"trial {meta.trial_id} has no {', '.join(missing)} stream", "those modalities stay stale (zeros) in the replay")

@@ -561,6 +561,20 @@ class AuthorsTable:
     def rows_of(self, trial: str) -> np.ndarray:
         return np.flatnonzero(self.data_dir == trial)
 
+    def feature_arrays(self, frames_root: Path | str | None = None) -> dict[str, np.ndarray]:
+        """The table's columns as model inputs, keyed by modality name (NaN where a value or frame is missing).
+
+        F/T is the weight scalar (n, 1) and the microphone the MFCCs; the camera
+        frames only with the trial folders under `frames_root`.
+        """
+        arrays: dict[str, np.ndarray] = {
+            "ft": self.weight.astype(np.float32)[:, None],
+            "mic": self.mfcc.astype(np.float32),
+        }
+        if frames_root is not None:
+            arrays["hand_rgb"], arrays["head_depth"] = self.load_images(frames_root)
+        return arrays
+
     def load_images(
         self,
         root: Path | str,

@@ -20,11 +20,9 @@ import numpy as np
 
 from slipviz.recordings import decoders as dec
 from slipviz.errors import DecodeError, RecordingError, warn
-from slipviz.recordings.profile import HSR, TopicProfile
+from slipviz.recordings.profile import HSR, IMAGE_ROLES, ROLE_KINDS, ROLES, TopicProfile, is_depth_role
 from slipviz.recordings.typestore import TRIAL_INFO_TOPIC, ros2_typestore
 from slipviz.recordings.types import (
-    IMAGE_ROLES,
-    ROLES,
     AudioClip,
     ImageFrame,
     JointSeries,
@@ -37,17 +35,17 @@ from slipviz.recordings.types import (
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 
-#: message types each role can be read from
-ROLE_TYPES: dict[str, tuple[str, ...]] = {
-    "head_rgb": (IMAGE, COMPRESSED_IMAGE),
-    "head_depth": (IMAGE, COMPRESSED_IMAGE),
-    "hand_rgb": (IMAGE, COMPRESSED_IMAGE),
+#: message types each kind of role can be read from
+KIND_TYPES: dict[str, tuple[str, ...]] = {
+    "color": (IMAGE, COMPRESSED_IMAGE),
+    "depth": (IMAGE, COMPRESSED_IMAGE),
     "wrench": ("geometry_msgs/msg/WrenchStamped", "geometry_msgs/msg/Wrench"),
     "audio": ("audio_common_msgs/msg/AudioDataStamped", "audio_common_msgs/msg/AudioData"),
     "audio_info": ("audio_common_msgs/msg/AudioInfo",),
-    "joint_states": ("sensor_msgs/msg/JointState",),
+    "joints": ("sensor_msgs/msg/JointState",),
     "gripper_command": ("trajectory_msgs/msg/JointTrajectory",),
 }
+ROLE_TYPES: dict[str, tuple[str, ...]] = {role: KIND_TYPES[kind] for role, kind in ROLE_KINDS.items()}
 
 #: audio_capture's defaults, assumed when a bag has PCM audio but no audio_info
 FALLBACK_AUDIO = dec.AudioFormat(channels=1, sample_rate=16000, sample_format="S16LE", coding_format="wave")
@@ -271,7 +269,7 @@ class BagRecording:
             else:
                 dec.check_compressed_image(msg)
                 is_depth = "compressedDepth" in str(msg.format)
-            if is_depth != (role == "head_depth"):
+            if is_depth != is_depth_role(role):
                 kind = "depth" if is_depth else "colour"
                 raise DecodeError(f"role {role} got a {kind} image ({getattr(msg, 'encoding', None) or msg.format})")
             return None
@@ -441,7 +439,7 @@ class BagRecording:
             if index.msgtype == IMAGE:
                 image, encoding = dec.decode_image(msg)
                 return ImageFrame(stamp, image, encoding)
-            if role == "head_depth":
+            if is_depth_role(role):
                 image, encoding = dec.decode_compressed_depth(msg)
                 return ImageFrame(stamp, image, encoding)
             image, kind, jpeg = dec.decode_compressed_image(msg)

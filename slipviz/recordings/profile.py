@@ -19,7 +19,25 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from slipviz.errors import RecordingError
-from slipviz.recordings.types import ROLES
+
+#: What a role's messages carry: the reader, the replay and the viewer dispatch on this, never on role names.
+ROLE_KINDS: dict[str, str] = {
+    "head_rgb": "color",
+    "head_depth": "depth",
+    "hand_rgb": "color",
+    "wrench": "wrench",
+    "audio": "audio",
+    "audio_info": "audio_info",
+    "joint_states": "joints",
+    "gripper_command": "gripper_command",
+}
+#: Roles a topic profile maps to topics.
+ROLES: tuple[str, ...] = tuple(ROLE_KINDS)
+IMAGE_ROLES: tuple[str, ...] = tuple(r for r, kind in ROLE_KINDS.items() if kind in ("color", "depth"))
+
+
+def is_depth_role(role: str) -> bool:
+    return ROLE_KINDS.get(role) == "depth"
 
 HSR_TOPICS: dict[str, tuple[str, ...]] = {
     "head_rgb": (

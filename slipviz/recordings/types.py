@@ -21,19 +21,6 @@ from typing import Iterator, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-#: Roles a topic profile maps to topics.
-ROLES: tuple[str, ...] = (
-    "head_rgb",
-    "head_depth",
-    "hand_rgb",
-    "wrench",
-    "audio",
-    "audio_info",
-    "joint_states",
-    "gripper_command",
-)
-IMAGE_ROLES: tuple[str, ...] = ("head_rgb", "head_depth", "hand_rgb")
-
 #: Where a drop time came from, most trusted first.
 DROP_SOURCES: tuple[str, ...] = ("manual", "gripper_command", "hand_motor_joint", "ft_weight", "authors_csv", "none")
 
@@ -91,11 +78,19 @@ class WrenchSeries:
     frame_id: str = ""
 
     def weight_grams(self) -> np.ndarray:
-        """The authors' scalar: |F(t) - F(t0)| * 1000 / 9.81, force only, F(t0) = first reading."""
+        """The authors' weight scalar of every reading (see weight_grams)."""
         if len(self.values) == 0:
             return np.zeros(0)
-        force = self.values[:, :3]
-        return np.linalg.norm(force - force[0], axis=1) * 1000.0 / 9.81
+        return weight_grams(self.values[:, :3], self.values[0, :3])
+
+
+def weight_grams(force: np.ndarray, force0: np.ndarray) -> np.ndarray:
+    """The authors' F/T scalar in grams: |F - F0| * 1000 / 9.81, force only, F0 = the first reading.
+
+    It is the *change* of load on the wrist, not the held weight: it rises when
+    the object falls. The one copy of the formula (offline, online, viewer, generator).
+    """
+    return np.linalg.norm(np.asarray(force) - force0, axis=-1) * 1000.0 / 9.81
 
 
 @dataclass(frozen=True)

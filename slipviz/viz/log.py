@@ -19,7 +19,8 @@ import numpy as np
 import rerun as rr
 
 from slipviz.errors import SlipvizError, warn
-from slipviz.recordings.types import IMAGE_ROLES, Recording, TrialLabel, effective_drop
+from slipviz.recordings.profile import IMAGE_ROLES
+from slipviz.recordings.types import Recording, TrialLabel, effective_drop
 from slipviz.viz import entities as E
 
 ABNORMAL_WINDOW_NS = 500_000_000  # the paper's slip window: the 0.5 s after the drop
