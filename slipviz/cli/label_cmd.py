@@ -236,7 +236,11 @@ def review(
 
     if no_viewer and connect:
         raise LabelError(store, "--no-viewer and --connect exclude each other", "give one of them")
-    viewer = None if no_viewer else (connect or "spawn")
+    if connect is not None:
+        from slipviz.viz.output import RerunOutput
+
+        connect = RerunOutput.choose(connect=connect, allowed=("connect",)).url  # the same URL rules as view / replay
+    viewer = None if no_viewer else (connect or "spawn")  # spawn falls back to typed times without a display
     result = run_review(paths, store, viewer=viewer, models=model or (), images=not no_images,
                         say=lambda line: err.print(line, markup=False, soft_wrap=True))
     out.print(f"{store}: {result.changes} change(s) in this review ({result.viewer}); `slipviz label undo` reverts the latest",

@@ -47,6 +47,7 @@ def replay_command(
         Optional[Path],
         typer.Option("--save", help="Write .rrd: a file for one trial, else a folder with one <trial_id>.rrd each and slipviz.rbl."),
     ] = None,
+    connect: Annotated[Optional[str], typer.Option("--connect", help="Stream live to a viewer that already runs (rerun+http://HOST:PORT/proxy).")] = None,
     labels: Annotated[Optional[Path], typer.Option("--labels", help="Label store: labelled drops override the detected ones.")] = None,
     no_images: Annotated[bool, typer.Option("--no-images", help="Leave the camera streams out of the viewer.")] = False,
 ) -> None:
@@ -55,8 +56,6 @@ def replay_command(
     from slipviz.online.replay import replay
     from slipviz.recordings.source import find_recordings
 
-    if spawn and save is not None:
-        raise ReplayOptionError("choose one output: --spawn or --save OUT, not both")
     if not fast and not speed > 0:
         raise ReplayOptionError(f"--speed {speed} must be above 0; use --as-fast-as-possible for no pacing")
     detector = load_model(model)
@@ -67,41 +66,34 @@ def replay_command(
     records = _labels(labels)
     found = find_recordings(paths)
     sink = None
-    if spawn or save is not None:
+    if spawn or save is not None or connect is not None:
         from slipviz.viz.live import LiveRerunSink
+        from slipviz.viz.output import RerunOutput
 
-        sink = LiveRerunSink(save=save, spawn=spawn, model_name=model.stem, images=not no_images, several=len(found) > 1)
+        output = RerunOutput.choose(save=save, spawn=spawn, connect=connect, trials=len(found), allowed=LiveRerunSink.OUTPUTS)
+        sink = LiveRerunSink(output, model_name=model.stem, images=not no_images)
     with progress_bar("Replaying", len(found)) as step:
         results = replay(
             found or paths, detector, None if fast else speed, sink, labels=records,
             on_alarm=lambda onset: out.print(_alarm_line(onset), markup=False, soft_wrap=True),
             on_trial=lambda result: step(result.trial_id),
         )
+    from slipviz.online.replay import replay_summary, verdict
+
     width = max(len(r.trial_id) for r in results)
     for r in results:
-        event, lat = r.event, r.latency
-        if r.excluded:
-            verdict = "excluded"
-        elif r.drop_ns is None:
-            verdict = "no drop known"
-        else:
-            verdict = f"detected {event.delay_s * 1000:.0f} ms after the drop" if event.detected else "missed"
+        lat = r.latency
         out.print(
-            f"{r.trial_id:{width}}  {verdict:32} {_ms(r.false_alarms_per_min):>6} false alarms/min  "
+            f"{r.trial_id:{width}}  {verdict(r):32} {_ms(r.false_alarms_per_min):>6} false alarms/min  "
             f"{len(r.ticks)} ticks ({r.counters.stale_ticks} stale)  "
             f"latency {_ms(lat['median_ms'])} / {_ms(lat['p99_ms'])} / {_ms(lat['max_ms'])} ms (median / p99 / max)",
             markup=False, soft_wrap=True,
         )
-    from slipviz.online.detector import latency_percentiles
-
-    every = latency_percentiles([t.latency_ns for r in results for t in r.ticks])
-    kept = [r for r in results if not r.excluded]
-    used = [r for r in kept if r.drop_ns is not None]
-    detected = sum(r.event.detected for r in used)
-    normal_min = sum(r.event.normal_s for r in kept) / 60.0
-    alarms = sum(r.event.false_alarms for r in kept)
+    summary = replay_summary(results)
+    every = summary["latency"]
     out.print(
-        f"{detected}/{len(used)} slips detected; {alarms / normal_min if normal_min else float('nan'):.2f} false alarms per minute; "
+        f"{summary['detected']}/{summary['trials']} slips detected; {summary['false_alarms_per_min']:.2f} false alarms "
+        f"per minute of normal operation ({summary['normal_min']:.1f} min); "
         f"latency median {_ms(every['median_ms'])} ms, p99 {_ms(every['p99_ms'])} ms, max {_ms(every['max_ms'])} ms "
         f"over {every['count']} ticks",
         markup=False, soft_wrap=True,
@@ -109,5 +101,5 @@ def replay_command(
     if sink is not None:
         for path in sink.files:
             out.print(f"wrote {path}", markup=False, soft_wrap=True)
-    if sum(r.counters.backwards + r.counters.invalid for r in results):
+    if summary["dropped_messages"]:
         err.print("some messages were dropped (stamps going back or undecodable); see the counters in the library result", markup=False)

@@ -25,6 +25,7 @@ def view_command(
     ] = None,
     spawn: Annotated[bool, typer.Option("--spawn", help="Stream to a native Rerun viewer (started if none runs).")] = False,
     serve_web: Annotated[bool, typer.Option("--serve-web", help="Serve a web viewer and keep serving until Ctrl-C.")] = False,
+    connect: Annotated[Optional[str], typer.Option("--connect", help="Stream to a viewer that already runs (rerun+http://HOST:PORT/proxy).")] = None,
     compare: Annotated[
         bool, typer.Option("--compare", help="Line trials up on the drop: drop_time timeline, plus a 'compare' recording overlaying every trial.")
     ] = False,
@@ -34,7 +35,7 @@ def view_command(
     """Review trials in Rerun: cameras, F/T, gripper, MFCC, NAP scores with threshold and alarms, label lanes."""
     from slipviz.viz.view import plan_view, run_view
 
-    plan = plan_view(paths, model or (), labels=labels, save=save, spawn=spawn, serve_web=serve_web)
+    plan = plan_view(paths, model or (), labels=labels, save=save, spawn=spawn, serve_web=serve_web, connect=connect)
     with progress_bar("Logging trials", len(plan.found)) as step:
         result = run_view(plan, compare=compare, images=not no_images, audio=not no_audio, progress=step)
     for summary in result.summaries:

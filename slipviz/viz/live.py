@@ -20,9 +20,11 @@ import rerun as rr
 from slipviz.online.detector import AudioChunk, TickScore
 from slipviz.online.replay import AlarmOnset, TrialReplay
 from slipviz.errors import SlipvizError
-from slipviz.recordings.types import TrialLabel
+from slipviz.recordings.profile import is_depth_role
+from slipviz.recordings.types import TrialLabel, weight_grams
 from slipviz.viz import entities as E
 from slipviz.viz.blueprint import review_blueprint
+from slipviz.viz.output import RerunOutput
 from slipviz.viz.log import (
     LogSummary,
     ScoreTrack,
@@ -42,27 +44,18 @@ class LiveError(SlipvizError):
 class LiveRerunSink:
     """A ReplaySink (slipviz.online.replay) that logs each trial to Rerun while it plays."""
 
-    def __init__(
-        self,
-        *,
-        save: Path | str | None = None,
-        spawn: bool = False,
-        model_name: str = "online",
-        images: bool = True,
-        several: bool = False,
-    ):
-        if (save is not None) == bool(spawn):
-            raise LiveError("choose one output for the live view: --save OUT or --spawn")
-        self.save = Path(save) if save is not None else None
-        self.spawn = spawn
+    #: the outputs a live replay can stream to
+    OUTPUTS = ("file", "folder", "spawn", "connect")
+
+    def __init__(self, output: RerunOutput, *, model_name: str = "online", images: bool = True):
+        if output.kind not in self.OUTPUTS:
+            raise LiveError(f"a live replay cannot use {output.kind}; choose --save OUT, --spawn or --connect URL")
+        self.output = output
+        self.save = output.path
         self.model_name = E.safe_name(model_name)
         self.images = images
         self.blueprint = review_blueprint(timeline=E.ROS_TIME)
-        self.folder = self.save is not None and (self.save.suffix != ".rrd")
-        if self.save is not None and self.save.suffix == ".rrd" and several:
-            raise LiveError(f"{self.save}: several trials do not fit one .rrd file; give a folder for --save (one <trial_id>.rrd each)")
-        if self.save is not None and self.folder and self.save.exists() and not self.save.is_dir():
-            raise LiveError(f"{self.save}: exists and is not a folder; give a folder or a new path for --save")
+        self.folder = output.kind == "folder"
         self.files: list[Path] = []
         self._rec: rr.RecordingStream | None = None
         self._temp: Path | None = None
@@ -80,12 +73,12 @@ class LiveRerunSink:
     def begin(self, recording, replay: TrialReplay) -> None:
         meta = recording.meta
         rec = new_stream(meta.trial_id)
-        if self.save is not None:
-            self._target = self.save / f"{E.safe_name(meta.trial_id)}.rrd" if self.folder else self.save
+        if self.output.saves:
+            self._target = self.output.target(meta.trial_id)
             self._temp = temp_beside(self._target)
             rec.save(self._temp, default_blueprint=None if self.folder else self.blueprint)
         else:
-            rec.spawn(default_blueprint=self.blueprint if self._trials == 0 else None)  # the viewer keeps it
+            self.output.attach(rec, self.blueprint if self._trials == 0 else None)  # the viewer keeps it
         self._rec = rec
         self._trials += 1
         self._clock = TrialClock(replay.drop_ns if replay.drop_ns is not None else meta.start_ns)
@@ -114,7 +107,7 @@ class LiveRerunSink:
             entity = E.IMAGE_ENTITIES[role]
             if jpeg is not None:  # pass the JPEG through: by far the cheapest
                 rec.log(entity, rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
-            elif role == "head_depth":
+            elif is_depth_role(role):
                 rec.log(entity, rr.DepthImage(np.nan_to_num(np.asarray(data, np.float32), nan=0.0), meter=1.0))
             else:
                 rec.log(entity, rr.Image(data, color_model="RGB"))
@@ -124,7 +117,7 @@ class LiveRerunSink:
                 self._force0 = values[:3].copy()
             rec.log(E.FORCE, rr.Scalars(values[:3]))
             rec.log(E.TORQUE, rr.Scalars(values[3:]))
-            rec.log(E.WEIGHT, rr.Scalars([np.linalg.norm(values[:3] - self._force0) * 1000.0 / 9.81]))
+            rec.log(E.WEIGHT, rr.Scalars([weight_grams(values[:3], self._force0)]))
         elif role == "audio" and isinstance(data, AudioChunk) and len(data.samples):
             power = float(np.mean(np.asarray(data.samples, np.float64) ** 2))
             rec.log(E.MIC_LEVEL, rr.Scalars([10 * np.log10(max(power, 1e-10))]))

@@ -27,6 +27,7 @@ from slipviz.recordings.types import Recording, TrialLabel, effective_drop
 from slipviz.viz import entities as E
 from slipviz.viz.rrdfile import APPLICATION_ID, commit, new_stream, release_streams, saved_stream, temp_beside
 from slipviz.viz.blueprint import compare_blueprint, review_blueprint
+from slipviz.viz.output import RerunOutput
 if TYPE_CHECKING:  # the model layer (torch) is imported only when a model is given
     from slipviz.model.contract import FrameDetector
 from slipviz.viz.log import ABNORMAL_WINDOW_NS, STATE_COLORS, LogSummary, ScoreTrack, TrialClock, log_recording
@@ -190,9 +191,7 @@ class ViewPlan:
     found: list[Path]
     detectors: list[NamedDetector]
     records: dict
-    save: Path | None
-    spawn: bool
-    serve_web: bool
+    output: RerunOutput
 
 
 def plan_view(
@@ -203,25 +202,20 @@ def plan_view(
     save: Path | str | None = None,
     spawn: bool = False,
     serve_web: bool = False,
+    connect: str | None = None,
 ) -> ViewPlan:
     """Everything that can fail before logging starts, so bad input fails fast with one line."""
     from slipviz.recordings.source import find_recordings
 
-    if sum(bool(x) for x in (save, spawn, serve_web)) != 1:
-        raise ViewError("choose exactly one output: --save OUT, --spawn or --serve-web")
+    RerunOutput.choose(save=save, spawn=spawn, serve_web=serve_web, connect=connect)  # before any file is walked
     found = find_recordings(paths)
     if not found:
         raise ViewError(f"no recording found under {', '.join(str(p) for p in paths)}; pass bags or trial folders")
     missing = [p for p in found if not p.exists()]
     if missing:
         raise RecordingError(missing[0], "path does not exist", "check the path")
-    if save is not None:
-        save = Path(save)
-        if save.suffix == ".rrd" and len(found) > 1:
-            raise ViewError(f"{save}: {len(found)} trials do not fit one .rrd file; give a folder for --save (one <trial_id>.rrd each)")
-        if save.suffix != ".rrd" and save.exists() and not save.is_dir():
-            raise ViewError(f"{save}: exists and is not a folder; give a folder or a new path for --save")
-    return ViewPlan(found, load_detectors(models), load_labels(labels), save, spawn, serve_web)
+    output = RerunOutput.choose(save=save, spawn=spawn, serve_web=serve_web, connect=connect, trials=len(found))
+    return ViewPlan(found, load_detectors(models), load_labels(labels), output)
 
 
 def view(
@@ -232,6 +226,7 @@ def view(
     save: Path | str | None = None,
     spawn: bool = False,
     serve_web: bool = False,
+    connect: str | None = None,
     compare: bool = False,
     images: bool = True,
     audio: bool = True,
@@ -239,7 +234,7 @@ def view(
     open_recording: Callable[[Path], Recording] | None = None,
 ) -> ViewResult:
     """Log every trial under `paths` (folders expand) to the chosen sink; see the module doc."""
-    plan = plan_view(paths, models, labels=labels, save=save, spawn=spawn, serve_web=serve_web)
+    plan = plan_view(paths, models, labels=labels, save=save, spawn=spawn, serve_web=serve_web, connect=connect)
     return run_view(plan, compare=compare, images=images, audio=audio, progress=progress, open_recording=open_recording)
 
 
@@ -256,21 +251,21 @@ def run_view(
     from slipviz.recordings.source import open_recording as default_open
 
     opener = open_recording or default_open
-    found, detectors, records = plan.found, plan.detectors, plan.records
-    save, spawn, serve_web = plan.save, plan.spawn, plan.serve_web
+    found, detectors, records, output = plan.found, plan.detectors, plan.records, plan.output
     result = ViewResult()
     timeline = E.DROP_TIME if compare else E.ROS_TIME
     blueprint = review_blueprint(timeline=timeline, audio=audio)
     url = None
-    if serve_web:
+    if output.kind == "serve_web":
         # one gRPC server for all trials; each trial's stream connects to it
         result.server = new_stream("_server")  # kept alive by the result: the server lives as long as it
         url = result.server.serve_grpc(default_blueprint=blueprint)
         result.url = url
-    folder = save is not None and save.suffix != ".rrd"
+        output = RerunOutput("connect", url=url)
+    folder = output.kind == "folder"
     if folder:
-        save.mkdir(parents=True, exist_ok=True)
-        result.files.append(save_blueprint(blueprint, save / BLUEPRINT_FILE))
+        output.path.mkdir(parents=True, exist_ok=True)
+        result.files.append(save_blueprint(blueprint, output.path / BLUEPRINT_FILE))
     kept_for_compare = []
     ids_seen: list[str] = []
     for path in found:
@@ -290,18 +285,15 @@ def run_view(
             label = label_for(records, recording)
             tracks = score_tracks(recording, detectors, label)
             options = dict(images=images, audio=audio)
-            if save is not None:
-                target = save if save.suffix == ".rrd" else save / f"{E.safe_name(tid)}.rrd"
+            if output.saves:
+                target = output.target(tid)
                 summary = save_trial(recording, target, scores=tracks, label=label, blueprint=blueprint,
                                      embed_blueprint=not folder, **options)
                 result.files.append(target)
             else:
                 rec = new_stream(tid)
                 first = not result.summaries  # the viewer keeps the application's blueprint: send it once
-                if spawn:
-                    rec.spawn(default_blueprint=blueprint if first else None)
-                else:
-                    rec.connect_grpc(url, default_blueprint=blueprint if first else None)
+                output.attach(rec, blueprint if first else None)
                 summary = log_recording(rec, recording, scores=tracks, label=label, **options)
                 rec.flush()
                 rec.disconnect()
@@ -319,14 +311,12 @@ def run_view(
     if compare and kept_for_compare:
         rec = new_stream(COMPARE_RECORDING_ID, COMPARE_APPLICATION_ID)
         target = None
-        if save is not None:
-            target = (save.parent if save.suffix == ".rrd" else save) / "compare.rrd"
+        if output.saves:
+            target = (output.path.parent if output.kind == "file" else output.path) / "compare.rrd"
             temp = temp_beside(target)
             rec.save(temp, default_blueprint=compare_blueprint())
-        elif spawn:
-            rec.spawn(default_blueprint=compare_blueprint())
         else:
-            rec.connect_grpc(url, default_blueprint=compare_blueprint())
+            output.attach(rec, compare_blueprint())
         rec.send_recording_name(f"compare {len(kept_for_compare)} trials on drop_time")
         log_comparison(rec, kept_for_compare)
         rec.flush()
@@ -336,7 +326,7 @@ def run_view(
             result.files.append(target)
     if not result.summaries:
         raise ViewError(f"none of the {len(found)} recordings could be opened; see the warnings above")
-    if serve_web:
+    if plan.output.kind == "serve_web":
         rr.serve_web_viewer(connect_to=url, open_browser=False)
     return result
 

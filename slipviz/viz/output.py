@@ -1,0 +1,116 @@
+"""Where a slipviz command sends its Rerun data: one output, parsed and checked once.
+
+`view`, `replay`, `label review` and `evaluate --rerun` all take their output
+options through :meth:`RerunOutput.choose`, so the same words give the same
+rules and the same one-line errors everywhere:
+
+- ``--save FILE.rrd``: one trial (or one report) in one file, written atomically;
+- ``--save FOLDER``: one ``<trial_id>.rrd`` per trial and the blueprint as ``slipviz.rbl``;
+- ``--spawn``: a native viewer on this machine (refused at once without a display);
+- ``--serve-web``: a gRPC server for a web viewer, served until Ctrl-C;
+- ``--connect URL``: a viewer that already runs (``rerun+http://HOST:PORT/proxy``).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import rerun as rr
+import rerun.blueprint as rrb
+
+from slipviz.errors import SlipvizError
+
+KINDS: tuple[str, ...] = ("file", "folder", "spawn", "serve_web", "connect")
+#: what the options are called on the command line, for messages
+OPTION_NAMES = {"file": "--save FILE.rrd", "folder": "--save FOLDER", "spawn": "--spawn", "serve_web": "--serve-web",
+                "connect": "--connect URL"}
+
+
+class OutputError(SlipvizError):
+    pass
+
+
+def has_display() -> bool:
+    """Whether a native viewer window can open here (X11 / Wayland on Linux; always elsewhere)."""
+    if not sys.platform.startswith("linux"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+@dataclass(frozen=True)
+class RerunOutput:
+    kind: str
+    path: Path | None = None
+    url: str | None = None
+
+    @classmethod
+    def choose(
+        cls,
+        *,
+        save: Path | str | None = None,
+        spawn: bool = False,
+        serve_web: bool = False,
+        connect: str | None = None,
+        trials: int = 1,
+        allowed: Sequence[str] = KINDS,
+    ) -> "RerunOutput":
+        """The one output the options name; a one-line OutputError for none, several or a bad one."""
+        given = [name for name, on in (("save", save is not None), ("spawn", spawn), ("serve_web", serve_web),
+                                       ("connect", connect is not None)) if on]
+        offered = " | ".join(dict.fromkeys(OPTION_NAMES[k].split(" ")[0] + (" OUT" if k in ("file", "folder") else "")
+                                           for k in allowed))
+        if len(given) != 1:
+            raise OutputError(f"choose exactly one output: {offered}")
+        if save is not None:
+            path = Path(save)
+            kind = "file" if path.suffix == ".rrd" else "folder"
+            if kind == "file" and trials > 1 and "folder" in allowed:
+                raise OutputError(f"{path}: {trials} trials do not fit one .rrd file; give a folder for --save (one <trial_id>.rrd each)")
+            if kind == "folder" and "folder" not in allowed:
+                raise OutputError(f"{path}: give a file name ending in .rrd for --save")
+            if kind == "folder" and path.exists() and not path.is_dir():
+                raise OutputError(f"{path}: exists and is not a folder; give a folder or a new path for --save")
+            if kind == "file" and path.is_dir():
+                raise OutputError(f"{path}: is a folder; give a file name ending in .rrd, or a folder name without .rrd")
+            output = cls(kind, path=path)
+        elif spawn:
+            output = cls("spawn")
+        elif serve_web:
+            output = cls("serve_web")
+        else:
+            if not str(connect).startswith(("rerun+http://", "rerun+https://", "rerun://")):
+                raise OutputError(f"--connect {connect!r}: not a viewer URL; give rerun+http://HOST:PORT/proxy")
+            output = cls("connect", url=str(connect))
+        if output.kind not in allowed:
+            raise OutputError(f"{OPTION_NAMES[output.kind]} is not an output of this command; use {offered}")
+        if output.kind == "spawn" and not has_display():
+            hint = " or --serve-web (open the printed URL in a browser elsewhere)" if "serve_web" in allowed else ""
+            raise OutputError(f"--spawn: no display here (DISPLAY / WAYLAND_DISPLAY unset); use --save OUT{hint}")
+        return output
+
+    @property
+    def saves(self) -> bool:
+        return self.kind in ("file", "folder")
+
+    def target(self, trial_id: str) -> Path:
+        """The .rrd file a trial is saved to."""
+        from slipviz.viz.entities import safe_name
+
+        if self.kind == "file":
+            return self.path
+        if self.kind == "folder":
+            return self.path / f"{safe_name(trial_id)}.rrd"
+        raise OutputError(f"{OPTION_NAMES[self.kind]} saves no file")
+
+    def attach(self, rec: rr.RecordingStream, blueprint: rrb.Blueprint | None) -> None:
+        """Send a live stream to a spawned or connected viewer (files are written by the savers)."""
+        if self.kind == "spawn":
+            rec.spawn(default_blueprint=blueprint)
+        elif self.kind == "connect":
+            rec.connect_grpc(self.url, default_blueprint=blueprint)
+        else:
+            raise OutputError(f"{OPTION_NAMES[self.kind]} is not a live viewer")
