@@ -81,8 +81,16 @@ class progress_bar:
         self._task = self._progress.add_task(description, total=total, item="")
 
     def __enter__(self):
-        self._progress.start()
+        # without a total yet, started at the first step: an error found before any work stays one line
+        started = self._progress.tasks[0].total is not None
+        if started:
+            self._progress.start()
+
         def step(item="", total: int | None = None) -> None:
+            nonlocal started
+            if not started:
+                self._progress.start()
+                started = True
             if total is not None:
                 self._progress.update(self._task, total=total)
             self._progress.update(self._task, advance=1, item=str(item))

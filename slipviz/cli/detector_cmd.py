@@ -137,7 +137,7 @@ def score(
 
 @app.command()
 def ablate(
-    dataset: Annotated[Path, typer.Argument(help="Dataset with all four paper modalities.")],
+    dataset: Annotated[Path, typer.Argument(help="Dataset (.npz); every sensor set its modalities allow is trained.")],
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Folder for one result file per model.")] = Path("out/ablation"),
     protocols: Annotated[str, typer.Option(help="Comma-separated: trial, paper.")] = "trial,paper",
     conditions: Annotated[Optional[str], typer.Option(help="Comma-separated conditions; default: all in the data.")] = None,
@@ -145,29 +145,15 @@ def ablate(
     epochs: Annotated[int, typer.Option(help="Maximum epochs per model.")] = 20,
 ) -> None:
     """One model per sensor set (multimodal, F/T, RGB, depth, microphone) x condition x protocol."""
-    from slipviz.evaluation.experiment import TrainConfig, ablate as run_ablation
-    from slipviz.evaluation.report import SENSOR_SETS, result_filename, save_result
+    from slipviz.evaluation.experiment import TrainConfig, ablate_to, ablation_plan
 
-    protos = [p for p in protocols.split(",") if p]
-    _check_protocols(protos)
     table = _load_table(dataset)
-    known = sorted(set(table.condition.tolist()))
-    conds = [c for c in (conditions or "").split(",") if c] or known
-    unknown = [c for c in conds if c != "all" and c not in known]
-    if unknown:
-        raise SlipvizError(f"no rows of condition {unknown[0]!r} in {dataset}; it has {', '.join(known)} (or 'all')")
-    lacking = [name for name, mods in SENSOR_SETS.items() if not set(mods) <= set(table.modalities)]
-    if lacking:
-        raise SlipvizError(f"{dataset} lacks the modalities of {', '.join(lacking)}; build it with all four paper sensors")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    total = len(conds) * len(protos) * len(SENSOR_SETS)
-
-    def keep(result) -> None:  # saved as soon as it exists: a later failure loses nothing finished
-        save_result(result, out_dir / result_filename(result))
-
-    with progress_bar("Ablation", total) as step:
-        results = run_ablation(table, TrainConfig(seed=seed, max_epochs=epochs), conditions=conds, protocols=protos,
-                               on_progress=step, on_result=keep)
+    conds = [c for c in (conditions or "").split(",") if c] or None
+    protos = [p for p in protocols.split(",") if p]
+    sets, conds, protos = ablation_plan(table, None, conds, protos)  # one line before any training
+    with progress_bar("Ablation", len(sets) * len(conds) * len(protos)) as step:
+        results = ablate_to(out_dir, table, TrainConfig(seed=seed, max_epochs=epochs), sensor_sets=sets,
+                            conditions=conds, protocols=protos, on_progress=step)
     for result in results:
         _print_result(result)
     out.print(f"{len(results)} results in {out_dir}; `slipviz evaluate {out_dir}` writes the report")
@@ -180,22 +166,18 @@ def evaluate(
     rerun_out: Annotated[Optional[Path], typer.Option("--rerun", help="Also write the report as an .rrd for the viewer.")] = None,
 ) -> None:
     """Table II-shaped report (Markdown, CSV, JSON) with ROC, score-distribution and per-sensor figures."""
-    from slipviz.evaluation.report import load_result, write_report
+    from slipviz.evaluation.report import evaluate_results
 
-    files = []
-    for p in results:
-        files.extend(sorted(p.glob("*.npz")) if p.is_dir() else [p])
-    if not files:
-        raise SlipvizError(f"no result files in {', '.join(map(str, results))}; run `slipviz ablate` first")
-    loaded = [load_result(f) for f in files]
-    order = ["standing", "moving", "disturbance", "all"]
-    found = list(dict.fromkeys(r.condition for r in loaded))
-    conditions = [c for c in order if c in found] + [c for c in found if c not in order]
-    paths = write_report(loaded, out_dir, conditions)
+    rerun_file = None
+    if rerun_out is not None:
+        from slipviz.viz.output import RerunOutput
+
+        rerun_file = RerunOutput.choose(save=rerun_out, allowed=("file",)).path  # checked before the report is built
+    loaded, paths = evaluate_results(results, out_dir)
     out.print(paths["md"].read_text())
     if rerun_out:
         from slipviz.viz.report import log_report
 
-        log_report(loaded, rerun_out)
+        log_report(loaded, rerun_file)
         out.print(f"{rerun_out}: report for the viewer")
     out.print(f"report: {', '.join(str(p) for p in paths.values())}")

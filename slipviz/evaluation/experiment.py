@@ -10,12 +10,14 @@ threshold all come from training / validation rows.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
-from slipviz.evaluation.report import SENSOR_SETS, Result
-from slipviz.evaluation.split import Split, make_split
+from slipviz.errors import warn
+from slipviz.evaluation.report import SENSOR_SETS, Result, result_filename, save_result
+from slipviz.evaluation.split import PROTOCOLS, Split, make_split
 from slipviz.features.dataset import DatasetError, FeatureTable
 from slipviz.features.modalities import PAPER_MODALITIES
 from slipviz.model.pipeline import SlipDetector
@@ -131,26 +133,79 @@ def run(
     return detector, result, split
 
 
+def ablation_plan(
+    table: FeatureTable,
+    sensor_sets: Sequence[str] | None = None,
+    conditions: Sequence[str] | None = None,
+    protocols: Sequence[str] = ("trial", "paper"),
+) -> tuple[list[str], list[str], list[str]]:
+    """(sensor sets, conditions, protocols) an ablation of `table` runs; one-line errors before any training.
+
+    Default sensor sets: every set of the modality table the dataset's modalities allow.
+    """
+    bad = [p for p in protocols if p not in PROTOCOLS]
+    if bad or not protocols:
+        raise DatasetError(f"unknown split protocol {(bad or [''])[0]!r}; use one of {', '.join(PROTOCOLS)}")
+    known = sorted(set(table.condition.tolist()))
+    conds = list(conditions or known)
+    unknown = [c for c in conds if c != "all" and c not in known]
+    if unknown:
+        raise DatasetError(f"no rows of condition {unknown[0]!r} in this dataset; it has {', '.join(known)} (or 'all')")
+    allowed = {name: mods for name, mods in SENSOR_SETS.items() if set(mods) <= set(table.modalities)}
+    if sensor_sets is None:
+        sets = list(allowed)
+        if not sets:
+            raise DatasetError(
+                f"the dataset's modalities ({', '.join(table.modalities)}) make none of the sensor sets "
+                f"{', '.join(SENSOR_SETS)}; build it with those sensors"
+            )
+    else:
+        sets = list(sensor_sets)
+        lacking = [name for name in sets if name not in allowed]
+        if lacking:
+            raise DatasetError(f"the dataset lacks the modalities of {', '.join(lacking)} (it has {', '.join(table.modalities)})")
+    return sets, conds, list(protocols)
+
+
 def ablate(
     table: FeatureTable,
     config: TrainConfig,
-    sensor_sets: Sequence[str] = tuple(SENSOR_SETS),
+    sensor_sets: Sequence[str] | None = None,
     conditions: Sequence[str] | None = None,
     protocols: Sequence[str] = ("trial", "paper"),
-    on_progress: Callable[[str], None] | None = None,
+    on_progress: Callable[[str, int], None] | None = None,
     on_result: Callable[[Result], None] | None = None,
 ) -> list[Result]:
-    """One model per sensor set x condition x protocol (the paper's Table II grid); on_result gets each as it is done."""
-    conditions = list(conditions or sorted(set(table.condition.tolist())))
+    """One model per sensor set x condition x protocol (the paper's Table II grid); on_result gets each as it is done.
+
+    A model that cannot be trained (too few rows of its condition) is skipped
+    with a warning naming it; the others go on. `on_progress(name, total)` after each.
+    """
+    sets, conds, protos = ablation_plan(table, sensor_sets, conditions, protocols)
+    total = len(sets) * len(conds) * len(protos)
     results = []
-    for protocol in protocols:
-        for condition in conditions:
-            for name in sensor_sets:
+    for protocol in protos:
+        for condition in conds:
+            for name in sets:
                 cfg = TrainConfig(**{**config.__dict__, "protocol": protocol})
-                _, result, _ = run(table, cfg, SENSOR_SETS[name], condition)
-                results.append(result)
-                if on_result:
-                    on_result(result)
+                try:
+                    _, result, _ = run(table, cfg, SENSOR_SETS[name], condition)
+                except DatasetError as exc:
+                    warn("ablation", f"model {protocol}/{condition}/{name} skipped: {exc}", "the other models go on")
+                else:
+                    results.append(result)
+                    if on_result:
+                        on_result(result)
                 if on_progress:
-                    on_progress(f"{protocol}/{condition}/{name}")
+                    on_progress(f"{protocol}/{condition}/{name}", total)
+    if not results:
+        raise DatasetError("no model of the ablation could be trained; see the warnings above")
     return results
+
+
+def ablate_to(out_dir: Path | str, table: FeatureTable, config: TrainConfig, **options) -> list[Result]:
+    """`ablate`, each result saved under out_dir as soon as it exists (a later failure loses nothing finished)."""
+    out_dir = Path(out_dir)
+    ablation_plan(table, options.get("sensor_sets"), options.get("conditions"), options.get("protocols", ("trial", "paper")))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return ablate(table, config, on_result=lambda r: save_result(r, out_dir / result_filename(r)), **options)

@@ -18,7 +18,14 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from sklearn.metrics import auc, average_precision_score, f1_score, precision_recall_curve, precision_score, recall_score, roc_auc_score
 
-TICK_S = 0.1
+from slipviz.features.sync import TICK_NS
+
+TICK_S = TICK_NS / 1e9
+
+
+def false_alarms_per_min(false_alarms: int, normal_s: float) -> float:
+    """Alarm onsets during normal operation per minute of it (NaN without normal operation): the one definition."""
+    return false_alarms / (normal_s / 60.0) if normal_s > 0 else float("nan")
 
 
 @dataclass(frozen=True)
@@ -93,7 +100,6 @@ def event_summary(events: list[TrialEvent]) -> dict:
     with_slip = [e for e in events if e.has_slip]
     detected = [e for e in with_slip if e.detected]
     delays = np.array([e.delay_s for e in detected])
-    normal_min = sum(e.normal_s for e in events) / 60.0
     return {
         "trials": len(with_slip),
         "detected": len(detected),
@@ -101,5 +107,6 @@ def event_summary(events: list[TrialEvent]) -> dict:
         "delay_median_s": float(np.median(delays)) if len(delays) else float("nan"),
         "delay_max_s": float(delays.max()) if len(delays) else float("nan"),
         "false_alarms": int(sum(e.false_alarms for e in events)),
-        "false_alarms_per_min": (sum(e.false_alarms for e in events) / normal_min) if normal_min else float("nan"),
+        "false_alarms_per_min": false_alarms_per_min(sum(e.false_alarms for e in events), sum(e.normal_s for e in events)),
+        "normal_min": sum(e.normal_s for e in events) / 60.0,
     }

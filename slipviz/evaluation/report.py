@@ -17,15 +17,8 @@ from typing import Sequence
 import numpy as np
 
 from slipviz.evaluation.metrics import event_summary, frame_metrics, trial_events
+from slipviz.features.modalities import sensor_sets
 
-#: sensor sets in the paper's Table II order, with their row names
-SENSOR_SETS: dict[str, tuple[str, ...]] = {
-    "multimodal": ("hand_rgb", "head_depth", "ft", "mic"),
-    "force-torque": ("ft",),
-    "RGB": ("hand_rgb",),
-    "depth": ("head_depth",),
-    "microphone": ("mic",),
-}
 METRICS = ("auroc", "auprc_ap", "f1")
 METRIC_TITLES = {"auroc": "AUROC", "auprc_ap": "AUPRC (AP)", "auprc_trapezoid": "AUPRC (trapezoid)", "f1": "F1"}
 
@@ -37,6 +30,12 @@ PAPER_TABLE_II: dict[str, dict[str, tuple[float, float, float]]] = {
     "depth": {"standing": (0.9309, 0.9105, 0.7747), "moving": (0.8456, 0.7747, 0.7571), "disturbance": (0.5207, 0.3565, 0.2227)},
     "microphone": {"standing": (0.9188, 0.8884, 0.7970), "moving": (0.7264, 0.6508, 0.5486), "disturbance": (0.6490, 0.4884, 0.3662)},
 }
+
+
+#: sensor sets (modality table) in the paper's Table II row order, the sets the paper lacks after them
+SENSOR_SETS: dict[str, tuple[str, ...]] = dict(
+    sorted(sensor_sets().items(), key=lambda item: list(PAPER_TABLE_II).index(item[0]) if item[0] in PAPER_TABLE_II else len(PAPER_TABLE_II))
+)
 
 
 def sensor_set_name(modalities: Sequence[str]) -> str:
@@ -230,6 +229,25 @@ def write_figures(results: Sequence[Result], out_dir: Path) -> dict[str, Path]:
 # ---------------------------------------------------------------- results on disk
 
 _RESULT_ARRAYS = ("score", "label", "trial_id", "object", "pattern", "row_condition", "t_drop_s")
+
+
+#: conditions in the order the paper's Table II shows them; others follow as found
+CONDITION_ORDER = ("standing", "moving", "disturbance", "all")
+
+
+def evaluate_results(paths: Sequence[Path | str], out_dir: Path | str) -> tuple[list[Result], dict[str, Path]]:
+    """What `slipviz evaluate` does: result files (or folders of them) -> the report under out_dir."""
+    from slipviz.errors import SlipvizError
+
+    files: list[Path] = []
+    for p in map(Path, paths):
+        files.extend(sorted(p.glob("*.npz")) if p.is_dir() else [p])
+    if not files:
+        raise SlipvizError(f"no result files in {', '.join(map(str, paths))}; run `slipviz ablate` first")
+    loaded = [load_result(f) for f in files]
+    found = list(dict.fromkeys(r.condition for r in loaded))
+    conditions = [c for c in CONDITION_ORDER if c in found] + [c for c in found if c not in CONDITION_ORDER]
+    return loaded, write_report(loaded, out_dir, conditions)
 
 
 def save_result(result: Result, path: Path | str) -> None:

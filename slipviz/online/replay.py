@@ -21,7 +21,7 @@ from typing import Any, Callable, Mapping, Protocol, Sequence
 
 import numpy as np
 
-from slipviz.evaluation.metrics import TrialEvent, trial_events
+from slipviz.evaluation.metrics import TrialEvent, event_summary, false_alarms_per_min, trial_events
 from slipviz.features.sync import slip_labels
 from slipviz.online.detector import AudioChunk, OnlineCounters, OnlineDetector, TickScore, latency_percentiles
 from slipviz.recordings import decoders as dec
@@ -155,8 +155,7 @@ class TrialReplay:
 
     @property
     def false_alarms_per_min(self) -> float:
-        event = self.event
-        return event.false_alarms / (event.normal_s / 60.0) if event.normal_s > 0 else math.nan
+        return false_alarms_per_min(self.event.false_alarms, self.event.normal_s)
 
 
 class ReplaySink(Protocol):
@@ -408,3 +407,26 @@ def replay(
     if not results:
         raise ReplayError(f"none of the {len(found)} bags could be replayed; see the warnings above")
     return results
+
+
+def replay_summary(results: Sequence[TrialReplay]) -> dict[str, Any]:
+    """What a replay of several trials came to: the event summary of the trials not excluded, and the latency.
+
+    Slips count where a drop is known; false alarms are alarm onsets of normal
+    operation per minute of it (evaluation.metrics.false_alarms_per_min).
+    """
+    kept = [r for r in results if not r.excluded]
+    summary = event_summary([r.event for r in kept])
+    summary["latency"] = latency_percentiles([t.latency_ns for r in results for t in r.ticks])
+    summary["dropped_messages"] = int(sum(r.counters.backwards + r.counters.invalid for r in results))
+    return summary
+
+
+def verdict(result: TrialReplay) -> str:
+    """One trial's outcome in words."""
+    if result.excluded:
+        return "excluded"
+    if result.drop_ns is None:
+        return "no drop known"
+    event = result.event
+    return f"detected {event.delay_s * 1000:.0f} ms after the drop" if event.detected else "missed"

@@ -54,6 +54,9 @@ from slipviz.recordings.types import (
 )
 
 DEFAULT_DEPTH_RANGE_M = 5.0
+#: The two cameras the authors' format stores: the hand camera and the head depth camera.
+HAND_ROLE = "hand_rgb"
+DEPTH_ROLE = "head_depth"
 #: Stamps of a WAV without Microphone.csv: one synthetic chunk per 0.1 s.
 _SYNTHETIC_CHUNK_S = 0.1
 #: Cells above this many seconds are epoch times, not timegaps since the start (~3 years).
@@ -316,12 +319,12 @@ class AuthorsTrialFolder:
         self._frames: dict[str, _FrameStream] = {}
         hand_stream = self._frame_stream(hand, start_ns, data / "img" / "hand", "img/hand")
         if hand_stream is not None:
-            self._frames["hand_rgb"] = hand_stream
+            self._frames[HAND_ROLE] = hand_stream
         depth_csv = data / "depth.csv"
         if depth_csv.is_file():
             depth_stream = self._frame_stream(_read_csv(depth_csv), start_ns, data / "img" / "d", "img/d")
             if depth_stream is not None:
-                self._frames["head_depth"] = depth_stream
+                self._frames[DEPTH_ROLE] = depth_stream
         else:
             self.warnings.append(warn(depth_csv, "depth.csv is missing", "head depth is left out"))
 
@@ -495,7 +498,7 @@ class AuthorsTrialFolder:
         picks = range(len(stream.files)) if indices is None else indices
         for i in picks:
             path = stream.files[i]
-            if role == "hand_rgb":
+            if role == HAND_ROLE:
                 image = decode_hand_png(path)
             else:
                 image = decode_depth_png(path, self.depth_range_m)
@@ -572,7 +575,7 @@ class AuthorsTable:
             "mic": self.mfcc.astype(np.float32),
         }
         if frames_root is not None:
-            arrays["hand_rgb"], arrays["head_depth"] = self.load_images(frames_root)
+            arrays[HAND_ROLE], arrays[DEPTH_ROLE] = self.load_images(frames_root)  # modality names = role names
         return arrays
 
     def load_images(

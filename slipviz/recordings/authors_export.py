@@ -20,6 +20,7 @@ import numpy as np
 import soundfile
 
 from slipviz.errors import RecordingError
+from slipviz.recordings.authors import DEPTH_ROLE, HAND_ROLE
 from slipviz.recordings.types import Recording
 from slipviz.atomic import atomic_write_bytes
 
@@ -179,8 +180,8 @@ def write_recording_as_trial_folder(
     def rel(stamp_ns: int) -> float:
         return (stamp_ns - start_ns) / 1e9
 
-    hand = [(rel(f.stamp_ns), f.image) for f in recording.images("hand_rgb")] if recording.has("hand_rgb") else []
-    depth = [(rel(f.stamp_ns), f.image) for f in recording.images("head_depth")] if recording.has("head_depth") else []
+    hand = [(rel(f.stamp_ns), f.image) for f in recording.images(HAND_ROLE)] if recording.has(HAND_ROLE) else []
+    depth = [(rel(f.stamp_ns), f.image) for f in recording.images(DEPTH_ROLE)] if recording.has(DEPTH_ROLE) else []
     weight = recording.weight()
     audio = recording.audio() if recording.has("audio") else None
     drop_s = None if meta.drop_ns is None else rel(meta.drop_ns)

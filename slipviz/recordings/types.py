@@ -84,13 +84,17 @@ class WrenchSeries:
         return weight_grams(self.values[:, :3], self.values[0, :3])
 
 
+#: grams-force per newton (standard gravity as the authors took it)
+GRAMS_PER_NEWTON = 1000.0 / 9.81
+
+
 def weight_grams(force: np.ndarray, force0: np.ndarray) -> np.ndarray:
     """The authors' F/T scalar in grams: |F - F0| * 1000 / 9.81, force only, F0 = the first reading.
 
     It is the *change* of load on the wrist, not the held weight: it rises when
     the object falls. The one copy of the formula (offline, online, viewer, generator).
     """
-    return np.linalg.norm(np.asarray(force) - force0, axis=-1) * 1000.0 / 9.81
+    return np.linalg.norm(np.asarray(force) - force0, axis=-1) * GRAMS_PER_NEWTON
 
 
 @dataclass(frozen=True)

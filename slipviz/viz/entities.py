@@ -2,17 +2,24 @@
 
 The blueprint, the logger and the tests all name entities through these
 constants, so a path is spelled in exactly one place.
+
+Each modality's own entity comes from its spec in the modality table; the
+paths below hang off those.
 """
 
 from __future__ import annotations
 
-ROBOT = "/robot"
-HEAD_RGB = "/robot/head/rgb"
-HEAD_DEPTH = "/robot/head/depth"
-HAND_CAMERA = "/robot/hand/camera"
-IMAGE_ENTITIES: dict[str, str] = {"head_rgb": HEAD_RGB, "head_depth": HEAD_DEPTH, "hand_rgb": HAND_CAMERA}
+from slipviz.features.modalities import MODALITIES, REGISTERED
+from slipviz.recordings.profile import IMAGE_ROLES
 
-FT = "/robot/wrist/ft"
+ROBOT = "/robot"
+HEAD_RGB = MODALITIES["head_rgb"].entity
+HEAD_DEPTH = MODALITIES["head_depth"].entity
+HAND_CAMERA = MODALITIES["hand_rgb"].entity
+#: image role -> the entity its frames are logged to
+IMAGE_ENTITIES: dict[str, str] = {spec.role: spec.entity for spec in REGISTERED if spec.role in IMAGE_ROLES}
+
+FT = MODALITIES["ft"].entity
 FORCE = "/robot/wrist/ft/force"
 TORQUE = "/robot/wrist/ft/torque"
 WEIGHT = "/robot/wrist/ft/weight"
@@ -22,7 +29,7 @@ GRIPPER_POSITION = "/robot/hand/gripper/position"
 GRIPPER_EFFORT = "/robot/hand/gripper/effort"
 GRIPPER_COMMAND = "/robot/hand/gripper/command"
 
-MIC = "/robot/mic"
+MIC = MODALITIES["mic"].entity
 AUDIO = "/robot/mic/audio"
 MFCC = "/robot/mic/mfcc"
 MIC_LEVEL = "/robot/mic/level"
