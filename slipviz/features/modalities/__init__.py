@@ -12,10 +12,11 @@ from __future__ import annotations
 from typing import Iterable, Sequence
 
 from slipviz.errors import SlipvizError
+from slipviz.features.modalities.gripper import GRIPPER
 from slipviz.features.modalities.paper import PAPER_SPECS
 from slipviz.features.modalities.spec import Branch, Modality, OnlineContext, OnlineStream, SampleStream
 
-REGISTERED: tuple[Modality, ...] = (*PAPER_SPECS,)
+REGISTERED: tuple[Modality, ...] = (*PAPER_SPECS, GRIPPER)
 
 MODALITIES: dict[str, Modality] = {spec.name: spec for spec in REGISTERED}
 #: every modality name, in concatenation order
