@@ -94,3 +94,21 @@ def test_paper_width_fast_path_equals_the_formula():
 def det_rows(det: NAPDetector) -> slice:
     """fit(X, X_val) with X_val given trains (and fits NAP) on every row of X."""
     return slice(0, det.n_train_)
+
+
+def test_parameters_are_declared_once_and_clone_works():
+    from sklearn.base import clone
+
+    det = NAPDetector(bottleneck=7, max_epochs=3)
+    assert det.get_params()["bottleneck"] == 7 and clone(det).get_params() == det.get_params()
+    assert det.set_params(lr=0.01).lr == 0.01
+    model = SlipDetector(("ft", "mic"), seed=4, bottleneck=8)
+    params = model.get_params()
+    assert params["modalities"] == ("ft", "mic") and params["bottleneck"] == 8 and params["batch_size"] == 7000
+    copy = clone(model)
+    assert copy is not model and copy.get_params() == params
+    assert model.set_params(max_epochs=2, modalities=["mic"]).get_params()["max_epochs"] == 2
+    with pytest.raises(ModelError, match="unknown parameter"):
+        model.set_params(bogus=1)
+    with pytest.raises(ModelError, match="unknown parameter"):
+        SlipDetector(botleneck=8)

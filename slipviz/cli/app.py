@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import sys
 import warnings
+from pathlib import Path
+from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
@@ -62,6 +64,18 @@ def run(argv: list[str] | None = None) -> int:
 
 def main() -> None:
     sys.exit(run())
+
+
+ProfileOption = Annotated[
+    Optional[Path], typer.Option("--profile", help="TOML topic profile mapping roles to topics (default: HSR).")
+]
+
+
+def topic_profile(path: Path | None):
+    """The topic profile a --profile option names (HSR without one)."""
+    from slipviz.recordings.profile import HSR, TopicProfile
+
+    return TopicProfile.from_toml(path) if path is not None else HSR
 
 
 class progress_bar:

@@ -7,8 +7,9 @@ from typing import Annotated, Optional
 
 import typer
 
-from slipviz.cli.app import app, out, progress_bar
+from slipviz.cli.app import ProfileOption, app, out, progress_bar, topic_profile
 from slipviz.errors import SlipvizError
+from slipviz.model.defaults import NAP_DEFAULTS
 
 dataset_app = typer.Typer(help="Feature datasets built from recordings (cached).", no_args_is_help=True)
 app.add_typer(dataset_app, name="dataset")
@@ -45,6 +46,7 @@ def dataset_build(
     modalities: Annotated[Optional[str], typer.Option(help="Comma-separated modalities; default: all the trials share.")] = None,
     ft: Annotated[str, typer.Option(help="F/T as the paper's 'weight' scalar or the full 6-axis 'wrench'.")] = "weight",
     frames: Annotated[Optional[Path], typer.Option(help="With an authors' table CSV: the folder holding its trial folders (PNG frames).")] = None,
+    profile: ProfileOption = None,
 ) -> None:
     """Decode recordings into 10 Hz features with labels; cached, so only changed recordings are decoded again.
 
@@ -54,7 +56,7 @@ def dataset_build(
 
     with progress_bar("Features", None) as step:
         table = build_dataset(paths, cache_dir=cache, labels=_labels(labels), modalities=_modalities(modalities),
-                              ft_mode=ft, frames_root=frames, on_progress=step)
+                              ft_mode=ft, frames_root=frames, profile=topic_profile(profile), on_progress=step)
     table.save(out_path)
     out.print(
         f"{out_path}: {len(table)} samples ({int(table.label.sum())} slip) from {len(table.trials())} trials, "
@@ -99,9 +101,9 @@ def train(
     protocol: Annotated[str, typer.Option(help="'trial' (honest, default) or 'paper' (per-sample split).")] = "trial",
     condition: Annotated[str, typer.Option(help="Train and test on one condition, or 'all'.")] = "all",
     seed: Seed = 0,
-    epochs: Annotated[int, typer.Option(help="Maximum epochs.")] = 20,
-    patience: Annotated[int, typer.Option(help="Stop after this many epochs without validation improvement.")] = 5,
-    quantile: Annotated[float, typer.Option(help="Threshold = this quantile of validation NAP scores.")] = 0.9,
+    epochs: Annotated[int, typer.Option(help="Maximum epochs.")] = NAP_DEFAULTS['max_epochs'],
+    patience: Annotated[int, typer.Option(help="Stop after this many epochs without validation improvement.")] = NAP_DEFAULTS['patience'],
+    quantile: Annotated[float, typer.Option(help="Threshold = this quantile of validation NAP scores.")] = NAP_DEFAULTS['threshold_quantile'],
     result_out: Annotated[Optional[Path], typer.Option("--result", help="Also save the test scores (.npz) for `evaluate`.")] = None,
 ) -> None:
     """Train the autoencoder on normal training rows, set the threshold, report test metrics."""
@@ -142,7 +144,7 @@ def ablate(
     protocols: Annotated[str, typer.Option(help="Comma-separated: trial, paper.")] = "trial,paper",
     conditions: Annotated[Optional[str], typer.Option(help="Comma-separated conditions; default: all in the data.")] = None,
     seed: Seed = 0,
-    epochs: Annotated[int, typer.Option(help="Maximum epochs per model.")] = 20,
+    epochs: Annotated[int, typer.Option(help="Maximum epochs per model.")] = NAP_DEFAULTS['max_epochs'],
 ) -> None:
     """One model per sensor set (multimodal, F/T, RGB, depth, microphone) x condition x protocol."""
     from slipviz.evaluation.experiment import TrainConfig, ablate_to, ablation_plan

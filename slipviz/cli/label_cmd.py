@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 import typer
 from rich.table import Table
 
-from slipviz.cli.app import app, err, out
+from slipviz.cli.app import ProfileOption, app, err, out, topic_profile
 from slipviz.labels.errors import LabelError
 from slipviz.labels.journal import Change
 from slipviz.labels.store import DEFAULT_STORE, LabelStore
@@ -47,6 +47,7 @@ def set_drop(
     recording: Annotated[Optional[Path], typer.Option("--recording", help="The trial's recording: gives the start stamp (and object, pattern, condition).")] = None,
     note: Annotated[Optional[str], typer.Option("--note", help="Free text kept with the label.")] = None,
     store: StoreOption = DEFAULT_STORE,
+    profile: ProfileOption = None,
 ) -> None:
     """Set a trial's drop time by hand (source "manual")."""
     labels = LabelStore(store)
@@ -54,7 +55,7 @@ def set_drop(
     if recording is not None:
         from slipviz.recordings.source import open_recording
 
-        meta = open_recording(recording).meta
+        meta = open_recording(recording, topic_profile(profile)).meta
         if meta.trial_id != trial:
             raise LabelError(store, f"{recording} is trial {meta.trial_id!r}, not {trial!r}", "give the matching trial id or recording")
     change = labels.set_drop(trial, drop_s=drop_at, stamp_ns=stamp, meta=meta, note=note)
@@ -181,13 +182,14 @@ def auto(
     force: Annotated[bool, typer.Option("--force", help="Also overwrite manual labels and drops from more trusted sources.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the proposals as JSON.")] = False,
     store: StoreOption = DEFAULT_STORE,
+    profile: ProfileOption = None,
 ) -> None:
     """Propose drop times detected in recordings and show how they differ from the stored labels."""
     from slipviz.labels.auto import apply as apply_proposals
     from slipviz.labels.auto import open_metas, propose
 
     labels = LabelStore(store)
-    metas, problems = open_metas(paths)
+    metas, problems = open_metas(paths, topic_profile(profile))
     for line in problems:
         err.print(f"error: {line}", markup=False, soft_wrap=True)
     proposals = propose(metas, labels.all(), force=force)
@@ -226,6 +228,7 @@ def review(
     no_viewer: Annotated[bool, typer.Option("--no-viewer", help="No viewer: type each drop time in seconds from the start.")] = False,
     no_images: Annotated[bool, typer.Option("--no-images", help="Leave the camera streams out (faster to load).")] = False,
     store: StoreOption = DEFAULT_STORE,
+    profile: ProfileOption = None,
 ) -> None:
     """Label trials in the viewer: scrub to the moment the object leaves the gripper, press d.
 
@@ -241,7 +244,7 @@ def review(
 
         connect = RerunOutput.choose(connect=connect, allowed=("connect",)).url  # the same URL rules as view / replay
     viewer = None if no_viewer else (connect or "spawn")  # spawn falls back to typed times without a display
-    result = run_review(paths, store, viewer=viewer, models=model or (), images=not no_images,
+    result = run_review(paths, store, viewer=viewer, models=model or (), images=not no_images, profile=topic_profile(profile),
                         say=lambda line: err.print(line, markup=False, soft_wrap=True))
     out.print(f"{store}: {result.changes} change(s) in this review ({result.viewer}); `slipviz label undo` reverts the latest",
               markup=False, soft_wrap=True)

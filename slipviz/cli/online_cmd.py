@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from slipviz.cli.app import app, err, out, progress_bar
+from slipviz.cli.app import ProfileOption, app, err, out, progress_bar, topic_profile
 from slipviz.errors import SlipvizError
 
 
@@ -50,6 +50,7 @@ def replay_command(
     connect: Annotated[Optional[str], typer.Option("--connect", help="Stream live to a viewer that already runs (rerun+http://HOST:PORT/proxy).")] = None,
     labels: Annotated[Optional[Path], typer.Option("--labels", help="Label store: labelled drops override the detected ones.")] = None,
     no_images: Annotated[bool, typer.Option("--no-images", help="Leave the camera streams out of the viewer.")] = False,
+    profile: ProfileOption = None,
 ) -> None:
     """Play bags through the online detector (no look-ahead) and stream sensors, NAP and alarms as they come."""
     from slipviz.model.contract import load_model
@@ -74,7 +75,7 @@ def replay_command(
         sink = LiveRerunSink(output, model_name=model.stem, images=not no_images)
     with progress_bar("Replaying", len(found)) as step:
         results = replay(
-            found or paths, detector, None if fast else speed, sink, labels=records,
+            found or paths, detector, None if fast else speed, sink, labels=records, profile=topic_profile(profile),
             on_alarm=lambda onset: out.print(_alarm_line(onset), markup=False, soft_wrap=True),
             on_trial=lambda result: step(result.trial_id),
         )

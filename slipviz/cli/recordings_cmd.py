@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from slipviz.cli.app import app, err, out
+from slipviz.cli.app import ProfileOption, topic_profile as load_profile, app, err, out
 from slipviz.errors import SlipvizError
 
 
@@ -16,17 +16,16 @@ from slipviz.errors import SlipvizError
 def inspect(
     paths: Annotated[list[Path], typer.Argument(help="Bags (.bag, .mcap, .db3, ROS 2 bag folders), authors' trial folders, or folders holding them.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON document (a list of summaries) instead of tables.")] = False,
-    profile: Annotated[Optional[Path], typer.Option("--profile", help="TOML topic profile mapping roles to topics (default: HSR).")] = None,
+    profile: ProfileOption = None,
 ) -> None:
     """Show topics, roles, rates, gaps, drop time and problems of recordings.
 
     Exit code 2 when any path cannot be read; the others are still reported.
     """
     from slipviz.recordings.inspect import inspect_recording, render_inspection
-    from slipviz.recordings.profile import HSR, TopicProfile
     from slipviz.recordings.source import find_recordings
 
-    topic_profile = TopicProfile.from_toml(profile) if profile is not None else HSR
+    topic_profile = load_profile(profile)
     summaries: list[dict] = []
     failed = 0
     for path in find_recordings(paths):

@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from slipviz.cli.app import app, err, out, progress_bar
+from slipviz.cli.app import ProfileOption, app, err, out, progress_bar, topic_profile
 
 
 @app.command("view")
@@ -31,11 +31,13 @@ def view_command(
     ] = False,
     no_images: Annotated[bool, typer.Option("--no-images", help="Leave the camera streams out (smaller, faster).")] = False,
     no_audio: Annotated[bool, typer.Option("--no-audio", help="Leave audio playback and MFCC out.")] = False,
+    profile: ProfileOption = None,
 ) -> None:
     """Review trials in Rerun: cameras, F/T, gripper, MFCC, NAP scores with threshold and alarms, label lanes."""
     from slipviz.viz.view import plan_view, run_view
 
-    plan = plan_view(paths, model or (), labels=labels, save=save, spawn=spawn, serve_web=serve_web, connect=connect)
+    plan = plan_view(paths, model or (), labels=labels, save=save, spawn=spawn, serve_web=serve_web, connect=connect,
+                     profile=topic_profile(profile))
     with progress_bar("Logging trials", len(plan.found)) as step:
         result = run_view(plan, compare=compare, images=not no_images, audio=not no_audio, progress=step)
     for summary in result.summaries:

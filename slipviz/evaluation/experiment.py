@@ -20,7 +20,11 @@ from slipviz.evaluation.report import SENSOR_SETS, Result, result_filename, save
 from slipviz.evaluation.split import PROTOCOLS, Split, make_split
 from slipviz.features.dataset import DatasetError, FeatureTable
 from slipviz.features.modalities import PAPER_MODALITIES
+from slipviz.model.defaults import NAP_DEFAULTS
 from slipviz.model.pipeline import SlipDetector
+
+
+_DEFAULTS = NAP_DEFAULTS  # written once, in model/defaults.py
 
 
 @dataclass
@@ -29,11 +33,11 @@ class TrainConfig:
 
     seed: int = 0
     protocol: str = "trial"
-    max_epochs: int = 20
-    patience: int = 5
-    batch_size: int = 7000
-    lr: float = 1e-3
-    threshold_quantile: float = 0.9
+    max_epochs: int = _DEFAULTS["max_epochs"]
+    patience: int = _DEFAULTS["patience"]
+    batch_size: int = _DEFAULTS["batch_size"]
+    lr: float = _DEFAULTS["lr"]
+    threshold_quantile: float = _DEFAULTS["threshold_quantile"]
     extra: dict = field(default_factory=dict)  # further SlipDetector keyword arguments
 
     def detector_kwargs(self) -> dict:
@@ -97,6 +101,8 @@ def score_rows(detector: SlipDetector, table: FeatureTable, mask: np.ndarray, co
     extra = {}
     if extra_scores:
         extra["scores"] = {k: detector.score_samples(sub.features, kind=k) for k in ("sap", "recon")}
+    history = detector.threshold_history_
+    extra["threshold_source"] = history[-1]["source"] if history else "unknown"
     return Result(
         modalities=tuple(detector.modalities),
         condition=condition,

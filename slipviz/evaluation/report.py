@@ -159,9 +159,10 @@ def write_report(results: Sequence[Result], out_dir: Path | str, conditions: Seq
     protocols = list(dict.fromkeys(r.protocol for r in results))
     from slipviz.atomic import atomic_write_bytes
 
+    sources = sorted({str(r.extra.get("threshold_source", "unknown")) for r in results})
     md = "# slipviz evaluation\n\nTable II shape: rows = sensors, columns = metric x condition. " \
          "AUPRC is average precision; the authors' trapezoid AUPRC is in report.json. " \
-         "F1 at the threshold (90 % quantile of validation NAP).\n\n" + table_markdown(results, conditions, protocols)
+         f"F1 at each model's threshold ({'; '.join(sources)}).\n\n" + table_markdown(results, conditions, protocols)
     paths = {"md": out / "report.md", "csv": out / "report.csv", "json": out / "report.json"}
     atomic_write_bytes(paths["md"], md.encode())
     atomic_write_bytes(paths["csv"], table_csv(results, conditions, protocols).encode())

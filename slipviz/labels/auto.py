@@ -98,7 +98,7 @@ def apply(store: LabelStore, proposals: Sequence[Proposal]) -> list[Change]:
     return changes
 
 
-def open_metas(paths: Iterable[Path | str]) -> tuple[list[TrialMeta], list[str]]:
+def open_metas(paths: Iterable[Path | str], profile=None) -> tuple[list[TrialMeta], list[str]]:
     """TrialMeta of each recording (folders expand); one that cannot be opened gives an error line and is skipped."""
     from slipviz.recordings.source import find_recordings, open_recording
 
@@ -106,7 +106,7 @@ def open_metas(paths: Iterable[Path | str]) -> tuple[list[TrialMeta], list[str]]
     problems: list[str] = []
     for path in find_recordings(paths):
         try:
-            recording = open_recording(path)
+            recording = open_recording(path, profile) if profile is not None else open_recording(path)
         except SlipvizError as exc:
             problems.append(str(exc))
             continue

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from slipviz.labels.errors import RECOVER_FIX, LabelError
-from slipviz.recordings.types import DROP_SOURCES, TrialLabel
+from slipviz.recordings.types import DROP_SOURCES, TrialLabel, stamp_at
 
 #: Fields that say who changed a record and when; not part of what the label *is*.
 STAMP_FIELDS = ("who", "when")
@@ -41,7 +41,7 @@ class LabelRecord:
         start = self.start_ns if self.start_ns is not None else start_ns
         if self.drop_s is None or start is None:
             return None
-        return start + round(self.drop_s * 1e9)
+        return stamp_at(start, self.drop_s)
 
     def same_label(self, other: LabelRecord | None) -> bool:
         """Equal apart from who changed it and when."""

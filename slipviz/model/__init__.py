@@ -1,20 +1,29 @@
-"""Model layer: integration network, autoencoder, RaPP NAP scores, detectors and their file format."""
+"""Model layer: integration network, autoencoder, RaPP NAP scores, detectors and their file format.
 
-from .detector import NAPDetector
-from .errors import ModelError
-from .integration import IntegrationNetwork
-from .contract import MODEL_CLASSES, FrameDetector, load_model
-from .io import read_header
-from .pipeline import SlipDetector, integration_network
+Names load on first use (PEP 562), so `slipviz.model.defaults` and the CLI do
+not pull torch in before a model is needed.
+"""
 
-__all__ = [
-    "FrameDetector",
-    "IntegrationNetwork",
-    "MODEL_CLASSES",
-    "ModelError",
-    "NAPDetector",
-    "SlipDetector",
-    "integration_network",
-    "load_model",
-    "read_header",
-]
+from __future__ import annotations
+
+import importlib
+
+_WHERE = {
+    "FrameDetector": "contract",
+    "MODEL_CLASSES": "contract",
+    "load_model": "contract",
+    "IntegrationNetwork": "integration",
+    "ModelError": "errors",
+    "NAPDetector": "detector",
+    "SlipDetector": "pipeline",
+    "integration_network": "pipeline",
+    "read_header": "io",
+    "NAP_DEFAULTS": "defaults",
+}
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str):
+    if name in _WHERE:
+        return getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

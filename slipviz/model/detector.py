@@ -18,8 +18,10 @@ from typing import Any
 
 import numpy as np
 import torch
+from sklearn.base import BaseEstimator
 
 from .autoencoder import Autoencoder, fold_batchnorm
+from .defaults import NAP_DEFAULTS
 from .errors import ModelError
 from .io import read_model_file, write_model_file
 from .nap import (
@@ -57,25 +59,66 @@ def as_matrix(X: Any, name: str = "X", n_features: int | None = None) -> np.ndar
     return np.ascontiguousarray(array)
 
 
-class NAPDetector:
-    """Autoencoder + RaPP anomaly scores; higher score = more anomalous, predict 1 = slip."""
+class NAPDetector(BaseEstimator):
+    """Autoencoder + RaPP anomaly scores on any (n, d) float array.
+
+    scikit-learn / PyOD style: every setting is an ``__init__`` parameter
+    (``get_params`` / ``set_params`` / ``sklearn.base.clone`` work, declared
+    once by this signature), fitted state ends in ``_``.
+
+    Parameters
+    ----------
+    bottleneck : int
+        Width of the innermost layer (the paper: 100).
+    n_layers : int
+        Encoder layers from the input to the bottleneck (the paper: 5); widths
+        interpolate linearly (autoencoder.layer_widths).
+    negative_slope : float
+        LeakyReLU slope of the hidden blocks.
+    lr, batch_size, max_epochs, patience : float, int, int, int
+        Adam learning rate, rows per gradient step, epoch limit, and epochs
+        without a lower validation loss before training stops (the best epoch is kept).
+    score : {"nap", "sap", "recon"}
+        Default kind of ``score_samples``: RaPP's NAP (the paper), SAP, or the
+        plain reconstruction error.
+    threshold_quantile : float
+        ``threshold_`` = this quantile of the validation scores.
+    seed : int
+        Seeds the weights, the batch order and the fallback validation split.
+    nap_rtol, nap_components : float or None, int or None
+        Opt-in truncation of the NAP whitening (None: every component above the
+        numerical floor, the exact score).
+    inference_dtype : {"float32", "bfloat16"}
+        float32 is exact; bfloat16 an opt-in faster approximation for batches.
+    verbose : bool
+        A progress bar while training.
+
+    Attributes
+    ----------
+    threshold_ : float
+        Scores above it are slips (``predict`` = 1).
+    threshold_history_ : list of dict
+        Every threshold set, with its source and time.
+    best_epoch_, n_epochs_, train_loss_, val_loss_ : int, int, list, list
+        What training did.
+    """
 
     def __init__(
         self,
-        bottleneck: int = 100,
-        n_layers: int = 5,
-        negative_slope: float = 0.2,
-        lr: float = 1e-3,
-        batch_size: int = 7000,
-        max_epochs: int = 20,
-        patience: int = 5,
-        score: str = "nap",
-        threshold_quantile: float = 0.9,
-        seed: int = 0,
-        nap_rtol: float | None = None,
-        nap_components: int | None = None,
-        inference_dtype: str = "float32",
-        verbose: bool = False,
+        bottleneck: int = NAP_DEFAULTS["bottleneck"],
+        n_layers: int = NAP_DEFAULTS["n_layers"],
+        negative_slope: float = NAP_DEFAULTS["negative_slope"],
+        lr: float = NAP_DEFAULTS["lr"],
+        batch_size: int = NAP_DEFAULTS["batch_size"],
+        max_epochs: int = NAP_DEFAULTS["max_epochs"],
+        patience: int = NAP_DEFAULTS["patience"],
+        score: str = NAP_DEFAULTS["score"],
+        threshold_quantile: float = NAP_DEFAULTS["threshold_quantile"],
+        seed: int = NAP_DEFAULTS["seed"],
+        nap_rtol: float | None = NAP_DEFAULTS["nap_rtol"],
+        nap_components: int | None = NAP_DEFAULTS["nap_components"],
+        inference_dtype: str = NAP_DEFAULTS["inference_dtype"],
+        verbose: bool = NAP_DEFAULTS["verbose"],
     ):
         self.bottleneck = bottleneck
         self.n_layers = n_layers
@@ -92,16 +135,6 @@ class NAPDetector:
         self.inference_dtype = inference_dtype
         self.verbose = verbose
 
-    # -- scikit-learn style -------------------------------------------------
-    def get_params(self) -> dict[str, Any]:
-        return {
-            name: getattr(self, name)
-            for name in (
-                "bottleneck", "n_layers", "negative_slope", "lr", "batch_size", "max_epochs", "patience",
-                "score", "threshold_quantile", "seed", "nap_rtol", "nap_components", "inference_dtype", "verbose",
-            )
-        }
-
     def _check_params(self) -> None:
         if self.score not in SCORE_KINDS:
             raise ModelError(f"model settings: score={self.score!r} is not one of {SCORE_KINDS}; pick one")
@@ -116,6 +149,20 @@ class NAPDetector:
             raise ModelError("model settings: batch_size >= 2, max_epochs >= 1 and patience >= 1 are required")
 
     def fit(self, X: Any, X_val: Any | None = None) -> "NAPDetector":
+        """Train on normal rows.
+
+        Parameters
+        ----------
+        X : array of shape (n, d)
+            Normal training rows (no slips).
+        X_val : array of shape (m, d), optional
+            Normal validation rows for early stopping and the threshold; without
+            it 10 % of ``X`` are held out (seeded).
+
+        Returns
+        -------
+        self
+        """
         self._check_params()
         X = as_matrix(X)
         rng = np.random.default_rng(self.seed)
@@ -211,7 +258,19 @@ class NAPDetector:
             raise ModelError("model: this detector is not fitted; call fit(...) or load a saved model first")
 
     def score_samples(self, X: Any, kind: str | None = None) -> np.ndarray:
-        """Anomaly scores (float64, higher = more anomalous) of kind "nap", "sap" or "recon"."""
+        """Anomaly scores of each row.
+
+        Parameters
+        ----------
+        X : array of shape (n, d)
+        kind : {"nap", "sap", "recon"}, optional
+            Default: the ``score`` parameter.
+
+        Returns
+        -------
+        scores : float64 array of shape (n,)
+            Higher = more anomalous (more likely a slip); not bounded.
+        """
         self._check_fitted()
         kind = self.score if kind is None else kind
         if kind not in SCORE_KINDS:
@@ -225,7 +284,7 @@ class NAPDetector:
         return out
 
     def predict(self, X: Any) -> np.ndarray:
-        """1 where the score exceeds threshold_ (slip), else 0 (int8)."""
+        """1 where the score exceeds ``threshold_`` (a slip), else 0: int8 array of shape (n,)."""
         return (self.score_samples(X) > self.threshold_).astype(np.int8)
 
     def set_threshold(self, value: float, source: str = "manual") -> None:

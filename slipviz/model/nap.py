@@ -77,11 +77,6 @@ class NAPStatistics:
     n_samples: int
     n_dropped: int  # components removed by the tiny-singular-value guard (or the opt-in truncation)
 
-    def score_reference(self, d: np.ndarray) -> np.ndarray:
-        """The paper's formula on the dense rotation (slow; for checks)."""
-        z = (np.asarray(d, dtype=np.float64) - self.mean) @ self.components / self.singular_values
-        return np.einsum("ij,ij->i", z, z)
-
 
 def fit_nap(
     d: np.ndarray,

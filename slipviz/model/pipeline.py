@@ -35,15 +35,33 @@ def integration_network(
     return IntegrationNetwork(branches, seed)
 
 
-class SlipDetector:
-    """The paper's multimodal slip detector on feature dicts.
+def _detector_param_names() -> tuple[str, ...]:
+    return tuple(NAPDetector._get_param_names())
 
-    ``features`` maps modality names (the modality table,
-    slipviz.features.modalities) to float arrays with one row per 10 Hz sample,
+
+class SlipDetector:
+    """The paper's multimodal slip detector on feature dicts: min-max scaling, integration network, NAPDetector.
+
+    Parameters
+    ----------
+    modalities : sequence of str
+        Modality names of the modality table (slipviz.features.modalities);
+        the paper's four by default. They are integrated in the table's order.
+    ft_mode : {"weight", "wrench"}
+        F/T as the authors' weight scalar or the 6-axis wrench.
+    seed : int
+        Seeds the integration network and the NAPDetector.
+    **detector_params
+        NAPDetector parameters (bottleneck, batch_size, max_epochs, ...).
+        ``get_params`` lists them all, ``set_params`` sets them, so
+        ``sklearn.base.clone`` makes an unfitted copy.
+
+    Notes
+    -----
+    ``features`` maps modality names to arrays with one row per 10 Hz sample,
     each of its spec's ``row_shape``: images in [0, 1] (uint8 is divided by
     255), the rest raw and min-max scaled here on the training rows. Other keys
-    are ignored. ``detector_params`` go to NAPDetector (seed is shared with the
-    integration network).
+    are ignored. Scores: higher = more likely a slip.
     """
 
     def __init__(
@@ -58,10 +76,35 @@ class SlipDetector:
         self.seed = seed
         if "seed" in detector_params:
             raise ModelError("model settings: pass seed once, to SlipDetector")
+        unknown = sorted(set(detector_params) - set(_detector_param_names()))
+        if unknown:
+            raise ModelError(f"model settings: unknown parameter(s) {unknown}; see NAPDetector's parameters")
         self.detector_params = dict(detector_params)
 
-    def get_params(self) -> dict[str, Any]:
-        return {"modalities": list(self.modalities), "ft_mode": self.ft_mode, "seed": self.seed, **self.detector_params}
+    def get_params(self, deep: bool = True) -> dict[str, Any]:
+        """Every parameter: modalities, ft_mode, seed and the NAPDetector's (defaults filled in)."""
+        defaults = NAPDetector().get_params()
+        params = {"modalities": self.modalities, "ft_mode": self.ft_mode, "seed": self.seed}
+        params.update({k: self.detector_params.get(k, v) for k, v in defaults.items() if k != "seed"})
+        return params
+
+    def set_params(self, **params: Any) -> "SlipDetector":
+        """Set parameters by name (scikit-learn semantics); unknown names raise ModelError."""
+        for name, value in params.items():
+            if name == "modalities":
+                self.modalities = tuple(value)
+            elif name in ("ft_mode", "seed"):
+                setattr(self, name, value)
+            elif name in _detector_param_names():
+                self.detector_params[name] = value
+            else:
+                raise ModelError(f"model settings: unknown parameter {name!r}")
+        return self
+
+    def __repr__(self) -> str:
+        changed = {k: v for k, v in self.detector_params.items()}
+        extra = "".join(f", {k}={v!r}" for k, v in changed.items())
+        return f"SlipDetector(modalities={self.modalities!r}, ft_mode={self.ft_mode!r}, seed={self.seed!r}{extra})"
 
     # -- inputs ---------------------------------------------------------------
     def _arrays(self, features: Mapping[str, Any], name: str) -> dict[str, np.ndarray]:
@@ -114,10 +157,21 @@ class SlipDetector:
         *,
         context: Mapping[str, Any] | None = None,
     ) -> "SlipDetector":
-        """Fit on normal rows; ``val_features`` (normal too) drive early stopping and the threshold.
+        """Fit on normal rows.
 
-        ``context`` records the split the rows came from (protocol, seed,
-        condition) as ``training_context_``, so `slipviz threshold` can rebuild it.
+        Parameters
+        ----------
+        features : dict of str -> array
+            Normal training rows of every modality in ``modalities``.
+        val_features : dict of str -> array, optional
+            Normal validation rows: early stopping and the threshold.
+        context : dict, optional
+            The split the rows came from (protocol, seed, condition), kept as
+            ``training_context_`` so `slipviz threshold` can rebuild it.
+
+        Returns
+        -------
+        self
         """
         self.training_context_ = dict(context or {})
         shapes: dict[str, tuple[int, ...]] = {}
@@ -160,9 +214,11 @@ class SlipDetector:
         return self.integration_.transform(self._scaled(self._arrays(features, name)))
 
     def score_samples(self, features: Mapping[str, Any], kind: str | None = None) -> np.ndarray:
+        """Anomaly score of each row: float64 (n,), higher = more likely a slip (kind: "nap", "sap" or "recon")."""
         return self.detector_.score_samples(self.transform(features), kind)
 
     def predict(self, features: Mapping[str, Any]) -> np.ndarray:
+        """1 where the score exceeds ``threshold_`` (a slip), else 0: int8 (n,)."""
         return self.detector_.predict(self.transform(features))
 
     @property

@@ -51,10 +51,6 @@ ROLE_TYPES: dict[str, tuple[str, ...]] = {role: KIND_TYPES[kind] for role, kind 
 FALLBACK_AUDIO = dec.AudioFormat(channels=1, sample_rate=16000, sample_format="S16LE", coding_format="wave")
 
 
-class BagOpenError(Exception):
-    """Internal: rosbags refused the file; carries a user-facing reason."""
-
-
 def bag_format(paths: Sequence[Path]) -> str:
     """ros1, ros2-mcap or ros2-sqlite3, from the names alone."""
     if all(p.suffix == ".bag" for p in paths):

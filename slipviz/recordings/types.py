@@ -160,7 +160,7 @@ class TrialMeta:
     @property
     def drop_s(self) -> float | None:
         """Drop time in seconds from the start of the recording."""
-        return None if self.drop_ns is None else (self.drop_ns - self.start_ns) / 1e9
+        return None if self.drop_ns is None else seconds_since(self.start_ns, self.drop_ns)
 
 
 @dataclass(frozen=True)
@@ -179,12 +179,22 @@ class TrialLabel:
     drop_s: float | None = None  # seconds from the recording's start, used when drop_ns is unknown
 
 
+def stamp_at(start_ns: int, seconds: float) -> int:
+    """The ROS stamp `seconds` after `start_ns` (rounded to the nanosecond): the one seconds -> stamp rule."""
+    return int(start_ns) + int(round(seconds * 1e9))
+
+
+def seconds_since(start_ns: int, stamp_ns: int) -> float:
+    """Seconds from `start_ns` to `stamp_ns`: the one stamp -> seconds rule."""
+    return (int(stamp_ns) - int(start_ns)) / 1e9
+
+
 def effective_drop(meta: TrialMeta, label: TrialLabel | None) -> tuple[int | None, str]:
     """The drop stamp and where it came from: a label's drop (ns, or seconds from the start) overrides the detected one."""
     if label is not None and label.drop_ns is not None:
         return int(label.drop_ns), label.source or "manual"
     if label is not None and label.drop_s is not None:
-        return meta.start_ns + int(round(label.drop_s * 1e9)), label.source or "manual"
+        return stamp_at(meta.start_ns, label.drop_s), label.source or "manual"
     return meta.drop_ns, meta.drop_source
 
 

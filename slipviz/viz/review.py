@@ -31,7 +31,7 @@ from typing import Callable, Iterable, Iterator, Protocol, Sequence, TextIO
 import rerun as rr
 
 from slipviz.errors import SlipvizError
-from slipviz.recordings.types import Recording, TrialMeta
+from slipviz.recordings.types import Recording, TrialMeta, stamp_at
 from slipviz.viz import entities as E
 from slipviz.viz.log import TrialClock, log_recording
 from slipviz.viz.sidecar import LaneLabel, label_event, lane_points, log_events, log_label_lanes
@@ -305,7 +305,7 @@ class PromptCursor:
             raise ReviewError(f"trial {trial.trial_id}: {text!r} is not a number; type seconds from the start, e.g. 5.23") from None
         if not math.isfinite(seconds):
             raise ReviewError(f"trial {trial.trial_id}: {text!r} is not a time; type seconds from the start, e.g. 5.23")
-        return int(trial.meta.start_ns + round(seconds * 1e9))
+        return stamp_at(trial.meta.start_ns, seconds)
 
     def update_lanes(self, trial: ReviewTrial, lanes: LaneLabel, who: str) -> None:
         pass
@@ -383,6 +383,7 @@ def review(
     audio: bool = True,
     say: Callable[[str], None] = print,
     open_recording: Callable[[Path], Recording] | None = None,
+    profile=None,
 ) -> ReviewResult:
     """Review the trials under `paths` one by one, writing labels to `store` (a LabelStore or its path).
 
@@ -397,7 +398,7 @@ def review(
     found = find_recordings(paths)
     if not found:
         raise ReviewError(f"no recording found under {', '.join(str(p) for p in paths)}; pass bags or trial folders")
-    opener = open_recording or default_open
+    opener = open_recording or ((lambda path: default_open(path, profile)) if profile is not None else default_open)
     detectors = load_detectors(models)
     keys = as_key_source(key_source)
     trials = [ReviewTrial(Path(p)) for p in found]

@@ -28,7 +28,7 @@ import pyarrow as pa
 import rerun as rr
 
 from slipviz.errors import SlipvizError
-from slipviz.recordings.types import TrialLabel
+from slipviz.recordings.types import TrialLabel, stamp_at
 from slipviz.viz import entities as E
 from slipviz.viz.log import ABNORMAL_WINDOW_NS, STATE_COLORS, TICK_NS, TrialClock
 from slipviz.viz.rrdfile import saved_stream
@@ -60,7 +60,7 @@ class LaneLabel:
         if label is not None and label.drop_ns is not None:
             drop, source = int(label.drop_ns), label.source or "manual"
         elif label is not None and label.drop_s is not None:
-            drop, source = int(start_ns + round(label.drop_s * 1e9)), label.source or "manual"
+            drop, source = stamp_at(start_ns, label.drop_s), label.source or "manual"
         else:
             drop, source = detected_ns, detected_source
         excluded = bool(label is not None and label.excluded)

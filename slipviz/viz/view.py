@@ -23,6 +23,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from slipviz.errors import RecordingError, SlipvizError, warn
+from slipviz.recordings.profile import HSR, TopicProfile
 from slipviz.recordings.types import Recording, TrialLabel, effective_drop
 from slipviz.viz import entities as E
 from slipviz.viz.rrdfile import APPLICATION_ID, commit, new_stream, release_streams, saved_stream, temp_beside
@@ -192,6 +193,7 @@ class ViewPlan:
     detectors: list[NamedDetector]
     records: dict
     output: RerunOutput
+    profile: TopicProfile = HSR
 
 
 def plan_view(
@@ -203,6 +205,7 @@ def plan_view(
     spawn: bool = False,
     serve_web: bool = False,
     connect: str | None = None,
+    profile: TopicProfile = HSR,
 ) -> ViewPlan:
     """Everything that can fail before logging starts, so bad input fails fast with one line."""
     from slipviz.recordings.source import find_recordings
@@ -215,7 +218,7 @@ def plan_view(
     if missing:
         raise RecordingError(missing[0], "path does not exist", "check the path")
     output = RerunOutput.choose(save=save, spawn=spawn, serve_web=serve_web, connect=connect, trials=len(found))
-    return ViewPlan(found, load_detectors(models), load_labels(labels), output)
+    return ViewPlan(found, load_detectors(models), load_labels(labels), output, profile)
 
 
 def view(
@@ -227,6 +230,7 @@ def view(
     spawn: bool = False,
     serve_web: bool = False,
     connect: str | None = None,
+    profile: TopicProfile = HSR,
     compare: bool = False,
     images: bool = True,
     audio: bool = True,
@@ -234,7 +238,8 @@ def view(
     open_recording: Callable[[Path], Recording] | None = None,
 ) -> ViewResult:
     """Log every trial under `paths` (folders expand) to the chosen sink; see the module doc."""
-    plan = plan_view(paths, models, labels=labels, save=save, spawn=spawn, serve_web=serve_web, connect=connect)
+    plan = plan_view(paths, models, labels=labels, save=save, spawn=spawn, serve_web=serve_web, connect=connect,
+                     profile=profile)
     return run_view(plan, compare=compare, images=images, audio=audio, progress=progress, open_recording=open_recording)
 
 
@@ -250,7 +255,7 @@ def run_view(
     """Log a planned view: one recording stream per trial, flushed and closed as it is done."""
     from slipviz.recordings.source import open_recording as default_open
 
-    opener = open_recording or default_open
+    opener = open_recording or (lambda path: default_open(path, plan.profile))
     found, detectors, records, output = plan.found, plan.detectors, plan.records, plan.output
     result = ViewResult()
     timeline = E.DROP_TIME if compare else E.ROS_TIME
