@@ -9,25 +9,13 @@ from typing import Annotated, Optional
 
 import typer
 
-from slipviz.cli.app import app, out
+from slipviz.cli.app import app, out, progress_bar
 
 def _names(values: Optional[list[str]]) -> list[str] | None:
     """Accept `--objects a,b` as well as `--objects a --objects b`."""
     if not values:
         return None
     return [name.strip() for value in values for name in value.split(",") if name.strip()]
-
-
-def _resolution(text: str) -> tuple[int, int]:
-    from slipviz.recordings.synth.generate import SynthError
-
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise SynthError(f"--resolution {text!r} is not WxH; give e.g. 160x120") from None
-    if not (16 <= w <= 4096 and 16 <= h <= 4096):
-        raise SynthError(f"--resolution {text} is out of range; use 16..4096 pixels per side")
-    return w, h
 
 
 @app.command()
@@ -57,58 +45,20 @@ def synth(
     Every trial carries the wrist wrench, joint states, gripper command, microphone,
     hand camera and head RGB-D, plus a trial-info JSON with the ground truth.
     """
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from slipviz.recordings.synth.request import SynthRequest, synthesize
 
-    from slipviz.recordings.synth.generate import DEMO_FORMAT, FORMATS, SynthError, demo_plan, generate_set, plan_trials
-    from slipviz.recordings.synth.params import SynthParams
-    from slipviz.recordings.types import CONDITIONS, OBJECTS, PATTERNS
-
-    if fmt not in FORMATS:
-        raise SynthError(f"unknown --format {fmt!r}; use one of {', '.join(FORMATS)}")
-    if audio_coding not in ("wave", "mp3"):
-        raise SynthError(f"unknown --audio-coding {audio_coding!r}; use wave or mp3")
-    if not 1.5 <= duration <= 60:
-        raise SynthError(f"--duration {duration} is out of range; use 1.5..60 s")
-    head_rate = camera_rate if head_rate is None else head_rate
-    if not (1 <= camera_rate <= 60 and 1 <= head_rate <= 60):
-        raise SynthError(f"--camera-rate {camera_rate} / --head-rate {head_rate} is out of range; use 1..60 Hz")
-    if audio_rate not in (8000, 16000, 22050, 32000, 44100, 48000) or not 1 <= audio_channels <= 2:
-        raise SynthError("--audio-rate must be one of 8000, 16000, 22050, 32000, 44100, 48000 and --audio-channels 1 or 2")
-    width, height = _resolution(resolution)
-    params = SynthParams(
-        duration_s=duration,
-        width=width,
-        height=height,
-        hand_rate_hz=camera_rate,
-        head_rate_hz=head_rate,
-        compressed=compressed,
-        jpeg_quality=max(10, min(100, jpeg_quality)),
-        audio_rate=audio_rate,
-        audio_channels=audio_channels,
-        audio_coding=audio_coding,
+    request = SynthRequest(
+        trials=trials, objects=_names(objects), patterns=_names(patterns), conditions=_names(conditions), format=fmt,
+        seed=seed, resolution=resolution, failed_fraction=failed_fraction, compressed=compressed, duration_s=duration,
+        camera_rate_hz=camera_rate, head_rate_hz=head_rate, audio_rate=audio_rate, audio_channels=audio_channels,
+        audio_coding=audio_coding, jpeg_quality=jpeg_quality, demo=demo,
     )
-    if demo:
-        specs, fmt = demo_plan(), DEMO_FORMAT
-    else:
-        specs = plan_trials(
-            trials,
-            _names(objects) or tuple(OBJECTS),
-            _names(patterns) or PATTERNS,
-            _names(conditions) or CONDITIONS,
-            seed=seed,
-            failed_fraction=failed_fraction,
-            params=params,
-        )
+    request.plan()  # every option checked before the bar appears
     command = "slipviz synth " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["synth"] else ""
-    with Progress(
-        TextColumn("[bold]synth[/]"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), TextColumn("{task.description}"),
-        console=out, transient=False,
-    ) as progress:
-        task = progress.add_task("", total=len(specs))
-        manifest = generate_set(
-            out_dir, specs, fmt, workers=workers or None,
-            on_trial=lambda r: progress.update(task, advance=1, description=r.trial_id), command=command,
-        )
+    with progress_bar("synth") as step:
+        manifest = synthesize(out_dir, request, workers=workers or None, command=command,
+                              on_trial=lambda result, total: step(result.trial_id, total))
+    fmt = manifest.get("format", fmt)
     failed = sum(1 for t in manifest["trials"] if t["truth"]["failed"])
     out.print(
         f"{len(manifest['trials'])} trials ({failed} failed) in {out_dir} as {fmt}, "

@@ -1,0 +1,49 @@
+"""Every command is a Python call: the library functions behind synth, dataset build, ablate, evaluate and replay."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from slipviz.evaluation.experiment import TrainConfig, ablate_to, ablation_plan
+from slipviz.evaluation.report import evaluate_results
+from slipviz.features.dataset import FeatureTable, build_dataset
+from slipviz.recordings.synth.request import SynthRequest, synthesize
+
+
+def test_synth_dataset_ablate_evaluate_through_the_api(tmp_path, tiny_bags):
+    # one worker: a fork pool inside a process that already runs torch threads can deadlock
+    manifest = synthesize(tmp_path / "bags", SynthRequest(trials=2, objects=["book"], resolution="32x24", duration_s=2.0), workers=1)
+    assert len(manifest["trials"]) == 2 and json.loads((tmp_path / "bags" / "manifest.json").read_text())
+    steps = []
+    table = build_dataset(tiny_bags, cache_dir=tmp_path / "cache", on_progress=lambda name, total: steps.append(total))
+    assert steps == [len(tiny_bags)] * len(tiny_bags) and len(table.trials()) >= 10
+    table.save(tmp_path / "ds.npz")
+    assert FeatureTable.load(tmp_path / "ds.npz").modalities == table.modalities
+    sets, conds, protos = ablation_plan(table, None, ["all"], ["paper"])
+    assert sets == ["multimodal", "force-torque", "RGB", "depth", "microphone"]
+    results = ablate_to(tmp_path / "abl", table, TrainConfig(max_epochs=1, patience=1), sensor_sets=["multimodal", "force-torque"],
+                        conditions=["all"], protocols=["paper"])
+    assert len(results) == 2 and len(list((tmp_path / "abl").glob("*.npz"))) == 2
+    loaded, paths = evaluate_results([tmp_path / "abl"], tmp_path / "report")
+    assert len(loaded) == 2 and "quantile 0.9 of validation nap" in paths["md"].read_text()
+
+
+def test_ablation_on_an_ft_and_mic_table_runs_the_sets_it_allows(tiny_table):
+    table = tiny_table.with_modalities(("ft", "mic"))
+    sets, _, _ = ablation_plan(table)
+    assert sets == ["force-torque", "microphone"]
+
+
+def test_replay_summary(tiny_bags):
+    from slipviz.features.dataset import assemble, load_trials
+    from slipviz.model.pipeline import SlipDetector
+    from slipviz.online.replay import replay, replay_summary, verdict
+
+    table = assemble(load_trials(tiny_bags[:3]))
+    model = SlipDetector(bottleneck=8, max_epochs=1, patience=1).fit(table.features, table.features)
+    results = replay(tiny_bags[:2], model, speed=None)
+    summary = replay_summary(results)
+    assert summary["trials"] <= 2 and summary["latency"]["count"] == sum(len(r.ticks) for r in results)
+    assert np.isfinite(summary["normal_min"]) and all(isinstance(verdict(r), str) for r in results)
