@@ -35,3 +35,20 @@ def tiny_table(tiny_trials):
     from slipviz.features.dataset import assemble
 
     return assemble(tiny_trials)
+
+
+def write_bags(out: Path, n: int, objects: list[str], seed: int) -> list[Path]:
+    """n short real ROS 2 MCAP trials of the given objects (TINY_PARAMS)."""
+    specs = plan_trials(n, objects=objects, seed=seed, params=TINY_PARAMS)
+    return [out / write_trial(spec, out, "ros2-mcap").path for spec in specs]
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Batch-of-1 scoring on a shared 2-core machine: extra torch threads only spin (30x slower under load)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

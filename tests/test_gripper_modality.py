@@ -19,28 +19,15 @@ from slipviz.features.modalities import MODALITIES, PAPER_MODALITIES, default_da
 from slipviz.model.contract import load_model
 from slipviz.model.pipeline import SlipDetector
 from slipviz.online import replay_recording
-from slipviz.recordings.synth.generate import plan_trials, write_trial
-from slipviz.recordings.synth.params import SynthParams
+from conftest import write_bags
 
-PARAMS = SynthParams(width=64, height=48, duration_s=2.5, hand_rate_hz=15.0, head_rate_hz=10.0)
 WITH_GRIPPER = (*PAPER_MODALITIES, "gripper")
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
 def bags(tmp_path_factory) -> list[Path]:
-    out = tmp_path_factory.mktemp("gripper_bags")
-    specs = plan_trials(6, objects=["book", "metal_cup"], seed=11, params=PARAMS)
-    return [out / write_trial(spec, out, "ros2-mcap").path for spec in specs]
+    return write_bags(tmp_path_factory.mktemp("gripper_bags"), 6, ["book", "metal_cup"], seed=11)
 
 
 @pytest.fixture(scope="module")

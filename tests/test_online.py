@@ -16,27 +16,18 @@ from slipviz.recordings import decoders as dec
 from slipviz.recordings.bag import BagRecording
 from slipviz.recordings.synth.generate import plan_trials, write_trial
 from slipviz.recordings.synth.params import SynthParams
+from conftest import write_bags
 
 #: 64x48 cameras, 2.5 s: about 24 ticks a trial
 PARAMS = SynthParams(width=64, height=48, duration_s=2.5, hand_rate_hz=15.0, head_rate_hz=10.0)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Batch-of-1 scoring on a shared 2-core machine: extra torch threads only spin (30x slower under load)."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
 def bags(tmp_path_factory) -> list[Path]:
-    out = tmp_path_factory.mktemp("online_bags")
-    specs = plan_trials(3, objects=["book", "metal_cup"], seed=3, params=PARAMS)
-    return [out / write_trial(spec, out, "ros2-mcap").path for spec in specs]
+    return write_bags(tmp_path_factory.mktemp("online_bags"), 3, ["book", "metal_cup"], seed=3)
 
 
 @pytest.fixture(scope="module")
