@@ -15,18 +15,38 @@ from slipviz.errors import RecordingWarning, SlipvizError
 
 app = typer.Typer(
     name="slipviz",
-    help="Object-slip detection workbench: recordings, detector, Rerun review, labels.",
+    help="Object-slip detection workbench: recordings, detector, Rerun review, labels.\n\n"
+    "A day's work: synth (or your bags) -> inspect -> dataset build -> train -> evaluate -> view -> "
+    "label -> threshold -> replay. `slipviz demo` runs the main job on the committed recordings.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
 )
 err = Console(stderr=True, highlight=False)
 out = Console(highlight=False)
 
 
+def _version(value: bool) -> None:
+    if value:
+        from slipviz import __version__
+
+        out.print(f"slipviz {__version__}", markup=False)
+        raise typer.Exit()
+
+
 @app.callback()
-def _root() -> None:
-    """Object-slip detection workbench: recordings, detector, Rerun review, labels."""
+def _root(
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the slipviz version and exit.")
+    ] = False,
+) -> None:
+    """Object-slip detection workbench: recordings, detector, Rerun review, labels.
+
+    A day's work: slipviz synth (or your bags) -> inspect -> dataset build -> train ->
+    evaluate -> view -> label -> threshold -> replay. `slipviz demo` runs the main job
+    on the committed recordings.
+    """
     # a callback keeps `slipviz <command>` a command group even while only one command is registered
 
 

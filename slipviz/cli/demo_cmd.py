@@ -11,7 +11,7 @@ import typer
 from slipviz.cli.app import app, err, out
 
 
-@app.command()
+@app.command(rich_help_panel="Start here")
 def demo(
     recordings: Annotated[Optional[Path], typer.Option(help="Recordings to run on; default: the committed recordings/demo.")] = None,
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Where demo.rrd is written.")] = Path("out"),

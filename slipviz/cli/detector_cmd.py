@@ -12,7 +12,7 @@ from slipviz.errors import SlipvizError
 from slipviz.model.defaults import NAP_DEFAULTS
 
 dataset_app = typer.Typer(help="Feature datasets built from recordings (cached).", no_args_is_help=True)
-app.add_typer(dataset_app, name="dataset")
+app.add_typer(dataset_app, name="dataset", rich_help_panel="2. Detector")
 
 DEFAULT_CACHE = Path(".slipviz/cache")
 
@@ -93,7 +93,7 @@ def _check_protocols(protocols) -> None:
         raise SlipvizError(f"unknown split protocol {bad[0]!r}; use one of {', '.join(PROTOCOLS)}")
 
 
-@app.command()
+@app.command(rich_help_panel="2. Detector")
 def train(
     dataset: Annotated[Path, typer.Argument(help="Dataset built with `slipviz dataset build`.")],
     model_out: Annotated[Path, typer.Option("--out", "-o", help="Model file to write.")] = Path("model.slipviz"),
@@ -121,7 +121,7 @@ def train(
         save_result(result, result_out)
 
 
-@app.command()
+@app.command(rich_help_panel="2. Detector")
 def score(
     model: Annotated[Path, typer.Argument(help="Model file.")],
     dataset: Annotated[Path, typer.Argument(help="Dataset (.npz) to score.")],
@@ -137,7 +137,7 @@ def score(
     out.print(f"{out_path}: {len(frame['nap'])} frames, {int(frame['alarm'].sum())} over the threshold")
 
 
-@app.command()
+@app.command(rich_help_panel="2. Detector")
 def ablate(
     dataset: Annotated[Path, typer.Argument(help="Dataset (.npz); every sensor set its modalities allow is trained.")],
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Folder for one result file per model.")] = Path("out/ablation"),
@@ -161,7 +161,7 @@ def ablate(
     out.print(f"{len(results)} results in {out_dir}; `slipviz evaluate {out_dir}` writes the report")
 
 
-@app.command()
+@app.command(rich_help_panel="2. Detector")
 def evaluate(
     results: Annotated[list[Path], typer.Argument(help="Result files (.npz) or folders of them (from ablate / train --result).")],
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Report folder.")] = Path("out/report"),

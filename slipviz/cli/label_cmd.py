@@ -19,7 +19,7 @@ label_app = typer.Typer(
     help="Engineers' drop times and exclusions: a TOML store with a journal (undo, history, recover).",
     no_args_is_help=True,
 )
-app.add_typer(label_app, name="label")
+app.add_typer(label_app, name="label", rich_help_panel="3. Review and labels")
 
 StoreOption = Annotated[
     Path,

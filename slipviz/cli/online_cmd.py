@@ -36,7 +36,7 @@ def _ms(value: float) -> str:
     return "-" if math.isnan(value) else f"{value:.2f}"
 
 
-@app.command("replay")
+@app.command("replay", rich_help_panel="4. On the robot")
 def replay_command(
     paths: Annotated[list[Path], typer.Argument(help="Bags (ROS 1 .bag, ROS 2 folders / .mcap / .db3) or folders of them.")],
     model: Annotated[Path, typer.Option("--model", "-m", help="Trained detector file (from `slipviz train` or `slipviz demo`).")],

@@ -18,7 +18,7 @@ def _names(values: Optional[list[str]]) -> list[str] | None:
     return [name.strip() for value in values for name in value.split(",") if name.strip()]
 
 
-@app.command()
+@app.command(rich_help_panel="1. Recordings")
 def synth(
     out_dir: Annotated[Path, typer.Argument(help="Folder for the generated bags and manifest.json (created when missing).")],
     trials: Annotated[int, typer.Option("--trials", "-n", help="Number of trials, spread evenly over objects x patterns x conditions.")] = 24,

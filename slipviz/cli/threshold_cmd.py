@@ -21,7 +21,7 @@ def _g(value: float) -> str:
     return "-" if not math.isfinite(value) else f"{value:.5g}"
 
 
-@app.command("threshold")
+@app.command("threshold", rich_help_panel="2. Detector")
 def threshold_command(
     model: Annotated[Path, typer.Argument(help="Trained model file.")],
     dataset: Annotated[Path, typer.Option("--dataset", "-d", help="Dataset (.npz) the model was trained on.")],

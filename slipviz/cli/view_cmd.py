@@ -11,7 +11,7 @@ import typer
 from slipviz.cli.app import ProfileOption, app, err, out, progress_bar, topic_profile
 
 
-@app.command("view")
+@app.command("view", rich_help_panel="3. Review and labels")
 def view_command(
     paths: Annotated[list[Path], typer.Argument(help="Recordings: bags, ROS 2 bag folders, trial folders, or folders of them.")],
     model: Annotated[
