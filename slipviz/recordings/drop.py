@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slipviz.recordings.types import GRAMS_PER_NEWTON
+from slipviz.recordings.types import grams_force
 
 #: how far (rad) above the closed position counts as "opening"
 OPEN_MARGIN_RAD = 0.2
@@ -88,7 +88,7 @@ def force_step(stamps_ns: np.ndarray, force: np.ndarray) -> tuple[int, float, fl
     """
     if len(stamps_ns) < 10:
         return None
-    grams = np.asarray(force, dtype=np.float64)[:, :3] * GRAMS_PER_NEWTON
+    grams = grams_force(np.asarray(force, dtype=np.float64)[:, :3])
     t = (np.asarray(stamps_ns, np.int64) - int(stamps_ns[0])) / 1e9
     if t[-1] < BEFORE_S + SETTLE_S + AFTER_S:
         return None

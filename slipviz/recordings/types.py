@@ -84,8 +84,9 @@ class WrenchSeries:
         return weight_grams(self.values[:, :3], self.values[0, :3])
 
 
-#: grams-force per newton (standard gravity as the authors took it)
-GRAMS_PER_NEWTON = 1000.0 / 9.81
+def grams_force(newtons):
+    """Newtons -> grams-force, with standard gravity as the authors took it (x * 1000 / 9.81, in that order)."""
+    return np.asarray(newtons) * 1000.0 / 9.81
 
 
 def weight_grams(force: np.ndarray, force0: np.ndarray) -> np.ndarray:
@@ -94,7 +95,7 @@ def weight_grams(force: np.ndarray, force0: np.ndarray) -> np.ndarray:
     It is the *change* of load on the wrist, not the held weight: it rises when
     the object falls. The one copy of the formula (offline, online, viewer, generator).
     """
-    return np.linalg.norm(np.asarray(force) - force0, axis=-1) * GRAMS_PER_NEWTON
+    return grams_force(np.linalg.norm(np.asarray(force) - force0, axis=-1))
 
 
 @dataclass(frozen=True)
