@@ -138,3 +138,19 @@ def test_threshold_cli_table_plot_apply(trained, tmp_path, capsys):
         code = run(argv)
         errors = capsys.readouterr().err.strip().splitlines()
         assert code == 2 and len(errors) == 1 and errors[0].startswith("error:") and needle in errors[0], (argv, errors)
+
+
+def test_apply_with_another_datasets_split_is_refused_unless_forced(trained, tmp_path, capsys):
+    table, detector, root = trained
+    model = tmp_path / "model.slipviz"
+    model.write_bytes((root / "model.slipviz").read_bytes())
+    other = make_table(n_trials=12, seed=9)  # another dataset: its split has other validation rows
+    other.save(tmp_path / "other.npz")
+    argv = ["threshold", str(model), "--dataset", str(tmp_path / "other.npz"), "--quantile", "0.5", "--apply"]
+    before = model.read_bytes()
+    assert run(argv) == 2
+    errors = [line for line in capsys.readouterr().err.strip().splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "not applied" in errors[0] and "--force" in errors[0]
+    assert model.read_bytes() == before  # nothing written
+    assert run(argv + ["--force"]) == 0
+    assert len(SlipDetector.load(model).threshold_history_) == 2

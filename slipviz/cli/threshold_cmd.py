@@ -29,6 +29,7 @@ def threshold_command(
     fpr: Annotated[Optional[float], typer.Option("--fpr", help="Threshold giving this frame false-positive rate on validation normal rows.")] = None,
     best_f1_on: Annotated[Optional[str], typer.Option("--best-f1-on", help="'validation': the threshold with the best frame F1 on the validation rows.")] = None,
     apply: Annotated[bool, typer.Option("--apply", help="Save the chosen threshold in the model (the old one stays in its history).")] = False,
+    force: Annotated[bool, typer.Option("--force", help="With --apply: save even when the dataset's split is not the model's.")] = False,
     plot: Annotated[Optional[Path], typer.Option("--plot", help="Write a PNG: precision/recall/F1 and false alarms per minute vs threshold.")] = None,
     protocol: Annotated[Optional[str], typer.Option("--protocol", help="Split the model was trained with: trial (default) or paper.")] = None,
     seed: Annotated[Optional[int], typer.Option("--seed", help="Split seed (default: the model's seed).")] = None,
@@ -74,7 +75,7 @@ def threshold_command(
     if plot is not None:
         out.print(f"wrote {write_plot(result, plot)}", markup=False, soft_wrap=True)
     if apply:
-        apply_threshold(detector, result, model)
+        apply_threshold(detector, result, model, force=force)
         out.print(f"{model}: threshold {_g(result.chosen.threshold)} saved (was {_g(result.current.threshold)}; "
                   f"{len(detector.threshold_history_)} entries in its history)", markup=False, soft_wrap=True)
     else:

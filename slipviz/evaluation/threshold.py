@@ -86,6 +86,7 @@ class ThresholdAnalysis:
     test_current: Candidate | None = None
     test_rows: Rows | None = None
     warnings: list[str] = field(default_factory=list)
+    split_matches: bool = True  # the rebuilt split has as many validation rows as the model was validated on
 
     @property
     def source(self) -> str:
@@ -227,6 +228,7 @@ def analyse(
         if len(table) == 0:
             raise ThresholdError(f"no rows of condition {condition!r} in this dataset")
     split, warnings = model_split(table, detector, protocol, seed)
+    split_matches = not warnings
     sub = table.with_modalities(detector.modalities)
     tuning_mask, test_mask = tuning_and_test_masks(sub, split)
     if not tuning_mask.any() or not split.val.any():
@@ -266,6 +268,7 @@ def analyse(
         method=method, split=f"{split.protocol} split, seed {split.seed}",
         current=at(current, "current"), chosen=at(value, "chosen"),
         candidates=candidates, curve=curve, tuning=_rows("validation", tuning, description), warnings=warnings,
+        split_matches=split_matches,
     )
     if test_mask.any():
         test = scored.select(test_mask)
@@ -275,8 +278,18 @@ def analyse(
     return analysis
 
 
-def apply(detector, analysis: ThresholdAnalysis, model_path: Path | str) -> None:
-    """Set the chosen threshold (the previous one stays in threshold_history_) and save the model atomically."""
+def apply(detector, analysis: ThresholdAnalysis, model_path: Path | str, force: bool = False) -> None:
+    """Set the chosen threshold (the previous one stays in threshold_history_) and save the model atomically.
+
+    Refused (ThresholdError, nothing written) when the dataset's split is not
+    the model's: a threshold tuned on other rows would be off by orders of
+    magnitude. `force` applies it anyway.
+    """
+    if not analysis.split_matches and not force:
+        raise ThresholdError(
+            f"{model_path}: not applied: this dataset's split is not the one the model was validated on "
+            "(see the warning above); pass the model's own dataset, --protocol / --seed / --condition, or --force"
+        )
     detector.set_threshold(analysis.chosen.threshold, source=analysis.source)
     detector.save(model_path)
 
