@@ -34,7 +34,9 @@ def test_train_score_and_errors(built, capsys):
     assert "force-torque" not in text and "ft+mic" in text and "AUROC" in text
     assert run(["score", str(model), str(work / "ds.npz"), "-o", str(work / "s.csv")]) == 0
     rows = list(csv.DictReader(open(work / "s.csv")))
-    assert {"trial_id", "nap", "sap", "recon", "threshold", "alarm", "label"} <= set(rows[0])
+    assert {"trial_id", "split", "nap", "sap", "recon", "threshold", "alarm", "label"} <= set(rows[0])
+    splits = {r["split"] for r in rows}
+    assert {"train", "test"} <= splits <= {"train", "validation", "test", "unused"}
     assert run(["score", str(model), str(work / "ds.npz"), "-o", str(work / "s.parquet")]) == 0
     assert pq.read_table(work / "s.parquet").num_rows == len(rows)
     capsys.readouterr()

@@ -125,7 +125,7 @@ def train(
 def score(
     model: Annotated[Path, typer.Argument(help="Model file.")],
     dataset: Annotated[Path, typer.Argument(help="Dataset (.npz) to score.")],
-    out_path: Annotated[Path, typer.Option("--out", "-o", help="Per-frame scores, .csv or .parquet.")] = Path("scores.csv"),
+    out_path: Annotated[Path, typer.Option("--out", "-o", help="Per-frame scores, .csv or .parquet; a split column says which rows the model trained on (train), tuned on (validation), never saw (test) or left out (unused: slip rows of training trials).")] = Path("scores.csv"),
 ) -> None:
     """Score every frame of a dataset: NAP, SAP, reconstruction error and the alarm."""
     from slipviz.evaluation.scores import score_table, write_scores

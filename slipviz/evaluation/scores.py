@@ -12,12 +12,41 @@ from slipviz.atomic import atomic_write_bytes
 from slipviz.features.dataset import FeatureTable
 
 
+def split_column(detector, table: FeatureTable) -> np.ndarray:
+    """Which split each row was in when the model was trained: train / validation / test.
+
+    The split is rebuilt from the model's training context (protocol, seed,
+    condition). Rows of other conditions are "other"; "unknown" everywhere when
+    the rebuilt split does not match the model (another dataset) or the model
+    has no context.
+    """
+    from slipviz.evaluation.threshold import model_split
+
+    column = np.full(len(table), "unknown", dtype=object)
+    context = getattr(detector, "training_context_", {}) or {}
+    if not context:
+        return column.astype(str)
+    condition = context.get("condition")
+    rows = np.ones(len(table), bool) if condition in (None, "all") else table.condition == condition
+    if not rows.any():
+        return column.astype(str)
+    split, notes = model_split(table.select(rows), detector)
+    if notes:
+        return column.astype(str)
+    part = np.full(int(rows.sum()), "unused", dtype=object)  # the paper split leaves no normal row unused; trial splits neither
+    part[split.train], part[split.val], part[split.test] = "train", "validation", "test"
+    column[:] = "other"
+    column[rows] = part
+    return column.astype(str)
+
+
 def score_table(detector, table: FeatureTable) -> dict[str, np.ndarray]:
-    """Columns: trial, stamp, times, label, NAP / SAP / reconstruction scores, alarm."""
+    """Columns: trial, split, stamp, times, label, NAP / SAP / reconstruction scores, alarm."""
     sub = table.with_modalities(detector.modalities)
     nap = detector.score_samples(sub.features)
     return {
         "trial_id": sub.trial_id,
+        "split": split_column(detector, sub),
         "stamp_ns": sub.stamp_ns,
         "t_s": sub.t_s,
         "t_drop_s": sub.t_drop_s,
