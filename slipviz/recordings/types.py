@@ -95,7 +95,9 @@ def weight_grams(force: np.ndarray, force0: np.ndarray) -> np.ndarray:
     It is the *change* of load on the wrist, not the held weight: it rises when
     the object falls. The one copy of the formula (offline, online, viewer, generator).
     """
-    return grams_force(np.linalg.norm(np.asarray(force) - force0, axis=-1))
+    delta = np.asarray(force) - force0
+    # one reading: the plain vector norm (a BLAS dot), rounded as the online path always computed it
+    return grams_force(np.linalg.norm(delta) if delta.ndim == 1 else np.linalg.norm(delta, axis=1))
 
 
 @dataclass(frozen=True)
