@@ -95,10 +95,21 @@ def test_images_each_at_their_own_stamps_jpeg_passed_through(saved):
     recording, path, _, _ = saved
     hand = chunks(path, E.HAND_CAMERA)
     frames = list(recording.images("hand_rgb"))
-    assert hand.num_rows == len(frames) == 20
-    np.testing.assert_array_equal(np.sort(ros_ns(hand)), recording.stamps("hand_rgb"))
-    blobs = [bytes(np.asarray(b, np.uint8)) for b in hand.column("EncodedImage:blob").to_pylist()]
-    assert set(blobs) == {f.jpeg for f in frames}  # the bag's JPEG bytes, not re-encoded
+    drop = recording.meta.drop_ns
+    before, after = [f for f in frames if f.stamp_ns < drop], [f for f in frames if f.stamp_ns >= drop]
+    assert len(frames) == 20 and before and after
+    column = lambda name: hand.column(name).to_pylist() if name in hand.column_names else [None] * hand.num_rows  # noqa: E731
+    blobs, pixels, stamps = column("EncodedImage:blob"), column("Image:buffer"), ros_ns(hand)
+    # from the drop on the bag's JPEG bytes pass through, not re-encoded
+    jpeg_rows = [i for i, b in enumerate(blobs) if b]
+    assert {bytes(np.asarray(blobs[i][0] if isinstance(blobs[i][0], list) else blobs[i], np.uint8)) for i in jpeg_rows} == {f.jpeg for f in after}
+    # before it (negative drop_time, where Rerun 0.41 shows no JPEG) the decoded pixels
+    pixel_rows = [i for i, b in enumerate(pixels) if b]
+    assert sorted(stamps[pixel_rows]) == [f.stamp_ns for f in before]
+    assert sorted(stamps[jpeg_rows]) == [f.stamp_ns for f in after]
+    # and the decoded pixels are cleared where the JPEGs take over (one empty Image row at the first JPEG)
+    cleared = [i for i, b in enumerate(pixels) if b == [] or (b is not None and len(b) == 0)]
+    assert [stamps[i] for i in cleared] == [after[0].stamp_ns]
     depth = chunks(path, E.HEAD_DEPTH)
     assert depth.num_rows == 20 and all(m == [1.0] for m in depth.column("DepthImage:meter").to_pylist())
     np.testing.assert_array_equal(np.sort(ros_ns(depth)), recording.stamps("head_depth"))

@@ -31,6 +31,7 @@ from slipviz.viz.log import (
     TrialClock,
     _log_labels,
     _log_styles,
+    passes_jpeg,
 )
 from slipviz.viz.rrdfile import commit, temp_beside
 from slipviz.viz.rrdfile import new_stream, release_streams
@@ -83,6 +84,7 @@ class LiveRerunSink:
         self._trials += 1
         self._clock = TrialClock(replay.drop_ns if replay.drop_ns is not None else meta.start_ns)
         self._force0 = None
+        self._decoded: set[str] = set()  # image roles whose frames before the drop were logged decoded
         self._stale = ()
         self._threshold = float(replay.threshold)
         parts = [meta.trial_id] + [p for p in (meta.object, meta.pattern, meta.condition) if p]
@@ -105,11 +107,16 @@ class LiveRerunSink:
             if not self.images:
                 return
             entity = E.IMAGE_ENTITIES[role]
-            if jpeg is not None:  # pass the JPEG through: by far the cheapest
+            if jpeg is not None and passes_jpeg(stamp_ns, clock):  # pass the JPEG through: by far the cheapest
+                if role in self._decoded:  # pixels were logged before the drop: clear them where the JPEGs take over
+                    self._decoded.discard(role)
+                    rec.log(entity, rr.Image.cleared())
                 rec.log(entity, rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
             elif is_depth_role(role):
                 rec.log(entity, rr.DepthImage(np.nan_to_num(np.asarray(data, np.float32), nan=0.0), meter=1.0))
             else:
+                if jpeg is not None:  # before the drop: decoded (Rerun shows no JPEG at negative drop_time)
+                    self._decoded.add(role)
                 rec.log(entity, rr.Image(data, color_model="RGB"))
         elif role == "wrench":
             values = np.asarray(data, np.float64)

@@ -166,11 +166,22 @@ def _log_styles(rec: rr.RecordingStream, scores: Sequence[ScoreTrack]) -> None:
                 rr.SeriesPoints(names=[f"{track.name} alarm"], colors=[ALARM_COLOR], markers=["cross"], marker_sizes=[6.0]), static=True)
 
 
-def _image_columns(frames: list) -> list[tuple[str, object]]:
-    """Column batches for frames of one kind: JPEG bytes pass through, raw pixels as Image/DepthImage."""
+def passes_jpeg(stamp_ns: int, clock: TrialClock) -> bool:
+    """Whether a JPEG frame can go to Rerun as it is.
+
+    Rerun 0.41 shows no EncodedImage (JPEG or PNG) at negative times of a
+    duration timeline, and drop_time is negative before the drop: frames before
+    the clock's reference are logged as decoded pixels instead (measured with the
+    headless viewer; tests/test_viewer_headless.py checks every camera panel).
+    """
+    return stamp_ns >= clock.reference_ns
+
+
+def _image_columns(frames: list, clock: TrialClock) -> list[tuple[str, object]]:
+    """Column batches for frames of one kind: JPEG bytes pass through (from the drop on), raw pixels as Image/DepthImage."""
     out = []
-    jpeg = [f for f in frames if f.jpeg is not None]
-    raw = [f for f in frames if f.jpeg is None]
+    jpeg = [f for f in frames if f.jpeg is not None and passes_jpeg(f.stamp_ns, clock)]
+    raw = [f for f in frames if not (f.jpeg is not None and passes_jpeg(f.stamp_ns, clock))]
     if jpeg:
         out.append(([f.stamp_ns for f in jpeg],
                     rr.EncodedImage.columns(blob=[f.jpeg for f in jpeg], media_type=["image/jpeg"] * len(jpeg))))
@@ -193,9 +204,19 @@ def _log_images(rec, recording: Recording, role: str, clock: TrialClock, summary
     entity = E.IMAGE_ENTITIES[role]
     pending: list = []
     count = 0
+    decoded_before = cleared = False  # JPEG frames before the drop were logged decoded / those pixels cleared
 
     def flush() -> None:
-        for stamps, columns in _image_columns(pending):
+        nonlocal decoded_before, cleared
+        decoded_before = decoded_before or any(f.jpeg is not None and not passes_jpeg(f.stamp_ns, clock) for f in pending)
+        first_jpeg = next((f for f in pending if f.jpeg is not None and passes_jpeg(f.stamp_ns, clock)), None)
+        if first_jpeg is not None and decoded_before and not cleared:
+            # where the JPEGs take over, else the last decoded frame stays drawn under them
+            clock.set(rec, first_jpeg.stamp_ns)
+            rec.log(entity, rr.Image.cleared())
+            rec.reset_time()
+            cleared = True
+        for stamps, columns in _image_columns(pending, clock):
             rec.send_columns(entity, indexes=clock.columns(np.asarray(stamps, np.int64)), columns=columns)
         pending.clear()
 

@@ -103,3 +103,42 @@ def snapshot(
         return Snapshot(png, views, current)
     finally:
         client.quit()
+
+
+def view_shots(
+    rrd_files: Sequence[Path | str],
+    views: Sequence[str],
+    times_s: Sequence[float],
+    *,
+    timeline: str = "drop_time",
+    port: int = 9878,
+    load_timeout_s: float = 60.0,
+    settle_s: float = 0.8,
+) -> dict[tuple[float, str], bytes]:
+    """PNG of each named view at each cursor time (duration seconds) in one fresh headless viewer."""
+    ok, why = vulkan_available()
+    if not ok:
+        raise ViewerUnavailable(why)
+    headless_env()
+    from rerun.experimental import ViewerClient
+
+    client = ViewerClient.spawn(headless=True, port=port, hide_welcome_screen=True)
+    try:
+        client.open([str(Path(p).resolve()) for p in rrd_files])
+        deadline = time.monotonic() + load_timeout_s
+        while client.get_state().loading and time.monotonic() < deadline:
+            time.sleep(0.2)
+        ids = {v.name: v.view_id for v in client.get_state().views}
+        missing = [name for name in views if name not in ids]
+        if missing:
+            raise ViewerUnavailable(f"the blueprint has no view named {missing[0]!r} (it has {', '.join(ids)})")
+        shots: dict[tuple[float, str], bytes] = {}
+        for at in times_s:
+            client.set_time(timeline, duration=at, play_state="paused")
+            time.sleep(settle_s)
+            client.take_screenshot()  # the first paint after a time change can lag one frame
+            for name in views:
+                shots[(at, name)] = client.take_screenshot(ids[name])
+        return shots
+    finally:
+        client.quit()
