@@ -25,6 +25,7 @@ from slipviz.evaluation.split import make_split
 from slipviz.features.dataset import FEATURES_VERSION, assemble, load_trials, recording_fingerprint
 from slipviz.features.modalities import PAPER_MODALITIES
 from slipviz.model.contract import load_model
+from slipviz.atomic import commit, temp_beside
 from slipviz.errors import SlipvizError
 from slipviz.recordings.source import find_recordings
 
@@ -77,14 +78,12 @@ def merge_rrd(files: list[Path], out: Path) -> Path:
     rerun_bin = shutil.which("rerun")
     if rerun_bin is None:
         raise SlipvizError("the `rerun` command is missing from this environment; reinstall rerun-sdk")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".rrd", dir=out.parent)
-    os.close(fd)
+    tmp = temp_beside(out)  # mode 0644 like every .rrd (mkstemp's 0600 kept others from reading out/demo.rrd)
     try:
-        done = subprocess.run([rerun_bin, "rrd", "merge", *map(str, files), "-o", tmp], capture_output=True, text=True)
+        done = subprocess.run([rerun_bin, "rrd", "merge", *map(str, files), "-o", str(tmp)], capture_output=True, text=True)
         if done.returncode != 0:
             raise SlipvizError(f"{out}: rerun rrd merge failed ({done.stderr.strip().splitlines()[-1:]})")
-        os.replace(tmp, out)
+        commit(tmp, out)
     finally:
         Path(tmp).unlink(missing_ok=True)
     return out
@@ -129,7 +128,9 @@ def run_demo(
     table = assemble(trials, labels, PAPER_MODALITIES)
     config = TrainConfig(seed=seed, max_epochs=epochs)
     split = make_split(table, "trial", seed)
-    model_path = work_dir / f"demo-model-{model_key(paths, labels_path, config)}.slipviz"
+    # named by what it is: the viewer's legend shows the file's stem
+    model_path = work_dir / f"demo-model-{model_key(paths, labels_path, config)}" / "multimodal.slipviz"
+    model_path.parent.mkdir(parents=True, exist_ok=True)
     cached = model_path.exists()
     if cached:
         detector = load_model(model_path)

@@ -24,7 +24,8 @@ app = typer.Typer(
     context_settings={"help_option_names": ["-h", "--help"]},
 )
 err = Console(stderr=True, highlight=False)
-out = Console(highlight=False)
+# piped or redirected: wide enough that topic names and tables are not wrapped at 80 columns
+out = Console(highlight=False, width=None if sys.stdout.isatty() else 200)
 
 
 def _version(value: bool) -> None:

@@ -42,7 +42,8 @@ def demo(
         f"recordings: {res.recordings} ({res.n_trials} trials used, {len(res.excluded)} excluded: "
         + ", ".join(f"{t} ({why})" for t, why in res.excluded.items()) + ")",
         f"model: {res.model_path} ({'reused' if res.model_cached else 'trained'}), threshold {r.threshold:.4g} "
-        f"({r.extra.get('threshold_source', 'unknown')}); split by trial: {res.split}",
+        f"({r.extra.get('threshold_source', 'unknown')}); split by trial: "
+        + ", ".join(f"{name} {part['rows']} rows ({part['abnormal']} slip)" for name, part in res.split.items()),
         f"test frames: AUROC {m['auroc']:.3f}  AUPRC(AP) {m['auprc_ap']:.3f}  F1 {m['f1']:.3f}  "
         f"precision {m['precision']:.3f}  recall {m['recall']:.3f}",
         f"test trials: {ev['detected']}/{ev['trials']} slips detected, median delay {ev['delay_median_s']:.2f} s, "

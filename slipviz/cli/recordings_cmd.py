@@ -28,7 +28,10 @@ def inspect(
     topic_profile = load_profile(profile)
     summaries: list[dict] = []
     failed = 0
-    for path in find_recordings(paths):
+    found = find_recordings(paths)
+    if not found:
+        raise SlipvizError(f"no recordings under {', '.join(map(str, paths))}; give bags, ROS 2 bag folders or the authors' trial folders")
+    for path in found:
         try:
             summary = inspect_recording(path, topic_profile)
         except SlipvizError as exc:

@@ -25,6 +25,8 @@ from slipviz.model.pipeline import SlipDetector
 
 
 _DEFAULTS = NAP_DEFAULTS  # written once, in model/defaults.py
+#: fewer test trials than this and the test metrics get a warning
+MIN_TEST_TRIALS = 5
 
 
 @dataclass
@@ -132,6 +134,10 @@ def run(
         if len(table) == 0:
             raise DatasetError(f"no rows of condition {condition!r} in this dataset")
     split = make_split(table, config.protocol, config.seed)
+    test_trials = len(set(table.trial_id[split.test].tolist()))
+    if test_trials < MIN_TEST_TRIALS:
+        warn("split", f"the test set holds {test_trials} trial(s) ({int(split.test.sum())} rows): its metrics are not reliable",
+             f"use at least {MIN_TEST_TRIALS * 5} recordings for figures you report")
     detector = fit_detector(table, split, config, modalities, verbose=verbose, condition=condition)
     result = score_rows(detector, table, split.test, condition, config.protocol)
     result.extra["split"] = split.describe(table.label)

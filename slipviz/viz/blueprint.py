@@ -59,7 +59,8 @@ def review_blueprint(
     plots = rrb.Vertical(
         series(E.FORCE, "force [N]"),
         series(E.TORQUE, "torque [N m]"),
-        rrb.Horizontal(series(E.WEIGHT, "weight [g]"), series(E.MIC_LEVEL, "mic level [dBFS]")),
+        rrb.Horizontal(series(E.WEIGHT, "load change |F-F0| [g] (rises when the object falls)"),
+                       series(E.MIC_LEVEL, "mic level [dBFS]")),
         series(E.GRIPPER, "gripper"),
         series(E.DETECTOR, "NAP score vs threshold"),
         rrb.StateTimelineView(origin=E.LABELS, name="labels", time_ranges=window),
@@ -81,7 +82,7 @@ def compare_blueprint() -> rrb.Blueprint:
     window = cursor_window((-3.0, 1.0))
     return rrb.Blueprint(
         rrb.Vertical(
-            rrb.TimeSeriesView(origin="/compare/weight", name="weight [g] by trial", time_ranges=window),
+            rrb.TimeSeriesView(origin="/compare/weight", name="load change |F-F0| [g] by trial", time_ranges=window),
             rrb.TimeSeriesView(origin="/compare/nap", name="NAP by trial", time_ranges=window),
             rrb.StateTimelineView(origin="/compare/labels", name="labels by trial", time_ranges=window),
         ),

@@ -38,7 +38,9 @@ STATE_COLORS: dict[str, int] = {
 FORCE_COLORS = np.array([0xE53935FF, 0x43A047FF, 0x1E88E5FF], np.uint32)  # uint32: a list of 3 ints reads as one RGB
 MODEL_COLORS = [0x8E24AAFF, 0xFB8C00FF, 0x00897BFF, 0x3949ABFF, 0xC0CA33FF, 0x6D4C41FF]
 ALARM_COLOR = 0xD50000FF
-THRESHOLD_COLOR = 0xB71C1CFF
+THRESHOLD_COLOR = 0x616161FF  # grey: red is the alarm's
+#: the authors' F/T scalar is the change of load on the wrist, |F - F0|: it rises when the object falls
+LOAD_CHANGE = "load change |F-F0| [g]"
 
 
 @dataclass(frozen=True)
@@ -151,7 +153,7 @@ def _log_styles(rec: rr.RecordingStream, scores: Sequence[ScoreTrack]) -> None:
     """Series names and colours, static once (they do not change over time)."""
     rec.log(E.FORCE, rr.SeriesLines(names=["fx [N]", "fy [N]", "fz [N]"], colors=FORCE_COLORS), static=True)
     rec.log(E.TORQUE, rr.SeriesLines(names=["tx [N m]", "ty [N m]", "tz [N m]"], colors=FORCE_COLORS), static=True)
-    rec.log(E.WEIGHT, rr.SeriesLines(names=["weight [g]"], colors=[0x6D4C41FF]), static=True)
+    rec.log(E.WEIGHT, rr.SeriesLines(names=[LOAD_CHANGE], colors=[0x6D4C41FF]), static=True)
     rec.log(E.GRIPPER_POSITION, rr.SeriesLines(names=["hand_motor_joint [rad]"], colors=[0x1E88E5FF]), static=True)
     rec.log(E.GRIPPER_EFFORT, rr.SeriesLines(names=["effort"], colors=[0x90A4AEFF]), static=True)
     rec.log(E.GRIPPER_COMMAND, rr.SeriesPoints(names=["command [rad]"], colors=[0xFB8C00FF], markers=["diamond"], marker_sizes=[5.0]), static=True)
@@ -161,7 +163,7 @@ def _log_styles(rec: rr.RecordingStream, scores: Sequence[ScoreTrack]) -> None:
         color = MODEL_COLORS[i % len(MODEL_COLORS)]
         rec.log(E.detector_entity(track.name, "nap"), rr.SeriesLines(names=[f"{track.name} NAP"], colors=[color]), static=True)
         rec.log(E.detector_entity(track.name, "threshold"),
-                rr.SeriesLines(names=[f"{track.name} threshold"], colors=[THRESHOLD_COLOR], widths=[1.0]), static=True)
+                rr.SeriesLines(names=[f"{track.name} threshold"], colors=[THRESHOLD_COLOR], widths=[2.0]), static=True)
         rec.log(E.detector_entity(track.name, "alarm"),
                 rr.SeriesPoints(names=[f"{track.name} alarm"], colors=[ALARM_COLOR], markers=["cross"], marker_sizes=[6.0]), static=True)
 
