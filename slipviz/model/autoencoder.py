@@ -4,6 +4,15 @@ Widths interpolate linearly from the input width to the bottleneck (truncated
 to integers): 1728-1402-1076-751-425-100 and the mirror. A hidden block is
 Linear -> LeakyReLU -> BatchNorm1d; the bottleneck and the output layer are
 plain Linear.
+
+Width rules (`choose_widths`): an integer bottleneck is taken as it is (the
+paper's 100, reachable as before), which builds an *expanding* network when
+the input has no more than 100 features (F/T alone: 64, microphone alone:
+128 -> barely shrinking). ``bottleneck=None`` ("auto") shrinks relative to
+the input instead: ``min(100, max(2, n_features // 8))`` (1728 -> 100, the
+paper; 192 -> 24; 128 -> 16; 64 -> 8); a float in (0, 1) is a ratio of the
+input width. ``hidden_layer_sizes`` gives the encoder widths explicitly (input
+and the mirror are implied; the last one is the bottleneck).
 """
 
 from __future__ import annotations
@@ -17,9 +26,50 @@ from torch import nn
 from torch.nn import functional as F
 
 
-def layer_widths(n_features: int, bottleneck: int = 100, n_layers: int = 5) -> list[int]:
+#: The paper's bottleneck, and the cap of the automatic rule.
+PAPER_BOTTLENECK = 100
+#: Automatic rule: the bottleneck is this fraction of the input width (1728 // 8 = 216 -> capped at 100).
+AUTO_RATIO_DIVISOR = 8
+
+
+def auto_bottleneck(n_features: int) -> int:
+    """Bottleneck that always shrinks from the input: min(100, max(2, n_features // 8)), < n_features."""
+    return int(min(PAPER_BOTTLENECK, max(2, n_features // AUTO_RATIO_DIVISOR), max(1, n_features - 1)))
+
+
+def resolve_bottleneck(n_features: int, bottleneck: int | float | None) -> int:
+    """An int as it is; None = `auto_bottleneck`; a float in (0, 1) = that fraction of the input width."""
+    if bottleneck is None or bottleneck == "auto":
+        return auto_bottleneck(n_features)
+    if isinstance(bottleneck, bool):
+        raise ValueError(f"bottleneck={bottleneck!r}: give an integer width, a ratio in (0, 1) or None (auto)")
+    if isinstance(bottleneck, float) and not float(bottleneck).is_integer():
+        if not 0.0 < bottleneck < 1.0:
+            raise ValueError(f"bottleneck={bottleneck!r}: a ratio must lie in (0, 1)")
+        return max(1, int(round(n_features * bottleneck)))
+    if int(bottleneck) < 1:
+        raise ValueError(f"bottleneck={bottleneck!r} must be positive")
+    return int(bottleneck)
+
+
+def layer_widths(n_features: int, bottleneck: int | float | None = 100, n_layers: int = 5) -> list[int]:
     """Encoder widths from the input to the bottleneck, inclusive (n_layers + 1 values)."""
-    return [int(w) for w in np.linspace(n_features, bottleneck, n_layers + 1)]
+    return [int(w) for w in np.linspace(n_features, resolve_bottleneck(n_features, bottleneck), n_layers + 1)]
+
+
+def choose_widths(
+    n_features: int,
+    bottleneck: int | float | None = None,
+    n_layers: int = 5,
+    hidden_layer_sizes: "list[int] | tuple[int, ...] | None" = None,
+) -> list[int]:
+    """Encoder widths input..bottleneck: explicit ``hidden_layer_sizes``, else linear to the bottleneck rule."""
+    if hidden_layer_sizes is not None:
+        sizes = [int(w) for w in hidden_layer_sizes]
+        if not sizes or min(sizes) < 1:
+            raise ValueError(f"hidden_layer_sizes={list(hidden_layer_sizes)!r}: give one or more positive widths")
+        return [int(n_features), *sizes]
+    return layer_widths(n_features, bottleneck, n_layers)
 
 
 def _seeded_linear(in_features: int, out_features: int, generator: torch.Generator) -> nn.Linear:
@@ -49,15 +99,17 @@ class Autoencoder(nn.Module):
     def __init__(
         self,
         n_features: int,
-        bottleneck: int = 100,
+        bottleneck: int | float | None = 100,
         n_layers: int = 5,
         negative_slope: float = 0.2,
         seed: int = 0,
+        hidden_layer_sizes: "list[int] | tuple[int, ...] | None" = None,
     ):
         super().__init__()
-        if n_layers < 1 or bottleneck < 1 or n_features < 1:
+        if n_layers < 1 or n_features < 1:
             raise ValueError("n_features, bottleneck and n_layers must be positive")
-        self.widths = layer_widths(n_features, bottleneck, n_layers)
+        self.widths = choose_widths(n_features, bottleneck, n_layers, hidden_layer_sizes)
+        n_layers = len(self.widths) - 1
         self.negative_slope = float(negative_slope)
         generator = torch.Generator().manual_seed(int(seed))
         w = self.widths
