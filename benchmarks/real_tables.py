@@ -1,0 +1,176 @@
+"""Before / after on the authors' real F/T + microphone tables (../shared/real/hsr_yoo2021): one table.
+
+    PYTHONPATH=. python benchmarks/real_tables.py [--root ../shared/real/hsr_yoo2021] [--files 0,1,2,3]
+        [--no-pooled] [--protocols trial,paper] [--sets ft,mic,ft+mic] [--seed 0] [--budget 1.0]
+
+For every table (each file, and the files pooled) x split protocol x sensor set:
+
+* before: today's SlipDetector defaults (bottleneck 100, batch 7000, 20 epochs),
+  threshold = 90 % quantile of the validation NAP, alarm = every tick over it
+  (false alarms = alarm onsets before the drop, as metrics.trial_events counts them);
+* after: `slipviz.model.fusion.FusedDetector` (each sensor alone, plus the
+  early-fused one for F/T+mic; calibrated tail surprises; rule chosen on the
+  validation trials) with the recommended recipe (`AFTER_PARAMS`), and an
+  `AlarmPolicy` tuned on the validation trials to the false-alarm budget.
+
+Columns: frame AUROC / AP on the test rows; at the policy, drops detected within
+0.5 s, median / p90 delay (s after the drop), false alarms per minute of normal
+operation and the minutes counted over; "@1FA" = the best detection reachable on
+the test trials within 1 false alarm / min (an oracle policy tuned on the test
+trials themselves, to show the ceiling; never used to choose anything).
+Event columns need whole trials: the paper's per-sample protocol gets frame
+metrics only. Same seed for before and after. Not a test; skips cleanly when the
+tables are absent. Never writes anything derived from the tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+from sklearn.metrics import average_precision_score, roc_auc_score
+
+from slipviz.evaluation.experiment import TrainConfig, fit_detector
+from slipviz.evaluation.metrics import event_summary, trial_events
+from slipviz.evaluation.policy import AlarmPolicy, Episodes, detection_at_budget, tune
+from slipviz.evaluation.split import make_split
+from slipviz.evaluation.threshold import tuning_and_test_masks
+from slipviz.features.dataset import FeatureTable, table_from_authors
+from slipviz.model.fusion import FusedDetector
+
+ROOT = Path(__file__).resolve().parents[1] / ".." / "shared" / "real" / "hsr_yoo2021"
+SETS = {"ft": ("ft",), "mic": ("mic",), "ft+mic": ("ft", "mic")}
+#: The recommended recipe (see the report of issue 14): widths that shrink from the input.
+AFTER_PARAMS = {"bottleneck": None}
+
+
+def pooled(tables: list[FeatureTable]) -> FeatureTable:
+    """Concatenate tables; trial ids get the file index so trials of different files never merge."""
+    parts = []
+    for i, t in enumerate(tables):
+        parts.append(dataclasses.replace(t, trial_id=np.array([f"{i}:{x}" for x in t.trial_id])))
+    cat = lambda name: np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
+    first = parts[0]
+    return FeatureTable(
+        features={m: np.concatenate([p.features[m] for p in parts]) for m in first.modalities},
+        **{f.name: cat(f.name) for f in dataclasses.fields(FeatureTable)
+           if f.name not in ("features", "modalities", "ft_mode", "excluded")},
+        modalities=first.modalities, ft_mode=first.ft_mode,
+    )
+
+
+def rows(table: FeatureTable, mask: np.ndarray, mods) -> dict:
+    return {m: table.features[m][mask] for m in mods}
+
+
+def events(alarm, table, mask, counted_as_pulses: bool) -> dict:
+    ev = trial_events(table.trial_id[mask], table.t_drop_s[mask], table.label[mask], alarm)
+    summary = event_summary(ev)
+    delays = np.array([e.delay_s for e in ev if e.detected])
+    summary["delay_p90_s"] = float(np.quantile(delays, 0.9)) if len(delays) else float("nan")
+    summary["normal_min"] = sum(e.normal_s for e in ev) / 60.0
+    return summary
+
+
+def at_budget(score, table, mask, budget) -> float:
+    return detection_at_budget(score, table.trial_id[mask], table.t_drop_s[mask], budget).detection_rate
+
+
+def one(table: FeatureTable, protocol: str, set_name: str, seed: int, budget: float, after_params: dict,
+        context_lag: int | None) -> list[dict]:
+    mods = SETS[set_name]
+    split = make_split(table, protocol, seed)
+    tuning, test = tuning_and_test_masks(table, split)
+    whole_trials = protocol == "trial"
+    label = table.label[test]
+    out = []
+
+    # ---- before: today's defaults, one tick over the 90 % quantile = an alarm
+    started = time.perf_counter()
+    det = fit_detector(table, split, TrainConfig(seed=seed), mods)
+    score = det.score_samples(rows(table, test, mods))
+    entry = {"variant": "before", "auroc": roc_auc_score(label, score), "ap": average_precision_score(label, score)}
+    if whole_trials:
+        alarm = score > det.threshold_
+        entry.update(events(alarm, table, test, False))
+        entry["policy"] = f"1 of 1 over q90 ({det.threshold_:.3g})"
+        entry["at_1fa"] = at_budget(score, table, test, 1.0)
+    entry["seconds"] = time.perf_counter() - started
+    out.append(entry)
+
+    # ---- after: fusion + recipe + tuned policy
+    started = time.perf_counter()
+    fused = FusedDetector(modalities=mods, seed=seed, context_lag=context_lag, **after_params)
+    fused.fit(
+        rows(table, split.train, mods), rows(table, split.val, mods),
+        rows(table, tuning, mods), table.label[tuning],
+        trial_id=table.trial_id[split.train], val_trial_id=table.trial_id[split.val],
+        tune_trial_id=table.trial_id[tuning],
+    )
+    score = fused.score_samples(rows(table, test, mods), table.trial_id[test])
+    entry = {"variant": "after", "auroc": roc_auc_score(label, score), "ap": average_precision_score(label, score),
+             "rule": fused.rule_}
+    if whole_trials:
+        tune_score = fused.score_samples(rows(table, tuning, mods), table.trial_id[tuning])
+        tuned = tune(tune_score, table.trial_id[tuning], table.t_drop_s[tuning], budget)
+        alarm = tuned.policy.alarms(score, table.trial_id[test])
+        entry.update(events(alarm, table, test, True))
+        entry["policy"] = tuned.policy.describe()
+        entry["tradeoff"] = tuned.format_table()
+        entry["val"] = tuned.counts.as_dict()
+        entry["at_1fa"] = at_budget(score, table, test, 1.0)
+    entry["seconds"] = time.perf_counter() - started
+    out.append(entry)
+    return out
+
+
+def fmt(x, spec=".3f"):
+    return "   -" if x is None or (isinstance(x, float) and np.isnan(x)) else format(x, spec)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--root", type=Path, default=ROOT)
+    parser.add_argument("--files", default="0,1,2,3")
+    parser.add_argument("--no-pooled", action="store_true")
+    parser.add_argument("--protocols", default="trial,paper")
+    parser.add_argument("--sets", default="ft,mic,ft+mic")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--budget", type=float, default=1.0)
+    parser.add_argument("--context-lag", type=int, default=None, help="add a causal F/T-relative member (ticks)")
+    parser.add_argument("--tradeoff", action="store_true", help="print the validation trade-off table of each after row")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    warnings.filterwarnings("ignore")
+    paths = [args.root / f"data_sum{i}.csv" for i in args.files.split(",")]
+    if not all(p.exists() for p in paths):
+        print(f"real tables not found under {args.root}; skipped")
+        return
+    tables = {p.stem: table_from_authors(p) for p in paths}
+    if not args.no_pooled and len(tables) > 1:
+        tables["pooled"] = pooled(list(tables.values()))
+    header = (f"{'table':12s} {'split':5s} {'sensors':7s} {'variant':7s} {'AUROC':>6s} {'AP':>6s} {'det.5s':>6s} "
+              f"{'med s':>5s} {'p90 s':>5s} {'FA/min':>6s} {'min':>5s} {'@1FA':>6s} {'s':>5s}  policy / rule")
+    print(header, flush=True)
+    for name, table in tables.items():
+        for protocol in args.protocols.split(","):
+            for set_name in args.sets.split(","):
+                for e in one(table, protocol, set_name, args.seed, args.budget, AFTER_PARAMS, args.context_lag):
+                    print(f"{name:12s} {protocol:5s} {set_name:7s} {e['variant']:7s} {fmt(e['auroc'])} {fmt(e['ap'])} "
+                          f"{fmt(e.get('detection_rate'), '6.1%')} {fmt(e.get('delay_median_s'), '5.2f')} "
+                          f"{fmt(e.get('delay_p90_s'), '5.2f')} {fmt(e.get('false_alarms_per_min'), '6.2f')} "
+                          f"{fmt(e.get('normal_min'), '5.1f')} {fmt(e.get('at_1fa'), '6.1%')} {e['seconds']:5.1f}  "
+                          f"{e.get('policy', '')} {e.get('rule', '')}", flush=True)
+                    if args.tradeoff and "tradeoff" in e:
+                        print("    validation trade-off:\n    " + e["tradeoff"].replace("\n", "\n    "), flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,90 @@
+"""Late fusion: calibrated surprises, a rule chosen on validation, never worse than the best sensor."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from sklearn.metrics import roc_auc_score
+
+from slipviz.features.context import RelativeStream, relative
+from slipviz.model.errors import ModelError
+from slipviz.model.fusion import FusedDetector, TailCalibrator, apply_rule, candidate_rules
+
+TICKS = 30
+SMALL = dict(bottleneck=None, max_epochs=3, patience=2, batch_size=256)
+
+
+def make_rows(n_trials: int, seed: int, noise_modality: str = "mic"):
+    """Trials of TICKS rows, the last 5 a slip: one informative modality, the other pure noise."""
+    rng = np.random.default_rng(seed)
+    label = np.tile(np.r_[np.zeros(TICKS - 5), np.ones(5)], n_trials).astype(int)
+    trial = np.repeat([f"s{seed}-{i}" for i in range(n_trials)], TICKS)
+    ft = rng.normal(100, 10, (len(label), 1))
+    mic = rng.normal(0, 1, (len(label), 13))
+    if noise_modality == "mic":
+        ft[label == 1] += 60.0
+    else:
+        mic[label == 1] += 2.5
+    return {"ft": ft.astype(np.float32), "mic": mic.astype(np.float32)}, label, trial
+
+
+def select(features, mask):
+    return {k: v[mask] for k, v in features.items()}
+
+
+@pytest.mark.parametrize("noise", ["mic", "ft"])
+def test_fusion_never_loses_to_the_best_sensor_when_one_is_pure_noise(noise):
+    train, train_label, train_trial = make_rows(30, 1, noise)
+    tune_f, tune_label, tune_trial = make_rows(15, 2, noise)
+    test_f, test_label, test_trial = make_rows(15, 3, noise)
+    normal = train_label == 0
+    fused = FusedDetector(("ft", "mic"), seed=0, **SMALL).fit(
+        select(train, normal), select(tune_f, tune_label == 0), tune_f, tune_label,
+    )
+    assert set(fused.detectors_) == {"ft", "mic", "early"}
+    fused_auc = roc_auc_score(test_label, fused.score_samples(test_f))
+    singles = {m: roc_auc_score(test_label, s) for m, s in fused.member_scores(test_f).items() if m != "early"}
+    assert fused_auc >= max(singles.values()) - 0.01, (fused.rule_, fused_auc, singles)
+    assert singles[noise] < 0.7  # the noise sensor really is noise
+    assert "single:" + noise != fused.rule_
+
+
+def test_rule_fallback_and_validation():
+    train, label, _ = make_rows(20, 4)
+    val, vlabel, _ = make_rows(8, 5)
+    fused = FusedDetector(("ft", "mic"), seed=0, **SMALL).fit(select(train, label == 0), select(val, vlabel == 0))
+    assert fused.rule_ == "sum:ft+mic"  # no slip rows to tune on: the sum of the per-sensor surprises
+    assert fused.rule_table_ == []
+    with pytest.raises(ModelError):
+        FusedDetector(("ft", "mic"), rule="median:ft", seed=0, **SMALL).fit(select(train, label == 0), select(val, vlabel == 0))
+    assert candidate_rules(["a", "b"]) == ["single:a", "single:b", "sum:a+b", "max:a+b"]
+    with pytest.raises(ModelError):
+        apply_rule("sum:a+zz", {"a": np.zeros(2)})
+
+
+def test_tail_calibrator_is_monotone_and_does_not_saturate():
+    rng = np.random.default_rng(0)
+    val = rng.gamma(2.0, 1.0, 500)
+    cal = TailCalibrator.fit(val)
+    s = np.linspace(0.01, 3 * val.max(), 400)
+    surprise = cal.surprise(s)
+    assert np.all(np.diff(surprise) >= -1e-12)
+    assert surprise[-1] > cal.surprise(np.array([val.max()]))[0] + 1.0  # keeps growing past the largest score
+    # below the tail: the empirical tail probability
+    assert cal.surprise(np.array([np.median(val)]))[0] == pytest.approx(-np.log((1 + 250) / 501), abs=0.02)
+
+
+def test_relative_context_is_causal_and_streams_identically():
+    rng = np.random.default_rng(1)
+    x = rng.normal(0, 1, (40, 2))
+    trial = np.repeat(["a", "b"], 20)
+    offline = relative(x, trial, lag=5)
+    online = []
+    for t in ("a", "b"):
+        stream = RelativeStream(5)
+        online.extend(stream.push(row) for row in x[trial == t])
+    np.testing.assert_allclose(offline, np.array(online), atol=1e-6)
+    changed = x.copy()
+    changed[25:] = 99.0
+    np.testing.assert_array_equal(relative(changed, trial, 5)[:25], offline[:25])
+    assert np.all(offline[[0, 20]] == 0)
