@@ -22,14 +22,19 @@ import torch
 from sklearn.metrics import roc_auc_score
 
 from slipviz.model.detector import NAPDetector
+from slipviz.model.recipe import RecipeDetector
 
 #: "before" = today's NAPDetector defaults; the others are the candidate recipes (see benchmarks/real_tables.py).
 CONFIGS = {
     "before": {},
     "auto-b7000": {"bottleneck": None},
-    "recipe": {"bottleneck": None, "batch_size": 128, "max_epochs": 40, "patience": 10},
-    "paper-widths-b128": {"batch_size": 128, "max_epochs": 40, "patience": 10},
-    "b20-b128": {"bottleneck": 20, "batch_size": 128, "max_epochs": 40, "patience": 10},
+    "auto-b256": {"bottleneck": None, "batch_size": 256, "max_epochs": 20, "patience": 5},
+    "b20-b256": {"bottleneck": 20, "batch_size": 256, "max_epochs": 20, "patience": 5},
+    "auto-b128-e40": {"bottleneck": None, "batch_size": 128, "max_epochs": 40, "patience": 10},
+    # RecipeDetector: exact BatchNorm statistics before every validation (see slipviz/model/recipe.py)
+    "recipe-b7000": {"class": "recipe", "bottleneck": None},
+    "recipe-b256": {"class": "recipe", "bottleneck": None, "batch_size": 256, "max_epochs": 20, "patience": 5},
+    "recipe-b256-e40": {"class": "recipe", "bottleneck": None, "batch_size": 256, "max_epochs": 40, "patience": 8},
 }
 
 
@@ -51,7 +56,9 @@ def one_digit(X, y, digit: int, params: dict, seed: int) -> dict:
     test = np.concatenate([test_normal, np.flatnonzero(y == digit)])
     label = (y[test] == digit).astype(int)
     started = time.perf_counter()
-    det = NAPDetector(seed=seed, **params).fit(X[train], X[val])
+    params = dict(params)
+    cls = RecipeDetector if params.pop("class", None) == "recipe" else NAPDetector
+    det = cls(seed=seed, **params).fit(X[train], X[val])
     out = {k: roc_auc_score(label, det.score_samples(X[test], k)) for k in ("nap", "sap", "recon")}
     out.update(best_epoch=det.best_epoch_, epochs=det.n_epochs_, seconds=time.perf_counter() - started)
     return out
@@ -59,7 +66,7 @@ def one_digit(X, y, digit: int, params: dict, seed: int) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--configs", default="before,recipe")
+    parser.add_argument("--configs", default="before,auto-b256")
     parser.add_argument("--digits", default="0,1,2,3,4,5,6,7,8,9")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)

@@ -46,8 +46,10 @@ from slipviz.model.fusion import FusedDetector
 
 ROOT = Path(__file__).resolve().parents[1] / ".." / "shared" / "real" / "hsr_yoo2021"
 SETS = {"ft": ("ft",), "mic": ("mic",), "ft+mic": ("ft", "mic")}
-#: The recommended recipe (see the report of issue 14): widths that shrink from the input.
+#: The recommended recipe (see the report of issue 14): widths that shrink from the input, and per sensor
+#: the training recipe chosen on the validation trials: today's batch 7000 or a trained batch 256.
 AFTER_PARAMS = {"bottleneck": None}
+AFTER_RECIPES = {"b7000": {}, "b256": {"batch_size": 256}}
 
 
 def pooled(tables: list[FeatureTable]) -> FeatureTable:
@@ -106,7 +108,7 @@ def one(table: FeatureTable, protocol: str, set_name: str, seed: int, budget: fl
 
     # ---- after: fusion + recipe + tuned policy
     started = time.perf_counter()
-    fused = FusedDetector(modalities=mods, seed=seed, context_lag=context_lag, **after_params)
+    fused = FusedDetector(modalities=mods, seed=seed, context_lag=context_lag, recipes=AFTER_RECIPES, **after_params)
     fused.fit(
         rows(table, split.train, mods), rows(table, split.val, mods),
         rows(table, tuning, mods), table.label[tuning],
@@ -115,7 +117,7 @@ def one(table: FeatureTable, protocol: str, set_name: str, seed: int, budget: fl
     )
     score = fused.score_samples(rows(table, test, mods), table.trial_id[test])
     entry = {"variant": "after", "auroc": roc_auc_score(label, score), "ap": average_precision_score(label, score),
-             "rule": fused.rule_}
+             "rule": fused.rule_ + " " + ",".join(f"{k}={v}" for k, v in fused.member_recipe_.items())}
     if whole_trials:
         tune_score = fused.score_samples(rows(table, tuning, mods), table.trial_id[tuning])
         tuned = tune(tune_score, table.trial_id[tuning], table.t_drop_s[tuning], budget)

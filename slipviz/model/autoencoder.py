@@ -240,3 +240,41 @@ def fold_batchnorm(model: Autoencoder) -> FoldedAutoencoder:
             negative_slope=model.negative_slope,
         )
         return result
+
+
+def recalibrate_batchnorm(model: Autoencoder, X: "np.ndarray | torch.Tensor", batch_size: int = 4096) -> Autoencoder:
+    """Replace every BatchNorm's running statistics by their exact values over ``X`` (in place).
+
+    Why: BatchNorm's running mean / variance are an exponential average
+    (momentum 0.1) over *training steps*, starting from mean 0, variance 1.
+    With batch 7000 a small data set gets one step per epoch, so after e
+    epochs the statistics still weigh the initial (0, 1) by 0.9^e and lag the
+    weights by several steps: the eval-mode network (the one that is
+    validated, saved and scored) is not the trained one. Measured on MNIST
+    (2,700 rows, 784-...-100): the eval-mode validation loss went 88 -> 91 ->
+    87 over 8 epochs while the same weights with exact statistics went 250 ->
+    81, so early stopping kept epoch 0 (an untrained network) on several
+    digits. Cumulative averages over the training rows (momentum None, one
+    pass, no gradient) make eval mode equal the trained network; training
+    itself is unaffected (train mode uses batch statistics).
+    """
+    norms = [m for m in model.modules() if isinstance(m, nn.BatchNorm1d)]
+    if not norms:
+        return model
+    data = torch.as_tensor(X, dtype=torch.float32)
+    saved = [(m.momentum, m.training) for m in norms]
+    was_training = model.training
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average
+    model.train()
+    with torch.no_grad():
+        # cumulative averaging weighs batches equally: near-equal batches keep it an exact full-data mean
+        n_batches = max(1, math.ceil(len(data) / batch_size))
+        for index in np.array_split(np.arange(len(data)), n_batches):
+            if len(index) > 1:
+                model(data[torch.from_numpy(index)])
+    for m, (momentum, _) in zip(norms, saved):
+        m.momentum = momentum
+    model.train(was_training)
+    return model

@@ -21,6 +21,16 @@ slip rows to tune on (the paper's per-sample protocol gives validation only
 normal rows) it falls back to ``default_rule``. Ties go to the earlier rule
 in `candidate_rules` (single members first, then sums, then maxima).
 
+Per-member recipe chosen on validation (``recipes``): each member can be
+fitted under several training recipes (NAPDetector settings, e.g. the
+paper's one-step-per-epoch batch 7000 and a properly trained batch 256); the
+recipe with the best tuning AUROC is kept for that member, before the rule is
+chosen (without tuning rows: the first recipe). On the real tables the
+barely-trained network wins for F/T and microphone (their slips are in-range
+values of low density, which an autoencoder that fits the whole normal range
+reconstructs well); on MNIST the trained one wins: so the choice is made by
+evidence, per member, not by a fixed default.
+
 Optional causal context (``context_lag``): a member "ft_rel" on F/T
 relative to its mean over the previous ``context_lag`` ticks of the same
 trial (`slipviz.features.context.relative`), which needs ``trial_id`` with
@@ -117,6 +127,7 @@ class FusedDetector:
         rule: str = "auto",
         default_rule: str | None = None,
         context_lag: int | None = None,
+        recipes: Mapping[str, Mapping[str, Any]] | None = None,
         ft_mode: str = "weight",
         seed: int = 0,
         **detector_params: Any,
@@ -130,6 +141,7 @@ class FusedDetector:
         self.rule = rule
         self.default_rule = default_rule
         self.context_lag = context_lag
+        self.recipes = {k: dict(v) for k, v in (recipes or {"default": {}}).items()}
         self.ft_mode = ft_mode
         self.seed = seed
         self.detector_params = dict(detector_params)
@@ -138,7 +150,7 @@ class FusedDetector:
         return {
             "modalities": list(self.modalities), "members": {k: list(v) for k, v in self.members.items()},
             "rule": self.rule, "default_rule": self.default_rule, "context_lag": self.context_lag,
-            "ft_mode": self.ft_mode, "seed": self.seed, **self.detector_params,
+            "recipes": self.recipes, "ft_mode": self.ft_mode, "seed": self.seed, **self.detector_params,
         }
 
     # -- member inputs --------------------------------------------------------
@@ -174,11 +186,25 @@ class FusedDetector:
         """
         train_in = self._member_inputs(features, trial_id)
         val_in = self._member_inputs(val_features, val_trial_id)
+        can_tune = tune_features is not None and tune_label is not None and 0 < int(np.sum(tune_label)) < len(tune_label)
+        tune_in = self._member_inputs(tune_features, tune_trial_id) if can_tune else None
         self.detectors_: dict[str, SlipDetector] = {}
         self.calibrators_: dict[str, TailCalibrator] = {}
+        self.member_recipe_: dict[str, str] = {}
+        self.recipe_table_: dict[str, dict[str, float]] = {}
         for name, mods in self._member_modalities().items():
-            det = SlipDetector(modalities=mods, ft_mode=self.ft_mode, seed=self.seed, **self.detector_params)
-            det.fit(train_in[name], val_in[name])
+            best = None
+            for recipe, params in self.recipes.items():
+                det = SlipDetector(modalities=mods, ft_mode=self.ft_mode, seed=self.seed, **{**self.detector_params, **params})
+                det.fit(train_in[name], val_in[name])
+                if len(self.recipes) == 1 or not can_tune:
+                    best = (recipe, det)
+                    break
+                auc = float(roc_auc_score(np.asarray(tune_label).astype(int), det.score_samples(tune_in[name])))
+                self.recipe_table_.setdefault(name, {})[recipe] = auc
+                if best is None or auc > self.recipe_table_[name][best[0]]:
+                    best = (recipe, det)
+            self.member_recipe_[name], det = best
             self.detectors_[name] = det
             self.calibrators_[name] = TailCalibrator.fit(det.score_samples(val_in[name]))
         names = list(self.detectors_)
@@ -187,7 +213,7 @@ class FusedDetector:
         if self.rule != "auto":
             apply_rule(self.rule, {n: np.zeros(1) for n in names})  # validates
             self.rule_ = self.rule
-        elif tune_features is not None and tune_label is not None and 0 < int(np.sum(tune_label)) < len(tune_label):
+        elif can_tune:
             surprises = self.surprises(tune_features, tune_trial_id)
             label = np.asarray(tune_label).astype(int)
             for rule in candidate_rules(names):
@@ -220,7 +246,7 @@ class FusedDetector:
     def describe(self) -> dict[str, Any]:
         self._check_fitted()
         return {
-            "rule": self.rule_, "members": {k: list(v) for k, v in self._member_modalities().items()},
+            "rule": self.rule_, "member_recipe": self.member_recipe_, "recipe_table": self.recipe_table_, "members": {k: list(v) for k, v in self._member_modalities().items()},
             "rule_table": self.rule_table_,
             "calibration": {k: c.to_dict() for k, c in self.calibrators_.items()},
         }
