@@ -254,27 +254,27 @@ def recalibrate_batchnorm(model: Autoencoder, X: "np.ndarray | torch.Tensor", ba
     (2,700 rows, 784-...-100): the eval-mode validation loss went 88 -> 91 ->
     87 over 8 epochs while the same weights with exact statistics went 250 ->
     81, so early stopping kept epoch 0 (an untrained network) on several
-    digits. Cumulative averages over the training rows (momentum None, one
-    pass, no gradient) make eval mode equal the trained network; training
-    itself is unaffected (train mode uses batch statistics).
+    digits. Setting each BatchNorm's mean / unbiased variance to those of its
+    input over all of ``X`` (layer by layer, no gradient) makes eval mode the
+    full-data version of the trained network; training itself is unaffected
+    (train mode uses batch statistics).
     """
-    norms = [m for m in model.modules() if isinstance(m, nn.BatchNorm1d)]
-    if not norms:
-        return model
     data = torch.as_tensor(X, dtype=torch.float32)
-    saved = [(m.momentum, m.training) for m in norms]
     was_training = model.training
-    for m in norms:
-        m.reset_running_stats()
-        m.momentum = None  # cumulative average
-    model.train()
+    model.eval()
     with torch.no_grad():
-        # cumulative averaging weighs batches equally: near-equal batches keep it an exact full-data mean
-        n_batches = max(1, math.ceil(len(data) / batch_size))
-        for index in np.array_split(np.arange(len(data)), n_batches):
-            if len(index) > 1:
-                model(data[torch.from_numpy(index)])
-    for m, (momentum, _) in zip(norms, saved):
-        m.momentum = momentum
+        h = data
+        for layer in list(model.encoder) + list(model.decoder):
+            if isinstance(layer, HiddenBlock):
+                # layer by layer over all rows: the next layer sees this layer's new statistics
+                a = torch.cat([F.leaky_relu(layer.linear(h[i : i + batch_size]), layer.negative_slope)
+                               for i in range(0, len(h), batch_size)])
+                norm = layer.norm
+                norm.running_mean.copy_(a.mean(dim=0))
+                norm.running_var.copy_(a.var(dim=0, unbiased=True) if len(a) > 1 else torch.ones_like(norm.running_var))
+                norm.num_batches_tracked.add_(1)
+                h = norm(a)
+            else:
+                h = torch.cat([layer(h[i : i + batch_size]) for i in range(0, len(h), batch_size)])
     model.train(was_training)
     return model
