@@ -53,7 +53,9 @@ def test_rule_fallback_and_validation():
     train, label, _ = make_rows(20, 4)
     val, vlabel, _ = make_rows(8, 5)
     fused = FusedDetector(("ft", "mic"), seed=0, **SMALL).fit(select(train, label == 0), select(val, vlabel == 0))
-    assert fused.rule_ == "sum:ft+mic"  # no slip rows to tune on: the sum of the per-sensor surprises
+    assert fused.rule_ == "single:early"  # no slip rows to tune on: the paper's early fusion
+    alone = FusedDetector(("ft", "mic"), early=False, seed=0, **SMALL).fit(select(train, label == 0), select(val, vlabel == 0))
+    assert alone.rule_ == "sum:ft+mic"
     assert fused.rule_table_ == []
     with pytest.raises(ModelError):
         FusedDetector(("ft", "mic"), rule="median:ft", seed=0, **SMALL).fit(select(train, label == 0), select(val, vlabel == 0))
