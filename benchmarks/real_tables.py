@@ -46,10 +46,12 @@ from slipviz.model.fusion import FusedDetector
 
 ROOT = Path(__file__).resolve().parents[1] / ".." / "shared" / "real" / "hsr_yoo2021"
 SETS = {"ft": ("ft",), "mic": ("mic",), "ft+mic": ("ft", "mic")}
-#: The recommended recipe (see the report of issue 14): widths that shrink from the input, and per sensor
-#: the training recipe chosen on the validation trials: today's batch 7000 or a trained batch 256.
-AFTER_PARAMS = {"bottleneck": None}
-AFTER_RECIPES = {"b7000": {}, "b256": {"batch_size": 256}}
+#: The recommended recipe (see the report of issue 14): per sensor, the training recipe is chosen on the
+#: validation trials between the paper's widths (bottleneck 100, expanding below 100 inputs) and widths that
+#: shrink from the input (bottleneck None); both with today's batch 7000 (a trained batch 256 lost on every
+#: real member, see the report).
+AFTER_PARAMS: dict = {}
+AFTER_RECIPES = {"paper": {"bottleneck": 100}, "auto": {"bottleneck": None}}
 
 
 def pooled(tables: list[FeatureTable]) -> FeatureTable:
