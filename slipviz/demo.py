@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Callable
 
 from slipviz import __version__
-from slipviz.evaluation.experiment import TrainConfig, fit_detector, score_rows
+from slipviz.evaluation.experiment import TrainConfig, fit_detector, score_rows, tune_policy
 from slipviz.evaluation.report import Result
 from slipviz.evaluation.split import make_split
 from slipviz.features.dataset import FEATURES_VERSION, assemble, load_trials, recording_fingerprint
@@ -136,6 +136,7 @@ def run_demo(
         detector = load_model(model_path)
     else:
         detector = fit_detector(table, split, config, PAPER_MODALITIES, verbose=on_progress is not None)
+        tune_policy(detector, table, split, config.max_false_alarms_per_min)
         detector.save(model_path)
     result = score_rows(detector, table, split.test, "all", "trial")
     rrd = None

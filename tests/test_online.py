@@ -221,3 +221,22 @@ def test_cli_bad_input_is_one_line(bags, tmp_path, capsys):
     assert code == 2 and err.count("\n") == 1 and "Traceback" not in err
     code = run(["replay", str(bags[0]), "--model", "x", "--speed", "0"])
     assert code == 2
+
+
+def test_online_alarms_follow_the_models_policy_exactly_as_offline(bags, trials, model):
+    from slipviz.model.policy import AlarmPolicy
+
+    policy = AlarmPolicy(float(np.quantile(_offline(trials[0], model)[1], 0.5)), k=2, n=3, refractory_ticks=4)
+    model.set_alarm_policy(policy, "test")
+    try:
+        result = replay_recording(bags[0], model, speed=None)
+        table, offline = _offline(trials[0], model)
+        np.testing.assert_array_equal(result.alarms, policy.alarms(result.scores))
+        # the rule on the same scores gives the same pulses; scores themselves match offline to float rounding
+        # (test_online_scores_equal_offline_on_every_tick), so alarms match wherever no score sits within it
+        close = np.abs(offline - policy.threshold) < 1e-4
+        if not close.any():
+            np.testing.assert_array_equal(result.alarms, model.alarms(table.features))
+        assert result.alarms.any()
+    finally:
+        model.set_alarm_policy(None)

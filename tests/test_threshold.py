@@ -154,3 +154,29 @@ def test_apply_with_another_datasets_split_is_refused_unless_forced(trained, tmp
     assert model.read_bytes() == before  # nothing written
     assert run(argv + ["--force"]) == 0
     assert len(SlipDetector.load(model).threshold_history_) == 2
+
+
+def test_training_tunes_an_alarm_policy_that_the_model_file_keeps(trained, tmp_path):
+    from slipviz.evaluation.experiment import run
+    from slipviz.model.io import read_model_file, write_model_file
+
+    table, _, _ = trained
+    config = TrainConfig(seed=3, max_epochs=2, patience=2, batch_size=256, extra={"bottleneck": 8})
+    detector, result, _ = run(table, config)
+    policy = detector.alarm_policy_
+    assert policy is not None and "false alarms/min" in detector.alarm_policy_source_
+    at = result.policy_events()
+    assert at is not None and at["drops"] == len(set(result.trial_id.tolist())) and at["normal_min"] > 0
+    # the budget holds on the validation trials by construction
+    validation = result.extra["policy_tuning"]["validation"]
+    assert validation["false_alarms"] <= 1.0 * validation["normal_min"] + 1e-9
+    detector.save(tmp_path / "m.slipviz")
+    loaded = SlipDetector.load(tmp_path / "m.slipviz")
+    assert loaded.alarm_policy_ == policy
+    np.testing.assert_array_equal(loaded.alarms(table.features, table.trial_id), detector.alarms(table.features, table.trial_id))
+    header, tensors = read_model_file(tmp_path / "m.slipviz")
+    header["alarm_policy"] = {"policy": {"kind": "someone.elses", "threshold": 1.0}, "source": "x"}
+    write_model_file(tmp_path / "bad.slipviz", header.pop("class"), header, tensors)
+    with pytest.raises(Exception, match="not a slipviz alarm policy") as info:
+        SlipDetector.load(tmp_path / "bad.slipviz")
+    assert "\n" not in str(info.value) and str(tmp_path / "bad.slipviz") in str(info.value)

@@ -8,6 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from slipviz.cli.detector_cmd import policy_line
 from slipviz.cli.app import app, err, out
 
 
@@ -46,9 +47,13 @@ def demo(
         + ", ".join(f"{name} {part['rows']} rows ({part['abnormal']} slip)" for name, part in res.split.items()),
         f"test frames: AUROC {m['auroc']:.3f}  AUPRC(AP) {m['auprc_ap']:.3f}  F1 {m['f1']:.3f}  "
         f"precision {m['precision']:.3f}  recall {m['recall']:.3f}",
-        f"test trials: {ev['detected']}/{ev['trials']} slips detected, median delay {ev['delay_median_s']:.2f} s, "
-        f"{ev['false_alarms_per_min']:.1f} false alarms per minute of normal operation",
+        f"test trials, every tick over the threshold an alarm (the paper): {ev['detected']}/{ev['trials']} slips detected, "
+        f"median delay {ev['delay_median_s']:.2f} s, {ev['false_alarms_per_min']:.1f} false alarms per minute of normal operation",
     ]
+    at = r.policy_events()
+    if at is not None:
+        lines.append(f"test trials at the alarm policy ({at['policy']}, tuned on validation for <= 1 false alarm/min): "
+                     + policy_line(at))
     for cond in ("standing", "moving", "disturbance"):
         mask = r.row_condition == cond
         if mask.any():

@@ -80,9 +80,20 @@ def _print_result(result) -> None:
     )
     out.print(
         f"{result.sensor_set} [{result.protocol} split, {result.condition}]: AUROC {m['auroc']:.4f}  "
-        f"AUPRC(AP) {m['auprc_ap']:.4f}  AUPRC(trapezoid) {m['auprc_trapezoid']:.4f}  F1 {m['f1']:.4f}  | {events}",
+        f"AUPRC(AP) {m['auprc_ap']:.4f}  AUPRC(trapezoid) {m['auprc_trapezoid']:.4f}  F1 {m['f1']:.4f}  | "
+        f"every tick over the threshold: {events}",
         markup=False,
     )
+    at = result.policy_events()
+    if at is not None:
+        out.print(f"  at the alarm policy ({at['policy']}): {policy_line(at)}", markup=False)
+
+
+def policy_line(at: dict) -> str:
+    """Events at an alarm policy in words (false alarms = alarm onsets of normal operation)."""
+    return (f"{at['detected']}/{at['drops']} drops detected within 0.5 s, median delay {at['delay_median_s']:.2f} s "
+            f"(p90 {at['delay_p90_s']:.2f} s), {at['false_alarms_per_min']:.2f} false alarms per minute over "
+            f"{at['normal_min']:.1f} min of normal operation")
 
 
 def _check_protocols(protocols) -> None:

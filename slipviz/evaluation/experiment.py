@@ -40,6 +40,9 @@ class TrainConfig:
     batch_size: int = _DEFAULTS["batch_size"]
     lr: float = _DEFAULTS["lr"]
     threshold_quantile: float = _DEFAULTS["threshold_quantile"]
+    #: alarm policy tuned on the validation trials to at most this many false alarms per minute (None: the paper's
+    #: rule, every tick over the threshold); only with whole-trial splits
+    max_false_alarms_per_min: float | None = 1.0
     extra: dict = field(default_factory=dict)  # further SlipDetector keyword arguments
 
     def detector_kwargs(self) -> dict:
@@ -96,6 +99,19 @@ def fit_detector(
     return detector
 
 
+def tune_policy(detector: SlipDetector, table: FeatureTable, split: Split, budget_per_min: float):
+    """Tune the alarm policy on the validation trials (normal rows and their slip windows) and store it in the detector."""
+    from slipviz.evaluation.policy import tune
+    from slipviz.evaluation.threshold import tuning_and_test_masks
+
+    sub = table.with_modalities(detector.modalities)
+    rows, _ = tuning_and_test_masks(sub, split)
+    scores = detector.score_samples({m: v[rows] for m, v in sub.features.items()})
+    tuned = tune(scores, sub.trial_id[rows], sub.t_drop_s[rows], budget_per_min=budget_per_min)
+    detector.set_alarm_policy(tuned.policy, f"tuned on validation trials for <= {budget_per_min:g} false alarms/min")
+    return tuned
+
+
 def score_rows(detector: SlipDetector, table: FeatureTable, mask: np.ndarray, condition: str, protocol: str,
                extra_scores: bool = True) -> Result:
     sub = table.with_modalities(detector.modalities).select(mask)
@@ -105,6 +121,9 @@ def score_rows(detector: SlipDetector, table: FeatureTable, mask: np.ndarray, co
         extra["scores"] = {k: detector.score_samples(sub.features, kind=k) for k in ("sap", "recon")}
     history = detector.threshold_history_
     extra["threshold_source"] = history[-1]["source"] if history else "unknown"
+    if getattr(detector, "alarm_policy_", None) is not None:
+        extra["policy"] = {"rule": detector.alarm_policy_.to_dict(), "describe": detector.alarm_policy_.describe(),
+                           "source": detector.alarm_policy_source_}
     return Result(
         modalities=tuple(detector.modalities),
         condition=condition,
@@ -139,7 +158,12 @@ def run(
         warn("split", f"the test set holds {test_trials} trial(s) ({int(split.test.sum())} rows): its metrics are not reliable",
              f"use at least {MIN_TEST_TRIALS * 5} recordings for figures you report")
     detector = fit_detector(table, split, config, modalities, verbose=verbose, condition=condition)
+    tuned = None
+    if config.max_false_alarms_per_min is not None and split.protocol == "trial":
+        tuned = tune_policy(detector, table, split, config.max_false_alarms_per_min)
     result = score_rows(detector, table, split.test, condition, config.protocol)
+    if tuned is not None:
+        result.extra["policy_tuning"] = {"validation": tuned.counts.as_dict(), "tradeoff": tuned.table}
     result.extra["split"] = split.describe(table.label)
     result.extra["training"] = training_summary(detector)
     return detector, result, split

@@ -78,6 +78,18 @@ class Result:
             return None
         return event_summary(trial_events(self.trial_id, self.t_drop_s, self.label, self.score > self.threshold))
 
+    def policy_events(self) -> dict | None:
+        """Events at the model's alarm policy (None without one): drops detected within 0.5 s, median / p90
+        delay, false alarms (alarm onsets of normal operation) per minute with the minutes counted over."""
+        stored = self.extra.get("policy")
+        if stored is None or self.protocol == "paper":
+            return None
+        from slipviz.evaluation.policy import evaluate
+        from slipviz.model.policy import AlarmPolicy
+
+        policy = AlarmPolicy.from_dict(stored["rule"])
+        return {"policy": policy.describe(), **evaluate(policy, self.score, self.trial_id, self.t_drop_s).as_dict()}
+
     def summary(self) -> dict:
         by = {}
         for key, column in (("object", self.object), ("pattern", self.pattern), ("condition", self.row_condition)):
@@ -94,6 +106,7 @@ class Result:
             "overall": self.metrics(),
             "scores": scores,
             "events": self.events(),
+            "events_at_policy": self.policy_events(),
             "by": by,
             **{k: v for k, v in self.extra.items() if k != "scores"},
         }

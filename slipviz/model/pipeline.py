@@ -15,6 +15,7 @@ from .detector import NAPDetector
 from .errors import ModelError
 from .integration import IntegrationNetwork
 from .io import read_model_file, write_model_file
+from .policy import AlarmPolicy, PolicyError
 
 
 def integration_network(
@@ -174,6 +175,8 @@ class SlipDetector:
         self
         """
         self.training_context_ = dict(context or {})
+        self.alarm_policy_: AlarmPolicy | None = None  # None: every tick over the threshold is an alarm (the paper)
+        self.alarm_policy_source_ = ""
         shapes: dict[str, tuple[int, ...]] = {}
         for name in self.modalities:
             spec = MODALITIES.get(name) if name in features else None
@@ -239,6 +242,25 @@ class SlipDetector:
         self._check_fitted()
         self.detector_.set_threshold(value, source)
 
+    def set_alarm_policy(self, policy: AlarmPolicy | None, source: str = "manual") -> None:
+        """When frame scores become alarms (model/policy.py); None: each tick over ``threshold_`` (the paper)."""
+        self._check_fitted()
+        if policy is not None and not isinstance(policy, AlarmPolicy):
+            raise ModelError(f"model: {type(policy).__name__} is not an AlarmPolicy")
+        self.alarm_policy_, self.alarm_policy_source_ = policy, source if policy is not None else ""
+
+    @property
+    def policy(self) -> AlarmPolicy:
+        """The alarm rule in force: the stored policy, else 1 of 1 over the threshold."""
+        return self.alarm_policy_ if getattr(self, "alarm_policy_", None) is not None else AlarmPolicy(float(self.threshold_))
+
+    def alarms(self, features: Mapping[str, Any], trial_id: Any | None = None) -> np.ndarray:
+        """Alarm pulses (bool, one per row; rows in time order within each trial of ``trial_id``)."""
+        scores = self.score_samples(features)
+        if getattr(self, "alarm_policy_", None) is None:
+            return scores > self.threshold_
+        return self.alarm_policy_.alarms(scores, trial_id)
+
     # -- persistence ------------------------------------------------------------
     def save(self, path: Path | str) -> None:
         """Atomically write one safetensors file holding every weight and statistic."""
@@ -252,6 +274,8 @@ class SlipDetector:
             "threshold": self.detector_.threshold_,
             "detector": det_header,
             "training_context": self.training_context_,
+            "alarm_policy": None if getattr(self, "alarm_policy_", None) is None else
+            {"policy": self.alarm_policy_.to_dict(), "source": self.alarm_policy_source_},
         }
         tensors = {f"detector.{k}": v for k, v in det_tensors.items()}
         tensors.update({f"integration.{k}": v.numpy() for k, v in self.integration_.state_dict().items()})
@@ -277,7 +301,12 @@ class SlipDetector:
             model.scaler_range_ = {m: tensors[f"scaler.{m}.range"] for m in model.scaler_min_}
             model.n_features_in_ = int(header["n_features_in"])
             model.training_context_ = dict(header.get("training_context") or {})
+            stored = header.get("alarm_policy")
+            model.alarm_policy_ = None if stored is None else AlarmPolicy.from_dict(stored.get("policy") if isinstance(stored, dict) else stored)
+            model.alarm_policy_source_ = str(stored.get("source", "")) if isinstance(stored, dict) else ""
             model.detector_ = NAPDetector._restore(header["detector"], tensors, prefix="detector.")
+        except PolicyError as exc:
+            raise ModelError(f"{path}: {exc}") from None
         except (KeyError, TypeError, ValueError, RuntimeError) as exc:
             raise ModelError(f"{path}: model file is incomplete or inconsistent ({exc.__class__.__name__}); retrain it") from None
         return model

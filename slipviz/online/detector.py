@@ -127,6 +127,9 @@ class OnlineDetector:
         self.modalities: tuple[str, ...] = tuple(integration.modalities if integration is not None else detector.modalities)
         self.ft_mode = getattr(detector, "ft_mode", "weight")
         self.threshold = float(detector.threshold_)
+        # the model's alarm policy (k of n, refractory, hysteresis), the same rule as offline; else each tick over the threshold
+        policy = getattr(detector, "alarm_policy_", None)
+        self._alarms = policy.stream() if policy is not None else None
         self.tolerance_ns = int(tolerance_ns)
         self.max_wait_ns = int(max_wait_ns)
         self.jump_ns = int(jump_ns)
@@ -286,6 +289,9 @@ class OnlineDetector:
         for stream in self._streams.values():
             stream.prune(lower)
 
+    def _alarm(self, score: float) -> bool:
+        return self._alarms.push(score) if self._alarms is not None else bool(score > self.threshold)
+
     def _emit(self, t: int, lagging: Sequence[str], arrival: int) -> TickScore:
         stale: dict[str, bool] = {}
         features: dict[str, np.ndarray] = {}
@@ -300,7 +306,7 @@ class OnlineDetector:
             self.counters.stale_ticks += 1
         latency = time.perf_counter_ns() - arrival
         return TickScore(
-            stamp_ns=int(t), score=score, alarm=bool(score > self.threshold), stale=stale, latency_ns=int(latency),
+            stamp_ns=int(t), score=score, alarm=self._alarm(score), stale=stale, latency_ns=int(latency),
             forced=bool(lagging), features=features if self.keep_features else None,
         )
 

@@ -51,10 +51,11 @@ class ScoreTrack:
     stamps_ns: np.ndarray  # int64 (n,)
     nap: np.ndarray  # float (n,)
     threshold: float
+    alarms: np.ndarray | None = None  # the model's alarm policy's pulses; None: every tick over the threshold
 
     @property
     def alarm(self) -> np.ndarray:
-        return self.nap > self.threshold
+        return self.nap > self.threshold if self.alarms is None else np.asarray(self.alarms, bool)
 
 
 @dataclass

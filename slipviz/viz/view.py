@@ -113,7 +113,9 @@ def score_tracks(recording: Recording, detectors: Sequence[NamedDetector], label
             warn(recording.meta.source, f"model {named.name} cannot score this trial ({exc})", "its NAP lane is left out")
             continue
         nap = np.asarray(det.score_samples(table.features), np.float64)
-        tracks.append(ScoreTrack(named.name, table.stamp_ns, nap, float(det.threshold_)))
+        policy = getattr(det, "alarm_policy_", None)  # the model's alarm rule, as online
+        tracks.append(ScoreTrack(named.name, table.stamp_ns, nap, float(det.threshold_),
+                                 None if policy is None else policy.alarms(nap)))
     return tracks
 
 
