@@ -180,3 +180,18 @@ def test_training_tunes_an_alarm_policy_that_the_model_file_keeps(trained, tmp_p
     with pytest.raises(Exception, match="not a slipviz alarm policy") as info:
         SlipDetector.load(tmp_path / "bad.slipviz")
     assert "\n" not in str(info.value) and str(tmp_path / "bad.slipviz") in str(info.value)
+
+
+def test_threshold_cli_tunes_and_applies_an_alarm_policy(trained, tmp_path, capsys):
+    table, detector, root = trained
+    model = tmp_path / "model.slipviz"
+    model.write_bytes((root / "model.slipviz").read_bytes())
+    argv = ["threshold", str(model), "--dataset", str(root / "data.npz"), "--max-false-alarms-per-min", "1"]
+    assert run(argv) == 0
+    text = capsys.readouterr().out
+    assert "chosen policy" in text and "FA/min" in text and "test trials at it" in text
+    assert SlipDetector.load(model).alarm_policy_ is None  # not applied
+    assert run(argv + ["--apply"]) == 0
+    stored = SlipDetector.load(model).alarm_policy_
+    assert stored is not None and "alarm policy" in capsys.readouterr().out
+    assert run(["threshold", str(model), "--dataset", str(root / "data.npz"), "--max-false-alarms-per-min", "-1"]) == 2

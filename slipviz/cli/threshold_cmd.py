@@ -28,7 +28,8 @@ def threshold_command(
     quantile: Annotated[Optional[float], typer.Option("--quantile", help="Threshold = this quantile of the validation normal scores (paper: 0.9).")] = None,
     fpr: Annotated[Optional[float], typer.Option("--fpr", help="Threshold giving this frame false-positive rate on validation normal rows.")] = None,
     best_f1_on: Annotated[Optional[str], typer.Option("--best-f1-on", help="'validation': the threshold with the best frame F1 on the validation rows.")] = None,
-    apply: Annotated[bool, typer.Option("--apply", help="Save the chosen threshold in the model (the old one stays in its history).")] = False,
+    max_fa: Annotated[Optional[float], typer.Option("--max-false-alarms-per-min", help="Tune the alarm policy (k of n ticks over a threshold, refractory time, re-arm level) on the validation trials for the most drops detected within 0.5 s at no more than this many false alarms per minute. False alarms = alarm onsets during normal operation (before the drop), per minute of it.")] = None,
+    apply: Annotated[bool, typer.Option("--apply", help="Save the chosen threshold (or, with --max-false-alarms-per-min, the alarm policy) in the model (the old one stays in its history).")] = False,
     force: Annotated[bool, typer.Option("--force", help="With --apply: save even when the dataset's split is not the model's.")] = False,
     plot: Annotated[Optional[Path], typer.Option("--plot", help="Write a PNG: precision/recall/F1 and false alarms per minute vs threshold.")] = None,
     protocol: Annotated[Optional[str], typer.Option("--protocol", help="Split the model was trained with: trial (default) or paper.")] = None,
@@ -43,7 +44,7 @@ def threshold_command(
     detector = load_model(model)
     table = FeatureTable.load(dataset)
     result = analyse(detector, table, quantile=quantile, fpr=fpr, best_f1_on=best_f1_on, protocol=protocol, seed=seed,
-                     condition=condition)
+                     condition=condition, max_false_alarms_per_min=max_fa)
     for line in result.warnings:
         err.print(f"warning: {line}", markup=False, soft_wrap=True)
     rows = result.tuning
@@ -72,11 +73,26 @@ def threshold_command(
             f"median delay {_f(t.delay_median_s, 2)} s",
             markup=False, soft_wrap=True,
         )
+    if result.policy is not None:
+        tuned = result.policy
+        out.print(f"alarm policies on the validation trials (best detection within 0.5 s per false-alarm rate; "
+                  f"false alarms = alarm onsets of normal operation per minute):\n{tuned.format_table()}", markup=False)
+        out.print(f"chosen policy: {tuned.policy.describe()} (<= {tuned.budget_per_min:g} false alarms/min on validation: "
+                  f"{tuned.counts.detected}/{tuned.counts.drops} drops, {tuned.counts.false_alarms_per_min:.2f}/min over "
+                  f"{tuned.counts.normal_min:.1f} min)", markup=False, soft_wrap=True)
+        if result.policy_test is not None:
+            t = result.policy_test
+            out.print(f"test trials at it (reported only): {t.detected}/{t.drops} drops detected within 0.5 s, median delay "
+                      f"{_f(t.delay_median_s, 2)} s, {_f(t.false_alarms_per_min, 2)} false alarms/min over {t.normal_min:.1f} min",
+                      markup=False, soft_wrap=True)
     if plot is not None:
         out.print(f"wrote {write_plot(result, plot)}", markup=False, soft_wrap=True)
     if apply:
         apply_threshold(detector, result, model, force=force)
-        out.print(f"{model}: threshold {_g(result.chosen.threshold)} saved (was {_g(result.current.threshold)}; "
-                  f"{len(detector.threshold_history_)} entries in its history)", markup=False, soft_wrap=True)
+        if result.policy is not None:
+            out.print(f"{model}: alarm policy {result.policy.policy.describe()} saved", markup=False, soft_wrap=True)
+        else:
+            out.print(f"{model}: threshold {_g(result.chosen.threshold)} saved (was {_g(result.current.threshold)}; "
+                      f"{len(detector.threshold_history_)} entries in its history)", markup=False, soft_wrap=True)
     else:
         out.print("nothing written: add --apply to save the chosen threshold in the model", markup=False)

@@ -87,6 +87,8 @@ class ThresholdAnalysis:
     test_rows: Rows | None = None
     warnings: list[str] = field(default_factory=list)
     split_matches: bool = True  # the rebuilt split has as many validation rows as the model was validated on
+    policy: object | None = None  # evaluation.policy.Tuned: the alarm policy tuned for a false-alarm budget
+    policy_test: object | None = None  # its EventCounts on the test trials (reported only)
 
     @property
     def source(self) -> str:
@@ -206,11 +208,18 @@ def analyse(
     seed: int | None = None,
     condition: str | None = None,
     quantiles: Sequence[float] = QUANTILES,
+    max_false_alarms_per_min: float | None = None,
 ) -> ThresholdAnalysis:
     """Candidates and one chosen threshold; exactly one of quantile / fpr / best_f1_on picks it."""
+    if max_false_alarms_per_min is not None:
+        if not (max_false_alarms_per_min >= 0 and math.isfinite(max_false_alarms_per_min)):
+            raise ThresholdError(f"--max-false-alarms-per-min {max_false_alarms_per_min} must be a number >= 0 (e.g. 1)")
+        if quantile is None and fpr is None and best_f1_on is None:
+            quantile = float(getattr(detector, "threshold_quantile", None) or 0.9)  # the plain threshold's table stays the paper's
     chosen_by = [name for name, value in (("--quantile", quantile), ("--fpr", fpr), ("--best-f1-on", best_f1_on)) if value is not None]
     if len(chosen_by) != 1:
-        raise ThresholdError("choose the threshold one way: --quantile Q, --fpr F or --best-f1-on validation")
+        raise ThresholdError("choose the threshold one way: --quantile Q, --fpr F or --best-f1-on validation "
+                             "(or tune an alarm policy: --max-false-alarms-per-min F)")
     if quantile is not None and not (0.0 < quantile < 1.0):
         raise ThresholdError(f"quantile {quantile} must lie strictly between 0 and 1 (0.9 is the paper's)")
     if fpr is not None and not (0.0 < fpr < 1.0):
@@ -270,6 +279,15 @@ def analyse(
         candidates=candidates, curve=curve, tuning=_rows("validation", tuning, description), warnings=warnings,
         split_matches=split_matches,
     )
+    if max_false_alarms_per_min is not None:
+        if not whole_trials:
+            raise ThresholdError("an alarm policy needs whole trials: tune it on a model trained with the trial split")
+        from slipviz.evaluation.policy import evaluate as policy_events, tune
+
+        analysis.policy = tune(tuning.score, tuning.trial_id, tuning.t_drop_s, budget_per_min=max_false_alarms_per_min)
+        if test_mask.any():
+            test = scored.select(test_mask)
+            analysis.policy_test = policy_events(analysis.policy.policy, test.score, test.trial_id, test.t_drop_s)
     if test_mask.any():
         test = scored.select(test_mask)
         analysis.test = evaluate(test, value, normal, "test", events=whole_trials)
@@ -290,7 +308,11 @@ def apply(detector, analysis: ThresholdAnalysis, model_path: Path | str, force: 
             f"{model_path}: not applied: this dataset's split is not the one the model was validated on "
             "(see the warning above); pass the model's own dataset, --protocol / --seed / --condition, or --force"
         )
-    detector.set_threshold(analysis.chosen.threshold, source=analysis.source)
+    if analysis.policy is not None:
+        detector.set_alarm_policy(analysis.policy.policy, f"slipviz threshold: tuned for <= "
+                                  f"{analysis.policy.budget_per_min:g} false alarms/min on validation ({analysis.split})")
+    else:
+        detector.set_threshold(analysis.chosen.threshold, source=analysis.source)
     detector.save(model_path)
 
 
