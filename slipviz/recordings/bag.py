@@ -217,11 +217,22 @@ class BagRecording:
         wanted = [reader.connections[i] for i in sorted(collectors)] + info_conns
         conn_index = {id(c): i for i, c in enumerate(reader.connections)}
         seen: dict[tuple[int, int], int] = defaultdict(int)
+        #: messages that actually come out per topic (metadata counts can lie)
+        readable: dict[str, int] = defaultdict(int)
         total = 0
-        if wanted:
+        if reader.connections:
             try:
-                for conn, bag_time, raw in reader.messages(connections=wanted):
+                # every topic is read (raw, not decoded) so the counts shown are what the bag really holds
+                for conn, bag_time, raw in reader.messages(connections=list(reader.connections)):
                     ci = conn_index[id(conn)]
+                    if type(bag_time) is not int:  # an edited sqlite3 row: text or a float where the stamp belongs
+                        if ci in collectors:
+                            collectors[ci].failures += 1
+                            collectors[ci].first_failure = collectors[ci].first_failure or f"bag timestamp {str(bag_time)[:40]!r} is not an integer"
+                        continue
+                    readable[conn.topic] += 1
+                    if ci not in collectors and conn.topic != TRIAL_INFO_TOPIC:
+                        continue
                     key = (ci, bag_time)
                     ordinal = seen[key]
                     seen[key] += 1
@@ -231,7 +242,7 @@ class BagRecording:
                         continue
                     self._collect(reader, collectors[ci], ci, bag_time, ordinal, raw)
             except Exception as exc:  # a truncated or corrupt chunk part-way
-                if total == 0:
+                if total == 0 and wanted:
                     raise RecordingError(
                         self.path, f"messages cannot be read ({_describe(exc)})", "the bag is corrupt or truncated: record or copy it again"
                     ) from None
@@ -239,13 +250,19 @@ class BagRecording:
                     f"reading stopped after {total} messages ({_describe(exc)})",
                     "the bag is probably truncated: later data is missing",
                 )
-        if reader.message_count > 0 and total == 0 and wanted and sum(c.header_count for c in set(collectors.values())) > 0:
+        unique = list({id(c): c for c in collectors.values()}.values())  # _Collector is unhashable (a mutable dataclass)
+        if reader.message_count > 0 and total == 0 and wanted and sum(c.header_count for c in unique) > 0:
             self._warn(
                 f"metadata counts {reader.message_count} messages but none could be read",
                 "the bag's metadata.yaml (e.g. QoS or storage) may not match its storage file",
             )
-        for col in {id(c): c for c in collectors.values()}.values():
+        for col in unique:
             self._finish(col)
+        for topic, (msgtype, count) in list(self.topics.items()):
+            got = readable.get(topic, 0)
+            if got != count and topic not in self.roles_of_topic and count > 0:
+                self._warn(f"metadata counts {count} messages but {got} can be read", "the count shown is what can be read", topic)
+            self.topics[topic] = (msgtype, got)
 
     def _collect(self, reader, col: _Collector, ci: int, bag_time: int, ordinal: int, raw) -> None:
         try:
