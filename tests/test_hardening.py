@@ -66,3 +66,43 @@ def test_sqlite_timestamp_as_text(sqlite_bag):
     with pytest.warns(RecordingWarning, match="not an integer"):
         rec = BagRecording(sqlite_bag)
     assert "wrench" in rec.streams
+
+
+# --- finding 2: stamps and rates are checked before anything is sized from them -------------------
+
+def test_far_future_stamp_is_dropped_with_a_warning(tmp_path):
+    from test_bag_reader import T0, wrench_msg
+
+    ms = trial_messages(audio=False, duration_s=1.0)
+    ms.append((WRENCH, "geometry_msgs/msg/WrenchStamped", T0 + 500_000,
+               lambda ts: wrench_msg(ts, 2147483000 * 10**9, [0, 0, -5, 0, 0, 0])))
+    path = write_bag(tmp_path / "t.bag", ms)
+    with pytest.warns(RecordingWarning, match="far from the others"):
+        rec = BagRecording(path)
+    assert rec.stamps("wrench").max() < T0 + 2 * 10**9
+    from slipviz.features.extract import extract_trial
+
+    assert len(extract_trial(rec).ticks_ns) < 100
+
+
+def test_absurd_audio_rate_drops_the_audio_info(tmp_path):
+    from test_bag_reader import AUDIO_INFO_TOPIC, audio_info_msg
+    from slipviz.recordings.typestore import AUDIO_INFO
+
+    ms = [m for m in trial_messages(duration_s=1.0) if m[0] != AUDIO_INFO_TOPIC]
+    ms.append((AUDIO_INFO_TOPIC, AUDIO_INFO, ms[0][2], lambda ts: audio_info_msg(ts, rate=4_000_000_000)))
+    path = write_bag(tmp_path / "t.bag", ms)
+    with pytest.warns(RecordingWarning, match="4000000000 Hz"):
+        rec = BagRecording(path)
+    assert "audio_info" not in rec.streams
+
+
+def test_window_and_grid_sizes_are_bounded():
+    from slipviz.errors import SlipvizError
+    from slipviz.features import mfcc
+    from slipviz.features.sync import grid
+
+    with pytest.raises(ValueError, match="outside"):
+        mfcc.tick_windows(np.zeros(10, np.float32), 4_000_000_000, 0, np.arange(3))
+    with pytest.raises(SlipvizError, match="hours"):
+        grid(0, 2147483000 * 10**9)

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from slipviz.features import mfcc as mfcc_mod
-from slipviz.features.sync import DEFAULT_TOLERANCE_NS, grid, latest_at
+from slipviz.features.sync import DEFAULT_TOLERANCE_NS, TICK_NS, grid, latest_at
 from slipviz.errors import RecordingError
 from slipviz.recordings.types import Recording, ScalarSeries, TrialMeta
 
@@ -73,12 +73,33 @@ def scale_depth(depth_m: np.ndarray) -> np.ndarray:
     return np.clip(depth_m / DEPTH_RANGE_M, 0.0, 1.0).astype(np.float32)
 
 
+#: feature bytes one tick can cost (two RGB images, a depth image, F/T, MFCC, flags), for the memory check
+BYTES_PER_TICK = 2 * 3 * IMAGE_SIZE**2 + 4 * IMAGE_SIZE**2 + 4 * (1 + 6 + 13) + 16
+#: the most feature memory one trial may take: a longer span than this holds is a broken stamp
+MAX_FEATURE_BYTES = 512 * 2**20
+
+
 def grid_for(recording: Recording, stamp_arrays: list[np.ndarray]) -> np.ndarray:
     """From the latest first stamp of the streams in use to the last stamp of any."""
     used = [s for s in stamp_arrays if len(s)]
     if not used:
-        raise RecordingError(recording.path, "no usable sensor stream", "check the topic profile (slipviz inspect)")
-    return grid(max(int(s[0]) for s in used), max(int(s[-1]) for s in used))
+        from slipviz.recordings.bag import ROLE_TYPES
+
+        needs = ", ".join(f"{m} ({MODALITY_ROLES[m]}: {' or '.join(t.split('/')[-1] for t in ROLE_TYPES[MODALITY_ROLES[m]])})" for m in MODALITY_ROLES)
+        raise RecordingError(
+            recording.path,
+            f"no usable sensor stream: features need at least one of {needs}",
+            "check the topics with `slipviz inspect` and pass a --profile naming them",
+        )
+    start, end = max(int(s[0]) for s in used), max(int(s[-1]) for s in used)
+    ticks = (end - start) // TICK_NS + 1 if end >= start else 0
+    if ticks * BYTES_PER_TICK > MAX_FEATURE_BYTES:
+        raise RecordingError(
+            recording.path,
+            f"the streams' stamps span {(end - start) / 1e9:.0f} s ({ticks} ticks), too long for one trial",
+            "a header stamp is probably broken, or the bag holds many trials: check it with `slipviz inspect` or split it",
+        )
+    return grid(start, end)
 
 
 def weight_series(recording: Recording) -> ScalarSeries | None:

@@ -39,15 +39,31 @@ def window_length(rate: int) -> int:
 
 def mfcc_windows(windows: np.ndarray, rate: int) -> np.ndarray:
     """MFCCs of audio windows (n, window_length(rate)) of mono float samples -> (n, 13) float32."""
-    mel, window = _filters(rate)
+    mel, window = _filters(check_rate(rate))
     if windows.ndim != 2 or windows.shape[1] != len(window):
         raise ValueError(f"expected windows of {len(window)} samples at {rate} Hz, got {windows.shape}")
     if len(windows) == 0:
         return np.zeros((0, N_MFCC), np.float32)
+    if len(windows) > BLOCK:  # long recordings: a block at a time, so the spectra never all live at once
+        return np.concatenate([mfcc_windows(windows[i : i + BLOCK], rate) for i in range(0, len(windows), BLOCK)])
     spectrum = np.fft.rfft(windows.astype(np.float32) * window, axis=1)
     power = (spectrum.real**2 + spectrum.imag**2).astype(np.float32)
     log_mel = librosa.power_to_db(power @ mel.T, ref=1.0, amin=AMIN, top_db=None)
     return librosa.feature.mfcc(S=log_mel.T, n_mfcc=N_MFCC).T.astype(np.float32)
+
+
+#: audio rates a window may be cut at (the recordings layer enforces the same bounds on audio_info)
+MIN_RATE = 1_000
+MAX_RATE = 768_000
+#: windows per FFT block: bounds the memory of a long recording (results equal the one-block ones row by row)
+BLOCK = 2048
+
+
+def check_rate(rate) -> int:
+    """The rate as an int, or ValueError when no microphone records at it (buffers are sized from it)."""
+    if not isinstance(rate, (int, np.integer)) or not MIN_RATE <= int(rate) <= MAX_RATE:
+        raise ValueError(f"audio rate {rate!r} Hz is outside {MIN_RATE}..{MAX_RATE} Hz")
+    return int(rate)
 
 
 def tick_windows(mono: np.ndarray, rate: int, start_ns: int, ticks_ns: np.ndarray):
@@ -56,12 +72,16 @@ def tick_windows(mono: np.ndarray, rate: int, start_ns: int, ticks_ns: np.ndarra
     Returns (windows (n, L), stale (n,) bool): a window that reaches before
     the clip's first sample or past its last is zero-filled there and stale.
     """
-    length = window_length(rate)
+    length = window_length(check_rate(rate))
+    ticks_ns = np.asarray(ticks_ns, np.int64)
+    mono = np.asarray(mono, np.float32).reshape(-1)
     end = np.floor((ticks_ns - start_ns) * rate / 1e9).astype(np.int64)  # exclusive sample index of t
     begin = end - length
-    idx = begin[:, None] + np.arange(length)[None, :]
-    inside = (idx >= 0) & (idx < len(mono))
-    windows = np.zeros(idx.shape, np.float32)
-    windows[inside] = mono[idx[inside]]
-    stale = ~inside.all(axis=1)
-    return windows, stale
+    stale = (begin < 0) | (end > len(mono))
+    # a zero-padded copy of the clip and a strided view over it: only the (n, L) output is allocated
+    padded = np.zeros(len(mono) + 2 * length, np.float32)
+    padded[length : length + len(mono)] = mono
+    start = np.clip(begin + length, 0, len(mono) + length)  # fully outside: an all-zero window of the padding
+    views = np.lib.stride_tricks.sliding_window_view(padded, length)
+    windows = views[start] if len(ticks_ns) else np.zeros((0, length), np.float32)
+    return np.ascontiguousarray(windows, dtype=np.float32), stale

@@ -17,17 +17,28 @@ from __future__ import annotations
 
 import numpy as np
 
+from slipviz.errors import SlipvizError
+
 TICK_NS = 100_000_000  # 10 Hz, as in the paper
 #: a sample older than 1.5 ticks is stale: a 10 Hz camera with stamp jitter is not, a stalled one is
 DEFAULT_TOLERANCE_NS = TICK_NS * 3 // 2
 ABNORMAL_WINDOW_NS = 500_000_000  # the 0.5 s after the drop are labelled slip
 
 
+#: the longest grid anything is sized for: 24 hours at 10 Hz (a trial lasts seconds; more is a broken stamp)
+MAX_TICKS = 24 * 3600 * 10
+
+
 def grid(start_ns: int, end_ns: int, tick_ns: int = TICK_NS) -> np.ndarray:
     """Tick stamps start, start + tick, ... up to and including end."""
     if end_ns < start_ns:
         return np.zeros(0, np.int64)
-    n = (end_ns - start_ns) // tick_ns + 1
+    n = (int(end_ns) - int(start_ns)) // tick_ns + 1
+    if n > MAX_TICKS:
+        raise SlipvizError(
+            f"stamps span {(int(end_ns) - int(start_ns)) / 3.6e12:.1f} hours, more than a recording of {MAX_TICKS // 36000} h; "
+            "a header stamp is probably broken: check the stamps with `slipviz inspect`"
+        )
     return start_ns + np.arange(n, dtype=np.int64) * tick_ns
 
 

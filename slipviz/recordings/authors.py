@@ -41,6 +41,7 @@ import cv2
 import numpy as np
 import soundfile
 
+from slipviz.recordings import decoders as dec
 from slipviz.errors import RecordingError, warn
 from slipviz.recordings.types import (
     OBJECTS,
@@ -427,6 +428,9 @@ class AuthorsTrialFolder:
         rate, frames = int(info.samplerate), int(info.frames)
         if rate <= 0 or frames == 0:
             self.warnings.append(warn(self._wav, "WAV holds no samples", "audio is left out"))
+            return None
+        if not dec.MIN_SAMPLE_RATE <= rate <= dec.MAX_SAMPLE_RATE:  # buffers are sized from the rate: check it first
+            self.warnings.append(warn(self._wav, f"WAV header claims {rate} Hz (no microphone records at that rate)", "audio is left out"))
             return None
         chunk_stamps = self._read_microphone_log(data / "Microphone.csv", start_ns)
         if chunk_stamps is None or len(chunk_stamps) == 0:

@@ -344,6 +344,23 @@ class BagRecording:
                 f"skipped {col.failures} of {total} messages ({col.first_failure})", "the rest is used", col.topic
             )
         stamps = np.asarray(col.stamps, dtype=np.int64)
+        outlier = _stamp_outliers(stamps, np.asarray(col.bag_times, dtype=np.int64))
+        if outlier.any():
+            first = int(np.flatnonzero(outlier)[0])
+            self._warn(
+                f"{int(outlier.sum())} of {len(stamps)} header stamps lie far from the others "
+                f"(e.g. message {first} at {int(stamps[first])} ns)",
+                "those messages are dropped",
+                col.topic,
+            )
+            if outlier.all():
+                return
+            keep_in = ~outlier
+            stamps = stamps[keep_in]
+            col.bag_times = [t for t, k in zip(col.bag_times, keep_in) if k]
+            col.conn_of = [t for t, k in zip(col.conn_of, keep_in) if k]
+            col.ordinal = [t for t, k in zip(col.ordinal, keep_in) if k]
+            col.payloads = [t for t, k in zip(col.payloads, keep_in) if k]
         if np.any(np.diff(stamps) < 0):
             self._warn("stamps arrive out of order", "sorted by stamp", col.topic)
         order = np.argsort(stamps, kind="stable")
@@ -560,6 +577,30 @@ class BagRecording:
 
     def __repr__(self) -> str:
         return f"BagRecording({str(self.path)!r}, roles={sorted(self.streams)})"
+
+
+#: a stamp this much further from its stream's bulk than the bulk is wide is a broken header, not data
+STAMP_SLACK_NS = 300 * 1_000_000_000
+STAMP_SPREAD_FACTOR = 10.0
+
+
+def _far_from_bulk(values: np.ndarray) -> np.ndarray:
+    """True where a value lies far outside the 10-90 % range of the others (robust: one outlier cannot move it)."""
+    values = values.astype(np.float64)  # float: differences of arbitrary int64 stamps must not wrap
+    low, mid, high = np.percentile(values, [10, 50, 90])
+    return np.abs(values - mid) > STAMP_SLACK_NS + STAMP_SPREAD_FACTOR * (high - low)
+
+
+def _stamp_outliers(stamps: np.ndarray, bag_times: np.ndarray) -> np.ndarray:
+    """Messages whose header stamp (or its offset to the bag time) is far from the rest of the stream.
+
+    The grid of every modality is sized from the stamps: one stamp in 2038 must not
+    make a 5-second trial 17 years long. Streams whose clock differs from the
+    recorder's by a constant offset are fine: the offsets then agree.
+    """
+    if len(stamps) < 3:
+        return np.zeros(len(stamps), bool)
+    return _far_from_bulk(stamps) | _far_from_bulk(stamps.astype(np.float64) - bag_times.astype(np.float64))
 
 
 def _sniff_audio_format(chunks: list[bytes]) -> dec.AudioFormat:

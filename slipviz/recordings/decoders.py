@@ -253,6 +253,12 @@ _PCM_FORMATS: dict[str, tuple[str, float]] = {
 }
 
 
+#: bounds of a real microphone: 1 kHz (nothing below is audio) to 768 kHz (the fastest ADCs sold), up to 64 channels
+MIN_SAMPLE_RATE = 1_000
+MAX_SAMPLE_RATE = 768_000
+MAX_AUDIO_CHANNELS = 64
+
+
 @dataclass(frozen=True)
 class AudioFormat:
     channels: int
@@ -273,8 +279,12 @@ class AudioFormat:
         return fmt
 
     def validate(self) -> None:
-        if self.channels <= 0 or self.sample_rate <= 0:
-            raise DecodeError(f"audio info has {self.channels} channels at {self.sample_rate} Hz")
+        # physics, not taste: buffers are sized from these numbers, so an absurd header must stop here
+        if not (1 <= self.channels <= MAX_AUDIO_CHANNELS) or not (MIN_SAMPLE_RATE <= self.sample_rate <= MAX_SAMPLE_RATE):
+            raise DecodeError(
+                f"audio info has {self.channels} channels at {self.sample_rate} Hz "
+                f"(expected 1..{MAX_AUDIO_CHANNELS} channels at {MIN_SAMPLE_RATE}..{MAX_SAMPLE_RATE} Hz)"
+            )
         if self.coding_format not in ("wave", "raw", "pcm", "mp3"):
             raise DecodeError(f"audio coding {self.coding_format!r} is not supported (wave or mp3)")
         if self.coding_format != "mp3" and self.sample_format not in _PCM_FORMATS:
