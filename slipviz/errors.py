@@ -43,3 +43,54 @@ def warn(path: Path | str, problem: str, fix: str, topic: str | None = None) -> 
     text = format_problem(path, problem, fix, topic)
     warnings.warn(text, RecordingWarning, stacklevel=2)
     return text
+
+
+#: JSON headers of files slipviz reads (model files, datasets, cache entries, label stores) are small
+MAX_HEADER_BYTES = 4 * 2**20
+MAX_HEADER_DEPTH = 32
+
+
+def parse_json_object(text: str | bytes, max_bytes: int = MAX_HEADER_BYTES, max_depth: int = MAX_HEADER_DEPTH) -> dict:
+    """A file header as a dict; ValueError with a short reason for anything else.
+
+    Bounded before parsing (size, nesting), so a hostile header costs neither
+    memory nor a RecursionError; a list, a string or a number is no header.
+    """
+    if isinstance(text, (bytes, bytearray, memoryview)):
+        if len(text) > max_bytes:
+            raise ValueError(f"header of {len(text)} bytes is larger than {max_bytes}")
+        try:
+            text = bytes(text).decode("utf-8")
+        except UnicodeDecodeError:
+            raise ValueError("header is not UTF-8 text") from None
+    if not isinstance(text, str):
+        raise ValueError(f"header is a {type(text).__name__}, not text")
+    if len(text) > max_bytes:
+        raise ValueError(f"header of {len(text)} characters is larger than {max_bytes}")
+    depth = deepest = 0
+    in_string = escaped = False
+    for ch in text:  # nesting outside strings, before json (whose recursion a deep header overflows)
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            if depth > max_depth:
+                raise ValueError(f"header nests deeper than {max_depth} levels")
+        elif ch in "]}":
+            depth -= 1
+    import json
+
+    try:
+        value = json.loads(text)
+    except (ValueError, RecursionError) as exc:
+        raise ValueError(f"header is not valid JSON ({str(exc)[:80]})") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"header is a JSON {type(value).__name__}, not an object")
+    return value

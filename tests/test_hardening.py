@@ -106,3 +106,76 @@ def test_window_and_grid_sizes_are_bounded():
         mfcc.tick_windows(np.zeros(10, np.float32), 4_000_000_000, 0, np.arange(3))
     with pytest.raises(SlipvizError, match="hours"):
         grid(0, 2147483000 * 10**9)
+
+
+# --- finding 3: model and dataset headers ---------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def small_model(tmp_path_factory):
+    from slipviz.model import SlipDetector
+    from test_model import random_features
+
+    path = tmp_path_factory.mktemp("model") / "m.slipviz"
+    SlipDetector(bottleneck=16, max_epochs=1).fit(random_features(60), random_features(20, seed=1)).save(path)
+    return path
+
+
+def _rewrite_header(src: Path, dst: Path, make) -> Path:
+    import json
+
+    from safetensors import safe_open
+    from safetensors.numpy import save_file
+
+    with safe_open(str(src), "np") as h:
+        header = json.loads(h.metadata()["slipviz"])
+        tensors = {k: h.get_tensor(k) for k in h.keys()}
+    text = make(header)
+    save_file(tensors, str(dst), metadata={"slipviz": text if isinstance(text, str) else json.dumps(text)})
+    return dst
+
+
+HOSTILE_HEADERS = {
+    "infinity": lambda h: {**h, "n_features_in": float("inf")},
+    "deep": lambda h: "[" * 50_000 + "]" * 50_000,
+    "list": lambda h: "[1, 2]",
+    "string": lambda h: '"model"',
+    "wide": lambda h: {**h, "n_features_in": 18000, "detector": {**h["detector"], "n_features_in": 18000}},
+    "nan_threshold": lambda h: {**h, "threshold": float("nan"), "detector": {**h["detector"], "threshold": float("nan")}},
+    "many_layers": lambda h: {**h, "detector": {**h["detector"], "params": {**h["detector"]["params"], "n_layers": 10**9}}},
+    "bounds": lambda h: {**h, "detector": {**h["detector"], "nap": {**h["detector"]["nap"], "bounds": [0, 10**12]}}},
+}
+
+
+@pytest.mark.parametrize("case", sorted(HOSTILE_HEADERS))
+def test_hostile_model_headers_are_one_line_errors(small_model, tmp_path, case):
+    from slipviz.model import ModelError, load_model
+
+    path = _rewrite_header(small_model, tmp_path / f"{case}.slipviz", HOSTILE_HEADERS[case])
+    with pytest.raises(ModelError) as info:
+        load_model(path)
+    assert len(str(info.value)) < 400 and "\n" not in str(info.value)
+
+
+def test_dataset_arrays_are_checked_before_loading(tmp_path, capsys):
+    import io
+    import zipfile
+
+    from slipviz.features.dataset import DatasetError, FeatureTable
+
+    # a small file whose .npy header claims 4 GB
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": "<f4", "fortran_order": False, "shape": (10**9, 1)})
+    npy = buf.getvalue() + bytes(64)
+    header = io.BytesIO()
+    np.save(header, np.frombuffer(b'{"modalities": ["ft"], "ft_mode": "weight"}', np.uint8))
+    path = tmp_path / "bomb.npz"
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("feature__ft.npy", npy)
+        z.writestr("__header__.npy", header.getvalue())
+    with pytest.raises(DatasetError):
+        FeatureTable.load(path)
+    for text in (b"[1]", b"1e999", b'{"modalities": 5, "ft_mode": []}', b"[" * 10000):
+        bad = tmp_path / "h.npz"
+        np.savez(bad, __header__=np.frombuffer(text, np.uint8), label=np.zeros(3, np.int8))
+        with pytest.raises(DatasetError):
+            FeatureTable.load(bad)

@@ -24,7 +24,7 @@ from slipviz.features.extract import (
     scale_depth,
 )
 from slipviz.features.sync import ABNORMAL_WINDOW_NS, slip_labels
-from slipviz.errors import RecordingError, SlipvizError, warn
+from slipviz.errors import RecordingError, SlipvizError, parse_json_object, warn
 from slipviz.recordings.types import TrialLabel, TrialMeta, effective_drop
 from slipviz.atomic import atomic_write_bytes
 
@@ -61,10 +61,59 @@ def save_npz(path: Path, arrays: dict[str, np.ndarray], header: dict) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+#: the most an .npz member may expand beyond the file's own size (slipviz writes them uncompressed)
+NPZ_EXPANSION = 4
+NPZ_SLACK_BYTES = 64 * 2**20
+
+
+def check_npz(path: Path) -> None:
+    """ValueError unless every member of the .npz is a plain array whose size its bytes can back.
+
+    Each member's .npy header is read (a few bytes) before anything is allocated: a
+    66 MB file claiming a 4 GB array, object arrays (pickles) and compression
+    bombs are refused without ever being loaded.
+    """
+    import zipfile
+
+    limit = NPZ_EXPANSION * Path(path).stat().st_size + NPZ_SLACK_BYTES
+    total = 0
+    with zipfile.ZipFile(path) as archive:
+        members = archive.infolist()
+        if len(members) > 10_000:
+            raise ValueError(f"{len(members)} members")
+        for info in members:
+            if not info.filename.endswith(".npy"):
+                raise ValueError(f"member {info.filename[:60]!r} is not an array")
+            with archive.open(info) as fh:
+                version = np.lib.format.read_magic(fh)
+                if version == (1, 0):
+                    shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+                elif version in ((2, 0), (3, 0)):
+                    shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+                else:
+                    raise ValueError(f"member {info.filename[:60]!r} has .npy version {version}")
+            if dtype.hasobject:
+                raise ValueError(f"member {info.filename[:60]!r} holds Python objects")
+            count = 1
+            for d in shape:
+                count *= int(d)
+            nbytes = count * dtype.itemsize
+            total += nbytes
+            if nbytes > info.file_size or total > limit:
+                raise ValueError(f"member {info.filename[:60]!r} claims {nbytes} bytes, more than the file holds")
+
+
 def load_npz(path: Path) -> tuple[dict[str, np.ndarray], dict]:
+    """(arrays, header) of an .npz written by save_npz; ValueError (or OSError) for anything else."""
+    check_npz(path)
     with np.load(path, allow_pickle=False) as data:
+        if "__header__" not in data.files:
+            raise ValueError("no slipviz header")
+        raw = data["__header__"]
+        if raw.dtype != np.uint8 or raw.ndim != 1:
+            raise ValueError("the header is not a byte string")
+        header = parse_json_object(raw.tobytes())
         arrays = {k: data[k] for k in data.files if k != "__header__"}
-        header = json.loads(bytes(data["__header__"]).decode())
     return arrays, header
 
 
@@ -83,10 +132,17 @@ class FeatureCache:
             return None
         try:
             arrays, header = load_npz(path)
+            if header.get("version") != FEATURES_VERSION or not isinstance(header.get("meta"), dict):
+                raise ValueError("foreign cache entry")
             meta = TrialMeta(**header["meta"])
+            ticks = arrays["ticks_ns"]
             stale = {k[len("stale__") :]: v for k, v in arrays.items() if k.startswith("stale__")}
             data = {k: v for k, v in arrays.items() if not k.startswith("stale__") and k != "ticks_ns"}
-            return TrialFeatures(meta=meta, ticks_ns=arrays["ticks_ns"], arrays=data, stale=stale)
+            if ticks.dtype != np.int64 or ticks.ndim != 1 or not isinstance(meta.trial_id, str) or any(
+                a.ndim < 1 or len(a) != len(ticks) for a in (*data.values(), *stale.values())
+            ):
+                raise ValueError("arrays of the cache entry disagree")
+            return TrialFeatures(meta=meta, ticks_ns=ticks, arrays=data, stale=stale)
         except Exception:  # a damaged or foreign cache entry is only a cache miss
             path.unlink(missing_ok=True)
             return None
@@ -212,11 +268,49 @@ class FeatureTable:
             raise DatasetError(f"{path}: not a slipviz dataset file; rebuild it with `slipviz dataset build`") from None
         features = {k[len("feature__") :]: v for k, v in arrays.items() if k.startswith("feature__")}
         rest = {k: v for k, v in arrays.items() if not k.startswith("feature__")}
+        problem = _table_problem(header, features, rest)
+        if problem:
+            raise DatasetError(f"{path}: not a usable slipviz dataset ({problem}); rebuild it with `slipviz dataset build`")
         try:
             return cls(features=features, modalities=tuple(header["modalities"]), ft_mode=header["ft_mode"],
                        excluded=header.get("excluded", {}), **rest)
         except (KeyError, TypeError):  # an .npz, but not one of ours (a result file, another tool's)
             raise DatasetError(f"{path}: not a slipviz dataset file; rebuild it with `slipviz dataset build`") from None
+
+
+_ROW_ARRAYS = {"trial_id": "U", "object": "U", "pattern": "U", "condition": "U", "stamp_ns": "i", "t_s": "f",
+               "t_drop_s": "f", "label": "i", "stale": "b"}
+
+
+def _table_problem(header: dict, features: dict[str, np.ndarray], rest: dict[str, np.ndarray]) -> str | None:
+    """What makes these arrays no FeatureTable (types, one row count, finite inputs), or None."""
+    modalities = header.get("modalities")
+    if not isinstance(modalities, list) or not modalities or not all(isinstance(m, str) for m in modalities):
+        return "the header's modalities are not a list of names"
+    if len(set(modalities)) != len(modalities) or set(modalities) != set(features):
+        return "the header's modalities do not match the feature arrays"
+    if header.get("ft_mode") not in FT_MODES:
+        return f"ft mode {str(header.get('ft_mode'))[:40]!r} is unknown"
+    excluded = header.get("excluded", {})
+    if not isinstance(excluded, dict) or not all(isinstance(v, str) for v in excluded.values()):
+        return "the header's exclusions are not a mapping of trial to reason"
+    if set(rest) != set(_ROW_ARRAYS):
+        return "row arrays are missing or unknown"
+    n = len(rest["label"]) if rest["label"].ndim else -1
+    for name, kind in _ROW_ARRAYS.items():
+        a = rest[name]
+        if a.dtype.kind != kind or a.ndim < 1 or len(a) != n:
+            return f"array {name} has dtype {a.dtype} and shape {a.shape}"
+    if rest["stale"].shape != (n, len(modalities)):
+        return f"stale flags have shape {rest['stale'].shape}, not ({n}, {len(modalities)})"
+    for name, a in features.items():
+        if a.dtype.kind != "f" or a.ndim < 2 or len(a) != n:
+            return f"feature {name[:40]!r} has dtype {a.dtype} and shape {a.shape}"
+        if not np.isfinite(a).all():
+            return f"feature {name[:40]!r} holds NaN or infinite values"
+    if not np.isfinite(rest["t_s"]).all():
+        return "row times hold NaN or infinite values"
+    return None
 
 
 def _inputs(trial: TrialFeatures, modality: str, ft_mode: str, rows: slice | np.ndarray) -> np.ndarray:

@@ -8,6 +8,7 @@ the training summary; tensors hold every weight and statistic.
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -19,13 +20,12 @@ from safetensors.numpy import save as safetensors_bytes
 from slipviz import __version__
 
 from .errors import ModelError
+from slipviz.errors import parse_json_object
 from slipviz.atomic import atomic_write_bytes
 
 FORMAT_NAME = "slipviz-model"
 FORMAT_VERSION = 1
 HEADER_KEY = "slipviz"
-
-
 
 
 def write_model_file(path: Path | str, class_name: str, header: dict[str, Any], tensors: dict[str, np.ndarray]) -> None:
@@ -45,33 +45,145 @@ def write_model_file(path: Path | str, class_name: str, header: dict[str, Any], 
 def read_model_file(
     path: Path | str, expected_class: str | None = None, with_tensors: bool = True
 ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """(header, tensors) of a slipviz model file; ModelError for anything unusable."""
+    """(header, tensors) of a slipviz model file; ModelError for anything unusable.
+
+    The header is bounded and type-checked, and (with tensors) every size the
+    model would be built from is checked against the tensors the file really
+    holds, before anything is allocated from it.
+    """
     path = Path(path)
     if not path.is_file():
         raise ModelError(f"{path}: no such model file; train one with `slipviz train` or check the path")
     try:
         with safe_open(str(path), framework="np") as handle:
             metadata = handle.metadata() or {}
+            raw = metadata.get(HEADER_KEY)
+            if raw is None:
+                raise ModelError(f"{path}: safetensors file without a slipviz header; it was not written by slipviz")
+            try:
+                header = parse_json_object(raw)
+            except ValueError as exc:
+                raise ModelError(f"{path}: the slipviz header is unusable ({exc}); retrain or copy the model again") from None
+            _check_header(path, header, expected_class)
             tensors = {name: handle.get_tensor(name) for name in handle.keys()} if with_tensors else {}
+    except ModelError:
+        raise
     except Exception as exc:  # safetensors raises several types for damaged files
         raise ModelError(f"{path}: not a readable model file ({type(exc).__name__}); retrain or copy it again") from None
-    try:
-        header = json.loads(metadata[HEADER_KEY])
-    except (KeyError, ValueError):
-        raise ModelError(f"{path}: safetensors file without a slipviz header; it was not written by slipviz") from None
+    if with_tensors:
+        check_tensors(path, header, tensors)
+    return header, tensors
+
+
+def _check_header(path: Path, header: dict[str, Any], expected_class: str | None) -> None:
     if header.get("format") != FORMAT_NAME:
-        raise ModelError(f"{path}: format {header.get('format')!r} is not {FORMAT_NAME!r}; pass a slipviz model file")
+        raise ModelError(f"{path}: format {_short(header.get('format'))} is not {FORMAT_NAME!r}; pass a slipviz model file")
     version = header.get("format_version")
-    if version != FORMAT_VERSION:
+    if version != FORMAT_VERSION or type(version) is not int:
         raise ModelError(
-            f"{path}: model format version {version} is not supported (this slipviz reads {FORMAT_VERSION}); "
+            f"{path}: model format version {_short(version)} is not supported (this slipviz reads {FORMAT_VERSION}); "
             "retrain the model with this slipviz version"
         )
     if expected_class is not None and header.get("class") != expected_class:
         raise ModelError(
-            f"{path}: holds a {header.get('class')}, not a {expected_class}; load it with slipviz.model.load_model(path, expect=None)"
+            f"{path}: holds a {_short(header.get('class'))}, not a {expected_class}; load it with slipviz.model.load_model(path, expect=None)"
         )
-    return header, tensors
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+#: limits of what a model may claim (the paper's input is 1728 wide; the AE has 5 layers)
+MAX_FEATURES = 1_000_000
+MAX_LAYERS = 64
+
+
+def _bad(path: Path, what: str) -> ModelError:
+    return ModelError(f"{path}: model file is inconsistent ({what}); retrain it or copy it again")
+
+
+def _int(path: Path, value: Any, name: str, low: int, high: int) -> int:
+    if type(value) is not int or not low <= value <= high:
+        raise _bad(path, f"{name} is {_short(value)}, expected an integer in {low}..{high}")
+    return value
+
+
+def _finite(path: Path, value: Any, name: str) -> float:
+    if type(value) not in (int, float) or not math.isfinite(value):
+        raise _bad(path, f"{name} is {_short(value)}, expected a finite number")
+    return float(value)
+
+
+def _dict(path: Path, value: Any, name: str) -> dict:
+    if not isinstance(value, dict):
+        raise _bad(path, f"{name} is a {type(value).__name__}, expected an object")
+    return value
+
+
+def check_tensors(path: Path, header: dict[str, Any], tensors: dict[str, np.ndarray]) -> None:
+    """Every number a detector is rebuilt from, against the tensors of the file; ModelError when they disagree."""
+    for name, value in tensors.items():
+        if value.dtype.kind == "f" and not np.isfinite(value).all():
+            raise _bad(path, f"tensor {_short(name)} holds NaN or infinite values")
+    cls = header.get("class")
+    if cls == "SlipDetector":
+        _finite(path, header.get("threshold"), "threshold")
+        params = _dict(path, header.get("params"), "params")
+        modalities = params.get("modalities")
+        if not isinstance(modalities, list) or not 1 <= len(modalities) <= 16 or len(set(map(repr, modalities))) != len(modalities) \
+                or not all(isinstance(m, str) and len(m) <= 64 for m in modalities):
+            raise _bad(path, f"params.modalities is {_short(modalities)}, expected a list of distinct modality names")
+        _int(path, params.get("seed", 0), "params.seed", 0, 2**63 - 1)
+        shapes = header.get("feature_shapes") or {}
+        for key, shape in _dict(path, shapes, "feature_shapes").items():
+            if not isinstance(shape, list) or len(shape) > 4 or not all(type(d) is int and 0 < d <= MAX_FEATURES for d in shape):
+                raise _bad(path, f"feature_shapes.{_short(key)} is {_short(shape)}")
+        n = _int(path, header.get("n_features_in"), "n_features_in", 1, MAX_FEATURES)
+        detector = _dict(path, header.get("detector"), "detector")
+        if detector.get("n_features_in") != n:
+            raise _bad(path, "n_features_in differs between the pipeline and its detector")
+        _check_nap_detector(path, detector, tensors, "detector.")
+    elif cls == "NAPDetector":
+        _check_nap_detector(path, header, tensors, "")
+
+
+def _check_nap_detector(path: Path, header: dict[str, Any], tensors: dict[str, np.ndarray], prefix: str) -> None:
+    from .autoencoder import layer_widths
+
+    params = _dict(path, header.get("params"), "params")
+    n = _int(path, header.get("n_features_in"), "n_features_in", 1, MAX_FEATURES)
+    layers = _int(path, params.get("n_layers", 5), "params.n_layers", 1, MAX_LAYERS)
+    bottleneck = _int(path, params.get("bottleneck", 100), "params.bottleneck", 1, MAX_FEATURES)
+    _int(path, params.get("seed", 0), "params.seed", 0, 2**63 - 1)
+    _finite(path, params.get("negative_slope", 0.2), "params.negative_slope")
+    _finite(path, header.get("threshold"), "threshold")
+    if not isinstance(header.get("threshold_history", []), list):
+        raise _bad(path, "threshold_history is not a list")
+    training = _dict(path, header.get("training"), "training")
+    for key in ("train_loss", "val_loss"):
+        if not isinstance(training.get(key), list):
+            raise _bad(path, f"training.{key} is not a list")
+    nap = _dict(path, header.get("nap"), "nap")
+    bounds = nap.get("bounds")
+    # the autoencoder the header describes, in parameters: the file must hold every one of them
+    widths = layer_widths(n, bottleneck, layers)
+    needed = 2 * sum(a * b for a, b in zip(widths[:-1], widths[1:]))
+    held = sum(int(v.size) for k, v in tensors.items() if k.startswith(prefix + "ae."))
+    if held < needed:
+        raise _bad(path, f"the header describes an autoencoder of {needed} weights over {n} features, the file holds {held}")
+    first = tensors.get(prefix + "ae.encoder.0.linear.weight", tensors.get(prefix + "ae.encoder.0.weight"))
+    if first is None or first.shape != (widths[1], n):
+        raise _bad(path, f"the first layer's weights do not match {n} input features")
+    mean = tensors.get(prefix + "nap.mean")
+    if mean is None or mean.ndim != 1:
+        raise _bad(path, "the NAP statistics are missing")
+    if not isinstance(bounds, list) or len(bounds) < 2 or not all(type(b) is int for b in bounds) \
+            or bounds[0] != 0 or bounds[-1] > mean.shape[0] or any(b >= c for b, c in zip(bounds, bounds[1:])):
+        raise _bad(path, f"nap.bounds {_short(bounds)} do not fit the NAP statistics")
+    for key in ("n_samples", "n_dropped"):
+        _int(path, nap.get(key), f"nap.{key}", 0, 2**63 - 1)
 
 
 def read_header(path: Path | str) -> dict[str, Any]:

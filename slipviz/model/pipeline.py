@@ -195,7 +195,7 @@ class SlipDetector:
             model.n_features_in_ = int(header["n_features_in"])
             model.training_context_ = dict(header.get("training_context") or {})
             model.detector_ = NAPDetector._restore(header["detector"], tensors, prefix="detector.")
-        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError, OverflowError, RecursionError) as exc:
             raise ModelError(f"{path}: model file is incomplete or inconsistent ({exc.__class__.__name__}); retrain it") from None
         return model
 
