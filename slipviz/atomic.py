@@ -1,7 +1,7 @@
 """Crash-safe file replacement and appends: a reader sees the old or the new bytes, never a mix.
 
 The one place every layer writes files through (labels, models, caches,
-reports, bags, .rrd files); it belongs to no layer and imports nothing of slipviz.
+reports, bags, .rrd files); it belongs to no layer and imports only slipviz.errors.
 """
 
 from __future__ import annotations
@@ -29,10 +29,74 @@ def temp_prefix(path: Path) -> str:
     return f".{path.name}.tmp-"
 
 
+#: a temp file whose writer is gone and that has not changed for this long is a leftover of a killed save
+STALE_TEMP_S = 60.0
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return pid > 0  # another user's live process (or a number no process has)
+    return True
+
+
+def remove_dead_temps(path: Path) -> list[Path]:
+    """Delete temp files beside `path` left by killed writers (dead pid, untouched for a minute); returns them.
+
+    Safe without a lock: a live writer's pid is alive, and its file keeps changing.
+    """
+    import time
+
+    path = Path(path)
+    removed = []
+    try:
+        candidates = list(path.parent.glob(f"{temp_prefix(path)}*"))
+    except OSError:
+        return removed
+    now = time.time()
+    for stale in candidates:
+        pid_text = stale.name[len(temp_prefix(path)) :].split("-", 1)[0]
+        if not pid_text.isdigit() or _pid_alive(int(pid_text)):
+            continue
+        try:
+            if now - stale.lstat().st_mtime < STALE_TEMP_S:
+                continue
+            stale.unlink()
+            removed.append(stale)
+        except OSError:
+            pass
+    return removed
+
+
+def check_output_file(path: Path | str, what: str = "output", example: str = "out") -> Path:
+    """`path` as a Path if a file can be written there; else SlipvizError with one line. Call before any work."""
+    from slipviz.errors import SlipvizError
+
+    path = Path(path)
+    if path.name in ("", ".", ".."):
+        raise SlipvizError(f"{path}: is not a file name for the {what}; give a file path such as {path / example}")
+    if path.is_dir():
+        raise SlipvizError(f"{path}: is a directory; give a file name for the {what}, e.g. {path / example}")
+    if path.exists() and not path.is_file():
+        raise SlipvizError(f"{path}: is not a regular file; give another path for the {what}")
+    parent = path.parent
+    if parent.exists() and not parent.is_dir():
+        raise SlipvizError(f"{parent}: is not a directory, so {path.name} cannot be written in it; give another path for the {what}")
+    if len(path.name.encode()) > 230:  # the temp file beside it adds about 20 bytes to the name
+        raise SlipvizError(f"{str(path)[:80]}...: file name of {len(path.name.encode())} bytes is too long; give a shorter one")
+    return path
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write `data` to a temp file beside `path`, fsync it, os.replace it over `path`, fsync the dir."""
-    path = Path(path)
+    path = check_output_file(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_dead_temps(path)
     tmp = path.with_name(f"{temp_prefix(path)}{os.getpid()}-{secrets.token_hex(4)}")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
     try:
@@ -77,8 +141,9 @@ def append_durably(path: Path, data: bytes) -> None:
 
 def temp_beside(target: Path) -> Path:
     """An empty temp file in the same folder as `target`, for writers that need a path (so the rename is atomic)."""
-    target = Path(target)
+    target = check_output_file(target)
     target.parent.mkdir(parents=True, exist_ok=True)
+    remove_dead_temps(target)
     tmp = target.with_name(f"{temp_prefix(target)}{os.getpid()}-{secrets.token_hex(4)}")
     os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644))
     return tmp
@@ -86,7 +151,12 @@ def temp_beside(target: Path) -> Path:
 
 def commit(temp: Path, target: Path) -> None:
     """fsync a finished temp file, then replace `target` with it."""
-    with open(temp, "rb+") as fh:
-        os.fsync(fh.fileno())
-    os.replace(temp, target)
+    try:
+        check_output_file(target)
+        with open(temp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(temp, target)
+    except BaseException:
+        Path(temp).unlink(missing_ok=True)  # a failed commit leaves nothing behind
+        raise
     _fsync_dir(Path(target).parent)

@@ -16,6 +16,8 @@ from slipviz.recordings.inspect import inspect_recording
 
 from test_bag_reader import WRENCH, trial_messages, write_bag  # noqa: E402
 
+pytestmark = pytest.mark.filterwarnings("ignore::slipviz.errors.RecordingWarning")
+
 
 def _cli(capsys, *argv) -> tuple[int, str]:
     code = run([str(a) for a in argv])
@@ -179,3 +181,92 @@ def test_dataset_arrays_are_checked_before_loading(tmp_path, capsys):
         np.savez(bad, __header__=np.frombuffer(text, np.uint8), label=np.zeros(3, np.int8))
         with pytest.raises(DatasetError):
             FeatureTable.load(bad)
+
+
+# --- finding 4: output paths are checked before any work ------------------------------------------
+
+@pytest.fixture
+def ros1_bag(tmp_path) -> Path:
+    from test_bag_reader import INFO
+
+    return write_bag(tmp_path / "trial.bag", trial_messages(duration_s=1.5, info=INFO))
+
+
+@pytest.mark.parametrize("target", [".", "DIR", "DIR.rrd"])
+def test_directory_as_output_is_one_line(tmp_path, ros1_bag, capsys, monkeypatch, target):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "DIR").mkdir()
+    (tmp_path / "DIR.rrd").mkdir()
+    for argv in (["dataset", "build", ros1_bag, "-o", target], ["train", "ds.npz", "-o", target],
+                 ["score", "m.slipviz", "ds.npz", "-o", target]):
+        code, err = _cli(capsys, *argv)
+        assert code == 2 and ("directory" in err or "not a file name" in err), err
+    code, err = _cli(capsys, "view", ros1_bag, "--save", "DIR.rrd", "--no-audio")
+    assert code == 2 and "directory" in err
+    assert not [p for p in tmp_path.iterdir() if ".tmp-" in p.name]
+
+
+def test_failed_commit_leaves_no_temp(tmp_path):
+    from slipviz.atomic import commit, temp_beside
+    from slipviz.errors import SlipvizError
+
+    target = tmp_path / "x.rrd"
+    temp = temp_beside(target)
+    target.mkdir()
+    with pytest.raises(SlipvizError):
+        commit(temp, target)
+    assert not temp.exists()
+
+
+# --- finding 7: temp files of killed saves are removed on the next write --------------------------
+
+def test_stale_temps_of_dead_writers_are_removed(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from slipviz.atomic import atomic_write_bytes, temp_prefix
+
+    target = tmp_path / "model.slipviz"
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = tmp_path / f"{temp_prefix(target)}{int(dead.stdout)}-deadbeef"
+    stale.write_bytes(b"x" * 1000)
+    os.utime(stale, (1, 1))
+    alive = tmp_path / f"{temp_prefix(target)}{os.getppid()}-cafecafe"  # a live writer: kept
+    alive.write_bytes(b"y")
+    os.utime(alive, (1, 1))
+    atomic_write_bytes(target, b"new")
+    assert not stale.exists() and alive.exists() and target.read_bytes() == b"new"
+
+
+# --- findings 8 and 9: long and repeated trial ids in a --save folder ------------------------------
+
+def test_trial_file_names_are_short_and_unique():
+    from slipviz.viz.rrdfile import trial_file_name
+
+    used: set[str] = set()
+    long_name = trial_file_name("t" * 300, used)
+    assert len(long_name.encode()) <= 110
+    assert trial_file_name("a", used) == "a.rrd" and trial_file_name("a", used) == "a-2.rrd"
+    assert trial_file_name("compare", used) == "compare-2.rrd"
+    assert len(trial_file_name("é" * 300, used).encode()) <= 110
+
+
+def test_compare_never_replaces_a_file_beside_the_save(tmp_path, ros1_bag, capsys):
+    out = tmp_path / "r11"
+    out.mkdir()
+    (out / "compare.rrd").write_text("precious")
+    code, err = _cli(capsys, "view", ros1_bag, "--compare", "--save", out / "x.rrd", "--no-audio", "--no-images")
+    assert code == 0, err
+    assert (out / "compare.rrd").read_text() == "precious"
+    assert (out / "x.compare.rrd").exists()
+
+
+def test_two_recordings_with_one_trial_id_both_saved(tmp_path, ros1_bag, capsys):
+    import shutil
+
+    copy = tmp_path / "copy.bag"
+    shutil.copy(ros1_bag, copy)
+    code, err = _cli(capsys, "view", ros1_bag, copy, "--save", tmp_path / "out", "--no-audio", "--no-images")
+    assert code == 0, err
+    assert len(list((tmp_path / "out").glob("*.rrd"))) == 2

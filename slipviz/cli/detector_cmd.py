@@ -7,6 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from slipviz.atomic import check_output_file
 from slipviz.cli.app import app, out, progress_bar
 from slipviz.errors import SlipvizError
 
@@ -16,7 +17,7 @@ app.add_typer(dataset_app, name="dataset")
 DEFAULT_CACHE = Path(".slipviz/cache")
 
 Paths = Annotated[list[Path], typer.Argument(help="Recordings: bags, ROS 2 bag folders, trial folders, or folders of them.")]
-Seed = Annotated[int, typer.Option(help="Seed of the split, the network weights and training.")]
+Seed = Annotated[int, typer.Option(min=0, max=2**32 - 1, help="Seed of the split, the network weights and training.")]
 LabelsOpt = Annotated[Optional[Path], typer.Option("--labels", help="Label store (drop times, exclusions) to apply.")]
 
 
@@ -78,6 +79,7 @@ def dataset_build(
 
     An authors' synchronised table CSV (id, mfcc00.., cur_hand_weight, data_dir, now_timegap, label) is read as it is.
     """
+    check_output_file(out_path, "dataset", "dataset.npz")
     table = build_table(paths, cache, labels, _modalities(modalities), ft, frames)
     table.save(out_path)
     out.print(
@@ -133,6 +135,9 @@ def train(
     from slipviz.evaluation.report import save_result
 
     _check_protocols([protocol])
+    check_output_file(model_out, "model", "model.slipviz")
+    if result_out:
+        check_output_file(result_out, "result", "result.npz")
     table = _load_table(dataset)
     config = TrainConfig(seed=seed, protocol=protocol, max_epochs=epochs, patience=patience, threshold_quantile=quantile)
     detector, result, _ = run(table, config, _modalities(modalities), condition, verbose=True)
@@ -153,6 +158,7 @@ def score(
     from slipviz.evaluation.scores import score_table, write_scores
     from slipviz.model.contract import load_model
 
+    check_output_file(out_path, "scores", "scores.csv")
     detector = load_model(model)
     frame = score_table(detector, _load_table(dataset))
     write_scores(frame, out_path)

@@ -59,6 +59,10 @@ def replay_command(
         raise ReplayOptionError("choose one output: --spawn or --save OUT, not both")
     if not fast and not speed > 0:
         raise ReplayOptionError(f"--speed {speed} must be above 0; use --as-fast-as-possible for no pacing")
+    if save is not None and save.suffix == ".rrd":
+        from slipviz.atomic import check_output_file
+
+        check_output_file(save, "replay recording", "replay.rrd")
     detector = load_model(model)
     import torch
 

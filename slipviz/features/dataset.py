@@ -270,7 +270,7 @@ class FeatureTable:
         rest = {k: v for k, v in arrays.items() if not k.startswith("feature__")}
         problem = _table_problem(header, features, rest)
         if problem:
-            raise DatasetError(f"{path}: not a usable slipviz dataset ({problem}); rebuild it with `slipviz dataset build`")
+            raise DatasetError(f"{path}: not a slipviz dataset file ({problem}); rebuild it with `slipviz dataset build`")
         try:
             return cls(features=features, modalities=tuple(header["modalities"]), ft_mode=header["ft_mode"],
                        excluded=header.get("excluded", {}), **rest)

@@ -30,7 +30,7 @@ from slipviz.viz.log import (
     _log_labels,
     _log_styles,
 )
-from slipviz.viz.rrdfile import commit, temp_beside
+from slipviz.viz.rrdfile import commit, temp_beside, trial_file_name
 from slipviz.viz.rrdfile import new_stream, release_streams
 from slipviz.viz.view import BLUEPRINT_FILE, save_blueprint
 
@@ -66,6 +66,7 @@ class LiveRerunSink:
         self.files: list[Path] = []
         self._rec: rr.RecordingStream | None = None
         self._temp: Path | None = None
+        self._names_used: set[str] = set()
         self._target: Path | None = None
         self._clock: TrialClock | None = None
         self._force0: np.ndarray | None = None
@@ -81,7 +82,7 @@ class LiveRerunSink:
         meta = recording.meta
         rec = new_stream(meta.trial_id)
         if self.save is not None:
-            self._target = self.save / f"{E.safe_name(meta.trial_id)}.rrd" if self.folder else self.save
+            self._target = self.save / trial_file_name(meta.trial_id, self._names_used) if self.folder else self.save
             self._temp = temp_beside(self._target)
             rec.save(self._temp, default_blueprint=None if self.folder else self.blueprint)
         else:

@@ -18,7 +18,34 @@ from slipviz.atomic import commit, temp_beside
 
 APPLICATION_ID = "slipviz"
 
-__all__ = ["APPLICATION_ID", "commit", "new_stream", "release_streams", "saved_stream", "temp_beside"]
+__all__ = ["APPLICATION_ID", "commit", "new_stream", "release_streams", "saved_stream", "temp_beside", "trial_file_name"]
+
+#: names a folder of saved trials keeps for itself (the --compare overlay)
+RESERVED_STEMS = frozenset({"compare"})
+MAX_STEM_BYTES = 100
+
+
+def trial_file_name(trial_id: str, used: set[str]) -> str:
+    """`<trial_id>.rrd` made file-safe, at most ~100 bytes, and unique among `used` (which it extends).
+
+    Two recordings with one trial id (a copy) get `<id>-2.rrd`: neither replaces the other.
+    """
+    import hashlib
+
+    from slipviz.viz import entities as E
+
+    stem = E.safe_name(trial_id)
+    if len(stem.encode()) > MAX_STEM_BYTES:
+        digest = hashlib.sha1(trial_id.encode("utf-8", "replace")).hexdigest()[:10]
+        cut = stem
+        while len(cut.encode()) > MAX_STEM_BYTES - 11:
+            cut = cut[: len(cut) - max(1, (len(cut.encode()) - (MAX_STEM_BYTES - 11)) // 4)]
+        stem = f"{cut}-{digest}"
+    name, k = stem, 2
+    while name.lower() in used or name.lower() in RESERVED_STEMS:
+        name, k = f"{stem}-{k}", k + 1
+    used.add(name.lower())
+    return f"{name}.rrd"
 
 
 def new_stream(recording_id: str, application_id: str = APPLICATION_ID) -> rr.RecordingStream:

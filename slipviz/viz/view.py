@@ -1,6 +1,7 @@
 """Review trials in Rerun: each trial its own recording of the application "slipviz".
 
-Sinks: `save` writes .rrd files (one trial: the given file, blueprint embedded;
+Sinks: `save` writes .rrd files (one trial: the given file, blueprint embedded,
+and with --compare the overlay as X.compare.rrd beside X.rrd;
 several trials: a folder with one <trial_id>.rrd each plus slipviz.rbl, the
 shared blueprint; open them together with `rerun DIR/*.rrd DIR/slipviz.rbl`),
 `spawn` streams to a native viewer, `serve_web` serves a web viewer. Each
@@ -25,7 +26,7 @@ import rerun.blueprint as rrb
 from slipviz.errors import RecordingError, SlipvizError, warn
 from slipviz.recordings.types import Recording, TrialLabel, effective_drop
 from slipviz.viz import entities as E
-from slipviz.viz.rrdfile import APPLICATION_ID, commit, new_stream, release_streams, saved_stream, temp_beside
+from slipviz.viz.rrdfile import APPLICATION_ID, commit, new_stream, release_streams, saved_stream, temp_beside, trial_file_name
 from slipviz.viz.blueprint import compare_blueprint, review_blueprint
 if TYPE_CHECKING:  # the model layer (torch) is imported only when a model is given
     from slipviz.model.contract import FrameDetector
@@ -217,6 +218,10 @@ def plan_view(
         raise RecordingError(missing[0], "path does not exist", "check the path")
     if save is not None:
         save = Path(save)
+        if save.suffix == ".rrd":
+            from slipviz.atomic import check_output_file
+
+            check_output_file(save, "saved view", "view.rrd")
         if save.suffix == ".rrd" and len(found) > 1:
             raise ViewError(f"{save}: {len(found)} trials do not fit one .rrd file; give a folder for --save (one <trial_id>.rrd each)")
         if save.suffix != ".rrd" and save.exists() and not save.is_dir():
@@ -273,6 +278,12 @@ def run_view(
         result.files.append(save_blueprint(blueprint, save / BLUEPRINT_FILE))
     kept_for_compare = []
     ids_seen: list[str] = []
+    names_used: set[str] = set()
+    compare_target = None
+    if compare and save is not None:
+        # a single .rrd X: the overlay goes beside it under a name made from X (X.compare.rrd), never over a file
+        # the user did not name; in a --save folder it is compare.rrd (no trial file takes that name)
+        compare_target = save.with_name(f"{save.stem}.compare.rrd") if save.suffix == ".rrd" else save / "compare.rrd"
     for path in found:
         try:
             recording = opener(path)
@@ -291,7 +302,7 @@ def run_view(
             tracks = score_tracks(recording, detectors, label)
             options = dict(images=images, audio=audio)
             if save is not None:
-                target = save if save.suffix == ".rrd" else save / f"{E.safe_name(tid)}.rrd"
+                target = save if save.suffix == ".rrd" else save / trial_file_name(tid, names_used)
                 summary = save_trial(recording, target, scores=tracks, label=label, blueprint=blueprint,
                                      embed_blueprint=not folder, **options)
                 result.files.append(target)
@@ -320,7 +331,7 @@ def run_view(
         rec = new_stream(COMPARE_RECORDING_ID, COMPARE_APPLICATION_ID)
         target = None
         if save is not None:
-            target = (save.parent if save.suffix == ".rrd" else save) / "compare.rrd"
+            target = compare_target
             temp = temp_beside(target)
             rec.save(temp, default_blueprint=compare_blueprint())
         elif spawn:
