@@ -270,3 +270,41 @@ def test_two_recordings_with_one_trial_id_both_saved(tmp_path, ros1_bag, capsys)
     code, err = _cli(capsys, "view", ros1_bag, copy, "--save", tmp_path / "out", "--no-audio", "--no-images")
     assert code == 0, err
     assert len(list((tmp_path / "out").glob("*.rrd"))) == 2
+
+
+# --- finding 5: label stamps stay int64 -----------------------------------------------------------
+
+@pytest.mark.parametrize("args", [["--stamp", str(2**70)], ["--drop-at", "1e308"], ["--drop-at", "1e12"], ["--stamp", "-1"]])
+def test_label_stamps_beyond_int64_are_refused(tmp_path, capsys, args):
+    from slipviz.labels.store import LabelStore
+
+    store = tmp_path / "labels.toml"
+    code, err = _cli(capsys, "label", "set", "t1", "--store", store, *args)
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert LabelStore(store).get("t1") is None
+
+
+def test_stored_stamp_beyond_int64_is_one_line(tmp_path, capsys):
+    store = tmp_path / "labels.toml"
+    store.write_text(f'[trials.t1]\ndrop_ns = {2**63}\nsource = "manual"\n')
+    code, err = _cli(capsys, "label", "list", "--store", store)
+    assert code == 2 and "int64" in err
+
+
+# --- finding 9: recover with an incomplete journal keeps the live labels --------------------------
+
+def test_recover_refuses_to_drop_labels_an_incomplete_journal_lacks(tmp_path, capsys):
+    from slipviz.labels.errors import LabelError
+    from slipviz.labels.store import LabelStore
+
+    store = LabelStore(tmp_path / "labels.toml")
+    store.set_drop("a", drop_s=1.0)
+    store.set_drop("b", drop_s=2.0)
+    lines = store.journal.path.read_bytes().splitlines(keepends=True)
+    store.journal.path.write_bytes(lines[0])
+    before = store.path.read_bytes()
+    with pytest.raises(LabelError, match="incomplete"):
+        store.recover()
+    assert store.path.read_bytes() == before and set(LabelStore(store.path).all()) >= {"a", "b"}
+    code, err = _cli(capsys, "label", "recover", "--store", store.path)
+    assert code == 2 and "nothing was changed" in err

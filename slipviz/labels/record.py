@@ -12,6 +12,10 @@ from slipviz.recordings.types import DROP_SOURCES, TrialLabel
 
 #: Fields that say who changed a record and when; not part of what the label *is*.
 STAMP_FIELDS = ("who", "when")
+#: ROS stamps in ns are int64 everywhere they go (numpy, Rerun, sqlite): a label outside breaks every later use
+INT64_MAX = 2**63 - 1
+#: a drop this many seconds after the start is no drop in a trial (about 116 days)
+MAX_DROP_S = 1e7
 
 
 @dataclass(frozen=True)
@@ -97,8 +101,11 @@ class LabelRecord:
             if not isinstance(value, want):
                 raise bad(f"{key} must be {want[0].__name__}, not {type(value).__name__}")
             values[key] = float(value) if key == "drop_s" else value
-        if "drop_s" in values and not math.isfinite(values["drop_s"]):
-            raise bad("drop_s is not a finite number")
+        if "drop_s" in values and not (math.isfinite(values["drop_s"]) and 0 <= values["drop_s"] <= MAX_DROP_S):
+            raise bad(f"drop_s {values['drop_s']:.6g} is not a time within a recording")
+        for key in ("drop_ns", "start_ns"):
+            if key in values and not 0 <= values[key] <= INT64_MAX:
+                raise bad(f"{key} {str(values[key])[:40]} is outside the int64 range of ROS stamps")
         if values.get("source", "none") not in DROP_SOURCES:
             raise bad(f"source {values['source']!r} is not one of {', '.join(DROP_SOURCES)}")
         return cls(trial_id=trial_id, **values)

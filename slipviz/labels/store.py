@@ -27,7 +27,7 @@ from slipviz.atomic import atomic_write_bytes, remove_stale_temps
 from slipviz.labels.errors import RECOVER_FIX, LabelError
 from slipviz.labels.journal import Change, Journal, replay
 from slipviz.labels.lock import StoreLock
-from slipviz.labels.record import LabelRecord
+from slipviz.labels.record import INT64_MAX, MAX_DROP_S, LabelRecord
 from slipviz.errors import warn
 from slipviz.recordings.types import DROP_SOURCES, TrialLabel, TrialMeta
 
@@ -149,11 +149,12 @@ class LabelStore:
         _check_source(self.path, source)
         if drop_s is None and stamp_ns is None:
             raise LabelError(self.path, f"trial {trial_id!r}: no drop time given", "give seconds from the start or a stamp")
-        if drop_s is not None and (not math.isfinite(drop_s) or drop_s < 0):
-            raise LabelError(self.path, f"trial {trial_id!r}: drop time {drop_s} s is not a time after the start",
-                             "give seconds >= 0 from the recording start")
-        if stamp_ns is not None and stamp_ns < 0:
-            raise LabelError(self.path, f"trial {trial_id!r}: stamp {stamp_ns} is negative", "give a ROS stamp in ns")
+        if drop_s is not None and (not math.isfinite(drop_s) or drop_s < 0 or drop_s > MAX_DROP_S):
+            raise LabelError(self.path, f"trial {trial_id!r}: drop time {drop_s:.6g} s is not a time after the start within a recording",
+                             f"give seconds from the recording start (0 to {MAX_DROP_S:.0f})")
+        if stamp_ns is not None and not 0 <= stamp_ns <= INT64_MAX:
+            raise LabelError(self.path, f"trial {trial_id!r}: stamp {str(stamp_ns)[:40]} is not a ROS stamp",
+                             f"give a ROS stamp in ns (0 to {INT64_MAX})")
 
         def change(before: LabelRecord | None) -> LabelRecord:
             base = before or LabelRecord(trial_id=trial_id)
@@ -176,6 +177,9 @@ class LabelStore:
                                          "check the stamp (ROS time in ns)")
                 else:
                     new_ns = start + round(new_s * 1e9)
+                    if new_ns > INT64_MAX:
+                        raise LabelError(self.path, f"trial {trial_id!r}: drop {new_s:.6g} s after start {start} is past the last ROS stamp",
+                                         "give seconds within the recording")
             return replace(
                 base,
                 drop_s=None if new_s is None else float(new_s),
@@ -301,6 +305,21 @@ class LabelStore:
             if current is not None and current.exists and current.rolled_forward == 0 and current.seq == last \
                     and current.trials == rebuilt:
                 return RecoverResult(len(rebuilt), len(changes), None, already_consistent=True)
+            if problem is None and current is not None and current.exists:
+                # a readable store that knows more than the journal: rebuilding would drop live labels
+                lost = sorted(set(current.trials) - set(rebuilt))
+                if lost or current.seq > last:
+                    what = []
+                    if current.seq > last:
+                        what.append(f"the store reflects change {current.seq} but the journal ends at change {last}")
+                    if lost:
+                        shown = ", ".join(repr(t)[:40] for t in lost[:3]) + (", ..." if len(lost) > 3 else "")
+                        what.append(f"{len(lost)} trial(s) of the store are not in the journal ({shown})")
+                    raise LabelError(
+                        self.path, f"not recovered: the journal {self.journal.path.name} is incomplete ({'; '.join(what)})",
+                        "nothing was changed; the store itself is readable and is what `label list` shows: "
+                        "restore the journal from a backup, or move the store aside to rebuild from the journal alone",
+                    )
             kept_aside = None
             if self.path.exists() and not (current is not None and _store_matches_prefix(current, changes, self)):
                 tag = "corrupt" if problem is not None else "before-recover"
