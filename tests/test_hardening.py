@@ -308,3 +308,30 @@ def test_recover_refuses_to_drop_labels_an_incomplete_journal_lacks(tmp_path, ca
     assert store.path.read_bytes() == before and set(LabelStore(store.path).all()) >= {"a", "b"}
     code, err = _cli(capsys, "label", "recover", "--store", store.path)
     assert code == 2 and "nothing was changed" in err
+
+
+# --- finding 6: symlink loops ---------------------------------------------------------------------
+
+def test_symlink_loops_do_not_hang_the_walk(tmp_path, ros1_bag, capsys):
+    import os
+    import time
+
+    from slipviz.recordings.source import find_recordings
+
+    loop = tmp_path / "loop"
+    loop.mkdir()
+    for name in "abcd":
+        os.symlink(".", loop / name)
+    os.symlink(ros1_bag, loop / "again.bag")
+    os.symlink(loop / "x1", loop / "x2")
+    os.symlink(loop / "x2", loop / "x1")
+    started = time.monotonic()
+    found = find_recordings([loop, ros1_bag])
+    assert time.monotonic() - started < 5
+    assert len(found) == 1  # the bag and its symlink are one recording
+    code, err = _cli(capsys, "inspect", tmp_path / "empty_loop")
+    assert code == 2
+    (tmp_path / "empty").mkdir()
+    os.symlink(".", tmp_path / "empty" / "self")
+    code, err = _cli(capsys, "inspect", tmp_path / "empty")
+    assert code == 2 and "no recordings found" in err

@@ -29,7 +29,10 @@ def inspect(
     topic_profile = TopicProfile.from_toml(profile) if profile is not None else HSR
     summaries: list[dict] = []
     failed = 0
-    for path in find_recordings(paths):
+    found = find_recordings(paths)
+    if not found:
+        raise SlipvizError(f"no recordings found under {', '.join(map(str, paths))}; give bags, ROS 2 bag folders or trial folders")
+    for path in found:
         try:
             summary = inspect_recording(path, topic_profile)
         except SlipvizError as exc:

@@ -75,20 +75,45 @@ def find_recordings(paths: Iterable[Path | str]) -> list[Path]:
             continue
         found.extend(_walk(path))
     unique: list[Path] = []
+    real: set[str] = set()
     for p in found:
-        if p not in unique:
+        try:
+            resolved = str(p.resolve()) if p.exists() else str(p)
+        except (OSError, RuntimeError):  # a symlink loop as a path given by the user
+            resolved = str(p)
+        if resolved not in real:  # the same recording reached twice (a symlink to it) is opened once
+            real.add(resolved)
             unique.append(p)
     return unique
 
 
-def _walk(folder: Path) -> list[Path]:
+#: folders deeper than this below a given folder are not searched (a real tree of trials is a few levels deep)
+MAX_WALK_DEPTH = 16
+
+
+def _walk(folder: Path, seen: set[tuple[int, int]] | None = None, depth: int = 0) -> list[Path]:
+    """Recordings under `folder`; every real folder is visited once, so symlink loops cannot multiply the walk."""
+    seen = set() if seen is None else seen
+    try:
+        st = folder.stat()
+        children = sorted(folder.iterdir())
+    except OSError:  # unreadable, or a symlink loop the OS refuses to resolve
+        return []
+    key = (st.st_dev, st.st_ino)
+    if key in seen or depth > MAX_WALK_DEPTH:
+        return []
+    seen.add(key)
     out: list[Path] = []
-    for child in sorted(folder.iterdir()):
+    for child in children:
         if child.name.startswith("."):
             continue
-        kind = kind_of(child)
+        try:
+            kind = kind_of(child)
+            is_dir = child.is_dir()
+        except OSError:
+            continue
         if kind is not None:
             out.append(child)
-        elif child.is_dir():
-            out.extend(_walk(child))
+        elif is_dir:
+            out.extend(_walk(child, seen, depth + 1))
     return out
