@@ -335,3 +335,52 @@ def test_symlink_loops_do_not_hang_the_walk(tmp_path, ros1_bag, capsys):
     os.symlink(".", tmp_path / "empty" / "self")
     code, err = _cli(capsys, "inspect", tmp_path / "empty")
     assert code == 2 and "no recordings found" in err
+
+
+# --- findings 8 and 11: topic profiles ------------------------------------------------------------
+
+@pytest.mark.parametrize("text", ["topics = 5\n", "[topics]\nwrench = 5\n", "[topics]\nwrench = [1, 2]\n", "name = 3\n",
+                                  "[topics]\nwrench = []\n", "[topics]\nbogus = '/x'\n", "\x00\xff"])
+def test_bad_profiles_are_one_line(tmp_path, ros1_bag, capsys, text):
+    profile = tmp_path / "p.toml"
+    profile.write_bytes(text.encode("latin-1"))
+    code, err = _cli(capsys, "inspect", "--profile", profile, ros1_bag)
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.parametrize("special", ["dir", "/dev/zero"])
+def test_profile_that_is_no_file(tmp_path, ros1_bag, capsys, special):
+    path = tmp_path / "d.toml" if special == "dir" else Path(special)
+    if special == "dir":
+        path.mkdir()
+    code, err = _cli(capsys, "inspect", "--profile", path, ros1_bag)
+    assert code == 2 and ("not a regular file" in err or "directory" in err)
+
+
+def test_relative_topic_names_in_profiles(tmp_path):
+    from test_bag_reader import T0, wrench_msg
+
+    from slipviz.recordings.profile import TopicProfile
+
+    ms = [(name, "geometry_msgs/msg/WrenchStamped", T0 + i * 10_000_000,
+           lambda ts, t=T0 + i * 10_000_000: wrench_msg(ts, t, [0, 0, -5, 0, 0, 0]))
+          for i in range(50) for name in ("chatter",)]
+    path = write_bag(tmp_path / "t.bag", ms)
+    profile = tmp_path / "p.toml"
+    profile.write_text('[topics]\nwrench = "chatter"\n')
+    rec = BagRecording(path, TopicProfile.from_toml(profile))
+    assert rec.has("wrench")
+    profile.write_text('[topics]\nwrench = "/chatter"\n')
+    assert BagRecording(path, TopicProfile.from_toml(profile)).has("wrench")
+
+
+def test_joint_states_only_names_what_features_need(tmp_path, capsys):
+    from test_bag_reader import JOINTS
+
+    ms = [m for m in trial_messages(duration_s=1.0, audio=False) if m[0] == JOINTS]
+    path = write_bag(tmp_path / "joints.bag", ms)
+    from slipviz.features.extract import extract_trial
+
+    with pytest.raises(RecordingError, match="wrench") as info:
+        extract_trial(BagRecording(path))
+    assert "hand_rgb" in str(info.value) and len(str(info.value)) < 400

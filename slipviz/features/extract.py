@@ -83,12 +83,13 @@ def grid_for(recording: Recording, stamp_arrays: list[np.ndarray]) -> np.ndarray
     """From the latest first stamp of the streams in use to the last stamp of any."""
     used = [s for s in stamp_arrays if len(s)]
     if not used:
-        from slipviz.recordings.bag import ROLE_TYPES
+        from slipviz.recordings.types import ROLES
 
-        needs = ", ".join(f"{m} ({MODALITY_ROLES[m]}: {' or '.join(t.split('/')[-1] for t in ROLE_TYPES[MODALITY_ROLES[m]])})" for m in MODALITY_ROLES)
+        present = [r for r in ROLES if recording.has(r)]
         raise RecordingError(
             recording.path,
-            f"no usable sensor stream: features need at least one of {needs}",
+            f"no usable sensor stream (it has {', '.join(present) or 'none'}); features need one of: "
+            "hand_rgb, head_rgb, head_depth (Image/CompressedImage), wrench (WrenchStamped), audio (audio_common)",
             "check the topics with `slipviz inspect` and pass a --profile naming them",
         )
     start, end = max(int(s[0]) for s in used), max(int(s[-1]) for s in used)

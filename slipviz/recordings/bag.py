@@ -197,9 +197,7 @@ class BagRecording:
 
         collectors: dict[int, _Collector] = {}
         for role in ROLES:
-            for topic in self.profile.candidates(role):
-                if topic not in self.topics:
-                    continue
+            for topic in self.profile.resolve(role, self.topics):
                 msgtype, count = self.topics[topic]
                 if msgtype not in ROLE_TYPES[role]:
                     self._warn(

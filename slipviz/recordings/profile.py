@@ -9,7 +9,8 @@ with a TOML file::
     wrench = "/ft_sensor/wrench"
 
 Each role lists candidate topics, first match wins, so one profile serves bags
-recorded with raw or compressed images.
+recorded with raw or compressed images. Relative names (``chatter``) match the
+topic with or without its leading slash, as bags store either.
 """
 
 from __future__ import annotations
@@ -52,30 +53,73 @@ class TopicProfile:
     def candidates(self, role: str) -> tuple[str, ...]:
         return self.topics.get(role, ())
 
+    def resolve(self, role: str, available) -> list[str]:
+        """Candidate topics of a role as they are named in a bag: `chatter` and `/chatter` are one topic."""
+        out = []
+        for name in self.candidates(role):
+            for form in (name, "/" + name if not name.startswith("/") else name[1:]):
+                if form in available and form not in out:
+                    out.append(form)
+                    break
+        return out
+
     @classmethod
     def from_toml(cls, path: Path | str) -> "TopicProfile":
         path = Path(path)
+        if not path.exists():
+            raise RecordingError(path, "profile file not found", "give the path of a TOML topic profile")
+        if not path.is_file():
+            kind = "a directory" if path.is_dir() else "not a regular file"
+            raise RecordingError(path, f"profile path is {kind}", "give the path of a TOML topic profile file")
         try:
-            data = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise RecordingError(path, "profile file not found", "give the path of a TOML topic profile") from None
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise RecordingError(path, f"profile is not valid TOML ({exc})", "fix the file's syntax") from None
+            with open(path, "rb") as fh:
+                raw = fh.read(MAX_PROFILE_BYTES + 1)
+        except OSError as exc:
+            raise RecordingError(path, f"profile cannot be read ({exc.strerror or exc})", "check the file's permissions") from None
+        if len(raw) > MAX_PROFILE_BYTES:
+            raise RecordingError(path, f"profile is larger than {MAX_PROFILE_BYTES // 1024} KiB", "give a TOML topic profile (a few lines)")
+        try:
+            data = tomllib.loads(raw.decode("utf-8"))
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError, RecursionError) as exc:
+            raise RecordingError(path, f"profile is not valid TOML ({str(exc)[:120]})", "fix the file's syntax") from None
         topics = dict(HSR_TOPICS)
-        for role, value in (data.get("topics") or {}).items():
+        table = data.get("topics", {})
+        if not isinstance(table, dict):
+            raise RecordingError(
+                path, f"'topics' is {_kind(table)}, not a table",
+                "write [topics] with one line per role, e.g. wrench = \"/ft_sensor/wrench\"",
+            )
+        for role, value in table.items():
             if role not in ROLES:
                 raise RecordingError(
-                    path, f"unknown role {role!r} in [topics]", f"use one of {', '.join(ROLES)}"
+                    path, f"unknown role {role[:40]!r} in [topics]", f"use one of {', '.join(ROLES)}"
                 )
-            names = (value,) if isinstance(value, str) else tuple(value)
-            if not names or not all(isinstance(n, str) and n.startswith("/") for n in names):
-                raise RecordingError(path, f"role {role!r} needs topic names starting with '/'", "fix [topics]")
+            names = (value,) if isinstance(value, str) else tuple(value) if isinstance(value, list) else None
+            if not names or not all(isinstance(n, str) and n.strip("/ ") and len(n) <= 512 and n.isprintable() for n in names):
+                raise RecordingError(
+                    path, f"role {role!r} needs a topic name or a list of them (got {_kind(value)})",
+                    f"write e.g. {role} = \"/my/topic\" or {role} = [\"/a\", \"/b\"] in [topics]",
+                )
             topics[role] = names
+        for key in ("name", "gripper_joint"):
+            if key in data and not isinstance(data[key], str):
+                raise RecordingError(path, f"{key!r} is {_kind(data[key])}, not a string", f"write {key} = \"...\"")
         return cls(
             name=str(data.get("name", path.stem)),
             topics=topics,
             gripper_joint=str(data.get("gripper_joint", GRIPPER_JOINT)),
         )
+
+
+#: a topic profile is a few lines; anything larger (or endless, like /dev/zero) is no profile
+MAX_PROFILE_BYTES = 256 * 1024
+
+
+def _kind(value) -> str:
+    if isinstance(value, list):
+        return "a list of " + ", ".join(sorted({type(v).__name__ for v in value})) if value else "an empty list"
+    name = type(value).__name__
+    return f"{'an' if name[0] in 'aeiou' else 'a'} {name}"
 
 
 HSR = TopicProfile()
