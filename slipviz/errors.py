@@ -33,8 +33,45 @@ class RecordingWarning(UserWarning):
     """Part of a recording was skipped; the rest is usable."""
 
 
+#: the longest line an error or warning may take on a terminal (the CLI adds "error: ")
+MAX_LINE = 400
+
+
+def clean(text: object, limit: int = MAX_LINE) -> str:
+    """`text` as one printable line of at most `limit` characters.
+
+    Control characters (newlines, ANSI escapes, NULs from a decode buffer) are
+    shown escaped, never sent to the terminal; an over-long text keeps its start
+    and its end (where the advice is) around an ellipsis.
+    """
+    text = str(text)
+    if len(text) > 4 * limit:  # a 12 KB decode buffer: look at no more than the parts that can show
+        text = text[: 2 * limit] + "\u2026" + text[-2 * limit :]
+    out = []
+    for ch in text:
+        if ch.isprintable():
+            out.append(ch)
+        elif ch in "\n\r\t":
+            out.append(" ")
+        else:
+            out.append(f"\\x{ord(ch):02x}" if ord(ch) < 256 else f"\\u{ord(ch):04x}")
+    line = "".join(out)
+    if len(line) > limit:
+        head = max(1, limit * 3 // 5)
+        tail = max(0, limit - head - 5)
+        line = line[:head] + " ... " + (line[-tail:] if tail else "")
+    return line
+
+
+def one_line(text: object, limit: int = MAX_LINE) -> str:
+    """What the CLI prints for an error or warning: clean() of the whole message."""
+    return clean(text, limit)
+
+
 def format_problem(path: Path | str, problem: str, fix: str, topic: str | None = None) -> str:
-    where = f"{path}" + (f" [{topic}]" if topic else "")
+    where = clean(path, 160) + (f" [{clean(topic, 100)}]" if topic else "")
+    fix = clean(fix, 160)
+    problem = clean(problem, max(80, MAX_LINE - 10 - len(where) - len(fix)))
     return f"{where}: {problem}; {fix}"
 
 

@@ -384,3 +384,31 @@ def test_joint_states_only_names_what_features_need(tmp_path, capsys):
     with pytest.raises(RecordingError, match="wrench") as info:
         extract_trial(BagRecording(path))
     assert "hand_rgb" in str(info.value) and len(str(info.value)) < 400
+
+
+# --- finding 10: every message is one capped, printable line --------------------------------------
+
+def test_format_problem_caps_and_escapes():
+    from slipviz.errors import format_problem, one_line
+
+    text = format_problem("/x/" + "d" * 500 + "/f.bag", "cannot open (" + "\x00\x1b[31m" * 4000 + ")", "check it", "/t\nopic")
+    assert len(text) <= 400 and text.isprintable() and text.endswith("check it")
+    assert one_line("a\nb\x1b[31mred") == "a b\\x1b[31mred"
+
+
+def test_sqlite_file_named_bag_is_a_short_line(sqlite_bag, tmp_path, capsys):
+    import shutil
+
+    fake = tmp_path / "x.bag"
+    shutil.copy(_db3(sqlite_bag), fake)
+    code, err = _cli(capsys, "inspect", fake)
+    assert code == 2 and len(err.strip()) < 400 and "rename it to x.db3" in err
+
+
+def test_trial_ids_from_a_bag_are_printable(tmp_path, capsys):
+    info = {"trial_id": "a\nb\x1b[31mred", "object": "book"}
+    path = write_bag(tmp_path / "t.bag", trial_messages(duration_s=1.0, info=info, audio=False))
+    assert BagRecording(path).meta.trial_id.isprintable()
+    code = run(["inspect", str(path)])
+    out = capsys.readouterr().out
+    assert code == 0 and "\x1b[31m" not in out

@@ -9,7 +9,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from slipviz.errors import RecordingWarning, SlipvizError
+from slipviz.errors import RecordingWarning, SlipvizError, one_line
 
 app = typer.Typer(
     name="slipviz",
@@ -31,9 +31,9 @@ def _root() -> None:
 def _show_warning(message, category, filename, lineno, file=None, line=None):
     if issubclass(category, RecordingWarning):
         # escape: topic names like "[/hsrb/...]" in the text would read as closing markup tags
-        err.print(f"[yellow]warning:[/] {escape(str(message))}", markup=True, soft_wrap=True)
+        err.print(f"[yellow]warning:[/] {escape(one_line(message))}", markup=True, soft_wrap=True)
     else:  # library chatter stays one line too
-        err.print(f"warning: {category.__name__}: {message}", markup=False, soft_wrap=True)
+        err.print(f"warning: {category.__name__}: {one_line(message)}", markup=False, soft_wrap=True)
 
 
 def run(argv: list[str] | None = None) -> int:
@@ -42,7 +42,7 @@ def run(argv: list[str] | None = None) -> int:
     try:
         code = app(args=argv, standalone_mode=False)
     except SlipvizError as exc:
-        err.print(f"error: {exc}", markup=False, soft_wrap=True)
+        err.print(f"error: {one_line(exc)}", markup=False, soft_wrap=True)
         return 2
     except KeyboardInterrupt:
         err.print("interrupted", markup=False)

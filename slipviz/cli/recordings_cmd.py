@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 import typer
 
 from slipviz.cli.app import app, err, out
-from slipviz.errors import SlipvizError
+from slipviz.errors import SlipvizError, one_line
 
 
 @app.command()
@@ -37,7 +37,7 @@ def inspect(
             summary = inspect_recording(path, topic_profile)
         except SlipvizError as exc:
             failed += 1
-            err.print(f"error: {exc}", markup=False, soft_wrap=True)
+            err.print(f"error: {one_line(exc)}", markup=False, soft_wrap=True)
             summaries.append({"path": str(path), "error": str(exc)})
             continue
         summaries.append(summary)

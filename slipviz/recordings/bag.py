@@ -19,7 +19,7 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from slipviz.recordings import decoders as dec
-from slipviz.errors import DecodeError, RecordingError, warn
+from slipviz.errors import DecodeError, RecordingError, clean, warn
 from slipviz.recordings.profile import HSR, TopicProfile
 from slipviz.recordings.typestore import TRIAL_INFO_TOPIC, ros2_typestore
 from slipviz.recordings.types import (
@@ -68,8 +68,9 @@ def bag_format(paths: Sequence[Path]) -> str:
 
 
 def _describe(exc: BaseException) -> str:
-    text = " ".join(str(a) for a in getattr(exc, "args", ()) if a) or type(exc).__name__
-    return text.replace("\n", " ").strip()
+    """A library's exception as a short printable phrase (some carry a whole decode buffer or message definition)."""
+    text = " ".join(str(a)[:1000] for a in getattr(exc, "args", ()) if a) or type(exc).__name__
+    return clean(text.strip(), 160)
 
 
 def open_reader(paths: Sequence[Path]):
@@ -90,8 +91,28 @@ def open_reader(paths: Sequence[Path]):
         fix = "check it is a complete ROS 1 .bag, a ROS 2 bag directory, or a .mcap / .db3 file"
         if "index" in reason.lower() or "reindex" in reason.lower():
             fix = "the bag looks truncated or unindexed: run `rosbag reindex` on it or record it again"
+        magic = _magic(paths[0])
+        if magic and not paths[0].suffix == magic:
+            reason = f"its bytes are a {magic} file, not a {paths[0].suffix or 'bag'}"
+            fix = f"rename it to {paths[0].stem}{magic} (or open its ROS 2 bag folder)"
         raise RecordingError(shown, f"cannot open as a bag ({reason})", fix) from None
     return reader
+
+
+def _magic(path: Path) -> str | None:
+    """The suffix a bag file's first bytes say it should have (.db3, .mcap, .bag), or None."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(16)
+    except OSError:
+        return None
+    if head.startswith(b"SQLite format 3\x00"):
+        return ".db3"
+    if head.startswith(b"\x89MCAP"):
+        return ".mcap"
+    if head.startswith(b"#ROSBAG V2.0"):
+        return ".bag"
+    return None
 
 
 @dataclass
@@ -400,7 +421,8 @@ class BagRecording:
 
         def text(key: str) -> str | None:
             value = info.get(key)
-            return str(value) if value is not None else None
+            # ids from a bag reach terminals, file names and label stores: printable, one line, bounded
+            return clean(value, 200) if value is not None else None
 
         return TrialMeta(
             trial_id=text("trial_id") or f"{stem}-{self._content_hash()}",

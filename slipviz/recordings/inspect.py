@@ -83,6 +83,8 @@ def render_inspection(summary: dict, console=None) -> None:
     from rich.console import Console
     from rich.table import Table
 
+    from rich.markup import escape
+
     console = console or Console()
     known = ", ".join(f"{k}={summary[k]}" for k in ("object", "pattern", "condition") if summary.get(k))
     drop = "none" if summary["drop_s"] is None else f"{summary['drop_s']:.3f} s ({summary['drop_source']})"
@@ -90,14 +92,14 @@ def render_inspection(summary: dict, console=None) -> None:
         f"{summary['path']}  [{summary['format']}]  id {summary['trial_id']}  "
         f"{summary['duration_s']:.2f} s  drop {drop}" + (f"  {known}" if known else "")
     )
-    table = Table(title=title, title_justify="left", show_lines=False)
+    table = Table(title=escape(title), title_justify="left", show_lines=False)
     for name, justify in (("role", "left"), ("topic", "left"), ("type", "left"), ("count", "right"), ("rate Hz", "right"), ("max gap s", "right")):
         table.add_column(name, justify=justify, overflow="fold")
     for row in summary["topics"]:
         table.add_row(
             row["role"],
-            row["topic"],
-            row["type"],
+            escape(row["topic"]),
+            escape(row["type"]),
             str(row["count"]),
             "-" if row["rate_hz"] is None else f"{row['rate_hz']:.1f}",
             "-" if row["max_gap_s"] is None else f"{row['max_gap_s']:.3f}",
