@@ -41,14 +41,20 @@ def _db3(path: Path) -> Path:
 def test_ros2_bag_whose_messages_cannot_be_read(sqlite_bag, edit, capsys):
     with sqlite3.connect(_db3(sqlite_bag)) as db:
         db.execute(edit)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RecordingWarning)
-        summary = inspect_recording(sqlite_bag)
-    assert all(row["count"] == 0 for row in summary["topics"])  # what can be read, not what metadata.yaml says
+    with pytest.raises(RecordingError, match="none can be read"):
+        inspect_recording(sqlite_bag)
     with pytest.raises(RecordingError):
         BagRecording(sqlite_bag)
     code, err = _cli(capsys, "dataset", "build", sqlite_bag, "-o", sqlite_bag.parent / "ds.npz")
     assert code == 2 and "error:" in err
+
+
+def test_counts_are_what_can_be_read(sqlite_bag):
+    with sqlite3.connect(_db3(sqlite_bag)) as db:
+        db.execute("delete from messages where topic_id = (select id from topics where name = '/hsrb/joint_states')")
+    summary = inspect_recording(sqlite_bag)
+    counts = {row["topic"]: row["count"] for row in summary["topics"]}
+    assert counts["/hsrb/joint_states"] == 0 and counts[WRENCH] == 100
 
 
 def test_metadata_without_storage_files(tmp_path, capsys):
@@ -59,7 +65,7 @@ def test_metadata_without_storage_files(tmp_path, capsys):
 
     meta.write_text(re.sub(r"  relative_file_paths:\n  - .*\n", "  relative_file_paths: []\n", text))
     code, err = _cli(capsys, "inspect", path)
-    assert code in (0, 2)
+    assert code == 2 and "none can be read" in err
 
 
 def test_sqlite_timestamp_as_text(sqlite_bag):

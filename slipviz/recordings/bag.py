@@ -269,6 +269,13 @@ class BagRecording:
                     f"reading stopped after {total} messages ({_describe(exc)})",
                     "the bag is probably truncated: later data is missing",
                 )
+        if sum(readable.values()) == 0:  # rosbag2 test bags do this: metadata says 20, the reader yields 0
+            raise RecordingError(
+                self.path,
+                f"metadata counts {reader.message_count} messages but none can be read",
+                "the bag's metadata.yaml (storage files, QoS, serialization format) does not match its storage: "
+                "fix it or record the bag again",
+            )
         unique = list({id(c): c for c in collectors.values()}.values())  # _Collector is unhashable (a mutable dataclass)
         if reader.message_count > 0 and total == 0 and wanted and sum(c.header_count for c in unique) > 0:
             self._warn(
