@@ -320,6 +320,26 @@ class DecodedMessage:
     empty: bool = False  # audio that decoded to no new samples yet
 
 
+def _readable(messages, path):
+    """(conn, bag_time, raw) while the bag can be read: a corrupt chunk part-way ends the replay with a warning,
+    and rows whose bag time is no integer (an edited sqlite3 row) are skipped, as the offline reader does."""
+    from slipviz.errors import clean, warn
+
+    count = 0
+    while True:
+        try:
+            conn, bag_time, raw = next(messages)
+        except StopIteration:
+            return
+        except Exception as exc:  # rosbags raises many types for a damaged chunk
+            warn(path, f"reading stopped after {count} messages ({clean(exc, 160)})", "the replay ends there")
+            return
+        if type(bag_time) is not int:
+            continue
+        count += 1
+        yield conn, bag_time, raw
+
+
 def decoded_messages(recording, roles: Sequence[str], audio: AudioStreamDecoder | None = None,
                      decode_roles: set[str] | None = None, pace: Callable[[int, int], int] | None = None):
     """The recording's messages of `roles` in bag-time order, decoded one by one.
@@ -336,7 +356,7 @@ def decoded_messages(recording, roles: Sequence[str], audio: AudioStreamDecoder 
         conns = [c for c in reader.connections if (c.topic, c.msgtype) in wanted]
         role_of = {id(c): wanted[(c.topic, c.msgtype)] for c in conns}
         bag0 = None
-        for conn, bag_time, raw in reader.messages(connections=conns):
+        for conn, bag_time, raw in _readable(reader.messages(connections=conns), recording.path):
             bag0 = bag_time if bag0 is None else bag0
             arrival = pace(bag_time, bag0) if pace is not None else time.perf_counter_ns()
             role = role_of[id(conn)]

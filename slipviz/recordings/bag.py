@@ -99,6 +99,14 @@ def open_reader(paths: Sequence[Path]):
     return reader
 
 
+def _count(value) -> int:
+    """A message count from bag metadata (an edited metadata.yaml may hold text or a negative number)."""
+    try:
+        return max(0, int(value))
+    except (TypeError, ValueError, OverflowError):
+        return 0
+
+
 def _magic(path: Path) -> str | None:
     """The suffix a bag file's first bytes say it should have (.db3, .mcap, .bag), or None."""
     try:
@@ -204,15 +212,19 @@ class BagRecording:
         self.warnings.append(warn(self.path, problem, fix, topic))
 
     def _scan(self, reader) -> None:
-        self._bag_span = (int(reader.start_time), int(reader.end_time)) if reader.message_count else (0, 0)
-        if reader.message_count == 0:
+        message_count = sum(_count(c.msgcount) for c in reader.connections)
+        try:  # from the metadata: an edited metadata.yaml can hold anything there
+            self._bag_span = (int(reader.start_time), int(reader.end_time)) if message_count else (0, 0)
+        except (TypeError, ValueError, OverflowError, AttributeError):
+            self._bag_span = (0, 0)
+        if message_count == 0:
             raise RecordingError(self.path, "bag holds no messages", "record the trial again or pick another file")
         by_topic: dict[str, list[int]] = defaultdict(list)
         for i, conn in enumerate(reader.connections):
             by_topic[conn.topic].append(i)
         for topic, indices in by_topic.items():
             conns = [reader.connections[i] for i in indices]
-            self.topics[topic] = (conns[0].msgtype, sum(int(c.msgcount) for c in conns))
+            self.topics[topic] = (conns[0].msgtype, sum(_count(c.msgcount) for c in conns))
             if len({c.msgtype for c in conns}) > 1:
                 self._warn(f"topic has several types ({', '.join(sorted({c.msgtype for c in conns}))})", "using the first", topic)
 
@@ -272,14 +284,14 @@ class BagRecording:
         if sum(readable.values()) == 0:  # rosbag2 test bags do this: metadata says 20, the reader yields 0
             raise RecordingError(
                 self.path,
-                f"metadata counts {reader.message_count} messages but none can be read",
+                f"metadata counts {message_count} messages but none can be read",
                 "the bag's metadata.yaml (storage files, QoS, serialization format) does not match its storage: "
                 "fix it or record the bag again",
             )
         unique = list({id(c): c for c in collectors.values()}.values())  # _Collector is unhashable (a mutable dataclass)
-        if reader.message_count > 0 and total == 0 and wanted and sum(c.header_count for c in unique) > 0:
+        if message_count > 0 and total == 0 and wanted and sum(c.header_count for c in unique) > 0:
             self._warn(
-                f"metadata counts {reader.message_count} messages but none could be read",
+                f"metadata counts {message_count} messages but none could be read",
                 "the bag's metadata.yaml (e.g. QoS or storage) may not match its storage file",
             )
         for col in unique:
