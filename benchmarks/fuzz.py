@@ -13,9 +13,10 @@ parent imported everything first, so a case costs its work, not the imports.
 
 A case passes when the command exits 0 or 2, writes no "Traceback", keeps
 every stderr line under --max-line characters, finishes within --timeout
-seconds, and grows by less than 1 GiB (peak RSS of the child minus the
-parent's). Printed: counts of clean error / success / traceback / bad exit /
-hang / long line / memory, the peak memory, and the failing cases.
+seconds, and grows by less than 1 GiB (peak RSS of the child minus that of a
+child that only prints --help). Printed: counts of clean error / success /
+traceback / bad exit / hang / long line / memory, the peak memory, and the
+failing cases.
 Exit status 1 when any case failed (tests/test_fuzz.py runs a small slice).
 """
 
@@ -570,12 +571,15 @@ def _rss_kib() -> int:
     return 0
 
 
+#: peak RSS (KiB) of a child that only prints --help: what a case starts from (set by main)
+BASELINE_KIB = 0
+
+
 def run_case(case: Case, timeout: float, mem_cap: int, max_line: int) -> Outcome:
     import resource
 
     sys.stdout.flush()
     sys.stderr.flush()
-    parent_rss = _rss_kib()
     started = time.monotonic()
     pid = os.fork()
     if pid == 0:  # the child: run the command as the CLI would, exit with its code
@@ -622,7 +626,8 @@ def run_case(case: Case, timeout: float, mem_cap: int, max_line: int) -> Outcome
         time.sleep(0.01)
     seconds = time.monotonic() - started
     peak = usage.ru_maxrss / 1024 if usage else 0.0
-    growth = max(0.0, (usage.ru_maxrss - parent_rss) / 1024) if usage else 0.0
+    # the child's RSS counts only the inherited pages it touches: growth is measured from a child doing nothing
+    growth = max(0.0, (usage.ru_maxrss - BASELINE_KIB) / 1024) if usage else 0.0
     try:
         stderr = (case.cwd / "stderr.txt").read_text(errors="replace")
     except OSError:
@@ -703,6 +708,10 @@ def main(argv: list[str] | None = None) -> int:
     rng = random.Random(args.seed)
     cases_root = work / f"cases-{args.seed}"
     shutil.rmtree(cases_root, ignore_errors=True)
+    (cases_root / "baseline").mkdir(parents=True)
+    global BASELINE_KIB
+    baseline = run_case(Case(-1, "baseline", "--help", ["--help"], cases_root / "baseline"), args.timeout, mem_cap, 10**6)
+    BASELINE_KIB = int(baseline.peak_mib * 1024)
     outcomes: list[Outcome] = []
     counts: dict[str, int] = {}
     started = time.monotonic()
@@ -729,7 +738,7 @@ def main(argv: list[str] | None = None) -> int:
     growth = max(outcomes, key=lambda o: o.growth_mib) if outcomes else None
     if peak is not None:
         print(f"  peak RSS {peak.peak_mib:.0f} MiB ({peak.case.family}: {peak.case.what[:60]}); "
-              f"largest growth over the parent {growth.growth_mib:.0f} MiB ({growth.case.family}: {growth.case.what[:60]})")
+              f"largest growth over a --help child {growth.growth_mib:.0f} MiB ({growth.case.family}: {growth.case.what[:60]})")
         slowest = max(outcomes, key=lambda o: o.seconds)
         print(f"  slowest case {slowest.seconds:.1f} s ({slowest.case.family}: {' '.join(slowest.case.argv[:2])})")
     by_family: dict[str, dict[str, int]] = {}

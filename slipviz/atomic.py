@@ -80,15 +80,22 @@ def check_output_file(path: Path | str, what: str = "output", example: str = "ou
     path = Path(path)
     if path.name in ("", ".", ".."):
         raise SlipvizError(f"{path}: is not a file name for the {what}; give a file path such as {path / example}")
-    if path.is_dir():
-        raise SlipvizError(f"{path}: is a directory; give a file name for the {what}, e.g. {path / example}")
-    if path.exists() and not path.is_file():
-        raise SlipvizError(f"{path}: is not a regular file; give another path for the {what}")
-    parent = path.parent
-    if parent.exists() and not parent.is_dir():
-        raise SlipvizError(f"{parent}: is not a directory, so {path.name} cannot be written in it; give another path for the {what}")
     if len(path.name.encode()) > 230:  # the temp file beside it adds about 20 bytes to the name
         raise SlipvizError(f"{str(path)[:80]}...: file name of {len(path.name.encode())} bytes is too long; give a shorter one")
+    try:
+        if path.is_dir():
+            raise SlipvizError(f"{path}: is a directory; give a file name for the {what}, e.g. {path / example}")
+        if path.exists() and not path.is_file():
+            raise SlipvizError(f"{path}: is not a regular file; give another path for the {what}")
+        parent = path.parent
+        while not parent.exists() and parent != parent.parent:  # the folder that will hold the new folders
+            parent = parent.parent
+        if not parent.is_dir():
+            raise SlipvizError(f"{parent}: is not a directory, so {path.name} cannot be written in it; give another path for the {what}")
+        if not os.access(parent, os.W_OK | os.X_OK):
+            raise SlipvizError(f"{parent}: is not writable, so the {what} cannot be written there; give another path")
+    except OSError as exc:  # a path the OS refuses outright (too long, a loop, no permission)
+        raise SlipvizError(f"{str(path)[:160]}: cannot be used for the {what} ({exc.strerror or exc}); give another path") from None
     return path
 
 

@@ -44,6 +44,11 @@ def run(argv: list[str] | None = None) -> int:
     except SlipvizError as exc:
         err.print(f"error: {one_line(exc)}", markup=False, soft_wrap=True)
         return 2
+    except OSError as exc:  # a file the OS refuses (permissions, a full disk, a path too long): one line too
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        err.print(f"error: {one_line(where + (exc.strerror or str(exc)) + '; check the path, its permissions and free space')}",
+                  markup=False, soft_wrap=True)
+        return 2
     except KeyboardInterrupt:
         err.print("interrupted", markup=False)
         return 130
