@@ -418,3 +418,25 @@ def test_trial_ids_from_a_bag_are_printable(tmp_path, capsys):
     code = run(["inspect", str(path)])
     out = capsys.readouterr().out
     assert code == 0 and "\x1b[31m" not in out
+
+
+# --- found by benchmarks/fuzz.py ------------------------------------------------------------------
+
+def test_metadata_counts_that_are_no_numbers(tmp_path, capsys):
+    import re
+
+    path = write_bag(tmp_path / "t_mcap", trial_messages(audio=False, duration_s=1.0), "mcap")
+    meta = path / "metadata.yaml"
+    meta.write_text(re.sub(r"(message_count|nanoseconds): .*", r"\1: x", meta.read_text()))
+    code, err = _cli(capsys, "inspect", path)
+    assert code in (0, 2)
+
+
+def test_replay_of_a_bag_corrupt_part_way(ros1_bag, small_model, tmp_path, capsys):
+    data = bytearray(ros1_bag.read_bytes())
+    middle = len(data) // 2
+    data[middle : middle + 4096] = bytes(4096)
+    broken = tmp_path / "broken.bag"
+    broken.write_bytes(bytes(data))
+    code, err = _cli(capsys, "replay", broken, "-m", small_model, "--as-fast-as-possible", "--no-images")
+    assert code in (0, 2)
