@@ -56,6 +56,11 @@ def build_corpus(work: Path) -> None:
         result = write_trial(spec, out, fmt)
         (work / f"{fmt}.path").write_text(str(out / result.path))
     bag = Path((work / "ros1.path").read_text())
+    from slipviz.recordings.authors_export import write_recording_as_trial_folder
+    from slipviz.recordings.source import open_recording
+
+    folder = write_recording_as_trial_folder(open_recording(bag), work / "authors")
+    (work / "authors.path").write_text(str(folder))
     assert run(["dataset", "build", str(bag), "-o", str(work / "ds.npz"), "--cache", str(work / "cache")]) == 0
     assert run(["train", str(work / "ds.npz"), "-o", str(work / "m.slipviz"), "--epochs", "1", "--modalities", "ft,mic", "--protocol", "paper"]) == 0
 
@@ -68,11 +73,13 @@ class Corpus:
     sqlite: Path
     dataset: Path
     model: Path
+    authors: Path
 
     @classmethod
     def at(cls, work: Path) -> "Corpus":
         read = lambda fmt: Path((work / f"{fmt}.path").read_text())  # noqa: E731
-        return cls(work, read("ros1"), read("ros2-mcap"), read("ros2-sqlite3"), work / "ds.npz", work / "m.slipviz")
+        return cls(work, read("ros1"), read("ros2-mcap"), read("ros2-sqlite3"), work / "ds.npz", work / "m.slipviz",
+                   read("authors"))
 
 
 # ---------------------------------------------------------------------------------------------- damage
@@ -443,6 +450,38 @@ def damage_profile(rng, corpus: Corpus, case: Path):
     return path, f"profile {what}"
 
 
+CSV_VALUES = ["", "nan", "inf", "-1", "1e400", "99999999999999999999999", "abc", "2021-13-45 99:99:99", "\x00", "1,2,3", '"']
+
+
+def damage_authors(rng, corpus: Corpus, case: Path):
+    """An authors' trial folder with one CSV cell, line or file (or a PNG / the WAV) damaged."""
+    folder = case / corpus.authors.name
+    shutil.copytree(corpus.authors, folder)
+    files = sorted(p for p in folder.rglob("*") if p.is_file())
+    csvs = [p for p in files if p.suffix == ".csv"]
+    target = rng.choice(csvs if rng.random() < 0.7 else files)
+    if target.suffix != ".csv":
+        return folder, "authors " + _bytes_damage(rng, target)
+    lines = target.read_text().splitlines()
+    how = rng.choice(["cell", "cell", "line", "header", "empty", "long"])
+    if how == "cell" and len(lines) > 1:
+        i = rng.randrange(1, len(lines))
+        cells = lines[i].split(",")
+        j = rng.randrange(len(cells))
+        cells[j] = rng.choice(CSV_VALUES)
+        lines[i] = ",".join(cells)
+    elif how == "line" and lines:
+        del lines[rng.randrange(len(lines))]
+    elif how == "header" and lines:
+        lines[0] = rng.choice(["", "a,b", lines[0] + ",extra", lines[0].replace(",", ";")])
+    elif how == "empty":
+        lines = []
+    elif how == "long":
+        lines.append(",".join(["1"] * 100000))
+    target.write_text("\n".join(lines) + "\n")
+    return folder, f"authors {target.relative_to(folder)}: {how}"
+
+
 def make_loop_folder(rng, corpus: Corpus, case: Path):
     folder = case / "loops"
     folder.mkdir()
@@ -485,12 +524,12 @@ def make_case(rng: random.Random, corpus: Corpus, index: int, root: Path) -> Cas
     case = root / f"case{index:05d}"
     case.mkdir(parents=True)
     family = rng.choices(
-        ["bag-bytes", "metadata", "sqlite", "semantic", "model", "dataset", "profile", "loops", "paths", "labels"],
-        weights=[5, 2, 3, 4, 3, 2, 1, 1, 1, 1],
+        ["bag-bytes", "metadata", "sqlite", "semantic", "model", "dataset", "profile", "loops", "paths", "labels", "authors"],
+        weights=[5, 2, 3, 4, 3, 2, 1, 1, 1, 1, 2],
     )[0]
-    if family in ("bag-bytes", "metadata", "sqlite", "semantic", "loops"):
+    if family in ("bag-bytes", "metadata", "sqlite", "semantic", "loops", "authors"):
         maker = {"bag-bytes": damage_bag_bytes, "metadata": damage_metadata, "sqlite": damage_sqlite,
-                 "semantic": damage_semantic, "loops": make_loop_folder}[family]
+                 "semantic": damage_semantic, "loops": make_loop_folder, "authors": damage_authors}[family]
         bag, what = maker(rng, corpus, case)
         return Case(index, family, what, _bag_command(rng, corpus, bag, case), case)
     if family == "model":
@@ -695,7 +734,7 @@ def main(argv: list[str] | None = None) -> int:
 
     work = args.work or Path(tempfile.mkdtemp(prefix="slipviz-fuzz-"))
     corpus_dir = work / "corpus"
-    if not (corpus_dir / "m.slipviz").exists():
+    if not (corpus_dir / "authors.path").exists():
         corpus_dir.mkdir(parents=True, exist_ok=True)
         env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""), "OMP_NUM_THREADS": "1"}
         started = time.monotonic()

@@ -440,3 +440,13 @@ def test_replay_of_a_bag_corrupt_part_way(ros1_bag, small_model, tmp_path, capsy
     broken.write_bytes(bytes(data))
     code, err = _cli(capsys, "replay", broken, "-m", small_model, "--as-fast-as-possible", "--no-images")
     assert code in (0, 2)
+
+
+def test_online_audio_buffer_never_zero_fills_a_broken_stamp():
+    from slipviz.online.detector import _AudioBuffer
+
+    buffer = _AudioBuffer(16000, 0)
+    buffer.add(0, np.zeros(1600, np.float32))
+    with pytest.raises(ValueError, match="after the last samples"):
+        buffer.add(2147483000 * 10**9, np.zeros(1600, np.float32))  # would be 23 TiB of zeros
+    assert buffer.add(200_000_000, np.zeros(1600, np.float32))  # a real 100 ms gap is still filled

@@ -57,6 +57,8 @@ DEFAULT_JUMP_NS = 2_000_000_000
 DEFAULT_START_WAIT_NS = 1_000_000_000
 #: an audio chunk starting this much later than the previous one ended is a gap
 AUDIO_GAP_S = 0.05
+#: a gap longer than this is a broken stamp: the chunk is refused instead of zero-filling up to it
+MAX_AUDIO_GAP_S = 60.0
 FEATURE_ROLES: tuple[str, ...] = tuple(dict.fromkeys(MODALITY_ROLES.values()))
 
 
@@ -148,6 +150,8 @@ class _AudioBuffer:
         """Append a chunk; returns True when a gap before it was zero-filled."""
         gap = False
         expected = self.stamp_position(stamp_ns)
+        if expected - self.total > MAX_AUDIO_GAP_S * self.rate:  # a broken stamp, not a pause: never zero-fill hours
+            raise ValueError(f"audio chunk stamped {(expected - self.total) / self.rate:.0f} s after the last samples")
         if expected - self.total > AUDIO_GAP_S * self.rate:
             self._append(np.zeros(expected - self.total, np.float32), bad=True)
             gap = True
