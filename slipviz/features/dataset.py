@@ -172,6 +172,7 @@ def load_trials(
     cache = FeatureCache(cache_dir) if cache_dir else None
     trials: list[TrialFeatures] = []
     paths = list(paths)
+    first_problem = ""
     for path in paths:
         path = Path(path)
         key = recording_fingerprint(path, profile) if path.exists() else None
@@ -183,6 +184,7 @@ def load_trials(
                 trial = extract_trial(recording)
             except RecordingError as exc:
                 warn(path, f"skipped: {exc.problem}", exc.fix)
+                first_problem = first_problem or str(exc)
                 trial = None
             if trial is not None and cache and key:
                 cache.put(key, trial)
@@ -191,6 +193,8 @@ def load_trials(
         if on_progress:
             on_progress(path.name)
     if not trials:
+        if len(paths) == 1 and first_problem:  # one recording: its own reason is the one line
+            raise DatasetError(first_problem)
         raise DatasetError(f"none of the {len(paths)} recordings is usable; run `slipviz inspect` on them")
     return trials
 
