@@ -450,3 +450,14 @@ def test_online_audio_buffer_never_zero_fills_a_broken_stamp():
     with pytest.raises(ValueError, match="after the last samples"):
         buffer.add(2147483000 * 10**9, np.zeros(1600, np.float32))  # would be 23 TiB of zeros
     assert buffer.add(200_000_000, np.zeros(1600, np.float32))  # a real 100 ms gap is still filled
+
+
+def test_metadata_types_and_topics_that_are_numbers(tmp_path, capsys):
+    import re
+
+    path = write_bag(tmp_path / "t_mcap", trial_messages(audio=False, duration_s=1.0), "mcap")
+    meta = path / "metadata.yaml"
+    text = re.sub(r"(\n\s+type): .*", r"\1: 1e400", meta.read_text(), count=2)
+    meta.write_text(re.sub(r"(\n\s+name): .*", r"\1: 5", text, count=1))
+    code, err = _cli(capsys, "inspect", path)
+    assert code in (0, 2)

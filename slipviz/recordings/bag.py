@@ -221,10 +221,11 @@ class BagRecording:
             raise RecordingError(self.path, "bag holds no messages", "record the trial again or pick another file")
         by_topic: dict[str, list[int]] = defaultdict(list)
         for i, conn in enumerate(reader.connections):
-            by_topic[conn.topic].append(i)
+            by_topic[str(conn.topic)].append(i)
         for topic, indices in by_topic.items():
             conns = [reader.connections[i] for i in indices]
-            self.topics[topic] = (conns[0].msgtype, sum(_count(c.msgcount) for c in conns))
+            # str(): an edited metadata.yaml can make a type (or a topic) a number
+            self.topics[topic] = (str(conns[0].msgtype), sum(_count(c.msgcount) for c in conns))
             if len({c.msgtype for c in conns}) > 1:
                 self._warn(f"topic has several types ({', '.join(sorted({c.msgtype for c in conns}))})", "using the first", topic)
 
@@ -261,7 +262,7 @@ class BagRecording:
                             collectors[ci].failures += 1
                             collectors[ci].first_failure = collectors[ci].first_failure or f"bag timestamp {str(bag_time)[:40]!r} is not an integer"
                         continue
-                    readable[conn.topic] += 1
+                    readable[str(conn.topic)] += 1
                     if ci not in collectors and conn.topic != TRIAL_INFO_TOPIC:
                         continue
                     key = (ci, bag_time)

@@ -98,8 +98,8 @@ def render_inspection(summary: dict, console=None) -> None:
     for row in summary["topics"]:
         table.add_row(
             row["role"],
-            escape(row["topic"]),
-            escape(row["type"]),
+            escape(str(row["topic"])),
+            escape(str(row["type"])),
             str(row["count"]),
             "-" if row["rate_hz"] is None else f"{row['rate_hz']:.1f}",
             "-" if row["max_gap_s"] is None else f"{row['max_gap_s']:.3f}",
