@@ -110,7 +110,7 @@ def one(table: FeatureTable, protocol: str, set_name: str, seed: int, budget: fl
 
     # ---- after: fusion + recipe + tuned policy
     started = time.perf_counter()
-    fused = FusedDetector(modalities=mods, seed=seed, context_lag=context_lag, recipes=AFTER_RECIPES, **after_params)
+    fused = FusedDetector(modalities=mods, seed=seed, context_lag=context_lag, context_modality="ft" if context_lag else None, recipes=AFTER_RECIPES, **after_params)
     fused.fit(
         rows(table, split.train, mods), rows(table, split.val, mods),
         rows(table, tuning, mods), table.label[tuning],

@@ -7,6 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from slipviz.atomic import check_output_file
 from slipviz.cli.app import ProfileOption, app, out, progress_bar, topic_profile
 from slipviz.errors import SlipvizError
 from slipviz.model.defaults import NAP_DEFAULTS
@@ -17,7 +18,7 @@ app.add_typer(dataset_app, name="dataset", rich_help_panel="2. Detector")
 DEFAULT_CACHE = Path(".slipviz/cache")
 
 Paths = Annotated[list[Path], typer.Argument(help="Recordings: bags, ROS 2 bag folders, trial folders, or folders of them.")]
-Seed = Annotated[int, typer.Option(help="Seed of the split, the network weights and training.")]
+Seed = Annotated[int, typer.Option(min=0, max=2**32 - 1, help="Seed of the split, the network weights and training.")]
 LabelsOpt = Annotated[Optional[Path], typer.Option("--labels", help="Label store (drop times, exclusions) to apply.")]
 
 
@@ -54,6 +55,7 @@ def dataset_build(
     """
     from slipviz.features.dataset import build_dataset
 
+    check_output_file(out_path, "dataset", "dataset.npz")
     with progress_bar("Features", None) as step:
         table = build_dataset(paths, cache_dir=cache, labels=_labels(labels), modalities=_modalities(modalities),
                               ft_mode=ft, frames_root=frames, profile=topic_profile(profile), on_progress=step)
@@ -122,6 +124,9 @@ def train(
     from slipviz.evaluation.report import save_result
 
     _check_protocols([protocol])
+    check_output_file(model_out, "model", "model.slipviz")
+    if result_out:
+        check_output_file(result_out, "result", "result.npz")
     table = _load_table(dataset)
     config = TrainConfig(seed=seed, protocol=protocol, max_epochs=epochs, patience=patience, threshold_quantile=quantile)
     detector, result, _ = run(table, config, _modalities(modalities), condition, verbose=True)
@@ -142,6 +147,7 @@ def score(
     from slipviz.evaluation.scores import score_table, write_scores
     from slipviz.model.contract import load_model
 
+    check_output_file(out_path, "scores", "scores.csv")
     detector = load_model(model)
     frame = score_table(detector, _load_table(dataset))
     write_scores(frame, out_path)

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
 from slipviz.cli.app import ProfileOption, topic_profile as load_profile, app, err, out
-from slipviz.errors import SlipvizError
+from slipviz.errors import SlipvizError, one_line
 
 
 @app.command()
@@ -30,13 +30,13 @@ def inspect(
     failed = 0
     found = find_recordings(paths)
     if not found:
-        raise SlipvizError(f"no recordings under {', '.join(map(str, paths))}; give bags, ROS 2 bag folders or the authors' trial folders")
+        raise SlipvizError(f"no recordings found under {', '.join(map(str, paths))}; give bags, ROS 2 bag folders or the authors' trial folders")
     for path in found:
         try:
             summary = inspect_recording(path, topic_profile)
         except SlipvizError as exc:
             failed += 1
-            err.print(f"error: {exc}", markup=False, soft_wrap=True)
+            err.print(f"error: {one_line(exc)}", markup=False, soft_wrap=True)
             summaries.append({"path": str(path), "error": str(exc)})
             continue
         summaries.append(summary)

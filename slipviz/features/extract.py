@@ -18,7 +18,7 @@ import numpy as np
 
 from slipviz.errors import RecordingError
 from slipviz.features.modalities import REGISTERED
-from slipviz.features.sync import DEFAULT_TOLERANCE_NS, grid
+from slipviz.features.sync import DEFAULT_TOLERANCE_NS, TICK_NS, grid
 from slipviz.recordings.types import Recording, TrialMeta
 
 
@@ -37,12 +37,34 @@ class TrialFeatures:
         return tuple(spec.name for spec in REGISTERED if spec.available(self.arrays))
 
 
+#: feature bytes one tick can cost (every registered modality's row, and its stale flag), for the memory check
+BYTES_PER_TICK = sum(4 * int(np.prod(spec.row_shape(mode))) + 1 for spec in REGISTERED for mode in spec.ft_modes)
+#: the most feature memory one trial may take: a longer span than this holds is a broken stamp
+MAX_FEATURE_BYTES = 512 * 2**20
+
+
 def grid_for(recording: Recording, stamp_arrays: list[np.ndarray]) -> np.ndarray:
-    """From the latest first stamp of the streams in use to the last stamp of any."""
+    """From the latest first stamp of the streams in use to the last stamp of any (bounded: see MAX_FEATURE_BYTES)."""
     used = [s for s in stamp_arrays if len(s)]
     if not used:
-        raise RecordingError(recording.path, "no usable sensor stream", "check the topic profile (slipviz inspect)")
-    return grid(max(int(s[0]) for s in used), max(int(s[-1]) for s in used))
+        from slipviz.recordings.profile import ROLES
+
+        present = [r for r in ROLES if recording.has(r)]
+        needed = ", ".join(dict.fromkeys(spec.role for spec in REGISTERED if spec.defines_grid))
+        raise RecordingError(
+            recording.path,
+            f"no usable sensor stream (it has {', '.join(present) or 'none'}); features need one of the roles {needed}",
+            "check the topics with `slipviz inspect` and pass a --profile naming them",
+        )
+    start, end = max(int(s[0]) for s in used), max(int(s[-1]) for s in used)
+    ticks = (end - start) // TICK_NS + 1 if end >= start else 0
+    if ticks * BYTES_PER_TICK > MAX_FEATURE_BYTES:
+        raise RecordingError(
+            recording.path,
+            f"the streams' stamps span {(end - start) / 1e9:.0f} s ({ticks} ticks), too long for one trial",
+            "a header stamp is probably broken, or the bag holds many trials: check it with `slipviz inspect` or split it",
+        )
+    return grid(start, end)
 
 
 def extract_trial(recording: Recording, tolerance_ns: int = DEFAULT_TOLERANCE_NS) -> TrialFeatures:

@@ -50,6 +50,8 @@ from sklearn.metrics import roc_auc_score
 
 from slipviz.features.context import relative
 
+from slipviz.features.modalities import PAPER_MODALITIES
+
 from .errors import ModelError
 from .pipeline import SlipDetector
 
@@ -121,12 +123,13 @@ class FusedDetector:
 
     def __init__(
         self,
-        modalities: Sequence[str] = ("ft", "mic"),
+        modalities: Sequence[str] = PAPER_MODALITIES,
         members: Mapping[str, Sequence[str]] | None = None,
         early: bool = True,
         rule: str = "auto",
         default_rule: str | None = None,
         context_lag: int | None = None,
+        context_modality: str | None = None,
         recipes: Mapping[str, Mapping[str, Any]] | None = None,
         ft_mode: str = "weight",
         seed: int = 0,
@@ -141,6 +144,7 @@ class FusedDetector:
         self.rule = rule
         self.default_rule = default_rule
         self.context_lag = context_lag
+        self.context_modality = context_modality  # the modality whose change over context_lag ticks is a member
         self.recipes = {k: dict(v) for k, v in (recipes or {"default": {}}).items()}
         self.ft_mode = ft_mode
         self.seed = seed
@@ -150,22 +154,24 @@ class FusedDetector:
         return {
             "modalities": list(self.modalities), "members": {k: list(v) for k, v in self.members.items()},
             "rule": self.rule, "default_rule": self.default_rule, "context_lag": self.context_lag,
+            "context_modality": self.context_modality,
             "recipes": self.recipes, "ft_mode": self.ft_mode, "seed": self.seed, **self.detector_params,
         }
 
     # -- member inputs --------------------------------------------------------
     def _member_inputs(self, features: Mapping[str, Any], trial_id: Any | None) -> dict[str, dict[str, np.ndarray]]:
         inputs = {name: {m: features[m] for m in mods if m in features} for name, mods in self.members.items()}
-        if self.context_lag:
+        if self.context_lag and self.context_modality:
             if trial_id is None:
                 raise ModelError("fusion: context_lag needs trial_id with the rows (in time order per trial)")
-            inputs["ft_rel"] = {"ft": relative(features["ft"], trial_id, self.context_lag)}
+            m = self.context_modality
+            inputs[f"{m}_rel"] = {m: relative(features[m], trial_id, self.context_lag)}
         return inputs
 
     def _member_modalities(self) -> dict[str, tuple[str, ...]]:
         mods = dict(self.members)
-        if self.context_lag:
-            mods["ft_rel"] = ("ft",)
+        if self.context_lag and self.context_modality:
+            mods[f"{self.context_modality}_rel"] = (self.context_modality,)
         return mods
 
     # -- estimator --------------------------------------------------------------

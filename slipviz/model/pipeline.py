@@ -307,7 +307,7 @@ class SlipDetector:
             model.detector_ = NAPDetector._restore(header["detector"], tensors, prefix="detector.")
         except PolicyError as exc:
             raise ModelError(f"{path}: {exc}") from None
-        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError, OverflowError, RecursionError) as exc:
             raise ModelError(f"{path}: model file is incomplete or inconsistent ({exc.__class__.__name__}); retrain it") from None
         return model
 

@@ -48,7 +48,7 @@ from typing import TYPE_CHECKING, Any, Iterable, Sequence
 import numpy as np
 
 from slipviz.features import mfcc as mfcc_mod
-from slipviz.features.modalities import FEATURE_ROLES, GRID_ROLES, OnlineContext, OnlineStream, modality
+from slipviz.features.modalities import GRID_ROLES, OnlineContext, OnlineStream, modality
 from slipviz.features.sync import DEFAULT_TOLERANCE_NS, TICK_NS
 
 if TYPE_CHECKING:

@@ -19,7 +19,7 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from slipviz.recordings import decoders as dec
-from slipviz.errors import DecodeError, RecordingError, warn
+from slipviz.errors import DecodeError, RecordingError, clean, warn
 from slipviz.recordings.profile import HSR, IMAGE_ROLES, ROLE_KINDS, ROLES, TopicProfile, is_depth_role
 from slipviz.recordings.typestore import TRIAL_INFO_TOPIC, ros2_typestore
 from slipviz.recordings.types import (
@@ -62,8 +62,9 @@ def bag_format(paths: Sequence[Path]) -> str:
 
 
 def _describe(exc: BaseException) -> str:
-    text = " ".join(str(a) for a in getattr(exc, "args", ()) if a) or type(exc).__name__
-    return text.replace("\n", " ").strip()
+    """A library's exception as a short printable phrase (some carry a whole decode buffer or message definition)."""
+    text = " ".join(str(a)[:1000] for a in getattr(exc, "args", ()) if a) or type(exc).__name__
+    return clean(text.strip(), 160)
 
 
 def open_reader(paths: Sequence[Path]):
@@ -84,8 +85,36 @@ def open_reader(paths: Sequence[Path]):
         fix = "check it is a complete ROS 1 .bag, a ROS 2 bag directory, or a .mcap / .db3 file"
         if "index" in reason.lower() or "reindex" in reason.lower():
             fix = "the bag looks truncated or unindexed: run `rosbag reindex` on it or record it again"
+        magic = _magic(paths[0])
+        if magic and not paths[0].suffix == magic:
+            reason = f"its bytes are a {magic} file, not a {paths[0].suffix or 'bag'}"
+            fix = f"rename it to {paths[0].stem}{magic} (or open its ROS 2 bag folder)"
         raise RecordingError(shown, f"cannot open as a bag ({reason})", fix) from None
     return reader
+
+
+def _count(value) -> int:
+    """A message count from bag metadata (an edited metadata.yaml may hold text or a negative number)."""
+    try:
+        return max(0, int(value))
+    except (TypeError, ValueError, OverflowError):
+        return 0
+
+
+def _magic(path: Path) -> str | None:
+    """The suffix a bag file's first bytes say it should have (.db3, .mcap, .bag), or None."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(16)
+    except OSError:
+        return None
+    if head.startswith(b"SQLite format 3\x00"):
+        return ".db3"
+    if head.startswith(b"\x89MCAP"):
+        return ".mcap"
+    if head.startswith(b"#ROSBAG V2.0"):
+        return ".bag"
+    return None
 
 
 @dataclass
@@ -177,23 +206,26 @@ class BagRecording:
         self.warnings.append(warn(self.path, problem, fix, topic))
 
     def _scan(self, reader) -> None:
-        self._bag_span = (int(reader.start_time), int(reader.end_time)) if reader.message_count else (0, 0)
-        if reader.message_count == 0:
+        message_count = sum(_count(c.msgcount) for c in reader.connections)
+        try:  # from the metadata: an edited metadata.yaml can hold anything there
+            self._bag_span = (int(reader.start_time), int(reader.end_time)) if message_count else (0, 0)
+        except (TypeError, ValueError, OverflowError, AttributeError):
+            self._bag_span = (0, 0)
+        if message_count == 0:
             raise RecordingError(self.path, "bag holds no messages", "record the trial again or pick another file")
         by_topic: dict[str, list[int]] = defaultdict(list)
         for i, conn in enumerate(reader.connections):
-            by_topic[conn.topic].append(i)
+            by_topic[str(conn.topic)].append(i)
         for topic, indices in by_topic.items():
             conns = [reader.connections[i] for i in indices]
-            self.topics[topic] = (conns[0].msgtype, sum(int(c.msgcount) for c in conns))
+            # str(): an edited metadata.yaml can make a type (or a topic) a number
+            self.topics[topic] = (str(conns[0].msgtype), sum(_count(c.msgcount) for c in conns))
             if len({c.msgtype for c in conns}) > 1:
                 self._warn(f"topic has several types ({', '.join(sorted({c.msgtype for c in conns}))})", "using the first", topic)
 
         collectors: dict[int, _Collector] = {}
         for role in ROLES:
-            for topic in self.profile.candidates(role):
-                if topic not in self.topics:
-                    continue
+            for topic in self.profile.resolve(role, self.topics):
                 msgtype, count = self.topics[topic]
                 if msgtype not in ROLE_TYPES[role]:
                     self._warn(
@@ -211,11 +243,22 @@ class BagRecording:
         wanted = [reader.connections[i] for i in sorted(collectors)] + info_conns
         conn_index = {id(c): i for i, c in enumerate(reader.connections)}
         seen: dict[tuple[int, int], int] = defaultdict(int)
+        #: messages that actually come out per topic (metadata counts can lie)
+        readable: dict[str, int] = defaultdict(int)
         total = 0
-        if wanted:
+        if reader.connections:
             try:
-                for conn, bag_time, raw in reader.messages(connections=wanted):
+                # every topic is read (raw, not decoded) so the counts shown are what the bag really holds
+                for conn, bag_time, raw in reader.messages(connections=list(reader.connections)):
                     ci = conn_index[id(conn)]
+                    if type(bag_time) is not int:  # an edited sqlite3 row: text or a float where the stamp belongs
+                        if ci in collectors:
+                            collectors[ci].failures += 1
+                            collectors[ci].first_failure = collectors[ci].first_failure or f"bag timestamp {str(bag_time)[:40]!r} is not an integer"
+                        continue
+                    readable[str(conn.topic)] += 1
+                    if ci not in collectors and conn.topic != TRIAL_INFO_TOPIC:
+                        continue
                     key = (ci, bag_time)
                     ordinal = seen[key]
                     seen[key] += 1
@@ -225,7 +268,7 @@ class BagRecording:
                         continue
                     self._collect(reader, collectors[ci], ci, bag_time, ordinal, raw)
             except Exception as exc:  # a truncated or corrupt chunk part-way
-                if total == 0:
+                if total == 0 and wanted:
                     raise RecordingError(
                         self.path, f"messages cannot be read ({_describe(exc)})", "the bag is corrupt or truncated: record or copy it again"
                     ) from None
@@ -233,13 +276,26 @@ class BagRecording:
                     f"reading stopped after {total} messages ({_describe(exc)})",
                     "the bag is probably truncated: later data is missing",
                 )
-        if reader.message_count > 0 and total == 0 and wanted and sum(c.header_count for c in set(collectors.values())) > 0:
+        if sum(readable.values()) == 0:  # rosbag2 test bags do this: metadata says 20, the reader yields 0
+            raise RecordingError(
+                self.path,
+                f"metadata counts {message_count} messages but none can be read",
+                "the bag's metadata.yaml (storage files, QoS, serialization format) does not match its storage: "
+                "fix it or record the bag again",
+            )
+        unique = list({id(c): c for c in collectors.values()}.values())  # _Collector is unhashable (a mutable dataclass)
+        if message_count > 0 and total == 0 and wanted and sum(c.header_count for c in unique) > 0:
             self._warn(
-                f"metadata counts {reader.message_count} messages but none could be read",
+                f"metadata counts {message_count} messages but none could be read",
                 "the bag's metadata.yaml (e.g. QoS or storage) may not match its storage file",
             )
-        for col in {id(c): c for c in collectors.values()}.values():
+        for col in unique:
             self._finish(col)
+        for topic, (msgtype, count) in list(self.topics.items()):
+            got = readable.get(topic, 0)
+            if got != count and topic not in self.roles_of_topic and count > 0:
+                self._warn(f"metadata counts {count} messages but {got} can be read", "the count shown is what can be read", topic)
+            self.topics[topic] = (msgtype, got)
 
     def _collect(self, reader, col: _Collector, ci: int, bag_time: int, ordinal: int, raw) -> None:
         try:
@@ -321,6 +377,23 @@ class BagRecording:
                 f"skipped {col.failures} of {total} messages ({col.first_failure})", "the rest is used", col.topic
             )
         stamps = np.asarray(col.stamps, dtype=np.int64)
+        outlier = _stamp_outliers(stamps, np.asarray(col.bag_times, dtype=np.int64))
+        if outlier.any():
+            first = int(np.flatnonzero(outlier)[0])
+            self._warn(
+                f"{int(outlier.sum())} of {len(stamps)} header stamps lie far from the others "
+                f"(e.g. message {first} at {int(stamps[first])} ns)",
+                "those messages are dropped",
+                col.topic,
+            )
+            if outlier.all():
+                return
+            keep_in = ~outlier
+            stamps = stamps[keep_in]
+            col.bag_times = [t for t, k in zip(col.bag_times, keep_in) if k]
+            col.conn_of = [t for t, k in zip(col.conn_of, keep_in) if k]
+            col.ordinal = [t for t, k in zip(col.ordinal, keep_in) if k]
+            col.payloads = [t for t, k in zip(col.payloads, keep_in) if k]
         if np.any(np.diff(stamps) < 0):
             self._warn("stamps arrive out of order", "sorted by stamp", col.topic)
         order = np.argsort(stamps, kind="stable")
@@ -362,7 +435,8 @@ class BagRecording:
 
         def text(key: str) -> str | None:
             value = info.get(key)
-            return str(value) if value is not None else None
+            # ids from a bag reach terminals, file names and label stores: printable, one line, bounded
+            return clean(value, 200) if value is not None else None
 
         return TrialMeta(
             trial_id=text("trial_id") or f"{stem}-{self._content_hash()}",
@@ -537,6 +611,30 @@ class BagRecording:
 
     def __repr__(self) -> str:
         return f"BagRecording({str(self.path)!r}, roles={sorted(self.streams)})"
+
+
+#: a stamp this much further from its stream's bulk than the bulk is wide is a broken header, not data
+STAMP_SLACK_NS = 300 * 1_000_000_000
+STAMP_SPREAD_FACTOR = 10.0
+
+
+def _far_from_bulk(values: np.ndarray) -> np.ndarray:
+    """True where a value lies far outside the 10-90 % range of the others (robust: one outlier cannot move it)."""
+    values = values.astype(np.float64)  # float: differences of arbitrary int64 stamps must not wrap
+    low, mid, high = np.percentile(values, [10, 50, 90])
+    return np.abs(values - mid) > STAMP_SLACK_NS + STAMP_SPREAD_FACTOR * (high - low)
+
+
+def _stamp_outliers(stamps: np.ndarray, bag_times: np.ndarray) -> np.ndarray:
+    """Messages whose header stamp (or its offset to the bag time) is far from the rest of the stream.
+
+    The grid of every modality is sized from the stamps: one stamp in 2038 must not
+    make a 5-second trial 17 years long. Streams whose clock differs from the
+    recorder's by a constant offset are fine: the offsets then agree.
+    """
+    if len(stamps) < 3:
+        return np.zeros(len(stamps), bool)
+    return _far_from_bulk(stamps) | _far_from_bulk(stamps.astype(np.float64) - bag_times.astype(np.float64))
 
 
 def _sniff_audio_format(chunks: list[bytes]) -> dec.AudioFormat:

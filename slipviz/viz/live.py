@@ -60,6 +60,7 @@ class LiveRerunSink:
         self.files: list[Path] = []
         self._rec: rr.RecordingStream | None = None
         self._temp: Path | None = None
+        self._names_used: set[str] = set()
         self._target: Path | None = None
         self._clock: TrialClock | None = None
         self._force0: np.ndarray | None = None
@@ -75,7 +76,7 @@ class LiveRerunSink:
         meta = recording.meta
         rec = new_stream(meta.trial_id)
         if self.output.saves:
-            self._target = self.output.target(meta.trial_id)
+            self._target = self.output.target(meta.trial_id, self._names_used)
             self._temp = temp_beside(self._target)
             rec.save(self._temp, default_blueprint=None if self.folder else self.blueprint)
         else:

@@ -74,8 +74,10 @@ class RerunOutput:
                 raise OutputError(f"{path}: give a file name ending in .rrd for --save")
             if kind == "folder" and path.exists() and not path.is_dir():
                 raise OutputError(f"{path}: exists and is not a folder; give a folder or a new path for --save")
-            if kind == "file" and path.is_dir():
-                raise OutputError(f"{path}: is a folder; give a file name ending in .rrd, or a folder name without .rrd")
+            if kind == "file":
+                from slipviz.atomic import check_output_file
+
+                check_output_file(path, "Rerun recording", "trial.rrd")  # writable, a sane name: before any work
             output = cls(kind, path=path)
         elif spawn:
             output = cls("spawn")
@@ -96,14 +98,22 @@ class RerunOutput:
     def saves(self) -> bool:
         return self.kind in ("file", "folder")
 
-    def target(self, trial_id: str) -> Path:
-        """The .rrd file a trial is saved to."""
-        from slipviz.viz.entities import safe_name
+    def target(self, trial_id: str, used: set[str] | None = None) -> Path:
+        """The .rrd file a trial is saved to; in a folder a capped, unique name (`used` collects the names taken)."""
+        from slipviz.viz.rrdfile import trial_file_name
 
         if self.kind == "file":
             return self.path
         if self.kind == "folder":
-            return self.path / f"{safe_name(trial_id)}.rrd"
+            return self.path / trial_file_name(trial_id, set() if used is None else used)
+        raise OutputError(f"{OPTION_NAMES[self.kind]} saves no file")
+
+    def compare_target(self) -> Path:
+        """Where the --compare overlay goes: X.compare.rrd beside a file X (never over a file nobody named), compare.rrd in a folder."""
+        if self.kind == "file":
+            return self.path.with_name(f"{self.path.stem}.compare.rrd")
+        if self.kind == "folder":
+            return self.path / "compare.rrd"
         raise OutputError(f"{OPTION_NAMES[self.kind]} saves no file")
 
     def attach(self, rec: rr.RecordingStream, blueprint: rrb.Blueprint | None) -> None:

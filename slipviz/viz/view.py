@@ -1,6 +1,7 @@
 """Review trials in Rerun: each trial its own recording of the application "slipviz".
 
-Sinks: `save` writes .rrd files (one trial: the given file, blueprint embedded;
+Sinks: `save` writes .rrd files (one trial: the given file, blueprint embedded,
+and with --compare the overlay as X.compare.rrd beside X.rrd;
 several trials: a folder with one <trial_id>.rrd each plus slipviz.rbl, the
 shared blueprint; open them together with `rerun DIR/*.rrd DIR/slipviz.rbl`),
 `spawn` streams to a native viewer, `serve_web` serves a web viewer. Each
@@ -275,6 +276,7 @@ def run_view(
         result.files.append(save_blueprint(blueprint, output.path / BLUEPRINT_FILE))
     kept_for_compare = []
     ids_seen: list[str] = []
+    names_used: set[str] = set()
     for path in found:
         try:
             recording = opener(path)
@@ -293,7 +295,7 @@ def run_view(
             tracks = score_tracks(recording, detectors, label)
             options = dict(images=images, audio=audio)
             if output.saves:
-                target = output.target(tid)
+                target = output.target(tid, names_used)
                 summary = save_trial(recording, target, scores=tracks, label=label, blueprint=blueprint,
                                      embed_blueprint=not folder, **options)
                 result.files.append(target)
@@ -319,7 +321,7 @@ def run_view(
         rec = new_stream(COMPARE_RECORDING_ID, COMPARE_APPLICATION_ID)
         target = None
         if output.saves:
-            target = (output.path.parent if output.kind == "file" else output.path) / "compare.rrd"
+            target = output.compare_target()
             temp = temp_beside(target)
             rec.save(temp, default_blueprint=compare_blueprint())
         else:

@@ -238,6 +238,8 @@ class Microphone(Modality):
 
 #: an audio chunk starting this much later than the previous one ended is a gap
 AUDIO_GAP_S = 0.05
+#: a gap longer than this is a broken stamp: the chunk is refused instead of zero-filling up to it
+MAX_AUDIO_GAP_S = 60.0
 
 
 class AudioStream(OnlineStream):
@@ -278,6 +280,8 @@ class AudioStream(OnlineStream):
         elif int(rate) != self.rate:
             return False
         expected = int(round((stamp_ns - self.start_ns) * self.rate / 1e9))
+        if expected - self.total > MAX_AUDIO_GAP_S * self.rate:  # a broken stamp, not a pause: never zero-fill hours
+            return False
         if expected - self.total > AUDIO_GAP_S * self.rate:
             self._append(np.zeros(expected - self.total, np.float32), bad=True)
             self.gaps += 1
