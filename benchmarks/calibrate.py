@@ -34,7 +34,7 @@ PAPER_AUROC = {  # Table II, book only
 
 
 def step(name: str, args: list[str], timings: dict) -> None:
-    command = ["slipviz", *args]
+    command = [sys.executable, "-m", "slipviz", *args]
     print(f"$ {shlex.join(command)}", flush=True)
     start = time.perf_counter()
     done = subprocess.run(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -113,6 +113,7 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=96)
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--resolution", default="160x120")
+    parser.add_argument("--objects", default="", help="comma-separated objects (default all 8); book alone for Table II")
     parser.add_argument("--protocols", default="trial")
     parser.add_argument("--epochs", type=int, default=20)
     parser.add_argument("--workers", type=int, default=0)
@@ -123,7 +124,8 @@ def main() -> None:
     timings: dict[str, float] = {}
     bags, cache, dataset, results, report = out / "bags", out / "cache", out / "ds.npz", out / "abl", out / "rep"
     step("synth", ["synth", str(bags), "--trials", str(args.trials), "--seed", str(args.seed),
-                   "--resolution", args.resolution, "--workers", str(args.workers)], timings)
+                   "--resolution", args.resolution, "--workers", str(args.workers),
+                   *(["--objects", args.objects] if args.objects else [])], timings)
     step("dataset", ["dataset", "build", str(bags), "-o", str(dataset), "--cache", str(cache)], timings)
     if not args.keep_bags:  # the cache holds the features: the bags are not needed any more
         subprocess.run(["rm", "-rf", str(bags), str(cache)], check=True)
