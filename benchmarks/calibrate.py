@@ -2,6 +2,20 @@
 
     python benchmarks/calibrate.py /tmp/calib --trials 96 --seed 7 --protocols trial --epochs 10
     python benchmarks/calibrate.py /tmp/paper --trials 288 --seed 2021 --protocols trial,paper
+    python benchmarks/calibrate.py /tmp/book --trials 120 --objects book --seed 2021 --protocols paper,trial
+    python benchmarks/calibrate.py /tmp/ks --ks-only          # weight / MFCC vs the real tables only
+
+The reference run is the book-only set (40 trials per condition), compared cell
+by cell with Table II: every cell within 0.07 of the paper, mean |gap| <= 0.03,
+multimodal not below the best single sensor by more than 0.01.
+
+With the authors' real tables at ../shared/real/hsr_yoo2021 (never copied into
+the repository: skipped when absent), it also compares generated weight traces
+and MFCCs with the real ones: a two-sample Kolmogorov-Smirnov distance per
+feature, beside the real files' own file-to-file distance (the floor; target
+at most 1.5x). Generated trials are rendered without cameras at the authors'
+44.1 kHz and turned into table rows the authors' way (their sync, their MFCC
+with the per-trial maximum as dB reference): see slipviz.recordings.synth.calibration.
 
 Runs the project's own commands (so the figures are what a user gets), times
 each step, and prints AUROC per sensor set x condition beside the paper's book
@@ -19,6 +33,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 SENSORS = ("multimodal", "force-torque", "RGB", "depth", "microphone")
 CONDITIONS = ("standing", "moving", "disturbance")
@@ -81,13 +97,33 @@ def summarise(report: dict, protocols: list[str]) -> list[str]:
     return lines
 
 
+def table_gaps(cells: dict) -> list[str]:
+    """Gap to Table II per cell and the calibration targets (meaningful on a book-only set)."""
+    gaps = {}
+    for sensor in SENSORS:
+        for k, condition in enumerate(CONDITIONS):
+            r = cells.get((sensor, condition))
+            if r and r["overall"]["auroc"] is not None:
+                gaps[(sensor, condition)] = r["overall"]["auroc"] - PAPER_AUROC[sensor][k]
+    if not gaps:
+        return []
+    lines = ["gap to Table II (generated - paper)"]
+    for sensor in SENSORS:
+        lines.append(f"{sensor:13s}" + "".join(f"{gaps[(sensor, c)]:+22.3f}" if (sensor, c) in gaps else f"{'-':>22s}" for c in CONDITIONS))
+    worst = max(abs(g) for g in gaps.values())
+    mean = sum(abs(g) for g in gaps.values()) / len(gaps)
+    lines.append(f"[{'ok' if worst <= 0.07 else '--'}] every cell within 0.07: worst |gap| {worst:.3f}")
+    lines.append(f"[{'ok' if mean <= 0.03 else '--'}] mean |gap| {mean:.3f} (target <= 0.03)")
+    return lines
+
+
 def goal_checks(cells: dict, means: dict, objects: list[str]) -> list[str]:
     auc = {key: r["overall"]["auroc"] for key, r in cells.items()}
-    out = []
+    out = table_gaps(cells)
     for c in CONDITIONS:
         singles = {s: auc.get((s, c), 0.0) for s in SENSORS[1:]}
         best = max(singles, key=singles.get)
-        ok = auc.get(("multimodal", c), 0.0) > singles[best]
+        ok = auc.get(("multimodal", c), 0.0) >= singles[best] - 0.01
         out.append(f"[{'ok' if ok else '--'}] {c}: multimodal {auc.get(('multimodal', c), 0):.3f} vs best single {best} {singles[best]:.3f}")
     ok = all(auc.get(("multimodal", "standing"), 0) >= auc.get(("multimodal", c), 1) for c in CONDITIONS[1:])
     out.append(f"[{'ok' if ok else '--'}] standing is the multimodal model's easiest condition")
@@ -107,6 +143,37 @@ def goal_checks(cells: dict, means: dict, objects: list[str]) -> list[str]:
     return out
 
 
+def ks_report(real_dir: Path, trials: int, seed: int) -> list[str]:
+    """KS distance per weight / MFCC feature: generated vs each real table (mean), and the real tables' floor."""
+    from slipviz.recordings.synth import calibration
+    from slipviz.recordings.synth.generate import plan_trials
+    from slipviz.recordings.synth.params import SynthParams
+
+    if trials <= 0:
+        return []
+    files = sorted(real_dir.glob("data_sum*.csv"))
+    if not files:
+        return [f"\n(no real tables in {real_dir}: weight / MFCC comparison skipped)"]
+    start = time.perf_counter()
+    real = [calibration.episode_features(calibration.read_real_table(f)) for f in files]
+    # the real files mix objects, patterns and conditions: compare with a balanced mix at the authors' 44.1 kHz
+    specs = plan_trials(trials, seed=seed, params=SynthParams(audio_rate=44_100))
+    generated = calibration.episode_features(calibration.synth_episode(s) for s in specs)
+    result = calibration.compare(real, generated)
+    lines = [f"\nKS distance, generated ({trials} trials, all objects/conditions) vs {len(files)} real tables "
+             f"(mean over files) and the real files' own file-to-file distance (mean / max over pairs)",
+             f"{'feature':17s}{'generated':>10s}{'floor':>8s}{'max':>7s}{'ratio':>7s}   median gen / real"]
+    within = 0
+    for name, r in result.items():
+        ratio = r["generated"] / max(r["floor"], 1e-9)
+        within += ratio <= 1.5
+        pooled = np.concatenate([x[name] for x in real])
+        lines.append(f"{name:17s}{r['generated']:10.3f}{r['floor']:8.3f}{r['floor_max']:7.3f}{ratio:7.1f}   "
+                     f"{np.median(generated[name]):8.1f} / {np.median(pooled):8.1f}")
+    lines.append(f"{within} of {len(result)} features within 1.5x of the floor ({time.perf_counter() - start:.0f} s)")
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("out", type=Path, help="work folder (bags, cache, dataset, results, report)")
@@ -118,9 +185,18 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=20)
     parser.add_argument("--workers", type=int, default=0)
     parser.add_argument("--keep-bags", action="store_true", help="keep the generated bags (large) when done")
+    parser.add_argument("--real", type=Path, default=Path(__file__).resolve().parents[1] / ".." / "shared" / "real" / "hsr_yoo2021",
+                        help="folder of the authors' real tables (data_sum*.csv); skipped when absent")
+    parser.add_argument("--ks-trials", type=int, default=96, help="generated trials for the weight / MFCC comparison")
+    parser.add_argument("--ks-only", action="store_true", help="only the weight / MFCC comparison with the real tables")
     args = parser.parse_args()
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
+    if args.ks_only:
+        text = "\n".join(ks_report(args.real, args.ks_trials, args.seed))
+        print(text)
+        (out / "ks.txt").write_text(text + "\n")
+        return
     timings: dict[str, float] = {}
     bags, cache, dataset, results, report = out / "bags", out / "cache", out / "ds.npz", out / "abl", out / "rep"
     step("synth", ["synth", str(bags), "--trials", str(args.trials), "--seed", str(args.seed),
@@ -133,6 +209,7 @@ def main() -> None:
                     "--epochs", str(args.epochs), "--seed", "0"], timings)
     step("evaluate", ["evaluate", str(results), "-o", str(report)], timings)
     lines = summarise(json.loads((report / "report.json").read_text()), args.protocols.split(","))
+    lines.extend(ks_report(args.real, args.ks_trials, args.seed))
     lines.append("\nseconds: " + ", ".join(f"{k} {v:.0f}" for k, v in timings.items()))
     text = "\n".join(lines)
     print(text)

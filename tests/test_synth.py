@@ -263,3 +263,118 @@ def test_people_stand_on_the_floor_in_depth():
     # somebody 1 m away covers the lower image rows (the floor where objects land) at some time
     low = [rig.head(t)[1][40:44] for t in np.arange(0.2, 2.0, 0.1)]
     assert any(((d > 900) & (d < 1100)).mean() > 0.05 for d in low)
+
+
+# --- calibrated behaviour (issue 12): generated trials behave like the real robot -------------------------------
+
+
+def _episode(obj, condition="standing", index=0, **changes):
+    from slipviz.recordings.synth import calibration
+
+    return calibration.synth_episode(_spec(obj, condition=condition, index=index, params=SynthParams(**changes)))
+
+
+def test_weight_step_grows_with_mass_and_shows_in_the_first_labelled_rows():
+    """The authors' weight |F - F0| * 1000 / 9.81 steps by about the object's mass, within ~0.1 s of the command."""
+    steps, rises = {}, {}
+    for obj in ("eraser", "furry_toy", "book", "plastic_bottle"):
+        s, r = [], []
+        for index in range(3):
+            ep = _episode(obj, index=index)
+            d = int(np.argmax(ep.label))
+            before = ep.weight[d - 10 : d].mean()
+            s.append(ep.weight[d + 1 : d + 5].mean() - before)
+            r.append(ep.weight[d + 1] - before)
+        steps[obj], rises[obj] = np.mean(s), np.mean(r)
+    assert steps["eraser"] < steps["furry_toy"] < steps["book"] < steps["plastic_bottle"]
+    assert steps["book"] == pytest.approx(OBJECTS["book"], rel=0.35)
+    assert rises["book"] > 0.6 * OBJECTS["book"]  # gone by the second labelled row, as on the real tables
+
+
+def test_weight_noise_floor_grows_with_motion():
+    def floor(condition):
+        return np.median([np.std(_episode("book", condition, index=i).weight[10:40]) for i in range(3)])
+
+    assert floor("standing") < 25.0  # grams: the real standing floor is a few tens of grams
+    assert floor("moving") > 2 * floor("standing")
+
+
+def test_authors_mfcc_uses_the_trial_maximum_as_reference():
+    from slipviz.recordings.synth import calibration
+
+    rng = np.random.default_rng(0)
+    clip = rng.standard_normal(22_050).astype(np.float32) * 0.01
+    a, b = calibration.authors_mfcc(clip, 22_050), calibration.authors_mfcc(clip * 10, 22_050)
+    assert a.shape[1] == 13 and np.allclose(a, b, atol=1e-2)  # level-free: relative to the clip's maximum
+
+
+def test_ks_distance():
+    from slipviz.recordings.synth.calibration import ks
+
+    rng = np.random.default_rng(1)
+    x, y = rng.normal(0, 1, 500), rng.normal(0, 1, 400)
+    assert ks(x, x) == 0.0 and ks(x, y) < 0.12 and ks(x, y + 3) > 0.8
+
+
+def test_mic_response_is_a_gentle_filter():
+    rate = 16_000
+    noise = np.random.default_rng(2).standard_normal(rate)
+    flat = audio.mic_response(noise, rate, (100.0, 1000.0), (0.0, 0.0))
+    assert flat is noise
+    p = SynthParams()
+    shaped = audio.mic_response(noise, rate, p.mic_eq_hz, p.mic_eq_db)
+    assert 0.7 < shaped.std() / noise.std() < 1.4
+
+
+def _rig(condition, obj="book", index=0, **changes):
+    spec = _spec(obj, condition=condition, index=index, params=SynthParams(width=160, height=120, **changes))
+    timing = make_timing(spec)
+    return cameras.CameraRig(spec, OBJECT_MODELS[obj], timing, make_motion(spec, timing)), timing
+
+
+def _sharpness(img):
+    return float(cv2.Laplacian(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), cv2.CV_32F).var())
+
+
+def test_blur_and_depth_dropouts_grow_with_base_speed():
+    still, _ = _rig("standing")
+    slow, _ = _rig("moving", speed_mps=(0.1, 0.1), yaw_rate_rps=(0.2, 0.2))
+    fast, _ = _rig("moving", speed_mps=(0.5, 0.5), yaw_rate_rps=(0.8, 0.8))
+    times = np.arange(2.0, 4.0, 0.25)
+    # the head view's wall and floor (above the arm): sharp standing, smeared while driving
+    sharp = {k: np.mean([_sharpness(r.head(t)[0][: r.H // 3]) for t in times]) for k, r in (("still", still), ("slow", slow), ("fast", fast))}
+    assert sharp["still"] > sharp["slow"] > sharp["fast"]
+    holes = {k: np.mean([(r.head(t)[1] == 0).mean() for t in times]) for k, r in (("still", still), ("fast", fast))}
+    assert holes["fast"] > holes["still"] + 0.02
+
+
+def test_exposure_hunts_while_moving():
+    still, _ = _rig("standing")
+    moving, _ = _rig("moving")
+    times = np.arange(1.5, 4.5, 0.1)
+    assert np.std([moving._exposure(t) for t in times]) > 5 * np.std([still._exposure(t) for t in times])
+
+
+def test_hand_camera_does_not_see_every_drop_the_same_way():
+    """Some objects tumble out sideways, the palm hides part of the view, light objects cling before they fall."""
+    rigs = [_rig("standing", index=i)[0] for i in range(12)]
+    assert any(abs(r.hand_fall_dir[0]) > 0.5 for r in rigs) and any(abs(r.hand_fall_dir[0]) < 0.3 for r in rigs)
+    assert np.ptp([r.hand_occlusion for r in rigs]) > 0.15
+
+    def visible_change(obj):
+        rig, timing = _rig("standing", obj=obj)
+        a = rig.hand(timing.gripper_open_s - 0.05).astype(float)
+        b = rig.hand(timing.gripper_open_s + 0.1).astype(float)
+        return np.abs(b - a).mean()
+
+    assert visible_change("eraser") < 0.5 * visible_change("book")  # still clinging to the pads 0.1 s after the command
+
+
+def test_people_cross_the_head_camera_in_disturbance():
+    rig, _ = _rig("disturbance")
+    depths = [rig.head(t)[1].astype(float) for t in np.arange(0.5, 4.5, 0.1)]
+    changes = [np.abs(b - a).mean() for a, b in zip(depths, depths[1:])]
+    still, _ = _rig("standing")
+    quiet = [still.head(t)[1].astype(float) for t in np.arange(0.5, 4.5, 0.1)]
+    quiet_changes = [np.abs(b - a).mean() for a, b in zip(quiet, quiet[1:])]
+    assert np.mean(changes) > 3 * np.mean(quiet_changes)

@@ -90,6 +90,16 @@ def impact_sound(obj: ObjectModel, rate: int, rng: np.random.Generator, gain: fl
     return (out / max(np.abs(out).max(), 1e-9) * peak).astype(np.float32)
 
 
+def mic_response(mix: np.ndarray, rate: int, hz: tuple[float, ...], db: tuple[float, ...]) -> np.ndarray:
+    """The microphone's (and room's) frequency response: gains in dB at `hz`, interpolated over log frequency."""
+    if not any(db):
+        return mix
+    spec = np.fft.rfft(mix)
+    freqs = np.maximum(np.fft.rfftfreq(len(mix), 1 / rate), 1.0)
+    gain = 10.0 ** (np.interp(np.log(freqs), np.log(np.asarray(hz)), np.asarray(db)) / 20.0)
+    return np.fft.irfft(spec * gain, n=len(mix))
+
+
 def microphone(spec: TrialSpec, obj: ObjectModel, timing: TrialTiming, motion: Motion) -> np.ndarray:
     """float32 (n, channels) in [-1, 1] at params.audio_rate, starting at the recording's start."""
     p, rng = spec.params, spec.rng("audio")
@@ -127,7 +137,7 @@ def microphone(spec: TrialSpec, obj: ObjectModel, timing: TrialTiming, motion: M
     if not timing.failed:
         _place(mix, impact_sound(obj, rate, rng, p.impact_gain), int(round(timing.impact_s * rate)))
 
-    mix = np.clip(mix, -1.0, 1.0).astype(np.float32)
+    mix = np.clip(mic_response(mix, rate, p.mic_eq_hz, p.mic_eq_db), -1.0, 1.0).astype(np.float32)
     if p.audio_channels == 1:
         return mix[:, None]
     # a second capsule a few cm away: same scene, its own self-noise

@@ -207,6 +207,16 @@ class CameraRig:
         self._monitor_frame = -1
         self._monitor_img = None
 
+        # what motion and disturbance do to the pictures (drawn last: the scene above stays as it was)
+        self.ae_waves = [(rng.uniform(0.5, 1.0), rng.uniform(0.4, 1.6), rng.uniform(0, 2 * np.pi)) for _ in range(2)]
+        self.ae_norm = sum(a for a, _, _ in self.ae_waves)
+        self.shot_light = rng.uniform(-1.0, 1.0, int(timing.duration_s * 8) + 2)  # room light per video shot
+        sideways = rng.random() < p.hand_sideways_fraction
+        angle = rng.choice([-1.0, 1.0]) * rng.uniform(0.7, 1.35) if sideways else rng.normal(0.0, 0.15)
+        self.hand_fall_dir = (float(np.sin(angle)), float(np.cos(angle)))
+        self.hand_occlusion = rng.uniform(*p.hand_occlusion)
+        self.hole_field = rng.random((NOISE_BANK, max(1, H // 3), max(1, W // 3))).astype(np.float32)
+
     # -- shared geometry ------------------------------------------------------------------
 
     def _opening(self, t: float) -> float:
@@ -232,9 +242,38 @@ class CameraRig:
             dx, dy = dx + shake[1], dy + shake[0]
         return dx, dy
 
-    def _finish(self, frame: np.ndarray) -> np.ndarray:
-        noisy = frame.astype(np.float32) * (self.gain * self.tint) + self.color_noise[self.rng.integers(NOISE_BANK)]
+    def _activity(self, t: float) -> float:
+        return float(self.motion.at(np.array([t]), "activity")[0]) if self.motion.moving else 0.0
+
+    def _exposure(self, t: float) -> float:
+        """Brightness factor: the auto exposure hunts while the view scrolls; the monitor's video lights the room."""
+        swing = self.p.auto_exposure_standing + self.p.auto_exposure_swing * self._activity(t)
+        wave = sum(a * np.sin(2 * np.pi * f * t + ph) for a, f, ph in self.ae_waves) / self.ae_norm
+        light = 1.0
+        if self.disturbance and self.p.monitor_on:
+            light += self.p.monitor_light * self.shot_light[min(int(t * 8), len(self.shot_light) - 1)]
+        return float((1.0 + swing * wave) * light)
+
+    def _smear(self, img: np.ndarray, t: float, px_per_m: float) -> np.ndarray:
+        """Motion blur of the scrolling background over the exposure time, plus the arm's shake."""
+        if not self.motion.moving:
+            return img
+        dx1, dy1 = self._shifts(t, px_per_m)
+        dx0, dy0 = self._shifts(max(t - self.p.exposure_s, 0.0), px_per_m)
+        shake = float(np.linalg.norm(self.motion.at(np.array([t]), "vibration")[0])) * self.p.shake_blur * self.W / 160
+        kx, ky = int(round(abs(dx1 - dx0) + shake)), int(round(abs(dy1 - dy0) + shake))
+        if kx < 2 and ky < 2:
+            return img
+        return cv2.blur(img, (max(kx, 1), max(ky, 1)))
+
+    def _finish(self, frame: np.ndarray, t: float = 0.0) -> np.ndarray:
+        gain = self.gain * self.tint * self._exposure(t)
+        noisy = frame.astype(np.float32) * gain + self.color_noise[self.rng.integers(NOISE_BANK)]
         return np.clip(noisy, 0, 255).astype(np.uint8)
+
+    def _person_x(self, person: _Person, t: float, dx: float) -> float:
+        px = ((t - person.start_s) * person.speed * self.W) % (2 * self.W) - self.W / 2 - dx * 0.3
+        return self.W - px if person.speed < 0 else px
 
     # -- hand camera ------------------------------------------------------------------------
 
@@ -246,13 +285,25 @@ class CameraRig:
         ys = (np.arange(H) + int(round(dy)) + H // 2) % bh
         xs = (np.arange(W) + int(round(dx)) + W // 2) % bw
         frame = np.ascontiguousarray(self.hand_bg[ys][:, xs])
+        if self.disturbance and self.p.hand_people:  # people crossing the room ahead, seen at arm height
+            for person in self.people:
+                px = (self._person_x(person, t, dx) - W / 2) * 1.4 + W / 2
+                bw = int(0.5 * W / person.depth_m)
+                split = int(H * (0.45 + 0.1 / person.depth_m))
+                cv2.rectangle(frame, (int(px) - bw // 2, 0), (int(px) + bw // 2, split), person.shirt, -1)
+                cv2.rectangle(frame, (int(px) - bw // 3, split), (int(px) + bw // 3, H), person.pants, -1)
+        frame = self._smear(frame, t, self.p.hand_background_px_per_m * W)
         cx, cy = self.hand_obj_xy
         fall_px = self._fall(t) * self.hand_px_per_m
         drift = 0.0
         if self.timing.failed and t > self.timing.release_s:
             drift = 0.08 * W * min(1.0, (t - self.timing.release_s) / 0.15)
         sprite, alpha = self.hand_sprite
-        _composite(frame, sprite, alpha, cx + drift, cy + fall_px)
+        sx, sy = self.hand_fall_dir
+        _composite(frame, sprite, alpha, cx + drift + sx * fall_px, cy + sy * fall_px)
+        if self.hand_occlusion > 0:  # the palm's edge hides part of the held object (and where it falls)
+            top = int(H * (1.0 - self.hand_occlusion))
+            cv2.rectangle(frame, (0, top), (W, H), (38, 38, 42), -1)
         # fingers: dark pads from the bottom corners, moving apart as the hand opens
         gap = self.hand_half_grip + 2 + self._opening(t) * 0.3 * W
         for side in (-1, 1):
@@ -260,7 +311,7 @@ class CameraRig:
             outer = inner + side * 0.25 * W
             pts = np.array([[inner, H * 0.25], [outer, H * 0.2], [outer, H], [inner, H]], np.int32)
             cv2.fillConvexPoly(frame, pts, (45, 45, 50))
-        return self._finish(frame)
+        return self._finish(frame, t)
 
     # -- head RGB-D -------------------------------------------------------------------------
 
@@ -314,9 +365,7 @@ class CameraRig:
                 depth[my : my + mh, x0:x1] -= 0.06
                 depth[my : my + mh // 4, x0 : x0 + (x1 - x0) // 3] = 0.0  # glossy screen: no IR return
             for person in self.people:
-                px = ((t - person.start_s) * person.speed * W) % (2 * W) - W / 2 - dx * 0.3
-                if person.speed < 0:
-                    px = W - px
+                px = self._person_x(person, t, dx)
                 # people stand on the floor: feet on the floor row at their distance, the horizon
                 # at camera height (~1 m), so a 1.7 m person rises 0.7 of that span above it
                 metre = (H - hz) * (0.9 / person.depth_m) ** (1 / 0.9)
@@ -332,6 +381,10 @@ class CameraRig:
                     cv2.rectangle(img, (int(px) - bw // 3, hip), (int(px) + bw // 3, int(foot)), value_legs, -1)
                     cv2.rectangle(img, (int(px) - bw // 2, int(top) + 2 * head_r), (int(px) + bw // 2, hip), value_body, -1)
                     cv2.circle(img, (int(px), int(top) + head_r), head_r, value_head, -1)
+                # mixed pixels on a moving person's outline give no depth
+                for edge in (int(px) - bw // 2, int(px) + bw // 2):
+                    band = depth[max(int(top), 0) : max(int(foot), 0), max(edge - 2, 0) : max(edge + 2, 0)]
+                    band[self.rng.random(band.shape) < self.p.depth_edge_holes] = 0.0
 
         # the arm and the gripper (fixed to the robot, swaying a little)
         sway = self.motion.at(np.array([t]), "vibration")[0] * 0.3 if self.motion.moving else np.zeros(3)
@@ -367,9 +420,14 @@ class CameraRig:
             cv2.rectangle(depth, (fx - 2, int(gy - 0.08 * H)), (fx + 2, int(gy + 0.06 * H)), float(self.arm_depth_m), -1)
 
         k = self.rng.integers(NOISE_BANK)
-        noisy = depth * (1.0 + 0.004 * depth * self.depth_noise[k])
+        activity = self._activity(t)
+        noisy = depth * (1.0 + 0.004 * (1.0 + self.p.depth_motion_noise * activity) * depth * self.depth_noise[k])
         step = 0.0028 * noisy * noisy  # disparity quantisation: steps grow with the square of the range
         noisy = np.round(noisy / np.maximum(step, 1e-3)) * np.maximum(step, 1e-3)
         noisy[self.holes[k]] = 0.0
+        if activity > 0:  # the projected IR pattern smears while the head moves: more invalid blocks
+            field = self.hole_field[self.rng.integers(NOISE_BANK)] < self.p.depth_motion_holes * activity
+            noisy[cv2.resize(field.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)] = 0.0
         depth_mm = np.clip(noisy * 1000.0, 0, 65535).astype(np.uint16)
-        return self._finish(frame), depth_mm
+        frame = self._smear(frame, t, self.p.head_background_px_per_m * W)
+        return self._finish(frame, t), depth_mm
