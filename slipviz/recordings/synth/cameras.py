@@ -19,7 +19,6 @@ import numpy as np
 from slipviz.recordings.synth.params import TrialSpec
 from slipviz.recordings.synth.scene import Motion, ObjectModel, TrialTiming, fall_distance
 
-HAND_DISTANCE_M = 0.1  # object centre to the hand camera
 HEAD_DISTANCE_M = 0.65  # gripper to the head camera
 NOISE_BANK = 6  # pre-drawn noise frames, picked at random per frame (drawing fresh noise costs more than the scene)
 
@@ -157,10 +156,11 @@ class CameraRig:
 
         # hand camera: the room ahead of the gripper, the object between the fingers
         self.hand_bg = _texture(scene, 2 * H, 2 * W, scene.uniform(90, 190, 3), "room")
-        hand_px = float(np.clip(W * 0.6 * obj.size_m[0] / HAND_DISTANCE_M, 0.35 * W, 0.7 * W))
+        lo, hi = p.hand_object_px
+        hand_px = float(np.clip(W * 0.6 * obj.size_m[0] / p.hand_distance_m, lo * W, hi * W))
         self.hand_sprite = render_sprite(obj, int(hand_px * look.uniform(0.95, 1.05)), look, rng.normal(0.0, 4.0))
-        self.hand_obj_xy = (W / 2 + rng.normal(0, p.grasp_jitter * W), H * 0.55 + rng.normal(0, p.grasp_jitter * H))
-        self.hand_px_per_m = W * 0.6 / HAND_DISTANCE_M
+        self.hand_obj_xy = (W / 2 + rng.normal(0, p.grasp_jitter * W), H * p.hand_grasp_row + rng.normal(0, p.grasp_jitter * H))
+        self.hand_px_per_m = W * 0.6 / p.hand_distance_m
         self.hand_half_grip = hand_px / 2
 
         # head camera: wall above the horizon, floor below, furniture, arm from the right

@@ -29,7 +29,7 @@ class SynthParams:
     post_open_s: float = 0.5  # recording continues this long after the gripper command
     open_jitter_s: float = 0.2  # +- on the opening time
     gripper_open_time_s: float = 0.3  # hand_motor_joint travel closed -> open
-    release_delay_s: tuple[float, float] = (0.0, 0.03)  # command -> object leaves the fingers (grip force relaxes at once;
+    release_delay_s: tuple[float, float] = (0.0, 0.02)  # command -> object leaves the fingers (grip force relaxes at once;
     # the real tables show half the load gone in the first labelled row)
     drop_height_m: tuple[float, float] = (0.68, 0.76)  # gripper height above the floor
     cling_below_g: float = 60.0  # objects lighter than this cling to the finger pads after the opening ...
@@ -51,7 +51,7 @@ class SynthParams:
     ft_sway_mps2: float = 1.0  # RMS low-frequency arm sway while moving (0.3-3 Hz): masks the load step
     ft_inertia_gain: float = 2.5  # arm compliance amplifies base accelerations at the wrist
     ft_drift_n: float = 0.2  # slow thermal drift over a trial
-    release_fall_s: tuple[float, float] = (0.015, 0.04)  # load falls off over tens of ms
+    release_fall_s: tuple[float, float] = (0.01, 0.03)  # load falls off over tens of ms
     ringing_hz: tuple[float, float] = (12.0, 22.0)  # arm ringing after the load leaves
     ringing_gain: float = 0.35  # ringing amplitude as a fraction of the load step
     ringing_decay_s: float = 0.08
@@ -63,12 +63,12 @@ class SynthParams:
     audio_chunk_frames: int = 1024
     audio_coding: str = "wave"  # wave (S16LE PCM) or mp3 (audio_capture's default)
     room_tone_rms: float = 0.004
-    motor_hum_rms: float = 0.03  # base motors / wheels while moving (scaled by speed)
+    motor_hum_rms: float = 0.05  # base motors / wheels while moving (scaled by speed)
     standing_hum_rms: float = 0.002  # servo hum while holding still
-    gripper_whir_rms: float = 0.03  # hand motor during opening: HSR's hand is clearly audible in a quiet room
+    gripper_whir_rms: float = 0.06  # hand motor during opening: HSR's hand is clearly audible in a quiet room
     impact_gain: float = 1.5  # global loudness of floor impacts (real tables: pre-drop rows ~45 dB below the trial's loudest frame)
-    speech_rms: tuple[float, float] = (0.03, 0.08)  # people talking (disturbance)
-    music_rms: tuple[float, float] = (0.02, 0.06)  # monitor playing videos (disturbance)
+    speech_rms: tuple[float, float] = (0.02, 0.05)  # people talking (disturbance)
+    music_rms: tuple[float, float] = (0.015, 0.04)  # monitor playing videos (disturbance)
     household_rms: float = 0.01  # kitchen / cafe noise (disturbance)
     # the HSR head microphone's response in the lab (dB at these frequencies, log-interpolated), fitted once to
     # the mean log-mel spectrum of the authors' real tables (aggregate: 16 numbers, two fixed-point steps on the mean MFCCs, see benchmarks/calibrate.py)
@@ -83,7 +83,10 @@ class SynthParams:
     jpeg_quality: int = 85
     depth_png_level: int = 1  # zlib level of compressedDepth PNGs: 1 is fast, 6+ saves ~10 % for the demo set
     compressed: bool = True  # JPEG colour, compressedDepth PNG depth
-    hand_background_px_per_m: float = 1.6  # background shift per metre travelled, in image widths
+    hand_distance_m: float = 0.15  # held object's centre to the hand camera in the palm
+    hand_object_px: tuple[float, float] = (0.25, 0.5)  # the held object's width in the hand view, in image widths
+    hand_grasp_row: float = 0.62  # where the held object's centre sits in the hand view, in image heights
+    hand_background_px_per_m: float = 3.0  # background shift per metre travelled, in image widths
     head_background_px_per_m: float = 0.5
     rotation_px_per_rad: float = 0.9  # in image widths
     camera_shake_px: float = 1.2  # vibration of the view while moving (at 160 px width)
@@ -94,22 +97,22 @@ class SynthParams:
     pose_jitter_rad: float = 0.03  # ... and a few degrees: the whole view shifts a little per trial
     grasp_jitter: float = 0.03  # object position in the hand, in image widths
     furniture: tuple[int, int] = (4, 7)  # pieces standing in the room (depth structure that motion scrolls)
-    people_depth_m: tuple[float, float] = (0.8, 2.0)  # disturbance: how far people walk from the head camera
+    people_depth_m: tuple[float, float] = (0.7, 1.6)  # disturbance: how far people walk from the head camera
     monitor_on: bool = True  # disturbance: monitor with video-like content
-    people: tuple[int, int] = (2, 4)  # disturbance: people walking past
+    people: tuple[int, int] = (3, 5)  # disturbance: people walking past
     depth_hole_fraction: float = 0.01  # random invalid depth pixels
     # --- what motion and disturbance do to the images (calibrated against the paper's Table II) ---
     exposure_s: float = 0.04  # indoor exposure time: the background smears by its scroll over this time
     shake_blur: float = 1.0  # extra blur (px at 160 wide) per m/s^2 of arm vibration while moving
-    auto_exposure_swing: float = 0.22  # relative gain hunting of the auto exposure while the view scrolls
+    auto_exposure_swing: float = 0.4  # relative gain hunting of the auto exposure while the view scrolls
     auto_exposure_standing: float = 0.01  # ... and with a still view
     hand_sideways_fraction: float = 0.3  # share of trials where the object tumbles out of the hand view sideways
     hand_occlusion: tuple[float, float] = (0.0, 0.45)  # share of the held object hidden behind the near finger
     hand_people: bool = True  # disturbance: people walking by also cross the hand camera's view of the room
-    monitor_light: float = 0.08  # disturbance: the monitor's video changes the room's light by this share
-    depth_motion_noise: float = 2.0  # depth noise grows by this factor at full motor activity
-    depth_motion_holes: float = 0.06  # invalid depth share added at full activity (IR pattern smears)
-    depth_edge_holes: float = 0.25  # invalid share of pixels on depth edges of moving people
+    monitor_light: float = 0.2  # disturbance: the monitor's video changes the room's light by this share
+    depth_motion_noise: float = 5.0  # depth noise grows by this factor at full motor activity
+    depth_motion_holes: float = 0.15  # invalid depth share added at full activity (IR pattern smears)
+    depth_edge_holes: float = 0.5  # invalid share of pixels on depth edges of moving people
 
     # --- joints ---
     joint_rate_hz: float = 50.0
