@@ -74,8 +74,10 @@ def test_formats_open_with_anyreader_with_expected_topics_and_rates(tmp_path, fm
     for topic, _, t, _ in messages:
         stamps[topic].append(t)
     duration = make_timing(spec).duration_s
-    for topic, rate in (("/hsrb/wrist_wrench/raw", 100), ("/hsrb/joint_states", 50), ("/hsrb/hand_camera/image_raw/compressed", 30)):
+    for topic, rate in (("/hsrb/wrist_wrench/raw", 100), ("/hsrb/joint_states", 50)):
         assert abs(len(stamps[topic]) / duration - rate) < 0.1 * rate, topic
+    # the USB cameras drop runs of frames while the base drives: fewer, never more
+    assert 0.4 * 30 < len(stamps["/hsrb/hand_camera/image_raw/compressed"]) / duration < 1.1 * 30
     ts = [t for _, _, t, _ in messages]
     assert ts == sorted(ts) and ts[0] >= spec.start_ns
     assert 1_577_836_800 < spec.start_ns / 1e9 < 1_640_995_200  # a 2020-ish clock

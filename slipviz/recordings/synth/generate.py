@@ -146,6 +146,19 @@ def _stamps(rate_hz: float, duration_s: float, rng: np.random.Generator, jitter_
     return t[(t >= 0) & (t < duration_s)]
 
 
+def _drop_runs(stamps: np.ndarray, motion, p: SynthParams, rng: np.random.Generator, duration_s: float) -> np.ndarray:
+    """Remove runs of frames (a busy USB bus / CPU), more often while the motors work; the first frame stays."""
+    step = 0.05
+    keep = np.ones(len(stamps), bool)
+    for t0 in np.arange(0.0, duration_s, step):
+        activity = float(motion.at(np.array([t0]), "activity")[0]) if motion.moving else 0.0
+        rate = p.freeze_rate_hz[0] + (p.freeze_rate_hz[1] - p.freeze_rate_hz[0]) * activity
+        if rng.random() < rate * step:
+            keep &= ~((stamps >= t0) & (stamps < t0 + rng.uniform(*p.freeze_s)))
+    keep[0] = True
+    return stamps[keep]
+
+
 def _ns(start_ns: int, t_s: float) -> int:
     return start_ns + int(round(t_s * 1e9))
 
@@ -245,6 +258,10 @@ def _message_streams(spec: TrialSpec, msgs: Messages) -> tuple[list[tuple[str, s
     jpeg = [cv2.IMWRITE_JPEG_QUALITY, int(p.jpeg_quality)]
     hand_t = _stamps(p.hand_rate_hz, timing.duration_s, rng, p.rate_jitter_s)
     head_t = _stamps(p.head_rate_hz, timing.duration_s, rng, p.rate_jitter_s)
+    usb = spec.rng("usb")
+    hand_t = _drop_runs(hand_t, motion, p, usb, timing.duration_s)
+    head_t = _drop_runs(head_t, motion, p, usb, timing.duration_s)
+    latency = usb.uniform(*p.hand_latency_s)
     hand_topic = HAND_TOPIC + ("/compressed" if compressed else "")
     head_topic = HEAD_RGB_TOPIC + ("/compressed" if compressed else "")
     depth_topic = HEAD_DEPTH_TOPIC + ("/compressedDepth" if compressed else "")
@@ -254,7 +271,7 @@ def _message_streams(spec: TrialSpec, msgs: Messages) -> tuple[list[tuple[str, s
     def hand_gen():
         for t in hand_t:
             stamp = _ns(start, t)
-            rgb = rig.hand(float(t))
+            rgb = rig.hand(max(float(t) - latency, 0.0))
             bgr = rgb[..., ::-1]  # the HSR hand camera publishes bgr8
             if compressed:
                 msg = msgs.compressed(hand_topic, stamp, HAND_FRAME, cv2.imencode(".jpg", bgr, jpeg)[1].tobytes(), "bgr8; jpeg compressed bgr8")

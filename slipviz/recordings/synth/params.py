@@ -97,7 +97,7 @@ class SynthParams:
     pose_jitter_rad: float = 0.03  # ... and a few degrees: the whole view shifts a little per trial
     grasp_jitter: float = 0.03  # object position in the hand, in image widths
     furniture: tuple[int, int] = (4, 7)  # pieces standing in the room (depth structure that motion scrolls)
-    people_depth_m: tuple[float, float] = (0.7, 1.6)  # disturbance: how far people walk from the head camera
+    people_depth_m: tuple[float, float] = (0.6, 1.3)  # disturbance: how far people walk from the head camera
     monitor_on: bool = True  # disturbance: monitor with video-like content
     people: tuple[int, int] = (3, 5)  # disturbance: people walking past
     depth_hole_fraction: float = 0.01  # random invalid depth pixels
@@ -113,6 +113,12 @@ class SynthParams:
     depth_motion_noise: float = 5.0  # depth noise grows by this factor at full motor activity
     depth_motion_holes: float = 0.15  # invalid depth share added at full activity (IR pattern smears)
     depth_edge_holes: float = 0.5  # invalid share of pixels on depth edges of moving people
+
+    # USB camera streams on a busy robot: the hand camera's frames arrive late, and both cameras drop runs
+    # of frames (the reader then repeats the last one) more often while the base drives (navigation load)
+    hand_latency_s: tuple[float, float] = (0.02, 0.1)  # image content lags its stamp
+    freeze_rate_hz: tuple[float, float] = (0.05, 0.8)  # frame-drop runs per second standing / at full activity
+    freeze_s: tuple[float, float] = (0.1, 0.45)  # length of one run
 
     # --- joints ---
     joint_rate_hz: float = 50.0
