@@ -115,6 +115,14 @@ def microphone(spec: TrialSpec, obj: ObjectModel, timing: TrialTiming, motion: M
         hum = sum(np.sin(k * phase) / k for k in range(1, 6))
         wheels = _shaped_noise(rng, n, rate, 0.5, lo=150.0, hi=3000.0)
         mix += p.motor_hum_rms * activity * (0.6 * hum / 1.2 + 0.8 * wheels)
+        # wheels crossing floor joints and cables, the arm's cable chain: knocks while driving
+        bump_rng = spec.rng("audio/bumps")
+        for at in np.flatnonzero(bump_rng.random(n // 160) < p.bump_rate_hz * activity[::160][: n // 160] * 0.01):
+            length = int(rate * bump_rng.uniform(0.02, 0.08))
+            tt = np.arange(length) / rate
+            f = bump_rng.uniform(80.0, 900.0)
+            knock = np.sin(2 * np.pi * f * tt) * 0.6 + bump_rng.standard_normal(length) * 0.4
+            _place(mix, (bump_rng.uniform(*p.bump_level) * knock * np.exp(-tt / (length / rate / 4))).astype(mix.dtype), at * 160)
     mix += p.standing_hum_rms * np.sin(2 * np.pi * 100.0 * t + rng.uniform(0, 6.28))
 
     # the hand motor whirs while the fingers open (every trial, failed or not)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-GENERATOR_VERSION = "slipviz-synth 2"
+GENERATOR_VERSION = "slipviz-synth 3"
 
 #: 2020-09-13 ROS time: generated stamps look like a real recording session.
 BASE_EPOCH_NS = 1_600_000_000 * 1_000_000_000
@@ -48,7 +48,7 @@ class SynthParams:
     hand_mass_kg: float = 0.58  # the hand's own weight on the raw wrench
     ft_vibration_mps2: float = 0.9  # RMS acceleration of base/motor vibration while moving
     ft_standing_vibration_mps2: float = 0.05
-    ft_sway_mps2: float = 1.0  # RMS low-frequency arm sway while moving (0.3-3 Hz): masks the load step
+    ft_sway_mps2: float = 1.3  # RMS low-frequency arm sway while moving (0.3-3 Hz): masks the load step
     ft_inertia_gain: float = 2.5  # arm compliance amplifies base accelerations at the wrist
     ft_drift_n: float = 0.2  # slow thermal drift over a trial
     release_fall_s: tuple[float, float] = (0.01, 0.03)  # load falls off over tens of ms
@@ -63,12 +63,14 @@ class SynthParams:
     audio_chunk_frames: int = 1024
     audio_coding: str = "wave"  # wave (S16LE PCM) or mp3 (audio_capture's default)
     room_tone_rms: float = 0.004
-    motor_hum_rms: float = 0.05  # base motors / wheels while moving (scaled by speed)
+    motor_hum_rms: float = 0.06  # base motors / wheels while moving (scaled by speed)
+    bump_rate_hz: float = 8.0  # knocks per second at full motor activity (floor joints, cable chain)
+    bump_level: tuple[float, float] = (0.03, 0.2)  # their peak
     standing_hum_rms: float = 0.002  # servo hum while holding still
-    gripper_whir_rms: float = 0.06  # hand motor during opening: HSR's hand is clearly audible in a quiet room
+    gripper_whir_rms: float = 0.12  # hand motor during opening: HSR's hand is clearly audible in a quiet room
     impact_gain: float = 1.5  # global loudness of floor impacts (real tables: pre-drop rows ~45 dB below the trial's loudest frame)
-    speech_rms: tuple[float, float] = (0.02, 0.05)  # people talking (disturbance)
-    music_rms: tuple[float, float] = (0.015, 0.04)  # monitor playing videos (disturbance)
+    speech_rms: tuple[float, float] = (0.015, 0.04)  # people talking (disturbance)
+    music_rms: tuple[float, float] = (0.01, 0.03)  # monitor playing videos (disturbance)
     household_rms: float = 0.01  # kitchen / cafe noise (disturbance)
     # the HSR head microphone's response in the lab (dB at these frequencies, log-interpolated), fitted once to
     # the mean log-mel spectrum of the authors' real tables (aggregate: 16 numbers, two fixed-point steps on the mean MFCCs, see benchmarks/calibrate.py)
@@ -117,8 +119,8 @@ class SynthParams:
     # USB camera streams on a busy robot: the hand camera's frames arrive late, and both cameras drop runs
     # of frames (the reader then repeats the last one) more often while the base drives (navigation load)
     hand_latency_s: tuple[float, float] = (0.02, 0.1)  # image content lags its stamp
-    freeze_rate_hz: tuple[float, float] = (0.05, 0.8)  # frame-drop runs per second standing / at full activity
-    freeze_s: tuple[float, float] = (0.1, 0.45)  # length of one run
+    freeze_rate_hz: tuple[float, float] = (0.2, 1.2)  # frame-drop runs per second standing / at full activity
+    freeze_s: tuple[float, float] = (0.15, 0.7)  # length of one run
 
     # --- joints ---
     joint_rate_hz: float = 50.0
