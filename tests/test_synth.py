@@ -380,3 +380,20 @@ def test_people_cross_the_head_camera_in_disturbance():
     quiet = [still.head(t)[1].astype(float) for t in np.arange(0.5, 4.5, 0.1)]
     quiet_changes = [np.abs(b - a).mean() for a, b in zip(quiet, quiet[1:])]
     assert np.mean(changes) > 3 * np.mean(quiet_changes)
+
+
+def test_camera_frame_drops_grow_while_driving():
+    from slipviz.recordings.synth.generate import _drop_runs, _stamps
+
+    def kept(condition):
+        counts = []
+        for index in range(6):
+            spec = _spec(condition=condition, index=index, params=SynthParams())
+            timing = make_timing(spec)
+            motion = make_motion(spec, timing)
+            stamps = _stamps(30.0, timing.duration_s, spec.rng("clock"), 0.0015)
+            counts.append(len(_drop_runs(stamps, motion, spec.params, spec.rng("usb"), timing.duration_s)) / len(stamps))
+        return np.mean(counts)
+
+    assert kept("standing") > 0.85  # now and then at rest
+    assert kept("moving") < kept("standing") - 0.08  # the navigation load while driving
