@@ -7,11 +7,11 @@ rosbag2_bagfile_information:
   files:
   - duration:
       nanoseconds: 5506000000
-    message_count: 1102
+    message_count: 1004
     path: cookies-backward-moving-000-s2021.mcap
     starting_time:
       nanoseconds_since_epoch: 1600000060000000000
-  message_count: 1102
+  message_count: 1004
   relative_file_paths:
   - cookies-backward-moving-000-s2021.mcap
   ros_distro: rosbags
@@ -27,7 +27,7 @@ rosbag2_bagfile_information:
       type: std_msgs/msg/String
       type_description_hash: 
         RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18
-  - message_count: 548
+  - message_count: 544
     topic_metadata:
       name: /hsrb/wrist_wrench/raw
       offered_qos_profiles: []
@@ -35,7 +35,7 @@ rosbag2_bagfile_information:
       type: geometry_msgs/msg/WrenchStamped
       type_description_hash: 
         RIHS01_8dc3deaf06b2ab281f9f9a742a8961c328ca7cec16e3fd6586d3a5c83fa78f77
-  - message_count: 273
+  - message_count: 272
     topic_metadata:
       name: /hsrb/joint_states
       offered_qos_profiles: []
@@ -67,7 +67,7 @@ rosbag2_bagfile_information:
       type: audio_common_msgs/msg/AudioDataStamped
       type_description_hash: 
         RIHS01_6fc679d5a868ed68e4d301f1ef42abecc86140afb57d255656ff2d9e476ea9e3
-  - message_count: 82
+  - message_count: 41
     topic_metadata:
       name: /hsrb/hand_camera/image_raw/compressed
       offered_qos_profiles: []
@@ -75,7 +75,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/CompressedImage
       type_description_hash: 
         RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a
-  - message_count: 55
+  - message_count: 29
     topic_metadata:
       name: /hsrb/head_rgbd_sensor/rgb/image_rect_color/compressed
       offered_qos_profiles: []
@@ -83,7 +83,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/CompressedImage
       type_description_hash: 
         RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a
-  - message_count: 55
+  - message_count: 29
     topic_metadata:
       name: 
         /hsrb/head_rgbd_sensor/depth_registered/image_rect_raw/compressedDepth

@@ -3,15 +3,15 @@ rosbag2_bagfile_information:
   compression_mode: ''
   custom_data: null
   duration:
-    nanoseconds: 5703588505
+    nanoseconds: 5634000000
   files:
   - duration:
-      nanoseconds: 5703588505
-    message_count: 1146
+      nanoseconds: 5634000000
+    message_count: 1077
     path: eraser-sideways-moving-000-s2021.mcap
     starting_time:
       nanoseconds_since_epoch: 1600001380000000000
-  message_count: 1146
+  message_count: 1077
   relative_file_paths:
   - eraser-sideways-moving-000-s2021.mcap
   ros_distro: rosbags
@@ -27,7 +27,7 @@ rosbag2_bagfile_information:
       type: std_msgs/msg/String
       type_description_hash: 
         RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18
-  - message_count: 569
+  - message_count: 563
     topic_metadata:
       name: /hsrb/wrist_wrench/raw
       offered_qos_profiles: []
@@ -35,7 +35,7 @@ rosbag2_bagfile_information:
       type: geometry_msgs/msg/WrenchStamped
       type_description_hash: 
         RIHS01_8dc3deaf06b2ab281f9f9a742a8961c328ca7cec16e3fd6586d3a5c83fa78f77
-  - message_count: 285
+  - message_count: 281
     topic_metadata:
       name: /hsrb/joint_states
       offered_qos_profiles: []
@@ -59,7 +59,7 @@ rosbag2_bagfile_information:
       type: audio_common_msgs/msg/AudioInfo
       type_description_hash: 
         RIHS01_b3494d204e513d2cceefae1888e5be3da7c8c8ca31eb277f7b5b62f364bcb1fb
-  - message_count: 89
+  - message_count: 88
     topic_metadata:
       name: /audio/audio_stamped
       offered_qos_profiles: []
@@ -67,7 +67,7 @@ rosbag2_bagfile_information:
       type: audio_common_msgs/msg/AudioDataStamped
       type_description_hash: 
         RIHS01_6fc679d5a868ed68e4d301f1ef42abecc86140afb57d255656ff2d9e476ea9e3
-  - message_count: 86
+  - message_count: 78
     topic_metadata:
       name: /hsrb/hand_camera/image_raw/compressed
       offered_qos_profiles: []
@@ -75,7 +75,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/CompressedImage
       type_description_hash: 
         RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a
-  - message_count: 57
+  - message_count: 32
     topic_metadata:
       name: /hsrb/head_rgbd_sensor/rgb/image_rect_color/compressed
       offered_qos_profiles: []
@@ -83,7 +83,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/CompressedImage
       type_description_hash: 
         RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a
-  - message_count: 57
+  - message_count: 32
     topic_metadata:
       name: 
         /hsrb/head_rgbd_sensor/depth_registered/image_rect_raw/compressedDepth
