@@ -67,7 +67,7 @@ class SynthParams:
     bump_rate_hz: float = 8.0  # knocks per second at full motor activity (floor joints, cable chain)
     bump_level: tuple[float, float] = (0.03, 0.2)  # their peak
     standing_hum_rms: float = 0.002  # servo hum while holding still
-    gripper_whir_rms: float = 0.12  # hand motor during opening: HSR's hand is clearly audible in a quiet room
+    gripper_whir_rms: float = 0.06  # hand motor during opening: HSR's hand is clearly audible in a quiet room
     impact_gain: float = 1.5  # global loudness of floor impacts (real tables: pre-drop rows ~45 dB below the trial's loudest frame)
     speech_rms: tuple[float, float] = (0.015, 0.04)  # people talking (disturbance)
     music_rms: tuple[float, float] = (0.01, 0.03)  # monitor playing videos (disturbance)
@@ -75,7 +75,7 @@ class SynthParams:
     # the HSR head microphone's response in the lab (dB at these frequencies, log-interpolated), fitted once to
     # the mean log-mel spectrum of the authors' real tables (aggregate: 16 numbers, two fixed-point steps on the mean MFCCs, see benchmarks/calibrate.py)
     mic_eq_hz: tuple[float, ...] = (50.0, 72.0, 103.0, 147.0, 211.0, 302.0, 433.0, 620.0, 889.0, 1274.0, 1825.0, 2615.0, 3747.0, 5369.0, 7694.0, 11025.0)
-    mic_eq_db: tuple[float, ...] = (2.9, 2.7, 2.3, 1.7, 0.7, -0.5, -1.8, -1.5, -1.1, -2.7, -0.9, 1.4, 3.3, -1.8, -0.9, -3.7)
+    mic_eq_db: tuple[float, ...] = (4.9, 4.6, 4.1, 3.1, 1.6, -0.2, -1.7, -1.4, -1.5, -2.7, -1.3, 0.7, 3.7, -2.9, -3.4, -7.8)
 
     # --- cameras ---
     width: int = 160
