@@ -109,7 +109,7 @@ class SynthParams:
     auto_exposure_swing: float = 0.4  # relative gain hunting of the auto exposure while the view scrolls
     auto_exposure_standing: float = 0.01  # ... and with a still view
     hand_sideways_fraction: float = 0.3  # share of trials where the object tumbles out of the hand view sideways
-    hand_occlusion: tuple[float, float] = (0.0, 0.45)  # share of the held object hidden behind the near finger
+    hand_occlusion: tuple[float, float] = (0.0, 0.45)  # share of the hand view (from the bottom) hidden by the palm
     hand_people: bool = True  # disturbance: people walking by also cross the hand camera's view of the room
     monitor_light: float = 0.2  # disturbance: the monitor's video changes the room's light by this share
     depth_motion_noise: float = 5.0  # depth noise grows by this factor at full motor activity
