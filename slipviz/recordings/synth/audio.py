@@ -90,6 +90,16 @@ def impact_sound(obj: ObjectModel, rate: int, rng: np.random.Generator, gain: fl
     return (out / max(np.abs(out).max(), 1e-9) * peak).astype(np.float32)
 
 
+def mic_response(mix: np.ndarray, rate: int, hz: tuple[float, ...], db: tuple[float, ...]) -> np.ndarray:
+    """The microphone's (and room's) frequency response: gains in dB at `hz`, interpolated over log frequency."""
+    if not any(db):
+        return mix
+    spec = np.fft.rfft(mix)
+    freqs = np.maximum(np.fft.rfftfreq(len(mix), 1 / rate), 1.0)
+    gain = 10.0 ** (np.interp(np.log(freqs), np.log(np.asarray(hz)), np.asarray(db)) / 20.0)
+    return np.fft.irfft(spec * gain, n=len(mix))
+
+
 def microphone(spec: TrialSpec, obj: ObjectModel, timing: TrialTiming, motion: Motion) -> np.ndarray:
     """float32 (n, channels) in [-1, 1] at params.audio_rate, starting at the recording's start."""
     p, rng = spec.params, spec.rng("audio")
@@ -105,6 +115,14 @@ def microphone(spec: TrialSpec, obj: ObjectModel, timing: TrialTiming, motion: M
         hum = sum(np.sin(k * phase) / k for k in range(1, 6))
         wheels = _shaped_noise(rng, n, rate, 0.5, lo=150.0, hi=3000.0)
         mix += p.motor_hum_rms * activity * (0.6 * hum / 1.2 + 0.8 * wheels)
+        # wheels crossing floor joints and cables, the arm's cable chain: knocks while driving
+        bump_rng = spec.rng("audio/bumps")
+        for at in np.flatnonzero(bump_rng.random(n // 160) < p.bump_rate_hz * activity[::160][: n // 160] * 0.01):
+            length = int(rate * bump_rng.uniform(0.02, 0.08))
+            tt = np.arange(length) / rate
+            f = bump_rng.uniform(80.0, 900.0)
+            knock = np.sin(2 * np.pi * f * tt) * 0.6 + bump_rng.standard_normal(length) * 0.4
+            _place(mix, (bump_rng.uniform(*p.bump_level) * knock * np.exp(-tt / (length / rate / 4))).astype(mix.dtype), at * 160)
     mix += p.standing_hum_rms * np.sin(2 * np.pi * 100.0 * t + rng.uniform(0, 6.28))
 
     # the hand motor whirs while the fingers open (every trial, failed or not)
@@ -127,7 +145,7 @@ def microphone(spec: TrialSpec, obj: ObjectModel, timing: TrialTiming, motion: M
     if not timing.failed:
         _place(mix, impact_sound(obj, rate, rng, p.impact_gain), int(round(timing.impact_s * rate)))
 
-    mix = np.clip(mix, -1.0, 1.0).astype(np.float32)
+    mix = np.clip(mic_response(mix, rate, p.mic_eq_hz, p.mic_eq_db), -1.0, 1.0).astype(np.float32)
     if p.audio_channels == 1:
         return mix[:, None]
     # a second capsule a few cm away: same scene, its own self-noise
