@@ -47,3 +47,13 @@ def test_replay_summary(tiny_bags):
     summary = replay_summary(results)
     assert summary["trials"] <= 2 and summary["latency"]["count"] == sum(len(r.ticks) for r in results)
     assert np.isfinite(summary["normal_min"]) and all(isinstance(verdict(r), str) for r in results)
+
+
+def test_dataset_build_on_two_workers_is_identical_to_one(tmp_path, tiny_bags):
+    one = build_dataset(tiny_bags, cache_dir=tmp_path / "c1", workers=1)
+    two = build_dataset(tiny_bags, cache_dir=tmp_path / "c2", workers=2)
+    one.save(tmp_path / "one.npz")
+    two.save(tmp_path / "two.npz")
+    assert (tmp_path / "one.npz").read_bytes() == (tmp_path / "two.npz").read_bytes()
+    entries = lambda d: {p.name: p.read_bytes() for p in sorted(d.glob("*.npz"))}  # noqa: E731
+    assert entries(tmp_path / "c1") == entries(tmp_path / "c2") and len(entries(tmp_path / "c1")) == len(tiny_bags)

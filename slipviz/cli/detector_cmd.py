@@ -48,6 +48,7 @@ def dataset_build(
     ft: Annotated[str, typer.Option(help="F/T as the paper's 'weight' scalar or the full 6-axis 'wrench'.")] = "weight",
     frames: Annotated[Optional[Path], typer.Option(help="With an authors' table CSV: the folder holding its trial folders (PNG frames).")] = None,
     profile: ProfileOption = None,
+    workers: Annotated[int, typer.Option("--workers", "-j", help="Processes decoding recordings (0: all cores); the dataset is identical for any number.")] = 0,
 ) -> None:
     """Decode recordings into 10 Hz features with labels; cached, so only changed recordings are decoded again.
 
@@ -58,7 +59,8 @@ def dataset_build(
     check_output_file(out_path, "dataset", "dataset.npz")
     with progress_bar("Features", None) as step:
         table = build_dataset(paths, cache_dir=cache, labels=_labels(labels), modalities=_modalities(modalities),
-                              ft_mode=ft, frames_root=frames, profile=topic_profile(profile), on_progress=step)
+                              ft_mode=ft, frames_root=frames, profile=topic_profile(profile), on_progress=step,
+                              workers=workers)
     table.save(out_path)
     out.print(
         f"{out_path}: {len(table)} samples ({int(table.label.sum())} slip) from {len(table.trials())} trials, "
