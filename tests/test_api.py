@@ -57,3 +57,19 @@ def test_dataset_build_on_two_workers_is_identical_to_one(tmp_path, tiny_bags):
     assert (tmp_path / "one.npz").read_bytes() == (tmp_path / "two.npz").read_bytes()
     entries = lambda d: {p.name: p.read_bytes() for p in sorted(d.glob("*.npz"))}  # noqa: E731
     assert entries(tmp_path / "c1") == entries(tmp_path / "c2") and len(entries(tmp_path / "c1")) == len(tiny_bags)
+
+
+def test_dataset_build_reports_labels_that_cannot_apply(tiny_trials):
+    import pytest
+
+    from slipviz.errors import RecordingWarning
+    from slipviz.features.dataset import assemble
+    from slipviz.recordings.types import TrialLabel
+
+    real = tiny_trials[0].meta.trial_id
+    labels = {"no-such-trial": TrialLabel("no-such-trial", drop_s=1.0), real: TrialLabel(real, drop_s=100.0)}
+    with pytest.warns(RecordingWarning) as caught:
+        assemble(tiny_trials, labels)
+    texts = [str(w.message) for w in caught]
+    assert any("1 label(s) match no recording given (no-such-trial)" in t for t in texts)
+    assert any(f"the label of trial {real} puts the drop outside the recording" in t for t in texts)

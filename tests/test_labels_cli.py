@@ -34,7 +34,12 @@ def test_set_exclude_list_undo_history(store: Path, capsys):
     s = str(store)
     code, _, err = _run(capsys, "label", "set", "t1", "--drop-at", "5.12", "--note", "late", "--store", s)
     assert code == 0 and "no start stamp" in err  # seconds alone: datasets need the stamp
-    assert _run(capsys, "label", "set", "t2", "--stamp", "1700000000500000000", "--store", s)[0] == 0
+    # a trial this store has not seen, without its recording: refused (a typo?) unless --force
+    code, _, err = _run(capsys, "label", "set", "t2", "--stamp", "1700000000500000000", "--store", s)
+    assert code == 2 and "not one of the 1 trials" in err and "--force" in err and len(err.strip().splitlines()) == 1
+    code, _, err = _run(capsys, "label", "set", "t11", "--drop-at", "5.0", "--store", s)
+    assert code == 2 and "did you mean 't1'" in err
+    assert _run(capsys, "label", "set", "t2", "--stamp", "1700000000500000000", "--store", s, "--force")[0] == 0
     assert _run(capsys, "label", "exclude", "t2", "--reason", "toy caught", "--store", s)[0] == 0
 
     code, out, _ = _run(capsys, "label", "list", "--json", "--store", s)
@@ -91,7 +96,7 @@ def test_bad_number_is_a_usage_error(store: Path, capsys):
 def test_corrupt_store_then_recover(store: Path, capsys):
     s = str(store)
     for i in range(3):
-        _run(capsys, "label", "set", f"t{i}", "--drop-at", str(1 + i), "--store", s)
+        _run(capsys, "label", "set", f"t{i}", "--drop-at", str(1 + i), "--store", s, "--force")
     store.write_bytes(store.read_bytes()[:40])
     code, _, err = _run(capsys, "label", "list", "--store", s)
     lines = _error_lines(err)
@@ -154,6 +159,9 @@ def test_set_with_recording_takes_its_start(store: Path, tmp_path: Path, capsys)
     record = LabelStore(store).get(meta.trial_id)
     assert record.drop_ns == meta.start_ns + 500_000_000 and record.object == meta.object == "book"
 
+    code, _, err = _run(capsys, "label", "set", meta.trial_id, "--drop-at", "100", "--recording", str(trial),
+                        "--store", str(store))
+    assert code == 2 and "outside trial" in err and len(err.strip().splitlines()) == 1  # a drop past the end: refused
     code, _, err = _run(capsys, "label", "set", "other", "--drop-at", "0.5", "--recording", str(trial),
                         "--store", str(store))
     assert code == 2 and "not 'other'" in _error_lines(err)[0]

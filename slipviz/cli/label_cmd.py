@@ -48,8 +48,12 @@ def set_drop(
     note: Annotated[Optional[str], typer.Option("--note", help="Free text kept with the label.")] = None,
     store: StoreOption = DEFAULT_STORE,
     profile: ProfileOption = None,
+    force: Annotated[bool, typer.Option("--force", help="Store it even for a trial the store has never seen, or a drop outside the recording.")] = False,
 ) -> None:
-    """Set a trial's drop time by hand (source "manual")."""
+    """Set a trial's drop time by hand (source "manual").
+
+    Example: slipviz label set book-forward-moving-000 --drop-at 4.82 --recording recordings/demo/book-forward-moving-000
+    """
     labels = LabelStore(store)
     meta = None
     if recording is not None:
@@ -58,6 +62,8 @@ def set_drop(
         meta = open_recording(recording, topic_profile(profile)).meta
         if meta.trial_id != trial:
             raise LabelError(store, f"{recording} is trial {meta.trial_id!r}, not {trial!r}", "give the matching trial id or recording")
+    if not force and (drop_at is not None or stamp is not None):
+        labels.check_drop(trial, drop_s=drop_at, stamp_ns=stamp, meta=meta)
     change = labels.set_drop(trial, drop_s=drop_at, stamp_ns=stamp, meta=meta, note=note)
     record = labels.get(trial)
     _describe(change, f"{trial}: drop at {_fmt_s(record.drop_s) or '?'} s, stamp {record.drop_ns if record.drop_ns is not None else '?'}")

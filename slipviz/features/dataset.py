@@ -395,6 +395,28 @@ def _table_problem(header: dict, features: dict[str, np.ndarray], rest: dict[str
     if not np.isfinite(rest["t_s"]).all():
         return "row times hold NaN or infinite values"
     return None
+def report_labels(trials: Sequence[TrialFeatures], labels: Mapping[str, TrialLabel]) -> list[str]:
+    """Warn (and return the lines) about labels that cannot do what they say: a trial id no recording has,
+    a drop outside its recording. Without this a typo or a wrong drop silently turns a slip into "all normal"."""
+    lines: list[str] = []
+    ids = {t.meta.trial_id: t for t in trials}
+    dangling = sorted(tid for tid, label in labels.items() if tid not in ids and (label.drop_ns is not None or label.drop_s is not None))
+    if dangling:
+        shown = ", ".join(dangling[:3]) + (f" and {len(dangling) - 3} more" if len(dangling) > 3 else "")
+        lines.append(warn("labels", f"{len(dangling)} label(s) match no recording given ({shown})",
+                          "check the trial ids (`slipviz label list`) or add their recordings"))
+    for tid, label in labels.items():
+        trial = ids.get(tid)
+        if trial is None or label.excluded:
+            continue
+        drop_ns, _ = effective_drop(trial.meta, label)
+        if drop_ns is not None and len(trial.ticks_ns) and not trial.ticks_ns[0] <= drop_ns <= trial.ticks_ns[-1]:
+            lines.append(warn(trial.meta.source, f"the label of trial {tid} puts the drop outside the recording "
+                              f"({(drop_ns - trial.ticks_ns[0]) / 1e9:.2f} s from its first tick)",
+                              "its rows count as normal; fix the label with `slipviz label set`"))
+    return lines
+
+
 def assemble(
     trials: Sequence[TrialFeatures],
     labels: Mapping[str, TrialLabel] | None = None,
@@ -412,6 +434,7 @@ def assemble(
     modalities = tuple(modalities)
     parts: list[dict] = []
     excluded: dict[str, str] = {}
+    report_labels(trials, labels)
     for trial in trials:
         meta = trial.meta
         label = labels.get(meta.trial_id)

@@ -29,7 +29,7 @@ from slipviz.labels.journal import Change, Journal, replay
 from slipviz.labels.lock import StoreLock
 from slipviz.labels.record import INT64_MAX, MAX_DROP_S, LabelRecord
 from slipviz.errors import warn
-from slipviz.recordings.types import DROP_SOURCES, TrialLabel, TrialMeta
+from slipviz.recordings.types import DROP_SOURCES, TrialLabel, TrialMeta, seconds_since, stamp_at
 
 FORMAT = "slipviz-labels"
 VERSION = 1
@@ -130,6 +130,26 @@ class LabelStore:
         return [c for c in changes if trial_id is None or c.trial_id == trial_id]
 
     # ----------------------------------------------------------------- changes
+
+    def check_drop(self, trial_id: str, *, drop_s: float | None = None, stamp_ns: int | None = None,
+                   meta: TrialMeta | None = None) -> None:
+        """Refuse (LabelError) what would poison a dataset: a drop for a trial id this store has never seen
+        when no recording vouches for it (a typo makes a label nothing ever reports), and a drop outside
+        the recording it is given with (a real slip would become "all normal")."""
+        known = self.all()
+        if meta is None and known and trial_id not in known:  # a store that knows its trials: a new id is likely a typo
+            import difflib
+
+            close = difflib.get_close_matches(trial_id, list(known), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise LabelError(self.path, f"trial {trial_id!r} is not one of the {len(known)} trials in this store{hint}",
+                             "pass --recording PATH to check the id and the drop, or --force to label it anyway")
+        if meta is not None:
+            drop = stamp_ns if stamp_ns is not None else (stamp_at(meta.start_ns, drop_s) if drop_s is not None else None)
+            if drop is not None and not meta.start_ns <= drop <= meta.end_ns:
+                at = seconds_since(meta.start_ns, drop)
+                raise LabelError(self.path, f"a drop at {at:.3f} s lies outside trial {trial_id!r} (0 to {meta.duration_s:.3f} s)",
+                                 "give a time inside the recording, or --force to store it anyway")
 
     def set_drop(
         self,
