@@ -225,3 +225,33 @@ def test_view_with_a_real_model_adds_nap_lanes(bag, tmp_path):
 def test_blueprint_is_one_declaration_with_cursor_window():
     bp = review_blueprint()
     assert isinstance(bp, rr.blueprint.Blueprint)
+
+
+@pytest.mark.timeout(120)
+def test_serve_web_serves_the_web_viewer_page_and_stops_on_ctrl_c(saved, tmp_path):
+    """`view --serve-web` prints a browser URL whose page is Rerun's web viewer; SIGINT ends it with exit 0."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    import urllib.request
+
+    recording, _, _, _ = saved
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "slipviz", "view", str(recording.path), "--serve-web", "--no-images"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        line, deadline = "", time.monotonic() + 90
+        while "web viewer: open" not in line and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if not line and proc.poll() is not None:
+                break
+        assert "web viewer: open http://localhost:9090/?url=rerun%2Bhttp" in line, (line, proc.stderr.read() if proc.poll() is not None else "")
+        page = urllib.request.urlopen("http://127.0.0.1:9090/", timeout=10).read()
+        assert b"<html" in page.lower() and b"rerun" in page.lower()
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()

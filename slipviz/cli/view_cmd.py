@@ -48,7 +48,8 @@ def view_command(
     if result.skipped:
         err.print(f"{len(result.skipped)} recording(s) skipped", markup=False)
     if serve_web:
-        out.print(f"serving {result.url} to the web viewer; Ctrl-C stops", markup=False)
+        out.print(f"web viewer: open {result.web_url} in a browser (over SSH: forward ports 9090 and "
+                  f"{result.url.rsplit(':', 1)[-1].split('/')[0]}); Ctrl-C stops", markup=False, soft_wrap=True)
         try:
             while True:
                 time.sleep(1.0)

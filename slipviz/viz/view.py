@@ -55,6 +55,7 @@ class ViewResult:
     summaries: list[LogSummary] = field(default_factory=list)
     files: list[Path] = field(default_factory=list)
     url: str | None = None
+    web_url: str | None = None  # --serve-web: the page to open in a browser
     skipped: list[str] = field(default_factory=list)  # trials that could not be opened, one line each
     server: rr.RecordingStream | None = None  # --serve-web: the stream that owns the gRPC server
 
@@ -199,6 +200,10 @@ class ViewPlan:
     profile: TopicProfile = HSR
 
 
+#: where --serve-web serves the web viewer's page (Rerun's default)
+WEB_PORT = 9090
+
+
 def plan_view(
     paths: Sequence[Path | str],
     models: Sequence[Path | str] = (),
@@ -336,7 +341,11 @@ def run_view(
     if not result.summaries:
         raise ViewError(f"none of the {len(found)} recordings could be opened; see the warnings above")
     if plan.output.kind == "serve_web":
-        rr.serve_web_viewer(connect_to=url, open_browser=False)
+        from urllib.parse import quote
+
+        rr.serve_web_viewer(web_port=WEB_PORT, connect_to=url, open_browser=False)
+        # renderer=webgl: headless and older browsers have no WebGPU
+        result.web_url = f"http://localhost:{WEB_PORT}/?url={quote(url, safe='')}&renderer=webgl"
     return result
 
 
