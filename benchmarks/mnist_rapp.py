@@ -22,7 +22,6 @@ import torch
 from sklearn.metrics import roc_auc_score
 
 from slipviz.model.detector import NAPDetector
-from slipviz.model.recipe import RecipeDetector
 
 #: "before" = today's NAPDetector defaults; the others are the candidate recipes (see benchmarks/real_tables.py).
 CONFIGS = {
@@ -31,7 +30,7 @@ CONFIGS = {
     "auto-b256": {"bottleneck": None, "batch_size": 256, "max_epochs": 20, "patience": 5},
     "b20-b256": {"bottleneck": 20, "batch_size": 256, "max_epochs": 20, "patience": 5},
     "auto-b128-e40": {"bottleneck": None, "batch_size": 128, "max_epochs": 40, "patience": 10},
-    # RecipeDetector: exact BatchNorm statistics before every validation (see slipviz/model/recipe.py)
+    # "recipe": exact BatchNorm statistics before every validation (NAPDetector batchnorm_stats="exact")
     "recipe-b7000": {"class": "recipe", "bottleneck": None},
     "recipe-b256": {"class": "recipe", "bottleneck": None, "batch_size": 256, "max_epochs": 20, "patience": 5},
     "recipe-b256-e40": {"class": "recipe", "bottleneck": None, "batch_size": 256, "max_epochs": 40, "patience": 8},
@@ -57,7 +56,9 @@ def one_digit(X, y, digit: int, params: dict, seed: int) -> dict:
     label = (y[test] == digit).astype(int)
     started = time.perf_counter()
     params = dict(params)
-    cls = RecipeDetector if params.pop("class", None) == "recipe" else NAPDetector
+    if params.pop("class", None) == "recipe":
+        params["batchnorm_stats"] = "exact"
+    cls = NAPDetector
     det = cls(seed=seed, **params).fit(X[train], X[val])
     out = {k: roc_auc_score(label, det.score_samples(X[test], k)) for k in ("nap", "sap", "recon")}
     out.update(best_epoch=det.best_epoch_, epochs=det.n_epochs_, seconds=time.perf_counter() - started)

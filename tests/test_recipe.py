@@ -1,13 +1,14 @@
-"""Width rules, exact BatchNorm statistics and the RecipeDetector training loop (small generated arrays)."""
+"""Width rules, exact BatchNorm statistics and the NAPDetector's exact-BatchNorm training (batchnorm_stats='exact') (small generated arrays)."""
 
 from __future__ import annotations
+
+from slipviz.model.detector import NAPDetector
 
 import numpy as np
 import pytest
 import torch
 
 from slipviz.model.autoencoder import Autoencoder, auto_bottleneck, choose_widths, layer_widths, recalibrate_batchnorm
-from slipviz.model.recipe import RecipeDetector
 
 
 def test_widths_shrink_from_the_input_and_keep_the_paper_reachable():
@@ -54,6 +55,6 @@ def test_recipe_detector_trains_where_one_step_per_epoch_does_not():
     rng = np.random.default_rng(0)
     basis = rng.normal(0, 1, (4, 40))
     X = (rng.normal(0, 1, (600, 4)) @ basis + 0.05 * rng.normal(0, 1, (600, 40))).astype(np.float32)
-    det = RecipeDetector(bottleneck=None, batch_size=64, max_epochs=6, patience=3, seed=0).fit(X[:480], X[480:])
+    det = NAPDetector(batchnorm_stats="exact", bottleneck=None, batch_size=64, max_epochs=6, patience=3, seed=0).fit(X[:480], X[480:])
     assert det.best_epoch_ >= 1 and det.val_loss_[det.best_epoch_] < det.val_loss_[0]
     assert det.score_samples(X[:5]).shape == (5,)

@@ -22,5 +22,6 @@ NAP_DEFAULTS: dict[str, object] = {
     "nap_rtol": None,
     "nap_components": None,
     "inference_dtype": "float32",
+    "batchnorm_stats": "running",
     "verbose": False,
 }

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from sklearn.base import BaseEstimator
 
-from .autoencoder import Autoencoder, fold_batchnorm
+from .autoencoder import Autoencoder, fold_batchnorm, recalibrate_batchnorm
 from .defaults import NAP_DEFAULTS
 from .errors import ModelError
 from .io import read_model_file, write_model_file
@@ -90,6 +90,12 @@ class NAPDetector(BaseEstimator):
         numerical floor, the exact score).
     inference_dtype : {"float32", "bfloat16"}
         float32 is exact; bfloat16 an opt-in faster approximation for batches.
+    batchnorm_stats : {"running", "exact"}
+        "running" (the paper's): the kept network's BatchNorm statistics are the
+        running averages, which lag the weights when an epoch is one or two steps.
+        "exact": before every validation they are the exact averages over the
+        training rows (autoencoder.recalibrate_batchnorm), so the validated and
+        kept network is the trained one; best_epoch_ may then be -1 (the initial network).
     verbose : bool
         A progress bar while training.
 
@@ -118,6 +124,7 @@ class NAPDetector(BaseEstimator):
         nap_rtol: float | None = NAP_DEFAULTS["nap_rtol"],
         nap_components: int | None = NAP_DEFAULTS["nap_components"],
         inference_dtype: str = NAP_DEFAULTS["inference_dtype"],
+        batchnorm_stats: str = NAP_DEFAULTS["batchnorm_stats"],
         verbose: bool = NAP_DEFAULTS["verbose"],
     ):
         self.bottleneck = bottleneck
@@ -133,6 +140,7 @@ class NAPDetector(BaseEstimator):
         self.nap_rtol = nap_rtol
         self.nap_components = nap_components
         self.inference_dtype = inference_dtype
+        self.batchnorm_stats = batchnorm_stats
         self.verbose = verbose
 
     def _check_params(self) -> None:
@@ -145,6 +153,8 @@ class NAPDetector(BaseEstimator):
                 f"model settings: inference_dtype={self.inference_dtype!r} is not one of {tuple(INFERENCE_DTYPES)}; "
                 "float32 is exact, bfloat16 is a faster approximation"
             )
+        if self.batchnorm_stats not in ("running", "exact"):
+            raise ModelError(f"model settings: batchnorm_stats={self.batchnorm_stats!r} is not 'running' or 'exact'")
         if self.batch_size < 2 or self.max_epochs < 1 or self.patience < 1:
             raise ModelError("model settings: batch_size >= 2, max_epochs >= 1 and patience >= 1 are required")
 
@@ -196,8 +206,13 @@ class NAPDetector(BaseEstimator):
         train = torch.from_numpy(X)
         val = torch.from_numpy(X_val)
         n_batches = math.ceil(len(X) / min(self.batch_size, len(X)))
+        exact = self.batchnorm_stats == "exact"
         best_loss, best_state, waited = math.inf, copy.deepcopy(model.state_dict()), 0
         self.train_loss_, self.val_loss_, self.best_epoch_ = [], [], 0
+        if exact:  # the initial network, with exact statistics, is the first candidate
+            recalibrate_batchnorm(model, train)
+            best_loss, self.best_epoch_ = _mean_loss(model, val), -1
+            best_state = copy.deepcopy(model.state_dict())
         progress = _progress(self.verbose, self.max_epochs)
         with progress:
             task = progress.add_task("training autoencoder", total=self.max_epochs)
@@ -214,6 +229,8 @@ class NAPDetector(BaseEstimator):
                     total += float(loss.detach())
                     seen += len(index)
                 self.train_loss_.append(total / seen)
+                if exact:
+                    recalibrate_batchnorm(model, train)
                 val_loss = _mean_loss(model, val)
                 self.val_loss_.append(val_loss)
                 progress.update(task, advance=1, description=f"epoch {epoch + 1}: val loss {val_loss:.4g}")

@@ -63,16 +63,8 @@ def headless_env() -> str:
     return private
 
 
-def snapshot(
-    rrd_files: Sequence[Path | str],
-    *,
-    timeline: str | None = None,
-    at: float | None = None,
-    port: int = 9877,
-    load_timeout_s: float = 60.0,
-    settle_s: float = 1.0,
-) -> Snapshot:
-    """Open files in a fresh headless viewer, optionally move the cursor (duration seconds), screenshot, quit."""
+def _loaded_viewer(rrd_files: Sequence[Path | str], port: int, load_timeout_s: float):
+    """A fresh headless viewer with the files open and loaded (the caller quits it)."""
     ok, why = vulkan_available()
     if not ok:
         raise ViewerUnavailable(why)
@@ -85,6 +77,24 @@ def snapshot(
         deadline = time.monotonic() + load_timeout_s
         while client.get_state().loading and time.monotonic() < deadline:
             time.sleep(0.2)
+    except BaseException:
+        client.quit()
+        raise
+    return client
+
+
+def snapshot(
+    rrd_files: Sequence[Path | str],
+    *,
+    timeline: str | None = None,
+    at: float | None = None,
+    port: int = 9877,
+    load_timeout_s: float = 60.0,
+    settle_s: float = 1.0,
+) -> Snapshot:
+    """Open files in a fresh headless viewer, optionally move the cursor (duration seconds), screenshot, quit."""
+    client = _loaded_viewer(rrd_files, port, load_timeout_s)
+    try:
         if timeline is not None:
             client.set_time(timeline, duration=at if at is not None else 0.0, play_state="paused")
         time.sleep(settle_s)  # a few frames so views lay out and decode their images
@@ -116,18 +126,8 @@ def view_shots(
     settle_s: float = 0.8,
 ) -> dict[tuple[float, str], bytes]:
     """PNG of each named view at each cursor time (duration seconds) in one fresh headless viewer."""
-    ok, why = vulkan_available()
-    if not ok:
-        raise ViewerUnavailable(why)
-    headless_env()
-    from rerun.experimental import ViewerClient
-
-    client = ViewerClient.spawn(headless=True, port=port, hide_welcome_screen=True)
+    client = _loaded_viewer(rrd_files, port, load_timeout_s)
     try:
-        client.open([str(Path(p).resolve()) for p in rrd_files])
-        deadline = time.monotonic() + load_timeout_s
-        while client.get_state().loading and time.monotonic() < deadline:
-            time.sleep(0.2)
         ids = {v.name: v.view_id for v in client.get_state().views}
         missing = [name for name in views if name not in ids]
         if missing:
