@@ -148,7 +148,8 @@ def history(
         return
     table = Table(title=f"{store}: {len(changes)} change(s)")
     for column in ("seq", "when", "who", "op", "trial", "before", "after"):
-        table.add_column(column)
+        # trial ids are what a user types next: never cut or wrapped (the other columns give way)
+        table.add_column(column, no_wrap=column == "trial", overflow="fold" if column != "trial" else "ignore")
     for c in changes:
         op = f"undo {c.undoes}" if c.op == "undo" else c.op
         table.add_row(str(c.seq), c.when, c.who, op, c.trial_id, _summary(c.before), _summary(c.after))
@@ -210,7 +211,8 @@ def auto(
     else:
         table = Table(title=f"drop times proposed for {store}")
         for column in ("trial", "proposed s", "source", "stored s", "stored source", "difference s", "action"):
-            table.add_column(column, justify="right" if column.endswith(" s") else "left")
+            table.add_column(column, justify="right" if column.endswith(" s") else "left", no_wrap=column == "trial",
+                             overflow="ignore" if column == "trial" else "fold")
         for p in proposals:
             diff = "" if p.difference_s is None else f"{p.difference_s:+.3f}"
             table.add_row(p.trial_id, _fmt_s(p.meta.drop_s), p.meta.drop_source,
