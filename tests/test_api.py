@@ -73,3 +73,20 @@ def test_dataset_build_reports_labels_that_cannot_apply(tiny_trials):
     texts = [str(w.message) for w in caught]
     assert any("1 label(s) match no recording given (no-such-trial)" in t for t in texts)
     assert any(f"the label of trial {real} puts the drop outside the recording" in t for t in texts)
+
+
+def test_training_summary_states_steps_and_warns_at_the_first_or_last_epoch(tiny_table):
+    from slipviz.evaluation.experiment import training_summary
+    from slipviz.model.pipeline import SlipDetector
+
+    table = tiny_table.with_modalities(("ft", "mic"))
+    model = SlipDetector(("ft", "mic"), bottleneck=4, batch_size=64, max_epochs=3, patience=3).fit(table.features, table.features)
+    ae = model.detector_
+    summary = training_summary(model)
+    assert summary["steps"] == summary["steps_per_epoch"] * ae.n_epochs_ and summary["steps_per_epoch"] == -(-ae.n_train_ // 64)
+    ae.best_epoch_ = 0
+    assert "the kept epoch is the first" in training_summary(model)["warning"]
+    ae.best_epoch_, ae.n_epochs_ = 2, 3
+    assert "the kept epoch is the last" in training_summary(model)["warning"]
+    ae.best_epoch_ = 1
+    assert training_summary(model)["warning"] == ""

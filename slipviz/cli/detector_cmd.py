@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from slipviz.atomic import check_output_file
-from slipviz.cli.app import ProfileOption, app, out, progress_bar, topic_profile
+from slipviz.cli.app import ProfileOption, app, err, out, progress_bar, topic_profile
 from slipviz.errors import SlipvizError
 from slipviz.model.defaults import NAP_DEFAULTS
 
@@ -133,7 +133,11 @@ def train(
     config = TrainConfig(seed=seed, protocol=protocol, max_epochs=epochs, patience=patience, threshold_quantile=quantile)
     detector, result, _ = run(table, config, _modalities(modalities), condition, verbose=True)
     detector.save(model_out)
-    out.print(f"{model_out}: threshold {detector.threshold_:.4g}")
+    training = result.extra["training"]
+    out.print(f"{model_out}: threshold {detector.threshold_:.4g}; {training['epochs']} epoch(s), {training['steps']} "
+              f"gradient steps ({training['steps_per_epoch']} per epoch), kept epoch {training['best_epoch']}", markup=False)
+    if training["warning"]:
+        err.print(f"warning: {training['warning']}", markup=False, soft_wrap=True)
     _print_result(result)
     if result_out:
         save_result(result, result_out)

@@ -58,16 +58,29 @@ class TrainConfig:
 
 
 def training_summary(detector: SlipDetector) -> dict:
+    """What training did: rows, epochs, gradient steps, the kept epoch, and a warning when it is the first or the last."""
+    import math
+
     ae = detector.detector_
-    return {
+    steps_per_epoch = math.ceil(ae.n_train_ / min(ae.batch_size, ae.n_train_)) if ae.n_train_ else 0
+    summary = {
         "n_train": ae.n_train_,
         "n_val": ae.n_val_,
         "epochs": ae.n_epochs_,
+        "steps_per_epoch": steps_per_epoch,
+        "steps": steps_per_epoch * ae.n_epochs_,
         "best_epoch": ae.best_epoch_,
         "best_val_loss": float(min(ae.val_loss_)) if ae.val_loss_ else float("nan"),
         "seconds": ae.training_seconds_,
         "input_dim": detector.n_features_in_,
+        "warning": "",
     }
+    if ae.best_epoch_ <= 0:
+        summary["warning"] = (f"the kept epoch is the first ({steps_per_epoch} gradient step(s) per epoch): the autoencoder "
+                              "barely trained; a smaller batch size gives more steps")
+    elif ae.best_epoch_ == ae.n_epochs_ - 1 and ae.n_epochs_ == ae.max_epochs:
+        summary["warning"] = "the kept epoch is the last: validation loss was still falling; more epochs may help"
+    return summary
 
 
 def default_modalities(table: FeatureTable) -> tuple[str, ...]:
