@@ -255,3 +255,11 @@ def test_serve_web_serves_the_web_viewer_page_and_stops_on_ctrl_c(saved, tmp_pat
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_every_trial_has_a_title_card_with_the_verdict(saved):
+    recording, path, _, _ = saved
+    card = chunks(path, E.TRIAL, static=True)
+    text = str(card.column("TextDocument:text").to_pylist())
+    assert recording.meta.trial_id in text and "drop at" in text and "multimodal:" in text
+    assert ("detected" in text or "missed" in text) and "false alarm" in text

@@ -43,6 +43,7 @@ def review_blueprint(
         return rrb.TimeSeriesView(origin=origin, name=name, time_ranges=window, **kwargs)
 
     cameras = rrb.Vertical(
+        rrb.TextDocumentView(origin=E.TRIAL, name="trial"),
         rrb.Horizontal(
             rrb.Spatial2DView(origin=E.HAND_CAMERA, name="hand camera"),
             rrb.Spatial2DView(origin=E.HEAD_RGB, name="head RGB"),
@@ -53,7 +54,7 @@ def review_blueprint(
         ),
         *([rrb.AudioView(origin=E.AUDIO, name="microphone")] if audio else []),
         rrb.TextLogView(origin=E.EVENTS, name="events"),
-        row_shares=[2, 2, 1, 1.5] if audio else [2, 2, 1.5],
+        row_shares=[0.9, 2, 2, 1, 1.5] if audio else [0.9, 2, 2, 1.5],
         name="sensors",
     )
     plots = rrb.Vertical(

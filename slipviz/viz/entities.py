@@ -34,6 +34,7 @@ AUDIO = "/robot/mic/audio"
 MFCC = "/robot/mic/mfcc"
 MIC_LEVEL = "/robot/mic/level"
 
+TRIAL = "/trial"  # the trial's title card: id, object, pattern, condition, verdict
 DETECTOR = "/detector"
 LABELS = "/labels"
 LABEL_STATE = "/labels/state"

@@ -19,13 +19,12 @@ import numpy as np
 import rerun as rr
 
 from slipviz.errors import SlipvizError, warn
+from slipviz.features.sync import ABNORMAL_WINDOW_NS, TICK_NS
 from slipviz.recordings.profile import IMAGE_ROLES
 from slipviz.recordings.types import Recording, TrialLabel, effective_drop
 from slipviz.viz import entities as E
 
-ABNORMAL_WINDOW_NS = 500_000_000  # the paper's slip window: the 0.5 s after the drop
 MFCC_HISTORY_TICKS = 30  # the scrolling MFCC image shows the last 3 s
-TICK_NS = 100_000_000
 
 #: label lane states and their colours (RGBA)
 STATE_COLORS: dict[str, int] = {
@@ -109,6 +108,8 @@ def log_recording(
     events: list[tuple[int, str, str]] = []  # (stamp, level, text)
 
     rec.send_recording_name(_recording_name(recording))
+    rec.log(E.TRIAL, rr.TextDocument(trial_card(recording, drop_ns, drop_source, label, scores or ()),
+                                     media_type=rr.MediaType.MARKDOWN), static=True)
     rec.send_recording_start_time_nanos(int(meta.start_ns))
     _log_styles(rec, scores or ())
 
@@ -142,6 +143,32 @@ def log_recording(
 
 
 # ---------------------------------------------------------------- pieces
+
+
+def trial_card(recording: Recording, drop_ns: int | None, drop_source: str, label: TrialLabel | None,
+               scores: Sequence[ScoreTrack]) -> str:
+    """Markdown title of a trial: what it is, where the drop is, and each model's verdict on it."""
+    from slipviz.evaluation.metrics import false_alarms_per_min
+
+    meta = recording.meta
+    what = " · ".join(f"{k} {v}" for k, v in (("object", meta.object), ("pattern", meta.pattern), ("condition", meta.condition)) if v)
+    head = f"**{meta.trial_id}**" + (f" — {what}" if what else "")
+    facts = ["no drop known" if drop_ns is None else f"drop at {(drop_ns - meta.start_ns) / 1e9:.2f} s ({drop_source})"]
+    if label is not None and label.excluded:
+        facts.insert(0, f"EXCLUDED: {label.reason or 'by a label'}")
+    for track in scores:
+        alarm = np.asarray(track.alarm, bool)
+        stamps = np.asarray(track.stamps_ns, np.int64)
+        normal = np.ones(len(stamps), bool) if drop_ns is None else stamps < drop_ns
+        verdict = ""
+        if drop_ns is not None:
+            hits = np.flatnonzero(alarm & (stamps >= drop_ns) & (stamps <= drop_ns + ABNORMAL_WINDOW_NS))
+            verdict = f"detected {(stamps[hits[0]] - drop_ns) / 1e6:.0f} ms after the drop, " if len(hits) else "MISSED, "
+        onsets = alarm & ~np.concatenate([[False], alarm[:-1]])
+        fa = int((onsets & normal).sum())
+        rate = false_alarms_per_min(fa, float(normal.sum()) * TICK_NS / 1e9)
+        facts.append(f"{track.name}: {verdict}{fa} false alarm(s) before ({rate:.1f}/min)")
+    return head + "\n\n" + " · ".join(facts)
 
 
 def _recording_name(recording: Recording) -> str:
