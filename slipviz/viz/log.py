@@ -238,8 +238,9 @@ def _log_images(rec, recording: Recording, role: str, clock: TrialClock, summary
 
     def flush() -> None:
         nonlocal decoded_before, cleared
-        decoded_before = decoded_before or any(f.jpeg is not None and not passes_jpeg(f.stamp_ns, clock) for f in pending)
-        first_jpeg = next((f for f in pending if f.jpeg is not None and passes_jpeg(f.stamp_ns, clock)), None)
+        jpegs = [f for f in pending if f.jpeg is not None]
+        decoded_before = decoded_before or any(not passes_jpeg(f.stamp_ns, clock) for f in jpegs)
+        first_jpeg = next((f for f in jpegs if passes_jpeg(f.stamp_ns, clock)), None)
         if first_jpeg is not None and decoded_before and not cleared:
             # where the JPEGs take over, else the last decoded frame stays drawn under them
             clock.set(rec, first_jpeg.stamp_ns)

@@ -68,8 +68,6 @@ class RerunOutput:
         if save is not None:
             path = Path(save)
             kind = "file" if path.suffix == ".rrd" else "folder"
-            if kind == "file" and trials > 1 and "folder" in allowed:
-                raise OutputError(f"{path}: {trials} trials do not fit one .rrd file; give a folder for --save (one <trial_id>.rrd each)")
             if kind == "folder" and "folder" not in allowed:
                 raise OutputError(f"{path}: give a file name ending in .rrd for --save")
             if kind == "folder" and path.exists() and not path.is_dir():
@@ -89,10 +87,16 @@ class RerunOutput:
             output = cls("connect", url=str(connect))
         if output.kind not in allowed:
             raise OutputError(f"{OPTION_NAMES[output.kind]} is not an output of this command; use {offered}")
+        output.check_fits(trials, allowed)
         if output.kind == "spawn" and not has_display():
             hint = " or --serve-web (open the printed URL in a browser elsewhere)" if "serve_web" in allowed else ""
             raise OutputError(f"--spawn: no display here (DISPLAY / WAYLAND_DISPLAY unset); use --save OUT{hint}")
         return output
+
+    def check_fits(self, trials: int, allowed: Sequence[str] = KINDS) -> None:
+        """One .rrd file holds one trial: more go to a folder (OutputError otherwise)."""
+        if self.kind == "file" and trials > 1 and "folder" in allowed:
+            raise OutputError(f"{self.path}: {trials} trials do not fit one .rrd file; give a folder for --save (one <trial_id>.rrd each)")
 
     @property
     def saves(self) -> bool:

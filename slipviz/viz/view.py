@@ -218,14 +218,14 @@ def plan_view(
     """Everything that can fail before logging starts, so bad input fails fast with one line."""
     from slipviz.recordings.source import find_recordings
 
-    RerunOutput.choose(save=save, spawn=spawn, serve_web=serve_web, connect=connect)  # before any file is walked
+    output = RerunOutput.choose(save=save, spawn=spawn, serve_web=serve_web, connect=connect)  # before any file is walked
     found = find_recordings(paths)
     if not found:
         raise ViewError(f"no recording found under {', '.join(str(p) for p in paths)}; pass bags or trial folders")
     missing = [p for p in found if not p.exists()]
     if missing:
         raise RecordingError(missing[0], "path does not exist", "check the path")
-    output = RerunOutput.choose(save=save, spawn=spawn, serve_web=serve_web, connect=connect, trials=len(found))
+    output.check_fits(len(found))
     return ViewPlan(found, load_detectors(models), load_labels(labels), output, profile)
 
 

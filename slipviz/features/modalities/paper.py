@@ -172,8 +172,8 @@ class ForceTorque(Modality):
         weight = self.weight(recording)
         if weight is None:
             return None
-        index, stale = latest_at(weight.stamps_ns, ticks_ns, tolerance_ns)
-        arrays = {"weight": np.where(index >= 0, weight.values[np.maximum(index, 0)], 0.0)[:, None].astype(np.float32)}
+        values, stale = sample_on_grid(weight.values, weight.stamps_ns, ticks_ns, tolerance_ns)
+        arrays = {"weight": values[:, None].astype(np.float32)}
         if recording.has(self.role):
             wrench = recording.wrench()
             values, _ = sample_on_grid(wrench.values, wrench.stamps_ns, ticks_ns, tolerance_ns)
