@@ -1,6 +1,6 @@
 """Screenshot of the review blueprint in a real headless viewer.
 
-    python benchmarks/screenshot.py [OUT.png] [--rrd SAVED.rrd ...] [--at SECONDS]
+    python benchmarks/screenshot.py [OUT.png] [--rrd SAVED.rrd ...] [--at SECONDS] [--size 1366x768]
 
 Without --rrd:
 Writes a small trial as a bag, logs it (with a NAP lane), opens it in a
@@ -27,8 +27,9 @@ from slipviz.viz.viewer import snapshot  # noqa: E402
 from viz_trial import TrialShape, write_trial  # noqa: E402
 
 
-def make_rrd(folder: Path) -> Path:
-    bag = write_trial(folder / "trial.bag", TrialShape(duration_s=3.0, drop_s=2.0, camera_hz=15, width=160, height=120))
+def make_rrd(folder: Path, trial_id: str = "viztest-0001") -> Path:
+    bag = write_trial(folder / "trial.bag", TrialShape(duration_s=3.0, drop_s=2.0, camera_hz=15, width=160, height=120,
+                                                       trial_id=trial_id))
     recording = open_recording(bag)
     ticks = np.arange(recording.meta.start_ns, recording.meta.end_ns, 100_000_000)
     nap = np.where(ticks >= recording.meta.drop_ns + 100_000_000, 4.0, 0.5) + 0.1 * np.sin(np.arange(len(ticks)))
@@ -43,11 +44,13 @@ def main() -> int:
     parser.add_argument("out", nargs="?", type=Path, default=ROOT / "out" / "screenshot.png")
     parser.add_argument("--rrd", type=Path, nargs="*", help="saved trial .rrd (and .rbl) files to show instead of the built-in trial")
     parser.add_argument("--at", type=float, default=0.2, help="cursor on drop_time, seconds after the drop")
+    parser.add_argument("--size", default="1920x1080", help="viewer window WIDTHxHEIGHT, e.g. 1366x768 (a laptop)")
     args = parser.parse_args()
     out = args.out
     with tempfile.TemporaryDirectory() as tmp:
         files = args.rrd or [make_rrd(Path(tmp))]
-        shot = snapshot(files, timeline="drop_time", at=args.at)
+        width, height = (int(v) for v in args.size.lower().split("x"))
+        shot = snapshot(files, timeline="drop_time", at=args.at, window_size=(width, height))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_bytes(shot.png)
     for view in shot.views:

@@ -43,6 +43,7 @@ class DemoResult:
     rrd: Path | None
     split: dict = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    featured: str | None = None  # the trial the review opens on: the first held-out trial with a slip
 
 
 def ensure_recordings(recordings: Path | None, work_dir: Path, notes: list[str]) -> Path:
@@ -144,6 +145,7 @@ def run_demo(
     return DemoResult(
         recordings=recordings, n_trials=len(table.trials()), excluded=table.excluded, model_path=model_path,
         model_cached=cached, result=result, rrd=rrd, split=split.describe(table.label), notes=notes,
+        featured=min(map(str, result.trial_id[result.label == 1]), default=None),
     )
 
 

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from slipviz.viz.viewer import snapshot, vulkan_available
+from slipviz.viz import blueprint as B
+from slipviz.viz.viewer import SCREEN_SIZES, snapshot, vulkan_available
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -24,39 +25,119 @@ def test_every_view_loads_without_error(tmp_path):
     shot = snapshot([make_rrd(tmp_path)], timeline="drop_time", at=0.2)
     assert shot.png.startswith(b"\x89PNG")
     names = {v.name for v in shot.views}
-    assert {"hand camera", "head RGB", "head depth", "MFCC (last 3 s)", "NAP score vs threshold", "labels", "force [N]"} <= names
+    assert {"hand camera", "head RGB", "head depth", B.MFCC_TITLE, B.nap_title(["multimodal"]), B.LABELS_TITLE, B.FORCE_TITLE} <= names
     assert not shot.errors, shot.errors
     assert shot.current_time == 200_000_000  # the cursor sits where we put it: 0.2 s after the drop
     (ROOT / "out").mkdir(exist_ok=True)
     (ROOT / "out" / "screenshot.png").write_bytes(shot.png)
 
 
-@pytest.mark.viewer
-@pytest.mark.timeout(150)
-@pytest.mark.skipif(not AVAILABLE, reason=f"headless viewer unavailable: {WHY}")
-def test_camera_panels_show_pixels_before_and_after_the_drop(tmp_path):
-    """JPEG frames before the drop (negative drop_time) used to show Rerun's "no data" placeholder."""
+def _cursor_column(png: bytes) -> int:
+    """x of the time cursor in a plot or lane screenshot: the column with the most light-grey pixels."""
     import cv2
     import numpy as np
 
+    image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR).astype(int)
+    grey = (image.min(axis=2) > 130) & (image.max(axis=2) - image.min(axis=2) < 20)  # the cursor: ~(158, 158, 158)
+    return int(grey[image.shape[0] // 4:].sum(axis=0).argmax())
+
+
+def _colour_share(png: bytes, rgb: int) -> float:
+    import cv2
+    import numpy as np
+
+    image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1].astype(int)
+    target = np.array([(rgb >> 24) & 255, (rgb >> 16) & 255, (rgb >> 8) & 255])
+    return float((np.abs(image - target).max(axis=2) < 70).mean())  # lanes are drawn dimmed: (239, 83, 80) -> (187, 65, 63)
+
+
+@pytest.fixture(scope="module")
+def jpeg_trial_rrd(tmp_path_factory):
     from slipviz.recordings.source import open_recording
     from slipviz.recordings.synth.generate import plan_trials, write_trial
     from slipviz.recordings.synth.params import SynthParams
     from slipviz.viz.view import save_trial
-    from slipviz.viz.viewer import view_shots
 
-    params = SynthParams(width=64, height=48, duration_s=4.5, hand_rate_hz=15.0, head_rate_hz=10.0)  # JPEG cameras
+    folder = tmp_path_factory.mktemp("jpeg-trial")
+    params = SynthParams(width=64, height=48, duration_s=6.0, hand_rate_hz=15.0, head_rate_hz=10.0)  # JPEG cameras
     spec = plan_trials(1, objects=["book"], conditions=["standing"], seed=2, params=params)[0]
-    bag = tmp_path / write_trial(spec, tmp_path, "ros2-mcap").path
+    bag = folder / write_trial(spec, folder, "ros2-mcap").path
     recording = open_recording(bag)
     assert recording.streams["hand_rgb"].msgtype.endswith("CompressedImage")
-    save_trial(recording, tmp_path / "trial.rrd")
+    save_trial(recording, folder / "trial.rrd")
+    return folder / "trial.rrd"
+
+
+@pytest.mark.viewer
+@pytest.mark.timeout(150)
+@pytest.mark.skipif(not AVAILABLE, reason=f"headless viewer unavailable: {WHY}")
+@pytest.mark.parametrize("size", SCREEN_SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+def test_review_at_laptop_and_desktop_size(jpeg_trial_rrd, size):
+    """Every camera shows pixels before and after the drop, the label lanes stay visible and line up with the NAP plot.
+
+    JPEG frames before the drop (negative drop_time) used to show Rerun's "no data"
+    placeholder; at 1366x768 the state lane was cut off; the lanes showed the whole
+    trial under plots showing 4 s.
+    """
+    import cv2
+    import numpy as np
+
+    from slipviz.viz.log import STATE_COLORS
+    from slipviz.viz.viewer import view_shots
+
     cameras = ("hand camera", "head RGB", "head depth")
-    shots = view_shots([tmp_path / "trial.rrd"], cameras, (-3.0, -1.0, -0.2, 0.2))
-    for (at, name), png in shots.items():
-        image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR).astype(float)
-        h, w = image.shape[:2]
-        centre = image[h // 4 : 3 * h // 4, w // 4 : 3 * w // 4]
-        # the placeholder is a dark flat panel with one line of text: few pixels differ from its median colour
-        varied = (np.abs(centre - np.median(centre.reshape(-1, 3), axis=0)).max(axis=2) > 12).mean()
-        assert varied > 0.5 and centre.mean() > 40, (at, name, varied, centre.mean())
+    nap, lanes = B.nap_title([]), B.LABELS_TITLE
+    times = (-3.0, -1.0, -0.2, 0.2)
+    shots = view_shots([jpeg_trial_rrd], (*cameras, nap, lanes), times, window_size=size)
+    for at in times:
+        for name in cameras:
+            image = cv2.imdecode(np.frombuffer(shots[(at, name)], np.uint8), cv2.IMREAD_COLOR).astype(float)
+            h, w = image.shape[:2]
+            centre = image[h // 4 : 3 * h // 4, w // 4 : 3 * w // 4]
+            # the placeholder is a dark flat panel with one line of text: few pixels differ from its median colour
+            varied = (np.abs(centre - np.median(centre.reshape(-1, 3), axis=0)).max(axis=2) > 12).mean()
+            assert varied > 0.5 and centre.mean() > 40, (size, at, name, varied, centre.mean())
+        # the state lane is on screen: before the drop it is "holding" green, just after it "slip window" red
+        state = "holding" if at < 0 else "slip window"
+        assert _colour_share(shots[(at, lanes)], STATE_COLORS[state]) > 0.005, (size, at, state)
+        # one time axis: the cursor stands at the same x in the NAP plot and in the lanes below it
+        assert abs(_cursor_column(shots[(at, nap)]) - _cursor_column(shots[(at, lanes)])) <= 12, (size, at)
+
+
+@pytest.mark.viewer
+@pytest.mark.timeout(120)
+@pytest.mark.skipif(not AVAILABLE, reason=f"headless viewer unavailable: {WHY}")
+def test_a_saved_trial_opens_on_the_drop(jpeg_trial_rrd):
+    """Not on wall-clock time at the trial's end: on drop_time, replaying the window around the drop."""
+    shot = snapshot([jpeg_trial_rrd], window_size=SCREEN_SIZES[0])
+    assert shot.current_timeline == "drop_time"
+    assert -3_000_000_000 <= shot.current_time <= 1_000_000_000, shot.current_time
+
+
+@pytest.mark.viewer
+@pytest.mark.timeout(150)
+@pytest.mark.skipif(not AVAILABLE, reason=f"headless viewer unavailable: {WHY}")
+def test_open_review_shows_the_named_trial_before_its_drop(tmp_path):
+    """A many-trial .rrd (like out/demo.rrd) opens on the trial asked for, paused before its drop."""
+    import subprocess
+
+    from screenshot import make_rrd
+    from slipviz.viz.viewer import open_review, trial_ids
+
+    files = []
+    for name in ("a", "b"):
+        folder = tmp_path / name
+        folder.mkdir()
+        files.append(make_rrd(folder, trial_id=f"trial-{name}"))
+    merged = tmp_path / "merged.rrd"
+    subprocess.run(["rerun", "rrd", "merge", *map(str, files), "-o", str(merged)], check=True, capture_output=True)
+    assert sorted(trial_ids([merged])) == ["trial-a", "trial-b"]
+    for trial in ("trial-b", "trial-a"):
+        client = open_review([merged], trial=trial, at=-1.5, headless=True, port=9879)
+        try:
+            state = client.get_state()
+            active = next(r for r in state.recordings if str(r.store_id) == str(state.active_recording))
+            assert str(active.store_id).endswith(f":{trial}")
+            assert active.current_timeline == "drop_time" and active.current_time == -1_500_000_000
+        finally:
+            client.quit()

@@ -100,16 +100,19 @@ def test_images_each_at_their_own_stamps_jpeg_passed_through(saved):
     assert len(frames) == 20 and before and after
     column = lambda name: hand.column(name).to_pylist() if name in hand.column_names else [None] * hand.num_rows  # noqa: E731
     blobs, pixels, stamps = column("EncodedImage:blob"), column("Image:buffer"), ros_ns(hand)
-    # from the drop on the bag's JPEG bytes pass through, not re-encoded
+    # from the drop on the bag's JPEG bytes pass through, not re-encoded; when the first frame after the drop
+    # comes later than the drop, the last frame before it is drawn again at the drop (as its own JPEG)
+    gap = after[0].stamp_ns > drop
     jpeg_rows = [i for i, b in enumerate(blobs) if b]
-    assert {bytes(np.asarray(blobs[i][0] if isinstance(blobs[i][0], list) else blobs[i], np.uint8)) for i in jpeg_rows} == {f.jpeg for f in after}
+    expected = {f.jpeg for f in after} | ({before[-1].jpeg} if gap else set())
+    assert {bytes(np.asarray(blobs[i][0] if isinstance(blobs[i][0], list) else blobs[i], np.uint8)) for i in jpeg_rows} == expected
     # before it (negative drop_time, where Rerun 0.41 shows no JPEG) the decoded pixels
     pixel_rows = [i for i, b in enumerate(pixels) if b]
     assert sorted(stamps[pixel_rows]) == [f.stamp_ns for f in before]
-    assert sorted(stamps[jpeg_rows]) == [f.stamp_ns for f in after]
-    # and the decoded pixels are cleared where the JPEGs take over (one empty Image row at the first JPEG)
+    assert sorted(stamps[jpeg_rows]) == ([drop] if gap else []) + [f.stamp_ns for f in after]
+    # and the decoded pixels are cleared at the drop, where the JPEGs take over (one empty Image row)
     cleared = [i for i, b in enumerate(pixels) if b == [] or (b is not None and len(b) == 0)]
-    assert [stamps[i] for i in cleared] == [after[0].stamp_ns]
+    assert [stamps[i] for i in cleared] == [drop]
     depth = chunks(path, E.HEAD_DEPTH)
     assert depth.num_rows == 20 and all(m == [1.0] for m in depth.column("DepthImage:meter").to_pylist())
     np.testing.assert_array_equal(np.sort(ros_ns(depth)), recording.stamps("head_depth"))
@@ -263,3 +266,45 @@ def test_every_trial_has_a_title_card_with_the_verdict(saved):
     text = str(card.column("TextDocument:text").to_pylist())
     assert recording.meta.trial_id in text and "drop at" in text and "multimodal:" in text
     assert ("detected" in text or "missed" in text) and "false alarm" in text
+
+
+def test_open_names_a_mistyped_trial_and_refuses_without_display(saved, tmp_path, capsys, monkeypatch):
+    _, path, _, _ = saved
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    cases = [
+        (["open", str(tmp_path / "missing.rrd")], "no such file"),
+        (["open", str(path), "--trial", "viztest-001"], "did you mean 'viztest-0001'"),
+        (["open", str(path)], "no display here"),
+    ]
+    for args, expected in cases:
+        assert run(args) == 2, args
+        err = capsys.readouterr().err
+        assert expected in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err, (args, err)
+
+
+def _views(container):
+    import rerun.blueprint as rrb
+
+    for part in container.contents:
+        if isinstance(part, rrb.Container):
+            yield from _views(part)
+        else:
+            yield part
+
+
+@pytest.mark.parametrize("models", [["multimodal"], ["multimodal", "ft"]])
+def test_blueprint_gives_every_time_view_one_cursor_window_and_no_covering_legend(models):
+    """The label lanes showed the whole trial under plots showing 4 s; legends covered a third of each plot."""
+    import rerun.blueprint as rrb
+
+    views = list(_views(review_blueprint(models=models).root_container))
+    plots = [v for v in views if isinstance(v, rrb.TimeSeriesView)]
+    lanes = [v for v in views if isinstance(v, rrb.StateTimelineView)]
+    assert len(plots) == 6 and len(lanes) == 1
+    axes = {repr(v.properties["TimeAxis"]) for v in plots + lanes}
+    assert axes == {"rr.TimeAxis(\n  view_range=[{'end': 1000000000, 'start': -3000000000}]\n)"}  # -3 s .. +1 s of the cursor
+    for view in plots:
+        shown = repr(view.properties["PlotLegend"])
+        # one legend only: several models' NAP lanes (their names do not fit in a title)
+        assert ("visible=[True]" in shown) == (len(models) > 1 and view.origin.__str__() == E.DETECTOR), (view.name, shown)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -62,10 +61,12 @@ def demo(
     for line in lines:
         out.print(line, markup=False, soft_wrap=True)
     if res.rrd:
-        out.print(f"review: {res.rrd}  (open with `rerun {res.rrd}`)", markup=False)
-        if viewer and os.environ.get("DISPLAY"):
-            import subprocess
-            import shutil
+        trial = f" --trial {res.featured}" if res.featured else ""
+        out.print(f"review: {res.rrd}  (open with `slipviz open {res.rrd}{trial}`: on that trial, 2 s before its drop)",
+                  markup=False, soft_wrap=True)
+        from slipviz.viz.output import has_display
 
-            if shutil.which("rerun"):
-                subprocess.Popen(["rerun", str(res.rrd)], start_new_session=True)
+        if viewer and has_display():
+            from slipviz.viz.viewer import open_review
+
+            open_review([res.rrd], trial=res.featured)

@@ -1,4 +1,4 @@
-"""Rerun commands: `view` (review trials). The lead adds `demo` here."""
+"""Rerun commands: `view` (log trials for review) and `open` (saved trials, on a chosen one)."""
 
 from __future__ import annotations
 
@@ -55,3 +55,21 @@ def view_command(
                 time.sleep(1.0)
         except KeyboardInterrupt:
             pass
+
+
+@app.command("open", rich_help_panel="3. Review and labels")
+def open_command(
+    files: Annotated[list[Path], typer.Argument(help="Saved .rrd (and .rbl) files: out/demo.rrd, or what `view --save` wrote.", metavar="RRD...")],
+    trial: Annotated[Optional[str], typer.Option("--trial", "-t", help="Trial to show first (default: the first in the files).")] = None,
+    at: Annotated[float, typer.Option("--at", help="Cursor on drop_time, seconds from the drop.")] = -2.0,
+) -> None:
+    """Open saved trials in the Rerun viewer on one trial, paused just before its drop.
+
+    `rerun FILE.rrd` opens a many-trial file on whichever trial loaded last; this names it.
+    """
+    from slipviz.viz.viewer import open_review
+
+    client = open_review(files, trial=trial, at=at)
+    shown = str(client.get_state().active_recording).rsplit(":", 1)[-1]
+    out.print(f"viewer: trial {shown}, {at:+.1f} s from its drop (the others are in the viewer's recording list)",
+              markup=False, soft_wrap=True)

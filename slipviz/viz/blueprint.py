@@ -9,9 +9,19 @@ on both timelines, so scrubbing keeps the drop in view.
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import rerun.blueprint as rrb
 
 from slipviz.viz import entities as E
+from slipviz.viz.log import LOAD_CHANGE, MODEL_COLOR_NAMES
+
+MFCC_TITLE = "MFCC, last 3 s"
+LOAD_CHANGE_TITLE = f"{LOAD_CHANGE}, rises on a fall"
+GRIPPER_TITLE = "gripper: joint [rad] blue · effort grey · command orange"
+FORCE_TITLE = "force [N]: fx red · fy green · fz blue"
+TORQUE_TITLE = "torque [N m]: tx red · ty green · tz blue"
+LABELS_TITLE = "labels: drop, then holding / slip window / after"
 
 DEFAULT_WINDOW_S: tuple[float, float] = (-3.0, 1.0)
 
@@ -29,18 +39,37 @@ def cursor_window(window_s: tuple[float, float] = DEFAULT_WINDOW_S) -> list[rrb.
     ]
 
 
+def cursor_axis(window_s: tuple[float, float] = DEFAULT_WINDOW_S) -> rrb.TimeAxis:
+    """The same x window around the cursor for every plot and the label lanes, so their time axes line up.
+
+    Without it each view fits its own data (the label lanes showed the whole trial under a 4 s plot).
+    """
+    before, after = window_s
+    return rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.cursor_relative(seconds=before),
+                                                 end=rrb.TimeRangeBoundary.cursor_relative(seconds=after)))
+
+
 def review_blueprint(
     *,
     timeline: str = E.DROP_TIME,
     window_s: tuple[float, float] = DEFAULT_WINDOW_S,
     audio: bool = True,
+    models: Sequence[str] = (),
     collapse_panels: bool = False,
 ) -> rrb.Blueprint:
-    """The one blueprint for reviewing trials (one recording or several compared on `drop_time`)."""
-    window = cursor_window(window_s)
+    """The one blueprint for reviewing trials (one recording or several compared on `drop_time`).
 
-    def series(origin: str, name: str, **kwargs) -> rrb.TimeSeriesView:
-        return rrb.TimeSeriesView(origin=origin, name=name, time_ranges=window, **kwargs)
+    Legends are off: at 1366x768 they covered a third of each plot, so each
+    view's title carries its colour key instead. Only several models' NAP lanes
+    keep a legend (their names do not fit in a title). The time panel starts
+    collapsed to its play bar, which gives the plots and the label lanes the
+    height they need on a laptop screen.
+    """
+    window, axis = cursor_window(window_s), cursor_axis(window_s)
+    no_legend = rrb.PlotLegend(visible=False)
+
+    def series(origin: str, name: str, legend: rrb.PlotLegend = no_legend) -> rrb.TimeSeriesView:
+        return rrb.TimeSeriesView(origin=origin, name=name, time_ranges=window, axis_x=axis, plot_legend=legend)
 
     cameras = rrb.Vertical(
         rrb.TextDocumentView(origin=E.TRIAL, name="trial"),
@@ -50,27 +79,31 @@ def review_blueprint(
         ),
         rrb.Horizontal(
             rrb.Spatial2DView(origin=E.HEAD_DEPTH, name="head depth"),
-            rrb.Spatial2DView(origin=E.MFCC, name="MFCC (last 3 s)"),
+            rrb.Spatial2DView(origin=E.MFCC, name=MFCC_TITLE),
         ),
         *([rrb.AudioView(origin=E.AUDIO, name="microphone")] if audio else []),
         rrb.TextLogView(origin=E.EVENTS, name="events"),
         row_shares=[0.9, 2, 2, 1, 1.5] if audio else [0.9, 2, 2, 1.5],
         name="sensors",
     )
+    several = len(models) > 1
     plots = rrb.Vertical(
-        series(E.FORCE, "force [N]"),
-        series(E.TORQUE, "torque [N m]"),
-        rrb.Horizontal(series(E.WEIGHT, "load change |F-F0| [g] (rises when the object falls)"),
-                       series(E.MIC_LEVEL, "mic level [dBFS]")),
-        series(E.GRIPPER, "gripper"),
-        series(E.DETECTOR, "NAP score vs threshold"),
-        rrb.StateTimelineView(origin=E.LABELS, name="labels", time_ranges=window),
-        row_shares=[1, 1, 1, 1, 1.5, 1.2],
+        rrb.Horizontal(series(E.FORCE, FORCE_TITLE), series(E.TORQUE, TORQUE_TITLE)),
+        rrb.Horizontal(series(E.WEIGHT, LOAD_CHANGE_TITLE), series(E.MIC_LEVEL, "mic level [dBFS]")),
+        series(E.GRIPPER, GRIPPER_TITLE),
+        series(E.DETECTOR, nap_title(models),
+               legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=True) if several else no_legend),
+        rrb.StateTimelineView(origin=E.LABELS, name=LABELS_TITLE, time_ranges=window, time_view=axis),
+        row_shares=[1, 1, 1, 1.6, 1.1],
         name="time series",
     )
     return rrb.Blueprint(
         rrb.Horizontal(cameras, plots, column_shares=[1, 1.3]),
-        rrb.TimePanel(timeline=timeline, expanded=True),
+        # opens replaying the drop window in a loop: the blueprint cannot place the cursor itself, and
+        # paused it would sit at the first tick, playing at the end of the trial
+        rrb.TimePanel(timeline=timeline, state="collapsed", play_state="playing", loop_mode="selection",
+                      time_selection=rrb.components.AbsoluteTimeRange(int(window_s[0] * 1e9), int(window_s[1] * 1e9))
+                      if timeline == E.DROP_TIME else None),
         # the side panels would take a third of the screen from the views
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
@@ -78,14 +111,27 @@ def review_blueprint(
     )
 
 
+def nap_title(models: Sequence[str]) -> str:
+    """The NAP view's title with its colour key (the models' own legend when there are several)."""
+    if len(models) == 1:
+        return f"NAP of {models[0]} ({MODEL_COLOR_NAMES[0]}) · threshold grey · alarm red x"
+    return "NAP score · threshold grey · alarm red x"
+
+
 def compare_blueprint() -> rrb.Blueprint:
-    """The `--compare` recording: every trial's weight, NAP and labels overlaid on the drop timeline."""
-    window = cursor_window((-3.0, 1.0))
+    """The `--compare` recording: every trial's weight, NAP and labels overlaid on the drop timeline.
+
+    Here the legend is the key: each trial has one colour in every panel.
+    """
+    window, axis = cursor_window((-3.0, 1.0)), cursor_axis((-3.0, 1.0))
+    legend = rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=True)
     return rrb.Blueprint(
         rrb.Vertical(
-            rrb.TimeSeriesView(origin="/compare/weight", name="load change |F-F0| [g] by trial", time_ranges=window),
-            rrb.TimeSeriesView(origin="/compare/nap", name="NAP by trial", time_ranges=window),
-            rrb.StateTimelineView(origin="/compare/labels", name="labels by trial", time_ranges=window),
+            rrb.TimeSeriesView(origin="/compare/weight", name=f"{LOAD_CHANGE} by trial", time_ranges=window,
+                               axis_x=axis, plot_legend=legend),
+            rrb.TimeSeriesView(origin="/compare/nap", name="NAP by trial · threshold grey", time_ranges=window,
+                               axis_x=axis, plot_legend=legend),
+            rrb.StateTimelineView(origin="/compare/labels", name="labels by trial", time_ranges=window, time_view=axis),
         ),
-        rrb.TimePanel(timeline=E.DROP_TIME, expanded=True),
+        rrb.TimePanel(timeline=E.DROP_TIME, state="collapsed"),
     )

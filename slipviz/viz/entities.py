@@ -32,6 +32,7 @@ GRIPPER_COMMAND = "/robot/hand/gripper/command"
 MIC = MODALITIES["mic"].entity
 AUDIO = "/robot/mic/audio"
 MFCC = "/robot/mic/mfcc"
+MFCC_AXES = "/robot/mic/mfcc/axes"  # labels drawn beside the image
 MIC_LEVEL = "/robot/mic/level"
 
 TRIAL = "/trial"  # the trial's title card: id, object, pattern, condition, verdict

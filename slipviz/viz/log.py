@@ -36,6 +36,10 @@ STATE_COLORS: dict[str, int] = {
 }
 FORCE_COLORS = np.array([0xE53935FF, 0x43A047FF, 0x1E88E5FF], np.uint32)  # uint32: a list of 3 ints reads as one RGB
 MODEL_COLORS = [0x8E24AAFF, 0xFB8C00FF, 0x00897BFF, 0x3949ABFF, 0xC0CA33FF, 0x6D4C41FF]
+MODEL_COLOR_NAMES = ("purple", "orange", "teal", "indigo", "lime", "brown")
+#: --compare: one colour per trial, the same in every panel (Tableau 10)
+TRIAL_COLORS = [0x1F77B4FF, 0xFF7F0EFF, 0x2CA02CFF, 0xD62728FF, 0x9467BDFF, 0x8C564BFF, 0xE377C2FF, 0x7F7F7FFF,
+                0xBCBD22FF, 0x17BECFFF]
 ALARM_COLOR = 0xD50000FF
 THRESHOLD_COLOR = 0x616161FF  # grey: red is the alarm's
 #: the authors' F/T scalar is the change of load on the wrist, |F - F0|: it rises when the object falls
@@ -234,17 +238,23 @@ def _log_images(rec, recording: Recording, role: str, clock: TrialClock, summary
     entity = E.IMAGE_ENTITIES[role]
     pending: list = []
     count = 0
-    decoded_before = cleared = False  # JPEG frames before the drop were logged decoded / those pixels cleared
+    last_decoded = None  # the last JPEG frame before the drop (those are logged decoded)
+    cleared = False  # the decoded pixels cleared where the JPEGs take over
 
     def flush() -> None:
-        nonlocal decoded_before, cleared
+        nonlocal cleared, last_decoded
         jpegs = [f for f in pending if f.jpeg is not None]
-        decoded_before = decoded_before or any(not passes_jpeg(f.stamp_ns, clock) for f in jpegs)
+        before = [f for f in jpegs if not passes_jpeg(f.stamp_ns, clock)]
+        last_decoded = before[-1] if before else last_decoded
         first_jpeg = next((f for f in jpegs if passes_jpeg(f.stamp_ns, clock)), None)
-        if first_jpeg is not None and decoded_before and not cleared:
-            # where the JPEGs take over, else the last decoded frame stays drawn under them
-            clock.set(rec, first_jpeg.stamp_ns)
+        if first_jpeg is not None and last_decoded is not None and not cleared:
+            # at the drop the decoded pixels are cleared, else they stay drawn under the JPEGs
+            clock.set(rec, clock.reference_ns)
             rec.log(entity, rr.Image.cleared())
+            if first_jpeg.stamp_ns > clock.reference_ns:
+                # a camera gap over the drop: from the drop to the next frame Rerun 0.41 draws the decoded
+                # frame before it at a fraction of the panel (measured), so that frame's JPEG is logged at the drop
+                rec.log(entity, rr.EncodedImage(contents=last_decoded.jpeg, media_type="image/jpeg"))
             rec.reset_time()
             cleared = True
         for stamps, columns in _image_columns(pending, clock):
@@ -349,6 +359,19 @@ def _log_audio(rec, recording: Recording, clock: TrialClock, summary: LogSummary
         rec.send_columns(E.MFCC, indexes=clock.columns(ticks),
                          columns=rr.Image.columns(buffer=list(images.reshape(len(images), -1)), format=[fmt] * len(images)))
         summary.rows[E.MFCC] = len(ticks)
+        _log_mfcc_axes(rec, h, w)
+
+
+def _log_mfcc_axes(rec, coefficients: int, history: int) -> None:
+    """Axis labels drawn beside the MFCC image (a 2D view has no axes of its own): rows, time, colour scale."""
+    seconds = history * TICK_NS / 1e9
+    rec.log(E.MFCC_AXES, rr.Points2D(
+        # in image pixels; a label is ~1.5 of them tall at a usual panel size, hence the spacing
+        positions=[[-2.0, coefficients - 0.5], [-2.0, 0.5], [1.0, coefficients + 1.8], [history - 1.0, coefficients + 1.8],
+                   [history / 2, coefficients + 4.2]],
+        labels=["c0", f"c{coefficients - 1}", f"-{seconds:g} s", "now", "colour: each row's trial min .. max"],
+        radii=[0.02], colors=[0xDDDDDDFF], show_labels=True,
+    ), static=True)
 
 
 def _log_labels(rec, recording: Recording, clock: TrialClock, summary: LogSummary, drop_ns: int | None,

@@ -32,7 +32,8 @@ from slipviz.viz.blueprint import compare_blueprint, review_blueprint
 from slipviz.viz.output import RerunOutput
 if TYPE_CHECKING:  # the model layer (torch) is imported only when a model is given
     from slipviz.model.contract import FrameDetector
-from slipviz.viz.log import ABNORMAL_WINDOW_NS, STATE_COLORS, LogSummary, ScoreTrack, TrialClock, log_recording
+from slipviz.viz.log import (ABNORMAL_WINDOW_NS, STATE_COLORS, THRESHOLD_COLOR, TRIAL_COLORS, LogSummary, ScoreTrack,
+                             TrialClock, log_recording)
 
 COMPARE_RECORDING_ID = "compare"
 #: blueprints belong to an application: the comparison has its own layout, so its own application id
@@ -148,7 +149,7 @@ def save_trial(recording: Recording, path: Path | str, *, scores: Sequence[Score
     .rbl file (see save_blueprint), because every embedded blueprint costs
     rerun 0.41 about 1.3 MiB of memory that is never given back.
     """
-    blueprint = (blueprint or review_blueprint()) if embed_blueprint else None
+    blueprint = (blueprint or review_blueprint(models=[t.name for t in scores])) if embed_blueprint else None
     with saved_stream(path, recording.meta.trial_id, blueprint=blueprint) as rec:
         summary = log_recording(rec, recording, scores=scores, label=label, **log_options)
     return summary
@@ -158,16 +159,25 @@ def save_trial(recording: Recording, path: Path | str, *, scores: Sequence[Score
 
 
 def log_comparison(rec: rr.RecordingStream, recordings: Sequence[tuple[Recording, TrialLabel | None, Sequence[ScoreTrack]]]) -> None:
-    """Every trial's weight, NAP and label lane overlaid on drop_time (one recording)."""
-    for recording, label, tracks in recordings:
+    """Every trial's weight, NAP and label lane overlaid on drop_time (one recording).
+
+    A trial keeps one colour in every panel (its name is the legend), and each
+    model's threshold is drawn across the NAP panel.
+    """
+    span: list[float] = []  # drop_time seconds every trial covers, for the threshold lines
+    thresholds: dict[str, float] = {}
+    for index, (recording, label, tracks) in enumerate(recordings):
         tid = E.safe_name(recording.meta.trial_id)
         drop_ns, _ = effective_drop(recording.meta, label)
         if drop_ns is None:
             continue  # nothing to line up on
         clock = TrialClock(drop_ns)
+        style = rr.SeriesLines(names=[recording.meta.trial_id], colors=[TRIAL_COLORS[index % len(TRIAL_COLORS)]])
+        span += [(recording.meta.start_ns - drop_ns) / 1e9, (recording.meta.end_ns - drop_ns) / 1e9]
 
         def send(entity: str, stamps: np.ndarray, values: np.ndarray) -> None:
             if len(stamps):
+                rec.log(entity, style, static=True)
                 rec.send_columns(entity, indexes=clock.columns(stamps)[1:], columns=rr.Scalars.columns(scalars=values))
 
         if recording.has("wrench") or hasattr(recording, "weight"):
@@ -178,12 +188,19 @@ def log_comparison(rec: rr.RecordingStream, recordings: Sequence[tuple[Recording
                 pass
         for track in tracks:
             send(f"/compare/nap/{E.safe_name(track.name)}/{tid}", np.asarray(track.stamps_ns), np.asarray(track.nap))
+            thresholds.setdefault(track.name, float(track.threshold))
         state = "excluded" if label is not None and label.excluded else None
         stamps = np.array([recording.meta.start_ns, drop_ns, drop_ns + ABNORMAL_WINDOW_NS], np.int64)
         states = [state or "holding", state or "slip window", state or "after"]
         rec.send_columns(f"/compare/labels/{tid}", indexes=clock.columns(stamps)[1:], columns=rr.StateChange.columns(state=states))
         rec.log(f"/compare/labels/{tid}", rr.StateConfiguration(values=list(STATE_COLORS), colors=list(STATE_COLORS.values())), static=True)
-
+    if span:
+        ends = np.array([min(span), max(span)])
+        for name, value in thresholds.items():
+            entity = f"/compare/nap/{E.safe_name(name)}/threshold"
+            rec.log(entity, rr.SeriesLines(names=[f"{name} threshold"], colors=[THRESHOLD_COLOR], widths=[2.0]), static=True)
+            rec.send_columns(entity, indexes=[rr.TimeColumn(E.DROP_TIME, duration=ends)],
+                             columns=rr.Scalars.columns(scalars=[value, value]))
 
 
 # ---------------------------------------------------------------- the call
@@ -266,8 +283,8 @@ def run_view(
     opener = open_recording or (lambda path: default_open(path, plan.profile))
     found, detectors, records, output = plan.found, plan.detectors, plan.records, plan.output
     result = ViewResult()
-    timeline = E.DROP_TIME if compare else E.ROS_TIME
-    blueprint = review_blueprint(timeline=timeline, audio=audio)
+    # drop_time for review too: every trial opens lined up on its drop (the start when none is known)
+    blueprint = review_blueprint(audio=audio, models=[d.name for d in detectors])
     url = None
     if output.kind == "serve_web":
         # one gRPC server for all trials; each trial's stream connects to it

@@ -34,7 +34,9 @@ class ViewCheck:
 class Snapshot:
     png: bytes
     views: list[ViewCheck]
-    current_time: object = None
+    current_time: object = None  # ns on current_timeline
+    current_timeline: str | None = None
+    store_id: str | None = None  # the active recording
 
     @property
     def errors(self) -> list[str]:
@@ -63,15 +65,36 @@ def headless_env() -> str:
     return private
 
 
-def _loaded_viewer(rrd_files: Sequence[Path | str], port: int, load_timeout_s: float):
-    """A fresh headless viewer with the files open and loaded (the caller quits it)."""
-    ok, why = vulkan_available()
-    if not ok:
-        raise ViewerUnavailable(why)
-    headless_env()
+#: the screens a review must work on: a laptop's and a desktop's
+SCREEN_SIZES: tuple[tuple[int, int], ...] = ((1366, 768), (1920, 1080))
+
+
+def _sized_executable(window_size: tuple[int, int] | None) -> str | None:
+    """A `rerun` that starts at `window_size`: ViewerClient.spawn passes no --window-size itself."""
+    if window_size is None:
+        return None
+    rerun = shutil.which("rerun")
+    if rerun is None:
+        raise ViewerUnavailable("the rerun viewer binary is not on PATH (pip install rerun-sdk)")
+    width, height = (int(v) for v in window_size)
+    wrapper = Path(tempfile.mkdtemp(prefix="slipviz-rerun-")) / "rerun"  # private (0700), one per viewer
+    wrapper.write_text(f'#!/bin/sh\nexec "{rerun}" --window-size {width}x{height} "$@"\n')
+    wrapper.chmod(0o700)
+    return str(wrapper)
+
+
+def _loaded_viewer(rrd_files: Sequence[Path | str], port: int, load_timeout_s: float,
+                   window_size: tuple[int, int] | None = None, headless: bool = True):
+    """A fresh viewer (headless by default) with the files open and loaded (the caller quits it)."""
+    if headless:
+        ok, why = vulkan_available()
+        if not ok:
+            raise ViewerUnavailable(why)
+        headless_env()
     from rerun.experimental import ViewerClient
 
-    client = ViewerClient.spawn(headless=True, port=port, hide_welcome_screen=True)
+    client = ViewerClient.spawn(headless=headless, port=port, hide_welcome_screen=True,
+                                executable_path=_sized_executable(window_size))
     try:
         client.open([str(Path(p).resolve()) for p in rrd_files])
         deadline = time.monotonic() + load_timeout_s
@@ -91,9 +114,13 @@ def snapshot(
     port: int = 9877,
     load_timeout_s: float = 60.0,
     settle_s: float = 1.0,
+    window_size: tuple[int, int] | None = None,
 ) -> Snapshot:
-    """Open files in a fresh headless viewer, optionally move the cursor (duration seconds), screenshot, quit."""
-    client = _loaded_viewer(rrd_files, port, load_timeout_s)
+    """Open files in a fresh headless viewer, optionally move the cursor (duration seconds), screenshot, quit.
+
+    Without a cursor time the screenshot shows where the files open (the blueprint's playback).
+    """
+    client = _loaded_viewer(rrd_files, port, load_timeout_s, window_size)
     try:
         if timeline is not None:
             client.set_time(timeline, duration=at if at is not None else 0.0, play_state="paused")
@@ -109,8 +136,9 @@ def snapshot(
             )
             for v in state.views
         ]
-        current = state.recordings[0].current_time if state.recordings else None
-        return Snapshot(png, views, current)
+        active = state.recordings[0] if state.recordings else None
+        return Snapshot(png, views, active.current_time if active else None,
+                        active.current_timeline if active else None, str(active.store_id) if active else None)
     finally:
         client.quit()
 
@@ -124,9 +152,10 @@ def view_shots(
     port: int = 9878,
     load_timeout_s: float = 60.0,
     settle_s: float = 0.8,
+    window_size: tuple[int, int] | None = None,
 ) -> dict[tuple[float, str], bytes]:
     """PNG of each named view at each cursor time (duration seconds) in one fresh headless viewer."""
-    client = _loaded_viewer(rrd_files, port, load_timeout_s)
+    client = _loaded_viewer(rrd_files, port, load_timeout_s, window_size)
     try:
         ids = {v.name: v.view_id for v in client.get_state().views}
         missing = [name for name in views if name not in ids]
@@ -136,9 +165,92 @@ def view_shots(
         for at in times_s:
             client.set_time(timeline, duration=at, play_state="paused")
             time.sleep(settle_s)
+            # the headless viewer draws a JPEG decoded after the cursor reached it only on the next
+            # time change (a windowed one repaints on the next mouse move): set the same time again
+            client.set_time(timeline, duration=at, play_state="paused")
+            time.sleep(0.3)
             client.take_screenshot()  # the first paint after a time change can lag one frame
             for name in views:
-                shots[(at, name)] = client.take_screenshot(ids[name])
+                shots[(at, name)] = _settled_screenshot(client, ids[name])
         return shots
+
     finally:
         client.quit()
+
+
+def _settled_screenshot(client, view_id, timeout_s: float = 6.0) -> bytes:
+    """A view's PNG once two in a row agree: a JPEG is decoded a few frames after the cursor reaches it."""
+    previous = client.take_screenshot(view_id)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        time.sleep(0.25)
+        current = client.take_screenshot(view_id)
+        if current == previous:
+            break
+        previous = current
+    return previous
+
+
+def trial_ids(rrd_files: Sequence[Path | str]) -> list[str]:
+    """The trials (recording ids) in saved .rrd files, in file order."""
+    from rerun.chunk import RrdReader
+
+    ids: list[str] = []
+    for path in rrd_files:
+        if Path(path).suffix == ".rrd":
+            ids += [r.recording_id for r in RrdReader(str(path)).recordings() if r.recording_id not in ids]
+    return ids
+
+
+def open_review(
+    rrd_files: Sequence[Path | str],
+    *,
+    trial: str | None = None,
+    at: float = -2.0,
+    headless: bool = False,
+    port: int = 9876,
+    window_size: tuple[int, int] | None = None,
+    load_timeout_s: float = 120.0,
+):
+    """Open saved trials in a fresh viewer on one trial, paused `at` seconds from its drop.
+
+    `rerun FILE.rrd` opens a many-trial file on whichever recording finished loading
+    last; this names it. The trial defaults to the first in the files. Returns the
+    ViewerClient (the caller quits a headless one; a windowed one is left running
+    for the user). Raises ViewerUnavailable without a display when not headless.
+    """
+    from slipviz.viz import entities as E
+    from slipviz.viz.output import has_display
+
+    missing = [str(p) for p in rrd_files if not Path(p).is_file()]
+    if missing:
+        raise ViewerUnavailable(f"{missing[0]}: no such file; give the .rrd written by `slipviz view --save` or `slipviz demo`")
+    ids = trial_ids(rrd_files)
+    if not ids:
+        raise ViewerUnavailable(f"{rrd_files[0]}: holds no slipviz trial; give a .rrd written by `slipviz view --save`")
+    if trial is None:
+        trial = ids[0]
+    elif trial not in ids:
+        import difflib
+
+        close = difflib.get_close_matches(trial, ids, n=1)
+        hint = f"did you mean {close[0]!r}? " if close else ""
+        raise ViewerUnavailable(f"--trial {trial!r} is not in {', '.join(map(str, rrd_files))}; {hint}"
+                                f"it holds {len(ids)} trial(s), e.g. {ids[0]!r}")
+    if not headless and not has_display():
+        raise ViewerUnavailable("no display here (DISPLAY / WAYLAND_DISPLAY unset); copy the .rrd to a machine with one, "
+                                "or serve it: `rerun --serve-web FILE.rrd` and forward ports 9090 and 9876 over SSH")
+    client = _loaded_viewer(rrd_files, port, load_timeout_s, window_size, headless=headless)
+    from urllib.parse import quote
+
+    # Rerun 0.41 serves opened files as a dataset with one segment per recording and loads only one of them;
+    # a segment URL with a #when= fragment loads the named trial with its cursor placed
+    state = client.get_state()
+    try:
+        dataset = str(state.recordings[0].store_id).split(":")[1]
+        client.open(f"{state.catalog_url}/dataset/{dataset}?segment_id={quote(trial)}#when={E.DROP_TIME}@{at:g}s")
+        client.set_time(E.DROP_TIME, duration=at, play_state="paused")
+    except BaseException:
+        client.quit()
+        raise
+    return client
