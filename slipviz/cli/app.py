@@ -59,11 +59,116 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
         err.print(f"warning: {category.__name__}: {one_line(message)}", markup=False, soft_wrap=True)
 
 
+#: an example per command, shown at the end of its --help (the day's work, on the demo set where it fits)
+EXAMPLES: dict[str, tuple[str, ...]] = {
+    "demo": ("slipviz demo", "slipviz demo --no-viewer -o out"),
+    "inspect": ("slipviz inspect recordings/demo", "slipviz inspect trial.bag --json"),
+    "synth": ("slipviz synth bags --trials 24 --seed 1", "slipviz synth recordings/demo --demo"),
+    "dataset build": ("slipviz dataset build recordings/demo -o ds.npz", "slipviz dataset build bags --labels labels.toml -o ds.npz -j 4"),
+    "train": ("slipviz train ds.npz -o model.slipviz",),
+    "score": ("slipviz score model.slipviz ds.npz -o scores.csv",),
+    "ablate": ("slipviz ablate ds.npz -o ablation",),
+    "evaluate": ("slipviz evaluate ablation -o report",),
+    "view": ("slipviz view recordings/demo -m model.slipviz --save review", "slipviz view trial.bag --serve-web"),
+    "open": ("slipviz open out/demo.rrd --trial book-forward-standing-000-s1",),
+    "threshold": ("slipviz threshold model.slipviz --dataset ds.npz --quantile 0.95",
+                  "slipviz threshold model.slipviz --dataset ds.npz --max-false-alarms-per-min 1 --apply"),
+    "replay": ("slipviz replay trial.bag --model model.slipviz --as-fast-as-possible --save replay.rrd",),
+    "label review": ("slipviz label review recordings/demo --store labels.toml",),
+}
+
+
+def _type_name(annotation) -> str:
+    from typing import get_args
+
+    inner = get_args(annotation)[0] if get_args(annotation) else annotation  # list[Path] -> Path
+    return {Path: "PATH", int: "N", float: "NUMBER", str: "TEXT"}.get(inner, "VALUE")
+
+
+def _plain_help(command, path: str = "") -> None:
+    """Help in the usual command-line way, for every command at once.
+
+    Typer 0.29 shows Python types (`<list[Path]>`, `<bool>` after a flag, `{paths}...`);
+    here options get PATH / N / NUMBER / TEXT, flags nothing, arguments NAME..., and each
+    command its examples.
+    """
+    from typer.core import TyperArgument, TyperOption
+
+    for param in command.params:
+        if isinstance(param, TyperArgument):
+            param.__class__ = _PlainArgument
+        elif param.metavar is not None:
+            continue
+        elif isinstance(param, TyperOption) and param.is_flag:
+            param.metavar = ""
+        elif isinstance(param, TyperOption) and not param.type_descriptor.is_choice:
+            param.metavar = _type_name(param.type_descriptor.annotation)
+    help_option = command.get_help_option
+
+    def plain_help_option(ctx):
+        option = help_option(ctx)
+        if option is not None:
+            option.metavar = ""
+        return option
+
+    command.get_help_option = plain_help_option
+    if path in EXAMPLES and not command.epilog:
+        command.epilog = "Examples:\n" + "\n".join(f"  {line}" for line in EXAMPLES[path])
+    for name, sub in getattr(command, "commands", {}).items():
+        _plain_help(sub, f"{path} {name}".strip())
+
+
+def _usage_name(param) -> str:
+    name = param.name.upper() + ("..." if param.nargs != 1 else "")
+    return name if param.required else f"[{name}]"
+
+
+def _make_plain_argument():
+    from typer.core import TyperArgument
+
+    class PlainArgument(TyperArgument):
+        """An argument shown as PATHS... in the usage line and the table (not {paths}...)."""
+
+        @property
+        def display_name_raw(self) -> str:
+            return self.metavar or self.name.upper()
+
+        def _usage_display_name(self) -> str:
+            return self.metavar or _usage_name(self)
+
+        def _rich_display_name(self) -> str:
+            return self.metavar or _usage_name(self).strip("[]")
+
+        def display_type_rich(self, ctx) -> str:
+            return ""  # the name says it
+
+    return PlainArgument
+
+
+_PlainArgument = _make_plain_argument()
+
+
+#: the order `slipviz --help` lists commands in (its panels follow): a day's work
+WORKFLOW = ("demo", "synth", "inspect", "dataset", "train", "score", "ablate", "evaluate", "threshold",
+            "view", "open", "label", "replay")
+
+
+def command():
+    """The click command the CLI runs: the Typer app with plain help, commands in workflow order."""
+    import typer.main
+
+    root = typer.main.get_command(app)
+    _plain_help(root)
+    rank = {name: i for i, name in enumerate(WORKFLOW)}
+    root.commands = dict(sorted(root.commands.items(), key=lambda item: rank.get(item[0], len(rank))))
+    return root
+
+
 def run(argv: list[str] | None = None) -> int:
     """Run the CLI; SlipvizError becomes one line on stderr and exit code 2."""
     warnings.showwarning = _show_warning
     try:
-        code = app(args=argv, standalone_mode=False)
+        code = command().main(args=argv, prog_name="slipviz", standalone_mode=False)
     except SlipvizError as exc:
         err.print(f"error: {one_line(exc)}", markup=False, soft_wrap=True)
         return 2

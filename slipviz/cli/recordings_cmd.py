@@ -12,7 +12,7 @@ from slipviz.cli.app import ProfileOption, topic_profile as load_profile, app, e
 from slipviz.errors import SlipvizError, one_line
 
 
-@app.command()
+@app.command(rich_help_panel="1. Recordings")
 def inspect(
     paths: Annotated[list[Path], typer.Argument(help="Bags (.bag, .mcap, .db3, ROS 2 bag folders), authors' trial folders, or folders holding them.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON document (a list of summaries) instead of tables.")] = False,
