@@ -178,8 +178,7 @@ def run(argv: list[str] | None = None) -> int:
                   markup=False, soft_wrap=True)
         return 2
     except KeyboardInterrupt:
-        err.print("interrupted", markup=False)
-        return 130
+        code = INTERRUPTED
     except SystemExit as exc:  # typer.Exit inside commands
         return int(exc.code or 0)
     except typer.Abort:
@@ -190,7 +189,15 @@ def run(argv: list[str] | None = None) -> int:
             exc.show()
             return exc.exit_code
         raise
-    return code if isinstance(code, int) else 0  # typer.Exit(n) comes back as a return value here
+    code = code if isinstance(code, int) else 0  # typer.Exit(n) comes back as a return value here
+    if code == INTERRUPTED:  # Typer turns Ctrl-C into Exit(130) without a word
+        err.print("interrupted (Ctrl-C): stopped; files are written whole or not at all, so nothing half-written is left",
+                  markup=False, soft_wrap=True)
+    return code
+
+
+#: the exit status of a command stopped by Ctrl-C (128 + SIGINT)
+INTERRUPTED = 130
 
 
 def main() -> None:
