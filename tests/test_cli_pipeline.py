@@ -122,6 +122,12 @@ def test_authors_synchronised_table_is_a_dataset_source(tmp_path, capsys):
     capsys.readouterr()
     assert run(["train", str(tmp_path / "b.npz"), "-o", str(tmp_path / "m.slipviz"), "--epochs", "2"]) == 0
     assert "AUROC" in capsys.readouterr().out
+    # the ablation runs the sets F/T + MFCC allow, their fusion included, and the report shows each of them
+    assert run(["ablate", str(tmp_path / "b.npz"), "-o", str(tmp_path / "abl"), "--epochs", "1", "--protocols", "trial"]) == 0
+    assert run(["evaluate", str(tmp_path / "abl"), "-o", str(tmp_path / "report")]) == 0
+    md, table_csv = (tmp_path / "report" / "report.md").read_text(), (tmp_path / "report" / "report.csv").read_text()
+    for name in ("force-torque", "microphone", "ft+mic"):
+        assert f"| {name} | slipviz, split by trial |" in md and f"trial,{name}," in table_csv, (name, md)
 
 
 def test_bad_requests_fail_before_any_training(built, capsys):
@@ -138,3 +144,44 @@ def test_bad_requests_fail_before_any_training(built, capsys):
         err = capsys.readouterr().err
         assert expected in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
     assert not (work / "x").exists() or not list((work / "x").glob("*.npz"))
+
+
+def test_several_author_tables_with_labels_and_a_condition(tmp_path, capsys):
+    """Several table CSVs make one dataset; --labels excludes and relabels their trials; --condition fills the column."""
+    from slipviz.features.dataset import FeatureTable
+    from slipviz.labels.store import LabelStore
+    from slipviz.recordings.authors_export import write_synced_table
+
+    rng = np.random.default_rng(1)
+    per = 12
+    label = np.array([0] * (per - 3) + [1, 1, 1])
+
+    def table(path, ids):
+        n = len(ids) * per
+        return write_synced_table(
+            path, mfcc=rng.normal(size=(n, 13)), depth_id=np.tile(np.arange(per), len(ids)),
+            hand_id=np.tile(np.arange(per), len(ids)), weight=rng.normal(size=n) + 200,
+            data_dir=np.repeat(ids, per), t_s=np.tile(np.arange(per) * 0.1, len(ids)), label=np.tile(label, len(ids)))
+
+    a = table(tmp_path / "a.csv", ["05_21_01", "05_21_02"])
+    b = table(tmp_path / "b.csv", ["05_22_01", "05_22_02"])
+    store = LabelStore(tmp_path / "labels.toml")
+    store.exclude("05_21_02", reason="object caught")
+    store.set_drop("05_22_01", drop_s=0.3)
+    assert run(["dataset", "build", str(a), str(b), "--labels", str(tmp_path / "labels.toml"), "--condition", "moving",
+                "-o", str(tmp_path / "ab.npz")]) == 0
+    ds = FeatureTable.load(tmp_path / "ab.npz")
+    assert ds.trials() == ["05_21_01", "05_22_01", "05_22_02"] and set(ds.condition) == {"moving"}
+    assert ds.excluded == {"05_21_02": "object caught"}
+    relabelled = ds.trial_id == "05_22_01"
+    # 1 in [0.3 s, 0.8 s]; the rows after the slip window are not used
+    np.testing.assert_array_equal(ds.label[relabelled], [0, 0, 0, 1, 1, 1, 1, 1, 1])
+    np.testing.assert_array_equal(ds.label[ds.trial_id == "05_22_02"], label)
+    # one episode in two files, a typo in the condition, --condition on recordings: one line each, nothing written
+    for args, expected in [([str(a), str(a)], "is also in"), ([str(a), "--condition", "movng"], "not one of"),
+                           ([str(tmp_path), "--condition", "moving"], "recordings carry their own condition")]:
+        capsys.readouterr()
+        assert run(["dataset", "build", *args, "-o", str(tmp_path / "bad.npz")]) == 2
+        err = capsys.readouterr().err
+        assert expected in err and len(err.strip().splitlines()) == 1, err
+        assert not (tmp_path / "bad.npz").exists()

@@ -49,10 +49,12 @@ def dataset_build(
     frames: Annotated[Optional[Path], typer.Option(help="With an authors' table CSV: the folder holding its trial folders (PNG frames).")] = None,
     profile: ProfileOption = None,
     workers: Annotated[int, typer.Option("--workers", "-j", help="Processes decoding recordings (0: all cores); the dataset is identical for any number.")] = 0,
+    condition: Annotated[Optional[str], typer.Option("--condition", help="With authors' table CSVs: the condition of their rows (standing, moving or disturbance), which the CSV does not say.")] = None,
 ) -> None:
     """Decode recordings into 10 Hz features with labels; cached, so only changed recordings are decoded again.
 
-    An authors' synchronised table CSV (id, mfcc00.., cur_hand_weight, data_dir, now_timegap, label) is read as it is.
+    The authors' synchronised table CSVs (id, mfcc00.., cur_hand_weight, data_dir, now_timegap, label) are read as
+    they are, several at once; --labels applies to them too.
     """
     from slipviz.features.dataset import build_dataset
 
@@ -60,7 +62,7 @@ def dataset_build(
     with progress_bar("Features", None) as step:
         table = build_dataset(paths, cache_dir=cache, labels=_labels(labels), modalities=_modalities(modalities),
                               ft_mode=ft, frames_root=frames, profile=topic_profile(profile), on_progress=step,
-                              workers=workers)
+                              workers=workers, condition=condition)
     table.save(out_path)
     out.print(
         f"{out_path}: {len(table)} samples ({int(table.label.sum())} slip) from {len(table.trials())} trials, "

@@ -16,7 +16,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from slipviz.errors import warn
-from slipviz.evaluation.report import SENSOR_SETS, Result, result_filename, save_result
+from slipviz.evaluation.report import SENSOR_SETS, TABLE_FUSION, Result, result_filename, save_result
 from slipviz.evaluation.split import PROTOCOLS, Split, make_split
 from slipviz.features.dataset import DatasetError, FeatureTable
 from slipviz.features.modalities import PAPER_MODALITIES
@@ -202,7 +202,8 @@ def ablation_plan(
         raise DatasetError(f"no rows of condition {unknown[0]!r} in this dataset; it has {', '.join(known)} (or 'all')")
     allowed = {name: mods for name, mods in SENSOR_SETS.items() if set(mods) <= set(table.modalities)}
     if sensor_sets is None:
-        sets = list(allowed)
+        # F/T+mic is the fusion of datasets without cameras (the authors' tables); beside "multimodal" only on request
+        sets = [name for name in allowed if not (name == TABLE_FUSION and "multimodal" in allowed)]
         if not sets:
             raise DatasetError(
                 f"the dataset's modalities ({', '.join(table.modalities)}) make none of the sensor sets "

@@ -36,6 +36,9 @@ PAPER_TABLE_II: dict[str, dict[str, tuple[float, float, float]]] = {
 SENSOR_SETS: dict[str, tuple[str, ...]] = dict(
     sorted(sensor_sets().items(), key=lambda item: list(PAPER_TABLE_II).index(item[0]) if item[0] in PAPER_TABLE_II else len(PAPER_TABLE_II))
 )
+#: the fused set of the authors' published tables (F/T weight + MFCC): what "multimodal" is on them
+TABLE_FUSION = "ft+mic"  # named as sensor_set_name names any other combination
+SENSOR_SETS[TABLE_FUSION] = ("ft", "mic")
 
 
 def sensor_set_name(modalities: Sequence[str]) -> str:
@@ -112,17 +115,29 @@ class Result:
         }
 
 
+def result_sets(results: Sequence[Result]) -> list[str]:
+    """The sensor sets of `results`: Table II's order first, then the others (e.g. ft+mic of the real tables)."""
+    present = {r.sensor_set for r in results}
+    return [n for n in SENSOR_SETS if n in present] + sorted(present - set(SENSOR_SETS))
+
+
 def table_ii(results: Sequence[Result], protocol: str, conditions: Sequence[str]) -> list[dict]:
-    """Rows = sensor sets, one column per condition x metric, for one protocol."""
+    """Rows = sensor sets, one column per condition x metric, for one protocol.
+
+    Every result is shown: a sensor set with several results for one condition
+    (two ablations evaluated together) gets a row for each, numbered.
+    """
     rows = []
-    for name in SENSOR_SETS:
-        row: dict = {"sensors": name}
-        for cond in conditions:
-            match = [r for r in results if r.protocol == protocol and r.sensor_set == name and r.condition == cond]
-            m = match[0].metrics() if match else {}
-            for metric in METRICS:
-                row[f"{cond}:{metric}"] = m.get(metric, float("nan"))
-        rows.append(row)
+    for name in result_sets(results):
+        matches = {c: [r for r in results if r.protocol == protocol and r.sensor_set == name and r.condition == c]
+                   for c in conditions}
+        for k in range(max(1, *(len(m) for m in matches.values()))):
+            row: dict = {"sensors": name if k == 0 else f"{name} ({k + 1})"}
+            for cond in conditions:
+                m = matches[cond][k].metrics() if k < len(matches[cond]) else {}
+                for metric in METRICS:
+                    row[f"{cond}:{metric}"] = m.get(metric, float("nan"))
+            rows.append(row)
     return rows
 
 
@@ -134,18 +149,20 @@ def table_markdown(results: Sequence[Result], conditions: Sequence[str], protoco
     """Markdown: for each sensor set, our numbers per protocol beside the paper's."""
     head = ["sensors", "source"] + [f"{METRIC_TITLES[m]} {c}" for m in METRICS for c in conditions]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for name in SENSOR_SETS:
+    by_protocol = {p: table_ii(results, p, conditions) for p in protocols}
+    for name in result_sets(results):
         for protocol in protocols:
-            rows = {r["sensors"]: r for r in table_ii(results, protocol, conditions)}
-            row = rows[name]
             label = {"trial": "slipviz, split by trial", "paper": "slipviz, paper protocol"}.get(protocol, protocol)
-            cells = [name, label] + [_fmt(row[f"{c}:{m}"]) for m in METRICS for c in conditions]
+            for row in by_protocol[protocol]:
+                if row["sensors"] == name or row["sensors"].startswith(f"{name} ("):
+                    cells = [row["sensors"], label] + [_fmt(row[f"{c}:{m}"]) for m in METRICS for c in conditions]
+                    lines.append("| " + " | ".join(cells) + " |")
+        paper = PAPER_TABLE_II.get(name)
+        if paper:
+            cells = [name, "paper (book only)"] + [
+                _fmt(paper[c][i]) if c in paper else "—" for i, _ in enumerate(METRICS) for c in conditions
+            ]
             lines.append("| " + " | ".join(cells) + " |")
-        paper = PAPER_TABLE_II.get(name, {})
-        cells = [name, "paper (book only)"] + [
-            _fmt(paper[c][i]) if c in paper else "—" for i, _ in enumerate(METRICS) for c in conditions
-        ]
-        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -498,20 +498,25 @@ def build_dataset(
     profile=None,
     on_progress: Callable[[str, int], None] | None = None,
     workers: int = 1,
+    condition: str | None = None,
 ) -> FeatureTable:
     """What `slipviz dataset build` does: recordings (or the authors' table CSVs) -> one FeatureTable.
 
     `modalities` default: every modality all trials share (opt-in ones only
     when named). `on_progress(name, total)` runs after each recording.
+    `condition` names the condition of table rows (their CSV does not say it).
     """
     from slipviz.recordings.source import find_recordings  # lazy: the reader pulls rosbags in
 
     paths = [Path(p) for p in paths]
-    if paths and all(p.suffix.lower() == ".csv" for p in paths):
-        if len(paths) != 1:
-            raise DatasetError("give one synchronised table CSV at a time")
-        table = table_from_authors(paths[0], frames_root)
+    if paths and any(p.suffix.lower() == ".csv" for p in paths):
+        if not all(p.suffix.lower() == ".csv" for p in paths):
+            raise DatasetError("give either the authors' table CSVs or recordings, not both in one dataset")
+        table = tables_from_authors(paths, frames_root, labels=labels, condition=condition)
         return table.with_modalities(modalities) if modalities else table
+    if condition is not None:
+        raise DatasetError(f"--condition {condition}: recordings carry their own condition; it is for the authors' "
+                           "table CSVs, whose rows do not say it")
     found = find_recordings(paths)
     if not found:
         raise DatasetError(f"no recordings found under {', '.join(map(str, paths))}; give bags or trial folders")
@@ -523,6 +528,88 @@ def build_dataset(
 
 
 # ---------------------------------------------------------------- the authors' synchronised tables
+
+
+def tables_from_authors(
+    paths: Sequence[Path | str],
+    frames_root: Path | str | None = None,
+    *,
+    labels: Mapping[str, TrialLabel] | None = None,
+    condition: str | None = None,
+) -> FeatureTable:
+    """Several of the authors' table CSVs as one FeatureTable, with labels and a condition applied.
+
+    A trial id in two files is refused (one episode counted twice would leak
+    between train and test); `condition` fills the column the CSVs lack.
+    """
+    from slipviz.recordings.types import CONDITIONS
+
+    if condition is not None and condition not in CONDITIONS:
+        raise DatasetError(f"--condition {condition!r} is not one of {', '.join(CONDITIONS)}")
+    tables = [table_from_authors(p, frames_root) for p in paths]
+    seen: dict[str, Path] = {}
+    for path, table in zip(map(Path, paths), tables):
+        for tid in table.trials():
+            if tid in seen:
+                raise DatasetError(f"{path}: trial {tid} is also in {seen[tid]}; give each episode once")
+            seen[tid] = path
+    common = [m for m in tables[0].modalities if all(m in t.modalities for t in tables)]
+    if not common:
+        raise DatasetError(f"the tables {', '.join(map(str, paths))} share no modality")
+    table = tables[0].with_modalities(common) if len(tables) == 1 else concat_tables([t.with_modalities(common) for t in tables])
+    if condition is not None:
+        table = dataclasses.replace(table, condition=np.full(len(table), condition))
+    return relabel_table(table, labels) if labels else table
+
+
+def concat_tables(tables: Sequence[FeatureTable]) -> FeatureTable:
+    """Rows of tables with the same modalities, one after the other."""
+    first = tables[0]
+    rows = {f.name: np.concatenate([getattr(t, f.name) for t in tables])
+            for f in dataclasses.fields(first) if f.name not in ("features", "modalities", "ft_mode", "excluded")}
+    features = {m: np.concatenate([t.features[m] for t in tables]) for m in first.modalities}
+    excluded = {k: v for t in tables for k, v in t.excluded.items()}
+    return FeatureTable(features=features, modalities=first.modalities, ft_mode=first.ft_mode, excluded=excluded, **rows)
+
+
+def relabel_table(table: FeatureTable, labels: Mapping[str, TrialLabel]) -> FeatureTable:
+    """A label store applied to table rows: excluded trials leave, a drop time set by hand relabels its trial.
+
+    As for recordings: 1 in [drop, drop + 0.5 s], rows after that are not used.
+    A label whose trial is in no table is reported, as dataset build does for recordings.
+    """
+    ids = set(table.trials())
+    dangling = sorted(tid for tid in labels if tid not in ids)
+    if dangling:
+        shown = ", ".join(dangling[:3]) + (f" and {len(dangling) - 3} more" if len(dangling) > 3 else "")
+        warn("labels", f"{len(dangling)} label(s) match no trial of the tables ({shown})",
+             "check the trial ids (`slipviz label list`) against the tables' data_dir column")
+    keep = np.ones(len(table), bool)
+    label, t_drop = table.label.copy(), table.t_drop_s.copy()
+    excluded = dict(table.excluded)
+    for tid, entry in labels.items():
+        rows = table.trial_id == tid
+        if tid not in ids:
+            continue
+        if entry.excluded:
+            keep &= ~rows
+            excluded[tid] = entry.reason or "excluded"
+            continue
+        stamps = table.stamp_ns[rows]
+        if entry.drop_s is not None:
+            drop_ns = int(stamps[0]) + int(round(entry.drop_s * 1e9))
+        elif entry.drop_ns is not None:
+            drop_ns = int(entry.drop_ns)  # on the table's own clock (seconds since the episode start)
+        else:
+            continue
+        if not stamps[0] <= drop_ns <= stamps[-1]:
+            warn("labels", f"the label of trial {tid} puts the drop outside its rows "
+                 f"({(drop_ns - stamps[0]) / 1e9:.2f} s from the first)", "its rows count as normal; fix the label")
+        label[rows] = slip_labels(stamps, drop_ns)
+        t_drop[rows] = (stamps - drop_ns) / 1e9
+        keep[np.flatnonzero(rows)[stamps > drop_ns + ABNORMAL_WINDOW_NS]] = False
+    relabelled = dataclasses.replace(table, label=label.astype(np.int8), t_drop_s=t_drop, excluded=excluded)
+    return relabelled.select(keep)
 
 
 def table_from_authors(path: Path | str, frames_root: Path | str | None = None) -> FeatureTable:
