@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import shutil
 
 import numpy as np
@@ -128,6 +129,7 @@ def test_authors_synchronised_table_is_a_dataset_source(tmp_path, capsys):
     md, table_csv = (tmp_path / "report" / "report.md").read_text(), (tmp_path / "report" / "report.csv").read_text()
     for name in ("force-torque", "microphone", "ft+mic"):
         assert f"| {name} | slipviz, split by trial |" in md and f"trial,{name}," in table_csv, (name, md)
+        assert re.search(rf"^\| {re.escape(name)} \| \w+ \| [.0-9]+ \| [.0-9]+ \| \d+ of \d+ over .* \| \d+/\d+ \(", md, re.M), md
 
 
 def test_bad_requests_fail_before_any_training(built, capsys):

@@ -166,6 +166,29 @@ def table_markdown(results: Sequence[Result], conditions: Sequence[str], protoco
     return "\n".join(lines) + "\n"
 
 
+def alarm_table_markdown(results: Sequence[Result]) -> str:
+    """Per model (split by trial): frame AUROC / AP beside what the alarm policy does on the test trials.
+
+    False alarms are alarm onsets during normal operation (before the drop), per minute of it; a drop counts
+    as detected when an alarm starts within 0.5 s after it.
+    """
+    head = ["sensors", "condition", "AUROC", "AP", "alarm policy", "drops detected <= 0.5 s", "median / p90 delay",
+            "false alarms / min", "normal minutes"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    order = {name: i for i, name in enumerate(result_sets(results))}
+    shown = sorted((r for r in results if r.protocol == "trial"), key=lambda r: (order[r.sensor_set], r.condition))
+    for r in shown:
+        m, at = r.metrics(), r.policy_events()
+        if at is None:
+            cells = ["—"] * 5
+        else:
+            delays = f"{at['delay_median_s']:.2f} / {at['delay_p90_s']:.2f} s" if at["detected"] else "—"
+            cells = [at["policy"], f"{at['detected']}/{at['drops']} ({at['detection_rate']:.0%})", delays,
+                     f"{at['false_alarms_per_min']:.2f}", f"{at['normal_min']:.1f}"]
+        lines.append("| " + " | ".join([r.sensor_set, r.condition, _fmt(m["auroc"]), _fmt(m["auprc_ap"]), *cells]) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def table_csv(results: Sequence[Result], conditions: Sequence[str], protocols: Sequence[str]) -> str:
     buf = io.StringIO()
     fields = ["protocol", "sensors"] + [f"{c}:{m}" for c in conditions for m in METRICS]
@@ -193,6 +216,11 @@ def write_report(results: Sequence[Result], out_dir: Path | str, conditions: Seq
     md = "# slipviz evaluation\n\nTable II shape: rows = sensors, columns = metric x condition. " \
          "AUPRC is average precision; the authors' trapezoid AUPRC is in report.json. " \
          f"F1 at each model's threshold ({'; '.join(sources)}).\n\n" + table_markdown(results, conditions, protocols)
+    if any(r.protocol == "trial" for r in results):
+        md += ("\n## Alarms at the operating point (split by trial)\n\nEach model's alarm policy, tuned on its "
+               "validation trials for at most 1 false alarm per minute, run over the test trials. False alarms are "
+               "alarm onsets during normal operation (before the drop), per minute of it; a drop is detected when "
+               "an alarm starts within 0.5 s after it.\n\n" + alarm_table_markdown(results))
     paths = {"md": out / "report.md", "csv": out / "report.csv", "json": out / "report.json"}
     atomic_write_bytes(paths["md"], md.encode())
     atomic_write_bytes(paths["csv"], table_csv(results, conditions, protocols).encode())
