@@ -138,8 +138,8 @@ MISTAKES: list[Mistake] = [
     # the slowest case (5 one-epoch models, about 10 s on 2 cores): the "ablate on 12 trials"
     M("ablate on 12 trials (4 per condition): warns, goes on",
       "ablate {ds} -o {W}/abl12 --epochs 1 --protocols trial --conditions standing", WARN, "test set"),
-    M("ablate on 6 trials (2 standing): names what it skips, goes on",
-      "ablate {other_ds} -o {W}/abl6 --epochs 1 --protocols trial --conditions standing", WARN, "skip"),
+    M("ablate on the 2 standing trials of 6: refused before training, naming the condition",
+      "ablate {other_ds} -o {W}/abl6 --epochs 1 --protocols trial --conditions standing", ERROR, "standing"),
     M("ablate --protocols typo", "ablate {ds} -o {W}/abl2 --epochs 1 --protocols trail", ERROR, "trail"),
     M("evaluate an empty folder", "evaluate {empty} -o {W}/rep1", ERROR, "empty"),
     M("evaluate a dataset instead of results", "evaluate {ds} -o {W}/rep2", ERROR, "ds.npz"),

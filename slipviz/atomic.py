@@ -73,8 +73,13 @@ def remove_dead_temps(path: Path) -> list[Path]:
     return removed
 
 
-def check_output_file(path: Path | str, what: str = "output", example: str = "out") -> Path:
-    """`path` as a Path if a file can be written there; else SlipvizError with one line. Call before any work."""
+def check_output_file(path: Path | str, what: str = "output", example: str = "out", probe: bool = True) -> Path:
+    """`path` as a Path if a file can be written there; else SlipvizError with one line. Call before any work.
+
+    `probe` creates and removes an empty file in the folder that will hold it: permission bits say yes
+    to root and to /proc, where nothing can be written, and a model trained for an hour would be lost.
+    The writers below check without it (they create their temp file right after).
+    """
     from slipviz.errors import SlipvizError
 
     path = Path(path)
@@ -94,6 +99,14 @@ def check_output_file(path: Path | str, what: str = "output", example: str = "ou
             raise SlipvizError(f"{parent}: is not a directory, so {path.name} cannot be written in it; give another path for the {what}")
         if not os.access(parent, os.W_OK | os.X_OK):
             raise SlipvizError(f"{parent}: is not writable, so the {what} cannot be written there; give another path")
+        if probe:
+            trial = parent / f"{temp_prefix(path)}{os.getpid()}-probe{secrets.token_hex(4)}"  # a killed probe is a dead temp
+            try:
+                os.close(os.open(trial, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+            except OSError as exc:
+                raise SlipvizError(f"{parent}: nothing can be written there ({exc.strerror or exc}), so the {what} "
+                                   "cannot be saved; give another path") from None
+            os.unlink(trial)
     except OSError as exc:  # a path the OS refuses outright (too long, a loop, no permission)
         raise SlipvizError(f"{str(path)[:160]}: cannot be used for the {what} ({exc.strerror or exc}); give another path") from None
     return path
@@ -101,7 +114,7 @@ def check_output_file(path: Path | str, what: str = "output", example: str = "ou
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write `data` to a temp file beside `path`, fsync it, os.replace it over `path`, fsync the dir."""
-    path = check_output_file(path)
+    path = check_output_file(path, probe=False)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_dead_temps(path)
     tmp = path.with_name(f"{temp_prefix(path)}{os.getpid()}-{secrets.token_hex(4)}")
@@ -148,7 +161,7 @@ def append_durably(path: Path, data: bytes) -> None:
 
 def temp_beside(target: Path) -> Path:
     """An empty temp file in the same folder as `target`, for writers that need a path (so the rename is atomic)."""
-    target = check_output_file(target)
+    target = check_output_file(target, probe=False)
     target.parent.mkdir(parents=True, exist_ok=True)
     remove_dead_temps(target)
     tmp = target.with_name(f"{temp_prefix(target)}{os.getpid()}-{secrets.token_hex(4)}")
@@ -159,7 +172,7 @@ def temp_beside(target: Path) -> Path:
 def commit(temp: Path, target: Path) -> None:
     """fsync a finished temp file, then replace `target` with it."""
     try:
-        check_output_file(target)
+        check_output_file(target, probe=False)
         with open(temp, "rb+") as fh:
             os.fsync(fh.fileno())
         os.replace(temp, target)

@@ -33,7 +33,7 @@ def test_synth_dataset_ablate_evaluate_through_the_api(tmp_path, tiny_bags):
 def test_ablation_on_an_ft_and_mic_table_runs_the_sets_it_allows(tiny_table):
     table = tiny_table.with_modalities(("ft", "mic"))
     sets, _, _ = ablation_plan(table)
-    assert sets == ["force-torque", "microphone"]
+    assert sets == ["force-torque", "microphone", "ft+mic"]  # their fusion too: "multimodal" on such a table
 
 
 def test_replay_summary(tiny_bags):

@@ -18,40 +18,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from mistakes import MISTAKES, check, setup  # noqa: E402
 
 #: what fails today (name -> why); see the report of the mistakes table
-KNOWN: dict[str, str] = {
-    "dataset build --ft typo":
-        "--ft is checked after every recording is decoded (a progress bar precedes the error)",
-    "dataset build of a missing path":
-        "three lines: a 'skipped' warning, a progress bar, then the error for the same path",
-    "dataset build --labels that do not exist":
-        "a missing --labels store is taken as empty: exit 0, the dataset is written, and a stray .lock beside it",
-    "train -o unwritable (/proc)":
-        "the output is only tried after training (model lost), and the error names the temporary file",
-    "train negative --epochs":
-        "the split warning comes before the settings check; the error names max_epochs, not --epochs",
-    "train --epochs 0":
-        "the split warning comes before the settings check; the error names max_epochs, not --epochs",
-    "train --quantile 1.5":
-        "the split warning comes before the settings check",
-    "train --modalities not in the dataset":
-        "the split warning comes before the modality check",
-    "score -o with a mistyped extension (.parqet)":
-        "an unknown --out extension is written as CSV under that name, exit 0",
-    "ablate on 6 trials (2 standing): names what it skips, goes on":
-        "ablate aborts (exit 2, 'model input: features has no rows') instead of skipping the model it cannot train",
-    "threshold --dataset OTHER --apply":
-        "two lines: the mismatch warning, then the error referring to it (and the whole table on stdout first)",
-    "view a text file named .bag":
-        "an empty progress bar line before the error",
-    "replay a text file named .bag":
-        "an empty progress bar line before the error",
-    "label set --store is a directory":
-        "refused, but a stray <store>.lock is created beside the folder",
-    "label undo on an empty store":
-        "refused, but a stray <store>.toml.lock is created",
-    "label list --store with a mistyped path":
-        "an absent store lists 0 trials without a warning, and a stray .lock is created",
-}
+KNOWN: dict[str, str] = {}  # cases known to fail: strict xfails, removed as the fixes land (all landed)
 
 
 def _param(m):

@@ -249,6 +249,9 @@ class progress_bar:
 
         return step
 
-    def __exit__(self, *exc):
+    def __exit__(self, exc_type, *exc):
+        if exc_type is not None and not self._progress.tasks[0].completed:
+            # failed before anything was done: the error is the one line, no empty "0/1" bar above it
+            self._progress.update(self._task, visible=False)
         self._progress.stop()
         return False

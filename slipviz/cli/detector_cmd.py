@@ -27,7 +27,7 @@ def _labels(path: Path | None):
         return {}
     from slipviz.labels.store import LabelStore
 
-    return LabelStore(path).overrides()
+    return LabelStore.existing(path).overrides()
 
 
 def _modalities(text: str | None) -> tuple[str, ...] | None:
@@ -110,6 +110,16 @@ def _check_protocols(protocols) -> None:
         raise SlipvizError(f"unknown split protocol {bad[0]!r}; use one of {', '.join(PROTOCOLS)}")
 
 
+def _check_training(epochs: int, patience: int | None = None, quantile: float | None = None) -> None:
+    """Training options checked with their names, before any work (the model's own check names its fields)."""
+    if epochs < 1:
+        raise SlipvizError(f"--epochs {epochs}: train for at least 1 epoch")
+    if patience is not None and patience < 1:
+        raise SlipvizError(f"--patience {patience}: must be at least 1 epoch")
+    if quantile is not None and not 0 < quantile < 1:
+        raise SlipvizError(f"--quantile {quantile:g} must lie strictly between 0 and 1 (0.9 is the paper's)")
+
+
 @app.command(rich_help_panel="2. Detector")
 def train(
     dataset: Annotated[Path, typer.Argument(help="Dataset built with `slipviz dataset build`.")],
@@ -128,6 +138,7 @@ def train(
     from slipviz.evaluation.report import save_result
 
     _check_protocols([protocol])
+    _check_training(epochs=epochs, patience=patience, quantile=quantile)
     check_output_file(model_out, "model", "model.slipviz")
     if result_out:
         check_output_file(result_out, "result", "result.npz")
@@ -152,10 +163,10 @@ def score(
     out_path: Annotated[Path, typer.Option("--out", "-o", help="Per-frame scores, .csv or .parquet; a split column says which rows the model trained on (train), tuned on (validation), never saw (test) or left out (unused: slip rows of training trials).")] = Path("scores.csv"),
 ) -> None:
     """Score every frame of a dataset: NAP, SAP, reconstruction error and the alarm."""
-    from slipviz.evaluation.scores import score_table, write_scores
+    from slipviz.evaluation.scores import check_scores_path, score_table, write_scores
     from slipviz.model.contract import load_model
 
-    check_output_file(out_path, "scores", "scores.csv")
+    check_scores_path(check_output_file(out_path, "scores", "scores.csv"))
     detector = load_model(model)
     frame = score_table(detector, _load_table(dataset))
     write_scores(frame, out_path)
@@ -174,6 +185,7 @@ def ablate(
     """One model per sensor set (multimodal, F/T, RGB, depth, microphone) x condition x protocol."""
     from slipviz.evaluation.experiment import TrainConfig, ablate_to, ablation_plan
 
+    _check_training(epochs=epochs)
     table = _load_table(dataset)
     conds = [c for c in (conditions or "").split(",") if c] or None
     protos = [p for p in protocols.split(",") if p]

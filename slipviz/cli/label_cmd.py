@@ -101,6 +101,9 @@ def list_labels(
     store: StoreOption = DEFAULT_STORE,
 ) -> None:
     """Show the stored labels."""
+    if not Path(store).exists():
+        err.print(f"warning: {store}: no label store here yet (0 trials); check --store or $SLIPVIZ_LABELS", markup=False,
+                  soft_wrap=True)
     records = [
         r for r in LabelStore(store).all().values()
         if (object_name is None or r.object == object_name)

@@ -21,7 +21,7 @@ def _labels(path: Path | None) -> dict:
         return {}
     from slipviz.labels.store import LabelStore
 
-    return LabelStore(path).overrides()
+    return LabelStore.existing(path).overrides()
 
 
 def _alarm_line(onset) -> str:

@@ -37,7 +37,7 @@ def threshold_command(
     condition: Annotated[Optional[str], typer.Option("--condition", help="The condition the model was trained on, if only one.")] = None,
 ) -> None:
     """Show what thresholds cost (false alarms per minute) and buy (recall, delay); choose and optionally apply one."""
-    from slipviz.evaluation.threshold import analyse, apply as apply_threshold, plot as write_plot
+    from slipviz.evaluation.threshold import analyse, apply as apply_threshold, check_apply, plot as write_plot
     from slipviz.features.dataset import FeatureTable
     from slipviz.model.contract import load_model
 
@@ -45,6 +45,8 @@ def threshold_command(
     table = FeatureTable.load(dataset)
     result = analyse(detector, table, quantile=quantile, fpr=fpr, best_f1_on=best_f1_on, protocol=protocol, seed=seed,
                      condition=condition, max_false_alarms_per_min=max_fa)
+    if apply:
+        check_apply(result, model, force=force)  # refused: that one line, not a table and a warning before it
     for line in result.warnings:
         err.print(f"warning: {line}", markup=False, soft_wrap=True)
     rows = result.tuning

@@ -165,7 +165,15 @@ def run(
         table = table.select(table.condition == condition)
         if len(table) == 0:
             raise DatasetError(f"no rows of condition {condition!r} in this dataset")
+    if modalities:
+        table.with_modalities(modalities)  # a modality the dataset lacks: said before the split warns of anything
     split = make_split(table, config.protocol, config.seed)
+    empty = [name for name, mask in (("training", split.train), ("validation", split.val), ("test", split.test))
+             if not mask.any()]
+    if empty:
+        where = f"condition {condition!r}" if condition != "all" else "this dataset"
+        raise DatasetError(f"{where} has {len(table.trials())} trial(s): too few for a {', '.join(empty)} set; "
+                           "a model needs trials for training, validation and test (add recordings)")
     test_trials = len(set(table.trial_id[split.test].tolist()))
     if test_trials < MIN_TEST_TRIALS:
         warn("split", f"the test set holds {test_trials} trial(s) ({int(split.test.sum())} rows): its metrics are not reliable",
@@ -180,6 +188,10 @@ def run(
     result.extra["split"] = split.describe(table.label)
     result.extra["training"] = training_summary(detector)
     return detector, result, split
+
+
+#: trials a split by trial needs: one each for training, validation and test
+MIN_SPLIT_TRIALS = 3
 
 
 def ablation_plan(
@@ -200,6 +212,17 @@ def ablation_plan(
     unknown = [c for c in conds if c != "all" and c not in known]
     if unknown:
         raise DatasetError(f"no rows of condition {unknown[0]!r} in this dataset; it has {', '.join(known)} (or 'all')")
+    if "trial" in protocols:  # a split by trial needs a trial each for training, validation and test
+        trials = {c: len(set(table.trial_id.tolist() if c == "all" else table.trial_id[table.condition == c].tolist()))
+                  for c in conds}
+        few = [c for c in conds if trials[c] < MIN_SPLIT_TRIALS]
+        if few and len(few) == len(conds):
+            raise DatasetError(f"condition {few[0]!r} has {trials[few[0]]} trial(s): too few to split by trial "
+                               f"(at least {MIN_SPLIT_TRIALS}); add recordings, or --protocols paper")
+        for c in few:
+            warn("ablation", f"condition {c!r} has {trials[c]} trial(s), too few to split by trial: its models are skipped",
+                 "the other conditions go on")
+        conds = [c for c in conds if c not in few]
     allowed = {name: mods for name, mods in SENSOR_SETS.items() if set(mods) <= set(table.modalities)}
     if sensor_sets is None:
         # F/T+mic is the fusion of datasets without cameras (the authors' tables); beside "multimodal" only on request

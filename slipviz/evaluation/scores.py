@@ -62,9 +62,23 @@ def score_table(detector, table: FeatureTable) -> dict[str, np.ndarray]:
     }
 
 
-def write_scores(columns: dict[str, np.ndarray], path: Path | str) -> None:
+SCORE_FORMATS = (".csv", ".parquet")
+
+
+def check_scores_path(path: Path | str) -> Path:
+    """A scores file name with a known format: a typo (.parqet) would otherwise get CSV under the wrong name."""
+    from slipviz.errors import SlipvizError
+
     path = Path(path)
-    if path.suffix == ".parquet":
+    if path.suffix.lower() not in SCORE_FORMATS:
+        raise SlipvizError(f"{path}: unknown scores format {path.suffix or '(no extension)'!r}; "
+                           f"name the file .csv or .parquet, e.g. {path.parent / (path.stem + '.csv')}")
+    return path
+
+
+def write_scores(columns: dict[str, np.ndarray], path: Path | str) -> None:
+    path = check_scores_path(path)
+    if path.suffix.lower() == ".parquet":
         import pyarrow as pa
         import pyarrow.parquet as pq
 

@@ -296,6 +296,17 @@ def analyse(
     return analysis
 
 
+def check_apply(analysis: ThresholdAnalysis, model_path: Path | str, force: bool = False) -> None:
+    """ThresholdError (one line, with the reason) when the analysis may not be applied to the model; call it
+    before printing the analysis, so a refused --apply is the only thing said."""
+    if not analysis.split_matches and not force:
+        reason = analysis.warnings[0] if analysis.warnings else "this dataset's split is not the model's"
+        raise ThresholdError(
+            f"{model_path}: not applied: {reason.rstrip('.')}; pass the model's own dataset, "
+            "--protocol / --seed / --condition, or --force"
+        )
+
+
 def apply(detector, analysis: ThresholdAnalysis, model_path: Path | str, force: bool = False) -> None:
     """Set the chosen threshold (the previous one stays in threshold_history_) and save the model atomically.
 
@@ -303,11 +314,7 @@ def apply(detector, analysis: ThresholdAnalysis, model_path: Path | str, force: 
     the model's: a threshold tuned on other rows would be off by orders of
     magnitude. `force` applies it anyway.
     """
-    if not analysis.split_matches and not force:
-        raise ThresholdError(
-            f"{model_path}: not applied: this dataset's split is not the one the model was validated on "
-            "(see the warning above); pass the model's own dataset, --protocol / --seed / --condition, or --force"
-        )
+    check_apply(analysis, model_path, force)
     if analysis.policy is not None:
         detector.set_alarm_policy(analysis.policy.policy, f"slipviz threshold: tuned for <= "
                                   f"{analysis.policy.budget_per_min:g} false alarms/min on validation ({analysis.split})")

@@ -509,6 +509,10 @@ def build_dataset(
     from slipviz.recordings.source import find_recordings  # lazy: the reader pulls rosbags in
 
     paths = [Path(p) for p in paths]
+    if ft_mode not in FT_MODES:  # before any recording is decoded
+        raise DatasetError(f"--ft {ft_mode!r} is not one of {', '.join(FT_MODES)}")
+    if paths and not any(p.exists() for p in paths):
+        raise DatasetError(f"{paths[0]}: path does not exist; check the path")
     if paths and any(p.suffix.lower() == ".csv" for p in paths):
         if not all(p.suffix.lower() == ".csv" for p in paths):
             raise DatasetError("give either the authors' table CSVs or recordings, not both in one dataset")

@@ -22,6 +22,10 @@ class StoreLock:
 
     @contextmanager
     def hold(self, for_write: bool = True) -> Iterator[None]:
+        if not for_write and not self.store_path.exists() and not self.path.exists():
+            # reading a store nobody has written: nothing to guard, and no stray .lock left behind a typo
+            yield
+            return
         try:
             self._lock.acquire()
         except Timeout as exc:

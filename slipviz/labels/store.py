@@ -86,6 +86,8 @@ class LabelStore:
 
     def __init__(self, path: Path | str = DEFAULT_STORE, lock_timeout_s: float = 30.0, user: str | None = None):
         self.path = Path(path)
+        if self.path.is_dir():  # before anything is created beside it (a lock, a journal)
+            raise LabelError(self.path, "is a directory, not a label store", "give a .toml file with --store")
         self.journal = Journal(self.path.with_name(self.path.name + ".journal.jsonl"))
         self.lock = StoreLock(self.path, lock_timeout_s)
         self.user = user or current_user()
@@ -93,6 +95,15 @@ class LabelStore:
 
     def __repr__(self) -> str:
         return f"LabelStore({str(self.path)!r})"
+
+    @classmethod
+    def existing(cls, path: Path | str, option: str = "--labels") -> "LabelStore":
+        """The store at `path`, which must exist: a mistyped --labels would otherwise apply no labels at all."""
+        store = cls(path)
+        if not store.path.is_file():
+            raise LabelError(store.path, f"no such label store ({option})",
+                             "give the store your labels are in (`slipviz label list --store PATH`), or leave the option out")
+        return store
 
     # ----------------------------------------------------------------- reading
 
@@ -270,6 +281,8 @@ class LabelStore:
         """Revert the latest change not yet undone (a whole batch at once); the undo is journaled too."""
         if self._txn is not None:
             raise LabelError(self.path, "undo inside a batch", "undo after the batch has been written")
+        if not self.journal.path.exists():  # said before the lock is taken: nothing is created for nothing
+            raise LabelError(self.path, "nothing to undo", "see `slipviz label history`")
         with self._transaction(batch=None) as txn:
             history = self.journal.read(quiet=True)
             undone = {c.undoes for c in history if c.op == "undo"}

@@ -87,7 +87,7 @@ def load_labels(path: Path | str | None):
         return {}
     from slipviz.labels.store import LabelStore
 
-    return LabelStore(path).all()
+    return LabelStore.existing(path).all()
 
 
 def label_for(records: Mapping[str, object], recording: Recording) -> TrialLabel | None:
