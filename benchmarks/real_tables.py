@@ -113,15 +113,15 @@ def one(table: FeatureTable, protocol: str, set_name: str, seed: int, budget: fl
     fused = FusedDetector(modalities=mods, seed=seed, context_lag=context_lag, context_modality="ft" if context_lag else None, recipes=AFTER_RECIPES, **after_params)
     fused.fit(
         rows(table, split.train, mods), rows(table, split.val, mods),
-        rows(table, tuning, mods), table.label[tuning],
+        tune_features=rows(table, tuning, mods), tune_label=table.label[tuning],
         trial_id=table.trial_id[split.train], val_trial_id=table.trial_id[split.val],
         tune_trial_id=table.trial_id[tuning],
     )
-    score = fused.score_samples(rows(table, test, mods), table.trial_id[test])
+    score = fused.score_samples(rows(table, test, mods), trial_id=table.trial_id[test])
     entry = {"variant": "after", "auroc": roc_auc_score(label, score), "ap": average_precision_score(label, score),
              "rule": fused.rule_ + " " + ",".join(f"{k}={v}" for k, v in fused.member_recipe_.items())}
     if whole_trials:
-        tune_score = fused.score_samples(rows(table, tuning, mods), table.trial_id[tuning])
+        tune_score = fused.score_samples(rows(table, tuning, mods), trial_id=table.trial_id[tuning])
         tuned = tune(tune_score, table.trial_id[tuning], table.t_drop_s[tuning], budget)
         alarm = tuned.policy.alarms(score, table.trial_id[test])
         entry.update(events(alarm, table, test, True))

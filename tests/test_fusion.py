@@ -39,7 +39,7 @@ def test_fusion_never_loses_to_the_best_sensor_when_one_is_pure_noise(noise):
     test_f, test_label, test_trial = make_rows(15, 3, noise)
     normal = train_label == 0
     fused = FusedDetector(("ft", "mic"), seed=0, **SMALL).fit(
-        select(train, normal), select(tune_f, tune_label == 0), tune_f, tune_label,
+        select(train, normal), select(tune_f, tune_label == 0), tune_features=tune_f, tune_label=tune_label,
     )
     assert set(fused.detectors_) == {"ft", "mic", "early"}
     fused_auc = roc_auc_score(test_label, fused.score_samples(test_f))

@@ -12,6 +12,7 @@ _WHERE = {
     "FrameDetector": "contract",
     "MODEL_CLASSES": "contract",
     "load_model": "contract",
+    "FusedDetector": "fusion",
     "IntegrationNetwork": "integration",
     "ModelError": "errors",
     "NAPDetector": "detector",

@@ -15,6 +15,7 @@ import numpy as np
 
 from .detector import NAPDetector
 from .errors import ModelError
+from .fusion import FusedDetector
 from .io import read_model_file
 from .pipeline import SlipDetector
 
@@ -52,7 +53,7 @@ class FrameDetector(Protocol):
 
 
 #: class name in a model file's header -> the class that reads it
-MODEL_CLASSES: dict[str, type] = {"NAPDetector": NAPDetector, "SlipDetector": SlipDetector}
+MODEL_CLASSES: dict[str, type] = {"NAPDetector": NAPDetector, "SlipDetector": SlipDetector, "FusedDetector": FusedDetector}
 
 
 def load_model(path: Path | str, expect: type | None = FrameDetector):

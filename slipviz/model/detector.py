@@ -20,10 +20,11 @@ import numpy as np
 import torch
 from sklearn.base import BaseEstimator
 
+from .alarming import threshold_entry
 from .autoencoder import Autoencoder, fold_batchnorm, recalibrate_batchnorm
 from .defaults import NAP_DEFAULTS
 from .errors import ModelError
-from .io import read_model_file, write_model_file
+from .io import model_file_errors, read_model_file, write_model_file
 from .nap import (
     INFERENCE_DTYPES,
     SCORE_KINDS,
@@ -195,10 +196,7 @@ class NAPDetector(BaseEstimator):
         self.n_train_, self.n_val_ = len(X), len(X_val)
         self.validation_scores_ = self.score_samples(X_val)
         self.threshold_ = float(np.quantile(self.validation_scores_, self.threshold_quantile))
-        self.threshold_history_ = [
-            {"value": self.threshold_, "source": f"quantile {self.threshold_quantile} of validation {self.score}",
-             "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-        ]
+        self.threshold_history_ = [threshold_entry(self.threshold_, f"quantile {self.threshold_quantile} of validation {self.score}")]
         return self
 
     def _train(self, model: Autoencoder, X: np.ndarray, X_val: np.ndarray, rng: np.random.Generator) -> None:
@@ -307,11 +305,9 @@ class NAPDetector(BaseEstimator):
     def set_threshold(self, value: float, source: str = "manual") -> None:
         """Replace threshold_, keeping the previous ones in threshold_history_."""
         self._check_fitted()
-        value = float(value)
-        if not math.isfinite(value):
-            raise ModelError(f"model: threshold {value} is not a finite number")
-        self.threshold_ = value
-        self.threshold_history_.append({"value": value, "source": source, "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+        entry = threshold_entry(value, source)
+        self.threshold_ = entry["value"]
+        self.threshold_history_.append(entry)
 
     # -- persistence ----------------------------------------------------------
     def _state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -372,10 +368,8 @@ class NAPDetector(BaseEstimator):
 
     @classmethod
     def _from_file(cls, path: Path | str, header: dict[str, Any], tensors: dict[str, np.ndarray]) -> "NAPDetector":
-        try:
+        with model_file_errors(path):
             return cls._restore(header, tensors)
-        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError, OverflowError, RecursionError) as exc:
-            raise ModelError(f"{path}: model file is incomplete or inconsistent ({exc.__class__.__name__}); retrain it") from None
 
     @classmethod
     def load(cls, path: Path | str) -> "NAPDetector":

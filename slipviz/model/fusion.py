@@ -35,7 +35,15 @@ evidence, per member, not by a fixed default.
 Optional causal context (``context_lag``): a member "ft_rel" on F/T
 relative to its mean over the previous ``context_lag`` ticks of the same
 trial (`slipviz.features.context.relative`), which needs ``trial_id`` with
-the rows, in time order.
+the rows, in time order. Such a detector is a library object only: it is not
+saved (the online detector has no per-trial context stream yet).
+
+As a FrameDetector (model/contract.py): ``threshold_`` is the
+``threshold_quantile`` (the paper's 90 %) of the fused validation scores,
+``set_threshold`` keeps a history, the alarm policy is the one every detector
+shares (model/alarming.py), and ``save`` writes one model file: each member
+SlipDetector's state under ``member.<name>.``, each calibrator's sorted
+validation scores under ``calibrator.<name>.sorted``, and the rule.
 """
 
 from __future__ import annotations
@@ -43,6 +51,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -52,7 +61,10 @@ from slipviz.features.context import relative
 
 from slipviz.features.modalities import PAPER_MODALITIES
 
+from .alarming import AlarmPolicyMixin, threshold_entry
+from .defaults import NAP_DEFAULTS
 from .errors import ModelError
+from .io import model_file_errors, read_model_file, write_model_file
 from .pipeline import SlipDetector
 
 TAIL_QUANTILE = 0.9
@@ -90,12 +102,23 @@ class TailCalibrator:
         n = len(self.sorted_scores)
         at_least = n - np.searchsorted(self.sorted_scores, s, side="left")
         p = (1.0 + at_least) / (n + 1.0)
-        tail = self.p0 * np.exp(-(s - self.u) / self.beta)
+        tail = self.p0 * np.exp(-np.maximum(s - self.u, 0.0) / self.beta)  # only used above u
         p = np.where(s > self.u, np.minimum(tail, self.p0), p)
         return -np.log(p)
 
     def to_dict(self) -> dict[str, Any]:
         return {"u": self.u, "beta": self.beta, "p0": self.p0, "log": self.log, "n": len(self.sorted_scores)}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], sorted_scores: np.ndarray) -> "TailCalibrator":
+        """The calibrator `to_dict` described, with its sorted validation scores (ValueError when they disagree)."""
+        v = np.asarray(sorted_scores, dtype=np.float64)
+        if v.ndim != 1 or len(v) != int(data["n"]) or len(v) < 2 or np.any(np.diff(v) < 0):
+            raise ValueError("calibration scores are not the sorted validation scores the header describes")
+        beta = float(data["beta"])
+        if not beta > 0:
+            raise ValueError("calibration beta must be positive")
+        return cls(v, float(data["u"]), beta, float(data["p0"]), bool(data["log"]))
 
 
 def candidate_rules(members: Sequence[str]) -> list[str]:
@@ -118,7 +141,7 @@ def apply_rule(rule: str, surprises: Mapping[str, np.ndarray]) -> np.ndarray:
     return stack.sum(axis=0)
 
 
-class FusedDetector:
+class FusedDetector(AlarmPolicyMixin):
     """Per-modality detectors + the early-fused one, calibrated, combined by a rule chosen on validation."""
 
     def __init__(
@@ -150,7 +173,7 @@ class FusedDetector:
         self.seed = seed
         self.detector_params = dict(detector_params)
 
-    def get_params(self) -> dict[str, Any]:
+    def get_params(self, deep: bool = True) -> dict[str, Any]:
         return {
             "modalities": list(self.modalities), "members": {k: list(v) for k, v in self.members.items()},
             "rule": self.rule, "default_rule": self.default_rule, "context_lag": self.context_lag,
@@ -178,7 +201,9 @@ class FusedDetector:
     def fit(
         self,
         features: Mapping[str, Any],
-        val_features: Mapping[str, Any],
+        val_features: Mapping[str, Any] | None = None,
+        *,
+        context: Mapping[str, Any] | None = None,
         tune_features: Mapping[str, Any] | None = None,
         tune_label: Any | None = None,
         trial_id: Any | None = None,
@@ -188,8 +213,14 @@ class FusedDetector:
         """Members on the normal training rows (validation normal rows for early stopping and calibration).
 
         ``tune_features`` / ``tune_label``: rows of the validation trials with their slip rows (label 1), to
-        choose the rule; without them (or without both classes) ``default_rule`` is used.
+        choose the rule; without them (or without both classes) ``default_rule`` is used. ``context``: the
+        split the rows came from, kept as ``training_context_`` (as SlipDetector). ``threshold_``: the
+        ``threshold_quantile`` of the fused scores of the validation rows.
         """
+        if val_features is None:
+            raise ModelError("fusion: fit needs val_features (normal validation rows) to calibrate each member")
+        self.training_context_ = dict(context or {})
+        self._reset_alarm_policy()
         train_in = self._member_inputs(features, trial_id)
         val_in = self._member_inputs(val_features, val_trial_id)
         can_tune = tune_features is not None and tune_label is not None and 0 < int(np.sum(tune_label)) < len(tune_label)
@@ -202,7 +233,7 @@ class FusedDetector:
             best = None
             for recipe, params in self.recipes.items():
                 det = SlipDetector(modalities=mods, ft_mode=self.ft_mode, seed=self.seed, **{**self.detector_params, **params})
-                det.fit(train_in[name], val_in[name])
+                det.fit(train_in[name], val_in[name], context=context)
                 if len(self.recipes) == 1 or not can_tune:
                     best = (recipe, det)
                     break
@@ -227,34 +258,61 @@ class FusedDetector:
             apply_rule(self.rule, {n: np.zeros(1) for n in names})  # validates
             self.rule_ = self.rule
         elif can_tune:
-            surprises = self.surprises(tune_features, tune_trial_id)
+            surprises = self.member_surprises(tune_features, trial_id=tune_trial_id)
             label = np.asarray(tune_label).astype(int)
             for rule in candidate_rules(names):
                 self.rule_table_.append((rule, float(roc_auc_score(label, apply_rule(rule, surprises)))))
             self.rule_ = max(self.rule_table_, key=lambda r: r[1])[0]  # first of the best: candidate order
         else:
             self.rule_ = fallback
-        self.validation_scores_ = self.score_samples(val_features, val_trial_id)
+        self.validation_scores_ = self.score_samples(val_features, trial_id=val_trial_id)
+        quantile = float(self.detector_params.get("threshold_quantile", NAP_DEFAULTS["threshold_quantile"]))
+        self.threshold_ = float(np.quantile(self.validation_scores_, quantile))
+        self.threshold_history_ = [threshold_entry(self.threshold_, f"quantile {quantile} of validation fused surprise")]
         return self
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "rule_"):
             raise ModelError("fusion: this detector is not fitted; call fit(...) first")
 
+    @property
+    def feature_shapes_(self) -> dict[str, tuple[int, ...]]:
+        """Per-modality row shapes the members were fitted on where a modality allows several (the MFCC count)."""
+        shapes: dict[str, tuple[int, ...]] = {}
+        for det in getattr(self, "detectors_", {}).values():
+            shapes.update(getattr(det, "feature_shapes_", {}))
+        return shapes
+
     def member_scores(self, features: Mapping[str, Any], trial_id: Any | None = None) -> dict[str, np.ndarray]:
+        """Each member's own NAP score (uncalibrated), by member name."""
         if not hasattr(self, "detectors_"):
             raise ModelError("fusion: this detector is not fitted; call fit(...) first")
         inputs = self._member_inputs(features, trial_id)
         return {name: det.score_samples(inputs[name]) for name, det in self.detectors_.items()}
 
-    def surprises(self, features: Mapping[str, Any], trial_id: Any | None = None) -> dict[str, np.ndarray]:
+    def member_surprises(self, features: Mapping[str, Any], trial_id: Any | None = None) -> dict[str, np.ndarray]:
+        """Each member's calibrated surprise, -log P(normal validation score >= s): which sensor fired."""
         raw = self.member_scores(features, trial_id)
         return {name: self.calibrators_[name].surprise(s) for name, s in raw.items()}
 
-    def score_samples(self, features: Mapping[str, Any], trial_id: Any | None = None) -> np.ndarray:
-        """Fused score (higher = more anomalous) by the chosen rule."""
+    def score_samples(self, features: Mapping[str, Any], kind: str | None = None, *, trial_id: Any | None = None) -> np.ndarray:
+        """Fused score (higher = more anomalous) by the chosen rule; ``kind`` None or "fused" (members score NAP)."""
         self._check_fitted()
-        return apply_rule(self.rule_, self.surprises(features, trial_id))
+        if kind not in (None, "fused"):
+            raise ModelError(f"fusion: score kind {kind!r} is not available; a fused model scores the members' "
+                             "calibrated NAP (kind None); see member_scores / member_surprises")
+        return apply_rule(self.rule_, self.member_surprises(features, trial_id))
+
+    def predict(self, features: Mapping[str, Any], *, trial_id: Any | None = None) -> np.ndarray:
+        """1 where the fused score exceeds ``threshold_`` (a slip), else 0: int8 (n,)."""
+        return (self.score_samples(features, trial_id=trial_id) > self.threshold_).astype(np.int8)
+
+    def set_threshold(self, value: float, source: str = "manual") -> None:
+        """Replace threshold_, keeping the previous ones in threshold_history_."""
+        self._check_fitted()
+        entry = threshold_entry(value, source)
+        self.threshold_ = entry["value"]
+        self.threshold_history_.append(entry)
 
     def describe(self) -> dict[str, Any]:
         self._check_fitted()
@@ -263,3 +321,63 @@ class FusedDetector:
             "rule_table": self.rule_table_,
             "calibration": {k: c.to_dict() for k, c in self.calibrators_.items()},
         }
+
+    # -- persistence ------------------------------------------------------------
+    def save(self, path: Path | str) -> None:
+        """Atomically write one model file: every member's state under a prefix, the calibrators, the rule."""
+        self._check_fitted()
+        if self.context_lag and self.context_modality:
+            raise ModelError("fusion: a detector with context_lag cannot be saved yet (online scoring has no per-trial "
+                             "context); fit it without context_lag to save it")
+        members, tensors = {}, {}
+        for name, det in self.detectors_.items():
+            members[name], member_tensors = det._state()
+            tensors.update({f"member.{name}.{k}": v for k, v in member_tensors.items()})
+            tensors[f"calibrator.{name}.sorted"] = self.calibrators_[name].sorted_scores
+        tensors["validation_scores"] = np.asarray(self.validation_scores_, np.float64)
+        header = {
+            "params": self.get_params(),
+            "members": members,
+            "member_order": list(self.detectors_),
+            "member_recipe": self.member_recipe_,
+            "recipe_table": self.recipe_table_,
+            "calibrators": {name: c.to_dict() for name, c in self.calibrators_.items()},
+            "rule": self.rule_,
+            "rule_table": [list(r) for r in self.rule_table_],
+            "threshold": self.threshold_,
+            "threshold_history": self.threshold_history_,
+            "training_context": self.training_context_,
+            "alarm_policy": self._alarm_policy_header(),
+        }
+        write_model_file(path, type(self).__name__, header, tensors)
+
+    @classmethod
+    def _from_file(cls, path: Path | str, header: dict[str, Any], tensors: dict[str, np.ndarray]) -> "FusedDetector":
+        with model_file_errors(path):
+            params = dict(header["params"])
+            model = cls(**params)
+            if model.context_lag and model.context_modality:
+                raise ValueError("context_lag members are not stored")
+            order = list(header["member_order"])
+            if sorted(order) != sorted(model._member_modalities()):
+                raise ValueError("the stored members are not the detector's")
+            model.detectors_, model.calibrators_ = {}, {}
+            for name in order:
+                model.detectors_[name] = SlipDetector._restore(header["members"][name], tensors, prefix=f"member.{name}.")
+                model.calibrators_[name] = TailCalibrator.from_dict(header["calibrators"][name], tensors[f"calibrator.{name}.sorted"])
+            model.member_recipe_ = dict(header["member_recipe"])
+            model.recipe_table_ = dict(header["recipe_table"])
+            model.rule_table_ = [(str(r), float(a)) for r, a in header["rule_table"]]
+            apply_rule(str(header["rule"]), {n: np.zeros(1) for n in order})  # validates
+            model.rule_ = str(header["rule"])
+            model.validation_scores_ = tensors["validation_scores"]
+            model.threshold_ = float(header["threshold"])
+            model.threshold_history_ = list(header["threshold_history"])
+            model.training_context_ = dict(header.get("training_context") or {})
+            model._restore_alarm_policy(header.get("alarm_policy"))
+        return model
+
+    @classmethod
+    def load(cls, path: Path | str) -> "FusedDetector":
+        header, tensors = read_model_file(path, expected_class=cls.__name__)
+        return cls._from_file(path, header, tensors)

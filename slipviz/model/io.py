@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +21,7 @@ from safetensors.numpy import save as safetensors_bytes
 from slipviz import __version__
 
 from .errors import ModelError
+from .policy import PolicyError
 from slipviz.errors import parse_json_object
 from slipviz.atomic import atomic_write_bytes
 
@@ -40,6 +42,17 @@ def write_model_file(path: Path | str, class_name: str, header: dict[str, Any], 
     arrays = {name: np.ascontiguousarray(value) for name, value in tensors.items()}
     payload = safetensors_bytes(arrays, metadata={HEADER_KEY: json.dumps(full_header, sort_keys=True)})
     atomic_write_bytes(path, payload)
+
+
+@contextmanager
+def model_file_errors(path: Path | str):
+    """Rebuilding a model from a file: whatever its contents make fail becomes one ModelError line naming the file."""
+    try:
+        yield
+    except (PolicyError, ModelError) as exc:
+        raise ModelError(f"{path}: {exc}") from None
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError, OverflowError, RecursionError) as exc:
+        raise ModelError(f"{path}: model file is incomplete or inconsistent ({exc.__class__.__name__}); retrain it") from None
 
 
 def read_model_file(
@@ -129,24 +142,42 @@ def check_tensors(path: Path, header: dict[str, Any], tensors: dict[str, np.ndar
             raise _bad(path, f"tensor {_short(name)} holds NaN or infinite values")
     cls = header.get("class")
     if cls == "SlipDetector":
-        _finite(path, header.get("threshold"), "threshold")
-        params = _dict(path, header.get("params"), "params")
-        modalities = params.get("modalities")
-        if not isinstance(modalities, list) or not 1 <= len(modalities) <= 16 or len(set(map(repr, modalities))) != len(modalities) \
-                or not all(isinstance(m, str) and len(m) <= 64 for m in modalities):
-            raise _bad(path, f"params.modalities is {_short(modalities)}, expected a list of distinct modality names")
-        _int(path, params.get("seed", 0), "params.seed", 0, 2**63 - 1)
-        shapes = header.get("feature_shapes") or {}
-        for key, shape in _dict(path, shapes, "feature_shapes").items():
-            if not isinstance(shape, list) or len(shape) > 4 or not all(type(d) is int and 0 < d <= MAX_FEATURES for d in shape):
-                raise _bad(path, f"feature_shapes.{_short(key)} is {_short(shape)}")
-        n = _int(path, header.get("n_features_in"), "n_features_in", 1, MAX_FEATURES)
-        detector = _dict(path, header.get("detector"), "detector")
-        if detector.get("n_features_in") != n:
-            raise _bad(path, "n_features_in differs between the pipeline and its detector")
-        _check_nap_detector(path, detector, tensors, "detector.")
+        _check_slip_detector(path, header, tensors, "")
     elif cls == "NAPDetector":
         _check_nap_detector(path, header, tensors, "")
+    elif cls == "FusedDetector":
+        _finite(path, header.get("threshold"), "threshold")
+        members = _dict(path, header.get("members"), "members")
+        order = header.get("member_order")
+        if not isinstance(order, list) or not 1 <= len(order) <= 32 or sorted(map(str, order)) != sorted(members):
+            raise _bad(path, f"member_order is {_short(order)}, expected the names of the members")
+        calibrators = _dict(path, header.get("calibrators"), "calibrators")
+        for name in order:
+            _check_slip_detector(path, _dict(path, members[name], f"members.{name}"), tensors, f"member.{name}.")
+            calibration = _dict(path, calibrators.get(name), f"calibrators.{_short(name)}")
+            held = tensors.get(f"calibrator.{name}.sorted")
+            n = _int(path, calibration.get("n"), f"calibrators.{name}.n", 2, 2**40)
+            if held is None or held.ndim != 1 or len(held) != n:
+                raise _bad(path, f"the calibration scores of member {_short(name)} are missing or not {n} long")
+
+
+def _check_slip_detector(path: Path, header: dict[str, Any], tensors: dict[str, np.ndarray], prefix: str) -> None:
+    _finite(path, header.get("threshold"), "threshold")
+    params = _dict(path, header.get("params"), "params")
+    modalities = params.get("modalities")
+    if not isinstance(modalities, list) or not 1 <= len(modalities) <= 16 or len(set(map(repr, modalities))) != len(modalities) \
+            or not all(isinstance(m, str) and len(m) <= 64 for m in modalities):
+        raise _bad(path, f"params.modalities is {_short(modalities)}, expected a list of distinct modality names")
+    _int(path, params.get("seed", 0), "params.seed", 0, 2**63 - 1)
+    shapes = header.get("feature_shapes") or {}
+    for key, shape in _dict(path, shapes, "feature_shapes").items():
+        if not isinstance(shape, list) or len(shape) > 4 or not all(type(d) is int and 0 < d <= MAX_FEATURES for d in shape):
+            raise _bad(path, f"feature_shapes.{_short(key)} is {_short(shape)}")
+    n = _int(path, header.get("n_features_in"), "n_features_in", 1, MAX_FEATURES)
+    detector = _dict(path, header.get("detector"), "detector")
+    if detector.get("n_features_in") != n:
+        raise _bad(path, "n_features_in differs between the pipeline and its detector")
+    _check_nap_detector(path, detector, tensors, prefix + "detector.")
 
 
 def _check_nap_detector(path: Path, header: dict[str, Any], tensors: dict[str, np.ndarray], prefix: str) -> None:
@@ -155,7 +186,9 @@ def _check_nap_detector(path: Path, header: dict[str, Any], tensors: dict[str, n
     params = _dict(path, header.get("params"), "params")
     n = _int(path, header.get("n_features_in"), "n_features_in", 1, MAX_FEATURES)
     layers = _int(path, params.get("n_layers", 5), "params.n_layers", 1, MAX_LAYERS)
-    bottleneck = _int(path, params.get("bottleneck", 100), "params.bottleneck", 1, MAX_FEATURES)
+    bottleneck = params.get("bottleneck", 100)
+    if bottleneck is not None and bottleneck != "auto" and type(bottleneck) is not float:  # auto / a ratio of the input width
+        _int(path, bottleneck, "params.bottleneck", 1, MAX_FEATURES)
     _int(path, params.get("seed", 0), "params.seed", 0, 2**63 - 1)
     _finite(path, params.get("negative_slope", 0.2), "params.negative_slope")
     _finite(path, header.get("threshold"), "threshold")
@@ -168,7 +201,10 @@ def _check_nap_detector(path: Path, header: dict[str, Any], tensors: dict[str, n
     nap = _dict(path, header.get("nap"), "nap")
     bounds = nap.get("bounds")
     # the autoencoder the header describes, in parameters: the file must hold every one of them
-    widths = layer_widths(n, bottleneck, layers)
+    try:
+        widths = layer_widths(n, bottleneck, layers)
+    except (TypeError, ValueError) as exc:
+        raise _bad(path, f"params.bottleneck: {exc}") from None
     needed = 2 * sum(a * b for a, b in zip(widths[:-1], widths[1:]))
     held = sum(int(v.size) for k, v in tensors.items() if k.startswith(prefix + "ae."))
     if held < needed:

@@ -14,8 +14,8 @@ from slipviz.features.modalities import FT_MODES, MODALITIES, PAPER_MODALITIES, 
 from .detector import NAPDetector
 from .errors import ModelError
 from .integration import IntegrationNetwork
-from .io import read_model_file, write_model_file
-from .policy import AlarmPolicy, PolicyError
+from .alarming import AlarmPolicyMixin
+from .io import model_file_errors, read_model_file, write_model_file
 
 
 def integration_network(
@@ -40,7 +40,7 @@ def _detector_param_names() -> tuple[str, ...]:
     return tuple(NAPDetector._get_param_names())
 
 
-class SlipDetector:
+class SlipDetector(AlarmPolicyMixin):
     """The paper's multimodal slip detector on feature dicts: min-max scaling, integration network, NAPDetector.
 
     Parameters
@@ -175,8 +175,7 @@ class SlipDetector:
         self
         """
         self.training_context_ = dict(context or {})
-        self.alarm_policy_: AlarmPolicy | None = None  # None: every tick over the threshold is an alarm (the paper)
-        self.alarm_policy_source_ = ""
+        self._reset_alarm_policy()
         shapes: dict[str, tuple[int, ...]] = {}
         for name in self.modalities:
             spec = MODALITIES.get(name) if name in features else None
@@ -242,28 +241,14 @@ class SlipDetector:
         self._check_fitted()
         self.detector_.set_threshold(value, source)
 
-    def set_alarm_policy(self, policy: AlarmPolicy | None, source: str = "manual") -> None:
-        """When frame scores become alarms (model/policy.py); None: each tick over ``threshold_`` (the paper)."""
-        self._check_fitted()
-        if policy is not None and not isinstance(policy, AlarmPolicy):
-            raise ModelError(f"model: {type(policy).__name__} is not an AlarmPolicy")
-        self.alarm_policy_, self.alarm_policy_source_ = policy, source if policy is not None else ""
-
-    @property
-    def policy(self) -> AlarmPolicy:
-        """The alarm rule in force: the stored policy, else 1 of 1 over the threshold."""
-        return self.alarm_policy_ if getattr(self, "alarm_policy_", None) is not None else AlarmPolicy(float(self.threshold_))
-
-    def alarms(self, features: Mapping[str, Any], trial_id: Any | None = None) -> np.ndarray:
-        """Alarm pulses (bool, one per row; rows in time order within each trial of ``trial_id``)."""
-        scores = self.score_samples(features)
-        if getattr(self, "alarm_policy_", None) is None:
-            return scores > self.threshold_
-        return self.alarm_policy_.alarms(scores, trial_id)
-
     # -- persistence ------------------------------------------------------------
     def save(self, path: Path | str) -> None:
         """Atomically write one safetensors file holding every weight and statistic."""
+        header, tensors = self._state()
+        write_model_file(path, type(self).__name__, header, tensors)
+
+    def _state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        """(header, tensors) of the fitted pipeline; a FusedDetector stores its members' under a prefix."""
         self._check_fitted()
         det_header, det_tensors = self.detector_._state()
         header = {
@@ -274,42 +259,41 @@ class SlipDetector:
             "threshold": self.detector_.threshold_,
             "detector": det_header,
             "training_context": self.training_context_,
-            "alarm_policy": None if getattr(self, "alarm_policy_", None) is None else
-            {"policy": self.alarm_policy_.to_dict(), "source": self.alarm_policy_source_},
+            "alarm_policy": self._alarm_policy_header(),
         }
         tensors = {f"detector.{k}": v for k, v in det_tensors.items()}
         tensors.update({f"integration.{k}": v.numpy() for k, v in self.integration_.state_dict().items()})
         for modality in self.scaler_min_:
             tensors[f"scaler.{modality}.min"] = self.scaler_min_[modality]
             tensors[f"scaler.{modality}.range"] = self.scaler_range_[modality]
-        write_model_file(path, type(self).__name__, header, tensors)
+        return header, tensors
+
+    @classmethod
+    def _restore(cls, header: dict[str, Any], tensors: dict[str, np.ndarray], prefix: str = "") -> "SlipDetector":
+        """The pipeline `_state` wrote, its tensors named ``prefix + name``; KeyError / ValueError / ... when inconsistent."""
+        import torch
+
+        model = cls(**header["params"])
+        shapes = {k: tuple(v) for k, v in (header.get("feature_shapes") or {}).items()}
+        model.integration_ = integration_network(model.modalities, model.ft_mode, model.seed, shapes)
+        start = prefix + "integration."
+        model.integration_.load_state_dict(
+            {k[len(start):]: torch.from_numpy(v.copy()) for k, v in tensors.items() if k.startswith(start)}
+        )
+        if header.get("feature_shapes"):
+            model.feature_shapes_ = {k: tuple(v) for k, v in header["feature_shapes"].items()}
+        model.scaler_min_ = {m: tensors[f"{prefix}scaler.{m}.min"] for m in model.modalities if f"{prefix}scaler.{m}.min" in tensors}
+        model.scaler_range_ = {m: tensors[f"{prefix}scaler.{m}.range"] for m in model.scaler_min_}
+        model.n_features_in_ = int(header["n_features_in"])
+        model.training_context_ = dict(header.get("training_context") or {})
+        model._restore_alarm_policy(header.get("alarm_policy"))
+        model.detector_ = NAPDetector._restore(header["detector"], tensors, prefix=prefix + "detector.")
+        return model
 
     @classmethod
     def _from_file(cls, path: Path | str, header: dict[str, Any], tensors: dict[str, np.ndarray]) -> "SlipDetector":
-        import torch
-
-        try:
-            model = cls(**header["params"])
-            shapes = {k: tuple(v) for k, v in (header.get("feature_shapes") or {}).items()}
-            model.integration_ = integration_network(model.modalities, model.ft_mode, model.seed, shapes)
-            model.integration_.load_state_dict(
-                {k[len("integration."):]: torch.from_numpy(v.copy()) for k, v in tensors.items() if k.startswith("integration.")}
-            )
-            if header.get("feature_shapes"):
-                model.feature_shapes_ = {k: tuple(v) for k, v in header["feature_shapes"].items()}
-            model.scaler_min_ = {m: tensors[f"scaler.{m}.min"] for m in model.modalities if f"scaler.{m}.min" in tensors}
-            model.scaler_range_ = {m: tensors[f"scaler.{m}.range"] for m in model.scaler_min_}
-            model.n_features_in_ = int(header["n_features_in"])
-            model.training_context_ = dict(header.get("training_context") or {})
-            stored = header.get("alarm_policy")
-            model.alarm_policy_ = None if stored is None else AlarmPolicy.from_dict(stored.get("policy") if isinstance(stored, dict) else stored)
-            model.alarm_policy_source_ = str(stored.get("source", "")) if isinstance(stored, dict) else ""
-            model.detector_ = NAPDetector._restore(header["detector"], tensors, prefix="detector.")
-        except PolicyError as exc:
-            raise ModelError(f"{path}: {exc}") from None
-        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError, OverflowError, RecursionError) as exc:
-            raise ModelError(f"{path}: model file is incomplete or inconsistent ({exc.__class__.__name__}); retrain it") from None
-        return model
+        with model_file_errors(path):
+            return cls._restore(header, tensors)
 
     @classmethod
     def load(cls, path: Path | str) -> "SlipDetector":
