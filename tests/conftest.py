@@ -43,6 +43,20 @@ def write_bags(out: Path, n: int, objects: list[str], seed: int) -> list[Path]:
     return [out / write_trial(spec, out, "ros2-mcap").path for spec in specs]
 
 
+def build_dataset(bags: list[Path], work: Path, *options: str) -> Path:
+    """Copies of the bags under work/bags, built by `slipviz dataset build` into work/ds.npz (cache in work/cache)."""
+    import shutil
+
+    from slipviz.cli import run
+
+    folder = work / "bags"
+    folder.mkdir()
+    for bag in bags:
+        shutil.copytree(bag, folder / bag.name)
+    assert run(["dataset", "build", str(folder), "-o", str(work / "ds.npz"), "--cache", str(work / "cache"), *options]) == 0
+    return work
+
+
 @pytest.fixture(scope="module")
 def one_torch_thread():
     """Batch-of-1 scoring on a shared 2-core machine: extra torch threads only spin (30x slower under load)."""

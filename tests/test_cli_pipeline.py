@@ -5,24 +5,18 @@ from __future__ import annotations
 import csv
 import json
 import re
-import shutil
 
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from conftest import build_dataset
 from slipviz.cli import run
 
 
 @pytest.fixture(scope="module")
 def built(tiny_bags, tmp_path_factory):
-    work = tmp_path_factory.mktemp("pipeline")
-    bags = work / "bags"
-    bags.mkdir()
-    for bag in tiny_bags:
-        shutil.copytree(bag, bags / bag.name)
-    assert run(["dataset", "build", str(bags), "-o", str(work / "ds.npz"), "--cache", str(work / "cache")]) == 0
-    return work
+    return build_dataset(tiny_bags, tmp_path_factory.mktemp("pipeline"))
 
 
 def test_train_score_and_errors(built, capsys):

@@ -107,3 +107,63 @@ def test_context_lag_fused_refuses_to_save(tmp_path):
     with pytest.raises(ModelError, match="context_lag"):
         det.save(tmp_path / "ctx.slipviz")
     assert not (tmp_path / "ctx.slipviz").exists()
+
+
+# ---------------------------------------------------------------- training from the library and the CLI
+
+
+def test_late_fusion_tunes_on_validation_trials_only(tiny_table, monkeypatch):
+    from slipviz.evaluation.experiment import TrainConfig, fit_detector, tune_policy
+    from slipviz.evaluation.split import make_split
+    from slipviz.evaluation.threshold import tuning_and_test_masks
+    from slipviz.model.pipeline import SlipDetector
+
+    table = tiny_table.with_modalities(("ft", "mic"))
+    split = make_split(table, "trial", 0)
+    seen = {}
+    fit = FusedDetector.fit
+
+    def spy(self, features, val_features=None, **kw):
+        seen["tune"] = {k: np.asarray(v).copy() for k, v in kw["tune_features"].items()}
+        return fit(self, features, val_features, **kw)
+
+    monkeypatch.setattr(FusedDetector, "fit", spy)
+    config = TrainConfig(max_epochs=2, patience=1, max_false_alarms_per_min=1.0, fusion="late")
+    det = fit_detector(table, split, config, ("ft", "mic"))
+    assert isinstance(det, FusedDetector) and set(det.detectors_) == {"ft", "mic", "early"} and det.rule_table_
+    tuning, test = tuning_and_test_masks(table, split)
+    assert not (tuning & test).any()
+    np.testing.assert_array_equal(seen["tune"]["ft"], table.features["ft"][tuning])
+    tuned = tune_policy(det, table, split, 1.0)
+    assert det.alarm_policy_ == tuned.policy
+    assert isinstance(fit_detector(table, split, TrainConfig(max_epochs=1), ("ft", "mic")), SlipDetector)  # default: early
+    with pytest.raises(ModelError, match="fusion 'middle'"):
+        TrainConfig(fusion="middle")
+
+
+@pytest.fixture(scope="module")
+def late_cli(tiny_bags, tmp_path_factory):
+    from conftest import build_dataset
+
+    return build_dataset(tiny_bags, tmp_path_factory.mktemp("late"), "--modalities", "ft,mic")
+
+
+def test_train_fusion_late_cli_and_score_columns(late_cli, capsys):
+    import csv
+
+    from slipviz.cli import run
+
+    model = late_cli / "late.slipviz"
+    code = run(["train", str(late_cli / "ds.npz"), "-o", str(model), "--epochs", "2", "--fusion", "late"])
+    assert code == 0, capsys.readouterr().err
+    text = capsys.readouterr().out
+    assert "late fusion:" in text and "AUROC" in text
+    det = load_model(model)
+    assert isinstance(det, FusedDetector) and det.alarm_policy_ is not None
+    assert run(["score", str(model), str(late_cli / "ds.npz"), "-o", str(late_cli / "s.csv")]) == 0
+    rows = list(csv.DictReader(open(late_cli / "s.csv")))
+    assert {"nap", "surprise_ft", "surprise_mic", "surprise_early", "alarm", "split"} <= set(rows[0])
+    assert "sap" not in rows[0]
+    assert run(["train", str(late_cli / "ds.npz"), "-o", str(late_cli / "x.slipviz"), "--fusion", "middle"]) == 2
+    err = capsys.readouterr().err
+    assert "fusion 'middle'" in err and len(err.strip().splitlines()) == 1

@@ -122,6 +122,7 @@ def train(
     patience: Annotated[int, typer.Option(help="Stop after this many epochs without validation improvement.")] = NAP_DEFAULTS['patience'],
     quantile: Annotated[float, typer.Option(help="Threshold = this quantile of validation NAP scores.")] = NAP_DEFAULTS['threshold_quantile'],
     result_out: Annotated[Optional[Path], typer.Option("--result", help="Also save the test scores (.npz) for `evaluate`.")] = None,
+    fusion: Annotated[str, typer.Option(help="'early' (the paper: one detector on all sensors) or 'late' (one per sensor and the early one, each calibrated on validation, combined by a rule chosen on the validation trials).")] = "early",
 ) -> None:
     """Train the autoencoder on normal training rows, set the threshold, report test metrics."""
     from slipviz.evaluation.experiment import TrainConfig, run
@@ -132,12 +133,15 @@ def train(
     if result_out:
         check_output_file(result_out, "result", "result.npz")
     table = _load_table(dataset)
-    config = TrainConfig(seed=seed, protocol=protocol, max_epochs=epochs, patience=patience, threshold_quantile=quantile)
+    config = TrainConfig(seed=seed, protocol=protocol, max_epochs=epochs, patience=patience, threshold_quantile=quantile,
+                         fusion=fusion)
     detector, result, _ = run(table, config, _modalities(modalities), condition, verbose=True)
     detector.save(model_out)
     training = result.extra["training"]
     out.print(f"{model_out}: threshold {detector.threshold_:.4g}; {training['epochs']} epoch(s), {training['steps']} "
               f"gradient steps ({training['steps_per_epoch']} per epoch), kept epoch {training['best_epoch']}", markup=False)
+    if "rule" in training:
+        out.print(f"  late fusion: {training['rule']}", markup=False)
     if training["warning"]:
         err.print(f"warning: {training['warning']}", markup=False, soft_wrap=True)
     _print_result(result)

@@ -2,7 +2,10 @@
 
 A run = a split of the table (by trial, or the paper's per-sample protocol),
 a SlipDetector fitted on the normal training rows with the normal validation
-rows for early stopping and the threshold, and the test rows scored. Nothing
+rows for early stopping and the threshold, and the test rows scored. With
+``TrainConfig.fusion = "late"`` the detector is a FusedDetector (one member
+per sensor plus the early-fused one, calibrated on the validation normal
+rows), whose rule is chosen on the validation trials' rows, normal and slip. Nothing
 of the test rows reaches the fit: min-max scaling, NAP statistics and the
 threshold all come from training / validation rows.
 """
@@ -17,14 +20,19 @@ import numpy as np
 
 from slipviz.errors import warn
 from slipviz.evaluation.report import SENSOR_SETS, TABLE_FUSION, Result, result_filename, save_result
+from slipviz.evaluation.scores import side_scores
 from slipviz.evaluation.split import PROTOCOLS, Split, make_split
 from slipviz.features.dataset import DatasetError, FeatureTable
 from slipviz.features.modalities import PAPER_MODALITIES
 from slipviz.model.defaults import NAP_DEFAULTS
+from slipviz.model.errors import ModelError
+from slipviz.model.fusion import FusedDetector
 from slipviz.model.pipeline import SlipDetector
 
 
 _DEFAULTS = NAP_DEFAULTS  # written once, in model/defaults.py
+#: "early": the paper's one detector on every sensor; "late": model/fusion.py's FusedDetector
+FUSIONS = ("early", "late")
 #: fewer test trials than this and the test metrics get a warning
 MIN_TEST_TRIALS = 5
 
@@ -43,7 +51,13 @@ class TrainConfig:
     #: alarm policy tuned on the validation trials to at most this many false alarms per minute (None: the paper's
     #: rule, every tick over the threshold); only with whole-trial splits
     max_false_alarms_per_min: float | None = 1.0
+    #: "early" (the paper's detector on all sensors) or "late" (per-sensor members + the early one, a rule chosen on validation)
+    fusion: str = "early"
     extra: dict = field(default_factory=dict)  # further SlipDetector keyword arguments
+
+    def __post_init__(self):
+        if self.fusion not in FUSIONS:
+            raise ModelError(f"training: fusion {self.fusion!r} is not one of {', '.join(FUSIONS)}")
 
     def detector_kwargs(self) -> dict:
         return dict(
@@ -57,10 +71,30 @@ class TrainConfig:
         )
 
 
-def training_summary(detector: SlipDetector) -> dict:
-    """What training did: rows, epochs, gradient steps, the kept epoch, and a warning when it is the first or the last."""
+def training_summary(detector: SlipDetector | FusedDetector) -> dict:
+    """What training did: rows, epochs, gradient steps, the kept epoch, and a warning when it is the first or the last.
+
+    A FusedDetector: each member's summary under "members", epochs / steps / seconds summed over them, the
+    kept epoch and the warnings per member, and the fusion rule.
+    """
     import math
 
+    if isinstance(detector, FusedDetector):
+        members = {name: training_summary(det) for name, det in detector.detectors_.items()}
+        first = next(iter(members.values()))
+        return {
+            "n_train": first["n_train"], "n_val": first["n_val"],
+            "epochs": sum(m["epochs"] for m in members.values()),
+            "steps_per_epoch": max(m["steps_per_epoch"] for m in members.values()),
+            "steps": sum(m["steps"] for m in members.values()),
+            "best_epoch": ", ".join(f"{name} {m['best_epoch']}" for name, m in members.items()),
+            "best_val_loss": float("nan"),
+            "seconds": sum(m["seconds"] for m in members.values()),
+            "input_dim": max(m["input_dim"] for m in members.values()),
+            "warning": "; ".join(f"{name}: {m['warning']}" for name, m in members.items() if m["warning"]),
+            "rule": detector.rule_,
+            "members": members,
+        }
     ae = detector.detector_
     steps_per_epoch = math.ceil(ae.n_train_ / min(ae.batch_size, ae.n_train_)) if ae.n_train_ else 0
     summary = {
@@ -104,11 +138,19 @@ def fit_detector(
             f"too few rows to train (train {int(split.train.sum())}, validation {int(split.val.sum())}); "
             "add recordings or use fewer exclusions"
         )
-    detector = SlipDetector(modalities=modalities, ft_mode=table.ft_mode, verbose=verbose, **config.detector_kwargs())
     train = {m: v[split.train] for m, v in sub.features.items()}
     val = {m: v[split.val] for m, v in sub.features.items()}
     # what the split was, so `slipviz threshold` can rebuild it from the model file alone
-    detector.fit(train, val, context={"protocol": split.protocol, "seed": split.seed, "condition": condition})
+    context = {"protocol": split.protocol, "seed": split.seed, "condition": condition}
+    if config.fusion == "late":
+        from slipviz.evaluation.threshold import tuning_and_test_masks
+
+        tuning, _ = tuning_and_test_masks(sub, split)  # the validation trials' rows, normal and slip; never a test row
+        detector = FusedDetector(modalities, ft_mode=table.ft_mode, verbose=verbose, **config.detector_kwargs())
+        return detector.fit(train, val, context=context, tune_features={m: v[tuning] for m, v in sub.features.items()},
+                            tune_label=sub.label[tuning])
+    detector = SlipDetector(modalities=modalities, ft_mode=table.ft_mode, verbose=verbose, **config.detector_kwargs())
+    detector.fit(train, val, context=context)
     return detector
 
 
@@ -131,7 +173,7 @@ def score_rows(detector: SlipDetector, table: FeatureTable, mask: np.ndarray, co
     score = detector.score_samples(sub.features)
     extra = {}
     if extra_scores:
-        extra["scores"] = {k: detector.score_samples(sub.features, kind=k) for k in ("sap", "recon")}
+        extra["scores"] = side_scores(detector, sub.features)
     history = detector.threshold_history_
     extra["threshold_source"] = history[-1]["source"] if history else "unknown"
     if getattr(detector, "alarm_policy_", None) is not None:

@@ -40,8 +40,20 @@ def split_column(detector, table: FeatureTable) -> np.ndarray:
     return column.astype(str)
 
 
+def side_scores(detector, features) -> dict[str, np.ndarray]:
+    """The scores beside the detector's own: SAP and reconstruction error, or a fused model's per-member surprises.
+
+    A fused model (model/fusion.py) has no SAP of its own: ``surprise_<member>`` is each member's calibrated
+    surprise (-log tail probability under its validation normal scores), which sensor fired.
+    """
+    members = getattr(detector, "member_surprises", None)
+    if members is not None:
+        return {f"surprise_{name}": values for name, values in members(features).items()}
+    return {kind: detector.score_samples(features, kind=kind) for kind in ("sap", "recon")}
+
+
 def score_table(detector, table: FeatureTable) -> dict[str, np.ndarray]:
-    """Columns: trial, split, stamp, times, label, NAP / SAP / reconstruction scores, alarm."""
+    """Columns: trial, split, stamp, times, label, NAP / SAP / reconstruction scores (a fused model: per-member surprises), alarm."""
     sub = table.with_modalities(detector.modalities)
     nap = detector.score_samples(sub.features)
     return {
@@ -55,8 +67,7 @@ def score_table(detector, table: FeatureTable) -> dict[str, np.ndarray]:
         "condition": sub.condition,
         "label": sub.label,
         "nap": nap,
-        "sap": detector.score_samples(sub.features, kind="sap"),
-        "recon": detector.score_samples(sub.features, kind="recon"),
+        **side_scores(detector, sub.features),
         "threshold": np.full(len(nap), detector.threshold_),
         "alarm": (nap > detector.threshold_).astype(np.int8),
     }
