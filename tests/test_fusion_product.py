@@ -148,22 +148,61 @@ def late_cli(tiny_bags, tmp_path_factory):
     return build_dataset(tiny_bags, tmp_path_factory.mktemp("late"), "--modalities", "ft,mic")
 
 
-def test_train_fusion_late_cli_and_score_columns(late_cli, capsys):
-    import csv
+@pytest.fixture(scope="module")
+def late_model(late_cli):
+    """`slipviz train --fusion late` on the tiny F/T + mic dataset: (work folder, model path, what it printed)."""
+    import contextlib
+    import io
 
     from slipviz.cli import run
 
     model = late_cli / "late.slipviz"
-    code = run(["train", str(late_cli / "ds.npz"), "-o", str(model), "--epochs", "2", "--fusion", "late"])
-    assert code == 0, capsys.readouterr().err
-    text = capsys.readouterr().out
-    assert "late fusion:" in text and "AUROC" in text
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        code = run(["train", str(late_cli / "ds.npz"), "-o", str(model), "--epochs", "2", "--fusion", "late"])
+    assert code == 0
+    return late_cli, model, printed.getvalue()
+
+
+def test_train_fusion_late_cli_and_score_columns(late_model, capsys):
+    import csv
+
+    from slipviz.cli import run
+
+    work, model, text = late_model
+    assert "late fusion:" in text and "AUROC" in text, text
     det = load_model(model)
     assert isinstance(det, FusedDetector) and det.alarm_policy_ is not None
-    assert run(["score", str(model), str(late_cli / "ds.npz"), "-o", str(late_cli / "s.csv")]) == 0
-    rows = list(csv.DictReader(open(late_cli / "s.csv")))
+    assert run(["score", str(model), str(work / "ds.npz"), "-o", str(work / "s.csv")]) == 0
+    rows = list(csv.DictReader(open(work / "s.csv")))
     assert {"nap", "surprise_ft", "surprise_mic", "surprise_early", "alarm", "split"} <= set(rows[0])
     assert "sap" not in rows[0]
-    assert run(["train", str(late_cli / "ds.npz"), "-o", str(late_cli / "x.slipviz"), "--fusion", "middle"]) == 2
+    assert run(["train", str(work / "ds.npz"), "-o", str(work / "x.slipviz"), "--fusion", "middle"]) == 2
     err = capsys.readouterr().err
     assert "fusion 'middle'" in err and len(err.strip().splitlines()) == 1
+
+
+# ---------------------------------------------------------------- review: which sensor fired
+
+
+def test_view_shows_one_lane_per_member(late_model, capsys):
+    from rerun.chunk import RrdReader
+
+    from slipviz.cli import run
+    from slipviz.viz import entities as E
+
+    work, model, _ = late_model
+    bag = sorted((work / "bags").iterdir())[0]
+    target = work / "view.rrd"
+    assert run(["view", str(bag), "--model", str(model), "--save", str(target), "--no-images"]) == 0, capsys.readouterr().err
+    stream = RrdReader(target).stream()
+    nap_rows = sum(c.num_rows for c in stream.filter(content=E.detector_entity("late", "nap"), is_static=False).to_chunks())
+    assert nap_rows > 10
+    det = load_model(model)
+    for member in det.detectors_:
+        entity = E.detector_member_entity("late", member)
+        assert entity == f"/detector/late/members/{member}"
+        chunks = RrdReader(target).stream().filter(content=entity, is_static=False).to_chunks()
+        assert sum(c.num_rows for c in chunks) == nap_rows, member
+        style = RrdReader(target).stream().filter(content=entity, is_static=True).to_chunks()
+        assert style, member

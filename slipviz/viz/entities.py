@@ -52,6 +52,11 @@ def detector_entity(model: str, what: str) -> str:
     return f"{DETECTOR}/{safe_name(model)}/{what}"
 
 
+def detector_member_entity(model: str, member: str) -> str:
+    """/detector/<model>/members/<member>: a fused model's calibrated surprise of one member (which sensor fired)."""
+    return detector_entity(model, f"members/{safe_name(member)}")
+
+
 def safe_name(name: str) -> str:
     keep = "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
     return keep or "model"

@@ -13,7 +13,7 @@ from __future__ import annotations
 import io
 import time
 from dataclasses import dataclass, field
-from typing import Iterable, Sequence
+from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 import rerun as rr
@@ -42,6 +42,8 @@ TRIAL_COLORS = [0x1F77B4FF, 0xFF7F0EFF, 0x2CA02CFF, 0xD62728FF, 0x9467BDFF, 0x8C
                 0xBCBD22FF, 0x17BECFFF]
 ALARM_COLOR = 0xD50000FF
 THRESHOLD_COLOR = 0x616161FF  # grey: red is the alarm's
+#: a fused model's member lanes: light tints, thin, under the fused score they add up to
+MEMBER_COLORS = [0x64B5F6FF, 0x81C784FF, 0xFFB74DFF, 0xBA68C8FF, 0x4DB6ACFF, 0xA1887FFF]
 #: the authors' F/T scalar is the change of load on the wrist, |F - F0|: it rises when the object falls
 LOAD_CHANGE = "load change |F-F0| [g]"
 
@@ -55,6 +57,8 @@ class ScoreTrack:
     nap: np.ndarray  # float (n,)
     threshold: float
     alarms: np.ndarray | None = None  # the model's alarm policy's pulses; None: every tick over the threshold
+    #: a fused model's members: name -> calibrated surprise per tick (the fused score is a rule over them)
+    members: Mapping[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def alarm(self) -> np.ndarray:
@@ -198,6 +202,10 @@ def _log_styles(rec: rr.RecordingStream, scores: Sequence[ScoreTrack]) -> None:
                 rr.SeriesLines(names=[f"{track.name} threshold"], colors=[THRESHOLD_COLOR], widths=[2.0]), static=True)
         rec.log(E.detector_entity(track.name, "alarm"),
                 rr.SeriesPoints(names=[f"{track.name} alarm"], colors=[ALARM_COLOR], markers=["cross"], marker_sizes=[6.0]), static=True)
+        for j, member in enumerate(track.members):
+            rec.log(E.detector_member_entity(track.name, member),
+                    rr.SeriesLines(names=[f"{track.name} {member} surprise"], colors=[MEMBER_COLORS[j % len(MEMBER_COLORS)]],
+                                   widths=[1.0]), static=True)
 
 
 def passes_jpeg(stamp_ns: int, clock: TrialClock) -> bool:
@@ -405,6 +413,8 @@ def _log_scores(rec, track: ScoreTrack, clock: TrialClock, summary: LogSummary, 
     nap = np.asarray(track.nap, np.float64)
     _send_scalars(rec, E.detector_entity(track.name, "nap"), stamps, nap, clock, summary)
     _send_scalars(rec, E.detector_entity(track.name, "threshold"), stamps, np.full(len(stamps), float(track.threshold)), clock, summary)
+    for member, surprise in track.members.items():
+        _send_scalars(rec, E.detector_member_entity(track.name, member), stamps, np.asarray(surprise, np.float64), clock, summary)
     alarm = nap > track.threshold
     if alarm.any():
         _send_scalars(rec, E.detector_entity(track.name, "alarm"), stamps[alarm], nap[alarm], clock, summary)

@@ -98,7 +98,10 @@ def label_for(records: Mapping[str, object], recording: Recording) -> TrialLabel
 
 
 def score_tracks(recording: Recording, detectors: Sequence[NamedDetector], label: TrialLabel | None = None) -> list[ScoreTrack]:
-    """NAP scores of each detector over the whole trial (not cropped at drop + 0.5 s, excluded trials too)."""
+    """NAP scores of each detector over the whole trial (not cropped at drop + 0.5 s, excluded trials too).
+
+    A fused model's track also holds each member's calibrated surprise (lanes under /detector/<model>/members).
+    """
     if not detectors:
         return []
     from slipviz.features.dataset import assemble
@@ -117,8 +120,10 @@ def score_tracks(recording: Recording, detectors: Sequence[NamedDetector], label
             continue
         nap = np.asarray(det.score_samples(table.features), np.float64)
         policy = getattr(det, "alarm_policy_", None)  # the model's alarm rule, as online
+        surprises = getattr(det, "member_surprises", None)  # a fused model: which sensor fired
         tracks.append(ScoreTrack(named.name, table.stamp_ns, nap, float(det.threshold_),
-                                 None if policy is None else policy.alarms(nap)))
+                                 None if policy is None else policy.alarms(nap),
+                                 surprises(table.features) if surprises is not None else {}))
     return tracks
 
 
