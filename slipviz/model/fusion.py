@@ -6,11 +6,16 @@ the member "early"). Each member's score is calibrated on the *normal
 validation rows* into a surprise, -log P(normal score >= s):
 
 * up to the 90 % quantile u of the validation scores, the empirical tail
-  probability (1 + #{v >= s}) / (n + 1);
+  probability (1 + #{v >= s}) / (n + 1), interpolated linearly between
+  neighbouring validation scores (exact at each of them): continuous, so a
+  row scored alone (online) and in a batch (offline), which differ by float
+  rounding, get the same surprise to that rounding, validation rows included
+  (a step function jumped by 1/(n + 1) there);
 * above it, an exponential tail fitted to the excesses over u (on log scores
   when every score is positive), so the surprise keeps growing past the
   largest validation score instead of saturating (a saturated tail ties the
-  strongest alarms of one sensor and wastes its ranking).
+  strongest alarms of one sensor and wastes its ranking); it starts at the
+  empirical value at u, so the surprise is continuous there too.
 
 A surprise is on the same scale for every sensor (a tail probability), so
 sums and maxima across sensors are meaningful. The fused score is one rule:
@@ -92,16 +97,14 @@ class TailCalibrator:
         excess = v[v > u] - u
         spread = float(np.std(v)) or 1.0
         beta = float(excess.mean()) if len(excess) and excess.mean() > 0 else spread
-        p0 = (1.0 + float((v > u).sum())) / (len(v) + 1.0)
+        p0 = float(_empirical_tail(v, np.array([u]))[0])  # the tail starts where the empirical part ends: no jump at u
         return cls(v, u, beta, p0, use_log)
 
     def surprise(self, scores: Any) -> np.ndarray:
         s = np.asarray(scores, dtype=np.float64)
         if self.log:
             s = np.log(np.maximum(s, np.finfo(np.float64).tiny))
-        n = len(self.sorted_scores)
-        at_least = n - np.searchsorted(self.sorted_scores, s, side="left")
-        p = (1.0 + at_least) / (n + 1.0)
+        p = _empirical_tail(self.sorted_scores, s)
         tail = self.p0 * np.exp(-np.maximum(s - self.u, 0.0) / self.beta)  # only used above u
         p = np.where(s > self.u, np.minimum(tail, self.p0), p)
         return -np.log(p)
@@ -119,6 +122,13 @@ class TailCalibrator:
         if not beta > 0:
             raise ValueError("calibration beta must be positive")
         return cls(v, float(data["u"]), beta, float(data["p0"]), bool(data["log"]))
+
+
+def _empirical_tail(sorted_scores: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """(1 + #{v >= s}) / (n + 1) at each validation score, linear between them; 1 below the smallest."""
+    n = len(sorted_scores)
+    at_least = n - np.interp(s, sorted_scores, np.arange(n, dtype=np.float64), right=float(n))
+    return (1.0 + at_least) / (n + 1.0)
 
 
 def candidate_rules(members: Sequence[str]) -> list[str]:
