@@ -206,3 +206,29 @@ def test_view_shows_one_lane_per_member(late_model, capsys):
         assert sum(c.num_rows for c in chunks) == nap_rows, member
         style = RrdReader(target).stream().filter(content=entity, is_static=True).to_chunks()
         assert style, member
+
+
+# ---------------------------------------------------------------- online
+
+
+def test_online_fused_scores_and_alarms_equal_offline(late_model, one_torch_thread):
+    from dataclasses import replace
+
+    from slipviz.features.dataset import assemble, load_trials
+    from slipviz.online import replay_recording
+
+    work, model, _ = late_model
+    det = load_model(model)
+    bag = sorted((work / "bags").iterdir())[0]
+    result = replay_recording(bag, det, speed=None)
+    trial = load_trials([bag])[0]
+    table = assemble([replace(trial, meta=replace(trial.meta, drop_ns=None))], None, det.modalities)
+    offline = det.score_samples(table.features)
+    assert np.array_equal(result.stamps_ns, table.stamp_ns)
+    # a member scores one row alone online and a batch offline: its NAP differs by float rounding (up to ~6e-4
+    # relative measured here), which the continuous calibration passes on scaled by its local slope
+    print("max |online - offline| fused score:", np.abs(result.scores - offline).max())
+    np.testing.assert_allclose(result.scores, offline, rtol=0, atol=5e-3)  # measured: 4e-4
+    np.testing.assert_array_equal(result.alarms, det.policy.alarms(result.scores))
+    if not (np.abs(offline - det.policy.threshold) < 5e-3).any():
+        np.testing.assert_array_equal(result.alarms, det.alarms(table.features))
