@@ -232,3 +232,21 @@ def test_online_fused_scores_and_alarms_equal_offline(late_model, one_torch_thre
     np.testing.assert_array_equal(result.alarms, det.policy.alarms(result.scores))
     if not (np.abs(offline - det.policy.threshold) < 5e-3).any():
         np.testing.assert_array_equal(result.alarms, det.alarms(table.features))
+
+
+def test_replay_logs_one_lane_per_member(late_model, tmp_path, capsys, one_torch_thread):
+    from rerun.chunk import RrdReader
+
+    from slipviz.cli import run
+    from slipviz.viz import entities as E
+
+    work, model, _ = late_model
+    bag = sorted((work / "bags").iterdir())[0]
+    target = tmp_path / "live.rrd"
+    code = run(["replay", str(bag), "--model", str(model), "--as-fast-as-possible", "--save", str(target), "--no-images"])
+    assert code == 0, capsys.readouterr().err
+    count = lambda entity: sum(c.num_rows for c in RrdReader(target).stream().filter(content=entity, is_static=False).to_chunks())  # noqa: E731
+    ticks = count(E.detector_entity("late", "nap"))
+    assert ticks > 10
+    for member in load_model(model).detectors_:
+        assert count(E.detector_member_entity("late", member)) == ticks, member

@@ -311,7 +311,12 @@ class FusedDetector(AlarmPolicyMixin):
         if kind not in (None, "fused"):
             raise ModelError(f"fusion: score kind {kind!r} is not available; a fused model scores the members' "
                              "calibrated NAP (kind None); see member_scores / member_surprises")
-        return apply_rule(self.rule_, self.member_surprises(features, trial_id))
+        return self.fuse(self.member_surprises(features, trial_id))
+
+    def fuse(self, surprises: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The fused score of `member_surprises`' output (the online detector logs both from one pass)."""
+        self._check_fitted()
+        return apply_rule(self.rule_, surprises)
 
     def predict(self, features: Mapping[str, Any], *, trial_id: Any | None = None) -> np.ndarray:
         """1 where the fused score exceeds ``threshold_`` (a slip), else 0: int8 (n,)."""

@@ -76,6 +76,7 @@ class TickScore:
     latency_ns: int  # arrival of the message that completed the tick -> score ready
     forced: bool = False  # emitted because a stream lagged past max_wait (or at flush), not because all had passed it
     features: dict[str, np.ndarray] | None = None  # the 1-row model inputs, when keep_features is set
+    members: dict[str, float] = field(default_factory=dict)  # a fused model: each member's calibrated surprise
 
 
 @dataclass
@@ -299,7 +300,13 @@ class OnlineDetector:
             value, is_stale = stream.row(t)
             stale[name] = bool(is_stale or modality(name).role in lagging)
             features[name] = value
-        score = float(self.detector.score_samples(features)[0])
+        members: dict[str, float] = {}
+        if hasattr(self.detector, "member_surprises"):  # a fused model: its members' surprises, then the rule over them
+            surprises = self.detector.member_surprises(features)
+            members = {name: float(v[0]) for name, v in surprises.items()}
+            score = float(self.detector.fuse(surprises)[0])
+        else:
+            score = float(self.detector.score_samples(features)[0])
         if lagging:
             self.counters.forced_ticks += 1
         if any(stale.values()):
@@ -307,7 +314,7 @@ class OnlineDetector:
         latency = time.perf_counter_ns() - arrival
         return TickScore(
             stamp_ns=int(t), score=score, alarm=self._alarm(score), stale=stale, latency_ns=int(latency),
-            forced=bool(lagging), features=features if self.keep_features else None,
+            forced=bool(lagging), features=features if self.keep_features else None, members=members,
         )
 
 

@@ -30,6 +30,7 @@ from slipviz.viz.log import (
     ScoreTrack,
     TrialClock,
     _log_labels,
+    _log_member_styles,
     _log_styles,
     passes_jpeg,
 )
@@ -87,6 +88,7 @@ class LiveRerunSink:
         self._force0 = None
         self._decoded: set[str] = set()  # image roles whose frames before the drop were logged decoded
         self._stale = ()
+        self._members_styled = False
         self._threshold = float(replay.threshold)
         parts = [meta.trial_id] + [p for p in (meta.object, meta.pattern, meta.condition) if p]
         rec.send_recording_name(" · ".join(parts) + " (online)")
@@ -134,6 +136,11 @@ class LiveRerunSink:
         rec = self._rec
         self._clock.set(rec, tick.stamp_ns)
         rec.log(E.detector_entity(self.model_name, "nap"), rr.Scalars([tick.score]))
+        if tick.members and not self._members_styled:  # a fused model: which sensor fired
+            _log_member_styles(rec, self.model_name, tick.members)
+            self._members_styled = True
+        for member, surprise in tick.members.items():
+            rec.log(E.detector_member_entity(self.model_name, member), rr.Scalars([surprise]))
         rec.log(E.detector_entity(self.model_name, "threshold"), rr.Scalars([self._threshold]))
         if tick.alarm:
             rec.log(E.detector_entity(self.model_name, "alarm"), rr.Scalars([tick.score]))

@@ -202,10 +202,15 @@ def _log_styles(rec: rr.RecordingStream, scores: Sequence[ScoreTrack]) -> None:
                 rr.SeriesLines(names=[f"{track.name} threshold"], colors=[THRESHOLD_COLOR], widths=[2.0]), static=True)
         rec.log(E.detector_entity(track.name, "alarm"),
                 rr.SeriesPoints(names=[f"{track.name} alarm"], colors=[ALARM_COLOR], markers=["cross"], marker_sizes=[6.0]), static=True)
-        for j, member in enumerate(track.members):
-            rec.log(E.detector_member_entity(track.name, member),
-                    rr.SeriesLines(names=[f"{track.name} {member} surprise"], colors=[MEMBER_COLORS[j % len(MEMBER_COLORS)]],
-                                   widths=[1.0]), static=True)
+        _log_member_styles(rec, track.name, track.members)
+
+
+def _log_member_styles(rec: rr.RecordingStream, model: str, members: Iterable[str]) -> None:
+    """A fused model's member lanes: light, thin, one colour each (static)."""
+    for j, member in enumerate(members):
+        rec.log(E.detector_member_entity(model, member),
+                rr.SeriesLines(names=[f"{model} {member} surprise"], colors=[MEMBER_COLORS[j % len(MEMBER_COLORS)]],
+                               widths=[1.0]), static=True)
 
 
 def passes_jpeg(stamp_ns: int, clock: TrialClock) -> bool:
