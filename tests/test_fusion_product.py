@@ -1,0 +1,252 @@
+"""The fused detector as a product: a FrameDetector that saves, loads, trains from the CLI, shows and replays."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from slipviz.model.contract import FrameDetector, load_model
+from slipviz.model.errors import ModelError
+from slipviz.model.fusion import FusedDetector
+from slipviz.model.policy import AlarmPolicy
+
+TICKS = 30
+SMALL = dict(bottleneck=None, max_epochs=2, patience=1, batch_size=256)
+
+
+def rows(n_trials: int, seed: int):
+    """Trials of TICKS rows, the last 5 a slip seen by F/T; the microphone is noise."""
+    rng = np.random.default_rng(seed)
+    label = np.tile(np.r_[np.zeros(TICKS - 5), np.ones(5)], n_trials).astype(int)
+    ft = rng.normal(100, 10, (len(label), 1))
+    ft[label == 1] += 60.0
+    mic = rng.normal(0, 1, (len(label), 13))
+    return {"ft": ft.astype(np.float32), "mic": mic.astype(np.float32)}, label
+
+
+@pytest.fixture(scope="module")
+def fused():
+    train, label = rows(12, 1)
+    tune, tune_label = rows(6, 2)
+    return FusedDetector(("ft", "mic"), seed=0, **SMALL).fit(
+        {k: v[label == 0] for k, v in train.items()}, {k: v[tune_label == 0] for k, v in tune.items()},
+        context={"protocol": "trial", "seed": 0, "condition": "all"}, tune_features=tune, tune_label=tune_label,
+    )
+
+
+def test_fused_detector_is_a_frame_detector(fused):
+    assert isinstance(fused, FrameDetector)
+    test, _ = rows(3, 3)
+    val = np.quantile(fused.validation_scores_, 0.9)
+    assert fused.threshold_ == pytest.approx(val)
+    assert "quantile 0.9" in fused.threshold_history_[0]["source"]
+    assert fused.training_context_["protocol"] == "trial"
+    np.testing.assert_array_equal(fused.predict(test), (fused.score_samples(test) > fused.threshold_).astype(np.int8))
+    np.testing.assert_array_equal(fused.alarms(test), fused.score_samples(test) > fused.threshold_)
+    with pytest.raises(ModelError, match="kind 'sap'"):
+        fused.score_samples(test, kind="sap")
+    with pytest.raises(ModelError, match="val_features"):
+        FusedDetector(("ft", "mic")).fit(test)
+
+
+def test_fused_round_trip_threshold_and_policy(fused, tmp_path):
+    test, _ = rows(3, 3)
+    fused.set_threshold(fused.threshold_ * 1.5, "test")
+    fused.set_alarm_policy(AlarmPolicy(fused.threshold_, k=2, n=3), "test policy")
+    path = tmp_path / "late.slipviz"
+    fused.save(path)
+    back = load_model(path)
+    assert type(back) is FusedDetector and back.rule_ == fused.rule_
+    np.testing.assert_array_equal(back.score_samples(test), fused.score_samples(test))
+    for name, s in fused.member_surprises(test).items():
+        np.testing.assert_array_equal(back.member_surprises(test)[name], s)
+    assert back.threshold_ == fused.threshold_ and [h["source"] for h in back.threshold_history_] == [h["source"] for h in fused.threshold_history_]
+    assert back.alarm_policy_ == fused.alarm_policy_ and back.alarm_policy_source_ == "test policy"
+    np.testing.assert_array_equal(back.alarms(test, np.repeat(["a", "b", "c"], TICKS)), fused.alarms(test, np.repeat(["a", "b", "c"], TICKS)))
+    assert back.training_context_ == fused.training_context_
+    assert FusedDetector.load(path).rule_ == fused.rule_
+
+
+def test_foreign_or_garbled_fused_file_is_one_line(fused, tmp_path):
+    from safetensors.numpy import load_file, save_file
+    import json
+
+    from slipviz.model.io import HEADER_KEY, read_model_file
+
+    path = tmp_path / "late.slipviz"
+    fused.save(path)
+    header, tensors = read_model_file(path)
+    bad = [tmp_path / "garbage.slipviz"]
+    bad[0].write_bytes(b"\x00" * 64)
+    cases = {
+        "no_calibration": ({k: v for k, v in tensors.items() if not k.startswith("calibrator.")}, header),
+        "no_member_weights": ({k: v for k, v in tensors.items() if not k.startswith("member.ft.detector.ae.")}, header),
+        "bad_rule": (tensors, {**header, "rule": "median:ft"}),
+        "bad_members": (tensors, {**header, "member_order": ["ft"]}),
+    }
+    for name, (t, h) in cases.items():
+        target = tmp_path / f"{name}.slipviz"
+        save_file(dict(t), str(target), metadata={HEADER_KEY: json.dumps(h)})
+        bad.append(target)
+    for target in bad:
+        with pytest.raises(ModelError) as info:
+            load_model(target)
+        message = str(info.value)
+        assert len(message.splitlines()) == 1 and str(target) in message, message
+    assert load_file(str(path))  # the original is untouched
+
+
+def test_context_lag_fused_refuses_to_save(tmp_path):
+    train, label = rows(6, 4)
+    trial = np.repeat([f"t{i}" for i in range(6)], TICKS)
+    normal = label == 0
+    det = FusedDetector(("ft", "mic"), context_lag=5, context_modality="ft", seed=0, **SMALL).fit(
+        {k: v[normal] for k, v in train.items()}, {k: v[normal] for k, v in train.items()},
+        trial_id=trial[normal], val_trial_id=trial[normal],
+    )
+    with pytest.raises(ModelError, match="context_lag"):
+        det.save(tmp_path / "ctx.slipviz")
+    assert not (tmp_path / "ctx.slipviz").exists()
+
+
+# ---------------------------------------------------------------- training from the library and the CLI
+
+
+def test_late_fusion_tunes_on_validation_trials_only(tiny_table, monkeypatch):
+    from slipviz.evaluation.experiment import TrainConfig, fit_detector, tune_policy
+    from slipviz.evaluation.split import make_split
+    from slipviz.evaluation.threshold import tuning_and_test_masks
+    from slipviz.model.pipeline import SlipDetector
+
+    table = tiny_table.with_modalities(("ft", "mic"))
+    split = make_split(table, "trial", 0)
+    seen = {}
+    fit = FusedDetector.fit
+
+    def spy(self, features, val_features=None, **kw):
+        seen["tune"] = {k: np.asarray(v).copy() for k, v in kw["tune_features"].items()}
+        return fit(self, features, val_features, **kw)
+
+    monkeypatch.setattr(FusedDetector, "fit", spy)
+    config = TrainConfig(max_epochs=2, patience=1, max_false_alarms_per_min=1.0, fusion="late")
+    det = fit_detector(table, split, config, ("ft", "mic"))
+    assert isinstance(det, FusedDetector) and set(det.detectors_) == {"ft", "mic", "early"} and det.rule_table_
+    tuning, test = tuning_and_test_masks(table, split)
+    assert not (tuning & test).any()
+    np.testing.assert_array_equal(seen["tune"]["ft"], table.features["ft"][tuning])
+    tuned = tune_policy(det, table, split, 1.0)
+    assert det.alarm_policy_ == tuned.policy
+    assert isinstance(fit_detector(table, split, TrainConfig(max_epochs=1), ("ft", "mic")), SlipDetector)  # default: early
+    with pytest.raises(ModelError, match="fusion 'middle'"):
+        TrainConfig(fusion="middle")
+
+
+@pytest.fixture(scope="module")
+def late_cli(tiny_bags, tmp_path_factory):
+    from conftest import build_dataset
+
+    return build_dataset(tiny_bags, tmp_path_factory.mktemp("late"), "--modalities", "ft,mic")
+
+
+@pytest.fixture(scope="module")
+def late_model(late_cli):
+    """`slipviz train --fusion late` on the tiny F/T + mic dataset: (work folder, model path, what it printed)."""
+    import contextlib
+    import io
+
+    from slipviz.cli import run
+
+    model = late_cli / "late.slipviz"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        code = run(["train", str(late_cli / "ds.npz"), "-o", str(model), "--epochs", "2", "--fusion", "late"])
+    assert code == 0
+    return late_cli, model, printed.getvalue()
+
+
+def test_train_fusion_late_cli_and_score_columns(late_model, capsys):
+    import csv
+
+    from slipviz.cli import run
+
+    work, model, text = late_model
+    assert "late fusion:" in text and "AUROC" in text, text
+    det = load_model(model)
+    assert isinstance(det, FusedDetector) and det.alarm_policy_ is not None
+    assert run(["score", str(model), str(work / "ds.npz"), "-o", str(work / "s.csv")]) == 0
+    rows = list(csv.DictReader(open(work / "s.csv")))
+    assert {"nap", "surprise_ft", "surprise_mic", "surprise_early", "alarm", "split"} <= set(rows[0])
+    assert "sap" not in rows[0]
+    assert run(["train", str(work / "ds.npz"), "-o", str(work / "x.slipviz"), "--fusion", "middle"]) == 2
+    err = capsys.readouterr().err
+    assert "fusion 'middle'" in err and len(err.strip().splitlines()) == 1
+
+
+# ---------------------------------------------------------------- review: which sensor fired
+
+
+def test_view_shows_one_lane_per_member(late_model, capsys):
+    from rerun.chunk import RrdReader
+
+    from slipviz.cli import run
+    from slipviz.viz import entities as E
+
+    work, model, _ = late_model
+    bag = sorted((work / "bags").iterdir())[0]
+    target = work / "view.rrd"
+    assert run(["view", str(bag), "--model", str(model), "--save", str(target), "--no-images"]) == 0, capsys.readouterr().err
+    stream = RrdReader(target).stream()
+    nap_rows = sum(c.num_rows for c in stream.filter(content=E.detector_entity("late", "nap"), is_static=False).to_chunks())
+    assert nap_rows > 10
+    det = load_model(model)
+    for member in det.detectors_:
+        entity = E.detector_member_entity("late", member)
+        assert entity == f"/detector/late/members/{member}"
+        chunks = RrdReader(target).stream().filter(content=entity, is_static=False).to_chunks()
+        assert sum(c.num_rows for c in chunks) == nap_rows, member
+        style = RrdReader(target).stream().filter(content=entity, is_static=True).to_chunks()
+        assert style, member
+
+
+# ---------------------------------------------------------------- online
+
+
+def test_online_fused_scores_and_alarms_equal_offline(late_model, one_torch_thread):
+    from dataclasses import replace
+
+    from slipviz.features.dataset import assemble, load_trials
+    from slipviz.online import replay_recording
+
+    work, model, _ = late_model
+    det = load_model(model)
+    bag = sorted((work / "bags").iterdir())[0]
+    result = replay_recording(bag, det, speed=None)
+    trial = load_trials([bag])[0]
+    table = assemble([replace(trial, meta=replace(trial.meta, drop_ns=None))], None, det.modalities)
+    offline = det.score_samples(table.features)
+    assert np.array_equal(result.stamps_ns, table.stamp_ns)
+    # a member scores one row alone online and a batch offline: its NAP differs by float rounding (up to ~6e-4
+    # relative measured here), which the continuous calibration passes on scaled by its local slope
+    print("max |online - offline| fused score:", np.abs(result.scores - offline).max())
+    np.testing.assert_allclose(result.scores, offline, rtol=0, atol=5e-3)  # measured: 4e-4
+    np.testing.assert_array_equal(result.alarms, det.policy.alarms(result.scores))
+    if not (np.abs(offline - det.policy.threshold) < 5e-3).any():
+        np.testing.assert_array_equal(result.alarms, det.alarms(table.features))
+
+
+def test_replay_logs_one_lane_per_member(late_model, tmp_path, capsys, one_torch_thread):
+    from rerun.chunk import RrdReader
+
+    from slipviz.cli import run
+    from slipviz.viz import entities as E
+
+    work, model, _ = late_model
+    bag = sorted((work / "bags").iterdir())[0]
+    target = tmp_path / "live.rrd"
+    code = run(["replay", str(bag), "--model", str(model), "--as-fast-as-possible", "--save", str(target), "--no-images"])
+    assert code == 0, capsys.readouterr().err
+    count = lambda entity: sum(c.num_rows for c in RrdReader(target).stream().filter(content=entity, is_static=False).to_chunks())  # noqa: E731
+    ticks = count(E.detector_entity("late", "nap"))
+    assert ticks > 10
+    for member in load_model(model).detectors_:
+        assert count(E.detector_member_entity("late", member)) == ticks, member
