@@ -149,6 +149,9 @@ class FoldedLayer:
     bias: torch.Tensor
     activation: bool
 
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.addmm(self.bias, x, self.weight_t)
+
 
 @dataclass(frozen=True)
 class FoldedAutoencoder:
@@ -161,7 +164,7 @@ class FoldedAutoencoder:
     outputs (the shift cancels in H_l(x) - H_l(x_hat)).
     """
 
-    encoder: tuple[FoldedLayer, ...]
+    encoder: tuple[FoldedLayer, ...]  # or int8.Int8Linear: any layer(x) with .activation
     decoder: tuple[FoldedLayer, ...]
     tap_scales: tuple[torch.Tensor, ...]  # one per encoder layer; ones for the code
     tap_shifts: tuple[torch.Tensor, ...]
@@ -169,9 +172,9 @@ class FoldedAutoencoder:
 
     def _run(self, layers: tuple[FoldedLayer, ...], x: torch.Tensor, taps: list | None) -> torch.Tensor:
         for layer in layers:
-            x = torch.addmm(layer.bias, x, layer.weight_t)
+            x = layer(x)
             if layer.activation:
-                x = F.leaky_relu(x, self.negative_slope, inplace=True)  # x is addmm's fresh output
+                x = F.leaky_relu(x, self.negative_slope, inplace=True)  # x is the layer's fresh output
             if taps is not None:
                 taps.append(x)
         return x

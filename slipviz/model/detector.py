@@ -88,8 +88,10 @@ class NAPDetector(BaseEstimator):
     nap_rtol, nap_components : float or None, int or None
         Opt-in truncation of the NAP whitening (None: every component above the
         numerical floor, the exact score).
-    inference_dtype : {"float32", "bfloat16"}
-        float32 is exact; bfloat16 an opt-in faster approximation for batches.
+    inference_dtype : {"float32", "bfloat16", "int8"}
+        float32 is exact; bfloat16 an opt-in faster approximation for batches;
+        int8 (weight-only int8, float32 accumulation) an opt-in approximation
+        for batch-1 latency, about a quarter of the bytes read per frame.
     batchnorm_stats : {"running", "exact"}
         "running" (the paper's): the kept network's BatchNorm statistics are the
         running averages, which lag the weights when an epoch is one or two steps.
@@ -148,15 +150,18 @@ class NAPDetector(BaseEstimator):
             raise ModelError(f"model settings: score={self.score!r} is not one of {SCORE_KINDS}; pick one")
         if not 0.0 < self.threshold_quantile < 1.0:
             raise ModelError(f"model settings: threshold_quantile={self.threshold_quantile} must lie in (0, 1)")
-        if self.inference_dtype not in INFERENCE_DTYPES:
-            raise ModelError(
-                f"model settings: inference_dtype={self.inference_dtype!r} is not one of {tuple(INFERENCE_DTYPES)}; "
-                "float32 is exact, bfloat16 is a faster approximation"
-            )
+        self._check_inference_dtype()
         if self.batchnorm_stats not in ("running", "exact"):
             raise ModelError(f"model settings: batchnorm_stats={self.batchnorm_stats!r} is not 'running' or 'exact'")
         if self.batch_size < 2 or self.max_epochs < 1 or self.patience < 1:
             raise ModelError("model settings: batch_size >= 2, max_epochs >= 1 and patience >= 1 are required")
+
+    def _check_inference_dtype(self) -> None:
+        if self.inference_dtype not in INFERENCE_DTYPES:
+            raise ModelError(
+                f"model settings: inference_dtype={self.inference_dtype!r} is not one of {tuple(INFERENCE_DTYPES)}; "
+                "float32 is exact, bfloat16 (batches) and int8 (one frame) are faster approximations"
+            )
 
     def fit(self, X: Any, X_val: Any | None = None) -> "NAPDetector":
         """Train on normal rows.
@@ -256,15 +261,16 @@ class NAPDetector(BaseEstimator):
         self._build_scorer()
 
     def _build_scorer(self) -> None:
+        self._check_inference_dtype()  # also for a model file naming a precision this version lacks
         dtype = INFERENCE_DTYPES[self.inference_dtype]
         self._scorer = FusedScorer(fold_batchnorm(self.autoencoder_), self.nap_.mean, self._blocks, self.nap_bounds_, dtype)
 
     def set_inference_dtype(self, name: str) -> None:
-        """Switch a fitted detector between exact float32 and opt-in bfloat16 scoring."""
+        """Switch a fitted detector between exact float32 and the opt-in bfloat16 / int8 scoring."""
         self._check_fitted()
         previous, self.inference_dtype = self.inference_dtype, name
         try:
-            self._check_params()
+            self._check_inference_dtype()
         except ModelError:
             self.inference_dtype = previous
             raise
