@@ -240,3 +240,20 @@ def test_online_alarms_follow_the_models_policy_exactly_as_offline(bags, trials,
         assert result.alarms.any()
     finally:
         model.set_alarm_policy(None)
+
+
+def test_cli_replay_precision_int8_and_a_bad_name(bags, model, tmp_path, capsys):
+    from slipviz.cli import run
+
+    model_path = tmp_path / "m.slipviz"
+    model.save(model_path)
+    code = run(["replay", str(bags[0]), "--model", str(model_path), "--as-fast-as-possible", "--precision", "int8"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert "latency median" in captured.out
+    code = run(["replay", str(bags[0]), "--model", str(model_path), "--as-fast-as-possible", "--precision", "fp8"])
+    captured = capsys.readouterr()
+    assert code != 0 and "Traceback" not in captured.err
+    lines = [line for line in captured.err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "fp8" in lines[0] and "int8" in lines[0], captured.err
+    assert model.detector_.inference_dtype == "float32"  # the file's model, not the fixture, was switched

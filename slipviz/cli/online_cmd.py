@@ -50,6 +50,11 @@ def replay_command(
     connect: Annotated[Optional[str], typer.Option("--connect", help="Stream live to a viewer that already runs (rerun+http://HOST:PORT/proxy).")] = None,
     labels: Annotated[Optional[Path], typer.Option("--labels", help="Label store: labelled drops override the detected ones.")] = None,
     no_images: Annotated[bool, typer.Option("--no-images", help="Leave the camera streams out of the viewer.")] = False,
+    precision: Annotated[
+        Optional[str],
+        typer.Option("--precision", help="Scoring precision: float32 (exact), int8 (weight-only, fastest per frame) or "
+                                         "bfloat16; default: the model file's (float32 unless saved otherwise)."),
+    ] = None,
     profile: ProfileOption = None,
 ) -> None:
     """Play bags through the online detector (no look-ahead) and stream sensors, NAP and alarms as they come."""
@@ -64,6 +69,8 @@ def replay_command(
 
         check_output_file(save, "replay recording", "replay.rrd")
     detector = load_model(model)
+    if precision is not None:
+        detector.set_inference_dtype(precision)  # a bad name: one ModelError line listing the choices
     import torch
 
     # one row per tick: more intra-op threads only add synchronisation (tens of times slower on a busy machine)
