@@ -1,6 +1,7 @@
 """Detector latency, throughput and training-time benchmark (prints a table; not a test).
 
     PYTHONPATH=. python benchmarks/bench_detector.py [--frames 200] [--runs 3] [--skip-training]
+        [--auroc DATASET.npz [--auroc-model MODEL]] [--real [ROOT]]
 
 Latency and throughput use a detector with the paper's shapes (1728 integrated
 inputs, AE 1728-1402-1076-751-425-100, 5482 NAP differences, 5382 NAP
@@ -15,6 +16,13 @@ through the unfused modules in eval mode (BatchNorm as a separate op), float64
 differences, the dense SVD rotation with every component, (d - mu) @ V / std,
 then the mean of squares. For the NAP fit the baseline is the SVD of the tall
 centred matrix. Each figure is the median over --runs runs.
+
+Precisions (inference_dtype): per-frame p50 / p99 at batch 1 on 1 thread and
+batch throughput of each opt-in precision (int8: weight-only int8 with float32
+accumulation; bfloat16) as ratios against exact float32 timed in the same run,
+interleaved. --auroc / --real measure what each precision costs in AUROC: the
+test rows of a by-trial split of a dataset (a model trained on it, or --auroc-model),
+and each of the authors' real tables (F/T + mic, by trial, today's defaults).
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -32,8 +41,11 @@ from slipviz.model.autoencoder import Autoencoder
 from slipviz.features.modalities import PAPER_MODALITIES
 from slipviz.model.pipeline import integration_network
 from slipviz.model.nap import NAPStatistics, block_bounds, difference_matrix, differences, fit_nap, whitening_factor
+from real_tables import ROOT as REAL_ROOT, rows as table_rows  # benchmarks/ is the script's folder
 
 DIM, COMPONENTS = 5482, 5382
+#: The precisions compared against float32 (the exact default, first).
+PRECISIONS = ("float32", "float16", "int8", "bfloat16")
 
 
 def random_features(n: int, seed: int) -> dict[str, np.ndarray]:
@@ -153,7 +165,57 @@ def latency(model: SlipDetector, authors: AuthorsStyle, frames: int, runs: int) 
     return lines
 
 
-def throughput(model: SlipDetector, authors: AuthorsStyle, runs: int) -> list[str]:
+def weight_megabytes(scorer) -> float:
+    """Weight bytes one frame reads: the encoder twice (x and x_hat), the decoder once, every block of R."""
+    size = lambda t: t.numel() * t.element_size()  # noqa: E731
+    layer = lambda l: l.weight_bytes if hasattr(l, "weight_bytes") else size(l.weight_t)  # noqa: E731
+    ae = 2 * sum(map(layer, scorer.folded.encoder)) + sum(map(layer, scorer.folded.decoder))
+    nap = sum(map(layer, scorer.weight_only_blocks)) if scorer.weight_only else sum(map(size, scorer.blocks))
+    return (ae + nap) / 1e6
+
+
+def precision_models() -> dict[str, SlipDetector]:
+    """One paper-shaped detector per precision, the same weights (same seed)."""
+    models = {}
+    for name in PRECISIONS:
+        models[name] = paper_shaped_detector()
+        models[name].set_inference_dtype(name)
+    return models
+
+
+def precision_latency(models: dict[str, SlipDetector], frames: int, runs: int) -> list[str]:
+    """Per frame at batch 1 on 1 thread, each precision against float32 in the same run (interleaved)."""
+    test = random_features(frames, 2)
+    torch.set_num_threads(1)
+    limit = threadpool_limits(1)
+    keys = ("autoencoder d(x)", "NAP", "total dict -> score")
+    times: dict[tuple[str, str], list[np.ndarray]] = {}
+    with torch.inference_mode():
+        x32 = [torch.from_numpy(models["float32"].transform(frame(test, i))) for i in range(frames)]
+        scorers = {n: m.detector_._scorer for n, m in models.items()}
+        # the AE's input as FusedScorer.score passes it (bfloat16 runs in bfloat16)
+        x1 = {n: [x if s.weight_only else x.to(s.dtype) for x in x32] for n, s in scorers.items()}
+        d1 = {n: [s.differences_pre(x)[0] for x in x1[n]] for n, s in scorers.items()}
+        for _ in range(runs):
+            for name, model in models.items():  # interleaved: load changes hit every precision
+                scorer = scorers[name]
+                times.setdefault((name, keys[0]), []).append(timed_ms(lambda i: scorer.differences_pre(x1[name][i]), frames))
+                times.setdefault((name, keys[1]), []).append(timed_ms(lambda i: scorer.nap(d1[name][i]), frames))
+                times.setdefault((name, keys[2]), []).append(timed_ms(lambda i: model.score_samples(frame(test, i)), frames))
+    limit.restore_original_limits()
+    lines = [f"{'per frame by precision, batch 1, 1 thread':<48}{'this':>12}{'float32':>12} {'unit':<9}speed-up"]
+    for name in PRECISIONS:
+        mb = weight_megabytes(models[name].detector_._scorer)
+        lines.append(f"  {name} (weights read per frame: {mb:.1f} MB)")
+        for key in keys:
+            for stat, q in (("p50", 50), ("p99", 99)):
+                mine = float(np.median([np.percentile(a, q) for a in times[(name, key)]]))
+                base = float(np.median([np.percentile(a, q) for a in times[("float32", key)]]))
+                lines.append(row(f"    {key} {stat}", mine, base, "ms"))
+    return lines
+
+
+def throughput(models: dict[str, SlipDetector], authors: AuthorsStyle, runs: int) -> list[str]:
     torch.set_num_threads(2)
     test = random_features(4096, 3)
     lines = [f"{'throughput, 2 threads (dict -> score)':<48}"]
@@ -167,19 +229,21 @@ def throughput(model: SlipDetector, authors: AuthorsStyle, runs: int) -> list[st
             base_fps.append(loop_n / (time.perf_counter() - t0))
     base = float(np.median(base_fps))
     lines.append(row("  authors-style per-frame loop", base, base, "frames/s", "higher"))
-    for dtype in ("float32", "bfloat16"):
-        model.set_inference_dtype(dtype)
-        for batch in (256, 1024, 4096):
-            chunk = {k: v[:batch] for k, v in test.items()}
+    for batch in (256, 1024, 4096):
+        chunk = {k: v[:batch] for k, v in test.items()}
+        fps: dict[str, list[float]] = {name: [] for name in models}
+        for model in models.values():
             model.score_samples(chunk)
-            fps = []
-            for _ in range(runs):
+        for _ in range(runs):
+            for name, model in models.items():  # interleaved with float32
                 t0 = time.perf_counter()
                 model.score_samples(chunk)
-                fps.append(batch / (time.perf_counter() - t0))
-            tag = "" if dtype == "float32" else " (opt-in bf16, approx.)"
-            lines.append(row(f"  batch {batch} {dtype}{tag}", float(np.median(fps)), base, "frames/s", "higher"))
-    model.set_inference_dtype("float32")
+                fps[name].append(batch / (time.perf_counter() - t0))
+        exact = float(np.median(fps["float32"]))
+        for name in models:
+            mine = float(np.median(fps[name]))
+            tag = "" if name == "float32" else f" (opt-in, approx.; {mine / exact:.2f}x float32)"
+            lines.append(row(f"  batch {batch} {name}{tag}", mine, base, "frames/s", "higher"))
     return lines
 
 
@@ -229,30 +293,73 @@ def training(fit_rows: int, paper_baseline: bool) -> list[str]:
     return lines
 
 
-def bf16_auroc(dataset: str, seeds: tuple[int, ...] = (0, 1)) -> list[str]:
-    """AUROC / AP of the opt-in bfloat16 scores against float32, same fitted detectors, test rows."""
-    from sklearn.metrics import average_precision_score, roc_auc_score
+def auroc_rows(label: np.ndarray, scores: dict[str, np.ndarray], title: str) -> list[str]:
+    """AUROC of each precision beside float32's, the difference and the rank correlation of the scores."""
+    from sklearn.metrics import roc_auc_score
 
+    ranks = lambda v: np.argsort(np.argsort(v))  # noqa: E731
+    exact = roc_auc_score(label, scores["float32"])
+    lines = [f"  {title}: float32 AUROC {exact:.4f}"]
+    for name, score in scores.items():
+        if name != "float32":
+            auc = roc_auc_score(label, score)
+            rho = np.corrcoef(ranks(scores["float32"]), ranks(score))[0, 1]
+            rel = np.median(np.abs(score - scores["float32"]) / np.abs(scores["float32"]))
+            lines.append(f"    {name:<9} AUROC {auc:.4f} ({auc - exact:+.4f}), rank rho {rho:.5f}, median |rel. score error| {rel:.2e}")
+    return lines
+
+
+def scores_by_precision(model: SlipDetector, features: dict) -> dict[str, np.ndarray]:
+    out = {}
+    for name in PRECISIONS:
+        model.set_inference_dtype(name)
+        out[name] = model.score_samples(features)
+    model.set_inference_dtype("float32")
+    return out
+
+
+def precision_auroc(dataset: str, model_path: str | None, seeds: tuple[int, ...] = (0,)) -> list[str]:
+    """AUROC cost of each precision on the test rows of a by-trial split (the model's own split when given)."""
     from slipviz.evaluation.experiment import TrainConfig, run
+    from slipviz.evaluation.split import make_split
     from slipviz.features.dataset import FeatureTable
 
     torch.set_num_threads(2)
     table = FeatureTable.load(dataset)
-    lines = [f"{'bfloat16 cost on ' + dataset + ' (test rows)':<48}{'float32':>12}{'bfloat16':>12}"]
+    lines = [f"precision cost on {dataset} (test rows, by trial)"]
     for seed in seeds:
-        model, _, split = run(table, TrainConfig(seed=seed))
+        if model_path:
+            model = SlipDetector.load(model_path)
+            context = model.training_context_
+            split = make_split(table, context["protocol"], context["seed"])
+        else:
+            model, _, split = run(table, TrainConfig(seed=seed, max_false_alarms_per_min=None))
         sub = table.with_modalities(model.modalities).select(split.test)
-        exact = model.score_samples(sub.features)
-        model.set_inference_dtype("bfloat16")
-        approx = model.score_samples(sub.features)
-        model.set_inference_dtype("float32")
-        ranks = lambda v: np.argsort(np.argsort(v))
-        rho = np.corrcoef(ranks(exact), ranks(approx))[0, 1]
         n_comp = len(model.detector_.nap_.singular_values)
-        lines.append(f"{f'  seed {seed} AUROC ({n_comp} NAP comps, rank rho {rho:.4f})':<48}"
-                     f"{roc_auc_score(sub.label, exact):12.4f}{roc_auc_score(sub.label, approx):12.4f}")
-        lines.append(f"{f'  seed {seed} AP':<48}{average_precision_score(sub.label, exact):12.4f}"
-                     f"{average_precision_score(sub.label, approx):12.4f}")
+        title = f"seed {split.seed}, {int(split.test.sum())} rows, {n_comp} NAP components"
+        lines += auroc_rows(sub.label, scores_by_precision(model, sub.features), title)
+        if model_path:
+            break
+    return lines
+
+
+def real_auroc(root: Path) -> list[str]:
+    """AUROC cost of each precision on each real table (F/T + mic, by trial, seed 0, today's defaults)."""
+    from slipviz.evaluation.experiment import TrainConfig, fit_detector
+    from slipviz.evaluation.split import make_split
+    from slipviz.features.dataset import table_from_authors
+
+    torch.set_num_threads(2)
+    paths = sorted(root.glob("data_sum*.csv"))
+    if not paths:
+        return [f"real tables not found under {root}; skipped"]
+    lines = [f"precision cost on the real tables under {root} (F/T + mic, test rows, by trial, seed 0)"]
+    for path in paths:
+        table = table_from_authors(path)
+        split = make_split(table, "trial", 0)
+        model = fit_detector(table, split, TrainConfig(seed=0), ("ft", "mic"))
+        features = table_rows(table, split.test, model.modalities)
+        lines += auroc_rows(table.label[split.test], scores_by_precision(model, features), path.name)
     return lines
 
 
@@ -262,19 +369,29 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--fit-rows", type=int, default=8000, help="rows for the NAP-fit comparison (> 5482: gram path)")
     parser.add_argument("--skip-training", action="store_true")
-    parser.add_argument("--auroc", metavar="DATASET.npz", help="also measure the bfloat16 AUROC cost on a dataset")
+    parser.add_argument("--auroc", metavar="DATASET.npz", help="also measure each precision's AUROC cost on a dataset")
+    parser.add_argument("--auroc-model", metavar="MODEL", help="with --auroc: a model trained on it (its split), not a new one")
+    parser.add_argument("--real", nargs="?", const=str(REAL_ROOT), metavar="ROOT",
+                        help="also measure each precision's AUROC cost on the authors' real tables")
+    parser.add_argument("--skip-timing", action="store_true", help="only the AUROC measurements")
     parser.add_argument("--paper-baseline", action="store_true", help="also time the tall SVD at 30.8K rows (minutes)")
     args = parser.parse_args()
     start_load = load()
     print(f"load average at start (1/5/15 min): {start_load}; torch {torch.__version__}, {os.cpu_count()} CPUs")
-    model = paper_shaped_detector()
-    authors = AuthorsStyle(model)
-    lines = latency(model, authors, args.frames, args.runs)
-    lines += throughput(model, authors, args.runs)
-    if not args.skip_training:
+    lines = []
+    if not args.skip_timing:
+        models = precision_models()
+        authors = AuthorsStyle(models["float32"])
+        lines += latency(models["float32"], authors, args.frames, args.runs)
+        lines += precision_latency(models, args.frames, args.runs)
+        lines += throughput(models, authors, args.runs)
+        del models
+    if not args.skip_training and not args.skip_timing:
         lines += training(args.fit_rows, args.paper_baseline)
     if args.auroc:
-        lines += bf16_auroc(args.auroc)
+        lines += precision_auroc(args.auroc, args.auroc_model)
+    if args.real:
+        lines += real_auroc(Path(args.real))
     print("\n".join(lines))
     print(f"load average at end (1/5/15 min): {load()}")
 

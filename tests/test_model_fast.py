@@ -55,7 +55,7 @@ def test_bfloat16_is_opt_in_close_and_persisted(fitted, tmp_path):
         det.set_inference_dtype("float32")
     np.testing.assert_array_equal(det.score_samples(X_val), exact)
     with pytest.raises(ModelError, match="inference_dtype"):
-        det.set_inference_dtype("float16")
+        det.set_inference_dtype("float8")  # float16 is a (weight-only) choice now
     assert det.inference_dtype == "float32"
 
 

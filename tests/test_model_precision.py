@@ -1,9 +1,9 @@
-"""Opt-in int8 scoring (weight-only int8, float32 accumulation): close to float32, persisted, float32 untouched.
+"""Opt-in weight-only scoring (float16, int8; float32 accumulation): close to float32, persisted, float32 untouched.
 
-Tolerances (stated, measured with margin on these small random models): int8 NAP
-scores within 5 % of float32 at the median row and 25 % at the worst, Spearman
-rank correlation >= 0.99. On a trained paper-scale model the median was about
-1 % (benchmarks/bench_detector.py --auroc).
+Tolerances, stated per precision (measured with >= 5x margin on this small random
+model): NAP / SAP / recon scores within TOLERANCE[p] = (median, worst) relative
+error of float32, Spearman rank correlation >= 0.99. What they cost in AUROC on
+trained models: benchmarks/bench_detector.py --auroc / --real.
 """
 
 from __future__ import annotations
@@ -13,10 +13,12 @@ import pytest
 import torch
 
 from slipviz.model import ModelError, NAPDetector, SlipDetector
-from slipviz.model.int8 import ALIGN, Int8Linear
 from slipviz.model.io import read_model_file, write_model_file
-from slipviz.model.nap import block_bounds, reblock
+from slipviz.model.weight_only import ALIGN, Float16Linear, Int8Linear
 from test_model import SMALL, random_features, random_rows
+
+#: (median, worst) relative score error allowed against float32
+TOLERANCE = {"float16": (1e-3, 1e-2), "int8": (0.05, 0.25)}
 
 
 @pytest.fixture(scope="module")
@@ -29,47 +31,43 @@ def _ranks(v: np.ndarray) -> np.ndarray:
     return np.argsort(np.argsort(v))
 
 
-def test_int8_linear_matches_its_dequantized_matrix_for_any_width_and_batch():
+@pytest.mark.parametrize("layer_type, bound", [(Int8Linear, 5e-2), (Float16Linear, 2e-3)])
+def test_weight_only_layer_matches_its_dequantized_matrix_for_any_width_and_batch(layer_type, bound):
     rng = np.random.default_rng(0)
     # columns spanning 4 orders of magnitude (like folded BatchNorm scales), a zero column, widths not multiples of 16
     for n_out, n_in, batch in ((7, 37, 1), (33, 101, 5), (64, 128, 3)):
-        w = rng.normal(size=(n_out, n_in)) * np.logspace(-2, 2, n_in)
+        w = rng.normal(size=(n_out, n_in)) * np.logspace(-2, 2, n_in) * 1e3  # beyond float16's range unscaled
         w[:, 3] = 0.0
-        layer = Int8Linear.quantize(w, torch.zeros(n_out))
-        assert layer.q.dtype == torch.int8 and layer.q.shape[1] % ALIGN == 0
+        layer = layer_type.quantize(w, torch.zeros(n_out))
         x = torch.from_numpy(rng.normal(size=(batch, n_in)).astype(np.float32))
         exact = x.double() @ torch.from_numpy(w).t()
         y = layer(x)
         assert y.dtype == torch.float32 and y.shape == (batch, n_out)
-        # bfloat16 rounding of the input and output: a few 2^-9 of the row's scale
         deq = x.double() @ layer.dequantized().t()
         scale = deq.abs().amax(dim=1, keepdim=True)
-        assert ((y.double() - deq).abs() / scale).max() < 2e-2
-        # int8 with row x column scales: within a few % of the row's scale of the exact product
-        assert ((deq - exact).abs() / exact.abs().amax(dim=1, keepdim=True)).max() < 5e-2
+        assert ((y.double() - deq).abs() / scale).max() < 2e-2  # int8: bfloat16 input / output rounding
+        assert ((deq - exact).abs() / exact.abs().amax(dim=1, keepdim=True)).max() < bound
         np.testing.assert_array_equal(layer(x[:1]).numpy(), y[:1].numpy())  # a row does not depend on the batch
 
 
-def test_reblock_keeps_the_factor():
-    rng = np.random.default_rng(1)
-    n_rows, n_dims = 150, 170
-    r = np.triu(rng.normal(size=(n_rows, n_dims)))
-    old = block_bounds(n_rows, 37)
-    blocks = [r[a:b, a:] for a, b in zip(old[:-1], old[1:])]
-    new = block_bounds(n_rows, 64)
-    for (a, b), block in zip(zip(new[:-1], new[1:]), reblock(blocks, old, new, n_dims)):
-        np.testing.assert_array_equal(block, r[a:b, a:])
+def test_int8_weights_are_padded_for_the_kernel():
+    layer = Int8Linear.quantize(np.ones((3, 37)))
+    assert layer.q.dtype == torch.int8 and layer.q.shape == (3, ALIGN) and not layer.q[:, 37:].any()
+    x = torch.ones(4, 37)[:, :37]
+    np.testing.assert_allclose(layer(x).numpy(), 37.0, rtol=1e-2)
 
 
-def test_int8_scores_close_to_float32_and_ranking_kept(fitted):
+@pytest.mark.parametrize("precision", sorted(TOLERANCE))
+def test_weight_only_scores_close_to_float32_and_ranking_kept(fitted, precision):
     det, X_val = fitted
     exact = {k: det.score_samples(X_val, kind=k) for k in ("nap", "sap", "recon")}
-    det.set_inference_dtype("int8")
+    median, worst = TOLERANCE[precision]
+    det.set_inference_dtype(precision)
     try:
         for kind, ref in exact.items():
             approx = det.score_samples(X_val, kind=kind)
             rel = np.abs(approx - ref) / ref
-            assert approx.dtype == np.float64 and np.median(rel) < 0.05 and rel.max() < 0.25, kind
+            assert approx.dtype == np.float64 and np.median(rel) < median and rel.max() < worst, kind
             assert np.corrcoef(_ranks(ref), _ranks(approx))[0, 1] >= 0.99, kind
         batch = det.score_samples(X_val)
         single = np.array([det.score_samples(X_val[i : i + 1])[0] for i in range(8)])
@@ -83,7 +81,7 @@ def test_int8_scores_close_to_float32_and_ranking_kept(fitted):
 def test_float32_stays_the_default_and_exact(fitted):
     det, X_val = fitted
     assert NAPDetector().inference_dtype == "float32" and det._scorer.dtype == torch.float32
-    assert not hasattr(det._scorer, "int8_blocks")
+    assert not det._scorer.weight_only
     with torch.inference_mode():  # the float32 path is the blockwise float32 algebra, untouched by int8
         d, _ = det._scorer.differences_pre(torch.from_numpy(X_val))
         z = torch.cat([torch.addmm(o, d[:, a:], b, beta=-1.0)
@@ -91,28 +89,29 @@ def test_float32_stays_the_default_and_exact(fitted):
     np.testing.assert_array_equal(det.score_samples(X_val), z.square().sum(dim=1, dtype=torch.float64).numpy())
 
 
-def test_int8_is_saved_and_loaded_with_identical_scores(fitted, tmp_path):
+@pytest.mark.parametrize("precision", sorted(TOLERANCE))
+def test_weight_only_is_saved_and_loaded_with_identical_scores(fitted, tmp_path, precision):
     det, X_val = fitted
-    det.set_inference_dtype("int8")
+    det.set_inference_dtype(precision)
     try:
         scores = det.score_samples(X_val)
-        path = tmp_path / "int8.slipviz"
+        path = tmp_path / f"{precision}.slipviz"
         det.save(path)
     finally:
         det.set_inference_dtype("float32")
     loaded = NAPDetector.load(path)
-    assert loaded.inference_dtype == "int8" and loaded._scorer.dtype == torch.int8
+    assert loaded.inference_dtype == precision and loaded._scorer.weight_only
     np.testing.assert_array_equal(loaded.score_samples(X_val), scores)
 
 
-def test_slip_detector_int8_round_trip(tmp_path):
+def test_slip_detector_float16_round_trip(tmp_path):
     feats, val = random_features(60), random_features(20, seed=1)
-    model = SlipDetector(**SMALL, inference_dtype="int8").fit(feats, val)
-    assert model.get_params()["inference_dtype"] == "int8"
+    model = SlipDetector(**SMALL, inference_dtype="float16").fit(feats, val)
+    assert model.get_params()["inference_dtype"] == "float16"
     scores = model.score_samples(val)
     model.save(tmp_path / "m.slipviz")
     loaded = SlipDetector.load(tmp_path / "m.slipviz")
-    assert loaded.detector_.inference_dtype == "int8"
+    assert loaded.detector_.inference_dtype == "float16"
     np.testing.assert_array_equal(loaded.score_samples(val), scores)
     loaded.set_inference_dtype("float32")
     assert loaded.get_params()["inference_dtype"] == "float32"
@@ -124,7 +123,7 @@ def test_invalid_precision_is_one_clear_line(fitted, tmp_path):
         with pytest.raises(ModelError) as info:
             det.set_inference_dtype(bad)
         message = str(info.value)
-        assert "\n" not in message and bad in message and all(c in message for c in ("float32", "bfloat16", "int8"))
+        assert "\n" not in message and bad in message and all(c in message for c in ("float32", "bfloat16", "float16", "int8"))
     assert det.inference_dtype == "float32"
     with pytest.raises(ModelError, match="inference_dtype"):
         NAPDetector(inference_dtype="int4").fit(random_rows(30))

@@ -52,8 +52,8 @@ def replay_command(
     no_images: Annotated[bool, typer.Option("--no-images", help="Leave the camera streams out of the viewer.")] = False,
     precision: Annotated[
         Optional[str],
-        typer.Option("--precision", help="Scoring precision: float32 (exact), int8 (weight-only, fastest per frame) or "
-                                         "bfloat16; default: the model file's (float32 unless saved otherwise)."),
+        typer.Option("--precision", help="Scoring precision: float32 (exact), float16 or int8 (weight-only, faster per frame) "
+                                         "or bfloat16; default: the model file's (float32 unless saved otherwise)."),
     ] = None,
     profile: ProfileOption = None,
 ) -> None:

@@ -88,10 +88,11 @@ class NAPDetector(BaseEstimator):
     nap_rtol, nap_components : float or None, int or None
         Opt-in truncation of the NAP whitening (None: every component above the
         numerical floor, the exact score).
-    inference_dtype : {"float32", "bfloat16", "int8"}
+    inference_dtype : {"float32", "bfloat16", "float16", "int8"}
         float32 is exact; bfloat16 an opt-in faster approximation for batches;
-        int8 (weight-only int8, float32 accumulation) an opt-in approximation
-        for batch-1 latency, about a quarter of the bytes read per frame.
+        float16 / int8 (weight-only: float32 activations and accumulation, int8
+        rounding activations to bfloat16) opt-in approximations for batch-1
+        latency, half / a quarter of the bytes read per frame (model/weight_only.py).
     batchnorm_stats : {"running", "exact"}
         "running" (the paper's): the kept network's BatchNorm statistics are the
         running averages, which lag the weights when an epoch is one or two steps.
@@ -160,7 +161,7 @@ class NAPDetector(BaseEstimator):
         if self.inference_dtype not in INFERENCE_DTYPES:
             raise ModelError(
                 f"model settings: inference_dtype={self.inference_dtype!r} is not one of {tuple(INFERENCE_DTYPES)}; "
-                "float32 is exact, bfloat16 (batches) and int8 (one frame) are faster approximations"
+                "float32 is exact; bfloat16 (batches), float16 and int8 (one frame) are faster approximations"
             )
 
     def fit(self, X: Any, X_val: Any | None = None) -> "NAPDetector":
@@ -266,7 +267,7 @@ class NAPDetector(BaseEstimator):
         self._scorer = FusedScorer(fold_batchnorm(self.autoencoder_), self.nap_.mean, self._blocks, self.nap_bounds_, dtype)
 
     def set_inference_dtype(self, name: str) -> None:
-        """Switch a fitted detector between exact float32 and the opt-in bfloat16 / int8 scoring."""
+        """Switch a fitted detector between exact float32 and the opt-in bfloat16 / float16 / int8 scoring."""
         self._check_fitted()
         previous, self.inference_dtype = self.inference_dtype, name
         try:

@@ -23,16 +23,18 @@ import numpy as np
 import torch
 
 from .autoencoder import Autoencoder, FoldedAutoencoder
-from .int8 import ALIGN, Int8Linear, aligned_width, quantize_autoencoder, scaled_input
+from .weight_only import WEIGHT_ONLY, quantize_autoencoder
 
 SCORE_KINDS: tuple[str, ...] = ("nap", "sap", "recon")
 #: Inference precisions -> the dtype weights are stored in. float32 is exact (the default).
 #: bfloat16 (AMX / AVX512-BF16 matmuls) is an opt-in approximation for batch throughput: it
 #: rounds the differences d(x), which the whitening amplifies in the low-variance directions.
-#: int8 (opt-in) stores every weight as int8 with row and column scales (model/int8.py) and
-#: accumulates in float32: a quarter of the bytes, for batch-1 latency on the robot.
-#: Their AUROC cost: benchmarks/bench_detector.py --auroc.
-INFERENCE_DTYPES: dict[str, torch.dtype] = {"float32": torch.float32, "bfloat16": torch.bfloat16, "int8": torch.int8}
+#: float16 and int8 (opt-in, weight-only: model/weight_only.py) store every weight in 2 or 1
+#: bytes and accumulate in float32, for batch-1 latency on the robot (int8 also rounds the
+#: activations to bfloat16). Their AUROC cost: benchmarks/bench_detector.py --auroc / --real.
+INFERENCE_DTYPES: dict[str, torch.dtype] = {
+    "float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16, "int8": torch.int8,
+}
 
 
 def default_rtol(n_samples: int, n_dims: int) -> float:
@@ -147,20 +149,6 @@ def pack_factor(r: np.ndarray, bounds: list[int]) -> np.ndarray:
     return np.concatenate([r[a:b, a:].ravel() for a, b in zip(bounds[:-1], bounds[1:])])
 
 
-def reblock(blocks: list[np.ndarray], bounds: list[int], new_bounds: list[int], n_dims: int) -> list[np.ndarray]:
-    """The same R stored by other row blocks R[a:b, a:] (the zeros left of a block's start are implied)."""
-    out = []
-    for a, b in zip(new_bounds[:-1], new_bounds[1:]):
-        rows = np.zeros((b - a, n_dims - a))
-        for (oa, ob), block in zip(zip(bounds[:-1], bounds[1:]), blocks):
-            lo, hi = max(a, oa), min(b, ob)
-            if lo < hi:  # rows lo..hi of R: stored from column oa, zero before their own index
-                cut = max(a, oa)
-                rows[lo - a : hi - a, cut - a :] = block[lo - oa : hi - oa, cut - oa :]
-        out.append(rows)
-    return out
-
-
 def unpack_factor(packed: np.ndarray, bounds: list[int], n_dims: int) -> list[np.ndarray]:
     blocks, offset = [], 0
     for a, b in zip(bounds[:-1], bounds[1:]):
@@ -176,9 +164,9 @@ class FusedScorer:
     """Fast scores: folded AE and the block-triangular NAP factor, exact in float32 (default).
 
     ``dtype=torch.bfloat16`` (opt-in) runs every matmul in bfloat16 (AMX): several
-    times the batch throughput, an approximation of the scores. ``dtype=torch.int8``
-    (opt-in) stores the AE layers and the blocks of R in int8 (model/int8.py): about
-    a quarter of the bytes read per frame, an approximation of the scores.
+    times the batch throughput, an approximation of the scores. ``dtype=torch.float16``
+    / ``torch.int8`` (opt-in) store the AE layers and the blocks of R weight-only
+    (model/weight_only.py): half / a quarter of the bytes read per frame, approximations.
 
     The BatchNorm scales of the encoder taps are folded into the columns of R
     and R mu is precomputed, so NAP(x) = sum_blocks ||R_b d_pre(x)[a_b:] - c_b||^2.
@@ -198,8 +186,9 @@ class FusedScorer:
         self.tap_scale = torch.cat([torch.ones(folded.decoder[-1].bias.shape[0]), *folded.tap_scales]).double()
         self.tap_scale_f32 = self.tap_scale.float()
         self.starts = bounds[:-1]
-        if dtype == torch.int8:
-            self._init_int8(folded, mean, blocks, bounds)
+        self.weight_only = dtype in WEIGHT_ONLY
+        if self.weight_only:
+            self._init_weight_only(folded, mean, blocks, WEIGHT_ONLY[dtype])
             return
         self.folded = folded if dtype == torch.float32 else folded.to(dtype)
         scale = self.tap_scale.numpy()
@@ -211,25 +200,11 @@ class FusedScorer:
             self.blocks.append(torch.from_numpy(np.ascontiguousarray(scaled.T, dtype=np.float32)).to(dtype))
             self.offsets.append(torch.from_numpy((block @ mean[a:]).astype(np.float32)).to(dtype))
 
-    def _init_int8(self, folded: FoldedAutoencoder, mean: np.ndarray, blocks: list[np.ndarray], bounds: list[int]) -> None:
-        self.folded = quantize_autoencoder(folded)
-        # R itself (not R diag(scale)) is quantised, applied to d_post - mu: centring first
-        # keeps the int8 error proportional to d - mu, not to d (which R mu would cancel).
-        # Blocks start at multiples of ALIGN and share one column scale, so the input is
-        # scaled, rounded and padded once and each block reads its tail in place.
-        n_dims = mean.shape[0]
-        n_rows = bounds[-1]
-        size = ALIGN * math.ceil(math.ceil(n_rows / 16) / ALIGN)
-        new_bounds = block_bounds(n_rows, size)
-        blocks = reblock(blocks, bounds, new_bounds, n_dims)
-        col = np.zeros(n_dims)
-        for a, block in zip(new_bounds[:-1], blocks):
-            np.maximum(col[a:], np.abs(block).max(axis=0), out=col[a:])
-        self.nap_col = torch.from_numpy(np.where(col > 0, col, 1.0))
-        self.starts = new_bounds[:-1]
-        self.int8_blocks = [Int8Linear.quantize(block, col=self.nap_col[a:]) for a, block in zip(self.starts, blocks)]
-        self.nap_col = self.nap_col.float()
-        self.nap_width = aligned_width(n_dims)
+    def _init_weight_only(self, folded: FoldedAutoencoder, mean: np.ndarray, blocks: list[np.ndarray], layer_type: type) -> None:
+        self.folded = quantize_autoencoder(folded, layer_type)
+        # R itself (not R diag(scale)) is stored, applied to d_post - mu: centring first keeps
+        # the rounding error proportional to d - mu, not to d (which R mu would cancel).
+        self.weight_only_blocks = [layer_type.quantize(block) for block in blocks]
         self.neg_mean_f32 = torch.from_numpy(-mean.astype(np.float32))
 
     def differences_pre(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -242,7 +217,7 @@ class FusedScorer:
 
     def score(self, x: torch.Tensor, kind: str = "nap") -> torch.Tensor:
         """Scores of a float32 batch (n, n_features) as float64 (n,)."""
-        if self.dtype != torch.int8:
+        if not self.weight_only:
             x = x.to(self.dtype)
         if kind == "recon":
             taps = self.folded.encode_taps(x)
@@ -261,11 +236,10 @@ class FusedScorer:
         block. At batch 1 the cost is reading R (~64 MB float32 at the paper's
         shapes): memory bandwidth, not arithmetic.
         """
-        if self.dtype == torch.int8:
+        if self.weight_only:
             centred = torch.addcmul(self.neg_mean_f32, d, self.tap_scale_f32)  # d_post - mu
-            a_all = scaled_input(centred, self.nap_col, self.nap_width)
-            z = torch.cat([block.product(a_all[:, a:]) for a, block in zip(self.starts, self.int8_blocks)], dim=1)
-            return z.float().square().sum(dim=1, dtype=torch.float64)
+            z = torch.cat([block(centred[:, a:]) for a, block in zip(self.starts, self.weight_only_blocks)], dim=1)
+            return z.square().sum(dim=1, dtype=torch.float64)
         z = torch.cat(
             [torch.addmm(offset, d[:, a:], block_t, beta=-1.0) for a, block_t, offset in zip(self.starts, self.blocks, self.offsets)],
             dim=1,

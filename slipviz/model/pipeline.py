@@ -233,8 +233,8 @@ class SlipDetector:
         return self.detector_.threshold_history_
 
     def set_inference_dtype(self, name: str) -> None:
-        """"float32" (exact, default), "bfloat16" (opt-in approximation, faster in large batches) or
-        "int8" (opt-in approximation, weight-only int8: faster at batch 1)."""
+        """"float32" (exact, default), "bfloat16" (opt-in approximation, faster in large batches),
+        "float16" or "int8" (opt-in approximations, weight-only: faster at batch 1)."""
         self._check_fitted()
         self.detector_.set_inference_dtype(name)
         self.detector_params["inference_dtype"] = name
