@@ -136,3 +136,11 @@ def test_invalid_precision_is_one_clear_line(fitted, tmp_path):
     with pytest.raises(ModelError, match="int4") as info:
         NAPDetector.load(path)
     assert "\n" not in str(info.value)
+
+
+def test_float16_without_fbgemm_is_one_clear_line(fitted, monkeypatch):
+    det, _ = fitted
+    monkeypatch.setattr(Float16Linear, "unsupported", staticmethod(lambda: "float16 needs FBGEMM; use float32"))
+    with pytest.raises(ModelError, match="FBGEMM") as info:
+        det.set_inference_dtype("float16")
+    assert "\n" not in str(info.value) and det.inference_dtype == "float32"

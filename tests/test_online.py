@@ -242,12 +242,12 @@ def test_online_alarms_follow_the_models_policy_exactly_as_offline(bags, trials,
         model.set_alarm_policy(None)
 
 
-def test_cli_replay_precision_int8_and_a_bad_name(bags, model, tmp_path, capsys):
+def test_cli_replay_precision_float16_and_a_bad_name(bags, model, tmp_path, capsys):
     from slipviz.cli import run
 
     model_path = tmp_path / "m.slipviz"
     model.save(model_path)
-    code = run(["replay", str(bags[0]), "--model", str(model_path), "--as-fast-as-possible", "--precision", "int8"])
+    code = run(["replay", str(bags[0]), "--model", str(model_path), "--as-fast-as-possible", "--precision", "float16"])
     captured = capsys.readouterr()
     assert code == 0, captured.err
     assert "latency median" in captured.out

@@ -164,7 +164,7 @@ class FoldedAutoencoder:
     outputs (the shift cancels in H_l(x) - H_l(x_hat)).
     """
 
-    encoder: tuple[FoldedLayer, ...]  # or int8.Int8Linear: any layer(x) with .activation
+    encoder: tuple[FoldedLayer, ...]  # or weight_only layers: any layer(x) with .activation
     decoder: tuple[FoldedLayer, ...]
     tap_scales: tuple[torch.Tensor, ...]  # one per encoder layer; ones for the code
     tap_shifts: tuple[torch.Tensor, ...]

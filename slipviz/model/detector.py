@@ -24,6 +24,7 @@ from .autoencoder import Autoencoder, fold_batchnorm, recalibrate_batchnorm
 from .defaults import NAP_DEFAULTS
 from .errors import ModelError
 from .io import read_model_file, write_model_file
+from .weight_only import WEIGHT_ONLY
 from .nap import (
     INFERENCE_DTYPES,
     SCORE_KINDS,
@@ -163,6 +164,10 @@ class NAPDetector(BaseEstimator):
                 f"model settings: inference_dtype={self.inference_dtype!r} is not one of {tuple(INFERENCE_DTYPES)}; "
                 "float32 is exact; bfloat16 (batches), float16 and int8 (one frame) are faster approximations"
             )
+        layer_type = WEIGHT_ONLY.get(INFERENCE_DTYPES[self.inference_dtype])
+        reason = layer_type.unsupported() if layer_type is not None else None
+        if reason:
+            raise ModelError(f"model settings: inference_dtype={self.inference_dtype!r}: {reason}")
 
     def fit(self, X: Any, X_val: Any | None = None) -> "NAPDetector":
         """Train on normal rows.

@@ -69,6 +69,10 @@ class Int8Linear:
         q = F.pad(q, (0, -w.shape[1] % ALIGN)).contiguous()
         return cls(q, row.to(torch.bfloat16), col.float(), None if bias is None else bias.float().contiguous(), activation)
 
+    @staticmethod
+    def unsupported() -> str | None:
+        return None  # aten has a generic (slower) path where AVX-512 is missing
+
     @property
     def weight_bytes(self) -> int:
         return self.q.numel()
@@ -92,6 +96,13 @@ class Float16Linear:
     bias: torch.Tensor | None  # (out,) float32
     shape: tuple[int, int]  # (out, in)
     activation: bool = False
+
+    @staticmethod
+    def unsupported() -> str | None:
+        """Why this machine cannot run it, or None."""
+        if "fbgemm" not in torch.backends.quantized.supported_engines:
+            return "float16 needs FBGEMM (an x86 build of torch), which this torch lacks; use float32"
+        return None
 
     @classmethod
     def quantize(cls, weight: "np.ndarray | torch.Tensor", bias: "torch.Tensor | None" = None,
