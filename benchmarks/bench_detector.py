@@ -343,8 +343,8 @@ def precision_auroc(dataset: str, model_path: str | None, seeds: tuple[int, ...]
     return lines
 
 
-def real_auroc(root: Path) -> list[str]:
-    """AUROC cost of each precision on each real table (F/T + mic, by trial, seed 0, today's defaults)."""
+def real_auroc(root: Path, seeds: tuple[int, ...] = (0,)) -> list[str]:
+    """AUROC cost of each precision on each real table (F/T + mic, by trial, today's defaults)."""
     from slipviz.evaluation.experiment import TrainConfig, fit_detector
     from slipviz.evaluation.split import make_split
     from slipviz.features.dataset import table_from_authors
@@ -353,13 +353,14 @@ def real_auroc(root: Path) -> list[str]:
     paths = sorted(root.glob("data_sum*.csv"))
     if not paths:
         return [f"real tables not found under {root}; skipped"]
-    lines = [f"precision cost on the real tables under {root} (F/T + mic, test rows, by trial, seed 0)"]
+    lines = [f"precision cost on the real tables under {root} (F/T + mic, test rows, by trial)"]
     for path in paths:
         table = table_from_authors(path)
-        split = make_split(table, "trial", 0)
-        model = fit_detector(table, split, TrainConfig(seed=0), ("ft", "mic"))
-        features = table_rows(table, split.test, model.modalities)
-        lines += auroc_rows(table.label[split.test], scores_by_precision(model, features), path.name)
+        for seed in seeds:
+            split = make_split(table, "trial", seed)
+            model = fit_detector(table, split, TrainConfig(seed=seed), ("ft", "mic"))
+            features = table_rows(table, split.test, model.modalities)
+            lines += auroc_rows(table.label[split.test], scores_by_precision(model, features), f"{path.name} seed {seed}")
     return lines
 
 
@@ -373,6 +374,7 @@ def main() -> None:
     parser.add_argument("--auroc-model", metavar="MODEL", help="with --auroc: a model trained on it (its split), not a new one")
     parser.add_argument("--real", nargs="?", const=str(REAL_ROOT), metavar="ROOT",
                         help="also measure each precision's AUROC cost on the authors' real tables")
+    parser.add_argument("--seeds", default="0", help="comma-separated training seeds of --auroc (without a model) and --real")
     parser.add_argument("--skip-timing", action="store_true", help="only the AUROC measurements")
     parser.add_argument("--paper-baseline", action="store_true", help="also time the tall SVD at 30.8K rows (minutes)")
     args = parser.parse_args()
@@ -388,10 +390,11 @@ def main() -> None:
         del models
     if not args.skip_training and not args.skip_timing:
         lines += training(args.fit_rows, args.paper_baseline)
+    seeds = tuple(int(s) for s in args.seeds.split(","))
     if args.auroc:
-        lines += precision_auroc(args.auroc, args.auroc_model)
+        lines += precision_auroc(args.auroc, args.auroc_model, seeds)
     if args.real:
-        lines += real_auroc(Path(args.real))
+        lines += real_auroc(Path(args.real), seeds)
     print("\n".join(lines))
     print(f"load average at end (1/5/15 min): {load()}")
 
