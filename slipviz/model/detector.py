@@ -25,6 +25,7 @@ from .autoencoder import Autoencoder, fold_batchnorm, recalibrate_batchnorm
 from .defaults import NAP_DEFAULTS
 from .errors import ModelError
 from .io import model_file_errors, read_model_file, write_model_file
+from .weight_only import WEIGHT_ONLY
 from .nap import (
     INFERENCE_DTYPES,
     SCORE_KINDS,
@@ -89,8 +90,11 @@ class NAPDetector(BaseEstimator):
     nap_rtol, nap_components : float or None, int or None
         Opt-in truncation of the NAP whitening (None: every component above the
         numerical floor, the exact score).
-    inference_dtype : {"float32", "bfloat16"}
-        float32 is exact; bfloat16 an opt-in faster approximation for batches.
+    inference_dtype : {"float32", "bfloat16", "float16", "int8"}
+        float32 is exact; bfloat16 an opt-in faster approximation for batches;
+        float16 / int8 (weight-only: float32 activations and accumulation, int8
+        rounding activations to bfloat16) opt-in approximations for batch-1
+        latency, half / a quarter of the bytes read per frame (model/weight_only.py).
     batchnorm_stats : {"running", "exact"}
         "running" (the paper's): the kept network's BatchNorm statistics are the
         running averages, which lag the weights when an epoch is one or two steps.
@@ -149,15 +153,22 @@ class NAPDetector(BaseEstimator):
             raise ModelError(f"model settings: score={self.score!r} is not one of {SCORE_KINDS}; pick one")
         if not 0.0 < self.threshold_quantile < 1.0:
             raise ModelError(f"model settings: threshold_quantile={self.threshold_quantile} must lie in (0, 1)")
-        if self.inference_dtype not in INFERENCE_DTYPES:
-            raise ModelError(
-                f"model settings: inference_dtype={self.inference_dtype!r} is not one of {tuple(INFERENCE_DTYPES)}; "
-                "float32 is exact, bfloat16 is a faster approximation"
-            )
+        self._check_inference_dtype()
         if self.batchnorm_stats not in ("running", "exact"):
             raise ModelError(f"model settings: batchnorm_stats={self.batchnorm_stats!r} is not 'running' or 'exact'")
         if self.batch_size < 2 or self.max_epochs < 1 or self.patience < 1:
             raise ModelError("model settings: batch_size >= 2, max_epochs >= 1 and patience >= 1 are required")
+
+    def _check_inference_dtype(self) -> None:
+        if self.inference_dtype not in INFERENCE_DTYPES:
+            raise ModelError(
+                f"model settings: inference_dtype={self.inference_dtype!r} is not one of {tuple(INFERENCE_DTYPES)}; "
+                "float32 is exact; bfloat16 (batches), float16 and int8 (one frame) are faster approximations"
+            )
+        layer_type = WEIGHT_ONLY.get(INFERENCE_DTYPES[self.inference_dtype])
+        reason = layer_type.unsupported() if layer_type is not None else None
+        if reason:
+            raise ModelError(f"model settings: inference_dtype={self.inference_dtype!r}: {reason}")
 
     def fit(self, X: Any, X_val: Any | None = None) -> "NAPDetector":
         """Train on normal rows.
@@ -254,15 +265,16 @@ class NAPDetector(BaseEstimator):
         self._build_scorer()
 
     def _build_scorer(self) -> None:
+        self._check_inference_dtype()  # also for a model file naming a precision this version lacks
         dtype = INFERENCE_DTYPES[self.inference_dtype]
         self._scorer = FusedScorer(fold_batchnorm(self.autoencoder_), self.nap_.mean, self._blocks, self.nap_bounds_, dtype)
 
     def set_inference_dtype(self, name: str) -> None:
-        """Switch a fitted detector between exact float32 and opt-in bfloat16 scoring."""
+        """Switch a fitted detector between exact float32 and the opt-in bfloat16 / float16 / int8 scoring."""
         self._check_fitted()
         previous, self.inference_dtype = self.inference_dtype, name
         try:
-            self._check_params()
+            self._check_inference_dtype()
         except ModelError:
             self.inference_dtype = previous
             raise

@@ -23,12 +23,18 @@ import numpy as np
 import torch
 
 from .autoencoder import Autoencoder, FoldedAutoencoder
+from .weight_only import WEIGHT_ONLY, quantize_autoencoder
 
 SCORE_KINDS: tuple[str, ...] = ("nap", "sap", "recon")
-#: Inference precisions. float32 is exact (the default); bfloat16 (AMX / AVX512-BF16 matmuls)
-#: is an opt-in approximation for batch throughput: it rounds the differences d(x), which
-#: the whitening amplifies in the low-variance directions (see benchmarks/bench_detector.py).
-INFERENCE_DTYPES: dict[str, torch.dtype] = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+#: Inference precisions -> the dtype weights are stored in. float32 is exact (the default).
+#: bfloat16 (AMX / AVX512-BF16 matmuls) is an opt-in approximation for batch throughput: it
+#: rounds the differences d(x), which the whitening amplifies in the low-variance directions.
+#: float16 and int8 (opt-in, weight-only: model/weight_only.py) store every weight in 2 or 1
+#: bytes and accumulate in float32, for batch-1 latency on the robot (int8 also rounds the
+#: activations to bfloat16). Their AUROC cost: benchmarks/bench_detector.py --auroc / --real.
+INFERENCE_DTYPES: dict[str, torch.dtype] = {
+    "float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16, "int8": torch.int8,
+}
 
 
 def default_rtol(n_samples: int, n_dims: int) -> float:
@@ -158,7 +164,9 @@ class FusedScorer:
     """Fast scores: folded AE and the block-triangular NAP factor, exact in float32 (default).
 
     ``dtype=torch.bfloat16`` (opt-in) runs every matmul in bfloat16 (AMX): several
-    times the batch throughput, an approximation of the scores.
+    times the batch throughput, an approximation of the scores. ``dtype=torch.float16``
+    / ``torch.int8`` (opt-in) store the AE layers and the blocks of R weight-only
+    (model/weight_only.py): half / a quarter of the bytes read per frame, approximations.
 
     The BatchNorm scales of the encoder taps are folded into the columns of R
     and R mu is precomputed, so NAP(x) = sum_blocks ||R_b d_pre(x)[a_b:] - c_b||^2.
@@ -175,10 +183,15 @@ class FusedScorer:
         if dtype not in INFERENCE_DTYPES.values():
             raise ValueError(f"inference dtype must be one of {tuple(INFERENCE_DTYPES)}, got {dtype}")
         self.dtype = dtype
-        self.folded = folded if dtype == torch.float32 else folded.to(dtype)
         self.tap_scale = torch.cat([torch.ones(folded.decoder[-1].bias.shape[0]), *folded.tap_scales]).double()
-        scale = self.tap_scale.numpy()
+        self.tap_scale_f32 = self.tap_scale.float()
         self.starts = bounds[:-1]
+        self.weight_only = dtype in WEIGHT_ONLY
+        if self.weight_only:
+            self._init_weight_only(folded, mean, blocks, WEIGHT_ONLY[dtype])
+            return
+        self.folded = folded if dtype == torch.float32 else folded.to(dtype)
+        scale = self.tap_scale.numpy()
         self.blocks: list[torch.Tensor] = []
         self.offsets: list[torch.Tensor] = []
         for a, block in zip(self.starts, blocks):
@@ -186,7 +199,13 @@ class FusedScorer:
             scaled = block * scale[None, a:]
             self.blocks.append(torch.from_numpy(np.ascontiguousarray(scaled.T, dtype=np.float32)).to(dtype))
             self.offsets.append(torch.from_numpy((block @ mean[a:]).astype(np.float32)).to(dtype))
-        self.tap_scale_f32 = self.tap_scale.float()
+
+    def _init_weight_only(self, folded: FoldedAutoencoder, mean: np.ndarray, blocks: list[np.ndarray], layer_type: type) -> None:
+        self.folded = quantize_autoencoder(folded, layer_type)
+        # R itself (not R diag(scale)) is stored, applied to d_post - mu: centring first keeps
+        # the rounding error proportional to d - mu, not to d (which R mu would cancel).
+        self.weight_only_blocks = [layer_type.quantize(block) for block in blocks]
+        self.neg_mean_f32 = torch.from_numpy(-mean.astype(np.float32))
 
     def differences_pre(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(d with pre-BatchNorm taps, x - x_hat)."""
@@ -198,7 +217,8 @@ class FusedScorer:
 
     def score(self, x: torch.Tensor, kind: str = "nap") -> torch.Tensor:
         """Scores of a float32 batch (n, n_features) as float64 (n,)."""
-        x = x.to(self.dtype)
+        if not self.weight_only:
+            x = x.to(self.dtype)
         if kind == "recon":
             taps = self.folded.encode_taps(x)
             residual = x - self.folded.decode(taps[-1])
@@ -216,6 +236,10 @@ class FusedScorer:
         block. At batch 1 the cost is reading R (~64 MB float32 at the paper's
         shapes): memory bandwidth, not arithmetic.
         """
+        if self.weight_only:
+            centred = torch.addcmul(self.neg_mean_f32, d, self.tap_scale_f32)  # d_post - mu
+            z = torch.cat([block(centred[:, a:]) for a, block in zip(self.starts, self.weight_only_blocks)], dim=1)
+            return z.square().sum(dim=1, dtype=torch.float64)
         z = torch.cat(
             [torch.addmm(offset, d[:, a:], block_t, beta=-1.0) for a, block_t, offset in zip(self.starts, self.blocks, self.offsets)],
             dim=1,
