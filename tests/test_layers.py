@@ -10,6 +10,7 @@ import slipviz
 LEVELS = {
     "errors": -2,  # the root error and the warnings every layer raises
     "atomic": -1,  # file-writing primitives every layer uses
+    "engine": -1,  # where many tasks run (local processes, Ray): every layer may fan work out
     "recordings": 0,
     "features": 1,
     "model": 2,

@@ -216,6 +216,24 @@ def topic_profile(path: Path | None):
     return TopicProfile.from_toml(path) if path is not None else HSR
 
 
+WorkersOption = Annotated[
+    int, typer.Option("--workers", "-j", min=0, help="Worker processes (0: all cores); the results are identical for any number.")
+]
+EngineOption = Annotated[
+    str, typer.Option("--engine", help="Where the work runs: local (processes on this machine) or ray (a Ray cluster; pip install 'slipviz[ray]').")
+]
+AddressOption = Annotated[
+    Optional[str], typer.Option("--address", help="With --engine ray: the cluster's head HOST:PORT, or 'auto'; default: a Ray instance on this machine.")
+]
+
+
+def engine_of(workers: int, engine: str = "local", address: str | None = None):
+    """The checked Engine of --workers / --engine / --address (one line when Ray is asked for but missing)."""
+    from slipviz.engine import Engine
+
+    return Engine(engine, workers, address).check()
+
+
 class progress_bar:
     """`with progress_bar("Decoding", total) as step: step(name)` — a rich bar on stderr.
 

@@ -8,7 +8,8 @@ from typing import Annotated, Optional
 import typer
 
 from slipviz.atomic import check_output_file
-from slipviz.cli.app import ProfileOption, app, err, out, progress_bar, topic_profile
+from slipviz.cli.app import (AddressOption, EngineOption, ProfileOption, WorkersOption, app, engine_of, err, out,
+                             progress_bar, topic_profile)
 from slipviz.errors import SlipvizError
 from slipviz.model.defaults import NAP_DEFAULTS
 
@@ -48,7 +49,9 @@ def dataset_build(
     ft: Annotated[str, typer.Option(help="F/T as the paper's 'weight' scalar or the full 6-axis 'wrench'.")] = "weight",
     frames: Annotated[Optional[Path], typer.Option(help="With an authors' table CSV: the folder holding its trial folders (PNG frames).")] = None,
     profile: ProfileOption = None,
-    workers: Annotated[int, typer.Option("--workers", "-j", help="Processes decoding recordings (0: all cores); the dataset is identical for any number.")] = 0,
+    workers: WorkersOption = 0,
+    engine: EngineOption = "local",
+    address: AddressOption = None,
     condition: Annotated[Optional[str], typer.Option("--condition", help="With authors' table CSVs: the condition of their rows (standing, moving or disturbance), which the CSV does not say.")] = None,
 ) -> None:
     """Decode recordings into 10 Hz features with labels; cached, so only changed recordings are decoded again.
@@ -59,10 +62,11 @@ def dataset_build(
     from slipviz.features.dataset import build_dataset
 
     check_output_file(out_path, "dataset", "dataset.npz")
+    runner = engine_of(workers, engine, address)
     with progress_bar("Features", None) as step:
         table = build_dataset(paths, cache_dir=cache, labels=_labels(labels), modalities=_modalities(modalities),
                               ft_mode=ft, frames_root=frames, profile=topic_profile(profile), on_progress=step,
-                              workers=workers, condition=condition)
+                              engine=runner, condition=condition)
     table.save(out_path)
     out.print(
         f"{out_path}: {len(table)} samples ({int(table.label.sum())} slip) from {len(table.trials())} trials, "
@@ -164,17 +168,25 @@ def train(
 def score(
     model: Annotated[Path, typer.Argument(help="Model file.")],
     dataset: Annotated[Path, typer.Argument(help="Dataset (.npz) to score.")],
-    out_path: Annotated[Path, typer.Option("--out", "-o", help="Per-frame scores, .csv or .parquet; a split column says which rows the model trained on (train), tuned on (validation), never saw (test) or left out (unused: slip rows of training trials).")] = Path("scores.csv"),
+    out_path: Annotated[str, typer.Option("--out", "-o", help="Per-frame scores: .csv, .parquet, or a folder (DIR/) of Parquet partitions; a split column says which rows the model trained on (train), tuned on (validation), never saw (test) or left out (unused: slip rows of training trials).")] = "scores.csv",
+    workers: WorkersOption = 0,
+    engine: EngineOption = "local",
+    address: AddressOption = None,
 ) -> None:
-    """Score every frame of a dataset: NAP, SAP, reconstruction error and the alarm."""
-    from slipviz.evaluation.scores import check_scores_path, score_table, write_scores
+    """Score every frame of a dataset: NAP, SAP, reconstruction error and the alarm (each trial on its own, on all cores)."""
+    from slipviz.evaluation.scores import check_scores_path, is_parquet_folder, score_table, write_scores
     from slipviz.model.contract import load_model
 
-    check_scores_path(check_output_file(out_path, "scores", "scores.csv"))
+    if not is_parquet_folder(out_path):
+        check_scores_path(check_output_file(out_path, "scores", "scores.csv"))
+    runner = engine_of(workers, engine, address)
     detector = load_model(model)
-    frame = score_table(detector, _load_table(dataset))
-    write_scores(frame, out_path)
-    out.print(f"{out_path}: {len(frame['nap'])} frames, {int(frame['alarm'].sum())} over the threshold")
+    table = _load_table(dataset)
+    with progress_bar("Scoring", None) as step:
+        frame = score_table(detector, table, engine=runner, on_progress=step, model_path=model)
+    files = write_scores(frame, out_path)
+    where = out_path if len(files) == 1 else f"{out_path} ({len(files)} Parquet partitions)"
+    out.print(f"{where}: {len(frame['nap'])} frames, {int(frame['alarm'].sum())} over the threshold")
 
 
 @app.command(rich_help_panel="2. Detector")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import io
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -52,10 +53,61 @@ def side_scores(detector, features) -> dict[str, np.ndarray]:
     return {kind: detector.score_samples(features, kind=kind) for kind in ("sap", "recon")}
 
 
-def score_table(detector, table: FeatureTable) -> dict[str, np.ndarray]:
-    """Columns: trial, split, stamp, times, label, NAP / SAP / reconstruction scores (a fused model: per-member surprises), alarm."""
+#: trials per scoring task: enough rows that a task costs more than sending it
+TRIALS_PER_TASK = 8
+#: with --workers 0 (all cores), fewer tasks than this per worker are scored here: a worker's start (torch, the
+#: model) costs about what scoring 100 trials does
+MIN_TASKS_PER_AUTO_WORKER = 12
+#: trials per Parquet partition file of a score folder
+TRIALS_PER_PART = 1000
+
+
+def trial_runs(trial_id: np.ndarray) -> list[tuple[int, int]]:
+    """(start, stop) of each run of equal trial ids, in row order (a dataset holds each trial's rows together)."""
+    if len(trial_id) == 0:
+        return []
+    change = np.flatnonzero(trial_id[1:] != trial_id[:-1]) + 1
+    bounds = [0, *change.tolist(), len(trial_id)]
+    return list(zip(bounds[:-1], bounds[1:]))
+
+
+def _given(value):
+    return value
+
+
+def _score_trials(detector, trials: list[dict[str, np.ndarray]]) -> list[dict[str, np.ndarray]]:
+    """The detector's score and its side scores of each trial's rows, one trial at a time (a worker's task)."""
+    return [{"nap": np.asarray(detector.score_samples(features)), **side_scores(detector, features)} for features in trials]
+
+
+def score_table(detector, table: FeatureTable, engine=None, on_progress=None,
+                model_path: Path | str | None = None) -> dict[str, np.ndarray]:
+    """Columns: trial, split, stamp, times, label, NAP / SAP / reconstruction scores (a fused model: per-member
+    surprises), alarm.
+
+    Each trial is scored on its own, on one thread (in `engine`'s workers, each
+    loading the model once: from `model_path` when given, a file every node
+    must see, else sent to it; default: here), then the trials are concatenated
+    in order: the scores are the same for any number of workers.
+    `on_progress(trial, total)` after each task.
+    """
+    from slipviz.engine import SERIAL, run_tasks
+    from slipviz.model.contract import load_model
+
     sub = table.with_modalities(detector.modalities)
-    nap = detector.score_samples(sub.features)
+    runs = trial_runs(sub.trial_id)
+    chunks = [runs[i : i + TRIALS_PER_TASK] for i in range(0, len(runs), TRIALS_PER_TASK)]
+    items = [[{m: v[a:b] for m, v in sub.features.items()} for a, b in chunk] for chunk in chunks]
+    step = None
+    if on_progress is not None:
+        step = lambda i, _: on_progress(sub.trial_id[chunks[i][-1][0]], len(chunks))  # noqa: E731
+    engine = engine or SERIAL
+    setup = partial(load_model, str(model_path)) if model_path is not None else partial(_given, detector)
+    done = run_tasks(_score_trials, items, engine, setup=setup, on_result=step,
+                     min_items_per_worker=1 if engine.workers else MIN_TASKS_PER_AUTO_WORKER)
+    parts = [p for chunk in done for p in chunk]
+    scores = {kind: np.concatenate([p[kind] for p in parts]) for kind in parts[0]} if parts else {"nap": np.zeros(0)}
+    nap = scores["nap"]
     return {
         "trial_id": sub.trial_id,
         "split": split_column(detector, sub),
@@ -67,7 +119,7 @@ def score_table(detector, table: FeatureTable) -> dict[str, np.ndarray]:
         "condition": sub.condition,
         "label": sub.label,
         "nap": nap,
-        **side_scores(detector, sub.features),
+        **{kind: values for kind, values in scores.items() if kind != "nap"},
         "threshold": np.full(len(nap), detector.threshold_),
         "alarm": (nap > detector.threshold_).astype(np.int8),
     }
@@ -87,18 +139,43 @@ def check_scores_path(path: Path | str) -> Path:
     return path
 
 
-def write_scores(columns: dict[str, np.ndarray], path: Path | str) -> None:
+def is_parquet_folder(path: Path | str) -> bool:
+    """A score output that names a folder (an existing one, or a path ending in a separator): Parquet partitions."""
+    text = str(path)
+    return Path(path).is_dir() or text.endswith(("/", "\\"))
+
+
+def _parquet_bytes(columns: dict[str, np.ndarray]) -> bytes:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    buf = pa.BufferOutputStream()
+    pq.write_table(pa.table({k: np.asarray(v) for k, v in columns.items()}), buf)
+    return buf.getvalue().to_pybytes()
+
+
+def write_scores(columns: dict[str, np.ndarray], path: Path | str) -> list[Path]:
+    """Scores as CSV, one .parquet, or a folder of Parquet partitions (part-00000.parquet, ... of whole trials,
+    in row order: `pyarrow.parquet.read_table(folder)` is the one-file table); returns the files written."""
+    if is_parquet_folder(path):
+        folder = Path(path)
+        runs = trial_runs(np.asarray(columns["trial_id"]))
+        files = []
+        for k, first in enumerate(range(0, max(len(runs), 1), TRIALS_PER_PART)):
+            group = runs[first : first + TRIALS_PER_PART]
+            a, b = (group[0][0], group[-1][1]) if group else (0, 0)
+            files.append(folder / f"part-{k:05d}.parquet")
+            atomic_write_bytes(files[-1], _parquet_bytes({name: np.asarray(v)[a:b] for name, v in columns.items()}))
+        for old in set(folder.glob("part-*.parquet")) - set(files):  # partitions of an earlier, larger run
+            old.unlink(missing_ok=True)
+        return files
     path = check_scores_path(path)
     if path.suffix.lower() == ".parquet":
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-
-        buf = pa.BufferOutputStream()
-        pq.write_table(pa.table({k: np.asarray(v) for k, v in columns.items()}), buf)
-        atomic_write_bytes(path, buf.getvalue().to_pybytes())
-        return
+        atomic_write_bytes(path, _parquet_bytes(columns))
+        return [path]
     text = io.StringIO()
     writer = csv.writer(text)
     writer.writerow(columns)
     writer.writerows(zip(*(np.asarray(v).tolist() for v in columns.values())))
     atomic_write_bytes(path, text.getvalue().encode())
+    return [path]

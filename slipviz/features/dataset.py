@@ -9,7 +9,6 @@ assembled: a relabel never decodes a bag again.
 from __future__ import annotations
 
 import dataclasses
-import warnings
 import hashlib
 import json
 from dataclasses import dataclass, field
@@ -31,6 +30,7 @@ from slipviz.features.sync import ABNORMAL_WINDOW_NS, slip_labels
 from slipviz.errors import RecordingError, SlipvizError, parse_json_object, warn
 from slipviz.recordings.types import TrialLabel, TrialMeta, effective_drop
 from slipviz.atomic import atomic_write_bytes
+from slipviz.engine import Engine, run_tasks
 
 FEATURES_VERSION = 2  # 2: stale after 150 ms instead of 100 ms
 
@@ -161,44 +161,30 @@ class FeatureCache:
             warn(self.root, f"feature cache not written ({exc.strerror or exc})", "check the folder's permissions and free space")
 
 
-def _extract_one(path: Path, profile, cache_dir: Path | str | None = None, key: str | None = None,
-                 ) -> tuple[TrialFeatures | None, tuple[str, str, str] | None, list[str]]:
-    """One recording's features: (trial, None, warnings) or (None, (problem, fix, line), warnings).
+def _extract_one(job: tuple) -> tuple[TrialFeatures | None, tuple[str, str, str] | None]:
+    """One recording's features: (trial, None) or (None, (problem, fix, line)); job = (path, profile, cache_dir, key).
 
-    Runs in a worker process too: it writes its own cache entry (atomically, so two
-    workers producing one entry cannot corrupt it), and the reader's warnings are
-    returned as text, so the parent prints them as the same one-line warnings a serial build prints.
+    Runs in a worker process (or on a Ray node) too: it writes its own cache
+    entry (atomically, so two workers or two nodes producing one entry cannot
+    corrupt it); the reader's warnings reach the caller through the engine as
+    the same one-line warnings a serial build prints.
     """
-    import warnings as _warnings
-
-    from slipviz.errors import RecordingWarning
     from slipviz.recordings.source import open_recording  # lazy: the reader pulls rosbags in
 
-    with _warnings.catch_warnings(record=True) as caught:
-        _warnings.simplefilter("always", RecordingWarning)
-        try:
-            recording = open_recording(path, **({"profile": profile} if profile is not None else {}))
-            try:
-                trial, problem = extract_trial(recording), None
-            finally:
-                close = getattr(recording, "close", None)
-                if callable(close):
-                    close()
-        except RecordingError as exc:
-            trial, problem = None, (exc.problem, exc.fix, str(exc))
-        if trial is not None and cache_dir and key:
-            FeatureCache(cache_dir).put(key, trial)
-    return trial, problem, [str(w.message) for w in caught if issubclass(w.category, RecordingWarning)]
-
-
-def default_workers() -> int:
-    """All the cores this process may use."""
-    import os
-
+    path, profile, cache_dir, key = job
     try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
+        recording = open_recording(path, **({"profile": profile} if profile is not None else {}))
+        try:
+            trial, problem = extract_trial(recording), None
+        finally:
+            close = getattr(recording, "close", None)
+            if callable(close):
+                close()
+    except RecordingError as exc:
+        trial, problem = None, (exc.problem, exc.fix, str(exc))
+    if trial is not None and cache_dir and key:
+        FeatureCache(cache_dir).put(key, trial)
+    return trial, problem
 
 
 #: fewer recordings to decode than this per worker and the pool's start-up (imports) costs more than it saves
@@ -211,17 +197,18 @@ def load_trials(
     profile=None,
     on_progress: Callable[[str], None] | None = None,
     workers: int = 1,
+    engine: Engine | None = None,
 ) -> list[TrialFeatures]:
     """Full-grid features of each recording, from the cache when it is current.
 
-    Recordings not in the cache are decoded in `workers` processes (0: all
-    cores); the result is identical to one worker: the same arrays in the
-    given order, the same cache entries (written here, atomically) and the same
-    warnings. A recording that cannot be used is skipped with a warning; none
-    usable -> DatasetError.
+    Recordings not in the cache are decoded by `engine` (default: local
+    processes, `workers` of them, 0: all cores; or a Ray cluster, whose nodes
+    must all see `cache_dir`); the result is identical to one worker: the same
+    arrays in the given order, the same cache entries (written atomically) and
+    the same warnings. A recording that cannot be used is skipped with a
+    warning; none usable -> DatasetError.
     """
-    from slipviz.errors import RecordingWarning
-
+    engine = engine or Engine(workers=workers)
     cache = FeatureCache(cache_dir) if cache_dir else None
     paths = [Path(p) for p in paths]
     results: list[TrialFeatures | None] = [None] * len(paths)
@@ -237,10 +224,9 @@ def load_trials(
         if on_progress:
             on_progress(path.name)
 
-    def finish(i: int, path: Path, key: str | None, outcome) -> None:
-        trial, problem, warned = outcome
-        for text in warned:
-            warnings.warn(text, RecordingWarning, stacklevel=2)
+    def finish(j: int, outcome) -> None:
+        i, path, _ = todo[j]
+        trial, problem = outcome
         if problem is not None:
             warn(path, f"skipped: {problem[0]}", problem[1])
             problems.append(problem[2])
@@ -248,29 +234,8 @@ def load_trials(
         if on_progress:
             on_progress(path.name)
 
-    workers = default_workers() if workers <= 0 else workers
-    workers = min(workers, len(todo) // MIN_RECORDINGS_PER_WORKER)
-    if workers <= 1:
-        for i, path, key in todo:
-            finish(i, path, key, _extract_one(path, profile, cache_dir, key))
-    else:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        import sys
-
-        # fork starts in milliseconds; but a forked child of a process already running torch / OpenMP threads
-        # can deadlock, so such a caller (a notebook that trained a model) gets spawn, which re-imports
-        method = "spawn" if "torch" in sys.modules or sys.platform != "linux" else "fork"
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method))
-        try:
-            futures = {pool.submit(_extract_one, path, profile, cache_dir, key): (i, path, key) for i, path, key in todo}
-            for future in as_completed(futures):
-                finish(*futures[future], future.result())
-        except BaseException:  # Ctrl-C or an error: stop the queued work now, keep nothing half-done
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
-        pool.shutdown()
+    run_tasks(_extract_one, [(path, profile, str(cache_dir) if cache_dir else None, key) for _, path, key in todo],
+              engine, on_result=finish, min_items_per_worker=MIN_RECORDINGS_PER_WORKER)
     trials = [t for t in results if t is not None]
     if not trials:
         if len(paths) == 1 and problems:  # one recording: its own reason is the one line
@@ -499,11 +464,13 @@ def build_dataset(
     on_progress: Callable[[str, int], None] | None = None,
     workers: int = 1,
     condition: str | None = None,
+    engine: Engine | None = None,
 ) -> FeatureTable:
     """What `slipviz dataset build` does: recordings (or the authors' table CSVs) -> one FeatureTable.
 
     `modalities` default: every modality all trials share (opt-in ones only
-    when named). `on_progress(name, total)` runs after each recording.
+    when named). `on_progress(name, total)` runs after each recording; `engine`
+    (or `workers` local processes) decodes the recordings, see load_trials.
     `condition` names the condition of table rows (their CSV does not say it).
     """
     from slipviz.recordings.source import find_recordings  # lazy: the reader pulls rosbags in
@@ -525,7 +492,7 @@ def build_dataset(
     if not found:
         raise DatasetError(f"no recordings found under {', '.join(map(str, paths))}; give bags or trial folders")
     step = (lambda name: on_progress(name, len(found))) if on_progress else None
-    trials = load_trials(found, cache_dir=cache_dir, profile=profile, on_progress=step, workers=workers)
+    trials = load_trials(found, cache_dir=cache_dir, profile=profile, on_progress=step, workers=workers, engine=engine)
     if modalities is None:
         modalities = default_dataset_modalities(set.intersection(*(set(t.modalities) for t in trials)))
     return assemble(trials, labels, modalities, ft_mode)
