@@ -153,3 +153,21 @@ def test_feature_table_round_trip(tiny_table, tmp_path):
     (tmp_path / "bad.npz").write_bytes(b"nope")
     with pytest.raises(ds.DatasetError, match="not a slipviz dataset"):
         ds.FeatureTable.load(tmp_path / "bad.npz")
+
+
+@pytest.mark.parametrize("rate", [8000, 16000, 22050, 44100, 48000])
+def test_mel_filters_db_and_dct_are_librosas_bit_for_bit(rate):
+    """features/mfcc.py writes librosa's mel / dB / DCT steps out (librosa's import costs each worker ~3 s)."""
+    import librosa
+
+    from slipviz.features import mfcc as M
+
+    n_fft = M.window_length(rate)
+    fmax = min(rate / 2, M.PAPER_NYQUIST_HZ)
+    ours = M.mel_filters(rate, n_fft, M.N_MELS, fmax=fmax)
+    theirs = librosa.filters.mel(sr=rate, n_fft=n_fft, n_mels=M.N_MELS, fmax=fmax)
+    assert ours.dtype == theirs.dtype and np.array_equal(ours, theirs)
+    power = np.random.default_rng(rate).random((40, n_fft // 2 + 1), dtype=np.float32) ** 4
+    db = M.power_to_db(power @ ours.T)
+    assert np.array_equal(db, librosa.power_to_db(power @ theirs.T, ref=1.0, amin=M.AMIN, top_db=None))
+    assert np.array_equal(M.mfcc_of_log_mel(db.T), librosa.feature.mfcc(S=db.T, n_mfcc=M.N_MFCC))

@@ -8,13 +8,18 @@ resampler whose edge effects would differ between a whole clip and a rolling
 buffer. The dB reference is fixed (1.0, full scale) instead of the trial's
 maximum, which the authors used and which needs the future; min-max scaling on
 the training split happens in the model.
+
+The mel filters, dB conversion and DCT are librosa 0.11's (Slaney mel scale
+and norm, `power_to_db`, `mfcc(S=...)`), written out here with numpy and
+scipy.fft: importing librosa costs about 3 s of CPU, paid once per process, so
+once per worker of a parallel build. tests/test_features.py checks them equal
+to librosa's, bit for bit.
 """
 
 from __future__ import annotations
 
 from functools import lru_cache
 
-import librosa
 import numpy as np
 
 N_MFCC = 13
@@ -25,10 +30,61 @@ PAPER_NYQUIST_HZ = 11_025.0
 AMIN = 1e-10
 
 
+_F_SP = 200.0 / 3  # Slaney mel scale: linear below 1 kHz, logarithmic above
+_MIN_LOG_HZ = 1000.0
+_MIN_LOG_MEL = _MIN_LOG_HZ / _F_SP
+_LOGSTEP = np.log(6.4) / 27.0
+
+
+def _hz_to_mel(hz: float) -> float:
+    mel = hz / _F_SP
+    return _MIN_LOG_MEL + np.log(hz / _MIN_LOG_HZ) / _LOGSTEP if hz >= _MIN_LOG_HZ else mel
+
+
+def _mel_to_hz(mels: np.ndarray) -> np.ndarray:
+    hz = _F_SP * mels
+    log = mels >= _MIN_LOG_MEL
+    hz[log] = _MIN_LOG_HZ * np.exp(_LOGSTEP * (mels[log] - _MIN_LOG_MEL))
+    return hz
+
+
+def mel_filters(rate: int, n_fft: int, n_mels: int = N_MELS, fmax: float | None = None) -> np.ndarray:
+    """librosa.filters.mel(sr=rate, n_fft=n_fft, n_mels=n_mels, fmax=fmax): Slaney-normalised triangles, float32."""
+    import warnings
+
+    fmax = float(rate) / 2 if fmax is None else fmax
+    weights = np.zeros((n_mels, 1 + n_fft // 2), dtype=np.float32)
+    fftfreqs = np.fft.rfftfreq(n=n_fft, d=1.0 / rate)
+    mel_f = _mel_to_hz(np.linspace(_hz_to_mel(0.0), _hz_to_mel(fmax), n_mels + 2))
+    fdiff = np.diff(mel_f)
+    ramps = np.subtract.outer(mel_f, fftfreqs)
+    for i in range(n_mels):
+        weights[i] = np.maximum(0, np.minimum(-ramps[i] / fdiff[i], ramps[i + 2] / fdiff[i + 1]))
+    weights *= (2.0 / (mel_f[2 : n_mels + 2] - mel_f[:n_mels]))[:, np.newaxis]
+    if not np.all((mel_f[:-2] == 0) | (weights.max(axis=1) > 0)):
+        warnings.warn("Empty filters detected in mel frequency basis. Some channels will produce empty responses. "
+                      "Try increasing your sampling rate (and fmax) or reducing n_mels.", stacklevel=2)
+    return weights
+
+
+def power_to_db(power: np.ndarray, amin: float = AMIN) -> np.ndarray:
+    """librosa.power_to_db(power, ref=1.0, amin=amin, top_db=None)."""
+    log_spec = 10.0 * np.log10(np.maximum(amin, power))
+    log_spec -= 10.0 * np.log10(np.maximum(amin, 1.0))
+    return log_spec
+
+
+def mfcc_of_log_mel(log_mel: np.ndarray, n_mfcc: int = N_MFCC) -> np.ndarray:
+    """librosa.feature.mfcc(S=log_mel, n_mfcc=n_mfcc): the orthonormal DCT-II over the mel axis (-2)."""
+    import scipy.fft
+
+    return scipy.fft.dct(log_mel, axis=-2, type=2, norm="ortho")[..., :n_mfcc, :]
+
+
 @lru_cache(maxsize=8)
 def _filters(rate: int) -> tuple[np.ndarray, np.ndarray]:
     n_fft = int(round(rate * WINDOW_S))
-    mel = librosa.filters.mel(sr=rate, n_fft=n_fft, n_mels=N_MELS, fmax=min(rate / 2, PAPER_NYQUIST_HZ))
+    mel = mel_filters(rate, n_fft, N_MELS, fmax=min(rate / 2, PAPER_NYQUIST_HZ))
     window = np.hanning(n_fft + 1)[:-1].astype(np.float32)  # periodic Hann, as librosa uses
     return mel.astype(np.float32), window
 
@@ -48,8 +104,8 @@ def mfcc_windows(windows: np.ndarray, rate: int) -> np.ndarray:
         return np.concatenate([mfcc_windows(windows[i : i + BLOCK], rate) for i in range(0, len(windows), BLOCK)])
     spectrum = np.fft.rfft(windows.astype(np.float32) * window, axis=1)
     power = (spectrum.real**2 + spectrum.imag**2).astype(np.float32)
-    log_mel = librosa.power_to_db(power @ mel.T, ref=1.0, amin=AMIN, top_db=None)
-    return librosa.feature.mfcc(S=log_mel.T, n_mfcc=N_MFCC).T.astype(np.float32)
+    log_mel = power_to_db(power @ mel.T)
+    return mfcc_of_log_mel(log_mel.T).T.astype(np.float32)
 
 
 #: audio rates a window may be cut at (the recordings layer enforces the same bounds on audio_info)
