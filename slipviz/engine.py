@@ -95,6 +95,17 @@ class Engine:
 SERIAL = Engine(workers=1)
 
 
+def _identity(value):
+    return value
+
+
+def shared(value) -> Callable[[], Any]:
+    """A `setup` that hands `value` (a table, a model) to every worker, sent once to each."""
+    from functools import partial
+
+    return partial(_identity, value)
+
+
 def run_tasks(
     fn: Callable,
     items: Iterable,
@@ -187,6 +198,8 @@ def _unwrap(outcome: tuple):
 # ---------------------------------------------------------------- local processes
 
 _STATE: Any = None  # a worker's setup() value
+#: libraries that run threads of their own once loaded: a process holding them is not forked
+THREADED_MODULES = ("torch", "rerun_bindings")
 
 
 def _init_worker(setup) -> None:
@@ -209,9 +222,10 @@ def _run_local(fn, items: Sequence, workers: int, setup, arrive) -> None:
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
 
-    # fork starts in milliseconds; a forked child of a process already running torch / OpenMP threads can
-    # deadlock, so such a caller gets spawn, which re-imports
-    method = "spawn" if "torch" in sys.modules or sys.platform != "linux" else "fork"
+    # fork starts in milliseconds; a forked child of a process already running torch's OpenMP threads or
+    # Rerun's (Rust) threads can deadlock, so such a caller gets spawn, which re-imports
+    threaded = any(name in sys.modules for name in THREADED_MODULES)
+    method = "spawn" if threaded or sys.platform != "linux" else "fork"
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context(method),
                                initializer=_init_worker, initargs=(setup,))
     try:

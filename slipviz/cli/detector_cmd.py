@@ -197,8 +197,11 @@ def ablate(
     conditions: Annotated[Optional[str], typer.Option(help="Comma-separated conditions; default: all in the data.")] = None,
     seed: Seed = 0,
     epochs: Annotated[int, typer.Option(help="Maximum epochs per model.")] = NAP_DEFAULTS['max_epochs'],
+    workers: WorkersOption = 0,
+    engine: EngineOption = "local",
+    address: AddressOption = None,
 ) -> None:
-    """One model per sensor set (multimodal, F/T, RGB, depth, microphone) x condition x protocol."""
+    """One model per sensor set (multimodal, F/T, RGB, depth, microphone) x condition x protocol, trained in parallel."""
     from slipviz.evaluation.experiment import TrainConfig, ablate_to, ablation_plan
 
     _check_training(epochs=epochs)
@@ -206,9 +209,10 @@ def ablate(
     conds = [c for c in (conditions or "").split(",") if c] or None
     protos = [p for p in protocols.split(",") if p]
     sets, conds, protos = ablation_plan(table, None, conds, protos)  # one line before any training
+    runner = engine_of(workers, engine, address)
     with progress_bar("Ablation", len(sets) * len(conds) * len(protos)) as step:
         results = ablate_to(out_dir, table, TrainConfig(seed=seed, max_epochs=epochs), sensor_sets=sets,
-                            conditions=conds, protocols=protos, on_progress=step)
+                            conditions=conds, protocols=protos, on_progress=step, engine=runner)
     for result in results:
         _print_result(result)
     out.print(f"{len(results)} results in {out_dir}; `slipviz evaluate {out_dir}` writes the report")

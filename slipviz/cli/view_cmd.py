@@ -8,7 +8,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from slipviz.cli.app import ProfileOption, app, err, out, progress_bar, topic_profile
+from slipviz.cli.app import (AddressOption, EngineOption, ProfileOption, WorkersOption, app, engine_of, err, out,
+                             progress_bar, topic_profile)
 
 
 @app.command("view", rich_help_panel="3. Review and labels")
@@ -32,14 +33,19 @@ def view_command(
     no_images: Annotated[bool, typer.Option("--no-images", help="Leave the camera streams out (smaller, faster).")] = False,
     no_audio: Annotated[bool, typer.Option("--no-audio", help="Leave audio playback and MFCC out.")] = False,
     profile: ProfileOption = None,
+    workers: WorkersOption = 0,
+    engine: EngineOption = "local",
+    address: AddressOption = None,
 ) -> None:
     """Review trials in Rerun: cameras, F/T, gripper, MFCC, NAP scores with threshold and alarms, label lanes."""
     from slipviz.viz.view import plan_view, run_view
 
+    runner = engine_of(workers, engine, address)  # --save FOLDER: the trials are logged in parallel
     plan = plan_view(paths, model or (), labels=labels, save=save, spawn=spawn, serve_web=serve_web, connect=connect,
                      profile=topic_profile(profile))
     with progress_bar("Logging trials", len(plan.found)) as step:
-        result = run_view(plan, compare=compare, images=not no_images, audio=not no_audio, progress=step)
+        result = run_view(plan, compare=compare, images=not no_images, audio=not no_audio, progress=step,
+                          engine=runner)
     for summary in result.summaries:
         drop = "no drop" if summary.drop_ns is None else "drop known"
         out.print(f"{summary.trial_id}: {sum(summary.rows.values())} rows in {len(summary.rows)} entities, {drop}, {summary.seconds:.2f} s", markup=False, soft_wrap=True)

@@ -282,6 +282,16 @@ def ablation_plan(
     return sets, conds, list(protocols)
 
 
+def _ablation_model(table: FeatureTable, job: tuple) -> Result | str:
+    """One model of the ablation (a worker's task): its Result, or why it was skipped."""
+    config, name, condition = job
+    try:
+        _, result, _ = run(table, config, SENSOR_SETS[name], condition)
+    except DatasetError as exc:
+        return str(exc)
+    return result
+
+
 def ablate(
     table: FeatureTable,
     config: TrainConfig,
@@ -290,29 +300,33 @@ def ablate(
     protocols: Sequence[str] = ("trial", "paper"),
     on_progress: Callable[[str, int], None] | None = None,
     on_result: Callable[[Result], None] | None = None,
+    engine=None,
 ) -> list[Result]:
     """One model per sensor set x condition x protocol (the paper's Table II grid); on_result gets each as it is done.
 
-    A model that cannot be trained (too few rows of its condition) is skipped
-    with a warning naming it; the others go on. `on_progress(name, total)` after each.
+    The models train as parallel tasks of `engine` (default: one after the
+    other, here), each seeded as it would be alone and on one torch thread, so
+    the results equal a serial run's, in the same order. A model that cannot be
+    trained (too few rows of its condition) is skipped with a warning naming it;
+    the others go on. `on_progress(name, total)` after each.
     """
+    from slipviz.engine import SERIAL, run_tasks, shared
+
     sets, conds, protos = ablation_plan(table, sensor_sets, conditions, protocols)
-    total = len(sets) * len(conds) * len(protos)
-    results = []
-    for protocol in protos:
-        for condition in conds:
-            for name in sets:
-                cfg = TrainConfig(**{**config.__dict__, "protocol": protocol})
-                try:
-                    _, result, _ = run(table, cfg, SENSOR_SETS[name], condition)
-                except DatasetError as exc:
-                    warn("ablation", f"model {protocol}/{condition}/{name} skipped: {exc}", "the other models go on")
-                else:
-                    results.append(result)
-                    if on_result:
-                        on_result(result)
-                if on_progress:
-                    on_progress(f"{protocol}/{condition}/{name}", total)
+    jobs = [(TrainConfig(**{**config.__dict__, "protocol": protocol}), name, condition)
+            for protocol in protos for condition in conds for name in sets]
+    label = lambda job: f"{job[0].protocol}/{job[2]}/{job[1]}"  # noqa: E731
+
+    def arrive(i: int, outcome: Result | str) -> None:
+        if isinstance(outcome, str):
+            warn("ablation", f"model {label(jobs[i])} skipped: {outcome}", "the other models go on")
+        elif on_result:
+            on_result(outcome)
+        if on_progress:
+            on_progress(label(jobs[i]), len(jobs))
+
+    outcomes = run_tasks(_ablation_model, jobs, engine or SERIAL, setup=shared(table), on_result=arrive)
+    results = [r for r in outcomes if not isinstance(r, str)]
     if not results:
         raise DatasetError("no model of the ablation could be trained; see the warnings above")
     return results

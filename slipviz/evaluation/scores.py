@@ -71,10 +71,6 @@ def trial_runs(trial_id: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(bounds[:-1], bounds[1:]))
 
 
-def _given(value):
-    return value
-
-
 def _score_trials(detector, trials: list[dict[str, np.ndarray]]) -> list[dict[str, np.ndarray]]:
     """The detector's score and its side scores of each trial's rows, one trial at a time (a worker's task)."""
     return [{"nap": np.asarray(detector.score_samples(features)), **side_scores(detector, features)} for features in trials]
@@ -91,7 +87,7 @@ def score_table(detector, table: FeatureTable, engine=None, on_progress=None,
     in order: the scores are the same for any number of workers.
     `on_progress(trial, total)` after each task.
     """
-    from slipviz.engine import SERIAL, run_tasks
+    from slipviz.engine import SERIAL, run_tasks, shared
     from slipviz.model.contract import load_model
 
     sub = table.with_modalities(detector.modalities)
@@ -102,7 +98,7 @@ def score_table(detector, table: FeatureTable, engine=None, on_progress=None,
     if on_progress is not None:
         step = lambda i, _: on_progress(sub.trial_id[chunks[i][-1][0]], len(chunks))  # noqa: E731
     engine = engine or SERIAL
-    setup = partial(load_model, str(model_path)) if model_path is not None else partial(_given, detector)
+    setup = partial(load_model, str(model_path)) if model_path is not None else shared(detector)
     done = run_tasks(_score_trials, items, engine, setup=setup, on_result=step,
                      min_items_per_worker=1 if engine.workers else MIN_TASKS_PER_AUTO_WORKER)
     parts = [p for chunk in done for p in chunk]

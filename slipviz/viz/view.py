@@ -16,6 +16,7 @@ weight, NAP scores and label lanes are overlaid on the `drop_time` timeline.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 
@@ -220,6 +221,7 @@ class ViewPlan:
     records: dict
     output: RerunOutput
     profile: TopicProfile = HSR
+    models: tuple[str, ...] = ()  # the detectors' files: each worker of a parallel save loads them once
 
 
 #: where --serve-web serves the web viewer's page (Rerun's default)
@@ -248,7 +250,7 @@ def plan_view(
     if missing:
         raise RecordingError(missing[0], "path does not exist", "check the path")
     output.check_fits(len(found))
-    return ViewPlan(found, load_detectors(models), load_labels(labels), output, profile)
+    return ViewPlan(found, load_detectors(models), load_labels(labels), output, profile, tuple(map(str, models)))
 
 
 def view(
@@ -266,11 +268,13 @@ def view(
     audio: bool = True,
     progress: Callable[[str], None] | None = None,
     open_recording: Callable[[Path], Recording] | None = None,
+    engine=None,
 ) -> ViewResult:
     """Log every trial under `paths` (folders expand) to the chosen sink; see the module doc."""
     plan = plan_view(paths, models, labels=labels, save=save, spawn=spawn, serve_web=serve_web, connect=connect,
                      profile=profile)
-    return run_view(plan, compare=compare, images=images, audio=audio, progress=progress, open_recording=open_recording)
+    return run_view(plan, compare=compare, images=images, audio=audio, progress=progress, open_recording=open_recording,
+                    engine=engine)
 
 
 def run_view(
@@ -281,8 +285,13 @@ def run_view(
     audio: bool = True,
     progress: Callable[[str], None] | None = None,
     open_recording: Callable[[Path], Recording] | None = None,
+    engine=None,
 ) -> ViewResult:
-    """Log a planned view: one recording stream per trial, flushed and closed as it is done."""
+    """Log a planned view: one recording stream per trial, flushed and closed as it is done.
+
+    Saving to a folder, the trials are logged by `engine`'s workers (default:
+    here), each into its own file; the files hold what a serial run writes.
+    """
     from slipviz.recordings.source import open_recording as default_open
 
     opener = open_recording or (lambda path: default_open(path, plan.profile))
@@ -304,6 +313,29 @@ def run_view(
     kept_for_compare = []
     ids_seen: list[str] = []
     names_used: set[str] = set()
+
+    def seen(path: Path, tid: str) -> None:
+        if tid in ids_seen:  # same content twice (a copy): both would land in one recording
+            warn(path, f"trial id {tid} seen before", "its data merges with the earlier trial's in the viewer")
+        ids_seen.append(tid)
+
+    options = dict(images=images, audio=audio)
+    if folder and open_recording is None and engine is not None and len(found) > 1:
+        saved = _save_in_parallel(plan, engine, options, progress)
+        for path, outcome in zip(found, saved):
+            if isinstance(outcome, str):
+                result.skipped.append(outcome)
+                warn(path, f"not viewed ({outcome})", "the other trials are shown")
+                continue
+            provisional, summary, light, label, tracks = outcome
+            seen(path, summary.trial_id)
+            target = output.target(summary.trial_id, names_used)
+            commit(provisional, target)
+            result.files.append(target)
+            result.summaries.append(summary)
+            if compare:
+                kept_for_compare.append((light, label, tracks))
+        found = []  # all done
     for path in found:
         try:
             recording = opener(path)
@@ -315,12 +347,9 @@ def run_view(
             continue
         try:
             tid = recording.meta.trial_id
-            if tid in ids_seen:  # same content twice (a copy): both would land in one recording
-                warn(path, f"trial id {tid} seen before", "its data merges with the earlier trial's in the viewer")
-            ids_seen.append(tid)
+            seen(path, tid)
             label = label_for(records, recording)
             tracks = score_tracks(recording, detectors, label)
-            options = dict(images=images, audio=audio)
             if output.saves:
                 target = output.target(tid, names_used)
                 summary = save_trial(recording, target, scores=tracks, label=label, blueprint=blueprint,
@@ -369,6 +398,53 @@ def run_view(
         # renderer=webgl: headless and older browsers have no WebGPU
         result.web_url = f"http://localhost:{WEB_PORT}/?url={quote(url, safe='')}&renderer=webgl"
     return result
+
+
+def _save_in_parallel(plan: ViewPlan, engine, options: dict, progress) -> list:
+    """Each trial of a folder save logged by a worker into a provisional file beside its final one.
+
+    Returns, per recording in order, (provisional file, summary, light trial,
+    label, tracks) or why it could not be opened; the caller names the files in
+    input order (unique names do not depend on which worker finished first). On
+    an error or Ctrl-C the provisional files are removed.
+    """
+    from slipviz.engine import run_tasks
+
+    jobs = [(path, plan.output.path / f".{i:06d}.pending.rrd") for i, path in enumerate(plan.found)]
+    state = (plan.models, plan.records, plan.profile, options)
+    step = (lambda i, outcome: progress(outcome if isinstance(outcome, str) else outcome[1].trial_id)) if progress else None
+    try:
+        return run_tasks(_save_one, jobs, engine, setup=partial(_save_setup, state), on_result=step)
+    except BaseException:
+        for _, provisional in jobs:
+            provisional.unlink(missing_ok=True)
+        raise
+
+
+def _save_setup(state: tuple) -> tuple:
+    models, records, profile, options = state
+    return load_detectors(models), records, profile, options
+
+
+def _save_one(state: tuple, job: tuple):
+    """One trial opened, scored and saved (a worker's task); the reason when it cannot be opened."""
+    from slipviz.recordings.source import open_recording
+
+    detectors, records, profile, options = state
+    path, provisional = job
+    try:
+        recording = open_recording(path, profile)
+    except SlipvizError as exc:
+        return str(exc)
+    try:
+        label = label_for(records, recording)
+        tracks = score_tracks(recording, detectors, label)
+        summary = save_trial(recording, provisional, scores=tracks, label=label, embed_blueprint=False, **options)
+        return provisional, summary, _LightTrial.of(recording), label, tracks
+    finally:
+        close = getattr(recording, "close", None)
+        if close is not None:
+            close()
 
 
 @dataclass
