@@ -9,7 +9,8 @@ from typing import Annotated, Optional
 import typer
 from rich.table import Table
 
-from slipviz.cli.app import ProfileOption, app, err, out, topic_profile
+from slipviz.cli.app import (AddressOption, EngineOption, ProfileOption, WorkersOption, app, engine_of, err, out,
+                             topic_profile)
 from slipviz.labels.errors import LabelError
 from slipviz.labels.journal import Change
 from slipviz.labels.store import DEFAULT_STORE, LabelStore
@@ -193,13 +194,16 @@ def auto(
     as_json: Annotated[bool, typer.Option("--json", help="Print the proposals as JSON.")] = False,
     store: StoreOption = DEFAULT_STORE,
     profile: ProfileOption = None,
+    workers: WorkersOption = 0,
+    engine: EngineOption = "local",
+    address: AddressOption = None,
 ) -> None:
-    """Propose drop times detected in recordings and show how they differ from the stored labels."""
+    """Propose drop times detected in recordings (opened on all cores) and show how they differ from the stored labels."""
     from slipviz.labels.auto import apply as apply_proposals
     from slipviz.labels.auto import open_metas, propose
 
     labels = LabelStore(store)
-    metas, problems = open_metas(paths, topic_profile(profile))
+    metas, problems = open_metas(paths, topic_profile(profile), engine=engine_of(workers, engine, address))
     for line in problems:
         err.print(f"error: {line}", markup=False, soft_wrap=True)
     proposals = propose(metas, labels.all(), force=force)

@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from slipviz.cli.app import app, out, progress_bar
+from slipviz.cli.app import AddressOption, EngineOption, WorkersOption, app, engine_of, out, progress_bar
 
 def _names(values: Optional[list[str]]) -> list[str] | None:
     """Accept `--objects a,b` as well as `--objects a --objects b`."""
@@ -30,7 +30,9 @@ def synth(
     resolution: Annotated[str, typer.Option("--resolution", help="Camera resolution WxH (hand and head).")] = "160x120",
     failed_fraction: Annotated[float, typer.Option("--failed-fraction", help="Share of failed trials (the object stays caught in the gripper).")] = 0.0,
     compressed: Annotated[bool, typer.Option("--compressed/--raw", help="JPEG colour + compressedDepth PNG depth, or raw Image messages.")] = True,
-    workers: Annotated[int, typer.Option("--workers", "-j", help="Worker processes (0 = one per CPU core).")] = 0,
+    workers: WorkersOption = 0,
+    engine: EngineOption = "local",
+    address: AddressOption = None,
     duration: Annotated[float, typer.Option("--duration", help="Trial length in seconds; the gripper opens 0.5 s before the end.")] = 5.5,
     camera_rate: Annotated[float, typer.Option("--camera-rate", help="Hand camera rate in Hz (and head RGB-D unless --head-rate).")] = 30.0,
     head_rate: Annotated[Optional[float], typer.Option("--head-rate", help="Head RGB-D rate in Hz (default: --camera-rate).")] = None,
@@ -54,9 +56,10 @@ def synth(
         audio_coding=audio_coding, jpeg_quality=jpeg_quality, demo=demo,
     )
     request.plan()  # every option checked before the bar appears
+    runner = engine_of(workers, engine, address)
     command = "slipviz synth " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["synth"] else ""
     with progress_bar("synth") as step:
-        manifest = synthesize(out_dir, request, workers=workers or None, command=command,
+        manifest = synthesize(out_dir, request, command=command, engine=runner,
                               on_trial=lambda result, total: step(result.trial_id, total))
     fmt = manifest.get("format", fmt)
     failed = sum(1 for t in manifest["trials"] if t["truth"]["failed"])

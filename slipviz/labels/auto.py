@@ -98,20 +98,27 @@ def apply(store: LabelStore, proposals: Sequence[Proposal]) -> list[Change]:
     return changes
 
 
-def open_metas(paths: Iterable[Path | str], profile=None) -> tuple[list[TrialMeta], list[str]]:
-    """TrialMeta of each recording (folders expand); one that cannot be opened gives an error line and is skipped."""
-    from slipviz.recordings.source import find_recordings, open_recording
+def _open_meta(job: tuple) -> TrialMeta | str:
+    """One recording's TrialMeta (a worker's task), or the one-line reason it cannot be opened."""
+    from slipviz.recordings.source import open_recording
 
-    metas: list[TrialMeta] = []
-    problems: list[str] = []
-    for path in find_recordings(paths):
-        try:
-            recording = open_recording(path, profile) if profile is not None else open_recording(path)
-        except SlipvizError as exc:
-            problems.append(str(exc))
-            continue
-        metas.append(recording.meta)
-        close = getattr(recording, "close", None)
-        if callable(close):
-            close()
-    return metas, problems
+    path, profile = job
+    try:
+        recording = open_recording(path, profile) if profile is not None else open_recording(path)
+    except SlipvizError as exc:
+        return str(exc)
+    close = getattr(recording, "close", None)
+    if callable(close):
+        close()
+    return recording.meta
+
+
+def open_metas(paths: Iterable[Path | str], profile=None, engine=None) -> tuple[list[TrialMeta], list[str]]:
+    """TrialMeta of each recording (folders expand), opened by `engine`'s workers (default: here), in order;
+    one that cannot be opened gives an error line and is skipped."""
+    from slipviz.engine import SERIAL, run_tasks
+    from slipviz.recordings.source import find_recordings
+
+    opened = run_tasks(_open_meta, [(path, profile) for path in find_recordings(paths)], engine or SERIAL,
+                       min_items_per_worker=2)
+    return [m for m in opened if not isinstance(m, str)], [m for m in opened if isinstance(m, str)]

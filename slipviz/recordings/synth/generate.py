@@ -13,8 +13,6 @@ import hashlib
 import heapq
 import itertools
 import json
-import multiprocessing
-import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Sequence
@@ -32,6 +30,7 @@ from slipviz.recordings.synth.writer import FORMATS, AtomicBag, Messages, bag_na
 from slipviz.recordings.typestore import AUDIO_DATA_STAMPED, AUDIO_INFO, TRIAL_INFO_TOPIC, TRIAL_INFO_TYPE
 from slipviz.recordings.types import CONDITIONS, OBJECTS, PATTERNS
 from slipviz.atomic import atomic_write_bytes
+from slipviz.engine import Engine, run_tasks
 
 HAND_TOPIC = HSR_TOPICS["hand_rgb"][0]
 HEAD_RGB_TOPIC = HSR_TOPICS["head_rgb"][0]
@@ -356,30 +355,19 @@ def generate_set(
     workers: int | None = None,
     on_trial: Callable[[TrialResult], None] | None = None,
     command: str = "",
+    engine: Engine | None = None,
 ) -> dict:
-    """Write every trial of `specs` into `out_dir` (in parallel) and a manifest.json; returns the manifest."""
+    """Write every trial of `specs` into `out_dir` (in parallel: `workers` local processes, None = all cores, or
+    `engine`, whose nodes must all see out_dir) and a manifest.json; returns the manifest (trials in spec order)."""
     if fmt not in FORMATS:
         raise SynthError(f"unknown format {fmt!r}; use one of {', '.join(FORMATS)}")
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise SynthError(f"{out_dir}: exists and is not a folder; give a folder for the generated bags")
     out_dir.mkdir(parents=True, exist_ok=True)
-    workers = max(1, min(workers or os.cpu_count() or 1, len(specs)))
     jobs = [(spec, str(out_dir), fmt) for spec in specs]
-    results: list[TrialResult] = []
-    if workers == 1:
-        for job in jobs:
-            results.append(_work(job))
-            if on_trial:
-                on_trial(results[-1])
-    else:
-        with multiprocessing.get_context("fork").Pool(workers) as pool:
-            for result in pool.imap_unordered(_work, jobs, chunksize=1):
-                results.append(result)
-                if on_trial:
-                    on_trial(result)
-    order = {spec.trial_id: spec.ordinal for spec in specs}
-    results.sort(key=lambda r: order[r.trial_id])
+    step = (lambda i, result: on_trial(result)) if on_trial else None
+    results: list[TrialResult] = run_tasks(_work, jobs, engine or Engine(workers=workers or 0), on_result=step)
     params = specs[0].params if specs else SynthParams()
     manifest = {
         "generator": GENERATOR_VERSION,

@@ -89,11 +89,13 @@ def synthesize(
     workers: int | None = None,
     on_trial: Callable[[object, int], None] | None = None,
     command: str = "",
+    engine=None,
 ) -> dict:
     """Generate the set into out_dir (bags + manifest.json); returns the manifest.
 
-    `on_trial(result, total)` after each trial; `workers` None = one per core.
+    `on_trial(result, total)` after each trial; `workers` None = one per core;
+    `engine` (slipviz.engine.Engine) instead: a Ray cluster whose nodes all see out_dir.
     """
     specs, fmt = request.plan()
     step = (lambda result: on_trial(result, len(specs))) if on_trial else None
-    return generate_set(out_dir, specs, fmt, workers=workers or None, on_trial=step, command=command)
+    return generate_set(out_dir, specs, fmt, workers=workers or None, on_trial=step, command=command, engine=engine)
