@@ -9,9 +9,10 @@ run returns what a serial one returns. The RecordingWarnings a task raises are
 re-emitted in the caller as the same one-line warnings; an error a task raises
 (a SlipvizError, say) is raised in the caller as it is. `setup`, when given,
 runs once per worker process (a model loaded once, not once per item) and its
-value is the task's first argument. Every task runs with one torch thread
-(when torch is loaded): scores and trained models then do not depend on how many
-workers there are, and two workers do not fight over two cores.
+value is the task's first argument. Every task runs on one thread in torch
+and in BLAS (numpy's matrix products): features, scores and trained models
+then do not depend on how many workers there are or how many cores a node
+has, and two workers do not fight over two cores.
 
 Ctrl-C stops cleanly: queued work is cancelled, running workers are stopped
 (their atomic writes leave nothing half-written) and KeyboardInterrupt reaches
@@ -149,18 +150,21 @@ def run_tasks(
 
 
 @contextmanager
-def one_torch_thread():
-    """torch (when loaded) on one thread for the block: results independent of the worker count."""
+def one_thread():
+    """The block on one thread in torch (when loaded) and in the BLAS libraries: a matrix product's rounding
+    depends on how many threads share it, so a result must not depend on the worker count or the node's cores."""
+    from threadpoolctl import threadpool_limits  # scikit-learn's dependency, so always there
+
     torch = sys.modules.get("torch")
-    if torch is None:
-        yield
-        return
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
+    before = torch.get_num_threads() if torch is not None else None
+    if torch is not None:
+        torch.set_num_threads(1)
     try:
-        yield
+        with threadpool_limits(limits=1, user_api="blas"):
+            yield
     finally:
-        torch.set_num_threads(before)
+        if torch is not None:
+            torch.set_num_threads(before)
 
 
 def _call(fn: Callable, state, with_state: bool, item) -> tuple:
@@ -168,7 +172,7 @@ def _call(fn: Callable, state, with_state: bool, item) -> tuple:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", RecordingWarning)
         try:
-            with one_torch_thread():
+            with one_thread():
                 value = fn(state, item) if with_state else fn(item)
             outcome: tuple = ("ok", value)
         except Exception as exc:  # noqa: BLE001 - re-raised in the caller
@@ -291,20 +295,31 @@ class _Actor:
         return index, _call(fn, self.state, True, item)
 
 
+#: thread-count variables read once, when a library loads: OpenBLAS loaded for one thread rounds differently from
+#: one loaded for several and limited to one (tasks run limited to one thread, see one_thread)
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def thread_env() -> dict[str, str]:
+    """This process's thread variables (as its libraries saw them) for Ray's workers, which Ray starts with 1."""
+    return {name: os.environ.get(name) or str(default_workers()) for name in THREAD_VARIABLES}
+
+
 def _ray_task(fn, index: int, item) -> tuple:
     return index, _call(fn, None, False, item)
 
 
 def _run_ray(fn, items: Sequence, engine: Engine, setup, arrive) -> None:
     ray = ray_connect(engine)
+    env = {"env_vars": thread_env()}  # the results then equal this process's own
     if setup is None:
-        task = ray.remote(max_retries=RAY_MAX_RETRIES)(_ray_task)
+        task = ray.remote(max_retries=RAY_MAX_RETRIES, runtime_env=env)(_ray_task)
         pending = [task.remote(fn, i, item) for i, item in enumerate(items)]
         actors = []
     else:
         cpus = int(ray.cluster_resources().get("CPU", 1))
         n = max(1, min(engine.workers or cpus, cpus, len(items)))
-        actor_class = ray.remote(max_restarts=RAY_MAX_RETRIES, max_task_retries=RAY_MAX_RETRIES)(_Actor)
+        actor_class = ray.remote(max_restarts=RAY_MAX_RETRIES, max_task_retries=RAY_MAX_RETRIES, runtime_env=env)(_Actor)
         actors = [actor_class.remote(setup) for _ in range(n)]
         # one call queued per item, spread over the actors; an actor that dies restarts and its calls run again
         pending = [actors[i % n].call.remote(fn, i, item) for i, item in enumerate(items)]
