@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import io
+import os
 from functools import partial
 from pathlib import Path
 
@@ -136,9 +137,9 @@ def check_scores_path(path: Path | str) -> Path:
 
 
 def is_parquet_folder(path: Path | str) -> bool:
-    """A score output that names a folder (an existing one, or a path ending in a separator): Parquet partitions."""
-    text = str(path)
-    return Path(path).is_dir() or text.endswith(("/", "\\"))
+    """A score output ending in a separator (`-o DIR/`) asks for a folder of Parquet partitions; a folder named
+    without one is refused like any other folder in place of a file (it may be a typo)."""
+    return str(path).endswith(("/", os.sep))
 
 
 def _parquet_bytes(columns: dict[str, np.ndarray]) -> bytes:
