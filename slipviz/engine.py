@@ -77,9 +77,12 @@ class Engine:
             raise EngineError(f"--address {self.address} needs --engine ray")
 
     def check(self) -> "Engine":
-        """self, or EngineError when the engine cannot be used here (Ray not installed). Call before any work."""
+        """self, or EngineError when the engine cannot be used here (Ray not installed, nothing listening at
+        --address). Call before any work."""
         if self.kind == "ray":
             _ray()
+            if self.address not in (None, "auto"):
+                _check_reachable(self.address)
         return self
 
     def local_workers(self, n_items: int, min_items_per_worker: int = 1) -> int:
@@ -274,6 +277,8 @@ def ray_connect(engine: Engine):
     """The ray module, initialised for `engine` (an instance already initialised in this process is used as it is)."""
     ray = _ray()
     if not ray.is_initialized():
+        if engine.address not in (None, "auto"):
+            _check_reachable(engine.address)  # Ray itself waits minutes on an address nothing listens at
         options: dict = dict(log_to_driver=False, configure_logging=True, logging_level="error")
         if engine.address is None:
             options.update(num_cpus=engine.workers or None, include_dashboard=False)
@@ -283,6 +288,20 @@ def ray_connect(engine: Engine):
             raise EngineError(f"cannot reach the Ray cluster at {engine.address} ({str(exc).splitlines()[0][:160]}); "
                               "start it with `ray start --head` or check --address") from None
     return ray
+
+
+def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """EngineError unless something accepts connections at HOST:PORT (a Ray head's GCS port)."""
+    import socket
+
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise EngineError(f"--address {address!r} is not HOST:PORT; give the head node's, e.g. 10.0.0.5:6379, or 'auto'")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise EngineError(f"cannot reach the Ray cluster at {address} ({exc.strerror or exc}); start its head with "
+                          "`ray start --head --port=6379` or check --address") from None
 
 
 class _Actor:

@@ -200,3 +200,13 @@ def test_ctrl_c_stops_a_parallel_build_cleanly(tiny_bags, tmp_path):
     from slipviz.features.dataset import FeatureCache
 
     assert all(FeatureCache(cache).get(p.stem) is not None for p in entries)  # every entry whole
+
+
+def test_a_ray_address_nothing_listens_at_is_one_line_at_once(tmp_path, capsys):
+    pytest.importorskip("ray")
+    start = time.monotonic()
+    assert run(["dataset", "build", str(tmp_path), "--engine", "ray", "--address", "127.0.0.1:1"]) == 2
+    assert time.monotonic() - start < 30  # Ray itself would wait minutes
+    assert "cannot reach the Ray cluster at 127.0.0.1:1" in capsys.readouterr().err
+    assert run(["dataset", "build", str(tmp_path), "--engine", "ray", "--address", "nonsense"]) == 2
+    assert "is not HOST:PORT" in capsys.readouterr().err
