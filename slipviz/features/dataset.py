@@ -32,7 +32,7 @@ from slipviz.recordings.types import TrialLabel, TrialMeta, effective_drop
 from slipviz.atomic import atomic_write_bytes
 from slipviz.engine import Engine, run_tasks
 
-FEATURES_VERSION = 2  # 2: stale after 150 ms instead of 100 ms
+FEATURES_VERSION = 3  # 2: stale after 150 ms instead of 100 ms; 3: MFCC mel products on one BLAS thread (same bits on any worker or node)
 
 
 class DatasetError(SlipvizError):
