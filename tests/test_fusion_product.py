@@ -177,6 +177,7 @@ def test_train_fusion_late_cli_and_score_columns(late_model, capsys):
     rows = list(csv.DictReader(open(work / "s.csv")))
     assert {"nap", "surprise_ft", "surprise_mic", "surprise_early", "alarm", "split"} <= set(rows[0])
     assert "sap" not in rows[0]
+    capsys.readouterr()  # score's progress bar
     assert run(["train", str(work / "ds.npz"), "-o", str(work / "x.slipviz"), "--fusion", "middle"]) == 2
     err = capsys.readouterr().err
     assert "fusion 'middle'" in err and len(err.strip().splitlines()) == 1

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
 import sys
 import warnings
 from pathlib import Path
@@ -46,6 +47,10 @@ def cluster():
             os.environ["PYTHONPATH"] = before
 
 
+def _env() -> dict:
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+
+
 @pytest.fixture(scope="module")
 def engine(cluster) -> Engine:
     return Engine("ray", address=cluster.address)
@@ -83,7 +88,10 @@ def test_dataset_build_and_score_equal_serial(engine, cluster, tiny_bags, tmp_pa
 
     model = tmp_path / "m.slipviz"
     assert run(["train", str(tmp_path / "serial.npz"), "-o", str(model), "--epochs", "1", "--modalities", "ft,mic"]) == 0
-    assert run(["score", str(model), str(tmp_path / "serial.npz"), "-o", str(tmp_path / "s1.csv"), "-j", "1"]) == 0
+    # the serial reference in a fresh process: in the whole suite, earlier tests leave this process's torch
+    # rounding its last bits otherwise (Ray's workers, like any fresh process, do not inherit that)
+    subprocess.run([sys.executable, "-m", "slipviz", "score", str(model), str(tmp_path / "serial.npz"), "-o",
+                    str(tmp_path / "s1.csv"), "-j", "1"], check=True, capture_output=True, env=_env())
     assert run(["score", str(model), str(tmp_path / "serial.npz"), "-o", str(tmp_path / "sr.csv"), "--engine", "ray",
                 "--address", cluster.address]) == 0
     assert (tmp_path / "s1.csv").read_bytes() == (tmp_path / "sr.csv").read_bytes()
@@ -142,7 +150,8 @@ def test_an_actor_killed_mid_score_restarts_and_the_scores_are_identical(engine,
     detector.save(model)
     sub = tiny_table.with_modalities(("ft", "mic"))
     items = [[{m: v[i : i + 40] for m, v in sub.features.items()}] for i in range(0, 160, 40)]
-    serial = run_tasks(_score_trials, items, Engine(workers=1), setup=partial(load_model, str(model)))
+    # the reference in fresh local processes (see test_dataset_build_and_score_equal_serial)
+    serial = run_tasks(_score_trials, items, Engine(workers=2), setup=partial(load_model, str(model)))
     marker = str(tmp_path / "actor.marker")
     retried = run_tasks(_killing_score, [(marker, item) for item in items], engine, setup=partial(load_model, str(model)))
     assert Path(marker).exists()  # an actor did die

@@ -92,6 +92,7 @@ def score_table(detector, table: FeatureTable, engine=None, on_progress=None,
     from slipviz.model.contract import load_model
 
     sub = table.with_modalities(detector.modalities)
+    split = split_column(detector, sub)  # first: a model whose training context is foreign fails before any scoring
     runs = trial_runs(sub.trial_id)
     chunks = [runs[i : i + TRIALS_PER_TASK] for i in range(0, len(runs), TRIALS_PER_TASK)]
     items = [[{m: v[a:b] for m, v in sub.features.items()} for a, b in chunk] for chunk in chunks]
@@ -107,7 +108,7 @@ def score_table(detector, table: FeatureTable, engine=None, on_progress=None,
     nap = scores["nap"]
     return {
         "trial_id": sub.trial_id,
-        "split": split_column(detector, sub),
+        "split": split,
         "stamp_ns": sub.stamp_ns,
         "t_s": sub.t_s,
         "t_drop_s": sub.t_drop_s,
