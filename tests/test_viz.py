@@ -293,12 +293,12 @@ def _views(container):
             yield part
 
 
-@pytest.mark.parametrize("models", [["multimodal"], ["multimodal", "ft"]])
-def test_blueprint_gives_every_time_view_one_cursor_window_and_no_covering_legend(models):
+@pytest.mark.parametrize("models, members", [(["multimodal"], False), (["multimodal", "ft"], False), (["late"], True)])
+def test_blueprint_gives_every_time_view_one_cursor_window_and_no_covering_legend(models, members):
     """The label lanes showed the whole trial under plots showing 4 s; legends covered a third of each plot."""
     import rerun.blueprint as rrb
 
-    views = list(_views(review_blueprint(models=models).root_container))
+    views = list(_views(review_blueprint(models=models, member_lanes=members).root_container))
     plots = [v for v in views if isinstance(v, rrb.TimeSeriesView)]
     lanes = [v for v in views if isinstance(v, rrb.StateTimelineView)]
     assert len(plots) == 6 and len(lanes) == 1
@@ -306,5 +306,6 @@ def test_blueprint_gives_every_time_view_one_cursor_window_and_no_covering_legen
     assert axes == {"rr.TimeAxis(\n  view_range=[{'end': 1000000000, 'start': -3000000000}]\n)"}  # -3 s .. +1 s of the cursor
     for view in plots:
         shown = repr(view.properties["PlotLegend"])
-        # one legend only: several models' NAP lanes (their names do not fit in a title)
-        assert ("visible=[True]" in shown) == (len(models) > 1 and view.origin.__str__() == E.DETECTOR), (view.name, shown)
+        # one legend only: several models' NAP lanes or a fused model's members (their names do not fit in a title)
+        keyed = len(models) > 1 or members
+        assert ("visible=[True]" in shown) == (keyed and view.origin.__str__() == E.DETECTOR), (view.name, shown)

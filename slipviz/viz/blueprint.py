@@ -55,6 +55,7 @@ def review_blueprint(
     window_s: tuple[float, float] = DEFAULT_WINDOW_S,
     audio: bool = True,
     models: Sequence[str] = (),
+    member_lanes: bool = False,
     collapse_panels: bool = False,
 ) -> rrb.Blueprint:
     """The one blueprint for reviewing trials (one recording or several compared on `drop_time`).
@@ -86,12 +87,12 @@ def review_blueprint(
         row_shares=[0.9, 2, 2, 1, 1.5] if audio else [0.9, 2, 2, 1.5],
         name="sensors",
     )
-    several = len(models) > 1
+    several = len(models) > 1 or member_lanes  # member lanes: their names are the key
     plots = rrb.Vertical(
         rrb.Horizontal(series(E.FORCE, FORCE_TITLE), series(E.TORQUE, TORQUE_TITLE)),
         rrb.Horizontal(series(E.WEIGHT, LOAD_CHANGE_TITLE), series(E.MIC_LEVEL, "mic level [dBFS]")),
         series(E.GRIPPER, GRIPPER_TITLE),
-        series(E.DETECTOR, nap_title(models),
+        series(E.DETECTOR, nap_title(models, member_lanes),
                legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=True) if several else no_legend),
         rrb.StateTimelineView(origin=E.LABELS, name=LABELS_TITLE, time_ranges=window, time_view=axis),
         row_shares=[1, 1, 1, 1.6, 1.1],
@@ -111,8 +112,10 @@ def review_blueprint(
     )
 
 
-def nap_title(models: Sequence[str]) -> str:
+def nap_title(models: Sequence[str], member_lanes: bool = False) -> str:
     """The NAP view's title with its colour key (the models' own legend when there are several)."""
+    if member_lanes:  # a late-fusion model: its sensors' surprises are thin lines, named in the legend
+        return "NAP (fused) and each sensor's surprise (thin) · threshold grey · alarm red x"
     if len(models) == 1:
         return f"NAP of {models[0]} ({MODEL_COLOR_NAMES[0]}) · threshold grey · alarm red x"
     return "NAP score · threshold grey · alarm red x"

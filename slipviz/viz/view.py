@@ -155,7 +155,8 @@ def save_trial(recording: Recording, path: Path | str, *, scores: Sequence[Score
     .rbl file (see save_blueprint), because every embedded blueprint costs
     rerun 0.41 about 1.3 MiB of memory that is never given back.
     """
-    blueprint = (blueprint or review_blueprint(models=[t.name for t in scores])) if embed_blueprint else None
+    blueprint = (blueprint or review_blueprint(models=[t.name for t in scores], member_lanes=any(t.members for t in scores))
+                 ) if embed_blueprint else None
     with saved_stream(path, recording.meta.trial_id, blueprint=blueprint) as rec:
         summary = log_recording(rec, recording, scores=scores, label=label, **log_options)
     return summary
@@ -298,7 +299,8 @@ def run_view(
     found, detectors, records, output = plan.found, plan.detectors, plan.records, plan.output
     result = ViewResult()
     # drop_time for review too: every trial opens lined up on its drop (the start when none is known)
-    blueprint = review_blueprint(audio=audio, models=[d.name for d in detectors])
+    blueprint = review_blueprint(audio=audio, models=[d.name for d in detectors],
+                                 member_lanes=any(hasattr(d.detector, "member_surprises") for d in detectors))
     url = None
     if output.kind == "serve_web":
         # one gRPC server for all trials; each trial's stream connects to it
