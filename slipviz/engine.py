@@ -26,6 +26,7 @@ from __future__ import annotations
 import os
 import pickle
 import sys
+import time
 import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -248,6 +249,10 @@ def _run_local(fn, items: Sequence, workers: int, setup, arrive) -> None:
     pool.shutdown()
 
 
+#: how long stopped workers get to finish their atomic writes before they are killed
+STOP_GRACE_S = 3.0
+
+
 def _stop(pool) -> None:
     import signal
 
@@ -258,8 +263,20 @@ def _stop(pool) -> None:
             os.kill(process.pid, signal.SIGTERM)
         except (ProcessLookupError, TypeError):
             pass
+    deadline = time.monotonic() + STOP_GRACE_S
     for process in processes:
-        process.join(timeout=10)
+        process.join(timeout=max(0.0, deadline - time.monotonic()))
+    # A worker blocked writing its finished result into the pool's full pipe never gets to run its SIGTERM
+    # handler, and the pool's own thread waits for it at exit (a hang seen 1 in ~10 Ctrl-Cs): it is killed.
+    # Its task is done, so no temp file of it is left; one killed mid-write leaves a temp file that
+    # remove_dead_temps clears later.
+    for process in processes:
+        if process.is_alive():
+            try:
+                os.kill(process.pid, signal.SIGKILL)
+            except (ProcessLookupError, TypeError):
+                pass
+            process.join(timeout=5)
 
 
 # ---------------------------------------------------------------- Ray

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import warnings
 from pathlib import Path
@@ -201,7 +202,15 @@ INTERRUPTED = 130
 
 
 def main() -> None:
-    sys.exit(run())
+    code = run()
+    if code == INTERRUPTED:
+        # Everything the interrupted command was writing has been cleaned up while the KeyboardInterrupt
+        # unwound; what is left is the interpreter's own exit, which joins the stopped worker pool's thread,
+        # and that thread can wait forever on a result a killed worker half-sent. Ctrl-C must always end.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
 
 
 ProfileOption = Annotated[
@@ -271,5 +280,8 @@ class progress_bar:
         if exc_type is not None and not self._progress.tasks[0].completed:
             # failed before anything was done: the error is the one line, no empty "0/1" bar above it
             self._progress.update(self._task, visible=False)
-        self._progress.stop()
+        try:
+            self._progress.stop()
+        except IndexError:  # Ctrl-C landed inside rich's own start(): its live display was never pushed
+            pass
         return False
