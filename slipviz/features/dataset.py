@@ -28,7 +28,7 @@ from slipviz.features.modalities import (
 )
 from slipviz.features.sync import ABNORMAL_WINDOW_NS, slip_labels
 from slipviz.errors import RecordingError, SlipvizError, parse_json_object, warn
-from slipviz.recordings.types import TrialLabel, TrialMeta, effective_drop
+from slipviz.recordings.types import TrialLabel, TrialMeta, effective_drop, stamp_at
 from slipviz.atomic import atomic_write_bytes
 from slipviz.engine import Engine, run_tasks
 
@@ -247,6 +247,10 @@ def load_trials(
 # ---------------------------------------------------------------- table
 
 
+#: FeatureTable fields that describe the whole table; every other field holds one value per row
+TABLE_WIDE_FIELDS = ("features", "modalities", "ft_mode", "excluded")
+
+
 @dataclass
 class FeatureTable:
     """One row per 10 Hz sample of the used trials: model inputs, labels and where each row came from."""
@@ -273,7 +277,7 @@ class FeatureTable:
         rows = {
             f.name: getattr(self, f.name)[mask]
             for f in dataclasses.fields(self)
-            if f.name not in ("features", "modalities", "ft_mode", "excluded")
+            if f.name not in TABLE_WIDE_FIELDS
         }
         return FeatureTable(
             features={k: v[mask] for k, v in self.features.items()},
@@ -360,6 +364,13 @@ def _table_problem(header: dict, features: dict[str, np.ndarray], rest: dict[str
     if not np.isfinite(rest["t_s"]).all():
         return "row times hold NaN or infinite values"
     return None
+
+
+def listed(ids: Sequence[str], shown: int = 3) -> str:
+    """The first few ids and how many more: one warning line names what it is about without growing long."""
+    return ", ".join(ids[:shown]) + (f" and {len(ids) - shown} more" if len(ids) > shown else "")
+
+
 def report_labels(trials: Sequence[TrialFeatures], labels: Mapping[str, TrialLabel]) -> list[str]:
     """Warn (and return the lines) about labels that cannot do what they say: a trial id no recording has,
     a drop outside its recording. Without this a typo or a wrong drop silently turns a slip into "all normal"."""
@@ -367,8 +378,7 @@ def report_labels(trials: Sequence[TrialFeatures], labels: Mapping[str, TrialLab
     ids = {t.meta.trial_id: t for t in trials}
     dangling = sorted(tid for tid, label in labels.items() if tid not in ids and (label.drop_ns is not None or label.drop_s is not None))
     if dangling:
-        shown = ", ".join(dangling[:3]) + (f" and {len(dangling) - 3} more" if len(dangling) > 3 else "")
-        lines.append(warn("labels", f"{len(dangling)} label(s) match no recording given ({shown})",
+        lines.append(warn("labels", f"{len(dangling)} label(s) match no recording given ({listed(dangling)})",
                           "check the trial ids (`slipviz label list`) or add their recordings"))
     for tid, label in labels.items():
         trial = ids.get(tid)
@@ -527,7 +537,7 @@ def tables_from_authors(
     common = [m for m in tables[0].modalities if all(m in t.modalities for t in tables)]
     if not common:
         raise DatasetError(f"the tables {', '.join(map(str, paths))} share no modality")
-    table = tables[0].with_modalities(common) if len(tables) == 1 else concat_tables([t.with_modalities(common) for t in tables])
+    table = concat_tables([t.with_modalities(common) for t in tables])
     if condition is not None:
         table = dataclasses.replace(table, condition=np.full(len(table), condition))
     return relabel_table(table, labels) if labels else table
@@ -537,7 +547,7 @@ def concat_tables(tables: Sequence[FeatureTable]) -> FeatureTable:
     """Rows of tables with the same modalities, one after the other."""
     first = tables[0]
     rows = {f.name: np.concatenate([getattr(t, f.name) for t in tables])
-            for f in dataclasses.fields(first) if f.name not in ("features", "modalities", "ft_mode", "excluded")}
+            for f in dataclasses.fields(first) if f.name not in TABLE_WIDE_FIELDS}
     features = {m: np.concatenate([t.features[m] for t in tables]) for m in first.modalities}
     excluded = {k: v for t in tables for k, v in t.excluded.items()}
     return FeatureTable(features=features, modalities=first.modalities, ft_mode=first.ft_mode, excluded=excluded, **rows)
@@ -552,8 +562,7 @@ def relabel_table(table: FeatureTable, labels: Mapping[str, TrialLabel]) -> Feat
     ids = set(table.trials())
     dangling = sorted(tid for tid in labels if tid not in ids)
     if dangling:
-        shown = ", ".join(dangling[:3]) + (f" and {len(dangling) - 3} more" if len(dangling) > 3 else "")
-        warn("labels", f"{len(dangling)} label(s) match no trial of the tables ({shown})",
+        warn("labels", f"{len(dangling)} label(s) match no trial of the tables ({listed(dangling)})",
              "check the trial ids (`slipviz label list`) against the tables' data_dir column")
     keep = np.ones(len(table), bool)
     label, t_drop = table.label.copy(), table.t_drop_s.copy()
@@ -568,7 +577,7 @@ def relabel_table(table: FeatureTable, labels: Mapping[str, TrialLabel]) -> Feat
             continue
         stamps = table.stamp_ns[rows]
         if entry.drop_s is not None:
-            drop_ns = int(stamps[0]) + int(round(entry.drop_s * 1e9))
+            drop_ns = stamp_at(int(stamps[0]), entry.drop_s)
         elif entry.drop_ns is not None:
             drop_ns = int(entry.drop_ns)  # on the table's own clock (seconds since the episode start)
         else:
