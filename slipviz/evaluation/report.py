@@ -121,14 +121,15 @@ def result_sets(results: Sequence[Result]) -> list[str]:
     return [n for n in SENSOR_SETS if n in present] + sorted(present - set(SENSOR_SETS))
 
 
-def table_ii(results: Sequence[Result], protocol: str, conditions: Sequence[str]) -> list[dict]:
-    """Rows = sensor sets, one column per condition x metric, for one protocol.
+def table_ii(results: Sequence[Result], protocol: str, conditions: Sequence[str],
+             sets: Sequence[str] | None = None) -> list[dict]:
+    """Rows = sensor sets (default: every set of the results), one column per condition x metric, for one protocol.
 
     Every result is shown: a sensor set with several results for one condition
     (two ablations evaluated together) gets a row for each, numbered.
     """
     rows = []
-    for name in result_sets(results):
+    for name in result_sets(results) if sets is None else sets:
         matches = {c: [r for r in results if r.protocol == protocol and r.sensor_set == name and r.condition == c]
                    for c in conditions}
         for k in range(max(1, *(len(m) for m in matches.values()))):
@@ -149,14 +150,12 @@ def table_markdown(results: Sequence[Result], conditions: Sequence[str], protoco
     """Markdown: for each sensor set, our numbers per protocol beside the paper's."""
     head = ["sensors", "source"] + [f"{METRIC_TITLES[m]} {c}" for m in METRICS for c in conditions]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    by_protocol = {p: table_ii(results, p, conditions) for p in protocols}
     for name in result_sets(results):
         for protocol in protocols:
             label = {"trial": "slipviz, split by trial", "paper": "slipviz, paper protocol"}.get(protocol, protocol)
-            for row in by_protocol[protocol]:
-                if row["sensors"] == name or row["sensors"].startswith(f"{name} ("):
-                    cells = [row["sensors"], label] + [_fmt(row[f"{c}:{m}"]) for m in METRICS for c in conditions]
-                    lines.append("| " + " | ".join(cells) + " |")
+            for row in table_ii(results, protocol, conditions, [name]):
+                cells = [row["sensors"], label] + [_fmt(row[f"{c}:{m}"]) for m in METRICS for c in conditions]
+                lines.append("| " + " | ".join(cells) + " |")
         paper = PAPER_TABLE_II.get(name)
         if paper:
             cells = [name, "paper (book only)"] + [
