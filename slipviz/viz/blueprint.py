@@ -26,17 +26,16 @@ LABELS_TITLE = "labels: drop, then holding / slip window / after"
 DEFAULT_WINDOW_S: tuple[float, float] = (-3.0, 1.0)
 
 
-def cursor_window(window_s: tuple[float, float] = DEFAULT_WINDOW_S) -> list[rrb.VisibleTimeRange]:
-    """A window around the time cursor, on both timelines."""
+def cursor_range(window_s: tuple[float, float] = DEFAULT_WINDOW_S) -> rrb.TimeRange:
+    """`window_s` seconds around the time cursor (before < 0 < after), following it as it moves."""
     before, after = window_s
-    return [
-        rrb.VisibleTimeRange(
-            timeline,
-            start=rrb.TimeRangeBoundary.cursor_relative(seconds=before),
-            end=rrb.TimeRangeBoundary.cursor_relative(seconds=after),
-        )
-        for timeline in (E.ROS_TIME, E.DROP_TIME)
-    ]
+    return rrb.TimeRange(start=rrb.TimeRangeBoundary.cursor_relative(seconds=before),
+                         end=rrb.TimeRangeBoundary.cursor_relative(seconds=after))
+
+
+def cursor_window(window_s: tuple[float, float] = DEFAULT_WINDOW_S) -> list[rrb.VisibleTimeRange]:
+    """The data a view queries: the window around the time cursor, on both timelines."""
+    return [rrb.VisibleTimeRange(timeline, range=cursor_range(window_s)) for timeline in (E.ROS_TIME, E.DROP_TIME)]
 
 
 def cursor_axis(window_s: tuple[float, float] = DEFAULT_WINDOW_S) -> rrb.TimeAxis:
@@ -44,9 +43,7 @@ def cursor_axis(window_s: tuple[float, float] = DEFAULT_WINDOW_S) -> rrb.TimeAxi
 
     Without it each view fits its own data (the label lanes showed the whole trial under a 4 s plot).
     """
-    before, after = window_s
-    return rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.cursor_relative(seconds=before),
-                                                 end=rrb.TimeRangeBoundary.cursor_relative(seconds=after)))
+    return rrb.TimeAxis(view_range=cursor_range(window_s))
 
 
 def review_blueprint(
