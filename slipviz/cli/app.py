@@ -11,6 +11,7 @@ from typing import Annotated, Optional
 import typer
 from rich.console import Console
 from rich.markup import escape
+from typer.core import TyperArgument, TyperOption
 
 from slipviz.errors import RecordingWarning, SlipvizError, one_line
 
@@ -93,8 +94,6 @@ def _plain_help(command, path: str = "") -> None:
     here options get PATH / N / NUMBER / TEXT, flags nothing, arguments NAME..., and each
     command its examples.
     """
-    from typer.core import TyperArgument, TyperOption
-
     for param in command.params:
         if isinstance(param, TyperArgument):
             param.__class__ = _PlainArgument
@@ -124,29 +123,21 @@ def _usage_name(param) -> str:
     return name if param.required else f"[{name}]"
 
 
-def _make_plain_argument():
-    from typer.core import TyperArgument
+class _PlainArgument(TyperArgument):
+    """An argument shown as PATHS... in the usage line and the table (not {paths}...)."""
 
-    class PlainArgument(TyperArgument):
-        """An argument shown as PATHS... in the usage line and the table (not {paths}...)."""
+    @property
+    def display_name_raw(self) -> str:
+        return self.metavar or self.name.upper()
 
-        @property
-        def display_name_raw(self) -> str:
-            return self.metavar or self.name.upper()
+    def _usage_display_name(self) -> str:
+        return self.metavar or _usage_name(self)
 
-        def _usage_display_name(self) -> str:
-            return self.metavar or _usage_name(self)
+    def _rich_display_name(self) -> str:
+        return self.metavar or _usage_name(self).strip("[]")
 
-        def _rich_display_name(self) -> str:
-            return self.metavar or _usage_name(self).strip("[]")
-
-        def display_type_rich(self, ctx) -> str:
-            return ""  # the name says it
-
-    return PlainArgument
-
-
-_PlainArgument = _make_plain_argument()
+    def display_type_rich(self, ctx) -> str:
+        return ""  # the name says it
 
 
 #: the order `slipviz --help` lists commands in (its panels follow): a day's work
