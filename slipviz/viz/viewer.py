@@ -165,10 +165,6 @@ def view_shots(
         for at in times_s:
             client.set_time(timeline, duration=at, play_state="paused")
             time.sleep(settle_s)
-            # the headless viewer draws a JPEG decoded after the cursor reached it only on the next
-            # time change (a windowed one repaints on the next mouse move): set the same time again
-            client.set_time(timeline, duration=at, play_state="paused")
-            time.sleep(0.3)
             client.take_screenshot()  # the first paint after a time change can lag one frame
             for name in views:
                 shots[(at, name)] = _settled_screenshot(client, ids[name])
