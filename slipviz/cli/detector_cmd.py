@@ -23,7 +23,8 @@ Seed = Annotated[int, typer.Option(min=0, max=2**32 - 1, help="Seed of the split
 LabelsOpt = Annotated[Optional[Path], typer.Option("--labels", help="Label store (drop times, exclusions) to apply.")]
 
 
-def _labels(path: Path | None):
+def label_overrides(path: Path | None) -> dict:
+    """What a --labels store applies (nothing without one); a store that does not exist is one line."""
     if path is None:
         return {}
     from slipviz.labels.store import LabelStore
@@ -64,7 +65,7 @@ def dataset_build(
     check_output_file(out_path, "dataset", "dataset.npz")
     runner = engine_of(workers, engine, address)
     with progress_bar("Features", None) as step:
-        table = build_dataset(paths, cache_dir=cache, labels=_labels(labels), modalities=_modalities(modalities),
+        table = build_dataset(paths, cache_dir=cache, labels=label_overrides(labels), modalities=_modalities(modalities),
                               ft_mode=ft, frames_root=frames, profile=topic_profile(profile), on_progress=step,
                               engine=runner, condition=condition)
     table.save(out_path)

@@ -9,19 +9,12 @@ from typing import Annotated, Optional
 import typer
 
 from slipviz.cli.app import ProfileOption, app, err, out, progress_bar, topic_profile
+from slipviz.cli.detector_cmd import label_overrides
 from slipviz.errors import SlipvizError
 
 
 class ReplayOptionError(SlipvizError):
     pass
-
-
-def _labels(path: Path | None) -> dict:
-    if path is None:
-        return {}
-    from slipviz.labels.store import LabelStore
-
-    return LabelStore.existing(path).overrides()
 
 
 def _alarm_line(onset) -> str:
@@ -75,7 +68,7 @@ def replay_command(
 
     # one row per tick: more intra-op threads only add synchronisation (tens of times slower on a busy machine)
     torch.set_num_threads(1)
-    records = _labels(labels)
+    records = label_overrides(labels)
     found = find_recordings(paths)
     sink = None
     if spawn or save is not None or connect is not None:
