@@ -144,12 +144,18 @@ def rrd_content(path: Path) -> list[str]:
     """Every logged row of an .rrd but its row ids and log times, in a stable order."""
     from rerun.chunk import RrdReader
 
+    import pyarrow as pa
+
+    def exact(column):  # nanosecond times as int64: pyarrow turns them into Python objects only through pandas
+        return column.cast(pa.int64()) if pa.types.is_duration(column.type) or pa.types.is_timestamp(column.type) else column
+
     rows = []
     for chunk in RrdReader(path).stream().to_chunks():
         batch = chunk.to_record_batch()
         keep = [n for n in batch.schema.names if "RowId" not in n and n not in ("log_time", "log_tick") and "start_time" not in n]
         if keep:
-            rows += [repr((str(chunk.entity_path), chunk.is_static, sorted(row.items()))) for row in batch.select(keep).to_pylist()]
+            exact_batch = pa.record_batch([exact(batch.column(n)) for n in keep], names=keep)
+            rows += [repr((str(chunk.entity_path), chunk.is_static, sorted(row.items()))) for row in exact_batch.to_pylist()]
     return sorted(rows)
 
 
