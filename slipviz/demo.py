@@ -46,6 +46,28 @@ class DemoResult:
     featured: str | None = None  # the trial the review opens on: the first held-out trial with a slip
 
 
+#: what an engineer would keep switched on (issue "alarms engineers can trust"): the demo says whether it is met
+TARGET_FALSE_ALARMS_PER_MIN = 1.0
+TARGET_MEDIAN_DELAY_S = 0.2
+
+
+def alarm_verdict(at: dict) -> str:
+    """One plain sentence on the test trials' events at the alarm policy against the target: every drop detected
+    within 0.5 s, <= 1 false alarm per minute of normal operation, median delay <= 0.2 s."""
+    missing = []
+    if at["detected"] < at["drops"]:
+        missing.append(f"missed {at['drops'] - at['detected']} of {at['drops']} drops")
+    if not at["false_alarms_per_min"] <= TARGET_FALSE_ALARMS_PER_MIN:
+        missing.append(f"{at['false_alarms']} false alarm(s) in {at['normal_min']:.1f} min = "
+                       f"{at['false_alarms_per_min']:.2f}/min (target <= {TARGET_FALSE_ALARMS_PER_MIN:g})")
+    if at["detected"] and not at["delay_median_s"] <= TARGET_MEDIAN_DELAY_S:
+        missing.append(f"median delay {at['delay_median_s']:.2f} s (target <= {TARGET_MEDIAN_DELAY_S:g} s)")
+    if not missing:
+        return (f"verdict: target met: every test drop detected within 0.5 s, {at['false_alarms_per_min']:.2f} false "
+                f"alarms per minute over {at['normal_min']:.1f} min, median delay {at['delay_median_s']:.2f} s")
+    return "verdict: target NOT met: " + "; ".join(missing)
+
+
 def ensure_recordings(recordings: Path | None, work_dir: Path, notes: list[str]) -> Path:
     """The committed demo set, or (outside a checkout) the same set generated into work_dir."""
     if recordings is not None:

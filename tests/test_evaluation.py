@@ -129,3 +129,35 @@ def test_model_file_remembers_its_split(tiny_table, tmp_path):
     assert loaded.training_context_ == {"protocol": "paper", "seed": 2, "condition": "all"}
     again, notes = model_split(tiny_table, loaded)  # no --protocol / --seed needed
     assert again.protocol == "paper" and (again.val == split.val).all() and not notes
+
+
+def test_demo_verdict_says_plainly_whether_the_alarm_target_is_met():
+    from slipviz.demo import alarm_verdict
+
+    met = {"drops": 5, "detected": 5, "false_alarms": 0, "normal_min": 2.0, "false_alarms_per_min": 0.0,
+           "delay_median_s": 0.1, "delay_p90_s": 0.2}
+    assert alarm_verdict(met).startswith("verdict: target met:")
+    short = {**met, "detected": 3, "false_alarms": 1, "normal_min": 0.4, "false_alarms_per_min": 2.5, "delay_median_s": 0.3}
+    text = alarm_verdict(short)
+    assert text.startswith("verdict: target NOT met:")
+    assert "missed 2 of 5 drops" in text and "2.50/min" in text and "median delay 0.30 s" in text
+
+
+def test_ceiling_at_one_false_alarm_per_minute_is_an_upper_bound_of_the_policy():
+    """The oracle (policy chosen on the test rows) detects at least what the validation-tuned policy does within budget."""
+    from slipviz.evaluation.report import Result
+
+    rng = np.random.default_rng(0)
+    n_trials, ticks = 8, 60
+    t = np.tile((np.arange(ticks) - 50) * 0.1, n_trials)  # drop at tick 50
+    label = ((t >= 0) & (t <= 0.5)).astype(int)
+    score = rng.normal(0, 1, len(t)) + 4 * label
+    trial = np.repeat([f"t{i}" for i in range(n_trials)], ticks)
+    r = Result(modalities=("ft",), condition="all", protocol="trial", threshold=2.0, score=score, label=label,
+               trial_id=trial, object=trial, pattern=trial, row_condition=np.full(len(t), "standing"), t_drop_s=t)
+    ceiling = r.detection_at_budget(1.0)
+    assert ceiling["drops"] == n_trials and ceiling["false_alarms_per_min"] <= 1.0
+    assert ceiling["detected"] >= 6  # a 4-sigma step: nearly every drop at <= 1 FA/min
+    assert "detection_at_1_false_alarm_per_min_oracle" in r.summary()
+    paper = Result(**{**r.__dict__, "protocol": "paper"})
+    assert paper.detection_at_budget() is None

@@ -251,3 +251,37 @@ def test_replay_logs_one_lane_per_member(late_model, tmp_path, capsys, one_torch
     assert ticks > 10
     for member in load_model(model).detectors_:
         assert count(E.detector_member_entity("late", member)) == ticks, member
+
+
+# ---------------------------------------------------------------- ablation: both fusions side by side
+
+
+def test_ablate_fusion_both_reports_members(late_cli, tmp_path, capsys):
+    from slipviz.cli import run
+    from slipviz.evaluation.report import load_result
+
+    out = tmp_path / "abl"
+    code = run(["ablate", str(late_cli / "ds.npz"), "-o", str(out), "--protocols", "trial", "--conditions", "all", "--epochs", "2",
+                "--fusion", "both", "-j", "1"])
+    assert code == 0, capsys.readouterr().err
+    names = sorted(p.name for p in out.glob("*.npz"))
+    # single sensors once; the fused set early and late, in two files
+    assert names == ["trial__all__force-torque.npz", "trial__all__ft+mic.npz", "trial__all__ft+mic__late.npz",
+                     "trial__all__microphone.npz"], names
+    late = load_result(out / "trial__all__ft+mic__late.npz")
+    assert late.fusion == "late" and late.row_name == "ft+mic (late fusion)"
+    assert set(late.member_metrics()) == {"ft", "mic", "early"}
+    assert load_result(out / "trial__all__ft+mic.npz").fusion == "early"
+    capsys.readouterr()
+    assert run(["evaluate", str(out), "-o", str(tmp_path / "rep")]) == 0
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "| ft+mic (late fusion) | slipviz, split by trial |" in md
+    members = md.split("## Late fusion: each member's test AUROC")[1]
+    row = next(line for line in members.splitlines() if line.startswith("| ft+mic | all | trial |"))
+    rule = late.extra["training"]["rule"]
+    assert rule in row and f"{late.member_metrics()['ft']:.4f}".lstrip("0") in row
+    capsys.readouterr()
+    assert run(["ablate", str(late_cli / "ds.npz"), "-o", str(tmp_path / "x"), "--fusion", "middle"]) == 2
+    err = capsys.readouterr().err
+    assert "fusion 'middle'" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists()

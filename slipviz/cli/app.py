@@ -69,7 +69,7 @@ EXAMPLES: dict[str, tuple[str, ...]] = {
     "dataset build": ("slipviz dataset build recordings/demo -o ds.npz", "slipviz dataset build bags --labels labels.toml -o ds.npz -j 4"),
     "train": ("slipviz train ds.npz -o model.slipviz",),
     "score": ("slipviz score model.slipviz ds.npz -o scores.csv",),
-    "ablate": ("slipviz ablate ds.npz -o ablation",),
+    "ablate": ("slipviz ablate ds.npz -o ablation", "slipviz ablate ds.npz -o ablation --fusion both"),
     "evaluate": ("slipviz evaluate ablation -o report",),
     "view": ("slipviz view recordings/demo -m model.slipviz --save review", "slipviz view trial.bag --serve-web"),
     "open": ("slipviz open out/demo.rrd --trial book-forward-standing-000-s1",),

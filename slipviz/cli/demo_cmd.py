@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from slipviz.cli.detector_cmd import policy_line
+from slipviz.cli.detector_cmd import ceiling_line, policy_line
 from slipviz.cli.app import app, err, out
 
 
@@ -53,6 +53,12 @@ def demo(
     if at is not None:
         lines.append(f"test trials at the alarm policy ({at['policy']}, tuned on validation for <= 1 false alarm/min): "
                      + policy_line(at))
+        from slipviz.demo import alarm_verdict
+
+        lines.append(alarm_verdict(at))
+    ceiling = r.detection_at_budget(1.0)
+    if ceiling is not None:
+        lines.append(f"  {ceiling_line(ceiling)}")
     for cond in ("standing", "moving", "disturbance"):
         mask = r.row_condition == cond
         if mask.any():

@@ -90,7 +90,7 @@ def _print_result(result) -> None:
         f"{ev['false_alarms_per_min']:.2f} false alarms/min"
     )
     out.print(
-        f"{result.sensor_set} [{result.protocol} split, {result.condition}]: AUROC {m['auroc']:.4f}  "
+        f"{result.row_name} [{result.protocol} split, {result.condition}]: AUROC {m['auroc']:.4f}  "
         f"AUPRC(AP) {m['auprc_ap']:.4f}  AUPRC(trapezoid) {m['auprc_trapezoid']:.4f}  F1 {m['f1']:.4f}  | "
         f"every tick over the threshold: {events}",
         markup=False,
@@ -98,6 +98,15 @@ def _print_result(result) -> None:
     at = result.policy_events()
     if at is not None:
         out.print(f"  at the alarm policy ({at['policy']}): {policy_line(at)}", markup=False)
+    ceiling = result.detection_at_budget(1.0)
+    if ceiling is not None:
+        out.print(f"  {ceiling_line(ceiling)}", markup=False)
+
+
+def ceiling_line(ceiling: dict) -> str:
+    """The detection rate at 1 false alarm per minute, with a policy chosen on the test trials (an upper bound)."""
+    return (f"ceiling at <= 1 false alarm/min (policy chosen on the test trials themselves): {ceiling['detected']}/"
+            f"{ceiling['drops']} drops detected within 0.5 s")
 
 
 def policy_line(at: dict) -> str:
@@ -198,22 +207,27 @@ def ablate(
     conditions: Annotated[Optional[str], typer.Option(help="Comma-separated conditions; default: all in the data.")] = None,
     seed: Seed = 0,
     epochs: Annotated[int, typer.Option(help="Maximum epochs per model.")] = NAP_DEFAULTS['max_epochs'],
+    fusion: Annotated[str, typer.Option(help="'early' (the paper: one detector per sensor set), 'late' (per-sensor "
+                                             "detectors and the early one, combined by a rule chosen on validation, for "
+                                             "the sets of several sensors) or 'both', side by side in the report.")] = "early",
     workers: WorkersOption = 0,
     engine: EngineOption = "local",
     address: AddressOption = None,
 ) -> None:
     """One model per sensor set (multimodal, F/T, RGB, depth, microphone) x condition x protocol, trained in parallel."""
-    from slipviz.evaluation.experiment import TrainConfig, ablate_to, ablation_plan
+    from slipviz.evaluation.experiment import TrainConfig, ablate_to, ablation_jobs, ablation_plan
 
     _check_training(epochs=epochs)
     table = _load_table(dataset)
     conds = [c for c in (conditions or "").split(",") if c] or None
     protos = [p for p in protocols.split(",") if p]
     sets, conds, protos = ablation_plan(table, None, conds, protos)  # one line before any training
+    config = TrainConfig(seed=seed, max_epochs=epochs)
+    n_models = len(ablation_jobs(config, sets, conds, protos, fusion))  # an unknown --fusion: one line here
     runner = engine_of(workers, engine, address)
-    with progress_bar("Ablation", len(sets) * len(conds) * len(protos)) as step:
-        results = ablate_to(out_dir, table, TrainConfig(seed=seed, max_epochs=epochs), sensor_sets=sets,
-                            conditions=conds, protocols=protos, on_progress=step, engine=runner)
+    with progress_bar("Ablation", n_models) as step:
+        results = ablate_to(out_dir, table, config, sensor_sets=sets, conditions=conds, protocols=protos,
+                            on_progress=step, engine=runner, fusions=fusion)
     for result in results:
         _print_result(result)
     out.print(f"{len(results)} results in {out_dir}; `slipviz evaluate {out_dir}` writes the report")

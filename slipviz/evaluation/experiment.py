@@ -229,6 +229,7 @@ def run(
         result.extra["policy_tuning"] = {"validation": tuned.counts.as_dict(), "tradeoff": tuned.table}
     result.extra["split"] = split.describe(table.label)
     result.extra["training"] = training_summary(detector)
+    result.extra["fusion"] = config.fusion
     return detector, result, split
 
 
@@ -282,6 +283,29 @@ def ablation_plan(
     return sets, conds, list(protocols)
 
 
+#: what `ablate(fusions=...)` accepts: each fusion trains its own row; "late" applies to sets of several sensors
+ABLATION_FUSIONS = {"early": ("early",), "late": ("late",), "both": ("early", "late")}
+
+
+def ablation_jobs(config: TrainConfig, sets: Sequence[str], conds: Sequence[str], protos: Sequence[str],
+                  fusions: str = "early") -> list[tuple[TrainConfig, str, str]]:
+    """(config, sensor set, condition) of every model: protocol x condition x set x fusion.
+
+    A single sensor has nothing to fuse: under "late" its detector is the early one (trained once, under
+    "both" too), so the late rows are the sets of several sensors (multimodal, ft+mic).
+    """
+    if fusions not in ABLATION_FUSIONS:
+        raise ModelError(f"ablation: fusion {fusions!r} is not one of {', '.join(ABLATION_FUSIONS)}")
+    jobs = []
+    for protocol in protos:
+        for condition in conds:
+            for name in sets:
+                wanted = ABLATION_FUSIONS[fusions] if len(SENSOR_SETS[name]) > 1 else ("early",)
+                jobs += [(TrainConfig(**{**config.__dict__, "protocol": protocol, "fusion": f}), name, condition)
+                         for f in wanted]
+    return jobs
+
+
 def _ablation_model(table: FeatureTable, job: tuple) -> Result | str:
     """One model of the ablation (a worker's task): its Result, or why it was skipped."""
     config, name, condition = job
@@ -301,8 +325,12 @@ def ablate(
     on_progress: Callable[[str, int], None] | None = None,
     on_result: Callable[[Result], None] | None = None,
     engine=None,
+    fusions: str = "early",
 ) -> list[Result]:
     """One model per sensor set x condition x protocol (the paper's Table II grid); on_result gets each as it is done.
+
+    ``fusions``: "early" (the paper's one detector per set), "late" (model/fusion.py's FusedDetector for the
+    sets of several sensors) or "both", side by side in the report (`ablation_jobs`).
 
     The models train as parallel tasks of `engine` (default: one after the
     other, here), each seeded as it would be alone and on one torch thread, so
@@ -313,9 +341,8 @@ def ablate(
     from slipviz.engine import SERIAL, run_tasks, shared
 
     sets, conds, protos = ablation_plan(table, sensor_sets, conditions, protocols)
-    jobs = [(TrainConfig(**{**config.__dict__, "protocol": protocol}), name, condition)
-            for protocol in protos for condition in conds for name in sets]
-    label = lambda job: f"{job[0].protocol}/{job[2]}/{job[1]}"  # noqa: E731
+    jobs = ablation_jobs(config, sets, conds, protos, fusions)
+    label = lambda job: f"{job[0].protocol}/{job[2]}/{job[1]}" + ("/late" if job[0].fusion == "late" else "")  # noqa: E731
 
     def arrive(i: int, outcome: Result | str) -> None:
         if isinstance(outcome, str):

@@ -41,6 +41,10 @@ TABLE_FUSION = "ft+mic"  # named as sensor_set_name names any other combination
 SENSOR_SETS[TABLE_FUSION] = ("ft", "mic")
 
 
+#: how a late-fusion result's row is named: its sensor set and this suffix (the early one keeps the bare name)
+LATE_SUFFIX = " (late fusion)"
+
+
 def sensor_set_name(modalities: Sequence[str]) -> str:
     for name, mods in SENSOR_SETS.items():
         if tuple(modalities) == mods:
@@ -69,6 +73,27 @@ class Result:
     def sensor_set(self) -> str:
         return sensor_set_name(self.modalities)
 
+    @property
+    def fusion(self) -> str:
+        """"late" for a FusedDetector's result (model/fusion.py), else "early" (the paper's one detector)."""
+        stored = self.extra.get("fusion")
+        if stored:
+            return str(stored)
+        return "late" if "rule" in self.extra.get("training", {}) else "early"  # result files written before "fusion"
+
+    @property
+    def row_name(self) -> str:
+        """The report row: the sensor set, marked when late-fused so both fusions of one set show side by side."""
+        return self.sensor_set + (LATE_SUFFIX if self.fusion == "late" else "")
+
+    def member_metrics(self) -> dict[str, float]:
+        """A late-fused result's test AUROC per member (from its stored surprises; {} for an early one)."""
+        out = {}
+        for kind, values in self.extra.get("scores", {}).items():
+            if kind.startswith("surprise_"):
+                out[kind[len("surprise_"):]] = frame_metrics(self.label, values, np.inf).auroc
+        return out
+
     def metrics(self, mask: np.ndarray | None = None, score: np.ndarray | None = None) -> dict:
         s = self.score if score is None else score
         m = np.ones(len(s), bool) if mask is None else mask
@@ -93,6 +118,15 @@ class Result:
         policy = AlarmPolicy.from_dict(stored["rule"])
         return {"policy": policy.describe(), **evaluate(policy, self.score, self.trial_id, self.t_drop_s).as_dict()}
 
+    def detection_at_budget(self, budget_per_min: float = 1.0) -> dict | None:
+        """Oracle figure: the most drops any alarm policy of the grid detects within 0.5 s on these test trials at
+        <= budget false alarms per minute (tuned on the test trials themselves: a ceiling, not a result)."""
+        if self.protocol == "paper":
+            return None
+        from slipviz.evaluation.policy import detection_at_budget
+
+        return detection_at_budget(self.score, self.trial_id, self.t_drop_s, budget_per_min).as_dict()
+
     def summary(self) -> dict:
         by = {}
         for key, column in (("object", self.object), ("pattern", self.pattern), ("condition", self.row_condition)):
@@ -102,6 +136,7 @@ class Result:
             scores[kind] = {k: v for k, v in frame_metrics(self.label, values, np.inf).as_dict().items() if k.startswith("au")}
         return {
             "sensor_set": self.sensor_set,
+            "fusion": self.fusion,
             "modalities": list(self.modalities),
             "condition": self.condition,
             "protocol": self.protocol,
@@ -110,15 +145,18 @@ class Result:
             "scores": scores,
             "events": self.events(),
             "events_at_policy": self.policy_events(),
+            "detection_at_1_false_alarm_per_min_oracle": self.detection_at_budget(1.0),
             "by": by,
             **{k: v for k, v in self.extra.items() if k != "scores"},
         }
 
 
 def result_sets(results: Sequence[Result]) -> list[str]:
-    """The sensor sets of `results`: Table II's order first, then the others (e.g. ft+mic of the real tables)."""
-    present = {r.sensor_set for r in results}
-    return [n for n in SENSOR_SETS if n in present] + sorted(present - set(SENSOR_SETS))
+    """The report rows of `results`: Table II's order first, then the others (e.g. ft+mic of the real tables);
+    a set's late fusion right after its early one."""
+    present = {r.row_name for r in results}
+    ordered = [n for base in SENSOR_SETS for n in (base, base + LATE_SUFFIX) if n in present]
+    return ordered + sorted(present - set(ordered))
 
 
 def table_ii(results: Sequence[Result], protocol: str, conditions: Sequence[str],
@@ -130,7 +168,7 @@ def table_ii(results: Sequence[Result], protocol: str, conditions: Sequence[str]
     """
     rows = []
     for name in result_sets(results) if sets is None else sets:
-        matches = {c: [r for r in results if r.protocol == protocol and r.sensor_set == name and r.condition == c]
+        matches = {c: [r for r in results if r.protocol == protocol and r.row_name == name and r.condition == c]
                    for c in conditions}
         for k in range(max(1, *(len(m) for m in matches.values()))):
             row: dict = {"sensors": name if k == 0 else f"{name} ({k + 1})"}
@@ -156,7 +194,7 @@ def table_markdown(results: Sequence[Result], conditions: Sequence[str], protoco
             for row in table_ii(results, protocol, conditions, [name]):
                 cells = [row["sensors"], label] + [_fmt(row[f"{c}:{m}"]) for m in METRICS for c in conditions]
                 lines.append("| " + " | ".join(cells) + " |")
-        paper = PAPER_TABLE_II.get(name)
+        paper = PAPER_TABLE_II.get(name)  # the late-fusion row has no paper row of its own
         if paper:
             cells = [name, "paper (book only)"] + [
                 _fmt(paper[c][i]) if c in paper else "—" for i, _ in enumerate(METRICS) for c in conditions
@@ -169,22 +207,39 @@ def alarm_table_markdown(results: Sequence[Result]) -> str:
     """Per model (split by trial): frame AUROC / AP beside what the alarm policy does on the test trials.
 
     False alarms are alarm onsets during normal operation (before the drop), per minute of it; a drop counts
-    as detected when an alarm starts within 0.5 s after it.
+    as detected when an alarm starts within 0.5 s after it. The last column is the ceiling at 1 false alarm per
+    minute: the best policy of the grid chosen on the test trials themselves.
     """
     head = ["sensors", "condition", "AUROC", "AP", "alarm policy", "drops detected <= 0.5 s", "median / p90 delay",
-            "false alarms / min", "normal minutes"]
+            "false alarms / min", "normal minutes", "ceiling: detected at <= 1 FA/min (policy tuned on test)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     order = {name: i for i, name in enumerate(result_sets(results))}
-    shown = sorted((r for r in results if r.protocol == "trial"), key=lambda r: (order[r.sensor_set], r.condition))
+    shown = sorted((r for r in results if r.protocol == "trial"), key=lambda r: (order[r.row_name], r.condition))
     for r in shown:
-        m, at = r.metrics(), r.policy_events()
+        m, at, ceiling = r.metrics(), r.policy_events(), r.detection_at_budget(1.0)
         if at is None:
             cells = ["—"] * 5
         else:
             delays = f"{at['delay_median_s']:.2f} / {at['delay_p90_s']:.2f} s" if at["detected"] else "—"
             cells = [at["policy"], f"{at['detected']}/{at['drops']} ({at['detection_rate']:.0%})", delays,
                      f"{at['false_alarms_per_min']:.2f}", f"{at['normal_min']:.1f}"]
-        lines.append("| " + " | ".join([r.sensor_set, r.condition, _fmt(m["auroc"]), _fmt(m["auprc_ap"]), *cells]) + " |")
+        cells.append(f"{ceiling['detected']}/{ceiling['drops']} ({ceiling['detection_rate']:.0%})")
+        lines.append("| " + " | ".join([r.row_name, r.condition, _fmt(m["auroc"]), _fmt(m["auprc_ap"]), *cells]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def member_table_markdown(results: Sequence[Result]) -> str:
+    """Per late-fused result: the rule chosen on validation, its test AUROC and each member's (which sensor carries it)."""
+    fused = [r for r in results if r.fusion == "late"]
+    members = list(dict.fromkeys(name for r in fused for name in r.member_metrics()))
+    head = ["sensors", "condition", "protocol", "rule (chosen on validation)", "fused AUROC", *members]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in fused:
+        per = r.member_metrics()
+        rule = r.extra.get("training", {}).get("rule", "—")
+        cells = [r.sensor_set, r.condition, r.protocol, rule, _fmt(r.metrics()["auroc"]),
+                 *(_fmt(per.get(name, float("nan"))) for name in members)]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -219,7 +274,14 @@ def write_report(results: Sequence[Result], out_dir: Path | str, conditions: Seq
         md += ("\n## Alarms at the operating point (split by trial)\n\nEach model's alarm policy, tuned on its "
                "validation trials for at most 1 false alarm per minute, run over the test trials. False alarms are "
                "alarm onsets during normal operation (before the drop), per minute of it; a drop is detected when "
-               "an alarm starts within 0.5 s after it.\n\n" + alarm_table_markdown(results))
+               "an alarm starts within 0.5 s after it. The last column is a ceiling, not a result: the most drops any "
+               "policy of the grid detects at <= 1 false alarm per minute when chosen on the test trials themselves."
+               "\n\n" + alarm_table_markdown(results))
+    if any(r.fusion == "late" for r in results):
+        md += ("\n## Late fusion: each member's test AUROC\n\nA late-fused model keeps one detector per sensor beside "
+               "the early-fused one (member \"early\"), each calibrated on validation normal rows, and combines them "
+               "by the rule chosen on the validation trials. Which member carries the score, on the test rows:\n\n"
+               + member_table_markdown(results))
     paths = {"md": out / "report.md", "csv": out / "report.csv", "json": out / "report.json"}
     atomic_write_bytes(paths["md"], md.encode())
     atomic_write_bytes(paths["csv"], table_csv(results, conditions, protocols).encode())
@@ -249,7 +311,7 @@ def write_figures(results: Sequence[Result], out_dir: Path) -> dict[str, Path]:
         atomic_write_bytes(path, buf.getvalue())
         plt.close(fig)
 
-    main = next((r for r in results if r.sensor_set == "multimodal"), results[0])
+    main = next((r for r in results if r.row_name == "multimodal"), results[0])
 
     fig, ax = plt.subplots(figsize=(6, 5))
     for obj in sorted(set(main.object.tolist())):
@@ -275,8 +337,8 @@ def write_figures(results: Sequence[Result], out_dir: Path) -> dict[str, Path]:
 
     fig, ax = plt.subplots(figsize=(7, 4))
     sets = [r for r in results if r.protocol == main.protocol]
-    names = list(dict.fromkeys(r.sensor_set for r in sets))
-    data = [[r.metrics()["auroc"] for r in sets if r.sensor_set == n] for n in names]
+    names = list(dict.fromkeys(r.row_name for r in sets))
+    data = [[r.metrics()["auroc"] for r in sets if r.row_name == n] for n in names]
     ax.boxplot(data, tick_labels=names)
     ax.set(ylabel="AUROC", title="AUROC by sensor (over conditions)")
     paths["box"] = out_dir / "auroc_by_sensor.png"
@@ -353,4 +415,5 @@ def load_result(path: Path | str) -> Result:
 
 
 def result_filename(result: Result) -> str:
-    return f"{result.protocol}__{result.condition}__{result.sensor_set}.npz".replace("/", "_")
+    late = "__late" if result.fusion == "late" else ""  # both fusions of one set are two files
+    return f"{result.protocol}__{result.condition}__{result.sensor_set}{late}.npz".replace("/", "_")

@@ -25,7 +25,7 @@ ROC_POINTS = 1001  # fpr 0, 0.001, ..., 1
 
 
 def result_name(result) -> str:
-    parts = [result.sensor_set, result.condition, result.protocol]
+    parts = [result.row_name, result.condition, result.protocol]
     return E.safe_name("_".join(str(p) for p in parts if p))
 
 
