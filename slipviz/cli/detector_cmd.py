@@ -11,7 +11,7 @@ from slipviz.atomic import check_output_file
 from slipviz.cli.app import (AddressOption, EngineOption, ProfileOption, WorkersOption, app, engine_of, err, out,
                              progress_bar, topic_profile)
 from slipviz.errors import SlipvizError
-from slipviz.model.defaults import NAP_DEFAULTS
+from slipviz.model.defaults import DEFAULT_RECIPE, NAP_DEFAULTS, RECIPES
 
 dataset_app = typer.Typer(help="Feature datasets built from recordings (cached).", no_args_is_help=True)
 app.add_typer(dataset_app, name="dataset", rich_help_panel="2. Detector")
@@ -125,6 +125,52 @@ def _check_training(epochs: int, patience: int | None = None, quantile: float | 
         raise SlipvizError(f"--quantile {quantile:g} must lie strictly between 0 and 1 (0.9 is the paper's)")
 
 
+def _hidden_layer_sizes(text: str | None) -> tuple[int, ...] | None:
+    """'512,256,64' -> (512, 256, 64); one clear line for anything else."""
+    if text is None:
+        return None
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        sizes = tuple(int(p) for p in parts)
+    except ValueError:
+        sizes = ()
+    if not sizes or min(sizes) < 1:
+        raise SlipvizError(f"--hidden-layer-sizes {text!r}: give comma-separated positive widths, e.g. 512,256,64 "
+                           "(the last one is the bottleneck)")
+    return sizes
+
+
+def _bottleneck(text: str | None) -> int | float | None:
+    """'auto' (shrink from the input), an integer width, or a ratio in (0, 1) of the input width."""
+    if text is None:
+        return None
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if value.is_integer() and value >= 1:
+        return int(value)
+    if 0 < value < 1:
+        return value
+    raise SlipvizError(f"--bottleneck {text!r}: give 'auto', a positive integer width or a ratio in (0, 1) of the input width")
+
+
+def _check_recipe(recipe: str, batch_size: int | None, lr: float | None) -> None:
+    if recipe not in RECIPES:
+        raise SlipvizError(f"--recipe {recipe!r}: use one of {', '.join(RECIPES)}")
+    if batch_size is not None and batch_size < 2:
+        raise SlipvizError(f"--batch-size {batch_size}: BatchNorm needs at least 2 rows per batch")
+    if lr is not None and not lr > 0:
+        raise SlipvizError(f"--lr {lr:g}: the learning rate must be positive (1e-3 is the paper's)")
+
+
+def _recipe_help() -> str:
+    return "; ".join(f"{name}: " + ", ".join(f"{k} {v}" for k, v in values.items() if v is not None)
+                     for name, values in RECIPES.items())
+
+
 @app.command(rich_help_panel="2. Detector")
 def train(
     dataset: Annotated[Path, typer.Argument(help="Dataset built with `slipviz dataset build`.")],
@@ -133,8 +179,13 @@ def train(
     protocol: Annotated[str, typer.Option(help="'trial' (honest, default) or 'paper' (per-sample split).")] = "trial",
     condition: Annotated[str, typer.Option(help="Train and test on one condition, or 'all'.")] = "all",
     seed: Seed = 0,
-    epochs: Annotated[int, typer.Option(help="Maximum epochs.")] = NAP_DEFAULTS['max_epochs'],
-    patience: Annotated[int, typer.Option(help="Stop after this many epochs without validation improvement.")] = NAP_DEFAULTS['patience'],
+    recipe: Annotated[str, typer.Option(help=f"Training recipe; the options below override it. {_recipe_help()}.")] = DEFAULT_RECIPE,
+    epochs: Annotated[Optional[int], typer.Option(help="Maximum epochs (default: the recipe's).")] = None,
+    patience: Annotated[Optional[int], typer.Option(help="Stop after this many epochs without validation improvement (default: the recipe's).")] = None,
+    batch_size: Annotated[Optional[int], typer.Option("--batch-size", help="Rows per gradient step (default: the recipe's; the paper's 7000 is one step per epoch on small sets).")] = None,
+    lr: Annotated[Optional[float], typer.Option("--lr", help="Adam learning rate (default: the recipe's).")] = None,
+    bottleneck: Annotated[Optional[str], typer.Option(help="Bottleneck width: an integer, a ratio in (0, 1) of the input width, or 'auto' (shrinks from the input); default: the recipe's.")] = None,
+    hidden_layer_sizes: Annotated[Optional[str], typer.Option("--hidden-layer-sizes", help="Explicit encoder widths after the input, e.g. 512,256,64 (the last is the bottleneck; the decoder mirrors them); overrides --bottleneck.")] = None,
     quantile: Annotated[float, typer.Option(help="Threshold = this quantile of validation NAP scores.")] = NAP_DEFAULTS['threshold_quantile'],
     result_out: Annotated[Optional[Path], typer.Option("--result", help="Also save the test scores (.npz) for `evaluate`.")] = None,
     fusion: Annotated[str, typer.Option(help="'early' (the paper: one detector on all sensors) or 'late' (one per sensor and the early one, each calibrated on validation, combined by a rule chosen on the validation trials).")] = "early",
@@ -144,13 +195,16 @@ def train(
     from slipviz.evaluation.report import save_result
 
     _check_protocols([protocol])
-    _check_training(epochs=epochs, patience=patience, quantile=quantile)
+    _check_training(epochs=1 if epochs is None else epochs, patience=patience, quantile=quantile)
+    _check_recipe(recipe, batch_size, lr)
+    sizes, width = _hidden_layer_sizes(hidden_layer_sizes), _bottleneck(bottleneck)
     check_output_file(model_out, "model", "model.slipviz")
     if result_out:
         check_output_file(result_out, "result", "result.npz")
     table = _load_table(dataset)
-    config = TrainConfig(seed=seed, protocol=protocol, max_epochs=epochs, patience=patience, threshold_quantile=quantile,
-                         fusion=fusion)
+    config = TrainConfig(seed=seed, protocol=protocol, recipe=recipe, max_epochs=epochs, patience=patience,
+                         batch_size=batch_size, lr=lr, hidden_layer_sizes=sizes, threshold_quantile=quantile, fusion=fusion,
+                         extra={} if width is None else {"bottleneck": None if width == "auto" else width})
     detector, result, _ = run(table, config, _modalities(modalities), condition, verbose=True)
     detector.save(model_out)
     training = result.extra["training"]

@@ -24,7 +24,7 @@ from slipviz.evaluation.scores import side_scores
 from slipviz.evaluation.split import PROTOCOLS, Split, make_split
 from slipviz.features.dataset import DatasetError, FeatureTable
 from slipviz.features.modalities import PAPER_MODALITIES
-from slipviz.model.defaults import NAP_DEFAULTS
+from slipviz.model.defaults import DEFAULT_RECIPE, NAP_DEFAULTS, RECIPES
 from slipviz.model.errors import ModelError
 from slipviz.model.fusion import FusedDetector
 from slipviz.model.pipeline import SlipDetector
@@ -39,14 +39,21 @@ MIN_TEST_TRIALS = 5
 
 @dataclass
 class TrainConfig:
-    """Everything that shapes a training run; all of it is stored with the model."""
+    """Everything that shapes a training run; all of it is stored with the model.
+
+    ``recipe`` names a set of NAPDetector settings (model/defaults.py RECIPES: "default", "paper"); every
+    field left None takes the recipe's value, a field given overrides it.
+    """
 
     seed: int = 0
     protocol: str = "trial"
-    max_epochs: int = _DEFAULTS["max_epochs"]
-    patience: int = _DEFAULTS["patience"]
-    batch_size: int = _DEFAULTS["batch_size"]
-    lr: float = _DEFAULTS["lr"]
+    recipe: str = DEFAULT_RECIPE
+    max_epochs: int | None = None
+    patience: int | None = None
+    batch_size: int | None = None
+    lr: float | None = None
+    bottleneck: int | float | None = None  # None: the recipe's (use extra={"bottleneck": None} for the automatic rule)
+    hidden_layer_sizes: tuple[int, ...] | None = None
     threshold_quantile: float = _DEFAULTS["threshold_quantile"]
     #: alarm policy tuned on the validation trials to at most this many false alarms per minute (None: the paper's
     #: rule, every tick over the threshold); only with whole-trial splits
@@ -58,17 +65,18 @@ class TrainConfig:
     def __post_init__(self):
         if self.fusion not in FUSIONS:
             raise ModelError(f"training: fusion {self.fusion!r} is not one of {', '.join(FUSIONS)}")
+        if self.recipe not in RECIPES:
+            raise ModelError(f"training: recipe {self.recipe!r} is not one of {', '.join(RECIPES)}")
+        if self.hidden_layer_sizes is not None:
+            self.hidden_layer_sizes = tuple(int(w) for w in self.hidden_layer_sizes)
 
     def detector_kwargs(self) -> dict:
-        return dict(
-            seed=self.seed,
-            max_epochs=self.max_epochs,
-            patience=self.patience,
-            batch_size=self.batch_size,
-            lr=self.lr,
-            threshold_quantile=self.threshold_quantile,
-            **self.extra,
-        )
+        """The recipe's settings, then every field given, then ``extra``."""
+        given = {name: getattr(self, name) for name in
+                 ("max_epochs", "patience", "batch_size", "lr", "bottleneck", "hidden_layer_sizes")
+                 if getattr(self, name) is not None}
+        return {**RECIPES[self.recipe], **given, "seed": self.seed, "threshold_quantile": self.threshold_quantile,
+                **self.extra}
 
 
 def training_summary(detector: SlipDetector | FusedDetector) -> dict:
@@ -109,9 +117,12 @@ def training_summary(detector: SlipDetector | FusedDetector) -> dict:
         "input_dim": detector.n_features_in_,
         "warning": "",
     }
-    if ae.best_epoch_ <= 0:
+    if ae.best_epoch_ < 0:
+        summary["warning"] = ("the kept network is the initial, untrained one (no epoch lowered the validation loss): "
+                              "try a smaller --lr or another --recipe")
+    elif ae.best_epoch_ == 0:
         summary["warning"] = (f"the kept epoch is the first ({steps_per_epoch} gradient step(s) per epoch): the autoencoder "
-                              "barely trained; a smaller batch size gives more steps")
+                              "barely trained; a smaller --batch-size gives more steps")
     elif ae.best_epoch_ == ae.n_epochs_ - 1 and ae.n_epochs_ == ae.max_epochs:
         summary["warning"] = "the kept epoch is the last: validation loss was still falling; more epochs may help"
     return summary

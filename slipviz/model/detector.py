@@ -21,7 +21,7 @@ import torch
 from sklearn.base import BaseEstimator
 
 from .alarming import threshold_entry
-from .autoencoder import Autoencoder, fold_batchnorm, recalibrate_batchnorm
+from .autoencoder import Autoencoder, choose_widths, fold_batchnorm, recalibrate_batchnorm
 from .defaults import NAP_DEFAULTS
 from .errors import ModelError
 from .io import model_file_errors, read_model_file, write_model_file
@@ -70,11 +70,17 @@ class NAPDetector(BaseEstimator):
 
     Parameters
     ----------
-    bottleneck : int
-        Width of the innermost layer (the paper: 100).
+    bottleneck : int, float or None
+        Width of the innermost layer: an int as it is (the paper: 100, which
+        *expands* inputs of 100 features or fewer), None = shrink from the input
+        (autoencoder.auto_bottleneck), a float in (0, 1) = that fraction of the input.
     n_layers : int
         Encoder layers from the input to the bottleneck (the paper: 5); widths
         interpolate linearly (autoencoder.layer_widths).
+    hidden_layer_sizes : sequence of int or None
+        Explicit encoder widths after the input, the last one the bottleneck
+        (e.g. (512, 256, 64)); the decoder mirrors them. Overrides
+        ``bottleneck`` and ``n_layers``.
     negative_slope : float
         LeakyReLU slope of the hidden blocks.
     lr, batch_size, max_epochs, patience : float, int, int, int
@@ -118,6 +124,7 @@ class NAPDetector(BaseEstimator):
         self,
         bottleneck: int = NAP_DEFAULTS["bottleneck"],
         n_layers: int = NAP_DEFAULTS["n_layers"],
+        hidden_layer_sizes: "tuple[int, ...] | None" = NAP_DEFAULTS["hidden_layer_sizes"],
         negative_slope: float = NAP_DEFAULTS["negative_slope"],
         lr: float = NAP_DEFAULTS["lr"],
         batch_size: int = NAP_DEFAULTS["batch_size"],
@@ -134,6 +141,7 @@ class NAPDetector(BaseEstimator):
     ):
         self.bottleneck = bottleneck
         self.n_layers = n_layers
+        self.hidden_layer_sizes = hidden_layer_sizes
         self.negative_slope = negative_slope
         self.lr = lr
         self.batch_size = batch_size
@@ -158,6 +166,21 @@ class NAPDetector(BaseEstimator):
             raise ModelError(f"model settings: batchnorm_stats={self.batchnorm_stats!r} is not 'running' or 'exact'")
         if self.batch_size < 2 or self.max_epochs < 1 or self.patience < 1:
             raise ModelError("model settings: batch_size >= 2, max_epochs >= 1 and patience >= 1 are required")
+        if not (isinstance(self.lr, (int, float)) and self.lr > 0 and math.isfinite(self.lr)):
+            raise ModelError(f"model settings: lr={self.lr!r} must be a positive number")
+        self._widths(2)  # bottleneck / hidden_layer_sizes checked before any training
+
+    def _widths(self, n_features: int) -> list[int]:
+        if self.hidden_layer_sizes is None and not (isinstance(self.n_layers, int) and self.n_layers >= 1):
+            raise ModelError(f"model settings: n_layers={self.n_layers!r} must be a positive integer")
+        try:
+            return choose_widths(n_features, self.bottleneck, self.n_layers, self.hidden_layer_sizes)
+        except (TypeError, ValueError) as exc:
+            raise ModelError(f"model settings: {exc}") from None
+
+    def _autoencoder(self, n_features: int) -> Autoencoder:
+        return Autoencoder(n_features, self.bottleneck, self.n_layers, self.negative_slope, seed=self.seed,
+                           hidden_layer_sizes=self.hidden_layer_sizes)
 
     def _check_inference_dtype(self) -> None:
         if self.inference_dtype not in INFERENCE_DTYPES:
@@ -197,7 +220,8 @@ class NAPDetector(BaseEstimator):
         if len(X) < 2:
             raise ModelError(f"model input: {len(X)} training row(s) after the validation split; give at least 3 rows")
         self.n_features_in_ = X.shape[1]
-        model = Autoencoder(X.shape[1], self.bottleneck, self.n_layers, self.negative_slope, seed=self.seed)
+        self._widths(X.shape[1])
+        model = self._autoencoder(X.shape[1])
         started = time.perf_counter()
         self._train(model, X, X_val, rng)
         self.autoencoder_ = model.eval()
@@ -351,7 +375,7 @@ class NAPDetector(BaseEstimator):
         params = dict(header["params"])
         det = cls(**params)
         det.n_features_in_ = int(header["n_features_in"])
-        model = Autoencoder(det.n_features_in_, det.bottleneck, det.n_layers, det.negative_slope, seed=det.seed)
+        model = det._autoencoder(det.n_features_in_)
         ae_state = {k[len(prefix) + 3 :]: torch.from_numpy(v.copy()) for k, v in tensors.items() if k.startswith(prefix + "ae.")}
         model.load_state_dict(ae_state)
         det.autoencoder_ = model.eval()

@@ -181,7 +181,7 @@ def _check_slip_detector(path: Path, header: dict[str, Any], tensors: dict[str, 
 
 
 def _check_nap_detector(path: Path, header: dict[str, Any], tensors: dict[str, np.ndarray], prefix: str) -> None:
-    from .autoencoder import layer_widths
+    from .autoencoder import choose_widths
 
     params = _dict(path, header.get("params"), "params")
     n = _int(path, header.get("n_features_in"), "n_features_in", 1, MAX_FEATURES)
@@ -189,6 +189,12 @@ def _check_nap_detector(path: Path, header: dict[str, Any], tensors: dict[str, n
     bottleneck = params.get("bottleneck", 100)
     if bottleneck is not None and bottleneck != "auto" and type(bottleneck) is not float:  # auto / a ratio of the input width
         _int(path, bottleneck, "params.bottleneck", 1, MAX_FEATURES)
+    sizes = params.get("hidden_layer_sizes")
+    if sizes is not None:
+        if not isinstance(sizes, list) or not 1 <= len(sizes) <= MAX_LAYERS:
+            raise _bad(path, "params.hidden_layer_sizes is not a list of widths")
+        for width in sizes:
+            _int(path, width, "params.hidden_layer_sizes", 1, MAX_FEATURES)
     _int(path, params.get("seed", 0), "params.seed", 0, 2**63 - 1)
     _finite(path, params.get("negative_slope", 0.2), "params.negative_slope")
     _finite(path, header.get("threshold"), "threshold")
@@ -202,7 +208,7 @@ def _check_nap_detector(path: Path, header: dict[str, Any], tensors: dict[str, n
     bounds = nap.get("bounds")
     # the autoencoder the header describes, in parameters: the file must hold every one of them
     try:
-        widths = layer_widths(n, bottleneck, layers)
+        widths = choose_widths(n, bottleneck, layers, sizes)
     except (TypeError, ValueError) as exc:
         raise _bad(path, f"params.bottleneck: {exc}") from None
     needed = 2 * sum(a * b for a, b in zip(widths[:-1], widths[1:]))
