@@ -21,9 +21,11 @@ import numpy as np
 import torch
 from sklearn.metrics import roc_auc_score
 
+from slipviz.model.defaults import RECIPES
 from slipviz.model.detector import NAPDetector
 
-#: "before" = today's NAPDetector defaults; the others are the candidate recipes (see benchmarks/real_tables.py).
+#: "before" = today's NAPDetector defaults (the "default" recipe); "recipe:<name>" = a named recipe of
+#: model/defaults.py RECIPES; the others are candidate settings (see benchmarks/real_tables.py).
 CONFIGS = {
     "before": {},
     "auto-b7000": {"bottleneck": None},
@@ -35,6 +37,7 @@ CONFIGS = {
     "recipe-b256": {"class": "recipe", "bottleneck": None, "batch_size": 256, "max_epochs": 20, "patience": 5},
     "recipe-b256-e40": {"class": "recipe", "bottleneck": None, "batch_size": 256, "max_epochs": 40, "patience": 8},
 }
+CONFIGS.update({f"recipe:{name}": dict(values) for name, values in RECIPES.items()})
 
 
 def load():
@@ -67,7 +70,7 @@ def one_digit(X, y, digit: int, params: dict, seed: int) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--configs", default="before,auto-b256")
+    parser.add_argument("--configs", default="before,recipe:rapp", help=f"comma-separated: {', '.join(CONFIGS)}")
     parser.add_argument("--digits", default="0,1,2,3,4,5,6,7,8,9")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
@@ -76,7 +79,11 @@ def main() -> None:
     X, y = load()
     digits = [int(d) for d in args.digits.split(",")]
     print(f"{'config':18s} {'digit':>5s} {'NAP':>6s} {'SAP':>6s} {'recon':>6s} {'best/ep':>8s} {'s':>5s}")
-    for name in args.configs.split(","):
+    names = args.configs.split(",")
+    unknown = [n for n in names if n not in CONFIGS]
+    if unknown:
+        parser.error(f"unknown config {unknown[0]!r}; use {', '.join(CONFIGS)}")
+    for name in names:
         rows = []
         for digit in digits:
             r = one_digit(X, y, digit, CONFIGS[name], args.seed)

@@ -2,10 +2,11 @@
 
     PYTHONPATH=. python benchmarks/real_tables.py [--root ../shared/real/hsr_yoo2021] [--files 0,1,2,3]
         [--no-pooled] [--protocols trial,paper] [--sets ft,mic,ft+mic] [--seed 0] [--budget 1.0]
+        [--recipe default|paper|rapp] [--no-after]
 
 For every table (each file, and the files pooled) x split protocol x sensor set:
 
-* before: today's SlipDetector defaults (bottleneck 100, batch 7000, 20 epochs),
+* before: today's SlipDetector defaults (bottleneck 100, batch 7000, 20 epochs), or the named ``--recipe``,
   threshold = 90 % quantile of the validation NAP, alarm = every tick over it
   (false alarms = alarm onsets before the drop, as metrics.trial_events counts them);
 * after: `slipviz.model.fusion.FusedDetector` (each sensor alone, plus the
@@ -42,6 +43,7 @@ from slipviz.evaluation.policy import AlarmPolicy, Episodes, detection_at_budget
 from slipviz.evaluation.split import make_split
 from slipviz.evaluation.threshold import tuning_and_test_masks
 from slipviz.features.dataset import FeatureTable, table_from_authors
+from slipviz.model.defaults import RECIPES
 from slipviz.model.fusion import FusedDetector
 
 ROOT = Path(__file__).resolve().parents[1] / ".." / "shared" / "real" / "hsr_yoo2021"
@@ -87,7 +89,7 @@ def at_budget(score, table, mask, budget) -> float:
 
 
 def one(table: FeatureTable, protocol: str, set_name: str, seed: int, budget: float, after_params: dict,
-        context_lag: int | None) -> list[dict]:
+        context_lag: int | None, recipe: str = "default", after: bool = True) -> list[dict]:
     mods = SETS[set_name]
     split = make_split(table, protocol, seed)
     tuning, test = tuning_and_test_masks(table, split)
@@ -97,7 +99,7 @@ def one(table: FeatureTable, protocol: str, set_name: str, seed: int, budget: fl
 
     # ---- before: today's defaults, one tick over the 90 % quantile = an alarm
     started = time.perf_counter()
-    det = fit_detector(table, split, TrainConfig(seed=seed), mods)
+    det = fit_detector(table, split, TrainConfig(seed=seed, recipe=recipe), mods)
     score = det.score_samples(rows(table, test, mods))
     entry = {"variant": "before", "auroc": roc_auc_score(label, score), "ap": average_precision_score(label, score)}
     if whole_trials:
@@ -106,7 +108,10 @@ def one(table: FeatureTable, protocol: str, set_name: str, seed: int, budget: fl
         entry["policy"] = f"1 of 1 over q90 ({det.threshold_:.3g})"
         entry["at_1fa"] = at_budget(score, table, test, 1.0)
     entry["seconds"] = time.perf_counter() - started
+    entry["variant"] = "before" if recipe == "default" else recipe
     out.append(entry)
+    if not after:
+        return out
 
     # ---- after: fusion + recipe + tuned policy
     started = time.perf_counter()
@@ -150,6 +155,9 @@ def main() -> None:
     parser.add_argument("--context-lag", type=int, default=None, help="add a causal F/T-relative member (ticks)")
     parser.add_argument("--tradeoff", action="store_true", help="print the validation trade-off table of each after row")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--recipe", default="default", choices=sorted(RECIPES),
+                        help="training recipe of the 'before' rows (model/defaults.py RECIPES)")
+    parser.add_argument("--no-after", action="store_true", help="only the 'before' rows (compare recipes quickly)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore")
@@ -166,7 +174,8 @@ def main() -> None:
     for name, table in tables.items():
         for protocol in args.protocols.split(","):
             for set_name in args.sets.split(","):
-                for e in one(table, protocol, set_name, args.seed, args.budget, AFTER_PARAMS, args.context_lag):
+                for e in one(table, protocol, set_name, args.seed, args.budget, AFTER_PARAMS, args.context_lag,
+                             args.recipe, not args.no_after):
                     print(f"{name:12s} {protocol:5s} {set_name:7s} {e['variant']:7s} {fmt(e['auroc'])} {fmt(e['ap'])} "
                           f"{fmt(e.get('detection_rate'), '6.1%')} {fmt(e.get('delay_median_s'), '5.2f')} "
                           f"{fmt(e.get('delay_p90_s'), '5.2f')} {fmt(e.get('false_alarms_per_min'), '6.2f')} "

@@ -65,7 +65,8 @@ def ensure_recordings(recordings: Path | None, work_dir: Path, notes: list[str])
 
 def model_key(paths: list[Path], labels: Path | None, config: TrainConfig) -> str:
     """Changes when a recording, the labels, the training settings or slipviz change."""
-    h = hashlib.sha1(f"{__version__}|{FEATURES_VERSION}|{json.dumps(config.__dict__, sort_keys=True)}".encode())
+    settings = {**config.__dict__, "resolved": config.detector_kwargs()}  # a change of the defaults changes the key
+    h = hashlib.sha1(f"{__version__}|{FEATURES_VERSION}|{json.dumps(settings, sort_keys=True, default=str)}".encode())
     for p in paths:
         h.update(recording_fingerprint(p).encode())
     if labels is not None and labels.exists():
