@@ -29,10 +29,12 @@ def _low_rank(n=400, d=30, seed=0):
 
 def test_recipes_resolve_and_explicit_fields_override():
     assert RECIPES["default"] == {k: NAP_DEFAULTS[k] for k in RECIPES["default"]}
-    # the default widths shrink from the input; the paper's recipe keeps its bottleneck of 100 (expanding below 100)
+    assert RECIPES["default"] == RECIPES["paper"]  # the measured choice on the real tables (model/defaults.py)
+    # shrinking widths are one setting away, in the recipe for image-like data and by bottleneck=None
     X = _low_rank(60, 64)
-    assert NAPDetector(max_epochs=1).fit(X).autoencoder_.widths == [64, 52, 41, 30, 19, 8]
-    assert NAPDetector(**RECIPES["paper"]).fit(X).autoencoder_.widths[-1] == 100
+    assert NAPDetector(max_epochs=1, bottleneck=None).fit(X).autoencoder_.widths == [64, 52, 41, 30, 19, 8]
+    assert NAPDetector(**{**RECIPES["rapp"], "max_epochs": 1}).fit(X).autoencoder_.widths[-1] == 8
+    assert NAPDetector(max_epochs=1).fit(X).autoencoder_.widths[-1] == 100
     paper = TrainConfig(recipe="paper").detector_kwargs()
     assert paper["bottleneck"] == 100 and paper["batch_size"] == 7000 and paper["max_epochs"] == 20
     assert paper["batchnorm_stats"] == "running"

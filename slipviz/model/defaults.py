@@ -7,11 +7,12 @@ them without loading torch.
 
 from __future__ import annotations
 
-#: NAPDetector parameters and their defaults (the paper's training, widths relative to the input; why: RECIPES below)
+#: NAPDetector parameters and their defaults (the paper's recipe, REFERENCE.md section 2; why: RECIPES below)
 NAP_DEFAULTS: dict[str, object] = {
-    # None: shrink from the input, min(100, n_features // 8) (autoencoder.auto_bottleneck): 100 for the paper's
-    # 1728 inputs as before, 8 / 16 / 24 instead of an expanding 100 for F/T (64), microphone (128), both (192)
-    "bottleneck": None,
+    # 100 as it is (the paper's), also where it *expands* the input (F/T 64, microphone 100 or fewer features):
+    # on the four real tables the shrinking rule (None, autoencoder.auto_bottleneck: 64 -> 8) lost F/T AP on
+    # every file and the 1-false-alarm/min detection on three of four (RECIPES below); opt in with bottleneck=None
+    "bottleneck": 100,
     "n_layers": 5,
     "hidden_layer_sizes": None,
     "negative_slope": 0.2,
@@ -35,18 +36,20 @@ RECIPE_KEYS = ("bottleneck", "n_layers", "hidden_layer_sizes", "lr", "batch_size
 
 #: Named training recipes (`slipviz train --recipe NAME`; explicit options override them):
 #:
-#: * "default" = NAP_DEFAULTS: the paper's widths rule made relative to the input (bottleneck None), and the
-#:   paper's training (batch 7000 = one or two gradient steps per epoch on
-#:   tables of a few thousand rows, 20 epochs): on the authors' real F/T + microphone tables that barely
-#:   trained network beats every trained variant measured, per file and per sensor (benchmarks/real_tables.py,
-#:   issue 14's report): its NAP is a whitened distance in random nonlinear features of the input, which keeps
-#:   the slip (a change of the weight and the sound *along* what normal operation spans), while an autoencoder
-#:   trained to reconstruct normal rows reconstructs those too.
-#: * "paper": the authors' recipe (REFERENCE.md section 2: widths linear to a bottleneck of 100 whatever the
-#:   input, batch 7000, 20 epochs, running BatchNorm statistics); differs from "default" only below 800 inputs.
+#: * "default" = NAP_DEFAULTS = the paper's training and widths (batch 7000 = one or two gradient steps per
+#:   epoch on tables of a few thousand rows, 20 epochs, bottleneck 100, running BatchNorm statistics). On the
+#:   authors' real F/T + microphone tables that barely trained network beat every variant measured (issue 14's
+#:   report, benchmarks/real_tables.py): batch 256 lost .03-.41 AUROC on every file and sensor set, exact BatchNorm
+#:   statistics (the eval network = the trained one) lost up to .23 on F/T + mic, a NAP cut-off did not help.
+#:   Its NAP is a whitened distance in random nonlinear features of the input, which keeps the slip (a change
+#:   of the weight and the sound that stays within what normal operation spans), while an autoencoder trained
+#:   to reconstruct normal rows reconstructs those rows too. Shrinking widths (bottleneck None) were neutral on
+#:   AUROC but lost F/T precision, so they are opt-in.
+#: * "paper": the same settings spelled out, kept fixed if the defaults change.
 #: * "rapp": trained as RaPP trains on images (Kim et al. 2020; mini-batches of 256, widths shrinking from the
 #:   input to `auto_bottleneck`): for high-dimensional inputs whose novelties lie off what normal data spans
-#:   (MNIST's protocol, benchmarks/mnist_rapp.py); it loses on the real slip tables.
+#:   (MNIST protocol, benchmarks/mnist_rapp.py: mean NAP AUROC .733 at batch 7000 -> .816, better on every digit); it
+#:   loses on the real slip tables.
 RECIPES: dict[str, dict[str, object]] = {
     "default": {k: NAP_DEFAULTS[k] for k in RECIPE_KEYS},
     "paper": {"bottleneck": 100, "n_layers": 5, "hidden_layer_sizes": None, "lr": 1e-3, "batch_size": 7000,

@@ -71,10 +71,11 @@ class NAPDetector(BaseEstimator):
     Parameters
     ----------
     bottleneck : int, float or None
-        Width of the innermost layer: None (default) = shrink from the input,
-        min(100, n_features // 8) (autoencoder.auto_bottleneck; 100 for the paper's
-        1728 inputs); an int as it is (the paper: 100, which *expands* inputs of 100
-        features or fewer); a float in (0, 1) = that fraction of the input.
+        Width of the innermost layer: an int as it is (default and the paper: 100,
+        which *expands* inputs of 100 features or fewer; measured better than
+        shrinking for F/T on the real tables, see model/defaults.py), None = shrink
+        from the input, min(100, n_features // 8) (autoencoder.auto_bottleneck),
+        a float in (0, 1) = that fraction of the input.
     n_layers : int
         Encoder layers from the input to the bottleneck (the paper: 5); widths
         interpolate linearly (autoencoder.layer_widths).
