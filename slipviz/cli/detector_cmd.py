@@ -167,7 +167,11 @@ def _check_recipe(recipe: str, batch_size: int | None, lr: float | None) -> None
 
 
 def _recipe_help() -> str:
-    return "; ".join(f"{name}: " + ", ".join(f"{k} {v}" for k, v in values.items() if v is not None)
+    def shown(key, value):
+        return "auto" if key == "bottleneck" and value is None else value
+
+    return "; ".join(f"{name}: " + ", ".join(f"{k} {shown(k, v)}" for k, v in values.items()
+                                             if v is not None or k == "bottleneck")
                      for name, values in RECIPES.items())
 
 
