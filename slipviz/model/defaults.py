@@ -7,10 +7,14 @@ them without loading torch.
 
 from __future__ import annotations
 
-#: NAPDetector parameters and their defaults (the paper's recipe: REFERENCE.md section 2)
+#: NAPDetector parameters and their defaults (the paper's recipe, REFERENCE.md section 2; why: RECIPES below)
 NAP_DEFAULTS: dict[str, object] = {
+    # 100 as it is (the paper's), also where it *expands* the input (F/T 64, microphone 100 or fewer features):
+    # on the four real tables the shrinking rule (None, autoencoder.auto_bottleneck: 64 -> 8) lost F/T AP on
+    # every file and the 1-false-alarm/min detection on three of four (RECIPES below); opt in with bottleneck=None
     "bottleneck": 100,
     "n_layers": 5,
+    "hidden_layer_sizes": None,
     "negative_slope": 0.2,
     "lr": 1e-3,
     "batch_size": 7000,
@@ -25,3 +29,32 @@ NAP_DEFAULTS: dict[str, object] = {
     "batchnorm_stats": "running",
     "verbose": False,
 }
+
+#: The settings a training recipe fixes (NAPDetector parameters).
+RECIPE_KEYS = ("bottleneck", "n_layers", "hidden_layer_sizes", "lr", "batch_size", "max_epochs", "patience",
+               "batchnorm_stats")
+
+#: Named training recipes (`slipviz train --recipe NAME`; explicit options override them):
+#:
+#: * "default" = NAP_DEFAULTS = the paper's training and widths (batch 7000 = one or two gradient steps per
+#:   epoch on tables of a few thousand rows, 20 epochs, bottleneck 100, running BatchNorm statistics). On the
+#:   authors' real F/T + microphone tables that barely trained network beat every variant measured (issue 14's
+#:   report, benchmarks/real_tables.py): batch 256 lost .03-.41 AUROC on every file and sensor set, exact BatchNorm
+#:   statistics (the eval network = the trained one) lost up to .23 on F/T + mic, a NAP cut-off did not help.
+#:   Its NAP is a whitened distance in random nonlinear features of the input, which keeps the slip (a change
+#:   of the weight and the sound that stays within what normal operation spans), while an autoencoder trained
+#:   to reconstruct normal rows reconstructs those rows too. Shrinking widths (bottleneck None) were neutral on
+#:   AUROC but lost F/T precision, so they are opt-in.
+#: * "paper": the same settings spelled out, kept fixed if the defaults change.
+#: * "rapp": trained as RaPP trains on images (Kim et al. 2020; mini-batches of 256, widths shrinking from the
+#:   input to `auto_bottleneck`): for high-dimensional inputs whose novelties lie off what normal data spans
+#:   (MNIST protocol, benchmarks/mnist_rapp.py: mean NAP AUROC .733 at batch 7000 -> .816, better on every digit); it
+#:   loses on the real slip tables.
+RECIPES: dict[str, dict[str, object]] = {
+    "default": {k: NAP_DEFAULTS[k] for k in RECIPE_KEYS},
+    "paper": {"bottleneck": 100, "n_layers": 5, "hidden_layer_sizes": None, "lr": 1e-3, "batch_size": 7000,
+              "max_epochs": 20, "patience": 5, "batchnorm_stats": "running"},
+    "rapp": {"bottleneck": None, "n_layers": 5, "hidden_layer_sizes": None, "lr": 1e-3, "batch_size": 256,
+             "max_epochs": 20, "patience": 5, "batchnorm_stats": "running"},
+}
+DEFAULT_RECIPE = "default"
