@@ -77,6 +77,18 @@ class TickScore:
     forced: bool = False  # emitted because a stream lagged past max_wait (or at flush), not because all had passed it
     features: dict[str, np.ndarray] | None = None  # the 1-row model inputs, when keep_features is set
     members: dict[str, float] = field(default_factory=dict)  # a fused model: each member's calibrated surprise
+    #: where latency_ns went, in ns (see STAGES); they add up to latency_ns
+    stages: dict[str, int] = field(default_factory=dict)
+
+
+#: The stages of a tick's latency, in order (TickScore.stages):
+#: decode   arrival of the completing message -> push (the replay reads and decodes it there)
+#: accept   that message's own step (validation, the 32 x 32 resize, appending audio)
+#: queue    ticks emitted before this one by the same push, and the grid's bookkeeping
+#: rows     every modality's 1-row input at t (an MFCC not computed ahead, scaling)
+#: score    the model: integration network, autoencoder, NAP (a fused model: every member and the rule)
+#: alarm    the alarm policy and the result
+STAGES: tuple[str, ...] = ("decode", "accept", "queue", "rows", "score", "alarm")
 
 
 @dataclass
@@ -168,7 +180,8 @@ class OnlineDetector:
 
     def push(self, role: str, stamp_ns: int, data: Any = None, arrival_ns: int | None = None) -> list[TickScore]:
         """Take one decoded message; return the ticks it completed (often none)."""
-        arrival = time.perf_counter_ns() if arrival_ns is None else int(arrival_ns)
+        entered = time.perf_counter_ns()
+        arrival = entered if arrival_ns is None else int(arrival_ns)
         stamp = int(stamp_ns)
         if role not in self.grid_roles and role not in self.used_roles:
             self.counters.unused += 1
@@ -192,16 +205,17 @@ class OnlineDetector:
         self.counters.messages += 1
         if self._next is not None and role in self.used_roles and stamp < self._next - self.tolerance_ns:
             self.counters.late += 1
-        return self._advance(arrival)
+        return self._advance((arrival, entered, time.perf_counter_ns()))
 
     def flush(self, arrival_ns: int | None = None) -> list[TickScore]:
         """Emit every remaining tick up to the newest stamp seen (end of a recording)."""
-        arrival = time.perf_counter_ns() if arrival_ns is None else int(arrival_ns)
+        entered = time.perf_counter_ns()
+        arrival = entered if arrival_ns is None else int(arrival_ns)
         if self._next is None:
             if not any(r in self._first for r in self.used_roles):
                 return []
             self._start(force=True)
-        return self._advance(arrival, final=True)
+        return self._advance((arrival, entered, entered), final=True)
 
     def _resync(self, role: str) -> None:
         self.counters.resyncs += 1
@@ -256,7 +270,8 @@ class OnlineDetector:
     def _ready(self, role: str, t: int) -> bool:
         return all(stream.ready(t) for stream in self._role_streams[role])
 
-    def _advance(self, arrival: int, final: bool = False) -> list[TickScore]:
+    def _advance(self, clock: tuple[int, int, int], final: bool = False) -> list[TickScore]:
+        """Emit the ticks that are complete; `clock` = (arrival, push entered, message accepted) in perf_counter ns."""
         if self._next is None and not self._start(force=final):
             return []
         out: list[TickScore] = []
@@ -280,9 +295,12 @@ class OnlineDetector:
                 self.counters.skipped_ticks += int(steps)
                 continue
             # at flush nothing more will come: what arrived is the latest there is, as offline
-            out.append(self._emit(t, () if final else lagging, arrival))
+            out.append(self._emit(t, () if final else lagging, clock))
             self._next = t + TICK_NS
         self._prune()
+        if not final:  # after this push's ticks are out: work the next ticks would otherwise wait for
+            for stream in self._streams.values():
+                stream.prepare(self._next)
         return out
 
     def _prune(self) -> None:
@@ -293,7 +311,9 @@ class OnlineDetector:
     def _alarm(self, score: float) -> bool:
         return self._alarms.push(score) if self._alarms is not None else bool(score > self.threshold)
 
-    def _emit(self, t: int, lagging: Sequence[str], arrival: int) -> TickScore:
+    def _emit(self, t: int, lagging: Sequence[str], clock: tuple[int, int, int]) -> TickScore:
+        arrival, entered, accepted = clock
+        started = time.perf_counter_ns()
         stale: dict[str, bool] = {}
         features: dict[str, np.ndarray] = {}
         for name, stream in self._streams.items():
@@ -301,20 +321,25 @@ class OnlineDetector:
             stale[name] = bool(is_stale or modality(name).role in lagging)
             features[name] = value
         members: dict[str, float] = {}
+        rows_done = time.perf_counter_ns()
         if hasattr(self.detector, "member_surprises"):  # a fused model: its members' surprises, then the rule over them
             surprises = self.detector.member_surprises(features)
             members = {name: float(v[0]) for name, v in surprises.items()}
             score = float(self.detector.fuse(surprises)[0])
         else:
             score = float(self.detector.score_samples(features)[0])
+        scored = time.perf_counter_ns()
         if lagging:
             self.counters.forced_ticks += 1
         if any(stale.values()):
             self.counters.stale_ticks += 1
-        latency = time.perf_counter_ns() - arrival
+        alarm = self._alarm(score)
+        done = time.perf_counter_ns()
+        stages = dict(zip(STAGES, (entered - arrival, accepted - entered, started - accepted, rows_done - started,
+                                   scored - rows_done, done - scored)))
         return TickScore(
-            stamp_ns=int(t), score=score, alarm=self._alarm(score), stale=stale, latency_ns=int(latency),
-            forced=bool(lagging), features=features if self.keep_features else None, members=members,
+            stamp_ns=int(t), score=score, alarm=alarm, stale=stale, latency_ns=int(done - arrival),
+            forced=bool(lagging), features=features if self.keep_features else None, members=members, stages=stages,
         )
 
 

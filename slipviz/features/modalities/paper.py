@@ -14,7 +14,7 @@ import numpy as np
 
 from slipviz.features import mfcc as mfcc_mod
 from slipviz.features.modalities.spec import Branch, Modality, OnlineContext, OnlineStream, SampleStream, sample_on_grid
-from slipviz.features.sync import latest_at
+from slipviz.features.sync import TICK_NS, latest_at
 from slipviz.errors import RecordingError
 from slipviz.recordings.types import Recording, ScalarSeries, weight_grams
 
@@ -236,6 +236,8 @@ class Microphone(Modality):
         return AudioStream(self, context)
 
 
+#: how many ticks ahead AudioStream.prepare computes MFCCs (audio chunks span a tick or two)
+MAX_AHEAD = 4
 #: an audio chunk starting this much later than the previous one ended is a gap
 AUDIO_GAP_S = 0.05
 #: a gap longer than this is a broken stamp: the chunk is refused instead of zero-filling up to it
@@ -248,6 +250,12 @@ class AudioStream(OnlineStream):
     A chunk stamped more than AUDIO_GAP_S after the end of the previous one is
     placed at its stamp: the gap is zero-filled and the windows over it stale;
     NaN samples are zeroed and stale too. `gaps` counts the gaps.
+
+    `prepare(t)` computes the MFCC of a tick whose window has fully arrived
+    (what `row(t)` returns from then on cannot change: later samples, gaps and
+    NaN runs all lie at or after the end of the buffer, and pruning keeps every
+    window of a tick not emitted yet), so a tick completed by another stream's
+    message does not wait for it.
     """
 
     def __init__(self, modality: Modality, context: OnlineContext):
@@ -264,6 +272,7 @@ class AudioStream(OnlineStream):
         self.buf = np.zeros(0, np.float32)
         self.bad: list[tuple[int, int]] = []  # absolute [begin, end) zero-filled: gaps, NaN
         self.length = 0
+        self.ahead: dict[int, tuple[np.ndarray, bool]] = {}  # tick -> row(tick), computed by prepare
 
     def accept(self, stamp_ns: int, data: Any) -> bool:
         if hasattr(data, "samples") and hasattr(data, "rate"):
@@ -310,7 +319,20 @@ class AudioStream(OnlineStream):
     def ready(self, t_ns: int) -> bool:
         return self.rate is not None and self.total >= self._end_position(t_ns)
 
+    def prepare(self, t_ns: int) -> None:
+        """The MFCC of every tick from t on whose window has arrived (a few at most: audio comes in short chunks)."""
+        for k in range(MAX_AHEAD):
+            t = t_ns + k * TICK_NS
+            if not self.ready(t):
+                return
+            if t not in self.ahead:
+                self.ahead[t] = self._row(t)
+
     def row(self, t_ns: int) -> tuple[np.ndarray, bool]:
+        ahead = self.ahead.pop(t_ns, None)
+        return ahead if ahead is not None else self._row(t_ns)
+
+    def _row(self, t_ns: int) -> tuple[np.ndarray, bool]:
         if self.rate is None:
             return self.modality.empty_row(self.context), True
         end = self._end_position(t_ns)
@@ -326,6 +348,8 @@ class AudioStream(OnlineStream):
     def prune(self, lower_ns: int) -> None:
         if self.rate is None:
             return
+        for t in [t for t in self.ahead if t < lower_ns]:
+            del self.ahead[t]
         keep_from = max(0, self._end_position(lower_ns) - self.length)
         if keep_from > self.base:
             cut = min(keep_from - self.base, len(self.buf))

@@ -133,6 +133,9 @@ class OnlineStream:
     def prune(self, lower_ns: int) -> None:
         """Forget what no tick >= lower can take."""
 
+    def prepare(self, t_ns: int) -> None:
+        """Compute ahead, while nothing waits, what `row(t)` will return (ticks t not emitted yet)."""
+
     def reset(self) -> None:
         """The stream's clock went back and was adopted: start afresh."""
 
