@@ -17,6 +17,10 @@ the offline features (features/extract.py) from what has arrived so far:
   need (images resized to 32x32 on arrival), the first wrench reading (the
   weight's reference), and a rolling mono audio buffer indexed by absolute
   sample position from the first chunk's stamp.
+- after a push's ticks are out, each stream may compute ahead what the next
+  ticks will take from it (`OnlineStream.prepare`: the MFCC of a tick whose
+  audio has arrived), so a tick completed by another stream waits only for
+  the model. Each tick's latency is split into STAGES (TickScore.stages).
 
 Robustness (never raises on data; every case has a counter in `counters`):
 - a stamp not after its stream's previous one (clock going back, duplicate)
@@ -134,6 +138,7 @@ class OnlineDetector:
         resync_after: int = 10,
         keep_features: bool = False,
         profile: Any = None,
+        compute_ahead: bool = True,
     ):
         integration = getattr(detector, "integration_", None)
         self.detector = detector
@@ -149,6 +154,7 @@ class OnlineDetector:
         self.start_wait_ns = int(start_wait_ns)
         self.resync_after = int(resync_after)
         self.keep_features = keep_features
+        self.compute_ahead = compute_ahead  # False: every row computed at its tick (benchmarks/bench_online.py compares)
         self.context = OnlineContext(self.ft_mode, getattr(detector, "feature_shapes_", None), profile)
         specs = [modality(m) for m in self.modalities]
         self.used_roles: tuple[str, ...] = tuple(dict.fromkeys(spec.role for spec in specs))
@@ -298,7 +304,7 @@ class OnlineDetector:
             out.append(self._emit(t, () if final else lagging, clock))
             self._next = t + TICK_NS
         self._prune()
-        if not final:  # after this push's ticks are out: work the next ticks would otherwise wait for
+        if self.compute_ahead and not final:  # after this push's ticks are out: work the next ticks would otherwise wait for
             for stream in self._streams.values():
                 stream.prepare(self._next)
         return out
