@@ -96,7 +96,12 @@ def test_foreign_or_garbled_fused_file_is_one_line(fused, tmp_path):
     assert load_file(str(path))  # the original is untouched
 
 
-def test_context_lag_fused_refuses_to_save(tmp_path):
+def test_context_lag_fused_round_trips_and_a_garbled_lag_is_one_line(tmp_path):
+    from safetensors.numpy import save_file
+    import json
+
+    from slipviz.model.io import HEADER_KEY, read_model_file
+
     train, label = rows(6, 4)
     trial = np.repeat([f"t{i}" for i in range(6)], TICKS)
     normal = label == 0
@@ -104,9 +109,29 @@ def test_context_lag_fused_refuses_to_save(tmp_path):
         {k: v[normal] for k, v in train.items()}, {k: v[normal] for k, v in train.items()},
         trial_id=trial[normal], val_trial_id=trial[normal],
     )
-    with pytest.raises(ModelError, match="context_lag"):
-        det.save(tmp_path / "ctx.slipviz")
-    assert not (tmp_path / "ctx.slipviz").exists()
+    assert "ft_rel" in det.detectors_
+    path = tmp_path / "ctx.slipviz"
+    det.save(path)
+    back = load_model(path)
+    assert (back.context_lag, back.context_modality) == (5, "ft") and list(back.detectors_) == list(det.detectors_)
+    test, _ = rows(2, 5)
+    test_trial = np.repeat(["a", "b"], TICKS)
+    np.testing.assert_array_equal(back.score_samples(test, trial_id=test_trial), det.score_samples(test, trial_id=test_trial))
+    # the context member's input given row by row (online) instead of by trial (offline): the same scores
+    stream = back.context_stream()
+    relative_rows = np.concatenate([stream.push(test["ft"][i : i + 1]) for i in range(TICKS)])
+    first = {k: v[:TICKS] for k, v in test.items()}
+    np.testing.assert_allclose(back.fuse(back.member_surprises(first, relative_rows=relative_rows)),
+                               det.score_samples(first, trial_id=test_trial[:TICKS]), rtol=1e-6, atol=1e-6)
+    with pytest.raises(ModelError, match="trial_id"):
+        back.score_samples(test)
+    header, tensors = read_model_file(path)
+    for lag in (0, "5", 2.5):
+        target = tmp_path / f"lag-{lag}.slipviz"
+        save_file(dict(tensors), str(target), metadata={HEADER_KEY: json.dumps({**header, "params": {**header["params"], "context_lag": lag}})})
+        with pytest.raises(ModelError) as info:
+            load_model(target)
+        assert len(str(info.value).splitlines()) == 1 and str(target) in str(info.value)
 
 
 # ---------------------------------------------------------------- training from the library and the CLI

@@ -257,3 +257,71 @@ def test_cli_replay_precision_float16_and_a_bad_name(bags, model, tmp_path, caps
     lines = [line for line in captured.err.splitlines() if line.strip()]
     assert len(lines) == 1 and "fp8" in lines[0] and "int8" in lines[0], captured.err
     assert model.detector_.inference_dtype == "float32"  # the file's model, not the fixture, was switched
+
+
+def test_online_causal_context_member_equals_offline(bags, trials, tmp_path):
+    """A fused model with an F/T-relative-to-its-last-ticks member: saved, loaded, replayed = scored offline by trial."""
+    from slipviz.features.context import relative
+    from slipviz.model.contract import load_model
+    from slipviz.model.fusion import FusedDetector
+
+    # F/T alone (its features online are bit-identical to offline; MFCCs differ by float rounding): members ft, ft_rel
+    table = assemble(trials, None, ("ft",))
+    det = FusedDetector(("ft",), context_lag=5, context_modality="ft", seed=0, bottleneck=None, max_epochs=2,
+                        patience=1, batch_size=256)
+    det.fit(table.features, table.features, trial_id=table.trial_id, val_trial_id=table.trial_id)
+    det.save(tmp_path / "ctx.slipviz")
+    det = load_model(tmp_path / "ctx.slipviz")
+    result = replay_recording(bags[0], det, speed=None)
+    assert list(det.detectors_) == ["ft", "ft_rel"]
+    offline = assemble([replace(trials[0], meta=replace(trials[0].meta, drop_ns=None))], None, ("ft",))
+    assert np.array_equal(result.stamps_ns, offline.stamp_ns)
+    rel = relative(offline.features["ft"], offline.trial_id, 5)
+    assert rel[0, 0] == 0 and np.abs(rel).max() > 1.0  # the member sees F/T's change: 0 at the first tick
+    # offline by trial, each row scored alone as online does (a batch differs by float rounding, which the tiny
+    # members' calibration amplifies; test_fusion_product bounds that on a trained model)
+    by_row = [det.member_surprises({k: v[i : i + 1] for k, v in offline.features.items()}, relative_rows=rel[i : i + 1])
+              for i in range(len(rel))]
+    for name in det.detectors_:
+        np.testing.assert_allclose([t.members[name] for t in result.ticks], [s[name][0] for s in by_row],
+                                   rtol=1e-5, atol=1e-5, err_msg=name)
+    offline_scores = np.array([det.fuse(s)[0] for s in by_row])
+    np.testing.assert_allclose(result.scores, offline_scores, rtol=1e-5, atol=1e-5)
+    assert det.alarm_policy_ is None  # the paper's rule: every tick over the threshold
+    np.testing.assert_array_equal(result.alarms, offline_scores > det.threshold_)
+    if not (np.abs(offline_scores - det.threshold_) < 1e-4).any():  # the batch path, where rounding cannot flip one
+        np.testing.assert_array_equal(result.alarms, det.alarms(offline.features, offline.trial_id))
+    # and the offline batch path agrees on the context member's input, the part this detector adds
+    stream = det.context_stream()
+    np.testing.assert_allclose(np.concatenate([stream.push(offline.features["ft"][i : i + 1]) for i in range(len(rel))]),
+                               rel, rtol=1e-6, atol=1e-5)
+
+
+def test_mfcc_computed_ahead_equals_the_one_computed_at_its_tick():
+    """AudioStream.prepare: rows computed as soon as a window arrives, then gaps and NaN after it: the same rows."""
+    from slipviz.features.modalities import MODALITIES, OnlineContext
+
+    rate, t0, tick = 16_000, 1_000_000_000, 100_000_000
+    ahead, plain = (MODALITIES["mic"].online_stream(OnlineContext(), 150_000_000) for _ in range(2))
+    rng = np.random.default_rng(0)
+    chunk = rate // 20  # 50 ms chunks
+    stamps = [t0 + i * 50_000_000 for i in range(30)]
+    stamps[12:] = [s + 200_000_000 for s in stamps[12:]]  # a 200 ms gap: zero-filled, stale windows
+    rows, taken, used = [], t0 + tick, 0
+    for i, stamp in enumerate(stamps):
+        samples = rng.uniform(-0.5, 0.5, chunk).astype(np.float32)
+        if i == 20:
+            samples[100:200] = np.nan
+        for stream in (ahead, plain):
+            assert stream.accept(stamp, AudioChunk(samples, rate))
+        while plain.ready(taken) and i % 3 == 0:  # the ticks are emitted every third chunk, late
+            rows.append((ahead.row(taken), plain.row(taken)))
+            taken += tick
+            for stream in (ahead, plain):
+                stream.prune(taken)
+        ahead.prepare(taken)
+        used += len(ahead.ahead)
+    assert used > 0 and len(rows) > 10
+    for (a, a_stale), (p, p_stale) in rows:
+        assert np.array_equal(a, p) and a_stale == p_stale
+    assert any(stale for (_, stale), _ in rows) and not all(stale for (_, stale), _ in rows)

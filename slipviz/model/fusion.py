@@ -40,8 +40,10 @@ evidence, per member, not by a fixed default.
 Optional causal context (``context_lag``): a member "ft_rel" on F/T
 relative to its mean over the previous ``context_lag`` ticks of the same
 trial (`slipviz.features.context.relative`), which needs ``trial_id`` with
-the rows, in time order. Such a detector is a library object only: it is not
-saved (the online detector has no per-trial context stream yet).
+the rows, in time order. Online, each trial keeps a `context_stream()` (a
+RelativeStream) fed the tick's row, and passes its output as
+``relative_rows``: the same values, one row at a time. It is saved like every
+other member (its parameters are in the header).
 
 As a FrameDetector (model/contract.py): ``threshold_`` is the
 ``threshold_quantile`` (the paper's 90 %) of the fused validation scores,
@@ -62,7 +64,7 @@ from typing import Any
 import numpy as np
 from sklearn.metrics import roc_auc_score
 
-from slipviz.features.context import relative
+from slipviz.features.context import RelativeStream, relative
 
 from slipviz.features.modalities import PAPER_MODALITIES
 
@@ -192,14 +194,26 @@ class FusedDetector(AlarmPolicyMixin):
         }
 
     # -- member inputs --------------------------------------------------------
-    def _member_inputs(self, features: Mapping[str, Any], trial_id: Any | None) -> dict[str, dict[str, np.ndarray]]:
+    def _member_inputs(
+        self, features: Mapping[str, Any], trial_id: Any | None, relative_rows: Any | None = None,
+    ) -> dict[str, dict[str, np.ndarray]]:
         inputs = {name: {m: features[m] for m in mods if m in features} for name, mods in self.members.items()}
         if self.context_lag and self.context_modality:
-            if trial_id is None:
-                raise ModelError("fusion: context_lag needs trial_id with the rows (in time order per trial)")
             m = self.context_modality
-            inputs[f"{m}_rel"] = {m: relative(features[m], trial_id, self.context_lag)}
+            if relative_rows is None:
+                if trial_id is None:
+                    raise ModelError("fusion: context_lag needs trial_id with the rows (in time order per trial), "
+                                     "or relative_rows from a context_stream()")
+                relative_rows = relative(features[m], trial_id, self.context_lag)
+            inputs[f"{m}_rel"] = {m: np.asarray(relative_rows)}
         return inputs
+
+    def context_stream(self) -> RelativeStream | None:
+        """A fresh per-trial stream of the context member's input: push each tick's ``context_modality`` row, in
+        time order, and pass what it returns as ``relative_rows`` (None without context_lag)."""
+        if not (self.context_lag and self.context_modality):
+            return None
+        return RelativeStream(int(self.context_lag))
 
     def _member_modalities(self) -> dict[str, tuple[str, ...]]:
         mods = dict(self.members)
@@ -293,16 +307,24 @@ class FusedDetector(AlarmPolicyMixin):
             shapes.update(getattr(det, "feature_shapes_", {}))
         return shapes
 
-    def member_scores(self, features: Mapping[str, Any], trial_id: Any | None = None) -> dict[str, np.ndarray]:
-        """Each member's own NAP score (uncalibrated), by member name."""
+    def member_scores(
+        self, features: Mapping[str, Any], trial_id: Any | None = None, *, relative_rows: Any | None = None,
+    ) -> dict[str, np.ndarray]:
+        """Each member's own NAP score (uncalibrated), by member name.
+
+        With context_lag, the context member's rows come from ``trial_id`` (offline) or are ``relative_rows``
+        (online: a `context_stream()`'s output for these rows).
+        """
         if not hasattr(self, "detectors_"):
             raise ModelError("fusion: this detector is not fitted; call fit(...) first")
-        inputs = self._member_inputs(features, trial_id)
+        inputs = self._member_inputs(features, trial_id, relative_rows)
         return {name: det.score_samples(inputs[name]) for name, det in self.detectors_.items()}
 
-    def member_surprises(self, features: Mapping[str, Any], trial_id: Any | None = None) -> dict[str, np.ndarray]:
+    def member_surprises(
+        self, features: Mapping[str, Any], trial_id: Any | None = None, *, relative_rows: Any | None = None,
+    ) -> dict[str, np.ndarray]:
         """Each member's calibrated surprise, -log P(normal validation score >= s): which sensor fired."""
-        raw = self.member_scores(features, trial_id)
+        raw = self.member_scores(features, trial_id, relative_rows=relative_rows)
         return {name: self.calibrators_[name].surprise(s) for name, s in raw.items()}
 
     def score_samples(self, features: Mapping[str, Any], kind: str | None = None, *, trial_id: Any | None = None) -> np.ndarray:
@@ -317,6 +339,14 @@ class FusedDetector(AlarmPolicyMixin):
         """The fused score of `member_surprises`' output (the online detector logs both from one pass)."""
         self._check_fitted()
         return apply_rule(self.rule_, surprises)
+
+    def alarms(self, features: Mapping[str, Any], trial_id: Any | None = None) -> np.ndarray:
+        """Alarm pulses (bool, one per row; rows in time order within each trial of ``trial_id``, which also feeds
+        the context member): AlarmPolicyMixin.alarms, with ``trial_id`` passed to the scores too."""
+        scores = self.score_samples(features, trial_id=trial_id)
+        if self.alarm_policy_ is None:
+            return scores > self.threshold_
+        return self.alarm_policy_.alarms(scores, trial_id)
 
     def predict(self, features: Mapping[str, Any], *, trial_id: Any | None = None) -> np.ndarray:
         """1 where the fused score exceeds ``threshold_`` (a slip), else 0: int8 (n,)."""
@@ -341,9 +371,6 @@ class FusedDetector(AlarmPolicyMixin):
     def save(self, path: Path | str) -> None:
         """Atomically write one model file: every member's state under a prefix, the calibrators, the rule."""
         self._check_fitted()
-        if self.context_lag and self.context_modality:
-            raise ModelError("fusion: a detector with context_lag cannot be saved yet (online scoring has no per-trial "
-                             "context); fit it without context_lag to save it")
         members, tensors = {}, {}
         for name, det in self.detectors_.items():
             members[name], member_tensors = det._state()
@@ -371,8 +398,9 @@ class FusedDetector(AlarmPolicyMixin):
         with model_file_errors(path):
             params = dict(header["params"])
             model = cls(**params)
-            if model.context_lag and model.context_modality:
-                raise ValueError("context_lag members are not stored")
+            lag = model.context_lag
+            if lag is not None and (type(lag) is not int or lag < 1 or model.context_modality not in model.modalities):
+                raise ValueError(f"context_lag {lag!r} on {model.context_modality!r} is not a tick count on one of its modalities")
             order = list(header["member_order"])
             if sorted(order) != sorted(model._member_modalities()):
                 raise ValueError("the stored members are not the detector's")

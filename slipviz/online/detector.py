@@ -21,6 +21,10 @@ the offline features (features/extract.py) from what has arrived so far:
   ticks will take from it (`OnlineStream.prepare`: the MFCC of a tick whose
   audio has arrived), so a tick completed by another stream waits only for
   the model. Each tick's latency is split into STAGES (TickScore.stages).
+- a fused model with causal context (FusedDetector context_lag): the
+  detector keeps its `context_stream()` for the trial (one OnlineDetector per
+  trial) and feeds it every emitted tick's row, as offline's `relative` does
+  over the trial's rows.
 
 Robustness (never raises on data; every case has a counter in `counters`):
 - a stamp not after its stream's previous one (clock going back, duplicate)
@@ -169,12 +173,19 @@ class OnlineDetector:
         self._role_streams: dict[str, list[OnlineStream]] = {r: [] for r in self.used_roles}
         for spec in specs:
             self._role_streams[spec.role].append(self._streams[spec.name])
+        # a fused model with causal context: its context member's input, relative to this trial's last ticks
+        make_context = getattr(detector, "context_stream", None)
+        self._context = make_context() if make_context is not None else None
         self._next: int | None = None  # next tick to emit
         self._end = 0  # newest stamp of any grid role (the grid's end at flush)
 
     def warm_up(self, audio_rate: int | None = None) -> None:
         """Run the model and the MFCC once (librosa compiles on its first call: ~2 s) before data flows."""
-        self.detector.score_samples({m: modality(m).empty_row(self.context) for m in self.modalities})
+        rows = {m: modality(m).empty_row(self.context) for m in self.modalities}
+        if self._context is not None:  # a context member's input comes from the trial's stream, not warmed here
+            self.detector.member_surprises(rows, relative_rows=rows[self.detector.context_modality])
+        else:
+            self.detector.score_samples(rows)
         if audio_rate:
             mfcc_mod.mfcc_windows(np.zeros((1, mfcc_mod.window_length(audio_rate)), np.float32), audio_rate)
 
@@ -329,7 +340,11 @@ class OnlineDetector:
         members: dict[str, float] = {}
         rows_done = time.perf_counter_ns()
         if hasattr(self.detector, "member_surprises"):  # a fused model: its members' surprises, then the rule over them
-            surprises = self.detector.member_surprises(features)
+            if self._context is not None:
+                relative_rows = self._context.push(features[self.detector.context_modality])
+                surprises = self.detector.member_surprises(features, relative_rows=relative_rows)
+            else:
+                surprises = self.detector.member_surprises(features)
             members = {name: float(v[0]) for name, v in surprises.items()}
             score = float(self.detector.fuse(surprises)[0])
         else:
