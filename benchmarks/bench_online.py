@@ -1,4 +1,4 @@
-"""Online detector latency per tick, where it goes, and what computing ahead saves (prints tables; not a test).
+"""Online detector latency per tick, where it goes, and what computing ahead and batching save (prints tables; not a test).
 
     PYTHONPATH=. python benchmarks/bench_online.py [--trials 2] [--model M.slipviz] [--threads 1] [--runs 3]
         [--no-paper] [--no-real-time]
@@ -11,8 +11,10 @@ possible, `--runs` times, interleaved, with
   trials), and the paper-scale detector of bench_detector.py (1728 inputs,
   AE 1728-1402-1076-751-425-100, 5382 NAP components: the rank at 30.8 K
   training rows; untrained weights, which do not change the cost);
-- the online detector as it is, and with compute_ahead=False (every row,
-  e.g. the MFCC, computed at its tick): the baseline, timed in the same runs.
+- the online detector as it was (compute_ahead=False: every row, e.g. the
+  MFCC, computed at its tick; batch_ticks=False: the ticks one push completes
+  scored one after the other): the baseline, timed in the same runs; with
+  rows computed ahead only ("ahead"); and as it is ("ahead+batch").
 
 Latency per tick runs from the arrival of the message that completed the
 tick (before it is deserialised and decoded) to its score. Each figure is the
@@ -48,6 +50,12 @@ from slipviz.recordings.synth.generate import plan_trials, write_trial
 
 PAPER_MS = 29.3
 TARGET_P99_MS = 10.0
+#: online detector options compared, the baseline (the detector before them) first
+CONFIGS: dict[str, dict] = {
+    "at tick": dict(compute_ahead=False, batch_ticks=False),
+    "ahead": dict(compute_ahead=True, batch_ticks=False),
+    "ahead+batch": dict(compute_ahead=True, batch_ticks=True),
+}
 
 
 def load() -> str:
@@ -65,9 +73,9 @@ def model_alone_ms(model, row: dict, n: int = 60) -> float:
     return float(np.median(times)) / 1e6
 
 
-def one_replay(bags, model, speed, ahead: bool) -> dict:
+def one_replay(bags, model, speed, config: str) -> dict:
     cpu = time.thread_time()
-    results = replay(bags, model, speed=speed, compute_ahead=ahead)
+    results = replay(bags, model, speed=speed, **CONFIGS[config])
     cpu = time.thread_time() - cpu
     ticks = [t for r in results for t in r.ticks]
     lat = np.array([t.latency_ns for t in ticks], np.float64) / 1e6
@@ -158,46 +166,49 @@ def main() -> None:
             for name, model in models.items():
                 alone[name].append(model_alone_ms(model, one))
                 for mode, speed in speeds:
-                    for ahead in (False, True):
-                        runs[(name, mode, ahead)].append(one_replay(bags, model, speed, ahead))
+                    for config in CONFIGS:
+                        runs[(name, mode, config)].append(one_replay(bags, model, speed, config))
         splits = {name: score_split(bags, model) for name, model in models.items()}
     print(f"end:   {load()}  (2 cores here; other processes share them)")
     print(f"online detector, {args.trials} trials, torch threads {args.threads}, medians of {args.runs} runs; "
           f"'x alone' = ratio to the model scoring one row alone in the same runs; paper: {PAPER_MS} ms per sample")
 
-    head = f"{'model':30} {'replay':20} {'compute':9} {'ticks':>5} {'median':>7} {'p95':>7} {'p99':>7} {'max':>7} {'x alone':>8} {'p99 x':>6} {'CPU/tick':>9}"
+    head = f"{'model':30} {'replay':20} {'online':11} {'ticks':>5} {'median':>7} {'p95':>7} {'p99':>7} {'max':>7} {'x alone':>8} {'p99 x':>6} {'CPU/tick':>9}"
     print("\nlatency per tick, ms")
     print(head)
     for name in models:
         a = float(np.median(alone[name]))
         print(f"{name:30} {'model alone (1 row)':20} {'':9} {'':5} {a:7.2f}")
         for mode, _ in speeds:
-            for ahead in (False, True):
-                rs = runs[(name, mode, ahead)]
+            for config in CONFIGS:
+                rs = runs[(name, mode, config)]
                 med, p99 = median_of(rs, "median"), median_of(rs, "p99")
-                print(f"{name:30} {mode:20} {'ahead' if ahead else 'at tick':9} {rs[0]['ticks']:5d} {med:7.2f} "
+                print(f"{name:30} {mode:20} {config:11} {rs[0]['ticks']:5d} {med:7.2f} "
                       f"{median_of(rs, 'p95'):7.2f} {p99:7.2f} {median_of(rs, 'max'):7.2f} {med / a:8.2f} {p99 / a:6.2f} "
                       f"{median_of(rs, 'cpu_per_tick'):9.2f}")
     print("\nstages of a tick (slipviz.online.STAGES), ms: median / mean per tick")
-    print(f"{'model':30} {'replay':20} {'compute':9} " + " ".join(f"{s:>13}" for s in STAGES))
+    print(f"{'model':30} {'replay':20} {'online':11} " + " ".join(f"{s:>13}" for s in STAGES))
     for name in models:
         for mode, _ in speeds:
-            for ahead in (False, True):
-                rs = runs[(name, mode, ahead)]
+            for config in CONFIGS:
+                rs = runs[(name, mode, config)]
                 cells = [f"{median_of(rs, 'stage_median', s):6.2f}/{median_of(rs, 'stage_mean', s):6.2f}" for s in STAGES]
-                print(f"{name:30} {mode:20} {'ahead' if ahead else 'at tick':9} " + " ".join(f"{c:>13}" for c in cells))
+                print(f"{name:30} {mode:20} {config:11} " + " ".join(f"{c:>13}" for c in cells))
     print("\nthe score stage split (one as-fast-as-possible replay, timers on the model), mean ms per tick")
     for name, split in splits.items():
         print(f"{name:30} " + "; ".join(f"{k} {v:.2f}" for k, v in split.items()))
 
-    # the same alarms whatever is computed ahead (scores equal to float rounding: the same functions on the same rows)
+    # the same alarms whatever the options (scores equal to float rounding: a batch rounds as offline does)
     for name in models:
         for mode, _ in speeds:
-            base, new = runs[(name, mode, False)][0], runs[(name, mode, True)][0]
-            same = base["alarms"] == new["alarms"] and np.allclose(base["scores"], new["scores"], rtol=1e-6)
-            print(f"{name:30} {mode:20} alarms and scores ahead == at tick: {same}")
+            base = runs[(name, mode, "at tick")][0]
+            for config in list(CONFIGS)[1:]:
+                new = runs[(name, mode, config)][0]
+                same = base["alarms"] == new["alarms"]
+                diff = float(np.max(np.abs(new["scores"] - base["scores"]) / np.maximum(np.abs(base["scores"]), 1e-12)))
+                print(f"{name:30} {mode:20} {config} vs at tick: same alarms {same}, scores within {diff:.1e} relative")
     main_model = next(iter(models))
-    rt = runs.get((main_model, "real time", True))
+    rt = runs.get((main_model, "real time", "ahead+batch"))
     if rt:
         p99 = median_of(rt, "p99")
         print(f"target p99 < {TARGET_P99_MS:.0f} ms at real time ({main_model}): {'met' if p99 < TARGET_P99_MS else 'NOT met'} "

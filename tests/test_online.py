@@ -10,7 +10,7 @@ import pytest
 
 from slipviz.features.dataset import assemble, load_trials
 from slipviz.model.pipeline import SlipDetector
-from slipviz.online import AudioChunk, OnlineDetector, replay, replay_recording
+from slipviz.online import STAGES, AudioChunk, OnlineDetector, replay, replay_recording
 from slipviz.online.replay import AudioStreamDecoder, _audio_format, decoded_messages
 from slipviz.recordings import decoders as dec
 from slipviz.recordings.bag import BagRecording
@@ -325,3 +325,28 @@ def test_mfcc_computed_ahead_equals_the_one_computed_at_its_tick():
     for (a, a_stale), (p, p_stale) in rows:
         assert np.array_equal(a, p) and a_stale == p_stale
     assert any(stale for (_, stale), _ in rows) and not all(stale for (_, stale), _ in rows)
+
+
+def test_ticks_one_push_completes_are_scored_together_as_one_by_one(bags, model):
+    """A stalled camera's waiting ticks come out of one push: scored in one call, the same ticks, scores and alarms."""
+    messages = _messages(bags[0], model)
+    t0 = messages[0].stamp_ns
+    stalled = [m for m in messages if not (m.role == "hand_rgb" and t0 + 0.8e9 <= m.stamp_ns < t0 + 1.05e9)]
+    together = OnlineDetector(model, start_roles=["head_rgb"])
+    apart = OnlineDetector(model, start_roles=["head_rgb"], batch_ticks=False)
+    batches, ticks, alone = [], [], []
+    for m in stalled:
+        out = together.push(m.role, m.stamp_ns, m.data)
+        batches.append(len(out))
+        ticks += out
+        alone += apart.push(m.role, m.stamp_ns, m.data)
+    ticks += together.flush()
+    alone += apart.flush()
+    assert max(batches) >= 2  # the stall made one push complete several ticks
+    assert [t.stamp_ns for t in ticks] == [t.stamp_ns for t in alone]
+    np.testing.assert_allclose([t.score for t in ticks], [t.score for t in alone], rtol=1e-5, atol=1e-6)
+    assert [t.alarm for t in ticks] == [t.alarm for t in alone] and [t.stale for t in ticks] == [t.stale for t in alone]
+    assert together.counters == apart.counters
+    for t in ticks:  # every tick's latency is split into the stages, which add up to it
+        assert list(t.stages) == list(STAGES) and all(v >= 0 for v in t.stages.values())
+        assert sum(t.stages.values()) == t.latency_ns

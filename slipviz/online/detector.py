@@ -21,6 +21,10 @@ the offline features (features/extract.py) from what has arrived so far:
   ticks will take from it (`OnlineStream.prepare`: the MFCC of a tick whose
   audio has arrived), so a tick completed by another stream waits only for
   the model. Each tick's latency is split into STAGES (TickScore.stages).
+- the ticks one push completes (those that waited on a stalled camera, say)
+  are scored in one call of the model, which reads its weights once for
+  them all (`batch_ticks`): the last of them no longer waits for the scores
+  of the others one by one. Rows are scored in a batch as offline.
 - a fused model with causal context (FusedDetector context_lag): the
   detector keeps its `context_stream()` for the trial (one OnlineDetector per
   trial) and feeds it every emitted tick's row, as offline's `relative` does
@@ -65,6 +69,8 @@ if TYPE_CHECKING:
 DEFAULT_MAX_WAIT_NS = 300_000_000
 DEFAULT_JUMP_NS = 2_000_000_000
 DEFAULT_START_WAIT_NS = 1_000_000_000
+#: the most ticks scored in one model call (a push completes a few: those that waited on a stalled stream)
+MAX_BATCH = 16
 
 
 @dataclass(frozen=True)
@@ -92,9 +98,10 @@ class TickScore:
 #: The stages of a tick's latency, in order (TickScore.stages):
 #: decode   arrival of the completing message -> push (the replay reads and decodes it there)
 #: accept   that message's own step (validation, the 32 x 32 resize, appending audio)
-#: queue    ticks emitted before this one by the same push, and the grid's bookkeeping
-#: rows     every modality's 1-row input at t (an MFCC not computed ahead, scaling)
-#: score    the model: integration network, autoencoder, NAP (a fused model: every member and the rule)
+#: queue    ticks the same push scored before this one's model call (without batch_ticks: one call each), and
+#:          the grid's bookkeeping
+#: rows     every modality's input row at the ticks of that call (an MFCC not computed ahead, scaling)
+#: score    the call of the model: integration network, autoencoder, NAP (a fused model: every member, the rule)
 #: alarm    the alarm policy and the result
 STAGES: tuple[str, ...] = ("decode", "accept", "queue", "rows", "score", "alarm")
 
@@ -143,6 +150,7 @@ class OnlineDetector:
         keep_features: bool = False,
         profile: Any = None,
         compute_ahead: bool = True,
+        batch_ticks: bool = True,
     ):
         integration = getattr(detector, "integration_", None)
         self.detector = detector
@@ -159,6 +167,7 @@ class OnlineDetector:
         self.resync_after = int(resync_after)
         self.keep_features = keep_features
         self.compute_ahead = compute_ahead  # False: every row computed at its tick (benchmarks/bench_online.py compares)
+        self.batch_ticks = batch_ticks  # False: the ticks one push completes are scored one after the other
         self.context = OnlineContext(self.ft_mode, getattr(detector, "feature_shapes_", None), profile)
         specs = [modality(m) for m in self.modalities]
         self.used_roles: tuple[str, ...] = tuple(dict.fromkeys(spec.role for spec in specs))
@@ -292,6 +301,7 @@ class OnlineDetector:
         if self._next is None and not self._start(force=final):
             return []
         out: list[TickScore] = []
+        complete: list[tuple[int, tuple[str, ...]]] = []  # (tick, lagging roles) not scored yet
         now = self._now()
         if not final and now + self.jump_ns < self._next:  # the clock went back: re-anchor on the grid's phase
             steps = -(-(self._next - now) // TICK_NS)
@@ -312,8 +322,13 @@ class OnlineDetector:
                 self.counters.skipped_ticks += int(steps)
                 continue
             # at flush nothing more will come: what arrived is the latest there is, as offline
-            out.append(self._emit(t, () if final else lagging, clock))
+            complete.append((t, () if final else tuple(lagging)))
+            if not self.batch_ticks or len(complete) == MAX_BATCH:
+                out += self._emit(complete, clock)
+                complete = []
             self._next = t + TICK_NS
+        if complete:
+            out += self._emit(complete, clock)
         self._prune()
         if self.compute_ahead and not final:  # after this push's ticks are out: work the next ticks would otherwise wait for
             for stream in self._streams.values():
@@ -328,40 +343,50 @@ class OnlineDetector:
     def _alarm(self, score: float) -> bool:
         return self._alarms.push(score) if self._alarms is not None else bool(score > self.threshold)
 
-    def _emit(self, t: int, lagging: Sequence[str], clock: tuple[int, int, int]) -> TickScore:
+    def _emit(self, ticks: Sequence[tuple[int, tuple[str, ...]]], clock: tuple[int, int, int]) -> list[TickScore]:
+        """Score ticks (in order) in one call of the model; `ticks` = (t, lagging roles)."""
         arrival, entered, accepted = clock
         started = time.perf_counter_ns()
-        stale: dict[str, bool] = {}
-        features: dict[str, np.ndarray] = {}
-        for name, stream in self._streams.items():
-            value, is_stale = stream.row(t)
-            stale[name] = bool(is_stale or modality(name).role in lagging)
-            features[name] = value
-        members: dict[str, float] = {}
+        stales: list[dict[str, bool]] = []
+        rows: dict[str, list[np.ndarray]] = {name: [] for name in self._streams}
+        for t, lagging in ticks:
+            stale: dict[str, bool] = {}
+            for name, stream in self._streams.items():
+                value, is_stale = stream.row(t)
+                stale[name] = bool(is_stale or modality(name).role in lagging)
+                rows[name].append(value)
+            stales.append(stale)
+        features = {name: v[0] if len(v) == 1 else np.concatenate(v) for name, v in rows.items()}
+        members: dict[str, np.ndarray] = {}
         rows_done = time.perf_counter_ns()
         if hasattr(self.detector, "member_surprises"):  # a fused model: its members' surprises, then the rule over them
             if self._context is not None:
-                relative_rows = self._context.push(features[self.detector.context_modality])
-                surprises = self.detector.member_surprises(features, relative_rows=relative_rows)
+                m = self.detector.context_modality
+                relative = [self._context.push(row) for row in rows[m]]
+                surprises = self.detector.member_surprises(features, relative_rows=np.concatenate(relative))
             else:
                 surprises = self.detector.member_surprises(features)
-            members = {name: float(v[0]) for name, v in surprises.items()}
-            score = float(self.detector.fuse(surprises)[0])
+            members = {name: np.asarray(v, np.float64) for name, v in surprises.items()}
+            scores = np.asarray(self.detector.fuse(surprises), np.float64)
         else:
-            score = float(self.detector.score_samples(features)[0])
+            scores = np.asarray(self.detector.score_samples(features), np.float64)
         scored = time.perf_counter_ns()
-        if lagging:
-            self.counters.forced_ticks += 1
-        if any(stale.values()):
-            self.counters.stale_ticks += 1
-        alarm = self._alarm(score)
+        alarms = [self._alarm(float(score)) for score in scores]
         done = time.perf_counter_ns()
         stages = dict(zip(STAGES, (entered - arrival, accepted - entered, started - accepted, rows_done - started,
                                    scored - rows_done, done - scored)))
-        return TickScore(
-            stamp_ns=int(t), score=score, alarm=alarm, stale=stale, latency_ns=int(done - arrival),
-            forced=bool(lagging), features=features if self.keep_features else None, members=members, stages=stages,
-        )
+        out = []
+        for i, ((t, lagging), stale) in enumerate(zip(ticks, stales)):
+            if lagging:
+                self.counters.forced_ticks += 1
+            if any(stale.values()):
+                self.counters.stale_ticks += 1
+            out.append(TickScore(
+                stamp_ns=int(t), score=float(scores[i]), alarm=alarms[i], stale=stale, latency_ns=int(done - arrival),
+                forced=bool(lagging), features={name: v[i] for name, v in rows.items()} if self.keep_features else None,
+                members={name: float(v[i]) for name, v in members.items()}, stages=dict(stages),
+            ))
+        return out
 
 
 def latency_percentiles(latencies_ns: Sequence[int]) -> dict[str, float]:
