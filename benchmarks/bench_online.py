@@ -1,4 +1,4 @@
-"""Online detector latency per tick, where it goes, and what computing ahead and batching save (prints tables; not a test).
+"""Online detector latency per tick, where it goes, and what computing ahead, batching and lazy frames save (not a test).
 
     PYTHONPATH=. python benchmarks/bench_online.py [--trials 2] [--model M.slipviz] [--threads 1] [--runs 3]
         [--no-paper] [--no-real-time]
@@ -11,10 +11,12 @@ possible, `--runs` times, interleaved, with
   trials), and the paper-scale detector of bench_detector.py (1728 inputs,
   AE 1728-1402-1076-751-425-100, 5382 NAP components: the rank at 30.8 K
   training rows; untrained weights, which do not change the cost);
-- the online detector as it was (compute_ahead=False: every row, e.g. the
-  MFCC, computed at its tick; batch_ticks=False: the ticks one push completes
-  scored one after the other): the baseline, timed in the same runs; with
-  rows computed ahead only ("ahead"); and as it is ("ahead+batch").
+- the online detector as it was ("before": compute_ahead=False, every row,
+  e.g. the MFCC, computed at its tick; batch_ticks=False, the ticks one push
+  completes scored one after the other; lazy_images=False, the frame that
+  completes a tick decoded before it): the baseline, timed in the same runs;
+  with rows computed ahead and batches ("ahead+batch"); and as it is, with
+  frames decoded after the ticks they complete ("+lazy").
 
 Latency per tick runs from the arrival of the message that completed the
 tick (before it is deserialised and decoded) to its score. Each figure is the
@@ -52,9 +54,9 @@ PAPER_MS = 29.3
 TARGET_P99_MS = 10.0
 #: online detector options compared, the baseline (the detector before them) first
 CONFIGS: dict[str, dict] = {
-    "at tick": dict(compute_ahead=False, batch_ticks=False),
-    "ahead": dict(compute_ahead=True, batch_ticks=False),
-    "ahead+batch": dict(compute_ahead=True, batch_ticks=True),
+    "before": dict(compute_ahead=False, batch_ticks=False, lazy_images=False),
+    "ahead+batch": dict(compute_ahead=True, batch_ticks=True, lazy_images=False),
+    "+lazy": dict(compute_ahead=True, batch_ticks=True, lazy_images=True),
 }
 
 
@@ -201,14 +203,14 @@ def main() -> None:
     # the same alarms whatever the options (scores equal to float rounding: a batch rounds as offline does)
     for name in models:
         for mode, _ in speeds:
-            base = runs[(name, mode, "at tick")][0]
+            base = runs[(name, mode, "before")][0]
             for config in list(CONFIGS)[1:]:
                 new = runs[(name, mode, config)][0]
                 same = base["alarms"] == new["alarms"]
                 diff = float(np.max(np.abs(new["scores"] - base["scores"]) / np.maximum(np.abs(base["scores"]), 1e-12)))
-                print(f"{name:30} {mode:20} {config} vs at tick: same alarms {same}, scores within {diff:.1e} relative")
+                print(f"{name:30} {mode:20} {config} vs before: same alarms {same}, scores within {diff:.1e} relative")
     main_model = next(iter(models))
-    rt = runs.get((main_model, "real time", "ahead+batch"))
+    rt = runs.get((main_model, "real time", "+lazy"))
     if rt:
         p99 = median_of(rt, "p99")
         print(f"target p99 < {TARGET_P99_MS:.0f} ms at real time ({main_model}): {'met' if p99 < TARGET_P99_MS else 'NOT met'} "

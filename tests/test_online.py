@@ -350,3 +350,51 @@ def test_ticks_one_push_completes_are_scored_together_as_one_by_one(bags, model)
     for t in ticks:  # every tick's latency is split into the stages, which add up to it
         assert list(t.stages) == list(STAGES) and all(v >= 0 for v in t.stages.values())
         assert sum(t.stages.values()) == t.latency_ns
+
+
+def test_frames_decoded_after_the_ticks_they_complete_give_the_same_ticks(bags, model):
+    """LazyPayload frames: ticks before a frame's stamp come out first, a tick at its stamp still takes it."""
+    from slipviz.online.detector import LazyPayload
+    from slipviz.recordings.profile import IMAGE_ROLES
+
+    messages = _messages(bags[0], model)
+    first = {}
+    for m in messages:
+        first.setdefault(m.role, m.stamp_ns)
+    t0 = max(first[r] for r in ("head_rgb", "head_depth", "hand_rgb", "wrench"))
+    # one hand frame stamped exactly on a tick: that tick takes it, so it must be decoded before that tick
+    hands = [i for i, m in enumerate(messages) if m.role == "hand_rgb"]
+    k = next(j for j in range(1, len(hands) - 1) if messages[hands[j]].stamp_ns > t0 + 1_000_000_000)
+    on_tick = t0 + -(-(messages[hands[k - 1]].stamp_ns + 1 - t0) // 100_000_000) * 100_000_000
+    assert on_tick < messages[hands[k + 1]].stamp_ns
+    frame = replace(messages[hands[k]], stamp_ns=on_tick)
+    # the hand camera stalls for 250 ms before it and that frame comes late, after every other stream has passed
+    # its stamp: it completes the ticks waiting for it, the last of them its own
+    stalled = {i for i in hands if on_tick - 250_000_000 < messages[i].stamp_ns < on_tick} | {hands[k]}
+    kept = [m for i, m in enumerate(messages[: hands[k + 1]]) if i not in stalled]
+    messages = kept + [frame] + messages[hands[k + 1] :]
+    bad = next(i for i, m in enumerate(messages) if m.role == "hand_rgb" and m.stamp_ns > on_tick + 200_000_000)
+
+    def lazy(i, m):
+        if m.role not in IMAGE_ROLES:
+            return m.data
+        return LazyPayload(lambda: None) if i == bad else LazyPayload(lambda data=m.data: data)
+
+    eager = OnlineDetector(model, start_roles=["head_rgb"], keep_features=True)
+    late = OnlineDetector(model, start_roles=["head_rgb"], keep_features=True)
+    a, b = [], []
+    for i, m in enumerate(messages):
+        a += eager.push(m.role, m.stamp_ns, None if i == bad else m.data)
+        out = late.push(m.role, m.stamp_ns, lazy(i, m))
+        if m is frame:
+            assert len(out) >= 2 and out[-1].stamp_ns == on_tick  # ticks before its stamp, then its own
+        b += out
+    a, b = a + eager.flush(), b + late.flush()
+    assert [t.stamp_ns for t in a] == [t.stamp_ns for t in b] and on_tick in [t.stamp_ns for t in b]
+    # scored in other batches ([..., on_tick] at once when eager): float rounding, the tolerance of online vs offline
+    np.testing.assert_allclose([t.score for t in b], [t.score for t in a], rtol=1e-4, atol=1e-6)
+    for x, y in zip(a, b):
+        assert x.alarm == y.alarm and x.stale == y.stale and x.forced == y.forced
+        for m in model.modalities:
+            assert np.array_equal(x.features[m], y.features[m]), (x.stamp_ns, m)
+    assert late.counters == eager.counters and late.counters.invalid == 1

@@ -21,6 +21,9 @@ the offline features (features/extract.py) from what has arrived so far:
   ticks will take from it (`OnlineStream.prepare`: the MFCC of a tick whose
   audio has arrived), so a tick completed by another stream waits only for
   the model. Each tick's latency is split into STAGES (TickScore.stages).
+- a payload may be a LazyPayload: the ticks before its stamp are emitted
+  on the stamp alone (they take nothing from it), then it is decoded, so
+  the camera frame that completes a tick is decoded after that tick's score.
 - the ticks one push completes (those that waited on a stalled camera, say)
   are scored in one call of the model, which reads its weights once for
   them all (`batch_ticks`): the last of them no longer waits for the scores
@@ -55,7 +58,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass, field
-from typing import TYPE_CHECKING, Any, Iterable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -81,6 +84,26 @@ class AudioChunk:
     rate: int
 
 
+class LazyPayload:
+    """A message's payload decoded only when the detector asks (`value()`: None when it cannot be decoded).
+
+    A camera frame stamped after the next pending tick is not that tick's: the
+    ticks before its stamp are emitted on the stamp alone, then the frame is
+    decoded (the replay passes frames so, unless a viewer needs them first).
+    """
+
+    __slots__ = ("_decode",)
+
+    def __init__(self, decode: Callable[[], Any]):
+        self._decode = decode
+
+    def value(self) -> Any:
+        try:
+            return self._decode()
+        except Exception:  # an undecodable message: the detector counts and skips it
+            return None
+
+
 @dataclass(frozen=True)
 class TickScore:
     stamp_ns: int
@@ -96,8 +119,8 @@ class TickScore:
 
 
 #: The stages of a tick's latency, in order (TickScore.stages):
-#: decode   arrival of the completing message -> push (the replay reads and decodes it there)
-#: accept   that message's own step (validation, the 32 x 32 resize, appending audio)
+#: decode   arrival of the completing message -> push (the replay reads it there, and decodes it unless lazy)
+#: accept   that message's own step (decoding a LazyPayload, validation, the 32 x 32 resize, appending audio)
 #: queue    ticks the same push scored before this one's model call (without batch_ticks: one call each), and
 #:          the grid's bookkeeping
 #: rows     every modality's input row at the ticks of that call (an MFCC not computed ahead, scaling)
@@ -186,6 +209,7 @@ class OnlineDetector:
         make_context = getattr(detector, "context_stream", None)
         self._context = make_context() if make_context is not None else None
         self._next: int | None = None  # next tick to emit
+        self._provisional: tuple[str, int] | None = None  # (role, stamp) of a lazy payload not decoded yet
         self._end = 0  # newest stamp of any grid role (the grid's end at flush)
 
     def warm_up(self, audio_rate: int | None = None) -> None:
@@ -220,9 +244,14 @@ class OnlineDetector:
                 self.counters.backwards += 1
                 return []
             self._resync(role)
+        early: list[TickScore] = []
+        if isinstance(data, LazyPayload):
+            if role in self.used_roles and self._next is not None and stamp > self._next:
+                early = self._advance_before(role, stamp, (arrival, entered, entered))
+            data = data.value()
         if role in self.used_roles and (data is None or not self._accept(role, stamp, data)):
             self.counters.invalid += 1
-            return []
+            return early
         self._back_run[role] = 0
         self._last[role] = stamp
         self._first.setdefault(role, stamp)
@@ -231,7 +260,15 @@ class OnlineDetector:
         self.counters.messages += 1
         if self._next is not None and role in self.used_roles and stamp < self._next - self.tolerance_ns:
             self.counters.late += 1
-        return self._advance((arrival, entered, time.perf_counter_ns()))
+        return early + self._advance((arrival, entered, time.perf_counter_ns()))
+
+    def _advance_before(self, role: str, stamp: int, clock: tuple[int, int, int]) -> list[TickScore]:
+        """The ticks before `stamp` that a message of `role` stamped there completes: its payload is none of theirs."""
+        self._provisional = (role, stamp)
+        try:
+            return self._advance(clock, before=stamp)
+        finally:
+            self._provisional = None
 
     def flush(self, arrival_ns: int | None = None) -> list[TickScore]:
         """Emit every remaining tick up to the newest stamp seen (end of a recording)."""
@@ -271,8 +308,10 @@ class OnlineDetector:
         clock leaps ahead (a bad stamp) does not force every tick out stale.
         """
         times = []
-        for streams in self._role_streams.values():
+        for role, streams in self._role_streams.items():
             reach = streams[0].reaches_ns()
+            if self._provisional is not None and self._provisional[0] == role:
+                reach = max(reach or 0, self._provisional[1])
             if reach is not None:
                 times.append(reach)
         if not times:
@@ -294,10 +333,13 @@ class OnlineDetector:
         return True
 
     def _ready(self, role: str, t: int) -> bool:
+        if self._provisional is not None and self._provisional[0] == role and t < self._provisional[1]:
+            return True  # a message of this role stamped after t has arrived (its payload is decoded after)
         return all(stream.ready(t) for stream in self._role_streams[role])
 
-    def _advance(self, clock: tuple[int, int, int], final: bool = False) -> list[TickScore]:
-        """Emit the ticks that are complete; `clock` = (arrival, push entered, message accepted) in perf_counter ns."""
+    def _advance(self, clock: tuple[int, int, int], final: bool = False, before: int | None = None) -> list[TickScore]:
+        """Emit the ticks that are complete (and before `before`); `clock` = (arrival, push entered, message accepted)
+        in perf_counter ns."""
         if self._next is None and not self._start(force=final):
             return []
         out: list[TickScore] = []
@@ -310,7 +352,7 @@ class OnlineDetector:
         limit = self._end if final else now - self.max_wait_ns
         while True:
             t = self._next
-            if final and t > self._end:
+            if (final and t > self._end) or (before is not None and t >= before):
                 break
             lagging = [r for r in self.used_roles if not self._ready(r, t)]
             forced = bool(lagging)

@@ -8,7 +8,9 @@ OnlineDetector. With `speed` set, the loop sleeps so that bag time runs at
 
 Latency per tick is measured inside the loop: from the moment the message
 that completed the tick came out of the reader (before it was deserialised
-and decoded) to the moment its score was ready.
+and decoded) to the moment its score was ready. Without a sink, camera frames
+are passed as LazyPayload: a frame stamped after the pending ticks is decoded
+after they are scored (none of them takes it).
 """
 
 from __future__ import annotations
@@ -22,11 +24,11 @@ import numpy as np
 
 from slipviz.evaluation.metrics import TrialEvent, event_summary, false_alarms_per_min, trial_events
 from slipviz.features.sync import slip_labels
-from slipviz.online.detector import AudioChunk, OnlineCounters, OnlineDetector, TickScore, latency_percentiles
+from slipviz.online.detector import AudioChunk, LazyPayload, OnlineCounters, OnlineDetector, TickScore, latency_percentiles
 from slipviz.recordings import decoders as dec
 from slipviz.errors import DecodeError, SlipvizError, warn
 from slipviz.features.modalities import FEATURE_ROLES, GRID_ROLES
-from slipviz.recordings.profile import HSR, ROLE_KINDS, TopicProfile
+from slipviz.recordings.profile import HSR, IMAGE_ROLES, ROLE_KINDS, TopicProfile
 from slipviz.recordings.types import TrialLabel, TrialMeta, effective_drop
 
 IMAGE = "sensor_msgs/msg/Image"
@@ -214,11 +216,13 @@ def replay_recording(
     profile: TopicProfile = HSR,
     on_alarm: Callable[[AlarmOnset], None] | None = None,
     keep_features: bool = False,
+    lazy_images: bool = True,
     **online_options,
 ) -> TrialReplay:
     """Play one bag through a fresh OnlineDetector; see the module doc.
 
     `label` (or the entry of `labels` for the bag's trial id) overrides the detected drop.
+    `lazy_images` (without a sink): camera frames are decoded after the ticks their stamps complete.
     """
     from slipviz.recordings.bag import BagRecording
 
@@ -249,8 +253,8 @@ def replay_recording(
         if sink is not None:
             sink.begin(recording, result)
         try:
-            _play(recording, online=online, result=result, sink=sink, speed=speed,
-                  present=present, audio=audio, decode_roles=decode_roles, drop_ns=drop_ns, on_alarm=on_alarm)
+            _play(recording, online=online, result=result, sink=sink, speed=speed, present=present, audio=audio,
+                  decode_roles=decode_roles, drop_ns=drop_ns, on_alarm=on_alarm, lazy=lazy_images and sink is None)
         except BaseException:
             abort = getattr(sink, "abort", None)
             if abort is not None:
@@ -264,7 +268,7 @@ def replay_recording(
         recording.close()
 
 
-def _play(recording, *, online, result, sink, speed, present, audio, decode_roles, drop_ns, on_alarm) -> None:
+def _play(recording, *, online, result, sink, speed, present, audio, decode_roles, drop_ns, on_alarm, lazy) -> None:
     """The timed loop: read, pace, decode, push, collect."""
     meta = recording.meta
     previous_alarm = False
@@ -295,7 +299,8 @@ def _play(recording, *, online, result, sink, speed, present, audio, decode_role
         return time.perf_counter_ns()
 
     first = last = None
-    for message in decoded_messages(recording, present, audio, decode_roles, pace):
+    # lazy (no viewer to show them first): camera frames are decoded after the ticks their stamps complete
+    for message in decoded_messages(recording, present, audio, decode_roles, pace, lazy_images=lazy):
         first = message.bag_ns if first is None else first
         last = message.bag_ns
         result.messages += 1
@@ -345,11 +350,14 @@ def _readable(messages, path):
 
 
 def decoded_messages(recording, roles: Sequence[str], audio: AudioStreamDecoder | None = None,
-                     decode_roles: set[str] | None = None, pace: Callable[[int, int], int] | None = None):
+                     decode_roles: set[str] | None = None, pace: Callable[[int, int], int] | None = None,
+                     lazy_images: bool = False):
     """The recording's messages of `roles` in bag-time order, decoded one by one.
 
     `pace(bag_ns, first_bag_ns)` runs before each message is decoded (sleep there
     to replay in real time) and returns its arrival time (perf_counter_ns).
+    `lazy_images`: camera frames come as LazyPayload (decoded when the detector
+    asks; their JPEG bytes are not kept).
     """
     from slipviz.recordings.bag import open_reader
 
@@ -374,6 +382,8 @@ def decoded_messages(recording, roles: Sequence[str], audio: AudioStreamDecoder 
                     stamp, samples = audio.feed(dec.audio_data_bytes(msg), stamp)
                     empty = len(samples) == 0
                     data = None if empty else AudioChunk(samples, audio.fmt.sample_rate)
+                elif role in decode_roles and lazy_images and role in IMAGE_ROLES:
+                    data = LazyPayload(lambda role=role, msg=msg: _decode(role, msg)[0])
                 elif role in decode_roles:
                     data, jpeg = _decode(role, msg)
             except Exception:  # an undecodable message: the detector counts and skips it
