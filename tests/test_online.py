@@ -10,7 +10,7 @@ import pytest
 
 from slipviz.features.dataset import assemble, load_trials
 from slipviz.model.pipeline import SlipDetector
-from slipviz.online import AudioChunk, OnlineDetector, replay, replay_recording
+from slipviz.online import STAGES, AudioChunk, OnlineDetector, replay, replay_recording
 from slipviz.online.replay import AudioStreamDecoder, _audio_format, decoded_messages
 from slipviz.recordings import decoders as dec
 from slipviz.recordings.bag import BagRecording
@@ -257,3 +257,144 @@ def test_cli_replay_precision_float16_and_a_bad_name(bags, model, tmp_path, caps
     lines = [line for line in captured.err.splitlines() if line.strip()]
     assert len(lines) == 1 and "fp8" in lines[0] and "int8" in lines[0], captured.err
     assert model.detector_.inference_dtype == "float32"  # the file's model, not the fixture, was switched
+
+
+def test_online_causal_context_member_equals_offline(bags, trials, tmp_path):
+    """A fused model with an F/T-relative-to-its-last-ticks member: saved, loaded, replayed = scored offline by trial."""
+    from slipviz.features.context import relative
+    from slipviz.model.contract import load_model
+    from slipviz.model.fusion import FusedDetector
+
+    # F/T alone (its features online are bit-identical to offline; MFCCs differ by float rounding): members ft, ft_rel
+    table = assemble(trials, None, ("ft",))
+    det = FusedDetector(("ft",), context_lag=5, context_modality="ft", seed=0, bottleneck=None, max_epochs=2,
+                        patience=1, batch_size=256)
+    det.fit(table.features, table.features, trial_id=table.trial_id, val_trial_id=table.trial_id)
+    det.save(tmp_path / "ctx.slipviz")
+    det = load_model(tmp_path / "ctx.slipviz")
+    result = replay_recording(bags[0], det, speed=None)
+    assert list(det.detectors_) == ["ft", "ft_rel"]
+    offline = assemble([replace(trials[0], meta=replace(trials[0].meta, drop_ns=None))], None, ("ft",))
+    assert np.array_equal(result.stamps_ns, offline.stamp_ns)
+    rel = relative(offline.features["ft"], offline.trial_id, 5)
+    assert rel[0, 0] == 0 and np.abs(rel).max() > 1.0  # the member sees F/T's change: 0 at the first tick
+    # offline by trial, each row scored alone as online does (a batch differs by float rounding, which the tiny
+    # members' calibration amplifies; test_fusion_product bounds that on a trained model)
+    by_row = [det.member_surprises({k: v[i : i + 1] for k, v in offline.features.items()}, relative_rows=rel[i : i + 1])
+              for i in range(len(rel))]
+    for name in det.detectors_:
+        np.testing.assert_allclose([t.members[name] for t in result.ticks], [s[name][0] for s in by_row],
+                                   rtol=1e-5, atol=1e-5, err_msg=name)
+    offline_scores = np.array([det.fuse(s)[0] for s in by_row])
+    np.testing.assert_allclose(result.scores, offline_scores, rtol=1e-5, atol=1e-5)
+    assert det.alarm_policy_ is None  # the paper's rule: every tick over the threshold
+    np.testing.assert_array_equal(result.alarms, offline_scores > det.threshold_)
+    if not (np.abs(offline_scores - det.threshold_) < 1e-4).any():  # the batch path, where rounding cannot flip one
+        np.testing.assert_array_equal(result.alarms, det.alarms(offline.features, offline.trial_id))
+    # and the offline batch path agrees on the context member's input, the part this detector adds
+    stream = det.context_stream()
+    np.testing.assert_allclose(np.concatenate([stream.push(offline.features["ft"][i : i + 1]) for i in range(len(rel))]),
+                               rel, rtol=1e-6, atol=1e-5)
+
+
+def test_mfcc_computed_ahead_equals_the_one_computed_at_its_tick():
+    """AudioStream.prepare: rows computed as soon as a window arrives, then gaps and NaN after it: the same rows."""
+    from slipviz.features.modalities import MODALITIES, OnlineContext
+
+    rate, t0, tick = 16_000, 1_000_000_000, 100_000_000
+    ahead, plain = (MODALITIES["mic"].online_stream(OnlineContext(), 150_000_000) for _ in range(2))
+    rng = np.random.default_rng(0)
+    chunk = rate // 20  # 50 ms chunks
+    stamps = [t0 + i * 50_000_000 for i in range(30)]
+    stamps[12:] = [s + 200_000_000 for s in stamps[12:]]  # a 200 ms gap: zero-filled, stale windows
+    rows, taken, used = [], t0 + tick, 0
+    for i, stamp in enumerate(stamps):
+        samples = rng.uniform(-0.5, 0.5, chunk).astype(np.float32)
+        if i == 20:
+            samples[100:200] = np.nan
+        for stream in (ahead, plain):
+            assert stream.accept(stamp, AudioChunk(samples, rate))
+        while plain.ready(taken) and i % 3 == 0:  # the ticks are emitted every third chunk, late
+            rows.append((ahead.row(taken), plain.row(taken)))
+            taken += tick
+            for stream in (ahead, plain):
+                stream.prune(taken)
+        ahead.prepare(taken)
+        used += len(ahead.ahead)
+    assert used > 0 and len(rows) > 10
+    for (a, a_stale), (p, p_stale) in rows:
+        assert np.array_equal(a, p) and a_stale == p_stale
+    assert any(stale for (_, stale), _ in rows) and not all(stale for (_, stale), _ in rows)
+
+
+def test_ticks_one_push_completes_are_scored_together_as_one_by_one(bags, model):
+    """A stalled camera's waiting ticks come out of one push: scored in one call, the same ticks, scores and alarms."""
+    messages = _messages(bags[0], model)
+    t0 = messages[0].stamp_ns
+    stalled = [m for m in messages if not (m.role == "hand_rgb" and t0 + 0.8e9 <= m.stamp_ns < t0 + 1.05e9)]
+    together = OnlineDetector(model, start_roles=["head_rgb"])
+    apart = OnlineDetector(model, start_roles=["head_rgb"], batch_ticks=False)
+    batches, ticks, alone = [], [], []
+    for m in stalled:
+        out = together.push(m.role, m.stamp_ns, m.data)
+        batches.append(len(out))
+        ticks += out
+        alone += apart.push(m.role, m.stamp_ns, m.data)
+    ticks += together.flush()
+    alone += apart.flush()
+    assert max(batches) >= 2  # the stall made one push complete several ticks
+    assert [t.stamp_ns for t in ticks] == [t.stamp_ns for t in alone]
+    np.testing.assert_allclose([t.score for t in ticks], [t.score for t in alone], rtol=1e-5, atol=1e-6)
+    assert [t.alarm for t in ticks] == [t.alarm for t in alone] and [t.stale for t in ticks] == [t.stale for t in alone]
+    assert together.counters == apart.counters
+    for t in ticks:  # every tick's latency is split into the stages, which add up to it
+        assert list(t.stages) == list(STAGES) and all(v >= 0 for v in t.stages.values())
+        assert sum(t.stages.values()) == t.latency_ns
+
+
+def test_frames_decoded_after_the_ticks_they_complete_give_the_same_ticks(bags, model):
+    """LazyPayload frames: ticks before a frame's stamp come out first, a tick at its stamp still takes it."""
+    from slipviz.online.detector import LazyPayload
+    from slipviz.recordings.profile import IMAGE_ROLES
+
+    messages = _messages(bags[0], model)
+    first = {}
+    for m in messages:
+        first.setdefault(m.role, m.stamp_ns)
+    t0 = max(first[r] for r in ("head_rgb", "head_depth", "hand_rgb", "wrench"))
+    # one hand frame stamped exactly on a tick: that tick takes it, so it must be decoded before that tick
+    hands = [i for i, m in enumerate(messages) if m.role == "hand_rgb"]
+    k = next(j for j in range(1, len(hands) - 1) if messages[hands[j]].stamp_ns > t0 + 1_000_000_000)
+    on_tick = t0 + -(-(messages[hands[k - 1]].stamp_ns + 1 - t0) // 100_000_000) * 100_000_000
+    assert on_tick < messages[hands[k + 1]].stamp_ns
+    frame = replace(messages[hands[k]], stamp_ns=on_tick)
+    # the hand camera stalls for 250 ms before it and that frame comes late, after every other stream has passed
+    # its stamp: it completes the ticks waiting for it, the last of them its own
+    stalled = {i for i in hands if on_tick - 250_000_000 < messages[i].stamp_ns < on_tick} | {hands[k]}
+    kept = [m for i, m in enumerate(messages[: hands[k + 1]]) if i not in stalled]
+    messages = kept + [frame] + messages[hands[k + 1] :]
+    bad = next(i for i, m in enumerate(messages) if m.role == "hand_rgb" and m.stamp_ns > on_tick + 200_000_000)
+
+    def lazy(i, m):
+        if m.role not in IMAGE_ROLES:
+            return m.data
+        return LazyPayload(lambda: None) if i == bad else LazyPayload(lambda data=m.data: data)
+
+    eager = OnlineDetector(model, start_roles=["head_rgb"], keep_features=True)
+    late = OnlineDetector(model, start_roles=["head_rgb"], keep_features=True)
+    a, b = [], []
+    for i, m in enumerate(messages):
+        a += eager.push(m.role, m.stamp_ns, None if i == bad else m.data)
+        out = late.push(m.role, m.stamp_ns, lazy(i, m))
+        if m is frame:
+            assert len(out) >= 2 and out[-1].stamp_ns == on_tick  # ticks before its stamp, then its own
+        b += out
+    a, b = a + eager.flush(), b + late.flush()
+    assert [t.stamp_ns for t in a] == [t.stamp_ns for t in b] and on_tick in [t.stamp_ns for t in b]
+    # scored in other batches ([..., on_tick] at once when eager): float rounding, the tolerance of online vs offline
+    np.testing.assert_allclose([t.score for t in b], [t.score for t in a], rtol=1e-4, atol=1e-6)
+    for x, y in zip(a, b):
+        assert x.alarm == y.alarm and x.stale == y.stale and x.forced == y.forced
+        for m in model.modalities:
+            assert np.array_equal(x.features[m], y.features[m]), (x.stamp_ns, m)
+    assert late.counters == eager.counters and late.counters.invalid == 1

@@ -17,6 +17,21 @@ the offline features (features/extract.py) from what has arrived so far:
   need (images resized to 32x32 on arrival), the first wrench reading (the
   weight's reference), and a rolling mono audio buffer indexed by absolute
   sample position from the first chunk's stamp.
+- after a push's ticks are out, each stream may compute ahead what the next
+  ticks will take from it (`OnlineStream.prepare`: the MFCC of a tick whose
+  audio has arrived), so a tick completed by another stream waits only for
+  the model. Each tick's latency is split into STAGES (TickScore.stages).
+- a payload may be a LazyPayload: the ticks before its stamp are emitted
+  on the stamp alone (they take nothing from it), then it is decoded, so
+  the camera frame that completes a tick is decoded after that tick's score.
+- the ticks one push completes (those that waited on a stalled camera, say)
+  are scored in one call of the model, which reads its weights once for
+  them all (`batch_ticks`): the last of them no longer waits for the scores
+  of the others one by one. Rows are scored in a batch as offline.
+- a fused model with causal context (FusedDetector context_lag): the
+  detector keeps its `context_stream()` for the trial (one OnlineDetector per
+  trial) and feeds it every emitted tick's row, as offline's `relative` does
+  over the trial's rows.
 
 Robustness (never raises on data; every case has a counter in `counters`):
 - a stamp not after its stream's previous one (clock going back, duplicate)
@@ -43,7 +58,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass, field
-from typing import TYPE_CHECKING, Any, Iterable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -57,6 +72,8 @@ if TYPE_CHECKING:
 DEFAULT_MAX_WAIT_NS = 300_000_000
 DEFAULT_JUMP_NS = 2_000_000_000
 DEFAULT_START_WAIT_NS = 1_000_000_000
+#: the most ticks scored in one model call (a push completes a few: those that waited on a stalled stream)
+MAX_BATCH = 16
 
 
 @dataclass(frozen=True)
@@ -65,6 +82,26 @@ class AudioChunk:
 
     samples: np.ndarray
     rate: int
+
+
+class LazyPayload:
+    """A message's payload decoded only when the detector asks (`value()`: None when it cannot be decoded).
+
+    A camera frame stamped after the next pending tick is not that tick's: the
+    ticks before its stamp are emitted on the stamp alone, then the frame is
+    decoded (the replay passes frames so, unless a viewer needs them first).
+    """
+
+    __slots__ = ("_decode",)
+
+    def __init__(self, decode: Callable[[], Any]):
+        self._decode = decode
+
+    def value(self) -> Any:
+        try:
+            return self._decode()
+        except Exception:  # an undecodable message: the detector counts and skips it
+            return None
 
 
 @dataclass(frozen=True)
@@ -77,6 +114,19 @@ class TickScore:
     forced: bool = False  # emitted because a stream lagged past max_wait (or at flush), not because all had passed it
     features: dict[str, np.ndarray] | None = None  # the 1-row model inputs, when keep_features is set
     members: dict[str, float] = field(default_factory=dict)  # a fused model: each member's calibrated surprise
+    #: where latency_ns went, in ns (see STAGES); they add up to latency_ns
+    stages: dict[str, int] = field(default_factory=dict)
+
+
+#: The stages of a tick's latency, in order (TickScore.stages):
+#: decode   arrival of the completing message -> push (the replay reads it there, and decodes it unless lazy)
+#: accept   that message's own step (decoding a LazyPayload, validation, the 32 x 32 resize, appending audio)
+#: queue    ticks the same push scored before this one's model call (without batch_ticks: one call each), and
+#:          the grid's bookkeeping
+#: rows     every modality's input row at the ticks of that call (an MFCC not computed ahead, scaling)
+#: score    the call of the model: integration network, autoencoder, NAP (a fused model: every member, the rule)
+#: alarm    the alarm policy and the result
+STAGES: tuple[str, ...] = ("decode", "accept", "queue", "rows", "score", "alarm")
 
 
 @dataclass
@@ -122,6 +172,8 @@ class OnlineDetector:
         resync_after: int = 10,
         keep_features: bool = False,
         profile: Any = None,
+        compute_ahead: bool = True,
+        batch_ticks: bool = True,
     ):
         integration = getattr(detector, "integration_", None)
         self.detector = detector
@@ -137,6 +189,8 @@ class OnlineDetector:
         self.start_wait_ns = int(start_wait_ns)
         self.resync_after = int(resync_after)
         self.keep_features = keep_features
+        self.compute_ahead = compute_ahead  # False: every row computed at its tick (benchmarks/bench_online.py compares)
+        self.batch_ticks = batch_ticks  # False: the ticks one push completes are scored one after the other
         self.context = OnlineContext(self.ft_mode, getattr(detector, "feature_shapes_", None), profile)
         specs = [modality(m) for m in self.modalities]
         self.used_roles: tuple[str, ...] = tuple(dict.fromkeys(spec.role for spec in specs))
@@ -151,12 +205,20 @@ class OnlineDetector:
         self._role_streams: dict[str, list[OnlineStream]] = {r: [] for r in self.used_roles}
         for spec in specs:
             self._role_streams[spec.role].append(self._streams[spec.name])
+        # a fused model with causal context: its context member's input, relative to this trial's last ticks
+        make_context = getattr(detector, "context_stream", None)
+        self._context = make_context() if make_context is not None else None
         self._next: int | None = None  # next tick to emit
+        self._provisional: tuple[str, int] | None = None  # (role, stamp) of a lazy payload not decoded yet
         self._end = 0  # newest stamp of any grid role (the grid's end at flush)
 
     def warm_up(self, audio_rate: int | None = None) -> None:
         """Run the model and the MFCC once (librosa compiles on its first call: ~2 s) before data flows."""
-        self.detector.score_samples({m: modality(m).empty_row(self.context) for m in self.modalities})
+        rows = {m: modality(m).empty_row(self.context) for m in self.modalities}
+        if self._context is not None:  # a context member's input comes from the trial's stream, not warmed here
+            self.detector.member_surprises(rows, relative_rows=rows[self.detector.context_modality])
+        else:
+            self.detector.score_samples(rows)
         if audio_rate:
             mfcc_mod.mfcc_windows(np.zeros((1, mfcc_mod.window_length(audio_rate)), np.float32), audio_rate)
 
@@ -168,7 +230,8 @@ class OnlineDetector:
 
     def push(self, role: str, stamp_ns: int, data: Any = None, arrival_ns: int | None = None) -> list[TickScore]:
         """Take one decoded message; return the ticks it completed (often none)."""
-        arrival = time.perf_counter_ns() if arrival_ns is None else int(arrival_ns)
+        entered = time.perf_counter_ns()
+        arrival = entered if arrival_ns is None else int(arrival_ns)
         stamp = int(stamp_ns)
         if role not in self.grid_roles and role not in self.used_roles:
             self.counters.unused += 1
@@ -181,9 +244,14 @@ class OnlineDetector:
                 self.counters.backwards += 1
                 return []
             self._resync(role)
+        early: list[TickScore] = []
+        if isinstance(data, LazyPayload):
+            if role in self.used_roles and self._next is not None and stamp > self._next:
+                early = self._advance_before(role, stamp, (arrival, entered, entered))
+            data = data.value()
         if role in self.used_roles and (data is None or not self._accept(role, stamp, data)):
             self.counters.invalid += 1
-            return []
+            return early
         self._back_run[role] = 0
         self._last[role] = stamp
         self._first.setdefault(role, stamp)
@@ -192,16 +260,25 @@ class OnlineDetector:
         self.counters.messages += 1
         if self._next is not None and role in self.used_roles and stamp < self._next - self.tolerance_ns:
             self.counters.late += 1
-        return self._advance(arrival)
+        return early + self._advance((arrival, entered, time.perf_counter_ns()))
+
+    def _advance_before(self, role: str, stamp: int, clock: tuple[int, int, int]) -> list[TickScore]:
+        """The ticks before `stamp` that a message of `role` stamped there completes: its payload is none of theirs."""
+        self._provisional = (role, stamp)
+        try:
+            return self._advance(clock, before=stamp)
+        finally:
+            self._provisional = None
 
     def flush(self, arrival_ns: int | None = None) -> list[TickScore]:
         """Emit every remaining tick up to the newest stamp seen (end of a recording)."""
-        arrival = time.perf_counter_ns() if arrival_ns is None else int(arrival_ns)
+        entered = time.perf_counter_ns()
+        arrival = entered if arrival_ns is None else int(arrival_ns)
         if self._next is None:
             if not any(r in self._first for r in self.used_roles):
                 return []
             self._start(force=True)
-        return self._advance(arrival, final=True)
+        return self._advance((arrival, entered, entered), final=True)
 
     def _resync(self, role: str) -> None:
         self.counters.resyncs += 1
@@ -231,8 +308,10 @@ class OnlineDetector:
         clock leaps ahead (a bad stamp) does not force every tick out stale.
         """
         times = []
-        for streams in self._role_streams.values():
+        for role, streams in self._role_streams.items():
             reach = streams[0].reaches_ns()
+            if self._provisional is not None and self._provisional[0] == role:
+                reach = max(reach or 0, self._provisional[1])
             if reach is not None:
                 times.append(reach)
         if not times:
@@ -254,12 +333,17 @@ class OnlineDetector:
         return True
 
     def _ready(self, role: str, t: int) -> bool:
+        if self._provisional is not None and self._provisional[0] == role and t < self._provisional[1]:
+            return True  # a message of this role stamped after t has arrived (its payload is decoded after)
         return all(stream.ready(t) for stream in self._role_streams[role])
 
-    def _advance(self, arrival: int, final: bool = False) -> list[TickScore]:
+    def _advance(self, clock: tuple[int, int, int], final: bool = False, before: int | None = None) -> list[TickScore]:
+        """Emit the ticks that are complete (and before `before`); `clock` = (arrival, push entered, message accepted)
+        in perf_counter ns."""
         if self._next is None and not self._start(force=final):
             return []
         out: list[TickScore] = []
+        complete: list[tuple[int, tuple[str, ...]]] = []  # (tick, lagging roles) not scored yet
         now = self._now()
         if not final and now + self.jump_ns < self._next:  # the clock went back: re-anchor on the grid's phase
             steps = -(-(self._next - now) // TICK_NS)
@@ -268,7 +352,7 @@ class OnlineDetector:
         limit = self._end if final else now - self.max_wait_ns
         while True:
             t = self._next
-            if final and t > self._end:
+            if (final and t > self._end) or (before is not None and t >= before):
                 break
             lagging = [r for r in self.used_roles if not self._ready(r, t)]
             forced = bool(lagging)
@@ -280,9 +364,17 @@ class OnlineDetector:
                 self.counters.skipped_ticks += int(steps)
                 continue
             # at flush nothing more will come: what arrived is the latest there is, as offline
-            out.append(self._emit(t, () if final else lagging, arrival))
+            complete.append((t, () if final else tuple(lagging)))
+            if not self.batch_ticks or len(complete) == MAX_BATCH:
+                out += self._emit(complete, clock)
+                complete = []
             self._next = t + TICK_NS
+        if complete:
+            out += self._emit(complete, clock)
         self._prune()
+        if self.compute_ahead and not final:  # after this push's ticks are out: work the next ticks would otherwise wait for
+            for stream in self._streams.values():
+                stream.prepare(self._next)
         return out
 
     def _prune(self) -> None:
@@ -293,29 +385,50 @@ class OnlineDetector:
     def _alarm(self, score: float) -> bool:
         return self._alarms.push(score) if self._alarms is not None else bool(score > self.threshold)
 
-    def _emit(self, t: int, lagging: Sequence[str], arrival: int) -> TickScore:
-        stale: dict[str, bool] = {}
-        features: dict[str, np.ndarray] = {}
-        for name, stream in self._streams.items():
-            value, is_stale = stream.row(t)
-            stale[name] = bool(is_stale or modality(name).role in lagging)
-            features[name] = value
-        members: dict[str, float] = {}
+    def _emit(self, ticks: Sequence[tuple[int, tuple[str, ...]]], clock: tuple[int, int, int]) -> list[TickScore]:
+        """Score ticks (in order) in one call of the model; `ticks` = (t, lagging roles)."""
+        arrival, entered, accepted = clock
+        started = time.perf_counter_ns()
+        stales: list[dict[str, bool]] = []
+        rows: dict[str, list[np.ndarray]] = {name: [] for name in self._streams}
+        for t, lagging in ticks:
+            stale: dict[str, bool] = {}
+            for name, stream in self._streams.items():
+                value, is_stale = stream.row(t)
+                stale[name] = bool(is_stale or modality(name).role in lagging)
+                rows[name].append(value)
+            stales.append(stale)
+        features = {name: v[0] if len(v) == 1 else np.concatenate(v) for name, v in rows.items()}
+        members: dict[str, np.ndarray] = {}
+        rows_done = time.perf_counter_ns()
         if hasattr(self.detector, "member_surprises"):  # a fused model: its members' surprises, then the rule over them
-            surprises = self.detector.member_surprises(features)
-            members = {name: float(v[0]) for name, v in surprises.items()}
-            score = float(self.detector.fuse(surprises)[0])
+            if self._context is not None:
+                m = self.detector.context_modality
+                relative = [self._context.push(row) for row in rows[m]]
+                surprises = self.detector.member_surprises(features, relative_rows=np.concatenate(relative))
+            else:
+                surprises = self.detector.member_surprises(features)
+            members = {name: np.asarray(v, np.float64) for name, v in surprises.items()}
+            scores = np.asarray(self.detector.fuse(surprises), np.float64)
         else:
-            score = float(self.detector.score_samples(features)[0])
-        if lagging:
-            self.counters.forced_ticks += 1
-        if any(stale.values()):
-            self.counters.stale_ticks += 1
-        latency = time.perf_counter_ns() - arrival
-        return TickScore(
-            stamp_ns=int(t), score=score, alarm=self._alarm(score), stale=stale, latency_ns=int(latency),
-            forced=bool(lagging), features=features if self.keep_features else None, members=members,
-        )
+            scores = np.asarray(self.detector.score_samples(features), np.float64)
+        scored = time.perf_counter_ns()
+        alarms = [self._alarm(float(score)) for score in scores]
+        done = time.perf_counter_ns()
+        stages = dict(zip(STAGES, (entered - arrival, accepted - entered, started - accepted, rows_done - started,
+                                   scored - rows_done, done - scored)))
+        out = []
+        for i, ((t, lagging), stale) in enumerate(zip(ticks, stales)):
+            if lagging:
+                self.counters.forced_ticks += 1
+            if any(stale.values()):
+                self.counters.stale_ticks += 1
+            out.append(TickScore(
+                stamp_ns=int(t), score=float(scores[i]), alarm=alarms[i], stale=stale, latency_ns=int(done - arrival),
+                forced=bool(lagging), features={name: v[i] for name, v in rows.items()} if self.keep_features else None,
+                members={name: float(v[i]) for name, v in members.items()}, stages=dict(stages),
+            ))
+        return out
 
 
 def latency_percentiles(latencies_ns: Sequence[int]) -> dict[str, float]:
