@@ -4,6 +4,10 @@
     python benchmarks/calibrate.py /tmp/paper --trials 288 --seed 2021 --protocols trial,paper
     python benchmarks/calibrate.py /tmp/book --trials 120 --objects book --seed 2021 --protocols paper,trial
     python benchmarks/calibrate.py /tmp/ks --ks-only          # weight / MFCC vs the real tables only
+    python benchmarks/calibrate.py /tmp/dist --trials 40 --objects book --conditions disturbance --protocols paper,trial
+
+Trials and models are per condition (each trial's content comes from its own id), so --conditions reruns one
+row of Table II's cells with the same trials a full run generates.
 
 The reference run is the book-only set (40 trials per condition), compared cell
 by cell with Table II: every cell within 0.07 of the paper, mean |gap| <= 0.03,
@@ -182,6 +186,7 @@ def main() -> None:
     parser.add_argument("--resolution", default="160x120")
     parser.add_argument("--objects", default="", help="comma-separated objects (default all 8); book alone for Table II")
     parser.add_argument("--protocols", default="trial")
+    parser.add_argument("--conditions", default="", help="comma-separated conditions (default all 3): one cell row at a time while iterating")
     parser.add_argument("--epochs", type=int, default=20)
     parser.add_argument("--workers", type=int, default=0)
     parser.add_argument("--keep-bags", action="store_true", help="keep the generated bags (large) when done")
@@ -201,7 +206,8 @@ def main() -> None:
     bags, cache, dataset, results, report = out / "bags", out / "cache", out / "ds.npz", out / "abl", out / "rep"
     step("synth", ["synth", str(bags), "--trials", str(args.trials), "--seed", str(args.seed),
                    "--resolution", args.resolution, "--workers", str(args.workers),
-                   *(["--objects", args.objects] if args.objects else [])], timings)
+                   *(["--objects", args.objects] if args.objects else []),
+                   *(["--conditions", args.conditions] if args.conditions else [])], timings)
     step("dataset", ["dataset", "build", str(bags), "-o", str(dataset), "--cache", str(cache)], timings)
     if not args.keep_bags:  # the cache holds the features: the bags are not needed any more
         subprocess.run(["rm", "-rf", str(bags), str(cache)], check=True)
