@@ -397,3 +397,45 @@ def test_camera_frame_drops_grow_while_driving():
 
     assert kept("standing") > 0.85  # now and then at rest
     assert kept("moving") < kept("standing") - 0.08  # the navigation load while driving
+
+
+def test_a_person_nearer_than_the_arm_hides_it_and_too_near_reads_nothing():
+    """Depth is z-ordered: a person walking between the head and the hand covers the arm; inside the Xtion's
+    minimum range they read 0 (no depth), farther than the arm they stay behind it."""
+    def arm_depth_while_crossing(distance):
+        rig, _ = _rig("disturbance", people=(1, 1), people_depth_m=(distance, distance))
+        gx, gy = int(rig.grip_xy[0]), int(rig.grip_xy[1])
+        person = rig.people[0]
+        seen = []
+        for t in np.arange(0.0, 5.0, 0.02):
+            if abs(rig._person_x(person, t, rig._shifts(t, rig.p.head_background_px_per_m * rig.W)[0]) - gx) < 3:
+                seen.append(float(np.median(rig.head(t)[1][gy - 8 : gy - 4, gx + 10 : gx + 20])))
+        return seen
+
+    behind, between, touching = arm_depth_while_crossing(1.2), arm_depth_while_crossing(0.6), arm_depth_while_crossing(0.45)
+    assert behind and between and touching
+    assert all(600 < d < 900 for d in behind)  # the arm (~0.75 m) in front of the person
+    assert all(550 < d < 650 for d in between)  # the person in front of the arm
+    assert all(d == 0 for d in touching)  # closer than 0.5 m: no reading
+
+
+def test_gripper_motor_is_heard_from_the_command_on():
+    """The hand motor's current steps on with the command: the first 20 ms after it are already loud."""
+    spec = _spec("eraser", params=SynthParams(audio_rate=16_000, room_tone_rms=0.0005, standing_hum_rms=0.0))
+    timing = make_timing(spec)
+    mono = audio.microphone(spec, OBJECT_MODELS["eraser"], timing, make_motion(spec, timing))[:, 0]
+    at = int(timing.gripper_open_s * 16_000)
+    before, onset = mono[at - 800 : at].std(), mono[at + 16 : at + 320].std()
+    assert onset > 10 * before
+
+
+def test_hand_and_head_cameras_drop_frames_at_their_own_rates():
+    from slipviz.recordings.synth.generate import _drop_runs, _stamps
+
+    p = SynthParams(freeze_rate_hz=(0.0, 0.0), head_freeze_rate_hz=(2.0, 2.0))
+    spec = _spec(params=p)
+    timing = make_timing(spec)
+    motion = make_motion(spec, timing)
+    stamps = _stamps(30.0, timing.duration_s, spec.rng("clock"), 0.0015)
+    assert len(_drop_runs(stamps, motion, p, spec.rng("usb"), timing.duration_s)) == len(stamps)
+    assert len(_drop_runs(stamps, motion, p, spec.rng("usb"), timing.duration_s, p.head_freeze_rate_hz)) < 0.8 * len(stamps)

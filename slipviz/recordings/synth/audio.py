@@ -131,7 +131,10 @@ def microphone(spec: TrialSpec, obj: ObjectModel, timing: TrialTiming, motion: M
     if window.any():
         whir_f = 220.0 + 300.0 * since[window] / spec.params.gripper_open_time_s
         whir = np.sign(np.sin(2 * np.pi * np.cumsum(whir_f) / rate)) * 0.5 + rng.standard_normal(window.sum()) * 0.5
-        mix[window] += p.gripper_whir_rms * whir * np.sin(np.pi * since[window] / spec.params.gripper_open_time_s)
+        # the motor current steps on with the command: full whir within ~10 ms (not a slow swell), fading as the
+        # fingers reach their stop; 0.75 keeps the energy of the earlier half-sine envelope the MFCC fit was made on
+        ramp = np.minimum(since[window] / 0.01, 1.0) * np.minimum((spec.params.gripper_open_time_s - since[window]) / 0.05, 1.0)
+        mix[window] += 0.75 * p.gripper_whir_rms * whir * ramp
 
     if spec.condition == "disturbance":
         speech = load_clip(f"speech/{SPEECH_CLIPS[rng.integers(len(SPEECH_CLIPS))]}", rate)

@@ -197,7 +197,7 @@ class CameraRig:
         self.people = [
             _Person(
                 rng.uniform(-1.0, timing.duration_s - 1.0),
-                rng.choice([-1, 1]) * rng.uniform(0.25, 0.6),
+                rng.choice([-1, 1]) * rng.uniform(0.15, 0.5),  # image widths per second: people who talk stroll
                 rng.uniform(*p.people_depth_m),
                 tuple(rng.uniform(20, 230, 3).tolist()),
                 tuple(rng.uniform(10, 90, 3).tolist()),
@@ -216,6 +216,12 @@ class CameraRig:
         self.hand_fall_dir = (float(np.sin(angle)), float(np.cos(angle)))
         self.hand_occlusion = rng.uniform(*p.hand_occlusion)
         self.hole_field = rng.random((NOISE_BANK, max(1, H // 3), max(1, W // 3))).astype(np.float32)
+        # the monitor is a coloured light to one side: each video shot tints the near scene (object, fingers) in
+        # its own colour, strongest on the monitor's side (drawn last: the draws above stay as they were)
+        if self.disturbance and p.monitor_on:
+            self.shot_tint = rng.uniform(-1.0, 1.0, (len(self.shot_light), 3)).astype(np.float32)
+            side = np.linspace(0.2, 1.0, W, dtype=np.float32)
+            self.monitor_side = (side if rng.random() < 0.5 else side[::-1])[None, :, None]
 
     # -- shared geometry ------------------------------------------------------------------
 
@@ -266,8 +272,11 @@ class CameraRig:
             return img
         return cv2.blur(img, (max(kx, 1), max(ky, 1)))
 
-    def _finish(self, frame: np.ndarray, t: float = 0.0) -> np.ndarray:
-        gain = self.gain * self.tint * self._exposure(t)
+    def _finish(self, frame: np.ndarray, t: float = 0.0, metering: float = 1.0) -> np.ndarray:
+        gain = self.gain * self.tint * self._exposure(t) * metering
+        if self.disturbance and self.p.monitor_on:
+            shot = self.shot_tint[min(int(t * 8), len(self.shot_tint) - 1)]
+            gain = gain * (1.0 + self.p.monitor_colour * self.monitor_side * shot)
         noisy = frame.astype(np.float32) * gain + self.color_noise[self.rng.integers(NOISE_BANK)]
         return np.clip(noisy, 0, 255).astype(np.uint8)
 
@@ -285,13 +294,18 @@ class CameraRig:
         ys = (np.arange(H) + int(round(dy)) + H // 2) % bh
         xs = (np.arange(W) + int(round(dx)) + W // 2) % bw
         frame = np.ascontiguousarray(self.hand_bg[ys][:, xs])
+        metering = 1.0
         if self.disturbance and self.p.hand_people:  # people crossing the room ahead, seen at arm height
+            room = float(frame.mean())
             for person in self.people:
                 px = (self._person_x(person, t, dx) - W / 2) * 1.4 + W / 2
                 bw = int(0.5 * W / person.depth_m)
                 split = int(H * (0.45 + 0.1 / person.depth_m))
                 cv2.rectangle(frame, (int(px) - bw // 2, 0), (int(px) + bw // 2, split), person.shirt, -1)
                 cv2.rectangle(frame, (int(px) - bw // 3, split), (int(px) + bw // 3, H), person.pants, -1)
+            # the auto exposure meters the whole view: a near person's dark or bright clothes filling the background
+            # brighten or darken everything, the held object too
+            metering = (room / max(float(frame.mean()), 1.0)) ** self.p.hand_metering
         frame = self._smear(frame, t, self.p.hand_background_px_per_m * W)
         cx, cy = self.hand_obj_xy
         fall_px = self._fall(t) * self.hand_px_per_m
@@ -311,7 +325,36 @@ class CameraRig:
             outer = inner + side * 0.25 * W
             pts = np.array([[inner, H * 0.25], [outer, H * 0.2], [outer, H], [inner, H]], np.int32)
             cv2.fillConvexPoly(frame, pts, (45, 45, 50))
-        return self._finish(frame, t)
+        return self._finish(frame, t, metering)
+
+    def _draw_person(self, frame: np.ndarray, depth: np.ndarray, person: _Person, px: float) -> None:
+        """A person standing on the floor at `px`, drawn where they are nearer than what is already there."""
+        W, H, hz = self.W, self.H, self.horizon
+        # feet on the floor row at their distance, the horizon at camera height (~1 m), so a 1.7 m person
+        # rises 0.7 of that span above it
+        metre = (H - hz) * (0.9 / person.depth_m) ** (1 / 0.9)
+        foot = hz + metre
+        top = hz - 0.7 * metre
+        bw = int(0.45 * metre)
+        hip = int(hz + 0.1 * metre)
+        head_r = max(2, int(0.11 * metre))
+        shape = np.zeros((H, W), np.uint8)  # 1 legs, 2 body, 3 head
+        cv2.rectangle(shape, (int(px) - bw // 3, hip), (int(px) + bw // 3, int(foot)), 1, -1)
+        cv2.rectangle(shape, (int(px) - bw // 2, int(top) + 2 * head_r), (int(px) + bw // 2, hip), 2, -1)
+        cv2.circle(shape, (int(px), int(top) + head_r), head_r, 3, -1)
+        # in front where nearer than the scene (holes: the IR shadow of what is behind says nothing)
+        seen = (shape > 0) & ((depth <= 0) | (depth > person.depth_m))
+        if not seen.any():
+            return
+        for part, colour in ((1, person.pants), (2, person.shirt), (3, (200, 160, 140))):
+            frame[seen & (shape == part)] = colour
+        depth[seen] = person.depth_m
+        # mixed pixels on a moving person's outline give no depth
+        for edge in (int(px) - bw // 2, int(px) + bw // 2):
+            rows = slice(max(int(top), 0), max(int(foot), 0))
+            cols = slice(max(edge - 2, 0), max(edge + 2, 0))
+            band = depth[rows, cols]
+            band[(self.rng.random(band.shape) < self.p.depth_edge_holes) & seen[rows, cols]] = 0.0
 
     # -- head RGB-D -------------------------------------------------------------------------
 
@@ -364,28 +407,6 @@ class CameraRig:
                 frame[my : my + mh, x0:x1] = content[:, x0 - sx : x1 - sx]
                 depth[my : my + mh, x0:x1] -= 0.06
                 depth[my : my + mh // 4, x0 : x0 + (x1 - x0) // 3] = 0.0  # glossy screen: no IR return
-            for person in self.people:
-                px = self._person_x(person, t, dx)
-                # people stand on the floor: feet on the floor row at their distance, the horizon
-                # at camera height (~1 m), so a 1.7 m person rises 0.7 of that span above it
-                metre = (H - hz) * (0.9 / person.depth_m) ** (1 / 0.9)
-                foot = hz + metre
-                top = hz - 0.7 * metre
-                bw = int(0.45 * metre)
-                hip = int(hz + 0.1 * metre)
-                head_r = max(2, int(0.11 * metre))
-                for img, value_body, value_legs, value_head in (
-                    (frame, person.shirt, person.pants, (200, 160, 140)),
-                    (depth, person.depth_m, person.depth_m, person.depth_m),
-                ):
-                    cv2.rectangle(img, (int(px) - bw // 3, hip), (int(px) + bw // 3, int(foot)), value_legs, -1)
-                    cv2.rectangle(img, (int(px) - bw // 2, int(top) + 2 * head_r), (int(px) + bw // 2, hip), value_body, -1)
-                    cv2.circle(img, (int(px), int(top) + head_r), head_r, value_head, -1)
-                # mixed pixels on a moving person's outline give no depth
-                for edge in (int(px) - bw // 2, int(px) + bw // 2):
-                    band = depth[max(int(top), 0) : max(int(foot), 0), max(edge - 2, 0) : max(edge + 2, 0)]
-                    band[self.rng.random(band.shape) < self.p.depth_edge_holes] = 0.0
-
         # the arm and the gripper (fixed to the robot, swaying a little)
         sway = self.motion.at(np.array([t]), "vibration")[0] * 0.3 if self.motion.moving else np.zeros(3)
         gx, gy = self.grip_xy[0] + sway[1], self.grip_xy[1] + sway[0]
@@ -419,6 +440,11 @@ class CameraRig:
             cv2.rectangle(frame, (fx - 2, int(gy - 0.08 * H)), (fx + 2, int(gy + 0.06 * H)), (40, 40, 40), -1)
             cv2.rectangle(depth, (fx - 2, int(gy - 0.08 * H)), (fx + 2, int(gy + 0.06 * H)), float(self.arm_depth_m), -1)
 
+
+        if self.disturbance:  # people last, z-tested: one walking nearer than the arm or the falling object hides it
+            for person in self.people:
+                self._draw_person(frame, depth, person, self._person_x(person, t, dx))
+
         k = self.rng.integers(NOISE_BANK)
         activity = self._activity(t)
         noisy = depth * (1.0 + 0.004 * (1.0 + self.p.depth_motion_noise * activity) * depth * self.depth_noise[k])
@@ -428,6 +454,7 @@ class CameraRig:
         if activity > 0:  # the projected IR pattern smears while the head moves: more invalid blocks
             field = self.hole_field[self.rng.integers(NOISE_BANK)] < self.p.depth_motion_holes * activity
             noisy[cv2.resize(field.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST).astype(bool)] = 0.0
+        noisy[noisy < self.p.depth_min_range_m] = 0.0  # structured light reads nothing closer than its minimum range
         depth_mm = np.clip(noisy * 1000.0, 0, 65535).astype(np.uint16)
         frame = self._smear(frame, t, self.p.head_background_px_per_m * W)
         return self._finish(frame, t), depth_mm

@@ -145,13 +145,17 @@ def _stamps(rate_hz: float, duration_s: float, rng: np.random.Generator, jitter_
     return t[(t >= 0) & (t < duration_s)]
 
 
-def _drop_runs(stamps: np.ndarray, motion, p: SynthParams, rng: np.random.Generator, duration_s: float) -> np.ndarray:
-    """Remove runs of frames (a busy USB bus / CPU), more often while the motors work; the first frame stays."""
+def _drop_runs(stamps: np.ndarray, motion, p: SynthParams, rng: np.random.Generator, duration_s: float,
+               rates_hz: tuple[float, float] | None = None) -> np.ndarray:
+    """Remove runs of frames (a busy USB bus / CPU), more often while the motors work; the first frame stays.
+
+    `rates_hz`: runs per second standing / at full activity (default: the hand camera's `freeze_rate_hz`)."""
     step = 0.05
     keep = np.ones(len(stamps), bool)
     for t0 in np.arange(0.0, duration_s, step):
         activity = float(motion.at(np.array([t0]), "activity")[0]) if motion.moving else 0.0
-        rate = p.freeze_rate_hz[0] + (p.freeze_rate_hz[1] - p.freeze_rate_hz[0]) * activity
+        lo, hi = rates_hz or p.freeze_rate_hz
+        rate = lo + (hi - lo) * activity
         if rng.random() < rate * step:
             keep &= ~((stamps >= t0) & (stamps < t0 + rng.uniform(*p.freeze_s)))
     keep[0] = True
@@ -259,7 +263,7 @@ def _message_streams(spec: TrialSpec, msgs: Messages) -> tuple[list[tuple[str, s
     head_t = _stamps(p.head_rate_hz, timing.duration_s, rng, p.rate_jitter_s)
     usb = spec.rng("usb")
     hand_t = _drop_runs(hand_t, motion, p, usb, timing.duration_s)
-    head_t = _drop_runs(head_t, motion, p, usb, timing.duration_s)
+    head_t = _drop_runs(head_t, motion, p, usb, timing.duration_s, p.head_freeze_rate_hz)
     latency = usb.uniform(*p.hand_latency_s)
     hand_topic = HAND_TOPIC + ("/compressed" if compressed else "")
     head_topic = HEAD_RGB_TOPIC + ("/compressed" if compressed else "")

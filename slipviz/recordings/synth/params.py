@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-GENERATOR_VERSION = "slipviz-synth 3"
+GENERATOR_VERSION = "slipviz-synth 4"
 
 #: 2020-09-13 ROS time: generated stamps look like a real recording session.
 BASE_EPOCH_NS = 1_600_000_000 * 1_000_000_000
@@ -69,9 +69,11 @@ class SynthParams:
     standing_hum_rms: float = 0.002  # servo hum while holding still
     gripper_whir_rms: float = 0.06  # hand motor during opening: HSR's hand is clearly audible in a quiet room
     impact_gain: float = 1.5  # global loudness of floor impacts (real tables: pre-drop rows ~45 dB below the trial's loudest frame)
-    speech_rms: tuple[float, float] = (0.015, 0.04)  # people talking (disturbance)
-    music_rms: tuple[float, float] = (0.01, 0.03)  # monitor playing videos (disturbance)
-    household_rms: float = 0.01  # kitchen / cafe noise (disturbance)
+    # people talking and the monitor's videos, 2-3 m from the head microphone against ~1 m for the impact (1/r):
+    # synth 3's levels buried the book's impact (microphone AUROC .54 in disturbance against .65 in Table II)
+    speech_rms: tuple[float, float] = (0.008, 0.02)  # people talking (disturbance)
+    music_rms: tuple[float, float] = (0.005, 0.015)  # monitor playing videos (disturbance)
+    household_rms: float = 0.007  # kitchen / cafe noise (disturbance)
     # the HSR head microphone's response in the lab (dB at these frequencies, log-interpolated), fitted once to
     # the mean log-mel spectrum of the authors' real tables (aggregate: 16 numbers, two fixed-point steps on the mean MFCCs, see benchmarks/calibrate.py)
     mic_eq_hz: tuple[float, ...] = (50.0, 72.0, 103.0, 147.0, 211.0, 302.0, 433.0, 620.0, 889.0, 1274.0, 1825.0, 2615.0, 3747.0, 5369.0, 7694.0, 11025.0)
@@ -99,10 +101,12 @@ class SynthParams:
     pose_jitter_rad: float = 0.03  # ... and a few degrees: the whole view shifts a little per trial
     grasp_jitter: float = 0.03  # object position in the hand, in image widths
     furniture: tuple[int, int] = (4, 7)  # pieces standing in the room (depth structure that motion scrolls)
-    people_depth_m: tuple[float, float] = (0.6, 1.3)  # disturbance: how far people walk from the head camera
+    people_depth_m: tuple[float, float] = (0.4, 0.9)  # disturbance: how far people walk from the head camera: they
+    # walk around the robot, many brush past between its head and its hand (nearer than the arm: they hide it and the drop)
     monitor_on: bool = True  # disturbance: monitor with video-like content
-    people: tuple[int, int] = (3, 5)  # disturbance: people walking past
+    people: tuple[int, int] = (4, 7)  # disturbance: people walking past and around the robot, talking
     depth_hole_fraction: float = 0.01  # random invalid depth pixels
+    depth_min_range_m: float = 0.5  # the Xtion's structured light reads 0 closer than this (a person brushing past)
     # --- what motion and disturbance do to the images (calibrated against the paper's Table II) ---
     exposure_s: float = 0.04  # indoor exposure time: the background smears by its scroll over this time
     shake_blur: float = 1.0  # extra blur (px at 160 wide) per m/s^2 of arm vibration while moving
@@ -111,7 +115,9 @@ class SynthParams:
     hand_sideways_fraction: float = 0.3  # share of trials where the object tumbles out of the hand view sideways
     hand_occlusion: tuple[float, float] = (0.0, 0.45)  # share of the hand view (from the bottom) hidden by the palm
     hand_people: bool = True  # disturbance: people walking by also cross the hand camera's view of the room
+    hand_metering: float = 0.8  # how strongly the hand camera's auto exposure follows the view's mean brightness
     monitor_light: float = 0.2  # disturbance: the monitor's video changes the room's light by this share
+    monitor_colour: float = 0.25  # ... and tints the near scene per shot, by this share per channel on its side
     depth_motion_noise: float = 5.0  # depth noise grows by this factor at full motor activity
     depth_motion_holes: float = 0.15  # invalid depth share added at full activity (IR pattern smears)
     depth_edge_holes: float = 0.5  # invalid share of pixels on depth edges of moving people
@@ -119,7 +125,9 @@ class SynthParams:
     # USB camera streams on a busy robot: the hand camera's frames arrive late, and both cameras drop runs
     # of frames (the reader then repeats the last one) more often while the base drives (navigation load)
     hand_latency_s: tuple[float, float] = (0.02, 0.1)  # image content lags its stamp
-    freeze_rate_hz: tuple[float, float] = (0.2, 1.2)  # frame-drop runs per second standing / at full activity
+    freeze_rate_hz: tuple[float, float] = (0.1, 0.9)  # hand camera: frame-drop runs per second standing / at full
+    # activity (its USB bus is nearly idle while the base stands still)
+    head_freeze_rate_hz: tuple[float, float] = (0.2, 1.2)  # head RGB-D: its driver also drops under the robot's CPU load
     freeze_s: tuple[float, float] = (0.15, 0.7)  # length of one run
 
     # --- joints ---
