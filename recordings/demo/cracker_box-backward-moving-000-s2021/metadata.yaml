@@ -7,11 +7,11 @@ rosbag2_bagfile_information:
   files:
   - duration:
       nanoseconds: 5570000000
-    message_count: 1048
+    message_count: 1067
     path: cracker_box-backward-moving-000-s2021.mcap
     starting_time:
       nanoseconds_since_epoch: 1600000960000000000
-  message_count: 1048
+  message_count: 1067
   relative_file_paths:
   - cracker_box-backward-moving-000-s2021.mcap
   ros_distro: rosbags
@@ -67,7 +67,7 @@ rosbag2_bagfile_information:
       type: audio_common_msgs/msg/AudioDataStamped
       type_description_hash: 
         RIHS01_6fc679d5a868ed68e4d301f1ef42abecc86140afb57d255656ff2d9e476ea9e3
-  - message_count: 49
+  - message_count: 70
     topic_metadata:
       name: /hsrb/hand_camera/image_raw/compressed
       offered_qos_profiles: []
@@ -75,7 +75,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/CompressedImage
       type_description_hash: 
         RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a
-  - message_count: 39
+  - message_count: 38
     topic_metadata:
       name: /hsrb/head_rgbd_sensor/rgb/image_rect_color/compressed
       offered_qos_profiles: []
@@ -83,7 +83,7 @@ rosbag2_bagfile_information:
       type: sensor_msgs/msg/CompressedImage
       type_description_hash: 
         RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a
-  - message_count: 39
+  - message_count: 38
     topic_metadata:
       name: 
         /hsrb/head_rgbd_sensor/depth_registered/image_rect_raw/compressedDepth

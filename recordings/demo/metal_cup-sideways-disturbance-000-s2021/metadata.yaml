@@ -7,11 +7,11 @@ rosbag2_bagfile_information:
   files:
   - duration:
       nanoseconds: 5634000000
-    message_count: 1081
+    message_count: 1093
     path: metal_cup-sideways-disturbance-000-s2021.mcap
     starting_time:
       nanoseconds_since_epoch: 1600001140000000000
-  message_count: 1081
+  message_count: 1093
   relative_file_paths:
   - metal_cup-sideways-disturbance-000-s2021.mcap
   ros_distro: rosbags
@@ -67,7 +67,7 @@ rosbag2_bagfile_information:
       type: audio_common_msgs/msg/AudioDataStamped
       type_description_hash: 
         RIHS01_6fc679d5a868ed68e4d301f1ef42abecc86140afb57d255656ff2d9e476ea9e3
-  - message_count: 72
+  - message_count: 84
     topic_metadata:
       name: /hsrb/hand_camera/image_raw/compressed
       offered_qos_profiles: []
