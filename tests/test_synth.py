@@ -439,3 +439,16 @@ def test_hand_and_head_cameras_drop_frames_at_their_own_rates():
     stamps = _stamps(30.0, timing.duration_s, spec.rng("clock"), 0.0015)
     assert len(_drop_runs(stamps, motion, p, spec.rng("usb"), timing.duration_s)) == len(stamps)
     assert len(_drop_runs(stamps, motion, p, spec.rng("usb"), timing.duration_s, p.head_freeze_rate_hz)) < 0.8 * len(stamps)
+
+
+def test_near_people_cross_the_view_faster_and_shade_the_hand():
+    near, _ = _rig("disturbance", people=(1, 1), people_depth_m=(0.45, 0.45), people_speed_mps=(0.5, 0.5))
+    far, _ = _rig("disturbance", people=(1, 1), people_depth_m=(0.9, 0.9), people_speed_mps=(0.5, 0.5))
+    assert abs(near.people[0].speed) == pytest.approx(2 * abs(far.people[0].speed))  # same walk, half the distance
+    lit, _ = _rig("disturbance", people=(1, 1), people_depth_m=(0.45, 0.45), people_shadow=0.0, monitor_on=False)
+    shaded, _ = _rig("disturbance", people=(1, 1), people_depth_m=(0.45, 0.45), people_shadow=0.6, monitor_on=False)
+    # somewhere along the walk the shadow darkens the held object's region
+    cx, cy = (int(v) for v in lit.hand_obj_xy)
+    ratios = [shaded.hand(t)[cy - 3 : cy + 3, cx - 3 : cx + 3].mean() / max(lit.hand(t)[cy - 3 : cy + 3, cx - 3 : cx + 3].mean(), 1)
+              for t in np.arange(0.0, 5.0, 0.05)]
+    assert min(ratios) < 0.7 and max(ratios) - min(ratios) > 0.3  # comes and goes as they pass

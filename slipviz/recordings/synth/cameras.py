@@ -194,16 +194,15 @@ class CameraRig:
         # in view at the start (the robot faces the monitor, as in the paper); motion may scroll it away
         self.monitor = (int(scene.integers(0, int(W * 0.6))), int(H * 0.05), int(W * 0.35), int(H * 0.26))
         n_people = int(rng.integers(p.people[0], p.people[1] + 1)) if self.disturbance else 0
-        self.people = [
-            _Person(
-                rng.uniform(-1.0, timing.duration_s - 1.0),
-                rng.choice([-1, 1]) * rng.uniform(0.15, 0.5),  # image widths per second: people who talk stroll
-                rng.uniform(*p.people_depth_m),
-                tuple(rng.uniform(20, 230, 3).tolist()),
-                tuple(rng.uniform(10, 90, 3).tolist()),
-            )
-            for _ in range(n_people)
-        ]
+        self.people = []
+        for _ in range(n_people):
+            start, direction, walk = rng.uniform(-1.0, timing.duration_s - 1.0), rng.choice([-1, 1]), rng.uniform(*p.people_speed_mps)
+            distance = rng.uniform(*p.people_depth_m)
+            # across the view at their distance: the head camera's ~58 degree field is 1.1 x distance wide, so
+            # somebody brushing past crosses it in a fraction of a second and somebody farther away lingers
+            speed = direction * walk / (1.1 * distance)
+            self.people.append(_Person(start, speed, distance, tuple(rng.uniform(20, 230, 3).tolist()),
+                                       tuple(rng.uniform(10, 90, 3).tolist())))
         self._monitor_frame = -1
         self._monitor_img = None
 
@@ -295,11 +294,16 @@ class CameraRig:
         xs = (np.arange(W) + int(round(dx)) + W // 2) % bw
         frame = np.ascontiguousarray(self.hand_bg[ys][:, xs])
         metering = 1.0
+        shade = None
         if self.disturbance and self.p.hand_people:  # people crossing the room ahead, seen at arm height
             room = float(frame.mean())
+            cols = np.arange(W, dtype=np.float32)
             for person in self.people:
                 px = (self._person_x(person, t, dx) - W / 2) * 1.4 + W / 2
                 bw = int(0.5 * W / person.depth_m)
+                if person.depth_m < 0.7:  # brushing past the hand: their shadow falls across the fingers and the object
+                    band = self.p.people_shadow * np.exp(-(((cols - px) / max(bw, 1)) ** 2))
+                    shade = (1.0 - band) if shade is None else shade * (1.0 - band)
                 split = int(H * (0.45 + 0.1 / person.depth_m))
                 cv2.rectangle(frame, (int(px) - bw // 2, 0), (int(px) + bw // 2, split), person.shirt, -1)
                 cv2.rectangle(frame, (int(px) - bw // 3, split), (int(px) + bw // 3, H), person.pants, -1)
@@ -325,6 +329,8 @@ class CameraRig:
             outer = inner + side * 0.25 * W
             pts = np.array([[inner, H * 0.25], [outer, H * 0.2], [outer, H], [inner, H]], np.int32)
             cv2.fillConvexPoly(frame, pts, (45, 45, 50))
+        if shade is not None:
+            frame = (frame * shade[None, :, None]).astype(np.uint8)
         return self._finish(frame, t, metering)
 
     def _draw_person(self, frame: np.ndarray, depth: np.ndarray, person: _Person, px: float) -> None:

@@ -105,6 +105,7 @@ class SynthParams:
     # walk around the robot, many brush past between its head and its hand (nearer than the arm: they hide it and the drop)
     monitor_on: bool = True  # disturbance: monitor with video-like content
     people: tuple[int, int] = (4, 7)  # disturbance: people walking past and around the robot, talking
+    people_speed_mps: tuple[float, float] = (0.2, 0.8)  # their walking speed: strolling while talking
     depth_hole_fraction: float = 0.01  # random invalid depth pixels
     depth_min_range_m: float = 0.5  # the Xtion's structured light reads 0 closer than this (a person brushing past)
     # --- what motion and disturbance do to the images (calibrated against the paper's Table II) ---
@@ -116,6 +117,7 @@ class SynthParams:
     hand_occlusion: tuple[float, float] = (0.0, 0.45)  # share of the hand view (from the bottom) hidden by the palm
     hand_people: bool = True  # disturbance: people walking by also cross the hand camera's view of the room
     hand_metering: float = 0.8  # how strongly the hand camera's auto exposure follows the view's mean brightness
+    people_shadow: float = 0.5  # share of the room light a person brushing past the hand keeps off it
     monitor_light: float = 0.2  # disturbance: the monitor's video changes the room's light by this share
     monitor_colour: float = 0.25  # ... and tints the near scene per shot, by this share per channel on its side
     depth_motion_noise: float = 5.0  # depth noise grows by this factor at full motor activity
