@@ -28,6 +28,7 @@ and each of the authors' real tables (F/T + mic, by trial, today's defaults).
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import time
 from pathlib import Path
@@ -41,6 +42,7 @@ from slipviz.model.autoencoder import Autoencoder
 from slipviz.features.modalities import PAPER_MODALITIES
 from slipviz.model.pipeline import integration_network
 from slipviz.model.nap import NAPStatistics, block_bounds, difference_matrix, differences, fit_nap, whitening_factor
+from slipviz.model.weight_only import DEFLATION
 from real_tables import ROOT as REAL_ROOT, rows as table_rows  # benchmarks/ is the script's folder
 
 DIM, COMPONENTS = 5482, 5382
@@ -69,11 +71,13 @@ def paper_shaped_detector(seed: int = 0) -> SlipDetector:
     det = NAPDetector(seed=seed)
     det.n_features_in_ = 1728
     det.autoencoder_ = Autoencoder(1728, seed=seed).eval()
-    stats = NAPStatistics(rng.normal(size=DIM), np.ones(COMPONENTS), np.zeros((DIM, 1)), 30_800, DIM - COMPONENTS)
+    # orthonormal leading directions: the weight-only scorers deflate R by DEFLATION of them
+    directions = np.linalg.qr(rng.standard_normal((DIM, DEFLATION)))[0]
+    stats = NAPStatistics(rng.normal(size=DIM), np.ones(COMPONENTS), directions, 30_800, DIM - COMPONENTS)
     bounds = block_bounds(COMPONENTS)
     size = sum((b - a) * (DIM - a) for a, b in zip(bounds[:-1], bounds[1:]))
     det._set_nap(stats, rng.standard_normal(size, dtype=np.float32) * 0.01, bounds)
-    det.threshold_, det.threshold_history_ = 1.0, []
+    det.threshold_, det.threshold_history_, det.nap_precision_ = 1.0, [], "float32"
     model.detector_ = det
     return model
 
@@ -166,11 +170,15 @@ def latency(model: SlipDetector, authors: AuthorsStyle, frames: int, runs: int) 
 
 
 def weight_megabytes(scorer) -> float:
-    """Weight bytes one frame reads: the encoder twice (x and x_hat), the decoder once, every block of R."""
+    """Weight bytes one frame reads: the encoder twice (x and x_hat), the decoder once, every block of R
+    (and the float32 deflation V_m, V_m^T, R V_m of the weight-only scorers)."""
     size = lambda t: t.numel() * t.element_size()  # noqa: E731
     layer = lambda l: l.weight_bytes if hasattr(l, "weight_bytes") else size(l.weight_t)  # noqa: E731
     ae = 2 * sum(map(layer, scorer.folded.encoder)) + sum(map(layer, scorer.folded.decoder))
-    nap = sum(map(layer, scorer.weight_only_blocks)) if scorer.weight_only else sum(map(size, scorer.blocks))
+    if scorer.weight_only:
+        nap = sum(map(layer, scorer.weight_only_blocks)) + sum(map(size, scorer.deflation or ()))
+    else:
+        nap = sum(map(size, scorer.blocks))
     return (ae + nap) / 1e6
 
 
@@ -309,12 +317,22 @@ def auroc_rows(label: np.ndarray, scores: dict[str, np.ndarray], title: str) -> 
     return lines
 
 
-def scores_by_precision(model: SlipDetector, features: dict) -> dict[str, np.ndarray]:
+def scores_by_precision(model: SlipDetector, features: dict, train: dict | None = None, val: dict | None = None
+                        ) -> dict[str, np.ndarray]:
+    """Scores at each precision with the float32 statistics ("switched": a float32 model run at P), and with
+    train / val given also with the statistics and threshold refitted at P ("fitted": what training with
+    inference_dtype=P gives, the autoencoder being trained in float32 either way)."""
     out = {}
     for name in PRECISIONS:
         model.set_inference_dtype(name)
-        out[name] = model.score_samples(features)
+        out[name if name == "float32" else f"{name} switched"] = model.score_samples(features)
     model.set_inference_dtype("float32")
+    if train is not None:
+        for name in PRECISIONS[1:]:
+            fitted = copy.deepcopy(model)
+            fitted.set_inference_dtype(name)
+            fitted.refit_nap(train, val)
+            out[f"{name} fitted"] = fitted.score_samples(features)
     return out
 
 
@@ -334,10 +352,17 @@ def precision_auroc(dataset: str, model_path: str | None, seeds: tuple[int, ...]
             split = make_split(table, context["protocol"], context["seed"])
         else:
             model, _, split = run(table, TrainConfig(seed=seed, max_false_alarms_per_min=None))
-        sub = table.with_modalities(model.modalities).select(split.test)
+        table_m = table.with_modalities(model.modalities)
+        sub = table_m.select(split.test)
         n_comp = len(model.detector_.nap_.singular_values)
         title = f"seed {split.seed}, {int(split.test.sum())} rows, {n_comp} NAP components"
-        lines += auroc_rows(sub.label, scores_by_precision(model, sub.features), title)
+        train, val = (table_rows(table_m, mask, model.modalities) for mask in (split.train, split.val))
+        scores = scores_by_precision(model, sub.features, train, val)
+        lines += auroc_rows(sub.label, scores, title)
+        for condition in sorted(set(sub.condition)):
+            mask = np.asarray(sub.condition) == condition
+            if 0 < sub.label[mask].sum() < mask.sum():
+                lines += auroc_rows(sub.label[mask], {k: v[mask] for k, v in scores.items()}, f"  condition {condition}")
         if model_path:
             break
     return lines
@@ -359,8 +384,9 @@ def real_auroc(root: Path, seeds: tuple[int, ...] = (0,)) -> list[str]:
         for seed in seeds:
             split = make_split(table, "trial", seed)
             model = fit_detector(table, split, TrainConfig(seed=seed), ("ft", "mic"))
-            features = table_rows(table, split.test, model.modalities)
-            lines += auroc_rows(table.label[split.test], scores_by_precision(model, features), f"{path.name} seed {seed}")
+            features, train, val = (table_rows(table, mask, model.modalities) for mask in (split.test, split.train, split.val))
+            scores = scores_by_precision(model, features, train, val)
+            lines += auroc_rows(table.label[split.test], scores, f"{path.name} seed {seed}")
     return lines
 
 

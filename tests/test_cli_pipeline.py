@@ -44,6 +44,18 @@ def test_train_score_and_errors(built, capsys):
     assert run(["score", str(work / "s.csv"), str(work / "ds.npz")]) == 2
 
 
+def test_train_at_a_precision_saves_it_with_statistics_of_its_own(built, capsys):
+    from slipviz.model import SlipDetector
+
+    work = built
+    path = work / "m8.slipviz"
+    code = run(["train", str(work / "ds.npz"), "-o", str(path), "--epochs", "2", "--modalities", "ft,mic", "--precision", "int8"])
+    assert code == 0, capsys.readouterr().err
+    model = SlipDetector.load(path)
+    assert model.detector_.inference_dtype == "int8" and model.nap_precision_ == "int8"
+    assert "(int8)" in model.threshold_history_[0]["source"]
+
+
 def test_ablate_then_evaluate(built, capsys):
     work = built
     out = work / "abl"
@@ -135,6 +147,7 @@ def test_bad_requests_fail_before_any_training(built, capsys):
         (["ablate", ds, "-o", str(work / "x"), "--conditions", "standnig"], "no rows of condition 'standnig'"),
         (["evaluate", ds], "not a slipviz result file"),  # an .npz, but a dataset
         (["train", str(work / "r.npz")], "not a slipviz dataset file"),  # an .npz, but a result
+        (["train", ds, "--precision", "int4"], "--precision 'int4' is not one of float32, bfloat16, float16, int8"),
     ):
         assert run(args) == 2, args
         err = capsys.readouterr().err

@@ -13,7 +13,9 @@ import pytest
 import torch
 
 from slipviz.model import ModelError, NAPDetector, SlipDetector
+from slipviz.model.autoencoder import fold_batchnorm
 from slipviz.model.io import read_model_file, write_model_file
+from slipviz.model.nap import scored_difference_matrix
 from slipviz.model.weight_only import ALIGN, Float16Linear, Int8Linear
 from test_model import SMALL, random_features, random_rows
 
@@ -71,7 +73,9 @@ def test_weight_only_scores_close_to_float32_and_ranking_kept(fitted, precision)
             assert np.corrcoef(_ranks(ref), _ranks(approx))[0, 1] >= 0.99, kind
         batch = det.score_samples(X_val)
         single = np.array([det.score_samples(X_val[i : i + 1])[0] for i in range(8)])
-        np.testing.assert_allclose(single, batch[:8], rtol=1e-6)
+        # int8: the float32 deflation GEMMs round differently for 1 and n rows (other MKL kernels), and
+        # the kernel's bfloat16 input can then land one step apart
+        np.testing.assert_allclose(single, batch[:8], rtol=1e-6 if precision == "float16" else 1e-4)
     finally:
         det.set_inference_dtype("float32")
     # switching back rebuilds the exact scorer: bit-identical to before
@@ -144,3 +148,64 @@ def test_float16_without_fbgemm_is_one_clear_line(fitted, monkeypatch):
     with pytest.raises(ModelError, match="FBGEMM") as info:
         det.set_inference_dtype("float16")
     assert "\n" not in str(info.value) and det.inference_dtype == "float32"
+
+
+@pytest.mark.parametrize("precision", sorted(TOLERANCE))
+def test_fit_at_a_precision_fits_nap_and_threshold_on_its_own_forward_pass(fitted, precision):
+    det, X_val = fitted
+    X = random_rows(300)
+    at = NAPDetector(**SMALL, inference_dtype=precision).fit(X, X_val)
+    assert at.nap_precision_ == precision and det.nap_precision_ == "float32"
+    # the autoencoder trains in float32 either way; the statistics come from the scorer's differences
+    np.testing.assert_array_equal(at.autoencoder_.state_dict()["encoder.0.linear.weight"].numpy(),
+                                  det.autoencoder_.state_dict()["encoder.0.linear.weight"].numpy())
+    d = scored_difference_matrix(fold_batchnorm(at.autoencoder_), at._scorer.dtype, X)
+    np.testing.assert_allclose(at.nap_.mean, d.mean(axis=0, dtype=np.float64), rtol=1e-12)
+    assert not np.allclose(at.nap_.mean, det.nap_.mean, rtol=1e-6, atol=0)
+    assert at.threshold_ == np.quantile(at.validation_scores_, at.threshold_quantile)
+    assert f"({precision})" in at.threshold_history_[-1]["source"]
+    # switching a float32 detector and refitting on the same rows is the same detector
+    before = list(det.threshold_history_)
+    det.set_inference_dtype(precision)
+    try:
+        det.refit_nap(X, X_val)
+        assert det.nap_precision_ == precision and det.threshold_ == at.threshold_
+        assert det.threshold_history_[:-1] == before  # the previous thresholds are kept
+        np.testing.assert_array_equal(det.score_samples(X_val), at.score_samples(X_val))
+    finally:
+        det.set_inference_dtype("float32")
+        det.refit_nap(X, X_val)
+    assert det.nap_precision_ == "float32"
+
+
+def test_nap_precision_round_trips_and_older_files_read_as_float32(tmp_path):
+    X, X_val = random_rows(300), random_rows(120, seed=1)
+    det = NAPDetector(**SMALL, inference_dtype="int8").fit(X, X_val)
+    det.save(tmp_path / "m.slipviz")
+    loaded = NAPDetector.load(tmp_path / "m.slipviz")
+    assert loaded.nap_precision_ == "int8" and loaded.inference_dtype == "int8"
+    np.testing.assert_array_equal(loaded.score_samples(X_val), det.score_samples(X_val))
+    header, tensors = read_model_file(tmp_path / "m.slipviz")
+    del header["nap"]["precision"]  # a file written before the field
+    write_model_file(tmp_path / "old.slipviz", "NAPDetector",
+                     {k: v for k, v in header.items() if k not in ("format", "format_version", "class")}, tensors)
+    assert NAPDetector.load(tmp_path / "old.slipviz").nap_precision_ == "float32"
+
+
+def test_deflation_takes_most_of_the_int8_whitening_error(fitted):
+    det, X_val = fitted
+    exact_scorer = det._scorer  # float32, same statistics
+    det.set_inference_dtype("int8")
+    try:
+        scorer = det._scorer
+        with torch.inference_mode():
+            d, _ = scorer.differences_pre(torch.from_numpy(X_val))  # one d for all three: R's error alone
+            exact = exact_scorer.nap(d).numpy()
+            deflated = scorer.nap(d).numpy()
+            kept, scorer.deflation = scorer.deflation, None
+            plain = scorer.nap(d).numpy()
+            scorer.deflation = kept
+        err = lambda v: np.median(np.abs(v - exact) / exact)  # noqa: E731
+        assert err(deflated) < 0.5 * err(plain), (err(deflated), err(plain))
+    finally:
+        det.set_inference_dtype("float32")

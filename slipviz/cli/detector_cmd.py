@@ -115,6 +115,14 @@ def _check_protocols(protocols) -> None:
         raise SlipvizError(f"unknown split protocol {bad[0]!r}; use one of {', '.join(PROTOCOLS)}")
 
 
+def _check_precision(precision: str) -> None:
+    from slipviz.model.nap import INFERENCE_DTYPES
+
+    if precision not in INFERENCE_DTYPES:
+        raise SlipvizError(f"--precision {precision!r} is not one of {', '.join(INFERENCE_DTYPES)}; float32 is exact, "
+                           "int8 / float16 (one frame) and bfloat16 (batches) are faster approximations")
+
+
 def _check_training(epochs: int, patience: int | None = None, quantile: float | None = None) -> None:
     """Training options checked with their names, before any work (the model's own check names its fields)."""
     if epochs < 1:
@@ -138,6 +146,7 @@ def train(
     quantile: Annotated[float, typer.Option(help="Threshold = this quantile of validation NAP scores.")] = NAP_DEFAULTS['threshold_quantile'],
     result_out: Annotated[Optional[Path], typer.Option("--result", help="Also save the test scores (.npz) for `evaluate`.")] = None,
     fusion: Annotated[str, typer.Option(help="'early' (the paper: one detector on all sensors) or 'late' (one per sensor and the early one, each calibrated on validation, combined by a rule chosen on the validation trials).")] = "early",
+    precision: Annotated[str, typer.Option("--precision", help="Scoring precision, saved in the model: float32 (exact, default); int8 or float16 (weight-only, faster per frame on the robot) or bfloat16 (batches), opt-in approximations. NAP statistics, threshold and alarm policy are fitted on that precision's scores; the autoencoder trains in float32 either way.")] = NAP_DEFAULTS["inference_dtype"],
 ) -> None:
     """Train the autoencoder on normal training rows, set the threshold, report test metrics."""
     from slipviz.evaluation.experiment import TrainConfig, run
@@ -145,12 +154,13 @@ def train(
 
     _check_protocols([protocol])
     _check_training(epochs=epochs, patience=patience, quantile=quantile)
+    _check_precision(precision)
     check_output_file(model_out, "model", "model.slipviz")
     if result_out:
         check_output_file(result_out, "result", "result.npz")
     table = _load_table(dataset)
     config = TrainConfig(seed=seed, protocol=protocol, max_epochs=epochs, patience=patience, threshold_quantile=quantile,
-                         fusion=fusion)
+                         fusion=fusion, extra={} if precision == "float32" else {"inference_dtype": precision})
     detector, result, _ = run(table, config, _modalities(modalities), condition, verbose=True)
     detector.save(model_out)
     training = result.extra["training"]

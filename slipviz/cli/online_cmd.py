@@ -46,7 +46,9 @@ def replay_command(
     precision: Annotated[
         Optional[str],
         typer.Option("--precision", help="Scoring precision: float32 (exact), float16 or int8 (weight-only, faster per frame) "
-                                         "or bfloat16; default: the model file's (float32 unless saved otherwise)."),
+                                         "or bfloat16; default: the model file's (float32 unless trained with --precision). "
+                                         "Another precision than the model was trained at keeps statistics, threshold and "
+                                         "alarm policy fitted on the other one's scores (a warning says so)."),
     ] = None,
     profile: ProfileOption = None,
 ) -> None:
@@ -63,7 +65,15 @@ def replay_command(
         check_output_file(save, "replay recording", "replay.rrd")
     detector = load_model(model)
     if precision is not None:
+        if not hasattr(detector, "set_inference_dtype"):
+            raise ReplayOptionError(f"--precision: {model} holds a {type(detector).__name__}, which scores in float32 only; "
+                                    "leave --precision out")
         detector.set_inference_dtype(precision)  # a bad name: one ModelError line listing the choices
+        fitted_at = getattr(detector, "nap_precision_", precision)
+        if fitted_at != precision:
+            err.print(f"warning: {model}'s NAP statistics, threshold and alarm policy were fitted on {fitted_at} scores; "
+                      f"{precision} scores them approximately (int8 loses up to 0.2 AUROC so). Train with "
+                      f"`slipviz train --precision {precision}` for statistics of its own.", markup=False, soft_wrap=True)
     import torch
 
     # one row per tick: more intra-op threads only add synchronisation (tens of times slower on a busy machine)

@@ -5,7 +5,9 @@ of each batch (the authors' loss; Adam is insensitive to the scale), losses
 reported as mean squared error summed over features, per sample. The epoch
 with the lowest validation loss is kept; training stops after ``patience``
 epochs without improvement. NAP statistics come from the training rows, the
-threshold is a quantile of the validation scores.
+threshold is a quantile of the validation scores. Both are computed with the
+forward pass that scores (``inference_dtype``): a reduced precision is then
+the detector's own, not float32 statistics applied to rounded differences.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from .nap import (
     block_bounds,
     difference_matrix,
     fit_nap,
+    scored_difference_matrix,
     pack_factor,
     unpack_factor,
     whitening_factor,
@@ -95,6 +98,9 @@ class NAPDetector(BaseEstimator):
         float16 / int8 (weight-only: float32 activations and accumulation, int8
         rounding activations to bfloat16) opt-in approximations for batch-1
         latency, half / a quarter of the bytes read per frame (model/weight_only.py).
+        ``fit`` computes the NAP statistics and the threshold with this precision's
+        forward pass; switching a fitted detector (``set_inference_dtype``) keeps
+        the statistics of ``nap_precision_`` unless ``refit_nap`` is called.
     batchnorm_stats : {"running", "exact"}
         "running" (the paper's): the kept network's BatchNorm statistics are the
         running averages, which lag the weights when an epoch is one or two steps.
@@ -110,6 +116,9 @@ class NAPDetector(BaseEstimator):
         Scores above it are slips (``predict`` = 1).
     threshold_history_ : list of dict
         Every threshold set, with its source and time.
+    nap_precision_ : str
+        The inference_dtype whose forward pass gave the NAP statistics (and fit's
+        threshold); scores at another precision are approximations of them.
     best_epoch_, n_epochs_, train_loss_, val_loss_ : int, int, list, list
         What training did.
     """
@@ -202,12 +211,41 @@ class NAPDetector(BaseEstimator):
         self._train(model, X, X_val, rng)
         self.autoencoder_ = model.eval()
         self.training_seconds_ = time.perf_counter() - started
-        stats = fit_nap(difference_matrix(model, X), rtol=self.nap_rtol, n_components=self.nap_components)
-        self._set_nap(stats)
+        self._fit_nap(X)
         self.n_train_, self.n_val_ = len(X), len(X_val)
+        self.threshold_history_ = []
+        self._fit_threshold(X_val)
+        return self
+
+    def _fit_nap(self, X: np.ndarray) -> None:
+        """NAP statistics of training rows X with the forward pass of inference_dtype."""
+        if self.inference_dtype == "float32":
+            d = difference_matrix(self.autoencoder_, X)  # the module itself: the reference algebra
+        else:
+            d = scored_difference_matrix(fold_batchnorm(self.autoencoder_), INFERENCE_DTYPES[self.inference_dtype], X)
+        self.nap_precision_ = self.inference_dtype
+        self._set_nap(fit_nap(d, rtol=self.nap_rtol, n_components=self.nap_components))
+
+    def _fit_threshold(self, X_val: np.ndarray) -> None:
         self.validation_scores_ = self.score_samples(X_val)
         self.threshold_ = float(np.quantile(self.validation_scores_, self.threshold_quantile))
-        self.threshold_history_ = [threshold_entry(self.threshold_, f"quantile {self.threshold_quantile} of validation {self.score}")]
+        source = f"quantile {self.threshold_quantile} of validation {self.score}"
+        if self.inference_dtype != "float32":
+            source += f" ({self.inference_dtype})"
+        self.threshold_history_.append(threshold_entry(self.threshold_, source))
+
+    def refit_nap(self, X: Any, X_val: Any | None = None) -> "NAPDetector":
+        """Refit the NAP statistics on training rows X with the current inference_dtype's forward pass.
+
+        With X_val also the threshold (``threshold_quantile`` of its scores; the previous
+        one stays in threshold_history_). The autoencoder is unchanged. Use it after
+        ``set_inference_dtype`` when the training rows are at hand: it is what ``fit``
+        with that precision would have computed.
+        """
+        self._check_fitted()
+        self._fit_nap(as_matrix(X, n_features=self.n_features_in_))
+        if X_val is not None:
+            self._fit_threshold(as_matrix(X_val, "X_val", self.n_features_in_))
         return self
 
     def _train(self, model: Autoencoder, X: np.ndarray, X_val: np.ndarray, rng: np.random.Generator) -> None:
@@ -267,7 +305,8 @@ class NAPDetector(BaseEstimator):
     def _build_scorer(self) -> None:
         self._check_inference_dtype()  # also for a model file naming a precision this version lacks
         dtype = INFERENCE_DTYPES[self.inference_dtype]
-        self._scorer = FusedScorer(fold_batchnorm(self.autoencoder_), self.nap_.mean, self._blocks, self.nap_bounds_, dtype)
+        self._scorer = FusedScorer(fold_batchnorm(self.autoencoder_), self.nap_.mean, self._blocks, self.nap_bounds_, dtype,
+                                   components=self.nap_.components)
 
     def set_inference_dtype(self, name: str) -> None:
         """Switch a fitted detector between exact float32 and the opt-in bfloat16 / float16 / int8 scoring."""
@@ -334,7 +373,8 @@ class NAPDetector(BaseEstimator):
                 "val_loss": self.val_loss_, "n_train": self.n_train_, "n_val": self.n_val_, "seed": self.seed,
                 "seconds": self.training_seconds_,
             },
-            "nap": {"n_samples": self.nap_.n_samples, "n_dropped": self.nap_.n_dropped, "bounds": self.nap_bounds_},
+            "nap": {"n_samples": self.nap_.n_samples, "n_dropped": self.nap_.n_dropped, "bounds": self.nap_bounds_,
+                    "precision": self.nap_precision_},
         }
         tensors = {f"ae.{k}": v.detach().numpy() for k, v in self.autoencoder_.state_dict().items()}
         tensors.update({
@@ -367,6 +407,7 @@ class NAPDetector(BaseEstimator):
             n_samples=int(nap["n_samples"]),
             n_dropped=int(nap["n_dropped"]),
         )
+        det.nap_precision_ = str(nap.get("precision", "float32"))  # files before it: float32 statistics
         det._set_nap(stats, tensors[prefix + "nap.factor"], nap["bounds"])
         det.validation_scores_ = tensors[prefix + "validation_scores"]
         det.threshold_ = float(header["threshold"])

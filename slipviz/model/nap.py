@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from .autoencoder import Autoencoder, FoldedAutoencoder
-from .weight_only import WEIGHT_ONLY, quantize_autoencoder
+from .weight_only import DEFLATION, WEIGHT_ONLY, quantize_autoencoder
 
 SCORE_KINDS: tuple[str, ...] = ("nap", "sap", "recon")
 #: Inference precisions -> the dtype weights are stored in. float32 is exact (the default).
@@ -70,6 +70,48 @@ def difference_matrix(model: Autoencoder, x: np.ndarray, batch_size: int = 4096)
         for start in range(0, len(x), batch_size):
             batch = torch.from_numpy(np.ascontiguousarray(x[start : start + batch_size], dtype=np.float32))
             rows.append(differences(model, batch)[0].numpy())
+    return np.concatenate(rows, axis=0)
+
+
+def scoring_autoencoder(folded: FoldedAutoencoder, dtype: torch.dtype) -> FoldedAutoencoder:
+    """The folded AE as the scorer of ``dtype`` runs it (weight-only layers, a cast copy, or itself)."""
+    if dtype in WEIGHT_ONLY:
+        return quantize_autoencoder(folded, WEIGHT_ONLY[dtype])
+    return folded if dtype == torch.float32 else folded.to(dtype)
+
+
+def tap_scales(folded: FoldedAutoencoder) -> torch.Tensor:
+    """float64 (dim,) scale from pre- to post-BatchNorm differences (ones for x - x_hat)."""
+    return torch.cat([torch.ones(folded.decoder[-1].bias.shape[0]), *folded.tap_scales]).double()
+
+
+def differences_pre(folded: FoldedAutoencoder, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(d with pre-BatchNorm taps, x - x_hat) through ``folded`` at whatever precision it runs."""
+    taps = folded.encode_taps(x)
+    x_hat = folded.decode(taps[-1])
+    taps_hat = folded.encode_taps(x_hat)
+    residual = x - x_hat
+    return torch.cat([residual] + [t - u for t, u in zip(taps, taps_hat)], dim=1), residual
+
+
+def scored_difference_matrix(folded: FoldedAutoencoder, dtype: torch.dtype, x: np.ndarray, batch_size: int = 4096) -> np.ndarray:
+    """d(x) for every row as the scorer of ``dtype`` computes it (float32 (n, dim), BatchNorm scales applied).
+
+    Why: the whitening divides by the training spread of every direction of d, down to
+    ~1e-5 of the largest; a reduced-precision forward pass moves d by far more than that
+    along the weak directions, so statistics fitted on float32 differences rank its
+    differences by their rounding. Fitted on these rows, the rounding is part of the
+    spread the whitening measures.
+    """
+    ae = scoring_autoencoder(folded, dtype)
+    scale = tap_scales(folded).float()
+    rows = []
+    with torch.inference_mode():
+        for start in range(0, len(x), batch_size):
+            batch = torch.from_numpy(np.ascontiguousarray(x[start : start + batch_size], dtype=np.float32))
+            if dtype not in WEIGHT_ONLY:
+                batch = batch.to(dtype)
+            rows.append((differences_pre(ae, batch)[0].float() * scale).numpy())
     return np.concatenate(rows, axis=0)
 
 
@@ -170,6 +212,13 @@ class FusedScorer:
 
     The BatchNorm scales of the encoder taps are folded into the columns of R
     and R mu is precomputed, so NAP(x) = sum_blocks ||R_b d_pre(x)[a_b:] - c_b||^2.
+
+    Weight-only R is deflated: with V_m the ``components`` (the m strongest
+    directions of the training differences, float32), R c = R (c - V_m y) + (R V_m) y
+    holds for any y; y = V_m^T c and R V_m are float32, so the quantised R only
+    multiplies the residual c - V_m y, a few per cent of c. Quantised directly, R's
+    8-bit rounding leaked the strong directions of c into the weak ones that the
+    whitening magnifies (-0.05 AUROC on a real table; deflated, within 0.001).
     """
 
     def __init__(
@@ -179,18 +228,19 @@ class FusedScorer:
         blocks: list[np.ndarray],
         bounds: list[int],
         dtype: torch.dtype = torch.float32,
+        components: np.ndarray | None = None,
     ):
         if dtype not in INFERENCE_DTYPES.values():
             raise ValueError(f"inference dtype must be one of {tuple(INFERENCE_DTYPES)}, got {dtype}")
         self.dtype = dtype
-        self.tap_scale = torch.cat([torch.ones(folded.decoder[-1].bias.shape[0]), *folded.tap_scales]).double()
+        self.tap_scale = tap_scales(folded)
         self.tap_scale_f32 = self.tap_scale.float()
         self.starts = bounds[:-1]
         self.weight_only = dtype in WEIGHT_ONLY
         if self.weight_only:
-            self._init_weight_only(folded, mean, blocks, WEIGHT_ONLY[dtype])
+            self._init_weight_only(folded, mean, blocks, WEIGHT_ONLY[dtype], components)
             return
-        self.folded = folded if dtype == torch.float32 else folded.to(dtype)
+        self.folded = scoring_autoencoder(folded, dtype)
         scale = self.tap_scale.numpy()
         self.blocks: list[torch.Tensor] = []
         self.offsets: list[torch.Tensor] = []
@@ -200,20 +250,24 @@ class FusedScorer:
             self.blocks.append(torch.from_numpy(np.ascontiguousarray(scaled.T, dtype=np.float32)).to(dtype))
             self.offsets.append(torch.from_numpy((block @ mean[a:]).astype(np.float32)).to(dtype))
 
-    def _init_weight_only(self, folded: FoldedAutoencoder, mean: np.ndarray, blocks: list[np.ndarray], layer_type: type) -> None:
-        self.folded = quantize_autoencoder(folded, layer_type)
+    def _init_weight_only(self, folded: FoldedAutoencoder, mean: np.ndarray, blocks: list[np.ndarray], layer_type: type,
+                          components: np.ndarray | None) -> None:
+        self.folded = scoring_autoencoder(folded, self.dtype)
         # R itself (not R diag(scale)) is stored, applied to d_post - mu: centring first keeps
         # the rounding error proportional to d - mu, not to d (which R mu would cancel).
         self.weight_only_blocks = [layer_type.quantize(block) for block in blocks]
         self.neg_mean_f32 = torch.from_numpy(-mean.astype(np.float32))
+        self.deflation = None
+        if components is not None and components.shape[1] > 0:
+            # float32 V_m, and R V_m from exactly those values: the identity holds to float32 rounding
+            v = np.ascontiguousarray(components[:, :DEFLATION], dtype=np.float32)
+            rv = np.concatenate([block @ v[a:].astype(np.float64) for a, block in zip(self.starts, blocks)])
+            self.deflation = (torch.from_numpy(v), torch.from_numpy(np.ascontiguousarray(v.T)),
+                              torch.from_numpy(np.ascontiguousarray(rv.T, dtype=np.float32)))
 
     def differences_pre(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(d with pre-BatchNorm taps, x - x_hat)."""
-        taps = self.folded.encode_taps(x)
-        x_hat = self.folded.decode(taps[-1])
-        taps_hat = self.folded.encode_taps(x_hat)
-        residual = x - x_hat
-        return torch.cat([residual] + [t - u for t, u in zip(taps, taps_hat)], dim=1), residual
+        return differences_pre(self.folded, x)
 
     def score(self, x: torch.Tensor, kind: str = "nap") -> torch.Tensor:
         """Scores of a float32 batch (n, n_features) as float64 (n,)."""
@@ -238,7 +292,13 @@ class FusedScorer:
         """
         if self.weight_only:
             centred = torch.addcmul(self.neg_mean_f32, d, self.tap_scale_f32)  # d_post - mu
+            if self.deflation is not None:
+                v, v_t, rv_t = self.deflation
+                y = centred @ v
+                centred = torch.addmm(centred, y, v_t, alpha=-1.0)  # what the strong directions leave
             z = torch.cat([block(centred[:, a:]) for a, block in zip(self.starts, self.weight_only_blocks)], dim=1)
+            if self.deflation is not None:
+                z = torch.addmm(z, y, rv_t)  # + (R V_m) y, in float32
             return z.square().sum(dim=1, dtype=torch.float64)
         z = torch.cat(
             [torch.addmm(offset, d[:, a:], block_t, beta=-1.0) for a, block_t, offset in zip(self.starts, self.blocks, self.offsets)],

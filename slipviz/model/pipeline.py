@@ -238,6 +238,18 @@ class SlipDetector(AlarmPolicyMixin):
         self.detector_.set_inference_dtype(name)
         self.detector_params["inference_dtype"] = name
 
+    @property
+    def nap_precision_(self) -> str:
+        """The precision whose forward pass gave the NAP statistics (NAPDetector.nap_precision_)."""
+        return self.detector_.nap_precision_
+
+    def refit_nap(self, features: Mapping[str, Any], val_features: Mapping[str, Any] | None = None) -> "SlipDetector":
+        """NAP statistics (and with ``val_features`` the threshold) refitted at the current precision; see NAPDetector.refit_nap."""
+        self._check_fitted()
+        X_val = None if val_features is None else self.transform(val_features, "val_features")
+        self.detector_.refit_nap(self.transform(features), X_val)
+        return self
+
     def set_threshold(self, value: float, source: str = "manual") -> None:
         self._check_fitted()
         self.detector_.set_threshold(value, source)

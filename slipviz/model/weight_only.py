@@ -36,6 +36,12 @@ from torch.nn import functional as F
 
 from .autoencoder import FoldedAutoencoder
 
+#: Strongest principal directions of the training differences taken out of the NAP input
+#: in float32 before the weight-only R multiplies it (nap.FusedScorer): 64 x 5482 x 4 B x 3
+#: (V_m, V_m^T, R V_m) = 4.2 MB at the paper's shapes. On a real table 20 left 0.001 AUROC
+#: of R's int8 cost, 64-100 left <= 0.0006.
+DEFLATION = 64
+
 #: Column padding of int8 Q: a multiple of the kernel's 16-wide loads, whole cache lines.
 ALIGN = 64
 
