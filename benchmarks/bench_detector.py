@@ -1,7 +1,7 @@
 """Detector latency, throughput and training-time benchmark (prints a table; not a test).
 
-    PYTHONPATH=. python benchmarks/bench_detector.py [--frames 200] [--runs 3] [--skip-training]
-        [--auroc DATASET.npz [--auroc-model MODEL]] [--real [ROOT]]
+    PYTHONPATH=. python benchmarks/bench_detector.py [--frames 200] [--runs 3] [--skip-training] [--precisions-only]
+        [--auroc DATASET.npz [--auroc-model MODEL]] [--real [ROOT]] [--skip-timing]
 
 Latency and throughput use a detector with the paper's shapes (1728 integrated
 inputs, AE 1728-1402-1076-751-425-100, 5482 NAP differences, 5382 NAP
@@ -20,9 +20,12 @@ centred matrix. Each figure is the median over --runs runs.
 Precisions (inference_dtype): per-frame p50 / p99 at batch 1 on 1 thread and
 batch throughput of each opt-in precision (int8: weight-only int8 with float32
 accumulation; bfloat16) as ratios against exact float32 timed in the same run,
-interleaved. --auroc / --real measure what each precision costs in AUROC: the
-test rows of a by-trial split of a dataset (a model trained on it, or --auroc-model),
-and each of the authors' real tables (F/T + mic, by trial, today's defaults).
+interleaved (also as the thread's CPU time, for a machine shared with other work).
+--auroc / --real measure what each precision costs in AUROC: the test rows of a
+by-trial split of a dataset (a model trained on it, or --auroc-model; also per
+condition), and each of the authors' real tables (F/T + mic, by trial, today's
+defaults). "P switched" scores a float32-fitted model at P; "P fitted" refits its
+NAP statistics and threshold at P (= training with inference_dtype P).
 """
 
 from __future__ import annotations
@@ -112,14 +115,14 @@ def frame(features: dict[str, np.ndarray], i: int) -> dict[str, np.ndarray]:
     return {k: v[i : i + 1] for k, v in features.items()}
 
 
-def timed_ms(fn, n: int) -> np.ndarray:
+def timed_ms(fn, n: int, clock=time.perf_counter) -> np.ndarray:
     for i in range(min(5, n)):
         fn(i)
     out = np.empty(n)
     for i in range(n):
-        start = time.perf_counter()
+        start = clock()
         fn(i)
-        out[i] = time.perf_counter() - start
+        out[i] = clock() - start
     return out * 1e3
 
 
@@ -196,7 +199,7 @@ def precision_latency(models: dict[str, SlipDetector], frames: int, runs: int) -
     test = random_features(frames, 2)
     torch.set_num_threads(1)
     limit = threadpool_limits(1)
-    keys = ("autoencoder d(x)", "NAP", "total dict -> score")
+    keys = ("autoencoder d(x)", "NAP", "total dict -> score", "total, thread CPU time")
     times: dict[tuple[str, str], list[np.ndarray]] = {}
     with torch.inference_mode():
         x32 = [torch.from_numpy(models["float32"].transform(frame(test, i))) for i in range(frames)]
@@ -210,6 +213,9 @@ def precision_latency(models: dict[str, SlipDetector], frames: int, runs: int) -
                 times.setdefault((name, keys[0]), []).append(timed_ms(lambda i: scorer.differences_pre(x1[name][i]), frames))
                 times.setdefault((name, keys[1]), []).append(timed_ms(lambda i: scorer.nap(d1[name][i]), frames))
                 times.setdefault((name, keys[2]), []).append(timed_ms(lambda i: model.score_samples(frame(test, i)), frames))
+                # the thread's CPU time: on a shared, oversubscribed machine the wall time also counts waiting for a core
+                times.setdefault((name, keys[3]), []).append(
+                    timed_ms(lambda i: model.score_samples(frame(test, i)), frames, time.thread_time))
     limit.restore_original_limits()
     lines = [f"{'per frame by precision, batch 1, 1 thread':<48}{'this':>12}{'float32':>12} {'unit':<9}speed-up"]
     for name in PRECISIONS:
@@ -402,19 +408,23 @@ def main() -> None:
                         help="also measure each precision's AUROC cost on the authors' real tables")
     parser.add_argument("--seeds", default="0", help="comma-separated training seeds of --auroc (without a model) and --real")
     parser.add_argument("--skip-timing", action="store_true", help="only the AUROC measurements")
+    parser.add_argument("--precisions-only", action="store_true",
+                        help="of the timings only the per-frame precisions against float32 (no authors' baseline, throughput, training)")
     parser.add_argument("--paper-baseline", action="store_true", help="also time the tall SVD at 30.8K rows (minutes)")
     args = parser.parse_args()
     start_load = load()
     print(f"load average at start (1/5/15 min): {start_load}; torch {torch.__version__}, {os.cpu_count()} CPUs")
     lines = []
-    if not args.skip_timing:
+    if args.precisions_only and not args.skip_timing:
+        lines += precision_latency(precision_models(), args.frames, args.runs)
+    elif not args.skip_timing:
         models = precision_models()
         authors = AuthorsStyle(models["float32"])
         lines += latency(models["float32"], authors, args.frames, args.runs)
         lines += precision_latency(models, args.frames, args.runs)
         lines += throughput(models, authors, args.runs)
         del models
-    if not args.skip_training and not args.skip_timing:
+    if not args.skip_training and not args.skip_timing and not args.precisions_only:
         lines += training(args.fit_rows, args.paper_baseline)
     seeds = tuple(int(s) for s in args.seeds.split(","))
     if args.auroc:
