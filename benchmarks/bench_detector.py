@@ -185,10 +185,10 @@ def weight_megabytes(scorer) -> float:
     return (ae + nap) / 1e6
 
 
-def precision_models() -> dict[str, SlipDetector]:
+def precision_models(precisions: tuple[str, ...] = PRECISIONS) -> dict[str, SlipDetector]:
     """One paper-shaped detector per precision, the same weights (same seed)."""
     models = {}
-    for name in PRECISIONS:
+    for name in precisions:
         models[name] = paper_shaped_detector()
         models[name].set_inference_dtype(name)
     return models
@@ -218,7 +218,7 @@ def precision_latency(models: dict[str, SlipDetector], frames: int, runs: int) -
                     timed_ms(lambda i: model.score_samples(frame(test, i)), frames, time.thread_time))
     limit.restore_original_limits()
     lines = [f"{'per frame by precision, batch 1, 1 thread':<48}{'this':>12}{'float32':>12} {'unit':<9}speed-up"]
-    for name in PRECISIONS:
+    for name in models:
         mb = weight_megabytes(models[name].detector_._scorer)
         lines.append(f"  {name} (weights read per frame: {mb:.1f} MB)")
         for key in keys:
@@ -410,13 +410,15 @@ def main() -> None:
     parser.add_argument("--skip-timing", action="store_true", help="only the AUROC measurements")
     parser.add_argument("--precisions-only", action="store_true",
                         help="of the timings only the per-frame precisions against float32 (no authors' baseline, throughput, training)")
+    parser.add_argument("--precisions", default=",".join(PRECISIONS[1:]), help="with --precisions-only: which, comma-separated")
     parser.add_argument("--paper-baseline", action="store_true", help="also time the tall SVD at 30.8K rows (minutes)")
     args = parser.parse_args()
     start_load = load()
     print(f"load average at start (1/5/15 min): {start_load}; torch {torch.__version__}, {os.cpu_count()} CPUs")
     lines = []
     if args.precisions_only and not args.skip_timing:
-        lines += precision_latency(precision_models(), args.frames, args.runs)
+        chosen = ("float32",) + tuple(p for p in args.precisions.split(",") if p != "float32")
+        lines += precision_latency(precision_models(chosen), args.frames, args.runs)
     elif not args.skip_timing:
         models = precision_models()
         authors = AuthorsStyle(models["float32"])

@@ -251,6 +251,9 @@ def test_cli_replay_precision_float16_and_a_bad_name(bags, model, tmp_path, caps
     captured = capsys.readouterr()
     assert code == 0, captured.err
     assert "latency median" in captured.out
+    # a float32-trained model run at float16: said once, with what to do
+    warning = [line for line in captured.err.splitlines() if "fitted on float32 scores" in line]
+    assert len(warning) == 1 and "--precision float16" in warning[0], captured.err
     code = run(["replay", str(bags[0]), "--model", str(model_path), "--as-fast-as-possible", "--precision", "fp8"])
     captured = capsys.readouterr()
     assert code != 0 and "Traceback" not in captured.err

@@ -309,7 +309,12 @@ class NAPDetector(BaseEstimator):
                                    components=self.nap_.components)
 
     def set_inference_dtype(self, name: str) -> None:
-        """Switch a fitted detector between exact float32 and the opt-in bfloat16 / float16 / int8 scoring."""
+        """Switch a fitted detector between exact float32 and the opt-in bfloat16 / float16 / int8 scoring.
+
+        The NAP statistics and threshold stay those of ``nap_precision_``: a model
+        fitted at float32 and switched to int8 lost 0.12-0.20 AUROC on the real
+        tables; ``refit_nap`` (or training with this inference_dtype) avoids that.
+        """
         self._check_fitted()
         previous, self.inference_dtype = self.inference_dtype, name
         try:
