@@ -1,7 +1,7 @@
 """Detector latency, throughput and training-time benchmark (prints a table; not a test).
 
-    PYTHONPATH=. python benchmarks/bench_detector.py [--frames 200] [--runs 3] [--skip-training]
-        [--auroc DATASET.npz [--auroc-model MODEL]] [--real [ROOT]]
+    PYTHONPATH=. python benchmarks/bench_detector.py [--frames 200] [--runs 3] [--skip-training] [--precisions-only]
+        [--auroc DATASET.npz [--auroc-model MODEL]] [--real [ROOT]] [--skip-timing]
 
 Latency and throughput use a detector with the paper's shapes (1728 integrated
 inputs, AE 1728-1402-1076-751-425-100, 5482 NAP differences, 5382 NAP
@@ -20,14 +20,18 @@ centred matrix. Each figure is the median over --runs runs.
 Precisions (inference_dtype): per-frame p50 / p99 at batch 1 on 1 thread and
 batch throughput of each opt-in precision (int8: weight-only int8 with float32
 accumulation; bfloat16) as ratios against exact float32 timed in the same run,
-interleaved. --auroc / --real measure what each precision costs in AUROC: the
-test rows of a by-trial split of a dataset (a model trained on it, or --auroc-model),
-and each of the authors' real tables (F/T + mic, by trial, today's defaults).
+interleaved (also as the thread's CPU time, for a machine shared with other work).
+--auroc / --real measure what each precision costs in AUROC: the test rows of a
+by-trial split of a dataset (a model trained on it, or --auroc-model; also per
+condition), and each of the authors' real tables (F/T + mic, by trial, today's
+defaults). "P switched" scores a float32-fitted model at P; "P fitted" refits its
+NAP statistics and threshold at P (= training with inference_dtype P).
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import time
 from pathlib import Path
@@ -41,6 +45,7 @@ from slipviz.model.autoencoder import Autoencoder
 from slipviz.features.modalities import PAPER_MODALITIES
 from slipviz.model.pipeline import integration_network
 from slipviz.model.nap import NAPStatistics, block_bounds, difference_matrix, differences, fit_nap, whitening_factor
+from slipviz.model.weight_only import DEFLATION
 from real_tables import ROOT as REAL_ROOT, rows as table_rows  # benchmarks/ is the script's folder
 
 DIM, COMPONENTS = 5482, 5382
@@ -69,11 +74,13 @@ def paper_shaped_detector(seed: int = 0) -> SlipDetector:
     det = NAPDetector(seed=seed)
     det.n_features_in_ = 1728
     det.autoencoder_ = Autoencoder(1728, seed=seed).eval()
-    stats = NAPStatistics(rng.normal(size=DIM), np.ones(COMPONENTS), np.zeros((DIM, 1)), 30_800, DIM - COMPONENTS)
+    # orthonormal leading directions: the weight-only scorers deflate R by DEFLATION of them
+    directions = np.linalg.qr(rng.standard_normal((DIM, DEFLATION)))[0]
+    stats = NAPStatistics(rng.normal(size=DIM), np.ones(COMPONENTS), directions, 30_800, DIM - COMPONENTS)
     bounds = block_bounds(COMPONENTS)
     size = sum((b - a) * (DIM - a) for a, b in zip(bounds[:-1], bounds[1:]))
     det._set_nap(stats, rng.standard_normal(size, dtype=np.float32) * 0.01, bounds)
-    det.threshold_, det.threshold_history_ = 1.0, []
+    det.threshold_, det.threshold_history_, det.nap_precision_ = 1.0, [], "float32"
     model.detector_ = det
     return model
 
@@ -108,14 +115,14 @@ def frame(features: dict[str, np.ndarray], i: int) -> dict[str, np.ndarray]:
     return {k: v[i : i + 1] for k, v in features.items()}
 
 
-def timed_ms(fn, n: int) -> np.ndarray:
+def timed_ms(fn, n: int, clock=time.perf_counter) -> np.ndarray:
     for i in range(min(5, n)):
         fn(i)
     out = np.empty(n)
     for i in range(n):
-        start = time.perf_counter()
+        start = clock()
         fn(i)
-        out[i] = time.perf_counter() - start
+        out[i] = clock() - start
     return out * 1e3
 
 
@@ -166,18 +173,22 @@ def latency(model: SlipDetector, authors: AuthorsStyle, frames: int, runs: int) 
 
 
 def weight_megabytes(scorer) -> float:
-    """Weight bytes one frame reads: the encoder twice (x and x_hat), the decoder once, every block of R."""
+    """Weight bytes one frame reads: the encoder twice (x and x_hat), the decoder once, every block of R
+    (and the float32 deflation V_m, V_m^T, R V_m of the weight-only scorers)."""
     size = lambda t: t.numel() * t.element_size()  # noqa: E731
     layer = lambda l: l.weight_bytes if hasattr(l, "weight_bytes") else size(l.weight_t)  # noqa: E731
     ae = 2 * sum(map(layer, scorer.folded.encoder)) + sum(map(layer, scorer.folded.decoder))
-    nap = sum(map(layer, scorer.weight_only_blocks)) if scorer.weight_only else sum(map(size, scorer.blocks))
+    if scorer.weight_only:
+        nap = sum(map(layer, scorer.weight_only_blocks)) + sum(map(size, scorer.deflation or ()))
+    else:
+        nap = sum(map(size, scorer.blocks))
     return (ae + nap) / 1e6
 
 
-def precision_models() -> dict[str, SlipDetector]:
+def precision_models(precisions: tuple[str, ...] = PRECISIONS) -> dict[str, SlipDetector]:
     """One paper-shaped detector per precision, the same weights (same seed)."""
     models = {}
-    for name in PRECISIONS:
+    for name in precisions:
         models[name] = paper_shaped_detector()
         models[name].set_inference_dtype(name)
     return models
@@ -188,7 +199,7 @@ def precision_latency(models: dict[str, SlipDetector], frames: int, runs: int) -
     test = random_features(frames, 2)
     torch.set_num_threads(1)
     limit = threadpool_limits(1)
-    keys = ("autoencoder d(x)", "NAP", "total dict -> score")
+    keys = ("autoencoder d(x)", "NAP", "total dict -> score", "total, thread CPU time")
     times: dict[tuple[str, str], list[np.ndarray]] = {}
     with torch.inference_mode():
         x32 = [torch.from_numpy(models["float32"].transform(frame(test, i))) for i in range(frames)]
@@ -202,9 +213,12 @@ def precision_latency(models: dict[str, SlipDetector], frames: int, runs: int) -
                 times.setdefault((name, keys[0]), []).append(timed_ms(lambda i: scorer.differences_pre(x1[name][i]), frames))
                 times.setdefault((name, keys[1]), []).append(timed_ms(lambda i: scorer.nap(d1[name][i]), frames))
                 times.setdefault((name, keys[2]), []).append(timed_ms(lambda i: model.score_samples(frame(test, i)), frames))
+                # the thread's CPU time: on a shared, oversubscribed machine the wall time also counts waiting for a core
+                times.setdefault((name, keys[3]), []).append(
+                    timed_ms(lambda i: model.score_samples(frame(test, i)), frames, time.thread_time))
     limit.restore_original_limits()
     lines = [f"{'per frame by precision, batch 1, 1 thread':<48}{'this':>12}{'float32':>12} {'unit':<9}speed-up"]
-    for name in PRECISIONS:
+    for name in models:
         mb = weight_megabytes(models[name].detector_._scorer)
         lines.append(f"  {name} (weights read per frame: {mb:.1f} MB)")
         for key in keys:
@@ -309,12 +323,22 @@ def auroc_rows(label: np.ndarray, scores: dict[str, np.ndarray], title: str) -> 
     return lines
 
 
-def scores_by_precision(model: SlipDetector, features: dict) -> dict[str, np.ndarray]:
+def scores_by_precision(model: SlipDetector, features: dict, train: dict | None = None, val: dict | None = None
+                        ) -> dict[str, np.ndarray]:
+    """Scores at each precision with the float32 statistics ("switched": a float32 model run at P), and with
+    train / val given also with the statistics and threshold refitted at P ("fitted": what training with
+    inference_dtype=P gives, the autoencoder being trained in float32 either way)."""
     out = {}
     for name in PRECISIONS:
         model.set_inference_dtype(name)
-        out[name] = model.score_samples(features)
+        out[name if name == "float32" else f"{name} switched"] = model.score_samples(features)
     model.set_inference_dtype("float32")
+    if train is not None:
+        for name in PRECISIONS[1:]:
+            fitted = copy.deepcopy(model)
+            fitted.set_inference_dtype(name)
+            fitted.refit_nap(train, val)
+            out[f"{name} fitted"] = fitted.score_samples(features)
     return out
 
 
@@ -334,10 +358,17 @@ def precision_auroc(dataset: str, model_path: str | None, seeds: tuple[int, ...]
             split = make_split(table, context["protocol"], context["seed"])
         else:
             model, _, split = run(table, TrainConfig(seed=seed, max_false_alarms_per_min=None))
-        sub = table.with_modalities(model.modalities).select(split.test)
+        table_m = table.with_modalities(model.modalities)
+        sub = table_m.select(split.test)
         n_comp = len(model.detector_.nap_.singular_values)
         title = f"seed {split.seed}, {int(split.test.sum())} rows, {n_comp} NAP components"
-        lines += auroc_rows(sub.label, scores_by_precision(model, sub.features), title)
+        train, val = (table_rows(table_m, mask, model.modalities) for mask in (split.train, split.val))
+        scores = scores_by_precision(model, sub.features, train, val)
+        lines += auroc_rows(sub.label, scores, title)
+        for condition in sorted(set(sub.condition)):
+            mask = np.asarray(sub.condition) == condition
+            if 0 < sub.label[mask].sum() < mask.sum():
+                lines += auroc_rows(sub.label[mask], {k: v[mask] for k, v in scores.items()}, f"  condition {condition}")
         if model_path:
             break
     return lines
@@ -359,8 +390,9 @@ def real_auroc(root: Path, seeds: tuple[int, ...] = (0,)) -> list[str]:
         for seed in seeds:
             split = make_split(table, "trial", seed)
             model = fit_detector(table, split, TrainConfig(seed=seed), ("ft", "mic"))
-            features = table_rows(table, split.test, model.modalities)
-            lines += auroc_rows(table.label[split.test], scores_by_precision(model, features), f"{path.name} seed {seed}")
+            features, train, val = (table_rows(table, mask, model.modalities) for mask in (split.test, split.train, split.val))
+            scores = scores_by_precision(model, features, train, val)
+            lines += auroc_rows(table.label[split.test], scores, f"{path.name} seed {seed}")
     return lines
 
 
@@ -376,19 +408,25 @@ def main() -> None:
                         help="also measure each precision's AUROC cost on the authors' real tables")
     parser.add_argument("--seeds", default="0", help="comma-separated training seeds of --auroc (without a model) and --real")
     parser.add_argument("--skip-timing", action="store_true", help="only the AUROC measurements")
+    parser.add_argument("--precisions-only", action="store_true",
+                        help="of the timings only the per-frame precisions against float32 (no authors' baseline, throughput, training)")
+    parser.add_argument("--precisions", default=",".join(PRECISIONS[1:]), help="with --precisions-only: which, comma-separated")
     parser.add_argument("--paper-baseline", action="store_true", help="also time the tall SVD at 30.8K rows (minutes)")
     args = parser.parse_args()
     start_load = load()
     print(f"load average at start (1/5/15 min): {start_load}; torch {torch.__version__}, {os.cpu_count()} CPUs")
     lines = []
-    if not args.skip_timing:
+    if args.precisions_only and not args.skip_timing:
+        chosen = ("float32",) + tuple(p for p in args.precisions.split(",") if p != "float32")
+        lines += precision_latency(precision_models(chosen), args.frames, args.runs)
+    elif not args.skip_timing:
         models = precision_models()
         authors = AuthorsStyle(models["float32"])
         lines += latency(models["float32"], authors, args.frames, args.runs)
         lines += precision_latency(models, args.frames, args.runs)
         lines += throughput(models, authors, args.runs)
         del models
-    if not args.skip_training and not args.skip_timing:
+    if not args.skip_training and not args.skip_timing and not args.precisions_only:
         lines += training(args.fit_rows, args.paper_baseline)
     seeds = tuple(int(s) for s in args.seeds.split(","))
     if args.auroc:
