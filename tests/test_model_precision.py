@@ -49,7 +49,13 @@ def test_weight_only_layer_matches_its_dequantized_matrix_for_any_width_and_batc
         scale = deq.abs().amax(dim=1, keepdim=True)
         assert ((y.double() - deq).abs() / scale).max() < 2e-2  # int8: bfloat16 input / output rounding
         assert ((deq - exact).abs() / exact.abs().amax(dim=1, keepdim=True)).max() < bound
-        np.testing.assert_array_equal(layer(x[:1]).numpy(), y[:1].numpy())  # a row does not depend on the batch
+        # a row does not depend on the batch: exactly for int8; FBGEMM's fp16 kernel blocks 1 row differently from
+        # several on some CPUs (seen on an AMD EPYC), so there to float32 rounding (online == offline is checked to a
+        # tolerance anyway)
+        if layer_type is Int8Linear:
+            np.testing.assert_array_equal(layer(x[:1]).numpy(), y[:1].numpy())
+        else:
+            np.testing.assert_allclose(layer(x[:1]).numpy(), y[:1].numpy(), rtol=1e-5)
 
 
 def test_int8_weights_are_padded_for_the_kernel():
