@@ -10,7 +10,7 @@ import pytest
 from slipviz.features import dataset as ds
 from slipviz.features.extract import extract_trial
 from slipviz.features.modalities import PAPER_MODALITIES
-from slipviz.features.mfcc import N_MFCC, mfcc_windows, tick_windows, window_length
+from slipviz.features.mfcc import N_MFCC, WINDOW_S, mfcc_windows, tick_windows, window_length
 from slipviz.features.sync import TICK_NS, grid, latest_at, slip_labels
 from slipviz.recordings.source import open_recording
 from slipviz.recordings.types import TrialLabel
@@ -69,8 +69,11 @@ def test_extract_trial_shapes_and_grid(tiny_bags):
     n = len(trial.ticks_ns)
     assert n >= 20
     assert np.all(np.diff(trial.ticks_ns) == TICK_NS)
-    starts = [recording.stamps(r)[0] for r in ("hand_rgb", "head_depth", "wrench", "audio", "head_rgb")]
-    assert trial.ticks_ns[0] == max(starts)  # the latest stream start
+    starts = [recording.stamps(r)[0] for r in ("hand_rgb", "head_depth", "wrench", "head_rgb")]
+    audio_whole = recording.stamps("audio")[0] + int(WINDOW_S * 1e9)  # the first whole MFCC window ends here
+    # the latest stream start, the microphone's once its first window has arrived
+    assert trial.ticks_ns[0] == max(starts + [audio_whole])
+    assert not trial.stale["mic"][0]  # no zero-filled first window (it stretched mfcc00's min-max range)
     assert trial.arrays["hand_rgb"].shape == (n, 3, 32, 32) and trial.arrays["hand_rgb"].dtype == np.uint8
     assert trial.arrays["head_depth"].shape == (n, 1, 32, 32)
     assert trial.arrays["weight"].shape == (n, 1) and trial.arrays["wrench"].shape == (n, 6)

@@ -364,7 +364,9 @@ def test_frames_decoded_after_the_ticks_they_complete_give_the_same_ticks(bags, 
     first = {}
     for m in messages:
         first.setdefault(m.role, m.stamp_ns)
-    t0 = max(first[r] for r in ("head_rgb", "head_depth", "hand_rgb", "wrench"))
+    from slipviz.features.modalities import GRID_LEAD_NS
+
+    t0 = max(first[r] + GRID_LEAD_NS.get(r, 0) for r in ("head_rgb", "head_depth", "hand_rgb", "wrench", "audio"))
     # one hand frame stamped exactly on a tick: that tick takes it, so it must be decoded before that tick
     hands = [i for i, m in enumerate(messages) if m.role == "hand_rgb"]
     k = next(j for j in range(1, len(hands) - 1) if messages[hands[j]].stamp_ns > t0 + 1_000_000_000)

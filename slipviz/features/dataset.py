@@ -32,7 +32,7 @@ from slipviz.recordings.types import TrialLabel, TrialMeta, effective_drop, stam
 from slipviz.atomic import atomic_write_bytes
 from slipviz.engine import Engine, run_tasks
 
-FEATURES_VERSION = 3  # 2: stale after 150 ms instead of 100 ms; 3: MFCC mel products on one BLAS thread (same bits on any worker or node)
+FEATURES_VERSION = 4  # 2: stale after 150 ms instead of 100 ms; 3: MFCC mel products on one BLAS thread (same bits on any worker or node); 4: the grid starts one MFCC window after the audio does (no zero-filled first window)
 
 
 class DatasetError(SlipvizError):

@@ -63,7 +63,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
 import numpy as np
 
 from slipviz.features import mfcc as mfcc_mod
-from slipviz.features.modalities import GRID_ROLES, OnlineContext, OnlineStream, modality
+from slipviz.features.modalities import GRID_LEAD_NS, GRID_ROLES, OnlineContext, OnlineStream, modality
 from slipviz.features.sync import DEFAULT_TOLERANCE_NS, TICK_NS
 
 if TYPE_CHECKING:
@@ -254,7 +254,9 @@ class OnlineDetector:
             return early
         self._back_run[role] = 0
         self._last[role] = stamp
-        self._first.setdefault(role, stamp)
+        # where this role lets the grid start: its first stamp, plus the lead of a stream whose first row needs a
+        # window of data (the microphone), as the offline grid (spec.grid_stamps)
+        self._first.setdefault(role, stamp + GRID_LEAD_NS.get(role, 0))
         if role in self.grid_roles:
             self._end = max(self._end, stamp)
         self.counters.messages += 1

@@ -27,6 +27,8 @@ PAPER_MODALITIES: tuple[str, ...] = tuple(spec.name for spec in REGISTERED if sp
 FEATURE_ROLES: tuple[str, ...] = tuple(dict.fromkeys(spec.role for spec in REGISTERED))
 #: roles whose streams bound the 10 Hz grid
 GRID_ROLES: tuple[str, ...] = tuple(dict.fromkeys(spec.role for spec in REGISTERED if spec.defines_grid))
+#: how long after its first stamp a grid role's first row is whole (spec.grid_lead_ns): the grid starts no earlier
+GRID_LEAD_NS: dict[str, int] = {spec.role: spec.grid_lead_ns for spec in REGISTERED if spec.defines_grid and spec.grid_lead_ns}
 FT_MODES: tuple[str, ...] = tuple(dict.fromkeys(m for spec in REGISTERED for m in spec.ft_modes))
 
 
@@ -75,7 +77,7 @@ def sensor_sets(available: Iterable[str] | None = None) -> dict[str, tuple[str, 
 
 
 __all__ = [
-    "ALL_MODALITIES", "FEATURE_ROLES", "FT_MODES", "GRID_ROLES", "MODALITIES", "PAPER_MODALITIES", "REGISTERED",
+    "ALL_MODALITIES", "FEATURE_ROLES", "FT_MODES", "GRID_LEAD_NS", "GRID_ROLES", "MODALITIES", "PAPER_MODALITIES", "REGISTERED",
     "Branch", "Modality", "OnlineContext", "OnlineStream", "SampleStream",
     "default_dataset_modalities", "modality", "ordered", "parse_modalities", "sensor_sets",
 ]

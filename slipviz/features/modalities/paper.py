@@ -219,6 +219,7 @@ class Microphone(Modality):
     sensor_set = "microphone"
     paper = True
     flexible_width = range(9, 27)  # MFCC widths whose 1-D branch ends in exactly one step (16 values)
+    grid_lead_ns = int(round(mfcc_mod.WINDOW_S * 1e9))  # a tick's window [t - 0.1 s, t) lies inside the audio
 
     def row_shape(self, ft_mode: str = "weight") -> tuple[int, ...]:
         return (mfcc_mod.N_MFCC,)

@@ -55,6 +55,9 @@ class Modality:
     paper: bool = False  # one of the paper's four sensors
     opt_in: bool = False  # only in datasets that ask for it by name
     defines_grid: bool = True  # its stream's first and last stamps bound the 10 Hz grid
+    #: its first row is whole this long after its stream's first stamp (the microphone: one MFCC window); the grid
+    #: starts no earlier, so no tick gets a zero-filled first row that would stretch the min-max scaling
+    grid_lead_ns: int = 0
     scaling: str = "minmax"  # "fixed" (to [0, 1] here) or "minmax" (fitted by the model on training rows)
     ft_modes: tuple[str, ...] = ("weight",)  # forms it can take (only F/T has two)
     flexible_width: range | None = None  # accepted per-row widths when not fixed (MFCC variants)
@@ -72,8 +75,8 @@ class Modality:
         return recording.has(self.role)
 
     def grid_stamps(self, recording: Recording) -> list[np.ndarray]:
-        """Stamps that bound the grid (only asked of `defines_grid` modalities)."""
-        return [recording.stamps(self.role)]
+        """Stamps that bound the grid (only asked of `defines_grid` modalities), the start moved by `grid_lead_ns`."""
+        return lead_stamps([recording.stamps(self.role)], self.grid_lead_ns)
 
     def extract(self, recording: Recording, ticks_ns: np.ndarray, tolerance_ns: int) -> tuple[dict[str, np.ndarray], np.ndarray] | None:
         """Cached arrays on the grid (key -> (n, ...)) and the stale flags (n,), or None when absent."""
@@ -190,3 +193,11 @@ class SampleStream(OnlineStream):
 
     def reset(self) -> None:
         self.items.clear()
+
+
+def lead_stamps(stamp_arrays: list[np.ndarray], lead_ns: int) -> list[np.ndarray]:
+    """`stamp_arrays` plus, with a lead, the first stamp + lead_ns: the grid (first / last stamps) starts no earlier."""
+    if not lead_ns:
+        return stamp_arrays
+    firsts = [int(s[0]) for s in stamp_arrays if len(s)]
+    return stamp_arrays + ([np.array([min(firsts) + int(lead_ns)], np.int64)] if firsts else [])
