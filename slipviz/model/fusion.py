@@ -106,10 +106,11 @@ class TailCalibrator:
         s = np.asarray(scores, dtype=np.float64)
         if self.log:
             s = np.log(np.maximum(s, np.finfo(np.float64).tiny))
-        p = _empirical_tail(self.sorted_scores, s)
-        tail = self.p0 * np.exp(-np.maximum(s - self.u, 0.0) / self.beta)  # only used above u
-        p = np.where(s > self.u, np.minimum(tail, self.p0), p)
-        return -np.log(p)
+        empirical = -np.log(_empirical_tail(self.sorted_scores, s))
+        # above u: -log(p0 * exp(-(s - u) / beta)), written in log space: the tail probability of a far-out score
+        # underflows to 0 (an infinite surprise, and a divide-by-zero warning), its logarithm does not
+        tail = -np.log(self.p0) + np.maximum(s - self.u, 0.0) / self.beta
+        return np.where(s > self.u, tail, empirical)
 
     def to_dict(self) -> dict[str, Any]:
         return {"u": self.u, "beta": self.beta, "p0": self.p0, "log": self.log, "n": len(self.sorted_scores)}
