@@ -138,15 +138,23 @@ def test_authors_synchronised_table_is_a_dataset_source(tmp_path, capsys):
         assert re.search(rf"^\| {re.escape(name)} \| \w+ \| [.0-9]+ \| [.0-9]+ \| \d+ of \d+ over .* \| \d+/\d+ \(", md, re.M), md
 
 
-def test_bad_requests_fail_before_any_training(built, capsys):
+def test_bad_requests_fail_before_any_training(built, capsys, tmp_path):
+    from slipviz.evaluation.report import Result, save_result
+
     work = built
     ds = str(work / "ds.npz")
+    # a result file of its own (the training test writes one too, but this test must not depend on running after it)
+    one = np.zeros(2)
+    result = tmp_path / "r.npz"
+    save_result(Result(modalities=("ft",), condition="all", protocol="trial", threshold=0.0, score=one, label=one,
+                       trial_id=np.array(["a", "b"]), object=np.array(["a", "b"]), pattern=np.array(["a", "b"]),
+                       row_condition=np.array(["standing"] * 2), t_drop_s=one), result)
     for args, expected in (
         (["train", ds, "--protocol", "bogus"], "unknown split protocol 'bogus'"),
         (["ablate", ds, "-o", str(work / "x"), "--protocols", "trial,bogus"], "unknown split protocol 'bogus'"),
         (["ablate", ds, "-o", str(work / "x"), "--conditions", "standnig"], "no rows of condition 'standnig'"),
         (["evaluate", ds], "not a slipviz result file"),  # an .npz, but a dataset
-        (["train", str(work / "r.npz")], "not a slipviz dataset file"),  # an .npz, but a result
+        (["train", str(result)], "not a slipviz dataset file"),  # an .npz, but a result
         (["train", ds, "--precision", "int4"], "--precision 'int4' is not one of float32, bfloat16, float16, int8"),
     ):
         assert run(args) == 2, args
