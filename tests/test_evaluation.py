@@ -145,6 +145,8 @@ def test_demo_verdict_says_plainly_whether_the_alarm_target_is_met():
 
 def test_ceiling_at_one_false_alarm_per_minute_is_an_upper_bound_of_the_policy():
     """The oracle (policy chosen on the test rows) detects at least what the validation-tuned policy does within budget."""
+    import dataclasses
+
     from slipviz.evaluation.report import Result
 
     rng = np.random.default_rng(0)
@@ -159,5 +161,5 @@ def test_ceiling_at_one_false_alarm_per_minute_is_an_upper_bound_of_the_policy()
     assert ceiling["drops"] == n_trials and ceiling["false_alarms_per_min"] <= 1.0
     assert ceiling["detected"] >= 6  # a 4-sigma step: nearly every drop at <= 1 FA/min
     assert "detection_at_1_false_alarm_per_min_oracle" in r.summary()
-    paper = Result(**{**r.__dict__, "protocol": "paper"})
+    paper = dataclasses.replace(r, protocol="paper")
     assert paper.detection_at_budget() is None

@@ -123,9 +123,14 @@ class Result:
         <= budget false alarms per minute (tuned on the test trials themselves: a ceiling, not a result)."""
         if self.protocol == "paper":
             return None
-        from slipviz.evaluation.policy import detection_at_budget
+        # tuning the policy grid on the test rows takes ~1 s per 300 rows, and a report asks for it twice (its JSON
+        # summary and the alarms table): kept per budget (a Result's arrays are not changed after it is made)
+        cache = self.__dict__.setdefault("_ceilings", {})
+        if budget_per_min not in cache:
+            from slipviz.evaluation.policy import detection_at_budget
 
-        return detection_at_budget(self.score, self.trial_id, self.t_drop_s, budget_per_min).as_dict()
+            cache[budget_per_min] = detection_at_budget(self.score, self.trial_id, self.t_drop_s, budget_per_min).as_dict()
+        return dict(cache[budget_per_min])
 
     def summary(self) -> dict:
         by = {}
