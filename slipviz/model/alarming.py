@@ -50,10 +50,14 @@ class AlarmPolicyMixin:
 
     def alarms(self, features: Mapping[str, Any], trial_id: Any | None = None) -> np.ndarray:
         """Alarm pulses (bool, one per row; rows in time order within each trial of ``trial_id``)."""
-        scores = self.score_samples(features)
+        scores = self._alarm_scores(features, trial_id)
         if self.alarm_policy_ is None:
             return scores > self.threshold_
         return self.alarm_policy_.alarms(scores, trial_id)
+
+    def _alarm_scores(self, features: Mapping[str, Any], trial_id: Any | None) -> np.ndarray:
+        """The frame scores `alarms` applies the policy to (a detector whose scores need the trial ids overrides it)."""
+        return self.score_samples(features)
 
     def _alarm_policy_header(self) -> dict[str, Any] | None:
         if self.alarm_policy_ is None:

@@ -341,13 +341,9 @@ class FusedDetector(AlarmPolicyMixin):
         self._check_fitted()
         return apply_rule(self.rule_, surprises)
 
-    def alarms(self, features: Mapping[str, Any], trial_id: Any | None = None) -> np.ndarray:
-        """Alarm pulses (bool, one per row; rows in time order within each trial of ``trial_id``, which also feeds
-        the context member): AlarmPolicyMixin.alarms, with ``trial_id`` passed to the scores too."""
-        scores = self.score_samples(features, trial_id=trial_id)
-        if self.alarm_policy_ is None:
-            return scores > self.threshold_
-        return self.alarm_policy_.alarms(scores, trial_id)
+    def _alarm_scores(self, features: Mapping[str, Any], trial_id: Any | None) -> np.ndarray:
+        """AlarmPolicyMixin.alarms' scores: ``trial_id`` also feeds the context member."""
+        return self.score_samples(features, trial_id=trial_id)
 
     def predict(self, features: Mapping[str, Any], *, trial_id: Any | None = None) -> np.ndarray:
         """1 where the fused score exceeds ``threshold_`` (a slip), else 0: int8 (n,)."""
