@@ -446,7 +446,6 @@ class CameraRig:
             cv2.rectangle(frame, (fx - 2, int(gy - 0.08 * H)), (fx + 2, int(gy + 0.06 * H)), (40, 40, 40), -1)
             cv2.rectangle(depth, (fx - 2, int(gy - 0.08 * H)), (fx + 2, int(gy + 0.06 * H)), float(self.arm_depth_m), -1)
 
-
         if self.disturbance:  # people last, z-tested: one walking nearer than the arm or the falling object hides it
             for person in self.people:
                 self._draw_person(frame, depth, person, self._person_x(person, t, dx))

@@ -152,9 +152,9 @@ def _drop_runs(stamps: np.ndarray, motion, p: SynthParams, rng: np.random.Genera
     `rates_hz`: runs per second standing / at full activity (default: the hand camera's `freeze_rate_hz`)."""
     step = 0.05
     keep = np.ones(len(stamps), bool)
+    lo, hi = rates_hz or p.freeze_rate_hz
     for t0 in np.arange(0.0, duration_s, step):
         activity = float(motion.at(np.array([t0]), "activity")[0]) if motion.moving else 0.0
-        lo, hi = rates_hz or p.freeze_rate_hz
         rate = lo + (hi - lo) * activity
         if rng.random() < rate * step:
             keep &= ~((stamps >= t0) & (stamps < t0 + rng.uniform(*p.freeze_s)))
