@@ -179,7 +179,7 @@ def weight_megabytes(scorer) -> float:
     layer = lambda l: l.weight_bytes if hasattr(l, "weight_bytes") else size(l.weight_t)  # noqa: E731
     ae = 2 * sum(map(layer, scorer.folded.encoder)) + sum(map(layer, scorer.folded.decoder))
     if scorer.weight_only:
-        nap = sum(map(layer, scorer.weight_only_blocks)) + sum(map(size, scorer.deflation or ()))
+        nap = scorer.weight_only_r.weight_bytes
     else:
         nap = sum(map(size, scorer.blocks))
     return (ae + nap) / 1e6

@@ -8,6 +8,8 @@ trained models: benchmarks/bench_detector.py --auroc / --real.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -16,7 +18,7 @@ from slipviz.model import ModelError, NAPDetector, SlipDetector
 from slipviz.model.autoencoder import fold_batchnorm
 from slipviz.model.io import read_model_file, write_model_file
 from slipviz.model.nap import scored_difference_matrix
-from slipviz.model.weight_only import ALIGN, Float16Linear, Int8Linear
+from slipviz.model.weight_only import Float16Linear, Int8Linear, Int8SuffixBlocks
 from test_model import SMALL, random_features, random_rows
 
 #: (median, worst) relative score error allowed against float32
@@ -47,7 +49,7 @@ def test_weight_only_layer_matches_its_dequantized_matrix_for_any_width_and_batc
         assert y.dtype == torch.float32 and y.shape == (batch, n_out)
         deq = x.double() @ layer.dequantized().t()
         scale = deq.abs().amax(dim=1, keepdim=True)
-        assert ((y.double() - deq).abs() / scale).max() < 2e-2  # int8: bfloat16 input / output rounding
+        assert ((y.double() - deq).abs() / scale).max() < 5e-2  # int8: 7-bit activations over each row's range
         assert ((deq - exact).abs() / exact.abs().amax(dim=1, keepdim=True)).max() < bound
         # a row does not depend on the batch: exactly for int8; FBGEMM's fp16 kernel blocks 1 row differently from
         # several on some CPUs (seen on an AMD EPYC), so there to float32 rounding (online == offline is checked to a
@@ -58,11 +60,39 @@ def test_weight_only_layer_matches_its_dequantized_matrix_for_any_width_and_batc
             np.testing.assert_allclose(layer(x[:1]).numpy(), y[:1].numpy(), rtol=1e-5)
 
 
-def test_int8_weights_are_padded_for_the_kernel():
-    layer = Int8Linear.quantize(np.ones((3, 37)))
-    assert layer.q.dtype == torch.int8 and layer.q.shape == (3, ALIGN) and not layer.q[:, 37:].any()
-    x = torch.ones(4, 37)[:, :37]
-    np.testing.assert_allclose(layer(x).numpy(), 37.0, rtol=1e-2)
+def test_int8_rows_do_not_depend_on_their_batch():
+    """Each row is mapped onto [0, 1] before FBGEMM picks one input scale per call, so it picks the same one for
+    any batch: rows of very different ranges, a constant row and a zero row score alike alone and together."""
+    rng = np.random.default_rng(3)
+    w = rng.normal(size=(40, 300)) * np.logspace(-1, 1, 300)
+    layer = Int8Linear.quantize(w, torch.from_numpy(rng.normal(size=40)).float())
+    x = torch.from_numpy(rng.normal(size=(64, 300)).astype(np.float32)) * torch.logspace(-3, 3, 64)[:, None]
+    x[5], x[9] = 2.5, 0.0
+    together = layer(x)
+    alone = torch.cat([layer(x[i : i + 1]) for i in range(len(x))])
+    np.testing.assert_array_equal(alone.numpy(), together.numpy())
+    np.testing.assert_array_equal(layer(x[7:30]).numpy(), together[7:30].numpy())
+    np.testing.assert_allclose(together[9].numpy(), layer.bias.numpy(), rtol=1e-6)  # a zero row: the bias
+    # without a column scale a constant row stays constant: c 1 -> c (Q_s 1) + bias, exact up to the weights' rounding
+    plain = Int8Linear.quantize(w, layer.bias, column_scale=False)
+    deq = x[5:6].double() @ plain.dequantized().t() + plain.bias.double()
+    np.testing.assert_allclose(plain(x[5:6]).double().numpy(), deq.numpy(), rtol=1e-5, atol=1e-4)
+
+
+def test_int8_suffix_blocks_share_one_input_mapping_and_match_their_blocks():
+    rng = np.random.default_rng(4)
+    width, starts = 90, [0, 30, 60]
+    blocks = [rng.normal(size=(30, width - a)) * np.logspace(-2, 2, width - a) for a in starts]
+    stored = Int8SuffixBlocks.quantize(blocks, starts)
+    c = torch.from_numpy(rng.normal(size=(17, width)).astype(np.float32))
+    z = stored(c)
+    exact = torch.cat([c[:, a:].double() @ torch.from_numpy(b).t() for a, b in zip(starts, blocks)], dim=1)
+    deq = torch.cat([c[:, a:].double() @ b.t() for a, b in zip(starts, stored.dequantized())], dim=1)
+    assert z.shape == (17, 90) and z.dtype == torch.float32
+    assert ((z.double() - deq).abs() / deq.abs().amax(dim=1, keepdim=True)).max() < 5e-2
+    assert ((deq - exact).abs() / exact.abs().amax(dim=1, keepdim=True)).max() < 5e-2
+    np.testing.assert_array_equal(torch.cat([stored(c[i : i + 1]) for i in range(17)]).numpy(), z.numpy())
+    assert stored.weight_bytes == sum(b.size for b in blocks)
 
 
 @pytest.mark.parametrize("precision", sorted(TOLERANCE))
@@ -79,9 +109,9 @@ def test_weight_only_scores_close_to_float32_and_ranking_kept(fitted, precision)
             assert np.corrcoef(_ranks(ref), _ranks(approx))[0, 1] >= 0.99, kind
         batch = det.score_samples(X_val)
         single = np.array([det.score_samples(X_val[i : i + 1])[0] for i in range(8)])
-        # int8: the float32 deflation GEMMs round differently for 1 and n rows (other MKL kernels), and
-        # the kernel's bfloat16 input can then land one step apart
-        np.testing.assert_allclose(single, batch[:8], rtol=1e-6 if precision == "float16" else 1e-4)
+        # every step before an int8 quantisation is exact per row; only the last float32 GEMM ((R V_m) y,
+        # MKL: other kernels for 1 and n rows) rounds differently
+        np.testing.assert_allclose(single, batch[:8], rtol=1e-6)
     finally:
         det.set_inference_dtype("float32")
     # switching back rebuilds the exact scorer: bit-identical to before
@@ -196,6 +226,15 @@ def test_nap_precision_round_trips_and_older_files_read_as_float32(tmp_path):
     write_model_file(tmp_path / "old.slipviz", "NAPDetector",
                      {k: v for k, v in header.items() if k not in ("format", "format_version", "class")}, tensors)
     assert NAPDetector.load(tmp_path / "old.slipviz").nap_precision_ == "float32"
+    # an int8 file from before the kernel marker (aten's bfloat16-activation kernel): refused, not mis-scored
+    header, tensors = read_model_file(tmp_path / "m.slipviz")
+    del header["nap"]["kernel"]
+    write_model_file(tmp_path / "int8-old.slipviz", "NAPDetector",
+                     {k: v for k, v in header.items() if k not in ("format", "format_version", "class")}, tensors)
+    with pytest.raises(ModelError, match="earlier slipviz") as info:
+        NAPDetector.load(tmp_path / "int8-old.slipviz")
+    message = str(info.value)
+    assert "\n" not in message and "int8-old.slipviz" in message and "--precision int8" in message
 
 
 def test_deflation_takes_most_of_the_int8_whitening_error(fitted):
@@ -208,9 +247,10 @@ def test_deflation_takes_most_of_the_int8_whitening_error(fitted):
             d, _ = scorer.differences_pre(torch.from_numpy(X_val))  # one d for all three: R's error alone
             exact = exact_scorer.nap(d).numpy()
             deflated = scorer.nap(d).numpy()
-            kept, scorer.deflation = scorer.deflation, None
+            kept = scorer.weight_only_r
+            scorer.weight_only_r = dataclasses.replace(kept, rv_t=None)  # the same quantised R, not deflated
             plain = scorer.nap(d).numpy()
-            scorer.deflation = kept
+            scorer.weight_only_r = kept
         err = lambda v: np.median(np.abs(v - exact) / exact)  # noqa: E731
         assert err(deflated) < 0.5 * err(plain), (err(deflated), err(plain))
     finally:

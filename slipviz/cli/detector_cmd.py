@@ -210,7 +210,7 @@ def train(
     quantile: Annotated[float, typer.Option(help="Threshold = this quantile of validation NAP scores.")] = NAP_DEFAULTS['threshold_quantile'],
     result_out: Annotated[Optional[Path], typer.Option("--result", help="Also save the test scores (.npz) for `evaluate`.")] = None,
     fusion: Annotated[str, typer.Option(help="'early' (the paper: one detector on all sensors) or 'late' (one per sensor and the early one, each calibrated on validation, combined by a rule chosen on the validation trials).")] = "early",
-    precision: Annotated[str, typer.Option("--precision", help="Scoring precision, saved in the model: float32 (exact, default); int8 or float16 (weight-only, faster per frame on the robot) or bfloat16 (batches), opt-in approximations. NAP statistics, threshold and alarm policy are fitted on that precision's scores; the autoencoder trains in float32 either way.")] = NAP_DEFAULTS["inference_dtype"],
+    precision: Annotated[str, typer.Option("--precision", help="Scoring precision, saved in the model: float32 (exact, default); int8 or float16 (a quarter / half the weight bytes, faster per frame on the robot) or bfloat16 (batches), opt-in approximations. NAP statistics, threshold and alarm policy are fitted on that precision's scores; the autoencoder trains in float32 either way.")] = NAP_DEFAULTS["inference_dtype"],
 ) -> None:
     """Train the autoencoder on normal training rows, set the threshold, report test metrics."""
     from slipviz.evaluation.experiment import TrainConfig, run

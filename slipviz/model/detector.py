@@ -27,7 +27,7 @@ from .autoencoder import Autoencoder, choose_widths, fold_batchnorm, recalibrate
 from .defaults import NAP_DEFAULTS
 from .errors import ModelError
 from .io import model_file_errors, read_model_file, write_model_file
-from .weight_only import WEIGHT_ONLY
+from .weight_only import KERNELS, WEIGHT_ONLY
 from .nap import (
     INFERENCE_DTYPES,
     SCORE_KINDS,
@@ -103,8 +103,8 @@ class NAPDetector(BaseEstimator):
         numerical floor, the exact score).
     inference_dtype : {"float32", "bfloat16", "float16", "int8"}
         float32 is exact; bfloat16 an opt-in faster approximation for batches;
-        float16 / int8 (weight-only: float32 activations and accumulation, int8
-        rounding activations to bfloat16) opt-in approximations for batch-1
+        float16 (weight-only: float32 activations and accumulation) / int8 (7-bit
+        activations, integer accumulation) opt-in approximations for batch-1
         latency, half / a quarter of the bytes read per frame (model/weight_only.py).
         ``fit`` computes the NAP statistics and the threshold with this precision's
         forward pass; switching a fitted detector (``set_inference_dtype``) keeps
@@ -405,7 +405,7 @@ class NAPDetector(BaseEstimator):
                 "seconds": self.training_seconds_,
             },
             "nap": {"n_samples": self.nap_.n_samples, "n_dropped": self.nap_.n_dropped, "bounds": self.nap_bounds_,
-                    "precision": self.nap_precision_},
+                    "precision": self.nap_precision_, "kernel": KERNELS.get(self.nap_precision_)},
         }
         tensors = {f"ae.{k}": v.detach().numpy() for k, v in self.autoencoder_.state_dict().items()}
         tensors.update({
@@ -439,6 +439,12 @@ class NAPDetector(BaseEstimator):
             n_dropped=int(nap["n_dropped"]),
         )
         det.nap_precision_ = str(nap.get("precision", "float32"))  # files before it: float32 statistics
+        if det.nap_precision_ in KERNELS and nap.get("kernel") != KERNELS[det.nap_precision_]:
+            raise ModelError(
+                f"its NAP statistics were fitted on {det.nap_precision_} scores of an earlier slipviz "
+                f"({nap.get('kernel') or 'another kernel'}), which this version computes differently; retrain the model "
+                f"(`slipviz train ... --precision {det.nap_precision_}`)"
+            )
         det._set_nap(stats, tensors[prefix + "nap.factor"], nap["bounds"])
         det.validation_scores_ = tensors[prefix + "validation_scores"]
         det.threshold_ = float(header["threshold"])

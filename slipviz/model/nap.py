@@ -23,15 +23,16 @@ import numpy as np
 import torch
 
 from .autoencoder import Autoencoder, FoldedAutoencoder
-from .weight_only import DEFLATION, WEIGHT_ONLY, quantize_autoencoder
+from .weight_only import WEIGHT_ONLY, DeflatedFactor, quantize_autoencoder
 
 SCORE_KINDS: tuple[str, ...] = ("nap", "sap", "recon")
 #: Inference precisions -> the dtype weights are stored in. float32 is exact (the default).
 #: bfloat16 (AMX / AVX512-BF16 matmuls) is an opt-in approximation for batch throughput: it
 #: rounds the differences d(x), which the whitening amplifies in the low-variance directions.
-#: float16 and int8 (opt-in, weight-only: model/weight_only.py) store every weight in 2 or 1
-#: bytes and accumulate in float32, for batch-1 latency on the robot (int8 also rounds the
-#: activations to bfloat16). Their AUROC cost: benchmarks/bench_detector.py --auroc / --real.
+#: float16 and int8 (opt-in: model/weight_only.py) store every weight in 2 or 1 bytes, for
+#: batch-1 latency on the robot: float16 weight-only with float32 activations, int8 with 7-bit
+#: activations and exact integer accumulation (a row scores the same in any batch). Their AUROC
+#: cost: benchmarks/bench_detector.py --auroc / --real.
 INFERENCE_DTYPES: dict[str, torch.dtype] = {
     "float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16, "int8": torch.int8,
 }
@@ -207,18 +208,14 @@ class FusedScorer:
 
     ``dtype=torch.bfloat16`` (opt-in) runs every matmul in bfloat16 (AMX): several
     times the batch throughput, an approximation of the scores. ``dtype=torch.float16``
-    / ``torch.int8`` (opt-in) store the AE layers and the blocks of R weight-only
-    (model/weight_only.py): half / a quarter of the bytes read per frame, approximations.
+    / ``torch.int8`` (opt-in) store the AE layers and the blocks of R in 2 / 1 bytes
+    (model/weight_only.py, R deflated there): half / a quarter of the bytes read per
+    frame, approximations.
 
     The BatchNorm scales of the encoder taps are folded into the columns of R
     and R mu is precomputed, so NAP(x) = sum_blocks ||R_b d_pre(x)[a_b:] - c_b||^2.
-
-    Weight-only R is deflated: with V_m the ``components`` (the m strongest
-    directions of the training differences, float32), R c = R (c - V_m y) + (R V_m) y
-    holds for any y; y = V_m^T c and R V_m are float32, so the quantised R only
-    multiplies the residual c - V_m y, a few per cent of c. Quantised directly, R's
-    8-bit rounding leaked the strong directions of c into the weak ones that the
-    whitening magnifies (-0.05 AUROC on a real table; deflated, within 0.001).
+    A reduced-precision R is deflated by the strongest training directions first
+    (weight_only.DeflatedFactor).
     """
 
     def __init__(
@@ -255,15 +252,8 @@ class FusedScorer:
         self.folded = scoring_autoencoder(folded, self.dtype)
         # R itself (not R diag(scale)) is stored, applied to d_post - mu: centring first keeps
         # the rounding error proportional to d - mu, not to d (which R mu would cancel).
-        self.weight_only_blocks = [layer_type.quantize(block) for block in blocks]
+        self.weight_only_r = DeflatedFactor.quantize(blocks, self.starts, components, layer_type)
         self.neg_mean_f32 = torch.from_numpy(-mean.astype(np.float32))
-        self.deflation = None
-        if components is not None and components.shape[1] > 0:
-            # float32 V_m, and R V_m from exactly those values: the identity holds to float32 rounding
-            v = np.ascontiguousarray(components[:, :DEFLATION], dtype=np.float32)
-            rv = np.concatenate([block @ v[a:].astype(np.float64) for a, block in zip(self.starts, blocks)])
-            self.deflation = (torch.from_numpy(v), torch.from_numpy(np.ascontiguousarray(v.T)),
-                              torch.from_numpy(np.ascontiguousarray(rv.T, dtype=np.float32)))
 
     def differences_pre(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(d with pre-BatchNorm taps, x - x_hat)."""
@@ -292,13 +282,7 @@ class FusedScorer:
         """
         if self.weight_only:
             centred = torch.addcmul(self.neg_mean_f32, d, self.tap_scale_f32)  # d_post - mu
-            if self.deflation is not None:
-                v, v_t, rv_t = self.deflation
-                y = centred @ v
-                centred = torch.addmm(centred, y, v_t, alpha=-1.0)  # what the strong directions leave
-            z = torch.cat([block(centred[:, a:]) for a, block in zip(self.starts, self.weight_only_blocks)], dim=1)
-            if self.deflation is not None:
-                z = torch.addmm(z, y, rv_t)  # + (R V_m) y, in float32
+            z = self.weight_only_r(centred)
             return z.square().sum(dim=1, dtype=torch.float64)
         z = torch.cat(
             [torch.addmm(offset, d[:, a:], block_t, beta=-1.0) for a, block_t, offset in zip(self.starts, self.blocks, self.offsets)],
