@@ -48,3 +48,16 @@ def test_commands_are_listed_in_workflow_order(capsys):
     text = capsys.readouterr().out
     shown = [m.group(1) for m in re.finditer(r"^│ (\w+) ", text, re.M) if m.group(1) in WORKFLOW]
     assert shown == [c for c in WORKFLOW if c in shown] and len(shown) == len(WORKFLOW)
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_brackets_in_help_are_shown_not_eaten_as_markup(name, capsys):
+    """Rich reads "[ray]" as a markup tag and drops it: "pip install 'slipviz[ray]'" printed as "'slipviz'"."""
+    cmd = command()
+    for word in name.split():
+        cmd = cmd.commands[word]
+    wanted = {m for p in cmd.params for m in re.findall(r"\w+\\?\[\w+\]", getattr(p, "help", None) or "")}
+    assert run([*name.split(), "--help"]) == 0
+    shown = re.sub(r"\s*│\s*", " ", capsys.readouterr().out)
+    for token in wanted:
+        assert token.replace("\\", "") in shown, (token, name)

@@ -220,7 +220,7 @@ WorkersOption = Annotated[
     int, typer.Option("--workers", "-j", min=0, help="Worker processes (0: all cores); the results are identical for any number.")
 ]
 EngineOption = Annotated[
-    str, typer.Option("--engine", help="Where the work runs: local (processes on this machine) or ray (a Ray cluster; pip install 'slipviz[ray]').")
+    str, typer.Option("--engine", help="Where the work runs: local (processes on this machine) or ray (a Ray cluster; pip install 'slipviz\\[ray]').")
 ]
 AddressOption = Annotated[
     Optional[str], typer.Option("--address", help="With --engine ray: the cluster's head HOST:PORT, or 'auto'; default: a Ray instance on this machine.")
