@@ -18,8 +18,8 @@ then the mean of squares. For the NAP fit the baseline is the SVD of the tall
 centred matrix. Each figure is the median over --runs runs.
 
 Precisions (inference_dtype): per-frame p50 / p99 at batch 1 on 1 thread and
-batch throughput of each opt-in precision (int8: weight-only int8 with float32
-accumulation; bfloat16) as ratios against exact float32 timed in the same run,
+batch throughput of each opt-in precision (int8: int8 weights and 7-bit
+activations, integer accumulation; float16: weight-only; bfloat16) as ratios against exact float32 timed in the same run,
 interleaved (also as the thread's CPU time, for a machine shared with other work).
 --auroc / --real measure what each precision costs in AUROC: the test rows of a
 by-trial split of a dataset (a model trained on it, or --auroc-model; also per
