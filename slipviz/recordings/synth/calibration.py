@@ -99,7 +99,11 @@ def synth_episode(spec: TrialSpec) -> Episode:
     force = forcetorque.wrench(spec, obj, timing, motion, ft_t)[:, :3]
     grams = np.linalg.norm(force - force[0], axis=1) * 1000.0 / 9.81
     drop = timing.gripper_open_s
-    ticks = GRID_S * np.arange(1, int((drop + LABEL_S) / GRID_S + 1e-9) + 1)
+    # the authors' grid starts at the latest first stamp of the streams (F/T here; the two cameras' first frames
+    # fall within one 30 Hz period of the start), and MFCC frames join it by row position: frame k (centred on
+    # k * 0.1 s of the audio) belongs to tick t0 + k * 0.1 s
+    t0 = max(float(ft_t[0]), *rng.uniform(0.0, 1.0 / p.hand_rate_hz, 2))
+    ticks = t0 + GRID_S * np.arange(0, int((drop + LABEL_S - t0) / GRID_S + 1e-9) + 1)
     first = np.searchsorted(ft_t, ticks)  # first reading at or after t (inside [t, t + 0.1])
     first = np.minimum(first, len(ft_t) - 1)
     weight = grams[first]
