@@ -156,6 +156,8 @@ def test_bad_requests_fail_before_any_training(built, capsys, tmp_path):
         (["evaluate", ds], "not a slipviz result file"),  # an .npz, but a dataset
         (["train", str(result)], "not a slipviz dataset file"),  # an .npz, but a result
         (["train", ds, "--precision", "int4"], "--precision 'int4' is not one of float32, bfloat16, float16, int8"),
+        (["train", ds, "--fusion", "lat"], "--fusion 'lat': use one of early, late"),
+        (["ablate", ds, "-o", str(work / "x"), "--fusion", "lat"], "--fusion 'lat': use one of early, late, both"),
     ):
         assert run(args) == 2, args
         err = capsys.readouterr().err

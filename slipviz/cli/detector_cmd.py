@@ -174,6 +174,11 @@ def _bottleneck(text: str | None) -> int | float | None:
     raise SlipvizError(f"--bottleneck {text!r}: give 'auto', a positive integer width or a ratio in (0, 1) of the input width")
 
 
+def _check_fusion(fusion: str, choices) -> None:
+    if fusion not in choices:
+        raise SlipvizError(f"--fusion {fusion!r}: use one of {', '.join(choices)}")
+
+
 def _check_recipe(recipe: str, batch_size: int | None, lr: float | None) -> None:
     if recipe not in RECIPES:
         raise SlipvizError(f"--recipe {recipe!r}: use one of {', '.join(RECIPES)}")
@@ -213,10 +218,11 @@ def train(
     precision: Annotated[str, typer.Option("--precision", help="Scoring precision, saved in the model: float32 (exact, default); int8 or float16 (a quarter / half the weight bytes, faster per frame on the robot) or bfloat16 (batches), opt-in approximations. NAP statistics, threshold and alarm policy are fitted on that precision's scores; the autoencoder trains in float32 either way.")] = NAP_DEFAULTS["inference_dtype"],
 ) -> None:
     """Train the autoencoder on normal training rows, set the threshold, report test metrics."""
-    from slipviz.evaluation.experiment import TrainConfig, run
+    from slipviz.evaluation.experiment import FUSIONS, TrainConfig, run
     from slipviz.evaluation.report import save_result
 
     _check_protocols([protocol])
+    _check_fusion(fusion, FUSIONS)
     _check_training(epochs=1 if epochs is None else epochs, patience=patience, quantile=quantile)
     _check_recipe(recipe, batch_size, lr)
     _check_precision(precision)
@@ -286,15 +292,16 @@ def ablate(
     address: AddressOption = None,
 ) -> None:
     """One model per sensor set (multimodal, F/T, RGB, depth, microphone) x condition x protocol, trained in parallel."""
-    from slipviz.evaluation.experiment import TrainConfig, ablate_to, ablation_jobs, ablation_plan
+    from slipviz.evaluation.experiment import ABLATION_FUSIONS, TrainConfig, ablate_to, ablation_jobs, ablation_plan
 
     _check_training(epochs=epochs)
+    _check_fusion(fusion, tuple(ABLATION_FUSIONS))
     table = _load_table(dataset)
     conds = [c for c in (conditions or "").split(",") if c] or None
     protos = [p for p in protocols.split(",") if p]
     sets, conds, protos = ablation_plan(table, None, conds, protos)  # one line before any training
     config = TrainConfig(seed=seed, max_epochs=epochs)
-    n_models = len(ablation_jobs(config, sets, conds, protos, fusion))  # an unknown --fusion: one line here
+    n_models = len(ablation_jobs(config, sets, conds, protos, fusion))
     runner = engine_of(workers, engine, address)
     with progress_bar("Ablation", n_models) as step:
         results = ablate_to(out_dir, table, config, sensor_sets=sets, conditions=conds, protocols=protos,
