@@ -49,6 +49,12 @@ CONFIGS = {
     "recipe-b7000": {"class": "recipe", "bottleneck": None},
     "recipe-b256": {"class": "recipe", "bottleneck": None, "batch_size": 256, "max_epochs": 20, "patience": 5},
     "recipe-b256-e40": {"class": "recipe", "bottleneck": None, "batch_size": 256, "max_epochs": 40, "patience": 8},
+    # more gradient steps (batch 64 = 43 steps per epoch on 2,700 rows; patience = the epoch limit, so the
+    # last or nearly last epoch is kept) and the public reimplementation's bottleneck of 20 (issue 14)
+    "rapp-b64-e5": {"bottleneck": None, "batch_size": 64, "max_epochs": 5, "patience": 5},
+    "rapp-b64-e20": {"bottleneck": None, "batch_size": 64, "max_epochs": 20, "patience": 20},
+    "rapp-b64-e60": {"bottleneck": None, "batch_size": 64, "max_epochs": 60, "patience": 60},
+    "b20-b64-e60": {"bottleneck": 20, "batch_size": 64, "max_epochs": 60, "patience": 60},
 }
 CONFIGS.update({f"recipe:{name}": dict(values) for name, values in RECIPES.items()})
 
@@ -70,14 +76,15 @@ def one_digit(X, y, digit: int, params: dict, seed: int) -> dict:
     train, val, test_normal = normal[:a], normal[a:b], normal[b:]
     test = np.concatenate([test_normal, np.flatnonzero(y == digit)])
     label = (y[test] == digit).astype(int)
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.process_time()
     params = dict(params)
     if params.pop("class", None) == "recipe":
         params["batchnorm_stats"] = "exact"
     cls = NAPDetector
     det = cls(seed=seed, **params).fit(X[train], X[val])
     out = {k: roc_auc_score(label, det.score_samples(X[test], k)) for k in ("nap", "sap", "recon")}
-    out.update(best_epoch=det.best_epoch_, epochs=det.n_epochs_, seconds=time.perf_counter() - started)
+    out.update(best_epoch=det.best_epoch_, epochs=det.n_epochs_, seconds=time.perf_counter() - started,
+               cpu=time.process_time() - cpu_started)
     return out
 
 
@@ -91,7 +98,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     X, y = load()
     digits = [int(d) for d in args.digits.split(",")]
-    print(f"{'config':18s} {'digit':>5s} {'NAP':>6s} {'SAP':>6s} {'recon':>6s} {'best/ep':>8s} {'s':>5s}")
+    # s = wall seconds, cpu = this process's CPU seconds (fit + scoring): the budget on a shared core
+    print(f"{'config':18s} {'digit':>5s} {'NAP':>6s} {'SAP':>6s} {'recon':>6s} {'best/ep':>8s} {'s':>5s} {'cpu':>5s}")
     names = args.configs.split(",")
     unknown = [n for n in names if n not in CONFIGS]
     if unknown:
@@ -102,9 +110,10 @@ def main() -> None:
             r = one_digit(X, y, digit, CONFIGS[name], args.seed)
             rows.append(r)
             print(f"{name:18s} {digit:5d} {r['nap']:6.3f} {r['sap']:6.3f} {r['recon']:6.3f} "
-                  f"{r['best_epoch']:>3d}/{r['epochs']:<4d} {r['seconds']:5.1f}", flush=True)
+                  f"{r['best_epoch']:>3d}/{r['epochs']:<4d} {r['seconds']:5.1f} {r['cpu']:5.1f}", flush=True)
         mean = {k: float(np.mean([r[k] for r in rows])) for k in ("nap", "sap", "recon")}
         print(f"{name:18s} {'mean':>5s} {mean['nap']:6.3f} {mean['sap']:6.3f} {mean['recon']:6.3f}   "
+              f"total {sum(r['seconds'] for r in rows):.0f} s wall, {sum(r['cpu'] for r in rows):.0f} s cpu; "
               f"params {CONFIGS[name]}", flush=True)
 
 
