@@ -49,7 +49,9 @@ RECIPE_KEYS = ("bottleneck", "n_layers", "hidden_layer_sizes", "lr", "batch_size
 #: * "rapp": trained as RaPP trains on images (Kim et al. 2020; mini-batches of 256, widths shrinking from the
 #:   input to `auto_bottleneck`): for high-dimensional inputs whose novelties lie off what normal data spans
 #:   (MNIST protocol, benchmarks/mnist_rapp.py: mean NAP AUROC .733 at batch 7000 -> .816, better on every digit); it
-#:   loses on the real slip tables.
+#:   loses on the real slip tables. Its 20 epochs are not a cut-off that costs AUROC: on the 5,000-image MNIST
+#:   4x the gradient steps (batch 64) gave .806, and 5 to 200 epochs kept every digit measured flat or lower,
+#:   while the validation loss kept falling; the gap to RaPP's ~.9 there is the training set size.
 RECIPES: dict[str, dict[str, object]] = {
     "default": {k: NAP_DEFAULTS[k] for k in RECIPE_KEYS},
     "paper": {"bottleneck": 100, "n_layers": 5, "hidden_layer_sizes": None, "lr": 1e-3, "batch_size": 7000,
