@@ -16,12 +16,13 @@ gradient steps per digit (2,700 training rows) and CPU seconds for all ten digit
     config                                            0    1    2    3    4    5    6    7    8    9   mean  steps  cpu
     auto-b7000 (default training, bottleneck 98)   .840 .461 .887 .768 .713 .784 .879 .756 .690 .549  .733  1 (kept)
     recipe:rapp (batch 256, 20 epochs)             .937 .521 .942 .872 .829 .859 .908 .809 .804 .676  .816    220   297
+    recipe-b256 (= rapp, exact BatchNorm stats)    .935 .510 .944 .875 .831 .860 .911 .809 .806 .687  .817    220   365
     rapp-b64-e5 (batch 64, 5 epochs)               .916 .595 .936 .852 .831 .856 .901 .825 .771 .608  .809    215   167
     rapp-b64-e20 (batch 64, 20 epochs)             .910 .577 .935 .857 .817 .857 .906 .822 .784 .598  .806    860   413
 
-More steps do not close the gap, and early stopping does not cut training short: the validation loss
-keeps falling (best epoch = the last or nearly, 19/20, 56-59/60, 191/200) while the NAP AUROC stays or
-drops. Snapshots of one batch-64 fit per digit (epochs 5 / 10 / 20 / 30 / 45 / 60; validation loss
+Exact BatchNorm statistics change nothing at batch 256. More steps do not close the gap, and early
+stopping does not cut training short: the validation loss keeps falling (best epoch = the last or
+nearly, 19/20, 56-59/60, 191/200) while the NAP AUROC stays or drops. Snapshots of one batch-64 fit per digit (epochs 5 / 10 / 20 / 30 / 45 / 60; validation loss
 22 -> 10.5): digits 3, 4, 8 mean .818 .821 .819 .817 .805 .802; digit 1 .595 .588 .577 .507 .476 .522;
 digit 4 at 100 / 150 / 200 epochs (8,400 steps, 320 cpu s) .783 .778 .793 (SAP rises to .828 there, NAP
 does not). Bottleneck 20 (b20-b64-e60, the reimplementation's) is no better: digit 1 .49-.56 over the same
