@@ -21,16 +21,17 @@ gradient steps per digit (2,700 training rows) and CPU seconds for all ten digit
     rapp-b64-e20 (batch 64, 20 epochs)             .910 .577 .935 .857 .817 .857 .906 .822 .784 .598  .806    860   413
 
 Exact BatchNorm statistics change nothing at batch 256. More steps do not close the gap, and early
-stopping does not cut training short: the validation loss keeps falling (best epoch = the last or
-nearly, 19/20, 56-59/60, 191/200) while the NAP AUROC stays or drops. Snapshots of one batch-64 fit per digit (epochs 5 / 10 / 20 / 30 / 45 / 60; validation loss
-22 -> 10.5): digits 3, 4, 8 mean .818 .821 .819 .817 .805 .802; digit 1 .595 .588 .577 .507 .476 .522;
-digit 4 at 100 / 150 / 200 epochs (8,400 steps, 320 cpu s) .783 .778 .793 (SAP rises to .828 there, NAP
-does not). Bottleneck 20 (b20-b64-e60, the reimplementation's) is no better: digit 1 .49-.56 over the same
-snapshots (bottleneck 98: .48-.60), digit 9 .60-.62 (rapp-b64-e5 / e20: .61 / .60). The NAP itself is not the limit either (recipe:rapp's networks, digits 1 and 9, full whitening .521 /
-.676): keeping only the top 25..1600 of the ~2,545 components, a ridge of 1e-4..1e-2 x max(s)^2 on the
-singular values or dropping the input block lowered the mean of the two (digit 9 gained up to .04, digit
-1 lost .1-.2: its signal is in the weakest directions), and fitting the statistics on train + validation
-rows changed nothing (.525 on digit 1).
+stopping does not cut training short: the validation loss keeps falling (best epoch = the last or nearly,
+19/20, 56-59/60, 191/200) while the NAP AUROC stays or drops. Snapshots of one batch-64 fit per digit
+(epochs 5 / 10 / 20 / 30 / 45 / 60; validation loss 22 -> 10.5): digits 3, 4, 8 mean .818 .821 .819 .817
+.805 .802; digit 1 .595 .588 .577 .507 .476 .522; digit 4 at 100 / 150 / 200 epochs (8,400 steps, 320 cpu
+s) .783 .778 .793 (SAP rises to .828 there, NAP does not). Bottleneck 20 (b20-b64-e60, the
+reimplementation's) is no better: digit 1 .49-.56 over the same snapshots (bottleneck 98: .48-.60), digit
+9 .60-.62 (rapp-b64-e5 / e20: .61 / .60). The NAP itself is not the limit either (recipe:rapp's networks,
+digits 1 and 9, full whitening .521 / .676): keeping only the top 25..1600 of the ~2,545 components, a
+ridge of 1e-4..1e-2 x max(s)^2 on the singular values or dropping the input block lowered the mean of the
+two (digit 9 gained up to .04, digit 1 lost .1-.2: its signal is in the weakest directions), and fitting
+the statistics on train + validation rows changed nothing (.525 on digit 1).
 
 The cause of the gap to .90 is the data: a public reimplementation (Aiden-Jeon/RaPP: 10 layers 784..20,
 Linear-BatchNorm-LeakyReLU(0.01), BatchNorm also on the code and output layers, MSE, Adam 1e-3, batch 256,
