@@ -280,7 +280,8 @@ class DeflatedFactor:
             expand = Int8Linear.quantize(v, column_scale=False)
             v = expand.dequantized().numpy()  # the V_m that c - V_m y subtracts
         else:
-            project, expand = torch.from_numpy(np.ascontiguousarray(v, dtype=np.float32)), torch.from_numpy(np.ascontiguousarray(v.T, dtype=np.float32))
+            project = torch.from_numpy(np.ascontiguousarray(v, dtype=np.float32))
+            expand = torch.from_numpy(np.ascontiguousarray(v.T, dtype=np.float32))
         rv = np.concatenate([block @ v[a:] for a, block in zip(starts, blocks)])
         return cls(stored, project, expand, torch.from_numpy(np.ascontiguousarray(rv.T, dtype=np.float32)))
 
@@ -299,7 +300,8 @@ class DeflatedFactor:
             lo, u, span = _unit_rows(self.project(c))
             u = torch.round(u.mul_(127.0)).div_(127.0)  # on the kernel's grid: it reads these values exactly
             y = torch.addcmul(lo, u, span)
-            residual = c - torch.addcmul(lo * self.expand.row_sums, torch.ops.quantized.linear_dynamic(u, self.expand.packed, True), span)
+            v_u = torch.ops.quantized.linear_dynamic(u, self.expand.packed, True)
+            residual = c - torch.addcmul(lo * self.expand.row_sums, v_u, span)  # c - V_m y
         else:
             y = c @ self.project
             residual = torch.addmm(c, y, self.expand, alpha=-1.0)
