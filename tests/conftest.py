@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
+import signal
 from pathlib import Path
 
 import pytest
 
 from slipviz.recordings.synth.generate import plan_trials, write_trial
 from slipviz.recordings.synth.params import SynthParams
+
+# A suite started as a background job or under nohup inherits SIGINT ignored, and an ignored signal stays
+# ignored across exec: every slipviz process the Ctrl-C tests start would then ignore their SIGINT (exit 0
+# instead of 130). A handler (not SIG_IGN) here gives those children a terminal's default SIGINT.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 #: small and short: 64x48 cameras, 2.5 s trials (the gripper opens at about 2 s)
 TINY_PARAMS = SynthParams(width=64, height=48, duration_s=2.5, hand_rate_hz=15.0, head_rate_hz=10.0)
