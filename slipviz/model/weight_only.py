@@ -86,10 +86,9 @@ class Int8Linear:
         """
         w = torch.as_tensor(weight).double()
         col = _nonzero(w.abs().amax(dim=0)) if column_scale else torch.ones(w.shape[1], dtype=torch.float64)
-        q, row = _int8_rows(w / col)
-        packed = _prepack(q, row)
-        row_sums = (q.double() * row[:, None]).sum(dim=1).float()
-        return cls(packed, q, row, col.float(), row_sums, None if bias is None else bias.float().contiguous(), activation)
+        q, row, row_sums = _int8_rows(w / col)
+        return cls(_prepack(q, row), q, row, col.float(), row_sums.float(),
+                   None if bias is None else bias.float().contiguous(), activation)
 
     @property
     def weight_bytes(self) -> int:
@@ -100,14 +99,14 @@ class Int8Linear:
         return self.q.double() * self.row[:, None] * self.col.double()
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        a = x * self.col
-        lo, u, span = _unit_rows(a)
-        y = torch.ops.quantized.linear_dynamic(u, self.packed, True)
-        return torch.addcmul(self._offset(lo), y, span)
+        return self.on_unit_rows(*_unit_rows(x * self.col))
 
-    def _offset(self, lo: torch.Tensor) -> torch.Tensor:
-        """lo (Q_s 1) + bias: what the [0, 1] mapping of the input took out, and the bias."""
-        return lo * self.row_sums if self.bias is None else torch.addcmul(self.bias, lo, self.row_sums)
+    def on_unit_rows(self, lo: torch.Tensor, u: torch.Tensor, span: torch.Tensor) -> torch.Tensor:
+        """The layer's output for the input lo + span u, given as `_unit_rows` maps it (u in [0, 1] per row)."""
+        y = torch.ops.quantized.linear_dynamic(u, self.packed, True)
+        # + lo (Q_s 1) + bias: what the [0, 1] mapping of the input took out, and the bias
+        offset = lo * self.row_sums if self.bias is None else torch.addcmul(self.bias, lo, self.row_sums)
+        return torch.addcmul(offset, y, span)
 
 
 def _unit_rows(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -148,11 +147,11 @@ class Int8SuffixBlocks:
         col = _nonzero(col)
         packed, qs, rows, sums = [], [], [], []
         for a, block in zip(starts, blocks):
-            q, row = _int8_rows(torch.as_tensor(block).double() / col[a:])
+            q, row, row_sums = _int8_rows(torch.as_tensor(block).double() / col[a:])
             packed.append(_prepack(F.pad(q, (0, 2)), row))  # the anchors' weights: zero
             qs.append(q)
             rows.append(row)
-            sums.append((q.double() * row[:, None]).sum(dim=1))
+            sums.append(row_sums)
         return cls(tuple(packed), tuple(qs), tuple(rows), col.float(), torch.cat(sums).float(), tuple(starts))
 
     @property
@@ -192,10 +191,13 @@ class SuffixBlocks:
         return torch.cat([layer(c[:, a:]) for a, layer in zip(self.starts, self.layers)], dim=1)
 
 
-def _int8_rows(normalised: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Symmetric int8 rows of a float64 matrix and their scales (float32 values held in float64, as FBGEMM keeps them)."""
+def _int8_rows(normalised: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Symmetric int8 rows Q of a float64 matrix, their scales (float32 values held in float64, as FBGEMM keeps
+    them) and the float64 row sums of diag(scale) Q: the matrix times a row of ones, which the [0, 1] input
+    mapping needs to restore its offset."""
     row = _nonzero(normalised.abs().amax(dim=1) / 127.0).float().double()
-    return torch.round(normalised / row[:, None]).clamp_(-127, 127).to(torch.int8).contiguous(), row
+    q = torch.round(normalised / row[:, None]).clamp_(-127, 127).to(torch.int8).contiguous()
+    return q, row, (q.double() * row[:, None]).sum(dim=1)
 
 
 def _prepack(q: torch.Tensor, row: torch.Tensor) -> Any:
@@ -300,8 +302,7 @@ class DeflatedFactor:
             lo, u, span = _unit_rows(self.project(c))
             u = torch.round(u.mul_(127.0)).div_(127.0)  # on the kernel's grid: it reads these values exactly
             y = torch.addcmul(lo, u, span)
-            v_u = torch.ops.quantized.linear_dynamic(u, self.expand.packed, True)
-            residual = c - torch.addcmul(lo * self.expand.row_sums, v_u, span)  # c - V_m y
+            residual = c - self.expand.on_unit_rows(lo, u, span)  # c - V_m y
         else:
             y = c @ self.project
             residual = torch.addmm(c, y, self.expand, alpha=-1.0)
