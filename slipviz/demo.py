@@ -87,7 +87,8 @@ def ensure_recordings(recordings: Path | None, work_dir: Path, notes: list[str])
 
 def model_key(paths: list[Path], labels: Path | None, config: TrainConfig) -> str:
     """Changes when a recording, the labels, the training settings or slipviz change."""
-    settings = {**config.__dict__, "resolved": config.detector_kwargs()}  # a change of the defaults changes the key
+    settings = {**config.__dict__, "resolved": config.detector_kwargs(),  # a change of the defaults changes the key
+                "fitted_on": "one thread"}  # models cached before fits were pinned to one thread are refitted
     h = hashlib.sha1(f"{__version__}|{FEATURES_VERSION}|{json.dumps(settings, sort_keys=True, default=str)}".encode())
     for p in paths:
         h.update(recording_fingerprint(p).encode())

@@ -104,3 +104,26 @@ def test_bad_training_options_are_one_line(built, capsys, args, expected):
     err = capsys.readouterr().err
     assert expected in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
     assert not (built / "never.slipviz").exists()
+
+
+def test_training_and_scoring_do_not_depend_on_the_thread_count(tiny_table):
+    """`train` (experiment.run) on a machine of 2 cores and of 1 gives the same model: the fit and the scores run
+    on one thread, as `ablate`'s and `score`'s tasks do (fitted on 2 threads the demo's test AUROC was .723, on 1 .706)."""
+    import torch
+
+    from slipviz.evaluation.experiment import run as train_run
+
+    config = TrainConfig(seed=0, max_epochs=3, batch_size=64)
+    before = torch.get_num_threads()
+    results = []
+    try:
+        for threads in (2, 1):
+            torch.set_num_threads(threads)
+            detector, result, _ = train_run(tiny_table, config)
+            results.append((detector.threshold_, result.score))
+            assert torch.get_num_threads() == threads  # restored after the pinned block
+    finally:
+        torch.set_num_threads(before)
+    (threshold_2, score_2), (threshold_1, score_1) = results
+    assert threshold_2 == threshold_1
+    np.testing.assert_array_equal(score_2, score_1)

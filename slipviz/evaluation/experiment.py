@@ -18,6 +18,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from slipviz.engine import one_thread
 from slipviz.errors import warn
 from slipviz.evaluation.report import SENSOR_SETS, TABLE_FUSION, Result, result_filename, save_result
 from slipviz.evaluation.scores import side_scores
@@ -142,6 +143,17 @@ def fit_detector(
     verbose=False,
     condition: str = "all",
 ) -> SlipDetector:
+    """The detector of `config` fitted on the split's normal training rows (validation for early stopping).
+
+    On one thread, as every task of the scale engine runs: a matrix product's rounding depends on how many
+    threads share it, and training compounds it (the demo's model scored test AUROC .723 fitted on 2 threads,
+    .706 on 1), so `train`, `ablate` and the demo fit the same model from the same data on any machine.
+    """
+    with one_thread():
+        return _fit_detector(table, split, config, modalities, verbose, condition)
+
+
+def _fit_detector(table, split, config, modalities, verbose, condition):
     modalities = tuple(modalities or default_modalities(table))
     sub = table.with_modalities(modalities)
     if split.train.sum() < 2 or split.val.sum() < 1:
@@ -172,7 +184,8 @@ def tune_policy(detector: SlipDetector, table: FeatureTable, split: Split, budge
 
     sub = table.with_modalities(detector.modalities)
     rows, _ = tuning_and_test_masks(sub, split)
-    scores = detector.score_samples({m: v[rows] for m, v in sub.features.items()})
+    with one_thread():  # the same scores as `slipviz score` (its tasks run on one thread)
+        scores = detector.score_samples({m: v[rows] for m, v in sub.features.items()})
     tuned = tune(scores, sub.trial_id[rows], sub.t_drop_s[rows], budget_per_min=budget_per_min)
     detector.set_alarm_policy(tuned.policy, f"tuned on validation trials for <= {budget_per_min:g} false alarms/min")
     return tuned
@@ -181,10 +194,11 @@ def tune_policy(detector: SlipDetector, table: FeatureTable, split: Split, budge
 def score_rows(detector: SlipDetector, table: FeatureTable, mask: np.ndarray, condition: str, protocol: str,
                extra_scores: bool = True) -> Result:
     sub = table.with_modalities(detector.modalities).select(mask)
-    score = detector.score_samples(sub.features)
     extra = {}
-    if extra_scores:
-        extra["scores"] = side_scores(detector, sub.features)
+    with one_thread():  # the same scores as `slipviz score` (its tasks run on one thread)
+        score = detector.score_samples(sub.features)
+        if extra_scores:
+            extra["scores"] = side_scores(detector, sub.features)
     history = detector.threshold_history_
     extra["threshold_source"] = history[-1]["source"] if history else "unknown"
     if getattr(detector, "alarm_policy_", None) is not None:
