@@ -34,6 +34,7 @@ import numpy as np
 from slipviz.evaluation.metrics import event_summary, trial_events
 from slipviz.evaluation.split import PROTOCOLS, Split, make_split
 from slipviz.features.dataset import FeatureTable, atomic_write_bytes
+from slipviz.engine import one_thread
 from slipviz.errors import SlipvizError
 
 QUANTILES: tuple[float, ...] = (0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.975, 0.99, 0.995, 0.999)
@@ -244,7 +245,8 @@ def analyse(
         raise ThresholdError("the split leaves no validation rows in this dataset; add trials or check --protocol")
     rows = tuning_mask | test_mask
     scores = np.full(len(sub), np.nan)
-    scores[rows] = detector.score_samples({m: v[rows] for m, v in sub.features.items()})
+    with one_thread():  # the scores training tuned the policy on (experiment.tune_policy)
+        scores[rows] = detector.score_samples({m: v[rows] for m, v in sub.features.items()})
     scored = _Scored(scores, sub.label, sub.trial_id, sub.t_drop_s)
     tuning = scored.select(tuning_mask)
     normal = np.sort(tuning.score[tuning.label == 0])

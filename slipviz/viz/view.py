@@ -24,6 +24,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from slipviz.engine import one_thread
 from slipviz.errors import RecordingError, SlipvizError, warn
 from slipviz.recordings.profile import HSR, TopicProfile
 from slipviz.recordings.types import Recording, TrialLabel, effective_drop
@@ -119,7 +120,8 @@ def score_tracks(recording: Recording, detectors: Sequence[NamedDetector], label
         except SlipvizError as exc:
             warn(recording.meta.source, f"model {named.name} cannot score this trial ({exc})", "its NAP lane is left out")
             continue
-        nap = np.asarray(det.score_samples(table.features), np.float64)
+        with one_thread():  # the scores `train` and `score` give these rows, so the same alarms
+            nap = np.asarray(det.score_samples(table.features), np.float64)
         policy = getattr(det, "alarm_policy_", None)  # the model's alarm rule, as online
         surprises = getattr(det, "member_surprises", None)  # a fused model: which sensor fired
         tracks.append(ScoreTrack(named.name, table.stamp_ns, nap, float(det.threshold_),
