@@ -22,8 +22,8 @@ def test_nap_single_reduction_equals_blockwise_float64_sum(fitted):
     with torch.inference_mode():
         d, _ = scorer.differences_pre(torch.from_numpy(X_val))
         blockwise = torch.zeros(len(X_val), dtype=torch.float64)
-        for a, block_t, offset in zip(scorer.starts, scorer.blocks, scorer.offsets):
-            z = torch.addmm(offset, d[:, a:], block_t, alpha=1.0, beta=-1.0)
+        for a, block, offset in zip(scorer.starts, scorer.blocks, scorer.offsets):
+            z = torch.addmm(offset, d[:, a:], block.T, alpha=1.0, beta=-1.0)
             blockwise += z.square().sum(dim=1, dtype=torch.float64)
         fused = scorer.nap(d)
     np.testing.assert_allclose(fused.numpy(), blockwise.numpy(), rtol=1e-12)

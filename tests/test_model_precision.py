@@ -124,7 +124,7 @@ def test_float32_stays_the_default_and_exact(fitted):
     assert not det._scorer.weight_only
     with torch.inference_mode():  # the float32 path is the blockwise float32 algebra, untouched by int8
         d, _ = det._scorer.differences_pre(torch.from_numpy(X_val))
-        z = torch.cat([torch.addmm(o, d[:, a:], b, beta=-1.0)
+        z = torch.cat([torch.addmm(o, d[:, a:], b.T, beta=-1.0)
                        for a, b, o in zip(det._scorer.starts, det._scorer.blocks, det._scorer.offsets)], dim=1)
     np.testing.assert_array_equal(det.score_samples(X_val), z.square().sum(dim=1, dtype=torch.float64).numpy())
 

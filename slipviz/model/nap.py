@@ -239,12 +239,15 @@ class FusedScorer:
             return
         self.folded = scoring_autoencoder(folded, dtype)
         scale = self.tap_scale.numpy()
+        # Each block (out_b, in_b) row-major, multiplied as d @ block.T: at batch 1 MKL reads it twice as fast
+        # as the transposed copy (in_b, out_b) it held before (paper shapes: 4.1 against 7.8 ms for R, one
+        # thread; batch 256 unchanged, 1.02x). The rounding of a score differs from that layout's (~1e-6).
         self.blocks: list[torch.Tensor] = []
         self.offsets: list[torch.Tensor] = []
         for a, block in zip(self.starts, blocks):
             # R d_post - R mu with d_post = scale * d_pre  ->  (R diag(scale)) d_pre - R mu
             scaled = block * scale[None, a:]
-            self.blocks.append(torch.from_numpy(np.ascontiguousarray(scaled.T, dtype=np.float32)).to(dtype))
+            self.blocks.append(torch.from_numpy(np.ascontiguousarray(scaled, dtype=np.float32)).to(dtype))
             self.offsets.append(torch.from_numpy((block @ mean[a:]).astype(np.float32)).to(dtype))
 
     def _init_weight_only(self, folded: FoldedAutoencoder, mean: np.ndarray, blocks: list[np.ndarray], layer_type: type,
@@ -285,7 +288,7 @@ class FusedScorer:
             z = self.weight_only_r(centred)
             return z.square().sum(dim=1, dtype=torch.float64)
         z = torch.cat(
-            [torch.addmm(offset, d[:, a:], block_t, beta=-1.0) for a, block_t, offset in zip(self.starts, self.blocks, self.offsets)],
+            [torch.addmm(offset, d[:, a:], block.T, beta=-1.0) for a, block, offset in zip(self.starts, self.blocks, self.offsets)],
             dim=1,
         )
         return z.float().square().sum(dim=1, dtype=torch.float64)
