@@ -51,7 +51,8 @@ RECIPE_KEYS = ("bottleneck", "n_layers", "hidden_layer_sizes", "lr", "batch_size
 #:   (MNIST protocol, benchmarks/mnist_rapp.py: mean NAP AUROC .733 at batch 7000 -> .816, better on every digit); it
 #:   loses on the real slip tables. Its 20 epochs are not a cut-off that costs AUROC: on the 5,000-image MNIST
 #:   4x the gradient steps (batch 64) gave .806, and 5 to 200 epochs kept every digit measured flat or lower,
-#:   while the validation loss kept falling; the gap to RaPP's ~.9 there is the training set size.
+#:   while the validation loss kept falling. More data alone is not the fix: on the full 70,000 images it scored
+#:   digits 1 / 9 at .437 / .534 (5,000: .521 / .676), while ten layers down to 20 reached .870 there.
 RECIPES: dict[str, dict[str, object]] = {
     "default": {k: NAP_DEFAULTS[k] for k in RECIPE_KEYS},
     "paper": {"bottleneck": 100, "n_layers": 5, "hidden_layer_sizes": None, "lr": 1e-3, "batch_size": 7000,
