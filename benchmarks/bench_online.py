@@ -15,8 +15,11 @@ possible, `--runs` times, interleaved, with
   e.g. the MFCC, computed at its tick; batch_ticks=False, the ticks one push
   completes scored one after the other; lazy_images=False, the frame that
   completes a tick decoded before it): the baseline, timed in the same runs;
-  with rows computed ahead and batches ("ahead+batch"); and as it is, with
-  frames decoded after the ticks they complete ("+lazy").
+  with rows computed ahead and batches ("ahead+batch"); with frames decoded
+  after the ticks they complete ("+lazy"); and as it is, with the ticks that
+  wait on a stalled camera scored ahead while it is overdue ("+stall",
+  speculate_after_ns: the ticks a resuming camera completes together then
+  wait for the newest of them alone).
 
 Latency per tick runs from the arrival of the message that completed the
 tick (before it is deserialised and decoded) to its score. Each figure is the
@@ -54,9 +57,10 @@ PAPER_MS = 29.3
 TARGET_P99_MS = 10.0
 #: online detector options compared, the baseline (the detector before them) first
 CONFIGS: dict[str, dict] = {
-    "before": dict(compute_ahead=False, batch_ticks=False, lazy_images=False),
-    "ahead+batch": dict(compute_ahead=True, batch_ticks=True, lazy_images=False),
-    "+lazy": dict(compute_ahead=True, batch_ticks=True, lazy_images=True),
+    "before": dict(compute_ahead=False, batch_ticks=False, lazy_images=False, speculate_after_ns=None),
+    "ahead+batch": dict(compute_ahead=True, batch_ticks=True, lazy_images=False, speculate_after_ns=None),
+    "+lazy": dict(compute_ahead=True, batch_ticks=True, lazy_images=True, speculate_after_ns=None),
+    "+stall": dict(compute_ahead=True, batch_ticks=True, lazy_images=True),
 }
 
 
@@ -90,6 +94,7 @@ def one_replay(bags, model, speed, config: str) -> dict:
         "stage_p99": {s: float(np.percentile(v, 99)) for s, v in stages.items()},
         "alarms": [bool(t.alarm) for t in ticks], "scores": np.array([t.score for t in ticks]),
         "forced": sum(r.counters.forced_ticks for r in results), "stale": sum(r.counters.stale_ticks for r in results),
+        "ahead": sum(r.counters.speculated_ticks for r in results), "ahead_used": sum(r.counters.speculations_used for r in results),
     }
 
 
@@ -210,13 +215,14 @@ def main() -> None:
                 diff = float(np.max(np.abs(new["scores"] - base["scores"]) / np.maximum(np.abs(base["scores"]), 1e-12)))
                 print(f"{name:30} {mode:20} {config} vs before: same alarms {same}, scores within {diff:.1e} relative")
     main_model = next(iter(models))
-    rt = runs.get((main_model, "real time", "+lazy"))
+    rt = runs.get((main_model, "real time", list(CONFIGS)[-1]))
     if rt:
         p99 = median_of(rt, "p99")
         print(f"target p99 < {TARGET_P99_MS:.0f} ms at real time ({main_model}): {'met' if p99 < TARGET_P99_MS else 'NOT met'} "
               f"({p99:.2f} ms at {load()})")
         print(f"forced ticks at real time: {rt[0]['forced']} of {rt[0]['ticks']} (the synthetic cameras stall: the ticks "
-              f"waiting on a stalled one come out together when it resumes, each after the previous one's score)")
+              f"waiting on a stalled one come out together when it resumes); scored ahead while a camera was overdue: "
+              f"{rt[0]['ahead']}, of which {rt[0]['ahead_used']} used (rows unchanged at completion)")
 
 
 if __name__ == "__main__":

@@ -402,4 +402,35 @@ def test_frames_decoded_after_the_ticks_they_complete_give_the_same_ticks(bags, 
         assert x.alarm == y.alarm and x.stale == y.stale and x.forced == y.forced
         for m in model.modalities:
             assert np.array_equal(x.features[m], y.features[m]), (x.stamp_ns, m)
-    assert late.counters == eager.counters and late.counters.invalid == 1
+    # which push scores a stalled tick ahead differs (the undecodable frame's push emits ticks when lazy), not what
+    ahead = lambda c: replace(c, speculated_ticks=0, speculations_used=0)  # noqa: E731
+    assert ahead(late.counters) == ahead(eager.counters) and late.counters.invalid == 1
+
+
+def _ticks_with_and_without_scoring_ahead(model, messages):
+    ahead = OnlineDetector(model, start_roles=["head_rgb"], keep_features=True)
+    plain = OnlineDetector(model, start_roles=["head_rgb"], keep_features=True, speculate_after_ns=None)
+    a, b = _feed(ahead, messages), _feed(plain, messages)
+    assert [t.stamp_ns for t in a] == [t.stamp_ns for t in b]
+    np.testing.assert_allclose([t.score for t in a], [t.score for t in b], rtol=1e-5, atol=1e-6)
+    assert [(t.alarm, t.stale, t.forced) for t in a] == [(t.alarm, t.stale, t.forced) for t in b]
+    assert plain.counters.speculated_ticks == 0
+    return ahead.counters
+
+
+def test_ticks_waiting_on_a_stalled_camera_are_scored_ahead_and_equal(bags, model):
+    """Dropped frames (never delivered): the waiting ticks are scored while the camera is overdue, and those scores are
+    the ones emitted; frames that come late instead (stamped before a waiting tick) make it be scored afresh."""
+    messages = _messages(bags[0], model)
+    t0 = messages[0].stamp_ns
+    in_stall = lambda m: m.role == "hand_rgb" and t0 + 0.8e9 <= m.stamp_ns < t0 + 1.05e9  # noqa: E731
+    dropped = _ticks_with_and_without_scoring_ahead(model, [m for m in messages if not in_stall(m)])
+    assert dropped.speculated_ticks >= 1 and dropped.speculations_used == dropped.speculated_ticks
+    # the same frames held back and delivered in a burst just before the first one after them (a transport stall,
+    # within max_wait): every tick scored ahead on the frame before them finds a newer frame at completion
+    resume = next(m.bag_ns for m in messages if m.role == "hand_rgb" and m.stamp_ns >= t0 + 1.05e9)
+    late = sorted(messages, key=lambda m: resume - 1 if in_stall(m) else m.bag_ns)
+    delayed = _ticks_with_and_without_scoring_ahead(model, late)
+    assert delayed.speculated_ticks >= 1 and delayed.speculations_used < delayed.speculated_ticks
+    # a healthy recording: no stream is ever overdue, nothing is scored ahead
+    assert _ticks_with_and_without_scoring_ahead(model, messages).speculated_ticks == 0

@@ -28,6 +28,14 @@ the offline features (features/extract.py) from what has arrived so far:
   are scored in one call of the model, which reads its weights once for
   them all (`batch_ticks`): the last of them no longer waits for the scores
   of the others one by one. Rows are scored in a batch as offline.
+- a tick that waits only on a stream overdue by `speculate_after_ns` of
+  stream time (a stalled camera: its next frame, due within ~70 ms, has not
+  come) is scored ahead on what has arrived, one such tick per push, while
+  the robot's CPU would otherwise idle. When the tick completes, its rows are
+  compared with those it was scored on: equal (the stalled frames never came:
+  a dropped run) -> that score is used, so the ticks a resuming camera
+  completes together wait for the newest of them alone; different (a frame
+  stamped before the tick came late) -> scored afresh. Exact either way.
 - a fused model with causal context (FusedDetector context_lag): the
   detector keeps its `context_stream()` for the trial (one OnlineDetector per
   trial) and feeds it every emitted tick's row, as offline's `relative` does
@@ -74,6 +82,9 @@ DEFAULT_JUMP_NS = 2_000_000_000
 DEFAULT_START_WAIT_NS = 1_000_000_000
 #: the most ticks scored in one model call (a push completes a few: those that waited on a stalled stream)
 MAX_BATCH = 16
+#: a pending tick this far behind stream time waits on a stalled stream: scored ahead. A 30 Hz camera's frame
+#: after tick t is stamped by t + 33 ms and arrives ~30 ms later, so a healthy stream never reaches this
+DEFAULT_SPECULATE_AFTER_NS = 100_000_000
 
 
 @dataclass(frozen=True)
@@ -138,6 +149,8 @@ class OnlineCounters:
     unused: int = 0  # roles the model does not use and the grid does not wait for
     late: int = 0  # samples stamped before a tick already emitted
     forced_ticks: int = 0
+    speculated_ticks: int = 0  # scored ahead while they waited on an overdue stream
+    speculations_used: int = 0  # of those, emitted with that score (their rows had not changed)
     stale_ticks: int = 0  # ticks with at least one stale modality
     skipped_ticks: int = 0  # not emitted: inside a forward clock jump beyond jump_ns
     reanchors: int = 0  # grid moved back after a clock reset
@@ -174,6 +187,7 @@ class OnlineDetector:
         profile: Any = None,
         compute_ahead: bool = True,
         batch_ticks: bool = True,
+        speculate_after_ns: int | None = DEFAULT_SPECULATE_AFTER_NS,
     ):
         integration = getattr(detector, "integration_", None)
         self.detector = detector
@@ -208,6 +222,9 @@ class OnlineDetector:
         # a fused model with causal context: its context member's input, relative to this trial's last ticks
         make_context = getattr(detector, "context_stream", None)
         self._context = make_context() if make_context is not None else None
+        # None: no tick scored ahead. A context member's input depends on the ticks emitted before: never ahead
+        self.speculate_after_ns = None if speculate_after_ns is None or self._context is not None else int(speculate_after_ns)
+        self._ahead: dict[int, tuple[dict[str, np.ndarray], float, dict[str, float]]] = {}  # tick -> (rows, score, members)
         self._next: int | None = None  # next tick to emit
         self._provisional: tuple[str, int] | None = None  # (role, stamp) of a lazy payload not decoded yet
         self._end = 0  # newest stamp of any grid role (the grid's end at flush)
@@ -377,15 +394,46 @@ class OnlineDetector:
         if self.compute_ahead and not final:  # after this push's ticks are out: work the next ticks would otherwise wait for
             for stream in self._streams.values():
                 stream.prepare(self._next)
+        if self.speculate_after_ns is not None and not final and before is None:
+            self._score_ahead(now)
         return out
+
+    def _score_ahead(self, now: int) -> None:
+        """Score the oldest pending tick that waits on an overdue stream and has no score ahead yet (one a push)."""
+        t = self._next
+        while now - t >= self.speculate_after_ns:
+            if t not in self._ahead:
+                rows = {name: stream.peek(t)[0] for name, stream in self._streams.items()}
+                scores, members = self._score(rows, {name: [v] for name, v in rows.items()})
+                self._ahead[t] = (rows, float(scores[0]), {name: float(v[0]) for name, v in members.items()})
+                self.counters.speculated_ticks += 1
+                return
+            t += TICK_NS
 
     def _prune(self) -> None:
         lower = self._next if self._next is not None else max(self._first.values(), default=0)
         for stream in self._streams.values():
             stream.prune(lower)
+        for t in [t for t in self._ahead if t < lower]:
+            del self._ahead[t]
 
     def _alarm(self, score: float) -> bool:
         return self._alarms.push(score) if self._alarms is not None else bool(score > self.threshold)
+
+    def _score(self, features: dict[str, np.ndarray], rows: dict[str, list[np.ndarray]]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Scores (n,) of the model inputs `features` (n rows each; `rows`: the same, one array a tick) and, for a
+        fused model, each member's calibrated surprise."""
+        if not hasattr(self.detector, "member_surprises"):
+            return np.asarray(self.detector.score_samples(features), np.float64), {}
+        # a fused model: its members' surprises, then the rule over them
+        if self._context is not None:
+            m = self.detector.context_modality
+            relative = [self._context.push(row) for row in rows[m]]
+            surprises = self.detector.member_surprises(features, relative_rows=np.concatenate(relative))
+        else:
+            surprises = self.detector.member_surprises(features)
+        members = {name: np.asarray(v, np.float64) for name, v in surprises.items()}
+        return np.asarray(self.detector.fuse(surprises), np.float64), members
 
     def _emit(self, ticks: Sequence[tuple[int, tuple[str, ...]]], clock: tuple[int, int, int]) -> list[TickScore]:
         """Score ticks (in order) in one call of the model; `ticks` = (t, lagging roles)."""
@@ -400,20 +448,26 @@ class OnlineDetector:
                 stale[name] = bool(is_stale or modality(name).role in lagging)
                 rows[name].append(value)
             stales.append(stale)
-        features = {name: v[0] if len(v) == 1 else np.concatenate(v) for name, v in rows.items()}
-        members: dict[str, np.ndarray] = {}
         rows_done = time.perf_counter_ns()
-        if hasattr(self.detector, "member_surprises"):  # a fused model: its members' surprises, then the rule over them
-            if self._context is not None:
-                m = self.detector.context_modality
-                relative = [self._context.push(row) for row in rows[m]]
-                surprises = self.detector.member_surprises(features, relative_rows=np.concatenate(relative))
+        scores = np.zeros(len(ticks))
+        members: dict[str, np.ndarray] = {}
+        fresh = []  # ticks without a score ahead on exactly these rows
+        for i, (t, _) in enumerate(ticks):
+            ahead = self._ahead.pop(t, None)
+            if ahead is not None and all(np.array_equal(ahead[0][name], v[i]) for name, v in rows.items()):
+                scores[i] = ahead[1]
+                for name, value in ahead[2].items():
+                    members.setdefault(name, np.zeros(len(ticks)))[i] = value
+                self.counters.speculations_used += 1
             else:
-                surprises = self.detector.member_surprises(features)
-            members = {name: np.asarray(v, np.float64) for name, v in surprises.items()}
-            scores = np.asarray(self.detector.fuse(surprises), np.float64)
-        else:
-            scores = np.asarray(self.detector.score_samples(features), np.float64)
+                fresh.append(i)
+        if fresh:
+            taken = {name: [v[i] for i in fresh] for name, v in rows.items()}
+            features = {name: v[0] if len(v) == 1 else np.concatenate(v) for name, v in taken.items()}
+            fresh_scores, fresh_members = self._score(features, taken)
+            scores[fresh] = fresh_scores
+            for name, values in fresh_members.items():
+                members.setdefault(name, np.zeros(len(ticks)))[fresh] = values
         scored = time.perf_counter_ns()
         alarms = [self._alarm(float(score)) for score in scores]
         done = time.perf_counter_ns()

@@ -333,6 +333,10 @@ class AudioStream(OnlineStream):
         ahead = self.ahead.pop(t_ns, None)
         return ahead if ahead is not None else self._row(t_ns)
 
+    def peek(self, t_ns: int) -> tuple[np.ndarray, bool]:
+        ahead = self.ahead.get(t_ns)
+        return ahead if ahead is not None else self._row(t_ns)
+
     def _row(self, t_ns: int) -> tuple[np.ndarray, bool]:
         if self.rate is None:
             return self.modality.empty_row(self.context), True

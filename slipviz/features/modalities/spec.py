@@ -133,6 +133,10 @@ class OnlineStream:
         """The 1-row model input at tick t and whether it is stale."""
         raise NotImplementedError
 
+    def peek(self, t_ns: int) -> tuple[np.ndarray, bool]:
+        """`row(t)` as it would be now, leaving the state as it is (a tick scored ahead, before it is complete)."""
+        return self.row(t_ns)
+
     def prune(self, lower_ns: int) -> None:
         """Forget what no tick >= lower can take."""
 
