@@ -16,10 +16,12 @@ possible, `--runs` times, interleaved, with
   completes scored one after the other; lazy_images=False, the frame that
   completes a tick decoded before it): the baseline, timed in the same runs;
   with rows computed ahead and batches ("ahead+batch"); with frames decoded
-  after the ticks they complete ("+lazy"); and as it is, with the ticks that
-  wait on a stalled camera scored ahead while it is overdue ("+stall",
+  after the ticks they complete ("+lazy"); with the ticks that wait on a
+  stalled camera scored ahead while it is overdue ("+stall",
   speculate_after_ns: the ticks a resuming camera completes together then
-  wait for the newest of them alone).
+  wait for the newest of them alone); and as it is, with each camera frame
+  integrated (its conv branch run) once it has arrived ("+frames",
+  integrate_ahead: a tick's score runs the autoencoder and NAP only).
 
 Latency per tick runs from the arrival of the message that completed the
 tick (before it is deserialised and decoded) to its score. Each figure is the
@@ -57,10 +59,11 @@ PAPER_MS = 29.3
 TARGET_P99_MS = 10.0
 #: online detector options compared, the baseline (the detector before them) first
 CONFIGS: dict[str, dict] = {
-    "before": dict(compute_ahead=False, batch_ticks=False, lazy_images=False, speculate_after_ns=None),
-    "ahead+batch": dict(compute_ahead=True, batch_ticks=True, lazy_images=False, speculate_after_ns=None),
-    "+lazy": dict(compute_ahead=True, batch_ticks=True, lazy_images=True, speculate_after_ns=None),
-    "+stall": dict(compute_ahead=True, batch_ticks=True, lazy_images=True),
+    "before": dict(compute_ahead=False, batch_ticks=False, lazy_images=False, speculate_after_ns=None, integrate_ahead=False),
+    "ahead+batch": dict(compute_ahead=True, batch_ticks=True, lazy_images=False, speculate_after_ns=None, integrate_ahead=False),
+    "+lazy": dict(compute_ahead=True, batch_ticks=True, lazy_images=True, speculate_after_ns=None, integrate_ahead=False),
+    "+stall": dict(compute_ahead=True, batch_ticks=True, lazy_images=True, integrate_ahead=False),
+    "+frames": dict(compute_ahead=True, batch_ticks=True, lazy_images=True),
 }
 
 
@@ -95,6 +98,7 @@ def one_replay(bags, model, speed, config: str) -> dict:
         "alarms": [bool(t.alarm) for t in ticks], "scores": np.array([t.score for t in ticks]),
         "forced": sum(r.counters.forced_ticks for r in results), "stale": sum(r.counters.stale_ticks for r in results),
         "ahead": sum(r.counters.speculated_ticks for r in results), "ahead_used": sum(r.counters.speculations_used for r in results),
+        "blocks_ahead": sum(r.counters.blocks_ahead for r in results), "blocks_used": sum(r.counters.blocks_used for r in results),
     }
 
 
@@ -118,7 +122,7 @@ def score_split(bags, model) -> dict[str, float]:
 
     detector.score_samples = timed
     try:
-        results = replay(bags, model, speed=None)
+        results = replay(bags, model, speed=None, **CONFIGS["+stall"])  # every branch inside the tick's score
     finally:
         del detector.score_samples
         for handle in handles:
@@ -222,7 +226,9 @@ def main() -> None:
               f"({p99:.2f} ms at {load()})")
         print(f"forced ticks at real time: {rt[0]['forced']} of {rt[0]['ticks']} (the synthetic cameras stall: the ticks "
               f"waiting on a stalled one come out together when it resumes); scored ahead while a camera was overdue: "
-              f"{rt[0]['ahead']}, of which {rt[0]['ahead_used']} used (rows unchanged at completion)")
+              f"{rt[0]['ahead']}, of which {rt[0]['ahead_used']} used (rows unchanged at completion); camera frames "
+              f"integrated ahead: {rt[0]['blocks_ahead']}, camera blocks found ready at their ticks: {rt[0]['blocks_used']} "
+              f"of {len(getattr(models[main_model], 'image_modalities_', ())) * rt[0]['ticks']}")
 
 
 if __name__ == "__main__":

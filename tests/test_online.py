@@ -402,8 +402,8 @@ def test_frames_decoded_after_the_ticks_they_complete_give_the_same_ticks(bags, 
         assert x.alarm == y.alarm and x.stale == y.stale and x.forced == y.forced
         for m in model.modalities:
             assert np.array_equal(x.features[m], y.features[m]), (x.stamp_ns, m)
-    # which push scores a stalled tick ahead differs (the undecodable frame's push emits ticks when lazy), not what
-    ahead = lambda c: replace(c, speculated_ticks=0, speculations_used=0)  # noqa: E731
+    # which push scores a stalled tick or integrates a frame ahead differs (the undecodable frame's push emits ticks when lazy), not what
+    ahead = lambda c: replace(c, speculated_ticks=0, speculations_used=0, blocks_ahead=0, blocks_used=0)  # noqa: E731
     assert ahead(late.counters) == ahead(eager.counters) and late.counters.invalid == 1
 
 
@@ -413,7 +413,12 @@ def _ticks_with_and_without_scoring_ahead(model, messages):
     a, b = _feed(ahead, messages), _feed(plain, messages)
     assert [t.stamp_ns for t in a] == [t.stamp_ns for t in b]
     np.testing.assert_allclose([t.score for t in a], [t.score for t in b], rtol=1e-5, atol=1e-6)
-    assert [(t.alarm, t.stale, t.forced) for t in a] == [(t.alarm, t.stale, t.forced) for t in b]
+    assert [(t.stale, t.forced) for t in a] == [(t.stale, t.forced) for t in b]
+    # every tick over the threshold is an alarm (no policy), in both. Not compared tick by tick: this small model's
+    # quantile threshold equals many ticks' scores, so float rounding decides those
+    assert getattr(model, "alarm_policy_", None) is None
+    for ticks in (a, b):
+        assert [t.alarm for t in ticks] == [t.score > model.threshold_ for t in ticks]
     assert plain.counters.speculated_ticks == 0
     return ahead.counters
 
@@ -434,3 +439,30 @@ def test_ticks_waiting_on_a_stalled_camera_are_scored_ahead_and_equal(bags, mode
     assert delayed.speculated_ticks >= 1 and delayed.speculations_used < delayed.speculated_ticks
     # a healthy recording: no stream is ever overdue, nothing is scored ahead
     assert _ticks_with_and_without_scoring_ahead(model, messages).speculated_ticks == 0
+
+
+def test_camera_frames_integrated_ahead_give_the_same_ticks(bags, model):
+    """Each camera's conv branch runs once a frame has arrived (not at the tick that takes it): same ticks and scores."""
+    messages = _messages(bags[0], model)
+    ahead = OnlineDetector(model, start_roles=["head_rgb"], keep_features=True)
+    plain = OnlineDetector(model, start_roles=["head_rgb"], keep_features=True, integrate_ahead=False)
+    a, b = _feed(ahead, messages), _feed(plain, messages)
+    assert [t.stamp_ns for t in a] == [t.stamp_ns for t in b]
+    np.testing.assert_allclose([t.score for t in a], [t.score for t in b], rtol=1e-5, atol=1e-6)
+    assert [t.stale for t in a] == [t.stale for t in b]
+    # most ticks find both camera blocks ready; the 15 Hz hand / 10 Hz head cameras skip few frames a tick
+    assert ahead.counters.blocks_used >= len(a) and ahead.counters.blocks_ahead >= ahead.counters.blocks_used // 2
+    assert plain.counters.blocks_ahead == plain.counters.blocks_used == 0
+    # the blocks are the model's own: scoring a tick's rows with them equals scoring the rows
+    rows = {m: np.concatenate([t.features[m] for t in a]) for m in model.modalities}
+    blocks = {m: model.integrated_block(m, rows[m]) for m in model.image_modalities_}
+    np.testing.assert_allclose(model.score_samples(rows, integrated=blocks), model.score_samples(rows), rtol=1e-6)
+
+
+def test_an_integrated_block_of_the_wrong_shape_is_one_line(model):
+    from slipviz.features.modalities import modality
+    from slipviz.model.errors import ModelError
+
+    rows = {m: np.zeros((2, *modality(m).row_shape()), np.float32) for m in model.modalities}
+    with pytest.raises(ModelError, match=r"integrated block of 'hand_rgb' has shape \(2, 5\), expected \(2, 1024\)"):
+        model.score_samples(rows, integrated={"hand_rgb": np.zeros((2, 5), np.float32)})

@@ -91,31 +91,48 @@ class IntegrationNetwork(nn.Module):
     def output_dim(self) -> int:
         return sum(b.channels for b in self.branch_specs) * GRID * GRID
 
-    def forward(self, inputs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        grids = []
-        for branch in self.branch_specs:
-            x = inputs[branch.name]
-            n = x.shape[0]
-            if branch.kind == "tile":
-                grid = x.reshape(n, -1, 1, 1).expand(n, x.shape[1], GRID, GRID)
-            elif branch.kind == "conv1d":
-                code = self.branches[branch.name](x.reshape(n, 1, -1))  # (n, 16, 1)
-                grid = code.reshape(n, branch.channels, GRID, -1).expand(n, branch.channels, GRID, GRID)
-            else:
-                grid = self.branches[branch.name](x)
-            grids.append(grid)
-        return torch.cat(grids, dim=1).reshape(grids[0].shape[0], -1)
+    def branch_output(self, name: str, x: torch.Tensor) -> torch.Tensor:
+        """One modality's block of the integrated row: its branch's 8x8 grid, flattened, (n, channels * 64)."""
+        branch = self.branch_specs[self.modalities.index(name)]
+        n = x.shape[0]
+        if branch.kind == "tile":
+            grid = x.reshape(n, -1, 1, 1).expand(n, x.shape[1], GRID, GRID)
+        elif branch.kind == "conv1d":
+            code = self.branches[branch.name](x.reshape(n, 1, -1))  # (n, 16, 1)
+            grid = code.reshape(n, branch.channels, GRID, -1).expand(n, branch.channels, GRID, GRID)
+        else:
+            grid = self.branches[branch.name](x)
+        return grid.reshape(n, -1)
 
-    def transform(self, inputs: Mapping[str, np.ndarray], batch_size: int = 1024) -> np.ndarray:
+    def forward(self, inputs: Mapping[str, torch.Tensor], given: Mapping[str, torch.Tensor] | None = None) -> torch.Tensor:
+        """The integrated rows (n, output_dim); `given`: blocks already computed (branch_output), used as they are."""
+        given = given or {}
+        # the grids concatenated on channels and flattened = the flattened grids concatenated (channel-major)
+        return torch.cat([given[b.name] if b.name in given else self.branch_output(b.name, inputs[b.name])
+                          for b in self.branch_specs], dim=1)
+
+    @property
+    def image_modalities(self) -> tuple[str, ...]:
+        """The modalities whose branch is a 2-D conv network (the costly ones: camera frames)."""
+        return tuple(b.name for b in self.branch_specs if b.kind == "conv2d")
+
+    def transform(self, inputs: Mapping[str, np.ndarray], batch_size: int = 1024,
+                  given: Mapping[str, np.ndarray] | None = None) -> np.ndarray:
         """Integrate numpy feature arrays in batches; returns float32 (n, output_dim).
 
         1024 rows per batch: the fastest size measured on 2 cores (benchmarks/bench_detector.py).
+        `given`: float32 (n, width) blocks of some modalities already integrated (`branch_output`).
         """
-        n = len(inputs[self.modalities[0]])
+        given = dict(given or {})
+        n = len(given[next(iter(given))]) if given else len(inputs[self.modalities[0]])
         if n <= batch_size:  # one batch (every online tick): no output buffer and copy
             with torch.inference_mode():
-                batch = {m: torch.from_numpy(np.ascontiguousarray(inputs[m], dtype=np.float32)) for m in self.modalities}
-                return self.forward(batch).numpy()
+                batch = {m: torch.from_numpy(np.ascontiguousarray(inputs[m], dtype=np.float32))
+                         for m in self.modalities if m not in given}
+                blocks = {m: torch.from_numpy(np.ascontiguousarray(v, dtype=np.float32)) for m, v in given.items()}
+                return self.forward(batch, blocks).numpy()
+        if given:
+            raise ValueError("integrated blocks are taken for one batch (<= batch_size rows) only")
         out = np.empty((n, self.output_dim), dtype=np.float32)
         with torch.inference_mode():
             for start in range(0, n, batch_size):

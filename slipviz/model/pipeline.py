@@ -13,7 +13,7 @@ from slipviz.features.modalities import FT_MODES, MODALITIES, PAPER_MODALITIES, 
 
 from .detector import NAPDetector
 from .errors import ModelError
-from .integration import IntegrationNetwork
+from .integration import GRID, IntegrationNetwork
 from .alarming import AlarmPolicyMixin
 from .io import model_file_errors, read_model_file, write_model_file
 
@@ -108,12 +108,12 @@ class SlipDetector(AlarmPolicyMixin):
         return f"SlipDetector(modalities={self.modalities!r}, ft_mode={self.ft_mode!r}, seed={self.seed!r}{extra})"
 
     # -- inputs ---------------------------------------------------------------
-    def _arrays(self, features: Mapping[str, Any], name: str) -> dict[str, np.ndarray]:
+    def _arrays(self, features: Mapping[str, Any], name: str, modalities: Sequence[str] | None = None) -> dict[str, np.ndarray]:
         if not isinstance(features, Mapping):
             raise ModelError(f"model input: {name} must be a dict of modality arrays, got {type(features).__name__}")
         arrays: dict[str, np.ndarray] = {}
         n_rows = None
-        for modality in self.integration_.modalities:
+        for modality in self.integration_.modalities if modalities is None else modalities:
             if modality not in features:
                 raise ModelError(
                     f"model input: {name} has no {modality!r} (keys: {sorted(features)}); "
@@ -210,14 +210,48 @@ class SlipDetector(AlarmPolicyMixin):
         if not hasattr(self, "integration_") or not hasattr(self, "scaler_min_"):
             raise ModelError("model: this slip detector is not fitted; call fit(...) or SlipDetector.load(path)")
 
-    def transform(self, features: Mapping[str, Any], name: str = "features") -> np.ndarray:
-        """Integrated float32 (n, D) rows, the autoencoder's input."""
-        self._check_fitted()
-        return self.integration_.transform(self._scaled(self._arrays(features, name)))
+    def transform(self, features: Mapping[str, Any], name: str = "features",
+                  integrated: Mapping[str, np.ndarray] | None = None) -> np.ndarray:
+        """Integrated float32 (n, D) rows, the autoencoder's input.
 
-    def score_samples(self, features: Mapping[str, Any], kind: str | None = None) -> np.ndarray:
-        """Anomaly score of each row: float64 (n,), higher = more likely a slip (kind: "nap", "sap" or "recon")."""
-        return self.detector_.score_samples(self.transform(features), kind)
+        `integrated`: some modalities' blocks already computed by `integrated_block` (the online detector
+        integrates a camera frame once it has arrived, before the tick that takes it); those modalities'
+        raw rows in `features` are then not needed.
+        """
+        self._check_fitted()
+        given = dict(integrated or {})
+        rest = [m for m in self.integration_.modalities if m not in given]
+        arrays = self._arrays(features, name, rest) if rest else {}
+        n_rows = len(next(iter(arrays.values()))) if arrays else None
+        for m, block in given.items():
+            width = self.integration_.branch_specs[self.integration_.modalities.index(m)].channels * GRID * GRID
+            n_rows = len(block) if n_rows is None else n_rows
+            if np.ndim(block) != 2 or np.shape(block) != (n_rows, width):
+                raise ModelError(f"model input: the integrated block of {m!r} has shape {np.shape(block)}, "
+                                 f"expected ({n_rows}, {width}): one row of its branch per row of the others")
+        return self.integration_.transform(self._scaled(arrays), given=given)
+
+    def integrated_block(self, modality_name: str, rows: Any) -> np.ndarray:
+        """float32 (n, width): one modality's block of `transform`'s rows (validated, scaled, its branch run)."""
+        import torch
+
+        self._check_fitted()
+        scaled = self._scaled(self._arrays({modality_name: rows}, "features", (modality_name,)))
+        with torch.inference_mode():
+            return self.integration_.branch_output(modality_name, torch.from_numpy(scaled[modality_name])).numpy()
+
+    @property
+    def image_modalities_(self) -> tuple[str, ...]:
+        """The modalities whose block costs a conv network per row (camera frames): worth integrating ahead."""
+        self._check_fitted()
+        return self.integration_.image_modalities
+
+    def score_samples(self, features: Mapping[str, Any], kind: str | None = None, *,
+                      integrated: Mapping[str, np.ndarray] | None = None) -> np.ndarray:
+        """Anomaly score of each row: float64 (n,), higher = more likely a slip (kind: "nap", "sap" or "recon").
+
+        `integrated`: blocks of some modalities already integrated (see `transform`)."""
+        return self.detector_.score_samples(self.transform(features, integrated=integrated), kind)
 
     def predict(self, features: Mapping[str, Any]) -> np.ndarray:
         """1 where the score exceeds ``threshold_`` (a slip), else 0: int8 (n,)."""

@@ -28,6 +28,10 @@ the offline features (features/extract.py) from what has arrived so far:
   are scored in one call of the model, which reads its weights once for
   them all (`batch_ticks`): the last of them no longer waits for the scores
   of the others one by one. Rows are scored in a batch as offline.
+- a camera frame is integrated (its conv branch of the model run) after the
+  push that brought it, when the stream's next frame is not due before the
+  next tick (the frame that tick will take), so the tick's score runs the
+  autoencoder and NAP only; the same block, computed at the tick otherwise.
 - a tick that waits only on a stream overdue by `speculate_after_ns` of
   stream time (a stalled camera: its next frame, due within ~70 ms, has not
   come) is scored ahead on what has arrived, one such tick per push, while
@@ -71,7 +75,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
 import numpy as np
 
 from slipviz.features import mfcc as mfcc_mod
-from slipviz.features.modalities import GRID_LEAD_NS, GRID_ROLES, OnlineContext, OnlineStream, modality
+from slipviz.features.modalities import GRID_LEAD_NS, GRID_ROLES, OnlineContext, OnlineStream, SampleStream, modality
 from slipviz.features.sync import DEFAULT_TOLERANCE_NS, TICK_NS
 
 if TYPE_CHECKING:
@@ -151,6 +155,8 @@ class OnlineCounters:
     forced_ticks: int = 0
     speculated_ticks: int = 0  # scored ahead while they waited on an overdue stream
     speculations_used: int = 0  # of those, emitted with that score (their rows had not changed)
+    blocks_ahead: int = 0  # camera frames integrated before the tick that takes them
+    blocks_used: int = 0  # a tick's camera blocks found integrated (ahead, or by an earlier scoring of the frame)
     stale_ticks: int = 0  # ticks with at least one stale modality
     skipped_ticks: int = 0  # not emitted: inside a forward clock jump beyond jump_ns
     reanchors: int = 0  # grid moved back after a clock reset
@@ -188,6 +194,7 @@ class OnlineDetector:
         compute_ahead: bool = True,
         batch_ticks: bool = True,
         speculate_after_ns: int | None = DEFAULT_SPECULATE_AFTER_NS,
+        integrate_ahead: bool = True,
     ):
         integration = getattr(detector, "integration_", None)
         self.detector = detector
@@ -225,6 +232,10 @@ class OnlineDetector:
         # None: no tick scored ahead. A context member's input depends on the ticks emitted before: never ahead
         self.speculate_after_ns = None if speculate_after_ns is None or self._context is not None else int(speculate_after_ns)
         self._ahead: dict[int, tuple[dict[str, np.ndarray], float, dict[str, float]]] = {}  # tick -> (rows, score, members)
+        # a model that takes integrated blocks (SlipDetector): its camera modalities, integrated per frame once
+        blocks = getattr(detector, "image_modalities_", ()) if integrate_ahead and hasattr(detector, "integrated_block") else ()
+        self._block_modalities: tuple[str, ...] = tuple(m for m in blocks if isinstance(self._streams.get(m), SampleStream))
+        self._blocks: dict[tuple[str, int], np.ndarray] = {}  # (modality, frame stamp) -> its integrated block (1, width)
         self._next: int | None = None  # next tick to emit
         self._provisional: tuple[str, int] | None = None  # (role, stamp) of a lazy payload not decoded yet
         self._end = 0  # newest stamp of any grid role (the grid's end at flush)
@@ -306,6 +317,8 @@ class OnlineDetector:
         self._end = max((v for r, v in self._last.items() if r in self.grid_roles), default=0)
         for stream in self._role_streams.get(role, ()):
             stream.reset()
+        # frames of the adopted clock may repeat stamps of integrated frames before it
+        self._blocks = {key: block for key, block in self._blocks.items() if modality(key[0]).role != role}
 
     def _accept(self, role: str, stamp: int, data: Any) -> bool:
         """Hand a payload to every stream of its role; False (dropped) unless all of them take it."""
@@ -394,8 +407,31 @@ class OnlineDetector:
         if self.compute_ahead and not final:  # after this push's ticks are out: work the next ticks would otherwise wait for
             for stream in self._streams.values():
                 stream.prepare(self._next)
+        if self._block_modalities and not final and before is None:
+            self._integrate_ahead()
         if self.speculate_after_ns is not None and not final and before is None:
             self._score_ahead(now)
+        return out
+
+    def _integrate_ahead(self) -> None:
+        """Integrate the frame each camera would give the next tick now, unless a newer one is due before it."""
+        t = self._next
+        for name in self._block_modalities:
+            stream = self._streams[name]
+            sample = stream.at(t)
+            if sample is None or (name, sample[0]) in self._blocks:
+                continue
+            if stream.period_ns is not None and sample[0] + stream.period_ns <= t:
+                continue  # the next frame is due by the tick and would replace this one
+            self._blocks[(name, sample[0])] = self.detector.integrated_block(name, stream.row(t)[0])
+            self.counters.blocks_ahead += 1
+
+    def _frame_stamps(self, t: int) -> dict[str, int | None]:
+        """The stamp of the frame each camera gives tick t (None: none yet, the empty row)."""
+        out = {}
+        for name in self._block_modalities:
+            sample = self._streams[name].at(t)
+            out[name] = None if sample is None else sample[0]
         return out
 
     def _score_ahead(self, now: int) -> None:
@@ -404,7 +440,8 @@ class OnlineDetector:
         while now - t >= self.speculate_after_ns:
             if t not in self._ahead:
                 rows = {name: stream.peek(t)[0] for name, stream in self._streams.items()}
-                scores, members = self._score(rows, {name: [v] for name, v in rows.items()})
+                frames = {name: [stamp] for name, stamp in self._frame_stamps(t).items()}
+                scores, members = self._score(rows, {name: [v] for name, v in rows.items()}, frames)
                 self._ahead[t] = (rows, float(scores[0]), {name: float(v[0]) for name, v in members.items()})
                 self.counters.speculated_ticks += 1
                 return
@@ -416,13 +453,20 @@ class OnlineDetector:
             stream.prune(lower)
         for t in [t for t in self._ahead if t < lower]:
             del self._ahead[t]
+        if self._blocks:
+            oldest = {name: stamp for name, stamp in self._frame_stamps(lower).items() if stamp is not None}
+            for key in [k for k in self._blocks if k[1] < oldest.get(k[0], k[1])]:
+                del self._blocks[key]
 
     def _alarm(self, score: float) -> bool:
         return self._alarms.push(score) if self._alarms is not None else bool(score > self.threshold)
 
-    def _score(self, features: dict[str, np.ndarray], rows: dict[str, list[np.ndarray]]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """Scores (n,) of the model inputs `features` (n rows each; `rows`: the same, one array a tick) and, for a
-        fused model, each member's calibrated surprise."""
+    def _score(self, features: dict[str, np.ndarray], rows: dict[str, list[np.ndarray]],
+               frames: dict[str, list[int | None]]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Scores (n,) of the model inputs `features` (n rows each; `rows`: the same, one array a tick; `frames`:
+        each camera's frame stamp a tick) and, for a fused model, each member's calibrated surprise."""
+        if self._block_modalities:
+            return np.asarray(self.detector.score_samples(features, integrated=self._integrated(rows, frames)), np.float64), {}
         if not hasattr(self.detector, "member_surprises"):
             return np.asarray(self.detector.score_samples(features), np.float64), {}
         # a fused model: its members' surprises, then the rule over them
@@ -435,18 +479,37 @@ class OnlineDetector:
         members = {name: np.asarray(v, np.float64) for name, v in surprises.items()}
         return np.asarray(self.detector.fuse(surprises), np.float64), members
 
+    def _integrated(self, rows: dict[str, list[np.ndarray]], frames: dict[str, list[int | None]]) -> dict[str, np.ndarray]:
+        """Each camera's integrated blocks of these ticks: those of frames integrated before, the others now."""
+        out = {}
+        for name in self._block_modalities:
+            blocks = [self._blocks.get((name, stamp)) if stamp is not None else None for stamp in frames[name]]
+            missing = [i for i, block in enumerate(blocks) if block is None]
+            self.counters.blocks_used += len(blocks) - len(missing)
+            if missing:
+                computed = self.detector.integrated_block(name, np.concatenate([rows[name][i] for i in missing]))
+                for j, i in enumerate(missing):
+                    blocks[i] = computed[j : j + 1]
+                    if frames[name][i] is not None:
+                        self._blocks[(name, frames[name][i])] = blocks[i]
+            out[name] = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
+        return out
+
     def _emit(self, ticks: Sequence[tuple[int, tuple[str, ...]]], clock: tuple[int, int, int]) -> list[TickScore]:
         """Score ticks (in order) in one call of the model; `ticks` = (t, lagging roles)."""
         arrival, entered, accepted = clock
         started = time.perf_counter_ns()
         stales: list[dict[str, bool]] = []
         rows: dict[str, list[np.ndarray]] = {name: [] for name in self._streams}
+        frames: dict[str, list[int | None]] = {name: [] for name in self._block_modalities}
         for t, lagging in ticks:
             stale: dict[str, bool] = {}
             for name, stream in self._streams.items():
                 value, is_stale = stream.row(t)
                 stale[name] = bool(is_stale or modality(name).role in lagging)
                 rows[name].append(value)
+            for name, stamp in self._frame_stamps(t).items():
+                frames[name].append(stamp)
             stales.append(stale)
         rows_done = time.perf_counter_ns()
         scores = np.zeros(len(ticks))
@@ -464,7 +527,7 @@ class OnlineDetector:
         if fresh:
             taken = {name: [v[i] for i in fresh] for name, v in rows.items()}
             features = {name: v[0] if len(v) == 1 else np.concatenate(v) for name, v in taken.items()}
-            fresh_scores, fresh_members = self._score(features, taken)
+            fresh_scores, fresh_members = self._score(features, taken, {name: [v[i] for i in fresh] for name, v in frames.items()})
             scores[fresh] = fresh_scores
             for name, values in fresh_members.items():
                 members.setdefault(name, np.zeros(len(ticks)))[fresh] = values

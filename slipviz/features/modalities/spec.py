@@ -161,6 +161,7 @@ class SampleStream(OnlineStream):
         self.encode = encode
         self.to_row = to_row
         self.items: deque[tuple[int, Any]] = deque()
+        self.period_ns: int | None = None  # between the last two samples kept: when the next one is due
 
     def accept(self, stamp_ns: int, data: Any) -> bool:
         try:
@@ -169,6 +170,8 @@ class SampleStream(OnlineStream):
             return False
         if sample is None:
             return False
+        if self.items:
+            self.period_ns = stamp_ns - self.items[-1][0]
         self.items.append((stamp_ns, sample))
         return True
 
@@ -197,6 +200,7 @@ class SampleStream(OnlineStream):
 
     def reset(self) -> None:
         self.items.clear()
+        self.period_ns = None
 
 
 def lead_stamps(stamp_arrays: list[np.ndarray], lead_ns: int) -> list[np.ndarray]:
