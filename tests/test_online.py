@@ -466,3 +466,26 @@ def test_an_integrated_block_of_the_wrong_shape_is_one_line(model):
     rows = {m: np.zeros((2, *modality(m).row_shape()), np.float32) for m in model.modalities}
     with pytest.raises(ModelError, match=r"integrated block of 'hand_rgb' has shape \(2, 5\), expected \(2, 1024\)"):
         model.score_samples(rows, integrated={"hand_rgb": np.zeros((2, 5), np.float32)})
+
+
+def test_a_fused_models_stalled_ticks_scored_ahead_keep_every_members_surprise(bags, trials):
+    """Late fusion (no context): a tick scored ahead carries its members' surprises to the emitted tick."""
+    from slipviz.model.fusion import FusedDetector
+
+    table = assemble(trials, None, ("hand_rgb", "ft"))
+    det = FusedDetector(("hand_rgb", "ft"), seed=0, bottleneck=None, max_epochs=2, patience=1, batch_size=256)
+    det.fit(table.features, table.features)
+    messages = _messages(bags[0], det)
+    t0 = messages[0].stamp_ns
+    stalled = [m for m in messages if not (m.role == "hand_rgb" and t0 + 0.8e9 <= m.stamp_ns < t0 + 1.05e9)]
+    ahead = OnlineDetector(det, start_roles=["head_rgb"])
+    # against ticks scored one by one, as a tick scored ahead is: a batch rounds otherwise, which the tiny members'
+    # tail calibration amplifies to ~1e-4 of the fused score
+    plain = OnlineDetector(det, start_roles=["head_rgb"], speculate_after_ns=None, batch_ticks=False)
+    a, b = _feed(ahead, stalled), _feed(plain, stalled)
+    assert ahead.counters.speculations_used >= 1 and ahead.counters.blocks_ahead == 0  # fused: frames integrated by members
+    assert [t.stamp_ns for t in a] == [t.stamp_ns for t in b]
+    np.testing.assert_allclose([t.score for t in a], [t.score for t in b], rtol=1e-5, atol=1e-6)
+    for x, y in zip(a, b):
+        assert list(x.members) == list(y.members) == list(det.detectors_)
+        np.testing.assert_allclose(list(x.members.values()), list(y.members.values()), rtol=1e-5, atol=1e-6)
