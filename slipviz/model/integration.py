@@ -89,10 +89,14 @@ class IntegrationNetwork(nn.Module):
 
     @property
     def output_dim(self) -> int:
-        return sum(b.channels for b in self.branch_specs) * GRID * GRID
+        return sum(self.block_width(name) for name in self.modalities)
+
+    def block_width(self, name: str) -> int:
+        """Width of one modality's block of the integrated row (its branch's channels x the 8x8 grid)."""
+        return self.branch_specs[self.modalities.index(name)].channels * GRID * GRID
 
     def branch_output(self, name: str, x: torch.Tensor) -> torch.Tensor:
-        """One modality's block of the integrated row: its branch's 8x8 grid, flattened, (n, channels * 64)."""
+        """One modality's block of the integrated row: its branch's 8x8 grid, flattened, (n, block_width)."""
         branch = self.branch_specs[self.modalities.index(name)]
         n = x.shape[0]
         if branch.kind == "tile":

@@ -13,7 +13,7 @@ from slipviz.features.modalities import FT_MODES, MODALITIES, PAPER_MODALITIES, 
 
 from .detector import NAPDetector
 from .errors import ModelError
-from .integration import GRID, IntegrationNetwork
+from .integration import IntegrationNetwork
 from .alarming import AlarmPolicyMixin
 from .io import model_file_errors, read_model_file, write_model_file
 
@@ -222,11 +222,10 @@ class SlipDetector(AlarmPolicyMixin):
         given = dict(integrated or {})
         rest = [m for m in self.integration_.modalities if m not in given]
         arrays = self._arrays(features, name, rest) if rest else {}
-        n_rows = len(next(iter(arrays.values()))) if arrays else None
+        n_rows = len(next(iter(arrays.values()))) if arrays else len(next(iter(given.values())))
         for m, block in given.items():
-            width = self.integration_.branch_specs[self.integration_.modalities.index(m)].channels * GRID * GRID
-            n_rows = len(block) if n_rows is None else n_rows
-            if np.ndim(block) != 2 or np.shape(block) != (n_rows, width):
+            width = self.integration_.block_width(m)
+            if np.shape(block) != (n_rows, width):
                 raise ModelError(f"model input: the integrated block of {m!r} has shape {np.shape(block)}, "
                                  f"expected ({n_rows}, {width}): one row of its branch per row of the others")
         return self.integration_.transform(self._scaled(arrays), given=given)
