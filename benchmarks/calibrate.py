@@ -159,10 +159,12 @@ def ks_report(real_dir: Path, trials: int, seed: int) -> list[str]:
     if not files:
         return [f"\n(no real tables in {real_dir}: weight / MFCC comparison skipped)"]
     start = time.perf_counter()
-    real = [calibration.episode_features(calibration.read_real_table(f)) for f in files]
+    real_episodes = [calibration.read_real_table(f) for f in files]
+    real = [calibration.episode_features(episodes) for episodes in real_episodes]
     # the real files mix objects, patterns and conditions: compare with a balanced mix at the authors' 44.1 kHz
     specs = plan_trials(trials, seed=seed, params=SynthParams(audio_rate=44_100))
-    generated = calibration.episode_features(calibration.synth_episode(s) for s in specs)
+    episodes = [calibration.synth_episode(s) for s in specs]
+    generated = calibration.episode_features(episodes)
     result = calibration.compare(real, generated)
     lines = [f"\nKS distance, generated ({trials} trials, all objects/conditions) vs {len(files)} real tables "
              f"(mean over files) and the real files' own file-to-file distance (mean / max over pairs)",
@@ -175,6 +177,11 @@ def ks_report(real_dir: Path, trials: int, seed: int) -> list[str]:
         lines.append(f"{name:17s}{r['generated']:10.3f}{r['floor']:8.3f}{r['floor_max']:7.3f}{ratio:7.1f}   "
                      f"{np.median(generated[name]):8.1f} / {np.median(pooled):8.1f}")
     lines.append(f"{within} of {len(result)} features within 1.5x of the floor ({time.perf_counter() - start:.0f} s)")
+    by_condition = {c: [e for e, s in zip(episodes, specs) if s.condition == c] for c in CONDITIONS}
+    lines.append("bare weight scalar's per-row AUROC (no detector): real per file "
+                 + " ".join(f"{calibration.weight_auroc(e):.3f}" for e in real_episodes)
+                 + f"; generated {calibration.weight_auroc(episodes):.3f} ("
+                 + ", ".join(f"{c} {calibration.weight_auroc(e):.3f}" for c, e in by_condition.items() if e) + ")")
     return lines
 
 

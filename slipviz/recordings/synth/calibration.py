@@ -88,8 +88,8 @@ def authors_mfcc(mono: np.ndarray, rate: int) -> np.ndarray:
     return librosa.feature.mfcc(S=db, n_mfcc=N_MFCC).T
 
 
-def synth_episode(spec: TrialSpec) -> Episode:
-    """One generated trial as an authors' table episode (no cameras rendered)."""
+def synth_episode(spec: TrialSpec, with_audio: bool = True) -> Episode:
+    """One generated trial as an authors' table episode (no cameras rendered; no MFCC columns without audio)."""
     obj = OBJECT_MODELS[spec.object]
     timing = make_timing(spec)
     motion = make_motion(spec, timing)
@@ -108,6 +108,8 @@ def synth_episode(spec: TrialSpec) -> Episode:
     first = np.minimum(first, len(ft_t) - 1)
     weight = grams[first]
     label = ((ticks >= drop - 1e-9) & (ticks <= drop + LABEL_S + 1e-9)).astype(int)
+    if not with_audio:
+        return Episode(weight, np.zeros((len(ticks), 0)), label)
     mono = audio_mod.microphone(spec, obj, timing, motion)[:, 0]
     mfcc = authors_mfcc(mono, p.audio_rate)
     rows = min(len(ticks), len(mfcc))  # joined by row position, as the authors did
@@ -140,6 +142,15 @@ def episode_features(episodes: Iterable[Episode]) -> dict[str, np.ndarray]:
             add(f"mfcc{j:02d}_pre", ep.mfcc[:d, j])
             add(f"mfcc{j:02d}_post", ep.mfcc[d : d + 5, j])
     return {k: np.asarray(v) for k, v in acc.items()}
+
+
+def weight_auroc(episodes: Iterable[Episode]) -> float:
+    """Per-row AUROC of the bare weight scalar (labelled rows against the rest): how much the F/T evidence says
+    on its own, before any detector. The real tables' figure shows what their sway and steps allow."""
+    from sklearn.metrics import roc_auc_score
+
+    episodes = list(episodes)
+    return float(roc_auc_score(np.concatenate([e.label for e in episodes]), np.concatenate([e.weight for e in episodes])))
 
 
 def ks(a: np.ndarray, b: np.ndarray) -> float:
