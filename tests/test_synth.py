@@ -259,7 +259,7 @@ def test_light_objects_cling_and_fall_slower():
 
 
 def test_people_stand_on_the_floor_in_depth():
-    spec = _spec("book", condition="disturbance", params=SynthParams(width=64, height=48, people=(3, 3), people_depth_m=(1.0, 1.0)))
+    spec = _spec("book", condition="disturbance", params=SynthParams(width=64, height=48, people=(3, 3), people_depth_m=(1.0, 1.0), people_heading_rad=0.0))
     timing = make_timing(spec)
     rig = cameras.CameraRig(spec, OBJECT_MODELS["book"], timing, make_motion(spec, timing))
     # somebody 1 m away covers the lower image rows (the floor where objects land) at some time
@@ -316,6 +316,22 @@ def test_ks_distance():
     rng = np.random.default_rng(1)
     x, y = rng.normal(0, 1, 500), rng.normal(0, 1, 400)
     assert ks(x, x) == 0.0 and ks(x, y) < 0.12 and ks(x, y + 3) > 0.8
+
+
+def test_bare_weight_auroc_falls_when_the_base_drives_and_needs_no_audio():
+    """The calibration's F/T yardstick: the weight scalar alone separates a book's drop standing better than
+    while driving (sway masks the step); rendering without audio gives the same weights, without MFCC columns."""
+    from slipviz.recordings.synth import calibration
+
+    def episodes(condition):
+        return [calibration.synth_episode(_spec("book", condition=condition, index=i, params=SynthParams()), with_audio=False)
+                for i in range(4)]
+
+    standing, moving = episodes("standing"), episodes("moving")
+    assert standing[0].mfcc.shape == (len(standing[0].weight), 0)
+    full = calibration.synth_episode(_spec("book", condition="moving", index=0, params=SynthParams()))
+    np.testing.assert_array_equal(full.weight, moving[0].weight[: len(full.weight)])
+    assert calibration.weight_auroc(standing) > 0.95 > calibration.weight_auroc(moving) + 0.05
 
 
 def test_mic_response_is_a_gentle_filter():
@@ -403,7 +419,7 @@ def test_a_person_nearer_than_the_arm_hides_it_and_too_near_reads_nothing():
     """Depth is z-ordered: a person walking between the head and the hand covers the arm; inside the Xtion's
     minimum range they read 0 (no depth), farther than the arm they stay behind it."""
     def arm_depth_while_crossing(distance):
-        rig, _ = _rig("disturbance", people=(1, 1), people_depth_m=(distance, distance))
+        rig, _ = _rig("disturbance", people=(1, 1), people_depth_m=(distance, distance), people_heading_rad=0.0)
         gx, gy = int(rig.grip_xy[0]), int(rig.grip_xy[1])
         person = rig.people[0]
         seen = []
@@ -442,13 +458,40 @@ def test_hand_and_head_cameras_drop_frames_at_their_own_rates():
 
 
 def test_near_people_cross_the_view_faster_and_shade_the_hand():
-    near, _ = _rig("disturbance", people=(1, 1), people_depth_m=(0.45, 0.45), people_speed_mps=(0.5, 0.5))
-    far, _ = _rig("disturbance", people=(1, 1), people_depth_m=(0.9, 0.9), people_speed_mps=(0.5, 0.5))
+    near, _ = _rig("disturbance", people=(1, 1), people_depth_m=(0.45, 0.45), people_speed_mps=(0.5, 0.5), people_heading_rad=0.0)
+    far, _ = _rig("disturbance", people=(1, 1), people_depth_m=(0.9, 0.9), people_speed_mps=(0.5, 0.5), people_heading_rad=0.0)
     assert abs(near.people[0].speed) == pytest.approx(2 * abs(far.people[0].speed))  # same walk, half the distance
-    lit, _ = _rig("disturbance", people=(1, 1), people_depth_m=(0.45, 0.45), people_shadow=0.0, monitor_on=False)
-    shaded, _ = _rig("disturbance", people=(1, 1), people_depth_m=(0.45, 0.45), people_shadow=0.6, monitor_on=False)
+    lit, _ = _rig("disturbance", people=(1, 1), people_depth_m=(0.45, 0.45), people_shadow=0.0, monitor_on=False, people_heading_rad=0.0)
+    shaded, _ = _rig("disturbance", people=(1, 1), people_depth_m=(0.45, 0.45), people_shadow=0.6, monitor_on=False, people_heading_rad=0.0)
     # somewhere along the walk the shadow darkens the held object's region
     cx, cy = (int(v) for v in lit.hand_obj_xy)
     ratios = [shaded.hand(t)[cy - 3 : cy + 3, cx - 3 : cx + 3].mean() / max(lit.hand(t)[cy - 3 : cy + 3, cx - 3 : cx + 3].mean(), 1)
               for t in np.arange(0.0, 5.0, 0.05)]
     assert min(ratios) < 0.7 and max(ratios) - min(ratios) > 0.3  # comes and goes as they pass
+
+
+def test_people_walk_nearer_or_farther_and_swing_their_legs():
+    """People are not cut-outs sliding at one distance: their path is at an angle to the view (their distance,
+    hence their size in the image, changes as they cross) and their legs scissor with the stride."""
+    rig, _ = _rig("disturbance", people=(4, 4))
+    assert max(abs(p.depth_at(3.0) - p.depth_at(0.0)) for p in rig.people) > 0.1
+    assert all(0.3 <= p.depth_at(t) <= 3.0 for p in rig.people for t in np.arange(-1.0, 6.0, 0.5))
+
+    def leg_widths(gait):
+        walker, _ = _rig("disturbance", people=(1, 1), people_depth_m=(1.2, 1.2), people_speed_mps=(0.4, 0.4),
+                         people_heading_rad=0.0, people_gait=gait)
+        person, widths = walker.people[0], []
+        for t in np.arange(0.0, 5.0, 0.02):
+            px = walker._person_x(person, t, walker._shifts(t, walker.p.head_background_px_per_m * walker.W)[0])
+            if 40 < px < 120:  # wholly in view
+                frame = np.zeros((walker.H, walker.W, 3), np.uint8)
+                depth = np.full((walker.H, walker.W), 5.0, np.float32)
+                walker._draw_person(frame, depth, person, px, t)
+                ankle = int(walker.horizon + (walker.H - walker.horizon) * (0.9 / person.depth_at(t)) ** (1 / 0.9)) - 2
+                widths.append(int((depth[ankle] == person.depth_at(t)).sum()))  # the legs just above the feet
+        return np.asarray(widths)
+
+    walking, sliding = leg_widths(True), leg_widths(False)
+    assert len(walking) > 10 and len(sliding) > 10
+    assert walking.max() > 1.5 * walking.min()  # feet apart, then passing each other
+    assert sliding.max() - sliding.min() <= 1  # synth 4's rigid legs

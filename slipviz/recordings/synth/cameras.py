@@ -125,9 +125,20 @@ def _composite(frame: np.ndarray, sprite: np.ndarray, alpha: np.ndarray, cx: flo
 class _Person:
     start_s: float
     speed: float  # image widths per second, signed
-    depth_m: float
+    depth_m: float  # distance from the head camera when the walk starts
     shirt: tuple
     pants: tuple
+    approach_mps: float = 0.0  # radial part of the walk (+ away from the robot): people do not keep their distance
+    stride_hz: float = 0.0  # gait: legs and arms swing, the body bobs
+    stride_phase: float = 0.0
+
+    def depth_at(self, t: float) -> float:
+        """Distance at time t: the walk's radial part, bounded by the room (walls ~3 m away, nobody walks through the robot)."""
+        return float(np.clip(self.depth_m + self.approach_mps * (t - self.start_s), 0.3, 3.0))
+
+    def swing(self, t: float) -> float:
+        """-1 .. 1 over a stride."""
+        return float(np.sin(2 * np.pi * self.stride_hz * t + self.stride_phase))
 
 
 class CameraRig:
@@ -221,6 +232,13 @@ class CameraRig:
             self.shot_tint = rng.uniform(-1.0, 1.0, (len(self.shot_light), 3)).astype(np.float32)
             side = np.linspace(0.2, 1.0, W, dtype=np.float32)
             self.monitor_side = (side if rng.random() < 0.5 else side[::-1])[None, :, None]
+        if p.people_gait:  # how the people walk (drawn last: the draws above stay as they were)
+            for person in self.people:
+                walk = abs(person.speed) * 1.1 * person.depth_m  # their speed across the view, m/s
+                heading = rng.uniform(-p.people_heading_rad, p.people_heading_rad)
+                person.approach_mps = walk * float(np.tan(heading))
+                person.stride_hz = 0.6 + 1.8 * walk  # cadence grows with speed: ~1 Hz strolling, ~2 Hz walking briskly
+                person.stride_phase = rng.uniform(0, 2 * np.pi)
 
     # -- shared geometry ------------------------------------------------------------------
 
@@ -300,11 +318,12 @@ class CameraRig:
             cols = np.arange(W, dtype=np.float32)
             for person in self.people:
                 px = (self._person_x(person, t, dx) - W / 2) * 1.4 + W / 2
-                bw = int(0.5 * W / person.depth_m)
-                if person.depth_m < 0.7:  # brushing past the hand: their shadow falls across the fingers and the object
+                distance = person.depth_at(t)
+                bw = int(0.5 * W / distance)
+                if distance < 0.7:  # brushing past the hand: their shadow falls across the fingers and the object
                     band = self.p.people_shadow * np.exp(-(((cols - px) / max(bw, 1)) ** 2))
                     shade = (1.0 - band) if shade is None else shade * (1.0 - band)
-                split = int(H * (0.45 + 0.1 / person.depth_m))
+                split = int(H * (0.45 + 0.1 / distance))
                 cv2.rectangle(frame, (int(px) - bw // 2, 0), (int(px) + bw // 2, split), person.shirt, -1)
                 cv2.rectangle(frame, (int(px) - bw // 3, split), (int(px) + bw // 3, H), person.pants, -1)
             # the auto exposure meters the whole view: a near person's dark or bright clothes filling the background
@@ -333,28 +352,44 @@ class CameraRig:
             frame = (frame * shade[None, :, None]).astype(np.uint8)
         return self._finish(frame, t, metering)
 
-    def _draw_person(self, frame: np.ndarray, depth: np.ndarray, person: _Person, px: float) -> None:
+    def _draw_person(self, frame: np.ndarray, depth: np.ndarray, person: _Person, px: float, t: float) -> None:
         """A person standing on the floor at `px`, drawn where they are nearer than what is already there."""
         W, H, hz = self.W, self.H, self.horizon
+        distance = person.depth_at(t)
         # feet on the floor row at their distance, the horizon at camera height (~1 m), so a 1.7 m person
         # rises 0.7 of that span above it
-        metre = (H - hz) * (0.9 / person.depth_m) ** (1 / 0.9)
+        metre = (H - hz) * (0.9 / distance) ** (1 / 0.9)
+        swing = person.swing(t)
+        bob = 0.02 * metre * abs(swing)  # the body rises at mid-stance
         foot = hz + metre
-        top = hz - 0.7 * metre
+        top = hz - 0.7 * metre - bob
         bw = int(0.45 * metre)
-        hip = int(hz + 0.1 * metre)
+        hip = int(hz + 0.1 * metre - bob)
         head_r = max(2, int(0.11 * metre))
         shape = np.zeros((H, W), np.uint8)  # 1 legs, 2 body, 3 head
-        cv2.rectangle(shape, (int(px) - bw // 3, hip), (int(px) + bw // 3, int(foot)), 1, -1)
+        stride = 0.18 * metre * swing if person.stride_hz else 0.0
+        leg = max(1, bw // 6)
+        if person.stride_hz:  # two legs, scissoring with the stride
+            for side in (-1, 1):
+                x_foot = px + side * stride
+                cv2.fillConvexPoly(shape, np.array([[px - leg, hip], [px + leg, hip], [x_foot + leg, foot], [x_foot - leg, foot]], np.int32), 1)
+        else:
+            cv2.rectangle(shape, (int(px) - bw // 3, hip), (int(px) + bw // 3, int(foot)), 1, -1)
         cv2.rectangle(shape, (int(px) - bw // 2, int(top) + 2 * head_r), (int(px) + bw // 2, hip), 2, -1)
+        if person.stride_hz:  # arms swing against the legs
+            shoulder = int(top) + 2 * head_r
+            for side in (-1, 1):
+                x_hand = px + side * bw / 2 - side * stride * 0.6
+                x0 = px + side * bw / 2
+                cv2.fillConvexPoly(shape, np.array([[x0, shoulder], [x0 + side * leg, shoulder], [x_hand + side * leg, hip + 0.05 * metre], [x_hand, hip + 0.05 * metre]], np.int32), 2)
         cv2.circle(shape, (int(px), int(top) + head_r), head_r, 3, -1)
         # in front where nearer than the scene (holes: the IR shadow of what is behind says nothing)
-        seen = (shape > 0) & ((depth <= 0) | (depth > person.depth_m))
+        seen = (shape > 0) & ((depth <= 0) | (depth > distance))
         if not seen.any():
             return
         for part, colour in ((1, person.pants), (2, person.shirt), (3, (200, 160, 140))):
             frame[seen & (shape == part)] = colour
-        depth[seen] = person.depth_m
+        depth[seen] = distance
         # mixed pixels on a moving person's outline give no depth
         for edge in (int(px) - bw // 2, int(px) + bw // 2):
             rows = slice(max(int(top), 0), max(int(foot), 0))
@@ -448,7 +483,7 @@ class CameraRig:
 
         if self.disturbance:  # people last, z-tested: one walking nearer than the arm or the falling object hides it
             for person in self.people:
-                self._draw_person(frame, depth, person, self._person_x(person, t, dx))
+                self._draw_person(frame, depth, person, self._person_x(person, t, dx), t)
 
         k = self.rng.integers(NOISE_BANK)
         activity = self._activity(t)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-GENERATOR_VERSION = "slipviz-synth 4"
+GENERATOR_VERSION = "slipviz-synth 5"
 
 #: 2020-09-13 ROS time: generated stamps look like a real recording session.
 BASE_EPOCH_NS = 1_600_000_000 * 1_000_000_000
@@ -104,8 +104,11 @@ class SynthParams:
     people_depth_m: tuple[float, float] = (0.4, 0.9)  # disturbance: how far people walk from the head camera: they
     # walk around the robot, many brush past between its head and its hand (nearer than the arm: they hide it and the drop)
     monitor_on: bool = True  # disturbance: monitor with video-like content
-    people: tuple[int, int] = (4, 7)  # disturbance: people walking past and around the robot, talking
+    people: tuple[int, int] = (5, 8)  # disturbance: people walking past and around the robot, talking (synth 4: 4-7)
     people_speed_mps: tuple[float, float] = (0.2, 0.8)  # their walking speed: strolling while talking
+    people_gait: bool = True  # people walk like people: legs and arms swing, the body bobs, and they come
+    # nearer or go away while crossing (rigid cut-outs at a fixed distance are easy to learn as normal)
+    people_heading_rad: float = 0.8  # their path's angle to the image plane, at most
     depth_hole_fraction: float = 0.01  # random invalid depth pixels
     depth_min_range_m: float = 0.5  # the Xtion's structured light reads 0 closer than this (a person brushing past)
     # --- what motion and disturbance do to the images (calibrated against the paper's Table II) ---
