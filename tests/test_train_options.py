@@ -108,7 +108,7 @@ def test_bad_training_options_are_one_line(built, capsys, args, expected):
 
 def test_training_and_scoring_do_not_depend_on_the_thread_count(tiny_table):
     """`train` (experiment.run) on a machine of 2 cores and of 1 gives the same model: the fit and the scores run
-    on one thread, as `ablate`'s and `score`'s tasks do (fitted on 2 threads the demo's test AUROC was .723, on 1 .706)."""
+    on one thread, as `ablate`'s and `score`'s tasks do (fitted on 2 threads the synth-4 demo's test AUROC was .723, on 1 .706)."""
     import torch
 
     from slipviz.evaluation.experiment import run as train_run

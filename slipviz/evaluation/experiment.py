@@ -146,8 +146,8 @@ def fit_detector(
     """The detector of `config` fitted on the split's normal training rows (validation for early stopping).
 
     On one thread, as every task of the scale engine runs: a matrix product's rounding depends on how many
-    threads share it, and training compounds it (the demo's model scored test AUROC .723 fitted on 2 threads,
-    .706 on 1), so `train`, `ablate` and the demo fit the same model from the same data on any machine.
+    threads share it, and training compounds it (on the synth-4 demo set the model scored test AUROC .723
+    fitted on 2 threads, .706 on 1), so `train`, `ablate` and the demo fit the same model from the same data on any machine.
     """
     with one_thread():
         return _fit_detector(table, split, config, modalities, verbose, condition)
