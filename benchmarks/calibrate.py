@@ -4,6 +4,7 @@
     python benchmarks/calibrate.py /tmp/paper --trials 288 --seed 2021 --protocols trial,paper
     python benchmarks/calibrate.py /tmp/book --trials 120 --objects book --seed 2021 --protocols paper,trial
     python benchmarks/calibrate.py /tmp/ks --ks-only          # weight / MFCC vs the real tables only
+    python benchmarks/calibrate.py /tmp/ks --fit-mic 7,3      # refit the microphone's fine response to the real MFCCs
     python benchmarks/calibrate.py /tmp/dist --trials 40 --objects book --conditions disturbance --protocols paper,trial
 
 Trials and models are per condition (each trial's content comes from its own id), so --conditions reruns one
@@ -185,6 +186,27 @@ def ks_report(real_dir: Path, trials: int, seed: int) -> list[str]:
     return lines
 
 
+def fit_mic(real_dir: Path, trials: int, seeds: list[int]) -> str:
+    """One fixed-point step of mic_cepstrum_db: today's value plus the MFCC shifts the real tables ask for.
+
+    The shift a response adds is exact (tests/test_synth.py), so one step converges; check the result
+    with --ks-only on a seed not fitted, and Table II with a full run (the detector is nearly blind to it).
+    """
+    from slipviz.recordings.synth import calibration
+    from slipviz.recordings.synth.generate import plan_trials
+    from slipviz.recordings.synth.params import SynthParams
+
+    real = [calibration.episode_features(calibration.read_real_table(f)) for f in sorted(real_dir.glob("data_sum*.csv"))]
+    if not real:
+        sys.exit(f"no real tables in {real_dir}: nothing to fit to")
+    params = SynthParams(audio_rate=44_100)
+    generated = [calibration.episode_features(calibration.synth_episode(s) for s in plan_trials(trials, seed=seed, params=params))
+                 for seed in seeds]
+    shifts = calibration.mfcc_shifts(real, generated)
+    now = list(params.mic_cepstrum_db) + [0.0] * (len(shifts) - len(params.mic_cepstrum_db))
+    return f"mic_cepstrum_db = {tuple(round(a + b, 2) for a, b in zip(now, shifts))}  (shifts {tuple(shifts)}, seeds {seeds})"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("out", type=Path, help="work folder (bags, cache, dataset, results, report)")
@@ -201,9 +223,14 @@ def main() -> None:
                         help="folder of the authors' real tables (data_sum*.csv); skipped when absent")
     parser.add_argument("--ks-trials", type=int, default=96, help="generated trials for the weight / MFCC comparison")
     parser.add_argument("--ks-only", action="store_true", help="only the weight / MFCC comparison with the real tables")
+    parser.add_argument("--fit-mic", default="", help="comma-separated seeds: fit the microphone's fine response "
+                        "(mic_cepstrum_db) to the real MFCCs on --ks-trials trials of each, print it and stop")
     args = parser.parse_args()
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
+    if args.fit_mic:
+        print(fit_mic(args.real, args.ks_trials, [int(x) for x in args.fit_mic.split(",")]))
+        return
     if args.ks_only:
         text = "\n".join(ks_report(args.real, args.ks_trials, args.seed))
         print(text)

@@ -340,8 +340,24 @@ def test_mic_response_is_a_gentle_filter():
     flat = audio.mic_response(noise, rate, (100.0, 1000.0), (0.0, 0.0))
     assert flat is noise
     p = SynthParams()
-    shaped = audio.mic_response(noise, rate, p.mic_eq_hz, p.mic_eq_db)
+    shaped = audio.mic_response(noise, rate, p.mic_eq_hz, p.mic_eq_db, p.mic_cepstrum_db)
     assert 0.7 < shaped.std() / noise.std() < 1.4
+    # the fine shape is a ripple of about a dB, no more
+    freqs = np.linspace(20.0, 8000.0, 400)
+    assert 0.2 < np.abs(audio.cepstral_gain_db(freqs, p.mic_cepstrum_db)).max() < 3.0
+
+
+def test_mic_cepstrum_shifts_each_authors_mfcc_by_its_number():
+    """`mic_cepstrum_db` is the shift it gives the authors' MFCCs 1-12 in every frame (the knob the calibration
+    fits to the real tables' medians): the inverse DCT over the mel bands, so the shift is exact for any sound."""
+    from slipviz.recordings.synth import calibration
+
+    rate = 22_050
+    noise = np.random.default_rng(3).standard_normal(2 * rate) * 0.05
+    cepstrum = (4.0, -3.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.5, 0.5)
+    flat = calibration.authors_mfcc(audio.mic_response(noise, rate, (100.0, 1000.0), (0.0, 0.0)), rate)
+    shaped = calibration.authors_mfcc(audio.mic_response(noise, rate, (100.0, 1000.0), (0.0, 0.0), cepstrum), rate)
+    np.testing.assert_allclose((shaped - flat).mean(axis=0)[1:], cepstrum, atol=0.05)
 
 
 def _rig(condition, obj="book", index=0, **changes):

@@ -90,14 +90,38 @@ def impact_sound(obj: ObjectModel, rate: int, rng: np.random.Generator, gain: fl
     return (out / max(np.abs(out).max(), 1e-9) * peak).astype(np.float32)
 
 
-def mic_response(mix: np.ndarray, rate: int, hz: tuple[float, ...], db: tuple[float, ...]) -> np.ndarray:
-    """The microphone's (and room's) frequency response: gains in dB at `hz`, interpolated over log frequency."""
-    if not any(db):
+#: the authors' MFCC layout (22,050 Hz, 128 mel bands) that `mic_cepstrum_db` is expressed in
+CEPSTRUM_BANDS = 128
+CEPSTRUM_TOP_HZ = 11_025.0
+
+
+def cepstral_gain_db(freqs: np.ndarray, cepstrum: tuple[float, ...]) -> np.ndarray:
+    """dB gain at `freqs` whose log-mel spectrum adds `cepstrum` (coefficients 1, 2, ...) to every MFCC frame.
+
+    The inverse of the orthonormal DCT-II that turns a log-mel frame into MFCCs, evaluated at the fractional
+    mel band of each frequency, so a response smooth over a band shifts the coefficients by exactly these numbers.
+    """
+    import librosa
+
+    n = CEPSTRUM_BANDS
+    band = (n + 1) * librosa.hz_to_mel(freqs) / librosa.hz_to_mel(CEPSTRUM_TOP_HZ) - 1.0
+    gain = np.zeros_like(freqs, dtype=np.float64)
+    for k, c in enumerate(cepstrum, start=1):
+        gain += c * np.sqrt(2.0 / n) * np.cos(np.pi * k * (2 * band + 1) / (2 * n))
+    return gain
+
+
+def mic_response(mix: np.ndarray, rate: int, hz: tuple[float, ...], db: tuple[float, ...], cepstrum: tuple[float, ...] = ()) -> np.ndarray:
+    """The microphone's (and room's) frequency response: gains in dB at `hz`, interpolated over log frequency,
+    plus its fine shape over the mel scale (`cepstrum`, see `cepstral_gain_db`)."""
+    if not any(db) and not any(cepstrum):
         return mix
     spec = np.fft.rfft(mix)
     freqs = np.maximum(np.fft.rfftfreq(len(mix), 1 / rate), 1.0)
-    gain = 10.0 ** (np.interp(np.log(freqs), np.log(np.asarray(hz)), np.asarray(db)) / 20.0)
-    return np.fft.irfft(spec * gain, n=len(mix))
+    gain_db = np.interp(np.log(freqs), np.log(np.asarray(hz)), np.asarray(db))
+    if any(cepstrum):
+        gain_db = gain_db + cepstral_gain_db(freqs, cepstrum)
+    return np.fft.irfft(spec * 10.0 ** (gain_db / 20.0), n=len(mix))
 
 
 def microphone(spec: TrialSpec, obj: ObjectModel, timing: TrialTiming, motion: Motion) -> np.ndarray:
@@ -148,7 +172,7 @@ def microphone(spec: TrialSpec, obj: ObjectModel, timing: TrialTiming, motion: M
     if not timing.failed:
         _place(mix, impact_sound(obj, rate, rng, p.impact_gain), int(round(timing.impact_s * rate)))
 
-    mix = np.clip(mic_response(mix, rate, p.mic_eq_hz, p.mic_eq_db), -1.0, 1.0).astype(np.float32)
+    mix = np.clip(mic_response(mix, rate, p.mic_eq_hz, p.mic_eq_db, p.mic_cepstrum_db), -1.0, 1.0).astype(np.float32)
     if p.audio_channels == 1:
         return mix[:, None]
     # a second capsule a few cm away: same scene, its own self-noise

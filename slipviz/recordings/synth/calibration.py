@@ -169,3 +169,29 @@ def compare(real: Sequence[dict[str, np.ndarray]], generated: dict[str, np.ndarr
         out[name] = {"generated": gen, "floor": float(np.mean(pairs)) if pairs else float("nan"),
                      "floor_max": float(np.max(pairs)) if pairs else float("nan")}
     return out
+
+
+def mfcc_shifts(real: Sequence[dict[str, np.ndarray]], generated: Sequence[dict[str, np.ndarray]],
+                limit: float = 1.5, grid: np.ndarray | None = None) -> list[float]:
+    """Per MFCC 1-12: the constant to add to the generated coefficient (every row, before and after the drop)
+    that best brings its KS ratios to the real floor, i.e. minimises the summed excess of the pre and post
+    ratios over `limit`, averaged over the generated sets (several seeds, so one draw is not fitted).
+    A microphone response can add exactly such constants (`audio.cepstral_gain_db`); spreads it cannot change."""
+    grid = np.arange(-8.0, 8.01, 0.25) if grid is None else grid
+    floors = {}
+
+    def ratio(gen, name, shift):
+        if name not in floors:
+            floors[name] = float(np.mean([ks(a[name], b[name]) for a, b in itertools.combinations(real, 2)]))
+        return float(np.mean([ks(gen[name] + shift, r[name]) for r in real])) / max(floors[name], 1e-9)
+
+    shifts = []
+    for k in range(1, N_MFCC):
+        names = (f"mfcc{k:02d}_pre", f"mfcc{k:02d}_post")
+
+        def cost(shift):
+            ratios = [np.mean([ratio(g, n, shift) for g in generated]) for n in names]
+            return sum(max(r - limit, 0.0) for r in ratios) + 0.01 * sum(ratios)  # then the nearer, among equals
+
+        shifts.append(float(grid[int(np.argmin([cost(x) for x in grid]))]))
+    return shifts

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-GENERATOR_VERSION = "slipviz-synth 5"
+GENERATOR_VERSION = "slipviz-synth 6"
 
 #: 2020-09-13 ROS time: generated stamps look like a real recording session.
 BASE_EPOCH_NS = 1_600_000_000 * 1_000_000_000
@@ -78,6 +78,10 @@ class SynthParams:
     # the mean log-mel spectrum of the authors' real tables (aggregate: 16 numbers, two fixed-point steps on the mean MFCCs, see benchmarks/calibrate.py)
     mic_eq_hz: tuple[float, ...] = (50.0, 72.0, 103.0, 147.0, 211.0, 302.0, 433.0, 620.0, 889.0, 1274.0, 1825.0, 2615.0, 3747.0, 5369.0, 7694.0, 11025.0)
     mic_eq_db: tuple[float, ...] = (4.9, 4.6, 4.1, 3.1, 1.6, -0.2, -1.7, -1.4, -1.5, -2.7, -1.3, 0.7, 3.7, -2.9, -3.4, -7.8)
+    # ... and its finer shape over the mel scale, given as the shift it adds to MFCCs 1-12 (the authors' layout): under
+    # a dB of ripple the 16 knots cannot draw. Fitted by `calibrate.py --fit-mic 7,3` (one step from none): the KS
+    # ratios to the real tables' MFCCs on seed 2021, not fitted, went from 18 to 21 of 33 features within 1.5x
+    mic_cepstrum_db: tuple[float, ...] = (7.0, -6.0, 3.5, -0.5, 1.5, -0.5, 2.5, -2.25, 0.5, 0.75, -2.25, 1.0)
 
     # --- cameras ---
     width: int = 160
