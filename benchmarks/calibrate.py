@@ -190,7 +190,8 @@ def fit_mic(real_dir: Path, trials: int, seeds: list[int]) -> str:
     """One fixed-point step of mic_cepstrum_db: today's value plus the MFCC shifts the real tables ask for.
 
     The shift a response adds is exact (tests/test_synth.py), so one step converges; check the result
-    with --ks-only on a seed not fitted, and Table II with a full run (the detector is nearly blind to it).
+    with --ks-only on a seed not fitted, and Table II with a full run: the detector is not blind to it (the
+    first fit moved the microphone's cell under disturbance by -.05).
     """
     from slipviz.recordings.synth import calibration
     from slipviz.recordings.synth.generate import plan_trials
