@@ -148,6 +148,13 @@ def goal_checks(cells: dict, means: dict, objects: list[str]) -> list[str]:
     return out
 
 
+def real_tables(real_dir: Path) -> list:
+    """The episodes of each authors' table in `real_dir` (data_sum*.csv, in name order); [] when there are none."""
+    from slipviz.recordings.synth import calibration
+
+    return [calibration.read_real_table(f) for f in sorted(real_dir.glob("data_sum*.csv"))]
+
+
 def ks_report(real_dir: Path, trials: int, seed: int) -> list[str]:
     """KS distance per weight / MFCC feature: generated vs each real table (mean), and the real tables' floor."""
     from slipviz.recordings.synth import calibration
@@ -156,18 +163,17 @@ def ks_report(real_dir: Path, trials: int, seed: int) -> list[str]:
 
     if trials <= 0:
         return []
-    files = sorted(real_dir.glob("data_sum*.csv"))
-    if not files:
-        return [f"\n(no real tables in {real_dir}: weight / MFCC comparison skipped)"]
     start = time.perf_counter()
-    real_episodes = [calibration.read_real_table(f) for f in files]
+    real_episodes = real_tables(real_dir)
+    if not real_episodes:
+        return [f"\n(no real tables in {real_dir}: weight / MFCC comparison skipped)"]
     real = [calibration.episode_features(episodes) for episodes in real_episodes]
     # the real files mix objects, patterns and conditions: compare with a balanced mix at the authors' 44.1 kHz
     specs = plan_trials(trials, seed=seed, params=SynthParams(audio_rate=44_100))
     episodes = [calibration.synth_episode(s) for s in specs]
     generated = calibration.episode_features(episodes)
     result = calibration.compare(real, generated)
-    lines = [f"\nKS distance, generated ({trials} trials, all objects/conditions) vs {len(files)} real tables "
+    lines = [f"\nKS distance, generated ({trials} trials, all objects/conditions) vs {len(real)} real tables "
              f"(mean over files) and the real files' own file-to-file distance (mean / max over pairs)",
              f"{'feature':17s}{'generated':>10s}{'floor':>8s}{'max':>7s}{'ratio':>7s}   median gen / real"]
     within = 0
@@ -197,7 +203,7 @@ def fit_mic(real_dir: Path, trials: int, seeds: list[int]) -> str:
     from slipviz.recordings.synth.generate import plan_trials
     from slipviz.recordings.synth.params import SynthParams
 
-    real = [calibration.episode_features(calibration.read_real_table(f)) for f in sorted(real_dir.glob("data_sum*.csv"))]
+    real = [calibration.episode_features(episodes) for episodes in real_tables(real_dir)]
     if not real:
         sys.exit(f"no real tables in {real_dir}: nothing to fit to")
     params = SynthParams(audio_rate=44_100)

@@ -160,12 +160,22 @@ def ks(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.max(np.abs(np.searchsorted(a, grid, "right") / len(a) - np.searchsorted(b, grid, "right") / len(b))))
 
 
+def ks_to_real(values: np.ndarray, real: Sequence[dict[str, np.ndarray]], name: str) -> float:
+    """Mean KS distance of generated `values` of feature `name` to each real file's."""
+    return float(np.mean([ks(values, r[name]) for r in real]))
+
+
+def file_to_file(real: Sequence[dict[str, np.ndarray]], name: str) -> list[float]:
+    """KS distance of feature `name` between every pair of real files (their mean is the floor)."""
+    return [ks(a[name], b[name]) for a, b in itertools.combinations(real, 2)]
+
+
 def compare(real: Sequence[dict[str, np.ndarray]], generated: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
     """Per feature: mean KS of generated vs each real file, and the real files' mean pairwise KS (the floor)."""
     out = {}
     for name in generated:
-        gen = float(np.mean([ks(generated[name], r[name]) for r in real]))
-        pairs = [ks(a[name], b[name]) for a, b in itertools.combinations(real, 2)]
+        gen = ks_to_real(generated[name], real, name)
+        pairs = file_to_file(real, name)
         out[name] = {"generated": gen, "floor": float(np.mean(pairs)) if pairs else float("nan"),
                      "floor_max": float(np.max(pairs)) if pairs else float("nan")}
     return out
@@ -181,9 +191,9 @@ def mfcc_shifts(real: Sequence[dict[str, np.ndarray]], generated: Sequence[dict[
     floors = {}
 
     def ratio(gen, name, shift):
-        if name not in floors:
-            floors[name] = float(np.mean([ks(a[name], b[name]) for a, b in itertools.combinations(real, 2)]))
-        return float(np.mean([ks(gen[name] + shift, r[name]) for r in real])) / max(floors[name], 1e-9)
+        if name not in floors:  # the floor does not move with the shift: once per feature
+            floors[name] = float(np.mean(file_to_file(real, name)))
+        return ks_to_real(gen[name] + shift, real, name) / max(floors[name], 1e-9)
 
     shifts = []
     for k in range(1, N_MFCC):
