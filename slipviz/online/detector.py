@@ -416,14 +416,13 @@ class OnlineDetector:
     def _integrate_ahead(self) -> None:
         """Integrate the frame each camera would give the next tick now, unless a newer one is due before it."""
         t = self._next
-        for name in self._block_modalities:
-            stream = self._streams[name]
-            sample = stream.at(t)
-            if sample is None or (name, sample[0]) in self._blocks:
+        for name, stamp in self._frame_stamps(t).items():
+            if stamp is None or (name, stamp) in self._blocks:
                 continue
-            if stream.period_ns is not None and sample[0] + stream.period_ns <= t:
+            stream = self._streams[name]
+            if stream.period_ns is not None and stamp + stream.period_ns <= t:
                 continue  # the next frame is due by the tick and would replace this one
-            self._blocks[(name, sample[0])] = self.detector.integrated_block(name, stream.row(t)[0])
+            self._blocks[(name, stamp)] = self.detector.integrated_block(name, stream.row(t)[0])
             self.counters.blocks_ahead += 1
 
     def _frame_stamps(self, t: int) -> dict[str, int | None]:
