@@ -54,9 +54,11 @@ def view_command(
     if result.skipped:
         err.print(f"{len(result.skipped)} recording(s) skipped", markup=False)
     if serve_web:
-        out.print(f"web viewer: open {result.web_url} in a browser (over SSH: forward ports 9090 and "
-                  f"{result.url.rsplit(':', 1)[-1].split('/')[0]}); Ctrl-C stops", markup=False, soft_wrap=True)
+        # the line inside the try: a Ctrl-C that comes as soon as it is read (a script waiting for the URL) still
+        # ends the server cleanly, with exit 0 (CI saw 130 when it landed while the line was being printed)
         try:
+            out.print(f"web viewer: open {result.web_url} in a browser (over SSH: forward ports 9090 and "
+                      f"{result.url.rsplit(':', 1)[-1].split('/')[0]}); Ctrl-C stops", markup=False, soft_wrap=True)
             while True:
                 time.sleep(1.0)
         except KeyboardInterrupt:
