@@ -11,7 +11,7 @@ import torch
 from slipviz.features.modalities import PAPER_MODALITIES
 from slipviz.model import ModelError, NAPDetector, SlipDetector, integration_network, load_model, read_header
 from slipviz.model.autoencoder import Autoencoder, fold_batchnorm, layer_widths
-from slipviz.model.nap import default_rtol
+from slipviz.model.nap import HELD_OUT_RATIO, SHRINKAGE_GRID, default_rtol
 from slipviz.errors import SlipvizError
 
 SMALL = dict(bottleneck=8, max_epochs=4, patience=2)
@@ -87,7 +87,8 @@ def test_integration_is_seeded_order_fixed_and_batch_independent():
     c = integration_network(PAPER_MODALITIES, seed=4)
     np.testing.assert_array_equal(a.transform(feats), b.transform(feats))
     assert not np.allclose(a.transform(feats), c.transform(feats))
-    np.testing.assert_allclose(a.transform(feats, batch_size=2), a.transform(feats), rtol=1e-6, atol=1e-7)
+    # float32 rounding of a batch depends on its size and the thread count (2.9e-6 seen on 2 threads)
+    np.testing.assert_allclose(a.transform(feats, batch_size=2), a.transform(feats), rtol=1e-5, atol=1e-7)
     # the weight block is the scalar repeated over the 8x8 grid, right after RGB and depth
     out = a.transform(feats)
     np.testing.assert_array_equal(out[:, 1536:1600], np.repeat(feats["ft"], 64, axis=1))
@@ -132,6 +133,13 @@ def test_nap_equals_the_papers_formula(fitted):
     d_val = manual_differences(det.autoencoder_, X_val)
     expected = np.sum(((d_val - mu) @ V / s) ** 2, axis=1)
     np.testing.assert_allclose(det.score_samples(X_val), expected, rtol=1e-5)
+    assert det.nap_shrinkage_ == 0.0 and det.nap_held_out_ratio_ is None  # the default is the paper's NAP
+    # opt-in shrinkage, lambda > 0 on these 300 rows: each variance becomes s^2 + lambda * mean(s^2)
+    auto = NAPDetector(nap_shrinkage="auto", **SMALL).fit(X, X_val)  # the same network (same seed)
+    lam = auto.nap_shrinkage_
+    assert lam > 0 and auto.nap_held_out_ratio_ <= 2.0
+    shrunk = np.sum(((d_val - mu) @ V) ** 2 / (s**2 + lam * np.mean(s**2)), axis=1)
+    np.testing.assert_allclose(auto.score_samples(X_val), shrunk, rtol=1e-5)
     np.testing.assert_allclose(det.score_samples(X_val, kind="sap"), np.sum(d_val**2, axis=1), rtol=1e-4)
     np.testing.assert_allclose(det.score_samples(X_val, kind="recon"), np.sum(d_val[:, :40] ** 2, axis=1), rtol=1e-4)
     # the authors' variant (divide by the std of each coordinate, mean of squares) is NAP * n / k
@@ -163,6 +171,39 @@ def test_truncation_is_opt_in():
     X, X_val = random_rows(300), random_rows(100, seed=1)
     det = NAPDetector(nap_components=20, **SMALL).fit(X, X_val)
     assert len(det.nap_.singular_values) == 20
+
+
+def test_auto_shrinkage_is_the_papers_nap_where_the_training_rows_suffice():
+    rows = random_rows(3300)  # one distribution: 3000 training rows for 141 difference values, 300 held out
+    X, X_val = rows[:3000], rows[3000:]
+    det = NAPDetector(nap_shrinkage="auto", **SMALL).fit(X, X_val)
+    assert det.nap_shrinkage_ == 0.0 and det.nap_held_out_ratio_ <= 2.0
+    paper = NAPDetector(nap_shrinkage=0.0, **SMALL).fit(X, X_val)
+    np.testing.assert_array_equal(det.score_samples(X_val), paper.score_samples(X_val))
+
+
+def test_auto_shrinkage_makes_held_out_normal_rows_score_like_training_rows():
+    # 60 rows for 141 difference values: the paper's whitening divides by directions the rows cannot measure
+    rows = random_rows(260)
+    X, X_val = rows[:60], rows[60:]
+    paper = NAPDetector(nap_shrinkage=0.0, **SMALL).fit(X, X_val)
+    auto = NAPDetector(nap_shrinkage="auto", **SMALL).fit(X, X_val)
+    ratio = lambda det: np.median(det.score_samples(X_val)) / np.median(det.score_samples(X))  # noqa: E731
+    assert ratio(paper) > HELD_OUT_RATIO  # 3.4
+    assert auto.nap_shrinkage_ in SHRINKAGE_GRID and auto.nap_shrinkage_ > 0
+    assert ratio(auto) == pytest.approx(auto.nap_held_out_ratio_, rel=1e-4) and ratio(auto) <= HELD_OUT_RATIO
+    # the smallest lambda that does it: the grid's previous one does not
+    previous = SHRINKAGE_GRID[SHRINKAGE_GRID.index(auto.nap_shrinkage_) - 1]
+    assert ratio(NAPDetector(nap_shrinkage=previous, **SMALL).fit(X, X_val)) > HELD_OUT_RATIO
+    # an explicit lambda is taken as it is, and a model file keeps it
+    fixed = NAPDetector(nap_shrinkage=0.5, **SMALL).fit(X, X_val)
+    assert fixed.nap_shrinkage_ == 0.5 and fixed.nap_held_out_ratio_ is None
+
+
+@pytest.mark.parametrize("value", [-1.0, "big", float("nan"), True])
+def test_bad_shrinkage_is_one_line(value):
+    with pytest.raises(ModelError, match="nap_shrinkage"):
+        NAPDetector(nap_shrinkage=value, **SMALL).fit(random_rows(20))
 
 
 # -- fitting, thresholds, determinism ----------------------------------------------------
@@ -217,10 +258,17 @@ def test_save_load_scores_identical(fitted, tmp_path):
     for kind in ("nap", "sap", "recon"):
         np.testing.assert_array_equal(loaded.score_samples(X_val, kind), det.score_samples(X_val, kind))
     assert loaded.threshold_ == det.threshold_ and loaded.get_params() == det.get_params()
+    assert (loaded.nap_shrinkage_, loaded.nap_held_out_ratio_) == (det.nap_shrinkage_, det.nap_held_out_ratio_)
     header = read_header(path)
     assert header["format"] == "slipviz-model" and header["format_version"] == 1 and header["class"] == "NAPDetector"
     assert header["training"]["n_train"] == 300 and isinstance(load_model(path, expect=None), NAPDetector)
     assert [p.name for p in tmp_path.iterdir()] == ["det.slipviz"]  # no temp file left
+    rows = random_rows(260)
+    auto = NAPDetector(nap_shrinkage="auto", **SMALL).fit(rows[:60], rows[60:])
+    auto.save(path := tmp_path / "auto.slipviz")
+    again = NAPDetector.load(path)
+    assert again.nap_shrinkage_ == auto.nap_shrinkage_ > 0 and again.get_params()["nap_shrinkage"] == "auto"
+    np.testing.assert_array_equal(again.score_samples(X_val), auto.score_samples(X_val))
 
 
 def test_bad_model_files_give_one_line(fitted, tmp_path):

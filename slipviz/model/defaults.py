@@ -25,6 +25,10 @@ NAP_DEFAULTS: dict[str, object] = {
     "seed": 0,
     "nap_rtol": None,
     "nap_components": None,
+    # 0: the paper's NAP. "auto" (opt-in) shrinks the whitening until held-out normal rows score like training
+    # rows (model/nap.py choose_shrinkage): 0 on every real table; on generated trials split by trial it raised
+    # standing / moving multimodal .905 / .923 -> .946 / .963 but cut disturbance .800 -> .595 (RECIPES below)
+    "nap_shrinkage": 0.0,
     "inference_dtype": "float32",
     "batchnorm_stats": "running",
     "verbose": False,
@@ -32,7 +36,7 @@ NAP_DEFAULTS: dict[str, object] = {
 
 #: The settings a training recipe fixes (NAPDetector parameters).
 RECIPE_KEYS = ("bottleneck", "n_layers", "hidden_layer_sizes", "lr", "batch_size", "max_epochs", "patience",
-               "batchnorm_stats")
+               "batchnorm_stats", "nap_shrinkage")
 
 #: Named training recipes (`slipviz train --recipe NAME`; explicit options override them):
 #:
@@ -44,7 +48,14 @@ RECIPE_KEYS = ("bottleneck", "n_layers", "hidden_layer_sizes", "lr", "batch_size
 #:   Its NAP is a whitened distance in random nonlinear features of the input, which keeps the slip (a change
 #:   of the weight and the sound that stays within what normal operation spans), while an autoencoder trained
 #:   to reconstruct normal rows reconstructs those rows too. Shrinking widths (bottleneck None) were neutral on
-#:   AUROC but lost F/T precision, so they are opt-in.
+#:   AUROC but lost F/T precision, so they are opt-in. The NAP whitening is the paper's (nap_shrinkage 0): with
+#:   fewer training rows than difference values its weakest directions are noise (a held-out normal row of the
+#:   demo scores 60-900x a training row), and nap_shrinkage="auto" takes the smallest shrinkage under which they
+#:   score alike (2x). It chose 0 on all 24 real-table models (4 files x 2 protocols x F/T, mic, F/T+mic), raised
+#:   the demo's test AUROC on 4 split seeds (.837 / .569 / .570 / .466 -> .854 / .633 / .787 / .612), and on the
+#:   generated book reference set (120 trials, by condition) raised standing and moving (by trial .905 / .923 ->
+#:   .946 / .963) but cut disturbance (.800 -> .595; paper protocol .847 -> .793): there a walker fills the
+#:   strongest directions, and the slip lies in the weak ones that shrinkage damps. So it stays opt-in.
 #: * "paper": the same settings spelled out, kept fixed if the defaults change.
 #: * "rapp": trained as RaPP trains on images (Kim et al. 2020; mini-batches of 256, widths shrinking from the
 #:   input to `auto_bottleneck`): for high-dimensional inputs whose novelties lie off what normal data spans
@@ -56,8 +67,8 @@ RECIPE_KEYS = ("bottleneck", "n_layers", "hidden_layer_sizes", "lr", "batch_size
 RECIPES: dict[str, dict[str, object]] = {
     "default": {k: NAP_DEFAULTS[k] for k in RECIPE_KEYS},
     "paper": {"bottleneck": 100, "n_layers": 5, "hidden_layer_sizes": None, "lr": 1e-3, "batch_size": 7000,
-              "max_epochs": 20, "patience": 5, "batchnorm_stats": "running"},
+              "max_epochs": 20, "patience": 5, "batchnorm_stats": "running", "nap_shrinkage": 0.0},
     "rapp": {"bottleneck": None, "n_layers": 5, "hidden_layer_sizes": None, "lr": 1e-3, "batch_size": 256,
-             "max_epochs": 20, "patience": 5, "batchnorm_stats": "running"},
+             "max_epochs": 20, "patience": 5, "batchnorm_stats": "running", "nap_shrinkage": 0.0},
 }
 DEFAULT_RECIPE = "default"

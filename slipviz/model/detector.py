@@ -34,6 +34,7 @@ from .nap import (
     FusedScorer,
     NAPStatistics,
     block_bounds,
+    choose_shrinkage,
     difference_matrix,
     fit_nap,
     scored_difference_matrix,
@@ -101,6 +102,11 @@ class NAPDetector(BaseEstimator):
     nap_rtol, nap_components : float or None, int or None
         Opt-in truncation of the NAP whitening (None: every component above the
         numerical floor, the exact score).
+    nap_shrinkage : float or "auto"
+        lambda >= 0 adds lambda * (mean retained variance) to every variance of the
+        NAP whitening (0, the default: the paper's NAP). "auto": the smallest lambda
+        under which the validation rows' median NAP is at most 2x the training rows'
+        (model/nap.py choose_shrinkage), 0 wherever that already holds.
     inference_dtype : {"float32", "bfloat16", "float16", "int8"}
         float32 is exact; bfloat16 an opt-in faster approximation for batches;
         float16 (weight-only: float32 activations and accumulation) / int8 (7-bit
@@ -124,6 +130,10 @@ class NAPDetector(BaseEstimator):
         Scores above it are slips (``predict`` = 1).
     threshold_history_ : list of dict
         Every threshold set, with its source and time.
+    nap_shrinkage_ : float
+        The lambda the whitening was fitted with ("auto" resolved).
+    nap_held_out_ratio_ : float or None
+        Median NAP of the validation rows over the training rows' at that lambda (None: not measured).
     nap_precision_ : str
         The inference_dtype whose forward pass gave the NAP statistics (and fit's
         threshold); scores at another precision are approximations of them.
@@ -146,6 +156,7 @@ class NAPDetector(BaseEstimator):
         seed: int = NAP_DEFAULTS["seed"],
         nap_rtol: float | None = NAP_DEFAULTS["nap_rtol"],
         nap_components: int | None = NAP_DEFAULTS["nap_components"],
+        nap_shrinkage: "float | str" = NAP_DEFAULTS["nap_shrinkage"],
         inference_dtype: str = NAP_DEFAULTS["inference_dtype"],
         batchnorm_stats: str = NAP_DEFAULTS["batchnorm_stats"],
         verbose: bool = NAP_DEFAULTS["verbose"],
@@ -163,6 +174,7 @@ class NAPDetector(BaseEstimator):
         self.seed = seed
         self.nap_rtol = nap_rtol
         self.nap_components = nap_components
+        self.nap_shrinkage = nap_shrinkage
         self.inference_dtype = inference_dtype
         self.batchnorm_stats = batchnorm_stats
         self.verbose = verbose
@@ -179,6 +191,11 @@ class NAPDetector(BaseEstimator):
             raise ModelError("model settings: batch_size >= 2, max_epochs >= 1 and patience >= 1 are required")
         if not (isinstance(self.lr, (int, float)) and self.lr > 0 and math.isfinite(self.lr)):
             raise ModelError(f"model settings: lr={self.lr!r} must be a positive number")
+        if self.nap_shrinkage != "auto" and not (isinstance(self.nap_shrinkage, (int, float))
+                                                 and not isinstance(self.nap_shrinkage, bool)
+                                                 and math.isfinite(self.nap_shrinkage) and self.nap_shrinkage >= 0):
+            raise ModelError(f"model settings: nap_shrinkage={self.nap_shrinkage!r} must be 'auto' or a number >= 0 "
+                             "(0 is the paper's NAP)")
         self._widths(2)  # bottleneck / hidden_layer_sizes checked before any training
 
     def _widths(self, n_features: int) -> list[int]:
@@ -237,20 +254,30 @@ class NAPDetector(BaseEstimator):
         self._train(model, X, X_val, rng)
         self.autoencoder_ = model.eval()
         self.training_seconds_ = time.perf_counter() - started
-        self._fit_nap(X)
+        self._fit_nap(X, X_val)
         self.n_train_, self.n_val_ = len(X), len(X_val)
         self.threshold_history_ = []
         self._fit_threshold(X_val)
         return self
 
-    def _fit_nap(self, X: np.ndarray) -> None:
-        """NAP statistics of training rows X with the forward pass of inference_dtype."""
+    def _differences(self, X: np.ndarray) -> np.ndarray:
+        """d(x) of rows X with the forward pass of inference_dtype."""
         if self.inference_dtype == "float32":
-            d = difference_matrix(self.autoencoder_, X)  # the module itself: the reference algebra
-        else:
-            d = scored_difference_matrix(fold_batchnorm(self.autoencoder_), INFERENCE_DTYPES[self.inference_dtype], X)
+            return difference_matrix(self.autoencoder_, X)  # the module itself: the reference algebra
+        return scored_difference_matrix(fold_batchnorm(self.autoencoder_), INFERENCE_DTYPES[self.inference_dtype], X)
+
+    def _fit_nap(self, X: np.ndarray, X_val: np.ndarray | None) -> None:
+        """NAP statistics of training rows X; "auto" shrinkage chosen on the validation rows X_val (when None,
+        e.g. refit_nap without them, the shrinkage fitted before is kept)."""
+        d = self._differences(X)
         self.nap_precision_ = self.inference_dtype
-        self._set_nap(fit_nap(d, rtol=self.nap_rtol, n_components=self.nap_components))
+        stats = fit_nap(d, rtol=self.nap_rtol, n_components=self.nap_components)
+        if self.nap_shrinkage != "auto":
+            self.nap_shrinkage_, self.nap_held_out_ratio_ = float(self.nap_shrinkage), None
+        elif X_val is not None:
+            self.nap_shrinkage_, self.nap_held_out_ratio_ = choose_shrinkage(stats, d, self._differences(X_val),
+                                                                             seed=self.seed)
+        self._set_nap(stats.with_shrinkage(self.nap_shrinkage_))
 
     def _fit_threshold(self, X_val: np.ndarray) -> None:
         self.validation_scores_ = self.score_samples(X_val)
@@ -269,9 +296,10 @@ class NAPDetector(BaseEstimator):
         with that precision would have computed.
         """
         self._check_fitted()
-        self._fit_nap(as_matrix(X, n_features=self.n_features_in_))
+        X_val = None if X_val is None else as_matrix(X_val, "X_val", self.n_features_in_)
+        self._fit_nap(as_matrix(X, n_features=self.n_features_in_), X_val)
         if X_val is not None:
-            self._fit_threshold(as_matrix(X_val, "X_val", self.n_features_in_))
+            self._fit_threshold(X_val)
         return self
 
     def _train(self, model: Autoencoder, X: np.ndarray, X_val: np.ndarray, rng: np.random.Generator) -> None:
@@ -405,6 +433,7 @@ class NAPDetector(BaseEstimator):
                 "seconds": self.training_seconds_,
             },
             "nap": {"n_samples": self.nap_.n_samples, "n_dropped": self.nap_.n_dropped, "bounds": self.nap_bounds_,
+                    "shrinkage": self.nap_shrinkage_, "held_out_ratio": self.nap_held_out_ratio_,
                     "precision": self.nap_precision_, "kernel": KERNELS.get(self.nap_precision_)},
         }
         tensors = {f"ae.{k}": v.detach().numpy() for k, v in self.autoencoder_.state_dict().items()}
@@ -420,6 +449,7 @@ class NAPDetector(BaseEstimator):
     @classmethod
     def _restore(cls, header: dict[str, Any], tensors: dict[str, np.ndarray], prefix: str = "") -> "NAPDetector":
         params = dict(header["params"])
+        params.setdefault("nap_shrinkage", 0.0)  # files before it were fitted with the paper's NAP
         det = cls(**params)
         det.n_features_in_ = int(header["n_features_in"])
         model = det._autoencoder(det.n_features_in_)
@@ -437,7 +467,9 @@ class NAPDetector(BaseEstimator):
             components=tensors[prefix + "nap.components"].astype(np.float64),
             n_samples=int(nap["n_samples"]),
             n_dropped=int(nap["n_dropped"]),
+            shrinkage=float(nap.get("shrinkage", 0.0)),  # files before it: the paper's NAP
         )
+        det.nap_shrinkage_, det.nap_held_out_ratio_ = stats.shrinkage, nap.get("held_out_ratio")
         det.nap_precision_ = str(nap.get("precision", "float32"))  # files before it: float32 statistics
         if det.nap_precision_ in KERNELS and nap.get("kernel") != KERNELS[det.nap_precision_]:
             raise ModelError(

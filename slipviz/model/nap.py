@@ -8,6 +8,14 @@ code divides each rotated coordinate by its training standard deviation
 (s_j / sqrt(n)) and averages over components: that is NAP * n / k, the same
 ranking. SAP(x) = ||d(x)||^2.
 
+Shrinkage (opt-in: a number, or "auto"; the default 0 is the paper's NAP): each retained
+variance s_j^2 becomes s_j^2 + lambda * mean(s^2). With fewer training rows
+than differences (the demo: 600 rows, 5482 values) the smallest s_j measure
+noise, so a held-out normal row scores 60-900x a training row and the score
+ranks rows by those directions; "auto" takes the smallest lambda under which
+held-out normal rows score like training rows (``choose_shrinkage``), which is
+0, the paper's NAP, where the training rows suffice (the real tables).
+
 Inference uses exact algebra: the Gram form V S^-2 V^T is factored as R^T R
 with R upper trapezoidal (QR of (V S^-1)^T), so ||R (d - mu)||^2 needs about
 half the multiply-adds and memory of the dense rotation, and R is stored by
@@ -16,6 +24,7 @@ row blocks that skip the zero lower part.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -125,6 +134,17 @@ class NAPStatistics:
     components: np.ndarray  # (dim, k) float64, columns = V
     n_samples: int
     n_dropped: int  # components removed by the tiny-singular-value guard (or the opt-in truncation)
+    shrinkage: float = 0.0  # lambda: s_j^2 -> s_j^2 + lambda * mean(s^2) in the whitening (0: the paper's NAP)
+
+    def scales(self) -> np.ndarray:
+        """(k,) the divisors of the rotated coordinates: s_j, or sqrt(s_j^2 + lambda * mean(s^2)) when shrunk."""
+        if not self.shrinkage:
+            return self.singular_values
+        squared = np.square(self.singular_values)
+        return np.sqrt(squared + self.shrinkage * squared.mean())
+
+    def with_shrinkage(self, shrinkage: float) -> "NAPStatistics":
+        return dataclasses.replace(self, shrinkage=float(shrinkage))
 
 
 def fit_nap(
@@ -175,10 +195,39 @@ def fit_nap(
 
 def whitening_factor(stats: NAPStatistics) -> np.ndarray:
     """R (k, dim), upper trapezoidal, with R^T R = V S^-2 V^T (QR of (V S^-1)^T)."""
-    projection = stats.components / stats.singular_values  # (dim, k)
+    projection = stats.components / stats.scales()  # (dim, k)
     # MKL's QR via torch: ~3x numpy's at these sizes; R^T R is the same whatever the row signs.
     r = torch.linalg.qr(torch.from_numpy(np.ascontiguousarray(projection.T)), mode="r")[1].numpy()
     return np.triu(r)
+
+
+#: lambdas "auto" tries, smallest first (0 = the paper's NAP); half-decades up to 100x the mean variance
+SHRINKAGE_GRID: tuple[float, ...] = (0.0,) + tuple(float(f"{10 ** (e / 2):.3g}") for e in range(-8, 5))
+#: "auto": held-out normal rows may score at most this many times the training rows (medians)
+HELD_OUT_RATIO = 2.0
+
+
+def choose_shrinkage(stats: NAPStatistics, d_train: np.ndarray, d_val: np.ndarray, max_ratio: float = HELD_OUT_RATIO,
+                     grid: tuple[float, ...] = SHRINKAGE_GRID, max_rows: int = 4096, seed: int = 0) -> tuple[float, float]:
+    """(lambda, ratio): the smallest lambda of `grid` whose median NAP of the held-out normal differences `d_val`
+    is at most `max_ratio` times the median NAP of the training differences `d_train` (or the grid's lowest ratio
+    when none is). Why: a score that is 60x higher on any unseen normal trial than on the rows it was fitted on
+    measures its own fit, not the slip; needing only normal rows, it is chosen without a single slip label.
+    At most `max_rows` training rows (a seeded sample) enter the medians.
+    """
+    if len(d_train) > max_rows:
+        d_train = d_train[np.sort(np.random.default_rng(seed).choice(len(d_train), max_rows, replace=False))]
+    squared = np.square(stats.singular_values)
+    rotated = [np.square((d.astype(np.float64) - stats.mean) @ stats.components) for d in (d_train, d_val)]
+    ratios = []
+    for lam in grid:
+        variance = squared + lam * squared.mean()
+        train, held_out = (np.median(r @ (1.0 / variance)) for r in rotated)
+        ratios.append(held_out / train)
+        if ratios[-1] <= max_ratio:
+            return float(lam), float(ratios[-1])
+    best = int(np.argmin(ratios))
+    return float(grid[best]), float(ratios[best])
 
 
 def block_bounds(n_rows: int, block_rows: int | None = None) -> list[int]:
