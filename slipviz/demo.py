@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Callable
 
 from slipviz import __version__
-from slipviz.evaluation.experiment import TrainConfig, fit_detector, score_rows, tune_policy
+from slipviz.evaluation.experiment import TrainConfig, fit_detector, score_rows, tune_policy, whitening_line
 from slipviz.evaluation.report import Result
 from slipviz.evaluation.split import make_split
 from slipviz.features.dataset import FEATURES_VERSION, assemble, load_trials, recording_fingerprint
@@ -44,6 +44,7 @@ class DemoResult:
     split: dict = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     featured: str | None = None  # the trial the review opens on: the first held-out trial with a slip
+    whitening: str = ""  # the NAP shrinkage and why (experiment.whitening_line)
 
 
 #: what an engineer would keep switched on (issue "alarms engineers can trust"): the demo says whether it is met
@@ -170,6 +171,7 @@ def run_demo(
         recordings=recordings, n_trials=len(table.trials()), excluded=table.excluded, model_path=model_path,
         model_cached=cached, result=result, rrd=rrd, split=split.describe(table.label), notes=notes,
         featured=min(map(str, result.trial_id[result.label == 1]), default=None),
+        whitening=whitening_line(detector.detector_),
     )
 
 

@@ -126,7 +126,10 @@ def test_model_file_remembers_its_split(tiny_table, tmp_path):
     detector, _, split = run(tiny_table, TrainConfig(seed=2, protocol="paper", **FAST), ["ft"])
     detector.save(tmp_path / "m.slipviz")
     loaded = SlipDetector.load(tmp_path / "m.slipviz")
-    assert loaded.training_context_ == {"protocol": "paper", "seed": 2, "condition": "all"}
+    assert loaded.training_context_ == {"protocol": "paper", "seed": 2, "condition": "all",
+                                        "trials": split.trials(tiny_table.trial_id)}
+    # the paper protocol puts rows of every trial into training: the viewer marks each as trained on
+    assert loaded.training_context_["trials"]["train"] == sorted(set(map(str, tiny_table.trial_id)))
     again, notes = model_split(tiny_table, loaded)  # no --protocol / --seed needed
     assert again.protocol == "paper" and (again.val == split.val).all() and not notes
 
@@ -163,3 +166,51 @@ def test_ceiling_at_one_false_alarm_per_minute_is_an_upper_bound_of_the_policy()
     assert "detection_at_1_false_alarm_per_min_oracle" in r.summary()
     paper = dataclasses.replace(r, protocol="paper")
     assert paper.detection_at_budget() is None
+
+
+def test_a_model_of_every_condition_reports_each_condition_at_its_policy():
+    from slipviz.model.policy import AlarmPolicy
+
+    # six test trials of 30 ticks, the drop at tick 25; standing ones show it, moving ones raise a false alarm
+    n, trials = 30, [("s0", "standing"), ("s1", "standing"), ("m0", "moving"), ("m1", "moving"), ("d0", "disturbance"), ("d1", "disturbance")]
+    t_drop = np.tile((np.arange(n) - 25) / 10.0, len(trials))
+    label = ((t_drop >= 0) & (t_drop <= 0.5)).astype(np.int8)
+    score = np.where(label == 1, 5.0, 0.0)
+    score[30 + 5] = 9.0  # a false alarm in s1 ... and a missed drop in m0
+    score[60 + 25 : 60 + 30] = 0.0
+    tid = np.repeat([t for t, _ in trials], n)
+    cond = np.repeat([c for _, c in trials], n)
+    policy = AlarmPolicy(1.0)
+    result = report.Result(modalities=("ft",), condition="all", protocol="trial", threshold=1.0, score=score,
+                           label=label, trial_id=tid, object=np.repeat("book", len(tid)), pattern=np.repeat("forward", len(tid)),
+                           row_condition=cond, t_drop_s=t_drop, extra={"policy": {"rule": policy.to_dict()}})
+    assert result.per_condition() and result.row_conditions() == ["standing", "moving", "disturbance"]
+    whole = result.policy_events()
+    parts = {c: result.policy_events(c) for c in result.row_conditions()}
+    assert (whole["drops"], whole["detected"], whole["false_alarms"]) == (6, 5, 1)
+    assert [(p["detected"], p["drops"], p["false_alarms"]) for p in parts.values()] == [(2, 2, 1), (1, 2, 0), (2, 2, 0)]
+    assert sum(p["normal_min"] for p in parts.values()) == pytest.approx(whole["normal_min"])
+    summary = result.summary()["by_condition_at_policy"]
+    assert list(summary) == ["standing", "moving", "disturbance"] and summary["moving"]["events_at_policy"] == parts["moving"]
+    assert summary["standing"]["detection_at_1_false_alarm_per_min_oracle"]["drops"] == 2
+    table = report.alarm_table_markdown([result])
+    assert all(f"| all: {c} |" in table for c in parts) and "| 1/2 (50%) |" in table, table
+
+
+def test_a_model_split_comes_from_its_stored_trials_on_a_dataset_that_changed(tiny_table):
+    from slipviz.evaluation.scores import split_column
+    from slipviz.evaluation.threshold import model_split
+
+    detector, _, split = run(tiny_table, TrainConfig(seed=0, **FAST), ["ft", "mic"])
+    trials = detector.training_context_["trials"]
+    assert model_split(tiny_table, detector)[0].val.tolist() == split.val.tolist()
+    # one test trial fewer: a split rebuilt from the seed deals every trial out again; the stored one stays exact
+    dropped = trials["test"][0]
+    smaller = tiny_table.select(tiny_table.trial_id != dropped)
+    rebuilt = make_split(smaller, "trial", 0)
+    again, notes = model_split(smaller, detector)
+    assert not notes and sorted(set(smaller.trial_id[again.val])) == trials["validation"]
+    assert sorted(set(smaller.trial_id[again.train])) == trials["train"]
+    assert set(smaller.trial_id[rebuilt.val]) != set(trials["validation"])  # what the seed alone would have given
+    column = split_column(detector, smaller)  # `slipviz score`'s split column: no "unknown" any more
+    assert set(column) <= {"train", "validation", "test", "unused"} and "unknown" not in set(column)

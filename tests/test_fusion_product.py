@@ -237,20 +237,26 @@ def test_view_shows_one_lane_per_member(late_model, capsys):
 # ---------------------------------------------------------------- online
 
 
-def test_online_fused_scores_and_alarms_equal_offline(late_model, one_torch_thread):
+def online_and_offline(work, model):
+    """The model, its replay of the first bag, that trial's table (every tick) and its offline scores."""
     from dataclasses import replace
 
     from slipviz.features.dataset import assemble, load_trials
     from slipviz.online import replay_recording
 
-    work, model, _ = late_model
     det = load_model(model)
     bag = sorted((work / "bags").iterdir())[0]
     result = replay_recording(bag, det, speed=None)
     trial = load_trials([bag])[0]
     table = assemble([replace(trial, meta=replace(trial.meta, drop_ns=None))], None, det.modalities)
-    offline = det.score_samples(table.features)
+    offline = det.score_samples(table.features, trial_id=table.trial_id)
     assert np.array_equal(result.stamps_ns, table.stamp_ns)
+    return det, result, table, offline
+
+
+def test_online_fused_scores_and_alarms_equal_offline(late_model, one_torch_thread):
+    work, model, _ = late_model
+    det, result, table, offline = online_and_offline(work, model)
     # a member scores one row alone online and a batch offline: its NAP differs by float rounding (up to ~6e-4
     # relative measured here), which the continuous calibration passes on scaled by its local slope
     print("max |online - offline| fused score:", np.abs(result.scores - offline).max())
@@ -310,3 +316,135 @@ def test_ablate_fusion_both_reports_members(late_cli, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "fusion 'middle'" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "x").exists()
+
+
+def test_view_marks_the_trials_the_model_was_fitted_on(late_model, capsys):
+    """A training trial scores in-sample (far under any new trial): its card and NAP legend say so."""
+    from rerun.chunk import RrdReader
+
+    from slipviz.cli import run
+    from slipviz.evaluation.split import trial_role
+    from slipviz.recordings.source import open_recording
+    from slipviz.viz import entities as E
+
+    work, model, _ = late_model
+    context = load_model(model).training_context_
+    assert set(context["trials"]) == {"train", "validation", "test"} and context["trials"]["train"]
+    by_role = {}
+    for bag in sorted((work / "bags").iterdir()):
+        by_role.setdefault(trial_role(context, open_recording(bag).meta.trial_id), bag)
+    assert {"train", "test"} <= set(by_role)
+
+    def logged(bag, name):
+        target = work / f"{name}.rrd"
+        assert run(["view", str(bag), "--model", str(model), "--save", str(target), "--no-images"]) == 0, capsys.readouterr().err
+        texts = []
+        for entity in (E.TRIAL, E.detector_entity("late", "nap"), E.EVENTS):
+            for chunk in RrdReader(target).stream().filter(content=entity).to_chunks():
+                batch = chunk.to_record_batch()  # component columns only: a timeline column needs pandas to convert
+                texts += [str(batch.column(n).to_pylist()) for n in batch.schema.names if n.split(":")[-1] in ("text", "names")]
+        return " ".join(texts)
+
+    trained = logged(by_role["train"], "trained")
+    assert "TRAINED ON THIS TRIAL: in-sample scores" in trained and "late NAP (trained on this trial: in-sample)" in trained
+    assert "late was trained on this trial" in trained  # the events log too
+    held_out = logged(by_role["test"], "held_out")
+    assert "(test trial)" in held_out and "in-sample" not in held_out and "late NAP" in held_out
+    assert trial_role({}, "anything") is None  # a model from before trials were stored marks nothing
+
+
+# ---------------------------------------------------------------- causal context from the CLI
+
+
+@pytest.fixture(scope="module")
+def context_model(late_cli):
+    """`slipviz train --fusion late --context-lag 5` on the tiny F/T + mic dataset: (work folder, model path, printed)."""
+    import contextlib
+    import io
+
+    from slipviz.cli import run
+
+    model = late_cli / "context.slipviz"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        code = run(["train", str(late_cli / "ds.npz"), "-o", str(model), "--epochs", "2", "--fusion", "late",
+                    "--context-lag", "5"])
+    assert code == 0
+    return late_cli, model, printed.getvalue()
+
+
+def test_train_context_lag_builds_the_member_and_every_scorer_gives_it_the_trials(context_model, capsys):
+    import csv
+
+    from slipviz.cli import run
+    from slipviz.features.context import relative
+    from slipviz.features.dataset import FeatureTable
+
+    work, model, text = context_model
+    det = load_model(model)
+    assert (det.context_lag, det.context_modality) == (5, "ft") and "ft_rel" in det.detectors_
+    assert "ft_rel" in text, text  # the training summary names the member
+    # `slipviz score` (one trial per call) gives what the model gives the whole table with its trial ids
+    table = FeatureTable.load(work / "ds.npz").with_modalities(det.modalities)
+    out = work / "context-scores.csv"
+    assert run(["score", str(model), str(work / "ds.npz"), "-o", str(out)]) == 0, capsys.readouterr().err
+    with open(out, newline="") as handle:
+        written = np.array([float(r["nap"]) for r in csv.DictReader(handle)])
+    np.testing.assert_allclose(written, det.score_samples(table.features, trial_id=table.trial_id), rtol=1e-6)
+    # and its context member saw each row relative to its own trial's last 5 ticks, never the previous trial's
+    member = det.detectors_["ft_rel"]
+    np.testing.assert_allclose(det.member_scores(table.features, table.trial_id)["ft_rel"],
+                               member.score_samples({"ft": relative(table.features["ft"], table.trial_id, 5)}), rtol=1e-6)
+    # `threshold` and `view` score through the same model (without the trial ids it refuses: "trial_id")
+    assert run(["threshold", str(model), "-d", str(work / "ds.npz"), "--max-false-alarms-per-min", "1"]) == 0, \
+        capsys.readouterr().err
+    bag = sorted((work / "bags").iterdir())[0]
+    assert run(["view", str(bag), "--model", str(model), "--save", str(work / "context.rrd"), "--no-images"]) == 0
+    assert "cannot score" not in capsys.readouterr().err
+
+
+def test_online_context_lag_model_equals_offline(context_model, one_torch_thread):
+    work, model, _ = context_model
+    det, result, table, offline = online_and_offline(work, model)
+    # the same inputs (the context rows are equal exactly); the context member's NAP of one row differs from a
+    # batch's by float rounding (1.2e-3 relative measured), which its calibration passes on scaled by its slope:
+    # 1.9 % of the fused score at the first tick, 4e-4 elsewhere
+    np.testing.assert_allclose(result.scores, offline, rtol=0.03)
+    np.testing.assert_array_equal(result.alarms, det.policy.alarms(result.scores))
+    if not (np.abs(offline - det.policy.threshold) < 0.03 * np.abs(offline)).any():
+        np.testing.assert_array_equal(result.alarms, det.alarms(table.features, table.trial_id))
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["--context-lag", "5"], "add --fusion late"),
+    (["--context-lag", "0", "--fusion", "late"], "--context-lag 0"),
+    (["--context-lag", "5", "--fusion", "late", "--protocol", "paper"], "use --protocol trial"),
+    (["--context-lag", "5", "--fusion", "late", "--modalities", "mic"], "no F/T"),
+])
+def test_bad_context_lag_is_one_line(late_cli, capsys, args, expected):
+    from slipviz.cli import run
+
+    code = run(["train", str(late_cli / "ds.npz"), "-o", str(late_cli / "never.slipviz"), "--epochs", "1", *args])
+    err = capsys.readouterr().err
+    assert code != 0 and expected in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert not (late_cli / "never.slipviz").exists()
+
+
+def test_view_and_replay_mark_the_same_alarms_the_policy_raises(late_model, tmp_path, capsys, one_torch_thread):
+    """The offline view marks the model's alarm policy's alarms (not every tick over the threshold), as replay does."""
+    from rerun.chunk import RrdReader
+
+    from slipviz.cli import run
+    from slipviz.viz import entities as E
+
+    work, model, _ = late_model
+    det, result, table, offline = online_and_offline(work, model)
+    bag = sorted((work / "bags").iterdir())[0]
+    assert det.alarm_policy_ is not None
+    for command, target in (("view", tmp_path / "view.rrd"), ("replay", tmp_path / "replay.rrd")):
+        extra = ["--as-fast-as-possible"] if command == "replay" else []
+        assert run([command, str(bag), "--model", str(model), "--save", str(target), "--no-images", *extra]) == 0, \
+            capsys.readouterr().err
+        marks = sum(c.num_rows for c in RrdReader(target).stream().filter(
+            content=E.detector_entity("late", "alarm"), is_static=False).to_chunks())
+        assert marks == int(det.policy.alarms(offline).sum()) == int(result.alarms.sum()), command

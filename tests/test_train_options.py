@@ -30,6 +30,7 @@ def _low_rank(n=400, d=30, seed=0):
 def test_recipes_resolve_and_explicit_fields_override():
     assert RECIPES["default"] == {k: NAP_DEFAULTS[k] for k in RECIPES["default"]}
     assert RECIPES["default"] == RECIPES["paper"]  # the measured choice on the real tables (model/defaults.py)
+    assert RECIPES["default"]["nap_shrinkage"] == 0.0  # the paper's NAP; "auto" is opt-in
     # shrinking widths are one setting away, in the recipe for image-like data and by bottleneck=None
     X = _low_rank(60, 64)
     assert NAPDetector(max_epochs=1, bottleneck=None).fit(X).autoencoder_.widths == [64, 52, 41, 30, 19, 8]
@@ -88,6 +89,14 @@ def test_train_options_reach_the_model_and_the_summary(built, capsys):
     assert ae.batch_size == 7000 and ae.batchnorm_stats == "running" and ae.bottleneck is None
     assert ae.autoencoder_.widths[-1] < ae.autoencoder_.widths[0]
     assert "(1 per epoch)" in captured.out
+    assert "NAP shrinkage 0 (the paper's)" in captured.out
+    # opt-in shrinkage: the summary says what "auto" chose and why
+    auto = work / "auto.slipviz"
+    assert run(["train", str(work / "ds.npz"), "-o", str(auto), "--modalities", "ft,mic", "--epochs", "2",
+                "--nap-shrinkage", "auto"]) == 0
+    ae = load_model(auto).detector_
+    assert ae.nap_shrinkage == "auto" and ae.nap_held_out_ratio_ is not None
+    assert f"NAP shrinkage {ae.nap_shrinkage_:g}" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("args, expected", [
@@ -98,6 +107,8 @@ def test_train_options_reach_the_model_and_the_summary(built, capsys):
     (["--bottleneck", "-3"], "--bottleneck '-3'"),
     (["--bottleneck", "wide"], "--bottleneck 'wide'"),
     (["--recipe", "fast"], "--recipe 'fast'"),
+    (["--nap-shrinkage", "-1"], "--nap-shrinkage '-1'"),
+    (["--nap-shrinkage", "lots"], "--nap-shrinkage 'lots'"),
 ])
 def test_bad_training_options_are_one_line(built, capsys, args, expected):
     assert run(["train", str(built / "ds.npz"), "-o", str(built / "never.slipviz"), *args]) == 2

@@ -42,7 +42,7 @@ def demo(
         f"recordings: {res.recordings} ({res.n_trials} trials used, {len(res.excluded)} excluded: "
         + ", ".join(f"{t} ({why})" for t, why in res.excluded.items()) + ")",
         f"model: {res.model_path} ({'reused' if res.model_cached else 'trained'}), threshold {r.threshold:.4g} "
-        f"({r.extra.get('threshold_source', 'unknown')}); split by trial: "
+        f"({r.extra.get('threshold_source', 'unknown')}), {res.whitening}; split by trial: "
         + ", ".join(f"{name} {part['rows']} rows ({part['abnormal']} slip)" for name, part in res.split.items()),
         f"test frames: AUROC {m['auroc']:.3f}  AUPRC(AP) {m['auprc_ap']:.3f}  F1 {m['f1']:.3f}  "
         f"precision {m['precision']:.3f}  recall {m['recall']:.3f}",
@@ -59,11 +59,13 @@ def demo(
     ceiling = r.detection_at_budget(1.0)
     if ceiling is not None:
         lines.append(f"  {ceiling_line(ceiling)}")
-    for cond in ("standing", "moving", "disturbance"):
-        mask = r.row_condition == cond
-        if mask.any():
-            cm = r.metrics(mask)
-            lines.append(f"  {cond:<12} AUROC {cm['auroc']:.3f}  AUPRC {cm['auprc_ap']:.3f}  F1 {cm['f1']:.3f}")
+    for cond in r.row_conditions():
+        cm, cond_at = r.metrics(r.rows_of(cond)), r.policy_events(cond)
+        line = f"  {cond:<12} AUROC {cm['auroc']:.3f}  AUPRC {cm['auprc_ap']:.3f}  F1 {cm['f1']:.3f}"
+        if cond_at is not None:
+            line += (f"  | at the policy: {cond_at['detected']}/{cond_at['drops']} drops within 0.5 s, "
+                     f"{cond_at['false_alarms_per_min']:.2f} false alarms/min over {cond_at['normal_min']:.1f} min")
+        lines.append(line)
     for line in lines:
         out.print(line, markup=False, soft_wrap=True)
     if res.rrd:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -111,8 +112,10 @@ def ceiling_line(ceiling: dict) -> str:
 
 def policy_line(at: dict) -> str:
     """Events at an alarm policy in words (false alarms = alarm onsets of normal operation)."""
-    return (f"{at['detected']}/{at['drops']} drops detected within 0.5 s, median delay {at['delay_median_s']:.2f} s "
-            f"(p90 {at['delay_p90_s']:.2f} s), {at['false_alarms_per_min']:.2f} false alarms per minute over "
+    delay = (f"median delay {at['delay_median_s']:.2f} s (p90 {at['delay_p90_s']:.2f} s)" if at["detected"]
+             else "no delay to report")
+    return (f"{at['detected']}/{at['drops']} drops detected within 0.5 s, {delay}, "
+            f"{at['false_alarms_per_min']:.2f} false alarms per minute over "
             f"{at['normal_min']:.1f} min of normal operation")
 
 
@@ -157,16 +160,31 @@ def _hidden_layer_sizes(text: str | None) -> tuple[int, ...] | None:
     return sizes
 
 
+def _auto_or_number(text: str) -> float | str:
+    """'auto', else the number written (NaN when it is none)."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        return float(text)
+    except ValueError:
+        return float("nan")
+
+
+def _nap_shrinkage(text: str) -> float | str:
+    """'auto' or a number >= 0."""
+    value = _auto_or_number(text)
+    if value == "auto" or (math.isfinite(value) and value >= 0):
+        return value
+    raise SlipvizError(f"--nap-shrinkage {text!r}: give 'auto' or a number >= 0 (0 is the paper's NAP)")
+
+
 def _bottleneck(text: str | None) -> int | float | None:
     """'auto' (shrink from the input), an integer width, or a ratio in (0, 1) of the input width."""
     if text is None:
         return None
-    if text.strip().lower() == "auto":
-        return "auto"
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
+    value = _auto_or_number(text)
+    if value == "auto":
+        return value
     if value.is_integer() and value >= 1:
         return int(value)
     if 0 < value < 1:
@@ -211,10 +229,12 @@ def train(
     batch_size: Annotated[Optional[int], typer.Option("--batch-size", help="Rows per gradient step (default: the recipe's; the paper's 7000 is one step per epoch on small sets).")] = None,
     lr: Annotated[Optional[float], typer.Option("--lr", help="Adam learning rate (default: the recipe's).")] = None,
     bottleneck: Annotated[Optional[str], typer.Option(help="Bottleneck width: an integer, a ratio in (0, 1) of the input width, or 'auto' (shrinks from the input); default: the recipe's.")] = None,
+    nap_shrinkage: Annotated[Optional[str], typer.Option("--nap-shrinkage", help="NAP whitening shrinkage: 'auto' (the smallest that makes held-out normal rows score like training rows; 0 wherever the training rows suffice), or a number >= 0 added, times the mean variance, to every variance (0 = the paper's NAP); default: the recipe's.")] = None,
     hidden_layer_sizes: Annotated[Optional[str], typer.Option("--hidden-layer-sizes", help="Explicit encoder widths after the input, e.g. 512,256,64 (the last is the bottleneck; the decoder mirrors them); overrides --bottleneck.")] = None,
     quantile: Annotated[float, typer.Option(help="Threshold = this quantile of validation NAP scores.")] = NAP_DEFAULTS['threshold_quantile'],
     result_out: Annotated[Optional[Path], typer.Option("--result", help="Also save the test scores (.npz) for `evaluate`.")] = None,
     fusion: Annotated[str, typer.Option(help="'early' (the paper: one detector on all sensors) or 'late' (one per sensor and the early one, each calibrated on validation, combined by a rule chosen on the validation trials).")] = "early",
+    context_lag: Annotated[Optional[int], typer.Option("--context-lag", help="With --fusion late: a member on F/T relative to its mean over the previous N ticks (5 = 0.5 s; causal, the same online), kept by the rule when the validation trials say it helps. Needs --protocol trial.")] = None,
     precision: Annotated[str, typer.Option("--precision", help="Scoring precision, saved in the model: float32 (exact, default); int8 or float16 (a quarter / half the weight bytes, faster per frame on the robot) or bfloat16 (batches), opt-in approximations. NAP statistics, threshold and alarm policy are fitted on that precision's scores; the autoencoder trains in float32 either way.")] = NAP_DEFAULTS["inference_dtype"],
 ) -> None:
     """Train the autoencoder on normal training rows, set the threshold, report test metrics."""
@@ -227,21 +247,25 @@ def train(
     _check_recipe(recipe, batch_size, lr)
     _check_precision(precision)
     sizes, width = _hidden_layer_sizes(hidden_layer_sizes), _bottleneck(bottleneck)
+    shrinkage = None if nap_shrinkage is None else _nap_shrinkage(nap_shrinkage)
     check_output_file(model_out, "model", "model.slipviz")
     if result_out:
         check_output_file(result_out, "result", "result.npz")
-    table = _load_table(dataset)
     extra = {} if width is None else {"bottleneck": None if width == "auto" else width}
+    if shrinkage is not None:
+        extra["nap_shrinkage"] = shrinkage
     if precision != "float32":
         extra["inference_dtype"] = precision
     config = TrainConfig(seed=seed, protocol=protocol, recipe=recipe, max_epochs=epochs, patience=patience,
                          batch_size=batch_size, lr=lr, hidden_layer_sizes=sizes, threshold_quantile=quantile, fusion=fusion,
-                         extra=extra)
+                         context_lag=context_lag, extra=extra)  # its settings are checked before the dataset is read
+    table = _load_table(dataset)
     detector, result, _ = run(table, config, _modalities(modalities), condition, verbose=True)
     detector.save(model_out)
     training = result.extra["training"]
     out.print(f"{model_out}: threshold {detector.threshold_:.4g}; {training['epochs']} epoch(s), {training['steps']} "
               f"gradient steps ({training['steps_per_epoch']} per epoch), kept epoch {training['best_epoch']}", markup=False)
+    out.print(f"  {training['whitening']}", markup=False)
     if "rule" in training:
         out.print(f"  late fusion: {training['rule']}", markup=False)
     if training["warning"]:

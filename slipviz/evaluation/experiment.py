@@ -61,11 +61,22 @@ class TrainConfig:
     max_false_alarms_per_min: float | None = 1.0
     #: "early" (the paper's detector on all sensors) or "late" (per-sensor members + the early one, a rule chosen on validation)
     fusion: str = "early"
+    #: late fusion only: a member on F/T relative to its mean over the previous this many ticks (5 = 0.5 s), kept
+    #: by the rule when validation says it helps; needs whole trials (protocol "trial")
+    context_lag: int | None = None
     extra: dict = field(default_factory=dict)  # further SlipDetector keyword arguments
 
     def __post_init__(self):
         if self.fusion not in FUSIONS:
             raise ModelError(f"training: fusion {self.fusion!r} is not one of {', '.join(FUSIONS)}")
+        lag = self.context_lag
+        if lag is not None:
+            if not (isinstance(lag, int) and not isinstance(lag, bool) and lag >= 1):
+                raise ModelError(f"--context-lag {lag!r}: give a number of ticks >= 1 (5 = the last 0.5 s)")
+            if self.fusion != "late":
+                raise ModelError(f"--context-lag {lag}: the context member is part of late fusion; add --fusion late")
+            if self.protocol != "trial":
+                raise ModelError(f"--context-lag {lag}: it needs whole trials (a row's last ticks); use --protocol trial")
         if self.recipe not in RECIPES:
             raise ModelError(f"training: recipe {self.recipe!r} is not one of {', '.join(RECIPES)}")
         if self.hidden_layer_sizes is not None:
@@ -101,6 +112,7 @@ def training_summary(detector: SlipDetector | FusedDetector) -> dict:
             "seconds": sum(m["seconds"] for m in members.values()),
             "input_dim": max(m["input_dim"] for m in members.values()),
             "warning": "; ".join(f"{name}: {m['warning']}" for name, m in members.items() if m["warning"]),
+            "whitening": "; ".join(f"{name}: {m['whitening']}" for name, m in members.items()),
             "rule": detector.rule_,
             "members": members,
         }
@@ -117,6 +129,8 @@ def training_summary(detector: SlipDetector | FusedDetector) -> dict:
         "seconds": ae.training_seconds_,
         "input_dim": detector.n_features_in_,
         "warning": "",
+        "nap_shrinkage": ae.nap_shrinkage_,
+        "whitening": whitening_line(ae),
     }
     if ae.best_epoch_ < 0:
         summary["warning"] = ("the kept network is the initial, untrained one (no epoch lowered the validation loss): "
@@ -127,6 +141,16 @@ def training_summary(detector: SlipDetector | FusedDetector) -> dict:
     elif ae.best_epoch_ == ae.n_epochs_ - 1 and ae.n_epochs_ == ae.max_epochs:
         summary["warning"] = "the kept epoch is the last: validation loss was still falling; more epochs may help"
     return summary
+
+
+def whitening_line(ae) -> str:
+    """The NAP whitening's shrinkage in words, with why "auto" chose it."""
+    if ae.nap_shrinkage_ == 0 and ae.nap_held_out_ratio_ is None:
+        return "NAP shrinkage 0 (the paper's)"
+    text = f"NAP shrinkage {ae.nap_shrinkage_:g}" + (" (the paper's NAP)" if ae.nap_shrinkage_ == 0 else "")
+    if ae.nap_held_out_ratio_ is not None:
+        text += f", auto: held-out normal rows score {ae.nap_held_out_ratio_:.2f}x the training rows (median)"
+    return text
 
 
 def default_modalities(table: FeatureTable) -> tuple[str, ...]:
@@ -153,8 +177,16 @@ def fit_detector(
         return _fit_detector(table, split, config, modalities, verbose, condition)
 
 
+def check_context_sensors(config: TrainConfig, modalities: Sequence[str]) -> None:
+    """A context lag needs F/T among the sensors: its member is F/T relative to its recent past."""
+    if config.context_lag and "ft" not in modalities:
+        raise ModelError(f"--context-lag {config.context_lag}: the context member is F/T relative to its recent past; "
+                         f"the sensors {', '.join(modalities)} have no F/T (add ft to --modalities)")
+
+
 def _fit_detector(table, split, config, modalities, verbose, condition):
     modalities = tuple(modalities or default_modalities(table))
+    check_context_sensors(config, modalities)
     sub = table.with_modalities(modalities)
     if split.train.sum() < 2 or split.val.sum() < 1:
         raise DatasetError(
@@ -164,14 +196,17 @@ def _fit_detector(table, split, config, modalities, verbose, condition):
     train = {m: v[split.train] for m, v in sub.features.items()}
     val = {m: v[split.val] for m, v in sub.features.items()}
     # what the split was, so `slipviz threshold` can rebuild it from the model file alone
-    context = {"protocol": split.protocol, "seed": split.seed, "condition": condition}
+    context = {"protocol": split.protocol, "seed": split.seed, "condition": condition,
+               "trials": split.trials(table.trial_id)}  # the viewer marks a trial the model was fitted on
     if config.fusion == "late":
         from slipviz.evaluation.threshold import tuning_and_test_masks
 
         tuning, _ = tuning_and_test_masks(sub, split)  # the validation trials' rows, normal and slip; never a test row
-        detector = FusedDetector(modalities, ft_mode=table.ft_mode, verbose=verbose, **config.detector_kwargs())
+        detector = FusedDetector(modalities, ft_mode=table.ft_mode, verbose=verbose, context_lag=config.context_lag,
+                                 context_modality="ft" if config.context_lag else None, **config.detector_kwargs())
         return detector.fit(train, val, context=context, tune_features={m: v[tuning] for m, v in sub.features.items()},
-                            tune_label=sub.label[tuning])
+                            tune_label=sub.label[tuning], trial_id=sub.trial_id[split.train],
+                            val_trial_id=sub.trial_id[split.val], tune_trial_id=sub.trial_id[tuning])
     detector = SlipDetector(modalities=modalities, ft_mode=table.ft_mode, verbose=verbose, **config.detector_kwargs())
     detector.fit(train, val, context=context)
     return detector
@@ -185,7 +220,7 @@ def tune_policy(detector: SlipDetector, table: FeatureTable, split: Split, budge
     sub = table.with_modalities(detector.modalities)
     rows, _ = tuning_and_test_masks(sub, split)
     with one_thread():  # the same scores as `slipviz score` (its tasks run on one thread)
-        scores = detector.score_samples({m: v[rows] for m, v in sub.features.items()})
+        scores = detector.score_samples({m: v[rows] for m, v in sub.features.items()}, trial_id=sub.trial_id[rows])
     tuned = tune(scores, sub.trial_id[rows], sub.t_drop_s[rows], budget_per_min=budget_per_min)
     detector.set_alarm_policy(tuned.policy, f"tuned on validation trials for <= {budget_per_min:g} false alarms/min")
     return tuned
@@ -196,9 +231,9 @@ def score_rows(detector: SlipDetector, table: FeatureTable, mask: np.ndarray, co
     sub = table.with_modalities(detector.modalities).select(mask)
     extra = {}
     with one_thread():  # the same scores as `slipviz score` (its tasks run on one thread)
-        score = detector.score_samples(sub.features)
+        score = detector.score_samples(sub.features, trial_id=sub.trial_id)
         if extra_scores:
-            extra["scores"] = side_scores(detector, sub.features)
+            extra["scores"] = side_scores(detector, sub.features, sub.trial_id)
     history = detector.threshold_history_
     extra["threshold_source"] = history[-1]["source"] if history else "unknown"
     if getattr(detector, "alarm_policy_", None) is not None:
@@ -234,6 +269,7 @@ def run(
             raise DatasetError(f"no rows of condition {condition!r} in this dataset")
     if modalities:
         table.with_modalities(modalities)  # a modality the dataset lacks: said before the split warns of anything
+    check_context_sensors(config, tuple(modalities or default_modalities(table)))  # so is a context lag without F/T
     split = make_split(table, config.protocol, config.seed)
     empty = [name for name, mask in (("training", split.train), ("validation", split.val), ("test", split.test))
              if not mask.any()]

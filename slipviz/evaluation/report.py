@@ -18,6 +18,7 @@ import numpy as np
 
 from slipviz.evaluation.metrics import event_summary, frame_metrics, trial_events
 from slipviz.features.modalities import sensor_sets
+from slipviz.recordings.types import CONDITIONS
 
 METRICS = ("auroc", "auprc_ap", "f1")
 METRIC_TITLES = {"auroc": "AUROC", "auprc_ap": "AUPRC (AP)", "auprc_trapezoid": "AUPRC (trapezoid)", "f1": "F1"}
@@ -106,9 +107,19 @@ class Result:
             return None
         return event_summary(trial_events(self.trial_id, self.t_drop_s, self.label, self.score > self.threshold))
 
-    def policy_events(self) -> dict | None:
+    def row_conditions(self) -> list[str]:
+        """The conditions of the test rows, in Table II's order, then any other."""
+        present = set(map(str, self.row_condition))
+        return [c for c in CONDITIONS if c in present] + sorted(present - set(CONDITIONS))
+
+    def rows_of(self, condition: str | None) -> np.ndarray:
+        """Row mask of one condition's trials (a condition is a trial's), or every row."""
+        return np.ones(len(self.score), bool) if condition is None else self.row_condition == condition
+
+    def policy_events(self, condition: str | None = None) -> dict | None:
         """Events at the model's alarm policy (None without one): drops detected within 0.5 s, median / p90
-        delay, false alarms (alarm onsets of normal operation) per minute with the minutes counted over."""
+        delay, false alarms (alarm onsets of normal operation) per minute with the minutes counted over; on one
+        condition's test trials when given."""
         stored = self.extra.get("policy")
         if stored is None or self.protocol == "paper":
             return None
@@ -116,21 +127,29 @@ class Result:
         from slipviz.model.policy import AlarmPolicy
 
         policy = AlarmPolicy.from_dict(stored["rule"])
-        return {"policy": policy.describe(), **evaluate(policy, self.score, self.trial_id, self.t_drop_s).as_dict()}
+        m = self.rows_of(condition)
+        return {"policy": policy.describe(), **evaluate(policy, self.score[m], self.trial_id[m], self.t_drop_s[m]).as_dict()}
 
-    def detection_at_budget(self, budget_per_min: float = 1.0) -> dict | None:
-        """Oracle figure: the most drops any alarm policy of the grid detects within 0.5 s on these test trials at
-        <= budget false alarms per minute (tuned on the test trials themselves: a ceiling, not a result)."""
+    def detection_at_budget(self, budget_per_min: float = 1.0, condition: str | None = None) -> dict | None:
+        """Oracle figure: the most drops any alarm policy of the grid detects within 0.5 s on these test trials (or
+        one condition's) at <= budget false alarms per minute (tuned on those trials themselves: a ceiling, not a
+        result)."""
         if self.protocol == "paper":
             return None
         # tuning the policy grid on the test rows takes ~1 s per 300 rows, and a report asks for it twice (its JSON
         # summary and the alarms table): kept per budget (a Result's arrays are not changed after it is made)
         cache = self.__dict__.setdefault("_ceilings", {})
-        if budget_per_min not in cache:
+        key = (budget_per_min, condition)
+        if key not in cache:
             from slipviz.evaluation.policy import detection_at_budget
 
-            cache[budget_per_min] = detection_at_budget(self.score, self.trial_id, self.t_drop_s, budget_per_min).as_dict()
-        return dict(cache[budget_per_min])
+            m = self.rows_of(condition)
+            cache[key] = detection_at_budget(self.score[m], self.trial_id[m], self.t_drop_s[m], budget_per_min).as_dict()
+        return dict(cache[key])
+
+    def per_condition(self) -> bool:
+        """A model tested on several conditions at once: its figures are also given per condition."""
+        return self.condition == "all" and len(self.row_conditions()) > 1
 
     def summary(self) -> dict:
         by = {}
@@ -151,6 +170,9 @@ class Result:
             "events": self.events(),
             "events_at_policy": self.policy_events(),
             "detection_at_1_false_alarm_per_min_oracle": self.detection_at_budget(1.0),
+            "by_condition_at_policy": ({c: {"events_at_policy": self.policy_events(c),
+                                            "detection_at_1_false_alarm_per_min_oracle": self.detection_at_budget(1.0, c)}
+                                        for c in self.row_conditions()} if self.per_condition() else {}),
             "by": by,
             **{k: v for k, v in self.extra.items() if k != "scores"},
         }
@@ -221,15 +243,19 @@ def alarm_table_markdown(results: Sequence[Result]) -> str:
     order = {name: i for i, name in enumerate(result_sets(results))}
     shown = sorted((r for r in results if r.protocol == "trial"), key=lambda r: (order[r.row_name], r.condition))
     for r in shown:
-        m, at, ceiling = r.metrics(), r.policy_events(), r.detection_at_budget(1.0)
-        if at is None:
-            cells = ["—"] * 5
-        else:
-            delays = f"{at['delay_median_s']:.2f} / {at['delay_p90_s']:.2f} s" if at["detected"] else "—"
-            cells = [at["policy"], f"{at['detected']}/{at['drops']} ({at['detection_rate']:.0%})", delays,
-                     f"{at['false_alarms_per_min']:.2f}", f"{at['normal_min']:.1f}"]
-        cells.append(f"{ceiling['detected']}/{ceiling['drops']} ({ceiling['detection_rate']:.0%})")
-        lines.append("| " + " | ".join([r.row_name, r.condition, _fmt(m["auroc"]), _fmt(m["auprc_ap"]), *cells]) + " |")
+        # a model of every condition: its row, then one per condition (the same policy on that condition's trials)
+        for condition in [None] + (r.row_conditions() if r.per_condition() else []):
+            m = r.metrics(r.rows_of(condition))
+            at, ceiling = r.policy_events(condition), r.detection_at_budget(1.0, condition)
+            if at is None:
+                cells = ["—"] * 5
+            else:
+                delays = f"{at['delay_median_s']:.2f} / {at['delay_p90_s']:.2f} s" if at["detected"] else "—"
+                cells = [at["policy"], f"{at['detected']}/{at['drops']} ({at['detection_rate']:.0%})", delays,
+                         f"{at['false_alarms_per_min']:.2f}", f"{at['normal_min']:.1f}"]
+            cells.append(f"{ceiling['detected']}/{ceiling['drops']} ({ceiling['detection_rate']:.0%})")
+            where = r.condition if condition is None else f"{r.condition}: {condition}"
+            lines.append("| " + " | ".join([r.row_name, where, _fmt(m["auroc"]), _fmt(m["auprc_ap"]), *cells]) + " |")
     return "\n".join(lines) + "\n"
 
 

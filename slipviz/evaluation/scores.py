@@ -17,8 +17,8 @@ from slipviz.features.dataset import FeatureTable
 def split_column(detector, table: FeatureTable) -> np.ndarray:
     """Which split each row was in when the model was trained: train / validation / test.
 
-    The split is rebuilt from the model's training context (protocol, seed,
-    condition). Rows of other conditions are "other"; "unknown" everywhere when
+    The split is the model's stored trials (threshold.model_split), or for older
+    models rebuilt from its training context (protocol, seed, condition). Rows of other conditions are "other"; "unknown" everywhere when
     the rebuilt split does not match the model (another dataset) or the model
     has no context.
     """
@@ -42,7 +42,7 @@ def split_column(detector, table: FeatureTable) -> np.ndarray:
     return column.astype(str)
 
 
-def side_scores(detector, features) -> dict[str, np.ndarray]:
+def side_scores(detector, features, trial_id=None) -> dict[str, np.ndarray]:
     """The scores beside the detector's own: SAP and reconstruction error, or a fused model's per-member surprises.
 
     A fused model (model/fusion.py) has no SAP of its own: ``surprise_<member>`` is each member's calibrated
@@ -50,7 +50,7 @@ def side_scores(detector, features) -> dict[str, np.ndarray]:
     """
     members = getattr(detector, "member_surprises", None)
     if members is not None:
-        return {f"surprise_{name}": values for name, values in members(features).items()}
+        return {f"surprise_{name}": values for name, values in members(features, trial_id).items()}
     return {kind: detector.score_samples(features, kind=kind) for kind in ("sap", "recon")}
 
 
@@ -74,7 +74,12 @@ def trial_runs(trial_id: np.ndarray) -> list[tuple[int, int]]:
 
 def _score_trials(detector, trials: list[dict[str, np.ndarray]]) -> list[dict[str, np.ndarray]]:
     """The detector's score and its side scores of each trial's rows, one trial at a time (a worker's task)."""
-    return [{"nap": np.asarray(detector.score_samples(features)), **side_scores(detector, features)} for features in trials]
+    out = []
+    for features in trials:
+        trial_id = np.zeros(len(next(iter(features.values()))), np.int8)  # one trial: one id (a context-lag model's history)
+        out.append({"nap": np.asarray(detector.score_samples(features, trial_id=trial_id)),
+                    **side_scores(detector, features, trial_id)})
+    return out
 
 
 def score_table(detector, table: FeatureTable, engine=None, on_progress=None,

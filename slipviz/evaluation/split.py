@@ -13,10 +13,13 @@ else the protocol gives it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Mapping
 
 import numpy as np
 
 PROTOCOLS = ("trial", "paper")
+#: the parts of a split, as a model's training context names them
+PARTS = ("train", "validation", "test")
 
 
 @dataclass(frozen=True)
@@ -32,6 +35,27 @@ class Split:
             name: {"rows": int(m.sum()), "abnormal": int(label[m].sum())}
             for name, m in (("train", self.train), ("val", self.val), ("test", self.test))
         }
+
+    def trials(self, trial_id: np.ndarray) -> dict[str, list[str]]:
+        """The trial ids with rows in each part (PARTS); the paper protocol puts most trials in all three."""
+        return {name: sorted(set(map(str, trial_id[m]))) for name, m in zip(PARTS, (self.train, self.val, self.test))}
+
+
+def trial_role(context: Mapping, trial_id: str) -> str | None:
+    """What training did with a trial, from a model's ``training_context_``: "train" (some of its normal rows
+    fitted the model, so it scores in-sample), "validation", "test", or None (not in the split the model stored,
+    or a model file from before it stored trials)."""
+    trials = (context or {}).get("trials") or {}
+    return next((part for part in PARTS if trial_id in set(trials.get(part, ()))), None)
+
+
+def from_trials(table, trials: Mapping, seed: int) -> Split:
+    """The whole-trial split a model stored as trial ids per part (`Split.trials`); a trial it never saw is test."""
+    part_of = {t: part for part in PARTS for t in trials.get(part, ())}
+    role = np.array([part_of.get(str(t), "test") for t in table.trial_id], dtype=object)
+    normal = table.label == 0
+    return Split(train=(role == "train") & normal, val=(role == "validation") & normal, test=role == "test",
+                 protocol="trial", seed=seed)
 
 
 _GOLDEN = 0.6180339887498949

@@ -32,7 +32,7 @@ from typing import Sequence
 import numpy as np
 
 from slipviz.evaluation.metrics import event_summary, trial_events
-from slipviz.evaluation.split import PROTOCOLS, Split, make_split
+from slipviz.evaluation.split import PROTOCOLS, Split, from_trials, make_split
 from slipviz.features.dataset import FeatureTable, atomic_write_bytes
 from slipviz.engine import one_thread
 from slipviz.errors import SlipvizError
@@ -179,7 +179,10 @@ def fpr_threshold(normal_scores: np.ndarray, fpr: float) -> float:
 
 
 def model_split(table: FeatureTable, detector, protocol: str | None = None, seed: int | None = None) -> tuple[Split, list[str]]:
-    """The training split again: the given protocol and seed, else those stored in the model (default trial, 0)."""
+    """The training split again: the given protocol and seed, else those stored in the model (default trial, 0).
+
+    A whole-trial split of a model that stored its trials (since slipviz stores them) is those trials exactly;
+    otherwise the split is rebuilt from protocol and seed, which matches only on the dataset it was trained on."""
     notes = []
     context = getattr(detector, "training_context_", {}) or {}
     protocol = protocol or context.get("protocol") or "trial"
@@ -188,7 +191,15 @@ def model_split(table: FeatureTable, detector, protocol: str | None = None, seed
     if protocol not in PROTOCOLS:
         raise ThresholdError(f"unknown split protocol {protocol!r}; use one of {', '.join(PROTOCOLS)}")
     seed = int(getattr(detector, "seed", 0) if seed is None else seed)
-    split = make_split(table, protocol, seed)
+    stored = context.get("trials")
+    if (protocol == "trial" and stored and context.get("protocol") == "trial" and seed == context.get("seed")
+            and set(stored.get("validation", ())) <= set(map(str, table.trial_id))):
+        # the model's own trials, not a split rebuilt from the seed: exact on a dataset that gained or lost trials
+        # since (a rebuilt split deals every trial out again); a trial it never saw is a test trial. Without all
+        # of its validation trials the dataset is another one: rebuilt below, and the check there says so
+        split = from_trials(table, stored, seed)
+    else:
+        split = make_split(table, protocol, seed)
     n_val = getattr(getattr(detector, "detector_", None), "n_val_", None)
     if n_val is not None and int(split.val.sum()) != int(n_val):
         notes.append(
@@ -246,7 +257,7 @@ def analyse(
     rows = tuning_mask | test_mask
     scores = np.full(len(sub), np.nan)
     with one_thread():  # the scores training tuned the policy on (experiment.tune_policy)
-        scores[rows] = detector.score_samples({m: v[rows] for m, v in sub.features.items()})
+        scores[rows] = detector.score_samples({m: v[rows] for m, v in sub.features.items()}, trial_id=sub.trial_id[rows])
     scored = _Scored(scores, sub.label, sub.trial_id, sub.t_drop_s)
     tuning = scored.select(tuning_mask)
     normal = np.sort(tuning.score[tuning.label == 0])

@@ -246,10 +246,12 @@ class SlipDetector(AlarmPolicyMixin):
         return self.integration_.image_modalities
 
     def score_samples(self, features: Mapping[str, Any], kind: str | None = None, *,
-                      integrated: Mapping[str, np.ndarray] | None = None) -> np.ndarray:
+                      integrated: Mapping[str, np.ndarray] | None = None, trial_id: Any | None = None) -> np.ndarray:
         """Anomaly score of each row: float64 (n,), higher = more likely a slip (kind: "nap", "sap" or "recon").
 
-        `integrated`: blocks of some modalities already integrated (see `transform`)."""
+        `integrated`: blocks of some modalities already integrated (see `transform`). `trial_id` is taken as
+        every FrameDetector takes it and not needed: a frame's score has no history (a context-lag fused
+        model's has)."""
         return self.detector_.score_samples(self.transform(features, integrated=integrated), kind)
 
     def predict(self, features: Mapping[str, Any]) -> np.ndarray:

@@ -23,6 +23,7 @@ from typing import Any, Callable, Mapping, Protocol, Sequence
 import numpy as np
 
 from slipviz.evaluation.metrics import TrialEvent, event_summary, false_alarms_per_min, trial_events
+from slipviz.evaluation.split import trial_role
 from slipviz.features.sync import slip_labels
 from slipviz.online.detector import AudioChunk, LazyPayload, OnlineCounters, OnlineDetector, TickScore, latency_percentiles
 from slipviz.recordings import decoders as dec
@@ -125,6 +126,7 @@ class TrialReplay:
     wall_s: float = 0.0
     bag_s: float = 0.0
     speed: float | None = None
+    role: str | None = None  # what the model's training did with this trial (evaluation.split.trial_role)
 
     @property
     def stamps_ns(self) -> np.ndarray:
@@ -245,6 +247,7 @@ def replay_recording(
             trial_id=meta.trial_id, path=str(path), meta=meta, drop_ns=drop_ns, drop_source=drop_source,
             excluded=bool(label is not None and label.excluded), modalities=online.modalities,
             threshold=online.threshold, speed=speed,
+            role=trial_role(getattr(detector, "training_context_", {}), meta.trial_id),
         )
         fmt = _audio_format(recording)
         audio = AudioStreamDecoder(fmt) if fmt is not None else None

@@ -93,7 +93,8 @@ class LiveRerunSink:
         parts = [meta.trial_id] + [p for p in (meta.object, meta.pattern, meta.condition) if p]
         rec.send_recording_name(" · ".join(parts) + " (online)")
         rec.send_recording_start_time_nanos(int(meta.start_ns))
-        _log_styles(rec, [ScoreTrack(self.model_name, np.zeros(0, np.int64), np.zeros(0), replay.threshold)])
+        _log_styles(rec, [ScoreTrack(self.model_name, np.zeros(0, np.int64), np.zeros(0), replay.threshold,
+                                     role=replay.role)])
         label = None
         if replay.excluded or replay.drop_source in ("manual",):
             label = TrialLabel(meta.trial_id, drop_ns=replay.drop_ns, excluded=replay.excluded, source=replay.drop_source)

@@ -59,6 +59,18 @@ class ScoreTrack:
     alarms: np.ndarray | None = None  # the model's alarm policy's pulses; None: every tick over the threshold
     #: a fused model's members: name -> calibrated surprise per tick (the fused score is a rule over them)
     members: Mapping[str, np.ndarray] = field(default_factory=dict)
+    #: what the model's training did with this trial (evaluation.split.trial_role): "train", "validation",
+    #: "test", or None (not in its split)
+    role: str | None = None
+
+    @property
+    def fitted_on(self) -> bool:
+        """The model was fitted on this trial's normal rows: its NAP here is in-sample, lower than on any new trial."""
+        return self.role == "train"
+
+    @property
+    def legend(self) -> str:
+        return f"{self.name} NAP" + (" (trained on this trial: in-sample)" if self.fitted_on else "")
 
     @property
     def alarm(self) -> np.ndarray:
@@ -175,7 +187,9 @@ def trial_card(recording: Recording, drop_ns: int | None, drop_source: str, labe
         onsets = alarm & ~np.concatenate([[False], alarm[:-1]])
         fa = int((onsets & normal).sum())
         rate = false_alarms_per_min(fa, float(normal.sum()) * TICK_NS / 1e9)
-        facts.append(f"{track.name}: {verdict}{fa} false alarm(s) before ({rate:.1f}/min)")
+        role = {"train": " (TRAINED ON THIS TRIAL: in-sample scores, lower than on a new trial)",
+                "validation": " (validation trial: it tuned the threshold)", "test": " (test trial)"}.get(track.role, "")
+        facts.append(f"{track.name}{role}: {verdict}{fa} false alarm(s) before ({rate:.1f}/min)")
     return head + "\n\n" + " · ".join(facts)
 
 
@@ -197,7 +211,7 @@ def _log_styles(rec: rr.RecordingStream, scores: Sequence[ScoreTrack]) -> None:
     rec.log(E.LABEL_STATE, rr.StateConfiguration(values=list(STATE_COLORS), colors=list(STATE_COLORS.values())), static=True)
     for i, track in enumerate(scores):
         color = MODEL_COLORS[i % len(MODEL_COLORS)]
-        rec.log(E.detector_entity(track.name, "nap"), rr.SeriesLines(names=[f"{track.name} NAP"], colors=[color]), static=True)
+        rec.log(E.detector_entity(track.name, "nap"), rr.SeriesLines(names=[track.legend], colors=[color]), static=True)
         rec.log(E.detector_entity(track.name, "threshold"),
                 rr.SeriesLines(names=[f"{track.name} threshold"], colors=[THRESHOLD_COLOR], widths=[2.0]), static=True)
         rec.log(E.detector_entity(track.name, "alarm"),
@@ -420,7 +434,10 @@ def _log_scores(rec, track: ScoreTrack, clock: TrialClock, summary: LogSummary, 
     _send_scalars(rec, E.detector_entity(track.name, "threshold"), stamps, np.full(len(stamps), float(track.threshold)), clock, summary)
     for member, surprise in track.members.items():
         _send_scalars(rec, E.detector_member_entity(track.name, member), stamps, np.asarray(surprise, np.float64), clock, summary)
-    alarm = nap > track.threshold
+    if track.fitted_on and len(stamps):
+        events.append((int(stamps[0]), "WARN", f"{track.name} was trained on this trial: its NAP here is in-sample, "
+                                               "lower than on any new trial"))
+    alarm = np.asarray(track.alarm, bool)  # the model's alarm policy, as the card and the online replay show it
     if alarm.any():
         _send_scalars(rec, E.detector_entity(track.name, "alarm"), stamps[alarm], nap[alarm], clock, summary)
     if drop_ns is None:
@@ -431,7 +448,7 @@ def _log_scores(rec, track: ScoreTrack, clock: TrialClock, summary: LogSummary, 
     after = alarm & (stamps >= drop_ns)
     if before.any():
         events.append((int(stamps[before][0]), "WARN",
-                       f"{track.name}: false alarm {(drop_ns - stamps[before][0]) / 1e9:.2f} s before the drop ({int(before.sum())} ticks above threshold before it)"))
+                       f"{track.name}: false alarm {(drop_ns - stamps[before][0]) / 1e9:.2f} s before the drop ({int(before.sum())} alarm ticks before it)"))
     if after.any():
         t = int(stamps[after][0])
         events.append((t, "INFO", f"{track.name}: alarm {(t - drop_ns) / 1e9 * 1000:.0f} ms after the drop"))

@@ -108,6 +108,7 @@ def score_tracks(recording: Recording, detectors: Sequence[NamedDetector], label
         return []
     from slipviz.features.dataset import assemble
     from slipviz.features.extract import extract_trial
+    from slipviz.evaluation.split import trial_role
 
     trial = extract_trial(recording)
     # no drop: assemble keeps every tick instead of cropping after the slip window
@@ -121,12 +122,13 @@ def score_tracks(recording: Recording, detectors: Sequence[NamedDetector], label
             warn(recording.meta.source, f"model {named.name} cannot score this trial ({exc})", "its NAP lane is left out")
             continue
         with one_thread():  # the scores `train` and `score` give these rows, so the same alarms
-            nap = np.asarray(det.score_samples(table.features), np.float64)
+            nap = np.asarray(det.score_samples(table.features, trial_id=table.trial_id), np.float64)
         policy = getattr(det, "alarm_policy_", None)  # the model's alarm rule, as online
         surprises = getattr(det, "member_surprises", None)  # a fused model: which sensor fired
         tracks.append(ScoreTrack(named.name, table.stamp_ns, nap, float(det.threshold_),
                                  None if policy is None else policy.alarms(nap),
-                                 surprises(table.features) if surprises is not None else {}))
+                                 surprises(table.features, table.trial_id) if surprises is not None else {},
+                                 role=trial_role(getattr(det, "training_context_", {}), recording.meta.trial_id)))
     return tracks
 
 
