@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
+import platform
+import subprocess
+import sys
 from collections import Counter, defaultdict
 from pathlib import Path
 
@@ -217,6 +221,10 @@ def test_cli_writes_bags_and_manifest(tmp_path, capsys):
     assert "Traceback" not in capsys.readouterr().err
 
 
+#: the float environment recordings/demo was generated in (recordings/README.md): numpy's AVX2 kernels on x86
+GENERATOR_FLOAT_ENV = ({"NPY_DISABLE_CPU_FEATURES": "AVX512F AVX512CD AVX512_SKX AVX512_CLX AVX512_CNL AVX512_ICL AVX512_SPR"}
+                       if platform.machine().lower() in ("x86_64", "amd64") else {})
+
 def test_committed_demo_set_matches_the_generator(tmp_path):
     from slipviz.recordings.synth.generate import DEMO_FORMAT, demo_plan
 
@@ -228,9 +236,14 @@ def test_committed_demo_set_matches_the_generator(tmp_path):
     assert {t["pattern"] for t in manifest["trials"]} == set(PATTERNS)
     assert {t["condition"] for t in manifest["trials"]} == set(CONDITIONS)
     assert manifest["total_bytes"] < 26e6
-    for spec, recorded in zip(specs[:1], manifest["trials"]):
-        result = write_trial(spec, tmp_path, DEMO_FORMAT)
-        assert result.files == recorded["files"]  # byte-identical to the committed bag
+    # in a fresh process pinned to the float kernels the set was generated with (numpy's AVX-512 kernels of
+    # exp, power, log ... differ in the last bit from its AVX2 ones, and those bits reach F/T, joints, audio, depth)
+    script = ("import json, sys; from slipviz.recordings.synth.generate import DEMO_FORMAT, demo_plan, write_trial; "
+              "print(json.dumps(write_trial(demo_plan()[0], sys.argv[1], DEMO_FORMAT).files))")
+    done = subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True, text=True,
+                          env={**os.environ, **GENERATOR_FLOAT_ENV}, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout.strip().splitlines()[-1]) == manifest["trials"][0]["files"]  # byte-identical bags
 
 
 def test_one_lab_per_set_small_per_trial_changes():
