@@ -441,10 +441,16 @@ def test_view_and_replay_mark_the_same_alarms_the_policy_raises(late_model, tmp_
     det, result, table, offline = online_and_offline(work, model)
     bag = sorted((work / "bags").iterdir())[0]
     assert det.alarm_policy_ is not None
+    marks = {}
     for command, target in (("view", tmp_path / "view.rrd"), ("replay", tmp_path / "replay.rrd")):
         extra = ["--as-fast-as-possible"] if command == "replay" else []
         assert run([command, str(bag), "--model", str(model), "--save", str(target), "--no-images", *extra]) == 0, \
             capsys.readouterr().err
-        marks = sum(c.num_rows for c in RrdReader(target).stream().filter(
+        marks[command] = sum(c.num_rows for c in RrdReader(target).stream().filter(
             content=E.detector_entity("late", "alarm"), is_static=False).to_chunks())
-        assert marks == int(det.policy.alarms(offline).sum()) == int(result.alarms.sum()), command
+    assert marks["view"] == int(det.policy.alarms(offline).sum())  # view scores the trial offline, in one batch
+    assert marks["replay"] == int(result.alarms.sum()) == int(det.policy.alarms(result.scores).sum())  # tick by tick
+    # the same alarms wherever float rounding cannot flip a tick (this bag is a validation trial: the tuned
+    # threshold can sit one ulp under one of its scores)
+    if not (np.abs(offline - det.policy.threshold) < 5e-3).any():
+        assert marks["view"] == marks["replay"]

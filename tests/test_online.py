@@ -292,8 +292,12 @@ def test_online_causal_context_member_equals_offline(bags, trials, tmp_path):
     np.testing.assert_allclose(result.scores, offline_scores, rtol=1e-5, atol=1e-5)
     assert det.alarm_policy_ is None  # the paper's rule: every tick over the threshold
     np.testing.assert_array_equal(result.alarms, offline_scores > det.threshold_)
-    if not (np.abs(offline_scores - det.threshold_) < 1e-4).any():  # the batch path, where rounding cannot flip one
-        np.testing.assert_array_equal(result.alarms, det.alarms(offline.features, offline.trial_id))
+    # the batch path agrees on every tick that float rounding cannot flip: farther from the threshold than the batch
+    # scores are from the row-by-row ones (a validation row's batch score can be the threshold itself, its quantile)
+    batch = det.score_samples(offline.features, trial_id=offline.trial_id)
+    far = np.abs(offline_scores - det.threshold_) > np.abs(batch - offline_scores).max()
+    assert far.sum() >= len(far) - 2
+    np.testing.assert_array_equal(result.alarms[far], det.alarms(offline.features, offline.trial_id)[far])
     # and the offline batch path agrees on the context member's input, the part this detector adds
     stream = det.context_stream()
     np.testing.assert_allclose(np.concatenate([stream.push(offline.features["ft"][i : i + 1]) for i in range(len(rel))]),
