@@ -118,8 +118,10 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_dead_temps(path)
     tmp = path.with_name(f"{temp_prefix(path)}{os.getpid()}-{secrets.token_hex(4)}")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
     try:
+        # created inside the try: a stop (SystemExit from a worker's SIGTERM, KeyboardInterrupt) that lands just
+        # after the file exists still removes it (CI once found one left by a Ctrl-C'd parallel build)
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
         try:  # keep the permissions someone gave the old file (a group-writable shared store)
             os.fchmod(fd, os.stat(path).st_mode & 0o7777)
         except FileNotFoundError:
