@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -12,7 +11,7 @@ from slipviz.atomic import check_output_file
 from slipviz.cli.app import (AddressOption, EngineOption, ProfileOption, WorkersOption, app, engine_of, err, out,
                              progress_bar, topic_profile)
 from slipviz.errors import SlipvizError
-from slipviz.model.defaults import DEFAULT_RECIPE, NAP_DEFAULTS, RECIPES
+from slipviz.model.defaults import DEFAULT_RECIPE, NAP_DEFAULTS, RECIPES, is_shrinkage
 
 dataset_app = typer.Typer(help="Feature datasets built from recordings (cached).", no_args_is_help=True)
 app.add_typer(dataset_app, name="dataset", rich_help_panel="2. Detector")
@@ -173,7 +172,7 @@ def _auto_or_number(text: str) -> float | str:
 def _nap_shrinkage(text: str) -> float | str:
     """'auto' or a number >= 0."""
     value = _auto_or_number(text)
-    if value == "auto" or (math.isfinite(value) and value >= 0):
+    if is_shrinkage(value):  # the model's own rule, said here before the dataset is read
         return value
     raise SlipvizError(f"--nap-shrinkage {text!r}: give 'auto' or a number >= 0 (0 is the paper's NAP)")
 

@@ -7,6 +7,8 @@ them without loading torch.
 
 from __future__ import annotations
 
+import math
+
 #: NAPDetector parameters and their defaults (the paper's recipe, REFERENCE.md section 2; why: RECIPES below)
 NAP_DEFAULTS: dict[str, object] = {
     # 100 as it is (the paper's), also where it *expands* the input (F/T 64, microphone 100 or fewer features):
@@ -33,6 +35,16 @@ NAP_DEFAULTS: dict[str, object] = {
     "batchnorm_stats": "running",
     "verbose": False,
 }
+
+def is_shrinkage(value: object) -> bool:
+    """What ``nap_shrinkage`` accepts: "auto", or a finite number >= 0 (not a bool; 0 is the paper's NAP).
+
+    Here, not in nap.py: the CLI checks it before it reads a dataset, without importing torch."""
+    if value == "auto":
+        return True
+    return (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            and value >= 0)
+
 
 #: The settings a training recipe fixes (NAPDetector parameters).
 RECIPE_KEYS = ("bottleneck", "n_layers", "hidden_layer_sizes", "lr", "batch_size", "max_epochs", "patience",

@@ -24,7 +24,7 @@ from sklearn.base import BaseEstimator
 
 from .alarming import threshold_entry
 from .autoencoder import Autoencoder, choose_widths, fold_batchnorm, recalibrate_batchnorm
-from .defaults import NAP_DEFAULTS
+from .defaults import NAP_DEFAULTS, is_shrinkage
 from .errors import ModelError
 from .io import model_file_errors, read_model_file, write_model_file
 from .weight_only import KERNELS, WEIGHT_ONLY
@@ -191,9 +191,7 @@ class NAPDetector(BaseEstimator):
             raise ModelError("model settings: batch_size >= 2, max_epochs >= 1 and patience >= 1 are required")
         if not (isinstance(self.lr, (int, float)) and self.lr > 0 and math.isfinite(self.lr)):
             raise ModelError(f"model settings: lr={self.lr!r} must be a positive number")
-        if self.nap_shrinkage != "auto" and not (isinstance(self.nap_shrinkage, (int, float))
-                                                 and not isinstance(self.nap_shrinkage, bool)
-                                                 and math.isfinite(self.nap_shrinkage) and self.nap_shrinkage >= 0):
+        if not is_shrinkage(self.nap_shrinkage):
             raise ModelError(f"model settings: nap_shrinkage={self.nap_shrinkage!r} must be 'auto' or a number >= 0 "
                              "(0 is the paper's NAP)")
         self._widths(2)  # bottleneck / hidden_layer_sizes checked before any training
