@@ -45,13 +45,21 @@ def trial_role(context: Mapping, trial_id: str) -> str | None:
     """What training did with a trial, from a model's ``training_context_``: "train" (some of its normal rows
     fitted the model, so it scores in-sample), "validation", "test", or None (not in the split the model stored,
     or a model file from before it stored trials)."""
-    trials = (context or {}).get("trials") or {}
-    return next((part for part in PARTS if trial_id in set(trials.get(part, ()))), None)
+    return _part_of((context or {}).get("trials") or {}).get(str(trial_id))
+
+
+def _part_of(trials: Mapping) -> dict[str, str]:
+    """Trial id -> the first part of PARTS that holds it (the paper protocol puts a trial in several)."""
+    part_of: dict[str, str] = {}
+    for part in PARTS:
+        for t in trials.get(part, ()):
+            part_of.setdefault(str(t), part)
+    return part_of
 
 
 def from_trials(table, trials: Mapping, seed: int) -> Split:
     """The whole-trial split a model stored as trial ids per part (`Split.trials`); a trial it never saw is test."""
-    part_of = {t: part for part in PARTS for t in trials.get(part, ())}
+    part_of = _part_of(trials)
     role = np.array([part_of.get(str(t), "test") for t in table.trial_id], dtype=object)
     normal = table.label == 0
     return Split(train=(role == "train") & normal, val=(role == "validation") & normal, test=role == "test",
