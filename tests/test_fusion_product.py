@@ -377,6 +377,7 @@ def test_train_context_lag_builds_the_member_and_every_scorer_gives_it_the_trial
     import csv
 
     from slipviz.cli import run
+    from slipviz.engine import one_thread
     from slipviz.features.context import relative
     from slipviz.features.dataset import FeatureTable
 
@@ -390,11 +391,13 @@ def test_train_context_lag_builds_the_member_and_every_scorer_gives_it_the_trial
     assert run(["score", str(model), str(work / "ds.npz"), "-o", str(out)]) == 0, capsys.readouterr().err
     with open(out, newline="") as handle:
         written = np.array([float(r["nap"]) for r in csv.DictReader(handle)])
-    np.testing.assert_allclose(written, det.score_samples(table.features, trial_id=table.trial_id), rtol=1e-6)
-    # and its context member saw each row relative to its own trial's last 5 ticks, never the previous trial's
-    member = det.detectors_["ft_rel"]
-    np.testing.assert_allclose(det.member_scores(table.features, table.trial_id)["ft_rel"],
-                               member.score_samples({"ft": relative(table.features["ft"], table.trial_id, 5)}), rtol=1e-6)
+    with one_thread():  # as `score` scores (a matrix product's rounding depends on its thread count)
+        np.testing.assert_allclose(written, det.score_samples(table.features, trial_id=table.trial_id), rtol=1e-6)
+        # and its context member saw each row relative to its own trial's last 5 ticks, never the previous trial's
+        member = det.detectors_["ft_rel"]
+        np.testing.assert_allclose(det.member_scores(table.features, table.trial_id)["ft_rel"],
+                                   member.score_samples({"ft": relative(table.features["ft"], table.trial_id, 5)}),
+                                   rtol=1e-6)
     # `threshold` and `view` score through the same model (without the trial ids it refuses: "trial_id")
     assert run(["threshold", str(model), "-d", str(work / "ds.npz"), "--max-false-alarms-per-min", "1"]) == 0, \
         capsys.readouterr().err
