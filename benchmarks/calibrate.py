@@ -66,8 +66,10 @@ def step(name: str, args: list[str], timings: dict) -> None:
 
 
 def table(report: dict, protocol: str) -> dict:
-    """(sensor, condition) -> result entry of one protocol."""
-    return {(r["sensor_set"], r["condition"]): r for r in report["results"] if r["protocol"] == protocol}
+    """(sensor, condition) -> result entry of one protocol: the paper's early-fused detectors, as Table II has them
+    (a report of `ablate --fusion both` also holds late-fused rows under the same sensor set; they are left out)."""
+    return {(r["sensor_set"], r["condition"]): r for r in report["results"]
+            if r["protocol"] == protocol and r.get("fusion", "early") != "late"}
 
 
 def summarise(report: dict, protocols: list[str]) -> list[str]:
