@@ -14,6 +14,8 @@ _WHERE = {
     "load_model": "contract",
     "FusedDetector": "fusion",
     "IntegrationNetwork": "integration",
+    "LearnedDetector": "learned",
+    "Detector": "base",
     "ModelError": "errors",
     "NAPDetector": "detector",
     "SlipDetector": "pipeline",

@@ -17,6 +17,7 @@ from .detector import NAPDetector
 from .errors import ModelError
 from .fusion import FusedDetector
 from .io import read_model_file
+from .learned import LearnedDetector
 from .pipeline import SlipDetector
 
 
@@ -53,7 +54,8 @@ class FrameDetector(Protocol):
 
 
 #: class name in a model file's header -> the class that reads it
-MODEL_CLASSES: dict[str, type] = {"NAPDetector": NAPDetector, "SlipDetector": SlipDetector, "FusedDetector": FusedDetector}
+MODEL_CLASSES: dict[str, type] = {"NAPDetector": NAPDetector, "SlipDetector": SlipDetector, "FusedDetector": FusedDetector,
+                                  "LearnedDetector": LearnedDetector}
 
 
 def load_model(path: Path | str, expect: type | None = FrameDetector):

@@ -145,6 +145,8 @@ def check_tensors(path: Path, header: dict[str, Any], tensors: dict[str, np.ndar
         _check_slip_detector(path, header, tensors, "")
     elif cls == "NAPDetector":
         _check_nap_detector(path, header, tensors, "")
+    elif cls == "LearnedDetector":
+        _check_learned_detector(path, header, tensors, "")
     elif cls == "FusedDetector":
         _finite(path, header.get("threshold"), "threshold")
         members = _dict(path, header.get("members"), "members")
@@ -153,7 +155,10 @@ def check_tensors(path: Path, header: dict[str, Any], tensors: dict[str, np.ndar
             raise _bad(path, f"member_order is {_short(order)}, expected the names of the members")
         calibrators = _dict(path, header.get("calibrators"), "calibrators")
         for name in order:
-            _check_slip_detector(path, _dict(path, members[name], f"members.{name}"), tensors, f"member.{name}.")
+            member = _dict(path, members[name], f"members.{name}")
+            # files before hybrids name no member class: every member was a SlipDetector
+            check = _check_learned_detector if member.get("class") == "LearnedDetector" else _check_slip_detector
+            check(path, member, tensors, f"member.{name}.")
             calibration = _dict(path, calibrators.get(name), f"calibrators.{_short(name)}")
             held = tensors.get(f"calibrator.{name}.sorted")
             n = _int(path, calibration.get("n"), f"calibrators.{name}.n", 2, 2**40)
@@ -178,6 +183,22 @@ def _check_slip_detector(path: Path, header: dict[str, Any], tensors: dict[str, 
     if detector.get("n_features_in") != n:
         raise _bad(path, "n_features_in differs between the pipeline and its detector")
     _check_nap_detector(path, detector, tensors, prefix + "detector.")
+
+
+def _check_learned_detector(path: Path, header: dict[str, Any], tensors: dict[str, np.ndarray], prefix: str) -> None:
+    """A LearnedDetector's header against its tree arrays (their structure is checked when the trees are rebuilt)."""
+    _finite(path, header.get("threshold"), "threshold")
+    params = _dict(path, header.get("params"), "params")
+    modalities = params.get("modalities")
+    if not isinstance(modalities, list) or not 1 <= len(modalities) <= 16 or not all(isinstance(m, str) for m in modalities):
+        raise _bad(path, f"params.modalities is {_short(modalities)}, expected a list of modality names")
+    trees = _dict(path, header.get("trees"), "trees")
+    _finite(path, trees.get("baseline"), "trees.baseline")
+    _int(path, trees.get("depth"), "trees.depth", 0, 64)
+    _dict(path, header.get("value_widths"), "value_widths")
+    nodes = tensors.get(prefix + "trees.feature")
+    if nodes is None or nodes.ndim != 1 or not 1 <= len(nodes) <= 10 * MAX_FEATURES:
+        raise _bad(path, "the learned detector's trees are missing")
 
 
 def _check_nap_detector(path: Path, header: dict[str, Any], tensors: dict[str, np.ndarray], prefix: str) -> None:

@@ -40,6 +40,9 @@ class Gripper(Modality):
     sensor_set = "gripper"
     opt_in = True
     defines_grid = False
+    # never a learned input: the generated trials drop by opening the gripper, so its joint state carries the
+    # label itself and a scorer trained on it would learn the generator's script, not a slip
+    window = None
 
     def row_shape(self, ft_mode: str = "weight") -> tuple[int, ...]:
         return (2,)

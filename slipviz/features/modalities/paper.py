@@ -47,6 +47,7 @@ class Camera(Modality):
 
     scaling = "fixed"
     depth = False
+    window = "branch"
 
     def row_shape(self, ft_mode: str = "weight") -> tuple[int, ...]:
         return (1 if self.depth else 3, IMAGE_SIZE, IMAGE_SIZE)

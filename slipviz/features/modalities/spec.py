@@ -61,6 +61,10 @@ class Modality:
     scaling: str = "minmax"  # "fixed" (to [0, 1] here) or "minmax" (fitted by the model on training rows)
     ft_modes: tuple[str, ...] = ("weight",)  # forms it can take (only F/T has two)
     flexible_width: range | None = None  # accepted per-row widths when not fixed (MFCC variants)
+    #: what the learned scorer's causal windows (features/windows.py) take of it per tick: "values" (its model
+    #: input row, flattened), "branch" (the channel means of its integration branch: a camera frame's 3072 pixels
+    #: are too many to window), or None (never a learned input: say why where it is set)
+    window: str | None = "values"
 
     # -- shapes -------------------------------------------------------------
     def row_shape(self, ft_mode: str = "weight") -> tuple[int, ...]:
