@@ -118,8 +118,9 @@ def test_context_lag_fused_round_trips_and_a_garbled_lag_is_one_line(tmp_path):
     test_trial = np.repeat(["a", "b"], TICKS)
     np.testing.assert_array_equal(back.score_samples(test, trial_id=test_trial), det.score_samples(test, trial_id=test_trial))
     # the context member's input given row by row (online) instead of by trial (offline): the same scores
-    stream = back.context_stream()
-    relative_rows = np.concatenate([stream.push(test["ft"][i : i + 1]) for i in range(TICKS)])
+    stream = back.history_stream()
+    relative_rows = np.concatenate([stream.push({m: v[i : i + 1] for m, v in test.items()})["relative_rows"]
+                                    for i in range(TICKS)])
     first = {k: v[:TICKS] for k, v in test.items()}
     np.testing.assert_allclose(back.fuse(back.member_surprises(first, relative_rows=relative_rows)),
                                det.score_samples(first, trial_id=test_trial[:TICKS]), rtol=1e-6, atol=1e-6)
@@ -346,7 +347,7 @@ def test_view_marks_the_trials_the_model_was_fitted_on(late_model, capsys):
         return " ".join(texts)
 
     trained = logged(by_role["train"], "trained")
-    assert "TRAINED ON THIS TRIAL: in-sample scores" in trained and "late NAP (trained on this trial: in-sample)" in trained
+    assert "TRAINED ON THIS TRIAL: in-sample scores" in trained and "late fused surprise (trained on this trial: in-sample)" in trained
     assert "late was trained on this trial" in trained  # the events log too
     held_out = logged(by_role["test"], "held_out")
     assert "(test trial)" in held_out and "in-sample" not in held_out and "late NAP" in held_out

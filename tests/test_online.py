@@ -299,9 +299,9 @@ def test_online_causal_context_member_equals_offline(bags, trials, tmp_path):
     assert far.sum() >= len(far) - 2
     np.testing.assert_array_equal(result.alarms[far], det.alarms(offline.features, offline.trial_id)[far])
     # and the offline batch path agrees on the context member's input, the part this detector adds
-    stream = det.context_stream()
-    np.testing.assert_allclose(np.concatenate([stream.push(offline.features["ft"][i : i + 1]) for i in range(len(rel))]),
-                               rel, rtol=1e-6, atol=1e-5)
+    stream = det.history_stream()
+    pushed = [stream.push({m: v[i : i + 1] for m, v in offline.features.items()})["relative_rows"] for i in range(len(rel))]
+    np.testing.assert_allclose(np.concatenate(pushed), rel, rtol=1e-6, atol=1e-5)
 
 
 def test_mfcc_computed_ahead_equals_the_one_computed_at_its_tick():

@@ -18,11 +18,12 @@ class ReplayOptionError(SlipvizError):
 
 
 def _alarm_line(onset) -> str:
+    score = f"score {onset.score:.3g}" + (f", fired by {onset.channel}" if onset.channel != "model" else "")
     if onset.after_drop_s is None:
-        return f"{onset.trial_id}: ALARM (NAP {onset.score:.3g}), no drop known"
+        return f"{onset.trial_id}: ALARM ({score}), no drop known"
     if onset.after_drop_s >= 0:
-        return f"{onset.trial_id}: ALARM {onset.after_drop_s * 1000:.0f} ms after the drop (NAP {onset.score:.3g})"
-    return f"{onset.trial_id}: false alarm {-onset.after_drop_s:.2f} s before the drop (NAP {onset.score:.3g})"
+        return f"{onset.trial_id}: ALARM {onset.after_drop_s * 1000:.0f} ms after the drop ({score})"
+    return f"{onset.trial_id}: false alarm {-onset.after_drop_s:.2f} s before the drop ({score})"
 
 
 def _ms(value: float) -> str:

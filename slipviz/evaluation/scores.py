@@ -25,7 +25,7 @@ def split_column(detector, table: FeatureTable) -> np.ndarray:
     from slipviz.evaluation.threshold import model_split
 
     column = np.full(len(table), "unknown", dtype=object)
-    context = getattr(detector, "training_context_", {}) or {}
+    context = detector.training_context_ or {}
     if not context:
         return column.astype(str)
     condition = context.get("condition")
@@ -43,15 +43,9 @@ def split_column(detector, table: FeatureTable) -> np.ndarray:
 
 
 def side_scores(detector, features, trial_id=None) -> dict[str, np.ndarray]:
-    """The scores beside the detector's own: SAP and reconstruction error, or a fused model's per-member surprises.
-
-    A fused model (model/fusion.py) has no SAP of its own: ``surprise_<member>`` is each member's calibrated
-    surprise (-log tail probability under its validation normal scores), which sensor fired.
-    """
-    members = getattr(detector, "member_surprises", None)
-    if members is not None:
-        return {f"surprise_{name}": values for name, values in members(features, trial_id).items()}
-    return {kind: detector.score_samples(features, kind=kind) for kind in ("sap", "recon")}
+    """The scores beside the detector's own (`Detector.side_scores`): SAP and reconstruction error, or a fused
+    model's per-member surprises (``surprise_<member>``: which sensor fired), none for a learned model."""
+    return detector.side_scores(features, trial_id)
 
 
 #: trials per scoring task: enough rows that a task costs more than sending it
@@ -77,15 +71,16 @@ def _score_trials(detector, trials: list[dict[str, np.ndarray]]) -> list[dict[st
     out = []
     for features in trials:
         trial_id = np.zeros(len(next(iter(features.values()))), np.int8)  # one trial: one id (a context-lag model's history)
-        out.append({"nap": np.asarray(detector.score_samples(features, trial_id=trial_id)),
-                    **side_scores(detector, features, trial_id)})
+        score = np.asarray(detector.score_samples(features, trial_id=trial_id))
+        out.append({"nap": score, **side_scores(detector, features, trial_id),
+                    "policy_alarm": detector.policy.alarms(score, trial_id).astype(np.int8)})
     return out
 
 
 def score_table(detector, table: FeatureTable, engine=None, on_progress=None,
                 model_path: Path | str | None = None) -> dict[str, np.ndarray]:
     """Columns: trial, split, stamp, times, label, NAP / SAP / reconstruction scores (a fused model: per-member
-    surprises), alarm.
+    surprises), alarm (each tick over the threshold) and policy_alarm (each onset of the stored alarm policy).
 
     Each trial is scored on its own, on one thread (in `engine`'s workers, each
     loading the model once: from `model_path` when given, a file every node
@@ -122,9 +117,11 @@ def score_table(detector, table: FeatureTable, engine=None, on_progress=None,
         "condition": sub.condition,
         "label": sub.label,
         "nap": nap,
-        **{kind: values for kind, values in scores.items() if kind != "nap"},
+        **{kind: values for kind, values in scores.items() if kind not in ("nap", "policy_alarm")},
         "threshold": np.full(len(nap), detector.threshold_),
-        "alarm": (nap > detector.threshold_).astype(np.int8),
+        "alarm": (nap > detector.threshold_).astype(np.int8),  # each tick over the threshold (the paper's rule)
+        # 1 at each alarm onset of the model's stored policy (k of n, refractory): the alarms the robot raises
+        "policy_alarm": scores["policy_alarm"] if "policy_alarm" in scores else np.zeros(len(nap), np.int8),
     }
 
 

@@ -184,7 +184,7 @@ def model_split(table: FeatureTable, detector, protocol: str | None = None, seed
     A whole-trial split of a model that stored its trials (since slipviz stores them) is those trials exactly;
     otherwise the split is rebuilt from protocol and seed, which matches only on the dataset it was trained on."""
     notes = []
-    context = getattr(detector, "training_context_", {}) or {}
+    context = detector.training_context_ or {}
     protocol = protocol or context.get("protocol") or "trial"
     if seed is None and "seed" in context:
         seed = context["seed"]
@@ -239,11 +239,11 @@ def analyse(
     if best_f1_on is not None and best_f1_on != "validation":
         raise ThresholdError(f"--best-f1-on {best_f1_on!r}: only 'validation' is allowed (tuning on test rows would "
                              "make the reported test metrics optimistic)")
-    current = float(getattr(detector, "threshold_", float("nan")))
+    current = float(detector.threshold_)
     if not math.isfinite(current):
         raise ThresholdError("the model has no threshold; train it with `slipviz train` (it sets one) first")
     if condition is None:
-        condition = (getattr(detector, "training_context_", {}) or {}).get("condition")
+        condition = (detector.training_context_ or {}).get("condition")
     if condition not in (None, "all"):
         table = table.select(table.condition == condition)
         if len(table) == 0:

@@ -68,14 +68,19 @@ from slipviz.features.context import RelativeStream, relative
 
 from slipviz.features.modalities import PAPER_MODALITIES
 
-from .alarming import AlarmPolicyMixin, threshold_entry
+from .alarming import threshold_entry
+from .base import Detector
 from .defaults import NAP_DEFAULTS
 from .errors import ModelError
 from .io import model_file_errors, read_model_file, write_model_file
 from .pipeline import SlipDetector
 
 TAIL_QUANTILE = 0.9
-FUSION_RULES = ("single", "sum", "max")
+FUSION_RULES = ("single", "sum", "max", "novelty")
+#: the member trained on labelled drops (model/learned.py), when a fused model has one (a hybrid)
+LEARNED = "learned"
+#: a hybrid's share of the false-alarm rate kept for its NAP channel (the rest is the learned member's)
+DEFAULT_NOVELTY_SHARE = 0.25
 
 
 @dataclass(frozen=True)
@@ -134,8 +139,22 @@ def _empirical_tail(sorted_scores: np.ndarray, s: np.ndarray) -> np.ndarray:
     return (1.0 + at_least) / (n + 1.0)
 
 
-def candidate_rules(members: Sequence[str]) -> list[str]:
-    """"single:m" for each member, then "sum:a+b.." and "max:a+b.." for every subset of two or more."""
+def candidate_rules(members: Sequence[str], sensors: Mapping[str, Sequence[str]] | None = None) -> list[str]:
+    """"single:m" for each member, then "sum:a+b.." and "max:a+b.." for every subset of two or more.
+
+    With a learned member (a hybrid): only "novelty:learned|a+b.." rules over the subsets of the NAP members
+    that together see every sensor (``sensors``: member -> its modalities), so every rule keeps a NAP channel
+    that a drop of a kind nobody labelled, on any sensor, can fire through. The validation trials hold only
+    labelled kinds, so they cannot tell which NAP channel finds the others: a channel that sees every sensor is
+    the one a choice on them cannot narrow to the labelled kinds' sensor.
+    """
+    if LEARNED in members:
+        nap = [m for m in members if m != LEARNED]
+        sensors = sensors or {m: (m,) for m in nap}
+        every = {s for m in nap for s in sensors[m]}
+        subsets = [c for r in range(1, len(nap) + 1) for c in itertools.combinations(nap, r)
+                   if {s for m in c for s in sensors[m]} == every]
+        return [f"novelty:{LEARNED}|{'+'.join(c)}" for c in subsets]
     rules = [f"single:{m}" for m in members]
     subsets = [c for r in range(2, len(members) + 1) for c in itertools.combinations(members, r)]
     rules += [f"sum:{'+'.join(c)}" for c in subsets]
@@ -143,19 +162,47 @@ def candidate_rules(members: Sequence[str]) -> list[str]:
     return rules
 
 
-def apply_rule(rule: str, surprises: Mapping[str, np.ndarray]) -> np.ndarray:
+def rule_members(rule: str) -> list[str]:
+    """The members a rule reads, learned first for a novelty rule."""
     kind, _, names = rule.partition(":")
-    parts = names.split("+")
-    if kind not in FUSION_RULES or not names or any(p not in surprises for p in parts):
-        raise ModelError(f"fusion: rule {rule!r} is not one of single:/sum:/max: over {sorted(surprises)}")
+    if kind == "novelty":
+        learned, _, nap = names.partition("|")
+        return [learned, *nap.split("+")]
+    return names.split("+")
+
+
+def apply_rule(rule: str, surprises: Mapping[str, np.ndarray], novelty_share: float = DEFAULT_NOVELTY_SHARE) -> np.ndarray:
+    """The fused score of one rule over calibrated surprises.
+
+    "novelty:learned|a+b": an alarm level on it is a tail probability split between two channels: the learned
+    member gets ``1 - novelty_share`` of it, the NAP members ``novelty_share`` shared equally, i.e.
+    max(s_learned + log(1 - share), max_j s_j + log(share / |NAP members|)).
+    """
+    kind, _, names = rule.partition(":")
+    parts = rule_members(rule) if names else []
+    valid = kind in FUSION_RULES and names and all(p in surprises for p in parts) and (
+        kind != "novelty" or ("|" in names and len(parts) >= 2))
+    if not valid:
+        raise ModelError(f"fusion: rule {rule!r} is not one of single:/sum:/max:/novelty: over {sorted(surprises)}")
+    if kind == "novelty":
+        share = float(novelty_share)
+        learned = np.asarray(surprises[parts[0]], np.float64) + np.log1p(-share)
+        nap = np.stack([surprises[p] for p in parts[1:]]).max(axis=0) + np.log(share / (len(parts) - 1))
+        return np.maximum(learned, nap)
     stack = np.stack([surprises[p] for p in parts])
     if kind == "max":
         return stack.max(axis=0)
     return stack.sum(axis=0)
 
 
-class FusedDetector(AlarmPolicyMixin):
+class FusedDetector(Detector):
     """Per-modality detectors + the early-fused one, calibrated, combined by a rule chosen on validation."""
+
+    has_members = True
+
+    @property
+    def score_name(self) -> str:
+        return "hybrid score" if self.learned is not None else "fused surprise"
 
     def __init__(
         self,
@@ -169,36 +216,71 @@ class FusedDetector(AlarmPolicyMixin):
         recipes: Mapping[str, Mapping[str, Any]] | None = None,
         ft_mode: str = "weight",
         seed: int = 0,
+        learned: Mapping[str, Any] | None = None,
+        novelty_share: float = DEFAULT_NOVELTY_SHARE,
         **detector_params: Any,
     ):
+        # stored as given (scikit-learn's rule: ``clone`` checks each parameter comes back as the same object);
+        # `member_sets` and `recipe_sets` resolve the defaults
         self.modalities = tuple(modalities)
-        if members is None:
-            members = {m: (m,) for m in self.modalities}
-            if early and len(self.modalities) > 1:
-                members["early"] = self.modalities
-        self.members = {k: tuple(v) for k, v in members.items()}
+        self.members = members
+        self.early = early
         self.rule = rule
         self.default_rule = default_rule
         self.context_lag = context_lag
         self.context_modality = context_modality  # the modality whose change over context_lag ticks is a member
-        self.recipes = {k: dict(v) for k, v in (recipes or {"default": {}}).items()}
+        self.recipes = recipes
         self.ft_mode = ft_mode
         self.seed = seed
+        # a hybrid: LearnedDetector settings (model/learned.py) of a member trained on the labelled drops
+        self.learned = learned
+        self.novelty_share = novelty_share
         self.detector_params = dict(detector_params)
 
+    _FIELDS = ("modalities", "members", "early", "rule", "default_rule", "context_lag", "context_modality", "recipes",
+               "ft_mode", "seed", "learned", "novelty_share")
+
+    @property
+    def member_sets(self) -> dict[str, tuple[str, ...]]:
+        """Member name -> its modalities: ``members``, else each modality alone and (``early``) all of them."""
+        if self.members is not None:
+            return {k: tuple(v) for k, v in self.members.items()}
+        sets = {m: (m,) for m in self.modalities}
+        if self.early and len(self.modalities) > 1:
+            sets["early"] = self.modalities
+        return sets
+
+    @property
+    def recipe_sets(self) -> dict[str, dict[str, Any]]:
+        """Recipe name -> NAPDetector settings tried per member (``recipes``, else the default recipe alone)."""
+        return {k: dict(v) for k, v in (self.recipes or {"default": {}}).items()}
+
     def get_params(self, deep: bool = True) -> dict[str, Any]:
-        return {
-            "modalities": list(self.modalities), "members": {k: list(v) for k, v in self.members.items()},
-            "rule": self.rule, "default_rule": self.default_rule, "context_lag": self.context_lag,
-            "context_modality": self.context_modality,
-            "recipes": self.recipes, "ft_mode": self.ft_mode, "seed": self.seed, **self.detector_params,
-        }
+        return {**{name: getattr(self, name) for name in self._FIELDS}, **self.detector_params}
+
+    def set_params(self, **params: Any) -> "FusedDetector":
+        """Set parameters by name (scikit-learn semantics), so ``sklearn.base.clone`` makes an unfitted copy."""
+        for name, value in params.items():
+            if name == "modalities":
+                self.modalities = tuple(value)
+            elif name in self._FIELDS:
+                setattr(self, name, value)
+            else:
+                self.detector_params[name] = value
+        return self
+
+    @property
+    def kind_(self) -> str:
+        """"hybrid" when a member learns from labelled drops (the paper's NAP members beside it), else "paper"."""
+        return "hybrid" if self.learned is not None else "paper"
 
     # -- member inputs --------------------------------------------------------
     def _member_inputs(
         self, features: Mapping[str, Any], trial_id: Any | None, relative_rows: Any | None = None,
     ) -> dict[str, dict[str, np.ndarray]]:
-        inputs = {name: {m: features[m] for m in mods if m in features} for name, mods in self.members.items()}
+        inputs = {name: {m: features[m] for m in mods if m in features} for name, mods in self.member_sets.items()}
+        if self.learned is not None:
+            inputs[LEARNED] = {m: features[m] for m in self.modalities if m in features}
         if self.context_lag and self.context_modality:
             m = self.context_modality
             if relative_rows is None:
@@ -209,17 +291,23 @@ class FusedDetector(AlarmPolicyMixin):
             inputs[f"{m}_rel"] = {m: np.asarray(relative_rows)}
         return inputs
 
-    def context_stream(self) -> RelativeStream | None:
-        """A fresh per-trial stream of the context member's input: push each tick's ``context_modality`` row, in
-        time order, and pass what it returns as ``relative_rows`` (None without context_lag)."""
-        if not (self.context_lag and self.context_modality):
+    def history_stream(self) -> "FusedHistory | None":
+        """A fresh per-trial stream of what the members with history take (the context member's relative rows,
+        the learned member's windows): push each tick's rows (modality -> 1-row array), in time order, and pass
+        what it returns as keyword arguments of `member_surprises`. None when no member has history."""
+        self._check_fitted()
+        context = RelativeStream(int(self.context_lag)) if self.context_lag and self.context_modality else None
+        learned = self.detectors_[LEARNED].history_stream() if LEARNED in self.detectors_ else None
+        if context is None and learned is None:
             return None
-        return RelativeStream(int(self.context_lag))
+        return FusedHistory(self.context_modality, context, learned)
 
     def _member_modalities(self) -> dict[str, tuple[str, ...]]:
-        mods = dict(self.members)
+        mods = self.member_sets
         if self.context_lag and self.context_modality:
             mods[f"{self.context_modality}_rel"] = (self.context_modality,)
+        if self.learned is not None:
+            mods[LEARNED] = self.modalities
         return mods
 
     # -- estimator --------------------------------------------------------------
@@ -234,6 +322,10 @@ class FusedDetector(AlarmPolicyMixin):
         trial_id: Any | None = None,
         val_trial_id: Any | None = None,
         tune_trial_id: Any | None = None,
+        labelled_features: Mapping[str, Any] | None = None,
+        labelled_label: Any | None = None,
+        labelled_trial_id: Any | None = None,
+        drop_sources: Mapping[str, str] | None = None,
     ) -> "FusedDetector":
         """Members on the normal training rows (validation normal rows for early stopping and calibration).
 
@@ -241,9 +333,19 @@ class FusedDetector(AlarmPolicyMixin):
         choose the rule; without them (or without both classes) ``default_rule`` is used. ``context``: the
         split the rows came from, kept as ``training_context_`` (as SlipDetector). ``threshold_``: the
         ``threshold_quantile`` of the fused scores of the validation rows.
+
+        A hybrid (``learned`` set) also needs ``labelled_features`` / ``labelled_label`` / ``labelled_trial_id``:
+        the training trials' rows, normal and slip, in time order per trial: its learned member trains on them
+        (``drop_sources``: where each trial's drop time came from). Validation trials choose the rule, never train.
         """
         if val_features is None:
             raise ModelError("fusion: fit needs val_features (normal validation rows) to calibrate each member")
+        if self.learned is not None:
+            if labelled_features is None or labelled_label is None or labelled_trial_id is None:
+                raise ModelError("fusion: a hybrid's learned member needs labelled_features, labelled_label and "
+                                 "labelled_trial_id (the training trials' rows, normal and slip)")
+            if not 0 < float(self.novelty_share) < 1:
+                raise ModelError(f"fusion: novelty_share {self.novelty_share!r} must lie in (0, 1)")
         self.training_context_ = dict(context or {})
         self._reset_alarm_policy()
         train_in = self._member_inputs(features, trial_id)
@@ -255,11 +357,21 @@ class FusedDetector(AlarmPolicyMixin):
         self.member_recipe_: dict[str, str] = {}
         self.recipe_table_: dict[str, dict[str, float]] = {}
         for name, mods in self._member_modalities().items():
+            if name == LEARNED:
+                from .learned import LearnedDetector
+
+                det = LearnedDetector(modalities=mods, ft_mode=self.ft_mode, seed=self.seed, **self.learned)
+                det.fit({m: labelled_features[m] for m in mods}, labelled_label, trial_id=labelled_trial_id,
+                        val_features=val_in[name], val_trial_id=val_trial_id, context=context, drop_sources=drop_sources)
+                self.member_recipe_[name], self.detectors_[name] = "learned", det
+                self.calibrators_[name] = TailCalibrator.fit(det.score_samples(val_in[name], trial_id=val_trial_id))
+                continue
             best = None
-            for recipe, params in self.recipes.items():
+            recipes = self.recipe_sets
+            for recipe, params in recipes.items():
                 det = SlipDetector(modalities=mods, ft_mode=self.ft_mode, seed=self.seed, **{**self.detector_params, **params})
                 det.fit(train_in[name], val_in[name], context=context)
-                if len(self.recipes) == 1 or not can_tune:
+                if len(recipes) == 1 or not can_tune:
                     best = (recipe, det)
                     break
                 auc = float(roc_auc_score(np.asarray(tune_label).astype(int), det.score_samples(tune_in[name])))
@@ -275,6 +387,9 @@ class FusedDetector(AlarmPolicyMixin):
         # protocol: summing in a useless sensor's surprise costs up to .05 AUROC), else the sum over the members.
         if self.default_rule:
             fallback = self.default_rule
+        elif LEARNED in names:  # a hybrid keeps its NAP channel: the early-fused member where there is one
+            nap = "early" if "early" in names else "+".join(n for n in names if n != LEARNED)
+            fallback = f"novelty:{LEARNED}|{nap}"
         elif "early" in names:
             fallback = "single:early"
         else:
@@ -285,8 +400,9 @@ class FusedDetector(AlarmPolicyMixin):
         elif can_tune:
             surprises = self.member_surprises(tune_features, trial_id=tune_trial_id)
             label = np.asarray(tune_label).astype(int)
-            for rule in candidate_rules(names):
-                self.rule_table_.append((rule, float(roc_auc_score(label, apply_rule(rule, surprises)))))
+            for rule in candidate_rules(names, self._member_modalities()):
+                fused = apply_rule(rule, surprises, self.novelty_share)
+                self.rule_table_.append((rule, float(roc_auc_score(label, fused))))
             self.rule_ = max(self.rule_table_, key=lambda r: r[1])[0]  # first of the best: candidate order
         else:
             self.rule_ = fallback
@@ -305,41 +421,67 @@ class FusedDetector(AlarmPolicyMixin):
         """Per-modality row shapes the members were fitted on where a modality allows several (the MFCC count)."""
         shapes: dict[str, tuple[int, ...]] = {}
         for det in getattr(self, "detectors_", {}).values():
-            shapes.update(getattr(det, "feature_shapes_", {}))
+            shapes.update(det.feature_shapes_)
         return shapes
 
     def member_scores(
         self, features: Mapping[str, Any], trial_id: Any | None = None, *, relative_rows: Any | None = None,
+        windows: Any | None = None,
     ) -> dict[str, np.ndarray]:
-        """Each member's own NAP score (uncalibrated), by member name.
+        """Each member's own score (uncalibrated: NAP, or the learned member's log-odds), by member name.
 
-        With context_lag, the context member's rows come from ``trial_id`` (offline) or are ``relative_rows``
-        (online: a `context_stream()`'s output for these rows).
+        Members with history take it from ``trial_id`` (offline: whole trials in time order) or online from a
+        `history_stream()`'s output for these rows: ``relative_rows`` (the context member), ``windows`` (the
+        learned member).
         """
         if not hasattr(self, "detectors_"):
             raise ModelError("fusion: this detector is not fitted; call fit(...) first")
         inputs = self._member_inputs(features, trial_id, relative_rows)
-        return {name: det.score_samples(inputs[name]) for name, det in self.detectors_.items()}
+        out = {}
+        for name, det in self.detectors_.items():
+            if name == LEARNED:
+                out[name] = det.score_samples(inputs[name], trial_id=trial_id, windows=windows)
+            else:
+                out[name] = det.score_samples(inputs[name])
+        return out
 
     def member_surprises(
         self, features: Mapping[str, Any], trial_id: Any | None = None, *, relative_rows: Any | None = None,
+        windows: Any | None = None,
     ) -> dict[str, np.ndarray]:
         """Each member's calibrated surprise, -log P(normal validation score >= s): which sensor fired."""
-        raw = self.member_scores(features, trial_id, relative_rows=relative_rows)
+        raw = self.member_scores(features, trial_id, relative_rows=relative_rows, windows=windows)
         return {name: self.calibrators_[name].surprise(s) for name, s in raw.items()}
 
-    def score_samples(self, features: Mapping[str, Any], kind: str | None = None, *, trial_id: Any | None = None) -> np.ndarray:
+    def score_samples(self, features: Mapping[str, Any], kind: str | None = None, *, trial_id: Any | None = None,
+                      relative_rows: Any | None = None, windows: Any | None = None) -> np.ndarray:
         """Fused score (higher = more anomalous) by the chosen rule; ``kind`` None or "fused" (members score NAP)."""
         self._check_fitted()
         if kind not in (None, "fused"):
             raise ModelError(f"fusion: score kind {kind!r} is not available; a fused model scores the members' "
                              "calibrated NAP (kind None); see member_scores / member_surprises")
-        return self.fuse(self.member_surprises(features, trial_id))
+        return self.fuse(self.member_surprises(features, trial_id, relative_rows=relative_rows, windows=windows))
+
+    def side_scores(self, features: Mapping[str, Any], trial_id: Any | None = None) -> dict[str, np.ndarray]:
+        """Each member's calibrated surprise, ``surprise_<member>`` (a fused model has no SAP of its own)."""
+        return {f"surprise_{name}": v for name, v in self.member_surprises(features, trial_id).items()}
 
     def fuse(self, surprises: Mapping[str, np.ndarray]) -> np.ndarray:
         """The fused score of `member_surprises`' output (the online detector logs both from one pass)."""
         self._check_fitted()
-        return apply_rule(self.rule_, surprises)
+        return apply_rule(self.rule_, surprises, self.novelty_share)
+
+    def channel(self, surprises: Mapping[str, float]) -> str:
+        """Which member's weighted surprise makes the fused score of one tick (the channel that fired)."""
+        self._check_fitted()
+        kind, _, _ = self.rule_.partition(":")
+        parts = rule_members(self.rule_)
+        if kind == "novelty":
+            share = float(self.novelty_share)
+            weight = {parts[0]: np.log1p(-share), **{p: np.log(share / (len(parts) - 1)) for p in parts[1:]}}
+        else:
+            weight = {p: 0.0 for p in parts}
+        return max(parts, key=lambda p: float(surprises[p]) + weight[p])
 
     def _alarm_scores(self, features: Mapping[str, Any], trial_id: Any | None) -> np.ndarray:
         """AlarmPolicyMixin.alarms' scores: ``trial_id`` also feeds the context member."""
@@ -371,6 +513,7 @@ class FusedDetector(AlarmPolicyMixin):
         members, tensors = {}, {}
         for name, det in self.detectors_.items():
             members[name], member_tensors = det._state()
+            members[name]["class"] = type(det).__name__
             tensors.update({f"member.{name}.{k}": v for k, v in member_tensors.items()})
             tensors[f"calibrator.{name}.sorted"] = self.calibrators_[name].sorted_scores
         tensors["validation_scores"] = np.asarray(self.validation_scores_, np.float64)
@@ -403,7 +546,8 @@ class FusedDetector(AlarmPolicyMixin):
                 raise ValueError("the stored members are not the detector's")
             model.detectors_, model.calibrators_ = {}, {}
             for name in order:
-                model.detectors_[name] = SlipDetector._restore(header["members"][name], tensors, prefix=f"member.{name}.")
+                restore = _member_class(header["members"][name].get("class", "SlipDetector"))._restore
+                model.detectors_[name] = restore(header["members"][name], tensors, prefix=f"member.{name}.")
                 model.calibrators_[name] = TailCalibrator.from_dict(header["calibrators"][name], tensors[f"calibrator.{name}.sorted"])
             model.member_recipe_ = dict(header["member_recipe"])
             model.recipe_table_ = dict(header["recipe_table"])
@@ -421,3 +565,30 @@ class FusedDetector(AlarmPolicyMixin):
     def load(cls, path: Path | str) -> "FusedDetector":
         header, tensors = read_model_file(path, expected_class=cls.__name__)
         return cls._from_file(path, header, tensors)
+
+
+def _member_class(name: str) -> type:
+    """The class of a stored member (files before hybrids store only SlipDetectors, without a name)."""
+    from .learned import LearnedDetector
+
+    classes = {"SlipDetector": SlipDetector, "LearnedDetector": LearnedDetector}
+    if name not in classes:
+        raise ValueError(f"member class {name!r} is unknown")
+    return classes[name]
+
+
+class FusedHistory:
+    """One trial's history online for a fused model: ``push(rows)`` -> the keyword arguments of `member_surprises`."""
+
+    def __init__(self, context_modality: str | None, context: RelativeStream | None, learned: Any | None):
+        self.context_modality = context_modality
+        self.context = context
+        self.learned = learned
+
+    def push(self, rows: Mapping[str, Any]) -> dict[str, np.ndarray]:
+        out = {}
+        if self.context is not None:
+            out["relative_rows"] = self.context.push(rows[self.context_modality])
+        if self.learned is not None:
+            out.update(self.learned.push(rows))
+        return out

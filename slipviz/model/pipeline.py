@@ -14,7 +14,7 @@ from slipviz.features.modalities import FT_MODES, MODALITIES, PAPER_MODALITIES, 
 from .detector import NAPDetector
 from .errors import ModelError
 from .integration import IntegrationNetwork
-from .alarming import AlarmPolicyMixin
+from .base import Detector
 from .io import model_file_errors, read_model_file, write_model_file
 
 
@@ -40,7 +40,7 @@ def _detector_param_names() -> tuple[str, ...]:
     return tuple(NAPDetector._get_param_names())
 
 
-class SlipDetector(AlarmPolicyMixin):
+class SlipDetector(Detector):
     """The paper's multimodal slip detector on feature dicts: min-max scaling, integration network, NAPDetector.
 
     Parameters
@@ -136,7 +136,7 @@ class SlipDetector(AlarmPolicyMixin):
         return arrays
 
     def _expected_shape(self, name: str) -> tuple[int, ...]:
-        fitted = getattr(self, "feature_shapes_", {})
+        fitted = self.feature_shapes_
         if name in fitted:
             return tuple(fitted[name])
         return modality(name).row_shape(self.ft_mode)
@@ -295,6 +295,10 @@ class SlipDetector(AlarmPolicyMixin):
         header, tensors = self._state()
         write_model_file(path, type(self).__name__, header, tensors)
 
+    def side_scores(self, features: Mapping[str, Any], trial_id: Any | None = None) -> dict[str, np.ndarray]:
+        """SAP and reconstruction error beside the NAP (`slipviz score`'s columns)."""
+        return {kind: self.score_samples(features, kind=kind) for kind in ("sap", "recon")}
+
     def _state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         """(header, tensors) of the fitted pipeline; a FusedDetector stores its members' under a prefix."""
         self._check_fitted()
@@ -302,7 +306,7 @@ class SlipDetector(AlarmPolicyMixin):
         header = {
             "params": self.get_params(),
             "modalities": list(self.integration_.modalities),
-            "feature_shapes": {k: list(v) for k, v in getattr(self, "feature_shapes_", {}).items()},
+            "feature_shapes": {k: list(v) for k, v in self.feature_shapes_.items()},
             "n_features_in": self.n_features_in_,
             "threshold": self.detector_.threshold_,
             "detector": det_header,

@@ -40,10 +40,11 @@ the offline features (features/extract.py) from what has arrived so far:
   a dropped run) -> that score is used, so the ticks a resuming camera
   completes together wait for the newest of them alone; different (a frame
   stamped before the tick came late) -> scored afresh. Exact either way.
-- a fused model with causal context (FusedDetector context_lag): the
-  detector keeps its `context_stream()` for the trial (one OnlineDetector per
-  trial) and feeds it every emitted tick's row, as offline's `relative` does
-  over the trial's rows.
+- a model whose scores have history (a fused model's causal context member,
+  a learned or hybrid model's windows): the detector keeps its
+  `history_stream()` for the trial (one OnlineDetector per trial) and feeds
+  it every emitted tick's rows, as offline's windows are taken over the
+  trial's rows.
 
 Robustness (never raises on data; every case has a counter in `counters`):
 - a stamp not after its stream's previous one (clock going back, duplicate)
@@ -75,7 +76,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
 import numpy as np
 
 from slipviz.features import mfcc as mfcc_mod
-from slipviz.features.modalities import GRID_LEAD_NS, GRID_ROLES, OnlineContext, OnlineStream, SampleStream, modality
+from slipviz.features.modalities import GRID_LEAD_NS, GRID_ROLES, OnlineContext, OnlineStream, SampleStream, modality, ordered
 from slipviz.features.sync import DEFAULT_TOLERANCE_NS, TICK_NS
 
 if TYPE_CHECKING:
@@ -196,13 +197,12 @@ class OnlineDetector:
         speculate_after_ns: int | None = DEFAULT_SPECULATE_AFTER_NS,
         integrate_ahead: bool = True,
     ):
-        integration = getattr(detector, "integration_", None)
         self.detector = detector
-        self.modalities: tuple[str, ...] = tuple(integration.modalities if integration is not None else detector.modalities)
-        self.ft_mode = getattr(detector, "ft_mode", "weight")
+        self.modalities: tuple[str, ...] = ordered(detector.modalities)
+        self.ft_mode = detector.ft_mode
         self.threshold = float(detector.threshold_)
         # the model's alarm policy (k of n, refractory, hysteresis), the same rule as offline; else each tick over the threshold
-        policy = getattr(detector, "alarm_policy_", None)
+        policy = detector.alarm_policy_
         self._alarms = policy.stream() if policy is not None else None
         self.tolerance_ns = int(tolerance_ns)
         self.max_wait_ns = int(max_wait_ns)
@@ -212,7 +212,7 @@ class OnlineDetector:
         self.keep_features = keep_features
         self.compute_ahead = compute_ahead  # False: every row computed at its tick (benchmarks/bench_online.py compares)
         self.batch_ticks = batch_ticks  # False: the ticks one push completes are scored one after the other
-        self.context = OnlineContext(self.ft_mode, getattr(detector, "feature_shapes_", None), profile)
+        self.context = OnlineContext(self.ft_mode, detector.feature_shapes_ or None, profile)
         specs = [modality(m) for m in self.modalities]
         self.used_roles: tuple[str, ...] = tuple(dict.fromkeys(spec.role for spec in specs))
         grid_used = [spec.role for spec in specs if spec.defines_grid]
@@ -226,14 +226,13 @@ class OnlineDetector:
         self._role_streams: dict[str, list[OnlineStream]] = {r: [] for r in self.used_roles}
         for spec in specs:
             self._role_streams[spec.role].append(self._streams[spec.name])
-        # a fused model with causal context: its context member's input, relative to this trial's last ticks
-        make_context = getattr(detector, "context_stream", None)
-        self._context = make_context() if make_context is not None else None
-        # None: no tick scored ahead. A context member's input depends on the ticks emitted before: never ahead
+        # a model whose scores have history (context member, learned windows): this trial's, fed every tick's rows
+        self._context = detector.history_stream()
+        # None: no tick scored ahead. A score with history depends on the ticks emitted before: never ahead
         self.speculate_after_ns = None if speculate_after_ns is None or self._context is not None else int(speculate_after_ns)
         self._ahead: dict[int, tuple[dict[str, np.ndarray], float, dict[str, float]]] = {}  # tick -> (rows, score, members)
         # a model that takes integrated blocks (SlipDetector): its camera modalities, integrated per frame once
-        blocks = getattr(detector, "image_modalities_", ()) if integrate_ahead and hasattr(detector, "integrated_block") else ()
+        blocks = detector.image_modalities_ if integrate_ahead else ()
         self._block_modalities: tuple[str, ...] = tuple(m for m in blocks if isinstance(self._streams.get(m), SampleStream))
         self._blocks: dict[tuple[str, int], np.ndarray] = {}  # (modality, frame stamp) -> its integrated block (1, width)
         self._next: int | None = None  # next tick to emit
@@ -243,8 +242,8 @@ class OnlineDetector:
     def warm_up(self, audio_rate: int | None = None) -> None:
         """Run the model and the MFCC once (librosa compiles on its first call: ~2 s) before data flows."""
         rows = {m: modality(m).empty_row(self.context) for m in self.modalities}
-        if self._context is not None:  # a context member's input comes from the trial's stream, not warmed here
-            self.detector.member_surprises(rows, relative_rows=rows[self.detector.context_modality])
+        if self._context is not None:  # warmed on a stream of its own: the trial's history starts with its first tick
+            self.detector.score_samples(rows, **self.detector.history_stream().push(rows))
         else:
             self.detector.score_samples(rows)
         if audio_rate:
@@ -466,15 +465,14 @@ class OnlineDetector:
         each camera's frame stamp a tick) and, for a fused model, each member's calibrated surprise."""
         if self._block_modalities:
             return np.asarray(self.detector.score_samples(features, integrated=self._integrated(rows, frames)), np.float64), {}
-        if not hasattr(self.detector, "member_surprises"):
-            return np.asarray(self.detector.score_samples(features), np.float64), {}
+        history = {}
+        if self._context is not None:  # each tick's rows into the trial's history, in time order
+            pushed = [self._context.push({name: v[i] for name, v in rows.items()}) for i in range(len(next(iter(rows.values()))))]
+            history = {key: np.concatenate([p[key] for p in pushed]) for key in pushed[0]}
+        if not self.detector.has_members:
+            return np.asarray(self.detector.score_samples(features, **history), np.float64), {}
         # a fused model: its members' surprises, then the rule over them
-        if self._context is not None:
-            m = self.detector.context_modality
-            relative = [self._context.push(row) for row in rows[m]]
-            surprises = self.detector.member_surprises(features, relative_rows=np.concatenate(relative))
-        else:
-            surprises = self.detector.member_surprises(features)
+        surprises = self.detector.member_surprises(features, **history)
         members = {name: np.asarray(v, np.float64) for name, v in surprises.items()}
         return np.asarray(self.detector.fuse(surprises), np.float64), members
 

@@ -105,6 +105,7 @@ class AlarmOnset:
     stamp_ns: int
     score: float
     after_drop_s: float | None  # negative: before the drop (a false alarm); None: no drop known
+    channel: str = "model"  # which member made the score (a fused model: "learned", "early", ...)
 
 
 @dataclass
@@ -247,7 +248,7 @@ def replay_recording(
             trial_id=meta.trial_id, path=str(path), meta=meta, drop_ns=drop_ns, drop_source=drop_source,
             excluded=bool(label is not None and label.excluded), modalities=online.modalities,
             threshold=online.threshold, speed=speed,
-            role=trial_role(getattr(detector, "training_context_", {}), meta.trial_id),
+            role=trial_role(detector.training_context_, meta.trial_id),
         )
         fmt = _audio_format(recording)
         audio = AudioStreamDecoder(fmt) if fmt is not None else None
@@ -284,7 +285,8 @@ def _play(recording, *, online, result, sink, speed, present, audio, decode_role
                 sink.tick(tick)
             if tick.alarm and not previous_alarm:
                 after = (tick.stamp_ns - drop_ns) / 1e9 if drop_ns is not None else None
-                onset = AlarmOnset(meta.trial_id, tick.stamp_ns, tick.score, after)
+                fired = online.detector.channel(tick.members) if tick.members else "model"
+                onset = AlarmOnset(meta.trial_id, tick.stamp_ns, tick.score, after, fired)
                 result.onsets.append(onset)
                 if sink is not None:
                     sink.alarm(onset)

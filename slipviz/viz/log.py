@@ -62,6 +62,10 @@ class ScoreTrack:
     #: what the model's training did with this trial (evaluation.split.trial_role): "train", "validation",
     #: "test", or None (not in its split)
     role: str | None = None
+    #: what the score is (the model's `score_name`: "NAP", "learned score", "hybrid score", ...)
+    score_name: str = "NAP"
+    #: a fused model: the member that made each tick's score (which channel an alarm fired through)
+    fired_by: Sequence[str] | None = None
 
     @property
     def fitted_on(self) -> bool:
@@ -70,7 +74,7 @@ class ScoreTrack:
 
     @property
     def legend(self) -> str:
-        return f"{self.name} NAP" + (" (trained on this trial: in-sample)" if self.fitted_on else "")
+        return f"{self.name} {self.score_name}" + (" (trained on this trial: in-sample)" if self.fitted_on else "")
 
     @property
     def alarm(self) -> np.ndarray:
@@ -450,8 +454,10 @@ def _log_scores(rec, track: ScoreTrack, clock: TrialClock, summary: LogSummary, 
         events.append((int(stamps[before][0]), "WARN",
                        f"{track.name}: false alarm {(drop_ns - stamps[before][0]) / 1e9:.2f} s before the drop ({int(before.sum())} alarm ticks before it)"))
     if after.any():
-        t = int(stamps[after][0])
-        events.append((t, "INFO", f"{track.name}: alarm {(t - drop_ns) / 1e9 * 1000:.0f} ms after the drop"))
+        i = int(np.flatnonzero(after)[0])
+        t = int(stamps[i])
+        through = f" (fired by {track.fired_by[i]})" if track.fired_by is not None else ""
+        events.append((t, "INFO", f"{track.name}: alarm {(t - drop_ns) / 1e9 * 1000:.0f} ms after the drop{through}"))
     else:
         events.append((drop_ns, "WARN", f"{track.name}: missed: no alarm after the drop"))
 

@@ -117,18 +117,19 @@ def score_tracks(recording: Recording, detectors: Sequence[NamedDetector], label
     for named in detectors:
         det = named.detector
         try:
-            table = assemble([trial], None, det.modalities, ft_mode=getattr(det, "ft_mode", "weight"))
+            table = assemble([trial], None, det.modalities, ft_mode=det.ft_mode)
         except SlipvizError as exc:
             warn(recording.meta.source, f"model {named.name} cannot score this trial ({exc})", "its NAP lane is left out")
             continue
         with one_thread():  # the scores `train` and `score` give these rows, so the same alarms
             nap = np.asarray(det.score_samples(table.features, trial_id=table.trial_id), np.float64)
-        policy = getattr(det, "alarm_policy_", None)  # the model's alarm rule, as online
-        surprises = getattr(det, "member_surprises", None)  # a fused model: which sensor fired
+        policy = det.alarm_policy_  # the model's alarm rule, as online
+        members = det.member_surprises(table.features, table.trial_id) if det.has_members else {}
+        fired_by = [det.channel({m: v[i] for m, v in members.items()}) for i in range(len(nap))] if members else None
         tracks.append(ScoreTrack(named.name, table.stamp_ns, nap, float(det.threshold_),
-                                 None if policy is None else policy.alarms(nap),
-                                 surprises(table.features, table.trial_id) if surprises is not None else {},
-                                 role=trial_role(getattr(det, "training_context_", {}), recording.meta.trial_id)))
+                                 None if policy is None else policy.alarms(nap), members,
+                                 role=trial_role(det.training_context_, recording.meta.trial_id),
+                                 score_name=det.score_name, fired_by=fired_by))
     return tracks
 
 

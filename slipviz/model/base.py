@@ -1,0 +1,67 @@
+"""What every slipviz detector answers, so callers never probe with getattr / hasattr.
+
+`Detector` gives the FrameDetector contract's optional parts their meaning for
+a detector that lacks them: no history (each row scores alone), no members
+(one score, one channel), no camera block integrated ahead. A detector that has
+them overrides the method; the view, replay, score and threshold code call
+them on any detector alike.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from .alarming import AlarmPolicyMixin
+from .errors import ModelError
+
+
+class Detector(AlarmPolicyMixin):
+    """The shared base of SlipDetector, FusedDetector and LearnedDetector."""
+
+    #: whether the score is a rule over members (FusedDetector): `member_surprises` and `channel` then say which fired
+    has_members: bool = False
+    #: the split the model was fitted on (protocol, seed, condition, trial ids per part); set by ``fit``
+    training_context_: dict[str, Any] = {}
+
+    def history_stream(self) -> Any | None:
+        """A fresh per-trial stream for online scoring when a row's score depends on the trial's earlier ticks:
+        ``push(rows)`` (modality -> 1-row array, ticks in time order) returns keyword arguments for
+        ``score_samples``. None (the default): each row scores alone."""
+        return None
+
+    @property
+    def image_modalities_(self) -> tuple[str, ...]:
+        """Camera modalities whose expensive block the online detector may integrate ahead (`integrated_block`)."""
+        return ()
+
+    @property
+    def feature_shapes_(self) -> dict[str, tuple[int, ...]]:
+        """Fitted per-row shapes where a modality allows several (the MFCC count); empty when all are the table's."""
+        return getattr(self, "_feature_shapes", {})
+
+    @feature_shapes_.setter
+    def feature_shapes_(self, value: Mapping[str, tuple[int, ...]]) -> None:
+        self._feature_shapes = {k: tuple(v) for k, v in value.items()}
+
+    def member_surprises(self, features: Mapping[str, Any], trial_id: Any | None = None, **history: Any) -> dict[str, np.ndarray]:
+        """Each member's calibrated surprise (only a detector with members has them)."""
+        raise ModelError(f"{type(self).__name__} has no members; its score is one channel")
+
+    def side_scores(self, features: Mapping[str, Any], trial_id: Any | None = None) -> dict[str, np.ndarray]:
+        """Scores worth a column beside the detector's own (`slipviz score`); none by default."""
+        return {}
+
+    def channel(self, surprises: Mapping[str, float]) -> str:
+        """The member that made one tick's fused score ("model" for a detector without members)."""
+        return "model"
+
+    #: what the score is called where it is drawn or printed
+    score_name: str = "NAP"
+
+    @property
+    def kind_(self) -> str:
+        """What `slipviz train --detector` calls this kind of model: "paper", "learned" or "hybrid"."""
+        return "paper"
