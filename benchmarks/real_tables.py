@@ -42,7 +42,7 @@ from slipviz.evaluation.metrics import event_summary, trial_events
 from slipviz.evaluation.policy import AlarmPolicy, Episodes, detection_at_budget, tune
 from slipviz.evaluation.split import make_split
 from slipviz.evaluation.threshold import tuning_and_test_masks
-from slipviz.features.dataset import FeatureTable, table_from_authors
+from slipviz.features.dataset import FeatureTable, concat_tables, table_from_authors
 from slipviz.model.defaults import RECIPES
 from slipviz.model.fusion import FusedDetector
 
@@ -58,17 +58,10 @@ AFTER_RECIPES = {"paper": {"bottleneck": 100}, "auto": {"bottleneck": None}}
 
 def pooled(tables: list[FeatureTable]) -> FeatureTable:
     """Concatenate tables; trial ids get the file index so trials of different files never merge."""
-    parts = []
-    for i, t in enumerate(tables):
-        parts.append(dataclasses.replace(t, trial_id=np.array([f"{i}:{x}" for x in t.trial_id])))
-    cat = lambda name: np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
-    first = parts[0]
-    return FeatureTable(
-        features={m: np.concatenate([p.features[m] for p in parts]) for m in first.modalities},
-        **{f.name: cat(f.name) for f in dataclasses.fields(FeatureTable)
-           if f.name not in ("features", "modalities", "ft_mode", "excluded")},
-        modalities=first.modalities, ft_mode=first.ft_mode,
-    )
+    return concat_tables([
+        dataclasses.replace(t, trial_id=np.array([f"{i}:{x}" for x in t.trial_id]),
+                            drop_sources={f"{i}:{k}": v for k, v in t.drop_sources.items()})
+        for i, t in enumerate(tables)])
 
 
 def rows(table: FeatureTable, mask: np.ndarray, mods) -> dict:

@@ -235,13 +235,18 @@ def train(
     fusion: Annotated[str, typer.Option(help="'early' (the paper: one detector on all sensors) or 'late' (one per sensor and the early one, each calibrated on validation, combined by a rule chosen on the validation trials).")] = "early",
     context_lag: Annotated[Optional[int], typer.Option("--context-lag", help="With --fusion late: a member on F/T relative to its mean over the previous N ticks (5 = 0.5 s; causal, the same online), kept by the rule when the validation trials say it helps. Needs --protocol trial.")] = None,
     precision: Annotated[str, typer.Option("--precision", help="Scoring precision, saved in the model: float32 (exact, default); int8 or float16 (a quarter / half the weight bytes, faster per frame on the robot) or bfloat16 (batches), opt-in approximations. NAP statistics, threshold and alarm policy are fitted on that precision's scores; the autoencoder trains in float32 either way.")] = NAP_DEFAULTS["inference_dtype"],
+    detector_kind: Annotated[str, typer.Option("--detector", help="'paper' (the unsupervised NAP, default; --fusion says early or late), 'learned' (gradient-boosted trees on the last 3 s of every sensor, trained on the training trials' labelled drops) or 'hybrid' (the paper's NAP members + the learned one, late-fused by a rule the validation trials choose that always keeps a NAP channel, so a drop of a kind nobody labelled still fires). learned and hybrid need labelled drops and --protocol trial; validation trials tune, test trials are never seen.")] = "paper",
+    novelty_share: Annotated[float, typer.Option("--novelty-share", help="With --detector hybrid: the share of the alarm policy's false-alarm rate kept for the NAP channel (the rest goes to the learned one).")] = 0.25,
 ) -> None:
-    """Train the autoencoder on normal training rows, set the threshold, report test metrics."""
-    from slipviz.evaluation.experiment import FUSIONS, TrainConfig, run
+    """Train a detector (the paper's autoencoder on normal rows, or one that learns from labelled drops), set its
+    threshold and alarm policy on the validation trials, report test metrics."""
+    from slipviz.evaluation.experiment import DETECTORS, FUSIONS, TrainConfig, run
     from slipviz.evaluation.report import save_result
 
     _check_protocols([protocol])
     _check_fusion(fusion, FUSIONS)
+    if detector_kind not in DETECTORS:
+        raise SlipvizError(f"--detector {detector_kind!r}: use one of {', '.join(DETECTORS)}")
     _check_training(epochs=1 if epochs is None else epochs, patience=patience, quantile=quantile)
     _check_recipe(recipe, batch_size, lr)
     _check_precision(precision)
@@ -257,14 +262,20 @@ def train(
         extra["inference_dtype"] = precision
     config = TrainConfig(seed=seed, protocol=protocol, recipe=recipe, max_epochs=epochs, patience=patience,
                          batch_size=batch_size, lr=lr, hidden_layer_sizes=sizes, threshold_quantile=quantile, fusion=fusion,
-                         context_lag=context_lag, extra=extra)  # its settings are checked before the dataset is read
+                         context_lag=context_lag, extra=extra, detector=detector_kind,
+                         novelty_share=novelty_share)  # its settings are checked before the dataset is read
     table = _load_table(dataset)
     detector, result, _ = run(table, config, _modalities(modalities), condition, verbose=True)
     detector.save(model_out)
     training = result.extra["training"]
-    out.print(f"{model_out}: threshold {detector.threshold_:.4g}; {training['epochs']} epoch(s), {training['steps']} "
-              f"gradient steps ({training['steps_per_epoch']} per epoch), kept epoch {training['best_epoch']}", markup=False)
-    out.print(f"  {training['whitening']}", markup=False)
+    if detector.kind_ == "learned":
+        out.print(f"{model_out}: learned detector, threshold {detector.threshold_:.4g}", markup=False)
+    else:
+        out.print(f"{model_out}: threshold {detector.threshold_:.4g}; {training['epochs']} epoch(s), {training['steps']} "
+                  f"gradient steps ({training['steps_per_epoch']} per epoch), kept epoch {training['best_epoch']}", markup=False)
+        out.print(f"  {training['whitening']}", markup=False)
+    if "learned_line" in training:
+        out.print(f"  {training['learned_line']}", markup=False)
     if "rule" in training:
         out.print(f"  late fusion: {training['rule']}", markup=False)
     if training["warning"]:
@@ -296,7 +307,8 @@ def score(
         frame = score_table(detector, table, engine=runner, on_progress=step, model_path=model)
     files = write_scores(frame, out_path)
     where = out_path if len(files) == 1 else f"{out_path} ({len(files)} Parquet partitions)"
-    out.print(f"{where}: {len(frame['nap'])} frames, {int(frame['alarm'].sum())} over the threshold")
+    out.print(f"{where}: {len(frame['nap'])} frames, {int(frame['alarm'].sum())} over the threshold, "
+              f"{int(frame['policy_alarm'].sum())} alarm(s) of the stored policy ({detector.policy.describe()})")
 
 
 @app.command(rich_help_panel="2. Detector")
@@ -336,11 +348,17 @@ def ablate(
 
 @app.command(rich_help_panel="2. Detector")
 def evaluate(
-    results: Annotated[list[Path], typer.Argument(help="Result files (.npz) or folders of them (from ablate / train --result).")],
+    results: Annotated[list[Path], typer.Argument(help="Result files (.npz) or folders of them (from ablate / train --result); with --model, datasets (.npz) the model never saw.")],
     out_dir: Annotated[Path, typer.Option("--out", "-o", help="Report folder.")] = Path("out/report"),
     rerun_out: Annotated[Optional[Path], typer.Option("--rerun", help="Also write the report as an .rrd for the viewer.")] = None,
+    model: Annotated[Optional[Path], typer.Option("--model", help="A trained model judged on the datasets given (a new session, a new robot day): its own threshold and alarm policy, nothing refitted; trials it trained or was tuned on are left out and named.")] = None,
+    result_out: Annotated[Optional[Path], typer.Option("--result", help="With --model: also save the scores (.npz) for a report.")] = None,
 ) -> None:
-    """Table II-shaped report (Markdown, CSV, JSON) with ROC, score-distribution and per-sensor figures."""
+    """Table II-shaped report (Markdown, CSV, JSON) with ROC, score-distribution and per-sensor figures; or, with
+    --model, a trained model's figures on datasets it never saw."""
+    if model is not None:
+        _evaluate_model(model, results, result_out)
+        return
     from slipviz.evaluation.report import evaluate_results
 
     rerun_file = None
@@ -356,3 +374,31 @@ def evaluate(
         log_report(loaded, rerun_file)
         out.print(f"{rerun_out}: report for the viewer")
     out.print(f"report: {', '.join(str(p) for p in paths.values())}")
+
+
+def _evaluate_model(model: Path, datasets: list[Path], result_out: Path | None) -> None:
+    """`evaluate --model`: each dataset scored whole by the model, its figures at the stored policy."""
+    from slipviz.evaluation.report import save_result
+    from slipviz.evaluation.unseen import evaluate_model
+    from slipviz.features.dataset import concat_tables
+    from slipviz.model.contract import load_model
+
+    if result_out:
+        check_output_file(result_out, "result", "result.npz")
+    detector = load_model(model)
+    tables = [_load_table(path) for path in datasets]
+    table = tables[0] if len(tables) == 1 else concat_tables([t.with_modalities(detector.modalities) for t in tables])
+    result = evaluate_model(detector, table, source=", ".join(map(str, datasets)))
+    ev = result.extra["evaluation"]
+    out.print(f"{model} ({detector.kind_} detector) on {ev['trials']} unseen trial(s) of {ev['source']}:", markup=False)
+    _print_result(result)
+    conditions = sorted(set(result.row_condition.tolist()))
+    if len(conditions) > 1:
+        for condition in conditions:
+            at = result.policy_events(condition)
+            m = result.metrics(result.row_condition == condition)
+            if at is not None:
+                out.print(f"  {condition:12s} AUROC {m['auroc']:.3f} | at the policy: {policy_line(at)}", markup=False)
+    if result_out:
+        save_result(result, result_out)
+        out.print(f"{result_out}: scores for `slipviz evaluate`", markup=False)

@@ -34,6 +34,10 @@ from slipviz.model.pipeline import SlipDetector
 _DEFAULTS = NAP_DEFAULTS  # written once, in model/defaults.py
 #: "early": the paper's one detector on every sensor; "late": model/fusion.py's FusedDetector
 FUSIONS = ("early", "late")
+#: `train --detector`: "paper" (the unsupervised NAP, as the paper; `fusion` says early or late), "learned" (trees on
+#: causal windows trained on the training trials' labelled drops, model/learned.py), "hybrid" (the late-fused NAP
+#: members + the learned one, a rule that keeps a NAP channel chosen on the validation trials)
+DETECTORS = ("paper", "learned", "hybrid")
 #: fewer test trials than this and the test metrics get a warning
 MIN_TEST_TRIALS = 5
 
@@ -65,8 +69,33 @@ class TrainConfig:
     #: by the rule when validation says it helps; needs whole trials (protocol "trial")
     context_lag: int | None = None
     extra: dict = field(default_factory=dict)  # further SlipDetector keyword arguments
+    #: DETECTORS: what learns from what (a learned or hybrid detector needs labelled drops in the training trials)
+    detector: str = "paper"
+    #: LearnedDetector settings of a learned or hybrid detector (window_ticks, max_iter, ...)
+    learned: dict = field(default_factory=dict)
+    #: a hybrid's share of the false-alarm rate kept for its NAP channel
+    novelty_share: float = 0.25
+    #: how the alarm policy's false alarms are counted on the validation trials (evaluation/policy.py ESTIMATES):
+    #: None = "empirical" for the paper's detector (as before), "tail" with a margin for those that learn from
+    #: labels (their validation drops fit them well, so the empirical rule sat at the edge of the drops' scores)
+    policy_estimate: str | None = None
+    #: with the tail estimate: the policy aims at this fraction of the false-alarm budget on validation
+    policy_margin: float = 0.5
 
     def __post_init__(self):
+        if self.detector not in DETECTORS:
+            raise ModelError(f"training: --detector {self.detector!r} is not one of {', '.join(DETECTORS)}")
+        if self.detector != "paper" and self.protocol != "trial":
+            raise ModelError(f"--detector {self.detector}: it learns from the training trials' drops, and the paper's "
+                             "per-sample split puts every drop in the test set; use --protocol trial")
+        if self.detector == "learned" and (self.fusion != "early" or self.context_lag):
+            raise ModelError("--detector learned is one scorer over every sensor; for NAP members beside it use "
+                             "--detector hybrid")
+        if self.detector == "hybrid":
+            self.fusion = "late"  # a hybrid is late fusion with a learned member
+        if not 0 < float(self.novelty_share) < 1:
+            raise ModelError(f"--novelty-share {self.novelty_share!r} must lie in (0, 1) (0.25: a quarter of the "
+                             "false alarms the policy allows go to the NAP channel)")
         if self.fusion not in FUSIONS:
             raise ModelError(f"training: fusion {self.fusion!r} is not one of {', '.join(FUSIONS)}")
         lag = self.context_lag
@@ -81,6 +110,11 @@ class TrainConfig:
             raise ModelError(f"training: recipe {self.recipe!r} is not one of {', '.join(RECIPES)}")
         if self.hidden_layer_sizes is not None:
             self.hidden_layer_sizes = tuple(int(w) for w in self.hidden_layer_sizes)
+
+    def policy_tuning(self) -> tuple[str, float]:
+        """(estimate, margin) the alarm policy is tuned with (`policy_estimate`)."""
+        estimate = self.policy_estimate or ("empirical" if self.detector == "paper" else "tail")
+        return estimate, (1.0 if estimate == "empirical" else float(self.policy_margin))
 
     def detector_kwargs(self) -> dict:
         """The recipe's settings, then every field given, then ``extra``."""
@@ -99,22 +133,34 @@ def training_summary(detector: SlipDetector | FusedDetector) -> dict:
     """
     import math
 
+    from slipviz.model.learned import LearnedDetector
+
+    if isinstance(detector, LearnedDetector):
+        learned = detector.training_summary_
+        return {
+            "n_train": learned["n_rows"], "n_val": 0, "epochs": 0, "steps_per_epoch": 0, "steps": 0, "best_epoch": "-",
+            "best_val_loss": float("nan"), "seconds": 0.0, "input_dim": learned["n_features"], "warning": "",
+            "whitening": "", "learned": learned, "learned_line": learned_line(learned),
+        }
     if isinstance(detector, FusedDetector):
         members = {name: training_summary(det) for name, det in detector.detectors_.items()}
-        first = next(iter(members.values()))
+        nap_members = {name: m for name, m in members.items() if "learned" not in m}
+        first = next(iter(nap_members.values()))
         return {
             "n_train": first["n_train"], "n_val": first["n_val"],
-            "epochs": sum(m["epochs"] for m in members.values()),
-            "steps_per_epoch": max(m["steps_per_epoch"] for m in members.values()),
-            "steps": sum(m["steps"] for m in members.values()),
-            "best_epoch": ", ".join(f"{name} {m['best_epoch']}" for name, m in members.items()),
+            "epochs": sum(m["epochs"] for m in nap_members.values()),
+            "steps_per_epoch": max(m["steps_per_epoch"] for m in nap_members.values()),
+            "steps": sum(m["steps"] for m in nap_members.values()),
+            "best_epoch": ", ".join(f"{name} {m['best_epoch']}" for name, m in nap_members.items()),
             "best_val_loss": float("nan"),
-            "seconds": sum(m["seconds"] for m in members.values()),
+            "seconds": sum(m["seconds"] for m in nap_members.values()),
             "input_dim": max(m["input_dim"] for m in members.values()),
             "warning": "; ".join(f"{name}: {m['warning']}" for name, m in members.items() if m["warning"]),
-            "whitening": "; ".join(f"{name}: {m['whitening']}" for name, m in members.items()),
+            "whitening": "; ".join(f"{name}: {m['whitening']}" for name, m in nap_members.items()),
             "rule": detector.rule_,
             "members": members,
+            **({"learned": members["learned"]["learned"], "learned_line": members["learned"]["learned_line"]}
+               if "learned" in members else {}),
         }
     ae = detector.detector_
     steps_per_epoch = math.ceil(ae.n_train_ / min(ae.batch_size, ae.n_train_)) if ae.n_train_ else 0
@@ -141,6 +187,19 @@ def training_summary(detector: SlipDetector | FusedDetector) -> dict:
     elif ae.best_epoch_ == ae.n_epochs_ - 1 and ae.n_epochs_ == ae.max_epochs:
         summary["warning"] = "the kept epoch is the last: validation loss was still falling; more epochs may help"
     return summary
+
+
+def learned_line(summary: dict) -> str:
+    """"learned from N labelled drops in K trials (sources)": what a model trained on labels learned from."""
+    sources = summary.get("drop_sources") or {}
+    said = ", ".join(f"{SOURCE_WORDS.get(k, k)} {v}" for k, v in sources.items())
+    return (f"learned from {summary['n_drops']} labelled drop(s) in {summary['n_trials']} training trial(s)"
+            + (f" (drop times: {said})" if said else ""))
+
+
+#: DROP_SOURCES in words: a drop time set by a detector (`label auto`, the reader) is no engineer's label
+SOURCE_WORDS = {"manual": "set by hand", "authors_csv": "the authors' table", "gripper_command": "auto: gripper command",
+                "hand_motor_joint": "auto: gripper joint", "ft_weight": "auto: F/T weight", "unknown": "unknown source"}
 
 
 def whitening_line(ae) -> str:
@@ -198,22 +257,42 @@ def _fit_detector(table, split, config, modalities, verbose, condition):
     # what the split was, so `slipviz threshold` can rebuild it from the model file alone
     context = {"protocol": split.protocol, "seed": split.seed, "condition": condition,
                "trials": split.trials(table.trial_id)}  # the viewer marks a trial the model was fitted on
+    # a learned or hybrid detector: every row of the training trials, normal and slip (never a validation or test row)
+    labelled = np.isin(sub.trial_id, context["trials"]["train"]) & ~split.val & ~split.test
+    labelled_in = {"features": {m: v[labelled] for m, v in sub.features.items()}, "label": sub.label[labelled],
+                   "trial_id": sub.trial_id[labelled], "drop_sources": sub.drop_sources}
+    if config.detector == "learned":
+        from slipviz.model.learned import LearnedDetector
+
+        detector = LearnedDetector(modalities, ft_mode=table.ft_mode, seed=config.seed, **config.learned,
+                                   threshold_quantile=config.threshold_quantile)
+        return detector.fit(labelled_in["features"], labelled_in["label"], trial_id=labelled_in["trial_id"],
+                            val_features=val, val_trial_id=sub.trial_id[split.val], context=context,
+                            drop_sources=sub.drop_sources)
     if config.fusion == "late":
         from slipviz.evaluation.threshold import tuning_and_test_masks
 
         tuning, _ = tuning_and_test_masks(sub, split)  # the validation trials' rows, normal and slip; never a test row
+        hybrid = {}
+        if config.detector == "hybrid":
+            hybrid = {"learned": dict(config.learned), "novelty_share": config.novelty_share}
         detector = FusedDetector(modalities, ft_mode=table.ft_mode, verbose=verbose, context_lag=config.context_lag,
-                                 context_modality="ft" if config.context_lag else None, **config.detector_kwargs())
+                                 context_modality="ft" if config.context_lag else None, **hybrid,
+                                 **config.detector_kwargs())
         return detector.fit(train, val, context=context, tune_features={m: v[tuning] for m, v in sub.features.items()},
                             tune_label=sub.label[tuning], trial_id=sub.trial_id[split.train],
-                            val_trial_id=sub.trial_id[split.val], tune_trial_id=sub.trial_id[tuning])
+                            val_trial_id=sub.trial_id[split.val], tune_trial_id=sub.trial_id[tuning],
+                            **({f"labelled_{k}": v for k, v in labelled_in.items() if k != "drop_sources"}
+                               if hybrid else {}), drop_sources=sub.drop_sources)
     detector = SlipDetector(modalities=modalities, ft_mode=table.ft_mode, verbose=verbose, **config.detector_kwargs())
     detector.fit(train, val, context=context)
     return detector
 
 
-def tune_policy(detector: SlipDetector, table: FeatureTable, split: Split, budget_per_min: float):
-    """Tune the alarm policy on the validation trials (normal rows and their slip windows) and store it in the detector."""
+def tune_policy(detector: SlipDetector, table: FeatureTable, split: Split, budget_per_min: float,
+                estimate: str = "empirical", margin: float = 1.0):
+    """Tune the alarm policy on the validation trials (normal rows and their slip windows) and store it in the
+    detector; ``estimate`` / ``margin``: how candidate policies' false alarms are counted (`policy.tune`)."""
     from slipviz.evaluation.policy import tune
     from slipviz.evaluation.threshold import tuning_and_test_masks
 
@@ -221,8 +300,10 @@ def tune_policy(detector: SlipDetector, table: FeatureTable, split: Split, budge
     rows, _ = tuning_and_test_masks(sub, split)
     with one_thread():  # the same scores as `slipviz score` (its tasks run on one thread)
         scores = detector.score_samples({m: v[rows] for m, v in sub.features.items()}, trial_id=sub.trial_id[rows])
-    tuned = tune(scores, sub.trial_id[rows], sub.t_drop_s[rows], budget_per_min=budget_per_min)
-    detector.set_alarm_policy(tuned.policy, f"tuned on validation trials for <= {budget_per_min:g} false alarms/min")
+    tuned = tune(scores, sub.trial_id[rows], sub.t_drop_s[rows], budget_per_min=budget_per_min, estimate=estimate,
+                 margin=margin)
+    how = "" if estimate == "empirical" else f", {margin:g} x the budget by the tail estimate of the normal scores"
+    detector.set_alarm_policy(tuned.policy, f"tuned on validation trials for <= {budget_per_min:g} false alarms/min{how}")
     return tuned
 
 
@@ -236,7 +317,7 @@ def score_rows(detector: SlipDetector, table: FeatureTable, mask: np.ndarray, co
             extra["scores"] = side_scores(detector, sub.features, sub.trial_id)
     history = detector.threshold_history_
     extra["threshold_source"] = history[-1]["source"] if history else "unknown"
-    if getattr(detector, "alarm_policy_", None) is not None:
+    if detector.alarm_policy_ is not None:
         extra["policy"] = {"rule": detector.alarm_policy_.to_dict(), "describe": detector.alarm_policy_.describe(),
                            "source": detector.alarm_policy_source_}
     return Result(
@@ -284,7 +365,7 @@ def run(
     detector = fit_detector(table, split, config, modalities, verbose=verbose, condition=condition)
     tuned = None
     if config.max_false_alarms_per_min is not None and split.protocol == "trial":
-        tuned = tune_policy(detector, table, split, config.max_false_alarms_per_min)
+        tuned = tune_policy(detector, table, split, config.max_false_alarms_per_min, *config.policy_tuning())
     result = score_rows(detector, table, split.test, condition, config.protocol)
     if tuned is not None:
         result.extra["policy_tuning"] = {"validation": tuned.counts.as_dict(), "tradeoff": tuned.table}

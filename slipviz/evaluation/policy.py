@@ -151,8 +151,22 @@ def tune(
     thresholds: Sequence[float] | None = None,
     window_s: float = WINDOW_S,
     tick_s: float = TICK_S,
+    estimate: str = "empirical",
+    margin: float = 1.0,
 ) -> Tuned:
-    """Grid search on tuning (validation) trials; see the module doc for the choice rule."""
+    """Grid search on tuning (validation) trials; see the module doc for the choice rule.
+
+    ``estimate="tail"``: a candidate's false-alarm rate is the larger of its onsets on the tuning trials and its
+    family's `TailRate`, and it must stay within ``margin * budget_per_min``; each family (k, n, refractory,
+    re-arm) then keeps its *lowest* such threshold (the most sensitive it may be), and the families are ranked
+    as below. A few minutes of validation cannot show a rate of one per minute: the tail says where the
+    normal scores are heading past their largest, and the margin leaves room for trials that were not seen.
+    """
+    if estimate not in ESTIMATES:
+        raise PolicyError(f"alarm policy: estimate {estimate!r} is not one of {', '.join(ESTIMATES)}")
+    if estimate == "tail":
+        return _tune_tail(np.asarray(scores, dtype=np.float64), trial_id, t_drop_s, budget_per_min, kn, refractory_s,
+                          hysteresis, thresholds, window_s, tick_s, margin)
     scores = np.asarray(scores, dtype=np.float64)
     episodes = Episodes(trial_id, t_drop_s, window_s, tick_s)
     if thresholds is None:
@@ -176,6 +190,117 @@ def tune(
                     rows.append((_rank(counts, policy), policy, counts))
     feasible = [r for r in rows if not counts_over(r[2], budget_per_min)]
     best = min(feasible, key=lambda r: r[0])  # the never-firing policy (inf) is always feasible
+    return Tuned(best[1], best[2], _tradeoff(rows), budget_per_min)
+
+
+#: how `tune` counts a candidate's false alarms: "empirical" (the onsets on the tuning trials) or "tail" (the
+#: larger of those and a tail estimate of the normal scores, which still counts where the tuning trials ran out)
+ESTIMATES = ("empirical", "tail")
+#: the tail the estimate is fitted to: the normal scores above this quantile
+TAIL_FROM = 0.9
+
+
+def window_statistic(scores: np.ndarray, trial_id: Any, k: int, n: int) -> np.ndarray:
+    """Per tick, the k-th largest of the last n scores of its trial (-inf before k ticks): a k-of-n policy without
+    refractory time fires at a threshold t exactly where this exceeds t."""
+    out = np.full(len(scores), -np.inf)
+    for rows in _trial_rows(trial_id, len(scores)):
+        v = scores[rows]
+        padded = np.concatenate([np.full(n - 1, -np.inf), v])
+        windows = np.lib.stride_tricks.sliding_window_view(padded, n)
+        out[rows] = np.sort(windows, axis=1)[:, -k]
+    return out
+
+
+@dataclass(frozen=True)
+class TailRate:
+    """False alarms per minute of one policy family (k, n, refractory) at any threshold, from a tail fit.
+
+    The family's window statistic on the normal ticks is fitted above its 90 % quantile u by an exponential
+    (its mean excess beta), so P(statistic > t) = 0.1 exp(-(t - u) / beta) keeps falling past the largest
+    normal score instead of reaching 0 there; alarm onsets are that times the normal ticks times the onsets per
+    exceeding tick measured at u (runs of exceeding ticks make one alarm).
+    """
+
+    u: float
+    beta: float
+    onsets_per_exceedance: float
+    normal_ticks: int
+    normal_min: float
+
+    def per_min(self, threshold: float) -> float:
+        if not math.isfinite(threshold) or self.normal_min == 0:
+            return 0.0 if threshold == math.inf else math.inf
+        tail = (1 - TAIL_FROM) * math.exp(-max(threshold - self.u, 0.0) / self.beta) if threshold > self.u else \
+            (1 - TAIL_FROM)
+        return self.onsets_per_exceedance * self.normal_ticks * tail / self.normal_min
+
+
+def tail_rate(statistic: np.ndarray, normal: np.ndarray, onsets_at_u: int, normal_min: float) -> TailRate | None:
+    """The `TailRate` of one family from its window statistic (None without enough finite normal values)."""
+    values = statistic[normal & np.isfinite(statistic)]
+    if len(values) < 20:
+        return None
+    u = float(np.quantile(values, TAIL_FROM))
+    excess = values[values > u] - u
+    beta = float(excess.mean()) if len(excess) and excess.mean() > 0 else float(np.std(values)) or 1.0
+    exceeding = int((values > u).sum())
+    ratio = min(1.0, onsets_at_u / exceeding) if exceeding else 1.0
+    return TailRate(u, beta, ratio, int(normal.sum()), normal_min)
+
+
+def _family_rate(scores, trial_id, statistic: np.ndarray, episodes: Episodes, family: AlarmPolicy) -> TailRate | None:
+    """`tail_rate` of one family; its onsets per exceeding tick are counted at the tail's start u."""
+    finite = episodes.normal & np.isfinite(statistic)
+    if finite.sum() < 20:
+        return None
+    u = float(np.quantile(statistic[finite], TAIL_FROM))
+    at_u = AlarmPolicy(u, family.k, family.n, family.refractory_ticks, family.rearm_below, family.tick_s)
+    return tail_rate(statistic, episodes.normal, episodes.count(at_u.alarms(scores, trial_id)).false_alarms,
+                     episodes.normal_min)
+
+
+def _tune_tail(scores, trial_id, t_drop_s, budget_per_min, kn, refractory_s, hysteresis, thresholds, window_s, tick_s,
+               margin) -> Tuned:
+    episodes = Episodes(trial_id, t_drop_s, window_s, tick_s)
+    normal_scores = scores[episodes.normal]
+    if thresholds is None:
+        thresholds = candidate_thresholds(normal_scores, scores[episodes.in_window], n=80)
+        # past the largest normal score too: where the tail, not the tuning trials, says when to stop
+        if len(normal_scores):
+            spread = float(np.std(normal_scores)) or 1.0
+            thresholds = np.unique(np.concatenate([thresholds, normal_scores.max() + spread * np.linspace(0.05, 5, 40)]))
+    thresholds = np.sort(np.asarray(thresholds, float))
+    rearm_levels: list[float | None] = [None]
+    if hysteresis and len(normal_scores):
+        rearm_levels += [float(np.quantile(normal_scores, 0.5))]
+    allowed = budget_per_min * margin
+    rows: list[tuple[tuple, AlarmPolicy, EventCounts]] = []
+    chosen: list[tuple[tuple, AlarmPolicy, EventCounts]] = []
+    for k, n in kn:
+        statistic = window_statistic(scores, trial_id, k, n)
+        for refr in refractory_s:
+            ticks = max(1, int(round(refr / tick_s)))
+            for rearm in rearm_levels:
+                rate = _family_rate(scores, trial_id, statistic, episodes, AlarmPolicy(0.0, k, n, ticks, rearm, tick_s))
+                family = []
+                for t in thresholds:
+                    if rearm is not None and rearm > t:
+                        continue
+                    policy = AlarmPolicy(float(t), k, n, ticks, rearm, tick_s)
+                    counts = episodes.count(policy.alarms(scores, trial_id))
+                    estimated = max(counts.false_alarms_per_min if counts.normal_min else 0.0,
+                                    rate.per_min(float(t)) if rate else 0.0)
+                    rows.append((_rank(counts, policy), policy, counts))
+                    if estimated <= allowed + 1e-12:
+                        family.append((_rank(counts, policy), policy, counts))
+                if family:
+                    chosen.append(min(family, key=lambda r: r[1].threshold))  # the lowest the estimate allows
+    never = AlarmPolicy(math.inf, 1, 1, 1, None, tick_s)
+    if not chosen:
+        chosen = [(_rank(episodes.count(never.alarms(scores, trial_id)), never), never,
+                   episodes.count(never.alarms(scores, trial_id)))]
+    best = min(chosen, key=lambda r: (r[0][0], r[0][2], r[0][3], r[0][4]))  # most detected, shortest delay, simplest
     return Tuned(best[1], best[2], _tradeoff(rows), budget_per_min)
 
 

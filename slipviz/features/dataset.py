@@ -248,7 +248,7 @@ def load_trials(
 
 
 #: FeatureTable fields that describe the whole table; every other field holds one value per row
-TABLE_WIDE_FIELDS = ("features", "modalities", "ft_mode", "excluded")
+TABLE_WIDE_FIELDS = ("features", "modalities", "ft_mode", "excluded", "drop_sources")
 
 
 @dataclass
@@ -268,6 +268,9 @@ class FeatureTable:
     modalities: tuple[str, ...]
     ft_mode: str = "weight"
     excluded: dict[str, str] = field(default_factory=dict)  # trial -> reason, for reports
+    #: trial -> where its drop time came from (recordings.types.DROP_SOURCES: "manual" from the label store,
+    #: "authors_csv", a detector of `label auto` or of the reader): a model that learns from labels says which
+    drop_sources: dict[str, str] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.label)
@@ -284,6 +287,7 @@ class FeatureTable:
             modalities=self.modalities,
             ft_mode=self.ft_mode,
             excluded=self.excluded,
+            drop_sources=self.drop_sources,
             **rows,
         )
 
@@ -307,7 +311,7 @@ class FeatureTable:
         for name in ("stamp_ns", "t_s", "t_drop_s", "label", "stale"):
             arrays[name] = getattr(self, name)
         header = {"modalities": list(self.modalities), "ft_mode": self.ft_mode, "excluded": self.excluded,
-                  "version": FEATURES_VERSION}
+                  "drop_sources": self.drop_sources, "version": FEATURES_VERSION}
         save_npz(Path(path), arrays, header)
 
     @classmethod
@@ -326,7 +330,7 @@ class FeatureTable:
             raise DatasetError(f"{path}: not a slipviz dataset file ({problem}); rebuild it with `slipviz dataset build`")
         try:
             return cls(features=features, modalities=tuple(header["modalities"]), ft_mode=header["ft_mode"],
-                       excluded=header.get("excluded", {}), **rest)
+                       excluded=header.get("excluded", {}), drop_sources=header.get("drop_sources", {}), **rest)
         except (KeyError, TypeError):  # an .npz, but not one of ours (a result file, another tool's)
             raise DatasetError(f"{path}: not a slipviz dataset file; rebuild it with `slipviz dataset build`") from None
 
@@ -347,6 +351,9 @@ def _table_problem(header: dict, features: dict[str, np.ndarray], rest: dict[str
     excluded = header.get("excluded", {})
     if not isinstance(excluded, dict) or not all(isinstance(v, str) for v in excluded.values()):
         return "the header's exclusions are not a mapping of trial to reason"
+    sources = header.get("drop_sources", {})  # datasets written before it have none
+    if not isinstance(sources, dict) or not all(isinstance(v, str) for v in sources.values()):
+        return "the header's drop sources are not a mapping of trial to source"
     if set(rest) != set(_ROW_ARRAYS):
         return "row arrays are missing or unknown"
     n = len(rest["label"]) if rest["label"].ndim else -1
@@ -409,6 +416,7 @@ def assemble(
     modalities = tuple(modalities)
     parts: list[dict] = []
     excluded: dict[str, str] = {}
+    sources: dict[str, str] = {}
     report_labels(trials, labels)
     for trial in trials:
         meta = trial.meta
@@ -421,7 +429,9 @@ def assemble(
             warn(meta.source, f"trial {meta.trial_id} lacks {missing}", "left out of this dataset; check its topics")
             excluded[meta.trial_id] = f"missing {missing}"
             continue
-        drop_ns, _ = effective_drop(meta, label)
+        drop_ns, source = effective_drop(meta, label)
+        if drop_ns is not None:
+            sources[meta.trial_id] = source
         ticks = trial.ticks_ns
         rows = ticks <= drop_ns + ABNORMAL_WINDOW_NS if drop_ns is not None else np.ones(len(ticks), bool)
         ticks = ticks[rows]
@@ -459,6 +469,7 @@ def assemble(
         modalities=modalities,
         ft_mode=ft_mode,
         excluded=excluded,
+        drop_sources=sources,
     )
 
 
@@ -550,7 +561,9 @@ def concat_tables(tables: Sequence[FeatureTable]) -> FeatureTable:
             for f in dataclasses.fields(first) if f.name not in TABLE_WIDE_FIELDS}
     features = {m: np.concatenate([t.features[m] for t in tables]) for m in first.modalities}
     excluded = {k: v for t in tables for k, v in t.excluded.items()}
-    return FeatureTable(features=features, modalities=first.modalities, ft_mode=first.ft_mode, excluded=excluded, **rows)
+    sources = {k: v for t in tables for k, v in t.drop_sources.items()}
+    return FeatureTable(features=features, modalities=first.modalities, ft_mode=first.ft_mode, excluded=excluded,
+                        drop_sources=sources, **rows)
 
 
 def relabel_table(table: FeatureTable, labels: Mapping[str, TrialLabel]) -> FeatureTable:
@@ -567,6 +580,7 @@ def relabel_table(table: FeatureTable, labels: Mapping[str, TrialLabel]) -> Feat
     keep = np.ones(len(table), bool)
     label, t_drop = table.label.copy(), table.t_drop_s.copy()
     excluded = dict(table.excluded)
+    sources = dict(table.drop_sources)
     for tid, entry in labels.items():
         rows = table.trial_id == tid
         if tid not in ids:
@@ -587,8 +601,10 @@ def relabel_table(table: FeatureTable, labels: Mapping[str, TrialLabel]) -> Feat
                  f"({(drop_ns - stamps[0]) / 1e9:.2f} s from the first)", "its rows count as normal; fix the label")
         label[rows] = slip_labels(stamps, drop_ns)
         t_drop[rows] = (stamps - drop_ns) / 1e9
+        sources[tid] = entry.source or "manual"
         keep[np.flatnonzero(rows)[stamps > drop_ns + ABNORMAL_WINDOW_NS]] = False
-    relabelled = dataclasses.replace(table, label=label.astype(np.int8), t_drop_s=t_drop, excluded=excluded)
+    relabelled = dataclasses.replace(table, label=label.astype(np.int8), t_drop_s=t_drop, excluded=excluded,
+                                     drop_sources=sources)
     return relabelled.select(keep)
 
 
@@ -632,6 +648,7 @@ def table_from_authors(path: Path | str, frames_root: Path | str | None = None) 
         stale=np.zeros((n, len(modalities)), bool),
         modalities=modalities,
         ft_mode="weight",
+        drop_sources={t: "authors_csv" for t in table.trials() if (table.label[table.rows_of(t)] == 1).any()},
     )
     if not keep.any():
         raise DatasetError(f"{path}: no usable row; check the table and the trial folders")

@@ -1,0 +1,45 @@
+"""A trained model judged where it will be used: on a dataset it never saw (a new session, a new robot day).
+
+`evaluate_model` scores every trial of the dataset whole, with the model's own
+threshold and stored alarm policy, nothing refitted: frame AUROC, drops
+detected within 0.5 s, false alarms per minute of normal operation and the
+minutes counted over, per condition too. Trials the model trained or was tuned
+on are left out and named (their scores are in-sample); trials it tested on
+stay in, since they are unseen by it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from slipviz.errors import warn
+from slipviz.evaluation.experiment import score_rows
+from slipviz.evaluation.report import Result
+from slipviz.features.dataset import DatasetError, FeatureTable, listed
+
+
+def seen_trials(detector, table: FeatureTable) -> list[str]:
+    """The dataset's trials the model trained or was tuned on (by the ids its training context stored)."""
+    trials = (detector.training_context_ or {}).get("trials") or {}
+    seen = set(map(str, trials.get("train", ()))) | set(map(str, trials.get("validation", ())))
+    return [t for t in table.trials() if t in seen]
+
+
+def evaluate_model(detector, table: FeatureTable, source: str = "dataset") -> Result:
+    """The model's test figures on the unseen trials of `table` (a `Result` of every such row, split "unseen")."""
+    missing = [m for m in detector.modalities if m not in table.features]
+    if missing:
+        raise DatasetError(f"{source}: the model reads {', '.join(missing)}, which this dataset lacks "
+                           f"(it has {', '.join(table.modalities)}); build it with those modalities")
+    seen = seen_trials(detector, table)
+    if seen:
+        warn(source, f"{len(seen)} trial(s) trained or tuned this model ({listed(seen)})",
+             "left out: their scores are in-sample")
+    keep = ~np.isin(table.trial_id, seen)
+    if not keep.any():
+        raise DatasetError(f"{source}: every trial of this dataset trained or tuned the model; evaluate it on "
+                           "recordings it never saw (another session)")
+    result = score_rows(detector, table, keep, condition="all", protocol="trial")
+    result.extra["evaluation"] = {"kind": "unseen", "source": str(source), "left_out": seen,
+                                  "trials": len(set(table.trial_id[keep].tolist()))}
+    return result

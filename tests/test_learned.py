@@ -1,0 +1,278 @@
+"""Detectors that learn from labelled drops: windows, trees, the hybrid, and the honesty of their training."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+
+import numpy as np
+import pytest
+
+from slipviz.features.windows import WindowStream, history, window_features
+from slipviz.model.contract import FrameDetector, load_model
+from slipviz.model.errors import ModelError
+from slipviz.model.fusion import FusedDetector
+from slipviz.model.learned import NO_LABEL_MESSAGE, LearnedDetector, TreeEnsemble
+
+TICKS = 40
+SMALL_NAP = dict(bottleneck=None, max_epochs=2, patience=1, batch_size=256)
+SMALL_TREES = dict(max_iter=40, min_samples_leaf=5)
+
+
+def trials(n: int, seed: int, kind: str = "ft"):
+    """n trials of TICKS rows in time order, the last 5 a slip: the load falls ("ft") or the microphone bangs ("mic")."""
+    rng = np.random.default_rng(seed)
+    label = np.tile(np.r_[np.zeros(TICKS - 5), np.ones(5)], n).astype(np.int8)
+    ft = 200 + np.cumsum(rng.normal(0, 2, (len(label), 1)), axis=0) * 0.1 + rng.normal(0, 3, (len(label), 1))
+    mic = rng.normal(0, 1, (len(label), 13))
+    if kind == "ft":
+        ft[label == 1] -= 150.0
+    else:
+        mic[label == 1] += 12.0
+    trial_id = np.repeat([f"{kind}{seed}-{i}" for i in range(n)], TICKS)
+    return {"ft": ft.astype(np.float32), "mic": mic.astype(np.float32)}, label, trial_id
+
+
+@pytest.fixture(scope="module")
+def learned():
+    X, y, tid = trials(16, 1)
+    Xv, yv, tv = trials(6, 2)
+    normal = yv == 0
+    det = LearnedDetector(("ft", "mic"), **SMALL_TREES).fit(
+        X, y, trial_id=tid, val_features={k: v[normal] for k, v in Xv.items()}, val_trial_id=tv[normal],
+        drop_sources={t: "manual" for t in set(tid)})
+    return det
+
+
+# ---------------------------------------------------------------- windows
+
+
+def test_windows_are_causal_and_start_each_trial_afresh():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(20, 3))
+    tid = np.repeat(["a", "b"], 10)
+    base = window_features(history(x, tid, 8))
+    changed = x.copy()
+    changed[6:10] += 100.0  # the future of trial a (ticks 6..9)
+    after = window_features(history(changed, tid, 8))
+    np.testing.assert_array_equal(base[:6], after[:6])  # no earlier tick of the trial moved
+    np.testing.assert_array_equal(base[10:], after[10:])  # nor any tick of the next trial
+    assert not np.array_equal(base[6:10], after[6:10])
+    first_b = window_features(history(x[10:], tid[10:], 8))
+    np.testing.assert_array_equal(base[10:], first_b)  # trial b's windows never see trial a
+
+
+def test_window_stream_gives_the_offline_features_bit_for_bit():
+    x = np.random.default_rng(1).normal(size=(25, 4))
+    offline = window_features(history(x, np.zeros(25), 30))
+    stream = WindowStream(30)
+    online = np.concatenate([stream.push(x[i]) for i in range(25)])
+    np.testing.assert_array_equal(online, offline)
+
+
+# ---------------------------------------------------------------- the learned detector
+
+
+def test_stored_trees_are_the_classifiers(learned):
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(400, 6))
+    y = (X[:, 0] + 0.5 * X[:, 3] > 0.8).astype(int)
+    clf = HistGradientBoostingClassifier(max_iter=30, random_state=0, early_stopping=False).fit(X, y)
+    np.testing.assert_allclose(TreeEnsemble.from_classifier(clf).decision_function(X), clf.decision_function(X),
+                               rtol=1e-12, atol=1e-12)
+
+
+def test_learned_detector_is_a_frame_detector_that_finds_the_drops(learned):
+    from sklearn.metrics import roc_auc_score
+
+    assert isinstance(learned, FrameDetector) and learned.kind_ == "learned"
+    X, y, tid = trials(6, 4)
+    scores = learned.score_samples(X, trial_id=tid)
+    assert roc_auc_score(y, scores) > 0.95
+    summary = learned.training_summary_
+    assert summary["n_drops"] == 16 and summary["drop_sources"] == {"manual": 16}
+    with pytest.raises(ModelError, match="trial_id"):
+        learned.score_samples(X)
+
+
+def test_online_history_equals_offline_and_round_trips(learned, tmp_path):
+    X, _, tid = trials(2, 5)
+    path = tmp_path / "learned.slipviz"
+    learned.save(path)
+    back = load_model(path)
+    assert type(back) is LearnedDetector and back.threshold_ == learned.threshold_
+    offline = learned.score_samples(X, trial_id=tid)
+    np.testing.assert_array_equal(back.score_samples(X, trial_id=tid), offline)
+    rows = np.flatnonzero(tid == tid[0])
+    stream = back.history_stream()
+    online = [back.score_samples(**stream.push({m: v[i : i + 1] for m, v in X.items()}))[0] for i in rows]
+    np.testing.assert_array_equal(online, offline[rows])
+
+
+def test_every_detector_clones():
+    from sklearn.base import clone
+
+    from slipviz.model.pipeline import SlipDetector
+
+    for det in (LearnedDetector(("ft",), window_ticks=10), SlipDetector(("ft",), max_epochs=3),
+                FusedDetector(("ft", "mic"), learned={"max_iter": 5}, novelty_share=0.3, max_epochs=2)):
+        copy = clone(det)
+        assert type(copy) is type(det) and copy.get_params() == det.get_params()
+
+
+def test_no_labelled_drop_is_one_error():
+    X, y, tid = trials(4, 6)
+    with pytest.raises(ModelError) as info:
+        LearnedDetector(("ft",)).fit(X, np.zeros_like(y), trial_id=tid)
+    assert str(info.value) == NO_LABEL_MESSAGE and "--detector paper" in NO_LABEL_MESSAGE
+    with pytest.raises(ModelError, match="window_ticks"):
+        LearnedDetector(("ft",), window_ticks=2).fit(X, y, trial_id=tid)
+    with pytest.raises(ModelError, match="declares a window"):
+        LearnedDetector(("gripper",)).fit({"gripper": np.zeros((len(y), 2), np.float32)}, y, trial_id=tid)
+
+
+# ---------------------------------------------------------------- the hybrid
+
+
+@pytest.fixture(scope="module")
+def hybrid():
+    """A hybrid on F/T + microphone, labels only of drops the load shows (the microphone's bang is never labelled)."""
+    X, y, tid = trials(16, 7, "ft")
+    Xv, yv, tv = trials(8, 8, "ft")
+    normal, vnormal = y == 0, yv == 0
+    return FusedDetector(("ft", "mic"), seed=0, learned=SMALL_TREES, **SMALL_NAP).fit(
+        {k: v[normal] for k, v in X.items()}, {k: v[vnormal] for k, v in Xv.items()},
+        tune_features=Xv, tune_label=yv, trial_id=tid[normal], val_trial_id=tv[vnormal], tune_trial_id=tv,
+        labelled_features=X, labelled_label=y, labelled_trial_id=tid)
+
+
+def test_hybrid_rules_always_keep_a_nap_channel(hybrid):
+    assert hybrid.kind_ == "hybrid" and set(hybrid.detectors_) == {"ft", "mic", "early", "learned"}
+    assert hybrid.rule_.startswith("novelty:learned|")
+    assert all(rule.startswith("novelty:learned|") and rule.split("|")[1] for rule, _ in hybrid.rule_table_)
+    # every NAP channel a rule may choose sees every sensor: "ft" alone would be blind to a drop only the mic hears
+    assert {rule for rule, _ in hybrid.rule_table_} == {"novelty:learned|early", "novelty:learned|ft+mic",
+                                                       "novelty:learned|ft+early", "novelty:learned|mic+early",
+                                                       "novelty:learned|ft+mic+early"}
+
+
+def test_a_drop_kind_nobody_labelled_still_fires_through_nap(hybrid):
+    """Test trials whose slip only the microphone hears: the trees never saw one, the NAP channel raises it."""
+    from slipviz.evaluation.policy import Episodes, tune
+
+    X, y, tid = trials(8, 9, "mic")
+    t_drop = np.tile(np.arange(TICKS) - (TICKS - 5), 8) * 0.1
+    Xv, yv, tv = trials(8, 8, "ft")
+    tv_drop = np.tile(np.arange(TICKS) - (TICKS - 5), 8) * 0.1
+    # tuned as `train` tunes a hybrid, on labelled kinds only
+    policy = tune(hybrid.score_samples(Xv, trial_id=tv), tv, tv_drop, 1.0, estimate="tail", margin=0.5).policy
+    scores = hybrid.score_samples(X, trial_id=tid)
+    counts = Episodes(tid, t_drop).count(policy.alarms(scores, tid))
+    assert counts.detected >= 6, counts  # 8 drops the labels never showed
+    surprises = hybrid.member_surprises(X, tid)
+    slip = np.flatnonzero(y == 1)
+    fired = {hybrid.channel({m: v[i] for m, v in surprises.items()}) for i in slip}
+    assert fired and "learned" not in fired  # caught by a NAP member, not by the trees
+    learned_alone = hybrid.detectors_["learned"]
+    assert (learned_alone.score_samples(X, trial_id=tid)[slip] <= learned_alone.threshold_).mean() > 0.5
+
+
+def test_hybrid_round_trips_and_online_history_equals_offline(hybrid, tmp_path):
+    X, _, tid = trials(2, 10, "ft")
+    path = tmp_path / "hybrid.slipviz"
+    hybrid.save(path)
+    back = load_model(path)
+    assert back.rule_ == hybrid.rule_ and back.kind_ == "hybrid"
+    offline = back.score_samples(X, trial_id=tid)
+    np.testing.assert_array_equal(offline, hybrid.score_samples(X, trial_id=tid))
+    rows = np.flatnonzero(tid == tid[0])
+    stream = back.history_stream()
+    # one row at a time (online) against the batch (offline): NAP members differ by float rounding, the trees not
+    online = [back.score_samples({m: v[i : i + 1] for m, v in X.items()},
+                                 **stream.push({m: v[i : i + 1] for m, v in X.items()}))[0] for i in rows]
+    np.testing.assert_allclose(online, offline[rows], rtol=0, atol=5e-3)
+
+
+# ---------------------------------------------------------------- honest training, from the CLI
+
+
+@pytest.fixture(scope="module")
+def labelled_cli(tiny_bags, tmp_path_factory):
+    from conftest import build_dataset
+
+    return build_dataset(tiny_bags, tmp_path_factory.mktemp("learned"), "--modalities", "ft,mic")
+
+
+def _train(work, *args) -> tuple[int, str]:
+    from slipviz.cli import run
+
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        code = run(["train", str(work / "ds.npz"), *args])
+    return code, printed.getvalue()
+
+
+def test_train_learned_and_hybrid_say_what_they_learned_from(labelled_cli, capsys):
+    from slipviz.cli import run
+
+    work = labelled_cli
+    code, text = _train(work, "-o", str(work / "hybrid.slipviz"), "--detector", "hybrid", "--epochs", "2")
+    assert code == 0, capsys.readouterr().err
+    assert "learned from" in text and "labelled drop(s)" in text and "auto: gripper command" in text, text
+    assert "late fusion: novelty:learned|" in text
+    det = load_model(work / "hybrid.slipviz")
+    assert det.kind_ == "hybrid" and det.alarm_policy_ is not None and "tail estimate" in det.alarm_policy_source_
+    assert run(["score", str(work / "hybrid.slipviz"), str(work / "ds.npz"), "-o", str(work / "s.csv")]) == 0
+    rows = list(csv.DictReader(open(work / "s.csv")))
+    assert {"nap", "surprise_learned", "alarm", "policy_alarm"} <= set(rows[0])
+    # policy_alarm: 1 at each onset of the stored policy, never on two neighbouring ticks of a trial
+    onsets = np.array([int(r["policy_alarm"]) for r in rows])
+    same = np.array([a["trial_id"] == b["trial_id"] for a, b in zip(rows, rows[1:])])
+    assert not (onsets[:-1] & onsets[1:] & same).any()
+    capsys.readouterr()
+    assert run(["evaluate", "--model", str(work / "hybrid.slipviz"), str(work / "ds.npz")]) == 0
+    captured = capsys.readouterr()
+    assert "unseen trial(s)" in captured.out and "left out" in captured.err and "AUROC" in captured.out
+
+
+def test_test_labels_never_reach_training(tiny_table, monkeypatch, tmp_path):
+    """Flip every label of the test trials: the trained model's file is byte-identical."""
+    import dataclasses
+
+    from slipviz.evaluation.experiment import TrainConfig, run
+    from slipviz.evaluation.split import make_split
+
+    # what a model file records of the clock (when a threshold was set, how long the autoencoder took) held still
+    monkeypatch.setattr("slipviz.model.alarming.time.strftime", lambda *a: "2026-01-01T00:00:00+0000")
+    monkeypatch.setattr("slipviz.model.detector.time.perf_counter", lambda: 0.0)
+    table = tiny_table.with_modalities(("ft", "mic"))
+    config = TrainConfig(detector="hybrid", max_epochs=2, patience=1, learned=dict(SMALL_TREES))
+    test = make_split(table, "trial", 0).test
+    flipped = dataclasses.replace(table, label=np.where(test, 1 - table.label, table.label).astype(np.int8),
+                                  t_drop_s=np.where(test, -table.t_drop_s, table.t_drop_s))
+    for name, t in (("a", table), ("b", flipped)):
+        detector, _, _ = run(t, config, ("ft", "mic"))
+        detector.save(tmp_path / f"{name}.slipviz")
+    assert (tmp_path / "a.slipviz").read_bytes() == (tmp_path / "b.slipviz").read_bytes()
+
+
+def test_training_with_no_labelled_drop_is_one_line(labelled_cli, capsys, tmp_path):
+    import dataclasses
+
+    from slipviz.features.dataset import FeatureTable
+
+    table = FeatureTable.load(labelled_cli / "ds.npz")
+    keep = table.label == 0
+    unlabelled = dataclasses.replace(table.select(keep), t_drop_s=np.full(int(keep.sum()), np.nan))
+    unlabelled.save(tmp_path / "ds.npz")
+    for kind in ("learned", "hybrid"):
+        code, _ = _train(tmp_path, "-o", str(tmp_path / "m.slipviz"), "--detector", kind, "--epochs", "1")
+        err = capsys.readouterr().err
+        lines = [line for line in err.splitlines() if line.strip() and not line.startswith("warning")]
+        assert code != 0 and "Traceback" not in err, err
+        assert lines[-1].endswith("--detector paper") and "no labelled drop" in lines[-1], err
+    code, _ = _train(tmp_path, "-o", str(tmp_path / "m.slipviz"), "--detector", "learnt")
+    assert code == 2 and "--detector 'learnt'" in capsys.readouterr().err
