@@ -462,6 +462,23 @@ def assemble(
     )
 
 
+def refuse_duplicate_trials(trials: Sequence[TrialFeatures]) -> None:
+    """DatasetError naming the trial ids that more than one recording holds (a folder and its copy).
+
+    Trial ids come from the content, so a copy has the same id: its rows would merge into one trial, twice
+    as long, and could land on both sides of a split.
+    """
+    sources: dict[str, list[str]] = {}
+    for trial in trials:
+        sources.setdefault(trial.meta.trial_id, []).append(trial.meta.source)
+    twice = {tid: where for tid, where in sources.items() if len(where) > 1}
+    if twice:
+        tid, where = next(iter(twice.items()))
+        also = f" ({len(twice)} trials are in more than one: {listed(list(twice))})" if len(twice) > 1 else ""
+        raise DatasetError(f"{where[1]}: trial {tid} is also in {where[0]}{also}; give each recording once "
+                           "(leave out the copy)")
+
+
 def build_dataset(
     paths: Sequence[Path | str],
     *,
@@ -503,6 +520,7 @@ def build_dataset(
         raise DatasetError(f"no recordings found under {', '.join(map(str, paths))}; give bags or trial folders")
     step = (lambda name: on_progress(name, len(found))) if on_progress else None
     trials = load_trials(found, cache_dir=cache_dir, profile=profile, on_progress=step, workers=workers, engine=engine)
+    refuse_duplicate_trials(trials)
     if modalities is None:
         modalities = default_dataset_modalities(set.intersection(*(set(t.modalities) for t in trials)))
     return assemble(trials, labels, modalities, ft_mode)
