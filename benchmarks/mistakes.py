@@ -175,6 +175,8 @@ MISTAKES: list[Mistake] = [
       "label set {trial_typo} --drop-at 1.9 --recording {trial_bag} --store {W}/new_labels.toml", ERROR, "{trial}"),
     M("label set --drop-at 100 in a 2.5 s trial", "label set {trial} --drop-at 100 --recording {trial_bag} --store {labels}",
       ERROR, "--force"),
+    M("label set --drop-at 100 without --recording (the store learnt the end)",
+      "label set {trial} --drop-at 100 --store {labels}", ERROR, "--force"),
     M("label set --drop-at and --stamp together",
       "label set {trial} --drop-at 1.9 --stamp 1700000000500000000 --store {labels}", ERROR, "stamp"),
     M("label set --store is a directory", "label set {trial} --drop-at 1.9 --store {existing}", ERROR, "existing"),

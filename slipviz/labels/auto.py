@@ -92,6 +92,7 @@ def apply(store: LabelStore, proposals: Sequence[Proposal]) -> list[Change]:
                     pattern=meta.pattern if record.pattern is None else None,
                     condition=meta.condition if record.condition is None else None,
                     start_ns=meta.start_ns if record.start_ns is None else None,
+                    end_ns=meta.end_ns if record.end_ns is None and record.start_ns in (None, meta.start_ns) else None,
                 )
             if change is not None:
                 changes.append(change)

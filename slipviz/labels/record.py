@@ -24,6 +24,7 @@ class LabelRecord:
     drop_s: float | None = None  # seconds from the recording start
     drop_ns: int | None = None  # ROS stamp of the drop
     start_ns: int | None = None  # ROS stamp of the recording start (converts the two above)
+    end_ns: int | None = None  # ROS stamp of the recording end, learnt with the start: a drop past it is refused
     source: str = "none"  # where the drop time came from, one of DROP_SOURCES
     excluded: bool = False
     reason: str = ""
@@ -91,6 +92,7 @@ class LabelRecord:
             "drop_s": (float, int),
             "drop_ns": (int,),
             "start_ns": (int,),
+            "end_ns": (int,),
             "excluded": (bool,),
         }
         values: dict[str, Any] = {}
@@ -103,9 +105,11 @@ class LabelRecord:
             values[key] = float(value) if key == "drop_s" else value
         if "drop_s" in values and not (math.isfinite(values["drop_s"]) and 0 <= values["drop_s"] <= MAX_DROP_S):
             raise bad(f"drop_s {values['drop_s']:.6g} is not a time within a recording")
-        for key in ("drop_ns", "start_ns"):
+        for key in ("drop_ns", "start_ns", "end_ns"):
             if key in values and not 0 <= values[key] <= INT64_MAX:
                 raise bad(f"{key} {str(values[key])[:40]} is outside the int64 range of ROS stamps")
+        if values.get("end_ns", INT64_MAX) < values.get("start_ns", 0):
+            raise bad(f"end_ns {values['end_ns']} is before start_ns {values.get('start_ns')}")
         if values.get("source", "none") not in DROP_SOURCES:
             raise bad(f"source {values['source']!r} is not one of {', '.join(DROP_SOURCES)}")
         return cls(trial_id=trial_id, **values)

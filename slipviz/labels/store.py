@@ -32,7 +32,7 @@ from slipviz.errors import warn
 from slipviz.recordings.types import DROP_SOURCES, TrialLabel, TrialMeta, seconds_since, stamp_at
 
 FORMAT = "slipviz-labels"
-VERSION = 1
+VERSION = 2  # 2: a record may hold end_ns (a store of version 1 has none, and loads as before)
 DEFAULT_STORE = Path("labels.toml")
 #: a drop given both as seconds and as a stamp must agree this closely
 CONSISTENCY_NS = 1_000_000
@@ -146,7 +146,8 @@ class LabelStore:
                    meta: TrialMeta | None = None) -> None:
         """Refuse (LabelError) what would poison a dataset: a drop for a trial id this store has never seen
         when no recording vouches for it (a typo makes a label nothing ever reports), and a drop outside
-        the recording it is given with (a real slip would become "all normal")."""
+        the recording it is given with, or of the recording the store learnt the trial's start and end from
+        (a real slip would become "all normal")."""
         known = self.all()
         if meta is None and known and trial_id not in known:  # a store that knows its trials: a new id is likely a typo
             import difflib
@@ -155,11 +156,15 @@ class LabelStore:
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise LabelError(self.path, f"trial {trial_id!r} is not one of the {len(known)} trials in this store{hint}",
                              "pass --recording PATH to check the id and the drop, or --force to label it anyway")
-        if meta is not None:
-            drop = stamp_ns if stamp_ns is not None else (stamp_at(meta.start_ns, drop_s) if drop_s is not None else None)
-            if drop is not None and not meta.start_ns <= drop <= meta.end_ns:
-                at = seconds_since(meta.start_ns, drop)
-                raise LabelError(self.path, f"a drop at {at:.3f} s lies outside trial {trial_id!r} (0 to {meta.duration_s:.3f} s)",
+        record = known.get(trial_id)
+        # a store written before it learnt ends (or a trial labelled without its recording) has no end: no check
+        start, end = (meta.start_ns, meta.end_ns) if meta is not None else (
+            (record.start_ns, record.end_ns) if record is not None else (None, None))
+        if start is not None and end is not None:
+            drop = stamp_ns if stamp_ns is not None else (stamp_at(start, drop_s) if drop_s is not None else None)
+            if drop is not None and not start <= drop <= end:
+                at = seconds_since(start, drop)
+                raise LabelError(self.path, f"a drop at {at:.3f} s lies outside trial {trial_id!r} (0 to {(end - start) / 1e9:.3f} s)",
                                  "give a time inside the recording, or --force to store it anyway")
 
     def set_drop(
@@ -191,6 +196,9 @@ class LabelStore:
             base = before or LabelRecord(trial_id=trial_id)
             base = _with_meta(base, meta)
             start = start_ns if start_ns is not None else (meta.start_ns if meta is not None else base.start_ns)
+            # the end is learnt with the start, from the same recording; a start from elsewhere leaves it unknown
+            end = meta.end_ns if meta is not None and start == meta.start_ns else (
+                base.end_ns if start == base.start_ns else None)
             new_s, new_ns = drop_s, stamp_ns
             if start is not None:
                 if new_ns is not None and new_s is not None:
@@ -216,6 +224,7 @@ class LabelStore:
                 drop_s=None if new_s is None else float(new_s),
                 drop_ns=new_ns,
                 start_ns=start,
+                end_ns=end,
                 source=source,
                 note=base.note if note is None else note,
             )
@@ -250,8 +259,12 @@ class LabelStore:
         condition: str | None = None,
         start_ns: int | None = None,
         note: str | None = None,
+        end_ns: int | None = None,
     ) -> Change | None:
-        """Set what the trial was; a new start stamp completes a drop known in one form only."""
+        """Set what the trial was; a new start stamp completes a drop known in one form only.
+
+        `end_ns` (the recording's end, given with its start) lets `check_drop` refuse a drop past it later.
+        """
 
         def change(before: LabelRecord | None) -> LabelRecord:
             base = before or LabelRecord(trial_id=trial_id)
@@ -265,10 +278,17 @@ class LabelStore:
                         "the trial id may name another recording; set the drop again with `slipviz label set`",
                     )
                 updates["start_ns"] = start_ns
+                updates["end_ns"] = None  # learnt again below from the same recording, or unknown
                 if base.drop_ns is None and base.drop_s is not None:
                     updates["drop_ns"] = start_ns + round(base.drop_s * 1e9)
                 elif base.drop_s is None and base.drop_ns is not None:
                     updates["drop_s"] = (base.drop_ns - start_ns) / 1e9
+            start = updates.get("start_ns", base.start_ns)
+            if end_ns is not None and start is not None:  # an end means nothing without the start it follows
+                if end_ns < start:
+                    raise LabelError(self.path, f"trial {trial_id!r}: end {end_ns} is before the start {start}",
+                                     "give the recording's own start and end stamps")
+                updates["end_ns"] = end_ns
             return replace(base, **updates)
 
         return self._change(trial_id, "set_meta", change)
