@@ -83,3 +83,54 @@ def test_a_store_written_before_ends_were_learnt_loads_and_checks_as_before(tmp_
     store.check_drop("t1", drop_s=99.0)  # no end known: stored, as before
     store.set_drop("t1", drop_s=99.0)
     assert store.get("t1").drop_s == 99.0 and store.get("t1").end_ns is None
+
+
+SYNTH = ("--resolution", "32x24", "--duration", "2.0", "--camera-rate", "10", "-j", "1", "--objects", "book")
+
+
+def _manifest(folder: Path) -> dict:
+    import json
+
+    return json.loads((folder / "manifest.json").read_text())
+
+
+def test_synth_into_a_folder_with_trials_keeps_them_in_the_manifest(tmp_path, capsys):
+    out = tmp_path / "bags"
+    assert run(["synth", str(out), "--trials", "1", "--seed", "1", *SYNTH]) == 0
+    first = _manifest(out)["trials"]
+    assert run(["synth", str(out), "--trials", "1", "--seed", "2", *SYNTH]) == 0
+    assert "lists 2 trials" in capsys.readouterr().out
+    merged = _manifest(out)
+    ids = [t["trial_id"] for t in merged["trials"]]
+    assert ids[0] == first[0]["trial_id"] and len(ids) == 2 and merged["trials"][0] == first[0]
+    assert merged["total_bytes"] == sum(f["bytes"] for t in merged["trials"] for f in t["files"])
+    assert all((out / t["path"]).exists() for t in merged["trials"])
+    assert run(["synth", str(out), "--trials", "1", "--seed", "2", *SYNTH]) == 0  # the same trial again: in place
+    assert [t["trial_id"] for t in _manifest(out)["trials"]] == ids
+
+
+def test_synth_refuses_other_settings_or_an_id_standing_for_another_trial(tmp_path, capsys):
+    out = tmp_path / "bags"
+    assert run(["synth", str(out), "--trials", "2", "--seed", "1", *SYNTH]) == 0
+    before = (out / "manifest.json").read_bytes()
+    capsys.readouterr()
+    assert run(["synth", str(out), "--trials", "1", "--seed", "3", *SYNTH, "--duration", "3.0"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert "manifest.json" in line and "params" in line and "another folder" in line
+    # --failed-fraction 1 makes the first trial fail: the same id, another trial
+    assert run(["synth", str(out), "--trials", "2", "--seed", "1", *SYNTH, "--failed-fraction", "0.5"]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert "is already there as another trial" in line
+    assert (out / "manifest.json").read_bytes() == before
+    assert sorted(p.name for p in out.iterdir()) == sorted([*(t["path"] for t in _manifest(out)["trials"]), "manifest.json"])
+
+
+def test_a_merged_manifest_keeps_the_commands_that_made_its_trials():
+    from slipviz.recordings.synth.generate import merged_manifest
+
+    earlier = {"command": "slipviz synth b --seed 1", "trials": [{"trial_id": "a", "n": 1}, {"trial_id": "b", "n": 1}]}
+    new = {"command": "slipviz synth b --seed 2", "trials": [{"trial_id": "b", "n": 2}, {"trial_id": "c", "n": 2}]}
+    merged = merged_manifest(earlier, new)
+    assert merged["trials"] == [{"trial_id": "a", "n": 1}, {"trial_id": "b", "n": 2}, {"trial_id": "c", "n": 2}]
+    assert merged["command"] == "slipviz synth b --seed 2" and merged["earlier_commands"] == ["slipviz synth b --seed 1"]
+    assert "earlier_commands" not in merged_manifest(new, new)  # the same command again adds nothing

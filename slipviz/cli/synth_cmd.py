@@ -20,7 +20,7 @@ def _names(values: Optional[list[str]]) -> list[str] | None:
 
 @app.command(rich_help_panel="1. Recordings")
 def synth(
-    out_dir: Annotated[Path, typer.Argument(help="Folder for the generated bags and manifest.json (created when missing).")],
+    out_dir: Annotated[Path, typer.Argument(help="Folder for the generated bags and manifest.json (created when missing). A folder with a manifest keeps its trials: the new ones are added to it; other settings or a trial id standing for another trial are refused.")],
     trials: Annotated[int, typer.Option("--trials", "-n", help="Number of trials, spread evenly over objects x patterns x conditions.")] = 24,
     objects: Annotated[Optional[list[str]], typer.Option("--objects", help="Objects (comma-separated or repeated); default all 8.")] = None,
     patterns: Annotated[Optional[list[str]], typer.Option("--patterns", help="Motion patterns: forward, backward, sideways, rotation; default all.")] = None,
@@ -58,12 +58,15 @@ def synth(
     request.plan()  # every option checked before the bar appears
     runner = engine_of(workers, engine, address)
     command = "slipviz synth " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if sys.argv[1:2] == ["synth"] else ""
+    made: list = []
     with progress_bar("synth") as step:
         manifest = synthesize(out_dir, request, command=command, engine=runner,
-                              on_trial=lambda result, total: step(result.trial_id, total))
+                              on_trial=lambda result, total: (made.append(result), step(result.trial_id, total)))
     fmt = manifest.get("format", fmt)
-    failed = sum(1 for t in manifest["trials"] if t["truth"]["failed"])
+    failed = sum(1 for t in made if t.truth["failed"])
+    listed = len(manifest["trials"])
+    merged = f" (it lists {listed} trials: the folder's earlier ones are kept)" if listed != len(made) else ""
     out.print(
-        f"{len(manifest['trials'])} trials ({failed} failed) in {out_dir} as {fmt}, "
-        f"{manifest['total_bytes'] / 1e6:.1f} MB; manifest: {Path(out_dir) / 'manifest.json'}"
+        f"{len(made)} trials ({failed} failed) in {out_dir} as {fmt}, "
+        f"{manifest['total_bytes'] / 1e6:.1f} MB; manifest: {Path(out_dir) / 'manifest.json'}{merged}"
     )

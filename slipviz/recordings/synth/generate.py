@@ -20,7 +20,7 @@ from typing import Callable, Iterable, Iterator, Sequence
 import cv2
 import numpy as np
 
-from slipviz.errors import SlipvizError
+from slipviz.errors import SlipvizError, parse_json_object
 from slipviz.recordings.profile import GRIPPER_JOINT, HSR_TOPICS
 from slipviz.recordings.synth import audio as audio_mod
 from slipviz.recordings.synth import cameras, forcetorque, joints
@@ -368,18 +368,70 @@ def generate_set(
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise SynthError(f"{out_dir}: exists and is not a folder; give a folder for the generated bags")
+    params = specs[0].params if specs else SynthParams()
+    settings = _as_json({"generator": GENERATOR_VERSION, "format": fmt, "params": asdict(params)})
+    earlier = earlier_manifest(out_dir)
+    if earlier is not None:  # before any bag is written: a refused set changes nothing
+        check_addition(out_dir / "manifest.json", earlier, specs, settings)
     out_dir.mkdir(parents=True, exist_ok=True)
     jobs = [(spec, str(out_dir), fmt) for spec in specs]
     step = (lambda i, result: on_trial(result)) if on_trial else None
     results: list[TrialResult] = run_tasks(_work, jobs, engine or Engine(workers=workers or 0), on_result=step)
-    params = specs[0].params if specs else SynthParams()
-    manifest = {
-        "generator": GENERATOR_VERSION,
-        "command": command,
-        "format": fmt,
-        "params": asdict(params),
-        "trials": [asdict(r) for r in results],
-        "total_bytes": sum(f["bytes"] for r in results for f in r.files),
-    }
+    manifest = {"generator": GENERATOR_VERSION, "command": command, "format": fmt, "params": settings["params"],
+                "trials": _as_json([asdict(r) for r in results])}
+    if earlier is not None:
+        manifest = merged_manifest(earlier, manifest)
+    manifest["total_bytes"] = sum(f["bytes"] for t in manifest["trials"] for f in t.get("files", []))
     write_json_atomic(out_dir / "manifest.json", manifest)
     return manifest
+
+
+def _as_json(value):
+    """`value` as it reads back from manifest.json (tuples become lists), so it compares with what was read."""
+    return json.loads(json.dumps(value))
+
+
+def earlier_manifest(out_dir: Path) -> dict | None:
+    """The manifest.json an earlier run left in `out_dir`, or None; SynthError when it is no synth manifest."""
+    path = Path(out_dir) / "manifest.json"
+    if not path.is_file():
+        return None
+    try:
+        manifest = parse_json_object(path.read_bytes(), max_bytes=64 * MB)
+    except (OSError, ValueError) as exc:
+        raise SynthError(f"{path}: is not a readable synth manifest ({exc}); move it away or give another folder") from None
+    trials = manifest.get("trials")
+    if not isinstance(trials, list) or not all(isinstance(t, dict) and isinstance(t.get("trial_id"), str) for t in trials):
+        raise SynthError(f"{path}: is not a synth manifest (no list of trials); move it away or give another folder")
+    return manifest
+
+
+def check_addition(path: Path, earlier: dict, specs: Sequence[TrialSpec], settings: dict) -> None:
+    """SynthError unless `specs` can join the set of `earlier` (the manifest at `path`) without changing it:
+    the same generator, format and parameters (the manifest states them once for all its trials), and no
+    trial id of the set standing for another trial. The same trial again (same id, same ground truth) is
+    regenerated in place: its bytes come out the same."""
+    differ = [key for key, value in settings.items() if earlier.get(key) != value]
+    if differ:
+        raise SynthError(f"{path}: its {len(earlier['trials'])} trials were generated with another "
+                         f"{' and '.join(differ)}; give another folder for this set, or the same settings to add to it")
+    known = {t["trial_id"]: t for t in earlier["trials"]}
+    clash = [spec.trial_id for spec in specs
+             if spec.trial_id in known and known[spec.trial_id].get("truth") != _as_json(_truth(spec))]
+    if clash:
+        raise SynthError(f"{path}: trial id {clash[0]} is already there as another trial (other ground truth, e.g. "
+                         f"another --failed-fraction; {len(clash)} such ids); give another folder or another --seed")
+
+
+def _truth(spec: TrialSpec) -> dict:
+    return trial_info(spec, make_timing(spec))["truth"]
+
+
+def merged_manifest(earlier: dict, manifest: dict) -> dict:
+    """`manifest` with the earlier trials kept in their order (the ones generated again replaced in place)
+    and the earlier commands kept, so the manifest still says how to regenerate every trial it lists."""
+    new = {t["trial_id"]: t for t in manifest["trials"]}
+    trials = [new.pop(t["trial_id"], t) for t in earlier["trials"]] + list(new.values())
+    commands = [c for c in [*earlier.get("earlier_commands", []), earlier.get("command", "")]
+                if c and c != manifest["command"]]
+    return {**manifest, "trials": trials, **({"earlier_commands": list(dict.fromkeys(commands))} if commands else {})}
