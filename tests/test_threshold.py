@@ -156,6 +156,27 @@ def test_apply_with_another_datasets_split_is_refused_unless_forced(trained, tmp
     assert len(SlipDetector.load(model).threshold_history_) == 2
 
 
+def test_apply_is_refused_when_the_models_validation_trials_are_not_in_the_dataset(trained, tmp_path, capsys):
+    import dataclasses
+
+    table, detector, root = trained
+    model = tmp_path / "model.slipviz"
+    model.write_bytes((root / "model.slipviz").read_bytes())
+    # the same trials under other ids: the rebuilt split's validation rows count the same, none validated the model
+    other = dataclasses.replace(table, trial_id=np.char.add("other-", table.trial_id))
+    other.save(tmp_path / "other.npz")
+    n_val = int(make_split(other, "trial", 3).val.sum())
+    assert n_val == detector.detector_.n_val_  # the count alone cannot tell the datasets apart
+    argv = ["threshold", str(model), "--dataset", str(tmp_path / "other.npz"), "--quantile", "0.5", "--apply"]
+    before = model.read_bytes()
+    assert run(argv) == 2
+    errors = [line for line in capsys.readouterr().err.strip().splitlines() if line.strip()]
+    assert len(errors) == 1 and "not applied" in errors[0] and "none of the" in errors[0], errors
+    val = detector.training_context_["trials"]["validation"][0]
+    assert val in errors[0] and "--force" in errors[0]
+    assert model.read_bytes() == before
+
+
 def test_training_tunes_an_alarm_policy_that_the_model_file_keeps(trained, tmp_path):
     from slipviz.evaluation.experiment import run
     from slipviz.model.io import read_model_file, write_model_file

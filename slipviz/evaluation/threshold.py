@@ -27,7 +27,7 @@ import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -192,8 +192,12 @@ def model_split(table: FeatureTable, detector, protocol: str | None = None, seed
         raise ThresholdError(f"unknown split protocol {protocol!r}; use one of {', '.join(PROTOCOLS)}")
     seed = int(getattr(detector, "seed", 0) if seed is None else seed)
     stored = context.get("trials")
-    if (protocol == "trial" and stored and context.get("protocol") == "trial" and seed == context.get("seed")
-            and set(stored.get("validation", ())) <= set(map(str, table.trial_id))):
+    own = bool(stored) and protocol == context.get("protocol") and seed == context.get("seed")
+    absent = _absent_validation_trials(table, stored) if own else []
+    if absent:
+        # by id, not by count: another dataset's validation rows can count the same by chance
+        notes.append(_absent_note(absent, len(stored.get("validation", ()))))
+    if protocol == "trial" and own and not absent:
         # the model's own trials, not a split rebuilt from the seed: exact on a dataset that gained or lost trials
         # since (a rebuilt split deals every trial out again); a trial it never saw is a test trial. Without all
         # of its validation trials the dataset is another one: rebuilt below, and the check there says so
@@ -207,6 +211,19 @@ def model_split(table: FeatureTable, detector, protocol: str | None = None, seed
             f"validated on {n_val}: it was trained on another dataset, split or condition (pass --protocol, --seed, --condition)"
         )
     return split, notes
+
+
+def _absent_validation_trials(table: FeatureTable, stored: Mapping) -> list[str]:
+    """The trials a model was validated on (its stored split) that `table` lacks."""
+    present = set(map(str, table.trial_id))
+    return [str(t) for t in stored.get("validation", ()) if str(t) not in present]
+
+
+def _absent_note(absent: Sequence[str], total: int) -> str:
+    shown = ", ".join(absent[:3]) + (", ..." if len(absent) > 3 else "")
+    how_many = "none" if len(absent) == total else f"{total - len(absent)}"
+    return (f"{how_many} of the {total} trials the model was validated on are in this dataset ({shown} missing): "
+            "it was trained on another dataset")
 
 
 def analyse(
