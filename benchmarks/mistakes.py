@@ -126,6 +126,7 @@ MISTAKES: list[Mistake] = [
       ERROR, "gripper"),
     M("train option typo --epcohs", "train {ds} -o {W}/m10.slipviz --epcohs 1", ERROR, "--epochs"),
     M("train on 6 trials: tiny test set", "train {other_ds} -o {W}/m11.slipviz --epochs 1", WARN, "test set"),
+    M("train -o onto an existing model without --force", "train {ds} -o {model} --epochs 1", ERROR, "--force"),
     M("train -o into a folder that does not exist yet (created)", "train {ds} -o {W}/new/m12.slipviz --epochs 1", OK),
     # -- score
     M("score -o into a directory", "score {model} {ds} -o {existing}", ERROR, "existing"),

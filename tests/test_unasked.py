@@ -134,3 +134,35 @@ def test_a_merged_manifest_keeps_the_commands_that_made_its_trials():
     assert merged["trials"] == [{"trial_id": "a", "n": 1}, {"trial_id": "b", "n": 2}, {"trial_id": "c", "n": 2}]
     assert merged["command"] == "slipviz synth b --seed 2" and merged["earlier_commands"] == ["slipviz synth b --seed 1"]
     assert "earlier_commands" not in merged_manifest(new, new)  # the same command again adds nothing
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory) -> Path:
+    from test_threshold import make_table
+
+    path = tmp_path_factory.mktemp("unasked_ds") / "ds.npz"
+    make_table(n_trials=18, seed=4).save(path)
+    return path
+
+
+def test_train_replaces_a_model_only_with_force_and_keeps_the_old_one(small_dataset, tmp_path, capsys):
+    from slipviz.model.pipeline import SlipDetector
+
+    model = tmp_path / "model.slipviz"
+    train = ["train", str(small_dataset), "-o", str(model), "--epochs", "1", "--batch-size", "256"]
+    assert run(train) == 0
+    old = SlipDetector.load(model)
+    old.set_threshold(old.threshold_ * 2, "set by hand")
+    old.save(model)
+    before = model.read_bytes()
+    capsys.readouterr()
+    assert run(train) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert str(model) in line and "--force" in line and "model.slipviz.prev" in line
+    assert model.read_bytes() == before and not (tmp_path / "model.slipviz.prev").exists()
+    assert run([*train, "--force", "--seed", "1"]) == 0
+    assert "kept as" in capsys.readouterr().out
+    assert (tmp_path / "model.slipviz.prev").read_bytes() == before  # the old model, its history included
+    kept = SlipDetector.load(tmp_path / "model.slipviz.prev")
+    assert [h["source"] for h in kept.threshold_history_][-1] == "set by hand"
+    assert model.read_bytes() != before and len(SlipDetector.load(model).threshold_history_) == 1

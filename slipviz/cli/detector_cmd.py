@@ -217,7 +217,7 @@ def _recipe_help() -> str:
 @app.command(rich_help_panel="2. Detector")
 def train(
     dataset: Annotated[Path, typer.Argument(help="Dataset built with `slipviz dataset build`.")],
-    model_out: Annotated[Path, typer.Option("--out", "-o", help="Model file to write.")] = Path("model.slipviz"),
+    model_out: Annotated[Path, typer.Option("--out", "-o", help="Model file to write; an existing one is replaced only with --force.")] = Path("model.slipviz"),
     modalities: Annotated[Optional[str], typer.Option(help="Comma-separated subset of the dataset's modalities.")] = None,
     protocol: Annotated[str, typer.Option(help="'trial' (honest, default) or 'paper' (per-sample split).")] = "trial",
     condition: Annotated[str, typer.Option(help="Train and test on one condition, or 'all'.")] = "all",
@@ -235,10 +235,15 @@ def train(
     fusion: Annotated[str, typer.Option(help="'early' (the paper: one detector on all sensors) or 'late' (one per sensor and the early one, each calibrated on validation, combined by a rule chosen on the validation trials).")] = "early",
     context_lag: Annotated[Optional[int], typer.Option("--context-lag", help="With --fusion late: a member on F/T relative to its mean over the previous N ticks (5 = 0.5 s; causal, the same online), kept by the rule when the validation trials say it helps. Needs --protocol trial.")] = None,
     precision: Annotated[str, typer.Option("--precision", help="Scoring precision, saved in the model: float32 (exact, default); int8 or float16 (a quarter / half the weight bytes, faster per frame on the robot) or bfloat16 (batches), opt-in approximations. NAP statistics, threshold and alarm policy are fitted on that precision's scores; the autoencoder trains in float32 either way.")] = NAP_DEFAULTS["inference_dtype"],
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing -o model file; the old one, with its threshold history and alarm policy, is kept as FILE.prev (its thresholds are on its own network's scale, so they are not copied into the new model).")] = False,
 ) -> None:
-    """Train the autoencoder on normal training rows, set the threshold, report test metrics."""
+    """Train the autoencoder on normal training rows, set the threshold, report test metrics.
+
+    An existing model file is replaced only with --force, and kept as FILE.prev (replacing an older .prev).
+    """
     from slipviz.evaluation.experiment import FUSIONS, TrainConfig, run
     from slipviz.evaluation.report import save_result
+    from slipviz.model.io import check_replace, keep_previous
 
     _check_protocols([protocol])
     _check_fusion(fusion, FUSIONS)
@@ -248,6 +253,7 @@ def train(
     sizes, width = _hidden_layer_sizes(hidden_layer_sizes), _bottleneck(bottleneck)
     shrinkage = None if nap_shrinkage is None else _nap_shrinkage(nap_shrinkage)
     check_output_file(model_out, "model", "model.slipviz")
+    check_replace(model_out, force)
     if result_out:
         check_output_file(result_out, "result", "result.npz")
     extra = {} if width is None else {"bottleneck": None if width == "auto" else width}
@@ -260,7 +266,11 @@ def train(
                          context_lag=context_lag, extra=extra)  # its settings are checked before the dataset is read
     table = _load_table(dataset)
     detector, result, _ = run(table, config, _modalities(modalities), condition, verbose=True)
+    previous = keep_previous(model_out)
     detector.save(model_out)
+    if previous is not None:
+        out.print(f"{model_out}: replaced; the previous model, with its threshold history, is kept as {previous}",
+                  markup=False, soft_wrap=True)
     training = result.extra["training"]
     out.print(f"{model_out}: threshold {detector.threshold_:.4g}; {training['epochs']} epoch(s), {training['steps']} "
               f"gradient steps ({training['steps_per_epoch']} per epoch), kept epoch {training['best_epoch']}", markup=False)

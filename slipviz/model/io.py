@@ -44,6 +44,41 @@ def write_model_file(path: Path | str, class_name: str, header: dict[str, Any], 
     atomic_write_bytes(path, payload)
 
 
+#: where a replaced model file is kept (one generation: an older one is replaced)
+PREVIOUS_SUFFIX = ".prev"
+
+
+def previous_path(path: Path | str) -> Path:
+    path = Path(path)
+    return path.with_name(path.name + PREVIOUS_SUFFIX)
+
+
+def check_replace(path: Path | str, force: bool) -> None:
+    """ModelError (one line) when `path` already holds a file and `force` is not given; call it before training.
+
+    A model file carries its threshold history and alarm policy, set by hand or tuned since training:
+    a new model written over it would drop them unasked.
+    """
+    path = Path(path)
+    if path.is_file() and not force:
+        raise ModelError(f"{path}: a model file is already there (with its threshold history); give another -o, "
+                         f"or --force to replace it (the old file is kept as {previous_path(path).name})")
+
+
+def keep_previous(path: Path | str) -> Path | None:
+    """Before `path` is replaced: its bytes as `<path>.prev`, written whole (an older .prev is replaced).
+
+    Returns the .prev path, or None when there was no file. The old model and its history stay usable as they
+    were: its thresholds are on its own network's scale, so they would mean nothing in the new model's history.
+    """
+    path = Path(path)
+    if not path.is_file():
+        return None
+    previous = previous_path(path)
+    atomic_write_bytes(previous, path.read_bytes())  # the old file stays at `path` until the new one replaces it
+    return previous
+
+
 @contextmanager
 def model_file_errors(path: Path | str):
     """Rebuilding a model from a file: whatever its contents make fail becomes one ModelError line naming the file."""
