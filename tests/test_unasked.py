@@ -166,3 +166,50 @@ def test_train_replaces_a_model_only_with_force_and_keeps_the_old_one(small_data
     kept = SlipDetector.load(tmp_path / "model.slipviz.prev")
     assert [h["source"] for h in kept.threshold_history_][-1] == "set by hand"
     assert model.read_bytes() != before and len(SlipDetector.load(model).threshold_history_) == 1
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def _accepts(host: str, port: int) -> bool:
+    import socket
+
+    try:
+        socket.create_connection((host, port), timeout=2).close()
+        return True
+    except OSError:
+        return False
+
+
+def test_serve_web_listens_on_this_machine_only_unless_bind_says_otherwise():
+    import rerun as rr
+
+    from slipviz.viz.output import DEFAULT_BIND, OutputError, RerunOutput, serve_grpc
+
+    assert RerunOutput.choose(serve_web=True).bind == DEFAULT_BIND == "127.0.0.1"
+    assert RerunOutput.choose(serve_web=True, bind="0.0.0.0").bind == "0.0.0.0"
+    assert RerunOutput.choose(serve_web=True, bind="localhost").bind == "127.0.0.1"
+    with pytest.raises(OutputError, match="--bind 'everywhere': not an IP address"):
+        RerunOutput.choose(serve_web=True, bind="everywhere")
+    with pytest.raises(OutputError, match="add --serve-web"):
+        RerunOutput.choose(save="x.rrd", bind="0.0.0.0")
+    for bind, reached_from_another_address in (("127.0.0.1", False), ("0.0.0.0", True)):
+        port = _free_port()
+        rec = rr.RecordingStream("slipviz-bind-test")
+        url = serve_grpc(rec, bind, None, port=port)
+        try:
+            assert url == f"rerun+http://127.0.0.1:{port}/proxy" and _accepts("127.0.0.1", port)
+            assert _accepts("127.0.0.2", port) is reached_from_another_address  # another address of this host
+        finally:
+            rec.disconnect()
+
+
+def test_view_help_says_where_serve_web_listens(capsys):
+    assert run(["view", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--bind" in text and "127.0.0.1" in text

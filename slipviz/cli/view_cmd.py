@@ -25,7 +25,8 @@ def view_command(
         typer.Option("--save", help="Write .rrd: a file for one trial, else a folder with one <trial_id>.rrd each and slipviz.rbl (open with `rerun DIR/*.rrd DIR/slipviz.rbl`)."),
     ] = None,
     spawn: Annotated[bool, typer.Option("--spawn", help="Stream to a native Rerun viewer (started if none runs).")] = False,
-    serve_web: Annotated[bool, typer.Option("--serve-web", help="Serve a web viewer and keep serving until Ctrl-C.")] = False,
+    serve_web: Annotated[bool, typer.Option("--serve-web", help="Serve a web viewer and keep serving until Ctrl-C; the data's gRPC server (port 9876) listens on this machine only (127.0.0.1) unless --bind says otherwise. The viewer page (port 9090: Rerun's static HTML/JS, no data) is served by Rerun 0.41 on every interface: its Python API takes no address for it.")] = False,
+    bind: Annotated[Optional[str], typer.Option("--bind", metavar="ADDRESS", help="With --serve-web: the IP address its gRPC server listens on (default 127.0.0.1, this machine only; 0.0.0.0: every interface, anyone on the network can read the trials).")] = None,
     connect: Annotated[Optional[str], typer.Option("--connect", help="Stream to a viewer that already runs (rerun+http://HOST:PORT/proxy).")] = None,
     compare: Annotated[
         bool, typer.Option("--compare", help="Line trials up on the drop: drop_time timeline, plus a 'compare' recording overlaying every trial.")
@@ -42,7 +43,7 @@ def view_command(
 
     runner = engine_of(workers, engine, address)  # --save FOLDER: the trials are logged in parallel
     plan = plan_view(paths, model or (), labels=labels, save=save, spawn=spawn, serve_web=serve_web, connect=connect,
-                     profile=topic_profile(profile))
+                     profile=topic_profile(profile), bind=bind)
     with progress_bar("Logging trials", len(plan.found)) as step:
         result = run_view(plan, compare=compare, images=not no_images, audio=not no_audio, progress=step,
                           engine=runner)

@@ -7,12 +7,14 @@ rules and the same one-line errors everywhere:
 - ``--save FILE.rrd``: one trial (or one report) in one file, written atomically;
 - ``--save FOLDER``: one ``<trial_id>.rrd`` per trial and the blueprint as ``slipviz.rbl``;
 - ``--spawn``: a native viewer on this machine (refused at once without a display);
-- ``--serve-web``: a gRPC server for a web viewer, served until Ctrl-C;
+- ``--serve-web``: a gRPC server for a web viewer, served until Ctrl-C, on this machine only (127.0.0.1)
+  unless ``--bind ADDRESS`` names another interface (``0.0.0.0``: every one);
 - ``--connect URL``: a viewer that already runs (``rerun+http://HOST:PORT/proxy``).
 """
 
 from __future__ import annotations
 
+import ipaddress
 import os
 import sys
 from dataclasses import dataclass
@@ -34,6 +36,34 @@ class OutputError(SlipvizError):
     pass
 
 
+#: where --serve-web's gRPC server (the logged data) listens unless --bind says otherwise: this machine only
+DEFAULT_BIND = "127.0.0.1"
+#: its port (Rerun's default)
+GRPC_PORT = 9876
+
+
+def check_bind(address: str) -> str:
+    """`address` as an IP address to listen on ("localhost" is 127.0.0.1); OutputError otherwise."""
+    text = "127.0.0.1" if address.strip().lower() == "localhost" else address.strip()
+    try:
+        return str(ipaddress.ip_address(text))
+    except ValueError:
+        raise OutputError(f"--bind {address!r}: not an IP address of this machine; give e.g. 127.0.0.1 (this machine "
+                          "only, the default) or 0.0.0.0 (every interface)") from None
+
+
+def serve_grpc(rec: rr.RecordingStream, bind: str, blueprint: rrb.Blueprint | None, port: int = GRPC_PORT) -> str:
+    """Serve `rec` over gRPC on `bind`:`port` (rr.serve_grpc binds every interface); returns the viewer URL.
+
+    The server lives as long as `rec`. A wildcard bind is reached as 127.0.0.1 here (or the host's name elsewhere).
+    """
+    sink = rr.GrpcServerSink(bind_ip=bind, port=port)
+    rec.set_sinks(sink, default_blueprint=blueprint)
+    ip = ipaddress.ip_address(bind)
+    host = "127.0.0.1" if ip.is_unspecified else (f"[{ip}]" if ip.version == 6 else str(ip))
+    return f"rerun+http://{host}:{port}/proxy"
+
+
 def has_display() -> bool:
     """Whether a native viewer window can open here (X11 / Wayland on Linux; always elsewhere)."""
     if not sys.platform.startswith("linux"):
@@ -46,6 +76,7 @@ class RerunOutput:
     kind: str
     path: Path | None = None
     url: str | None = None
+    bind: str = DEFAULT_BIND  # --serve-web: the address its server listens on
 
     @classmethod
     def choose(
@@ -57,6 +88,7 @@ class RerunOutput:
         connect: str | None = None,
         trials: int = 1,
         allowed: Sequence[str] = KINDS,
+        bind: str | None = None,
     ) -> "RerunOutput":
         """The one output the options name; a one-line OutputError for none, several or a bad one."""
         given = [name for name, on in (("save", save is not None), ("spawn", spawn), ("serve_web", serve_web),
@@ -65,6 +97,8 @@ class RerunOutput:
                                            for k in allowed))
         if len(given) != 1:
             raise OutputError(f"choose exactly one output: {offered}")
+        if bind is not None and not serve_web:
+            raise OutputError(f"--bind {bind}: it is the address --serve-web listens on; add --serve-web or leave it out")
         if save is not None:
             path = Path(save)
             kind = "file" if path.suffix == ".rrd" else "folder"
@@ -80,7 +114,7 @@ class RerunOutput:
         elif spawn:
             output = cls("spawn")
         elif serve_web:
-            output = cls("serve_web")
+            output = cls("serve_web", bind=check_bind(bind) if bind is not None else DEFAULT_BIND)
         else:
             if not str(connect).startswith(("rerun+http://", "rerun+https://", "rerun://")):
                 raise OutputError(f"--connect {connect!r}: not a viewer URL; give rerun+http://HOST:PORT/proxy")

@@ -31,7 +31,7 @@ from slipviz.recordings.types import Recording, TrialLabel, effective_drop
 from slipviz.viz import entities as E
 from slipviz.viz.rrdfile import APPLICATION_ID, commit, new_stream, release_streams, saved_stream, temp_beside
 from slipviz.viz.blueprint import compare_blueprint, review_blueprint
-from slipviz.viz.output import RerunOutput
+from slipviz.viz.output import RerunOutput, serve_grpc
 if TYPE_CHECKING:  # the model layer (torch) is imported only when a model is given
     from slipviz.model.contract import FrameDetector
 from slipviz.viz.log import (ABNORMAL_WINDOW_NS, STATE_COLORS, THRESHOLD_COLOR, TRIAL_COLORS, LogSummary, ScoreTrack,
@@ -243,11 +243,12 @@ def plan_view(
     serve_web: bool = False,
     connect: str | None = None,
     profile: TopicProfile = HSR,
+    bind: str | None = None,
 ) -> ViewPlan:
     """Everything that can fail before logging starts, so bad input fails fast with one line."""
     from slipviz.recordings.source import find_recordings
 
-    output = RerunOutput.choose(save=save, spawn=spawn, serve_web=serve_web, connect=connect)  # before any file is walked
+    output = RerunOutput.choose(save=save, spawn=spawn, serve_web=serve_web, connect=connect, bind=bind)  # before any file is walked
     found = find_recordings(paths)
     if not found:
         raise ViewError(f"no recording found under {', '.join(str(p) for p in paths)}; pass bags or trial folders")
@@ -274,10 +275,11 @@ def view(
     progress: Callable[[str], None] | None = None,
     open_recording: Callable[[Path], Recording] | None = None,
     engine=None,
+    bind: str | None = None,
 ) -> ViewResult:
     """Log every trial under `paths` (folders expand) to the chosen sink; see the module doc."""
     plan = plan_view(paths, models, labels=labels, save=save, spawn=spawn, serve_web=serve_web, connect=connect,
-                     profile=profile)
+                     profile=profile, bind=bind)
     return run_view(plan, compare=compare, images=images, audio=audio, progress=progress, open_recording=open_recording,
                     engine=engine)
 
@@ -309,7 +311,7 @@ def run_view(
     if output.kind == "serve_web":
         # one gRPC server for all trials; each trial's stream connects to it
         result.server = new_stream("_server")  # kept alive by the result: the server lives as long as it
-        url = result.server.serve_grpc(default_blueprint=blueprint)
+        url = serve_grpc(result.server, output.bind, blueprint)
         result.url = url
         output = RerunOutput("connect", url=url)
     folder = output.kind == "folder"
