@@ -213,3 +213,36 @@ def test_view_help_says_where_serve_web_listens(capsys):
     assert run(["view", "--help"]) == 0
     text = " ".join(capsys.readouterr().out.split())
     assert "--bind" in text and "127.0.0.1" in text
+
+
+def test_a_policy_that_never_fires_says_so_and_is_warned_about(small_dataset, tmp_path, capsys):
+    import math
+
+    from slipviz.evaluation.policy import tune
+    from slipviz.evaluation.report import load_result, save_result
+    from slipviz.model.policy import NEVER_FIRES, AlarmPolicy
+
+    silent = AlarmPolicy(math.inf, k=1, n=1)
+    assert silent.never_fires and silent.describe() == NEVER_FIRES and "over inf" not in silent.describe()
+    assert "over 1.5" in AlarmPolicy(1.5).describe()
+    table = tune([5.0, 5.0, 5.0, 9.0], ["a"] * 4, [-0.3, -0.2, -0.1, 0.0], budget_per_min=0.0).format_table()
+    assert "nan" not in table  # no delay where nothing is detected: "-"
+
+    result_file = tmp_path / "results" / "r.npz"
+    result_file.parent.mkdir()
+    assert run(["train", str(small_dataset), "-o", str(tmp_path / "m.slipviz"), "--epochs", "1", "--batch-size", "256",
+                "--result", str(result_file)]) == 0
+    result = load_result(result_file)
+    assert result.extra.get("policy"), "training tunes an alarm policy"
+    result.extra["policy"]["rule"] = silent.to_dict()  # what the tuner picks when no threshold meets the budget
+    save_result(result, result_file)
+    from slipviz.evaluation.report import warn_silent_policies
+
+    with pytest.warns(UserWarning, match="never fires"):  # what train and ablate call after their summary
+        assert "m.slipviz" in warn_silent_policies([load_result(result_file)], tmp_path / "m.slipviz")
+    capsys.readouterr()
+    assert run(["evaluate", str(result_file.parent), "-o", str(tmp_path / "report")]) == 0
+    captured = capsys.readouterr()
+    warned = [ln for ln in captured.err.splitlines() if ln.startswith("warning:")]
+    assert len(warned) == 1 and NEVER_FIRES in warned[0] and result.row_name in warned[0], captured.err
+    assert "over inf" not in captured.out and "never fires" in captured.out

@@ -242,7 +242,7 @@ def train(
     An existing model file is replaced only with --force, and kept as FILE.prev (replacing an older .prev).
     """
     from slipviz.evaluation.experiment import FUSIONS, TrainConfig, run
-    from slipviz.evaluation.report import save_result
+    from slipviz.evaluation.report import save_result, warn_silent_policies
     from slipviz.model.io import check_replace, keep_previous
 
     _check_protocols([protocol])
@@ -280,6 +280,7 @@ def train(
     if training["warning"]:
         err.print(f"warning: {training['warning']}", markup=False, soft_wrap=True)
     _print_result(result)
+    warn_silent_policies([result], model_out)
     if result_out:
         save_result(result, result_out)
 
@@ -326,6 +327,7 @@ def ablate(
 ) -> None:
     """One model per sensor set (multimodal, F/T, RGB, depth, microphone) x condition x protocol, trained in parallel."""
     from slipviz.evaluation.experiment import ABLATION_FUSIONS, TrainConfig, ablate_to, ablation_jobs, ablation_plan
+    from slipviz.evaluation.report import warn_silent_policies
 
     _check_training(epochs=epochs)
     _check_fusion(fusion, tuple(ABLATION_FUSIONS))
@@ -341,6 +343,7 @@ def ablate(
                             on_progress=step, engine=runner, fusions=fusion)
     for result in results:
         _print_result(result)
+    warn_silent_policies(results, out_dir)
     out.print(f"{len(results)} results in {out_dir}; `slipviz evaluate {out_dir}` writes the report")
 
 

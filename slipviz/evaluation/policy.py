@@ -120,10 +120,15 @@ class Tuned:
         lines = [f"{'FA/min':>7s} {'detected':>9s} {'median s':>9s} {'p90 s':>6s}  policy"]
         for row in self.table:
             lines.append(
-                f"{row['false_alarms_per_min']:7.2f} {row['detection_rate']:9.1%} {row['delay_median_s']:9.2f} "
-                f"{row['delay_p90_s']:6.2f}  {row['policy']}"
+                f"{row['false_alarms_per_min']:7.2f} {row['detection_rate']:9.1%} {_seconds(row['delay_median_s'], 9)} "
+                f"{_seconds(row['delay_p90_s'], 6)}  {row['policy']}"
             )
         return "\n".join(lines)
+
+
+def _seconds(value: float, width: int) -> str:
+    """A delay in a table column; "-" where nothing was detected (no delay), not "nan"."""
+    return f"{value:{width}.2f}" if math.isfinite(value) else f"{'-':>{width}s}"
 
 
 def candidate_thresholds(normal_scores: np.ndarray, slip_scores: np.ndarray | None = None, n: int = 40) -> np.ndarray:

@@ -116,6 +116,15 @@ class Result:
         """Row mask of one condition's trials (a condition is a trial's), or every row."""
         return np.ones(len(self.score), bool) if condition is None else self.row_condition == condition
 
+    def policy_never_fires(self) -> bool:
+        """Whether the model's alarm policy can raise no alarm (its threshold is infinite); False without one."""
+        stored = self.extra.get("policy")
+        if not stored:
+            return False
+        from slipviz.model.policy import AlarmPolicy
+
+        return AlarmPolicy.from_dict(stored["rule"]).never_fires
+
     def policy_events(self, condition: str | None = None) -> dict | None:
         """Events at the model's alarm policy (None without one): drops detected within 0.5 s, median / p90
         delay, false alarms (alarm onsets of normal operation) per minute with the minutes counted over; on one
@@ -128,7 +137,8 @@ class Result:
 
         policy = AlarmPolicy.from_dict(stored["rule"])
         m = self.rows_of(condition)
-        return {"policy": policy.describe(), **evaluate(policy, self.score[m], self.trial_id[m], self.t_drop_s[m]).as_dict()}
+        return {"policy": policy.describe(), "never_fires": policy.never_fires,
+                **evaluate(policy, self.score[m], self.trial_id[m], self.t_drop_s[m]).as_dict()}
 
     def detection_at_budget(self, budget_per_min: float = 1.0, condition: str | None = None) -> dict | None:
         """Oracle figure: the most drops any alarm policy of the grid detects within 0.5 s on these test trials (or
@@ -386,6 +396,24 @@ _RESULT_ARRAYS = ("score", "label", "trial_id", "object", "pattern", "row_condit
 CONDITION_ORDER = ("standing", "moving", "disturbance", "all")
 
 
+def warn_silent_policies(results: Sequence[Result], where: Path | str) -> str | None:
+    """One warning line (and its text) naming the models whose alarm policy never fires, or None.
+
+    Their detection figures at the policy are zeros by construction, not a measurement: said where the
+    policy is chosen (train, ablate) and reported (evaluate), so "0/8 detected" is not read as a result.
+    """
+    from slipviz.errors import warn
+    from slipviz.features.dataset import listed
+    from slipviz.model.policy import NEVER_FIRES
+
+    silent = [f"{r.row_name} [{r.condition}]" for r in results if r.policy_never_fires()]
+    if not silent:
+        return None
+    return warn(where, f"the alarm policy of {len(silent)} model(s) {NEVER_FIRES}: {listed(silent)}",
+                "their alarms at the policy are none; give them more validation trials, or tune a budget with "
+                "`slipviz threshold MODEL --dataset DS --max-false-alarms-per-min F --apply`")
+
+
 def evaluate_results(paths: Sequence[Path | str], out_dir: Path | str) -> tuple[list[Result], dict[str, Path]]:
     """What `slipviz evaluate` does: result files (or folders of them) -> the report under out_dir."""
     from slipviz.errors import SlipvizError
@@ -398,6 +426,7 @@ def evaluate_results(paths: Sequence[Path | str], out_dir: Path | str) -> tuple[
     loaded = [load_result(f) for f in files]
     found = list(dict.fromkeys(r.condition for r in loaded))
     conditions = [c for c in CONDITION_ORDER if c in found] + [c for c in found if c not in CONDITION_ORDER]
+    warn_silent_policies(loaded, out_dir)
     return loaded, write_report(loaded, out_dir, conditions)
 
 

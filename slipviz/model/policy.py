@@ -32,6 +32,8 @@ from slipviz.features.sync import TICK_NS
 TICK_S = TICK_NS / 1e9
 POLICY_KIND = "slipviz.alarm_policy"
 POLICY_VERSION = 1
+#: what a policy with an infinite threshold is: the tuner's choice when every threshold that fires breaks the budget
+NEVER_FIRES = "never fires (no threshold met the false-alarm budget on the validation trials)"
 
 
 class PolicyError(SlipvizError):
@@ -69,7 +71,14 @@ class AlarmPolicy:
     def refractory_s(self) -> float:
         return self.refractory_ticks * self.tick_s
 
+    @property
+    def never_fires(self) -> bool:
+        """No score is over an infinite threshold: this policy raises no alarm at all."""
+        return self.threshold == math.inf
+
     def describe(self) -> str:
+        if self.never_fires:  # "1 of 1 over inf" reads like a rule; it is no detector
+            return NEVER_FIRES
         rearm = "" if self.rearm_below is None else f", re-arm <= {self.rearm_below:.4g}"
         return f"{self.k} of {self.n} over {self.threshold:.4g}, refractory {self.refractory_s:.1f} s{rearm}"
 
