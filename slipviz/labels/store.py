@@ -161,7 +161,8 @@ class LabelStore:
         start, end = (meta.start_ns, meta.end_ns) if meta is not None else (
             (record.start_ns, record.end_ns) if record is not None else (None, None))
         if start is not None and end is not None:
-            drop = stamp_ns if stamp_ns is not None else (stamp_at(start, drop_s) if drop_s is not None else None)
+            # seconds first: given with a stamp that disagrees, set_drop names the disagreement, the real mistake
+            drop = stamp_at(start, drop_s) if drop_s is not None else stamp_ns
             if drop is not None and not start <= drop <= end:
                 at = seconds_since(start, drop)
                 raise LabelError(self.path, f"a drop at {at:.3f} s lies outside trial {trial_id!r} (0 to {(end - start) / 1e9:.3f} s)",
