@@ -126,6 +126,7 @@ MISTAKES: list[Mistake] = [
       ERROR, "gripper"),
     M("train option typo --epcohs", "train {ds} -o {W}/m10.slipviz --epcohs 1", ERROR, "--epochs"),
     M("train on 6 trials: tiny test set", "train {other_ds} -o {W}/m11.slipviz --epochs 1", WARN, "test set"),
+    M("train -o onto an existing model without --force", "train {ds} -o {model} --epochs 1", ERROR, "--force"),
     M("train -o into a folder that does not exist yet (created)", "train {ds} -o {W}/new/m12.slipviz --epochs 1", OK),
     # -- score
     M("score -o into a directory", "score {model} {ds} -o {existing}", ERROR, "existing"),
@@ -175,6 +176,8 @@ MISTAKES: list[Mistake] = [
       "label set {trial_typo} --drop-at 1.9 --recording {trial_bag} --store {W}/new_labels.toml", ERROR, "{trial}"),
     M("label set --drop-at 100 in a 2.5 s trial", "label set {trial} --drop-at 100 --recording {trial_bag} --store {labels}",
       ERROR, "--force"),
+    M("label set --drop-at 100 without --recording (the store learnt the end)",
+      "label set {trial} --drop-at 100 --store {labels}", ERROR, "--force"),
     M("label set --drop-at and --stamp together",
       "label set {trial} --drop-at 1.9 --stamp 1700000000500000000 --store {labels}", ERROR, "stamp"),
     M("label set --store is a directory", "label set {trial} --drop-at 1.9 --store {existing}", ERROR, "existing"),

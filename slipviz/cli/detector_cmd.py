@@ -217,7 +217,7 @@ def _recipe_help() -> str:
 @app.command(rich_help_panel="2. Detector")
 def train(
     dataset: Annotated[Path, typer.Argument(help="Dataset built with `slipviz dataset build`.")],
-    model_out: Annotated[Path, typer.Option("--out", "-o", help="Model file to write.")] = Path("model.slipviz"),
+    model_out: Annotated[Path, typer.Option("--out", "-o", help="Model file to write; an existing one is replaced only with --force.")] = Path("model.slipviz"),
     modalities: Annotated[Optional[str], typer.Option(help="Comma-separated subset of the dataset's modalities.")] = None,
     protocol: Annotated[str, typer.Option(help="'trial' (honest, default) or 'paper' (per-sample split).")] = "trial",
     condition: Annotated[str, typer.Option(help="Train and test on one condition, or 'all'.")] = "all",
@@ -237,11 +237,16 @@ def train(
     precision: Annotated[str, typer.Option("--precision", help="Scoring precision, saved in the model: float32 (exact, default); int8 or float16 (a quarter / half the weight bytes, faster per frame on the robot) or bfloat16 (batches), opt-in approximations. NAP statistics, threshold and alarm policy are fitted on that precision's scores; the autoencoder trains in float32 either way.")] = NAP_DEFAULTS["inference_dtype"],
     detector_kind: Annotated[str, typer.Option("--detector", help="'paper' (the unsupervised NAP, default; --fusion says early or late), 'learned' (gradient-boosted trees on the last 3 s of every sensor, trained on the training trials' labelled drops) or 'hybrid' (the paper's NAP members + the learned one, late-fused by a rule the validation trials choose that always keeps a NAP channel, so a drop of a kind nobody labelled still fires). learned and hybrid need labelled drops and --protocol trial; validation trials tune, test trials are never seen.")] = "paper",
     novelty_share: Annotated[float, typer.Option("--novelty-share", help="With --detector hybrid: the share of the alarm policy's false-alarm rate kept for the NAP channel (the rest goes to the learned one).")] = 0.25,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing -o model file; the old one, with its threshold history and alarm policy, is kept as FILE.prev (its thresholds are on its own network's scale, so they are not copied into the new model).")] = False,
 ) -> None:
     """Train a detector (the paper's autoencoder on normal rows, or one that learns from labelled drops), set its
-    threshold and alarm policy on the validation trials, report test metrics."""
+    threshold and alarm policy on the validation trials, report test metrics.
+
+    An existing model file is replaced only with --force, and kept as FILE.prev (replacing an older .prev).
+    """
     from slipviz.evaluation.experiment import DETECTORS, FUSIONS, TrainConfig, run
-    from slipviz.evaluation.report import save_result
+    from slipviz.evaluation.report import save_result, warn_silent_policies
+    from slipviz.model.io import check_replace, keep_previous
 
     _check_protocols([protocol])
     _check_fusion(fusion, FUSIONS)
@@ -253,6 +258,7 @@ def train(
     sizes, width = _hidden_layer_sizes(hidden_layer_sizes), _bottleneck(bottleneck)
     shrinkage = None if nap_shrinkage is None else _nap_shrinkage(nap_shrinkage)
     check_output_file(model_out, "model", "model.slipviz")
+    check_replace(model_out, force)
     if result_out:
         check_output_file(result_out, "result", "result.npz")
     extra = {} if width is None else {"bottleneck": None if width == "auto" else width}
@@ -266,7 +272,11 @@ def train(
                          novelty_share=novelty_share)  # its settings are checked before the dataset is read
     table = _load_table(dataset)
     detector, result, _ = run(table, config, _modalities(modalities), condition, verbose=True)
+    previous = keep_previous(model_out)
     detector.save(model_out)
+    if previous is not None:
+        out.print(f"{model_out}: replaced; the previous model, with its threshold history, is kept as {previous}",
+                  markup=False, soft_wrap=True)
     training = result.extra["training"]
     if detector.kind_ == "learned":
         out.print(f"{model_out}: learned detector, threshold {detector.threshold_:.4g}", markup=False)
@@ -281,6 +291,7 @@ def train(
     if training["warning"]:
         err.print(f"warning: {training['warning']}", markup=False, soft_wrap=True)
     _print_result(result)
+    warn_silent_policies([result], model_out)
     if result_out:
         save_result(result, result_out)
 
@@ -328,6 +339,7 @@ def ablate(
 ) -> None:
     """One model per sensor set (multimodal, F/T, RGB, depth, microphone) x condition x protocol, trained in parallel."""
     from slipviz.evaluation.experiment import ABLATION_FUSIONS, TrainConfig, ablate_to, ablation_jobs, ablation_plan
+    from slipviz.evaluation.report import warn_silent_policies
 
     _check_training(epochs=epochs)
     _check_fusion(fusion, tuple(ABLATION_FUSIONS))
@@ -343,6 +355,7 @@ def ablate(
                             on_progress=step, engine=runner, fusions=fusion)
     for result in results:
         _print_result(result)
+    warn_silent_policies(results, out_dir)
     out.print(f"{len(results)} results in {out_dir}; `slipviz evaluate {out_dir}` writes the report")
 
 
