@@ -3,6 +3,10 @@
     PYTHONPATH=. python benchmarks/real_tables.py [--root ../shared/real/hsr_yoo2021] [--files 0,1,2,3]
         [--no-pooled] [--protocols trial,paper] [--sets ft,mic,ft+mic] [--seed 0] [--budget 1.0]
         [--recipe default|paper|rapp] [--no-after]
+    PYTHONPATH=. python benchmarks/real_tables.py --detectors paper,learned,hybrid --sets ft+mic --seeds 0,1
+
+With --detectors: each kind exactly as `slipviz train --detector KIND` trains it (split by trial, alarm policy
+tuned on the validation trials), its test figures beside the validation false alarms per minute.
 
 For every table (each file, and the files pooled) x split protocol x sensor set:
 
@@ -132,6 +136,23 @@ def one(table: FeatureTable, protocol: str, set_name: str, seed: int, budget: fl
     return out
 
 
+def product(table: FeatureTable, kind: str, set_name: str, seed: int, budget: float) -> dict:
+    """`slipviz train --detector KIND` as it runs (split by trial, policy tuned on validation), its test figures."""
+    from slipviz.evaluation.experiment import run
+
+    started = time.perf_counter()
+    config = TrainConfig(seed=seed, detector=kind, max_false_alarms_per_min=budget,
+                         fusion="late" if kind == "hybrid" else "early")
+    detector, result, _ = run(table, config, SETS[set_name])
+    at = result.policy_events() or {}
+    ceiling = result.detection_at_budget(budget) or {}
+    tuning = result.extra.get("policy_tuning", {}).get("validation", {})
+    return {"variant": kind, "auroc": result.metrics()["auroc"], "ap": result.metrics()["auprc_ap"], **at,
+            "at_1fa": ceiling.get("detection_rate"), "val_fa": tuning.get("false_alarms_per_min"),
+            "policy": at.get("policy", ""), "rule": getattr(detector, "rule_", ""),
+            "seconds": time.perf_counter() - started}
+
+
 def fmt(x, spec=".3f"):
     return "   -" if x is None or (isinstance(x, float) and np.isnan(x)) else format(x, spec)
 
@@ -151,6 +172,10 @@ def main() -> None:
     parser.add_argument("--recipe", default="default", choices=sorted(RECIPES),
                         help="training recipe of the 'before' rows (model/defaults.py RECIPES)")
     parser.add_argument("--no-after", action="store_true", help="only the 'before' rows (compare recipes quickly)")
+    parser.add_argument("--detectors", default=None,
+                        help="instead of before/after: `slipviz train --detector` kinds as they run, e.g. "
+                             "paper,learned,hybrid (split by trial), with the validation FA/min beside the test's")
+    parser.add_argument("--seeds", default=None, help="comma-separated split seeds (default: --seed)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore")
@@ -163,6 +188,21 @@ def main() -> None:
         tables["pooled"] = pooled(list(tables.values()))
     header = (f"{'table':12s} {'split':5s} {'sensors':7s} {'variant':7s} {'AUROC':>6s} {'AP':>6s} {'det.5s':>6s} "
               f"{'med s':>5s} {'p90 s':>5s} {'FA/min':>6s} {'min':>5s} {'@1FA':>6s} {'s':>5s}  policy / rule")
+    if args.detectors:
+        seeds = [int(x) for x in (args.seeds or str(args.seed)).split(",")]
+        print(f"{'table':12s} {'seed':4s} {'sensors':7s} {'detector':8s} {'AUROC':>6s} {'AP':>6s} {'det.5s':>6s} "
+              f"{'med s':>5s} {'FA/min':>6s} {'val FA':>6s} {'min':>5s} {'@1FA':>6s} {'s':>5s}  policy / rule", flush=True)
+        for seed in seeds:
+            for name, table in tables.items():
+                for set_name in args.sets.split(","):
+                    for kind in args.detectors.split(","):
+                        e = product(table, kind, set_name, seed, args.budget)
+                        print(f"{name:12s} {seed:4d} {set_name:7s} {kind:8s} {fmt(e['auroc'])} {fmt(e['ap'])} "
+                              f"{fmt(e.get('detection_rate'), '6.1%')} {fmt(e.get('delay_median_s'), '5.2f')} "
+                              f"{fmt(e.get('false_alarms_per_min'), '6.2f')} {fmt(e.get('val_fa'), '6.2f')} "
+                              f"{fmt(e.get('normal_min'), '5.1f')} {fmt(e.get('at_1fa'), '6.1%')} {e['seconds']:5.1f}  "
+                              f"{e['policy']} {e['rule']}", flush=True)
+        return
     print(header, flush=True)
     for name, table in tables.items():
         for protocol in args.protocols.split(","):

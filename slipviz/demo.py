@@ -32,19 +32,36 @@ DEMO_RECORDINGS = Path("recordings/demo")
 LABELS_NAME = "labels.toml"
 
 
+#: the detectors the demo trains side by side: the paper's, and the hybrid that learns from the labelled drops
+DEMO_DETECTORS = ("paper", "hybrid")
+#: the model file of each (the viewer's lane is named by the file's stem)
+MODEL_NAMES = {"paper": "multimodal", "hybrid": "hybrid"}
+
+
+@dataclass
+class DemoModel:
+    kind: str  # DEMO_DETECTORS
+    path: Path
+    cached: bool
+    result: Result
+    training: str = ""  # what it learned from, or the NAP shrinkage and why
+
+
 @dataclass
 class DemoResult:
     recordings: Path
     n_trials: int
     excluded: dict[str, str]
-    model_path: Path
-    model_cached: bool
-    result: Result
+    models: dict[str, DemoModel]
     rrd: Path | None
     split: dict = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     featured: str | None = None  # the trial the review opens on: the first held-out trial with a slip
-    whitening: str = ""  # the NAP shrinkage and why (experiment.whitening_line)
+
+    @property
+    def result(self) -> Result:
+        """The paper detector's test result (its figures are what earlier demos printed)."""
+        return self.models["paper"].result
 
 
 #: what an engineer would keep switched on (issue "alarms engineers can trust"): the demo says whether it is met
@@ -151,37 +168,49 @@ def run_demo(
 
     trials = load_trials(paths, cache_dir=work_dir / "cache", on_progress=_stage("features", len(paths), on_progress))
     table = assemble(trials, labels, PAPER_MODALITIES)
-    config = TrainConfig(seed=seed, max_epochs=epochs)
     split = make_split(table, "trial", seed)
+    models = {kind: _demo_model(kind, table, split, paths, labels_path, work_dir, seed, epochs, on_progress)
+              for kind in DEMO_DETECTORS}
+    rrd = None
+    if write_rrd:
+        rrd = write_review(paths, [m.path for m in models.values()], labels_path if labels_path.exists() else None,
+                           out_dir, on_progress)
+    first = models["paper"].result
+    return DemoResult(
+        recordings=recordings, n_trials=len(table.trials()), excluded=table.excluded, models=models, rrd=rrd,
+        split=split.describe(table.label), notes=notes,
+        featured=min(map(str, first.trial_id[first.label == 1]), default=None),
+    )
+
+
+def _demo_model(kind: str, table, split, paths, labels_path: Path, work_dir: Path, seed: int, epochs: int,
+                on_progress) -> DemoModel:
+    """One detector of the demo: trained and cached (or the one cached before), its test trials scored."""
+    from slipviz.evaluation.experiment import training_summary
+
+    config = TrainConfig(seed=seed, max_epochs=epochs, detector=kind)
     # named by what it is: the viewer's legend shows the file's stem
-    model_path = work_dir / f"demo-model-{model_key(paths, labels_path, config)}" / "multimodal.slipviz"
+    model_path = work_dir / f"demo-model-{model_key(paths, labels_path, config)}" / f"{MODEL_NAMES[kind]}.slipviz"
     model_path.parent.mkdir(parents=True, exist_ok=True)
     cached = model_path.exists()
     if cached:
         detector = load_model(model_path)
     else:
         detector = fit_detector(table, split, config, PAPER_MODALITIES, verbose=on_progress is not None)
-        tune_policy(detector, table, split, config.max_false_alarms_per_min)
+        tune_policy(detector, table, split, config.max_false_alarms_per_min, *config.policy_tuning())
         detector.save(model_path)
     result = score_rows(detector, table, split.test, "all", "trial")
-    rrd = None
-    if write_rrd:
-        rrd = write_review(paths, model_path, labels_path if labels_path.exists() else None, out_dir, on_progress)
-    return DemoResult(
-        recordings=recordings, n_trials=len(table.trials()), excluded=table.excluded, model_path=model_path,
-        model_cached=cached, result=result, rrd=rrd, split=split.describe(table.label), notes=notes,
-        featured=min(map(str, result.trial_id[result.label == 1]), default=None),
-        whitening=whitening_line(detector.detector_),
-    )
+    training = training_summary(detector).get("learned_line") or whitening_line(detector.detector_)
+    return DemoModel(kind, model_path, cached, result, training)
 
 
-def write_review(paths, model_path: Path, labels: Path | None, out_dir: Path, on_progress=None) -> Path:
-    """Every trial with its NAP lane into out_dir/demo.rrd (one recording per trial, one blueprint)."""
+def write_review(paths, model_paths: list[Path], labels: Path | None, out_dir: Path, on_progress=None) -> Path:
+    """Every trial with each model's lane into out_dir/demo.rrd (one recording per trial, one blueprint)."""
     from slipviz.viz.view import view
 
     step = _stage("review", len(paths), on_progress)
     with tempfile.TemporaryDirectory(prefix="slipviz-demo-") as tmp:
-        view(paths, [model_path], labels=labels, save=Path(tmp) / "trials", progress=step)
+        view(paths, list(model_paths), labels=labels, save=Path(tmp) / "trials", progress=step)
         files = sorted(Path(tmp, "trials").glob("*.rrd")) + sorted(Path(tmp, "trials").glob("*.rbl"))
         if not files:
             raise SlipvizError("no trial could be logged for review; see the warnings above")

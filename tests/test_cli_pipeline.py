@@ -89,8 +89,8 @@ def test_demo_trains_then_reuses_its_model(built, tmp_path, capsys):
     second = capsys.readouterr().out
     assert "(reused)" in second
     # the same numbers from the reused model
-    pick = lambda text: [line for line in text.splitlines() if line.startswith("test frames")]  # noqa: E731
-    assert pick(first) == pick(second)
+    pick = lambda text: [line for line in text.splitlines() if line.strip().startswith("test frames")]  # noqa: E731
+    assert len(pick(first)) == 2 and pick(first) == pick(second)  # the paper detector and the hybrid
 
 
 def test_authors_synchronised_table_is_a_dataset_source(tmp_path, capsys):

@@ -350,7 +350,7 @@ def test_view_marks_the_trials_the_model_was_fitted_on(late_model, capsys):
     assert "TRAINED ON THIS TRIAL: in-sample scores" in trained and "late fused surprise (trained on this trial: in-sample)" in trained
     assert "late was trained on this trial" in trained  # the events log too
     held_out = logged(by_role["test"], "held_out")
-    assert "(test trial)" in held_out and "in-sample" not in held_out and "late NAP" in held_out
+    assert "(test trial)" in held_out and "in-sample" not in held_out and "late fused surprise" in held_out
     assert trial_role({}, "anything") is None  # a model from before trials were stored marks nothing
 
 

@@ -143,6 +143,13 @@ def hybrid():
     X, y, tid = trials(16, 7, "ft")
     Xv, yv, tv = trials(8, 8, "ft")
     normal, vnormal = y == 0, yv == 0
+    from slipviz.engine import one_thread
+
+    with one_thread():  # as `slipviz train` fits: the same model whatever thread count the suite left behind
+        return _fit_hybrid(X, y, tid, Xv, yv, tv, normal, vnormal)
+
+
+def _fit_hybrid(X, y, tid, Xv, yv, tv, normal, vnormal):
     return FusedDetector(("ft", "mic"), seed=0, learned=SMALL_TREES, **SMALL_NAP).fit(
         {k: v[normal] for k, v in X.items()}, {k: v[vnormal] for k, v in Xv.items()},
         tune_features=Xv, tune_label=yv, trial_id=tid[normal], val_trial_id=tv[vnormal], tune_trial_id=tv,
@@ -154,9 +161,9 @@ def test_hybrid_rules_always_keep_a_nap_channel(hybrid):
     assert hybrid.rule_.startswith("novelty:learned|")
     assert all(rule.startswith("novelty:learned|") and rule.split("|")[1] for rule, _ in hybrid.rule_table_)
     # every NAP channel a rule may choose sees every sensor: "ft" alone would be blind to a drop only the mic hears
-    assert {rule for rule, _ in hybrid.rule_table_} == {"novelty:learned|early", "novelty:learned|ft+mic",
+    assert [rule for rule, _ in hybrid.rule_table_] == ["novelty:learned|ft+mic+early", "novelty:learned|ft+mic",
                                                        "novelty:learned|ft+early", "novelty:learned|mic+early",
-                                                       "novelty:learned|ft+mic+early"}
+                                                       "novelty:learned|early"]  # widest first: ties keep them all
 
 
 def test_a_drop_kind_nobody_labelled_still_fires_through_nap(hybrid):
@@ -215,12 +222,18 @@ def _train(work, *args) -> tuple[int, str]:
     return code, printed.getvalue()
 
 
-def test_train_learned_and_hybrid_say_what_they_learned_from(labelled_cli, capsys):
+@pytest.fixture(scope="module")
+def hybrid_cli(labelled_cli):
+    """`slipviz train --detector hybrid` on the tiny F/T + mic dataset: (work folder, what it printed)."""
+    code, text = _train(labelled_cli, "-o", str(labelled_cli / "hybrid.slipviz"), "--detector", "hybrid", "--epochs", "2")
+    assert code == 0
+    return labelled_cli, text
+
+
+def test_train_learned_and_hybrid_say_what_they_learned_from(hybrid_cli, capsys):
     from slipviz.cli import run
 
-    work = labelled_cli
-    code, text = _train(work, "-o", str(work / "hybrid.slipviz"), "--detector", "hybrid", "--epochs", "2")
-    assert code == 0, capsys.readouterr().err
+    work, text = hybrid_cli
     assert "learned from" in text and "labelled drop(s)" in text and "auto: gripper command" in text, text
     assert "late fusion: novelty:learned|" in text
     det = load_model(work / "hybrid.slipviz")
@@ -276,3 +289,36 @@ def test_training_with_no_labelled_drop_is_one_line(labelled_cli, capsys, tmp_pa
         assert lines[-1].endswith("--detector paper") and "no labelled drop" in lines[-1], err
     code, _ = _train(tmp_path, "-o", str(tmp_path / "m.slipviz"), "--detector", "learnt")
     assert code == 2 and "--detector 'learnt'" in capsys.readouterr().err
+
+
+def test_online_hybrid_scores_and_alarms_equal_offline(hybrid_cli, one_torch_thread):
+    """The hybrid replayed message by message (windows from its history stream) = the hybrid scored offline."""
+    from test_fusion_product import online_and_offline
+
+    work, _ = hybrid_cli
+    det, result, table, offline = online_and_offline(work, work / "hybrid.slipviz")
+    assert det.kind_ == "hybrid" and "learned" in result.ticks[0].members
+    # NAP members score one row alone online and a batch offline (float rounding); the learned member's windows
+    # are the same bits, but its input MFCC rows are computed online from the audio as it comes
+    np.testing.assert_allclose(result.scores, offline, rtol=0, atol=5e-3)
+    np.testing.assert_array_equal(result.alarms, det.policy.alarms(result.scores))
+    if not (np.abs(offline - det.policy.threshold) < 5e-3).any():
+        np.testing.assert_array_equal(result.alarms, det.alarms(table.features, table.trial_id))
+
+
+def test_view_draws_the_hybrid_and_its_members(hybrid_cli, capsys):
+    from rerun.chunk import RrdReader
+
+    from slipviz.cli import run
+    from slipviz.viz import entities as E
+
+    work, _ = hybrid_cli
+    bag = sorted((work / "bags").iterdir())[0]
+    target = work / "view.rrd"
+    assert run(["view", str(bag), "--model", str(work / "hybrid.slipviz"), "--save", str(target), "--no-images"]) == 0
+    for member in ("learned", "early"):
+        chunks = RrdReader(target).stream().filter(content=E.detector_member_entity("hybrid", member), is_static=False).to_chunks()
+        assert sum(c.num_rows for c in chunks) > 10, member
+    styles = RrdReader(target).stream().filter(content=E.detector_entity("hybrid", "nap"), is_static=True).to_chunks()
+    names = " ".join(str(c.to_record_batch().to_pylist()) for c in styles)
+    assert "hybrid hybrid score" in names, names

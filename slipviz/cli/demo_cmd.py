@@ -36,36 +36,38 @@ def demo(
         res = run_demo(recordings, out_dir, work_dir, seed, epochs, on_progress=progress)
     for note in res.notes:
         err.print(note, markup=False)
-    r = res.result
-    m, ev = r.metrics(), r.events()
     lines = [
         f"recordings: {res.recordings} ({res.n_trials} trials used, {len(res.excluded)} excluded: "
         + ", ".join(f"{t} ({why})" for t, why in res.excluded.items()) + ")",
-        f"model: {res.model_path} ({'reused' if res.model_cached else 'trained'}), threshold {r.threshold:.4g} "
-        f"({r.extra.get('threshold_source', 'unknown')}), {res.whitening}; split by trial: "
-        + ", ".join(f"{name} {part['rows']} rows ({part['abnormal']} slip)" for name, part in res.split.items()),
-        f"test frames: AUROC {m['auroc']:.3f}  AUPRC(AP) {m['auprc_ap']:.3f}  F1 {m['f1']:.3f}  "
-        f"precision {m['precision']:.3f}  recall {m['recall']:.3f}",
-        f"test trials, every tick over the threshold an alarm (the paper): {ev['detected']}/{ev['trials']} slips detected, "
-        f"median delay {ev['delay_median_s']:.2f} s, {ev['false_alarms_per_min']:.1f} false alarms per minute of normal operation",
+        "split by trial: " + ", ".join(f"{name} {part['rows']} rows ({part['abnormal']} slip)"
+                                       for name, part in res.split.items()),
     ]
-    at = r.policy_events()
-    if at is not None:
-        lines.append(f"test trials at the alarm policy ({at['policy']}, tuned on validation for <= 1 false alarm/min): "
-                     + policy_line(at))
-        from slipviz.demo import alarm_verdict
+    from slipviz.demo import alarm_verdict
 
-        lines.append(alarm_verdict(at))
-    ceiling = r.detection_at_budget(1.0)
-    if ceiling is not None:
-        lines.append(f"  {ceiling_line(ceiling)}")
-    for cond in r.row_conditions():
-        cm, cond_at = r.metrics(r.rows_of(cond)), r.policy_events(cond)
-        line = f"  {cond:<12} AUROC {cm['auroc']:.3f}  AUPRC {cm['auprc_ap']:.3f}  F1 {cm['f1']:.3f}"
-        if cond_at is not None:
-            line += (f"  | at the policy: {cond_at['detected']}/{cond_at['drops']} drops within 0.5 s, "
-                     f"{cond_at['false_alarms_per_min']:.2f} false alarms/min over {cond_at['normal_min']:.1f} min")
-        lines.append(line)
+    verdicts = {}
+    for kind, model in res.models.items():
+        r = model.result
+        m, at = r.metrics(), r.policy_events()
+        lines += [
+            f"{kind} detector: {model.path} ({'reused' if model.cached else 'trained'}), {model.training}",
+            f"  test frames: AUROC {m['auroc']:.3f}  AUPRC(AP) {m['auprc_ap']:.3f}  F1 {m['f1']:.3f}",
+        ]
+        if at is not None:
+            lines.append(f"  test trials at its alarm policy ({at['policy']}, tuned on the validation trials for "
+                         f"<= 1 false alarm/min): " + policy_line(at))
+            verdicts[kind] = alarm_verdict(at)
+        for cond in r.row_conditions():
+            cm, cond_at = r.metrics(r.rows_of(cond)), r.policy_events(cond)
+            line = f"    {cond:<12} AUROC {cm['auroc']:.3f}"
+            if cond_at is not None:
+                line += (f"  | at the policy: {cond_at['detected']}/{cond_at['drops']} drops within 0.5 s, "
+                         f"{cond_at['false_alarms_per_min']:.2f} false alarms/min over {cond_at['normal_min']:.1f} min")
+            lines.append(line)
+        ceiling = r.detection_at_budget(1.0)
+        if ceiling is not None:
+            lines.append(f"    {ceiling_line(ceiling)}")
+    for kind, verdict in verdicts.items():
+        lines.append(f"{kind} {verdict}")
     for line in lines:
         out.print(line, markup=False, soft_wrap=True)
     if res.rrd:

@@ -152,7 +152,9 @@ def candidate_rules(members: Sequence[str], sensors: Mapping[str, Sequence[str]]
         nap = [m for m in members if m != LEARNED]
         sensors = sensors or {m: (m,) for m in nap}
         every = {s for m in nap for s in sensors[m]}
-        subsets = [c for r in range(1, len(nap) + 1) for c in itertools.combinations(nap, r)
+        # widest first: where the validation trials tie, every NAP member stays a channel (the most a drop of a
+        # kind they never showed can fire through)
+        subsets = [c for r in range(len(nap), 0, -1) for c in itertools.combinations(nap, r)
                    if {s for m in c for s in sensors[m]} == every]
         return [f"novelty:{LEARNED}|{'+'.join(c)}" for c in subsets]
     rules = [f"single:{m}" for m in members]

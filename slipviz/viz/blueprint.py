@@ -111,8 +111,8 @@ def review_blueprint(
 
 def nap_title(models: Sequence[str], member_lanes: bool = False) -> str:
     """The NAP view's title with its colour key (the models' own legend when there are several)."""
-    if member_lanes:  # a late-fusion model: its sensors' surprises are thin lines, named in the legend
-        return "NAP (fused) and each sensor's surprise (thin) · threshold grey · alarm red x"
+    if member_lanes:  # a late-fusion or hybrid model: its members' surprises are thin lines, named in the legend
+        return "fused score and each member's surprise (thin: sensors' NAP, learned) · threshold grey · alarm red x"
     if len(models) == 1:
         return f"NAP of {models[0]} ({MODEL_COLOR_NAMES[0]}) · threshold grey · alarm red x"
     return "NAP score · threshold grey · alarm red x"

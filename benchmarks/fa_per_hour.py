@@ -1,0 +1,85 @@
+"""False alarms per hour of normal carrying, at each model's stored alarm policy: the paper's detector and the hybrid.
+
+    PYTHONPATH=. python benchmarks/fa_per_hour.py OUT [--train-trials 120] [--hours 1.0] [--trial-s 62] [--seed 0]
+
+Generates (into OUT, reused when there) a training set of short trials with drops, every object, pattern and
+condition, and a long run of normal carrying: trials of `--trial-s` seconds in all three conditions whose
+gripper opens only at their end, adding up to `--hours` of operation before the drop. Trains the paper's detector
+(`slipviz train`, split by trial) and the hybrid (`--detector hybrid`) on the training set, then scores every
+tick of the long run with each: false alarms = alarm onsets of the stored policy before the drop, per hour of
+that operation, per condition and in all. Not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from slipviz.evaluation.experiment import TrainConfig, run
+from slipviz.evaluation.policy import Episodes
+from slipviz.evaluation.scores import score_table
+from slipviz.features.dataset import FeatureTable, build_dataset
+from slipviz.recordings.synth.generate import generate_set, plan_trials
+from slipviz.recordings.synth.params import SynthParams
+
+#: small cameras: the detector resizes frames to 32 x 32 anyway, and the generator's time goes into pixels
+SMALL = dict(width=64, height=48)
+
+
+def dataset(folder: Path, specs, cache: Path) -> FeatureTable:
+    """The generated trials of `specs` in `folder` (generated once) as a dataset (cached)."""
+    if not (folder / "manifest.json").exists():
+        generate_set(folder, specs, "ros2-mcap")
+    target = folder.with_suffix(".npz")
+    if not target.exists():
+        build_dataset([folder], cache_dir=cache).save(target)
+    return FeatureTable.load(target)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("out", type=Path)
+    parser.add_argument("--train-trials", type=int, default=120)
+    parser.add_argument("--hours", type=float, default=1.0)
+    parser.add_argument("--trial-s", type=float, default=62.0)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    warnings.filterwarnings("ignore")
+    args.out.mkdir(parents=True, exist_ok=True)
+    cache = args.out / "cache"
+    started = time.perf_counter()
+    train = dataset(args.out / "train", plan_trials(args.train_trials, seed=2021 + args.seed,
+                                                    params=SynthParams(**SMALL)), cache)
+    n_long = max(3, int(np.ceil(args.hours * 3600 / (args.trial_s - 0.5))))
+    long_run = dataset(args.out / f"normal-{args.hours:g}h", plan_trials(
+        n_long, seed=7000 + args.seed, params=SynthParams(duration_s=args.trial_s, **SMALL)), cache)
+    print(f"data: {len(train.trials())} training trials, {len(long_run.trials())} long trials "
+          f"({time.perf_counter() - started:.0f} s)", flush=True)
+    episodes = Episodes(long_run.trial_id, long_run.t_drop_s)
+    hours = episodes.normal_min / 60
+    print(f"long run: {hours:.2f} h of normal carrying before the drops, conditions "
+          f"{', '.join(sorted(set(long_run.condition.tolist())))}", flush=True)
+    print(f"{'detector':9s} {'condition':12s} {'hours':>6s} {'false alarms':>12s} {'per hour':>9s}  policy", flush=True)
+    for kind in ("paper", "hybrid"):
+        detector, result, _ = run(train, TrainConfig(seed=args.seed, detector=kind))
+        frame = score_table(detector, long_run)
+        for condition in [*sorted(set(long_run.condition.tolist())), "all"]:
+            rows = np.ones(len(long_run), bool) if condition == "all" else long_run.condition == condition
+            ep = Episodes(long_run.trial_id[rows], long_run.t_drop_s[rows])
+            counts = ep.count(frame["policy_alarm"][rows].astype(bool))
+            h = ep.normal_min / 60
+            print(f"{kind:9s} {condition:12s} {h:6.2f} {counts.false_alarms:12d} {counts.false_alarms / h:9.2f}  "
+                  f"{detector.policy.describe()}", flush=True)
+        at = result.policy_events() or {}
+        print(f"{'':9s} (its own test trials: {at.get('detected')}/{at.get('drops')} drops, "
+              f"{at.get('false_alarms_per_min', float('nan')):.2f} FA/min)", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
