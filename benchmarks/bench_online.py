@@ -73,12 +73,19 @@ def load() -> str:
 
 
 def model_alone_ms(model, row: dict, n: int = 60) -> float:
+    """Median ms of one row scored alone; a model with history (learned windows) pushes the row into a trial's
+    history first, as the online detector does every tick."""
+    history = model.history_stream()
+
+    def score() -> None:
+        model.score_samples(row, **(history.push(row) if history is not None else {}))
+
     for _ in range(5):
-        model.score_samples(row)
+        score()
     times = []
     for _ in range(n):
         started = time.perf_counter_ns()
-        model.score_samples(row)
+        score()
         times.append(time.perf_counter_ns() - started)
     return float(np.median(times)) / 1e6
 
@@ -180,7 +187,8 @@ def main() -> None:
                 for mode, speed in speeds:
                     for config in CONFIGS:
                         runs[(name, mode, config)].append(one_replay(bags, model, speed, config))
-        splits = {name: score_split(bags, model) for name, model in models.items()}
+        # the stage split times a SlipDetector's own parts (integration branches, autoencoder, NAP)
+        splits = {name: score_split(bags, model) for name, model in models.items() if isinstance(model, SlipDetector)}
     print(f"end:   {load()}  (2 cores here; other processes share them)")
     print(f"online detector, {args.trials} trials, torch threads {args.threads}, medians of {args.runs} runs; "
           f"'x alone' = ratio to the model scoring one row alone in the same runs; paper: {PAPER_MS} ms per sample")

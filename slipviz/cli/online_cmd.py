@@ -66,11 +66,11 @@ def replay_command(
         check_output_file(save, "replay recording", "replay.rrd")
     detector = load_model(model)
     if precision is not None:
-        if not hasattr(detector, "set_inference_dtype"):
+        if detector.inference_dtypes == ("float32",):
             raise ReplayOptionError(f"--precision: {model} holds a {type(detector).__name__}, which scores in float32 only; "
                                     "leave --precision out")
         detector.set_inference_dtype(precision)  # a bad name: one ModelError line listing the choices
-        fitted_at = getattr(detector, "nap_precision_", precision)
+        fitted_at = detector.nap_precision_
         if fitted_at != precision:
             err.print(f"warning: {model}'s NAP statistics, threshold and alarm policy were fitted on {fitted_at} scores; "
                       f"{precision} scores them approximately (int8 loses up to 0.2 AUROC so). Train with "

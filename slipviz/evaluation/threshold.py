@@ -190,7 +190,7 @@ def model_split(table: FeatureTable, detector, protocol: str | None = None, seed
         seed = context["seed"]
     if protocol not in PROTOCOLS:
         raise ThresholdError(f"unknown split protocol {protocol!r}; use one of {', '.join(PROTOCOLS)}")
-    seed = int(getattr(detector, "seed", 0) if seed is None else seed)
+    seed = int(detector.seed if seed is None else seed)
     stored = context.get("trials")
     own = bool(stored) and protocol == context.get("protocol") and seed == context.get("seed")
     absent = _absent_validation_trials(table, stored) if own else []

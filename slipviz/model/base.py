@@ -58,6 +58,17 @@ class Detector(AlarmPolicyMixin):
         """The member that made one tick's fused score ("model" for a detector without members)."""
         return "model"
 
+    #: the scoring precisions the detector offers (`set_inference_dtype`); float32 alone unless it has more
+    inference_dtypes: tuple[str, ...] = ("float32",)
+    #: the precision whose scores fitted its statistics, threshold and alarm policy
+    nap_precision_: str = "float32"
+
+    def set_inference_dtype(self, name: str) -> None:
+        """Score at another precision (only a detector whose `inference_dtypes` offer it)."""
+        if name not in self.inference_dtypes:
+            raise ModelError(f"a {type(self).__name__} scores in {', '.join(self.inference_dtypes)} only; "
+                             "leave --precision out")
+
     #: what the score is called where it is drawn or printed
     score_name: str = "NAP"
 

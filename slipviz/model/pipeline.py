@@ -266,6 +266,12 @@ class SlipDetector(Detector):
     def threshold_history_(self) -> list[dict[str, Any]]:
         return self.detector_.threshold_history_
 
+    @property
+    def inference_dtypes(self) -> tuple[str, ...]:
+        from .nap import INFERENCE_DTYPES
+
+        return tuple(INFERENCE_DTYPES)
+
     def set_inference_dtype(self, name: str) -> None:
         """"float32" (exact, default), "bfloat16" (opt-in approximation, faster in large batches),
         "float16" or "int8" (opt-in approximations, weight-only: faster at batch 1)."""

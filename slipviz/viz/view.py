@@ -307,7 +307,7 @@ def run_view(
     result = ViewResult()
     # drop_time for review too: every trial opens lined up on its drop (the start when none is known)
     blueprint = review_blueprint(audio=audio, models=[d.name for d in detectors],
-                                 member_lanes=any(hasattr(d.detector, "member_surprises") for d in detectors))
+                                 member_lanes=any(d.detector.has_members for d in detectors))
     url = None
     if output.kind == "serve_web":
         # one gRPC server for all trials; each trial's stream connects to it
