@@ -62,7 +62,8 @@ def ros_ns(table: pa.Table) -> np.ndarray:
 
 
 def drop_s(table: pa.Table) -> np.ndarray:
-    return table.column(E.DROP_TIME).cast(pa.int64()).to_numpy() / 1e9
+    """Seconds from the drop (drop_time puts the drop at E.DROP_TIME_OFFSET_S)."""
+    return (table.column(E.DROP_TIME).cast(pa.int64()).to_numpy() - E.DROP_TIME_OFFSET_NS) / 1e9
 
 
 def test_entity_tree_and_rrd_verifies(saved):
@@ -92,33 +93,31 @@ def test_wrench_rows_stamps_and_values_match_the_bag(saved):
 
 
 def test_images_each_at_their_own_stamps_jpeg_passed_through(saved):
+    """Every camera frame is one compressed blob at its own stamp, before the drop too; none is decoded pixels."""
+    import cv2
+
     recording, path, _, _ = saved
     hand = chunks(path, E.HAND_CAMERA)
     frames = list(recording.images("hand_rgb"))
     drop = recording.meta.drop_ns
-    before, after = [f for f in frames if f.stamp_ns < drop], [f for f in frames if f.stamp_ns >= drop]
-    assert len(frames) == 20 and before and after
-    column = lambda name: hand.column(name).to_pylist() if name in hand.column_names else [None] * hand.num_rows  # noqa: E731
-    blobs, pixels, stamps = column("EncodedImage:blob"), column("Image:buffer"), ros_ns(hand)
-    # from the drop on the bag's JPEG bytes pass through, not re-encoded; when the first frame after the drop
-    # comes later than the drop, the last frame before it is drawn again at the drop (as its own JPEG)
-    gap = after[0].stamp_ns > drop
-    jpeg_rows = [i for i, b in enumerate(blobs) if b]
-    expected = {f.jpeg for f in after} | ({before[-1].jpeg} if gap else set())
-    assert {bytes(np.asarray(blobs[i][0] if isinstance(blobs[i][0], list) else blobs[i], np.uint8)) for i in jpeg_rows} == expected
-    # before it (negative drop_time, where Rerun 0.41 shows no JPEG) the decoded pixels
-    pixel_rows = [i for i, b in enumerate(pixels) if b]
-    assert sorted(stamps[pixel_rows]) == [f.stamp_ns for f in before]
-    assert sorted(stamps[jpeg_rows]) == ([drop] if gap else []) + [f.stamp_ns for f in after]
-    # and the decoded pixels are cleared at the drop, where the JPEGs take over (one empty Image row)
-    cleared = [i for i, b in enumerate(pixels) if b == [] or (b is not None and len(b) == 0)]
-    assert [stamps[i] for i in cleared] == [drop]
+    assert len(frames) == 20 and frames[0].stamp_ns < drop <= frames[-1].stamp_ns
+    assert "Image:buffer" not in hand.column_names and "DepthImage:buffer" not in hand.column_names
+    blobs = [bytes(np.asarray(b[0] if isinstance(b[0], list) else b, np.uint8)) for b in hand.column("EncodedImage:blob").to_pylist()]
+    order = np.argsort(ros_ns(hand))
+    np.testing.assert_array_equal(ros_ns(hand)[order], [f.stamp_ns for f in frames])
+    # the bag's JPEG bytes pass through, not re-encoded, on both sides of the drop
+    assert [blobs[i] for i in order] == [f.jpeg for f in frames]
+    assert (drop_s(hand) > -E.DROP_TIME_OFFSET_S).all() and (drop_s(hand) < 0).any()
     depth = chunks(path, E.HEAD_DEPTH)
-    assert depth.num_rows == 20 and all(m == [1.0] for m in depth.column("DepthImage:meter").to_pylist())
+    assert "DepthImage:buffer" not in depth.column_names and depth.num_rows == 20
+    assert all(m == [1000.0] for m in depth.column("EncodedDepthImage:meter").to_pylist())
+    assert set(sum(depth.column("EncodedDepthImage:media_type").to_pylist(), [])) == {"image/png"}
     np.testing.assert_array_equal(np.sort(ros_ns(depth)), recording.stamps("head_depth"))
-    first = np.frombuffer(bytes(np.asarray(depth.column("DepthImage:buffer").to_pylist()[int(np.argmin(ros_ns(depth)))], np.uint8)), np.float32)
-    assert first[0] == 0.0 and first[1] == pytest.approx(0.8)  # NaN (no return) logged as 0, metres kept
+    first_blob = depth.column("EncodedDepthImage:blob").to_pylist()[int(np.argmin(ros_ns(depth)))]
+    first = cv2.imdecode(np.asarray(first_blob[0] if isinstance(first_blob[0], list) else first_blob, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert first.dtype == np.uint16 and first.flat[0] == 0 and first.flat[1] == 800  # NaN (no return) 0, millimetres
     rgb = chunks(path, E.HEAD_RGB)
+    assert "Image:buffer" not in rgb.column_names and rgb.num_rows == len(recording.stamps("head_rgb"))
     np.testing.assert_array_equal(np.sort(ros_ns(rgb)), recording.stamps("head_rgb"))
     assert not set(recording.stamps("head_rgb")) & set(recording.stamps("hand_rgb"))  # distinct stamps per camera
 

@@ -100,7 +100,7 @@ def review_blueprint(
         # opens replaying the drop window in a loop: the blueprint cannot place the cursor itself, and
         # paused it would sit at the first tick, playing at the end of the trial
         rrb.TimePanel(timeline=timeline, state="collapsed", play_state="playing", loop_mode="selection",
-                      time_selection=rrb.components.AbsoluteTimeRange(int(window_s[0] * 1e9), int(window_s[1] * 1e9))
+                      time_selection=rrb.components.AbsoluteTimeRange(*(int((w + E.DROP_TIME_OFFSET_S) * 1e9) for w in window_s))
                       if timeline == E.DROP_TIME else None),
         # the side panels would take a third of the screen from the views
         rrb.BlueprintPanel(state="collapsed"),

@@ -20,7 +20,6 @@ import rerun as rr
 from slipviz.online.detector import AudioChunk, TickScore
 from slipviz.online.replay import AlarmOnset, TrialReplay
 from slipviz.errors import SlipvizError
-from slipviz.recordings.profile import is_depth_role
 from slipviz.recordings.types import TrialLabel, weight_grams
 from slipviz.viz import entities as E
 from slipviz.viz.blueprint import review_blueprint
@@ -32,7 +31,10 @@ from slipviz.viz.log import (
     _log_labels,
     _log_member_styles,
     _log_styles,
-    passes_jpeg,
+    compressed_archetype,
+    decoded_archetype,
+    logs_compressed,
+    send_drop_time_offset,
 )
 from slipviz.viz.rrdfile import commit, temp_beside
 from slipviz.viz.rrdfile import new_stream, release_streams
@@ -49,13 +51,14 @@ class LiveRerunSink:
     #: the outputs a live replay can stream to
     OUTPUTS = ("file", "folder", "spawn", "connect")
 
-    def __init__(self, output: RerunOutput, *, model_name: str = "online", images: bool = True):
+    def __init__(self, output: RerunOutput, *, model_name: str = "online", images: bool = True, image_scale: float = 1.0):
         if output.kind not in self.OUTPUTS:
             raise LiveError(f"a live replay cannot use {output.kind}; choose --save OUT, --spawn or --connect URL")
         self.output = output
         self.save = output.path
         self.model_name = E.safe_name(model_name)
         self.images = images
+        self.image_scale = image_scale
         self.blueprint = review_blueprint(timeline=E.ROS_TIME)
         self.folder = output.kind == "folder"
         self.files: list[Path] = []
@@ -84,7 +87,7 @@ class LiveRerunSink:
             self.output.attach(rec, self.blueprint if self._trials == 0 else None)  # the viewer keeps it
         self._rec = rec
         self._trials += 1
-        self._clock = TrialClock(replay.drop_ns if replay.drop_ns is not None else meta.start_ns)
+        self._clock = TrialClock.at_drop(replay.drop_ns if replay.drop_ns is not None else meta.start_ns)
         self._force0 = None
         self._decoded: set[str] = set()  # image roles whose frames before the drop were logged decoded
         self._stale = ()
@@ -93,6 +96,7 @@ class LiveRerunSink:
         parts = [meta.trial_id] + [p for p in (meta.object, meta.pattern, meta.condition) if p]
         rec.send_recording_name(" · ".join(parts) + " (online)")
         rec.send_recording_start_time_nanos(int(meta.start_ns))
+        send_drop_time_offset(rec)
         _log_styles(rec, [ScoreTrack(self.model_name, np.zeros(0, np.int64), np.zeros(0), replay.threshold,
                                      role=replay.role)])
         label = None
@@ -111,17 +115,15 @@ class LiveRerunSink:
             if not self.images:
                 return
             entity = E.IMAGE_ENTITIES[role]
-            if jpeg is not None and passes_jpeg(stamp_ns, clock):  # pass the JPEG through: by far the cheapest
-                if role in self._decoded:  # pixels were logged before the drop: clear them where the JPEGs take over
+            if logs_compressed(stamp_ns, clock):  # compressed, as a saved review holds it (log.compressed_frame)
+                if role in self._decoded:  # pixels were logged before drop_time 0: cleared where compressed ones take over
                     self._decoded.discard(role)
                     rec.log(entity, rr.Image.cleared())
-                rec.log(entity, rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
-            elif is_depth_role(role):
-                rec.log(entity, rr.DepthImage(np.nan_to_num(np.asarray(data, np.float32), nan=0.0), meter=1.0))
-            else:
-                if jpeg is not None:  # before the drop: decoded (Rerun shows no JPEG at negative drop_time)
-                    self._decoded.add(role)
-                rec.log(entity, rr.Image(data, color_model="RGB"))
+                    rec.log(entity, rr.DepthImage.cleared())
+                rec.log(entity, compressed_archetype(np.asarray(data), jpeg, self.image_scale))
+            else:  # over 1000 s before the drop: decoded (Rerun 0.41 shows no compressed frame at a negative time)
+                self._decoded.add(role)
+                rec.log(entity, decoded_archetype(np.asarray(data), self.image_scale))
         elif role == "wrench":
             values = np.asarray(data, np.float64)
             if self._force0 is None:

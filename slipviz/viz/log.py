@@ -96,7 +96,12 @@ class LogSummary:
 class TrialClock:
     """Turns ROS stamps into the two timelines' columns."""
 
-    reference_ns: int  # the drop, or the start when no drop is known
+    reference_ns: int  # the stamp at drop_time 0 (the drop - E.DROP_TIME_OFFSET_S in new reviews)
+
+    @classmethod
+    def at_drop(cls, drop_ns: int) -> "TrialClock":
+        """The clock of a trial logged now: the drop (or the start, when none is known) at E.DROP_TIME_OFFSET_S."""
+        return cls(int(drop_ns) - E.DROP_TIME_OFFSET_NS)
 
     def columns(self, stamps_ns: np.ndarray) -> list[rr.TimeColumn]:
         stamps_ns = np.asarray(stamps_ns, np.int64)
@@ -111,6 +116,10 @@ class TrialClock:
         rec.set_time(E.DROP_TIME, duration=(int(stamp_ns) - self.reference_ns) / 1e9)
 
 
+def send_drop_time_offset(rec: rr.RecordingStream) -> None:
+    """Say in the recording where its drop_time puts the drop (`slipviz open --at` reads it back)."""
+    rec.send_property(E.DROP_TIME_PROPERTY, rr.AnyValues(drop_time_offset_s=E.DROP_TIME_OFFSET_S))
+
 
 def log_recording(
     rec: rr.RecordingStream,
@@ -122,12 +131,13 @@ def log_recording(
     audio: bool = True,
     mfcc: bool = True,
     image_batch: int = 30,
+    image_scale: float = 1.0,
 ) -> LogSummary:
     """Log one trial into `rec` (already connected to its sink) and return what was logged."""
     started = time.perf_counter()
     meta = recording.meta
     drop_ns, drop_source = effective_drop(recording.meta, label)
-    clock = TrialClock(drop_ns if drop_ns is not None else meta.start_ns)
+    clock = TrialClock.at_drop(drop_ns if drop_ns is not None else meta.start_ns)
     summary = LogSummary(meta.trial_id, drop_ns)
     events: list[tuple[int, str, str]] = []  # (stamp, level, text)
 
@@ -135,6 +145,7 @@ def log_recording(
     rec.log(E.TRIAL, rr.TextDocument(trial_card(recording, drop_ns, drop_source, label, scores or ()),
                                      media_type=rr.MediaType.MARKDOWN), static=True)
     rec.send_recording_start_time_nanos(int(meta.start_ns))
+    send_drop_time_offset(rec)
     _log_styles(rec, scores or ())
 
     def attempt(what: str, fn, *args) -> None:
@@ -148,7 +159,7 @@ def log_recording(
     if images:
         for role in IMAGE_ROLES:
             if recording.has(role):
-                attempt(role, _log_images, rec, recording, role, clock, summary, image_batch)
+                attempt(role, _log_images, rec, recording, role, clock, summary, image_batch, image_scale)
     if recording.has("wrench"):
         attempt("wrench", _log_wrench, rec, recording, clock, summary)
     elif hasattr(recording, "weight"):
@@ -231,64 +242,121 @@ def _log_member_styles(rec: rr.RecordingStream, model: str, members: Iterable[st
                                widths=[1.0]), static=True)
 
 
-def passes_jpeg(stamp_ns: int, clock: TrialClock) -> bool:
-    """Whether a JPEG frame can go to Rerun as it is.
+def logs_compressed(stamp_ns: int, clock: TrialClock) -> bool:
+    """Whether a frame can go to Rerun compressed: at a non-negative drop_time.
 
-    Rerun 0.41 shows no EncodedImage (JPEG or PNG) at negative times of a
-    duration timeline, and drop_time is negative before the drop: frames before
-    the clock's reference are logged as decoded pixels instead (measured with the
-    headless viewer; tests/test_viewer_headless.py checks every camera panel).
+    Rerun 0.41 shows no compressed image (EncodedImage, EncodedDepthImage,
+    VideoStream) at negative times of a duration timeline; TrialClock.at_drop
+    keeps drop_time positive from 1000 s before the drop, and only frames older
+    than that are logged as decoded pixels (tests/test_viewer_headless.py checks
+    every camera panel).
     """
     return stamp_ns >= clock.reference_ns
 
 
-def _image_columns(frames: list, clock: TrialClock) -> list[tuple[str, object]]:
-    """Column batches for frames of one kind: JPEG bytes pass through (from the drop on), raw pixels as Image/DepthImage."""
+#: JPEG quality of frames the bag did not hold as JPEG (raw, PNG or scaled): what image_transport uses by default
+JPEG_QUALITY = 90
+
+
+def _scaled(image: np.ndarray, scale: float) -> np.ndarray:
+    import cv2
+
+    if scale == 1.0:
+        return image
+    h, w = image.shape[:2]
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+
+
+def compressed_frame(image: np.ndarray, jpeg: bytes | None, scale: float = 1.0) -> tuple[bytes, str, bool]:
+    """One camera frame as Rerun takes it compressed: (bytes, media type, is depth).
+
+    A bag's JPEG passes through untouched (by far the cheapest); other colour
+    frames become JPEG; depth (float metres) becomes a 16-bit PNG in millimetres,
+    lossless for the 16UC1 cameras, 0 where there is no return (Rerun's "no depth").
+    """
+    import cv2
+
+    if image.ndim == 2:
+        mm = np.nan_to_num(_scaled(np.asarray(image, np.float32), scale) * 1000.0, nan=0.0, posinf=0.0, neginf=0.0)
+        ok, png = cv2.imencode(".png", np.clip(np.rint(mm), 0, 65535).astype(np.uint16), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        return png.tobytes(), "image/png", True
+    if jpeg is not None and scale == 1.0:
+        return jpeg, "image/jpeg", False
+    bgr = np.ascontiguousarray(_scaled(image, scale)[:, :, 2::-1])
+    ok, encoded = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    return encoded.tobytes(), "image/jpeg", False
+
+
+def compressed_archetype(image: np.ndarray, jpeg: bytes | None, scale: float = 1.0):
+    """compressed_frame as one archetype to log (the live viewer logs frame by frame)."""
+    blob, media_type, depth = compressed_frame(image, jpeg, scale)
+    if depth:
+        return rr.EncodedDepthImage(blob=blob, media_type=media_type, meter=1000.0)
+    return rr.EncodedImage(contents=blob, media_type=media_type)
+
+
+def decoded_archetype(image: np.ndarray, scale: float = 1.0):
+    """A frame as pixels: only for frames at a negative drop_time (see logs_compressed)."""
+    image = _scaled(image, scale)
+    if image.ndim == 2:
+        return rr.DepthImage(np.nan_to_num(np.asarray(image, np.float32), nan=0.0, posinf=0.0, neginf=0.0), meter=1.0)
+    return rr.Image(image, color_model="RGB")
+
+
+def _image_columns(frames: list, clock: TrialClock, scale: float) -> list[tuple[list[int], object]]:
+    """Column batches of one camera's frames: compressed from drop_time 0 on, decoded pixels before it."""
     out = []
-    jpeg = [f for f in frames if f.jpeg is not None and passes_jpeg(f.stamp_ns, clock)]
-    raw = [f for f in frames if not (f.jpeg is not None and passes_jpeg(f.stamp_ns, clock))]
-    if jpeg:
-        out.append(([f.stamp_ns for f in jpeg],
-                    rr.EncodedImage.columns(blob=[f.jpeg for f in jpeg], media_type=["image/jpeg"] * len(jpeg))))
-    depth = [f for f in raw if f.image.ndim == 2]
+    coded = [(f.stamp_ns, compressed_frame(f.image, f.jpeg, scale)) for f in frames if logs_compressed(f.stamp_ns, clock)]
+    raw = [f for f in frames if not logs_compressed(f.stamp_ns, clock)]
+    for depth in (False, True):
+        kind = [(stamp, blob, media) for stamp, (blob, media, is_depth) in coded if is_depth == depth]
+        if not kind:
+            continue
+        stamps, blobs, media = (list(v) for v in zip(*kind))
+        columns = (rr.EncodedDepthImage.columns(blob=blobs, media_type=media, meter=[1000.0] * len(blobs)) if depth
+                   else rr.EncodedImage.columns(blob=blobs, media_type=media))
+        out.append((stamps, columns))
+    depth = [_scaled(f.image, scale) for f in raw if f.image.ndim == 2]
     colour = [f for f in raw if f.image.ndim == 3]
     if depth:
         # float metres, meter=1; NaN (no return) becomes 0, Rerun's "no depth"
-        buffers = [np.nan_to_num(f.image, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32, copy=False) for f in depth]
+        buffers = [np.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32, copy=False) for d in depth]
         formats = [rr.components.ImageFormat(width=b.shape[1], height=b.shape[0], color_model="L", channel_datatype="F32") for b in buffers]
-        out.append(([f.stamp_ns for f in depth],
+        out.append(([f.stamp_ns for f in raw if f.image.ndim == 2],
                     rr.DepthImage.columns(buffer=[b.reshape(-1).view(np.uint8) for b in buffers], format=formats, meter=[1.0] * len(depth))))
     if colour:
-        formats = [rr.components.ImageFormat(width=f.image.shape[1], height=f.image.shape[0], color_model="RGB", channel_datatype="U8") for f in colour]
-        out.append(([f.stamp_ns for f in colour],
-                    rr.Image.columns(buffer=[np.ascontiguousarray(f.image).reshape(-1) for f in colour], format=formats)))
+        images = [np.ascontiguousarray(_scaled(f.image, scale)) for f in colour]
+        formats = [rr.components.ImageFormat(width=i.shape[1], height=i.shape[0], color_model="RGB", channel_datatype="U8") for i in images]
+        out.append(([f.stamp_ns for f in colour], rr.Image.columns(buffer=[i.reshape(-1) for i in images], format=formats)))
     return out
 
 
-def _log_images(rec, recording: Recording, role: str, clock: TrialClock, summary: LogSummary, batch: int) -> None:
+def _log_images(rec, recording: Recording, role: str, clock: TrialClock, summary: LogSummary, batch: int,
+                scale: float = 1.0) -> None:
     entity = E.IMAGE_ENTITIES[role]
     pending: list = []
     count = 0
-    last_decoded = None  # the last JPEG frame before the drop (those are logged decoded)
-    cleared = False  # the decoded pixels cleared where the JPEGs take over
+    last_decoded = None  # the last frame logged decoded (before drop_time 0: a trial over 1000 s before its drop)
+    cleared = False  # the decoded pixels cleared where the compressed frames take over
 
     def flush() -> None:
         nonlocal cleared, last_decoded
-        jpegs = [f for f in pending if f.jpeg is not None]
-        before = [f for f in jpegs if not passes_jpeg(f.stamp_ns, clock)]
+        before = [f for f in pending if not logs_compressed(f.stamp_ns, clock)]
         last_decoded = before[-1] if before else last_decoded
-        first_jpeg = next((f for f in jpegs if passes_jpeg(f.stamp_ns, clock)), None)
-        if first_jpeg is not None and last_decoded is not None and not cleared:
-            # at the drop the decoded pixels are cleared, else they stay drawn under the JPEGs
+        first_coded = next((f for f in pending if logs_compressed(f.stamp_ns, clock)), None)
+        if first_coded is not None and last_decoded is not None and not cleared:
+            # at drop_time 0 the decoded pixels are cleared, else they stay drawn under the compressed frames
             clock.set(rec, clock.reference_ns)
             rec.log(entity, rr.Image.cleared())
-            if first_jpeg.stamp_ns > clock.reference_ns:
-                # a camera gap over the drop: from the drop to the next frame Rerun 0.41 draws the decoded
-                # frame before it at a fraction of the panel (measured), so that frame's JPEG is logged at the drop
-                rec.log(entity, rr.EncodedImage(contents=last_decoded.jpeg, media_type="image/jpeg"))
+            rec.log(entity, rr.DepthImage.cleared())
+            if first_coded.stamp_ns > clock.reference_ns:
+                # a camera gap over drop_time 0: Rerun 0.41 draws the decoded frame before it at a fraction of
+                # the panel until the next frame (measured), so that frame is logged compressed at 0
+                rec.log(entity, compressed_archetype(last_decoded.image, last_decoded.jpeg, scale))
             rec.reset_time()
             cleared = True
-        for stamps, columns in _image_columns(pending, clock):
+        for stamps, columns in _image_columns(pending, clock, scale):
             rec.send_columns(entity, indexes=clock.columns(np.asarray(stamps, np.int64)), columns=columns)
         pending.clear()
 

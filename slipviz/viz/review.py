@@ -422,7 +422,8 @@ def review(
                 trial.meta = recording.meta
             lanes = lanes_of(trial)
             if trial.reference_ns is None:
-                trial.reference_ns = lanes.drop_ns if lanes.drop_ns is not None else trial.meta.start_ns
+                trial.reference_ns = TrialClock.at_drop(lanes.drop_ns if lanes.drop_ns is not None
+                                                        else trial.meta.start_ns).reference_ns
                 trial.lane_stamps = {entity: {t for t, _ in points} for entity, points in lane_points(lanes).items()}
             cursor.show(trial, recording, lanes)
         finally:

@@ -183,9 +183,9 @@ def log_comparison(rec: rr.RecordingStream, recordings: Sequence[tuple[Recording
         drop_ns, _ = effective_drop(recording.meta, label)
         if drop_ns is None:
             continue  # nothing to line up on
-        clock = TrialClock(drop_ns)
+        clock = TrialClock.at_drop(drop_ns)
         style = rr.SeriesLines(names=[recording.meta.trial_id], colors=[TRIAL_COLORS[index % len(TRIAL_COLORS)]])
-        span += [(recording.meta.start_ns - drop_ns) / 1e9, (recording.meta.end_ns - drop_ns) / 1e9]
+        span += [(recording.meta.start_ns - clock.reference_ns) / 1e9, (recording.meta.end_ns - clock.reference_ns) / 1e9]
 
         def send(entity: str, stamps: np.ndarray, values: np.ndarray) -> None:
             if len(stamps):

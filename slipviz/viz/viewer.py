@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Sequence
 
 from slipviz.errors import SlipvizError
+from slipviz.viz import entities as E
 
 
 class ViewerUnavailable(SlipvizError):
@@ -34,7 +35,7 @@ class ViewCheck:
 class Snapshot:
     png: bytes
     views: list[ViewCheck]
-    current_time: object = None  # ns on current_timeline
+    current_time: object = None  # ns on current_timeline (on drop_time: from the drop)
     current_timeline: str | None = None
     store_id: str | None = None  # the active recording
 
@@ -106,6 +107,11 @@ def _loaded_viewer(rrd_files: Sequence[Path | str], port: int, load_timeout_s: f
     return client
 
 
+def _time_shift(rrd_files: Sequence[Path | str], timeline: str | None) -> float:
+    """Seconds to add to a time from the drop to reach the first file's drop_time (0 on other timelines)."""
+    return drop_time_offset_s(rrd_files[0]) if timeline == E.DROP_TIME and rrd_files else 0.0
+
+
 def snapshot(
     rrd_files: Sequence[Path | str],
     *,
@@ -118,12 +124,14 @@ def snapshot(
 ) -> Snapshot:
     """Open files in a fresh headless viewer, optionally move the cursor (duration seconds), screenshot, quit.
 
-    Without a cursor time the screenshot shows where the files open (the blueprint's playback).
+    Without a cursor time the screenshot shows where the files open (the blueprint's playback). On
+    drop_time, `at` is seconds from the drop, whichever offset the file has (drop_time_offset_s).
     """
+    shift = _time_shift(rrd_files, timeline)
     client = _loaded_viewer(rrd_files, port, load_timeout_s, window_size)
     try:
         if timeline is not None:
-            client.set_time(timeline, duration=at if at is not None else 0.0, play_state="paused")
+            client.set_time(timeline, duration=(at if at is not None else 0.0) + shift, play_state="paused")
         time.sleep(settle_s)  # a few frames so views lay out and decode their images
         client.take_screenshot()  # the first paint after a time change can lag one frame
         time.sleep(0.3)
@@ -137,7 +145,10 @@ def snapshot(
             for v in state.views
         ]
         active = state.recordings[0] if state.recordings else None
-        return Snapshot(png, views, active.current_time if active else None,
+        now = active.current_time if active else None
+        if now is not None and active.current_timeline == E.DROP_TIME:  # reported from the drop, as `at` is given
+            now = int(now - round(drop_time_offset_s(rrd_files[0]) * 1e9))
+        return Snapshot(png, views, now,
                         active.current_timeline if active else None, str(active.store_id) if active else None)
     finally:
         client.quit()
@@ -154,7 +165,8 @@ def view_shots(
     settle_s: float = 0.8,
     window_size: tuple[int, int] | None = None,
 ) -> dict[tuple[float, str], bytes]:
-    """PNG of each named view at each cursor time (duration seconds) in one fresh headless viewer."""
+    """PNG of each named view at each cursor time (duration seconds; on drop_time: from the drop) in one fresh headless viewer."""
+    shift = _time_shift(rrd_files, timeline)
     client = _loaded_viewer(rrd_files, port, load_timeout_s, window_size)
     try:
         ids = {v.name: v.view_id for v in client.get_state().views}
@@ -163,7 +175,7 @@ def view_shots(
             raise ViewerUnavailable(f"the blueprint has no view named {missing[0]!r} (it has {', '.join(ids)})")
         shots: dict[tuple[float, str], bytes] = {}
         for at in times_s:
-            client.set_time(timeline, duration=at, play_state="paused")
+            client.set_time(timeline, duration=at + shift, play_state="paused")
             time.sleep(settle_s)
             client.take_screenshot()  # the first paint after a time change can lag one frame
             for name in views:
@@ -198,6 +210,25 @@ def trial_ids(rrd_files: Sequence[Path | str]) -> list[str]:
     return ids
 
 
+def drop_time_offset_s(rrd_file: Path | str, trial: str | None = None) -> float:
+    """Where drop_time puts the drop in a saved trial (E.DROP_TIME_OFFSET_S; 0 in reviews saved before it).
+
+    `trial`: the recording id in a many-trial file (default: its first recording).
+    """
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(rrd_file))
+    stores = [r for r in reader.recordings() if trial is None or r.recording_id == trial]
+    if Path(rrd_file).suffix != ".rrd" or not stores:
+        return 0.0
+    chunks = reader.stream(store=stores[0]).filter(content=f"/__properties/{E.DROP_TIME_PROPERTY}").to_chunks()
+    for chunk in chunks:
+        batch = chunk.to_record_batch()
+        if "drop_time_offset_s" in batch.schema.names:
+            return float(batch.column("drop_time_offset_s").to_pylist()[0][0])
+    return 0.0
+
+
 def open_review(
     rrd_files: Sequence[Path | str],
     *,
@@ -215,7 +246,6 @@ def open_review(
     ViewerClient (the caller quits a headless one; a windowed one is left running
     for the user). Raises ViewerUnavailable without a display when not headless.
     """
-    from slipviz.viz import entities as E
     from slipviz.viz.output import has_display
 
     missing = [str(p) for p in rrd_files if not Path(p).is_file()]
@@ -239,13 +269,15 @@ def open_review(
     client = _loaded_viewer(rrd_files, port, load_timeout_s, window_size, headless=headless)
     from urllib.parse import quote
 
+    at_file = at + next((drop_time_offset_s(p, trial) for p in rrd_files if trial in trial_ids([p])), 0.0)
+
     # Rerun 0.41 serves opened files as a dataset with one segment per recording and loads only one of them;
     # a segment URL with a #when= fragment loads the named trial with its cursor placed
     state = client.get_state()
     try:
         dataset = str(state.recordings[0].store_id).split(":")[1]
-        client.open(f"{state.catalog_url}/dataset/{dataset}?segment_id={quote(trial)}#when={E.DROP_TIME}@{at:g}s")
-        client.set_time(E.DROP_TIME, duration=at, play_state="paused")
+        client.open(f"{state.catalog_url}/dataset/{dataset}?segment_id={quote(trial)}#when={E.DROP_TIME}@{at_file:g}s")
+        client.set_time(E.DROP_TIME, duration=at_file, play_state="paused")
     except BaseException:
         client.quit()
         raise
