@@ -103,7 +103,7 @@ def test_sidecar_replaces_label_lanes_and_threshold_when_merged(saved, tmp_path)
 
     # drop_time stays relative to the saved file's reference, so the lanes line up with the rest
     saved_trial = read_saved(merged)
-    assert saved_trial.reference_ns == meta.drop_ns
+    assert saved_trial.reference_ns == meta.drop_ns - E.DROP_TIME_OFFSET_NS  # drop_time 0, 1000 s before the drop
 
 
 def test_sidecar_cli_from_the_label_store(saved, tmp_path, capsys):

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from slipviz.viz import blueprint as B
+from slipviz.viz.entities import DROP_TIME_OFFSET_NS
 from slipviz.viz.viewer import SCREEN_SIZES, snapshot, vulkan_available
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -138,6 +139,101 @@ def test_open_review_shows_the_named_trial_before_its_drop(tmp_path):
             state = client.get_state()
             active = next(r for r in state.recordings if str(r.store_id) == str(state.active_recording))
             assert str(active.store_id).endswith(f":{trial}")
-            assert active.current_timeline == "drop_time" and active.current_time == -1_500_000_000
+            assert active.current_timeline == "drop_time" and active.current_time == -1_500_000_000 + DROP_TIME_OFFSET_NS
         finally:
             client.quit()
+
+
+def _camera_shows_pixels(png: bytes) -> tuple[bool, float, float]:
+    """A camera panel shows a frame, not Rerun's flat "no data" placeholder (see the laptop/desktop test)."""
+    import cv2
+    import numpy as np
+
+    image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR).astype(float)
+    h, w = image.shape[:2]
+    centre = image[h // 4 : 3 * h // 4, w // 4 : 3 * w // 4]
+    varied = float((np.abs(centre - np.median(centre.reshape(-1, 3), axis=0)).max(axis=2) > 12).mean())
+    return varied > 0.5 and centre.mean() > 40, varied, float(centre.mean())
+
+
+@pytest.fixture(scope="module", params=[(160, 120), (640, 480)], ids=["160x120", "640x480"])
+def camera_size_trial(request, tmp_path_factory):
+    """A synthetic trial at the demo's camera size and at a real one (30 Hz hand camera), saved as a review."""
+    from slipviz.recordings.source import open_recording
+    from slipviz.recordings.synth.generate import plan_trials, write_trial
+    from slipviz.recordings.synth.params import SynthParams
+    from slipviz.viz.view import save_trial
+
+    width, height = request.param
+    folder = tmp_path_factory.mktemp(f"camera-{width}x{height}")
+    params = SynthParams(width=width, height=height, duration_s=4.0, hand_rate_hz=30.0, head_rate_hz=15.0)
+    spec = plan_trials(1, objects=["book"], conditions=["standing"], seed=3, params=params)[0]
+    recording = open_recording(folder / write_trial(spec, folder, "ros2-mcap").path)
+    assert (recording.meta.drop_ns - recording.meta.start_ns) / 1e9 > 2.1  # there is a frame 2 s before the drop
+    save_trial(recording, folder / "trial.rrd", audio=False)
+    return request.param, recording, folder / "trial.rrd"
+
+
+def test_every_frame_is_one_compressed_blob(camera_size_trial):
+    """Read back: one EncodedImage / EncodedDepthImage per camera frame, at its stamp; no decoded pixels anywhere."""
+    import numpy as np
+    from rerun.chunk import RrdReader
+
+    from slipviz.recordings.profile import IMAGE_ROLES
+    from slipviz.viz import entities as E
+
+    _, recording, path = camera_size_trial
+    for role in IMAGE_ROLES:
+        if not recording.has(role):
+            continue
+        entity = E.IMAGE_ENTITIES[role]
+        batches = [c.to_record_batch() for c in RrdReader(str(path)).stream().filter(content=entity, is_static=False).to_chunks()]
+        names = {n for b in batches for n in b.schema.names}
+        assert not names & {"Image:buffer", "DepthImage:buffer"}, (role, names)
+        blob = "EncodedDepthImage:blob" if "depth" in role else "EncodedImage:blob"
+        rows = sum(sum(1 for v in b.column(blob).to_pylist() if v) for b in batches)
+        stamps = np.sort(np.concatenate([b.column(E.ROS_TIME).cast("int64").to_numpy() for b in batches]))
+        assert rows == len(recording.stamps(role)) and (stamps == recording.stamps(role)).all(), role
+
+
+@pytest.mark.viewer
+@pytest.mark.timeout(240)
+@pytest.mark.skipif(not AVAILABLE, reason=f"headless viewer unavailable: {WHY}")
+def test_every_camera_shows_its_frame_before_and_after_the_drop(camera_size_trial):
+    """At -2 s and +0.2 s from the drop each camera panel shows its compressed frame (screenshots under out/issue28)."""
+    from slipviz.viz.viewer import view_shots
+
+    (width, height), _, path = camera_size_trial
+    cameras = ("hand camera", "head RGB", "head depth")
+    times = (-2.0, 0.2)
+    shots = view_shots([path], cameras, times, window_size=SCREEN_SIZES[0])
+    folder = ROOT / "out" / "issue28"
+    folder.mkdir(parents=True, exist_ok=True)
+    for (at, name), png in shots.items():
+        (folder / f"{width}x{height}_{at:+g}s_{name.replace(' ', '-')}.png").write_bytes(png)
+    for at in times:
+        for name in cameras:
+            ok, varied, mean = _camera_shows_pixels(shots[(at, name)])
+            assert ok, (width, height, at, name, varied, mean)
+
+
+OLD_REVIEW = ROOT / "tests" / "data" / "rrd" / "saved-before-issue28.rrd"  # drop at 0 on drop_time, frames decoded before it
+
+
+@pytest.mark.viewer
+@pytest.mark.timeout(150)
+@pytest.mark.skipif(not AVAILABLE, reason=f"headless viewer unavailable: {WHY}")
+def test_a_review_saved_before_the_offset_still_opens_before_its_drop():
+    """Written by slipviz before drop_time moved the drop to 1000 s: opened 1.5 s before its drop, its cameras shown."""
+    from slipviz.viz.viewer import drop_time_offset_s, open_review, view_shots
+
+    assert drop_time_offset_s(OLD_REVIEW) == 0.0
+    client = open_review([OLD_REVIEW], at=-1.5, headless=True, port=9880)
+    try:
+        state = client.get_state()
+        active = next(r for r in state.recordings if str(r.store_id) == str(state.active_recording))
+        assert active.current_timeline == "drop_time" and active.current_time == -1_500_000_000
+    finally:
+        client.quit()
+    shots = view_shots([OLD_REVIEW], ("hand camera",), (-1.5, 0.2), window_size=SCREEN_SIZES[0])
+    assert all(_camera_shows_pixels(png)[0] for png in shots.values())
