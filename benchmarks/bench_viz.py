@@ -49,7 +49,7 @@ class Preloaded:
     def __getattr__(self, name):
         return getattr(self._r, name)
 
-    def images(self, role, indices=None):
+    def images(self, role, indices=None, *, pixels=True):
         return iter(self._frames[role])
 
     def wrench(self):

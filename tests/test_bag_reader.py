@@ -221,6 +221,10 @@ def test_full_trial_every_format(tmp_path, fmt, compression):
         head = list(rec.images("head_rgb"))
         assert len(head) == 20 and head[0].jpeg is not None and head[0].image.shape == (16, 16, 3)
         assert abs(int(head[5].image[..., 0].mean()) - 50) < 6  # JPEG is lossy
+        # pixels=False (the viewer's pass-through): the JPEG bytes alone, nothing decoded; raw frames still decoded
+        kept = list(rec.images("head_rgb", pixels=False))
+        assert [f.jpeg for f in kept] == [f.jpeg for f in head] and not any(f.has_pixels for f in kept)
+        assert next(rec.images("hand_rgb", [3], pixels=False)).has_pixels
 
         wrench = rec.wrench()
         assert wrench.values.shape == (200, 6) and wrench.frame_id == "hand_palm_link"

@@ -119,6 +119,11 @@ def test_compressed_depth():
     ok, png = cv2.imencode(".png", quant)
     out, _ = dec.decode_compressed_depth(compressed(struct.pack("<iff", 0, a, b) + png.tobytes(), "32FC1; compressedDepth png"))
     np.testing.assert_allclose(out, depth, rtol=1e-2)
+    # the viewer's pass-through: a 16UC1 frame's PNG as it is; 32FC1 inverse depth must be decoded
+    assert dec.compressed_payload(msg, depth=True) == ("png_depth", png_16 := payload[12:]) and png_16.startswith(b"\x89PNG")
+    assert dec.compressed_payload(compressed(struct.pack("<iff", 0, a, b) + png.tobytes(), "32FC1; compressedDepth png"), depth=True) is None
+    with pytest.raises(DecodeError):
+        dec.compressed_payload(compressed(payload[:40], "16UC1; compressedDepth png"), depth=True)
 
 
 def _wrench(*values):

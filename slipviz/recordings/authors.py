@@ -495,8 +495,8 @@ class AuthorsTrialFolder:
         stream = self.streams.get(role)
         return stream.stamps_ns if stream is not None else np.zeros(0, np.int64)
 
-    def images(self, role: str, indices: Sequence[int] | None = None) -> Iterator[ImageFrame]:
-        stream = self._frames.get(role)
+    def images(self, role: str, indices: Sequence[int] | None = None, *, pixels: bool = True) -> Iterator[ImageFrame]:
+        stream = self._frames.get(role)  # always decoded: the authors' PNGs are 8-bit, scaled per folder
         if stream is None:
             return
         picks = range(len(stream.files)) if indices is None else indices

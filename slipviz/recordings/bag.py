@@ -469,7 +469,7 @@ class BagRecording:
             self._reader = open_reader(self.paths)
         return self._reader
 
-    def images(self, role: str, indices: Sequence[int] | None = None) -> Iterator[ImageFrame]:
+    def images(self, role: str, indices: Sequence[int] | None = None, *, pixels: bool = True) -> Iterator[ImageFrame]:
         if role not in IMAGE_ROLES:
             raise ValueError(f"{role!r} is not an image role ({', '.join(IMAGE_ROLES)})")
         index = self._require(role)
@@ -495,17 +495,23 @@ class BagRecording:
             i = by_key.get((ci, bag_time, ordinal))
             if i is None:
                 continue
-            ready[i] = self._decode_frame(reader, raw, index, role, i)
+            ready[i] = self._decode_frame(reader, raw, index, role, i, pixels)
             while position < len(wanted) and int(wanted[position]) in ready:
                 frame = ready.pop(int(wanted[position]))
                 position += 1
                 if frame is not None:
                     yield frame
 
-    def _decode_frame(self, reader, raw, index: _RoleIndex, role: str, i: int) -> ImageFrame | None:
+    def _decode_frame(self, reader, raw, index: _RoleIndex, role: str, i: int, pixels: bool = True) -> ImageFrame | None:
         stamp = int(index.stamps[i])
         try:
             msg = reader.deserialize(raw, index.msgtype)
+            kept = None if pixels or index.msgtype == IMAGE else dec.compressed_payload(msg, is_depth_role(role))
+            if kept is not None:  # bytes only: nothing decoded (see Recording.images)
+                kind, payload = kept
+                if kind == "jpeg":
+                    return ImageFrame(stamp, np.empty((0, 0, 3), np.uint8), kind, jpeg=payload)
+                return ImageFrame(stamp, np.empty((0, 0), np.float32), str(msg.format), png_depth=payload)
             if index.msgtype == IMAGE:
                 image, encoding = dec.decode_image(msg)
                 return ImageFrame(stamp, image, encoding)

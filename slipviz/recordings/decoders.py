@@ -163,6 +163,22 @@ def decode_compressed_image(msg) -> tuple[np.ndarray, str, bytes | None]:
     return rgb, kind, (payload if kind == "jpeg" else None)
 
 
+def compressed_payload(msg, depth: bool) -> tuple[str, bytes] | None:
+    """A CompressedImage's bytes as they can be shown without decoding: ("jpeg", JPEG) or, for a
+    16UC1 compressedDepth frame, ("png_depth", its PNG in millimetres); None when it must be decoded
+    (colour PNG, 32FC1 inverse depth). DecodeError when cut short, as the decoders say it."""
+    fmt = str(msg.format)
+    payload = _bytes_of(msg.data).tobytes()
+    if depth:
+        if "compressedDepth" not in fmt or (fmt.split(";")[0].strip() or "16UC1") != "16UC1":
+            return None
+        payload = payload[_COMPRESSED_DEPTH_HEADER:]
+        return ("png_depth", payload) if _check_complete(payload) == "png" else None
+    if "compressedDepth" in fmt:
+        raise DecodeError(f"format {fmt!r} is a compressed depth image; decode it as depth")
+    return ("jpeg", payload) if _check_complete(payload) == "jpeg" else None
+
+
 def decode_compressed_depth(msg) -> tuple[np.ndarray, str]:
     """compressedDepth (12-byte header + PNG, e.g. "16UC1; compressedDepth png") -> float32 metres."""
     import cv2

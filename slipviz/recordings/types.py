@@ -66,9 +66,16 @@ class StreamInfo:
 @dataclass(frozen=True)
 class ImageFrame:
     stamp_ns: int
-    image: np.ndarray  # RGB uint8 (h, w, 3) or depth float32 metres (h, w)
+    #: RGB uint8 (h, w, 3) or depth float32 metres (h, w); empty, (0, 0, 3) or (0, 0), when read with
+    #: images(..., pixels=False) and the compressed bytes below are kept instead (nothing decoded)
+    image: np.ndarray
     encoding: str  # as on the wire: rgb8, bgr8, mono8, 16UC1, 32FC1, jpeg, png, compressedDepth png
     jpeg: bytes | None = None  # the original JPEG bytes when the source held them (pass-through to Rerun)
+    png_depth: bytes | None = None  # a 16UC1 compressedDepth frame's PNG (millimetres), when the source held it
+
+    @property
+    def has_pixels(self) -> bool:
+        return self.image.size > 0
 
 
 @dataclass(frozen=True)
@@ -214,8 +221,12 @@ class Recording(Protocol):
 
     def stamps(self, role: str) -> np.ndarray: ...
 
-    def images(self, role: str, indices: Sequence[int] | None = None) -> Iterator[ImageFrame]:
-        """Decoded frames of an image role, in time order; only `indices` when given."""
+    def images(self, role: str, indices: Sequence[int] | None = None, *, pixels: bool = True) -> Iterator[ImageFrame]:
+        """Decoded frames of an image role, in time order; only `indices` when given.
+
+        `pixels=False`: a frame the source holds as JPEG or 16UC1 PNG may come with its bytes only
+        (ImageFrame.jpeg / png_depth, empty image): the viewer passes them through without decoding.
+        """
         ...
 
     def wrench(self) -> WrenchSeries: ...

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import io
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Iterable, Mapping, Sequence
 
 import numpy as np
@@ -268,15 +268,18 @@ def _scaled(image: np.ndarray, scale: float) -> np.ndarray:
     return cv2.resize(image, size, interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
 
 
-def compressed_frame(image: np.ndarray, jpeg: bytes | None, scale: float = 1.0) -> tuple[bytes, str, bool]:
+def compressed_frame(image: np.ndarray, jpeg: bytes | None, scale: float = 1.0,
+                     png_depth: bytes | None = None) -> tuple[bytes, str, bool]:
     """One camera frame as Rerun takes it compressed: (bytes, media type, is depth).
 
-    A bag's JPEG passes through untouched (by far the cheapest); other colour
-    frames become JPEG; depth (float metres) becomes a 16-bit PNG in millimetres,
-    lossless for the 16UC1 cameras, 0 where there is no return (Rerun's "no depth").
+    A bag's JPEG, or its 16UC1 depth PNG, passes through untouched (by far the
+    cheapest); other colour frames become JPEG; other depth (float metres) a
+    16-bit PNG in millimetres, 0 where there is no return (Rerun's "no depth").
     """
     import cv2
 
+    if image.ndim == 2 and png_depth is not None and scale == 1.0:
+        return png_depth, "image/png", True
     if image.ndim == 2:
         mm = np.nan_to_num(_scaled(np.asarray(image, np.float32), scale) * 1000.0, nan=0.0, posinf=0.0, neginf=0.0)
         ok, png = cv2.imencode(".png", np.clip(np.rint(mm), 0, 65535).astype(np.uint16), [cv2.IMWRITE_PNG_COMPRESSION, 1])
@@ -288,12 +291,24 @@ def compressed_frame(image: np.ndarray, jpeg: bytes | None, scale: float = 1.0) 
     return encoded.tobytes(), "image/jpeg", False
 
 
-def compressed_archetype(image: np.ndarray, jpeg: bytes | None, scale: float = 1.0):
+def compressed_archetype(image: np.ndarray, jpeg: bytes | None, scale: float = 1.0, png_depth: bytes | None = None):
     """compressed_frame as one archetype to log (the live viewer logs frame by frame)."""
-    blob, media_type, depth = compressed_frame(image, jpeg, scale)
+    blob, media_type, depth = compressed_frame(image, jpeg, scale, png_depth)
     if depth:
         return rr.EncodedDepthImage(blob=blob, media_type=media_type, meter=1000.0)
     return rr.EncodedImage(contents=blob, media_type=media_type)
+
+
+def frame_pixels(frame) -> np.ndarray:
+    """A frame's pixels, decoded from its kept bytes when it was read without them (images(pixels=False))."""
+    import cv2
+
+    if frame.has_pixels:
+        return frame.image
+    if frame.png_depth is not None:
+        mm = cv2.imdecode(np.frombuffer(frame.png_depth, np.uint8), cv2.IMREAD_UNCHANGED)
+        return np.where(mm > 0, mm / 1000.0, np.nan).astype(np.float32)
+    return np.ascontiguousarray(cv2.imdecode(np.frombuffer(frame.jpeg, np.uint8), cv2.IMREAD_COLOR)[:, :, 2::-1])
 
 
 def decoded_archetype(image: np.ndarray, scale: float = 1.0):
@@ -307,8 +322,9 @@ def decoded_archetype(image: np.ndarray, scale: float = 1.0):
 def _image_columns(frames: list, clock: TrialClock, scale: float) -> list[tuple[list[int], object]]:
     """Column batches of one camera's frames: compressed from drop_time 0 on, decoded pixels before it."""
     out = []
-    coded = [(f.stamp_ns, compressed_frame(f.image, f.jpeg, scale)) for f in frames if logs_compressed(f.stamp_ns, clock)]
-    raw = [f for f in frames if not logs_compressed(f.stamp_ns, clock)]
+    coded = [(f.stamp_ns, compressed_frame(f.image, f.jpeg, scale, f.png_depth)) for f in frames
+             if logs_compressed(f.stamp_ns, clock)]
+    raw = [replace(f, image=frame_pixels(f)) for f in frames if not logs_compressed(f.stamp_ns, clock)]
     for depth in (False, True):
         kind = [(stamp, blob, media) for stamp, (blob, media, is_depth) in coded if is_depth == depth]
         if not kind:
@@ -353,14 +369,15 @@ def _log_images(rec, recording: Recording, role: str, clock: TrialClock, summary
             if first_coded.stamp_ns > clock.reference_ns:
                 # a camera gap over drop_time 0: Rerun 0.41 draws the decoded frame before it at a fraction of
                 # the panel until the next frame (measured), so that frame is logged compressed at 0
-                rec.log(entity, compressed_archetype(last_decoded.image, last_decoded.jpeg, scale))
+                rec.log(entity, compressed_archetype(last_decoded.image, last_decoded.jpeg, scale, last_decoded.png_depth))
             rec.reset_time()
             cleared = True
         for stamps, columns in _image_columns(pending, clock, scale):
             rec.send_columns(entity, indexes=clock.columns(np.asarray(stamps, np.int64)), columns=columns)
         pending.clear()
 
-    for frame in recording.images(role):
+    # pixels only where they are scaled: the bag's JPEG / depth PNG bytes go to Rerun undecoded
+    for frame in recording.images(role, pixels=scale != 1.0):
         pending.append(frame)
         count += 1
         if len(pending) >= batch:
