@@ -209,8 +209,15 @@ def test_cli_replay_saves_an_rrd_with_nap_rows(bags, model, tmp_path, capsys):
     chunks = RrdReader(target).stream().filter(content=nap, is_static=False).to_chunks()
     rows = sum(c.to_record_batch().num_rows for c in chunks)
     assert rows == len(replay_recording(bags[0], model, speed=None).ticks)
-    images = RrdReader(target).stream().filter(content=E.HAND_CAMERA, is_static=False).to_chunks()
-    assert sum(c.to_record_batch().num_rows for c in images) > 0
+    # the live path logs what a saved review holds: one compressed frame per camera message, no decoded pixels
+    from slipviz.recordings.source import open_recording
+
+    recording = open_recording(bags[0])
+    for role, blob in (("hand_rgb", "EncodedImage:blob"), ("head_depth", "EncodedDepthImage:blob")):
+        batches = [c.to_record_batch() for c in
+                   RrdReader(target).stream().filter(content=E.IMAGE_ENTITIES[role], is_static=False).to_chunks()]
+        assert not {n for b in batches for n in b.schema.names} & {"Image:buffer", "DepthImage:buffer"}, role
+        assert sum(sum(1 for v in b.column(blob).to_pylist() if v) for b in batches) == len(recording.stamps(role)), role
 
 
 def test_cli_bad_input_is_one_line(bags, tmp_path, capsys):
