@@ -122,6 +122,24 @@ def test_images_each_at_their_own_stamps_jpeg_passed_through(saved):
     assert not set(recording.stamps("head_rgb")) & set(recording.stamps("hand_rgb"))  # distinct stamps per camera
 
 
+def test_cli_view_image_scale_shrinks_every_frame(bag, tmp_path):
+    """`view --image-scale 0.5`: every frame half size, still compressed (JPEG / 16-bit PNG); out of range: one line."""
+    import cv2
+
+    from slipviz.cli import run
+
+    recording = open_recording(bag)
+    full = next(recording.images("hand_rgb")).image.shape[:2]
+    assert run(["view", str(bag), "--save", str(tmp_path / "half.rrd"), "--image-scale", "0.5", "--no-audio"]) == 0
+    for entity, blob in ((E.HAND_CAMERA, "EncodedImage:blob"), (E.HEAD_DEPTH, "EncodedDepthImage:blob")):
+        table = chunks(tmp_path / "half.rrd", entity)
+        assert not {"Image:buffer", "DepthImage:buffer"} & set(table.column_names)
+        shapes = {cv2.imdecode(np.asarray(b[0] if isinstance(b[0], list) else b, np.uint8), cv2.IMREAD_UNCHANGED).shape[:2]
+                  for b in table.column(blob).to_pylist()}
+        assert shapes == {(round(full[0] / 2), round(full[1] / 2))}, (entity, shapes)
+    assert run(["view", str(bag), "--save", str(tmp_path / "x.rrd"), "--image-scale", "0"]) == 2
+
+
 def test_labels_scores_alarms_and_events(saved):
     recording, path, _, track = saved
     drop = recording.meta.drop_ns

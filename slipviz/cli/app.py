@@ -216,6 +216,11 @@ def topic_profile(path: Path | None):
     return TopicProfile.from_toml(path) if path is not None else HSR
 
 
+#: view and replay: cameras shrunk for a quick look at large ones (re-encoded as JPEG; 1 passes the bag's bytes through)
+ImageScaleOption = Annotated[float, typer.Option(
+    "--image-scale", min=0.05, max=1.0,
+    help="Shrink every camera frame by this factor (0.05-1), colour re-encoded as JPEG and depth as PNG: a quick "
+         "look at large cameras, a smaller .rrd and less viewer memory. 1 (default) keeps the bag's own compressed frames.")]
 WorkersOption = Annotated[
     int, typer.Option("--workers", "-j", min=0, help="Worker processes (0: all cores); the results are identical for any number.")
 ]

@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from slipviz.cli.app import ProfileOption, app, err, out, progress_bar, topic_profile
+from slipviz.cli.app import ImageScaleOption, ProfileOption, app, err, out, progress_bar, topic_profile
 from slipviz.cli.detector_cmd import label_overrides
 from slipviz.errors import SlipvizError
 
@@ -44,6 +44,7 @@ def replay_command(
     connect: Annotated[Optional[str], typer.Option("--connect", help="Stream live to a viewer that already runs (rerun+http://HOST:PORT/proxy).")] = None,
     labels: Annotated[Optional[Path], typer.Option("--labels", help="Label store: labelled drops override the detected ones.")] = None,
     no_images: Annotated[bool, typer.Option("--no-images", help="Leave the camera streams out of the viewer.")] = False,
+    image_scale: ImageScaleOption = 1.0,
     precision: Annotated[
         Optional[str],
         typer.Option("--precision", help="Scoring precision: float32 (exact), float16 or int8 (weight-only, faster per frame) "
@@ -87,7 +88,7 @@ def replay_command(
         from slipviz.viz.output import RerunOutput
 
         output = RerunOutput.choose(save=save, spawn=spawn, connect=connect, trials=len(found), allowed=LiveRerunSink.OUTPUTS)
-        sink = LiveRerunSink(output, model_name=model.stem, images=not no_images)
+        sink = LiveRerunSink(output, model_name=model.stem, images=not no_images, image_scale=image_scale)
     with progress_bar("Replaying", len(found)) as step:
         results = replay(
             found or paths, detector, None if fast else speed, sink, labels=records, profile=topic_profile(profile),

@@ -8,8 +8,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from slipviz.cli.app import (AddressOption, EngineOption, ProfileOption, WorkersOption, app, engine_of, err, out,
-                             progress_bar, topic_profile)
+from slipviz.cli.app import (AddressOption, EngineOption, ImageScaleOption, ProfileOption, WorkersOption, app, engine_of,
+                             err, out, progress_bar, topic_profile)
 
 
 @app.command("view", rich_help_panel="3. Review and labels")
@@ -33,6 +33,7 @@ def view_command(
     ] = False,
     no_images: Annotated[bool, typer.Option("--no-images", help="Leave the camera streams out (smaller, faster).")] = False,
     no_audio: Annotated[bool, typer.Option("--no-audio", help="Leave audio playback and MFCC out.")] = False,
+    image_scale: ImageScaleOption = 1.0,
     profile: ProfileOption = None,
     workers: WorkersOption = 0,
     engine: EngineOption = "local",
@@ -46,7 +47,7 @@ def view_command(
                      profile=topic_profile(profile), bind=bind)
     with progress_bar("Logging trials", len(plan.found)) as step:
         result = run_view(plan, compare=compare, images=not no_images, audio=not no_audio, progress=step,
-                          engine=runner)
+                          engine=runner, image_scale=image_scale)
     for summary in result.summaries:
         drop = "no drop" if summary.drop_ns is None else "drop known"
         out.print(f"{summary.trial_id}: {sum(summary.rows.values())} rows in {len(summary.rows)} entities, {drop}, {summary.seconds:.2f} s", markup=False, soft_wrap=True)
@@ -71,6 +72,11 @@ def open_command(
     files: Annotated[list[Path], typer.Argument(help="Saved .rrd (and .rbl) files: out/demo.rrd, or what `view --save` wrote.", metavar="RRD...")],
     trial: Annotated[Optional[str], typer.Option("--trial", "-t", help="Trial to show first (default: the first in the files).")] = None,
     at: Annotated[float, typer.Option("--at", help="Cursor on drop_time, seconds from the drop.")] = -2.0,
+    memory_limit: Annotated[str, typer.Option(
+        "--memory-limit", metavar="SIZE",
+        help="The viewer's memory bound, e.g. 4GiB or 50% (of this machine's RAM). The viewer loads one trial of the "
+             "files at a time (the one shown) and drops the least recently seen data past this bound, so any number "
+             "of saved trials opens in bounded memory.")] = "75%",
 ) -> None:
     """Open saved trials in the Rerun viewer on one trial, paused just before its drop.
 
@@ -78,7 +84,7 @@ def open_command(
     """
     from slipviz.viz.viewer import open_review
 
-    client = open_review(files, trial=trial, at=at)
+    client = open_review(files, trial=trial, at=at, memory_limit=memory_limit)
     shown = str(client.get_state().active_recording).rsplit(":", 1)[-1]
     out.print(f"viewer: trial {shown}, {at:+.1f} s from its drop (the others are in the viewer's recording list)",
               markup=False, soft_wrap=True)

@@ -277,12 +277,13 @@ def view(
     open_recording: Callable[[Path], Recording] | None = None,
     engine=None,
     bind: str | None = None,
+    image_scale: float = 1.0,
 ) -> ViewResult:
     """Log every trial under `paths` (folders expand) to the chosen sink; see the module doc."""
     plan = plan_view(paths, models, labels=labels, save=save, spawn=spawn, serve_web=serve_web, connect=connect,
                      profile=profile, bind=bind)
     return run_view(plan, compare=compare, images=images, audio=audio, progress=progress, open_recording=open_recording,
-                    engine=engine)
+                    engine=engine, image_scale=image_scale)
 
 
 def run_view(
@@ -294,6 +295,7 @@ def run_view(
     progress: Callable[[str], None] | None = None,
     open_recording: Callable[[Path], Recording] | None = None,
     engine=None,
+    image_scale: float = 1.0,
 ) -> ViewResult:
     """Log a planned view: one recording stream per trial, flushed and closed as it is done.
 
@@ -328,7 +330,7 @@ def run_view(
             warn(path, f"trial id {tid} seen before", "its data merges with the earlier trial's in the viewer")
         ids_seen.append(tid)
 
-    options = dict(images=images, audio=audio)
+    options = dict(images=images, audio=audio, image_scale=image_scale)
     if folder and open_recording is None and engine is not None and len(found) > 1:
         saved = _save_in_parallel(plan, engine, options, progress)
         for path, outcome in zip(found, saved):

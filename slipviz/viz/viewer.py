@@ -85,7 +85,7 @@ def _sized_executable(window_size: tuple[int, int] | None) -> str | None:
 
 
 def _loaded_viewer(rrd_files: Sequence[Path | str], port: int, load_timeout_s: float,
-                   window_size: tuple[int, int] | None = None, headless: bool = True):
+                   window_size: tuple[int, int] | None = None, headless: bool = True, memory_limit: str = "75%"):
     """A fresh viewer (headless by default) with the files open and loaded (the caller quits it)."""
     if headless:
         ok, why = vulkan_available()
@@ -94,7 +94,7 @@ def _loaded_viewer(rrd_files: Sequence[Path | str], port: int, load_timeout_s: f
         headless_env()
     from rerun.experimental import ViewerClient
 
-    client = ViewerClient.spawn(headless=headless, port=port, hide_welcome_screen=True,
+    client = ViewerClient.spawn(headless=headless, port=port, hide_welcome_screen=True, memory_limit=memory_limit,
                                 executable_path=_sized_executable(window_size))
     try:
         client.open([str(Path(p).resolve()) for p in rrd_files])
@@ -238,8 +238,12 @@ def open_review(
     port: int = 9876,
     window_size: tuple[int, int] | None = None,
     load_timeout_s: float = 120.0,
+    memory_limit: str = "75%",
 ):
     """Open saved trials in a fresh viewer on one trial, paused `at` seconds from its drop.
+
+    The viewer (Rerun 0.41) loads only the shown trial of the files and evicts the least recently
+    seen data past `memory_limit` (e.g. "4GiB", "50%"), so many trials open in bounded memory.
 
     `rerun FILE.rrd` opens a many-trial file on whichever recording finished loading
     last; this names it. The trial defaults to the first in the files. Returns the
@@ -266,7 +270,7 @@ def open_review(
     if not headless and not has_display():
         raise ViewerUnavailable("no display here (DISPLAY / WAYLAND_DISPLAY unset); copy the .rrd to a machine with one, "
                                 "or serve it: `rerun --serve-web FILE.rrd` and forward ports 9090 and 9876 over SSH")
-    client = _loaded_viewer(rrd_files, port, load_timeout_s, window_size, headless=headless)
+    client = _loaded_viewer(rrd_files, port, load_timeout_s, window_size, headless=headless, memory_limit=memory_limit)
     from urllib.parse import quote
 
     at_file = at + next((drop_time_offset_s(p, trial) for p in rrd_files if trial in trial_ids([p])), 0.0)
