@@ -79,9 +79,9 @@ def test_review_loop_in_a_real_headless_viewer(bags, tmp_path):
         state = _wait(client, lambda s: s.active_recording and s.active_recording.endswith(b.trial_id), "trial b active")
         seen["b parked at"] = _recording(state, b.trial_id).current_time
         # trial b: the cursor on drop_time, 0.25 s after the logged drop
-        client.set_time(E.DROP_TIME, duration=0.25, play_state="paused")
+        client.set_time(E.DROP_TIME, duration=0.25 + E.DROP_TIME_OFFSET_S, play_state="paused")  # the drop sits at 1000 s
         _wait(client, lambda s: _recording(s, b.trial_id).current_timeline == E.DROP_TIME
-              and _recording(s, b.trial_id).current_time == 250_000_000, "cursor on trial b drop_time")
+              and _recording(s, b.trial_id).current_time == 250_000_000 + E.DROP_TIME_OFFSET_NS, "cursor on trial b drop_time")
         yield "d"
         yield "x"
         yield "toy caught in the gripper"
