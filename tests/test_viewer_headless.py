@@ -228,7 +228,7 @@ def test_a_review_saved_before_the_offset_still_opens_before_its_drop():
     from slipviz.viz.viewer import drop_time_offset_s, open_review, view_shots
 
     assert drop_time_offset_s(OLD_REVIEW) == 0.0
-    client = open_review([OLD_REVIEW], at=-1.5, headless=True, port=9880)
+    client = open_review([OLD_REVIEW], at=-1.5, headless=True, port=9880, memory_limit="1GiB")  # `open --memory-limit`
     try:
         state = client.get_state()
         active = next(r for r in state.recordings if str(r.store_id) == str(state.active_recording))
