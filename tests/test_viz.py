@@ -122,6 +122,32 @@ def test_images_each_at_their_own_stamps_jpeg_passed_through(saved):
     assert not set(recording.stamps("head_rgb")) & set(recording.stamps("hand_rgb"))  # distinct stamps per camera
 
 
+def test_frames_over_1000_s_before_the_drop_are_decoded_then_cleared(bag, tmp_path):
+    """Where drop_time would be negative (a trial over 1000 s before its drop) frames go as pixels, decoded from
+    the bytes kept; from drop_time 0 on compressed, with the pixels cleared there."""
+    import cv2
+
+    from slipviz.viz.log import LogSummary, TrialClock, _log_images
+    from slipviz.viz.rrdfile import saved_stream
+
+    recording = open_recording(bag)
+    frames = list(recording.images("hand_rgb"))  # the bag's JPEG camera
+    clock = TrialClock(frames[5].stamp_ns)  # drop_time 0 at the sixth frame, as 1000 s before a late drop
+    with saved_stream(tmp_path / "late.rrd", "late") as rec:
+        _log_images(rec, recording, "hand_rgb", clock, LogSummary("late", None), batch=4)
+    table = chunks(tmp_path / "late.rrd", E.HAND_CAMERA)
+    stamps = ros_ns(table)
+    pixels = table.column("Image:buffer").to_pylist()
+    blobs = table.column("EncodedImage:blob").to_pylist()
+    decoded = [i for i, b in enumerate(pixels) if b]
+    assert sorted(stamps[decoded]) == [f.stamp_ns for f in frames[:5]]
+    first = decoded[int(np.argmin(stamps[decoded]))]
+    expected = cv2.imdecode(np.frombuffer(frames[0].jpeg, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1]
+    np.testing.assert_array_equal(np.asarray(pixels[first], np.uint8).reshape(expected.shape), expected)
+    assert sorted(stamps[[i for i, b in enumerate(blobs) if b]]) == [f.stamp_ns for f in frames[5:]]
+    assert [stamps[i] for i, b in enumerate(pixels) if b is not None and len(b) == 0] == [frames[5].stamp_ns]
+
+
 def test_cli_view_image_scale_shrinks_every_frame(bag, tmp_path):
     """`view --image-scale 0.5`: every frame half size, still compressed (JPEG / 16-bit PNG); out of range: one line."""
     import cv2

@@ -282,12 +282,12 @@ def compressed_frame(image: np.ndarray, jpeg: bytes | None, scale: float = 1.0,
         return png_depth, "image/png", True
     if image.ndim == 2:
         mm = np.nan_to_num(_scaled(np.asarray(image, np.float32), scale) * 1000.0, nan=0.0, posinf=0.0, neginf=0.0)
-        ok, png = cv2.imencode(".png", np.clip(np.rint(mm), 0, 65535).astype(np.uint16), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        _, png = cv2.imencode(".png", np.clip(np.rint(mm), 0, 65535).astype(np.uint16), [cv2.IMWRITE_PNG_COMPRESSION, 1])
         return png.tobytes(), "image/png", True
     if jpeg is not None and scale == 1.0:
         return jpeg, "image/jpeg", False
     bgr = np.ascontiguousarray(_scaled(image, scale)[:, :, 2::-1])
-    ok, encoded = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    _, encoded = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
     return encoded.tobytes(), "image/jpeg", False
 
 
