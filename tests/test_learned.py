@@ -322,3 +322,31 @@ def test_view_draws_the_hybrid_and_its_members(hybrid_cli, capsys):
     styles = RrdReader(target).stream().filter(content=E.detector_entity("hybrid", "nap"), is_static=True).to_chunks()
     names = " ".join(str(c.to_record_batch().to_pylist()) for c in styles)
     assert "hybrid hybrid score" in names, names
+
+
+def test_models_written_before_hybrids_still_load(tmp_path):
+    """A late-fused file from before: members without a class name, the member sets spelled out, no hybrid keys."""
+    import json
+
+    from safetensors.numpy import save_file
+
+    from slipviz.model.io import HEADER_KEY, read_model_file
+
+    X, y, tid = trials(8, 11)
+    normal = y == 0
+    det = FusedDetector(("ft", "mic"), seed=0, **SMALL_NAP).fit({k: v[normal] for k, v in X.items()},
+                                                                 {k: v[normal] for k, v in X.items()})
+    det.save(tmp_path / "new.slipviz")
+    header, tensors = read_model_file(tmp_path / "new.slipviz")
+    for member in header["members"].values():
+        del member["class"]
+    params = header["params"]
+    for key in ("learned", "novelty_share", "early"):
+        del params[key]
+    params["members"] = {"ft": ["ft"], "mic": ["mic"], "early": ["ft", "mic"]}
+    header["params"] = params
+    old = tmp_path / "old.slipviz"
+    save_file(dict(tensors), str(old), metadata={HEADER_KEY: json.dumps(header)})
+    back = load_model(old)
+    assert back.kind_ == "paper" and list(back.detectors_) == list(det.detectors_)
+    np.testing.assert_array_equal(back.score_samples(X), det.score_samples(X))
