@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from .alarming import AlarmPolicyMixin
+from .alarming import AlarmPolicyMixin, threshold_entry
 from .errors import ModelError
 
 
@@ -25,6 +25,21 @@ class Detector(AlarmPolicyMixin):
     has_members: bool = False
     #: the split the model was fitted on (protocol, seed, condition, trial ids per part); set by ``fit``
     training_context_: dict[str, Any] = {}
+
+    def _alarm_scores(self, features: Mapping[str, Any], trial_id: Any | None) -> np.ndarray:
+        """AlarmPolicyMixin.alarms' scores: ``trial_id`` feeds whatever has history (windows, a context member)."""
+        return self.score_samples(features, trial_id=trial_id)
+
+    def predict(self, features: Mapping[str, Any], *, trial_id: Any | None = None) -> np.ndarray:
+        """1 where the score exceeds ``threshold_`` (a slip), else 0: int8 (n,)."""
+        return (self.score_samples(features, trial_id=trial_id) > self.threshold_).astype(np.int8)
+
+    def set_threshold(self, value: float, source: str = "manual") -> None:
+        """Replace threshold_, keeping the previous ones in threshold_history_."""
+        self._check_fitted()
+        entry = threshold_entry(value, source)
+        self.threshold_ = entry["value"]
+        self.threshold_history_.append(entry)
 
     def history_stream(self) -> Any | None:
         """A fresh per-trial stream for online scoring when a row's score depends on the trial's earlier ticks:

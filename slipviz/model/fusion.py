@@ -485,21 +485,6 @@ class FusedDetector(Detector):
             weight = {p: 0.0 for p in parts}
         return max(parts, key=lambda p: float(surprises[p]) + weight[p])
 
-    def _alarm_scores(self, features: Mapping[str, Any], trial_id: Any | None) -> np.ndarray:
-        """AlarmPolicyMixin.alarms' scores: ``trial_id`` also feeds the context member."""
-        return self.score_samples(features, trial_id=trial_id)
-
-    def predict(self, features: Mapping[str, Any], *, trial_id: Any | None = None) -> np.ndarray:
-        """1 where the fused score exceeds ``threshold_`` (a slip), else 0: int8 (n,)."""
-        return (self.score_samples(features, trial_id=trial_id) > self.threshold_).astype(np.int8)
-
-    def set_threshold(self, value: float, source: str = "manual") -> None:
-        """Replace threshold_, keeping the previous ones in threshold_history_."""
-        self._check_fitted()
-        entry = threshold_entry(value, source)
-        self.threshold_ = entry["value"]
-        self.threshold_history_.append(entry)
-
     def describe(self) -> dict[str, Any]:
         self._check_fitted()
         return {

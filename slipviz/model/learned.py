@@ -383,19 +383,6 @@ class LearnedDetector(Detector):
         X = np.asarray(windows, np.float64) if windows is not None else self.windows(features, trial_id)
         return self.trees_.decision_function(X)
 
-    def _alarm_scores(self, features: Mapping[str, Any], trial_id: Any | None) -> np.ndarray:
-        return self.score_samples(features, trial_id=trial_id)
-
-    def predict(self, features: Mapping[str, Any], *, trial_id: Any | None = None) -> np.ndarray:
-        """1 where the score exceeds ``threshold_`` (a slip), else 0: int8 (n,)."""
-        return (self.score_samples(features, trial_id=trial_id) > self.threshold_).astype(np.int8)
-
-    def set_threshold(self, value: float, source: str = "manual") -> None:
-        self._check_fitted()
-        entry = threshold_entry(value, source)
-        self.threshold_ = entry["value"]
-        self.threshold_history_.append(entry)
-
     def describe(self) -> dict[str, Any]:
         """What the scorer learned from, for the training summary."""
         self._check_fitted()

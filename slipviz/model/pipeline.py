@@ -254,8 +254,8 @@ class SlipDetector(Detector):
         model's has)."""
         return self.detector_.score_samples(self.transform(features, integrated=integrated), kind)
 
-    def predict(self, features: Mapping[str, Any]) -> np.ndarray:
-        """1 where the score exceeds ``threshold_`` (a slip), else 0: int8 (n,)."""
+    def predict(self, features: Mapping[str, Any], *, trial_id: Any | None = None) -> np.ndarray:
+        """1 where the score exceeds ``threshold_`` (a slip), else 0: int8 (n,); a frame's score has no history."""
         return self.detector_.predict(self.transform(features))
 
     @property
