@@ -322,6 +322,15 @@ def test_view_draws_the_hybrid_and_its_members(hybrid_cli, capsys):
     styles = RrdReader(target).stream().filter(content=E.detector_entity("hybrid", "nap"), is_static=True).to_chunks()
     names = " ".join(str(c.to_record_batch().to_pylist()) for c in styles)
     assert "hybrid hybrid score" in names, names
+    # one truth about alarms: the grey line is the level the stored policy raises alarms over, and says its rule
+    det = load_model(work / "hybrid.slipviz")
+    assert det.alarm_policy_ is not None and det.alarm_level_ == det.alarm_policy_.threshold != det.threshold_
+    line = RrdReader(target).stream().filter(content=E.detector_entity("hybrid", "threshold"), is_static=False).to_chunks()
+    values = np.concatenate([np.asarray(c.to_record_batch().column("Scalars:scalars").to_pylist(), float).ravel()
+                             for c in line])
+    np.testing.assert_allclose(values, det.alarm_level_)
+    style = RrdReader(target).stream().filter(content=E.detector_entity("hybrid", "threshold"), is_static=True).to_chunks()
+    assert f"alarm level: {det.alarm_policy_.describe()}" in " ".join(str(c.to_record_batch().to_pylist()) for c in style)
 
 
 def test_models_written_before_hybrids_still_load(tmp_path):

@@ -48,6 +48,13 @@ class AlarmPolicyMixin:
         """The alarm rule in force: the stored policy, else 1 of 1 over the threshold."""
         return self.alarm_policy_ if self.alarm_policy_ is not None else AlarmPolicy(float(self.threshold_))
 
+    @property
+    def alarm_level_(self) -> float:
+        """The score level alarms are raised over: the stored policy's threshold (the line a viewer draws), else
+        ``threshold_``; a policy that never fires (inf) leaves ``threshold_`` to draw."""
+        level = float(self.policy.threshold)
+        return level if math.isfinite(level) else float(self.threshold_)
+
     def alarms(self, features: Mapping[str, Any], trial_id: Any | None = None) -> np.ndarray:
         """Alarm pulses (bool, one per row; rows in time order within each trial of ``trial_id``)."""
         scores = self._alarm_scores(features, trial_id)

@@ -200,7 +200,8 @@ class OnlineDetector:
         self.detector = detector
         self.modalities: tuple[str, ...] = ordered(detector.modalities)
         self.ft_mode = detector.ft_mode
-        self.threshold = float(detector.threshold_)
+        # the level alarms are raised over (the stored policy's, else the threshold): what a viewer draws
+        self.threshold = float(detector.alarm_level_)
         # the model's alarm policy (k of n, refractory, hysteresis), the same rule as offline; else each tick over the threshold
         policy = detector.alarm_policy_
         self._alarms = policy.stream() if policy is not None else None

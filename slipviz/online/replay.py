@@ -128,6 +128,8 @@ class TrialReplay:
     bag_s: float = 0.0
     speed: float | None = None
     role: str | None = None  # what the model's training did with this trial (evaluation.split.trial_role)
+    rule: str = ""  # the stored alarm policy whose level `threshold` is ("" = each tick over the threshold)
+    score_name: str = "NAP"  # what the model's score is called
 
     @property
     def stamps_ns(self) -> np.ndarray:
@@ -249,6 +251,8 @@ def replay_recording(
             excluded=bool(label is not None and label.excluded), modalities=online.modalities,
             threshold=online.threshold, speed=speed,
             role=trial_role(detector.training_context_, meta.trial_id),
+            rule="" if detector.alarm_policy_ is None else detector.alarm_policy_.describe(),
+            score_name=detector.score_name,
         )
         fmt = _audio_format(recording)
         audio = AudioStreamDecoder(fmt) if fmt is not None else None

@@ -54,6 +54,7 @@ def review_blueprint(
     models: Sequence[str] = (),
     member_lanes: bool = False,
     collapse_panels: bool = False,
+    rules: Sequence[str] = (),
 ) -> rrb.Blueprint:
     """The one blueprint for reviewing trials (one recording or several compared on `drop_time`).
 
@@ -89,7 +90,7 @@ def review_blueprint(
         rrb.Horizontal(series(E.FORCE, FORCE_TITLE), series(E.TORQUE, TORQUE_TITLE)),
         rrb.Horizontal(series(E.WEIGHT, LOAD_CHANGE_TITLE), series(E.MIC_LEVEL, "mic level [dBFS]")),
         series(E.GRIPPER, GRIPPER_TITLE),
-        series(E.DETECTOR, nap_title(models, member_lanes),
+        series(E.DETECTOR, nap_title(models, member_lanes, rules),
                legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=True) if several else no_legend),
         rrb.StateTimelineView(origin=E.LABELS, name=LABELS_TITLE, time_ranges=window, time_view=axis),
         row_shares=[1, 1, 1, 1.6, 1.1],
@@ -109,13 +110,15 @@ def review_blueprint(
     )
 
 
-def nap_title(models: Sequence[str], member_lanes: bool = False) -> str:
-    """The NAP view's title with its colour key (the models' own legend when there are several)."""
+def nap_title(models: Sequence[str], member_lanes: bool = False, rules: Sequence[str] = ()) -> str:
+    """The NAP view's title with its colour key (the models' own legend when there are several); the grey line
+    is the level the model's alarm policy raises alarms over, and with one model the title says its rule."""
+    level = f"alarm level grey ({rules[0]})" if len(models) == 1 and rules and rules[0] else "alarm level grey"
     if member_lanes:  # a late-fusion or hybrid model: its members' surprises are thin lines, named in the legend
-        return "fused score and each member's surprise (thin: sensors' NAP, learned) · threshold grey · alarm red x"
+        return f"fused score and each member's surprise (thin: sensors' NAP, learned) · {level} · alarm red x"
     if len(models) == 1:
-        return f"NAP of {models[0]} ({MODEL_COLOR_NAMES[0]}) · threshold grey · alarm red x"
-    return "NAP score · threshold grey · alarm red x"
+        return f"NAP of {models[0]} ({MODEL_COLOR_NAMES[0]}) · {level} · alarm red x"
+    return f"NAP score · {level} · alarm red x"
 
 
 def compare_blueprint() -> rrb.Blueprint:
@@ -129,7 +132,7 @@ def compare_blueprint() -> rrb.Blueprint:
         rrb.Vertical(
             rrb.TimeSeriesView(origin="/compare/weight", name=f"{LOAD_CHANGE} by trial", time_ranges=window,
                                axis_x=axis, plot_legend=legend),
-            rrb.TimeSeriesView(origin="/compare/nap", name="NAP by trial · threshold grey", time_ranges=window,
+            rrb.TimeSeriesView(origin="/compare/nap", name="NAP by trial · alarm level grey", time_ranges=window,
                                axis_x=axis, plot_legend=legend),
             rrb.StateTimelineView(origin="/compare/labels", name="labels by trial", time_ranges=window, time_view=axis),
         ),

@@ -98,7 +98,7 @@ class LiveRerunSink:
         rec.send_recording_start_time_nanos(int(meta.start_ns))
         send_drop_time_offset(rec)
         _log_styles(rec, [ScoreTrack(self.model_name, np.zeros(0, np.int64), np.zeros(0), replay.threshold,
-                                     role=replay.role)])
+                                     role=replay.role, rule=replay.rule, score_name=replay.score_name)])
         label = None
         if replay.excluded or replay.drop_source in ("manual",):
             label = TrialLabel(meta.trial_id, drop_ns=replay.drop_ns, excluded=replay.excluded, source=replay.drop_source)

@@ -55,7 +55,7 @@ class ScoreTrack:
     name: str
     stamps_ns: np.ndarray  # int64 (n,)
     nap: np.ndarray  # float (n,)
-    threshold: float
+    threshold: float  # the level alarms are raised over: the model's alarm policy's (`alarm_level_`)
     alarms: np.ndarray | None = None  # the model's alarm policy's pulses; None: every tick over the threshold
     #: a fused model's members: name -> calibrated surprise per tick (the fused score is a rule over them)
     members: Mapping[str, np.ndarray] = field(default_factory=dict)
@@ -64,6 +64,8 @@ class ScoreTrack:
     role: str | None = None
     #: what the score is (the model's `score_name`: "NAP", "learned score", "hybrid score", ...)
     score_name: str = "NAP"
+    #: the alarm rule whose level `threshold` is ("2 of 3 over 146.2, refractory 3.0 s"); "" = each tick over it
+    rule: str = ""
     #: a fused model: the member that made each tick's score (which channel an alarm fired through)
     fired_by: Sequence[str] | None = None
 
@@ -227,8 +229,9 @@ def _log_styles(rec: rr.RecordingStream, scores: Sequence[ScoreTrack]) -> None:
     for i, track in enumerate(scores):
         color = MODEL_COLORS[i % len(MODEL_COLORS)]
         rec.log(E.detector_entity(track.name, "nap"), rr.SeriesLines(names=[track.legend], colors=[color]), static=True)
+        level = f"{track.name} alarm level: {track.rule}" if track.rule else f"{track.name} threshold"
         rec.log(E.detector_entity(track.name, "threshold"),
-                rr.SeriesLines(names=[f"{track.name} threshold"], colors=[THRESHOLD_COLOR], widths=[2.0]), static=True)
+                rr.SeriesLines(names=[level], colors=[THRESHOLD_COLOR], widths=[2.0]), static=True)
         rec.log(E.detector_entity(track.name, "alarm"),
                 rr.SeriesPoints(names=[f"{track.name} alarm"], colors=[ALARM_COLOR], markers=["cross"], marker_sizes=[6.0]), static=True)
         _log_member_styles(rec, track.name, track.members)

@@ -126,10 +126,12 @@ def score_tracks(recording: Recording, detectors: Sequence[NamedDetector], label
         policy = det.alarm_policy_  # the model's alarm rule, as online
         members = det.member_surprises(table.features, table.trial_id) if det.has_members else {}
         fired_by = [det.channel({m: v[i] for m, v in members.items()}) for i in range(len(nap))] if members else None
-        tracks.append(ScoreTrack(named.name, table.stamp_ns, nap, float(det.threshold_),
+        # the line drawn is the level the stored policy raises alarms over, not the plain quantile threshold
+        tracks.append(ScoreTrack(named.name, table.stamp_ns, nap, det.alarm_level_,
                                  None if policy is None else policy.alarms(nap), members,
                                  role=trial_role(det.training_context_, recording.meta.trial_id),
-                                 score_name=det.score_name, fired_by=fired_by))
+                                 score_name=det.score_name, fired_by=fired_by,
+                                 rule="" if policy is None else policy.describe()))
     return tracks
 
 
@@ -160,8 +162,8 @@ def save_trial(recording: Recording, path: Path | str, *, scores: Sequence[Score
     .rbl file (see save_blueprint), because every embedded blueprint costs
     rerun 0.41 about 1.3 MiB of memory that is never given back.
     """
-    blueprint = (blueprint or review_blueprint(models=[t.name for t in scores], member_lanes=any(t.members for t in scores))
-                 ) if embed_blueprint else None
+    blueprint = (blueprint or review_blueprint(models=[t.name for t in scores], member_lanes=any(t.members for t in scores),
+                                               rules=[t.rule for t in scores])) if embed_blueprint else None
     with saved_stream(path, recording.meta.trial_id, blueprint=blueprint) as rec:
         summary = log_recording(rec, recording, scores=scores, label=label, **log_options)
     return summary
@@ -309,7 +311,8 @@ def run_view(
     result = ViewResult()
     # drop_time for review too: every trial opens lined up on its drop (the start when none is known)
     blueprint = review_blueprint(audio=audio, models=[d.name for d in detectors],
-                                 member_lanes=any(d.detector.has_members for d in detectors))
+                                 member_lanes=any(d.detector.has_members for d in detectors),
+                                 rules=[d.detector.policy.describe() if d.detector.alarm_policy_ else "" for d in detectors])
     url = None
     if output.kind == "serve_web":
         # one gRPC server for all trials; each trial's stream connects to it
