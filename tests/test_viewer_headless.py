@@ -26,7 +26,9 @@ def test_every_view_loads_without_error(tmp_path):
     shot = snapshot([make_rrd(tmp_path)], timeline="drop_time", at=0.2)
     assert shot.png.startswith(b"\x89PNG")
     names = {v.name for v in shot.views}
-    assert {"hand camera", "head RGB", "head depth", B.MFCC_TITLE, B.nap_title(["multimodal"]), B.LABELS_TITLE, B.FORCE_TITLE} <= names
+    assert {"hand camera", "head RGB", "head depth", B.MFCC_TITLE, B.LABELS_TITLE, B.FORCE_TITLE} <= names
+    # the score view says its model and, where the model has one, the alarm rule its grey line is the level of
+    assert any(n.startswith(B.nap_title(["multimodal"]).split(" · ")[0]) for n in names), names
     assert not shot.errors, shot.errors
     assert shot.current_time == 200_000_000  # the cursor sits where we put it: 0.2 s after the drop
     (ROOT / "out").mkdir(exist_ok=True)

@@ -344,11 +344,10 @@ def test_blueprint_gives_every_time_view_one_cursor_window_and_no_covering_legen
     views = list(_views(review_blueprint(models=models, member_lanes=members).root_container))
     plots = [v for v in views if isinstance(v, rrb.TimeSeriesView)]
     lanes = [v for v in views if isinstance(v, rrb.StateTimelineView)]
-    assert len(plots) == 6 and len(lanes) == 1
+    assert len(plots) == 5 + len(models) and len(lanes) == 1  # several models: one score panel each
     axes = {repr(v.properties["TimeAxis"]) for v in plots + lanes}
     assert axes == {"rr.TimeAxis(\n  view_range=[{'end': 1000000000, 'start': -3000000000}]\n)"}  # -3 s .. +1 s of the cursor
     for view in plots:
         shown = repr(view.properties["PlotLegend"])
-        # one legend only: several models' NAP lanes or a fused model's members (their names do not fit in a title)
-        keyed = len(models) > 1 or members
-        assert ("visible=[True]" in shown) == (keyed and view.origin.__str__() == E.DETECTOR), (view.name, shown)
+        # a legend only where a fused model's members are drawn (their names do not fit in a title)
+        assert ("visible=[True]" in shown) == (members and str(view.origin).startswith(E.DETECTOR)), (view.name, shown)

@@ -55,6 +55,7 @@ def review_blueprint(
     member_lanes: bool = False,
     collapse_panels: bool = False,
     rules: Sequence[str] = (),
+    with_members: Sequence[bool] = (),
 ) -> rrb.Blueprint:
     """The one blueprint for reviewing trials (one recording or several compared on `drop_time`).
 
@@ -85,13 +86,21 @@ def review_blueprint(
         row_shares=[0.9, 2, 2, 1, 1.5] if audio else [0.9, 2, 2, 1.5],
         name="sensors",
     )
-    several = len(models) > 1 or member_lanes  # member lanes: their names are the key
+    keyed = rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=True)  # member lanes: their names are the key
+    if len(models) > 1:
+        # one panel per model: a NAP (tens to hundreds) and a hybrid's surprises (a few units) share no y scale
+        members = list(with_members) or [member_lanes] * len(models)  # per model: are its members drawn
+        scores = rrb.Vertical(*[
+            series(f"{E.DETECTOR}/{E.safe_name(m)}", nap_title([m], members[i], rules[i : i + 1], index=i),
+                   legend=keyed if members[i] else no_legend)
+            for i, m in enumerate(models)], name="detectors")
+    else:
+        scores = series(E.DETECTOR, nap_title(models, member_lanes, rules), legend=keyed if member_lanes else no_legend)
     plots = rrb.Vertical(
         rrb.Horizontal(series(E.FORCE, FORCE_TITLE), series(E.TORQUE, TORQUE_TITLE)),
         rrb.Horizontal(series(E.WEIGHT, LOAD_CHANGE_TITLE), series(E.MIC_LEVEL, "mic level [dBFS]")),
         series(E.GRIPPER, GRIPPER_TITLE),
-        series(E.DETECTOR, nap_title(models, member_lanes, rules),
-               legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=True) if several else no_legend),
+        scores,
         rrb.StateTimelineView(origin=E.LABELS, name=LABELS_TITLE, time_ranges=window, time_view=axis),
         row_shares=[1, 1, 1, 1.6, 1.1],
         name="time series",
@@ -110,15 +119,16 @@ def review_blueprint(
     )
 
 
-def nap_title(models: Sequence[str], member_lanes: bool = False, rules: Sequence[str] = ()) -> str:
-    """The NAP view's title with its colour key (the models' own legend when there are several); the grey line
-    is the level the model's alarm policy raises alarms over, and with one model the title says its rule."""
+def nap_title(models: Sequence[str], member_lanes: bool = False, rules: Sequence[str] = (), index: int = 0) -> str:
+    """A score view's title with its colour key (``index``: the model's place, which gives its colour); the grey
+    line is the level the model's alarm policy raises alarms over, and with one model the title says its rule."""
     level = f"alarm level grey ({rules[0]})" if len(models) == 1 and rules and rules[0] else "alarm level grey"
     if member_lanes:  # a late-fusion or hybrid model: its members' surprises are thin lines, named in the legend
-        return f"fused score and each member's surprise (thin: sensors' NAP, learned) · {level} · alarm red x"
+        whose = f"{models[0]}: " if len(models) == 1 else ""
+        return f"{whose}score and each member's surprise (thin: sensors' NAP, learned) · {level} · alarm red x"
     if len(models) == 1:
-        return f"NAP of {models[0]} ({MODEL_COLOR_NAMES[0]}) · {level} · alarm red x"
-    return f"NAP score · {level} · alarm red x"
+        return f"score of {models[0]} ({MODEL_COLOR_NAMES[index % len(MODEL_COLOR_NAMES)]}) · {level} · alarm red x"
+    return f"scores · {level} · alarm red x"
 
 
 def compare_blueprint() -> rrb.Blueprint:

@@ -163,7 +163,8 @@ def save_trial(recording: Recording, path: Path | str, *, scores: Sequence[Score
     rerun 0.41 about 1.3 MiB of memory that is never given back.
     """
     blueprint = (blueprint or review_blueprint(models=[t.name for t in scores], member_lanes=any(t.members for t in scores),
-                                               rules=[t.rule for t in scores])) if embed_blueprint else None
+                                               rules=[t.rule for t in scores], with_members=[bool(t.members) for t in scores])
+                 ) if embed_blueprint else None
     with saved_stream(path, recording.meta.trial_id, blueprint=blueprint) as rec:
         summary = log_recording(rec, recording, scores=scores, label=label, **log_options)
     return summary
@@ -312,7 +313,8 @@ def run_view(
     # drop_time for review too: every trial opens lined up on its drop (the start when none is known)
     blueprint = review_blueprint(audio=audio, models=[d.name for d in detectors],
                                  member_lanes=any(d.detector.has_members for d in detectors),
-                                 rules=[d.detector.policy.describe() if d.detector.alarm_policy_ else "" for d in detectors])
+                                 rules=[d.detector.policy.describe() if d.detector.alarm_policy_ else "" for d in detectors],
+                                 with_members=[d.detector.has_members for d in detectors])
     url = None
     if output.kind == "serve_web":
         # one gRPC server for all trials; each trial's stream connects to it
