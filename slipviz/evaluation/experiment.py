@@ -257,10 +257,13 @@ def _fit_detector(table, split, config, modalities, verbose, condition):
     # what the split was, so `slipviz threshold` can rebuild it from the model file alone
     context = {"protocol": split.protocol, "seed": split.seed, "condition": condition,
                "trials": split.trials(table.trial_id)}  # the viewer marks a trial the model was fitted on
-    # a learned or hybrid detector: every row of the training trials, normal and slip (never a validation or test row)
-    labelled = np.isin(sub.trial_id, context["trials"]["train"]) & ~split.val & ~split.test
-    labelled_in = {"features": {m: v[labelled] for m, v in sub.features.items()}, "label": sub.label[labelled],
-                   "trial_id": sub.trial_id[labelled], "drop_sources": sub.drop_sources}
+    labelled_in = {}
+    if config.detector != "paper":
+        # every row of the training trials, normal and slip (never a validation or test row): what a detector
+        # that learns from labels trains on (a copy the paper's detector does not need)
+        labelled = np.isin(sub.trial_id, context["trials"]["train"]) & ~split.val & ~split.test
+        labelled_in = {"features": {m: v[labelled] for m, v in sub.features.items()}, "label": sub.label[labelled],
+                       "trial_id": sub.trial_id[labelled]}
     if config.detector == "learned":
         from slipviz.model.learned import LearnedDetector
 
@@ -282,8 +285,7 @@ def _fit_detector(table, split, config, modalities, verbose, condition):
         return detector.fit(train, val, context=context, tune_features={m: v[tuning] for m, v in sub.features.items()},
                             tune_label=sub.label[tuning], trial_id=sub.trial_id[split.train],
                             val_trial_id=sub.trial_id[split.val], tune_trial_id=sub.trial_id[tuning],
-                            **({f"labelled_{k}": v for k, v in labelled_in.items() if k != "drop_sources"}
-                               if hybrid else {}), drop_sources=sub.drop_sources)
+                            **{f"labelled_{k}": v for k, v in labelled_in.items()}, drop_sources=sub.drop_sources)
     detector = SlipDetector(modalities=modalities, ft_mode=table.ft_mode, verbose=verbose, **config.detector_kwargs())
     detector.fit(train, val, context=context)
     return detector
