@@ -177,22 +177,14 @@ def tune(
     if thresholds is None:
         thresholds = candidate_thresholds(scores[episodes.normal], scores[episodes.in_window])
     thresholds = np.asarray(thresholds, float)
-    normal_scores = scores[episodes.normal]
-    # hysteresis levels as quantiles of the normal scores: re-arm once the score is back in the bulk
-    rearm_levels: list[float | None] = [None]
-    if hysteresis and len(normal_scores):
-        rearm_levels += [float(np.quantile(normal_scores, 0.5))]
     rows: list[tuple[tuple, AlarmPolicy, EventCounts]] = []
-    for k, n in kn:
-        for refr in refractory_s:
-            ticks = max(1, int(round(refr / tick_s)))
-            for rearm in rearm_levels:
-                for t in thresholds:
-                    if rearm is not None and rearm > t:
-                        continue
-                    policy = AlarmPolicy(float(t), k, n, ticks, rearm, tick_s)
-                    counts = episodes.count(policy.alarms(scores, trial_id))
-                    rows.append((_rank(counts, policy), policy, counts))
+    for k, n, ticks, rearm in _families(kn, refractory_s, _rearm_levels(scores[episodes.normal], hysteresis), tick_s):
+        for t in thresholds:
+            if rearm is not None and rearm > t:
+                continue
+            policy = AlarmPolicy(float(t), k, n, ticks, rearm, tick_s)
+            counts = episodes.count(policy.alarms(scores, trial_id))
+            rows.append((_rank(counts, policy), policy, counts))
     feasible = [r for r in rows if not counts_over(r[2], budget_per_min)]
     best = min(feasible, key=lambda r: r[0])  # the never-firing policy (inf) is always feasible
     return Tuned(best[1], best[2], _tradeoff(rows), budget_per_min)
@@ -236,8 +228,7 @@ class TailRate:
     def per_min(self, threshold: float) -> float:
         if not math.isfinite(threshold) or self.normal_min == 0:
             return 0.0 if threshold == math.inf else math.inf
-        tail = (1 - TAIL_FROM) * math.exp(-max(threshold - self.u, 0.0) / self.beta) if threshold > self.u else \
-            (1 - TAIL_FROM)
+        tail = (1 - TAIL_FROM) * math.exp(-max(threshold - self.u, 0.0) / self.beta)
         return self.onsets_per_exceedance * self.normal_ticks * tail / self.normal_min
 
 
@@ -276,37 +267,47 @@ def _tune_tail(scores, trial_id, t_drop_s, budget_per_min, kn, refractory_s, hys
             spread = float(np.std(normal_scores)) or 1.0
             thresholds = np.unique(np.concatenate([thresholds, normal_scores.max() + spread * np.linspace(0.05, 5, 40)]))
     thresholds = np.sort(np.asarray(thresholds, float))
-    rearm_levels: list[float | None] = [None]
-    if hysteresis and len(normal_scores):
-        rearm_levels += [float(np.quantile(normal_scores, 0.5))]
     allowed = budget_per_min * margin
     rows: list[tuple[tuple, AlarmPolicy, EventCounts]] = []
     chosen: list[tuple[tuple, AlarmPolicy, EventCounts]] = []
-    for k, n in kn:
-        statistic = window_statistic(scores, trial_id, k, n)
-        for refr in refractory_s:
-            ticks = max(1, int(round(refr / tick_s)))
-            for rearm in rearm_levels:
-                rate = _family_rate(scores, trial_id, statistic, episodes, AlarmPolicy(0.0, k, n, ticks, rearm, tick_s))
-                family = []
-                for t in thresholds:
-                    if rearm is not None and rearm > t:
-                        continue
-                    policy = AlarmPolicy(float(t), k, n, ticks, rearm, tick_s)
-                    counts = episodes.count(policy.alarms(scores, trial_id))
-                    estimated = max(counts.false_alarms_per_min if counts.normal_min else 0.0,
-                                    rate.per_min(float(t)) if rate else 0.0)
-                    rows.append((_rank(counts, policy), policy, counts))
-                    if estimated <= allowed + 1e-12:
-                        family.append((_rank(counts, policy), policy, counts))
-                if family:
-                    chosen.append(min(family, key=lambda r: r[1].threshold))  # the lowest the estimate allows
-    never = AlarmPolicy(math.inf, 1, 1, 1, None, tick_s)
+    statistics: dict[tuple[int, int], np.ndarray] = {}  # one window statistic per (k, n)
+    for k, n, ticks, rearm in _families(kn, refractory_s, _rearm_levels(normal_scores, hysteresis), tick_s):
+        if (k, n) not in statistics:
+            statistics[(k, n)] = window_statistic(scores, trial_id, k, n)
+        rate = _family_rate(scores, trial_id, statistics[(k, n)], episodes,
+                            AlarmPolicy(0.0, k, n, ticks, rearm, tick_s))
+        family = []
+        for t in thresholds:
+            if rearm is not None and rearm > t:
+                continue
+            policy = AlarmPolicy(float(t), k, n, ticks, rearm, tick_s)
+            counts = episodes.count(policy.alarms(scores, trial_id))
+            estimated = max(counts.false_alarms_per_min if counts.normal_min else 0.0,
+                            rate.per_min(float(t)) if rate else 0.0)
+            rows.append((_rank(counts, policy), policy, counts))
+            if estimated <= allowed + 1e-12:
+                family.append((_rank(counts, policy), policy, counts))
+        if family:
+            chosen.append(min(family, key=lambda r: r[1].threshold))  # the lowest the estimate allows
     if not chosen:
-        chosen = [(_rank(episodes.count(never.alarms(scores, trial_id)), never), never,
-                   episodes.count(never.alarms(scores, trial_id)))]
+        never = AlarmPolicy(math.inf, 1, 1, 1, None, tick_s)
+        counts = episodes.count(never.alarms(scores, trial_id))
+        chosen = [(_rank(counts, never), never, counts)]
     best = min(chosen, key=lambda r: (r[0][0], r[0][2], r[0][3], r[0][4]))  # most detected, shortest delay, simplest
     return Tuned(best[1], best[2], _tradeoff(rows), budget_per_min)
+
+
+def _rearm_levels(normal_scores: np.ndarray, hysteresis: bool) -> list[float | None]:
+    """No re-arm level, and with hysteresis the median normal score: re-arm once the score is back in the bulk."""
+    return [None] + ([float(np.quantile(normal_scores, 0.5))] if hysteresis and len(normal_scores) else [])
+
+
+def _families(kn, refractory_s, rearm_levels, tick_s):
+    """(k, n, refractory ticks, re-arm level) of every policy family of the grid, in the grid's order."""
+    for k, n in kn:
+        for refr in refractory_s:
+            for rearm in rearm_levels:
+                yield k, n, max(1, int(round(refr / tick_s))), rearm
 
 
 def counts_over(counts: EventCounts, budget_per_min: float) -> bool:

@@ -173,6 +173,13 @@ def rule_members(rule: str) -> list[str]:
     return names.split("+")
 
 
+def novelty_weights(parts: Sequence[str], share: float) -> dict[str, float]:
+    """A novelty rule's log weight per member (`rule_members` order): log(1 - share) for the learned one,
+    log(share / |NAP members|) for each NAP member."""
+    share = float(share)
+    return {parts[0]: float(np.log1p(-share)), **{p: float(np.log(share / (len(parts) - 1))) for p in parts[1:]}}
+
+
 def apply_rule(rule: str, surprises: Mapping[str, np.ndarray], novelty_share: float = DEFAULT_NOVELTY_SHARE) -> np.ndarray:
     """The fused score of one rule over calibrated surprises.
 
@@ -187,10 +194,8 @@ def apply_rule(rule: str, surprises: Mapping[str, np.ndarray], novelty_share: fl
     if not valid:
         raise ModelError(f"fusion: rule {rule!r} is not one of single:/sum:/max:/novelty: over {sorted(surprises)}")
     if kind == "novelty":
-        share = float(novelty_share)
-        learned = np.asarray(surprises[parts[0]], np.float64) + np.log1p(-share)
-        nap = np.stack([surprises[p] for p in parts[1:]]).max(axis=0) + np.log(share / (len(parts) - 1))
-        return np.maximum(learned, nap)
+        weight = novelty_weights(parts, novelty_share)
+        return np.stack([np.asarray(surprises[p], np.float64) + weight[p] for p in parts]).max(axis=0)
     stack = np.stack([surprises[p] for p in parts])
     if kind == "max":
         return stack.max(axis=0)
@@ -476,13 +481,9 @@ class FusedDetector(Detector):
     def channel(self, surprises: Mapping[str, float]) -> str:
         """Which member's weighted surprise makes the fused score of one tick (the channel that fired)."""
         self._check_fitted()
-        kind, _, _ = self.rule_.partition(":")
         parts = rule_members(self.rule_)
-        if kind == "novelty":
-            share = float(self.novelty_share)
-            weight = {parts[0]: np.log1p(-share), **{p: np.log(share / (len(parts) - 1)) for p in parts[1:]}}
-        else:
-            weight = {p: 0.0 for p in parts}
+        novelty = self.rule_.startswith("novelty:")
+        weight = novelty_weights(parts, self.novelty_share) if novelty else dict.fromkeys(parts, 0.0)
         return max(parts, key=lambda p: float(surprises[p]) + weight[p])
 
     def describe(self) -> dict[str, Any]:

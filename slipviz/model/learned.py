@@ -26,6 +26,7 @@ tick's rows, and passes its output as ``windows``: the same values.
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,7 +35,8 @@ from typing import Any
 import numpy as np
 
 from slipviz.features.modalities import FT_MODES, MODALITIES, PAPER_MODALITIES, modality, ordered
-from slipviz.features.windows import DEFAULT_WINDOW_TICKS, WindowStream, feature_names, history, min_window_ticks, window_features
+from slipviz.features.windows import (DEFAULT_WINDOW_TICKS, FEATURES_PER_VALUE, WindowStream, feature_names, history,
+                                     min_window_ticks, window_features)
 
 from .alarming import threshold_entry
 from .base import Detector
@@ -329,7 +331,7 @@ class LearnedDetector(Detector):
         sources = {t: str((drop_sources or {}).get(t, "unknown")) for t in slip_trials}
         self.training_summary_ = {
             "n_rows": int(len(y)), "n_slip_rows": int(y.sum()), "n_trials": int(len(set(trial_id.tolist()))),
-            "n_drops": len(slip_trials), "drop_sources": dict(sorted(_count(sources.values()).items())),
+            "n_drops": len(slip_trials), "drop_sources": dict(sorted(Counter(sources.values()).items())),
             "n_features": int(X.shape[1]), "inputs": list(self.inputs_),
         }
         if val_features is not None:
@@ -344,8 +346,6 @@ class LearnedDetector(Detector):
 
     def _fit_shapes(self, features: Mapping[str, Any]) -> None:
         """The per-row shapes of flexible modalities (MFCC count), the camera branches, the value widths."""
-        from .pipeline import integration_network
-
         shapes: dict[str, tuple[int, ...]] = {}
         for name in self.inputs_:
             spec = MODALITIES[name]
@@ -356,9 +356,15 @@ class LearnedDetector(Detector):
                                      f"{spec.flexible_width.start}..{spec.flexible_width.stop - 1}")
                 shapes[name] = width
         self.feature_shapes_ = shapes
-        cameras = [m for m in self.inputs_ if modality(m).window == "branch"]
-        self.branches_ = integration_network(cameras, self.ft_mode, self.seed) if cameras else None
+        self.branches_ = self._camera_branches()
         self.value_widths_ = {m: self._value_width(m) for m in self.inputs_}
+
+    def _camera_branches(self):
+        """The seeded integration branches of the cameras the scorer windows (None without a camera)."""
+        from .pipeline import integration_network
+
+        cameras = [m for m in self.inputs_ if modality(m).window == "branch"]
+        return integration_network(cameras, self.ft_mode, self.seed) if cameras else None
 
     def _value_width(self, name: str) -> int:
         if modality(name).window == "branch":
@@ -382,11 +388,6 @@ class LearnedDetector(Detector):
                              "log-odds (kind None)")
         X = np.asarray(windows, np.float64) if windows is not None else self.windows(features, trial_id)
         return self.trees_.decision_function(X)
-
-    def describe(self) -> dict[str, Any]:
-        """What the scorer learned from, for the training summary."""
-        self._check_fitted()
-        return dict(self.training_summary_)
 
     # -- persistence ------------------------------------------------------------
     def _state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -414,10 +415,7 @@ class LearnedDetector(Detector):
         model = cls(**header["params"])
         model._validate_params()
         model.feature_shapes_ = {k: tuple(int(x) for x in v) for k, v in (header.get("feature_shapes") or {}).items()}
-        cameras = [m for m in model.inputs_ if modality(m).window == "branch"]
-        from .pipeline import integration_network
-
-        model.branches_ = integration_network(cameras, model.ft_mode, model.seed) if cameras else None
+        model.branches_ = model._camera_branches()
         if model.branches_ is not None:
             start = prefix + "branches."
             model.branches_.load_state_dict({k[len(start):]: torch.from_numpy(v.copy()) for k, v in tensors.items()
@@ -427,7 +425,7 @@ class LearnedDetector(Detector):
             raise ValueError("the stored window widths are not the detector's")
         trees = header["trees"]
         model.trees_ = TreeEnsemble.from_tensors(tensors, prefix + "trees.", trees["baseline"], trees["depth"])
-        n_features = sum(model.value_widths_.values()) * (len(feature_names("x", 1)))
+        n_features = sum(model.value_widths_.values()) * FEATURES_PER_VALUE
         if int(model.trees_.feature.max()) >= n_features:
             raise ValueError("a tree splits on a window feature the detector does not compute")
         model.threshold_ = float(header["threshold"])
@@ -467,10 +465,3 @@ class TrialWindows:
     def reset(self) -> None:
         for stream in self.streams.values():
             stream.reset()
-
-
-def _count(values) -> dict[str, int]:
-    out: dict[str, int] = {}
-    for v in values:
-        out[v] = out.get(v, 0) + 1
-    return out
