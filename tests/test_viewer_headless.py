@@ -239,3 +239,22 @@ def test_a_review_saved_before_the_offset_still_opens_before_its_drop():
         client.quit()
     shots = view_shots([OLD_REVIEW], ("hand camera",), (-1.5, 0.2), window_size=SCREEN_SIZES[0])
     assert all(_camera_shows_pixels(png)[0] for png in shots.values())
+
+
+@pytest.mark.viewer
+@pytest.mark.timeout(150)
+@pytest.mark.skipif(not AVAILABLE, reason=f"headless viewer unavailable: {WHY}")
+def test_the_viewer_still_draws_no_compressed_frame_at_a_negative_time(tmp_path):
+    """Why drop_time puts the drop at 1000 s, pinned: a compressed frame is blank at -2 s, drawn at +0.2 s.
+
+    When this fails on a newer Rerun, it draws compressed frames before 0: put the drop back at 0
+    (E.DROP_TIME_OFFSET_S) and the time labels read seconds from the drop. benchmarks/negative_time.py
+    prints the whole table (measured the same on rerun-sdk 0.41.0 to 0.47.0).
+    """
+    from negative_time import measure
+
+    shown = measure(tmp_path, kinds=("EncodedImage", "EncodedDepthImage", "Image"), port=9882)
+    assert shown[("Image", -2.0)][0] and shown[("Image", 0.2)][0], shown  # the viewer draws at -2 s at all
+    for kind in ("EncodedImage", "EncodedDepthImage"):
+        assert shown[(kind, 0.2)][0], (kind, shown)
+        assert not shown[(kind, -2.0)][0], f"{kind} is drawn at -2 s now: drop_time can put the drop at 0 ({shown})"

@@ -45,11 +45,12 @@ EVENTS = "/events"
 #: Timelines: the ROS clock, and seconds relative to the drop (trials line up on it).
 ROS_TIME = "ros_time"
 DROP_TIME = "drop_time"
-#: Where drop_time puts the drop. Rerun 0.41 draws no compressed frame (EncodedImage, EncodedDepthImage,
-#: VideoStream: measured in the headless viewer) at a negative time of a duration timeline, and it has no
-#: setting to label a timeline from another origin; so drop_time is seconds from the drop + 1000, positive
-#: for every frame of a trial up to 1000 s before its drop (older frames are logged decoded). Reviews saved
-#: before this have the drop at 0: `drop_time_offset_s` (viz.rrdfile) reads which.
+#: Where drop_time puts the drop. Rerun draws no compressed frame (EncodedImage, EncodedDepthImage,
+#: VideoStream: measured in the headless viewer, rerun-sdk 0.41.0 to 0.47.0, benchmarks/negative_time.py) at a
+#: negative time of a duration timeline, and it has no setting to label a timeline from another origin; so
+#: drop_time is seconds from the drop + 1000 (tests/test_viewer_headless.py fails once a Rerun needs it no
+#: more), positive for every frame of a trial up to 1000 s before its drop (older frames are logged decoded). Reviews saved
+#: before this have the drop at 0: `drop_time_offset_s` (viz.viewer) reads which.
 DROP_TIME_OFFSET_S = 1000.0
 DROP_TIME_OFFSET_NS = int(DROP_TIME_OFFSET_S * 1e9)
 #: the recording property that says a file's offset (absent in reviews saved before it)
