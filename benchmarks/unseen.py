@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from slipviz.evaluation.experiment import TrainConfig, fit_detector, score_rows, tune_policy
-from slipviz.evaluation.split import Split, by_trial, make_split
+from slipviz.evaluation.split import Split, by_trial, make_split, trial_strata
 from slipviz.features.dataset import FeatureTable
 
 DETECTORS = ("paper", "hybrid")
@@ -30,8 +30,7 @@ DETECTORS = ("paper", "hybrid")
 def leave_out(table: FeatureTable, factor: np.ndarray, value: str, seed: int) -> Split:
     """Trials of `value` are the test set; the others are split 70 / 30 into training and validation by trial."""
     rest = factor != value
-    strata = np.array([f"{o}|{p}|{c}" for o, p, c in zip(table.object, table.pattern, table.condition)])
-    inner = by_trial(table.trial_id[rest], strata[rest], table.label[rest], fractions=(0.7, 0.3, 0.0), seed=seed)
+    inner = by_trial(table.trial_id[rest], trial_strata(table)[rest], table.label[rest], fractions=(0.7, 0.3, 0.0), seed=seed)
     train, val = np.zeros(len(table), bool), np.zeros(len(table), bool)
     train[rest], val[rest] = inner.train, inner.val
     return Split(train=train, val=val, test=~rest, protocol="trial", seed=seed)

@@ -103,10 +103,12 @@ def ensure_recordings(recordings: Path | None, work_dir: Path, notes: list[str])
     return target
 
 
-def model_key(paths: list[Path], labels: Path | None, config: TrainConfig) -> str:
-    """Changes when a recording, the labels, the training settings or slipviz change."""
+def model_key(paths: list[Path], labels: Path | None, config: TrainConfig, split_trials: dict | None = None) -> str:
+    """Changes when a recording, the labels, the training settings, the split or slipviz change."""
     settings = {**config.__dict__, "resolved": config.detector_kwargs(),  # a change of the defaults changes the key
-                "fitted_on": "one thread"}  # models cached before fits were pinned to one thread are refitted
+                "fitted_on": "one thread",  # models cached before fits were pinned to one thread are refitted
+                # a model cached under another split has trained on trials that are now test trials
+                "split": split_trials or {}}
     h = hashlib.sha1(f"{__version__}|{FEATURES_VERSION}|{json.dumps(settings, sort_keys=True, default=str)}".encode())
     for p in paths:
         h.update(recording_fingerprint(p).encode())
@@ -190,7 +192,7 @@ def _demo_model(kind: str, table, split, paths, labels_path: Path, work_dir: Pat
 
     config = TrainConfig(seed=seed, max_epochs=epochs, detector=kind)
     # named by what it is: the viewer's legend shows the file's stem
-    model_path = work_dir / f"demo-model-{model_key(paths, labels_path, config)}" / f"{MODEL_NAMES[kind]}.slipviz"
+    model_path = work_dir / f"demo-model-{model_key(paths, labels_path, config, split.trials(table.trial_id))}" / f"{MODEL_NAMES[kind]}.slipviz"
     model_path.parent.mkdir(parents=True, exist_ok=True)
     cached = model_path.exists()
     if cached:

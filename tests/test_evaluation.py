@@ -42,6 +42,35 @@ def test_trial_split_keeps_trials_whole_and_is_stratified():
     assert not (by_trial(trial, obj, label, seed=4).test == split.test).all()
 
 
+def test_the_demo_sets_validation_trials_see_every_condition():
+    """The committed demo set, one trial per (object, pattern, condition): ordered by object first, seed 0 handed
+    the validation part standing trials only, and the policy tuned on them fired 78 times a minute on the
+    moving test trials. Condition first, validation and test see every condition, for the demo's seed and most."""
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from slipviz.labels.store import LabelStore
+
+    demo = Path(__file__).resolve().parents[1] / "recordings" / "demo"
+    excluded = {t for t, r in LabelStore(demo / "labels.toml").all().items() if r.excluded}
+    names = sorted(p.name for p in demo.iterdir() if p.is_dir() and p.name not in excluded)
+    assert len(names) == 22 and len(excluded) == 2
+    parts = [n.split("-") for n in names]  # object-pattern-condition-index-seed
+    table = SimpleNamespace(trial_id=np.repeat(names, 5), label=np.tile([0, 0, 0, 0, 1], len(names)),
+                            **{f: np.repeat([p[i] for p in parts], 5) for i, f in enumerate(("object", "pattern", "condition"))})
+    conditions = set(table.condition)
+    assert len(conditions) == 3
+    covered = []
+    for seed in range(20):
+        split = make_split(table, "trial", seed)
+        seen = [set(table.condition[part]) for part in (split.val, split.test)]
+        assert all(len(s) >= 2 for s in seen), (seed, seen)  # never one condition alone
+        covered.append(all(s == conditions for s in seen))
+        if seed == 0:
+            assert covered[0], seen
+    assert sum(covered) >= 15, covered
+
+
 def test_paper_protocol_splits_per_sample():
     trial, _, label = _rows()
     split = per_sample(label, seed=0)
@@ -205,8 +234,13 @@ def test_a_model_split_comes_from_its_stored_trials_on_a_dataset_that_changed(ti
     trials = detector.training_context_["trials"]
     assert model_split(tiny_table, detector)[0].val.tolist() == split.val.tolist()
     # one test trial fewer: a split rebuilt from the seed deals every trial out again; the stored one stays exact
-    dropped = trials["test"][0]
-    smaller = tiny_table.select(tiny_table.trial_id != dropped)
+    def without(trial):
+        return tiny_table.select(tiny_table.trial_id != trial)
+
+    # a test trial whose absence deals the others out differently (the seed alone would not give the stored split)
+    dropped = next(t for t in trials["test"]
+                   if set(without(t).trial_id[make_split(without(t), "trial", 0).val]) != set(trials["validation"]))
+    smaller = without(dropped)
     rebuilt = make_split(smaller, "trial", 0)
     again, notes = model_split(smaller, detector)
     assert not notes and sorted(set(smaller.trial_id[again.val])) == trials["validation"]

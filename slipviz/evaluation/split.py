@@ -1,7 +1,7 @@
 """Train / validation / test splits.
 
 `by_trial` (the default) keeps every trial whole in one split, stratified by
-object, pattern and condition: neighbouring frames of a trial are nearly
+condition, object and pattern: neighbouring frames of a trial are nearly
 identical, so splitting per sample (the `paper` protocol, kept to reproduce the
 published numbers) puts near-copies of test rows into training.
 
@@ -129,11 +129,21 @@ def per_sample(label: np.ndarray, fractions: tuple[float, float, float] = (0.6, 
     return Split(train=masks[0], val=masks[1], test=masks[2], protocol="paper", seed=seed)
 
 
+def trial_strata(table) -> np.ndarray:
+    """One stratum key per row: condition first, then object and pattern.
+
+    `by_trial` deals trials out along the sorted keys, so the leading factor is the one every split is sure to
+    see in proportion. Condition leads because it moves the normal scores most (standing, moving, disturbance):
+    with object first, a small set could hand the validation trials only standing ones (the demo's seed 0 did),
+    and the alarm policy tuned on them fired dozens of times a minute on the moving test trials.
+    """
+    return np.array([f"{c}|{o}|{p}" for o, p, c in zip(table.object, table.pattern, table.condition)])
+
+
 def make_split(table, protocol: str = "trial", seed: int = 0) -> Split:
     """Split a FeatureTable by the named protocol."""
     if protocol == "trial":
-        strata = np.array([f"{o}|{p}|{c}" for o, p, c in zip(table.object, table.pattern, table.condition)])
-        return by_trial(table.trial_id, strata, table.label, seed=seed)
+        return by_trial(table.trial_id, trial_strata(table), table.label, seed=seed)
     if protocol == "paper":
         return per_sample(table.label, seed=seed)
     from slipviz.errors import SlipvizError
