@@ -251,8 +251,10 @@ def test_train_learned_and_hybrid_say_what_they_learned_from(hybrid_cli, capsys)
     assert "unseen trial(s)" in captured.out and "left out" in captured.err and "AUROC" in captured.out
 
 
-def test_test_labels_never_reach_training(tiny_table, monkeypatch, tmp_path):
-    """Flip every label of the test trials: the trained model's file is byte-identical."""
+@pytest.mark.parametrize("folds", [0, 3])
+def test_test_labels_never_reach_training(tiny_table, monkeypatch, tmp_path, folds):
+    """Flip every label of the test trials: the trained model's file is byte-identical (its alarm policy tuned on
+    the validation trials, or on out-of-fold scores of every training and validation trial)."""
     import dataclasses
 
     from slipviz.evaluation.experiment import TrainConfig, run
@@ -262,7 +264,7 @@ def test_test_labels_never_reach_training(tiny_table, monkeypatch, tmp_path):
     monkeypatch.setattr("slipviz.model.alarming.time.strftime", lambda *a: "2026-01-01T00:00:00+0000")
     monkeypatch.setattr("slipviz.model.detector.time.perf_counter", lambda: 0.0)
     table = tiny_table.with_modalities(("ft", "mic"))
-    config = TrainConfig(detector="hybrid", max_epochs=2, patience=1, learned=dict(SMALL_TREES))
+    config = TrainConfig(detector="hybrid", max_epochs=2, patience=1, learned=dict(SMALL_TREES), policy_folds=folds)
     test = make_split(table, "trial", 0).test
     flipped = dataclasses.replace(table, label=np.where(test, 1 - table.label, table.label).astype(np.int8),
                                   t_drop_s=np.where(test, -table.t_drop_s, table.t_drop_s))
@@ -270,6 +272,43 @@ def test_test_labels_never_reach_training(tiny_table, monkeypatch, tmp_path):
         detector, _, _ = run(t, config, ("ft", "mic"))
         detector.save(tmp_path / f"{name}.slipviz")
     assert (tmp_path / "a.slipviz").read_bytes() == (tmp_path / "b.slipviz").read_bytes()
+
+
+def test_out_of_fold_scores_come_from_models_that_never_saw_the_trial(tiny_table, monkeypatch):
+    """Each training and validation trial is scored by a fold model that neither trained nor validated on it;
+    no test row is scored; the policy tuned on them says so."""
+    from slipviz.evaluation import experiment
+    from slipviz.evaluation.experiment import TrainConfig, fit_detector, tune_policy
+    from slipviz.evaluation.split import make_split
+
+    table = tiny_table.with_modalities(("ft", "mic"))
+    config = TrainConfig(detector="learned", learned=dict(SMALL_TREES), policy_folds=3)
+    split = make_split(table, "trial", 0)
+    detector = fit_detector(table, split, config, ("ft", "mic"))
+    scored: list[tuple[set, set]] = []  # (trials a fold model fitted or validated on, trials it scored)
+    real_fit = experiment.fit_detector
+
+    def spy(t, fold_split, *args, **kwargs):
+        model = real_fit(t, fold_split, *args, **kwargs)
+        seen = set(t.trial_id[fold_split.train | fold_split.val].tolist())
+        real_score = model.score_samples
+
+        def score_samples(features, trial_id=None, **kw):
+            scored.append((seen, set(np.asarray(trial_id).tolist())))
+            return real_score(features, trial_id=trial_id, **kw)
+
+        model.score_samples = score_samples
+        return model
+
+    monkeypatch.setattr(experiment, "fit_detector", spy)
+    rows, scores = experiment.out_of_fold_scores(table, split, config, detector, 3)
+    parts = split.trials(table.trial_id)
+    assert len(scored) == 3 and all(not (seen & held) for seen, held in scored)
+    assert set().union(*(held for _, held in scored)) == set(parts["train"]) | set(parts["validation"])
+    assert not (rows & split.test).any() and np.isfinite(scores).all() and len(scores) == rows.sum()
+    monkeypatch.setattr(experiment, "fit_detector", real_fit)
+    tune_policy(detector, table, split, 1.0, *config.policy_tuning(), folds=3, config=config)
+    assert "out-of-fold scores of" in detector.alarm_policy_source_
 
 
 def test_training_with_no_labelled_drop_is_one_line(labelled_cli, capsys, tmp_path):

@@ -81,6 +81,10 @@ class TrainConfig:
     policy_estimate: str | None = None
     #: with the tail estimate: the policy aims at this fraction of the false-alarm budget on validation
     policy_margin: float = 0.5
+    #: > 1: the alarm policy is tuned on out-of-fold scores of every training and validation trial (each scored by
+    #: a model of the same settings fitted without it), not on the validation trials alone: this many times the
+    #: minutes of normal operation, for this many extra fits (`out_of_fold_scores`); 0: validation trials alone
+    policy_folds: int = 0
 
     def __post_init__(self):
         if self.detector not in DETECTORS:
@@ -292,21 +296,77 @@ def _fit_detector(table, split, config, modalities, verbose, condition):
 
 
 def tune_policy(detector: SlipDetector, table: FeatureTable, split: Split, budget_per_min: float,
-                estimate: str = "empirical", margin: float = 1.0):
+                estimate: str = "empirical", margin: float = 1.0, folds: int = 0, config: "TrainConfig | None" = None):
     """Tune the alarm policy on the validation trials (normal rows and their slip windows) and store it in the
-    detector; ``estimate`` / ``margin``: how candidate policies' false alarms are counted (`policy.tune`)."""
+    detector; ``estimate`` / ``margin``: how candidate policies' false alarms are counted (`policy.tune`).
+    ``folds`` > 1 (with the ``config`` the detector was trained with): on `out_of_fold_scores` of every
+    training and validation trial instead."""
     from slipviz.evaluation.policy import tune
     from slipviz.evaluation.threshold import tuning_and_test_masks
 
     sub = table.with_modalities(detector.modalities)
-    rows, _ = tuning_and_test_masks(sub, split)
-    with one_thread():  # the same scores as `slipviz score` (its tasks run on one thread)
-        scores = detector.score_samples({m: v[rows] for m, v in sub.features.items()}, trial_id=sub.trial_id[rows])
+    if folds and folds > 1:
+        if config is None:
+            raise ModelError("alarm policy: out-of-fold tuning refits the detector; give the config it was trained with")
+        rows, scores = out_of_fold_scores(sub, split, config, detector, folds)
+        where = f"out-of-fold scores of {len(np.unique(sub.trial_id[rows]))} training and validation trials ({folds} folds)"
+    else:
+        rows, _ = tuning_and_test_masks(sub, split)
+        with one_thread():  # the same scores as `slipviz score` (its tasks run on one thread)
+            scores = detector.score_samples({m: v[rows] for m, v in sub.features.items()}, trial_id=sub.trial_id[rows])
+        where = "validation trials"
     tuned = tune(scores, sub.trial_id[rows], sub.t_drop_s[rows], budget_per_min=budget_per_min, estimate=estimate,
                  margin=margin)
     how = "" if estimate == "empirical" else f", {margin:g} x the budget by the tail estimate of the normal scores"
-    detector.set_alarm_policy(tuned.policy, f"tuned on validation trials for <= {budget_per_min:g} false alarms/min{how}")
+    detector.set_alarm_policy(tuned.policy, f"tuned on {where} for <= {budget_per_min:g} false alarms/min{how}")
     return tuned
+
+
+def out_of_fold_scores(table: FeatureTable, split: Split, config: "TrainConfig", detector, folds: int,
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, scores): every row (normal and slip window) of the split's training and validation trials, each
+    trial scored by a model of ``config`` fitted without it, in table order. Never a test row.
+
+    The trials are dealt into ``folds`` folds along the split's strata (condition first). For each fold, the
+    other trials are split 75 / 25 into training and validation by trial and a detector is fitted on them as
+    `fit_detector` fits one (a hybrid keeps ``detector``'s rule), then scores the fold's trials. Scores of
+    different fold models are comparable because every score is calibrated on its own model's validation rows
+    (a fused model's surprises) or is the same kind of log-odds (the learned detector); the policy tuned on
+    them is applied to ``detector``'s scores.
+    """
+    from slipviz.evaluation.split import by_trial, trial_strata
+
+    parts = split.trials(table.trial_id)
+    seen = np.isin(table.trial_id, parts["train"] + parts["validation"]) & ~split.test
+    rows = seen & ((table.label == 0) | (table.label == 1))
+    strata = trial_strata(table)
+    # fold of each trial: dealt round-robin along a seeded order within the strata, so each fold sees every condition
+    rng = np.random.default_rng(config.seed + 7919)
+    trials, first = np.unique(table.trial_id[seen], return_index=True)
+    keys = strata[seen][first]
+    order = [t for key in sorted(set(keys.tolist())) for t in rng.permutation(trials[keys == key]).tolist()]
+    fold_of = {t: i % folds for i, t in enumerate(order)}
+    fold = np.array([fold_of.get(t, -1) for t in table.trial_id])
+    fixed = dict(config.extra)
+    if getattr(detector, "rule_", None):
+        fixed["rule"] = detector.rule_
+    fold_config = TrainConfig(**{**config.__dict__, "extra": fixed, "policy_folds": 0})
+    scores = np.full(len(table), np.nan)
+    for f in range(folds):
+        held = rows & (fold == f)
+        if not held.any():
+            continue
+        rest = seen & (fold != f) & (fold >= 0)
+        inner = by_trial(table.trial_id[rest], strata[rest], table.label[rest], fractions=(0.75, 0.25, 0.0),
+                         seed=config.seed + f)
+        train, val = np.zeros(len(table), bool), np.zeros(len(table), bool)
+        train[rest], val[rest] = inner.train, inner.val
+        fold_split = Split(train=train, val=val, test=np.zeros(len(table), bool), protocol="trial", seed=config.seed)
+        model = fit_detector(table, fold_split, fold_config, detector.modalities)
+        with one_thread():
+            scores[held] = model.score_samples({m: v[held] for m, v in table.features.items()},
+                                               trial_id=table.trial_id[held])
+    return rows, scores[rows]
 
 
 def score_rows(detector: SlipDetector, table: FeatureTable, mask: np.ndarray, condition: str, protocol: str,
@@ -367,7 +427,8 @@ def run(
     detector = fit_detector(table, split, config, modalities, verbose=verbose, condition=condition)
     tuned = None
     if config.max_false_alarms_per_min is not None and split.protocol == "trial":
-        tuned = tune_policy(detector, table, split, config.max_false_alarms_per_min, *config.policy_tuning())
+        tuned = tune_policy(detector, table, split, config.max_false_alarms_per_min, *config.policy_tuning(),
+                            folds=config.policy_folds, config=config)
     result = score_rows(detector, table, split.test, condition, config.protocol)
     if tuned is not None:
         result.extra["policy_tuning"] = {"validation": tuned.counts.as_dict(), "tradeoff": tuned.table}
