@@ -30,6 +30,7 @@ import os
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -163,6 +164,8 @@ MISTAKES: list[Mistake] = [
     M("view --save and --spawn together", "view {trial_bag} --save {W}/v1.rrd --spawn", ERROR, "--spawn"),
     M("view many trials --save ONE.rrd", "view {bags} --save {W}/v2.rrd --no-audio --no-images", ERROR, "v2.rrd"),
     M("view --connect without rerun+http://", "view {trial_bag} --connect localhost:9876", ERROR, "rerun+http"),
+    M("view --connect with no viewer there", "view {trial_bag} --connect {dead_viewer}", ERROR, "{dead_viewer}",
+      "connection refused", max_wall_s=AT_ONCE_S),
     M("view -m a garbage model", "view {trial_bag} -m {garbage} --save {W}/v3.rrd", ERROR, "garbage.slipviz"),
     M("view a text file named .bag", "view {fakebag} --save {W}/v4.rrd", ERROR, "fake.bag"),
     M("open a non-rrd file", "open {ds}", ERROR, "ds.npz", env=NO_DISPLAY, max_wall_s=AT_ONCE_S),
@@ -195,6 +198,8 @@ MISTAKES: list[Mistake] = [
     # -- replay
     M("replay --spawn with no display", "replay {trial_bag} -m {model} --spawn --no-images", ERROR, "--save",
       env=NO_DISPLAY, max_wall_s=AT_ONCE_S),
+    M("replay --connect with no viewer there", "replay {trial_bag} -m {model} --connect {dead_viewer}", ERROR,
+      "{dead_viewer}", "connection refused", max_wall_s=AT_ONCE_S),
     M("replay --speed 0", "replay {trial_bag} -m {model} --speed 0 --save {W}/r1.rrd", ERROR, "--speed"),
     M("replay negative --speed", "replay {trial_bag} -m {model} --speed -2 --save {W}/r2.rrd", ERROR, "--speed"),
     M("replay without --model", "replay {trial_bag} --save {W}/r3.rrd", ERROR, "--model"),
@@ -333,6 +338,9 @@ def setup(work: Path) -> dict[str, str]:
     Path(p["garbage"]).write_bytes(os.urandom(4096))
     Path(p["csv"]).write_text("a,b,c\n1,2,3\n4,5,6\n")
     Path(p["badtoml"]).write_text("[roles\nft = '/wrench\n")
+    with socket.socket() as free:  # a port nobody listens on: a viewer URL with no viewer behind it
+        free.bind(("127.0.0.1", 0))
+        p["dead_viewer"] = f"rerun+http://127.0.0.1:{free.getsockname()[1]}/proxy"
     return p
 
 

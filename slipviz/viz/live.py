@@ -23,7 +23,7 @@ from slipviz.errors import SlipvizError
 from slipviz.recordings.types import TrialLabel, weight_grams
 from slipviz.viz import entities as E
 from slipviz.viz.blueprint import review_blueprint
-from slipviz.viz.output import RerunOutput
+from slipviz.viz.output import OutputError, RerunOutput
 from slipviz.viz.log import (
     LogSummary,
     ScoreTrack,
@@ -55,6 +55,7 @@ class LiveRerunSink:
         if output.kind not in self.OUTPUTS:
             raise LiveError(f"a live replay cannot use {output.kind}; choose --save OUT, --spawn or --connect URL")
         self.output = output
+        output.start_viewer()  # --spawn / --connect: a viewer that cannot run or answer is said before the replay
         self.save = output.path
         self.model_name = E.safe_name(model_name)
         self.images = images
@@ -169,8 +170,11 @@ class LiveRerunSink:
         self._event(stamp, "INFO", f"online latency median {lat['median_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms, "
                                    f"max {lat['max_ms']:.2f} ms over {lat['count']} ticks")
         try:
-            rec.flush()
-            rec.disconnect()
+            if self.output.saves:
+                rec.flush()
+                rec.disconnect()
+            else:
+                self.output.finish(rec)  # within seconds, or one line saying the viewer is gone
             if self._temp is not None:
                 commit(self._temp, self._target)
                 self.files.append(self._target)
@@ -183,7 +187,13 @@ class LiveRerunSink:
     def abort(self) -> None:
         """Drop a trial that failed part-way: its temp file is removed."""
         if self._rec is not None:
-            self._rec.disconnect()
+            if self.output.saves:
+                self._rec.disconnect()
+            else:  # a live viewer may be the reason it failed: never wait on it
+                try:
+                    self.output.finish(self._rec)
+                except OutputError:
+                    pass
             self._rec = None
         if self._temp is not None:
             self._temp.unlink(missing_ok=True)

@@ -6,20 +6,32 @@ rules and the same one-line errors everywhere:
 
 - ``--save FILE.rrd``: one trial (or one report) in one file, written atomically;
 - ``--save FOLDER``: one ``<trial_id>.rrd`` per trial and the blueprint as ``slipviz.rbl``;
-- ``--spawn``: a native viewer on this machine (refused at once without a display);
+- ``--spawn``: a native viewer on this machine (refused at once without a display; one that exits as it
+  starts, e.g. on a DISPLAY without an X server, stops the command with its reason);
 - ``--serve-web``: a gRPC server for a web viewer, served until Ctrl-C, on this machine only (127.0.0.1)
   unless ``--bind ADDRESS`` names another interface (``0.0.0.0``: every one);
-- ``--connect URL``: a viewer that already runs (``rerun+http://HOST:PORT/proxy``).
+- ``--connect URL``: a viewer that already runs (``rerun+http://HOST:PORT/proxy``): checked before any work.
+
+Nothing waits on a viewer for ever: every call that does (the spawn, the flush and close of a live stream)
+gives up after a few seconds with one line, and runs off the main thread so that Ctrl-C always ends it.
 """
 
 from __future__ import annotations
 
 import ipaddress
 import os
+import re
+import shutil
+import socket
+import subprocess
 import sys
+import tempfile
+import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
+from urllib.parse import urlsplit
 
 import rerun as rr
 import rerun.blueprint as rrb
@@ -40,6 +52,154 @@ class OutputError(SlipvizError):
 DEFAULT_BIND = "127.0.0.1"
 #: its port (Rerun's default)
 GRPC_PORT = 9876
+
+
+#: how long a viewer may take to accept a connection, or to take a trial's data, before the command gives up
+VIEWER_TIMEOUT_S = 5.0
+#: how long one trial's data may take to reach a live viewer and its stream to close (a local viewer takes well
+#: under a second; rerun's own close waits for ever on an address that accepts and never answers)
+FINISH_TIMEOUT_S = 10.0
+#: how long a spawned viewer may take to listen on its port
+SPAWN_TIMEOUT_S = 10.0
+#: how long a spawned viewer that listens must stay up before it counts as started (one without a display
+#: exits about 50 ms after it listens)
+SPAWN_SETTLE_S = 0.5
+
+
+def viewer_address(url: str) -> tuple[str, int]:
+    """(host, port) of a viewer URL such as rerun+http://HOST:PORT/proxy (port 9876 when none is given)."""
+    parts = urlsplit(url.replace("rerun+", "", 1))
+    try:
+        port = parts.port or GRPC_PORT
+    except ValueError:
+        raise OutputError(f"--connect {url!r}: the port is not a number; give rerun+http://HOST:PORT/proxy") from None
+    if not parts.hostname:
+        raise OutputError(f"--connect {url!r}: no host in it; give rerun+http://HOST:PORT/proxy")
+    return parts.hostname, port
+
+
+def refusal(host: str, port: int, timeout_s: float = VIEWER_TIMEOUT_S) -> str | None:
+    """Why nothing accepts a connection at host:port within `timeout_s` ("connection refused", ...); None if something does."""
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            return None
+    except socket.timeout:
+        return f"no answer within {timeout_s:.0f} s"
+    except OSError as exc:
+        return (exc.strerror or str(exc)).lower()
+
+
+def _abandon_streams() -> None:
+    """A stream call is left hanging in its thread: rerun's exit hook would flush it and wait for ever, so it goes."""
+    unregister = getattr(rr, "unregister_shutdown", None)
+    if unregister is not None:
+        unregister()
+
+
+#: what to do when a live viewer does not take the data
+VIEWER_ADVICE = "check that a Rerun viewer runs there (`rerun --port PORT`), or use --save OUT and `slipviz open` it"
+
+
+def bounded(call: Callable[[], None], timeout_s: float, what: str, advice: str = VIEWER_ADVICE) -> None:
+    """Run a blocking Rerun call off the main thread: Ctrl-C still lands, and after `timeout_s` it is given up.
+
+    An exception of the call comes back as an OutputError "`what`: ...; `advice`"; so does the timeout.
+    """
+    failure: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            call()
+        except BaseException as exc:  # rerun raises RuntimeError for a severed or never-made connection
+            failure.append(exc)
+
+    worker = threading.Thread(target=run, name="slipviz-viewer-io", daemon=True)
+    worker.start()
+    worker.join(timeout_s)  # interruptible: Ctrl-C raises KeyboardInterrupt here
+    if worker.is_alive():
+        _abandon_streams()
+        raise OutputError(f"{what}: no answer within {timeout_s:.0f} s; {advice}")
+    if failure:
+        _abandon_streams()
+        detail = re.sub(r",? ?uri: \S+", "", str(failure[0]).splitlines()[0] if str(failure[0]) else type(failure[0]).__name__)
+        raise OutputError(f"{what}: {detail}; {advice}")
+
+
+def _display() -> str:
+    return os.environ.get("WAYLAND_DISPLAY") and f"WAYLAND_DISPLAY={os.environ['WAYLAND_DISPLAY']}" or \
+        f"DISPLAY={os.environ.get('DISPLAY', '')}"
+
+
+def rerun_executable() -> str | None:
+    """The `rerun` viewer binary: on PATH, else beside this Python (a virtual environment that is not activated)."""
+    found = shutil.which("rerun")
+    if found is None:
+        beside = Path(sys.executable).parent / ("rerun.exe" if sys.platform == "win32" else "rerun")
+        found = str(beside) if beside.is_file() and os.access(beside, os.X_OK) else None
+    return found
+
+
+class SpawnedViewer:
+    """A native viewer started here, detached (it outlives the command) with its output kept to say why it died."""
+
+    def __init__(self, port: int, memory_limit: str = "75%"):
+        exe = rerun_executable()
+        if exe is None:
+            raise OutputError("--spawn: the rerun viewer binary is not on PATH (pip install rerun-sdk); use --save OUT")
+        self.port = port
+        self.log = tempfile.TemporaryFile()  # the viewer's own output: read back only when it dies
+        self.process = subprocess.Popen(
+            [exe, "--port", str(port), "--memory-limit", memory_limit, "--expect-data-soon"],
+            stdin=subprocess.DEVNULL, stdout=self.log, stderr=self.log, start_new_session=True,  # Ctrl-C here leaves it open
+            env={**os.environ, "RERUN_APP_ONLY": "true"})
+
+    def reason(self) -> str:
+        """The viewer's last error line, shortened (e.g. "Failed to open connection to X server")."""
+        self.log.seek(0)
+        text = re.sub(r"\x1b\[[0-9;]*m", "", self.log.read().decode("utf-8", "replace"))
+        errors = [line for line in text.splitlines() if "error" in line.lower()]
+        if not errors:
+            return f"exit status {self.process.poll()}"
+        return errors[-1].rsplit(": ", 1)[-1].strip()[:200]
+
+    def died(self) -> str | None:
+        """Why the viewer is gone ("...; DISPLAY=:99"), or None while it runs."""
+        if self.process.poll() is None:
+            return None
+        return f"the viewer exited ({self.reason()}; {_display()})"
+
+    def wait_started(self) -> None:
+        """Until it listens and stays up SPAWN_SETTLE_S; OutputError with its reason when it exits or never listens."""
+        deadline = time.monotonic() + SPAWN_TIMEOUT_S
+        while refusal("127.0.0.1", self.port, 0.2) is not None:
+            self._check_alive()
+            if time.monotonic() > deadline:
+                self.process.kill()
+                raise OutputError(f"--spawn: the viewer did not listen on port {self.port} within {SPAWN_TIMEOUT_S:.0f} s; "
+                                  "use --save OUT and open the file with `slipviz open`")
+            time.sleep(0.05)
+        settled = time.monotonic() + SPAWN_SETTLE_S
+        while time.monotonic() < settled:
+            self._check_alive()
+            time.sleep(0.05)
+
+    def _check_alive(self) -> None:
+        why = self.died()
+        if why is not None:
+            raise OutputError(f"--spawn: {why}; use --save OUT (then `slipviz open` where a display works) or --serve-web")
+
+
+#: the viewers this process spawned, by port: a second trial streams into the one the first started
+_SPAWNED: dict[int, SpawnedViewer] = {}
+
+
+def spawn_viewer(port: int = GRPC_PORT) -> str:
+    """The URL of a native viewer on this machine's `port`: the one that runs there, else one started now."""
+    if refusal("127.0.0.1", port, 0.5) is not None:  # nothing runs there: start one (as rr.spawn does)
+        viewer = SpawnedViewer(port)
+        _SPAWNED[port] = viewer
+        viewer.wait_started()
+    return f"rerun+http://127.0.0.1:{port}/proxy"
 
 
 def check_bind(address: str) -> str:
@@ -77,6 +237,7 @@ class RerunOutput:
     path: Path | None = None
     url: str | None = None
     bind: str = DEFAULT_BIND  # --serve-web: the address its server listens on
+    port: int = GRPC_PORT  # --spawn: the port of the viewer started (or found) on this machine
 
     @classmethod
     def choose(
@@ -89,6 +250,7 @@ class RerunOutput:
         trials: int = 1,
         allowed: Sequence[str] = KINDS,
         bind: str | None = None,
+        port: int = GRPC_PORT,
     ) -> "RerunOutput":
         """The one output the options name; a one-line OutputError for none, several or a bad one."""
         given = [name for name, on in (("save", save is not None), ("spawn", spawn), ("serve_web", serve_web),
@@ -112,13 +274,14 @@ class RerunOutput:
                 check_output_file(path, "Rerun recording", "trial.rrd")  # writable, a sane name: before any work
             output = cls(kind, path=path)
         elif spawn:
-            output = cls("spawn")
+            output = cls("spawn", port=port)
         elif serve_web:
             output = cls("serve_web", bind=check_bind(bind) if bind is not None else DEFAULT_BIND)
         else:
             if not str(connect).startswith(("rerun+http://", "rerun+https://", "rerun://")):
                 raise OutputError(f"--connect {connect!r}: not a viewer URL; give rerun+http://HOST:PORT/proxy")
             output = cls("connect", url=str(connect))
+            output.check_viewer()  # before any work: a dead address is said at once, not after the trials are logged
         if output.kind not in allowed:
             raise OutputError(f"{OPTION_NAMES[output.kind]} is not an output of this command; use {offered}")
         output.check_fits(trials, allowed)
@@ -154,11 +317,54 @@ class RerunOutput:
             return self.path / "compare.rrd"
         raise OutputError(f"{OPTION_NAMES[self.kind]} saves no file")
 
+    def check_viewer(self) -> None:
+        """--connect: something accepts connections at the URL's address within seconds (OutputError otherwise)."""
+        host, port = viewer_address(self.url)
+        why = refusal(host, port)
+        if why is not None:
+            raise OutputError(f"--connect {self.url}: no viewer answers at {host}:{port} ({why}); start one there "
+                              f"(`rerun --port {port}`) or use --spawn or --save OUT")
+
+    def start_viewer(self) -> None:
+        """Before any work: --spawn starts its viewer (or finds one on its port), --connect checks its address.
+
+        Either fails in seconds with one line: a viewer that exits as it starts, an address nobody listens on.
+        """
+        if self.kind == "spawn":
+            spawn_viewer(self.port)
+        elif self.kind == "connect":
+            self.check_viewer()
+
     def attach(self, rec: rr.RecordingStream, blueprint: rrb.Blueprint | None) -> None:
         """Send a live stream to a spawned or connected viewer (files are written by the savers)."""
         if self.kind == "spawn":
-            rec.spawn(default_blueprint=blueprint)
+            url = spawn_viewer(self.port)
         elif self.kind == "connect":
-            rec.connect_grpc(self.url, default_blueprint=blueprint)
+            self.check_viewer()  # it may have gone since the last trial
+            url = self.url
         else:
             raise OutputError(f"{OPTION_NAMES[self.kind]} is not a live viewer")
+        bounded(lambda: rec.connect_grpc(url, default_blueprint=blueprint), VIEWER_TIMEOUT_S, self._where())
+
+    def finish(self, rec: rr.RecordingStream) -> None:
+        """Flush a live stream to its viewer and close it, within seconds; one-line OutputError when the viewer
+        died or does not take the data (rerun's own flush and close wait for ever on a silent address)."""
+        def flush_and_close() -> None:
+            rec.flush(timeout_sec=VIEWER_TIMEOUT_S)
+            rec.disconnect()
+
+        try:
+            bounded(flush_and_close, FINISH_TIMEOUT_S, self._where())
+        except OutputError:
+            viewer = _SPAWNED.get(self.port) if self.kind == "spawn" else None
+            why = viewer.died() if viewer is not None else None
+            if why is not None:
+                raise OutputError(f"--spawn: {why}; use --save OUT (then `slipviz open` where a display works) "
+                                  "or --serve-web") from None
+            raise
+
+    def _where(self) -> str:
+        """The viewer a live stream goes to, for messages."""
+        if self.kind == "spawn":
+            return f"--spawn: the viewer on port {self.port}"
+        return f"--connect {self.url}"

@@ -238,7 +238,7 @@ class ViewerCursor:
             tracks = score_tracks(recording, self.detectors, None)
             log_recording(rec, recording, scores=tracks, label=_trial_label(lanes, trial.trial_id),
                           images=self.images, audio=self.audio)
-            rec.flush()
+            self._flush(rec)
             self._wait_until_loaded(trial)
         state = self._recording_state(trial)
         if state is None:
@@ -272,12 +272,23 @@ class ViewerCursor:
         for entity, stamps in written.items():
             trial.lane_stamps.setdefault(entity, set()).update(stamps)
         log_events(rec, clock, [label_event(lanes, who)])
-        rec.flush()
+        self._flush(rec)
+
+    def _flush(self, rec: rr.RecordingStream) -> None:
+        """Into the viewer within seconds, or one line saying it is gone (rerun's flush raises or waits otherwise)."""
+        from slipviz.viz.output import VIEWER_TIMEOUT_S, bounded
+
+        bounded(lambda: rec.flush(timeout_sec=VIEWER_TIMEOUT_S), VIEWER_TIMEOUT_S + 1.0, self.description)
 
     def close(self) -> None:
+        from slipviz.viz.output import FINISH_TIMEOUT_S, OutputError, bounded
+
         for rec in self._streams.values():
-            rec.flush()
-            rec.disconnect()
+            try:  # the store is saved already: a viewer that went away is no reason to wait or fail here
+                bounded(lambda: (rec.flush(timeout_sec=FINISH_TIMEOUT_S), rec.disconnect()), FINISH_TIMEOUT_S,
+                        self.description)
+            except OutputError:
+                break
         self._streams.clear()
         release_streams()
         if self.owned:

@@ -31,7 +31,7 @@ from slipviz.recordings.types import Recording, TrialLabel, effective_drop
 from slipviz.viz import entities as E
 from slipviz.viz.rrdfile import APPLICATION_ID, commit, new_stream, release_streams, saved_stream, temp_beside
 from slipviz.viz.blueprint import compare_blueprint, review_blueprint
-from slipviz.viz.output import RerunOutput, serve_grpc
+from slipviz.viz.output import GRPC_PORT, RerunOutput, serve_grpc
 if TYPE_CHECKING:  # the model layer (torch) is imported only when a model is given
     from slipviz.model.contract import FrameDetector
 from slipviz.viz.log import (ABNORMAL_WINDOW_NS, STATE_COLORS, THRESHOLD_COLOR, TRIAL_COLORS, LogSummary, ScoreTrack,
@@ -248,11 +248,13 @@ def plan_view(
     connect: str | None = None,
     profile: TopicProfile = HSR,
     bind: str | None = None,
+    port: int = GRPC_PORT,
 ) -> ViewPlan:
     """Everything that can fail before logging starts, so bad input fails fast with one line."""
     from slipviz.recordings.source import find_recordings
 
-    output = RerunOutput.choose(save=save, spawn=spawn, serve_web=serve_web, connect=connect, bind=bind)  # before any file is walked
+    output = RerunOutput.choose(save=save, spawn=spawn, serve_web=serve_web, connect=connect, bind=bind,
+                                port=port)  # before any file is walked
     found = find_recordings(paths)
     if not found:
         raise ViewError(f"no recording found under {', '.join(str(p) for p in paths)}; pass bags or trial folders")
@@ -260,7 +262,10 @@ def plan_view(
     if missing:
         raise RecordingError(missing[0], "path does not exist", "check the path")
     output.check_fits(len(found))
-    return ViewPlan(found, load_detectors(models), load_labels(labels), output, profile, tuple(map(str, models)))
+    detectors, records = load_detectors(models), load_labels(labels)
+    # last, once the input is known good: --spawn's viewer that cannot run here is said now, not after the trials
+    output.start_viewer()
+    return ViewPlan(found, detectors, records, output, profile, tuple(map(str, models)))
 
 
 def view(
@@ -376,8 +381,7 @@ def run_view(
                 first = not result.summaries  # the viewer keeps the application's blueprint: send it once
                 output.attach(rec, blueprint if first else None)
                 summary = log_recording(rec, recording, scores=tracks, label=label, **options)
-                rec.flush()
-                rec.disconnect()
+                output.finish(rec)  # within seconds, or one line saying the viewer is gone
                 del rec
                 release_streams()
             result.summaries.append(summary)
@@ -400,9 +404,11 @@ def run_view(
             output.attach(rec, compare_blueprint())
         rec.send_recording_name(f"compare {len(kept_for_compare)} trials on drop_time")
         log_comparison(rec, kept_for_compare)
-        rec.flush()
-        rec.disconnect()
-        if target is not None:
+        if target is None:
+            output.finish(rec)
+        else:
+            rec.flush()
+            rec.disconnect()
             commit(temp, target)
             result.files.append(target)
     if not result.summaries:
