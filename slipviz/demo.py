@@ -10,9 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shutil
-import subprocess
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -24,7 +21,6 @@ from slipviz.evaluation.split import make_split
 from slipviz.features.dataset import FEATURES_VERSION, assemble, load_trials, recording_fingerprint
 from slipviz.features.modalities import PAPER_MODALITIES
 from slipviz.model.contract import load_model
-from slipviz.atomic import commit, temp_beside
 from slipviz.errors import SlipvizError
 from slipviz.recordings.source import find_recordings
 
@@ -115,22 +111,6 @@ def model_key(paths: list[Path], labels: Path | None, config: TrainConfig) -> st
     return h.hexdigest()[:16]
 
 
-def merge_rrd(files: list[Path], out: Path) -> Path:
-    """Several .rrd/.rbl files -> one .rrd holding each recording (rerun's own merge), written atomically."""
-    rerun_bin = shutil.which("rerun")
-    if rerun_bin is None:
-        raise SlipvizError("the `rerun` command is missing from this environment; reinstall rerun-sdk")
-    tmp = temp_beside(out)  # mode 0644 like every .rrd (mkstemp's 0600 kept others from reading out/demo.rrd)
-    try:
-        done = subprocess.run([rerun_bin, "rrd", "merge", *map(str, files), "-o", str(tmp)], capture_output=True, text=True)
-        if done.returncode != 0:
-            raise SlipvizError(f"{out}: rerun rrd merge failed ({done.stderr.strip().splitlines()[-1:]})")
-        commit(tmp, out)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
-    return out
-
-
 def _stage(stage: str, total: int, on_progress) -> Callable[[str], None]:
     """A per-item callback reporting (stage, done, total) to on_progress."""
     done = 0
@@ -206,12 +186,7 @@ def _demo_model(kind: str, table, split, paths, labels_path: Path, work_dir: Pat
 
 def write_review(paths, model_paths: list[Path], labels: Path | None, out_dir: Path, on_progress=None) -> Path:
     """Every trial with each model's lane into out_dir/demo.rrd (one recording per trial, one blueprint)."""
-    from slipviz.viz.view import view
+    from slipviz.viz.view import save_merged
 
-    step = _stage("review", len(paths), on_progress)
-    with tempfile.TemporaryDirectory(prefix="slipviz-demo-") as tmp:
-        view(paths, list(model_paths), labels=labels, save=Path(tmp) / "trials", progress=step)
-        files = sorted(Path(tmp, "trials").glob("*.rrd")) + sorted(Path(tmp, "trials").glob("*.rbl"))
-        if not files:
-            raise SlipvizError("no trial could be logged for review; see the warnings above")
-        return merge_rrd(files, out_dir / "demo.rrd")
+    return save_merged(paths, list(model_paths), out_dir / "demo.rrd", labels=labels,
+                       progress=_stage("review", len(paths), on_progress))

@@ -10,6 +10,7 @@ from slipviz.cli import (  # noqa: F401,E402,I001
     detector_cmd,
     threshold_cmd,
     view_cmd,
+    triage_cmd,
     label_cmd,
     online_cmd,
 )

@@ -237,7 +237,8 @@ def auto(
 
 @label_app.command()
 def review(
-    paths: Annotated[list[Path], typer.Argument(help="Recordings (bags, authors' trial folders) or folders holding them.")],
+    paths: Annotated[Optional[list[Path]], typer.Argument(help="Recordings (bags, authors' trial folders) or folders holding them.")] = None,
+    queue: Annotated[Optional[Path], typer.Option("--queue", help="Walk a triage queue (queue.json from `slipviz triage --save` or `--json`) worst first, each trial with why it is there, instead of RECORDINGS.")] = None,
     model: Annotated[Optional[list[Path]], typer.Option("--model", "-m", help="Detector model(s): adds NAP lanes to each trial.")] = None,
     connect: Annotated[Optional[str], typer.Option("--connect", help="Drive a viewer that already runs (rerun+http://HOST:PORT/proxy) instead of spawning one.")] = None,
     no_viewer: Annotated[bool, typer.Option("--no-viewer", help="No viewer: type each drop time in seconds from the start.")] = False,
@@ -252,6 +253,13 @@ def review(
     """
     from slipviz.viz.review import review as run_review
 
+    notes = None
+    if queue is not None:
+        if paths:
+            raise LabelError(store, "give RECORDINGS or --queue, not both", "the queue names its trials' recordings")
+        paths, notes = _queue_paths(queue)
+    elif not paths:
+        raise LabelError(store, "no recordings to review", "give RECORDINGS (bags or folders) or --queue queue.json")
     if no_viewer and connect:
         raise LabelError(store, "--no-viewer and --connect exclude each other", "give one of them")
     if connect is not None:
@@ -260,9 +268,27 @@ def review(
         connect = RerunOutput.choose(connect=connect, allowed=("connect",)).url  # the same URL rules as view / replay
     viewer = None if no_viewer else (connect or "spawn")  # spawn falls back to typed times without a display
     result = run_review(paths, store, viewer=viewer, models=model or (), images=not no_images, profile=topic_profile(profile),
-                        say=lambda line: err.print(line, markup=False, soft_wrap=True))
+                        say=lambda line: err.print(line, markup=False, soft_wrap=True), notes=notes)
     out.print(f"{store}: {result.changes} change(s) in this review ({result.viewer}); `slipviz label undo` reverts the latest",
               markup=False, soft_wrap=True)
+
+
+def _queue_paths(queue: Path) -> tuple[list[Path], dict[str, str]]:
+    """The recordings of a triage queue, in its order, and why each trial is in it; one line when unusable."""
+    from slipviz.evaluation.triage import TriageError, read_queue
+
+    trials = read_queue(queue)
+    if not trials:
+        raise TriageError(f"{queue}: the queue is empty (no trial needed a look); nothing to review")
+    missing = [t["trial_id"] for t in trials if not t.get("path")]
+    if missing:
+        raise TriageError(f"{queue}: trial {missing[0]} has no recording path ({len(missing)} in all); "
+                          "rerun `slipviz triage` with --recordings DIR")
+    gone = [t["path"] for t in trials if not Path(t["path"]).exists()]
+    if gone:
+        raise TriageError(f"{queue}: recording {gone[0]} is gone ({len(gone)} in all); rerun `slipviz triage` "
+                          "with --recordings where they are now")
+    return [Path(t["path"]) for t in trials], {t["trial_id"]: str(t.get("why", "")) for t in trials}
 
 
 @label_app.command()

@@ -70,7 +70,7 @@ def view_command(
 @app.command("open", rich_help_panel="3. Review and labels")
 def open_command(
     files: Annotated[list[Path], typer.Argument(help="Saved .rrd (and .rbl) files: out/demo.rrd, or what `view --save` wrote.", metavar="RRD...")],
-    trial: Annotated[Optional[str], typer.Option("--trial", "-t", help="Trial to show first (default: the first in the files).")] = None,
+    trial: Annotated[Optional[str], typer.Option("--trial", "-t", help="Trial to show first (default: a triage queue's worst, else the first in the files).")] = None,
     at: Annotated[float, typer.Option("--at", help="Cursor on drop_time, seconds from the drop.")] = -2.0,
     memory_limit: Annotated[str, typer.Option(
         "--memory-limit", metavar="SIZE",

@@ -54,6 +54,8 @@ DROP_TIME_OFFSET_S = 1000.0
 DROP_TIME_OFFSET_NS = int(DROP_TIME_OFFSET_S * 1e9)
 #: the recording property that says a file's offset (absent in reviews saved before it)
 DROP_TIME_PROPERTY = "slipviz"
+#: the recording property of a trial saved in a triage queue (`triage --save`): its rank, worst first, and why
+TRIAGE_PROPERTY = "slipviz_triage"
 
 
 def detector_entity(model: str, what: str) -> str:

@@ -21,7 +21,6 @@ from __future__ import annotations
 import ipaddress
 import os
 import re
-import shutil
 import socket
 import subprocess
 import sys
@@ -37,6 +36,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from slipviz.errors import SlipvizError
+from slipviz.viz.rrdfile import rerun_executable
 
 KINDS: tuple[str, ...] = ("file", "folder", "spawn", "serve_web", "connect")
 #: what the options are called on the command line, for messages
@@ -128,15 +128,6 @@ def bounded(call: Callable[[], None], timeout_s: float, what: str, advice: str =
 def _display() -> str:
     return os.environ.get("WAYLAND_DISPLAY") and f"WAYLAND_DISPLAY={os.environ['WAYLAND_DISPLAY']}" or \
         f"DISPLAY={os.environ.get('DISPLAY', '')}"
-
-
-def rerun_executable() -> str | None:
-    """The `rerun` viewer binary: on PATH, else beside this Python (a virtual environment that is not activated)."""
-    found = shutil.which("rerun")
-    if found is None:
-        beside = Path(sys.executable).parent / ("rerun.exe" if sys.platform == "win32" else "rerun")
-        found = str(beside) if beside.is_file() and os.access(beside, os.X_OK) else None
-    return found
 
 
 class SpawnedViewer:

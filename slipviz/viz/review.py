@@ -26,7 +26,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Iterator, Protocol, Sequence, TextIO
+from typing import Callable, Iterable, Iterator, Mapping, Protocol, Sequence, TextIO
 
 import rerun as rr
 
@@ -395,11 +395,13 @@ def review(
     say: Callable[[str], None] = print,
     open_recording: Callable[[Path], Recording] | None = None,
     profile=None,
+    notes: Mapping[str, str] | None = None,
 ) -> ReviewResult:
     """Review the trials under `paths` one by one, writing labels to `store` (a LabelStore or its path).
 
     `viewer`: see open_cursor. `key_source`: a KeySource or an iterable of
-    keys and answers (default: the terminal).
+    keys and answers (default: the terminal). `notes`: trial id -> why it is
+    reviewed (a triage queue's findings), said with the trial.
     """
     from slipviz.labels.store import LabelStore
     from slipviz.recordings.source import find_recordings
@@ -441,7 +443,9 @@ def review(
             close = getattr(recording, "close", None)
             if close is not None:
                 close()
-        say(f"trial {index + 1}/{len(trials)} {trial.trial_id}: {_describe(lanes)}   [{KEY_HELP}]")
+        note = (notes or {}).get(trial.trial_id)
+        say(f"trial {index + 1}/{len(trials)} {trial.trial_id}: {_describe(lanes)}"
+            + (f" (triage: {note})" if note else "") + f"   [{KEY_HELP}]")
 
     def record(key: str, trial: ReviewTrial, text: str) -> None:
         result.actions.append(ReviewAction(key, trial.trial_id, text))

@@ -7,18 +7,24 @@ no half-written file is ever left under the target's name.
 
 from __future__ import annotations
 
+import os
+import shutil
+import subprocess
+import sys
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import rerun as rr
 import rerun.blueprint as rrb
 
 from slipviz.atomic import commit, temp_beside
+from slipviz.errors import SlipvizError
 
 APPLICATION_ID = "slipviz"
 
-__all__ = ["APPLICATION_ID", "commit", "new_stream", "release_streams", "saved_stream", "temp_beside", "trial_file_name"]
+__all__ = ["APPLICATION_ID", "commit", "merge_rrd", "new_stream", "release_streams", "rerun_executable", "saved_stream",
+           "temp_beside", "trial_file_name"]
 
 #: names a folder of saved trials keeps for itself (the --compare overlay)
 RESERVED_STEMS = frozenset({"compare"})
@@ -94,3 +100,29 @@ def saved_stream(
     finally:
         del rec
         release_streams()
+
+
+def rerun_executable() -> str | None:
+    """The `rerun` viewer binary: on PATH, else beside this Python (a virtual environment that is not activated)."""
+    found = shutil.which("rerun")
+    if found is None:
+        beside = Path(sys.executable).parent / ("rerun.exe" if sys.platform == "win32" else "rerun")
+        found = str(beside) if beside.is_file() and os.access(beside, os.X_OK) else None
+    return found
+
+
+def merge_rrd(files: Sequence[Path], out: Path) -> Path:
+    """Several .rrd/.rbl files -> one .rrd holding each recording in the order given (rerun's own merge), written
+    atomically."""
+    rerun_bin = rerun_executable()
+    if rerun_bin is None:
+        raise SlipvizError("the `rerun` command is missing from this environment; reinstall rerun-sdk")
+    tmp = temp_beside(out)  # mode 0644 like every .rrd (mkstemp's 0600 kept others from reading out/demo.rrd)
+    try:
+        done = subprocess.run([rerun_bin, "rrd", "merge", *map(str, files), "-o", str(tmp)], capture_output=True, text=True)
+        if done.returncode != 0:
+            raise SlipvizError(f"{out}: rerun rrd merge failed ({done.stderr.strip().splitlines()[-1:]})")
+        commit(tmp, out)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+    return out

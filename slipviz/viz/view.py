@@ -294,6 +294,41 @@ def view(
                     engine=engine, image_scale=image_scale)
 
 
+def save_merged(paths: Sequence[Path | str], models: Sequence[Path | str], out: Path, *, labels=None,
+                progress: Callable[[str], None] | None = None, queue: Mapping[str, str] | None = None) -> Path:
+    """The trials under `paths`, each with every model's lane, into one .rrd `out` (one recording per trial, one
+    blueprint), written atomically.
+
+    `queue`: trial id -> why it is queued, worst first. Each queued recording is then named "#RANK TRIAL: WHY" in
+    the viewer's list and carries its rank (E.TRIAGE_PROPERTY), so `slipviz open` starts at the worst: an .rrd
+    keeps its recordings by id, whatever order they were written in.
+    """
+    import tempfile
+
+    from slipviz.viz.rrdfile import merge_rrd
+
+    with tempfile.TemporaryDirectory(prefix="slipviz-merge-") as tmp:
+        result = view(paths, list(models), labels=labels, save=Path(tmp) / "trials", progress=progress)
+        files = [f for f in result.files if f.suffix == ".rrd"]
+        if not files:
+            raise ViewError("no trial could be logged for review; see the warnings above")
+        for rank, (tid, why) in enumerate((queue or {}).items(), 1):
+            if any(s.trial_id == tid for s in result.summaries):
+                files.append(_rank_sidecar(Path(tmp) / f"rank-{rank}.rrd", tid, rank, why))
+        return merge_rrd(files + [f for f in result.files if f.suffix != ".rrd"], out)
+
+
+def _rank_sidecar(path: Path, trial_id: str, rank: int, why: str) -> Path:
+    """A few rows for trial `trial_id`'s recording: its queue rank (property and name) and why."""
+    rec = new_stream(trial_id)
+    rec.save(path)
+    rec.send_recording_name(f"#{rank} {trial_id}: {why}")
+    rec.send_property(E.TRIAGE_PROPERTY, rr.AnyValues(rank=rank, why=why))
+    rec.flush()
+    rec.disconnect()
+    return path
+
+
 def run_view(
     plan: ViewPlan,
     *,

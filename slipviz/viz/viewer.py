@@ -210,6 +210,24 @@ def trial_ids(rrd_files: Sequence[Path | str]) -> list[str]:
     return ids
 
 
+def queue_order(rrd_files: Sequence[Path | str]) -> list[str]:
+    """The trials of a triage queue saved by `slipviz triage --save`, worst first (empty for other files)."""
+    from rerun.chunk import RrdReader
+
+    ranked: dict[str, int] = {}
+    for path in rrd_files:
+        if Path(path).suffix != ".rrd":
+            continue
+        reader = RrdReader(str(path))
+        for store in reader.recordings():
+            chunks = reader.stream(store=store).filter(content=f"/__properties/{E.TRIAGE_PROPERTY}").to_chunks()
+            for chunk in chunks:
+                batch = chunk.to_record_batch()
+                if "rank" in batch.schema.names:
+                    ranked.setdefault(store.recording_id, int(batch.column("rank").to_pylist()[0][0]))
+    return sorted(ranked, key=ranked.get)
+
+
 def drop_time_offset_s(rrd_file: Path | str, trial: str | None = None) -> float:
     """Where drop_time puts the drop in a saved trial (E.DROP_TIME_OFFSET_S; 0 in reviews saved before it).
 
@@ -246,7 +264,7 @@ def open_review(
     seen data past `memory_limit` (e.g. "4GiB", "50%"), so many trials open in bounded memory.
 
     `rerun FILE.rrd` opens a many-trial file on whichever recording finished loading
-    last; this names it. The trial defaults to the first in the files. Returns the
+    last; this names it. The trial defaults to a triage queue's worst, else the first in the files. Returns the
     ViewerClient (the caller quits a headless one; a windowed one is left running
     for the user). Raises ViewerUnavailable without a display when not headless.
     """
@@ -259,7 +277,7 @@ def open_review(
     if not ids:
         raise ViewerUnavailable(f"{rrd_files[0]}: holds no slipviz trial; give a .rrd written by `slipviz view --save`")
     if trial is None:
-        trial = ids[0]
+        trial = (queue_order(rrd_files) or ids)[0]  # a triage queue opens on its worst trial
     elif trial not in ids:
         import difflib
 
