@@ -100,7 +100,9 @@ def test_connect_to_an_address_nobody_listens_on_is_one_line_at_once(command, ba
 @pytest.mark.viewer
 @pytest.mark.timeout(60)
 @pytest.mark.skipif(RERUN is None, reason="the rerun viewer binary is not installed")
-def test_spawn_on_a_display_without_an_x_server_stops_with_the_viewers_reason(bag, monkeypatch, tmp_path):
+@pytest.mark.parametrize("command", ["view", "replay"])
+def test_spawn_on_a_display_without_an_x_server_stops_with_the_viewers_reason(command, bag, monkeypatch, tmp_path):
+    from slipviz.viz.live import LiveRerunSink
     from slipviz.viz.view import plan_view
 
     display = next(f":{n}" for n in range(99, 200) if not Path(f"/tmp/.X11-unix/X{n}").exists())
@@ -111,7 +113,10 @@ def test_spawn_on_a_display_without_an_x_server_stops_with_the_viewers_reason(ba
     port = _free_port()
     started = time.monotonic()
     with pytest.raises(OutputError) as caught:
-        plan_view([bag], spawn=True, port=port)
+        if command == "view":
+            plan_view([bag], spawn=True, port=port)
+        else:  # replay's live sink starts its viewer before the first message
+            LiveRerunSink(RerunOutput.choose(spawn=True, port=port, allowed=LiveRerunSink.OUTPUTS))
     elapsed = time.monotonic() - started
     message = str(caught.value)
     assert "\n" not in message
