@@ -311,6 +311,28 @@ def test_every_trial_has_a_title_card_with_the_verdict(saved):
     assert ("detected" in text or "missed" in text) and "false alarm" in text
 
 
+def test_the_trial_card_says_each_verdict_before_the_trial_id():
+    """At 1366x768 a long trial id ran the verdict off the panel: the short verdicts come first, on their own line."""
+    from types import SimpleNamespace
+
+    from slipviz.viz.log import ScoreTrack, trial_card
+
+    long_id = "plastic_bottle-rotation-disturbance-000-s2021-" + "x" * 60
+    meta = SimpleNamespace(trial_id=long_id, object="plastic_bottle", pattern="rotation", condition="disturbance", start_ns=0)
+    stamps = np.arange(50) * 100_000_000
+    early = np.zeros(50)
+    early[10] = 5.0  # over the threshold 1 s in: a false alarm; nothing at the drop (3 s): missed
+    late = np.zeros(50)
+    late[31] = 5.0  # 100 ms after the drop
+    tracks = [ScoreTrack("multimodal", stamps, early, 1.0, role="train"), ScoreTrack("ft", stamps, late, 1.0, role="test")]
+    card = trial_card(SimpleNamespace(meta=meta), 3_000_000_000, "gripper_command", None, tracks)
+    first, rest = card.split("\n\n", 1)
+    assert first == "**multimodal: MISSED, 1 false alarm · TRAINED ON THIS TRIAL | ft: detected +100 ms**", first
+    assert long_id not in first and rest.startswith(f"**{long_id}**")
+    one = trial_card(SimpleNamespace(meta=meta), 3_000_000_000, "gripper_command", None, tracks[1:])
+    assert one.startswith("**detected +100 ms**\n\n")  # one model: no name needed
+
+
 def test_open_names_a_mistyped_trial_and_refuses_without_display(saved, tmp_path, capsys, monkeypatch):
     _, path, _, _ = saved
     monkeypatch.delenv("DISPLAY", raising=False)

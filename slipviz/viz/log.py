@@ -184,22 +184,26 @@ def log_recording(
 
 def trial_card(recording: Recording, drop_ns: int | None, drop_source: str, label: TrialLabel | None,
                scores: Sequence[ScoreTrack]) -> str:
-    """Markdown title of a trial: what it is, where the drop is, and each model's verdict on it."""
+    """Markdown title of a trial: each model's verdict first (short, so a narrow panel at 1366x768 still shows it
+    whatever the trial id's length), then what the trial is, where the drop is, and the verdicts in full."""
     from slipviz.evaluation.metrics import false_alarms_per_min
 
     meta = recording.meta
     what = " · ".join(f"{k} {v}" for k, v in (("object", meta.object), ("pattern", meta.pattern), ("condition", meta.condition)) if v)
     head = f"**{meta.trial_id}**" + (f" — {what}" if what else "")
     facts = ["no drop known" if drop_ns is None else f"drop at {(drop_ns - meta.start_ns) / 1e9:.2f} s ({drop_source})"]
+    verdicts = []
     if label is not None and label.excluded:
         facts.insert(0, f"EXCLUDED: {label.reason or 'by a label'}")
+        verdicts.append("EXCLUDED")
     for track in scores:
         alarm = np.asarray(track.alarm, bool)
         stamps = np.asarray(track.stamps_ns, np.int64)
         normal = np.ones(len(stamps), bool) if drop_ns is None else stamps < drop_ns
-        verdict = ""
+        verdict, short = "", "no drop"
         if drop_ns is not None:
             hits = np.flatnonzero(alarm & (stamps >= drop_ns) & (stamps <= drop_ns + ABNORMAL_WINDOW_NS))
+            short = f"detected +{(stamps[hits[0]] - drop_ns) / 1e6:.0f} ms" if len(hits) else "MISSED"
             verdict = f"detected {(stamps[hits[0]] - drop_ns) / 1e6:.0f} ms after the drop, " if len(hits) else "MISSED, "
         onsets = alarm & ~np.concatenate([[False], alarm[:-1]])
         fa = int((onsets & normal).sum())
@@ -207,7 +211,11 @@ def trial_card(recording: Recording, drop_ns: int | None, drop_source: str, labe
         role = {"train": " (TRAINED ON THIS TRIAL: in-sample scores, lower than on a new trial)",
                 "validation": " (validation trial: it tuned the threshold)", "test": " (test trial)"}.get(track.role, "")
         facts.append(f"{track.name}{role}: {verdict}{fa} false alarm(s) before ({rate:.1f}/min)")
-    return head + "\n\n" + " · ".join(facts)
+        short += f", {fa} false alarm{'s' * (fa != 1)}" if fa else ""
+        short += " · TRAINED ON THIS TRIAL" if track.role == "train" else ""
+        verdicts.append(f"{track.name}: {short}" if len(scores) > 1 else short)
+    first = f"**{' | '.join(verdicts)}**\n\n" if verdicts else ""  # | between models: · is inside a verdict
+    return first + head + "\n\n" + " · ".join(facts)
 
 
 def _recording_name(recording: Recording) -> str:
