@@ -26,7 +26,7 @@ def test_every_view_loads_without_error(tmp_path):
     shot = snapshot([make_rrd(tmp_path)], timeline="drop_time", at=0.2)
     assert shot.png.startswith(b"\x89PNG")
     names = {v.name for v in shot.views}
-    assert {"hand camera", "head RGB", "head depth", B.MFCC_TITLE, B.LABELS_TITLE, B.FORCE_TITLE} <= names
+    assert {"hand camera", "head RGB", B.DEPTH_TITLE, B.MFCC_TITLE, B.LABELS_TITLE, B.FORCE_TITLE} <= names
     # the score view says its model and, where the model has one, the alarm rule its grey line is the level of
     assert any(n.startswith(B.nap_title(["multimodal"]).split(" · ")[0]) for n in names), names
     assert not shot.errors, shot.errors
@@ -88,7 +88,7 @@ def test_review_at_laptop_and_desktop_size(jpeg_trial_rrd, size):
     from slipviz.viz.log import STATE_COLORS
     from slipviz.viz.viewer import view_shots
 
-    cameras = ("hand camera", "head RGB", "head depth")
+    cameras = ("hand camera", "head RGB", B.DEPTH_TITLE)
     nap, lanes = B.nap_title([]), B.LABELS_TITLE
     times = (-3.0, -1.0, -0.2, 0.2)
     shots = view_shots([jpeg_trial_rrd], (*cameras, nap, lanes), times, window_size=size)
@@ -206,7 +206,7 @@ def test_every_camera_shows_its_frame_before_and_after_the_drop(camera_size_tria
     from slipviz.viz.viewer import view_shots
 
     (width, height), _, path = camera_size_trial
-    cameras = ("hand camera", "head RGB", "head depth")
+    cameras = ("hand camera", "head RGB", B.DEPTH_TITLE)
     times = (-2.0, 0.2)
     shots = view_shots([path], cameras, times, window_size=SCREEN_SIZES[0])
     folder = ROOT / "out" / "issue28"
@@ -239,3 +239,72 @@ def test_a_review_saved_before_the_offset_still_opens_before_its_drop():
         client.quit()
     shots = view_shots([OLD_REVIEW], ("hand camera",), (-1.5, 0.2), window_size=SCREEN_SIZES[0])
     assert all(_camera_shows_pixels(png)[0] for png in shots.values())
+
+
+@pytest.mark.viewer
+@pytest.mark.timeout(150)
+@pytest.mark.skipif(not AVAILABLE, reason=f"headless viewer unavailable: {WHY}")
+@pytest.mark.parametrize("size", SCREEN_SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+def test_depth_and_mfcc_colour_bars_show_at_laptop_and_desktop_size(jpeg_trial_rrd, size):
+    """Issue 26: a colour scale beside the depth image and under the MFCC image, on screen at both sizes.
+
+    In each view the viridis-coloured pixels form two bands with a dark gap between: the image, then the bar
+    (right of the depth image, under the MFCC one), which runs from purple to yellow. Screenshots:
+    out/issue26/<size>-<view>.png.
+    """
+    import cv2
+    import numpy as np
+
+    from slipviz.viz.viewer import view_shots
+
+    shots = view_shots([jpeg_trial_rrd], (B.DEPTH_TITLE, B.MFCC_TITLE, "trial"), (0.2,), window_size=size)
+    folder = ROOT / "out" / "issue26"
+    folder.mkdir(parents=True, exist_ok=True)
+    for (_, name), png in shots.items():
+        (folder / f"{size[0]}x{size[1]}-{name.split(' ')[0].lower()}.png").write_bytes(png)
+    for name, axis in ((B.DEPTH_TITLE, 0), (B.MFCC_TITLE, 1)):  # depth: bands of columns; MFCC: bands of rows
+        image = cv2.imdecode(np.frombuffer(shots[(0.2, name)], np.uint8), cv2.IMREAD_COLOR)[..., ::-1].astype(int)
+        colourful = image.max(axis=2) - image.min(axis=2) > 40  # viridis everywhere; labels and background grey
+        profile = colourful.sum(axis=axis) > 0.05 * image.shape[axis]
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], profile.astype(int), [0]])))
+        bands = list(zip(edges[::2], edges[1::2]))
+        assert len(bands) >= 2, (size, name, bands)
+        (a, b), (c, d) = bands[0], bands[-1]
+        assert d - c < (b - a) / 2, (size, name, bands)  # the bar is the narrow band after the image
+        bar = image[:, c:d] if axis == 0 else image[c:d]
+        for rgb in ((253, 231, 37), (68, 1, 84)):  # both ends of the scale
+            assert (np.abs(bar - rgb).max(axis=2) < 50).any(), (size, name, rgb)
+
+
+@pytest.mark.viewer
+@pytest.mark.timeout(150)
+@pytest.mark.skipif(not AVAILABLE, reason=f"headless viewer unavailable: {WHY}")
+def test_the_verdict_stays_on_screen_with_a_long_trial_id(tmp_path):
+    """Issue 26: at 1366x768 a long trial id pushed the verdict off the trial card; now it is the card's first line.
+
+    The first text line (the verdict) ends inside the panel; the id's line below it may run past the edge.
+    Screenshots: out/issue26/<size>-trial-long-id.png.
+    """
+    import cv2
+    import numpy as np
+
+    from screenshot import make_rrd
+    from slipviz.viz.viewer import view_shots
+
+    long_id = "plastic_bottle-rotation-disturbance-000-s2021-session-2026-12-23-robot-hsr-042"
+    rrd = make_rrd(tmp_path, trial_id=long_id)
+    folder = ROOT / "out" / "issue26"
+    folder.mkdir(parents=True, exist_ok=True)
+    for size in SCREEN_SIZES:
+        png = view_shots([rrd], ("trial",), (0.2,), window_size=size)[(0.2, "trial")]
+        (folder / f"{size[0]}x{size[1]}-trial-long-id.png").write_bytes(png)
+        image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE)
+        text = image > 150
+        rows = text.any(axis=1)
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], rows.astype(int), [0]])))
+        lines = [(a, b) for a, b in zip(edges[::2], edges[1::2]) if b - a >= 5]  # text lines, not the panel border
+        assert len(lines) >= 2, (size, lines)
+        width = image.shape[1]
+        ends = [int(np.flatnonzero(text[a:b].any(axis=0)).max()) for a, b in lines[:2]]
+        assert ends[0] < 0.6 * width, (size, ends, width)  # "detected +100 ms": whole, well inside the panel
+        assert ends[1] > ends[0]

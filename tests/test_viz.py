@@ -311,6 +311,29 @@ def test_every_trial_has_a_title_card_with_the_verdict(saved):
     assert ("detected" in text or "missed" in text) and "false alarm" in text
 
 
+def test_depth_and_mfcc_are_drawn_on_a_stated_colour_scale(saved):
+    """Depth on one fixed range and colour map (so a colour is one distance in every frame), a colour bar beside
+    depth and under the MFCC image, the scales' ends in the view titles, the score panels' y units in theirs."""
+    from slipviz.viz import blueprint as B
+    from slipviz.viz.log import COLOUR_BAR_STEPS, DEPTH_COLORMAP, DEPTH_RANGE_M, _colormap
+
+    _, path, _, _ = saved
+    depth = chunks(path, E.HEAD_DEPTH)
+    ranges = {tuple(r[0]) for r in depth.column("EncodedDepthImage:depth_range").to_pylist() if r}
+    meters = {m[0] for m in depth.column("EncodedDepthImage:meter").to_pylist() if m}
+    assert meters == {1000.0} and ranges == {(DEPTH_RANGE_M[0] * 1000, DEPTH_RANGE_M[1] * 1000)}  # in its millimetres
+    assert len([c for c in depth.column("EncodedDepthImage:colormap").to_pylist() if c]) == len(depth)
+    ramp = _colormap(np.linspace(0, 1, COLOUR_BAR_STEPS))
+    for entity in (f"{E.HEAD_DEPTH}/scale", E.MFCC_SCALE):
+        bar = chunks(path, entity, static=True)
+        colours = np.array(bar.column("Points2D:colors").to_pylist()[0], np.uint32)
+        assert len(colours) == COLOUR_BAR_STEPS
+        assert [((c >> 24) & 255, (c >> 16) & 255, (c >> 8) & 255) for c in colours] == [tuple(map(int, r)) for r in ramp]
+    assert DEPTH_COLORMAP == "Viridis"  # the ramp the bars are drawn with
+    assert B.DEPTH_TITLE == "head depth 0.4-3.5 m" and "min-max" in B.MFCC_TITLE
+    assert "[no unit]" in B.nap_title(["multimodal"]) and "[-log p]" in B.nap_title(["late"], member_lanes=True)
+
+
 def test_the_trial_card_says_each_verdict_before_the_trial_id():
     """At 1366x768 a long trial id ran the verdict off the panel: the short verdicts come first, on their own line."""
     from types import SimpleNamespace

@@ -14,9 +14,16 @@ from typing import Sequence
 import rerun.blueprint as rrb
 
 from slipviz.viz import entities as E
-from slipviz.viz.log import LOAD_CHANGE, MODEL_COLOR_NAMES
+from slipviz.viz.log import DEPTH_RANGE_M, LOAD_CHANGE, MODEL_COLOR_NAMES
 
-MFCC_TITLE = "MFCC, last 3 s"
+#: the colour scales' ends said in the titles, short enough for a 1366x768 panel (the bars beside the images
+#: carry no text: a 2D view clips a label outside the image); low is purple, high yellow
+MFCC_TITLE = "MFCC 3 s, row min-max"
+DEPTH_TITLE = f"head depth {DEPTH_RANGE_M[0]:g}-{DEPTH_RANGE_M[1]:g} m"
+#: the y axis of a score panel: a NAP (a whitened reconstruction error) or a learned score has no unit; a fused
+#: model's surprise is -log of the tail probability under normal operation (4.6: p = 0.01)
+SCORE_UNIT = "no unit"
+SURPRISE_UNIT = "-log p"
 LOAD_CHANGE_TITLE = f"{LOAD_CHANGE}, rises on a fall"
 GRIPPER_TITLE = "gripper: joint [rad] blue · effort grey · command orange"
 FORCE_TITLE = "force [N]: fx red · fy green · fz blue"
@@ -78,7 +85,7 @@ def review_blueprint(
             rrb.Spatial2DView(origin=E.HEAD_RGB, name="head RGB"),
         ),
         rrb.Horizontal(
-            rrb.Spatial2DView(origin=E.HEAD_DEPTH, name="head depth"),
+            rrb.Spatial2DView(origin=E.HEAD_DEPTH, name=DEPTH_TITLE),
             rrb.Spatial2DView(origin=E.MFCC, name=MFCC_TITLE),
         ),
         *([rrb.AudioView(origin=E.AUDIO, name="microphone")] if audio else []),
@@ -125,10 +132,11 @@ def nap_title(models: Sequence[str], member_lanes: bool = False, rules: Sequence
     level = f"alarm level grey ({rules[0]})" if len(models) == 1 and rules and rules[0] else "alarm level grey"
     if member_lanes:  # a late-fusion or hybrid model: its members' surprises are thin lines, named in the legend
         whose = f"{models[0]}: " if len(models) == 1 else ""
-        return f"{whose}score and each member's surprise (thin: sensors' NAP, learned) · {level} · alarm red x"
+        return (f"{whose}score and each member's surprise [{SURPRISE_UNIT}] (thin: sensors' NAP, learned) · {level} · "
+                "alarm red x")
     if len(models) == 1:
-        return f"score of {models[0]} ({MODEL_COLOR_NAMES[index % len(MODEL_COLOR_NAMES)]}) · {level} · alarm red x"
-    return f"scores · {level} · alarm red x"
+        return f"score of {models[0]} ({MODEL_COLOR_NAMES[index % len(MODEL_COLOR_NAMES)]}) [{SCORE_UNIT}] · {level} · alarm red x"
+    return f"scores [{SCORE_UNIT}] · {level} · alarm red x"
 
 
 def compare_blueprint() -> rrb.Blueprint:

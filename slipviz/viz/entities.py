@@ -18,6 +18,8 @@ HEAD_DEPTH = MODALITIES["head_depth"].entity
 HAND_CAMERA = MODALITIES["hand_rgb"].entity
 #: image role -> the entity its frames are logged to
 IMAGE_ENTITIES: dict[str, str] = {spec.role: spec.entity for spec in REGISTERED if spec.role in IMAGE_ROLES}
+#: the cameras whose frames are depth (drawn with a colour map and its scale)
+DEPTH_ROLES = frozenset(role for role in IMAGE_ENTITIES if role.endswith("depth"))
 
 FT = MODALITIES["ft"].entity
 FORCE = "/robot/wrist/ft/force"
@@ -33,6 +35,7 @@ MIC = MODALITIES["mic"].entity
 AUDIO = "/robot/mic/audio"
 MFCC = "/robot/mic/mfcc"
 MFCC_AXES = "/robot/mic/mfcc/axes"  # labels drawn beside the image
+MFCC_SCALE = "/robot/mic/mfcc/scale"  # its colour bar
 MIC_LEVEL = "/robot/mic/level"
 
 TRIAL = "/trial"  # the trial's title card: id, object, pattern, condition, verdict

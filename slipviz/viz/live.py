@@ -31,8 +31,10 @@ from slipviz.viz.log import (
     _log_labels,
     _log_member_styles,
     _log_styles,
+    _scaled,
     compressed_archetype,
     decoded_archetype,
+    log_depth_scale,
     logs_compressed,
     send_drop_time_offset,
 )
@@ -91,6 +93,7 @@ class LiveRerunSink:
         self._clock = TrialClock.at_drop(replay.drop_ns if replay.drop_ns is not None else meta.start_ns)
         self._force0 = None
         self._decoded: set[str] = set()  # image roles whose frames before the drop were logged decoded
+        self._scaled_roles: set[str] = set()  # depth roles whose colour bar this trial has
         self._stale = ()
         self._members_styled = False
         self._threshold = float(replay.threshold)
@@ -116,6 +119,9 @@ class LiveRerunSink:
             if not self.images:
                 return
             entity = E.IMAGE_ENTITIES[role]
+            if role in E.DEPTH_ROLES and role not in self._scaled_roles:  # its colour bar, once per trial
+                self._scaled_roles.add(role)
+                log_depth_scale(rec, entity, _scaled(np.asarray(data), self.image_scale).shape)
             if logs_compressed(stamp_ns, clock):  # compressed, as a saved review holds it (log.compressed_frame)
                 if role in self._decoded:  # pixels were logged before drop_time 0: cleared where compressed ones take over
                     self._decoded.discard(role)

@@ -302,11 +302,30 @@ def compressed_frame(image: np.ndarray, jpeg: bytes | None, scale: float = 1.0,
     return encoded.tobytes(), "image/jpeg", False
 
 
+#: depth is drawn over one fixed range with one colour map, so a colour is one distance in every frame and trial
+#: (the head camera's working range; nearer and farther pixels take the end colours) and the scale can say it
+DEPTH_RANGE_M = (0.4, 3.5)
+DEPTH_COLORMAP = "Viridis"  # the ramp `_colormap` draws the colour bars with
+
+
+def _depth_style(meter: float, n: int | None = None) -> dict:
+    """The colour map and range of depth frames in their own units (`meter` per metre): for one, or n columns."""
+    lo, hi = DEPTH_RANGE_M
+    style = {"colormap": DEPTH_COLORMAP, "depth_range": [lo * meter, hi * meter]}
+    return style if n is None else {k: [v] * n for k, v in style.items()}
+
+
+def log_depth_scale(rec, entity: str, shape: tuple[int, ...]) -> None:
+    """The depth colour bar under a depth image of `shape` (its pixels), in its 2D view."""
+    h, w = shape[:2]
+    _log_colour_bar(rec, f"{entity}/scale", (1.05 * w, 0.9 * h), (1.05 * w, 0.1 * h))  # right of it, near at the bottom
+
+
 def compressed_archetype(image: np.ndarray, jpeg: bytes | None, scale: float = 1.0, png_depth: bytes | None = None):
     """compressed_frame as one archetype to log (the live viewer logs frame by frame)."""
     blob, media_type, depth = compressed_frame(image, jpeg, scale, png_depth)
     if depth:
-        return rr.EncodedDepthImage(blob=blob, media_type=media_type, meter=1000.0)
+        return rr.EncodedDepthImage(blob=blob, media_type=media_type, meter=1000.0, **_depth_style(1000.0))
     return rr.EncodedImage(contents=blob, media_type=media_type)
 
 
@@ -326,7 +345,8 @@ def decoded_archetype(image: np.ndarray, scale: float = 1.0):
     """A frame as pixels: only for frames at a negative drop_time (see logs_compressed)."""
     image = _scaled(image, scale)
     if image.ndim == 2:
-        return rr.DepthImage(np.nan_to_num(np.asarray(image, np.float32), nan=0.0, posinf=0.0, neginf=0.0), meter=1.0)
+        return rr.DepthImage(np.nan_to_num(np.asarray(image, np.float32), nan=0.0, posinf=0.0, neginf=0.0), meter=1.0,
+                             **_depth_style(1.0))
     return rr.Image(image, color_model="RGB")
 
 
@@ -341,7 +361,8 @@ def _image_columns(frames: list, clock: TrialClock, scale: float) -> list[tuple[
         if not kind:
             continue
         stamps, blobs, media = (list(v) for v in zip(*kind))
-        columns = (rr.EncodedDepthImage.columns(blob=blobs, media_type=media, meter=[1000.0] * len(blobs)) if depth
+        columns = (rr.EncodedDepthImage.columns(blob=blobs, media_type=media, meter=[1000.0] * len(blobs),
+                                                **_depth_style(1000.0, len(blobs))) if depth
                    else rr.EncodedImage.columns(blob=blobs, media_type=media))
         out.append((stamps, columns))
     depth = [_scaled(f.image, scale) for f in raw if f.image.ndim == 2]
@@ -351,7 +372,8 @@ def _image_columns(frames: list, clock: TrialClock, scale: float) -> list[tuple[
         buffers = [np.nan_to_num(d, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32, copy=False) for d in depth]
         formats = [rr.components.ImageFormat(width=b.shape[1], height=b.shape[0], color_model="L", channel_datatype="F32") for b in buffers]
         out.append(([f.stamp_ns for f in raw if f.image.ndim == 2],
-                    rr.DepthImage.columns(buffer=[b.reshape(-1).view(np.uint8) for b in buffers], format=formats, meter=[1.0] * len(depth))))
+                    rr.DepthImage.columns(buffer=[b.reshape(-1).view(np.uint8) for b in buffers], format=formats,
+                                          meter=[1.0] * len(depth), **_depth_style(1.0, len(depth)))))
     if colour:
         images = [np.ascontiguousarray(_scaled(f.image, scale)) for f in colour]
         formats = [rr.components.ImageFormat(width=i.shape[1], height=i.shape[0], color_model="RGB", channel_datatype="U8") for i in images]
@@ -389,6 +411,8 @@ def _log_images(rec, recording: Recording, role: str, clock: TrialClock, summary
 
     # pixels only where they are scaled: the bag's JPEG / depth PNG bytes go to Rerun undecoded
     for frame in recording.images(role, pixels=scale != 1.0):
+        if count == 0 and role in E.DEPTH_ROLES:  # its colour bar, sized by the first frame (one decode)
+            log_depth_scale(rec, entity, _scaled(frame_pixels(frame), scale).shape)
         pending.append(frame)
         count += 1
         if len(pending) >= batch:
@@ -494,11 +518,27 @@ def _log_mfcc_axes(rec, coefficients: int, history: int) -> None:
     seconds = history * TICK_NS / 1e9
     rec.log(E.MFCC_AXES, rr.Points2D(
         # in image pixels; a label is ~1.5 of them tall at a usual panel size, hence the spacing
-        positions=[[-2.0, coefficients - 0.5], [-2.0, 0.5], [1.0, coefficients + 1.8], [history - 1.0, coefficients + 1.8],
-                   [history / 2, coefficients + 4.2]],
-        labels=["c0", f"c{coefficients - 1}", f"-{seconds:g} s", "now", "colour: each row's trial min .. max"],
+        positions=[[-2.0, coefficients - 0.5], [-2.0, 0.5], [1.0, coefficients + 1.8], [history - 1.0, coefficients + 1.8]],
+        labels=["c0", f"c{coefficients - 1}", f"-{seconds:g} s", "now"],
         radii=[0.02], colors=[0xDDDDDDFF], show_labels=True,
     ), static=True)
+    # the colour scale: the ramp the image is drawn with, each coefficient's trial minimum on the left
+    _log_colour_bar(rec, E.MFCC_SCALE, (0.25 * history, coefficients + 4.0), (0.75 * history, coefficients + 4.0))
+
+
+#: swatches in a colour bar
+COLOUR_BAR_STEPS = 12
+
+
+def _log_colour_bar(rec, entity: str, start: tuple[float, float], end: tuple[float, float]) -> None:
+    """A colour scale drawn in an image's 2D view (it has none of its own): the `_colormap` ramp as swatches from
+    `start` (its low end) to `end`, in image pixels. Its numbers are in the view's title: a 2D view clips a label
+    hanging outside the image."""
+    ramp = np.linspace(0.0, 1.0, COLOUR_BAR_STEPS)[:, None]
+    positions = np.asarray(start, float) + ramp * (np.asarray(end, float) - np.asarray(start, float))
+    radius = 0.5 * float(np.hypot(*(positions[1] - positions[0])))
+    rgba = np.concatenate([_colormap(ramp[:, 0]), np.full((len(ramp), 1), 255, np.uint8)], axis=1)
+    rec.log(entity, rr.Points2D(positions=positions, radii=[radius], colors=rgba), static=True)
 
 
 def _log_labels(rec, recording: Recording, clock: TrialClock, summary: LogSummary, drop_ns: int | None,
