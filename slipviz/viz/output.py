@@ -97,10 +97,11 @@ def _abandon_streams() -> None:
 
 
 #: what to do when a live viewer does not take the data
-VIEWER_ADVICE = "check that a Rerun viewer runs there (`rerun --port PORT`), or use --save OUT and `slipviz open` it"
+VIEWER_ADVICE = "check that a Rerun viewer runs there (`rerun --port {port}`), or use --save OUT and `slipviz open` it"
 
 
-def bounded(call: Callable[[], None], timeout_s: float, what: str, advice: str = VIEWER_ADVICE) -> None:
+def bounded(call: Callable[[], None], timeout_s: float, what: str,
+            advice: str = VIEWER_ADVICE.format(port=GRPC_PORT)) -> None:
     """Run a blocking Rerun call off the main thread: Ctrl-C still lands, and after `timeout_s` it is given up.
 
     An exception of the call comes back as an OutputError "`what`: ...; `advice`"; so does the timeout.
@@ -126,8 +127,10 @@ def bounded(call: Callable[[], None], timeout_s: float, what: str, advice: str =
 
 
 def _display() -> str:
-    return os.environ.get("WAYLAND_DISPLAY") and f"WAYLAND_DISPLAY={os.environ['WAYLAND_DISPLAY']}" or \
-        f"DISPLAY={os.environ.get('DISPLAY', '')}"
+    """The display a native viewer opens on, as the environment names it."""
+    if os.environ.get("WAYLAND_DISPLAY"):
+        return f"WAYLAND_DISPLAY={os.environ['WAYLAND_DISPLAY']}"
+    return f"DISPLAY={os.environ.get('DISPLAY', '')}"
 
 
 class SpawnedViewer:
@@ -335,7 +338,8 @@ class RerunOutput:
             url = self.url
         else:
             raise OutputError(f"{OPTION_NAMES[self.kind]} is not a live viewer")
-        bounded(lambda: rec.connect_grpc(url, default_blueprint=blueprint), VIEWER_TIMEOUT_S, self._where())
+        bounded(lambda: rec.connect_grpc(url, default_blueprint=blueprint), VIEWER_TIMEOUT_S, self._where(),
+                VIEWER_ADVICE.format(port=viewer_address(url)[1]))
 
     def finish(self, rec: rr.RecordingStream) -> None:
         """Flush a live stream to its viewer and close it, within seconds; one-line OutputError when the viewer
@@ -345,7 +349,8 @@ class RerunOutput:
             rec.disconnect()
 
         try:
-            bounded(flush_and_close, FINISH_TIMEOUT_S, self._where())
+            port = self.port if self.kind == "spawn" else viewer_address(self.url)[1]
+            bounded(flush_and_close, FINISH_TIMEOUT_S, self._where(), VIEWER_ADVICE.format(port=port))
         except OutputError:
             viewer = _SPAWNED.get(self.port) if self.kind == "spawn" else None
             why = viewer.died() if viewer is not None else None
