@@ -150,8 +150,8 @@ def compare_blueprint() -> rrb.Blueprint:
         rrb.Vertical(
             rrb.TimeSeriesView(origin="/compare/weight", name=f"{LOAD_CHANGE} by trial", time_ranges=window,
                                axis_x=axis, plot_legend=legend),
-            rrb.TimeSeriesView(origin="/compare/nap", name="NAP by trial · alarm level grey", time_ranges=window,
-                               axis_x=axis, plot_legend=legend),
+            rrb.TimeSeriesView(origin="/compare/nap", name=f"NAP by trial [{SCORE_UNIT}] · alarm level grey",
+                               time_ranges=window, axis_x=axis, plot_legend=legend),
             rrb.StateTimelineView(origin="/compare/labels", name="labels by trial", time_ranges=window, time_view=axis),
         ),
         rrb.TimePanel(timeline=E.DROP_TIME, state="collapsed"),
