@@ -18,6 +18,8 @@ HEAD_DEPTH = MODALITIES["head_depth"].entity
 HAND_CAMERA = MODALITIES["hand_rgb"].entity
 #: image role -> the entity its frames are logged to
 IMAGE_ENTITIES: dict[str, str] = {spec.role: spec.entity for spec in REGISTERED if spec.role in IMAGE_ROLES}
+#: the cameras whose frames are depth (drawn with a colour map and its scale)
+DEPTH_ROLES = frozenset(role for role in IMAGE_ENTITIES if role.endswith("depth"))
 
 FT = MODALITIES["ft"].entity
 FORCE = "/robot/wrist/ft/force"
@@ -33,6 +35,7 @@ MIC = MODALITIES["mic"].entity
 AUDIO = "/robot/mic/audio"
 MFCC = "/robot/mic/mfcc"
 MFCC_AXES = "/robot/mic/mfcc/axes"  # labels drawn beside the image
+MFCC_SCALE = "/robot/mic/mfcc/scale"  # its colour bar
 MIC_LEVEL = "/robot/mic/level"
 
 TRIAL = "/trial"  # the trial's title card: id, object, pattern, condition, verdict
@@ -55,6 +58,8 @@ DROP_TIME_OFFSET_S = 1000.0
 DROP_TIME_OFFSET_NS = int(DROP_TIME_OFFSET_S * 1e9)
 #: the recording property that says a file's offset (absent in reviews saved before it)
 DROP_TIME_PROPERTY = "slipviz"
+#: the recording property of a trial saved in a triage queue (`triage --save`): its rank, worst first, and why
+TRIAGE_PROPERTY = "slipviz_triage"
 
 
 def detector_entity(model: str, what: str) -> str:

@@ -23,7 +23,7 @@ from slipviz.errors import SlipvizError
 from slipviz.recordings.types import TrialLabel, weight_grams
 from slipviz.viz import entities as E
 from slipviz.viz.blueprint import review_blueprint
-from slipviz.viz.output import RerunOutput
+from slipviz.viz.output import OutputError, RerunOutput
 from slipviz.viz.log import (
     LogSummary,
     ScoreTrack,
@@ -31,8 +31,10 @@ from slipviz.viz.log import (
     _log_labels,
     _log_member_styles,
     _log_styles,
+    _scaled,
     compressed_archetype,
     decoded_archetype,
+    log_depth_scale,
     logs_compressed,
     send_drop_time_offset,
 )
@@ -55,6 +57,7 @@ class LiveRerunSink:
         if output.kind not in self.OUTPUTS:
             raise LiveError(f"a live replay cannot use {output.kind}; choose --save OUT, --spawn or --connect URL")
         self.output = output
+        output.start_viewer()  # --spawn / --connect: a viewer that cannot run or answer is said before the replay
         self.save = output.path
         self.model_name = E.safe_name(model_name)
         self.images = images
@@ -90,6 +93,7 @@ class LiveRerunSink:
         self._clock = TrialClock.at_drop(replay.drop_ns if replay.drop_ns is not None else meta.start_ns)
         self._force0 = None
         self._decoded: set[str] = set()  # image roles whose frames before the drop were logged decoded
+        self._scaled_roles: set[str] = set()  # depth roles whose colour bar this trial has
         self._stale = ()
         self._members_styled = False
         self._threshold = float(replay.threshold)
@@ -115,6 +119,9 @@ class LiveRerunSink:
             if not self.images:
                 return
             entity = E.IMAGE_ENTITIES[role]
+            if role in E.DEPTH_ROLES and role not in self._scaled_roles:  # its colour bar, once per trial
+                self._scaled_roles.add(role)
+                log_depth_scale(rec, entity, _scaled(np.asarray(data), self.image_scale).shape)
             if logs_compressed(stamp_ns, clock):  # compressed, as a saved review holds it (log.compressed_frame)
                 if role in self._decoded:  # pixels were logged before drop_time 0: cleared where compressed ones take over
                     self._decoded.discard(role)
@@ -169,8 +176,11 @@ class LiveRerunSink:
         self._event(stamp, "INFO", f"online latency median {lat['median_ms']:.2f} ms, p99 {lat['p99_ms']:.2f} ms, "
                                    f"max {lat['max_ms']:.2f} ms over {lat['count']} ticks")
         try:
-            rec.flush()
-            rec.disconnect()
+            if self.output.saves:
+                rec.flush()
+                rec.disconnect()
+            else:
+                self.output.finish(rec)  # within seconds, or one line saying the viewer is gone
             if self._temp is not None:
                 commit(self._temp, self._target)
                 self.files.append(self._target)
@@ -183,7 +193,13 @@ class LiveRerunSink:
     def abort(self) -> None:
         """Drop a trial that failed part-way: its temp file is removed."""
         if self._rec is not None:
-            self._rec.disconnect()
+            if self.output.saves:
+                self._rec.disconnect()
+            else:  # a live viewer may be the reason it failed: never wait on it
+                try:
+                    self.output.finish(self._rec)
+                except OutputError:
+                    pass
             self._rec = None
         if self._temp is not None:
             self._temp.unlink(missing_ok=True)

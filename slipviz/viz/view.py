@@ -31,7 +31,7 @@ from slipviz.recordings.types import Recording, TrialLabel, effective_drop
 from slipviz.viz import entities as E
 from slipviz.viz.rrdfile import APPLICATION_ID, commit, new_stream, release_streams, saved_stream, temp_beside
 from slipviz.viz.blueprint import compare_blueprint, review_blueprint
-from slipviz.viz.output import RerunOutput, serve_grpc
+from slipviz.viz.output import GRPC_PORT, RerunOutput, serve_grpc
 if TYPE_CHECKING:  # the model layer (torch) is imported only when a model is given
     from slipviz.model.contract import FrameDetector
 from slipviz.viz.log import (ABNORMAL_WINDOW_NS, STATE_COLORS, THRESHOLD_COLOR, TRIAL_COLORS, LogSummary, ScoreTrack,
@@ -248,11 +248,13 @@ def plan_view(
     connect: str | None = None,
     profile: TopicProfile = HSR,
     bind: str | None = None,
+    port: int = GRPC_PORT,
 ) -> ViewPlan:
     """Everything that can fail before logging starts, so bad input fails fast with one line."""
     from slipviz.recordings.source import find_recordings
 
-    output = RerunOutput.choose(save=save, spawn=spawn, serve_web=serve_web, connect=connect, bind=bind)  # before any file is walked
+    output = RerunOutput.choose(save=save, spawn=spawn, serve_web=serve_web, connect=connect, bind=bind,
+                                port=port)  # before any file is walked
     found = find_recordings(paths)
     if not found:
         raise ViewError(f"no recording found under {', '.join(str(p) for p in paths)}; pass bags or trial folders")
@@ -260,7 +262,10 @@ def plan_view(
     if missing:
         raise RecordingError(missing[0], "path does not exist", "check the path")
     output.check_fits(len(found))
-    return ViewPlan(found, load_detectors(models), load_labels(labels), output, profile, tuple(map(str, models)))
+    detectors, records = load_detectors(models), load_labels(labels)
+    # last, once the input is known good: --spawn's viewer that cannot run here is said now, not after the trials
+    output.start_viewer()
+    return ViewPlan(found, detectors, records, output, profile, tuple(map(str, models)))
 
 
 def view(
@@ -287,6 +292,41 @@ def view(
                      profile=profile, bind=bind)
     return run_view(plan, compare=compare, images=images, audio=audio, progress=progress, open_recording=open_recording,
                     engine=engine, image_scale=image_scale)
+
+
+def save_merged(paths: Sequence[Path | str], models: Sequence[Path | str], out: Path, *, labels=None,
+                progress: Callable[[str], None] | None = None, queue: Mapping[str, str] | None = None) -> Path:
+    """The trials under `paths`, each with every model's lane, into one .rrd `out` (one recording per trial, one
+    blueprint), written atomically.
+
+    `queue`: trial id -> why it is queued, worst first. Each queued recording is then named "#RANK TRIAL: WHY" in
+    the viewer's list and carries its rank (E.TRIAGE_PROPERTY), so `slipviz open` starts at the worst: an .rrd
+    keeps its recordings by id, whatever order they were written in.
+    """
+    import tempfile
+
+    from slipviz.viz.rrdfile import merge_rrd
+
+    with tempfile.TemporaryDirectory(prefix="slipviz-merge-") as tmp:
+        result = view(paths, list(models), labels=labels, save=Path(tmp) / "trials", progress=progress)
+        files = [f for f in result.files if f.suffix == ".rrd"]
+        if not files:
+            raise ViewError("no trial could be logged for review; see the warnings above")
+        for rank, (tid, why) in enumerate((queue or {}).items(), 1):
+            if any(s.trial_id == tid for s in result.summaries):
+                files.append(_rank_sidecar(Path(tmp) / f"rank-{rank}.rrd", tid, rank, why))
+        return merge_rrd(files + [f for f in result.files if f.suffix != ".rrd"], out)
+
+
+def _rank_sidecar(path: Path, trial_id: str, rank: int, why: str) -> Path:
+    """A few rows for trial `trial_id`'s recording: its queue rank (property and name) and why."""
+    rec = new_stream(trial_id)
+    rec.save(path)
+    rec.send_recording_name(f"#{rank} {trial_id}: {why}")
+    rec.send_property(E.TRIAGE_PROPERTY, rr.AnyValues(rank=rank, why=why))
+    rec.flush()
+    rec.disconnect()
+    return path
 
 
 def run_view(
@@ -376,8 +416,7 @@ def run_view(
                 first = not result.summaries  # the viewer keeps the application's blueprint: send it once
                 output.attach(rec, blueprint if first else None)
                 summary = log_recording(rec, recording, scores=tracks, label=label, **options)
-                rec.flush()
-                rec.disconnect()
+                output.finish(rec)  # within seconds, or one line saying the viewer is gone
                 del rec
                 release_streams()
             result.summaries.append(summary)
@@ -400,9 +439,11 @@ def run_view(
             output.attach(rec, compare_blueprint())
         rec.send_recording_name(f"compare {len(kept_for_compare)} trials on drop_time")
         log_comparison(rec, kept_for_compare)
-        rec.flush()
-        rec.disconnect()
-        if target is not None:
+        if target is None:
+            output.finish(rec)
+        else:
+            rec.flush()
+            rec.disconnect()
             commit(temp, target)
             result.files.append(target)
     if not result.summaries:
