@@ -1,13 +1,15 @@
 """False alarms per hour of normal carrying, at each model's stored alarm policy: the paper's detector and the hybrid.
 
     PYTHONPATH=. python benchmarks/fa_per_hour.py OUT [--train-trials 120] [--hours 1.0] [--trial-s 62] [--seed 0]
+        [--detectors paper,hybrid,hybrid@4]
 
 Generates (into OUT, reused when there) a training set of short trials with drops, every object, pattern and
 condition, and a long run of normal carrying: trials of `--trial-s` seconds in all three conditions whose
 gripper opens only at their end, adding up to `--hours` of operation before the drop. Trains the paper's detector
 (`slipviz train`, split by trial) and the hybrid (`--detector hybrid`) on the training set, then scores every
 tick of the long run with each: false alarms = alarm onsets of the stored policy before the drop, per hour of
-that operation, per condition and in all. Not a test.
+that operation, per condition and in all. ``KIND@F`` in --detectors: the alarm policy tuned on out-of-fold scores
+of F folds of the training and validation trials (`TrainConfig.policy_folds`). Not a test.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ def main() -> int:
     parser.add_argument("--hours", type=float, default=1.0)
     parser.add_argument("--trial-s", type=float, default=62.0)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--detectors", default="paper,hybrid", help="KIND or KIND@FOLDS, comma-separated")
     args = parser.parse_args()
     warnings.filterwarnings("ignore")
     args.out.mkdir(parents=True, exist_ok=True)
@@ -65,8 +68,10 @@ def main() -> int:
     print(f"long run: {hours:.2f} h of normal carrying before the drops, conditions "
           f"{', '.join(sorted(set(long_run.condition.tolist())))}", flush=True)
     print(f"{'detector':9s} {'condition':12s} {'hours':>6s} {'false alarms':>12s} {'per hour':>9s}  policy", flush=True)
-    for kind in ("paper", "hybrid"):
-        detector, result, _ = run(train, TrainConfig(seed=args.seed, detector=kind))
+    for name in args.detectors.split(","):
+        kind, _, folds = name.partition("@")
+        detector, result, _ = run(train, TrainConfig(seed=args.seed, detector=kind, policy_folds=int(folds or 0)))
+        kind = name
         frame = score_table(detector, long_run)
         for condition in [*sorted(set(long_run.condition.tolist())), "all"]:
             rows = np.ones(len(long_run), bool) if condition == "all" else long_run.condition == condition

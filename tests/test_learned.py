@@ -311,6 +311,20 @@ def test_out_of_fold_scores_come_from_models_that_never_saw_the_trial(tiny_table
     assert "out-of-fold scores of" in detector.alarm_policy_source_
 
 
+def test_train_policy_folds_from_the_command_line(labelled_cli, capsys):
+    from slipviz.cli import run
+
+    out = labelled_cli / "oof.slipviz"
+    code, _ = _train(labelled_cli, "-o", str(out), "--detector", "learned", "--policy-folds", "3")
+    assert code == 0
+    assert "out-of-fold scores of" in load_model(out).alarm_policy_source_
+    capsys.readouterr()
+    assert run(["train", str(labelled_cli / "ds.npz"), "-o", str(labelled_cli / "x.slipviz"), "--detector", "learned",
+                "--policy-folds", "1"]) != 0
+    err = capsys.readouterr().err
+    assert "--policy-folds 1" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+
+
 def test_training_with_no_labelled_drop_is_one_line(labelled_cli, capsys, tmp_path):
     import dataclasses
 

@@ -237,6 +237,7 @@ def train(
     precision: Annotated[str, typer.Option("--precision", help="Scoring precision, saved in the model: float32 (exact, default); int8 or float16 (a quarter / half the weight bytes, faster per frame on the robot) or bfloat16 (batches), opt-in approximations. NAP statistics, threshold and alarm policy are fitted on that precision's scores; the autoencoder trains in float32 either way.")] = NAP_DEFAULTS["inference_dtype"],
     detector_kind: Annotated[str, typer.Option("--detector", help="'paper' (the unsupervised NAP, default; --fusion says early or late), 'learned' (gradient-boosted trees on the last 3 s of every sensor, trained on the training trials' labelled drops) or 'hybrid' (the paper's NAP members + the learned one, late-fused by a rule the validation trials choose that always keeps a NAP channel, so a drop of a kind nobody labelled still fires). learned and hybrid need labelled drops and --protocol trial; validation trials tune, test trials are never seen.")] = "paper",
     novelty_share: Annotated[float, typer.Option("--novelty-share", help="With --detector hybrid: the share of the alarm policy's false-alarm rate kept for the NAP channel (the rest goes to the learned one).")] = 0.25,
+    policy_folds: Annotated[int, typer.Option("--policy-folds", help="Tune the alarm policy on out-of-fold scores of every training and validation trial, each scored by a model fitted without it in FOLDS folds (FOLDS extra fits; 0: on the validation trials alone). Measured on the real tables: fewer splits over the false-alarm budget, about the same drops; on a small set (the demo's 17 trials) the fold models are weaker and the policy too cautious.", min=0)] = 0,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing -o model file; the old one, with its threshold history and alarm policy, is kept as FILE.prev (its thresholds are on its own network's scale, so they are not copied into the new model).")] = False,
 ) -> None:
     """Train a detector (the paper's autoencoder on normal rows, or one that learns from labelled drops), set its
@@ -269,7 +270,7 @@ def train(
     config = TrainConfig(seed=seed, protocol=protocol, recipe=recipe, max_epochs=epochs, patience=patience,
                          batch_size=batch_size, lr=lr, hidden_layer_sizes=sizes, threshold_quantile=quantile, fusion=fusion,
                          context_lag=context_lag, extra=extra, detector=detector_kind,
-                         novelty_share=novelty_share)  # its settings are checked before the dataset is read
+                         novelty_share=novelty_share, policy_folds=policy_folds)  # checked before the dataset is read
     table = _load_table(dataset)
     detector, result, _ = run(table, config, _modalities(modalities), condition, verbose=True)
     previous = keep_previous(model_out)

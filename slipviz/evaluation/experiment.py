@@ -100,6 +100,11 @@ class TrainConfig:
         if not 0 < float(self.novelty_share) < 1:
             raise ModelError(f"--novelty-share {self.novelty_share!r} must lie in (0, 1) (0.25: a quarter of the "
                              "false alarms the policy allows go to the NAP channel)")
+        folds = self.policy_folds
+        if isinstance(folds, bool) or not isinstance(folds, int) or folds < 0 or folds == 1:
+            raise ModelError(f"--policy-folds {folds!r}: give 0 (the validation trials alone) or a number of folds >= 2")
+        if folds and self.protocol != "trial":
+            raise ModelError(f"--policy-folds {folds}: out-of-fold scores need whole trials; use --protocol trial")
         if self.fusion not in FUSIONS:
             raise ModelError(f"training: fusion {self.fusion!r} is not one of {', '.join(FUSIONS)}")
         lag = self.context_lag
