@@ -29,10 +29,10 @@ from slipviz.online.detector import AudioChunk, LazyPayload, OnlineCounters, Onl
 from slipviz.recordings import decoders as dec
 from slipviz.errors import DecodeError, SlipvizError, warn
 from slipviz.features.modalities import FEATURE_ROLES, GRID_ROLES
-from slipviz.recordings.profile import HSR, IMAGE_ROLES, ROLE_KINDS, TopicProfile
+from slipviz.recordings.messages import decode, kind_of
+from slipviz.recordings.profile import HSR, ROLES, TopicProfile
 from slipviz.recordings.types import TrialLabel, TrialMeta, effective_drop
 
-IMAGE = "sensor_msgs/msg/Image"
 #: MP3 is re-decoded from its start as bytes arrive; the newest samples wait for the next frames
 #: (a decoder's last output frames change once more data follows)
 MP3_HOLDBACK_FRAMES = 2304
@@ -181,24 +181,6 @@ class ReplaySink(Protocol):
 # ---------------------------------------------------------------- decoding
 
 
-def _decode(role: str, msg):
-    """(data, jpeg bytes or None) of one message, by what its role carries; DecodeError when it cannot be used."""
-    kind = ROLE_KINDS.get(role)
-    if kind == "wrench":
-        return dec.decode_wrench(msg), None
-    if kind == "joints":
-        return dec.decode_joint_state(msg), None
-    if hasattr(msg, "encoding"):  # sensor_msgs/Image
-        image, encoding = dec.decode_image(msg)
-        if (encoding in dec.DEPTH_ENCODINGS) != (kind == "depth"):
-            raise DecodeError(f"role {role} got a {encoding} image")
-        return image, None
-    if kind == "depth":
-        return dec.decode_compressed_depth(msg)[0], None
-    image, _, jpeg = dec.decode_compressed_image(msg)
-    return image, jpeg
-
-
 def _audio_format(recording) -> dec.AudioFormat | None:
     if not recording.has("audio"):
         return None
@@ -257,11 +239,13 @@ def replay_recording(
         fmt = _audio_format(recording)
         audio = AudioStreamDecoder(fmt) if fmt is not None else None
         online.warm_up(fmt.sample_rate if fmt is not None else None)  # outside the timed loop
-        decode_roles = set(present) if sink is not None else set(online.used_roles)
+        # a viewer also plots the streams the detector does not read (the gripper's joints and commands)
+        shown = [r for r in ROLES if sink is not None and recording.has(r) and r not in present and kind_of(r).view is not None]
+        decode_roles = set(present) | set(shown) if sink is not None else set(online.used_roles)
         if sink is not None:
             sink.begin(recording, result)
         try:
-            _play(recording, online=online, result=result, sink=sink, speed=speed, present=present, audio=audio,
+            _play(recording, online=online, result=result, sink=sink, speed=speed, present=present, shown=shown, audio=audio,
                   decode_roles=decode_roles, drop_ns=drop_ns, on_alarm=on_alarm, lazy=lazy_images and sink is None)
         except BaseException:
             abort = getattr(sink, "abort", None)
@@ -276,7 +260,7 @@ def replay_recording(
         recording.close()
 
 
-def _play(recording, *, online, result, sink, speed, present, audio, decode_roles, drop_ns, on_alarm, lazy) -> None:
+def _play(recording, *, online, result, sink, speed, present, shown, audio, decode_roles, drop_ns, on_alarm, lazy) -> None:
     """The timed loop: read, pace, decode, push, collect."""
     meta = recording.meta
     previous_alarm = False
@@ -309,7 +293,12 @@ def _play(recording, *, online, result, sink, speed, present, audio, decode_role
 
     first = last = None
     # lazy (no viewer to show them first): camera frames are decoded after the ticks their stamps complete
-    for message in decoded_messages(recording, present, audio, decode_roles, pace, lazy_images=lazy):
+    pushed = set(present)
+    for message in decoded_messages(recording, [*present, *shown], audio, decode_roles, pace, lazy_images=lazy):
+        if message.role not in pushed:  # shown only: the detector's input (and its counts) stay what they were
+            if message.data is not None:
+                sink.message(message.role, message.stamp_ns, message.data, message.jpeg)
+            continue
         first = message.bag_ns if first is None else first
         last = message.bag_ns
         result.messages += 1
@@ -371,6 +360,7 @@ def decoded_messages(recording, roles: Sequence[str], audio: AudioStreamDecoder 
     from slipviz.recordings.bag import open_reader
 
     decode_roles = set(roles) if decode_roles is None else decode_roles
+    profile = getattr(recording, "profile", None)
     reader = open_reader(recording.paths)
     try:
         wanted = {(recording.streams[r].topic, recording.streams[r].msgtype): r for r in roles}
@@ -391,10 +381,11 @@ def decoded_messages(recording, roles: Sequence[str], audio: AudioStreamDecoder 
                     stamp, samples = audio.feed(dec.audio_data_bytes(msg), stamp)
                     empty = len(samples) == 0
                     data = None if empty else AudioChunk(samples, audio.fmt.sample_rate)
-                elif role in decode_roles and lazy_images and role in IMAGE_ROLES:
-                    data = LazyPayload(lambda role=role, msg=msg: _decode(role, msg)[0])
+                elif role in decode_roles and lazy_images and kind_of(role).image:
+                    data = LazyPayload(lambda role=role, msg=msg, t=conn.msgtype: decode(role, msg, t, profile).data)
                 elif role in decode_roles:
-                    data, jpeg = _decode(role, msg)
+                    decoded = decode(role, msg, conn.msgtype, profile)
+                    data, jpeg = decoded.data, decoded.jpeg
             except Exception:  # an undecodable message: the detector counts and skips it
                 data = None
             yield DecodedMessage(role, int(stamp), int(bag_time), int(arrival), data, jpeg, empty)

@@ -43,6 +43,7 @@ import soundfile
 
 from slipviz.recordings import decoders as dec
 from slipviz.errors import RecordingError, warn
+from slipviz.recordings.messages import kind_of
 from slipviz.recordings.types import (
     OBJECTS,
     AudioClip,
@@ -502,10 +503,10 @@ class AuthorsTrialFolder:
         picks = range(len(stream.files)) if indices is None else indices
         for i in picks:
             path = stream.files[i]
-            if role == HAND_ROLE:
-                image = decode_hand_png(path)
-            else:
+            if kind_of(role).depth:
                 image = decode_depth_png(path, self.depth_range_m)
+            else:
+                image = decode_hand_png(path)
             if image is None:
                 self.warnings.append(warn(path, "PNG cannot be decoded", "the frame is skipped", topic=stream.topic))
                 continue

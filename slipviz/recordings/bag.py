@@ -20,7 +20,8 @@ import numpy as np
 
 from slipviz.recordings import decoders as dec
 from slipviz.errors import DecodeError, RecordingError, clean, warn
-from slipviz.recordings.profile import HSR, IMAGE_ROLES, ROLE_KINDS, ROLES, TopicProfile, is_depth_role
+from slipviz.recordings.messages import IMAGE, ROLE_TYPES, DecodeContext, kind_of
+from slipviz.recordings.profile import HSR, IMAGE_ROLES, ROLES, TopicProfile, is_depth_role
 from slipviz.recordings.typestore import TRIAL_INFO_TOPIC, ros2_typestore
 from slipviz.recordings.types import (
     AudioClip,
@@ -31,21 +32,6 @@ from slipviz.recordings.types import (
     TrialMeta,
     WrenchSeries,
 )
-
-IMAGE = "sensor_msgs/msg/Image"
-COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
-
-#: message types each kind of role can be read from
-KIND_TYPES: dict[str, tuple[str, ...]] = {
-    "color": (IMAGE, COMPRESSED_IMAGE),
-    "depth": (IMAGE, COMPRESSED_IMAGE),
-    "wrench": ("geometry_msgs/msg/WrenchStamped", "geometry_msgs/msg/Wrench"),
-    "audio": ("audio_common_msgs/msg/AudioDataStamped", "audio_common_msgs/msg/AudioData"),
-    "audio_info": ("audio_common_msgs/msg/AudioInfo",),
-    "joints": ("sensor_msgs/msg/JointState",),
-    "gripper_command": ("trajectory_msgs/msg/JointTrajectory",),
-}
-ROLE_TYPES: dict[str, tuple[str, ...]] = {role: KIND_TYPES[kind] for role, kind in ROLE_KINDS.items()}
 
 #: audio_capture's defaults, assumed when a bag has PCM audio but no audio_info
 FALLBACK_AUDIO = dec.AudioFormat(channels=1, sample_rate=16000, sample_format="S16LE", coding_format="wave")
@@ -133,6 +119,7 @@ class _Collector:
     payloads: list = field(default_factory=list)
     failures: int = 0
     first_failure: str = ""
+    frame_id: str = ""  # the first message's header frame (the wrench's frame)
 
 
 @dataclass(frozen=True)
@@ -146,6 +133,7 @@ class _RoleIndex:
     conn_of: np.ndarray
     ordinal: np.ndarray
     payloads: list
+    frame_id: str = ""
 
 
 class BagRecording:
@@ -300,46 +288,19 @@ class BagRecording:
     def _collect(self, reader, col: _Collector, ci: int, bag_time: int, ordinal: int, raw) -> None:
         try:
             msg = reader.deserialize(raw, col.msgtype)
-            payload = self._extract(col.role, col.msgtype, msg)
+            payload = kind_of(col.role).index(msg, col.msgtype, DecodeContext(col.role, self.profile))
         except Exception as exc:  # DecodeError or a deserialisation failure: skip this message
             col.failures += 1
             if not col.first_failure:
                 col.first_failure = _describe(exc)
             return
+        if not col.stamps and hasattr(msg, "header"):
+            col.frame_id = str(msg.header.frame_id)
         col.stamps.append(dec.header_stamp_ns(msg) or bag_time)
         col.bag_times.append(bag_time)
         col.conn_of.append(ci)
         col.ordinal.append(ordinal)
         col.payloads.append(payload)
-
-    def _extract(self, role: str, msgtype: str, msg):
-        """Small payloads decoded now; images only validated (None kept)."""
-        if role in IMAGE_ROLES:
-            if msgtype == IMAGE:
-                dec.check_image(msg)
-                is_depth = str(msg.encoding) in dec.DEPTH_ENCODINGS
-            else:
-                dec.check_compressed_image(msg)
-                is_depth = "compressedDepth" in str(msg.format)
-            if is_depth != is_depth_role(role):
-                kind = "depth" if is_depth else "colour"
-                raise DecodeError(f"role {role} got a {kind} image ({getattr(msg, 'encoding', None) or msg.format})")
-            return None
-        if role == "wrench":
-            frame_id = str(msg.header.frame_id) if hasattr(msg, "header") else ""
-            return (dec.decode_wrench(msg), frame_id)
-        if role == "joint_states":
-            return dec.decode_joint_state(msg)
-        if role == "gripper_command":
-            return dec.decode_gripper_command(msg, self.profile.gripper_joint)
-        if role == "audio":
-            data = dec.audio_data_bytes(msg)
-            if not data:
-                raise DecodeError("audio chunk is empty")
-            return data
-        if role == "audio_info":
-            return dec.AudioFormat.from_info(msg)
-        raise DecodeError(f"no decoder for role {role}")
 
     def _read_trial_info(self, reader, raw, msgtype: str) -> None:
         if self._trial_info:
@@ -411,6 +372,7 @@ class BagRecording:
             conn_of=np.asarray(col.conn_of, np.int64)[order],
             ordinal=np.asarray(col.ordinal, np.int64)[order],
             payloads=[col.payloads[i] for i in order],
+            frame_id=col.frame_id,
         )
         self._index[col.role] = index
         self.streams[col.role] = StreamInfo(col.role, col.topic, col.msgtype, len(index.stamps), index.stamps)
@@ -512,22 +474,16 @@ class BagRecording:
                 if kind == "jpeg":
                     return ImageFrame(stamp, np.empty((0, 0, 3), np.uint8), kind, jpeg=payload)
                 return ImageFrame(stamp, np.empty((0, 0), np.float32), str(msg.format), png_depth=payload)
-            if index.msgtype == IMAGE:
-                image, encoding = dec.decode_image(msg)
-                return ImageFrame(stamp, image, encoding)
-            if is_depth_role(role):
-                image, encoding = dec.decode_compressed_depth(msg)
-                return ImageFrame(stamp, image, encoding)
-            image, kind, jpeg = dec.decode_compressed_image(msg)
-            return ImageFrame(stamp, image, kind, jpeg)
+            frame = kind_of(role).decode(msg, index.msgtype, DecodeContext(role, self.profile))
+            return ImageFrame(stamp, frame.data, frame.encoding, frame.jpeg)
         except Exception as exc:
             self._warn(f"frame {i} at {stamp} ns skipped ({_describe(exc)})", "the other frames are used", index.topic)
             return None
 
     def wrench(self) -> WrenchSeries:
         index = self._require("wrench")
-        values = np.stack([p[0] for p in index.payloads]).astype(np.float64)
-        return WrenchSeries(index.stamps.copy(), values, index.payloads[0][1])
+        values = np.stack(index.payloads).astype(np.float64)
+        return WrenchSeries(index.stamps.copy(), values, index.frame_id)
 
     def weight(self) -> ScalarSeries:
         series = self.wrench()

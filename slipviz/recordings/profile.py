@@ -21,7 +21,7 @@ from pathlib import Path
 
 from slipviz.errors import RecordingError
 
-#: What a role's messages carry: the reader, the replay and the viewer dispatch on this, never on role names.
+#: What a role's messages carry: its kind in the message table (recordings/messages.py), where all dispatch on it happens.
 ROLE_KINDS: dict[str, str] = {
     "head_rgb": "color",
     "head_depth": "depth",

@@ -10,6 +10,15 @@ paths below hang off those.
 from __future__ import annotations
 
 from slipviz.features.modalities import MODALITIES, REGISTERED
+from slipviz.recordings.messages import (  # noqa: F401  the scalar plots of the message table, spelled there
+    FORCE,
+    GRIPPER_COMMAND,
+    GRIPPER_EFFORT,
+    GRIPPER_POSITION,
+    MIC_LEVEL,
+    TORQUE,
+    WEIGHT,
+)
 from slipviz.recordings.profile import IMAGE_ROLES
 
 ROBOT = "/robot"
@@ -20,20 +29,13 @@ HAND_CAMERA = MODALITIES["hand_rgb"].entity
 IMAGE_ENTITIES: dict[str, str] = {spec.role: spec.entity for spec in REGISTERED if spec.role in IMAGE_ROLES}
 
 FT = MODALITIES["ft"].entity
-FORCE = "/robot/wrist/ft/force"
-TORQUE = "/robot/wrist/ft/torque"
-WEIGHT = "/robot/wrist/ft/weight"
 
 GRIPPER = "/robot/hand/gripper"
-GRIPPER_POSITION = "/robot/hand/gripper/position"
-GRIPPER_EFFORT = "/robot/hand/gripper/effort"
-GRIPPER_COMMAND = "/robot/hand/gripper/command"
 
 MIC = MODALITIES["mic"].entity
 AUDIO = "/robot/mic/audio"
 MFCC = "/robot/mic/mfcc"
 MFCC_AXES = "/robot/mic/mfcc/axes"  # labels drawn beside the image
-MIC_LEVEL = "/robot/mic/level"
 
 TRIAL = "/trial"  # the trial's title card: id, object, pattern, condition, verdict
 DETECTOR = "/detector"

@@ -17,10 +17,11 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
-from slipviz.online.detector import AudioChunk, TickScore
+from slipviz.online.detector import TickScore
 from slipviz.online.replay import AlarmOnset, TrialReplay
 from slipviz.errors import SlipvizError
-from slipviz.recordings.types import TrialLabel, weight_grams
+from slipviz.recordings.messages import ViewState, view
+from slipviz.recordings.types import TrialLabel
 from slipviz.viz import entities as E
 from slipviz.viz.blueprint import review_blueprint
 from slipviz.viz.output import RerunOutput
@@ -67,7 +68,8 @@ class LiveRerunSink:
         self._names_used: set[str] = set()
         self._target: Path | None = None
         self._clock: TrialClock | None = None
-        self._force0: np.ndarray | None = None
+        self._view = ViewState()
+        self._profile = None
         self._stale: tuple[str, ...] = ()
         self._trials = 0
         if self.folder:
@@ -88,7 +90,8 @@ class LiveRerunSink:
         self._rec = rec
         self._trials += 1
         self._clock = TrialClock.at_drop(replay.drop_ns if replay.drop_ns is not None else meta.start_ns)
-        self._force0 = None
+        self._view = ViewState()
+        self._profile = getattr(recording, "profile", None)
         self._decoded: set[str] = set()  # image roles whose frames before the drop were logged decoded
         self._stale = ()
         self._members_styled = False
@@ -124,16 +127,9 @@ class LiveRerunSink:
             else:  # over 1000 s before the drop: decoded (Rerun 0.41 shows no compressed frame at a negative time)
                 self._decoded.add(role)
                 rec.log(entity, decoded_archetype(np.asarray(data), self.image_scale))
-        elif role == "wrench":
-            values = np.asarray(data, np.float64)
-            if self._force0 is None:
-                self._force0 = values[:3].copy()
-            rec.log(E.FORCE, rr.Scalars(values[:3]))
-            rec.log(E.TORQUE, rr.Scalars(values[3:]))
-            rec.log(E.WEIGHT, rr.Scalars([weight_grams(values[:3], self._force0)]))
-        elif role == "audio" and isinstance(data, AudioChunk) and len(data.samples):
-            power = float(np.mean(np.asarray(data.samples, np.float64) ** 2))
-            rec.log(E.MIC_LEVEL, rr.Scalars([10 * np.log10(max(power, 1e-10))]))
+        else:  # every other kind plots what the message table says of it
+            for entity, values in view(role, data, self._view, self._profile):
+                rec.log(entity, rr.Scalars(values))
 
     def tick(self, tick: TickScore) -> None:
         rec = self._rec

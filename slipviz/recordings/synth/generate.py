@@ -27,7 +27,8 @@ from slipviz.recordings.synth import cameras, forcetorque, joints
 from slipviz.recordings.synth.params import GENERATOR_VERSION, SynthParams, TrialSpec
 from slipviz.recordings.synth.scene import OBJECT_MODELS, make_motion, make_timing
 from slipviz.recordings.synth.writer import FORMATS, AtomicBag, Messages, bag_name
-from slipviz.recordings.typestore import AUDIO_DATA_STAMPED, AUDIO_INFO, TRIAL_INFO_TOPIC, TRIAL_INFO_TYPE
+from slipviz.recordings.messages import COMPRESSED_IMAGE, KINDS
+from slipviz.recordings.typestore import TRIAL_INFO_TOPIC, TRIAL_INFO_TYPE
 from slipviz.recordings.types import CONDITIONS, OBJECTS, PATTERNS
 from slipviz.atomic import atomic_write_bytes
 from slipviz.engine import Engine, run_tasks
@@ -217,9 +218,9 @@ def _message_streams(spec: TrialSpec, msgs: Messages) -> tuple[list[tuple[str, s
     def ft_gen():
         for t, v in zip(ft_t, values):
             stamp = _ns(start, t)
-            yield stamp + 1_500_000, k_ft, msgs.serialize(msgs.wrench(WRENCH_TOPIC, stamp, forcetorque.FRAME_ID, v), "geometry_msgs/msg/WrenchStamped")
+            yield stamp + 1_500_000, k_ft, msgs.serialize(msgs.wrench(WRENCH_TOPIC, stamp, forcetorque.FRAME_ID, v), KINDS["wrench"].synth_type)
 
-    add(WRENCH_TOPIC, "geometry_msgs/msg/WrenchStamped", ft_gen())
+    add(WRENCH_TOPIC, KINDS["wrench"].synth_type, ft_gen())
 
     # joints ~50 Hz and the gripper command
     js_t = _stamps(p.joint_rate_hz, timing.duration_s, rng, p.rate_jitter_s)
@@ -230,13 +231,13 @@ def _message_streams(spec: TrialSpec, msgs: Messages) -> tuple[list[tuple[str, s
         for i, t in enumerate(js_t):
             stamp = _ns(start, t)
             msg = msgs.joint_state(JOINTS_TOPIC, stamp, joints.JOINT_NAMES, pos[i], vel[i], eff[i])
-            yield stamp + 1_000_000, k_js, msgs.serialize(msg, "sensor_msgs/msg/JointState")
+            yield stamp + 1_000_000, k_js, msgs.serialize(msg, KINDS["joints"].synth_type)
 
-    add(JOINTS_TOPIC, "sensor_msgs/msg/JointState", js_gen())
+    add(JOINTS_TOPIC, KINDS["joints"].synth_type, js_gen())
     k_cmd = len(topics)
     cmd_stamp = _ns(start, timing.gripper_open_s)
     cmd = msgs.trajectory(GRIPPER_TOPIC, cmd_stamp, GRIPPER_JOINT, joints.OPEN_RAD, int(p.gripper_open_time_s * 1e9))
-    add(GRIPPER_TOPIC, "trajectory_msgs/msg/JointTrajectory", iter([(cmd_stamp, k_cmd, msgs.serialize(cmd, "trajectory_msgs/msg/JointTrajectory"))]))
+    add(GRIPPER_TOPIC, KINDS["gripper_command"].synth_type, iter([(cmd_stamp, k_cmd, msgs.serialize(cmd, KINDS["gripper_command"].synth_type))]))
 
     # microphone: info once, then chunks stamped with their first sample's time
     samples = audio_mod.microphone(spec, obj, timing, motion)
@@ -244,16 +245,16 @@ def _message_streams(spec: TrialSpec, msgs: Messages) -> tuple[list[tuple[str, s
     k_ai = len(topics)
     bitrate = 128 if p.audio_coding == "mp3" else p.audio_rate * 16 * p.audio_channels // 1000
     ai = msgs.audio_info(p.audio_channels, p.audio_rate, p.audio_coding, bitrate)
-    add(AUDIO_INFO_TOPIC, AUDIO_INFO, iter([(start + 500_000, k_ai, msgs.serialize(ai, AUDIO_INFO))]))
+    add(AUDIO_INFO_TOPIC, KINDS["audio_info"].synth_type, iter([(start + 500_000, k_ai, msgs.serialize(ai, KINDS["audio_info"].synth_type))]))
     k_au = len(topics)
 
     def audio_gen():
         for offset, payload in chunks:
             stamp = start + int(round(offset / p.audio_rate * 1e9))
             latency = int((p.audio_chunk_frames / p.audio_rate) * 1e9) + 2_000_000  # published once the chunk is full
-            yield stamp + latency, k_au, msgs.serialize(msgs.audio_chunk(AUDIO_TOPIC, stamp, payload), AUDIO_DATA_STAMPED)
+            yield stamp + latency, k_au, msgs.serialize(msgs.audio_chunk(AUDIO_TOPIC, stamp, payload), KINDS["audio"].synth_type)
 
-    add(AUDIO_TOPIC, AUDIO_DATA_STAMPED, audio_gen())
+    add(AUDIO_TOPIC, KINDS["audio"].synth_type, audio_gen())
 
     # cameras
     rig = cameras.CameraRig(spec, obj, timing, motion)
@@ -268,7 +269,7 @@ def _message_streams(spec: TrialSpec, msgs: Messages) -> tuple[list[tuple[str, s
     hand_topic = HAND_TOPIC + ("/compressed" if compressed else "")
     head_topic = HEAD_RGB_TOPIC + ("/compressed" if compressed else "")
     depth_topic = HEAD_DEPTH_TOPIC + ("/compressedDepth" if compressed else "")
-    image_type = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
+    image_type = COMPRESSED_IMAGE if compressed else KINDS["color"].synth_type
     k_hand = len(topics)
 
     def hand_gen():

@@ -1,0 +1,236 @@
+"""The message table: every kind of ROS message slipviz reads, in one registry.
+
+The sibling of the modality table (features/modalities): that one says what a
+sensor becomes for the model, this one what its messages are on the wire. Each
+:class:`MessageKind` declares the message types it accepts, the ONE decode the
+bag reader, the replay and the live client use, the cheap check the bag reader
+runs while indexing (images are decoded only when asked for), the type the
+synthetic generator writes for it, and what the viewer plots of one message.
+Nothing outside this table branches on a role's or a kind's name: callers look
+the kind up (`kind_of(role)`) and call it. Adding a message kind = one entry in
+KINDS below (plus its role in profile.ROLE_KINDS and the modality that reads it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from slipviz.errors import DecodeError, SlipvizError
+from slipviz.recordings import decoders as dec
+from slipviz.recordings.profile import GRIPPER_JOINT, ROLE_KINDS
+from slipviz.recordings.typestore import AUDIO_DATA, AUDIO_DATA_STAMPED, AUDIO_INFO
+from slipviz.recordings.types import weight_grams
+
+IMAGE = "sensor_msgs/msg/Image"
+COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
+WRENCH_STAMPED = "geometry_msgs/msg/WrenchStamped"
+JOINT_STATE = "sensor_msgs/msg/JointState"
+JOINT_TRAJECTORY = "trajectory_msgs/msg/JointTrajectory"
+
+#: viewer entities of the scalar kinds (viz.entities re-exports them; the paths are spelled here only)
+FORCE = "/robot/wrist/ft/force"
+TORQUE = "/robot/wrist/ft/torque"
+WEIGHT = "/robot/wrist/ft/weight"
+GRIPPER_POSITION = "/robot/hand/gripper/position"
+GRIPPER_EFFORT = "/robot/hand/gripper/effort"
+GRIPPER_COMMAND = "/robot/hand/gripper/command"
+MIC_LEVEL = "/robot/mic/level"
+
+
+@dataclass(frozen=True)
+class DecodeContext:
+    """What a decode may need beyond the message: its role and the topic profile (the gripper joint)."""
+
+    role: str = ""
+    profile: Any = None
+
+    @property
+    def gripper_joint(self) -> str:
+        return getattr(self.profile, "gripper_joint", None) or GRIPPER_JOINT
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """One message, decoded: the payload (types.py conventions) and a JPEG's bytes when it was one."""
+
+    data: Any
+    jpeg: bytes | None = None
+    encoding: str = ""  # an image's encoding as on the wire (rgb8, 16UC1, jpeg, png, "16UC1; compressedDepth png")
+
+
+@dataclass
+class ViewState:
+    """What a viewer keeps per trial to plot one message (the first force reading: the weight's zero)."""
+
+    force0: np.ndarray | None = None
+    extra: dict = field(default_factory=dict)
+
+
+Decode = Callable[[Any, str, DecodeContext], Decoded]
+Check = Callable[[Any, str, DecodeContext], Any]
+View = Callable[[Any, ViewState, DecodeContext], list]
+
+
+@dataclass(frozen=True)
+class MessageKind:
+    """One kind of message: what it accepts, how it decodes, what the generator writes, what the viewer plots."""
+
+    name: str
+    types: tuple[str, ...]  # accepted message types (rosbags' ROS 2 style names, ROS 1 bags too)
+    decode: Decode  # the one full decode (bag reader, replay, live)
+    synth_type: str  # the type the synthetic generator writes for it
+    #: what the bag reader keeps while indexing (default: the decoded payload); images validate only (None)
+    check: Check | None = None
+    #: the viewer's scalar plot of one message: [(entity, values)]; None: nothing plotted (images: `image`)
+    view: View | None = None
+    image: bool = False  # a camera frame: viewers log it as an image, the bag reader decodes it on demand
+    depth: bool = False
+
+    def index(self, msg, msgtype: str, ctx: DecodeContext) -> Any:
+        if self.check is not None:
+            return self.check(msg, msgtype, ctx)
+        return self.decode(msg, msgtype, ctx).data
+
+    def accepts(self, msgtype: str) -> bool:
+        return msgtype in self.types
+
+
+# ---------------------------------------------------------------- images
+
+
+def _is_depth_message(msg, msgtype: str) -> bool:
+    if msgtype == IMAGE:
+        return str(msg.encoding) in dec.DEPTH_ENCODINGS
+    return "compressedDepth" in str(msg.format)
+
+
+def _image_check(depth: bool) -> Check:
+    def check(msg, msgtype: str, ctx: DecodeContext) -> None:
+        if msgtype == IMAGE:
+            dec.check_image(msg)
+        else:
+            dec.check_compressed_image(msg)
+        if _is_depth_message(msg, msgtype) != depth:
+            got = "depth" if not depth else "colour"
+            raise DecodeError(f"role {ctx.role} got a {got} image ({getattr(msg, 'encoding', None) or msg.format})")
+        return None
+
+    return check
+
+
+def _image_decode(depth: bool) -> Decode:
+    def decode(msg, msgtype: str, ctx: DecodeContext) -> Decoded:
+        if msgtype == IMAGE:
+            image, encoding = dec.decode_image(msg)
+            if (encoding in dec.DEPTH_ENCODINGS) != depth:
+                raise DecodeError(f"role {ctx.role} got a {encoding} image")
+            return Decoded(image, None, encoding)
+        if depth:
+            image, encoding = dec.decode_compressed_depth(msg)
+            return Decoded(image, None, encoding)
+        image, kind, jpeg = dec.decode_compressed_image(msg)
+        return Decoded(image, jpeg, kind)
+
+    return decode
+
+
+# ---------------------------------------------------------------- small messages
+
+
+def _wrench(msg, msgtype: str, ctx: DecodeContext) -> Decoded:
+    return Decoded(dec.decode_wrench(msg))
+
+
+def _view_wrench(values, state: ViewState, ctx: DecodeContext) -> list:
+    values = np.asarray(values, np.float64)
+    if state.force0 is None:
+        state.force0 = values[:3].copy()
+    return [(FORCE, values[:3]), (TORQUE, values[3:]), (WEIGHT, [weight_grams(values[:3], state.force0)])]
+
+
+def _joints(msg, msgtype: str, ctx: DecodeContext) -> Decoded:
+    return Decoded(dec.decode_joint_state(msg))
+
+
+def _view_joints(reading, state: ViewState, ctx: DecodeContext) -> list:
+    joint = ctx.gripper_joint
+    if joint not in reading.names:
+        return []
+    j = reading.names.index(joint)
+    out = []
+    for entity, value in ((GRIPPER_POSITION, reading.position[j]), (GRIPPER_EFFORT, reading.effort[j])):
+        if np.isfinite(value):
+            out.append((entity, [float(value)]))
+    return out
+
+
+def _gripper_command(msg, msgtype: str, ctx: DecodeContext) -> Decoded:
+    return Decoded(dec.decode_gripper_command(msg, ctx.gripper_joint))
+
+
+def _view_gripper_command(value, state: ViewState, ctx: DecodeContext) -> list:
+    return [(GRIPPER_COMMAND, [float(value)])]
+
+
+def _audio(msg, msgtype: str, ctx: DecodeContext) -> Decoded:
+    data = dec.audio_data_bytes(msg)
+    if not data:
+        raise DecodeError("audio chunk is empty")
+    return Decoded(data)
+
+
+def _view_audio(chunk, state: ViewState, ctx: DecodeContext) -> list:
+    samples = getattr(chunk, "samples", None)  # decoded samples (the online AudioChunk); raw bytes plot nothing
+    if samples is None or not len(samples):
+        return []
+    power = float(np.mean(np.asarray(samples, np.float64) ** 2))
+    return [(MIC_LEVEL, [10 * np.log10(max(power, 1e-10))])]
+
+
+def _audio_info(msg, msgtype: str, ctx: DecodeContext) -> Decoded:
+    return Decoded(dec.AudioFormat.from_info(msg))
+
+
+KINDS: dict[str, MessageKind] = {
+    kind.name: kind
+    for kind in (
+        MessageKind("color", (IMAGE, COMPRESSED_IMAGE), _image_decode(False), IMAGE, check=_image_check(False), image=True),
+        MessageKind("depth", (IMAGE, COMPRESSED_IMAGE), _image_decode(True), IMAGE, check=_image_check(True), image=True, depth=True),
+        MessageKind("wrench", (WRENCH_STAMPED, "geometry_msgs/msg/Wrench"), _wrench, WRENCH_STAMPED, view=_view_wrench),
+        MessageKind("audio", (AUDIO_DATA_STAMPED, AUDIO_DATA), _audio, AUDIO_DATA_STAMPED, view=_view_audio),
+        MessageKind("audio_info", (AUDIO_INFO,), _audio_info, AUDIO_INFO),
+        MessageKind("joints", (JOINT_STATE,), _joints, JOINT_STATE, view=_view_joints),
+        MessageKind("gripper_command", (JOINT_TRAJECTORY,), _gripper_command, JOINT_TRAJECTORY, view=_view_gripper_command),
+    )
+}
+
+missing = sorted(set(ROLE_KINDS.values()) - set(KINDS))
+if missing:  # a role of the profile whose kind has no entry: fail at import, not by dropping its messages
+    raise ImportError(f"message kinds {', '.join(missing)} are named in profile.ROLE_KINDS but have no entry in KINDS")
+del missing
+
+#: message types each role accepts
+ROLE_TYPES: dict[str, tuple[str, ...]] = {role: KINDS[kind].types for role, kind in ROLE_KINDS.items()}
+
+
+def kind_of(role: str) -> MessageKind:
+    """The message kind of a role; a one-line SlipvizError for a role the profile does not know."""
+    try:
+        return KINDS[ROLE_KINDS[role]]
+    except KeyError:
+        raise SlipvizError(f"unknown role {role!r}; the roles are {', '.join(ROLE_KINDS)}") from None
+
+
+def decode(role: str, msg, msgtype: str, profile: Any = None) -> Decoded:
+    """Decode one deserialised message of `role` (DecodeError when it cannot be used)."""
+    return kind_of(role).decode(msg, msgtype, DecodeContext(role, profile))
+
+
+def view(role: str, data, state: ViewState, profile: Any = None) -> list:
+    """[(entity, values)] a viewer plots for one decoded message of `role` (empty for images and audio info)."""
+    kind = kind_of(role)
+    return [] if kind.view is None else kind.view(data, state, DecodeContext(role, profile))
+
