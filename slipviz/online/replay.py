@@ -260,28 +260,59 @@ def replay_recording(
         recording.close()
 
 
-def _play(recording, *, online, result, sink, speed, present, shown, audio, decode_roles, drop_ns, on_alarm, lazy) -> None:
-    """The timed loop: read, pace, decode, push, collect."""
-    meta = recording.meta
-    previous_alarm = False
+def feed(message: "DecodedMessage", online, take: "TickTaker", sink: ReplaySink | None, pushed: set[str]) -> None:
+    """One decoded message into the sink and, for the roles in `pushed`, the detector (replay and live alike)."""
+    if message.role not in pushed:  # shown only: the detector's input (and its counts) stay what they were
+        if sink is not None and message.data is not None:
+            sink.message(message.role, message.stamp_ns, message.data, message.jpeg)
+        return
+    take.result.messages += 1
+    if message.data is None and message.role == "audio" and message.empty:
+        return  # a partial PCM frame or MP3 held back: nothing new to hear yet
+    if sink is not None and message.data is not None:
+        sink.message(message.role, message.stamp_ns, message.data, message.jpeg)
+    take(online.push(message.role, message.stamp_ns, message.data, message.arrival_ns))
 
-    def take(ticks: list[TickScore]) -> None:
-        nonlocal previous_alarm
+
+def finish(online, audio: AudioStreamDecoder | None, take: "TickTaker") -> None:
+    """The end of a stream: the audio decoder's held-back samples, then the ticks still pending."""
+    if audio is not None:
+        tail_stamp, tail = audio.finish()
+        if len(tail):
+            take(online.push("audio", tail_stamp, AudioChunk(tail, audio.fmt.sample_rate)))
+    take(online.flush())
+
+
+class TickTaker:
+    """Scored ticks into a TrialReplay, its sink and the alarm callback: an alarm onset where a tick alarms after one
+    that did not (the replay and the live client share it, so their alarms are made alike)."""
+
+    def __init__(self, online, result: TrialReplay, sink: ReplaySink | None, drop_ns: int | None,
+                 on_alarm: Callable[[AlarmOnset], None] | None):
+        self.online, self.result, self.sink, self.drop_ns, self.on_alarm = online, result, sink, drop_ns, on_alarm
+        self.previous_alarm = False
+
+    def __call__(self, ticks: list[TickScore]) -> None:
+        result, sink = self.result, self.sink
         for tick in ticks:
             result.ticks.append(tick)
             if sink is not None:
                 sink.tick(tick)
-            if tick.alarm and not previous_alarm:
-                after = (tick.stamp_ns - drop_ns) / 1e9 if drop_ns is not None else None
-                fired = online.detector.channel(tick.members) if tick.members else "model"
-                onset = AlarmOnset(meta.trial_id, tick.stamp_ns, tick.score, after, fired)
+            if tick.alarm and not self.previous_alarm:
+                after = (tick.stamp_ns - self.drop_ns) / 1e9 if self.drop_ns is not None else None
+                fired = self.online.detector.channel(tick.members) if tick.members else "model"
+                onset = AlarmOnset(result.trial_id, tick.stamp_ns, tick.score, after, fired)
                 result.onsets.append(onset)
                 if sink is not None:
                     sink.alarm(onset)
-                if on_alarm is not None:
-                    on_alarm(onset)
-            previous_alarm = tick.alarm
+                if self.on_alarm is not None:
+                    self.on_alarm(onset)
+            self.previous_alarm = tick.alarm
 
+
+def _play(recording, *, online, result, sink, speed, present, shown, audio, decode_roles, drop_ns, on_alarm, lazy) -> None:
+    """The timed loop: read, pace, decode, push, collect."""
+    take = TickTaker(online, result, sink, drop_ns, on_alarm)
     wall0 = time.perf_counter()
 
     def pace(bag_time: int, bag0: int) -> int:
@@ -295,23 +326,11 @@ def _play(recording, *, online, result, sink, speed, present, shown, audio, deco
     # lazy (no viewer to show them first): camera frames are decoded after the ticks their stamps complete
     pushed = set(present)
     for message in decoded_messages(recording, [*present, *shown], audio, decode_roles, pace, lazy_images=lazy):
-        if message.role not in pushed:  # shown only: the detector's input (and its counts) stay what they were
-            if message.data is not None:
-                sink.message(message.role, message.stamp_ns, message.data, message.jpeg)
-            continue
-        first = message.bag_ns if first is None else first
-        last = message.bag_ns
-        result.messages += 1
-        if message.data is None and message.role == "audio" and message.empty:
-            continue  # a partial PCM frame or MP3 held back: nothing new to hear yet
-        if sink is not None and message.data is not None:
-            sink.message(message.role, message.stamp_ns, message.data, message.jpeg)
-        take(online.push(message.role, message.stamp_ns, message.data, message.arrival_ns))
-    if audio is not None:
-        tail_stamp, tail = audio.finish()
-        if len(tail):
-            take(online.push("audio", tail_stamp, AudioChunk(tail, audio.fmt.sample_rate)))
-    take(online.flush())
+        if message.role in pushed:
+            first = message.bag_ns if first is None else first
+            last = message.bag_ns
+        feed(message, online, take, sink, pushed)
+    finish(online, audio, take)
     result.wall_s = time.perf_counter() - wall0
     result.bag_s = (last - first) / 1e9 if last is not None else 0.0
 
@@ -325,6 +344,31 @@ class DecodedMessage:
     data: Any  # decoded payload; None when it could not be decoded (or was not asked for)
     jpeg: bytes | None = None
     empty: bool = False  # audio that decoded to no new samples yet
+
+
+def decode_message(role: str, deserialize: Callable[[], Any], msgtype: str, bag_time: int, arrival: int,
+                   audio: AudioStreamDecoder | None, decode_roles: set[str], profile: Any = None,
+                   lazy_images: bool = False) -> DecodedMessage:
+    """One message of `role` as the detector takes it (replay and live alike): stamped by its header, else `bag_time`
+    (the receive time); decoded by the message table; None data when it cannot be (the detector counts it)."""
+    data = jpeg = None
+    empty = False
+    stamp = int(bag_time)
+    try:
+        msg = deserialize()
+        stamp = dec.header_stamp_ns(msg) or stamp
+        if role == "audio" and audio is not None:  # the one stateful stream: chunks decode against the ones before
+            stamp, samples = audio.feed(dec.audio_data_bytes(msg), stamp)
+            empty = len(samples) == 0
+            data = None if empty else AudioChunk(samples, audio.fmt.sample_rate)
+        elif role in decode_roles and lazy_images and kind_of(role).image:
+            data = LazyPayload(lambda: decode(role, msg, msgtype, profile).data)
+        elif role in decode_roles:
+            decoded = decode(role, msg, msgtype, profile)
+            data, jpeg = decoded.data, decoded.jpeg
+    except Exception:  # an undecodable message: the detector counts and skips it
+        data = None
+    return DecodedMessage(role, int(stamp), int(bag_time), int(arrival), data, jpeg, empty)
 
 
 def _readable(messages, path):
@@ -370,25 +414,8 @@ def decoded_messages(recording, roles: Sequence[str], audio: AudioStreamDecoder 
         for conn, bag_time, raw in _readable(reader.messages(connections=conns), recording.path):
             bag0 = bag_time if bag0 is None else bag0
             arrival = pace(bag_time, bag0) if pace is not None else time.perf_counter_ns()
-            role = role_of[id(conn)]
-            data = jpeg = None
-            empty = False
-            stamp = int(bag_time)
-            try:
-                msg = reader.deserialize(raw, conn.msgtype)
-                stamp = dec.header_stamp_ns(msg) or stamp
-                if role == "audio" and audio is not None:
-                    stamp, samples = audio.feed(dec.audio_data_bytes(msg), stamp)
-                    empty = len(samples) == 0
-                    data = None if empty else AudioChunk(samples, audio.fmt.sample_rate)
-                elif role in decode_roles and lazy_images and kind_of(role).image:
-                    data = LazyPayload(lambda role=role, msg=msg, t=conn.msgtype: decode(role, msg, t, profile).data)
-                elif role in decode_roles:
-                    decoded = decode(role, msg, conn.msgtype, profile)
-                    data, jpeg = decoded.data, decoded.jpeg
-            except Exception:  # an undecodable message: the detector counts and skips it
-                data = None
-            yield DecodedMessage(role, int(stamp), int(bag_time), int(arrival), data, jpeg, empty)
+            yield decode_message(role_of[id(conn)], lambda raw=raw, t=conn.msgtype: reader.deserialize(raw, t), conn.msgtype,
+                                 bag_time, arrival, audio, decode_roles, profile, lazy_images)
     finally:
         reader.close()
 
