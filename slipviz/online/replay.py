@@ -27,7 +27,7 @@ from slipviz.evaluation.split import trial_role
 from slipviz.features.sync import slip_labels
 from slipviz.online.detector import AudioChunk, LazyPayload, OnlineCounters, OnlineDetector, TickScore, latency_percentiles
 from slipviz.recordings import decoders as dec
-from slipviz.errors import DecodeError, SlipvizError, warn
+from slipviz.errors import DecodeError, SlipvizError, clean, warn
 from slipviz.features.modalities import FEATURE_ROLES, GRID_ROLES
 from slipviz.recordings.messages import decode, kind_of
 from slipviz.recordings.profile import HSR, ROLES, TopicProfile
@@ -344,6 +344,7 @@ class DecodedMessage:
     data: Any  # decoded payload; None when it could not be decoded (or was not asked for)
     jpeg: bytes | None = None
     empty: bool = False  # audio that decoded to no new samples yet
+    problem: str = ""  # why it could not be decoded ("" when it was)
 
 
 def decode_message(role: str, deserialize: Callable[[], Any], msgtype: str, bag_time: int, arrival: int,
@@ -353,6 +354,7 @@ def decode_message(role: str, deserialize: Callable[[], Any], msgtype: str, bag_
     (the receive time); decoded by the message table; None data when it cannot be (the detector counts it)."""
     data = jpeg = None
     empty = False
+    problem = ""
     stamp = int(bag_time)
     try:
         msg = deserialize()
@@ -366,9 +368,10 @@ def decode_message(role: str, deserialize: Callable[[], Any], msgtype: str, bag_
         elif role in decode_roles:
             decoded = decode(role, msg, msgtype, profile)
             data, jpeg = decoded.data, decoded.jpeg
-    except Exception:  # an undecodable message: the detector counts and skips it
+    except Exception as exc:  # an undecodable message: the detector counts and skips it
         data = None
-    return DecodedMessage(role, int(stamp), int(bag_time), int(arrival), data, jpeg, empty)
+        problem = clean(str(exc) or type(exc).__name__, 160)
+    return DecodedMessage(role, int(stamp), int(bag_time), int(arrival), data, jpeg, empty, problem)
 
 
 def _readable(messages, path):

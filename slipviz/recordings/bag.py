@@ -516,7 +516,7 @@ class BagRecording:
         if "audio_info" in self._index:
             return self._index["audio_info"].payloads[0]
         if guess and "audio" in self._index:
-            return _sniff_audio_format(self._index["audio"].payloads)
+            return sniff_audio_format(self._index["audio"].payloads)
         return None
 
     def audio(self) -> AudioClip:
@@ -526,7 +526,7 @@ class BagRecording:
         chunks: list[bytes] = index.payloads
         fmt = self.audio_format()
         if fmt is None:
-            fmt = _sniff_audio_format(chunks)
+            fmt = sniff_audio_format(chunks)
             self._warn(
                 f"no audio info; assuming {fmt.coding_format} {fmt.sample_format} {fmt.channels} ch {fmt.sample_rate} Hz",
                 "record /audio/audio_info too",
@@ -599,7 +599,7 @@ def _stamp_outliers(stamps: np.ndarray, bag_times: np.ndarray) -> np.ndarray:
     return _far_from_bulk(stamps) | _far_from_bulk(stamps.astype(np.float64) - bag_times.astype(np.float64))
 
 
-def _sniff_audio_format(chunks: list[bytes]) -> dec.AudioFormat:
+def sniff_audio_format(chunks: list[bytes]) -> dec.AudioFormat:
     head = chunks[0][:3]
     if head.startswith(b"ID3") or (len(head) >= 2 and head[0] == 0xFF and head[1] & 0xE0 == 0xE0):
         import soundfile as sf

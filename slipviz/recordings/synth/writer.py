@@ -153,8 +153,9 @@ class AtomicBag:
         self._writer.open()
         return self
 
-    def connection(self, topic: str, msgtype: str):
-        return self._writer.add_connection(topic, msgtype, typestore=self.ts)
+    def connection(self, topic: str, msgtype: str, typestore=None):
+        """A topic of `msgtype`, defined by the format's typestore or `typestore` (one a server's schema built)."""
+        return self._writer.add_connection(topic, msgtype, typestore=typestore or self.ts)
 
     def write(self, connection, t_ns: int, data: bytes) -> None:
         self._writer.write(connection, int(t_ns), data)

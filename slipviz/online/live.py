@@ -1,0 +1,504 @@
+"""The online detector on a running robot: a client of the Foxglove WebSocket protocol.
+
+foxglove_bridge serves it on ROS 1 and ROS 2 robots (`slipviz serve` plays bags
+the same way). The client offers both subprotocol names (`foxglove.websocket.v1`,
+the bridge's; `foxglove.sdk.v1`, the SDK server's: REFERENCE.md section 7),
+subscribes to the profile's topics among the channels the server advertises,
+builds each channel's types from the schema text it advertises (rosbags
+get_types_from_msg), and decodes ROS 1 or CDR payloads with them. Messages are
+decoded by the message table and fed to the OnlineDetector in arrival order
+through the replay's own per-message step, so live and replay give the same
+ticks for the same messages (`record` keeps them as an MCAP bag to check that).
+
+Two threads: the receiver reads the socket and puts frames on a bounded queue
+(a full queue drops the frame, counted: memory never grows with a burst); the
+caller's thread decodes, records, scores and logs. The receiver reconnects with
+backoff (0.1 s doubling to 1 s) when the server goes away, for `give_up_s`.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from slipviz.errors import SlipvizError, clean
+from slipviz.features.modalities import FEATURE_ROLES, GRID_ROLES
+from slipviz.online.detector import OnlineDetector
+from slipviz.online.replay import (
+    AlarmOnset,
+    AudioStreamDecoder,
+    ReplaySink,
+    TickTaker,
+    TrialReplay,
+    decode_message,
+    feed,
+    finish,
+)
+from slipviz.recordings.messages import ROLE_TYPES, kind_of
+from slipviz.recordings.profile import HSR, ROLES, TopicProfile
+from slipviz.recordings.typestore import TRIAL_INFO_TOPIC
+from slipviz.recordings.types import TrialMeta
+
+SUBPROTOCOLS = ("foxglove.websocket.v1", "foxglove.sdk.v1")
+MESSAGE_DATA = 0x01  # binary opcode of a server's message frame
+BACKOFF_S = (0.1, 0.2, 0.4, 0.8, 1.0)  # reconnect waits: back within 2 s of the server's return
+CLOCK_JUMP_NS = 1_000_000_000
+WARM_AUDIO_RATE = 16_000  # librosa compiles its MFCC once whatever the rate; the real one is known only later  # a receive time this far behind its topic's last one is a new clock
+
+
+class LiveError(SlipvizError):
+    pass
+
+
+def msg_name(schema_name: str) -> str:
+    """A schema name as rosbags names types: sensor_msgs/Image (ROS 1) -> sensor_msgs/msg/Image."""
+    parts = schema_name.split("/")
+    return f"{parts[0]}/msg/{parts[1]}" if len(parts) == 2 else schema_name
+
+
+@dataclass
+class Channel:
+    """One advertised channel the client subscribed to, with the types its schema defines."""
+
+    id: int
+    topic: str
+    encoding: str  # ros1 or cdr
+    msgtype: str  # rosbags-style name (pkg/msg/Type)
+    schema: str  # the definition text as advertised
+    role: str | None  # its profile role; None for the trial info
+    store: Any = None
+
+    @classmethod
+    def from_advert(cls, advert: dict, role: str | None) -> "Channel":
+        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+        name = msg_name(str(advert.get("schemaName", "")))
+        text = str(advert.get("schema", ""))
+        store = get_typestore(Stores.EMPTY)
+        store.register(get_types_from_msg(text, name))
+        return cls(int(advert["id"]), str(advert["topic"]), str(advert["encoding"]), name, text, role, store)
+
+    def deserialize(self, payload: bytes):
+        if self.encoding == "ros1":
+            return self.store.deserialize_ros1(payload, self.msgtype)
+        return self.store.deserialize_cdr(payload, self.msgtype)
+
+    def as_cdr(self, payload: bytes) -> bytes:
+        """The payload as a ROS 2 bag stores it."""
+        return bytes(self.store.ros1_to_cdr(payload, self.msgtype)) if self.encoding == "ros1" else payload
+
+
+def choose_channels(adverts: list[dict], profile: TopicProfile) -> tuple[dict[str, dict], list[str]]:
+    """role -> the advertised channel that serves it (the profile's first candidate of an accepted type), and one
+    warning per candidate topic of another type. The trial info is chosen under its topic."""
+    by_topic = {str(a.get("topic")): a for a in adverts}
+    chosen: dict[str, dict] = {}
+    problems: list[str] = []
+    for role in ROLES:
+        for topic in profile.resolve(role, by_topic):
+            advert = by_topic[topic]
+            msgtype = msg_name(str(advert.get("schemaName", "")))
+            encoding = str(advert.get("encoding", ""))
+            if msgtype not in ROLE_TYPES[role]:
+                problems.append(f"{topic}: type {msgtype} cannot serve role {role} (expected {' or '.join(ROLE_TYPES[role])}); "
+                                "that topic is not used")
+                continue
+            if encoding not in ("ros1", "cdr"):
+                problems.append(f"{topic}: message encoding {encoding!r} is not ros1 or cdr; that topic is not used")
+                continue
+            chosen[role] = advert
+            break
+    if TRIAL_INFO_TOPIC in by_topic:
+        chosen[TRIAL_INFO_TOPIC] = by_topic[TRIAL_INFO_TOPIC]
+    return chosen, problems
+
+
+@dataclass
+class LiveCounters:
+    frames: int = 0  # message frames received
+    dropped: int = 0  # frames dropped because the queue was full (the detector fell behind)
+    malformed: dict = field(default_factory=dict)  # topic -> payloads that could not be decoded
+    reconnects: int = 0
+    clock_jumps: int = 0
+    max_queue: int = 0
+
+
+class Receiver(threading.Thread):
+    """Reads the server's frames onto a bounded queue; says (on `events`) when it connects, advertises or loses it."""
+
+    def __init__(self, url: str, profile: TopicProfile, frames: "queue.Queue", events: "queue.Queue",
+                 counters: LiveCounters, stop: threading.Event, give_up_s: float):
+        super().__init__(name="slipviz-live-receiver", daemon=True)
+        self.url, self.profile, self.frames, self.events = url, profile, frames, events
+        self.counters, self.stop, self.give_up_s = counters, stop, give_up_s
+
+    def run(self) -> None:
+        from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
+        from websockets.sync.client import connect
+
+        attempt = 0
+        lost_at: float | None = None
+        while not self.stop.is_set():
+            try:
+                with connect(self.url, subprotocols=list(SUBPROTOCOLS), max_size=None, open_timeout=2.0,
+                             ping_interval=None, compression=None) as ws:
+                    self.events.put(("connected", ws.subprotocol, lost_at))
+                    attempt, lost_at = 0, None
+                    self._session(ws)
+                    if self.stop.is_set():
+                        return
+                    raise ConnectionError("the server closed the connection")
+            except InvalidURI as exc:
+                self.events.put(("fatal", f"{self.url}: not a WebSocket URL ({clean(exc, 120)}); give ws://HOST:PORT"))
+                return
+            except (OSError, ConnectionClosed, InvalidHandshake, TimeoutError, ConnectionError) as exc:
+                now = time.monotonic()
+                if lost_at is None:
+                    lost_at = now
+                    self.events.put(("lost", clean(str(exc) or type(exc).__name__, 120)))
+                if now - lost_at > self.give_up_s:
+                    self.events.put(("gone", f"no server at {self.url} for {self.give_up_s:.0f} s"))
+                    return
+                self.stop.wait(BACKOFF_S[min(attempt, len(BACKOFF_S) - 1)])
+                attempt += 1
+
+    def _session(self, ws) -> None:
+        from websockets.exceptions import ConnectionClosedOK
+
+        channels: dict[int, Channel] = {}  # subscription id -> channel
+        taken: dict[str, int] = {}  # role (or trial info topic) -> channel id subscribed
+        adverts: dict[int, dict] = {}
+        next_id = 1
+        while not self.stop.is_set():
+            try:
+                frame = ws.recv(timeout=0.2)
+            except TimeoutError:
+                continue
+            except ConnectionClosedOK:
+                return
+            arrival = time.perf_counter_ns()
+            if isinstance(frame, bytes):
+                if len(frame) < 13 or frame[0] != MESSAGE_DATA:
+                    continue
+                sub, log_time = struct.unpack_from("<IQ", frame, 1)
+                channel = channels.get(sub)
+                if channel is None:
+                    continue
+                self.counters.frames += 1
+                try:
+                    self.frames.put_nowait((channel, int(log_time), frame[13:], arrival))
+                except queue.Full:
+                    self.counters.dropped += 1
+                self.counters.max_queue = max(self.counters.max_queue, self.frames.qsize())
+                continue
+            try:
+                message = json.loads(frame)
+            except ValueError:
+                continue
+            op = message.get("op")
+            if op == "advertise":
+                for advert in message.get("channels", []):
+                    adverts[int(advert["id"])] = advert
+                chosen, problems = choose_channels(list(adverts.values()), self.profile)
+                subscribe = []
+                for key, advert in chosen.items():
+                    if key in taken:
+                        continue
+                    role = None if key == TRIAL_INFO_TOPIC else key
+                    try:
+                        channel = Channel.from_advert(advert, role)
+                    except Exception as exc:  # a schema rosbags cannot parse: that topic is not used
+                        problems.append(f"{advert.get('topic')}: schema {advert.get('schemaName')} cannot be parsed "
+                                        f"({clean(exc, 120)}); that topic is not used")
+                        continue
+                    channels[next_id] = channel
+                    taken[key] = channel.id
+                    subscribe.append({"id": next_id, "channelId": channel.id})
+                    next_id += 1
+                if subscribe:
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": subscribe}))
+                self.events.put(("advertise", {ch.role: ch.topic for ch in channels.values() if ch.role}, problems))
+            elif op == "unadvertise":
+                gone = set(message.get("channelIds", []))
+                for sub in [s for s, ch in channels.items() if ch.id in gone]:
+                    channel = channels.pop(sub)
+                    taken.pop(channel.role or TRIAL_INFO_TOPIC, None)
+                    self.events.put(("unadvertise", channel.topic))
+
+
+@dataclass
+class LiveResult:
+    replay: TrialReplay | None
+    counters: LiveCounters
+    record: Path | None = None
+    stopped_by: str = ""  # "Ctrl-C", or why the server is gone
+    latency_ms: list = field(default_factory=list)  # frame arrival to alarm line, per alarm
+
+
+class _LiveTrial:
+    """What a viewer sink's `begin` reads of a recording: its meta and topic profile."""
+
+    def __init__(self, meta: TrialMeta, profile: TopicProfile):
+        self.meta, self.profile = meta, profile
+
+
+class LiveSession:
+    """One session of `slipviz live`: connect, subscribe, score, log, record; see the module doc."""
+
+    def __init__(self, url: str, detector, *, profile: TopicProfile = HSR, sink: ReplaySink | None = None,
+                 record: Path | None = None, on_alarm: Callable[[AlarmOnset, int], None] | None = None,
+                 say: Callable[[str], None] = print, queue_size: int = 4096, give_up_s: float = 30.0,
+                 stop: threading.Event | None = None, **online_options):
+        if not url.startswith(("ws://", "wss://")):
+            raise LiveError(f"{url}: not a WebSocket URL; give ws://HOST:PORT (foxglove_bridge listens on 8765)")
+        self.url, self.detector, self.profile, self.sink, self.record = url, detector, profile, sink, record
+        self.on_alarm, self.say, self.give_up_s = on_alarm, say, give_up_s
+        self.online_options = online_options
+        self.stop = stop or threading.Event()
+        self.frames: queue.Queue = queue.Queue(maxsize=queue_size)
+        self.events: queue.Queue = queue.Queue()
+        self.counters = LiveCounters()
+        self.roles: dict[str, str] = {}  # role -> topic subscribed
+        self._online: OnlineDetector | None = None
+        self._take: TickTaker | None = None
+        self._audio: AudioStreamDecoder | None = None
+        self._pushed: set[str] = set()
+        self._decode_roles: set[str] = set()
+        self._trial_info: dict = {}
+        self._last_time: dict[str, int] = {}
+        self._bag = None
+        self._conns: dict[str, Any] = {}
+        self._warned: set[str] = set()
+        self._arrivals: dict[int, int] = {}  # tick stamp -> arrival of the frame whose push scored it (latency)
+        self._latency: list[float] = []
+        #: what the model reads, known before connecting; warmed up then, so the first frames do not queue behind it
+        self._probe = OnlineDetector(detector, profile=profile, **online_options)
+
+    # ------------------------------------------------------------ the loop
+
+    def run(self) -> LiveResult:
+        self._probe.warm_up(WARM_AUDIO_RATE)  # the model's first call and librosa's compilation: seconds, before data
+        receiver = Receiver(self.url, self.profile, self.frames, self.events, self.counters, self.stop, self.give_up_s)
+        receiver.start()
+        stopped_by = ""
+        try:
+            try:
+                stopped_by = self._loop()
+            except KeyboardInterrupt:
+                stopped_by = "Ctrl-C"
+            self.stop.set()
+            receiver.join(timeout=2.0)
+            self._drain()
+            return self._finish(stopped_by)
+        except BaseException:
+            self.stop.set()
+            self._abort()
+            raise
+
+    def _loop(self) -> str:
+        while True:
+            try:
+                while True:
+                    event = self.events.get_nowait()
+                    ended = self._event(event)
+                    if ended:
+                        return ended
+            except queue.Empty:
+                pass
+            if self.stop.is_set():
+                return "stopped"
+            try:
+                item = self.frames.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            self._frame(*item)
+
+    def _drain(self) -> None:
+        """Frames already received when the session ends are scored and recorded too."""
+        while True:
+            try:
+                item = self.frames.get_nowait()
+            except queue.Empty:
+                return
+            self._frame(*item)
+
+    def _event(self, event) -> str:
+        kind = event[0]
+        if kind == "connected":
+            _, subprotocol, lost_at = event
+            if lost_at is None:
+                self.say(f"connected to {self.url} ({subprotocol})")
+            else:
+                self.counters.reconnects += 1
+                self.say(f"reconnected to {self.url} after {time.monotonic() - lost_at:.1f} s")
+        elif kind == "lost":
+            self.say(f"lost {self.url} ({event[1]}); reconnecting")
+        elif kind == "advertise":
+            _, roles, problems = event
+            for line in problems:
+                self._warn_once(line, line)
+            self.roles.update(roles)
+            if self._online is None:
+                used = self._used_roles()
+                missing = [r for r in used if r not in self.roles]
+                for role in missing:
+                    self._warn_once(f"missing {role}", f"no topic for role {role} (looked for "
+                                    f"{', '.join(self.profile.candidates(role)) or 'none'}); its modality stays stale "
+                                    "(pass a --profile naming the right topic)")
+        elif kind == "unadvertise":
+            self._warn_once(f"unadvertise {event[1]}", f"{event[1]}: the server stopped advertising it")
+        elif kind in ("gone", "fatal"):
+            self.say(event[1])
+            return event[1]
+        return ""
+
+    def _used_roles(self) -> tuple[str, ...]:
+        return self._probe.used_roles
+
+    def _warn_once(self, key: str, text: str) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            self.say(f"warning: {text}")
+
+    # ------------------------------------------------------------ one frame
+
+    def _frame(self, channel: Channel, log_time: int, payload: bytes, arrival: int) -> None:
+        last = self._last_time.get(channel.topic)
+        if last is not None and log_time < last - CLOCK_JUMP_NS:
+            self.counters.clock_jumps += 1
+            self.say(f"{channel.topic}: clock jumped back {(last - log_time) / 1e9:.1f} s: a new clock (the detector resyncs)")
+        self._last_time[channel.topic] = log_time
+        if channel.role is None:  # the trial info: who the trial is, recorded for `view` and `label review`
+            self._record(channel, log_time, payload)
+            if not self._trial_info:
+                try:
+                    self._trial_info = json.loads(channel.deserialize(payload).data)
+                except Exception:
+                    pass
+            return
+        role = channel.role
+        if self._online is None:
+            self._start(log_time)
+        if kind_of(role).name == "audio_info":
+            self._record(channel, log_time, payload)
+            self._audio_info(channel, payload)
+            return
+        if role == "audio" and self._audio is None:
+            self._audio_guess(channel, payload)
+        wanted = role in self._pushed or role in self._decode_roles
+        if not wanted:
+            self._record(channel, log_time, payload)
+            return
+        message = decode_message(role, lambda: channel.deserialize(payload), channel.msgtype, log_time, arrival,
+                                 self._audio, self._decode_roles, self.profile, lazy_images=self.sink is None)
+        if message.problem:
+            bad = self.counters.malformed.get(channel.topic, 0) + 1
+            self.counters.malformed[channel.topic] = bad
+            if bad == 1:
+                self.say(f"warning: {channel.topic}: a payload of {len(payload)} bytes cannot be decoded "
+                         f"({message.problem}); such messages are counted and skipped")
+            return  # what cannot be decoded is not recorded: the recording replays as it was scored
+        self._record(channel, log_time, payload)
+        self._arrival = arrival
+        feed(message, self._online, self._take, self.sink, self._pushed)
+
+    def _start(self, first_ns: int) -> None:
+        info = self._trial_info
+        trial_id = clean(info.get("trial_id"), 200) if info.get("trial_id") else f"live-{time.strftime('%Y%m%d-%H%M%S')}"
+        meta = TrialMeta(trial_id=trial_id, source=self.url, format="foxglove-websocket", start_ns=int(first_ns),
+                         end_ns=int(first_ns), object=info.get("object"), pattern=info.get("pattern"),
+                         condition=info.get("condition"))
+        present = set(self.roles)
+        start_roles = [r for r in GRID_ROLES if r in present]
+        online = OnlineDetector(self.detector, start_roles=start_roles, profile=self.profile, **self.online_options)
+        self._pushed = {r for r in FEATURE_ROLES if r in present and (r in GRID_ROLES or r in online.used_roles)}
+        shown = {r for r in present if self.sink is not None and r not in self._pushed and kind_of(r).view is not None}
+        self._decode_roles = self._pushed | shown if self.sink is not None else set(online.used_roles)
+        result = TrialReplay(
+            trial_id=trial_id, path=self.url, meta=meta, drop_ns=None, drop_source="none", excluded=False,
+            modalities=online.modalities, threshold=online.threshold, speed=1.0, role=None,
+            rule="" if self.detector.alarm_policy_ is None else self.detector.alarm_policy_.describe(),
+            score_name=self.detector.score_name,
+        )
+        self._online = online
+        self._arrival = 0
+        self._take = TickTaker(online, result, self.sink, None, self._alarmed)
+        if self.sink is not None:
+            self.sink.begin(_LiveTrial(meta, self.profile), result)
+
+    def _alarmed(self, onset: AlarmOnset) -> None:
+        latency_ns = time.perf_counter_ns() - self._arrival if self._arrival else 0
+        self._latency.append(latency_ns / 1e6)
+        if self.on_alarm is not None:
+            self.on_alarm(onset, latency_ns)
+
+    def _audio_info(self, channel: Channel, payload: bytes) -> None:
+        if self._audio is not None:
+            return
+        message = decode_message("audio_info", lambda: channel.deserialize(payload), channel.msgtype, 0, 0, None,
+                                 {"audio_info"}, self.profile)
+        if message.data is None:
+            self._warn_once("audio_info", f"{channel.topic}: audio info cannot be decoded ({message.problem}); "
+                            "the format is guessed from the audio")
+            return
+        self._audio = AudioStreamDecoder(message.data)
+
+    def _audio_guess(self, channel: Channel, payload: bytes) -> None:
+        from slipviz.recordings.bag import sniff_audio_format
+
+        message = decode_message("audio", lambda: channel.deserialize(payload), channel.msgtype, 0, 0, None,
+                                 {"audio"}, self.profile)
+        if message.data is None:
+            return
+        fmt = sniff_audio_format([message.data])
+        self._warn_once("no audio info", f"no audio info before the first audio chunk; assuming {fmt.coding_format} "
+                        f"{fmt.sample_format} {fmt.channels} ch {fmt.sample_rate} Hz")
+        self._audio = AudioStreamDecoder(fmt)
+
+    # ------------------------------------------------------------ recording
+
+    def _record(self, channel: Channel, log_time: int, payload: bytes) -> None:
+        if self.record is None:
+            return
+        if self._bag is None:
+            from slipviz.recordings.synth.writer import AtomicBag
+
+            self.record.parent.mkdir(parents=True, exist_ok=True)
+            self._bag = AtomicBag(self.record.parent, self.record.name, "ros2-mcap")
+            self._bag.__enter__()
+        conn = self._conns.get(channel.topic)
+        if conn is None:
+            conn = self._bag.connection(channel.topic, channel.msgtype, channel.store)
+            self._conns[channel.topic] = conn
+        self._bag.write(conn, log_time, channel.as_cdr(payload))
+
+    # ------------------------------------------------------------ the end
+
+    def _finish(self, stopped_by: str) -> LiveResult:
+        result = None
+        if self._online is not None:
+            finish(self._online, self._audio, self._take)
+            result = self._take.result
+            result.counters = self._online.counters
+            if self.sink is not None:
+                self.sink.end(result)
+        written = None
+        if self._bag is not None:
+            self._bag.__exit__(None, None, None)
+            written = self._bag.final
+            self._bag = None
+        return LiveResult(result, self.counters, written, stopped_by, self._latency)
+
+    def _abort(self) -> None:
+        if self._bag is not None:
+            self._bag.__exit__(LiveError, LiveError("aborted"), None)
+            self._bag = None
+        abort = getattr(self.sink, "abort", None)
+        if abort is not None:
+            abort()
