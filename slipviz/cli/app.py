@@ -142,7 +142,7 @@ class _PlainArgument(TyperArgument):
 
 #: the order `slipviz --help` lists commands in (its panels follow): a day's work
 WORKFLOW = ("demo", "synth", "inspect", "dataset", "train", "score", "ablate", "evaluate", "threshold",
-            "view", "open", "label", "replay")
+            "view", "open", "label", "replay", "serve", "live")
 
 
 def command():

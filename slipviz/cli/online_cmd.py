@@ -120,3 +120,97 @@ def replay_command(
             out.print(f"wrote {path}", markup=False, soft_wrap=True)
     if summary["dropped_messages"]:
         err.print("some messages were dropped (stamps going back or undecodable); see the counters in the library result", markup=False)
+
+
+@app.command("serve", rich_help_panel="4. On the robot")
+def serve_command(
+    paths: Annotated[list[Path], typer.Argument(help="Bags (ROS 1 .bag, ROS 2 folders / .mcap / .db3) or folders of them, played in order.")],
+    speed: Annotated[float, typer.Option("--speed", help="Bag time per wall time: 1.0 is real time, 2.0 twice as fast.")] = 1.0,
+    loop: Annotated[bool, typer.Option("--loop", help="Play the bags again and again until Ctrl-C.")] = False,
+    port: Annotated[int, typer.Option("--port", min=0, max=65535, help="Port to listen on (foxglove_bridge's default is 8765; 0: any free one).")] = 8765,
+    host: Annotated[str, typer.Option("--host", help="Address to listen on: 127.0.0.1 (this machine only, the default) or 0.0.0.0 (every interface).")] = "127.0.0.1",
+    wait: Annotated[bool, typer.Option("--wait/--no-wait", help="Start playing when a client subscribes (default), or at once.")] = True,
+) -> None:
+    """Play bags as a Foxglove WebSocket server (the protocol foxglove_bridge serves on a robot), for `slipviz live` or the Foxglove app."""
+    from slipviz.online.serve import serve
+
+    def ready(url: str) -> None:
+        out.print(f"serving at {url} (Foxglove WebSocket){'; playing when a client subscribes' if wait else ''}; Ctrl-C stops",
+                  markup=False, soft_wrap=True)
+
+    stats = serve(paths, speed=speed, loop=loop, host=host, port=port, wait=wait, on_ready=ready)
+    out.print(f"served {stats.messages} messages of {stats.bags} bags", markup=False, soft_wrap=True)
+
+
+@app.command("live", rich_help_panel="4. On the robot")
+def live_command(
+    url: Annotated[str, typer.Argument(help="The robot's Foxglove WebSocket server: ws://HOST:8765 (foxglove_bridge, or `slipviz serve`).")],
+    model: Annotated[Path, typer.Option("--model", "-m", help="Trained detector file (from `slipviz train` or `slipviz demo`).")],
+    spawn: Annotated[bool, typer.Option("--spawn", help="Stream live to a native Rerun viewer (started if none runs).")] = False,
+    connect: Annotated[Optional[str], typer.Option("--connect", help="Stream live to a viewer that already runs (rerun+http://HOST:PORT/proxy).")] = None,
+    serve_web: Annotated[bool, typer.Option("--serve-web", help="Serve a web viewer (its address is printed) while live runs.")] = False,
+    record: Annotated[
+        Optional[Path],
+        typer.Option("--record", help="Keep what arrived: OUT as a ROS 2 MCAP bag folder and OUT.rrd beside it, "
+                                      "finished whole on Ctrl-C or when the server is gone (for `view` and `label review`)."),
+    ] = None,
+    give_up: Annotated[float, typer.Option("--give-up-after", min=0.0, help="Stop when no server answers for this many seconds (reconnecting until then).")] = 30.0,
+    queue_size: Annotated[int, typer.Option("--queue", min=16, help="Messages held while the detector is busy; more are dropped (counted).")] = 4096,
+    no_images: Annotated[bool, typer.Option("--no-images", help="Leave the camera streams out of the viewer.")] = False,
+    image_scale: ImageScaleOption = 1.0,
+    profile: ProfileOption = None,
+) -> None:
+    """Run the detector on a live robot: subscribe over the Foxglove bridge, print each alarm, show it in Rerun, record it."""
+    from slipviz.model.contract import load_model
+    from slipviz.online.live import LiveSession
+
+    if record is not None:
+        from slipviz.atomic import check_output_file
+
+        check_output_file(record.with_name(record.name + ".rrd"), "live recording", "live")
+    detector = load_model(model)
+    import torch
+
+    torch.set_num_threads(1)  # one row per tick (see replay)
+    output = None
+    if spawn or connect is not None or serve_web:
+        from slipviz.viz.output import RerunOutput
+
+        output = RerunOutput.choose(spawn=spawn, connect=connect, serve_web=serve_web, allowed=("spawn", "connect", "serve_web"))
+    sink = None
+    if output is not None or record is not None:
+        from slipviz.viz.live import live_sink
+
+        sink, lines = live_sink(output, record.with_name(record.name + ".rrd") if record is not None else None,
+                                model_name=model.stem, images=not no_images, image_scale=image_scale)
+        for line in lines:
+            out.print(line, markup=False, soft_wrap=True)
+
+    def alarm(onset, latency_ns: int) -> None:
+        by = f", fired by {onset.channel}" if onset.channel != "model" else ""
+        out.print(f"ALARM at {onset.stamp_ns / 1e9:.3f} s (ros time), score {onset.score:.3g}{by} "
+                  f"({latency_ns / 1e6:.1f} ms after its message arrived)", markup=False, soft_wrap=True)
+
+    session = LiveSession(url, detector, profile=topic_profile(profile), sink=sink, record=record, on_alarm=alarm,
+                          say=lambda line: err.print(line, markup=False, soft_wrap=True), queue_size=queue_size,
+                          give_up_s=give_up)
+    result = session.run()
+    counters = result.counters
+    if result.replay is None:
+        from slipviz.online.live import LiveError
+
+        raise LiveError(f"{url}: no message came ({result.stopped_by or 'stopped'}); start foxglove_bridge there "
+                        "(or `slipviz serve BAG`), or check the URL and --profile")
+    lat = result.replay.latency
+    malformed = sum(counters.malformed.values())
+    out.print(
+        f"stopped ({result.stopped_by}): {len(result.replay.ticks)} ticks, {len(result.replay.onsets)} alarms; "
+        f"{counters.frames} messages, {counters.dropped} dropped (queue full), {malformed} malformed, "
+        f"{counters.reconnects} reconnects; tick latency median {_ms(lat['median_ms'])} / p99 {_ms(lat['p99_ms'])} ms",
+        markup=False, soft_wrap=True,
+    )
+    if result.record is not None:
+        out.print(f"wrote {result.record}", markup=False, soft_wrap=True)
+    if sink is not None:
+        for path in sink.files:
+            out.print(f"wrote {path}", markup=False, soft_wrap=True)

@@ -90,8 +90,11 @@ class Channel:
         return self.store.deserialize_cdr(payload, self.msgtype)
 
     def as_cdr(self, payload: bytes) -> bytes:
-        """The payload as a ROS 2 bag stores it."""
-        return bytes(self.store.ros1_to_cdr(payload, self.msgtype)) if self.encoding == "ros1" else payload
+        """The payload as a ROS 2 bag stores it: CDR of the channel's own types (a ROS 1 Header keeps its seq, so
+        the bag's definition, made from the same types, reads it back; rosbags' ros1_to_cdr assumes ROS 2's Header)."""
+        if self.encoding != "ros1":
+            return payload
+        return bytes(self.store.serialize_cdr(self.deserialize(payload), self.msgtype))
 
 
 def choose_channels(adverts: list[dict], profile: TopicProfile) -> tuple[dict[str, dict], list[str]]:

@@ -24,7 +24,7 @@ from slipviz.recordings.messages import ViewState, view
 from slipviz.recordings.types import TrialLabel
 from slipviz.viz import entities as E
 from slipviz.viz.blueprint import review_blueprint
-from slipviz.viz.output import RerunOutput
+from slipviz.viz.output import RerunOutput, serve_grpc, serve_web_page
 from slipviz.viz.log import (
     LogSummary,
     ScoreTrack,
@@ -46,13 +46,34 @@ class LiveError(SlipvizError):
     pass
 
 
+def live_sink(output: RerunOutput | None, record_rrd: Path | None = None, **options) -> tuple["LiveRerunSink | None", list[str]]:
+    """The sink of `slipviz live`: a viewer (--spawn, --connect, --serve-web), its stream also kept as `record_rrd`,
+    or the .rrd alone; and the lines to print (the web viewer's address)."""
+    lines: list[str] = []
+    server = None
+    if output is not None and output.kind == "serve_web":
+        server = new_stream("_server")  # the gRPC server lives as long as this stream (kept by the sink)
+        url = serve_grpc(server, output.bind, review_blueprint(timeline=E.ROS_TIME))
+        lines.append(f"web viewer: {serve_web_page(url)}")
+        output = RerunOutput("connect", url=url)
+    if output is None:
+        if record_rrd is None:
+            return None, lines
+        sink = LiveRerunSink(RerunOutput("file", path=record_rrd), **options)
+    else:
+        sink = LiveRerunSink(output, also_save=record_rrd, **options)
+    sink.server = server
+    return sink, lines
+
+
 class LiveRerunSink:
     """A ReplaySink (slipviz.online.replay) that logs each trial to Rerun while it plays."""
 
     #: the outputs a live replay can stream to
     OUTPUTS = ("file", "folder", "spawn", "connect")
 
-    def __init__(self, output: RerunOutput, *, model_name: str = "online", images: bool = True, image_scale: float = 1.0):
+    def __init__(self, output: RerunOutput, *, model_name: str = "online", images: bool = True, image_scale: float = 1.0,
+                 also_save: Path | None = None):
         if output.kind not in self.OUTPUTS:
             raise LiveError(f"a live replay cannot use {output.kind}; choose --save OUT, --spawn or --connect URL")
         self.output = output
@@ -72,6 +93,8 @@ class LiveRerunSink:
         self._profile = None
         self._stale: tuple[str, ...] = ()
         self._trials = 0
+        self.also_save = also_save  # a live viewer's stream kept as this .rrd too (`slipviz live --record`)
+        self._spawned = False
         if self.folder:
             self.save.mkdir(parents=True, exist_ok=True)
             self.files.append(save_blueprint(self.blueprint, self.save / BLUEPRINT_FILE))
@@ -85,6 +108,13 @@ class LiveRerunSink:
             self._target = self.output.target(meta.trial_id, self._names_used)
             self._temp = temp_beside(self._target)
             rec.save(self._temp, default_blueprint=None if self.folder else self.blueprint)
+        elif self.also_save is not None:
+            self._target = self.also_save
+            self._temp = temp_beside(self._target)
+            if not self._spawned or self.output.kind != "spawn":
+                self._viewer = self.output.viewer_sink()
+                self._spawned = True
+            rec.set_sinks(self._viewer, rr.FileSink(self._temp), default_blueprint=self.blueprint)
         else:
             self.output.attach(rec, self.blueprint if self._trials == 0 else None)  # the viewer keeps it
         self._rec = rec

@@ -64,6 +64,19 @@ def serve_grpc(rec: rr.RecordingStream, bind: str, blueprint: rrb.Blueprint | No
     return f"rerun+http://{host}:{port}/proxy"
 
 
+#: where --serve-web serves the web viewer's page (Rerun's default)
+WEB_PORT = 9090
+
+
+def serve_web_page(url: str) -> str:
+    """Serve Rerun's web viewer page, connected to the gRPC server at `url`; returns the page's address."""
+    from urllib.parse import quote
+
+    rr.serve_web_viewer(web_port=WEB_PORT, connect_to=url, open_browser=False)
+    # renderer=webgl: headless and older browsers have no WebGPU
+    return f"http://localhost:{WEB_PORT}/?url={quote(url, safe='')}&renderer=webgl"
+
+
 def has_display() -> bool:
     """Whether a native viewer window can open here (X11 / Wayland on Linux; always elsewhere)."""
     if not sys.platform.startswith("linux"):
@@ -153,6 +166,15 @@ class RerunOutput:
         if self.kind == "folder":
             return self.path / "compare.rrd"
         raise OutputError(f"{OPTION_NAMES[self.kind]} saves no file")
+
+    def viewer_sink(self):
+        """The Rerun sink of a live viewer (a spawned one is started here), to combine with a FileSink."""
+        if self.kind == "spawn":
+            rr.spawn(connect=False)
+            return rr.GrpcSink()
+        if self.kind == "connect":
+            return rr.GrpcSink(self.url)
+        raise OutputError(f"{OPTION_NAMES[self.kind]} is not a live viewer")
 
     def attach(self, rec: rr.RecordingStream, blueprint: rrb.Blueprint | None) -> None:
         """Send a live stream to a spawned or connected viewer (files are written by the savers)."""

@@ -31,7 +31,7 @@ from slipviz.recordings.types import Recording, TrialLabel, effective_drop
 from slipviz.viz import entities as E
 from slipviz.viz.rrdfile import APPLICATION_ID, commit, new_stream, release_streams, saved_stream, temp_beside
 from slipviz.viz.blueprint import compare_blueprint, review_blueprint
-from slipviz.viz.output import RerunOutput, serve_grpc
+from slipviz.viz.output import WEB_PORT, RerunOutput, serve_grpc, serve_web_page  # noqa: F401  WEB_PORT: re-exported
 if TYPE_CHECKING:  # the model layer (torch) is imported only when a model is given
     from slipviz.model.contract import FrameDetector
 from slipviz.viz.log import (ABNORMAL_WINDOW_NS, STATE_COLORS, THRESHOLD_COLOR, TRIAL_COLORS, LogSummary, ScoreTrack,
@@ -233,10 +233,6 @@ class ViewPlan:
     models: tuple[str, ...] = ()  # the detectors' files: each worker of a parallel save loads them once
 
 
-#: where --serve-web serves the web viewer's page (Rerun's default)
-WEB_PORT = 9090
-
-
 def plan_view(
     paths: Sequence[Path | str],
     models: Sequence[Path | str] = (),
@@ -408,11 +404,7 @@ def run_view(
     if not result.summaries:
         raise ViewError(f"none of the {len(found)} recordings could be opened; see the warnings above")
     if plan.output.kind == "serve_web":
-        from urllib.parse import quote
-
-        rr.serve_web_viewer(web_port=WEB_PORT, connect_to=url, open_browser=False)
-        # renderer=webgl: headless and older browsers have no WebGPU
-        result.web_url = f"http://localhost:{WEB_PORT}/?url={quote(url, safe='')}&renderer=webgl"
+        result.web_url = serve_web_page(url)
     return result
 
 

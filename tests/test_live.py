@@ -1,0 +1,243 @@
+"""`slipviz live` against a real Foxglove WebSocket server process (`slipviz serve`, the Foxglove SDK's server) on localhost."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from slipviz.features.dataset import assemble, load_trials
+from slipviz.model.pipeline import SlipDetector
+from slipviz.online import replay_recording
+from slipviz.online.live import LiveSession
+from slipviz.recordings.bag import BagRecording, open_reader
+from slipviz.recordings.profile import HSR_TOPICS
+from slipviz.recordings.synth.generate import plan_trials, write_trial
+from slipviz.recordings.synth.writer import AtomicBag
+from conftest import TINY_PARAMS
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory) -> dict[str, Path]:
+    out = tmp_path_factory.mktemp("live_bags")
+    spec = plan_trials(1, objects=["book"], seed=21, params=TINY_PARAMS)[0]
+    return {fmt: out / write_trial(spec, out, fmt).path for fmt in ("ros2-mcap", "ros1")}
+
+
+@pytest.fixture(scope="module")
+def model(bags) -> SlipDetector:
+    table = assemble(load_trials([bags["ros2-mcap"]]))
+    return SlipDetector(bottleneck=8, max_epochs=2, patience=2).fit(table.features, table.features)
+
+
+@pytest.fixture(scope="module")
+def model_file(model, tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("live_model") / "m.slipviz"
+    model.save(path)
+    return path
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _env() -> dict:
+    return {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
+
+
+def start_server(bag: Path, port: int, *options: str) -> subprocess.Popen:
+    """`slipviz serve` in its own process; returns once it listens."""
+    proc = subprocess.Popen([sys.executable, "-m", "slipviz", "serve", str(bag), "--port", str(port), *options],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+    line = proc.stdout.readline()
+    assert "serving at ws://127.0.0.1:" in line, line + proc.stderr.read()
+    return proc
+
+
+def stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.kill()
+    proc.wait(timeout=10)
+
+
+def run_live(url: str, model, *, record: Path | None = None, lines: list | None = None, **options):
+    said = lines if lines is not None else []
+    session = LiveSession(url, model, record=record, say=said.append, give_up_s=options.pop("give_up_s", 1.5), **options)
+    return session.run(), said
+
+
+def ticks(replay) -> list[tuple]:
+    return [(t.stamp_ns, t.score, t.alarm) for t in replay.ticks]
+
+
+@pytest.mark.parametrize("fmt", ["ros2-mcap", "ros1"])
+def test_live_equals_the_replay_of_what_it_recorded(bags, model, tmp_path, fmt):
+    """CDR (ROS 2) and ROS 1 payloads: every tick, score and alarm of live equals the replay of its MCAP."""
+    port = free_port()
+    server = start_server(bags[fmt], port, "--speed", "2")
+    try:
+        result, said = run_live(f"ws://127.0.0.1:{port}", model, record=tmp_path / "rec")
+    finally:
+        stop(server)
+    assert result.counters.dropped == 0 and not result.counters.malformed, said
+    live = result.replay
+    assert len(live.ticks) > 10
+    recorded = replay_recording(result.record, model, speed=None)
+    assert ticks(live) == ticks(recorded)
+    assert [(o.stamp_ns, o.score, o.channel) for o in live.onsets] == [(o.stamp_ns, o.score, o.channel) for o in recorded.onsets]
+    original = replay_recording(bags[fmt], model, speed=None)
+    assert ticks(live) == ticks(original)  # nothing was lost on the way
+    # every topic of the profile that the bag has came through and was recorded
+    assert set(BagRecording(result.record).streams) == set(BagRecording(bags[fmt]).streams)
+    assert result.replay.trial_id == original.trial_id  # the trial info topic travels too
+
+
+def test_cli_live_prints_each_alarm_and_ctrl_c_leaves_a_whole_mcap_and_rrd(bags, model_file, tmp_path):
+    from rerun.chunk import RrdReader
+
+    from slipviz.viz import entities as E
+
+    port = free_port()
+    server = start_server(bags["ros2-mcap"], port, "--loop", "--speed", "2")
+    out = tmp_path / "session"
+    live = subprocess.Popen([sys.executable, "-m", "slipviz", "live", f"ws://127.0.0.1:{port}", "--model", str(model_file),
+                             "--record", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+    try:
+        time.sleep(8)  # the bag (2.5 s of bag time) plays about twice through
+        live.send_signal(signal.SIGINT)
+        stdout, stderr = live.communicate(timeout=60)
+    finally:
+        stop(server)
+        if live.poll() is None:
+            live.kill()
+    assert live.returncode == 0, stderr
+    assert "connected to ws://" in stderr and "Traceback" not in stderr
+    assert "stopped (Ctrl-C)" in stdout and f"wrote {out}" in stdout
+    # the bag is whole (its metadata written, every message readable) and replays to the alarms live printed
+    recording = BagRecording(out)
+    assert recording.stamps("wrench").size > 100
+    reader = open_reader([out])
+    assert sum(1 for _ in reader.messages()) == sum(c.msgcount for c in reader.connections) > 0
+    reader.close()
+    alarms = [line for line in stdout.splitlines() if line.startswith("ALARM at ")]
+    assert alarms and all("score" in line and "ms after its message arrived" in line for line in alarms)
+    rrd = out.with_name(out.name + ".rrd")
+    nap = E.detector_entity("m", "nap")
+    rows = sum(c.to_record_batch().num_rows for c in RrdReader(rrd).stream().filter(content=nap, is_static=False).to_chunks())
+    assert rows > 20
+
+
+def test_reconnects_after_the_server_is_killed_and_restarted(bags, model):
+    port = free_port()
+    server = start_server(bags["ros2-mcap"], port, "--loop", "--no-wait")
+    said: list[str] = []
+    session = LiveSession(f"ws://127.0.0.1:{port}", model, say=said.append, give_up_s=20)
+    box = {}
+    thread = threading.Thread(target=lambda: box.update(result=session.run()))
+    thread.start()
+    try:
+        deadline = time.monotonic() + 20
+        while session.counters.frames < 50 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        before = session.counters.frames
+        assert before >= 50, said
+        server.kill()
+        server.wait(timeout=10)
+        while not any(line.startswith("lost ") for line in said) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)
+        server = start_server(bags["ros2-mcap"], port, "--loop", "--no-wait")
+        back = time.monotonic()
+        while session.counters.reconnects == 0 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        reconnected_s = time.monotonic() - back
+        while session.counters.frames < before + 50 and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        session.stop.set()
+        thread.join(timeout=30)
+        stop(server)
+    assert session.counters.reconnects == 1, said
+    assert reconnected_s < 2.0
+    assert session.counters.frames >= before + 50
+    assert sum(line.startswith("lost ") for line in said) == 1 and sum(line.startswith("reconnected ") for line in said) == 1
+    assert len(box["result"].replay.ticks) > 10
+
+
+def _corrupt_copy(bag: Path, out_dir: Path, every: int = 10) -> tuple[Path, int]:
+    """The bag again as a ROS 2 MCAP, every `every`-th wrench message cut to 7 bytes; returns it and how many."""
+    reader = open_reader([bag])
+    cut = 0
+    with AtomicBag(out_dir, "corrupt", "ros2-mcap") as target:
+        conns = {c.id: target.connection(c.topic, c.msgtype) for c in reader.connections}
+        n = 0
+        for conn, t, raw in reader.messages():
+            data = bytes(raw)
+            if conn.topic == HSR_TOPICS["wrench"][0]:
+                n += 1
+                if n % every == 0:
+                    data, cut = data[:7], cut + 1
+            target.write(conns[conn.id], t, data)
+    reader.close()
+    return target.final, cut
+
+
+def test_malformed_payloads_are_counted_and_warned_once(bags, model, tmp_path):
+    bag, cut = _corrupt_copy(bags["ros2-mcap"], tmp_path)
+    port = free_port()
+    server = start_server(bag, port, "--speed", "2")
+    try:
+        result, said = run_live(f"ws://127.0.0.1:{port}", model, record=tmp_path / "rec")
+    finally:
+        stop(server)
+    topic = HSR_TOPICS["wrench"][0]
+    assert cut > 5 and result.counters.malformed == {topic: cut}
+    assert sum("cannot be decoded" in line for line in said) == 1
+    assert ticks(result.replay) == ticks(replay_recording(result.record, model, speed=None))
+
+
+def test_a_missing_topic_and_a_topic_of_another_type_are_one_warning_each(bags, model, tmp_path):
+    from slipviz.recordings.profile import TopicProfile
+
+    profile_file = tmp_path / "p.toml"
+    profile_file.write_text('[topics]\nwrench = ["/hsrb/joint_states", "/ft/none"]\nhand_rgb = "/no/hand_camera"\n')
+    profile = TopicProfile.from_toml(profile_file)
+    port = free_port()
+    server = start_server(bags["ros2-mcap"], port, "--speed", "2")
+    try:
+        result, said = run_live(f"ws://127.0.0.1:{port}", model, profile=profile)
+    finally:
+        stop(server)
+    wrong = [line for line in said if "cannot serve role wrench" in line]
+    assert len(wrong) == 1 and "/hsrb/joint_states" in wrong[0] and "sensor_msgs/msg/JointState" in wrong[0]
+    missing = [line for line in said if line.startswith("warning: no topic for role")]
+    assert sorted(m.split()[5] for m in missing) == ["hand_rgb", "wrench"], said
+    live = result.replay
+    assert len(live.ticks) > 10  # the rest runs
+    stale = live.stale
+    assert stale[:, live.modalities.index("hand_rgb")].all() and not stale[:, live.modalities.index("mic")].all()
+
+
+def test_bad_input_is_one_line(model_file, tmp_path):
+    from slipviz.cli import run
+
+    port = free_port()
+    proc = subprocess.run([sys.executable, "-m", "slipviz", "live", f"ws://127.0.0.1:{port}", "--model", str(model_file),
+                           "--give-up-after", "0.5"], capture_output=True, text=True, env=_env(), timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1].startswith(f"error: ws://127.0.0.1:{port}: no message came")
+    assert run(["live", "http://robot:8765", "--model", str(model_file)]) == 2
+    assert run(["serve", str(tmp_path / "nothing.bag")]) == 2
