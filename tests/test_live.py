@@ -116,7 +116,9 @@ def test_cli_live_prints_each_alarm_and_ctrl_c_leaves_a_whole_mcap_and_rrd(bags,
     live = subprocess.Popen([sys.executable, "-m", "slipviz", "live", f"ws://127.0.0.1:{port}", "--model", str(model_file),
                              "--record", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
     try:
-        time.sleep(8)  # the bag (2.5 s of bag time) plays about twice through
+        first = live.stderr.readline()  # once connected (the model loaded and warmed up), ...
+        assert first.startswith("connected to ws://"), first + live.stderr.read()
+        time.sleep(6)  # ... the bag (2.5 s of bag time) plays about twice through
         live.send_signal(signal.SIGINT)
         stdout, stderr = live.communicate(timeout=60)
     finally:
@@ -124,7 +126,7 @@ def test_cli_live_prints_each_alarm_and_ctrl_c_leaves_a_whole_mcap_and_rrd(bags,
         if live.poll() is None:
             live.kill()
     assert live.returncode == 0, stderr
-    assert "connected to ws://" in stderr and "Traceback" not in stderr
+    assert "Traceback" not in stderr
     assert "stopped (Ctrl-C)" in stdout and f"wrote {out}" in stdout
     # the bag is whole (its metadata written, every message readable) and replays to the alarms live printed
     recording = BagRecording(out)
@@ -150,10 +152,10 @@ def test_reconnects_after_the_server_is_killed_and_restarted(bags, model):
     thread.start()
     try:
         deadline = time.monotonic() + 20
-        while session.counters.frames < 50 and time.monotonic() < deadline:
+        while session.counters.frames < 400 and time.monotonic() < deadline:
             time.sleep(0.05)
         before = session.counters.frames
-        assert before >= 50, said
+        assert before >= 400, said
         server.kill()
         server.wait(timeout=10)
         while not any(line.startswith("lost ") for line in said) and time.monotonic() < deadline:
@@ -164,7 +166,8 @@ def test_reconnects_after_the_server_is_killed_and_restarted(bags, model):
         while session.counters.reconnects == 0 and time.monotonic() < deadline:
             time.sleep(0.02)
         reconnected_s = time.monotonic() - back
-        while session.counters.frames < before + 50 and time.monotonic() < deadline:
+        ticks_before = len(session._take.result.ticks)
+        while session.counters.frames < before + 400 and time.monotonic() < deadline:
             time.sleep(0.05)
     finally:
         session.stop.set()
@@ -172,9 +175,11 @@ def test_reconnects_after_the_server_is_killed_and_restarted(bags, model):
         stop(server)
     assert session.counters.reconnects == 1, said
     assert reconnected_s < 2.0
-    assert session.counters.frames >= before + 50
+    assert session.counters.frames >= before + 400
     assert sum(line.startswith("lost ") for line in said) == 1 and sum(line.startswith("reconnected ") for line in said) == 1
-    assert len(box["result"].replay.ticks) > 10
+    assert sum(line.startswith("clock jumped back") for line in said) == 1  # the restarted server's clock: one line
+    # scoring goes on after the reconnect (the restarted server's clock starts over: the detector resyncs)
+    assert ticks_before > 5 and len(box["result"].replay.ticks) > ticks_before + 2
 
 
 def _corrupt_copy(bag: Path, out_dir: Path, every: int = 10) -> tuple[Path, int]:

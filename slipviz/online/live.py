@@ -49,6 +49,7 @@ SUBPROTOCOLS = ("foxglove.websocket.v1", "foxglove.sdk.v1")
 MESSAGE_DATA = 0x01  # binary opcode of a server's message frame
 BACKOFF_S = (0.1, 0.2, 0.4, 0.8, 1.0)  # reconnect waits: back within 2 s of the server's return
 CLOCK_JUMP_NS = 1_000_000_000
+JUMP_SAID_S = 2.0  # a jump of every topic's clock within this is one line
 WARM_AUDIO_RATE = 16_000  # librosa compiles its MFCC once whatever the rate; the real one is known only later  # a receive time this far behind its topic's last one is a new clock
 
 
@@ -280,6 +281,7 @@ class LiveSession:
         self._warned: set[str] = set()
         self._arrivals: dict[int, int] = {}  # tick stamp -> arrival of the frame whose push scored it (latency)
         self._latency: list[float] = []
+        self._jump_said = -1e9
         #: what the model reads, known before connecting; warmed up then, so the first frames do not queue behind it
         self._probe = OnlineDetector(detector, profile=profile, **online_options)
 
@@ -297,6 +299,7 @@ class LiveSession:
                 stopped_by = "Ctrl-C"
             self.stop.set()
             receiver.join(timeout=2.0)
+            self._events()
             self._drain()
             return self._finish(stopped_by)
         except BaseException:
@@ -306,21 +309,28 @@ class LiveSession:
 
     def _loop(self) -> str:
         while True:
-            try:
-                while True:
-                    event = self.events.get_nowait()
-                    ended = self._event(event)
-                    if ended:
-                        return ended
-            except queue.Empty:
-                pass
+            ended = self._events()
+            if ended:
+                return ended
             if self.stop.is_set():
                 return "stopped"
             try:
                 item = self.frames.get(timeout=0.05)
             except queue.Empty:
                 continue
+            ended = self._events()  # the receiver says what it subscribed to before the frames of it come
             self._frame(*item)
+            if ended:
+                return ended
+
+    def _events(self) -> str:
+        ended = ""
+        while True:
+            try:
+                event = self.events.get_nowait()
+            except queue.Empty:
+                return ended
+            ended = self._event(event) or ended
 
     def _drain(self) -> None:
         """Frames already received when the session ends are scored and recorded too."""
@@ -374,8 +384,11 @@ class LiveSession:
     def _frame(self, channel: Channel, log_time: int, payload: bytes, arrival: int) -> None:
         last = self._last_time.get(channel.topic)
         if last is not None and log_time < last - CLOCK_JUMP_NS:
-            self.counters.clock_jumps += 1
-            self.say(f"{channel.topic}: clock jumped back {(last - log_time) / 1e9:.1f} s: a new clock (the detector resyncs)")
+            self.counters.clock_jumps += 1  # per topic; said once per jump (every topic's clock jumps with it)
+            now = time.monotonic()
+            if now - self._jump_said > JUMP_SAID_S:
+                self.say(f"clock jumped back {(last - log_time) / 1e9:.1f} s ({channel.topic}): a new clock; the detector resyncs")
+            self._jump_said = now
         self._last_time[channel.topic] = log_time
         if channel.role is None:  # the trial info: who the trial is, recorded for `view` and `label review`
             self._record(channel, log_time, payload)
