@@ -246,3 +246,26 @@ def test_bad_input_is_one_line(model_file, tmp_path):
     assert proc.stderr.strip().splitlines()[-1].startswith(f"error: ws://127.0.0.1:{port}: no message came")
     assert run(["live", "http://robot:8765", "--model", str(model_file)]) == 2
     assert run(["serve", str(tmp_path / "nothing.bag")]) == 2
+
+
+def test_a_burst_faster_than_the_detector_is_dropped_and_counted_never_queued_without_bound(bags, model, tmp_path):
+    port = free_port()
+    server = start_server(bags["ros2-mcap"], port, "--speed", "50")
+    try:
+        result, said = run_live(f"ws://127.0.0.1:{port}", model, record=tmp_path / "rec", queue_size=4)
+    finally:
+        stop(server)
+    counters = result.counters
+    assert counters.dropped > 0 and counters.max_queue <= 4
+    assert sum("messages are dropped" in line for line in said) == 1
+    assert counters.frames == counters.dropped + sum(1 for _ in _messages(result.record))
+    # what was scored is what was recorded: the replay of the recording still gives the live ticks
+    assert ticks(result.replay) == ticks(replay_recording(result.record, model, speed=None))
+
+
+def _messages(bag: Path):
+    reader = open_reader([bag])
+    try:
+        yield from reader.messages()
+    finally:
+        reader.close()

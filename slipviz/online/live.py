@@ -320,6 +320,9 @@ class LiveSession:
                 continue
             ended = self._events()  # the receiver says what it subscribed to before the frames of it come
             self._frame(*item)
+            if self.counters.dropped and "dropped" not in self._warned:
+                self._warn_once("dropped", f"the detector falls behind the server: messages are dropped (queue of "
+                                f"{self.frames.maxsize} full); the count is in the summary (--queue holds more)")
             if ended:
                 return ended
 
@@ -387,8 +390,9 @@ class LiveSession:
             self.counters.clock_jumps += 1  # per topic; said once per jump (every topic's clock jumps with it)
             now = time.monotonic()
             if now - self._jump_said > JUMP_SAID_S:
-                self.say(f"clock jumped back {(last - log_time) / 1e9:.1f} s ({channel.topic}): a new clock; the detector resyncs")
+                self.say(f"clock jumped back {(last - log_time) / 1e9:.1f} s ({channel.topic}): a new clock; the detector starts over")
             self._jump_said = now
+            self._new_clock()
         self._last_time[channel.topic] = log_time
         if channel.role is None:  # the trial info: who the trial is, recorded for `view` and `label review`
             self._record(channel, log_time, payload)
@@ -433,6 +437,7 @@ class LiveSession:
         present = set(self.roles)
         start_roles = [r for r in GRID_ROLES if r in present]
         online = OnlineDetector(self.detector, start_roles=start_roles, profile=self.profile, **self.online_options)
+        self._start_roles = start_roles
         self._pushed = {r for r in FEATURE_ROLES if r in present and (r in GRID_ROLES or r in online.used_roles)}
         shown = {r for r in present if self.sink is not None and r not in self._pushed and kind_of(r).view is not None}
         self._decode_roles = self._pushed | shown if self.sink is not None else set(online.used_roles)
@@ -447,6 +452,20 @@ class LiveSession:
         self._take = TickTaker(online, result, self.sink, None, self._alarmed)
         if self.sink is not None:
             self.sink.begin(_LiveTrial(meta, self.profile), result)
+
+    def _new_clock(self) -> None:
+        """The server's clock went back (a restarted robot, a looping bag): what is pending is scored, then a fresh
+        detector takes the new clock; the ticks go on into the same result and viewer trial."""
+        self._last_time.clear()
+        if self._online is None:
+            return
+        finish(self._online, self._audio, self._take)
+        self._take.result.counters = self._online.counters
+        fresh = OnlineDetector(self.detector, start_roles=self._start_roles, profile=self.profile, **self.online_options)
+        self._online = self._take.online = fresh
+        self._take.previous_alarm = False
+        if self._audio is not None:
+            self._audio = AudioStreamDecoder(self._audio.fmt)
 
     def _alarmed(self, onset: AlarmOnset) -> None:
         latency_ns = time.perf_counter_ns() - self._arrival if self._arrival else 0
