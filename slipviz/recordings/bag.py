@@ -505,6 +505,14 @@ class BagRecording:
             effort[row, cols] = reading.effort
         return JointSeries(index.stamps.copy(), tuple(names), position, effort)
 
+    def payloads(self, role: str) -> tuple[np.ndarray, list]:
+        """A role's stamps and decoded payloads (the message table's decode), for kinds read generically (IMU,
+        laser scan, ...); images are read with `images`."""
+        if role in IMAGE_ROLES:
+            raise ValueError(f"{role!r} is an image role: read it with images()")
+        index = self._require(role)
+        return index.stamps.copy(), list(index.payloads)
+
     def gripper_commands(self) -> ScalarSeries:
         if "gripper_command" not in self._index:
             return ScalarSeries(np.zeros(0, np.int64), np.zeros(0))

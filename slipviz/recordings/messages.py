@@ -8,7 +8,7 @@ runs while indexing (images are decoded only when asked for), the type the
 synthetic generator writes for it, and what the viewer plots of one message.
 Nothing outside this table branches on a role's or a kind's name: callers look
 the kind up (`kind_of(role)`) and call it. Adding a message kind = one entry in
-KINDS below (plus its role in profile.ROLE_KINDS and the modality that reads it).
+KINDS below (with its roles and their HSR topics), plus the modality that reads it.
 """
 
 from __future__ import annotations
@@ -20,9 +20,11 @@ import numpy as np
 
 from slipviz.errors import DecodeError, SlipvizError
 from slipviz.recordings import decoders as dec
-from slipviz.recordings.profile import GRIPPER_JOINT, ROLE_KINDS
 from slipviz.recordings.typestore import AUDIO_DATA, AUDIO_DATA_STAMPED, AUDIO_INFO
 from slipviz.recordings.types import weight_grams
+
+#: The HSR gripper joint (REFERENCE.md section 3); a topic profile may name another.
+GRIPPER_JOINT = "hand_motor_joint"
 
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
@@ -88,6 +90,10 @@ class MessageKind:
     view: View | None = None
     image: bool = False  # a camera frame: viewers log it as an image, the bag reader decodes it on demand
     depth: bool = False
+    #: the recording roles of this kind and their HSR topics (candidates, first match wins; a TOML profile overrides)
+    roles: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    #: logged by the offline viewer through `view` alone (kinds added after the viewer's own loggers of the paper's)
+    generic_view: bool = False
 
     def index(self, msg, msgtype: str, ctx: DecodeContext) -> Any:
         if self.check is not None:
@@ -194,23 +200,37 @@ def _audio_info(msg, msgtype: str, ctx: DecodeContext) -> Decoded:
     return Decoded(dec.AudioFormat.from_info(msg))
 
 
+HEAD_RGB = {"head_rgb": ("/hsrb/head_rgbd_sensor/rgb/image_rect_color", "/hsrb/head_rgbd_sensor/rgb/image_rect_color/compressed")}
+HEAD_DEPTH = {"head_depth": (
+    "/hsrb/head_rgbd_sensor/depth_registered/image_rect_raw",
+    "/hsrb/head_rgbd_sensor/depth_registered/image",
+    "/hsrb/head_rgbd_sensor/depth_registered/image_rect_raw/compressedDepth",
+)}
+HAND_RGB = {"hand_rgb": ("/hsrb/hand_camera/image_raw", "/hsrb/hand_camera/image_raw/compressed")}
+
 KINDS: dict[str, MessageKind] = {
     kind.name: kind
     for kind in (
-        MessageKind("color", (IMAGE, COMPRESSED_IMAGE), _image_decode(False), IMAGE, check=_image_check(False), image=True),
-        MessageKind("depth", (IMAGE, COMPRESSED_IMAGE), _image_decode(True), IMAGE, check=_image_check(True), image=True, depth=True),
-        MessageKind("wrench", (WRENCH_STAMPED, "geometry_msgs/msg/Wrench"), _wrench, WRENCH_STAMPED, view=_view_wrench),
-        MessageKind("audio", (AUDIO_DATA_STAMPED, AUDIO_DATA), _audio, AUDIO_DATA_STAMPED, view=_view_audio),
-        MessageKind("audio_info", (AUDIO_INFO,), _audio_info, AUDIO_INFO),
-        MessageKind("joints", (JOINT_STATE,), _joints, JOINT_STATE, view=_view_joints),
-        MessageKind("gripper_command", (JOINT_TRAJECTORY,), _gripper_command, JOINT_TRAJECTORY, view=_view_gripper_command),
+        MessageKind("color", (IMAGE, COMPRESSED_IMAGE), _image_decode(False), IMAGE, check=_image_check(False), image=True,
+                    roles={**HEAD_RGB, **HAND_RGB}),
+        MessageKind("depth", (IMAGE, COMPRESSED_IMAGE), _image_decode(True), IMAGE, check=_image_check(True), image=True,
+                    depth=True, roles=HEAD_DEPTH),
+        MessageKind("wrench", (WRENCH_STAMPED, "geometry_msgs/msg/Wrench"), _wrench, WRENCH_STAMPED, view=_view_wrench,
+                    roles={"wrench": ("/hsrb/wrist_wrench/raw", "/hsrb/wrist_wrench/compensated")}),
+        MessageKind("audio", (AUDIO_DATA_STAMPED, AUDIO_DATA), _audio, AUDIO_DATA_STAMPED, view=_view_audio,
+                    roles={"audio": ("/audio/audio_stamped", "/audio/audio")}),
+        MessageKind("audio_info", (AUDIO_INFO,), _audio_info, AUDIO_INFO, roles={"audio_info": ("/audio/audio_info",)}),
+        MessageKind("joints", (JOINT_STATE,), _joints, JOINT_STATE, view=_view_joints,
+                    roles={"joint_states": ("/hsrb/joint_states",)}),
+        MessageKind("gripper_command", (JOINT_TRAJECTORY,), _gripper_command, JOINT_TRAJECTORY, view=_view_gripper_command,
+                    roles={"gripper_command": ("/hsrb/gripper_controller/command",)}),
     )
 }
 
-missing = sorted(set(ROLE_KINDS.values()) - set(KINDS))
-if missing:  # a role of the profile whose kind has no entry: fail at import, not by dropping its messages
-    raise ImportError(f"message kinds {', '.join(missing)} are named in profile.ROLE_KINDS but have no entry in KINDS")
-del missing
+#: role -> its kind's name: what a role's messages carry (the one place that dispatch looks up)
+ROLE_KINDS: dict[str, str] = {role: kind.name for kind in KINDS.values() for role in kind.roles}
+#: role -> the HSR's topics for it (profile.HSR_TOPICS)
+HSR_TOPICS: dict[str, tuple[str, ...]] = {role: topics for kind in KINDS.values() for role, topics in kind.roles.items()}
 
 #: message types each role accepts
 ROLE_TYPES: dict[str, tuple[str, ...]] = {role: KINDS[kind].types for role, kind in ROLE_KINDS.items()}

@@ -20,46 +20,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from slipviz.errors import RecordingError
+from slipviz.recordings.messages import GRIPPER_JOINT, HSR_TOPICS, KINDS, ROLE_KINDS  # noqa: F401  (re-exported)
 
-#: What a role's messages carry: its kind in the message table (recordings/messages.py), where all dispatch on it happens.
-ROLE_KINDS: dict[str, str] = {
-    "head_rgb": "color",
-    "head_depth": "depth",
-    "hand_rgb": "color",
-    "wrench": "wrench",
-    "audio": "audio",
-    "audio_info": "audio_info",
-    "joint_states": "joints",
-    "gripper_command": "gripper_command",
-}
-#: Roles a topic profile maps to topics.
+#: Roles a topic profile maps to topics: every role of the message table (recordings/messages.py).
 ROLES: tuple[str, ...] = tuple(ROLE_KINDS)
-IMAGE_ROLES: tuple[str, ...] = tuple(r for r, kind in ROLE_KINDS.items() if kind in ("color", "depth"))
+IMAGE_ROLES: tuple[str, ...] = tuple(r for r, kind in ROLE_KINDS.items() if KINDS[kind].image)
 
 
 def is_depth_role(role: str) -> bool:
-    return ROLE_KINDS.get(role) == "depth"
-
-HSR_TOPICS: dict[str, tuple[str, ...]] = {
-    "head_rgb": (
-        "/hsrb/head_rgbd_sensor/rgb/image_rect_color",
-        "/hsrb/head_rgbd_sensor/rgb/image_rect_color/compressed",
-    ),
-    "head_depth": (
-        "/hsrb/head_rgbd_sensor/depth_registered/image_rect_raw",
-        "/hsrb/head_rgbd_sensor/depth_registered/image",
-        "/hsrb/head_rgbd_sensor/depth_registered/image_rect_raw/compressedDepth",
-    ),
-    "hand_rgb": ("/hsrb/hand_camera/image_raw", "/hsrb/hand_camera/image_raw/compressed"),
-    "wrench": ("/hsrb/wrist_wrench/raw", "/hsrb/wrist_wrench/compensated"),
-    "audio": ("/audio/audio_stamped", "/audio/audio"),
-    "audio_info": ("/audio/audio_info",),
-    "joint_states": ("/hsrb/joint_states",),
-    "gripper_command": ("/hsrb/gripper_controller/command",),
-}
-
-#: The HSR gripper joint, and the opening (rad) above which the hand counts as open.
-GRIPPER_JOINT = "hand_motor_joint"
+    return role in ROLE_KINDS and KINDS[ROLE_KINDS[role]].depth
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,8 @@ import rerun as rr
 
 from slipviz.errors import SlipvizError, warn
 from slipviz.features.sync import ABNORMAL_WINDOW_NS, TICK_NS
-from slipviz.recordings.profile import IMAGE_ROLES
+from slipviz.recordings.messages import ViewState, kind_of, view
+from slipviz.recordings.profile import IMAGE_ROLES, ROLES
 from slipviz.recordings.types import Recording, TrialLabel, effective_drop
 from slipviz.viz import entities as E
 
@@ -167,6 +168,9 @@ def log_recording(
     elif hasattr(recording, "weight"):
         attempt("weight", _log_weight_only, rec, recording, clock, summary)
     attempt("gripper", _log_gripper, rec, recording, clock, summary)
+    for role in ROLES:  # kinds the message table says are plotted through their `view` alone (IMU, laser scan, ...)
+        if kind_of(role).generic_view and recording.has(role) and hasattr(recording, "payloads"):
+            attempt(role, _log_viewed, rec, recording, role, clock, summary)
     if recording.has("audio") and (audio or mfcc):
         attempt("audio", _log_audio, rec, recording, clock, summary, audio, mfcc)
     _log_labels(rec, recording, clock, summary, drop_ns, drop_source, label, events)
@@ -387,6 +391,18 @@ def _log_images(rec, recording: Recording, role: str, clock: TrialClock, summary
             flush()
     flush()
     summary.rows[entity] = count
+
+
+def _log_viewed(rec, recording, role: str, clock: TrialClock, summary: LogSummary) -> None:
+    """A role's messages as the message table's `view` plots them, one column per entity."""
+    stamps, payloads = recording.payloads(role)
+    state, profile = ViewState(), getattr(recording, "profile", None)
+    columns: dict[str, list] = {}
+    for stamp, payload in zip(stamps, payloads):
+        for entity, values in view(role, payload, state, profile):
+            columns.setdefault(entity, []).append((int(stamp), np.asarray(values, np.float64)))
+    for entity, rows in columns.items():
+        _send_scalars(rec, entity, np.array([t for t, _ in rows], np.int64), np.stack([v for _, v in rows]), clock, summary)
 
 
 def _send_scalars(rec, entity: str, stamps: np.ndarray, values: np.ndarray, clock: TrialClock, summary: LogSummary) -> None:
