@@ -196,6 +196,25 @@ def _view_audio(chunk, state: ViewState, ctx: DecodeContext) -> list:
     return [(MIC_LEVEL, [10 * np.log10(max(power, 1e-10))])]
 
 
+IMU = "sensor_msgs/msg/Imu"
+IMU_ACCELERATION = "/robot/base/imu/acceleration"
+IMU_ANGULAR_VELOCITY = "/robot/base/imu/angular_velocity"
+
+
+def _imu(msg, msgtype: str, ctx: DecodeContext) -> Decoded:
+    """sensor_msgs/Imu -> float64 (6,): linear acceleration x y z [m/s^2], angular velocity x y z [rad/s]."""
+    a, w = msg.linear_acceleration, msg.angular_velocity
+    values = np.array([a.x, a.y, a.z, w.x, w.y, w.z], np.float64)
+    if not np.all(np.isfinite(values)):
+        raise DecodeError("IMU reading holds NaN or infinite values")
+    return Decoded(values)
+
+
+def _view_imu(values, state: ViewState, ctx: DecodeContext) -> list:
+    values = np.asarray(values, np.float64)
+    return [(IMU_ACCELERATION, values[:3]), (IMU_ANGULAR_VELOCITY, values[3:])]
+
+
 def _audio_info(msg, msgtype: str, ctx: DecodeContext) -> Decoded:
     return Decoded(dec.AudioFormat.from_info(msg))
 
@@ -224,6 +243,7 @@ KINDS: dict[str, MessageKind] = {
                     roles={"joint_states": ("/hsrb/joint_states",)}),
         MessageKind("gripper_command", (JOINT_TRAJECTORY,), _gripper_command, JOINT_TRAJECTORY, view=_view_gripper_command,
                     roles={"gripper_command": ("/hsrb/gripper_controller/command",)}),
+        MessageKind("imu", (IMU,), _imu, IMU, view=_view_imu, roles={"base_imu": ("/hsrb/base_imu/data",)}, generic_view=True),
     )
 }
 

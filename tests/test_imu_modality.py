@@ -1,0 +1,124 @@
+"""The base IMU: a new message kind (one entry of recordings/messages.py) and an opt-in modality (one spec module),
+through the bag reader, dataset build, train, view, replay and live (against a real `slipviz serve`)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from slipviz.features.dataset import assemble, build_dataset, load_trials
+from slipviz.features.modalities import PAPER_MODALITIES, default_dataset_modalities
+from slipviz.model.pipeline import SlipDetector
+from slipviz.online import replay_recording
+from slipviz.recordings import messages as M
+from slipviz.recordings.bag import BagRecording, open_reader
+from slipviz.recordings.synth.writer import AtomicBag, Messages
+from conftest import write_bags
+
+WITH_IMU = (*PAPER_MODALITIES, "imu")
+IMU_TOPIC = M.HSR_TOPICS["base_imu"][0]
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def with_imu(bag: Path, out_dir: Path, fmt: str = "ros2-mcap") -> Path:
+    """The bag again with a 100 Hz base IMU: gravity and noise, a jolt 0.3 s after the drop (the object lands)."""
+    drop = BagRecording(bag).meta.drop_ns
+    reader = open_reader([bag])
+    msgs = Messages(fmt)
+    rng = np.random.default_rng(0)
+    with AtomicBag(out_dir, bag.name, fmt) as target:
+        conns = {c.id: target.connection(c.topic, c.msgtype) for c in reader.connections}
+        imu = target.connection(IMU_TOPIC, M.IMU)
+        start = end = None
+        for conn, t, raw in reader.messages():
+            start = t if start is None else start
+            end = t
+            target.write(conns[conn.id], t, bytes(raw))
+        vec, quat = msgs.types["geometry_msgs/msg/Vector3"], msgs.types["geometry_msgs/msg/Quaternion"]
+        for stamp in range(start, end, 10_000_000):
+            jolt = 3.0 if drop is not None and 0 <= stamp - drop - 300_000_000 < 50_000_000 else 0.0
+            a = rng.normal(0, 0.05, 3) + [0.0, 0.0, 9.81 + jolt]
+            w = rng.normal(0, 0.01, 3)
+            msg = msgs.types[M.IMU](
+                header=msgs.header(IMU_TOPIC, stamp, "base_imu_frame"), orientation=quat(x=0.0, y=0.0, z=0.0, w=1.0),
+                orientation_covariance=np.zeros(9), angular_velocity=vec(x=w[0], y=w[1], z=w[2]),
+                angular_velocity_covariance=np.zeros(9), linear_acceleration=vec(x=a[0], y=a[1], z=a[2]),
+                linear_acceleration_covariance=np.zeros(9))
+            target.write(imu, stamp + 500_000, msgs.serialize(msg, M.IMU))
+    reader.close()
+    return target.final
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory) -> list[Path]:
+    plain = write_bags(tmp_path_factory.mktemp("imu_plain"), 4, ["book", "metal_cup"], seed=13)
+    out = tmp_path_factory.mktemp("imu_bags")
+    return [with_imu(bag, out) for bag in plain]
+
+
+@pytest.fixture(scope="module")
+def trials(bags):
+    return load_trials(bags)
+
+
+@pytest.fixture(scope="module")
+def model(trials) -> SlipDetector:
+    table = assemble(trials, modalities=WITH_IMU)
+    return SlipDetector(WITH_IMU, bottleneck=8, max_epochs=2, patience=2).fit(table.features, table.features)
+
+
+def test_the_bag_reader_decodes_the_imu_with_its_kind(bags):
+    recording = BagRecording(bags[0])
+    assert recording.streams["base_imu"].topic == IMU_TOPIC and M.kind_of("base_imu").name == "imu"
+    stamps, payloads = recording.payloads("base_imu")
+    values = np.stack(payloads)
+    assert values.shape == (len(stamps), 6) and abs(np.median(values[:, 2]) - 9.81) < 0.1
+
+
+def test_dataset_build_reads_the_imu_only_when_asked(bags, trials, tmp_path):
+    assert "imu" in trials[0].modalities and "imu" not in default_dataset_modalities(trials[0].modalities)
+    table = build_dataset(bags, cache_dir=tmp_path / "cache", modalities=WITH_IMU)
+    imu = table.features["imu"]
+    assert imu.shape == (len(table), 6) and np.isfinite(imu).all()
+    default = build_dataset(bags, cache_dir=tmp_path / "cache")
+    assert "imu" not in default.modalities
+    np.testing.assert_array_equal(default.stamp_ns, table.stamp_ns)  # the grid is unchanged
+
+
+def test_train_and_replay_equal_offline(bags, trials, model):
+    assert model.integration_.output_dim == 1728 + 6 * 64 and "imu" in model.scaler_min_
+    result = replay_recording(bags[0], model, speed=None, keep_features=True)
+    trial = trials[0]
+    table = assemble([replace(trial, meta=replace(trial.meta, drop_ns=None))], None, model.modalities)
+    assert np.array_equal(result.stamps_ns, table.stamp_ns)
+    np.testing.assert_allclose(np.concatenate([t.features["imu"] for t in result.ticks]), table.features["imu"], rtol=1e-6)
+    np.testing.assert_allclose(result.scores, model.score_samples(table.features), rtol=1e-4, atol=1e-6)
+
+
+def test_view_plots_the_imu_through_its_kind(bags, model, tmp_path):
+    from rerun.chunk import RrdReader
+
+    from slipviz.viz.view import NamedDetector, save_trial, score_tracks
+
+    target = tmp_path / "trial.rrd"
+    recording = BagRecording(bags[0])
+    save_trial(recording, target, scores=score_tracks(recording, [NamedDetector("imu", model)]))
+    chunks = RrdReader(target).stream().filter(content=M.IMU_ACCELERATION, is_static=False).to_chunks()
+    assert sum(c.num_rows for c in chunks) == len(recording.stamps("base_imu"))
+
+
+def test_live_over_a_real_server_equals_the_replay(bags, model, tmp_path):
+    from test_live import free_port, run_live, start_server, stop, ticks
+
+    port = free_port()
+    server = start_server(bags[0], port, "--speed", "2")
+    try:
+        result, said = run_live(f"ws://127.0.0.1:{port}", model, record=tmp_path / "rec")
+    finally:
+        stop(server)
+    assert "base_imu" in BagRecording(result.record).streams
+    assert ticks(result.replay) == ticks(replay_recording(result.record, model, speed=None))
+    assert not result.replay.stale[:, result.replay.modalities.index("imu")].all()
