@@ -14,42 +14,30 @@ from slipviz.features.modalities import PAPER_MODALITIES, default_dataset_modali
 from slipviz.model.pipeline import SlipDetector
 from slipviz.online import replay_recording
 from slipviz.recordings import messages as M
-from slipviz.recordings.bag import BagRecording, open_reader
-from slipviz.recordings.synth.writer import AtomicBag, Messages
-from conftest import write_bags
+from slipviz.recordings.bag import BagRecording
+from conftest import add_topic, write_bags
 
 WITH_IMU = (*PAPER_MODALITIES, "imu")
 IMU_TOPIC = M.HSR_TOPICS["base_imu"][0]
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def with_imu(bag: Path, out_dir: Path, fmt: str = "ros2-mcap") -> Path:
+def with_imu(bag: Path, out_dir: Path) -> Path:
     """The bag again with a 100 Hz base IMU: gravity and noise, a jolt 0.3 s after the drop (the object lands)."""
-    drop = BagRecording(bag).meta.drop_ns
-    reader = open_reader([bag])
-    msgs = Messages(fmt)
     rng = np.random.default_rng(0)
-    with AtomicBag(out_dir, bag.name, fmt) as target:
-        conns = {c.id: target.connection(c.topic, c.msgtype) for c in reader.connections}
-        imu = target.connection(IMU_TOPIC, M.IMU)
-        start = end = None
-        for conn, t, raw in reader.messages():
-            start = t if start is None else start
-            end = t
-            target.write(conns[conn.id], t, bytes(raw))
+
+    def reading(msgs, stamp: int, drop: int | None):
+        jolt = 3.0 if drop is not None and 0 <= stamp - drop - 300_000_000 < 50_000_000 else 0.0
+        a = rng.normal(0, 0.05, 3) + [0.0, 0.0, 9.81 + jolt]
+        w = rng.normal(0, 0.01, 3)
         vec, quat = msgs.types["geometry_msgs/msg/Vector3"], msgs.types["geometry_msgs/msg/Quaternion"]
-        for stamp in range(start, end, 10_000_000):
-            jolt = 3.0 if drop is not None and 0 <= stamp - drop - 300_000_000 < 50_000_000 else 0.0
-            a = rng.normal(0, 0.05, 3) + [0.0, 0.0, 9.81 + jolt]
-            w = rng.normal(0, 0.01, 3)
-            msg = msgs.types[M.IMU](
-                header=msgs.header(IMU_TOPIC, stamp, "base_imu_frame"), orientation=quat(x=0.0, y=0.0, z=0.0, w=1.0),
-                orientation_covariance=np.zeros(9), angular_velocity=vec(x=w[0], y=w[1], z=w[2]),
-                angular_velocity_covariance=np.zeros(9), linear_acceleration=vec(x=a[0], y=a[1], z=a[2]),
-                linear_acceleration_covariance=np.zeros(9))
-            target.write(imu, stamp + 500_000, msgs.serialize(msg, M.IMU))
-    reader.close()
-    return target.final
+        return msgs.types[M.IMU](
+            header=msgs.header(IMU_TOPIC, stamp, "base_imu_frame"), orientation=quat(x=0.0, y=0.0, z=0.0, w=1.0),
+            orientation_covariance=np.zeros(9), angular_velocity=vec(x=w[0], y=w[1], z=w[2]),
+            angular_velocity_covariance=np.zeros(9), linear_acceleration=vec(x=a[0], y=a[1], z=a[2]),
+            linear_acceleration_covariance=np.zeros(9))
+
+    return add_topic(bag, out_dir, IMU_TOPIC, M.IMU, 100.0, reading)
 
 
 @pytest.fixture(scope="module")

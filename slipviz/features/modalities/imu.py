@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from slipviz.features.modalities.spec import Branch, Modality, OnlineContext, OnlineStream, SampleStream, sample_on_grid
+from slipviz.features.modalities.spec import Branch, Modality, OnlineContext, OnlineStream, SampleStream, sample_payloads
 from slipviz.recordings.types import Recording
 
 
@@ -46,14 +46,7 @@ class Imu(Modality):
         return recording.has(self.role) and hasattr(recording, "payloads")
 
     def extract(self, recording: Recording, ticks_ns: np.ndarray, tolerance_ns: int):
-        stamps, payloads = recording.payloads(self.role)
-        rows = [imu_row(p) for p in payloads]
-        keep = np.array([r is not None for r in rows], bool)
-        if not keep.any():
-            return None
-        values = np.stack([r for r in rows if r is not None])
-        on_grid, stale = sample_on_grid(values, np.asarray(stamps)[keep], ticks_ns, tolerance_ns)
-        return {self.name: on_grid.astype(np.float32)}, stale
+        return sample_payloads(self.name, recording, self.role, imu_row, ticks_ns, tolerance_ns)
 
     def online_stream(self, context: OnlineContext, tolerance_ns: int) -> OnlineStream:
         return SampleStream(self, context, tolerance_ns, imu_row, lambda sample: sample[None].astype(np.float32))

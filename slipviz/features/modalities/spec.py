@@ -117,6 +117,19 @@ def sample_on_grid(values: np.ndarray, stamps_ns: np.ndarray, ticks_ns: np.ndarr
     return np.where(have, values[np.maximum(index, 0)], 0.0), stale
 
 
+def sample_payloads(name: str, recording: Recording, role: str, encode, ticks_ns: np.ndarray, tolerance_ns: int):
+    """A generically read role (recording.payloads) on the grid: each payload through the modality's per-message
+    `encode` (None drops it), then the latest row <= each tick; ({name: rows}, stale) or None when nothing is usable."""
+    stamps, payloads = recording.payloads(role)
+    rows = [encode(p) for p in payloads]
+    keep = np.array([r is not None for r in rows], bool)
+    if not keep.any():
+        return None
+    values = np.stack([r for r in rows if r is not None])
+    on_grid, stale = sample_on_grid(values, np.asarray(stamps)[keep], ticks_ns, tolerance_ns)
+    return {name: on_grid.astype(np.float32)}, stale
+
+
 class OnlineStream:
     """State of one modality in the online detector: what a pending tick may still need."""
 
