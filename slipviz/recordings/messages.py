@@ -215,6 +215,24 @@ def _view_imu(values, state: ViewState, ctx: DecodeContext) -> list:
     return [(IMU_ACCELERATION, values[:3]), (IMU_ANGULAR_VELOCITY, values[3:])]
 
 
+LASER_SCAN = "sensor_msgs/msg/LaserScan"
+SCAN_MIN_RANGE = "/robot/base/scan/min_range"
+
+
+def _laser_scan(msg, msgtype: str, ctx: DecodeContext) -> Decoded:
+    """sensor_msgs/LaserScan -> float32 (beams,) ranges [m], NaN where a beam saw nothing in [range_min, range_max]."""
+    ranges = np.asarray(msg.ranges, np.float32).reshape(-1)
+    if ranges.size == 0:
+        raise DecodeError("laser scan has no ranges")
+    low, high = float(msg.range_min), float(msg.range_max)
+    return Decoded(np.where(np.isfinite(ranges) & (ranges >= low) & (ranges <= high), ranges, np.float32(np.nan)))
+
+
+def _view_laser_scan(ranges, state: ViewState, ctx: DecodeContext) -> list:
+    ranges = np.asarray(ranges, np.float64)
+    return [(SCAN_MIN_RANGE, [float(np.nanmin(ranges))])] if np.isfinite(ranges).any() else []
+
+
 def _audio_info(msg, msgtype: str, ctx: DecodeContext) -> Decoded:
     return Decoded(dec.AudioFormat.from_info(msg))
 
@@ -244,6 +262,8 @@ KINDS: dict[str, MessageKind] = {
         MessageKind("gripper_command", (JOINT_TRAJECTORY,), _gripper_command, JOINT_TRAJECTORY, view=_view_gripper_command,
                     roles={"gripper_command": ("/hsrb/gripper_controller/command",)}),
         MessageKind("imu", (IMU,), _imu, IMU, view=_view_imu, roles={"base_imu": ("/hsrb/base_imu/data",)}, generic_view=True),
+        MessageKind("laser_scan", (LASER_SCAN,), _laser_scan, LASER_SCAN, view=_view_laser_scan,
+                    roles={"base_scan": ("/hsrb/base_scan",)}, generic_view=True),
     )
 }
 

@@ -14,10 +14,11 @@ from typing import Iterable, Sequence
 from slipviz.errors import SlipvizError
 from slipviz.features.modalities.gripper import GRIPPER
 from slipviz.features.modalities.imu import IMU
+from slipviz.features.modalities.laser import LASER
 from slipviz.features.modalities.paper import PAPER_SPECS
 from slipviz.features.modalities.spec import Branch, Modality, OnlineContext, OnlineStream, SampleStream
 
-REGISTERED: tuple[Modality, ...] = (*PAPER_SPECS, GRIPPER, IMU)
+REGISTERED: tuple[Modality, ...] = (*PAPER_SPECS, GRIPPER, IMU, LASER)
 
 MODALITIES: dict[str, Modality] = {spec.name: spec for spec in REGISTERED}
 #: every modality name, in concatenation order
