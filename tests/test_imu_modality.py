@@ -99,14 +99,6 @@ def test_view_plots_the_imu_through_its_kind(bags, model, tmp_path):
 
 
 def test_live_over_a_real_server_equals_the_replay(bags, model, tmp_path):
-    from test_live import free_port, run_live, start_server, stop, ticks
+    from test_live import live_equals_replay
 
-    port = free_port()
-    server = start_server(bags[0], port, "--speed", "2")
-    try:
-        result, said = run_live(f"ws://127.0.0.1:{port}", model, record=tmp_path / "rec")
-    finally:
-        stop(server)
-    assert "base_imu" in BagRecording(result.record).streams
-    assert ticks(result.replay) == ticks(replay_recording(result.record, model, speed=None))
-    assert not result.replay.stale[:, result.replay.modalities.index("imu")].all()
+    live_equals_replay(bags[0], model, tmp_path, "base_imu", "imu")

@@ -79,6 +79,16 @@ def run_live(url: str, model, *, record: Path | None = None, lines: list | None 
     return session.run(), said
 
 
+def serve_and_listen(bag: Path, model, *server_options: str, **live_options):
+    """`slipviz serve BAG` in its own process (at 2x unless told), `live` on it until the server is gone."""
+    port = free_port()
+    server = start_server(bag, port, *(server_options or ("--speed", "2")))
+    try:
+        return run_live(f"ws://127.0.0.1:{port}", model, **live_options)
+    finally:
+        stop(server)
+
+
 def ticks(replay) -> list[tuple]:
     return [(t.stamp_ns, t.score, t.alarm) for t in replay.ticks]
 
@@ -86,12 +96,7 @@ def ticks(replay) -> list[tuple]:
 @pytest.mark.parametrize("fmt", ["ros2-mcap", "ros1"])
 def test_live_equals_the_replay_of_what_it_recorded(bags, model, tmp_path, fmt):
     """CDR (ROS 2) and ROS 1 payloads: every tick, score and alarm of live equals the replay of its MCAP."""
-    port = free_port()
-    server = start_server(bags[fmt], port, "--speed", "2")
-    try:
-        result, said = run_live(f"ws://127.0.0.1:{port}", model, record=tmp_path / "rec")
-    finally:
-        stop(server)
+    result, said = serve_and_listen(bags[fmt], model, record=tmp_path / "rec")
     assert result.counters.dropped == 0 and not result.counters.malformed, said
     live = result.replay
     assert len(live.ticks) > 10
@@ -202,12 +207,7 @@ def _corrupt_copy(bag: Path, out_dir: Path, every: int = 10) -> tuple[Path, int]
 
 def test_malformed_payloads_are_counted_and_warned_once(bags, model, tmp_path):
     bag, cut = _corrupt_copy(bags["ros2-mcap"], tmp_path)
-    port = free_port()
-    server = start_server(bag, port, "--speed", "2")
-    try:
-        result, said = run_live(f"ws://127.0.0.1:{port}", model, record=tmp_path / "rec")
-    finally:
-        stop(server)
+    result, said = serve_and_listen(bag, model, record=tmp_path / "rec")
     topic = HSR_TOPICS["wrench"][0]
     assert cut > 5 and result.counters.malformed == {topic: cut}
     assert sum("cannot be decoded" in line for line in said) == 1
@@ -220,12 +220,7 @@ def test_a_missing_topic_and_a_topic_of_another_type_are_one_warning_each(bags, 
     profile_file = tmp_path / "p.toml"
     profile_file.write_text('[topics]\nwrench = ["/hsrb/joint_states", "/ft/none"]\nhand_rgb = "/no/hand_camera"\n')
     profile = TopicProfile.from_toml(profile_file)
-    port = free_port()
-    server = start_server(bags["ros2-mcap"], port, "--speed", "2")
-    try:
-        result, said = run_live(f"ws://127.0.0.1:{port}", model, profile=profile)
-    finally:
-        stop(server)
+    result, said = serve_and_listen(bags["ros2-mcap"], model, profile=profile)
     wrong = [line for line in said if "cannot serve role wrench" in line]
     assert len(wrong) == 1 and "/hsrb/joint_states" in wrong[0] and "sensor_msgs/msg/JointState" in wrong[0]
     missing = [line for line in said if line.startswith("warning: no topic for role")]
@@ -249,12 +244,7 @@ def test_bad_input_is_one_line(model_file, tmp_path):
 
 
 def test_a_burst_faster_than_the_detector_is_dropped_and_counted_never_queued_without_bound(bags, model, tmp_path):
-    port = free_port()
-    server = start_server(bags["ros2-mcap"], port, "--speed", "50")
-    try:
-        result, said = run_live(f"ws://127.0.0.1:{port}", model, record=tmp_path / "rec", queue_size=4)
-    finally:
-        stop(server)
+    result, said = serve_and_listen(bags["ros2-mcap"], model, "--speed", "50", record=tmp_path / "rec", queue_size=4)
     counters = result.counters
     assert counters.dropped > 0 and counters.max_queue <= 4
     assert sum("messages are dropped" in line for line in said) == 1
@@ -269,3 +259,11 @@ def _messages(bag: Path):
         yield from reader.messages()
     finally:
         reader.close()
+
+
+def live_equals_replay(bag: Path, model, tmp_path: Path, role: str, modality: str) -> None:
+    """`live` against `slipviz serve BAG` reads `role` and scores `modality` from it, equal to the replay of its MCAP."""
+    result, said = serve_and_listen(bag, model, record=tmp_path / "rec")
+    assert role in BagRecording(result.record).streams, said
+    assert ticks(result.replay) == ticks(replay_recording(result.record, model, speed=None))
+    assert not result.replay.stale[:, result.replay.modalities.index(modality)].all()

@@ -27,8 +27,8 @@ def test_every_role_has_a_kind_and_every_kind_accepts_what_the_generator_writes(
     recording = BagRecording(bag)
     for role, stream in recording.streams.items():
         assert M.kind_of(role).accepts(stream.msgtype), role
-    # every role the generator writes is read
-    assert set(recording.streams) == set(ROLES)
+    # every role the generator writes is read; it does not write the opt-in base IMU and laser scan (yet)
+    assert set(ROLES) - set(recording.streams) == {"base_imu", "base_scan"}
 
 
 def test_an_unknown_role_is_one_line():
