@@ -44,33 +44,10 @@ def tiny_table(tiny_trials):
     return assemble(tiny_trials)
 
 
-def write_bags(out: Path, n: int, objects: list[str], seed: int) -> list[Path]:
-    """n short real ROS 2 MCAP trials of the given objects (TINY_PARAMS)."""
+def write_bags(out: Path, n: int, objects: list[str], seed: int, extra: tuple[str, ...] = ()) -> list[Path]:
+    """n short real ROS 2 MCAP trials of the given objects (TINY_PARAMS), with the opt-in sensors `extra`."""
     specs = plan_trials(n, objects=objects, seed=seed, params=TINY_PARAMS)
-    return [out / write_trial(spec, out, "ros2-mcap").path for spec in specs]
-
-
-def add_topic(bag: Path, out_dir: Path, topic: str, msgtype: str, rate_hz: float, make) -> Path:
-    """A copy of a generated ROS 2 bag in `out_dir` with one more topic: `make(msgs, stamp_ns, drop_ns)` builds its
-    message at each stamp (rate_hz over the bag's span), received 0.5 ms after its stamp (a sensor the generator
-    does not write yet, as test data)."""
-    from slipviz.recordings.bag import BagRecording, open_reader
-    from slipviz.recordings.synth.writer import AtomicBag, Messages
-
-    drop = BagRecording(bag).meta.drop_ns
-    reader = open_reader([bag])
-    msgs = Messages("ros2-mcap")
-    try:
-        with AtomicBag(out_dir, bag.name, "ros2-mcap") as target:
-            conns = {c.id: target.connection(c.topic, c.msgtype) for c in reader.connections}
-            added = target.connection(topic, msgtype)
-            for conn, t, raw in reader.messages():
-                target.write(conns[conn.id], t, bytes(raw))
-            for stamp in range(reader.start_time, reader.end_time, int(1e9 / rate_hz)):
-                target.write(added, stamp + 500_000, msgs.serialize(make(msgs, stamp, drop), msgtype))
-    finally:
-        reader.close()
-    return target.final
+    return [out / write_trial(spec, out, "ros2-mcap", extra).path for spec in specs]
 
 
 def build_dataset(bags: list[Path], work: Path, *options: str) -> Path:

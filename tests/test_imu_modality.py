@@ -1,5 +1,5 @@
 """The base IMU: a new message kind (one entry of recordings/messages.py) and an opt-in modality (one spec module),
-through the bag reader, dataset build, train, view, replay and live (against a real `slipviz serve`)."""
+through synth (`--with imu`), the bag reader, dataset build, train, view, replay and live (a real `slipviz serve`)."""
 
 from __future__ import annotations
 
@@ -15,36 +15,16 @@ from slipviz.model.pipeline import SlipDetector
 from slipviz.online import replay_recording
 from slipviz.recordings import messages as M
 from slipviz.recordings.bag import BagRecording
-from conftest import add_topic, write_bags
+from conftest import write_bags
 
 WITH_IMU = (*PAPER_MODALITIES, "imu")
 IMU_TOPIC = M.HSR_TOPICS["base_imu"][0]
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def with_imu(bag: Path, out_dir: Path) -> Path:
-    """The bag again with a 100 Hz base IMU: gravity and noise, a jolt 0.3 s after the drop (the object lands)."""
-    rng = np.random.default_rng(0)
-
-    def reading(msgs, stamp: int, drop: int | None):
-        jolt = 3.0 if drop is not None and 0 <= stamp - drop - 300_000_000 < 50_000_000 else 0.0
-        a = rng.normal(0, 0.05, 3) + [0.0, 0.0, 9.81 + jolt]
-        w = rng.normal(0, 0.01, 3)
-        vec, quat = msgs.types["geometry_msgs/msg/Vector3"], msgs.types["geometry_msgs/msg/Quaternion"]
-        return msgs.types[M.IMU](
-            header=msgs.header(IMU_TOPIC, stamp, "base_imu_frame"), orientation=quat(x=0.0, y=0.0, z=0.0, w=1.0),
-            orientation_covariance=np.zeros(9), angular_velocity=vec(x=w[0], y=w[1], z=w[2]),
-            angular_velocity_covariance=np.zeros(9), linear_acceleration=vec(x=a[0], y=a[1], z=a[2]),
-            linear_acceleration_covariance=np.zeros(9))
-
-    return add_topic(bag, out_dir, IMU_TOPIC, M.IMU, 100.0, reading)
-
-
 @pytest.fixture(scope="module")
 def bags(tmp_path_factory) -> list[Path]:
-    plain = write_bags(tmp_path_factory.mktemp("imu_plain"), 4, ["book", "metal_cup"], seed=13)
-    out = tmp_path_factory.mktemp("imu_bags")
-    return [with_imu(bag, out) for bag in plain]
+    return write_bags(tmp_path_factory.mktemp("imu_bags"), 4, ["book", "metal_cup"], seed=13, extra=("imu",))
 
 
 @pytest.fixture(scope="module")

@@ -1,5 +1,5 @@
 """The base laser scan: a new message kind (one entry of recordings/messages.py) and an opt-in modality (one spec
-module), through the bag reader, dataset build, train, view, replay and live (against a real `slipviz serve`)."""
+module), through synth (`--with laser_scan`), the bag reader, dataset build, train, view, replay and live."""
 
 from __future__ import annotations
 
@@ -16,38 +16,17 @@ from slipviz.model.pipeline import SlipDetector
 from slipviz.online import replay_recording
 from slipviz.recordings import messages as M
 from slipviz.recordings.bag import BagRecording
-from conftest import add_topic, write_bags
+from conftest import write_bags
 
 WITH_LASER = (*PAPER_MODALITIES, "laser")
 SCAN_TOPIC = M.HSR_TOPICS["base_scan"][0]
-BEAMS = 963  # the HSR's base scan
+BEAMS = M.SCAN_BEAMS  # the HSR's base scan
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
-def with_scan(bag: Path, out_dir: Path) -> Path:
-    """The bag again with a 20 Hz base scan: walls 2-3 m away, a few beams lost, and from 0.25 s after the drop the
-    fallen object 0.4 m in front of the base."""
-    rng = np.random.default_rng(1)
-    angles = np.linspace(-2.09, 2.09, BEAMS)
-
-    def scan(msgs, stamp: int, drop: int | None):
-        ranges = (2.5 + 0.5 * np.cos(angles) + rng.normal(0, 0.01, BEAMS)).astype(np.float32)
-        ranges[rng.random(BEAMS) < 0.02] = np.inf  # no return
-        if drop is not None and stamp >= drop + 250_000_000:
-            ranges[470:490] = 0.4
-        return msgs.types[M.LASER_SCAN](
-            header=msgs.header(SCAN_TOPIC, stamp, "base_range_sensor_link"), angle_min=-2.09, angle_max=2.09,
-            angle_increment=4.18 / (BEAMS - 1), time_increment=0.0, scan_time=0.05, range_min=0.05, range_max=20.0,
-            ranges=ranges, intensities=np.zeros(0, np.float32))
-
-    return add_topic(bag, out_dir, SCAN_TOPIC, M.LASER_SCAN, 20.0, scan)
 
 
 @pytest.fixture(scope="module")
 def bags(tmp_path_factory) -> list[Path]:
-    plain = write_bags(tmp_path_factory.mktemp("laser_plain"), 4, ["book", "metal_cup"], seed=17)
-    out = tmp_path_factory.mktemp("laser_bags")
-    return [with_scan(bag, out) for bag in plain]
+    return write_bags(tmp_path_factory.mktemp("laser_bags"), 4, ["book", "metal_cup"], seed=17, extra=("laser_scan",))
 
 
 @pytest.fixture(scope="module")
@@ -80,8 +59,8 @@ def test_dataset_build_reads_the_scan_only_when_asked_and_sees_the_fallen_object
     table = build_dataset(bags, cache_dir=tmp_path / "cache", modalities=WITH_LASER)
     laser = table.features["laser"]
     assert laser.shape == (len(table), SECTORS) and np.isfinite(laser).all()
-    before, after = table.t_drop_s < -0.2, table.t_drop_s >= 0.4
-    assert laser[after].min(axis=1).mean() < 0.5 < laser[before].min(axis=1).mean()
+    nearest = laser.min(axis=1)
+    assert (nearest[table.t_drop_s < 0] > 1.5).all() and (nearest < 0.5).any()  # the object once it has landed
     default = build_dataset(bags, cache_dir=tmp_path / "cache")
     np.testing.assert_array_equal(default.stamp_ns, table.stamp_ns)  # the grid is unchanged
 

@@ -92,3 +92,27 @@ def test_the_live_replay_viewer_logs_the_gripper(bag, tmp_path, one_torch_thread
     assert rows(M.GRIPPER_COMMAND) == len(recording.stamps("gripper_command")) == 1
     assert rows(M.FORCE) == len(recording.stamps("wrench"))
 
+
+
+def test_opt_in_synthetic_sensors_add_topics_and_change_no_other_message(tmp_path):
+    from slipviz.errors import SlipvizError
+    from slipviz.recordings.bag import open_reader
+    from slipviz.recordings.synth.generate import plan_trials, write_trial
+    from conftest import TINY_PARAMS
+
+    spec = plan_trials(1, objects=["eraser"], seed=4, params=TINY_PARAMS)[0]
+    plain = tmp_path / "plain" / write_trial(spec, tmp_path / "plain", "ros2-mcap").path
+    more = tmp_path / "more" / write_trial(spec, tmp_path / "more", "ros2-mcap", ("imu", "laser_scan")).path
+
+    def messages(bag):
+        reader = open_reader([bag])
+        try:
+            return [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]
+        finally:
+            reader.close()
+
+    extra_topics = {M.HSR_TOPICS["base_imu"][0], M.HSR_TOPICS["base_scan"][0]}
+    assert [m for m in messages(more) if m[0] not in extra_topics] == messages(plain)
+    assert set(BagRecording(more).streams) - set(BagRecording(plain).streams) == {"base_imu", "base_scan"}
+    with pytest.raises(SlipvizError, match="--with 'sonar'"):
+        write_trial(spec, tmp_path / "x", "ros2-mcap", ("sonar",))

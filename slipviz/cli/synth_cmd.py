@@ -41,6 +41,7 @@ def synth(
     audio_coding: Annotated[str, typer.Option("--audio-coding", help="wave (S16LE PCM) or mp3 (audio_capture's default).")] = "wave",
     jpeg_quality: Annotated[int, typer.Option("--jpeg-quality", help="JPEG quality of compressed colour images.")] = 85,
     demo: Annotated[bool, typer.Option("--demo", help="The committed demo set's settings (recordings/README.md); overrides the options above.")] = False,
+    extra: Annotated[Optional[list[str]], typer.Option("--with", help="Opt-in sensors to add (comma-separated or repeated): imu (base IMU), laser_scan (base laser scan).")] = None,
 ) -> None:
     """Generate synthetic HSR slip trials (hold, move, open the gripper at ~5 s, stop 0.5 s later).
 
@@ -53,7 +54,7 @@ def synth(
         trials=trials, objects=_names(objects), patterns=_names(patterns), conditions=_names(conditions), format=fmt,
         seed=seed, resolution=resolution, failed_fraction=failed_fraction, compressed=compressed, duration_s=duration,
         camera_rate_hz=camera_rate, head_rate_hz=head_rate, audio_rate=audio_rate, audio_channels=audio_channels,
-        audio_coding=audio_coding, jpeg_quality=jpeg_quality, demo=demo,
+        audio_coding=audio_coding, jpeg_quality=jpeg_quality, demo=demo, extra=tuple(_names(extra) or ()),
     )
     request.plan()  # every option checked before the bar appears
     runner = engine_of(workers, engine, address)

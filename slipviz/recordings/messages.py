@@ -71,6 +71,19 @@ class ViewState:
     extra: dict = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class SynthContext:
+    """What a kind's synthetic sensor sees of a generated trial (recordings/synth/generate.py builds it)."""
+
+    msgs: Any  # synth.writer.Messages: the typestore's types, headers, serialisation
+    topic: str
+    start_ns: int
+    end_ns: int
+    release_ns: int | None  # the object leaves the fingers (None: a failed trial, it stays)
+    impact_ns: int | None  # it lands
+    rng: Any  # numpy Generator of this kind's own stream (the other streams' draws stay as they were)
+
+
 Decode = Callable[[Any, str, DecodeContext], Decoded]
 Check = Callable[[Any, str, DecodeContext], Any]
 View = Callable[[Any, ViewState, DecodeContext], list]
@@ -94,6 +107,9 @@ class MessageKind:
     roles: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
     #: logged by the offline viewer through `view` alone (kinds added after the viewer's own loggers of the paper's)
     generic_view: bool = False
+    #: an opt-in synthetic sensor: (stamp_ns, message) of a generated trial (`slipviz synth --with KIND`); the
+    #: paper's kinds are rendered by the generator's own scene
+    synth: Callable[[SynthContext], Any] | None = None
 
     def index(self, msg, msgtype: str, ctx: DecodeContext) -> Any:
         if self.check is not None:
@@ -210,6 +226,21 @@ def _imu(msg, msgtype: str, ctx: DecodeContext) -> Decoded:
     return Decoded(values)
 
 
+def _synth_imu(ctx: SynthContext):
+    """A 100 Hz base IMU: gravity and noise, and a jolt for 50 ms when the object hits the floor beside the base."""
+    m, rng = ctx.msgs, ctx.rng
+    vec, quat = m.types["geometry_msgs/msg/Vector3"], m.types["geometry_msgs/msg/Quaternion"]
+    for stamp in range(ctx.start_ns, ctx.end_ns, 10_000_000):
+        jolt = 3.0 if ctx.impact_ns is not None and 0 <= stamp - ctx.impact_ns < 50_000_000 else 0.0
+        a = rng.normal(0.0, 0.05, 3) + [0.0, 0.0, 9.81 + jolt]
+        w = rng.normal(0.0, 0.01, 3)
+        yield stamp, m.types[IMU](
+            header=m.header(ctx.topic, stamp, "base_imu_frame"), orientation=quat(x=0.0, y=0.0, z=0.0, w=1.0),
+            orientation_covariance=np.zeros(9), angular_velocity=vec(x=w[0], y=w[1], z=w[2]),
+            angular_velocity_covariance=np.zeros(9), linear_acceleration=vec(x=a[0], y=a[1], z=a[2]),
+            linear_acceleration_covariance=np.zeros(9))
+
+
 def _view_imu(values, state: ViewState, ctx: DecodeContext) -> list:
     values = np.asarray(values, np.float64)
     return [(IMU_ACCELERATION, values[:3]), (IMU_ANGULAR_VELOCITY, values[3:])]
@@ -226,6 +257,25 @@ def _laser_scan(msg, msgtype: str, ctx: DecodeContext) -> Decoded:
         raise DecodeError("laser scan has no ranges")
     low, high = float(msg.range_min), float(msg.range_max)
     return Decoded(np.where(np.isfinite(ranges) & (ranges >= low) & (ranges <= high), ranges, np.float32(np.nan)))
+
+
+SCAN_BEAMS = 963  # the HSR's base scan: 240 degrees
+
+
+def _synth_laser_scan(ctx: SynthContext):
+    """A 20 Hz base scan: walls 2-3 m away, 2 % of beams without a return, and once the object has landed it lies
+    0.4 m in front of the base (20 beams)."""
+    m, rng = ctx.msgs, ctx.rng
+    angles = np.linspace(-2.09, 2.09, SCAN_BEAMS)
+    for stamp in range(ctx.start_ns, ctx.end_ns, 50_000_000):
+        ranges = (2.5 + 0.5 * np.cos(angles) + rng.normal(0.0, 0.01, SCAN_BEAMS)).astype(np.float32)
+        ranges[rng.random(SCAN_BEAMS) < 0.02] = np.inf
+        if ctx.impact_ns is not None and stamp >= ctx.impact_ns:
+            ranges[SCAN_BEAMS // 2 - 10 : SCAN_BEAMS // 2 + 10] = 0.4
+        yield stamp, m.types[LASER_SCAN](
+            header=m.header(ctx.topic, stamp, "base_range_sensor_link"), angle_min=-2.09, angle_max=2.09,
+            angle_increment=4.18 / (SCAN_BEAMS - 1), time_increment=0.0, scan_time=0.05, range_min=0.05,
+            range_max=20.0, ranges=ranges, intensities=np.zeros(0, np.float32))
 
 
 def _view_laser_scan(ranges, state: ViewState, ctx: DecodeContext) -> list:
@@ -261,9 +311,10 @@ KINDS: dict[str, MessageKind] = {
                     roles={"joint_states": ("/hsrb/joint_states",)}),
         MessageKind("gripper_command", (JOINT_TRAJECTORY,), _gripper_command, JOINT_TRAJECTORY, view=_view_gripper_command,
                     roles={"gripper_command": ("/hsrb/gripper_controller/command",)}),
-        MessageKind("imu", (IMU,), _imu, IMU, view=_view_imu, roles={"base_imu": ("/hsrb/base_imu/data",)}, generic_view=True),
+        MessageKind("imu", (IMU,), _imu, IMU, view=_view_imu, roles={"base_imu": ("/hsrb/base_imu/data",)}, generic_view=True,
+                    synth=_synth_imu),
         MessageKind("laser_scan", (LASER_SCAN,), _laser_scan, LASER_SCAN, view=_view_laser_scan,
-                    roles={"base_scan": ("/hsrb/base_scan",)}, generic_view=True),
+                    roles={"base_scan": ("/hsrb/base_scan",)}, generic_view=True, synth=_synth_laser_scan),
     )
 }
 
@@ -271,6 +322,9 @@ KINDS: dict[str, MessageKind] = {
 ROLE_KINDS: dict[str, str] = {role: kind.name for kind in KINDS.values() for role in kind.roles}
 #: role -> the HSR's topics for it (profile.HSR_TOPICS)
 HSR_TOPICS: dict[str, tuple[str, ...]] = {role: topics for kind in KINDS.values() for role, topics in kind.roles.items()}
+
+#: kinds the generator can add to a trial when asked (`slipviz synth --with`)
+SYNTH_KINDS: tuple[str, ...] = tuple(name for name, kind in KINDS.items() if kind.synth is not None)
 
 #: message types each role accepts
 ROLE_TYPES: dict[str, tuple[str, ...]] = {role: KINDS[kind].types for role, kind in ROLE_KINDS.items()}

@@ -27,7 +27,7 @@ from slipviz.recordings.synth import cameras, forcetorque, joints
 from slipviz.recordings.synth.params import GENERATOR_VERSION, SynthParams, TrialSpec
 from slipviz.recordings.synth.scene import OBJECT_MODELS, make_motion, make_timing
 from slipviz.recordings.synth.writer import FORMATS, AtomicBag, Messages, bag_name
-from slipviz.recordings.messages import COMPRESSED_IMAGE, KINDS
+from slipviz.recordings.messages import COMPRESSED_IMAGE, KINDS, SYNTH_KINDS, SynthContext
 from slipviz.recordings.typestore import TRIAL_INFO_TOPIC, TRIAL_INFO_TYPE
 from slipviz.recordings.types import CONDITIONS, OBJECTS, PATTERNS
 from slipviz.atomic import atomic_write_bytes
@@ -191,8 +191,9 @@ def trial_info(spec: TrialSpec, timing) -> dict:
     }
 
 
-def _message_streams(spec: TrialSpec, msgs: Messages) -> tuple[list[tuple[str, str]], list[Iterator]]:
-    """(topic, type) list and one time-ordered iterator of (receive_ns, topic_index, bytes) per topic."""
+def _message_streams(spec: TrialSpec, msgs: Messages, extra: Sequence[str] = ()) -> tuple[list[tuple[str, str]], list[Iterator]]:
+    """(topic, type) list and one time-ordered iterator of (receive_ns, topic_index, bytes) per topic; `extra`: the
+    opt-in kinds of the message table whose synthetic sensors are added (each with a random stream of its own)."""
     p = spec.params
     obj = OBJECT_MODELS[spec.object]
     timing = make_timing(spec)
@@ -302,14 +303,36 @@ def _message_streams(spec: TrialSpec, msgs: Messages) -> tuple[list[tuple[str, s
             yield stamp + 34_000_000, k_depth, msgs.serialize(depth_msg, image_type)
 
     streams.append(head_gen())  # one generator feeds both head topics (rendered together)
+    for name in extra:
+        kind = KINDS[name]
+        for role, candidates in kind.roles.items():
+            context = SynthContext(msgs, candidates[0], start, start + int(timing.duration_s * 1e9),
+                                   None if timing.failed else _ns(start, timing.release_s),
+                                   None if timing.failed else _ns(start, timing.impact_s), spec.rng(f"kind/{role}"))
+            add(candidates[0], kind.synth_type, _kind_stream(kind, context, len(topics)))
     return topics, streams
 
 
-def write_trial(spec: TrialSpec, out_dir: Path | str, fmt: str = "ros2-mcap") -> TrialResult:
-    """Render one trial and write it as a bag in `out_dir`; returns what the manifest records."""
+def _kind_stream(kind, context: SynthContext, k: int) -> Iterator:
+    """An opt-in kind's synthetic messages as (receive_ns, topic_index, bytes): received 0.5 ms after their stamp."""
+    for stamp, msg in kind.synth(context):
+        yield stamp + 500_000, k, context.msgs.serialize(msg, kind.synth_type)
+
+
+def check_extra(extra: Sequence[str]) -> tuple[str, ...]:
+    """The opt-in kinds named, checked: a one-line SynthError for one the generator cannot write."""
+    for name in extra:
+        if name not in SYNTH_KINDS:
+            raise SynthError(f"--with {name!r}: not a sensor the generator can add; choose from {', '.join(SYNTH_KINDS)}")
+    return tuple(dict.fromkeys(extra))
+
+
+def write_trial(spec: TrialSpec, out_dir: Path | str, fmt: str = "ros2-mcap", extra: Sequence[str] = ()) -> TrialResult:
+    """Render one trial and write it as a bag in `out_dir` (with the opt-in sensors `extra`); returns what the
+    manifest records."""
     out_dir = Path(out_dir)
     msgs = Messages(fmt)
-    topics, streams = _message_streams(spec, msgs)
+    topics, streams = _message_streams(spec, msgs, check_extra(extra))
     count = 0
     with AtomicBag(out_dir, spec.trial_id, fmt) as bag:
         conns = [bag.connection(topic, msgtype) for topic, msgtype in topics]
@@ -343,10 +366,10 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _work(job: tuple[TrialSpec, str, str]) -> TrialResult:
-    spec, out_dir, fmt = job
+def _work(job: tuple[TrialSpec, str, str, tuple[str, ...]]) -> TrialResult:
+    spec, out_dir, fmt, extra = job
     cv2.setNumThreads(1)  # one process per core already
-    return write_trial(spec, out_dir, fmt)
+    return write_trial(spec, out_dir, fmt, extra)
 
 
 def write_json_atomic(path: Path, data: dict) -> None:
@@ -361,6 +384,7 @@ def generate_set(
     on_trial: Callable[[TrialResult], None] | None = None,
     command: str = "",
     engine: Engine | None = None,
+    extra: Sequence[str] = (),
 ) -> dict:
     """Write every trial of `specs` into `out_dir` (in parallel: `workers` local processes, None = all cores, or
     `engine`, whose nodes must all see out_dir) and a manifest.json; returns the manifest (trials in spec order)."""
@@ -370,16 +394,19 @@ def generate_set(
     if out_dir.exists() and not out_dir.is_dir():
         raise SynthError(f"{out_dir}: exists and is not a folder; give a folder for the generated bags")
     params = specs[0].params if specs else SynthParams()
+    extra = check_extra(extra)
     settings = _as_json({"generator": GENERATOR_VERSION, "format": fmt, "params": asdict(params)})
+    if extra:  # only then: the manifests of sets without them stay as they were
+        settings["with"] = list(extra)
     earlier = earlier_manifest(out_dir)
     if earlier is not None:  # before any bag is written: a refused set changes nothing
         check_addition(out_dir / "manifest.json", earlier, specs, settings)
     out_dir.mkdir(parents=True, exist_ok=True)
-    jobs = [(spec, str(out_dir), fmt) for spec in specs]
+    jobs = [(spec, str(out_dir), fmt, extra) for spec in specs]
     step = (lambda i, result: on_trial(result)) if on_trial else None
     results: list[TrialResult] = run_tasks(_work, jobs, engine or Engine(workers=workers or 0), on_result=step)
     manifest = {"generator": GENERATOR_VERSION, "command": command, "format": fmt, "params": settings["params"],
-                "trials": _as_json([asdict(r) for r in results])}
+                **({"with": settings["with"]} if extra else {}), "trials": _as_json([asdict(r) for r in results])}
     if earlier is not None:
         manifest = merged_manifest(earlier, manifest)
     manifest["total_bytes"] = sum(f["bytes"] for t in manifest["trials"] for f in t.get("files", []))
@@ -412,7 +439,7 @@ def check_addition(path: Path, earlier: dict, specs: Sequence[TrialSpec], settin
     the same generator, format and parameters (the manifest states them once for all its trials), and no
     trial id of the set standing for another trial. The same trial again (same id, same ground truth) is
     regenerated in place: its bytes come out the same."""
-    differ = [key for key, value in settings.items() if earlier.get(key) != value]
+    differ = [key for key in (*settings, *({"with"} & set(earlier) - set(settings))) if earlier.get(key) != settings.get(key)]
     if differ:
         raise SynthError(f"{path}: its {len(earlier['trials'])} trials were generated with another "
                          f"{' and '.join(differ)}; give another folder for this set, or the same settings to add to it")

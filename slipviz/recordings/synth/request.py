@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
-from slipviz.recordings.synth.generate import DEMO_FORMAT, FORMATS, SynthError, demo_plan, generate_set, plan_trials
+from slipviz.recordings.synth.generate import DEMO_FORMAT, FORMATS, SynthError, check_extra, demo_plan, generate_set, plan_trials
 from slipviz.recordings.synth.params import SynthParams
 from slipviz.recordings.types import CONDITIONS, OBJECTS, PATTERNS
 
@@ -50,6 +50,7 @@ class SynthRequest:
     audio_coding: str = "wave"
     jpeg_quality: int = 85
     demo: bool = False  # the committed demo set's plan and format; overrides the rest
+    extra: Sequence[str] = ()  # opt-in sensors of the message table added to every trial (imu, laser_scan)
 
     def params(self) -> SynthParams:
         if self.audio_coding not in AUDIO_CODINGS:
@@ -73,6 +74,7 @@ class SynthRequest:
         if self.format not in FORMATS:
             raise SynthError(f"unknown --format {self.format!r}; use one of {', '.join(FORMATS)}")
         params = self.params()
+        check_extra(self.extra)
         if self.demo:
             return demo_plan(), DEMO_FORMAT
         specs = plan_trials(
@@ -98,4 +100,5 @@ def synthesize(
     """
     specs, fmt = request.plan()
     step = (lambda result: on_trial(result, len(specs))) if on_trial else None
-    return generate_set(out_dir, specs, fmt, workers=workers or None, on_trial=step, command=command, engine=engine)
+    return generate_set(out_dir, specs, fmt, workers=workers or None, on_trial=step, command=command, engine=engine,
+                        extra=() if request.demo else request.extra)
