@@ -267,3 +267,20 @@ def live_equals_replay(bag: Path, model, tmp_path: Path, role: str, modality: st
     assert role in BagRecording(result.record).streams, said
     assert ticks(result.replay) == ticks(replay_recording(result.record, model, speed=None))
     assert not result.replay.stale[:, result.replay.modalities.index(modality)].all()
+
+
+def test_alarms_go_back_through_the_servers_client_publish(bags, model):
+    import json
+
+    port = free_port()
+    server = start_server(bags["ros2-mcap"], port, "--speed", "2")
+    try:
+        result, said = run_live(f"ws://127.0.0.1:{port}", model, publish_alarm="/slipviz/alarm")
+    finally:
+        stop(server)
+    heard = [line for line in server.stdout.read().splitlines() if line.startswith("client published on /slipviz/alarm: ")]
+    onsets = result.replay.onsets
+    # every alarm sent arrived; one the final flush makes after the server is gone cannot be sent
+    assert onsets and 1 <= result.counters.published == len(heard) >= len(onsets) - 1, said
+    first = json.loads(json.loads(heard[0].split(": ", 1)[1])["data"])
+    assert first["stamp_ns"] == onsets[0].stamp_ns and first["score"] == onsets[0].score

@@ -138,7 +138,11 @@ def serve_command(
         out.print(f"serving at {url} (Foxglove WebSocket){'; playing when a client subscribes' if wait else ''}; Ctrl-C stops",
                   markup=False, soft_wrap=True)
 
-    stats = serve(paths, speed=speed, loop=loop, host=host, port=port, wait=wait, on_ready=ready)
+    def heard(topic: str, encoding: str, data: bytes) -> None:
+        text = data.decode("utf-8", "replace") if encoding == "json" else f"{len(data)} bytes ({encoding})"
+        out.print(f"client published on {topic}: {text[:300]}", markup=False, soft_wrap=True)
+
+    stats = serve(paths, speed=speed, loop=loop, host=host, port=port, wait=wait, on_ready=ready, on_client_message=heard)
     out.print(f"served {stats.messages} messages of {stats.bags} bags", markup=False, soft_wrap=True)
 
 
@@ -154,6 +158,7 @@ def live_command(
         typer.Option("--record", help="Keep what arrived: OUT as a ROS 2 MCAP bag folder and OUT.rrd beside it, "
                                       "finished whole on Ctrl-C or when the server is gone (for `view` and `label review`)."),
     ] = None,
+    publish_alarm: Annotated[Optional[str], typer.Option("--publish-alarm", help="Send each alarm back through the bridge on this topic (std_msgs/String holding its JSON), so the robot can react.")] = None,
     give_up: Annotated[float, typer.Option("--give-up-after", min=0.0, help="Stop when no server answers for this many seconds (reconnecting until then).")] = 30.0,
     queue_size: Annotated[int, typer.Option("--queue", min=16, help="Messages held while the detector is busy; more are dropped (counted).")] = 4096,
     no_images: Annotated[bool, typer.Option("--no-images", help="Leave the camera streams out of the viewer.")] = False,
@@ -193,7 +198,7 @@ def live_command(
 
     session = LiveSession(url, detector, profile=topic_profile(profile), sink=sink, record=record, on_alarm=alarm,
                           say=lambda line: err.print(line, markup=False, soft_wrap=True), queue_size=queue_size,
-                          give_up_s=give_up)
+                          give_up_s=give_up, publish_alarm=publish_alarm)
     result = session.run()
     counters = result.counters
     if result.replay is None:
@@ -206,7 +211,7 @@ def live_command(
     out.print(
         f"stopped ({result.stopped_by}): {len(result.replay.ticks)} ticks, {len(result.replay.onsets)} alarms; "
         f"{counters.frames} messages, {counters.dropped} dropped (queue full), {malformed} malformed, "
-        f"{counters.reconnects} reconnects; tick latency median {_ms(lat['median_ms'])} / p99 {_ms(lat['p99_ms'])} ms",
+        f"{counters.reconnects} reconnects{f', {counters.published} alarms published' if publish_alarm else ''}; tick latency median {_ms(lat['median_ms'])} / p99 {_ms(lat['p99_ms'])} ms",
         markup=False, soft_wrap=True,
     )
     if result.record is not None:

@@ -47,6 +47,8 @@ from slipviz.recordings.types import TrialMeta
 
 SUBPROTOCOLS = ("foxglove.websocket.v1", "foxglove.sdk.v1")
 MESSAGE_DATA = 0x01  # binary opcode of a server's message frame
+CLIENT_MESSAGE_DATA = 0x01  # binary opcode of a client's published message
+ALARM_CHANNEL_ID = 1  # the one channel a client advertises (--publish-alarm)
 BACKOFF_S = (0.1, 0.2, 0.4, 0.8, 1.0)  # reconnect waits: back within 2 s of the server's return
 CLOCK_JUMP_NS = 1_000_000_000
 JUMP_SAID_S = 2.0  # a jump of every topic's clock within this is one line
@@ -131,16 +133,50 @@ class LiveCounters:
     reconnects: int = 0
     clock_jumps: int = 0
     max_queue: int = 0
+    published: int = 0  # alarms sent back through the server (--publish-alarm)
 
 
 class Receiver(threading.Thread):
     """Reads the server's frames onto a bounded queue; says (on `events`) when it connects, advertises or loses it."""
 
     def __init__(self, url: str, profile: TopicProfile, frames: "queue.Queue", events: "queue.Queue",
-                 counters: LiveCounters, stop: threading.Event, give_up_s: float):
+                 counters: LiveCounters, stop: threading.Event, give_up_s: float, publish: str | None = None):
         super().__init__(name="slipviz-live-receiver", daemon=True)
         self.url, self.profile, self.frames, self.events = url, profile, frames, events
         self.counters, self.stop, self.give_up_s = counters, stop, give_up_s
+        self.publish = publish  # the topic alarms go back on (None: none)
+        self._ws = None
+        self._encoding: str | None = None  # what the server takes alarms in, once advertised
+        self._send_lock = threading.Lock()
+
+    def send_alarm(self, alarm: dict) -> bool:
+        """Publish one alarm through the server (its client-publish capability); False when not connected."""
+        with self._send_lock:
+            if self._ws is None or self._encoding is None:
+                return False
+            try:
+                self._ws.send(struct.pack("<BI", CLIENT_MESSAGE_DATA, ALARM_CHANNEL_ID) + alarm_payload(alarm, self._encoding))
+                return True
+            except Exception:  # the connection went away meanwhile: the receiver says so
+                return False
+
+    def _offer_publish(self, ws, info: dict) -> None:
+        """Advertise the alarm channel on a server that takes client messages, in an encoding it supports."""
+        if self.publish is None:
+            return
+        supported = [e for e in ("json", "cdr", "ros1") if e in info.get("supportedEncodings", [])]
+        if "clientPublish" not in info.get("capabilities", []) or not supported:
+            self.events.put(("no_publish", f"{self.url} takes no client messages (capabilities "
+                             f"{', '.join(info.get('capabilities', [])) or 'none'}); alarms are not published"))
+            return
+        encoding = supported[0]
+        ros1 = encoding == "ros1"
+        ws.send(json.dumps({"op": "advertise", "channels": [{
+            "id": ALARM_CHANNEL_ID, "topic": self.publish, "encoding": encoding,
+            "schemaName": "std_msgs/String" if ros1 else "std_msgs/msg/String",
+            "schemaEncoding": "ros1msg" if ros1 else "ros2msg", "schema": "string data\n"}]}))
+        with self._send_lock:
+            self._encoding = encoding
 
     def run(self) -> None:
         from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
@@ -154,7 +190,13 @@ class Receiver(threading.Thread):
                              ping_interval=None, compression=None) as ws:
                     self.events.put(("connected", ws.subprotocol, lost_at))
                     attempt, lost_at = 0, None
-                    self._session(ws)
+                    with self._send_lock:
+                        self._ws = ws
+                    try:
+                        self._session(ws)
+                    finally:
+                        with self._send_lock:
+                            self._ws, self._encoding = None, None
                     if self.stop.is_set():
                         return
                     raise ConnectionError("the server closed the connection")
@@ -206,7 +248,9 @@ class Receiver(threading.Thread):
             except ValueError:
                 continue
             op = message.get("op")
-            if op == "advertise":
+            if op == "serverInfo":
+                self._offer_publish(ws, message)
+            elif op == "advertise":
                 for advert in message.get("channels", []):
                     adverts[int(advert["id"])] = advert
                 chosen, problems = choose_channels(list(adverts.values()), self.profile)
@@ -236,6 +280,19 @@ class Receiver(threading.Thread):
                     self.events.put(("unadvertise", channel.topic))
 
 
+def alarm_payload(alarm: dict, encoding: str) -> bytes:
+    """An alarm as a std_msgs/String holding its JSON, in the server's encoding (json, cdr or ros1)."""
+    text = json.dumps(alarm, sort_keys=True)
+    if encoding == "json":
+        return json.dumps({"data": text}).encode()
+    from slipviz.recordings.typestore import ros1_typestore, ros2_typestore
+
+    store = ros1_typestore() if encoding == "ros1" else ros2_typestore()
+    msg = store.types["std_msgs/msg/String"](data=text)
+    data = store.serialize_ros1(msg, "std_msgs/msg/String") if encoding == "ros1" else store.serialize_cdr(msg, "std_msgs/msg/String")
+    return bytes(data)
+
+
 @dataclass
 class LiveResult:
     replay: TrialReplay | None
@@ -258,12 +315,13 @@ class LiveSession:
     def __init__(self, url: str, detector, *, profile: TopicProfile = HSR, sink: ReplaySink | None = None,
                  record: Path | None = None, on_alarm: Callable[[AlarmOnset, int], None] | None = None,
                  say: Callable[[str], None] = print, queue_size: int = 4096, give_up_s: float = 30.0,
-                 stop: threading.Event | None = None, **online_options):
+                 stop: threading.Event | None = None, publish_alarm: str | None = None, **online_options):
         if not url.startswith(("ws://", "wss://")):
             raise LiveError(f"{url}: not a WebSocket URL; give ws://HOST:PORT (foxglove_bridge listens on 8765)")
         self.url, self.detector, self.profile, self.sink, self.record = url, detector, profile, sink, record
         self.on_alarm, self.say, self.give_up_s = on_alarm, say, give_up_s
         self.online_options = online_options
+        self.publish_alarm = publish_alarm
         self.stop = stop or threading.Event()
         self.frames: queue.Queue = queue.Queue(maxsize=queue_size)
         self.events: queue.Queue = queue.Queue()
@@ -289,7 +347,9 @@ class LiveSession:
 
     def run(self) -> LiveResult:
         self._probe.warm_up(WARM_AUDIO_RATE)  # the model's first call and librosa's compilation: seconds, before data
-        receiver = Receiver(self.url, self.profile, self.frames, self.events, self.counters, self.stop, self.give_up_s)
+        receiver = Receiver(self.url, self.profile, self.frames, self.events, self.counters, self.stop, self.give_up_s,
+                            self.publish_alarm)
+        self._receiver = receiver
         receiver.start()
         stopped_by = ""
         try:
@@ -369,6 +429,8 @@ class LiveSession:
                                     "(pass a --profile naming the right topic)")
         elif kind == "unadvertise":
             self._warn_once(f"unadvertise {event[1]}", f"{event[1]}: the server stopped advertising it")
+        elif kind == "no_publish":
+            self._warn_once("no_publish", event[1])
         elif kind in ("gone", "fatal"):
             self.say(event[1])
             return event[1]
@@ -470,6 +532,10 @@ class LiveSession:
     def _alarmed(self, onset: AlarmOnset) -> None:
         latency_ns = time.perf_counter_ns() - self._arrival if self._arrival else 0
         self._latency.append(latency_ns / 1e6)
+        if self.publish_alarm is not None:
+            alarm = {"trial_id": onset.trial_id, "stamp_ns": onset.stamp_ns, "score": onset.score, "channel": onset.channel}
+            if self._receiver.send_alarm(alarm):
+                self.counters.published += 1
         if self.on_alarm is not None:
             self.on_alarm(onset, latency_ns)
 

@@ -24,6 +24,8 @@ from slipviz.recordings.typestore import ros1_typestore, ros2_typestore
 
 #: a burst of camera frames must not be dropped by the server's per-client queue (the SDK's default is 1024)
 BACKLOG = 8192
+#: what clients may publish in (foxglove_bridge: json and cdr on ROS 2, ros1 on ROS 1)
+CLIENT_ENCODINGS = ("json", "cdr", "ros1")
 
 
 class ServeError(SlipvizError):
@@ -60,11 +62,25 @@ class ServeStats:
 
 
 class _Listener:
-    """Knows when a client has subscribed (playing starts then, unless told not to wait)."""
+    """Knows when a client has subscribed (playing starts then, unless told not to wait), and hands on what clients
+    publish (the client-publish capability: `slipviz live --publish-alarm`)."""
 
-    def __init__(self, stats: ServeStats):
+    def __init__(self, stats: ServeStats, on_client_message: Callable[[str, str, bytes], None] | None = None):
         self.stats = stats
         self.first = threading.Event()
+        self.on_client_message = on_client_message
+        self.client_channels: dict[tuple[int, int], tuple[str, str]] = {}
+
+    def on_client_advertise(self, client, channel) -> None:
+        self.client_channels[(client.id, channel.id)] = (channel.topic, channel.encoding)
+
+    def on_client_unadvertise(self, client, client_channel_id: int) -> None:
+        self.client_channels.pop((client.id, client_channel_id), None)
+
+    def on_message_data(self, client, client_channel_id: int, data: bytes) -> None:
+        topic, encoding = self.client_channels.get((client.id, client_channel_id), ("?", "?"))
+        if self.on_client_message is not None:
+            self.on_client_message(topic, encoding, bytes(data))
 
     def on_subscribe(self, client, channel) -> None:
         self.stats.subscribed.add(channel.topic)
@@ -85,6 +101,7 @@ def serve(
     settle_s: float = 0.5,
     on_ready: Callable[[str], None] | None = None,
     stop: threading.Event | None = None,
+    on_client_message: Callable[[str, str, bytes], None] | None = None,
 ) -> ServeStats:
     """Serve the bags under `paths` until played (forever with `loop`, or until `stop` is set / Ctrl-C).
 
@@ -99,7 +116,7 @@ def serve(
         raise ServeError(f"no bag found under {', '.join(str(p) for p in paths)}; pass ROS 1 / ROS 2 bags or folders of them")
     stop = stop or threading.Event()
     stats = ServeStats()
-    listener = _Listener(stats)
+    listener = _Listener(stats, on_client_message)
     readers = []
     try:
         for path in found:
@@ -124,7 +141,8 @@ def serve(
         plan.append((path, reader, pairs))
     try:
         server = foxglove.start_server(name="slipviz serve", host=host, port=port, server_listener=listener,
-                                       message_backlog_size=BACKLOG)
+                                       message_backlog_size=BACKLOG, capabilities=[foxglove.Capability.ClientPublish],
+                                       supported_encodings=list(CLIENT_ENCODINGS))
     except Exception as exc:  # the SDK raises a RuntimeError for a port in use or a bad address
         for _, reader in readers:
             reader.close()
