@@ -284,3 +284,38 @@ def test_alarms_go_back_through_the_servers_client_publish(bags, model):
     assert onsets and 1 <= result.counters.published == len(heard) >= len(onsets) - 1, said
     first = json.loads(json.loads(heard[0].split(": ", 1)[1])["data"])
     assert first["stamp_ns"] == onsets[0].stamp_ns and first["score"] == onsets[0].score
+
+
+def test_live_streams_to_a_running_viewer_and_keeps_the_same_stream_as_rrd(bags, model_file, tmp_path):
+    """--connect (a Rerun gRPC server standing in for the viewer, in its own process) with --record: one stream to
+    both, the .rrd finished when the robot's server is gone."""
+    from rerun.chunk import RrdReader
+
+    from slipviz.viz import entities as E
+
+    grpc_port = free_port()
+    viewer = subprocess.Popen([sys.executable, "-c", "import sys, time, rerun as rr; rr.init('viewer'); "
+                               f"print(rr.serve_grpc(grpc_port={grpc_port}), flush=True); time.sleep(120)"],
+                              stdout=subprocess.PIPE, text=True, env=_env())
+    url = viewer.stdout.readline().strip()
+    port = free_port()
+    server = start_server(bags["ros2-mcap"], port, "--speed", "2")
+    out = tmp_path / "session"
+    try:
+        proc = subprocess.run([sys.executable, "-m", "slipviz", "live", f"ws://127.0.0.1:{port}", "--model", str(model_file),
+                               "--connect", url, "--record", str(out), "--give-up-after", "1"],
+                              capture_output=True, text=True, env=_env(), timeout=120)
+    finally:
+        stop(server)
+        stop(viewer)
+    assert url.startswith("rerun+http://") and proc.returncode == 0, proc.stderr
+    rrd = out.with_name(out.name + ".rrd")
+    assert f"wrote {rrd}" in proc.stdout
+    rows = sum(c.num_rows for c in RrdReader(rrd).stream().filter(content=E.detector_entity("m", "nap"), is_static=False).to_chunks())
+    assert rows == len(replay_recording(out, load_model_file(model_file), speed=None).ticks)
+
+
+def load_model_file(path: Path):
+    from slipviz.model.contract import load_model
+
+    return load_model(path)
