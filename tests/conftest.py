@@ -44,10 +44,10 @@ def tiny_table(tiny_trials):
     return assemble(tiny_trials)
 
 
-def write_bags(out: Path, n: int, objects: list[str], seed: int) -> list[Path]:
-    """n short real ROS 2 MCAP trials of the given objects (TINY_PARAMS)."""
+def write_bags(out: Path, n: int, objects: list[str], seed: int, extra: tuple[str, ...] = ()) -> list[Path]:
+    """n short real ROS 2 MCAP trials of the given objects (TINY_PARAMS), with the opt-in sensors `extra`."""
     specs = plan_trials(n, objects=objects, seed=seed, params=TINY_PARAMS)
-    return [out / write_trial(spec, out, "ros2-mcap").path for spec in specs]
+    return [out / write_trial(spec, out, "ros2-mcap", extra).path for spec in specs]
 
 
 def build_dataset(bags: list[Path], work: Path, *options: str) -> Path:

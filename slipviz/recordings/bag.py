@@ -20,7 +20,8 @@ import numpy as np
 
 from slipviz.recordings import decoders as dec
 from slipviz.errors import DecodeError, RecordingError, clean, warn
-from slipviz.recordings.profile import HSR, IMAGE_ROLES, ROLE_KINDS, ROLES, TopicProfile, is_depth_role
+from slipviz.recordings.messages import IMAGE, ROLE_TYPES, DecodeContext, kind_of
+from slipviz.recordings.profile import HSR, IMAGE_ROLES, ROLES, TopicProfile, is_depth_role
 from slipviz.recordings.typestore import TRIAL_INFO_TOPIC, ros2_typestore
 from slipviz.recordings.types import (
     AudioClip,
@@ -31,21 +32,6 @@ from slipviz.recordings.types import (
     TrialMeta,
     WrenchSeries,
 )
-
-IMAGE = "sensor_msgs/msg/Image"
-COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
-
-#: message types each kind of role can be read from
-KIND_TYPES: dict[str, tuple[str, ...]] = {
-    "color": (IMAGE, COMPRESSED_IMAGE),
-    "depth": (IMAGE, COMPRESSED_IMAGE),
-    "wrench": ("geometry_msgs/msg/WrenchStamped", "geometry_msgs/msg/Wrench"),
-    "audio": ("audio_common_msgs/msg/AudioDataStamped", "audio_common_msgs/msg/AudioData"),
-    "audio_info": ("audio_common_msgs/msg/AudioInfo",),
-    "joints": ("sensor_msgs/msg/JointState",),
-    "gripper_command": ("trajectory_msgs/msg/JointTrajectory",),
-}
-ROLE_TYPES: dict[str, tuple[str, ...]] = {role: KIND_TYPES[kind] for role, kind in ROLE_KINDS.items()}
 
 #: audio_capture's defaults, assumed when a bag has PCM audio but no audio_info
 FALLBACK_AUDIO = dec.AudioFormat(channels=1, sample_rate=16000, sample_format="S16LE", coding_format="wave")
@@ -133,6 +119,7 @@ class _Collector:
     payloads: list = field(default_factory=list)
     failures: int = 0
     first_failure: str = ""
+    frame_id: str = ""  # the first message's header frame (the wrench's frame)
 
 
 @dataclass(frozen=True)
@@ -146,6 +133,7 @@ class _RoleIndex:
     conn_of: np.ndarray
     ordinal: np.ndarray
     payloads: list
+    frame_id: str = ""
 
 
 class BagRecording:
@@ -300,46 +288,19 @@ class BagRecording:
     def _collect(self, reader, col: _Collector, ci: int, bag_time: int, ordinal: int, raw) -> None:
         try:
             msg = reader.deserialize(raw, col.msgtype)
-            payload = self._extract(col.role, col.msgtype, msg)
+            payload = kind_of(col.role).index(msg, col.msgtype, DecodeContext(col.role, self.profile))
         except Exception as exc:  # DecodeError or a deserialisation failure: skip this message
             col.failures += 1
             if not col.first_failure:
                 col.first_failure = _describe(exc)
             return
+        if not col.stamps and hasattr(msg, "header"):
+            col.frame_id = str(msg.header.frame_id)
         col.stamps.append(dec.header_stamp_ns(msg) or bag_time)
         col.bag_times.append(bag_time)
         col.conn_of.append(ci)
         col.ordinal.append(ordinal)
         col.payloads.append(payload)
-
-    def _extract(self, role: str, msgtype: str, msg):
-        """Small payloads decoded now; images only validated (None kept)."""
-        if role in IMAGE_ROLES:
-            if msgtype == IMAGE:
-                dec.check_image(msg)
-                is_depth = str(msg.encoding) in dec.DEPTH_ENCODINGS
-            else:
-                dec.check_compressed_image(msg)
-                is_depth = "compressedDepth" in str(msg.format)
-            if is_depth != is_depth_role(role):
-                kind = "depth" if is_depth else "colour"
-                raise DecodeError(f"role {role} got a {kind} image ({getattr(msg, 'encoding', None) or msg.format})")
-            return None
-        if role == "wrench":
-            frame_id = str(msg.header.frame_id) if hasattr(msg, "header") else ""
-            return (dec.decode_wrench(msg), frame_id)
-        if role == "joint_states":
-            return dec.decode_joint_state(msg)
-        if role == "gripper_command":
-            return dec.decode_gripper_command(msg, self.profile.gripper_joint)
-        if role == "audio":
-            data = dec.audio_data_bytes(msg)
-            if not data:
-                raise DecodeError("audio chunk is empty")
-            return data
-        if role == "audio_info":
-            return dec.AudioFormat.from_info(msg)
-        raise DecodeError(f"no decoder for role {role}")
 
     def _read_trial_info(self, reader, raw, msgtype: str) -> None:
         if self._trial_info:
@@ -411,6 +372,7 @@ class BagRecording:
             conn_of=np.asarray(col.conn_of, np.int64)[order],
             ordinal=np.asarray(col.ordinal, np.int64)[order],
             payloads=[col.payloads[i] for i in order],
+            frame_id=col.frame_id,
         )
         self._index[col.role] = index
         self.streams[col.role] = StreamInfo(col.role, col.topic, col.msgtype, len(index.stamps), index.stamps)
@@ -512,22 +474,16 @@ class BagRecording:
                 if kind == "jpeg":
                     return ImageFrame(stamp, np.empty((0, 0, 3), np.uint8), kind, jpeg=payload)
                 return ImageFrame(stamp, np.empty((0, 0), np.float32), str(msg.format), png_depth=payload)
-            if index.msgtype == IMAGE:
-                image, encoding = dec.decode_image(msg)
-                return ImageFrame(stamp, image, encoding)
-            if is_depth_role(role):
-                image, encoding = dec.decode_compressed_depth(msg)
-                return ImageFrame(stamp, image, encoding)
-            image, kind, jpeg = dec.decode_compressed_image(msg)
-            return ImageFrame(stamp, image, kind, jpeg)
+            frame = kind_of(role).decode(msg, index.msgtype, DecodeContext(role, self.profile))
+            return ImageFrame(stamp, frame.data, frame.encoding, frame.jpeg)
         except Exception as exc:
             self._warn(f"frame {i} at {stamp} ns skipped ({_describe(exc)})", "the other frames are used", index.topic)
             return None
 
     def wrench(self) -> WrenchSeries:
         index = self._require("wrench")
-        values = np.stack([p[0] for p in index.payloads]).astype(np.float64)
-        return WrenchSeries(index.stamps.copy(), values, index.payloads[0][1])
+        values = np.stack(index.payloads).astype(np.float64)
+        return WrenchSeries(index.stamps.copy(), values, index.frame_id)
 
     def weight(self) -> ScalarSeries:
         series = self.wrench()
@@ -549,6 +505,14 @@ class BagRecording:
             effort[row, cols] = reading.effort
         return JointSeries(index.stamps.copy(), tuple(names), position, effort)
 
+    def payloads(self, role: str) -> tuple[np.ndarray, list]:
+        """A role's stamps and decoded payloads (the message table's decode), for kinds read generically (IMU,
+        laser scan, ...); images are read with `images`."""
+        if role in IMAGE_ROLES:
+            raise ValueError(f"{role!r} is an image role: read it with images()")
+        index = self._require(role)
+        return index.stamps.copy(), list(index.payloads)
+
     def gripper_commands(self) -> ScalarSeries:
         if "gripper_command" not in self._index:
             return ScalarSeries(np.zeros(0, np.int64), np.zeros(0))
@@ -560,7 +524,7 @@ class BagRecording:
         if "audio_info" in self._index:
             return self._index["audio_info"].payloads[0]
         if guess and "audio" in self._index:
-            return _sniff_audio_format(self._index["audio"].payloads)
+            return sniff_audio_format(self._index["audio"].payloads)
         return None
 
     def audio(self) -> AudioClip:
@@ -570,7 +534,7 @@ class BagRecording:
         chunks: list[bytes] = index.payloads
         fmt = self.audio_format()
         if fmt is None:
-            fmt = _sniff_audio_format(chunks)
+            fmt = sniff_audio_format(chunks)
             self._warn(
                 f"no audio info; assuming {fmt.coding_format} {fmt.sample_format} {fmt.channels} ch {fmt.sample_rate} Hz",
                 "record /audio/audio_info too",
@@ -643,7 +607,7 @@ def _stamp_outliers(stamps: np.ndarray, bag_times: np.ndarray) -> np.ndarray:
     return _far_from_bulk(stamps) | _far_from_bulk(stamps.astype(np.float64) - bag_times.astype(np.float64))
 
 
-def _sniff_audio_format(chunks: list[bytes]) -> dec.AudioFormat:
+def sniff_audio_format(chunks: list[bytes]) -> dec.AudioFormat:
     head = chunks[0][:3]
     if head.startswith(b"ID3") or (len(head) >= 2 and head[0] == 0xFF and head[1] & 0xE0 == 0xE0):
         import soundfile as sf

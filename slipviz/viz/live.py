@@ -17,13 +17,14 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
-from slipviz.online.detector import AudioChunk, TickScore
+from slipviz.online.detector import TickScore
 from slipviz.online.replay import AlarmOnset, TrialReplay
 from slipviz.errors import SlipvizError
-from slipviz.recordings.types import TrialLabel, weight_grams
+from slipviz.recordings.messages import ViewState, view
+from slipviz.recordings.types import TrialLabel
 from slipviz.viz import entities as E
 from slipviz.viz.blueprint import review_blueprint
-from slipviz.viz.output import OutputError, RerunOutput
+from slipviz.viz.output import OutputError, RerunOutput, serve_grpc, serve_web_page
 from slipviz.viz.log import (
     LogSummary,
     ScoreTrack,
@@ -47,13 +48,34 @@ class LiveError(SlipvizError):
     pass
 
 
+def live_sink(output: RerunOutput | None, record_rrd: Path | None = None, **options) -> tuple["LiveRerunSink | None", list[str]]:
+    """The sink of `slipviz live`: a viewer (--spawn, --connect, --serve-web), its stream also kept as `record_rrd`,
+    or the .rrd alone; and the lines to print (the web viewer's address)."""
+    lines: list[str] = []
+    server = None
+    if output is not None and output.kind == "serve_web":
+        server = new_stream("_server")  # the gRPC server lives as long as this stream (kept by the sink)
+        url = serve_grpc(server, output.bind, review_blueprint(timeline=E.ROS_TIME))
+        lines.append(f"web viewer: {serve_web_page(url)}")
+        output = RerunOutput("connect", url=url)
+    if output is None:
+        if record_rrd is None:
+            return None, lines
+        sink = LiveRerunSink(RerunOutput("file", path=record_rrd), **options)
+    else:
+        sink = LiveRerunSink(output, also_save=record_rrd, **options)
+    sink.server = server
+    return sink, lines
+
+
 class LiveRerunSink:
     """A ReplaySink (slipviz.online.replay) that logs each trial to Rerun while it plays."""
 
     #: the outputs a live replay can stream to
     OUTPUTS = ("file", "folder", "spawn", "connect")
 
-    def __init__(self, output: RerunOutput, *, model_name: str = "online", images: bool = True, image_scale: float = 1.0):
+    def __init__(self, output: RerunOutput, *, model_name: str = "online", images: bool = True, image_scale: float = 1.0,
+                 also_save: Path | None = None):
         if output.kind not in self.OUTPUTS:
             raise LiveError(f"a live replay cannot use {output.kind}; choose --save OUT, --spawn or --connect URL")
         self.output = output
@@ -70,9 +92,12 @@ class LiveRerunSink:
         self._names_used: set[str] = set()
         self._target: Path | None = None
         self._clock: TrialClock | None = None
-        self._force0: np.ndarray | None = None
+        self._view = ViewState()
+        self._profile = None
         self._stale: tuple[str, ...] = ()
         self._trials = 0
+        self.also_save = also_save  # a live viewer's stream kept as this .rrd too (`slipviz live --record`)
+        self._spawned = False
         if self.folder:
             self.save.mkdir(parents=True, exist_ok=True)
             self.files.append(save_blueprint(self.blueprint, self.save / BLUEPRINT_FILE))
@@ -86,12 +111,20 @@ class LiveRerunSink:
             self._target = self.output.target(meta.trial_id, self._names_used)
             self._temp = temp_beside(self._target)
             rec.save(self._temp, default_blueprint=None if self.folder else self.blueprint)
+        elif self.also_save is not None:
+            self._target = self.also_save
+            self._temp = temp_beside(self._target)
+            if not self._spawned or self.output.kind != "spawn":
+                self._viewer = self.output.viewer_sink()
+                self._spawned = True
+            rec.set_sinks(self._viewer, rr.FileSink(self._temp), default_blueprint=self.blueprint)
         else:
             self.output.attach(rec, self.blueprint if self._trials == 0 else None)  # the viewer keeps it
         self._rec = rec
         self._trials += 1
         self._clock = TrialClock.at_drop(replay.drop_ns if replay.drop_ns is not None else meta.start_ns)
-        self._force0 = None
+        self._view = ViewState()
+        self._profile = getattr(recording, "profile", None)
         self._decoded: set[str] = set()  # image roles whose frames before the drop were logged decoded
         self._scaled_roles: set[str] = set()  # depth roles whose colour bar this trial has
         self._stale = ()
@@ -131,16 +164,9 @@ class LiveRerunSink:
             else:  # over 1000 s before the drop: decoded (Rerun 0.41 shows no compressed frame at a negative time)
                 self._decoded.add(role)
                 rec.log(entity, decoded_archetype(np.asarray(data), self.image_scale))
-        elif role == "wrench":
-            values = np.asarray(data, np.float64)
-            if self._force0 is None:
-                self._force0 = values[:3].copy()
-            rec.log(E.FORCE, rr.Scalars(values[:3]))
-            rec.log(E.TORQUE, rr.Scalars(values[3:]))
-            rec.log(E.WEIGHT, rr.Scalars([weight_grams(values[:3], self._force0)]))
-        elif role == "audio" and isinstance(data, AudioChunk) and len(data.samples):
-            power = float(np.mean(np.asarray(data.samples, np.float64) ** 2))
-            rec.log(E.MIC_LEVEL, rr.Scalars([10 * np.log10(max(power, 1e-10))]))
+        else:  # every other kind plots what the message table says of it
+            for entity, values in view(role, data, self._view, self._profile):
+                rec.log(entity, rr.Scalars(values))
 
     def tick(self, tick: TickScore) -> None:
         rec = self._rec

@@ -27,7 +27,8 @@ from slipviz.recordings.synth import cameras, forcetorque, joints
 from slipviz.recordings.synth.params import GENERATOR_VERSION, SynthParams, TrialSpec
 from slipviz.recordings.synth.scene import OBJECT_MODELS, make_motion, make_timing
 from slipviz.recordings.synth.writer import FORMATS, AtomicBag, Messages, bag_name
-from slipviz.recordings.typestore import AUDIO_DATA_STAMPED, AUDIO_INFO, TRIAL_INFO_TOPIC, TRIAL_INFO_TYPE
+from slipviz.recordings.messages import COMPRESSED_IMAGE, KINDS, SYNTH_KINDS, SynthContext
+from slipviz.recordings.typestore import TRIAL_INFO_TOPIC, TRIAL_INFO_TYPE
 from slipviz.recordings.types import CONDITIONS, OBJECTS, PATTERNS
 from slipviz.atomic import atomic_write_bytes
 from slipviz.engine import Engine, run_tasks
@@ -190,8 +191,9 @@ def trial_info(spec: TrialSpec, timing) -> dict:
     }
 
 
-def _message_streams(spec: TrialSpec, msgs: Messages) -> tuple[list[tuple[str, str]], list[Iterator]]:
-    """(topic, type) list and one time-ordered iterator of (receive_ns, topic_index, bytes) per topic."""
+def _message_streams(spec: TrialSpec, msgs: Messages, extra: Sequence[str] = ()) -> tuple[list[tuple[str, str]], list[Iterator]]:
+    """(topic, type) list and one time-ordered iterator of (receive_ns, topic_index, bytes) per topic; `extra`: the
+    opt-in kinds of the message table whose synthetic sensors are added (each with a random stream of its own)."""
     p = spec.params
     obj = OBJECT_MODELS[spec.object]
     timing = make_timing(spec)
@@ -217,9 +219,9 @@ def _message_streams(spec: TrialSpec, msgs: Messages) -> tuple[list[tuple[str, s
     def ft_gen():
         for t, v in zip(ft_t, values):
             stamp = _ns(start, t)
-            yield stamp + 1_500_000, k_ft, msgs.serialize(msgs.wrench(WRENCH_TOPIC, stamp, forcetorque.FRAME_ID, v), "geometry_msgs/msg/WrenchStamped")
+            yield stamp + 1_500_000, k_ft, msgs.serialize(msgs.wrench(WRENCH_TOPIC, stamp, forcetorque.FRAME_ID, v), KINDS["wrench"].synth_type)
 
-    add(WRENCH_TOPIC, "geometry_msgs/msg/WrenchStamped", ft_gen())
+    add(WRENCH_TOPIC, KINDS["wrench"].synth_type, ft_gen())
 
     # joints ~50 Hz and the gripper command
     js_t = _stamps(p.joint_rate_hz, timing.duration_s, rng, p.rate_jitter_s)
@@ -230,13 +232,13 @@ def _message_streams(spec: TrialSpec, msgs: Messages) -> tuple[list[tuple[str, s
         for i, t in enumerate(js_t):
             stamp = _ns(start, t)
             msg = msgs.joint_state(JOINTS_TOPIC, stamp, joints.JOINT_NAMES, pos[i], vel[i], eff[i])
-            yield stamp + 1_000_000, k_js, msgs.serialize(msg, "sensor_msgs/msg/JointState")
+            yield stamp + 1_000_000, k_js, msgs.serialize(msg, KINDS["joints"].synth_type)
 
-    add(JOINTS_TOPIC, "sensor_msgs/msg/JointState", js_gen())
+    add(JOINTS_TOPIC, KINDS["joints"].synth_type, js_gen())
     k_cmd = len(topics)
     cmd_stamp = _ns(start, timing.gripper_open_s)
     cmd = msgs.trajectory(GRIPPER_TOPIC, cmd_stamp, GRIPPER_JOINT, joints.OPEN_RAD, int(p.gripper_open_time_s * 1e9))
-    add(GRIPPER_TOPIC, "trajectory_msgs/msg/JointTrajectory", iter([(cmd_stamp, k_cmd, msgs.serialize(cmd, "trajectory_msgs/msg/JointTrajectory"))]))
+    add(GRIPPER_TOPIC, KINDS["gripper_command"].synth_type, iter([(cmd_stamp, k_cmd, msgs.serialize(cmd, KINDS["gripper_command"].synth_type))]))
 
     # microphone: info once, then chunks stamped with their first sample's time
     samples = audio_mod.microphone(spec, obj, timing, motion)
@@ -244,16 +246,16 @@ def _message_streams(spec: TrialSpec, msgs: Messages) -> tuple[list[tuple[str, s
     k_ai = len(topics)
     bitrate = 128 if p.audio_coding == "mp3" else p.audio_rate * 16 * p.audio_channels // 1000
     ai = msgs.audio_info(p.audio_channels, p.audio_rate, p.audio_coding, bitrate)
-    add(AUDIO_INFO_TOPIC, AUDIO_INFO, iter([(start + 500_000, k_ai, msgs.serialize(ai, AUDIO_INFO))]))
+    add(AUDIO_INFO_TOPIC, KINDS["audio_info"].synth_type, iter([(start + 500_000, k_ai, msgs.serialize(ai, KINDS["audio_info"].synth_type))]))
     k_au = len(topics)
 
     def audio_gen():
         for offset, payload in chunks:
             stamp = start + int(round(offset / p.audio_rate * 1e9))
             latency = int((p.audio_chunk_frames / p.audio_rate) * 1e9) + 2_000_000  # published once the chunk is full
-            yield stamp + latency, k_au, msgs.serialize(msgs.audio_chunk(AUDIO_TOPIC, stamp, payload), AUDIO_DATA_STAMPED)
+            yield stamp + latency, k_au, msgs.serialize(msgs.audio_chunk(AUDIO_TOPIC, stamp, payload), KINDS["audio"].synth_type)
 
-    add(AUDIO_TOPIC, AUDIO_DATA_STAMPED, audio_gen())
+    add(AUDIO_TOPIC, KINDS["audio"].synth_type, audio_gen())
 
     # cameras
     rig = cameras.CameraRig(spec, obj, timing, motion)
@@ -268,7 +270,7 @@ def _message_streams(spec: TrialSpec, msgs: Messages) -> tuple[list[tuple[str, s
     hand_topic = HAND_TOPIC + ("/compressed" if compressed else "")
     head_topic = HEAD_RGB_TOPIC + ("/compressed" if compressed else "")
     depth_topic = HEAD_DEPTH_TOPIC + ("/compressedDepth" if compressed else "")
-    image_type = "sensor_msgs/msg/CompressedImage" if compressed else "sensor_msgs/msg/Image"
+    image_type = COMPRESSED_IMAGE if compressed else KINDS["color"].synth_type
     k_hand = len(topics)
 
     def hand_gen():
@@ -301,14 +303,36 @@ def _message_streams(spec: TrialSpec, msgs: Messages) -> tuple[list[tuple[str, s
             yield stamp + 34_000_000, k_depth, msgs.serialize(depth_msg, image_type)
 
     streams.append(head_gen())  # one generator feeds both head topics (rendered together)
+    for name in extra:
+        kind = KINDS[name]
+        for role, candidates in kind.roles.items():
+            context = SynthContext(msgs, candidates[0], start, start + int(timing.duration_s * 1e9),
+                                   None if timing.failed else _ns(start, timing.release_s),
+                                   None if timing.failed else _ns(start, timing.impact_s), spec.rng(f"kind/{role}"))
+            add(candidates[0], kind.synth_type, _kind_stream(kind, context, len(topics)))
     return topics, streams
 
 
-def write_trial(spec: TrialSpec, out_dir: Path | str, fmt: str = "ros2-mcap") -> TrialResult:
-    """Render one trial and write it as a bag in `out_dir`; returns what the manifest records."""
+def _kind_stream(kind, context: SynthContext, k: int) -> Iterator:
+    """An opt-in kind's synthetic messages as (receive_ns, topic_index, bytes): received 0.5 ms after their stamp."""
+    for stamp, msg in kind.synth(context):
+        yield stamp + 500_000, k, context.msgs.serialize(msg, kind.synth_type)
+
+
+def check_extra(extra: Sequence[str]) -> tuple[str, ...]:
+    """The opt-in kinds named, checked: a one-line SynthError for one the generator cannot write."""
+    for name in extra:
+        if name not in SYNTH_KINDS:
+            raise SynthError(f"--with {name!r}: not a sensor the generator can add; choose from {', '.join(SYNTH_KINDS)}")
+    return tuple(dict.fromkeys(extra))
+
+
+def write_trial(spec: TrialSpec, out_dir: Path | str, fmt: str = "ros2-mcap", extra: Sequence[str] = ()) -> TrialResult:
+    """Render one trial and write it as a bag in `out_dir` (with the opt-in sensors `extra`); returns what the
+    manifest records."""
     out_dir = Path(out_dir)
     msgs = Messages(fmt)
-    topics, streams = _message_streams(spec, msgs)
+    topics, streams = _message_streams(spec, msgs, check_extra(extra))
     count = 0
     with AtomicBag(out_dir, spec.trial_id, fmt) as bag:
         conns = [bag.connection(topic, msgtype) for topic, msgtype in topics]
@@ -342,10 +366,10 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _work(job: tuple[TrialSpec, str, str]) -> TrialResult:
-    spec, out_dir, fmt = job
+def _work(job: tuple[TrialSpec, str, str, tuple[str, ...]]) -> TrialResult:
+    spec, out_dir, fmt, extra = job
     cv2.setNumThreads(1)  # one process per core already
-    return write_trial(spec, out_dir, fmt)
+    return write_trial(spec, out_dir, fmt, extra)
 
 
 def write_json_atomic(path: Path, data: dict) -> None:
@@ -360,6 +384,7 @@ def generate_set(
     on_trial: Callable[[TrialResult], None] | None = None,
     command: str = "",
     engine: Engine | None = None,
+    extra: Sequence[str] = (),
 ) -> dict:
     """Write every trial of `specs` into `out_dir` (in parallel: `workers` local processes, None = all cores, or
     `engine`, whose nodes must all see out_dir) and a manifest.json; returns the manifest (trials in spec order)."""
@@ -369,16 +394,19 @@ def generate_set(
     if out_dir.exists() and not out_dir.is_dir():
         raise SynthError(f"{out_dir}: exists and is not a folder; give a folder for the generated bags")
     params = specs[0].params if specs else SynthParams()
+    extra = check_extra(extra)
     settings = _as_json({"generator": GENERATOR_VERSION, "format": fmt, "params": asdict(params)})
+    if extra:  # only then: the manifests of sets without them stay as they were
+        settings["with"] = list(extra)
     earlier = earlier_manifest(out_dir)
     if earlier is not None:  # before any bag is written: a refused set changes nothing
         check_addition(out_dir / "manifest.json", earlier, specs, settings)
     out_dir.mkdir(parents=True, exist_ok=True)
-    jobs = [(spec, str(out_dir), fmt) for spec in specs]
+    jobs = [(spec, str(out_dir), fmt, extra) for spec in specs]
     step = (lambda i, result: on_trial(result)) if on_trial else None
     results: list[TrialResult] = run_tasks(_work, jobs, engine or Engine(workers=workers or 0), on_result=step)
     manifest = {"generator": GENERATOR_VERSION, "command": command, "format": fmt, "params": settings["params"],
-                "trials": _as_json([asdict(r) for r in results])}
+                **({"with": settings["with"]} if extra else {}), "trials": _as_json([asdict(r) for r in results])}
     if earlier is not None:
         manifest = merged_manifest(earlier, manifest)
     manifest["total_bytes"] = sum(f["bytes"] for t in manifest["trials"] for f in t.get("files", []))
@@ -411,7 +439,7 @@ def check_addition(path: Path, earlier: dict, specs: Sequence[TrialSpec], settin
     the same generator, format and parameters (the manifest states them once for all its trials), and no
     trial id of the set standing for another trial. The same trial again (same id, same ground truth) is
     regenerated in place: its bytes come out the same."""
-    differ = [key for key, value in settings.items() if earlier.get(key) != value]
+    differ = [key for key in (*settings, *({"with"} & set(earlier) - set(settings))) if earlier.get(key) != settings.get(key)]
     if differ:
         raise SynthError(f"{path}: its {len(earlier['trials'])} trials were generated with another "
                          f"{' and '.join(differ)}; give another folder for this set, or the same settings to add to it")
