@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slipviz.evaluation.experiment import TrainConfig, fit_detector, score_rows, tune_policy
+from slipviz.evaluation.experiment import TrainConfig, fit_detector, score_rows, tune_policy_for
 from slipviz.evaluation.split import make_split
 from slipviz.features.dataset import FeatureTable, table_from_authors
 
@@ -47,7 +47,7 @@ def one(table: FeatureTable, modalities, seed: int, k: int | None, draw: int, de
     config = TrainConfig(seed=seed, detector=kind)
     started = time.perf_counter()
     det = fit_detector(table, split, config, modalities)
-    tune_policy(det, table, split, 1.0, *config.policy_tuning())
+    tune_policy_for(det, table, split, config)  # as `slipviz train` tunes it
     result = score_rows(det, table, split.test, "all", "trial", extra_scores=False)
     at = result.policy_events()
     return {"k": "all" if k is None else k, "detected": at["detection_rate"], "fa": at["false_alarms_per_min"],

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slipviz.evaluation.experiment import TrainConfig, fit_detector, score_rows, tune_policy
+from slipviz.evaluation.experiment import TrainConfig, fit_detector, score_rows, tune_policy_for
 from slipviz.evaluation.split import Split, by_trial, make_split, trial_strata
 from slipviz.features.dataset import FeatureTable
 
@@ -39,7 +39,7 @@ def leave_out(table: FeatureTable, factor: np.ndarray, value: str, seed: int) ->
 def figures(table: FeatureTable, split: Split, kind: str, seed: int, modalities) -> dict:
     config = TrainConfig(seed=seed, detector=kind)
     det = fit_detector(table, split, config, modalities)
-    tune_policy(det, table, split, 1.0, *config.policy_tuning())
+    tune_policy_for(det, table, split, config)  # as `slipviz train` tunes it
     result = score_rows(det, table, split.test, "all", "trial", extra_scores=False)
     return {"auroc": result.metrics()["auroc"], **(result.policy_events() or {})}
 

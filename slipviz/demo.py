@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Callable
 
 from slipviz import __version__
-from slipviz.evaluation.experiment import TrainConfig, fit_detector, score_rows, tune_policy, whitening_line
+from slipviz.evaluation.experiment import TrainConfig, fit_detector, score_rows, tune_policy_for, whitening_line
 from slipviz.evaluation.report import Result
 from slipviz.evaluation.split import make_split
 from slipviz.features.dataset import FEATURES_VERSION, assemble, load_trials, recording_fingerprint
@@ -179,7 +179,7 @@ def _demo_model(kind: str, table, split, paths, labels_path: Path, work_dir: Pat
         detector = load_model(model_path)
     else:
         detector = fit_detector(table, split, config, PAPER_MODALITIES, verbose=on_progress is not None)
-        tune_policy(detector, table, split, config.max_false_alarms_per_min, *config.policy_tuning())
+        tune_policy_for(detector, table, split, config)
         detector.save(model_path)
     result = score_rows(detector, table, split.test, "all", "trial")
     training = training_summary(detector).get("learned_line") or whitening_line(detector.detector_)

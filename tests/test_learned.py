@@ -311,6 +311,20 @@ def test_out_of_fold_scores_come_from_models_that_never_saw_the_trial(tiny_table
     assert "out-of-fold scores of" in detector.alarm_policy_source_
 
 
+def test_out_of_fold_policy_is_automatic_for_detectors_that_learn_on_enough_trials():
+    from slipviz.evaluation.experiment import AUTO_POLICY_FOLDS, MIN_FOLD_TRIALS, TrainConfig
+
+    for kind in ("learned", "hybrid"):
+        config = TrainConfig(detector=kind)
+        assert config.policy_folds_for(MIN_FOLD_TRIALS) == AUTO_POLICY_FOLDS > 1
+        assert config.policy_folds_for(MIN_FOLD_TRIALS - 1) == 0  # the demo's 17 trials: validation alone
+        assert TrainConfig(detector=kind, policy_folds=0).policy_folds_for(500) == 0
+        assert TrainConfig(detector=kind, policy_folds=3).policy_folds_for(10) == 3
+    assert TrainConfig(detector="paper").policy_folds_for(500) == 0  # the paper's detector keeps its rule
+    with pytest.raises(ModelError, match="--policy-folds 1"):
+        TrainConfig(detector="learned", policy_folds=1)
+
+
 def test_train_policy_folds_from_the_command_line(labelled_cli, capsys):
     from slipviz.cli import run
 

@@ -40,6 +40,10 @@ FUSIONS = ("early", "late")
 DETECTORS = ("paper", "learned", "hybrid")
 #: fewer test trials than this and the test metrics get a warning
 MIN_TEST_TRIALS = 5
+#: the out-of-fold alarm policy of learned and hybrid detectors (TrainConfig.policy_folds None): its folds, and
+#: the training and validation trials it needs (measured: docs/learning-from-labels.md, "Out-of-fold policy")
+AUTO_POLICY_FOLDS = 4
+MIN_FOLD_TRIALS = 40
 
 
 @dataclass
@@ -82,9 +86,11 @@ class TrainConfig:
     #: with the tail estimate: the policy aims at this fraction of the false-alarm budget on validation
     policy_margin: float = 0.5
     #: > 1: the alarm policy is tuned on out-of-fold scores of every training and validation trial (each scored by
-    #: a model of the same settings fitted without it), not on the validation trials alone: this many times the
-    #: minutes of normal operation, for this many extra fits (`out_of_fold_scores`); 0: validation trials alone
-    policy_folds: int = 0
+    #: a model of the same settings fitted without it), not on the validation trials alone: about 4x the minutes
+    #: of normal operation, for this many extra fits (`out_of_fold_scores`); 0: validation trials alone; None
+    #: (auto): `AUTO_POLICY_FOLDS` for a detector that learns from labels when the training and validation trials
+    #: number at least `MIN_FOLD_TRIALS`, else 0 (`policy_folds_for`)
+    policy_folds: int | None = None
 
     def __post_init__(self):
         if self.detector not in DETECTORS:
@@ -101,7 +107,7 @@ class TrainConfig:
             raise ModelError(f"--novelty-share {self.novelty_share!r} must lie in (0, 1) (0.25: a quarter of the "
                              "false alarms the policy allows go to the NAP channel)")
         folds = self.policy_folds
-        if isinstance(folds, bool) or not isinstance(folds, int) or folds < 0 or folds == 1:
+        if folds is not None and (isinstance(folds, bool) or not isinstance(folds, int) or folds < 0 or folds == 1):
             raise ModelError(f"--policy-folds {folds!r}: give 0 (the validation trials alone) or a number of folds >= 2")
         if folds and self.protocol != "trial":
             raise ModelError(f"--policy-folds {folds}: out-of-fold scores need whole trials; use --protocol trial")
@@ -119,6 +125,16 @@ class TrainConfig:
             raise ModelError(f"training: recipe {self.recipe!r} is not one of {', '.join(RECIPES)}")
         if self.hidden_layer_sizes is not None:
             self.hidden_layer_sizes = tuple(int(w) for w in self.hidden_layer_sizes)
+
+    def policy_folds_for(self, n_trials: int) -> int:
+        """The folds the alarm policy is tuned with on a split whose training and validation trials number
+        ``n_trials``: ``policy_folds`` when given, else (auto) `AUTO_POLICY_FOLDS` for learned and hybrid detectors
+        on at least `MIN_FOLD_TRIALS` trials. Below that the fold models, each fitted on ~56 % of the trials, are
+        much weaker than the final one and their scores set the policy too high (the demo's 17 trials: 0/5 drops
+        instead of 5/5); the paper's detector keeps its old rule."""
+        if self.policy_folds is not None:
+            return int(self.policy_folds)
+        return AUTO_POLICY_FOLDS if self.detector != "paper" and n_trials >= MIN_FOLD_TRIALS else 0
 
     def policy_tuning(self) -> tuple[str, float]:
         """(estimate, margin) the alarm policy is tuned with (`policy_estimate`)."""
@@ -327,6 +343,18 @@ def tune_policy(detector: SlipDetector, table: FeatureTable, split: Split, budge
     return tuned
 
 
+def tune_policy_for(detector: SlipDetector, table: FeatureTable, split: Split, config: "TrainConfig"):
+    """`tune_policy` as `train` tunes it: the config's budget, estimate, margin and (auto) folds."""
+    return tune_policy(detector, table, split, config.max_false_alarms_per_min, *config.policy_tuning(),
+                       folds=config.policy_folds_for(len(seen_trials(split, table))), config=config)
+
+
+def seen_trials(split: Split, table: FeatureTable) -> list[str]:
+    """The trials a split trains or validates on (those out-of-fold tuning deals into folds)."""
+    parts = split.trials(table.trial_id)
+    return sorted(set(parts["train"]) | set(parts["validation"]))
+
+
 def out_of_fold_scores(table: FeatureTable, split: Split, config: "TrainConfig", detector, folds: int,
                        ) -> tuple[np.ndarray, np.ndarray]:
     """(rows, scores): every row (normal and slip window) of the split's training and validation trials, each
@@ -432,8 +460,7 @@ def run(
     detector = fit_detector(table, split, config, modalities, verbose=verbose, condition=condition)
     tuned = None
     if config.max_false_alarms_per_min is not None and split.protocol == "trial":
-        tuned = tune_policy(detector, table, split, config.max_false_alarms_per_min, *config.policy_tuning(),
-                            folds=config.policy_folds, config=config)
+        tuned = tune_policy_for(detector, table, split, config)
     result = score_rows(detector, table, split.test, condition, config.protocol)
     if tuned is not None:
         result.extra["policy_tuning"] = {"validation": tuned.counts.as_dict(), "tradeoff": tuned.table}
