@@ -9,7 +9,8 @@ gripper opens only at their end, adding up to `--hours` of operation before the 
 (`slipviz train`, split by trial) and the hybrid (`--detector hybrid`) on the training set, then scores every
 tick of the long run with each: false alarms = alarm onsets of the stored policy before the drop, per hour of
 that operation, per condition and in all. ``KIND@F`` in --detectors: the alarm policy tuned on out-of-fold scores
-of F folds of the training and validation trials (`TrainConfig.policy_folds`). Not a test.
+of F folds of the training and validation trials (`TrainConfig.policy_folds`; ``@0``: on the validation trials
+alone; plain KIND: as `slipviz train` chooses). Not a test.
 """
 
 from __future__ import annotations
@@ -70,7 +71,7 @@ def main() -> int:
     print(f"{'detector':9s} {'condition':12s} {'hours':>6s} {'false alarms':>12s} {'per hour':>9s}  policy", flush=True)
     for name in args.detectors.split(","):
         kind, _, folds = name.partition("@")
-        detector, result, _ = run(train, TrainConfig(seed=args.seed, detector=kind, policy_folds=int(folds or 0)))
+        detector, result, _ = run(train, TrainConfig(seed=args.seed, detector=kind, policy_folds=int(folds) if folds else None))
         kind = name
         frame = score_table(detector, long_run)
         for condition in [*sorted(set(long_run.condition.tolist())), "all"]:
