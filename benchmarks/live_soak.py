@@ -1,0 +1,116 @@
+"""A long session of `slipviz live` on `slipviz serve --loop` (not a test): memory, queue, ticks and latency over time.
+
+    PYTHONPATH=. python benchmarks/live_soak.py [--minutes 60] [--model M.slipviz] [--speed 1.0] [--every-s 30]
+
+Generates one default-size trial (160x120 cameras, 5.5 s), serves it in a loop in its own process (the
+Foxglove SDK's server, real time unless --speed), and runs the live client in this process with the model
+(default: the demo's hybrid under .slipviz/, from `slipviz demo`) for --minutes. Every --every-s it prints
+this process's resident memory (RSS) and its growth since the first sample, the client's queue now and at
+most, frames dropped, clock jumps (one per pass of the loop) and the ticks scored. At the end: ticks per
+pass against the ticks an offline replay of the bag gives (no tick lost), and per-tick latency (message
+arrival to score) p50 / p99 in the first and the last minute. Targets of issue "Live from the robot": RSS
+growth < 50 MB over an hour, no tick lost, no queue growth, latency p99 unchanged from the first minute to
+the last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def rss_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def default_model() -> Path:
+    found = sorted(Path(".slipviz").glob("demo-model-*/hybrid.slipviz"), key=lambda p: p.stat().st_mtime)
+    if not found:
+        sys.exit("no demo hybrid under .slipviz/: run `slipviz demo` first, or give --model")
+    return found[-1]
+
+
+def main() -> int:
+    import torch
+
+    from slipviz.model.contract import load_model
+    from slipviz.online import replay_recording
+    from slipviz.online.live import LiveSession
+    from slipviz.recordings.synth.generate import plan_trials, write_trial
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=60.0)
+    parser.add_argument("--model", type=Path, default=None)
+    parser.add_argument("--speed", type=float, default=1.0)
+    parser.add_argument("--every-s", type=float, default=30.0)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    model_path = args.model or default_model()
+    detector = load_model(model_path)
+    work = Path(tempfile.mkdtemp(prefix="slipviz-soak-"))
+    bag = work / write_trial(plan_trials(1, seed=2021)[0], work, "ros2-mcap").path
+    offline = len(replay_recording(bag, detector, speed=None).ticks)
+    port = free_port()
+    server = subprocess.Popen([sys.executable, "-m", "slipviz", "serve", str(bag), "--loop", "--port", str(port),
+                               "--speed", str(args.speed)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    stop = threading.Event()
+    said: list[str] = []
+    session = LiveSession(f"ws://127.0.0.1:{port}", detector, say=said.append, stop=stop, give_up_s=30.0)
+    out: dict = {}
+    thread = threading.Thread(target=lambda: out.setdefault("result", session.run()), daemon=True)
+    print(f"model {model_path}, bag {bag.name} ({offline} ticks offline), {args.minutes:g} min at speed {args.speed:g}",
+          flush=True)
+    print(f"{'min':>6s} {'RSS MB':>8s} {'growth':>7s} {'queue':>6s} {'max q':>6s} {'dropped':>8s} {'jumps':>6s} "
+          f"{'frames':>8s}", flush=True)
+    started = time.monotonic()
+    thread.start()
+    first = None
+    try:
+        while time.monotonic() - started < args.minutes * 60 and thread.is_alive():
+            time.sleep(min(args.every_s, max(0.1, args.minutes * 60 - (time.monotonic() - started))))
+            rss = rss_mb()
+            first = rss if first is None else first
+            c = session.counters
+            print(f"{(time.monotonic() - started) / 60:6.1f} {rss:8.1f} {rss - first:+7.1f} {session.frames.qsize():6d} "
+                  f"{c.max_queue:6d} {c.dropped:8d} {c.clock_jumps:6d} {c.frames:8d}", flush=True)
+    finally:
+        stop.set()
+        thread.join(timeout=30)
+        server.terminate()
+        server.wait(timeout=10)
+    result = out.get("result")
+    if result is None or result.replay is None:
+        print("the live session gave no result:", *said[-5:], sep="\n  ")
+        return 1
+    ticks = result.replay.ticks
+    passes = result.counters.clock_jumps + 1
+    print(f"ticks {len(ticks)} over {passes} pass(es): {len(ticks) / passes:.1f} a pass, {offline} offline "
+          f"(the first and the last pass may be partial); frames dropped {result.counters.dropped}")
+    if ticks:
+        lat = np.array([t.latency_ns for t in ticks], float) / 1e6
+        n = max(1, int(round(len(ticks) * min(1.0, 1.0 / max(args.minutes, 1e-9)))))  # about a minute of ticks
+        for name, part in (("first minute", lat[:n]), ("last minute", lat[-n:])):
+            print(f"per-tick latency, {name}: p50 {np.median(part):.1f} ms, p99 {np.quantile(part, 0.99):.1f} ms "
+                  f"({len(part)} ticks)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
