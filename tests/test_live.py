@@ -252,6 +252,15 @@ def test_a_burst_faster_than_the_detector_is_dropped_and_counted_never_queued_wi
     assert ticks(result.replay) == ticks(replay_recording(result.record, model, speed=None))
 
 
+def test_a_long_session_keeps_its_last_ticks_in_memory_and_counts_them_all(bags, model, tmp_path):
+    """A session of hours would keep every tick (~1.8 KB each): the result holds the last `keep_ticks`, the
+    counters every tick scored, and the recording every message (its replay ends with the kept ticks)."""
+    result, said = serve_and_listen(bags["ros2-mcap"], model, record=tmp_path / "rec", keep_ticks=5)
+    assert len(result.replay.ticks) == 5 and result.counters.ticks > 5, said
+    replayed = ticks(replay_recording(result.record, model, speed=None))
+    assert len(replayed) == result.counters.ticks and replayed[-5:] == ticks(result.replay)
+
+
 def _messages(bag: Path):
     reader = open_reader([bag])
     try:

@@ -23,6 +23,7 @@ import queue
 import struct
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -53,6 +54,10 @@ BACKOFF_S = (0.1, 0.2, 0.4, 0.8, 1.0)  # reconnect waits: back within 2 s of the
 CLOCK_JUMP_NS = 1_000_000_000
 JUMP_SAID_S = 2.0  # a jump of every topic's clock within this is one line
 WARM_AUDIO_RATE = 16_000  # librosa compiles its MFCC once whatever the rate; the real one is known only later  # a receive time this far behind its topic's last one is a new clock
+
+
+#: ticks a live session keeps in its result (10 minutes at 10 Hz, ~11 MB): an hour kept them all and grew ~60 MB
+KEEP_TICKS = 6000
 
 
 class LiveError(SlipvizError):
@@ -134,6 +139,7 @@ class LiveCounters:
     clock_jumps: int = 0
     max_queue: int = 0
     published: int = 0  # alarms sent back through the server (--publish-alarm)
+    ticks: int = 0  # ticks scored (the result keeps the last `keep_ticks` of them)
 
 
 class Receiver(threading.Thread):
@@ -315,13 +321,15 @@ class LiveSession:
     def __init__(self, url: str, detector, *, profile: TopicProfile = HSR, sink: ReplaySink | None = None,
                  record: Path | None = None, on_alarm: Callable[[AlarmOnset, int], None] | None = None,
                  say: Callable[[str], None] = print, queue_size: int = 4096, give_up_s: float = 30.0,
-                 stop: threading.Event | None = None, publish_alarm: str | None = None, **online_options):
+                 stop: threading.Event | None = None, publish_alarm: str | None = None,
+                 keep_ticks: int | None = KEEP_TICKS, **online_options):
         if not url.startswith(("ws://", "wss://")):
             raise LiveError(f"{url}: not a WebSocket URL; give ws://HOST:PORT (foxglove_bridge listens on 8765)")
         self.url, self.detector, self.profile, self.sink, self.record = url, detector, profile, sink, record
         self.on_alarm, self.say, self.give_up_s = on_alarm, say, give_up_s
         self.online_options = online_options
         self.publish_alarm = publish_alarm
+        self.keep_ticks = keep_ticks  # a session of hours keeps bounded memory; --record keeps every message
         self.stop = stop or threading.Event()
         self.frames: queue.Queue = queue.Queue(maxsize=queue_size)
         self.events: queue.Queue = queue.Queue()
@@ -509,6 +517,8 @@ class LiveSession:
             rule="" if self.detector.alarm_policy_ is None else self.detector.alarm_policy_.describe(),
             score_name=self.detector.score_name,
         )
+        if self.keep_ticks is not None:
+            result.ticks = deque(maxlen=int(self.keep_ticks))
         self._online = online
         self._arrival = 0
         self._take = TickTaker(online, result, self.sink, None, self._alarmed)
@@ -589,6 +599,8 @@ class LiveSession:
             result.counters = self._online.counters
             if self.sink is not None:
                 self.sink.end(result)
+        if self._take is not None:
+            self.counters.ticks = self._take.taken
         written = None
         if self._bag is not None:
             self._bag.__exit__(None, None, None)

@@ -291,11 +291,13 @@ class TickTaker:
                  on_alarm: Callable[[AlarmOnset], None] | None):
         self.online, self.result, self.sink, self.drop_ns, self.on_alarm = online, result, sink, drop_ns, on_alarm
         self.previous_alarm = False
+        self.taken = 0  # ticks taken (a live result may keep only the last of them)
 
     def __call__(self, ticks: list[TickScore]) -> None:
         result, sink = self.result, self.sink
         for tick in ticks:
             result.ticks.append(tick)
+            self.taken += 1
             if sink is not None:
                 sink.tick(tick)
             if tick.alarm and not self.previous_alarm:
