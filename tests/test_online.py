@@ -218,6 +218,20 @@ def test_cli_replay_saves_an_rrd_with_nap_rows(bags, model, tmp_path, capsys):
                    RrdReader(target).stream().filter(content=E.IMAGE_ENTITIES[role], is_static=False).to_chunks()]
         assert not {n for b in batches for n in b.schema.names} & {"Image:buffer", "DepthImage:buffer"}, role
         assert sum(sum(1 for v in b.column(blob).to_pylist() if v) for b in batches) == len(recording.stamps(role)), role
+    # --image-scale 0.5: the live path's frames half size, still one compressed blob each
+    import cv2
+
+    half = tmp_path / "half.rrd"
+    assert run(["replay", str(bags[0]), "--model", str(model_path), "--as-fast-as-possible", "--save", str(half),
+                "--image-scale", "0.5"]) == 0
+    full = next(recording.images("hand_rgb")).image.shape[:2]
+    for role, blob in (("hand_rgb", "EncodedImage:blob"), ("head_depth", "EncodedDepthImage:blob")):
+        values = [v for c in RrdReader(half).stream().filter(content=E.IMAGE_ENTITIES[role], is_static=False).to_chunks()
+                  for v in c.to_record_batch().column(blob).to_pylist() if v]
+        assert len(values) == len(recording.stamps(role)), role
+        shapes = {cv2.imdecode(np.asarray(v[0] if isinstance(v[0], list) else v, np.uint8), cv2.IMREAD_UNCHANGED).shape[:2]
+                  for v in values}
+        assert shapes == {(round(full[0] / 2), round(full[1] / 2))}, (role, shapes)
 
 
 def test_cli_bad_input_is_one_line(bags, tmp_path, capsys):
