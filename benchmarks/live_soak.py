@@ -99,14 +99,15 @@ def main() -> int:
     if result is None or result.replay is None:
         print("the live session gave no result:", *said[-5:], sep="\n  ")
         return 1
-    ticks = result.replay.ticks
+    ticks = list(result.replay.ticks)  # the last ones the session keeps (LiveSession keep_ticks)
     passes = result.counters.clock_jumps + 1
-    print(f"ticks {len(ticks)} over {passes} pass(es): {len(ticks) / passes:.1f} a pass, {offline} offline "
-          f"(the first and the last pass may be partial); frames dropped {result.counters.dropped}")
+    scored = result.counters.ticks
+    print(f"ticks {scored} scored over {passes} pass(es): {scored / passes:.1f} a pass, {offline} offline "
+          f"(the first and the last pass may be partial); {len(ticks)} kept; frames dropped {result.counters.dropped}")
     if ticks:
         lat = np.array([t.latency_ns for t in ticks], float) / 1e6
-        n = max(1, int(round(len(ticks) * min(1.0, 1.0 / max(args.minutes, 1e-9)))))  # about a minute of ticks
-        for name, part in (("first minute", lat[:n]), ("last minute", lat[-n:])):
+        n = min(len(ticks), 600)  # about a minute of ticks at 10 Hz
+        for name, part in (("first kept minute", lat[:n]), ("last minute", lat[-n:])):
             print(f"per-tick latency, {name}: p50 {np.median(part):.1f} ms, p99 {np.quantile(part, 0.99):.1f} ms "
                   f"({len(part)} ticks)")
     return 0
