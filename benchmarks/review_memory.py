@@ -16,7 +16,6 @@ import argparse
 import sys
 import time
 from pathlib import Path
-from urllib.parse import quote
 
 
 def tree_rss_mb(pid: int) -> float:
@@ -30,9 +29,8 @@ def main() -> int:
     import psutil
 
     from slipviz.recordings.synth.generate import generate_set, plan_trials
-    from slipviz.viz import entities as E
     from slipviz.viz.view import view
-    from slipviz.viz.viewer import drop_time_offset_s, open_review, trial_ids
+    from slipviz.viz.viewer import open_review, show_trial, trial_ids
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=100)
@@ -59,15 +57,12 @@ def main() -> int:
             return 1
         pid = viewer[0].pid
         ids = trial_ids(files)
-        dataset = str(client.get_state().recordings[0].store_id).split(":")[1]
-        catalog = client.get_state().catalog_url
         print(f"viewer pid {pid}, memory limit {args.memory_limit}: {tree_rss_mb(pid):.0f} MB with the first trial open",
               flush=True)
         step = max(1, len(ids) // max(1, args.visit))
         peak = 0.0
         for i, trial in enumerate(ids[::step][: args.visit]):
-            at = -2.0 + drop_time_offset_s(reviews / f"{trial}.rrd", trial) if (reviews / f"{trial}.rrd").exists() else 998.0
-            client.open(f"{catalog}/dataset/{dataset}?segment_id={quote(trial)}#when={E.DROP_TIME}@{at:g}s")
+            show_trial(client, [reviews / f"{trial}.rrd"], trial)  # view --save names each file by its trial
             deadline = time.monotonic() + 30
             while client.get_state().loading and time.monotonic() < deadline:
                 time.sleep(0.2)

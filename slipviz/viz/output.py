@@ -342,25 +342,23 @@ class RerunOutput:
         elif self.kind == "connect":
             self.check_viewer()
 
-    def viewer_sink(self):
-        """The Rerun sink of a live viewer (a spawned one is started here, a connected one checked first), to
-        combine with a FileSink."""
+    def viewer_url(self) -> str:
+        """The gRPC URL of the live viewer: a spawned one is started (or found on its port), a connected one's
+        address is checked (it may have gone since the last trial)."""
         if self.kind == "spawn":
-            return rr.GrpcSink(spawn_viewer(self.port))
+            return spawn_viewer(self.port)
         if self.kind == "connect":
             self.check_viewer()
-            return rr.GrpcSink(self.url)
+            return self.url
         raise OutputError(f"{OPTION_NAMES[self.kind]} is not a live viewer")
+
+    def viewer_sink(self):
+        """The Rerun sink of the live viewer (`viewer_url`), to combine with a FileSink."""
+        return rr.GrpcSink(self.viewer_url())
 
     def attach(self, rec: rr.RecordingStream, blueprint: rrb.Blueprint | None) -> None:
         """Send a live stream to a spawned or connected viewer (files are written by the savers)."""
-        if self.kind == "spawn":
-            url = spawn_viewer(self.port)
-        elif self.kind == "connect":
-            self.check_viewer()  # it may have gone since the last trial
-            url = self.url
-        else:
-            raise OutputError(f"{OPTION_NAMES[self.kind]} is not a live viewer")
+        url = self.viewer_url()
         bounded(lambda: rec.connect_grpc(url, default_blueprint=blueprint), VIEWER_TIMEOUT_S, self._where(),
                 VIEWER_ADVICE.format(port=viewer_address(url)[1]))
 

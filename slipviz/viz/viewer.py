@@ -289,18 +289,22 @@ def open_review(
         raise ViewerUnavailable("no display here (DISPLAY / WAYLAND_DISPLAY unset); copy the .rrd to a machine with one, "
                                 "or serve it: `rerun --serve-web FILE.rrd` and forward ports 9090 and 9876 over SSH")
     client = _loaded_viewer(rrd_files, port, load_timeout_s, window_size, headless=headless, memory_limit=memory_limit)
-    from urllib.parse import quote
-
-    at_file = at + next((drop_time_offset_s(p, trial) for p in rrd_files if trial in trial_ids([p])), 0.0)
-
-    # Rerun 0.41 serves opened files as a dataset with one segment per recording and loads only one of them;
-    # a segment URL with a #when= fragment loads the named trial with its cursor placed
-    state = client.get_state()
     try:
-        dataset = str(state.recordings[0].store_id).split(":")[1]
-        client.open(f"{state.catalog_url}/dataset/{dataset}?segment_id={quote(trial)}#when={E.DROP_TIME}@{at_file:g}s")
-        client.set_time(E.DROP_TIME, duration=at_file, play_state="paused")
+        show_trial(client, rrd_files, trial, at)
     except BaseException:
         client.quit()
         raise
     return client
+
+
+def show_trial(client, rrd_files: Sequence[Path | str], trial: str, at: float = -2.0) -> None:
+    """Switch a viewer that has `rrd_files` open to `trial`, paused `at` seconds from its drop."""
+    from urllib.parse import quote
+
+    at_file = at + next((drop_time_offset_s(p, trial) for p in rrd_files if trial in trial_ids([p])), 0.0)
+    # Rerun 0.41 serves opened files as a dataset with one segment per recording and loads only one of them;
+    # a segment URL with a #when= fragment loads the named trial with its cursor placed
+    state = client.get_state()
+    dataset = str(state.recordings[0].store_id).split(":")[1]
+    client.open(f"{state.catalog_url}/dataset/{dataset}?segment_id={quote(trial)}#when={E.DROP_TIME}@{at_file:g}s")
+    client.set_time(E.DROP_TIME, duration=at_file, play_state="paused")
