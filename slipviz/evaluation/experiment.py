@@ -369,8 +369,7 @@ def out_of_fold_scores(table: FeatureTable, split: Split, config: "TrainConfig",
     """
     from slipviz.evaluation.split import by_trial, trial_strata
 
-    parts = split.trials(table.trial_id)
-    seen = np.isin(table.trial_id, parts["train"] + parts["validation"]) & ~split.test
+    seen = np.isin(table.trial_id, seen_trials(split, table)) & ~split.test
     rows = seen & ((table.label == 0) | (table.label == 1))
     strata = trial_strata(table)
     # fold of each trial: dealt round-robin along a seeded order within the strata, so each fold sees every condition
@@ -381,7 +380,7 @@ def out_of_fold_scores(table: FeatureTable, split: Split, config: "TrainConfig",
     fold_of = {t: i % folds for i, t in enumerate(order)}
     fold = np.array([fold_of.get(t, -1) for t in table.trial_id])
     fixed = dict(config.extra)
-    if getattr(detector, "rule_", None):
+    if detector.has_members:  # a fused model: its folds keep the rule the validation trials chose
         fixed["rule"] = detector.rule_
     fold_config = TrainConfig(**{**config.__dict__, "extra": fixed, "policy_folds": 0})
     scores = np.full(len(table), np.nan)
