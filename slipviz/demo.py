@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 from slipviz import __version__
 from slipviz.evaluation.experiment import TrainConfig, fit_detector, score_rows, tune_policy_for, whitening_line
 from slipviz.evaluation.report import Result
@@ -30,6 +32,8 @@ LABELS_NAME = "labels.toml"
 
 #: the detectors the demo trains side by side: the paper's, and the hybrid that learns from the labelled drops
 DEMO_DETECTORS = ("paper", "hybrid")
+#: the one the demo recommends: its figures come first and its triage orders the review
+RECOMMENDED = "hybrid"
 #: the model file of each (the viewer's lane is named by the file's stem)
 MODEL_NAMES = {"paper": "multimodal", "hybrid": "hybrid"}
 
@@ -52,7 +56,11 @@ class DemoResult:
     rrd: Path | None
     split: dict = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
-    featured: str | None = None  # the trial the review opens on: the first held-out trial with a slip
+    featured: str | None = None  # the trial the review opens on: the worst held-out trial with a drop
+    #: trials in each part of the split (train / val / test)
+    trials: dict[str, int] = field(default_factory=dict)
+    #: the held-out trials, worst first (triage of the model the demo recommends), and why each is there
+    queue: dict[str, str] = field(default_factory=dict)
 
     @property
     def result(self) -> Result:
@@ -65,6 +73,19 @@ TARGET_FALSE_ALARMS_PER_MIN = 1.0
 TARGET_MEDIAN_DELAY_S = 0.2
 
 
+def normal_time(minutes: float) -> str:
+    """Minutes of normal operation as an engineer reads them: seconds under two minutes."""
+    return f"{minutes * 60:.0f} s" if minutes < 2 else f"{minutes:.1f} min"
+
+
+def events_line(at: dict) -> str:
+    """The one detection count of a detector at its stored policy, with the normal time its false alarms were
+    counted over."""
+    delay = f" (median {at['delay_median_s']:.2f} s after the drop)" if at["detected"] else ""
+    return (f"{at['detected']} of {at['drops']} drops caught within 0.5 s{delay}, {at['false_alarms']} false "
+            f"alarm(s) in {normal_time(at['normal_min'])} of normal carrying")
+
+
 def alarm_verdict(at: dict) -> str:
     """One plain sentence on the test trials' events at the alarm policy against the target: every drop detected
     within 0.5 s, <= 1 false alarm per minute of normal operation, median delay <= 0.2 s."""
@@ -72,13 +93,13 @@ def alarm_verdict(at: dict) -> str:
     if at["detected"] < at["drops"]:
         missing.append(f"missed {at['drops'] - at['detected']} of {at['drops']} drops")
     if not at["false_alarms_per_min"] <= TARGET_FALSE_ALARMS_PER_MIN:
-        missing.append(f"{at['false_alarms']} false alarm(s) in {at['normal_min']:.1f} min = "
+        missing.append(f"{at['false_alarms']} false alarm(s) in {normal_time(at['normal_min'])} = "
                        f"{at['false_alarms_per_min']:.2f}/min (target <= {TARGET_FALSE_ALARMS_PER_MIN:g})")
     if at["detected"] and not at["delay_median_s"] <= TARGET_MEDIAN_DELAY_S:
         missing.append(f"median delay {at['delay_median_s']:.2f} s (target <= {TARGET_MEDIAN_DELAY_S:g} s)")
     if not missing:
-        return (f"verdict: target met: every test drop detected within 0.5 s, {at['false_alarms_per_min']:.2f} false "
-                f"alarms per minute over {at['normal_min']:.1f} min, median delay {at['delay_median_s']:.2f} s")
+        return (f"verdict: target met: every held-out drop caught within 0.5 s, {at['false_alarms_per_min']:.2f} "
+                f"false alarms per minute, median delay {at['delay_median_s']:.2f} s")
     return "verdict: target NOT met: " + "; ".join(missing)
 
 
@@ -153,16 +174,31 @@ def run_demo(
     split = make_split(table, "trial", seed)
     models = {kind: _demo_model(kind, table, split, paths, labels_path, work_dir, seed, epochs, on_progress)
               for kind in DEMO_DETECTORS}
+    queue, featured = held_out_queue(table, split, models[RECOMMENDED].path)
     rrd = None
     if write_rrd:
         rrd = write_review(paths, [m.path for m in models.values()], labels_path if labels_path.exists() else None,
-                           out_dir, on_progress)
-    first = models["paper"].result
+                           out_dir, on_progress, queue=queue)
     return DemoResult(
         recordings=recordings, n_trials=len(table.trials()), excluded=table.excluded, models=models, rrd=rrd,
-        split=split.describe(table.label), notes=notes,
-        featured=min(map(str, first.trial_id[first.label == 1]), default=None),
+        split=split.describe(table.label), notes=notes, featured=featured, queue=queue,
+        trials={part: len(ids) for part, ids in split.trials(table.trial_id).items()},
     )
+
+
+def held_out_queue(table, split, model_path: Path) -> tuple[dict[str, str], str | None]:
+    """The held-out trials worst first by `slipviz triage` (missed drops, false alarms, ...) of the model at
+    `model_path`, each with why; and the trial the review opens on: the worst of them with a drop."""
+    from slipviz.evaluation.scores import score_table
+    from slipviz.evaluation.triage import triage
+
+    held_out = set(map(str, table.trial_id[split.test]))
+    sub = table.select(np.isin(table.trial_id, sorted(held_out)))
+    detector = load_model(model_path)
+    ranked = triage(sub, score_table(detector, sub, model_path=model_path), tick_s=detector.policy.tick_s)
+    queue = {t.trial_id: (t.why if t.findings else "held out, nothing found") for t in ranked}
+    featured = next((t.trial_id for t in ranked if t.has_drop), None)
+    return queue, featured
 
 
 def _demo_model(kind: str, table, split, paths, labels_path: Path, work_dir: Path, seed: int, epochs: int,
@@ -186,9 +222,11 @@ def _demo_model(kind: str, table, split, paths, labels_path: Path, work_dir: Pat
     return DemoModel(kind, model_path, cached, result, training)
 
 
-def write_review(paths, model_paths: list[Path], labels: Path | None, out_dir: Path, on_progress=None) -> Path:
-    """Every trial with each model's lane into out_dir/demo.rrd (one recording per trial, one blueprint)."""
+def write_review(paths, model_paths: list[Path], labels: Path | None, out_dir: Path, on_progress=None,
+                 queue: dict[str, str] | None = None) -> Path:
+    """Every trial with each model's lane into out_dir/demo.rrd (one recording per trial, one blueprint); the
+    `queue`'s trials are ranked in it, so `slipviz open out/demo.rrd` starts at the worst."""
     from slipviz.viz.view import save_merged
 
     return save_merged(paths, list(model_paths), out_dir / "demo.rrd", labels=labels,
-                       progress=_stage("review", len(paths), on_progress))
+                       progress=_stage("review", len(paths), on_progress), queue=queue)

@@ -74,23 +74,33 @@ def test_ablate_then_evaluate(built, capsys):
 
 
 def test_demo_trains_then_reuses_its_model(built, tmp_path, capsys):
+    """The summary: what it trained on, one count per detector at its policy with the normal time, the verdict,
+    and the command that opens the worst held-out trial, which is where `slipviz open out/demo.rrd` starts."""
     from rerun.chunk import RrdReader
+
+    from slipviz.viz.viewer import queue_order
 
     work = built
     args = ["demo", "--recordings", str(work / "bags"), "--out", str(tmp_path / "out"), "--work-dir",
             str(tmp_path / "w"), "--epochs", "2", "--no-viewer"]
     assert run(args) == 0, capsys.readouterr().err
     first = capsys.readouterr().out
-    assert "(trained)" in first and "AUROC" in first and "review:" in first
+    assert "(trained)" in first and "\ntrained on: " in first and "review:" in first
+    assert "AUROC" not in first.replace("frame AUROC and the ceiling: `slipviz demo --details`", "")
     rrd = tmp_path / "out" / "demo.rrd"
     ids = {entry.recording_id for entry in RrdReader(rrd).recordings()}
     assert len(ids) == 12
-    assert run(args) == 0
+    review = next(line for line in first.splitlines() if line.startswith("review:"))
+    worst = queue_order([rrd])
+    assert worst and f"worst held-out trial: {worst[0]} (" in review and f"`slipviz open {rrd}`" in review
+    assert run(args + ["--details"]) == 0
     second = capsys.readouterr().out
-    assert "(reused)" in second
-    # the same numbers from the reused model
-    pick = lambda text: [line for line in text.splitlines() if line.strip().startswith("test frames")]  # noqa: E731
-    assert len(pick(first)) == 2 and pick(first) == pick(second)  # the paper detector and the hybrid
+    assert "(reused)" in second and "test frames: AUROC" in second
+    # the same numbers from the reused model, one count per detector
+    pick = lambda text: [line for line in text.splitlines() if "held-out trials at its alarm policy" in line]  # noqa: E731
+    assert len(pick(first)) == 2 and pick(first) == pick(second)  # the hybrid first, then the paper detector
+    assert "of normal carrying" in pick(first)[0]
+    assert [line.split(" detector")[0] for line in first.splitlines() if " detector (" in line] == ["hybrid", "paper"]
 
 
 def test_authors_synchronised_table_is_a_dataset_source(tmp_path, capsys):

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from slipviz.cli.detector_cmd import ceiling_line, policy_line
+from slipviz.cli.detector_cmd import ceiling_line
 from slipviz.cli.app import app, err, out
 
 
@@ -19,6 +19,7 @@ def demo(
     seed: Annotated[int, typer.Option(help="Seed of split, network and training.")] = 0,
     epochs: Annotated[int, typer.Option(help="Maximum training epochs.")] = 20,
     viewer: Annotated[bool, typer.Option("--viewer/--no-viewer", help="Open the Rerun viewer on the result when a display is there.")] = True,
+    details: Annotated[bool, typer.Option("--details", help="Also print frame metrics, each condition and the ceiling.")] = False,
 ) -> None:
     """Build the dataset, train (or reuse) the detector, score every trial, print the evaluation, write out/demo.rrd."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -36,47 +37,56 @@ def demo(
         res = run_demo(recordings, out_dir, work_dir, seed, epochs, on_progress=progress)
     for note in res.notes:
         err.print(note, markup=False)
-    lines = [
-        f"recordings: {res.recordings} ({res.n_trials} trials used, {len(res.excluded)} excluded: "
-        + ", ".join(f"{t} ({why})" for t, why in res.excluded.items()) + ")",
-        "split by trial: " + ", ".join(f"{name} {part['rows']} rows ({part['abnormal']} slip)"
-                                       for name, part in res.split.items()),
-    ]
-    from slipviz.demo import alarm_verdict
-
-    verdicts = {}
-    for kind, model in res.models.items():
-        r = model.result
-        m, at = r.metrics(), r.policy_events()
-        lines += [
-            f"{kind} detector: {model.path} ({'reused' if model.cached else 'trained'}), {model.training}",
-            f"  test frames: AUROC {m['auroc']:.3f}  AUPRC(AP) {m['auprc_ap']:.3f}  F1 {m['f1']:.3f}",
-        ]
-        if at is not None:
-            lines.append(f"  test trials at its alarm policy ({at['policy']}, tuned on the validation trials for "
-                         f"<= 1 false alarm/min): " + policy_line(at))
-            verdicts[kind] = alarm_verdict(at)
-        for cond in r.row_conditions():
-            cm, cond_at = r.metrics(r.rows_of(cond)), r.policy_events(cond)
-            line = f"    {cond:<12} AUROC {cm['auroc']:.3f}"
-            if cond_at is not None:
-                line += (f"  | at the policy: {cond_at['detected']}/{cond_at['drops']} drops within 0.5 s, "
-                         f"{cond_at['false_alarms_per_min']:.2f} false alarms/min over {cond_at['normal_min']:.1f} min")
-            lines.append(line)
-        ceiling = r.detection_at_budget(1.0)
-        if ceiling is not None:
-            lines.append(f"    {ceiling_line(ceiling)}")
-    for kind, verdict in verdicts.items():
-        lines.append(f"{kind} {verdict}")
-    for line in lines:
+    for line in summary_lines(res, details):
         out.print(line, markup=False, soft_wrap=True)
     if res.rrd:
-        trial = f" --trial {res.featured}" if res.featured else ""
-        out.print(f"review: {res.rrd}  (open with `slipviz open {res.rrd}{trial}`: on that trial, 2 s before its drop)",
-                  markup=False, soft_wrap=True)
         from slipviz.viz.output import has_display
 
         if viewer and has_display():
             from slipviz.viz.viewer import open_review
 
             open_review([res.rrd], trial=res.featured)
+
+
+def summary_lines(res, details: bool = False) -> list[str]:
+    """What the demo trained on; per detector, the recommended first, one detection count at its stored policy
+    and the verdict; the command that opens the worst held-out trial. `details`: frame metrics, each condition
+    and the ceiling too."""
+    from slipviz.demo import DEMO_DETECTORS, RECOMMENDED, alarm_verdict, events_line
+
+    excluded = (f" ({len(res.excluded)} excluded by their labels: {', '.join(res.excluded)})" if res.excluded else "")
+    n = res.trials
+    lines = [f"trained on: {res.recordings}, {res.n_trials} trials{excluded}, split by trial: {n.get('train', 0)} "
+             f"training, {n.get('validation', 0)} validation (they tune the alarm), {n.get('test', 0)} held out"]
+    order = [RECOMMENDED] + [k for k in DEMO_DETECTORS if k != RECOMMENDED]
+    for kind in (k for k in order if k in res.models):
+        model = res.models[kind]
+        r = model.result
+        at = r.policy_events()
+        role = "recommended, learns from the labelled drops" if kind == RECOMMENDED else "Yoo et al. 2021, unsupervised"
+        lines.append(f"{kind} detector ({role}): {model.training}; {model.path} "
+                     f"({'reused' if model.cached else 'trained'})")
+        if at is None:
+            lines.append("  no alarm policy stored: retrain it with `slipviz train`")
+            continue
+        lines += [f"  held-out trials at its alarm policy ({at['policy']}): {events_line(at)}",
+                  f"  {alarm_verdict(at)}"]
+        if details:
+            m = r.metrics()
+            lines.append(f"    test frames: AUROC {m['auroc']:.3f}  AUPRC(AP) {m['auprc_ap']:.3f}  F1 {m['f1']:.3f}")
+            for cond in r.row_conditions():
+                cond_at = r.policy_events(cond)
+                line = f"    {cond:<12} AUROC {r.metrics(r.rows_of(cond))['auroc']:.3f}"
+                if cond_at is not None:
+                    line += f"  | {events_line(cond_at)}"
+                lines.append(line)
+            ceiling = r.detection_at_budget(1.0)
+            if ceiling is not None:
+                lines.append(f"    {ceiling_line(ceiling)}")
+    if res.rrd:
+        worst = (f"worst held-out trial: {res.featured} ({res.queue.get(res.featured, '')}); " if res.featured else "")
+        lines.append(f"review: {worst}open it with `slipviz open {res.rrd}` (every trial is there, the held-out "
+                     "ones ranked first)")
+    if not details:
+        lines.append("per condition, frame AUROC and the ceiling: `slipviz demo --details`")
+    return lines
