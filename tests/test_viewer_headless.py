@@ -327,3 +327,31 @@ def test_the_verdict_stays_on_screen_with_a_long_trial_id(tmp_path):
         ends = [int(np.flatnonzero(text[a:b].any(axis=0)).max()) for a, b in lines[:2]]
         assert ends[0] < 0.6 * width, (size, ends, width)  # "detected +100 ms": whole, well inside the panel
         assert ends[1] > ends[0]
+
+
+@pytest.mark.viewer
+@pytest.mark.timeout(150)
+@pytest.mark.skipif(not AVAILABLE, reason=f"headless viewer unavailable: {WHY}")
+def test_a_stale_camera_is_marked_in_the_viewer(tmp_path):
+    """Issue 26: a stale frame looked live. In the real viewer the head RGB view shows the red stale frame while
+    the camera is silent (0.4 s into a 0.8 s gap) and not once a frame is fresh; the hand camera never.
+    Screenshots: out/issue26/<size>-stale-<when>.png."""
+    from viz_trial import TrialShape, write_trial
+
+    from slipviz.recordings.source import open_recording
+    from slipviz.viz.log import STALE_COLOR
+    from slipviz.viz.view import save_trial
+    from slipviz.viz.viewer import view_shots
+
+    bag = write_trial(tmp_path / "gap.bag", TrialShape(duration_s=3.0, drop_s=2.0, width=160, height=120,
+                                                       head_rgb_gap_s=(1.0, 1.8)))
+    save_trial(open_recording(bag), tmp_path / "gap.rrd")
+    folder = ROOT / "out" / "issue26"
+    folder.mkdir(parents=True, exist_ok=True)
+    for size in SCREEN_SIZES:
+        shots = view_shots([tmp_path / "gap.rrd"], ("head RGB", "hand camera"), (-0.6, 0.2), window_size=size)
+        for (at, name), png in shots.items():
+            (folder / f"{size[0]}x{size[1]}-stale-{name.replace(' ', '-')}{at:+g}s.png").write_bytes(png)
+        red = {key: _colour_share(png, STALE_COLOR) for key, png in shots.items()}
+        assert red[(-0.6, "head RGB")] > 0.01, (size, red)  # the frame round the image
+        assert red[(0.2, "head RGB")] < 0.001 and red[(-0.6, "hand camera")] < 0.001, (size, red)

@@ -331,7 +331,7 @@ def test_depth_and_mfcc_are_drawn_on_a_stated_colour_scale(saved):
         assert [((c >> 24) & 255, (c >> 16) & 255, (c >> 8) & 255) for c in colours] == [tuple(map(int, r)) for r in ramp]
     assert DEPTH_COLORMAP == "Viridis"  # the ramp the bars are drawn with
     assert B.DEPTH_TITLE == "head depth 0.4-3.5 m" and "min-max" in B.MFCC_TITLE
-    assert "[no unit]" in B.nap_title(["multimodal"]) and "[-log p]" in B.nap_title(["late"], member_lanes=True)
+    assert "[no unit]" in B.nap_title(["multimodal"]) and "[-log p]" in B.nap_title(["late"], fused=True)
 
 
 def test_the_trial_card_says_each_verdict_before_the_trial_id():
@@ -381,18 +381,87 @@ def _views(container):
             yield part
 
 
-@pytest.mark.parametrize("models, members", [(["multimodal"], False), (["multimodal", "ft"], False), (["late"], True)])
+@pytest.mark.parametrize("models, members", [(["multimodal"], []), (["multimodal", "ft"], []), (["late"], [["early", "ft", "mic"]]),
+                                            (["multimodal", "hybrid"], [[], ["early", "ft", "hand_rgb", "head_depth", "mic", "learned"]])])
 def test_blueprint_gives_every_time_view_one_cursor_window_and_no_covering_legend(models, members):
-    """The label lanes showed the whole trial under plots showing 4 s; legends covered a third of each plot."""
+    """The label lanes showed the whole trial under plots showing 4 s; legends covered a third of each plot (a
+    hybrid's six member names its whole panel at 1366x768): no legend anywhere, a fused model's members get a
+    panel of their own whose title is their colour key."""
     import rerun.blueprint as rrb
 
-    views = list(_views(review_blueprint(models=models, member_lanes=members).root_container))
+    from slipviz.viz.log import MEMBER_COLOR_NAMES
+
+    views = list(_views(review_blueprint(models=models, members=members).root_container))
     plots = [v for v in views if isinstance(v, rrb.TimeSeriesView)]
     lanes = [v for v in views if isinstance(v, rrb.StateTimelineView)]
-    assert len(plots) == 5 + len(models) and len(lanes) == 1  # several models: one score panel each
+    fused = [m for m, names in zip(models, members) if names]
+    assert len(plots) == 5 + len(models) + len(fused) and len(lanes) == 1  # one score panel per model, one per members
     axes = {repr(v.properties["TimeAxis"]) for v in plots + lanes}
     assert axes == {"rr.TimeAxis(\n  view_range=[{'end': 1000000000, 'start': -3000000000}]\n)"}  # -3 s .. +1 s of the cursor
     for view in plots:
         shown = repr(view.properties["PlotLegend"])
-        # a legend only where a fused model's members are drawn (their names do not fit in a title)
-        assert ("visible=[True]" in shown) == (members and str(view.origin).startswith(E.DETECTOR)), (view.name, shown)
+        assert "visible=[False]" in shown, (view.name, shown)
+    for model, names in zip(models, members):
+        if not names:
+            continue
+        origin = f"{E.DETECTOR}/{E.safe_name(model)}"
+        score = next(v for v in plots if str(v.origin) == origin)
+        assert "- $origin/members/**" in repr(score.contents) and "[-log p]" in str(score.name)  # members not over it
+        panel = next(v for v in plots if str(v.origin) == f"{origin}/members")
+        for j, name in enumerate(names):
+            assert f"{name} {MEMBER_COLOR_NAMES[j]}" in str(panel.name), panel.name
+
+
+def test_a_camera_gap_shows_a_stale_marker_until_the_next_frame(tmp_path):
+    """A stale camera frame (gaps up to 1.2 s in the demo) looked like a live one: while the newest frame is older
+    than the detector's tolerance (150 ms) a red frame and its age are drawn on the camera; the next frame clears
+    them. A camera without gaps gets none."""
+    from viz_trial import T0_NS, TrialShape, write_trial
+
+    from slipviz.recordings.source import open_recording
+    from slipviz.viz.log import STALE_AFTER_NS
+    from slipviz.viz.view import save_trial
+
+    bag = write_trial(tmp_path / "gap.bag", TrialShape(duration_s=3.0, drop_s=2.0, head_rgb_gap_s=(1.0, 1.8)))
+    recording = open_recording(bag)
+    save_trial(recording, tmp_path / "gap.rrd")
+    frames = np.array([f.stamp_ns for f in recording.images("head_rgb", pixels=False)])
+    last, following = frames[frames < T0_NS + 1_000_000_000].max(), frames[frames >= T0_NS + 1_800_000_000].min()
+    box = chunks(tmp_path / "gap.rrd", f"{E.HEAD_RGB}/stale")
+    drawn = ros_ns(box)[np.array([v is not None for v in box.column("Boxes2D:half_sizes").to_pylist()])]
+    assert drawn.min() == last + STALE_AFTER_NS and drawn.max() < following and len(drawn) >= 6
+    labels = chunks(tmp_path / "gap.rrd", f"{E.HEAD_RGB}/stale/age").column("Points2D:labels").to_pylist()
+    ages = [float(text[0].split()[2]) for text in labels if text]
+    assert ages == sorted(ages) and ages[0] == pytest.approx(0.15, abs=0.051) and ages[-1] >= 0.6
+    cleared = ros_ns(box)[np.array([v is None for v in box.column("Boxes2D:half_sizes").to_pylist()])]
+    assert following in cleared  # gone with the next frame
+    with pytest.raises(AssertionError, match="nothing logged"):
+        chunks(tmp_path / "gap.rrd", f"{E.HAND_CAMERA}/stale")
+
+
+def test_the_online_viewer_marks_a_stale_camera_as_the_saved_review_does(tmp_path):
+    """`replay` / `live` log the same stale marks tick by tick: set while the head RGB is silent, cleared by its
+    next frame; the continuous hand camera gets none."""
+    from viz_trial import T0_NS, TrialShape, write_trial
+
+    from slipviz.features.dataset import assemble, load_trials
+    from slipviz.model.pipeline import SlipDetector
+    from slipviz.online import replay_recording
+    from slipviz.recordings.source import open_recording
+    from slipviz.viz.live import LiveRerunSink
+    from slipviz.viz.log import STALE_AFTER_NS
+    from slipviz.viz.output import RerunOutput
+
+    bag = write_trial(tmp_path / "gap.bag", TrialShape(duration_s=3.0, drop_s=2.0, head_rgb_gap_s=(1.0, 1.8)))
+    table = assemble(load_trials([bag]))
+    model = SlipDetector(bottleneck=8, max_epochs=1, patience=1).fit(table.features, table.features)
+    replay_recording(bag, model, speed=None, sink=LiveRerunSink(RerunOutput("file", path=tmp_path / "live.rrd")))
+    frames = np.array([f.stamp_ns for f in open_recording(bag).images("head_rgb", pixels=False)])
+    last, following = frames[frames < T0_NS + 1_000_000_000].max(), frames[frames >= T0_NS + 1_800_000_000].min()
+    box = chunks(tmp_path / "live.rrd", f"{E.HEAD_RGB}/stale")
+    shown = np.array([v is not None for v in box.column("Boxes2D:half_sizes").to_pylist()])
+    drawn, cleared = ros_ns(box)[shown], ros_ns(box)[~shown]
+    assert len(drawn) >= 5 and drawn.min() >= last + STALE_AFTER_NS and drawn.max() < following
+    assert following in cleared
+    with pytest.raises(AssertionError, match="nothing logged"):
+        chunks(tmp_path / "live.rrd", f"{E.HAND_CAMERA}/stale")

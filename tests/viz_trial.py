@@ -34,6 +34,7 @@ class TrialShape:
     audio_rate: int = 16000
     audio_chunk: int = 1600  # frames per message
     trial_id: str = "viztest-0001"
+    head_rgb_gap_s: tuple[float, float] | None = None  # head RGB sends no frame in [a, b) s from the start
 
 
 def _header(ts, stamp_ns: int, seq: int, frame: str = "map"):
@@ -76,6 +77,8 @@ def write_trial(path: Path, shape: TrialShape = TrialShape()) -> Path:
         for role, offset in (("head_rgb", 1_000_000), ("head_depth", 2_000_000), ("hand_rgb", 3_000_000)):
             for i, t in enumerate(stamps(shape.camera_hz, shape.duration_s, offset)):
                 t = int(t)
+                if role == "head_rgb" and shape.head_rgb_gap_s and shape.head_rgb_gap_s[0] <= (t - T0_NS) / 1e9 < shape.head_rgb_gap_s[1]:
+                    continue
                 if role == "head_rgb":
                     img = np.full((h, w, 3), (i * 7) % 256, np.uint8)
                     img[:, :, 1] = 100

@@ -14,7 +14,7 @@ from typing import Sequence
 import rerun.blueprint as rrb
 
 from slipviz.viz import entities as E
-from slipviz.viz.log import DEPTH_RANGE_M, LOAD_CHANGE, MODEL_COLOR_NAMES
+from slipviz.viz.log import DEPTH_RANGE_M, LOAD_CHANGE, MEMBER_COLOR_NAMES, MODEL_COLOR_NAMES
 
 #: the colour scales' ends said in the titles, short enough for a 1366x768 panel (the bars beside the images
 #: carry no text: a 2D view clips a label outside the image); low is purple, high yellow
@@ -59,24 +59,24 @@ def review_blueprint(
     window_s: tuple[float, float] = DEFAULT_WINDOW_S,
     audio: bool = True,
     models: Sequence[str] = (),
-    member_lanes: bool = False,
     collapse_panels: bool = False,
     rules: Sequence[str] = (),
-    with_members: Sequence[bool] = (),
+    members: Sequence[Sequence[str]] = (),
 ) -> rrb.Blueprint:
     """The one blueprint for reviewing trials (one recording or several compared on `drop_time`).
 
-    Legends are off: at 1366x768 they covered a third of each plot, so each
-    view's title carries its colour key instead. Only several models' NAP lanes
-    keep a legend (their names do not fit in a title). The time panel starts
-    collapsed to its play bar, which gives the plots and the label lanes the
-    height they need on a laptop screen.
+    Legends are off everywhere: at 1366x768 they covered a third of each plot (a fused model's six member
+    names covered its whole panel), so each view's title carries its colour key instead. `members`, per
+    model: a fused or hybrid model's member names; its members' surprises get a panel of their own under its
+    score, keyed in that panel's title. The time panel starts collapsed to its play bar, which gives the plots
+    and the label lanes the height they need on a laptop screen.
     """
     window, axis = cursor_window(window_s), cursor_axis(window_s)
     no_legend = rrb.PlotLegend(visible=False)
 
-    def series(origin: str, name: str, legend: rrb.PlotLegend = no_legend) -> rrb.TimeSeriesView:
-        return rrb.TimeSeriesView(origin=origin, name=name, time_ranges=window, axis_x=axis, plot_legend=legend)
+    def series(origin: str, name: str, contents=None) -> rrb.TimeSeriesView:
+        return rrb.TimeSeriesView(origin=origin, name=name, time_ranges=window, axis_x=axis, plot_legend=no_legend,
+                                  **({} if contents is None else {"contents": contents}))
 
     cameras = rrb.Vertical(
         rrb.TextDocumentView(origin=E.TRIAL, name="trial"),
@@ -93,23 +93,28 @@ def review_blueprint(
         row_shares=[0.9, 2, 2, 1, 1.5] if audio else [0.9, 2, 2, 1.5],
         name="sensors",
     )
-    keyed = rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=True)  # member lanes: their names are the key
-    if len(models) > 1:
-        # one panel per model: a NAP (tens to hundreds) and a hybrid's surprises (a few units) share no y scale
-        members = list(with_members) or [member_lanes] * len(models)  # per model: are its members drawn
-        scores = rrb.Vertical(*[
-            series(f"{E.DETECTOR}/{E.safe_name(m)}", nap_title([m], members[i], rules[i : i + 1], index=i),
-                   legend=keyed if members[i] else no_legend)
-            for i, m in enumerate(models)], name="detectors")
+    names = [list(m) for m in members] + [[] for _ in range(len(models) - len(members))]
+    if len(models) > 1 or any(names):
+        # one panel per model: a NAP (tens to hundreds) and a hybrid's surprises (a few units) share no y scale;
+        # a fused model's members go under its score, in a panel of their own
+        panels = []
+        for i, m in enumerate(models):
+            origin = f"{E.DETECTOR}/{E.safe_name(m)}"
+            panels.append(series(origin, nap_title([m], rules[i : i + 1], index=i, fused=bool(names[i])),
+                                 contents=["+ $origin/**", "- $origin/members/**"] if names[i] else None))
+            if names[i]:
+                panels.append(series(f"{origin}/members", members_title(m, names[i])))
+        scores = rrb.Vertical(*panels, name="detectors")
     else:
-        scores = series(E.DETECTOR, nap_title(models, member_lanes, rules), legend=keyed if member_lanes else no_legend)
+        scores = series(E.DETECTOR, nap_title(models, rules))
+    n_score_panels = len(scores.contents) if isinstance(scores, rrb.Vertical) else 1
     plots = rrb.Vertical(
         rrb.Horizontal(series(E.FORCE, FORCE_TITLE), series(E.TORQUE, TORQUE_TITLE)),
         rrb.Horizontal(series(E.WEIGHT, LOAD_CHANGE_TITLE), series(E.MIC_LEVEL, "mic level [dBFS]")),
         series(E.GRIPPER, GRIPPER_TITLE),
         scores,
         rrb.StateTimelineView(origin=E.LABELS, name=LABELS_TITLE, time_ranges=window, time_view=axis),
-        row_shares=[1, 1, 1, 1.6, 1.1],
+        row_shares=[1, 1, 0.8, 0.8 * max(2, n_score_panels), 1.3],
         name="time series",
     )
     return rrb.Blueprint(
@@ -126,33 +131,46 @@ def review_blueprint(
     )
 
 
-def nap_title(models: Sequence[str], member_lanes: bool = False, rules: Sequence[str] = (), index: int = 0) -> str:
+def nap_title(models: Sequence[str], rules: Sequence[str] = (), index: int = 0, fused: bool = False) -> str:
     """A score view's title with its colour key (``index``: the model's place, which gives its colour); the grey
-    line is the level the model's alarm policy raises alarms over, and with one model the title says its rule."""
+    line is the level the model's alarm policy raises alarms over, and with one model the title says its rule.
+    `fused`: the score is a rule over members' surprises (-log p), not a NAP."""
     level = f"alarm level grey ({rules[0]})" if len(models) == 1 and rules and rules[0] else "alarm level grey"
-    if member_lanes:  # a late-fusion or hybrid model: its members' surprises are thin lines, named in the legend
-        whose = f"{models[0]}: " if len(models) == 1 else ""
-        return (f"{whose}score and each member's surprise [{SURPRISE_UNIT}] (thin: sensors' NAP, learned) · {level} · "
-                "alarm red x")
+    unit = SURPRISE_UNIT if fused else SCORE_UNIT
     if len(models) == 1:
-        return f"score of {models[0]} ({MODEL_COLOR_NAMES[index % len(MODEL_COLOR_NAMES)]}) [{SCORE_UNIT}] · {level} · alarm red x"
-    return f"scores [{SCORE_UNIT}] · {level} · alarm red x"
+        return f"score of {models[0]} ({MODEL_COLOR_NAMES[index % len(MODEL_COLOR_NAMES)]}) [{unit}] · {level} · alarm red x"
+    return f"scores [{unit}] · {level} · alarm red x"
+
+
+def members_title(model: str, members: Sequence[str]) -> str:
+    """A fused model's members panel: each member's surprise, keyed by colour (the order they are logged in)."""
+    key = " · ".join(f"{m} {MEMBER_COLOR_NAMES[j % len(MEMBER_COLOR_NAMES)]}" for j, m in enumerate(members))
+    return f"{model}'s members [{SURPRISE_UNIT}]: {key}"
 
 
 def compare_blueprint() -> rrb.Blueprint:
     """The `--compare` recording: every trial's weight, NAP and labels overlaid on the drop timeline.
 
-    Here the legend is the key: each trial has one colour in every panel.
+    Each trial has one colour in every panel; the key is a panel beside the plots (a legend covered them).
     """
     window, axis = cursor_window((-3.0, 1.0)), cursor_axis((-3.0, 1.0))
-    legend = rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=True)
+    no_legend = rrb.PlotLegend(visible=False)
     return rrb.Blueprint(
-        rrb.Vertical(
-            rrb.TimeSeriesView(origin="/compare/weight", name=f"{LOAD_CHANGE} by trial", time_ranges=window,
-                               axis_x=axis, plot_legend=legend),
-            rrb.TimeSeriesView(origin="/compare/nap", name=f"NAP by trial [{SCORE_UNIT}] · alarm level grey",
-                               time_ranges=window, axis_x=axis, plot_legend=legend),
-            rrb.StateTimelineView(origin="/compare/labels", name="labels by trial", time_ranges=window, time_view=axis),
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="/compare/weight", name=f"{LOAD_CHANGE} by trial", time_ranges=window,
+                                   axis_x=axis, plot_legend=no_legend),
+                rrb.TimeSeriesView(origin="/compare/nap", name=f"NAP by trial [{SCORE_UNIT}] · alarm level grey",
+                                   time_ranges=window, axis_x=axis, plot_legend=no_legend),
+                rrb.StateTimelineView(origin="/compare/labels", name="labels by trial", time_ranges=window,
+                                      time_view=axis),
+            ),
+            rrb.TextDocumentView(origin=COMPARE_KEY, name="trials by colour"),
+            column_shares=[4, 1],
         ),
         rrb.TimePanel(timeline=E.DROP_TIME, state="collapsed"),
     )
+
+
+#: the --compare recording's colour key: which trial each colour is
+COMPARE_KEY = "/compare/key"

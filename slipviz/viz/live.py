@@ -35,7 +35,9 @@ from slipviz.viz.log import (
     _scaled,
     compressed_archetype,
     decoded_archetype,
+    STALE_AFTER_NS,
     log_depth_scale,
+    log_stale_mark,
     logs_compressed,
     send_drop_time_offset,
 )
@@ -128,6 +130,7 @@ class LiveRerunSink:
         self._decoded: set[str] = set()  # image roles whose frames before the drop were logged decoded
         self._scaled_roles: set[str] = set()  # depth roles whose colour bar this trial has
         self._stale = ()
+        self._frames: dict[str, tuple[int, tuple[int, ...], bool]] = {}  # camera -> (newest frame, shape, marked stale)
         self._members_styled = False
         self._threshold = float(replay.threshold)
         parts = [meta.trial_id] + [p for p in (meta.object, meta.pattern, meta.condition) if p]
@@ -152,9 +155,14 @@ class LiveRerunSink:
             if not self.images:
                 return
             entity = E.IMAGE_ENTITIES[role]
+            known = self._frames.get(role)
+            shape = known[1] if known else _scaled(np.asarray(data), self.image_scale).shape  # one resize per camera
             if role in E.DEPTH_ROLES and role not in self._scaled_roles:  # its colour bar, once per trial
                 self._scaled_roles.add(role)
-                log_depth_scale(rec, entity, _scaled(np.asarray(data), self.image_scale).shape)
+                log_depth_scale(rec, entity, shape)
+            if known and known[2]:
+                log_stale_mark(rec, entity, shape, None)  # fresh again
+            self._frames[role] = (stamp_ns, shape, False)
             if logs_compressed(stamp_ns, clock):  # compressed, as a saved review holds it (log.compressed_frame)
                 if role in self._decoded:  # pixels were logged before drop_time 0: cleared where compressed ones take over
                     self._decoded.discard(role)
@@ -180,6 +188,10 @@ class LiveRerunSink:
         rec.log(E.detector_entity(self.model_name, "threshold"), rr.Scalars([self._threshold]))
         if tick.alarm:
             rec.log(E.detector_entity(self.model_name, "alarm"), rr.Scalars([tick.score]))
+        for role, (newest, shape, _) in self._frames.items():  # a silent camera is marked on its image, as saved
+            if tick.stamp_ns - newest >= STALE_AFTER_NS:
+                log_stale_mark(rec, E.IMAGE_ENTITIES[role], shape, (tick.stamp_ns - newest) / 1e9)
+                self._frames[role] = (newest, shape, True)
         stale = tuple(m for m, s in tick.stale.items() if s)
         if stale != self._stale:  # log changes only: a stalled camera is one line, not one per tick
             text = f"stale: {', '.join(stale)}" if stale else "all modalities fresh again"

@@ -19,7 +19,7 @@ import numpy as np
 import rerun as rr
 
 from slipviz.errors import SlipvizError, warn
-from slipviz.features.sync import ABNORMAL_WINDOW_NS, TICK_NS
+from slipviz.features.sync import ABNORMAL_WINDOW_NS, DEFAULT_TOLERANCE_NS, TICK_NS
 from slipviz.recordings.messages import ViewState, kind_of, view
 from slipviz.recordings.profile import IMAGE_ROLES, ROLES
 from slipviz.recordings.types import Recording, TrialLabel, effective_drop
@@ -41,10 +41,12 @@ MODEL_COLOR_NAMES = ("purple", "orange", "teal", "indigo", "lime", "brown")
 #: --compare: one colour per trial, the same in every panel (Tableau 10)
 TRIAL_COLORS = [0x1F77B4FF, 0xFF7F0EFF, 0x2CA02CFF, 0xD62728FF, 0x9467BDFF, 0x8C564BFF, 0xE377C2FF, 0x7F7F7FFF,
                 0xBCBD22FF, 0x17BECFFF]
+TRIAL_COLOR_NAMES = ("blue", "orange", "green", "red", "purple", "brown", "pink", "grey", "olive", "cyan")
 ALARM_COLOR = 0xD50000FF
 THRESHOLD_COLOR = 0x616161FF  # grey: red is the alarm's
 #: a fused model's member lanes: light tints, thin, under the fused score they add up to
 MEMBER_COLORS = [0x64B5F6FF, 0x81C784FF, 0xFFB74DFF, 0xBA68C8FF, 0x4DB6ACFF, 0xA1887FFF]
+MEMBER_COLOR_NAMES = ("blue", "green", "orange", "lilac", "teal", "tan")
 #: the authors' F/T scalar is the change of load on the wrist, |F - F0|: it rises when the object falls
 LOAD_CHANGE = "load change |F-F0| [g]"
 
@@ -413,16 +415,72 @@ def _log_images(rec, recording: Recording, role: str, clock: TrialClock, summary
             rec.send_columns(entity, indexes=clock.columns(np.asarray(stamps, np.int64)), columns=columns)
         pending.clear()
 
+    stamps: list[int] = []
+    shape = None
     # pixels only where they are scaled: the bag's JPEG / depth PNG bytes go to Rerun undecoded
     for frame in recording.images(role, pixels=scale != 1.0):
-        if count == 0 and role in E.DEPTH_ROLES:  # its colour bar, sized by the first frame (one decode)
-            log_depth_scale(rec, entity, _scaled(frame_pixels(frame), scale).shape)
+        if count == 0:  # the image's size for its stale marker and a depth camera's colour bar (one decode)
+            shape = _scaled(frame_pixels(frame), scale).shape
+            if role in E.DEPTH_ROLES:
+                log_depth_scale(rec, entity, shape)
         pending.append(frame)
+        stamps.append(frame.stamp_ns)
         count += 1
         if len(pending) >= batch:
             flush()
     flush()
+    if shape is not None:
+        _log_frame_age(rec, entity, np.asarray(stamps, np.int64), shape, clock, recording.meta.end_ns)
     summary.rows[entity] = count
+
+
+#: a camera's newest frame older than this at a tick is stale: the detector's own rule (features.sync)
+STALE_AFTER_NS = DEFAULT_TOLERANCE_NS
+STALE_COLOR = 0xD50000FF
+STALE_TEXT_COLOR = 0xFFFFFFFF  # a label takes its point's colour: white reads on the label's dark backdrop
+
+
+def stale_marks(stamps_ns: np.ndarray, end_ns: int, after_ns: int = STALE_AFTER_NS,
+                tick_ns: int = TICK_NS) -> list[tuple[int, float | None]]:
+    """(time, frame age in s) wherever a camera's newest frame is stale, every tick from when it turns stale
+    until the next frame, which gets (its time, None): the mark is cleared there."""
+    marks: list[tuple[int, float | None]] = []
+    stamps = np.sort(np.asarray(stamps_ns, np.int64))
+    for last, following in zip(stamps, [*stamps[1:], None]):
+        until = end_ns if following is None else int(following)
+        t = int(last) + after_ns
+        if t >= until:
+            continue
+        while t < until:
+            marks.append((t, (t - int(last)) / 1e9))
+            t += tick_ns
+        if following is not None:
+            marks.append((int(following), None))
+    return marks
+
+
+def _log_frame_age(rec, entity: str, stamps_ns: np.ndarray, shape: tuple[int, ...], clock: TrialClock,
+                   end_ns: int) -> None:
+    """A saved trial's stale marks on one camera (see log_stale_mark), at the times stale_marks gives."""
+    for t, age in stale_marks(stamps_ns, end_ns):
+        clock.set(rec, t)
+        log_stale_mark(rec, entity, shape, age)
+    rec.reset_time()
+
+
+def log_stale_mark(rec, entity: str, shape: tuple[int, ...], age_s: float | None) -> None:
+    """A red frame round a camera's image saying "stale: frame 0.4 s old" while its newest frame is older than the
+    detector's tolerance (a gap in the camera looked like a live picture); `age_s` None clears it (a new frame)."""
+    marker = f"{entity}/stale"
+    if age_s is None:
+        rec.log(marker, rr.Clear(recursive=True))
+        return
+    h, w = shape[:2]
+    rec.log(marker, rr.Boxes2D(array=[[0, 0, w, h]], array_format=rr.Box2DFormat.XYWH, colors=[STALE_COLOR],
+                               radii=[max(1.0, w / 80)]))
+    # a box's label sits outside the image, where the 2D view clips it: the text rides on a point inside
+    rec.log(f"{marker}/age", rr.Points2D([[w / 2, h * 0.1]], radii=[0.1], colors=[STALE_TEXT_COLOR],
+                                         labels=[f"stale: frame {age_s:.1f} s old"], show_labels=True))
 
 
 def _log_viewed(rec, recording, role: str, clock: TrialClock, summary: LogSummary) -> None:

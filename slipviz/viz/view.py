@@ -30,11 +30,11 @@ from slipviz.recordings.profile import HSR, TopicProfile
 from slipviz.recordings.types import Recording, TrialLabel, effective_drop
 from slipviz.viz import entities as E
 from slipviz.viz.rrdfile import APPLICATION_ID, commit, new_stream, release_streams, saved_stream, temp_beside
-from slipviz.viz.blueprint import compare_blueprint, review_blueprint
+from slipviz.viz.blueprint import COMPARE_KEY, compare_blueprint, review_blueprint
 from slipviz.viz.output import GRPC_PORT, WEB_PORT, RerunOutput, serve_grpc, serve_web_page  # noqa: F401  WEB_PORT: re-exported
 if TYPE_CHECKING:  # the model layer (torch) is imported only when a model is given
     from slipviz.model.contract import FrameDetector
-from slipviz.viz.log import (ABNORMAL_WINDOW_NS, STATE_COLORS, THRESHOLD_COLOR, TRIAL_COLORS, LogSummary, ScoreTrack,
+from slipviz.viz.log import (ABNORMAL_WINDOW_NS, STATE_COLORS, THRESHOLD_COLOR, TRIAL_COLOR_NAMES, TRIAL_COLORS, LogSummary, ScoreTrack,
                              TrialClock, log_recording)
 
 COMPARE_RECORDING_ID = "compare"
@@ -162,12 +162,17 @@ def save_trial(recording: Recording, path: Path | str, *, scores: Sequence[Score
     .rbl file (see save_blueprint), because every embedded blueprint costs
     rerun 0.41 about 1.3 MiB of memory that is never given back.
     """
-    blueprint = (blueprint or review_blueprint(models=[t.name for t in scores], member_lanes=any(t.members for t in scores),
-                                               rules=[t.rule for t in scores], with_members=[bool(t.members) for t in scores])
+    blueprint = (blueprint or review_blueprint(models=[t.name for t in scores], rules=[t.rule for t in scores],
+                                               members=[list(t.members) for t in scores])
                  ) if embed_blueprint else None
     with saved_stream(path, recording.meta.trial_id, blueprint=blueprint) as rec:
         summary = log_recording(rec, recording, scores=scores, label=label, **log_options)
     return summary
+
+
+def member_names(detector) -> list[str]:
+    """A fused or hybrid model's members in the order their lanes are logged (none for other models)."""
+    return list(getattr(detector, "detectors_", {})) if detector.has_members else []
 
 
 # ---------------------------------------------------------------- compare
@@ -181,6 +186,7 @@ def log_comparison(rec: rr.RecordingStream, recordings: Sequence[tuple[Recording
     """
     span: list[float] = []  # drop_time seconds every trial covers, for the threshold lines
     thresholds: dict[str, float] = {}
+    key: list[str] = []  # the colour key beside the plots, one line per trial
     for index, (recording, label, tracks) in enumerate(recordings):
         tid = E.safe_name(recording.meta.trial_id)
         drop_ns, _ = effective_drop(recording.meta, label)
@@ -188,6 +194,7 @@ def log_comparison(rec: rr.RecordingStream, recordings: Sequence[tuple[Recording
             continue  # nothing to line up on
         clock = TrialClock.at_drop(drop_ns)
         style = rr.SeriesLines(names=[recording.meta.trial_id], colors=[TRIAL_COLORS[index % len(TRIAL_COLORS)]])
+        key.append(f"- **{TRIAL_COLOR_NAMES[index % len(TRIAL_COLOR_NAMES)]}**: {recording.meta.trial_id}")
         span += [(recording.meta.start_ns - clock.reference_ns) / 1e9, (recording.meta.end_ns - clock.reference_ns) / 1e9]
 
         def send(entity: str, stamps: np.ndarray, values: np.ndarray) -> None:
@@ -209,6 +216,8 @@ def log_comparison(rec: rr.RecordingStream, recordings: Sequence[tuple[Recording
         states = [state or "holding", state or "slip window", state or "after"]
         rec.send_columns(f"/compare/labels/{tid}", indexes=clock.columns(stamps)[1:], columns=rr.StateChange.columns(state=states))
         rec.log(f"/compare/labels/{tid}", rr.StateConfiguration(values=list(STATE_COLORS), colors=list(STATE_COLORS.values())), static=True)
+    rec.log(COMPARE_KEY, rr.TextDocument("\n".join(key) or "no trial with a drop", media_type=rr.MediaType.MARKDOWN),
+            static=True)
     if span:
         ends = np.array([min(span), max(span)])
         for name, value in thresholds.items():
@@ -348,9 +357,8 @@ def run_view(
     result = ViewResult()
     # drop_time for review too: every trial opens lined up on its drop (the start when none is known)
     blueprint = review_blueprint(audio=audio, models=[d.name for d in detectors],
-                                 member_lanes=any(d.detector.has_members for d in detectors),
                                  rules=[d.detector.policy.describe() if d.detector.alarm_policy_ else "" for d in detectors],
-                                 with_members=[d.detector.has_members for d in detectors])
+                                 members=[member_names(d.detector) for d in detectors])
     url = None
     if output.kind == "serve_web":
         # one gRPC server for all trials; each trial's stream connects to it
