@@ -355,3 +355,55 @@ def test_a_stale_camera_is_marked_in_the_viewer(tmp_path):
         red = {key: _colour_share(png, STALE_COLOR) for key, png in shots.items()}
         assert red[(-0.6, "head RGB")] > 0.01, (size, red)  # the frame round the image
         assert red[(0.2, "head RGB")] < 0.001 and red[(-0.6, "hand camera")] < 0.001, (size, red)
+
+
+@pytest.mark.viewer
+@pytest.mark.timeout(150)
+@pytest.mark.skipif(not AVAILABLE, reason=f"headless viewer unavailable: {WHY}")
+def test_a_hybrids_members_have_their_own_panel_and_no_legend_covers_its_score(tmp_path):
+    """Issue 26: a hybrid's six member names, as a legend, covered its whole score panel at 1366x768. Now its
+    score panel draws the fused score alone and the members panel each member in its keyed colour.
+    Screenshots: out/issue26/<size>-review-hybrid.png (the whole window)."""
+    import numpy as np
+
+    from viz_trial import TrialShape, write_trial
+
+    from slipviz.recordings.source import open_recording
+    from slipviz.viz.log import MEMBER_COLORS, ScoreTrack
+    from slipviz.viz.view import save_trial
+    from slipviz.viz.viewer import snapshot, view_shots
+
+    bag = write_trial(tmp_path / "trial.bag", TrialShape(duration_s=3.0, drop_s=2.0, width=160, height=120))
+    recording = open_recording(bag)
+    ticks = np.arange(recording.meta.start_ns, recording.meta.end_ns, 100_000_000)
+    after = ticks >= recording.meta.drop_ns + 100_000_000
+    names = ["hand_rgb", "head_depth", "ft", "mic", "early", "learned"]
+    members = {m: np.where(after, 3.0 + j, 0.4 + 0.1 * j) + 0.2 * np.sin(np.arange(len(ticks)) + j) for j, m in enumerate(names)}
+    fused = np.max(np.stack(list(members.values())), axis=0)
+    track = ScoreTrack("hybrid", ticks, fused, 3.657, members=members, score_name="hybrid score",
+                       rule="2 of 2 over 3.657, refractory 0.1 s")
+    save_trial(recording, tmp_path / "trial.rrd", scores=[track])
+    score_view, members_view = B.nap_title(["hybrid"], [track.rule], fused=True), B.members_title("hybrid", names)
+    folder = ROOT / "out" / "issue26"
+    folder.mkdir(parents=True, exist_ok=True)
+    for size in SCREEN_SIZES:
+        (folder / f"{size[0]}x{size[1]}-review-hybrid.png").write_bytes(
+            snapshot([tmp_path / "trial.rrd"], timeline="drop_time", at=0.2, window_size=size).png)
+        shots = view_shots([tmp_path / "trial.rrd"], (score_view, members_view), (0.2,), window_size=size)
+        for colour in MEMBER_COLORS:
+            assert _tint_share(shots[(0.2, members_view)], colour) > 0.0002, (size, hex(colour))
+        # blue, green and teal are far from the fused score's purple, the alarms' red and the grey level
+        apart = [0x64B5F6FF, 0x81C784FF, 0x4DB6ACFF]
+        assert set(apart) <= set(MEMBER_COLORS)
+        assert max(_tint_share(shots[(0.2, score_view)], c) for c in apart) < 0.0001, size
+
+
+def _tint_share(png: bytes, rgb: int) -> float:
+    """Share of coloured pixels near `rgb` (anti-aliased grey text and grid lines are never counted)."""
+    import cv2
+    import numpy as np
+
+    image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1].astype(int)
+    target = np.array([(rgb >> 24) & 255, (rgb >> 16) & 255, (rgb >> 8) & 255])
+    chroma = image.max(axis=2) - image.min(axis=2) > 40
+    return float(((np.abs(image - target).max(axis=2) < 40) & chroma).mean())
