@@ -251,3 +251,31 @@ def test_ctrl_c_ends_a_view_waiting_on_a_silent_viewer(bag):
         if proc.poll() is None:
             proc.kill()
         listener.close()
+
+
+@pytest.mark.timeout(90)
+def test_serve_web_on_a_port_in_use_is_one_line_not_a_traceback_later(bag, model, capsys, tmp_path):
+    """`live --serve-web` with a viewer already on the gRPC port: Rerun logged an error, served nothing, and the
+    session ended in a traceback (RuntimeError: gRPC server thread shut down). Now `view` and `live` refuse at once."""
+    from slipviz.cli import run
+
+    busy = socket.socket()
+    busy.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        busy.bind(("127.0.0.1", O.GRPC_PORT))
+    except OSError:
+        busy.close()
+        busy = None  # someone else holds it already: the same situation
+    else:
+        busy.listen(1)
+    try:
+        assert run(["view", str(bag), "--serve-web", "--no-images"]) == 2
+        line = _one_error_line(capsys.readouterr().err)
+        assert f"port {O.GRPC_PORT} on 127.0.0.1 is in use" in line and "--connect" in line, line
+        assert run(["live", f"ws://127.0.0.1:{_free_port()}", "--model", str(model), "--serve-web",
+                    "--give-up-after", "0.5"]) == 2
+        line = _one_error_line(capsys.readouterr().err)
+        assert f"port {O.GRPC_PORT} on 127.0.0.1 is in use" in line, line
+    finally:
+        if busy is not None:
+            busy.close()

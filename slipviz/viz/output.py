@@ -211,11 +211,25 @@ def serve_grpc(rec: rr.RecordingStream, bind: str, blueprint: rrb.Blueprint | No
 
     The server lives as long as `rec`. A wildcard bind is reached as 127.0.0.1 here (or the host's name elsewhere).
     """
+    _check_port_free(bind, port)
     sink = rr.GrpcServerSink(bind_ip=bind, port=port)
     rec.set_sinks(sink, default_blueprint=blueprint)
     ip = ipaddress.ip_address(bind)
     host = "127.0.0.1" if ip.is_unspecified else (f"[{ip}]" if ip.version == 6 else str(ip))
     return f"rerun+http://{host}:{port}/proxy"
+
+
+def _check_port_free(bind: str, port: int) -> None:
+    """OutputError (one line) when `port` is taken on `bind`: Rerun's server would log an error, serve nothing, and
+    fail the command later with a traceback (measured with a viewer already on 9876)."""
+    family = socket.AF_INET6 if ipaddress.ip_address(bind).version == 6 else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # a closing connection is no user
+        try:
+            probe.bind((bind, port))
+        except OSError as exc:
+            raise OutputError(f"--serve-web: port {port} on {bind} is in use ({exc.strerror}): another viewer or "
+                              "slipviz serves there; stop it, or open that one with --connect") from None
 
 
 #: where --serve-web serves the web viewer's page (Rerun's default)

@@ -72,7 +72,10 @@ def release_streams() -> None:
 
     cleanup = getattr(rerun_bindings, "flush_and_cleanup_orphaned_recordings", None)
     if cleanup is not None:
-        cleanup()
+        try:
+            cleanup()
+        except RuntimeError:  # a sink whose server or viewer is gone cannot flush: nothing is left to free
+            pass
 
 
 @contextmanager
