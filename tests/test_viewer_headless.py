@@ -407,3 +407,35 @@ def _tint_share(png: bytes, rgb: int) -> float:
     target = np.array([(rgb >> 24) & 255, (rgb >> 16) & 255, (rgb >> 8) & 255])
     chroma = image.max(axis=2) - image.min(axis=2) > 40
     return float(((np.abs(image - target).max(axis=2) < 40) & chroma).mean())
+
+
+@pytest.mark.viewer
+@pytest.mark.timeout(150)
+@pytest.mark.skipif(not AVAILABLE, reason=f"headless viewer unavailable: {WHY}")
+def test_compare_keys_its_trials_beside_the_plots(tmp_path):
+    """Issue 26: `--compare` drew legends over the data. Now the key is a panel of its own, with text in it, and
+    each trial's colour is in the NAP-free weight panel. Screenshots: out/issue26/<size>-compare.png."""
+    from viz_trial import TrialShape, write_trial
+
+    from slipviz.cli import run
+    from slipviz.viz.log import TRIAL_COLORS
+    from slipviz.viz.viewer import snapshot, view_shots
+
+    bags = [write_trial(tmp_path / f"t{i}.bag", TrialShape(trial_id=f"cmp-{i}", drop_s=1.5 + 0.2 * i, duration_s=3.0))
+            for i in range(3)]
+    assert run(["view", *map(str, bags), "--save", str(tmp_path / "out"), "--compare", "--no-images"]) == 0
+    compare = tmp_path / "out" / "compare.rrd"
+    folder = ROOT / "out" / "issue26"
+    folder.mkdir(parents=True, exist_ok=True)
+    for size in SCREEN_SIZES:
+        (folder / f"{size[0]}x{size[1]}-compare.png").write_bytes(
+            snapshot([compare], timeline="drop_time", at=0.2, window_size=size).png)
+        weight = f"{B.LOAD_CHANGE} by trial"
+        shots = view_shots([compare], ("trials by colour", weight), (0.2,), window_size=size)
+        import cv2
+        import numpy as np
+
+        key = cv2.imdecode(np.frombuffer(shots[(0.2, "trials by colour")], np.uint8), cv2.IMREAD_GRAYSCALE)
+        assert (key > 150).sum() > 300, size  # its text is on screen
+        for colour in TRIAL_COLORS[:3]:
+            assert _tint_share(shots[(0.2, weight)], colour) > 0.0002, (size, hex(colour))

@@ -238,6 +238,9 @@ def test_view_cli_several_trials_into_a_folder_with_compare(tmp_path, capsys):
     assert names == ["cmp-0.rrd", "cmp-1.rrd", "compare.rrd", "slipviz.rbl"]
     weight = [c for c in RrdReader(tmp_path / "out" / "compare.rrd").stream().filter(content="/compare/weight/**", is_static=False).to_chunks()]
     assert {c.to_record_batch().schema.metadata[b"rerun:entity_path"].decode() for c in weight} == {"/compare/weight/cmp-0", "/compare/weight/cmp-1"}
+    # the colour key beside the plots (a legend covered them): each trial's colour, in the order drawn
+    key = chunks(tmp_path / "out" / "compare.rrd", "/compare/key", static=True).column("TextDocument:text").to_pylist()[0]
+    assert key == ["- **blue**: cmp-0\n- **orange**: cmp-1"] or key == "- **blue**: cmp-0\n- **orange**: cmp-1", key
 
 
 def test_view_bad_input_is_one_line(tmp_path, bag, capsys):

@@ -168,7 +168,12 @@ def compare_blueprint() -> rrb.Blueprint:
             rrb.TextDocumentView(origin=COMPARE_KEY, name="trials by colour"),
             column_shares=[4, 1],
         ),
-        rrb.TimePanel(timeline=E.DROP_TIME, state="collapsed"),
+        # as the review: replaying the window around the drops in a loop, the side panels out of the way
+        rrb.TimePanel(timeline=E.DROP_TIME, state="collapsed", play_state="playing", loop_mode="selection",
+                      time_selection=rrb.components.AbsoluteTimeRange(*(int((w + E.DROP_TIME_OFFSET_S) * 1e9)
+                                                                        for w in DEFAULT_WINDOW_S))),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
     )
 
 

@@ -35,7 +35,7 @@ from slipviz.viz.output import GRPC_PORT, WEB_PORT, RerunOutput, serve_grpc, ser
 if TYPE_CHECKING:  # the model layer (torch) is imported only when a model is given
     from slipviz.model.contract import FrameDetector
 from slipviz.viz.log import (ABNORMAL_WINDOW_NS, STATE_COLORS, THRESHOLD_COLOR, TRIAL_COLOR_NAMES, TRIAL_COLORS, LogSummary, ScoreTrack,
-                             TrialClock, log_recording)
+                             TrialClock, log_recording, send_drop_time_offset)
 
 COMPARE_RECORDING_ID = "compare"
 #: blueprints belong to an application: the comparison has its own layout, so its own application id
@@ -442,6 +442,7 @@ def run_view(
         else:
             output.attach(rec, compare_blueprint())
         rec.send_recording_name(f"compare {len(kept_for_compare)} trials on drop_time")
+        send_drop_time_offset(rec)  # `open`, --at and the screenshots place the cursor from the drop
         log_comparison(rec, kept_for_compare)
         if target is None:
             output.finish(rec)
