@@ -6,7 +6,8 @@ Generates one default-size trial (160x120 cameras, 5.5 s), serves it in a loop i
 Foxglove SDK's server, real time unless --speed), and runs the live client in this process with the model
 (default: the demo's hybrid under .slipviz/, from `slipviz demo`) for --minutes. Every --every-s it prints
 this process's resident memory (RSS) and its growth since the first sample, the client's queue now and at
-most, frames dropped, clock jumps (one per pass of the loop) and the ticks scored. At the end: ticks per
+most, frames dropped, clock jumps (one per pass of the loop), the frames received, and the latency of that
+interval's ticks (p50, p99: message arrival to score) and alarm lines (p99: message arrival to the line). At the end: ticks per
 pass against the ticks an offline replay of the bag gives (no tick lost), and per-tick latency (message
 arrival to score) p50 / p99 in the first and the last minute. Targets of issue "Live from the robot": RSS
 growth < 50 MB over an hour, no tick lost, no queue growth, latency p99 unchanged from the first minute to
@@ -78,18 +79,27 @@ def main() -> int:
     print(f"model {model_path}, bag {bag.name} ({offline} ticks offline), {args.minutes:g} min at speed {args.speed:g}",
           flush=True)
     print(f"{'min':>6s} {'RSS MB':>8s} {'growth':>7s} {'queue':>6s} {'max q':>6s} {'dropped':>8s} {'jumps':>6s} "
-          f"{'frames':>8s}", flush=True)
+          f"{'frames':>8s} {'tick p50':>8s} {'tick p99':>8s} {'alarms':>6s} {'alarm p99':>9s}", flush=True)
     started = time.monotonic()
     thread.start()
     first = None
+    seen_ticks = seen_alarms = 0
+    intervals: list[tuple[float, float, float]] = []  # (minute, tick p99, alarm p99) of each interval
     try:
         while time.monotonic() - started < args.minutes * 60 and thread.is_alive():
             time.sleep(min(args.every_s, max(0.1, args.minutes * 60 - (time.monotonic() - started))))
             rss = rss_mb()
             first = rss if first is None else first
             c = session.counters
-            print(f"{(time.monotonic() - started) / 60:6.1f} {rss:8.1f} {rss - first:+7.1f} {session.frames.qsize():6d} "
-                  f"{c.max_queue:6d} {c.dropped:8d} {c.clock_jumps:6d} {c.frames:8d}", flush=True)
+            # this interval's ticks and alarm lines only: the latency of the first minute against the last
+            tick_ms, alarm_ms, seen_ticks, seen_alarms = session.latencies_since(seen_ticks, seen_alarms)
+            p50, p99 = (np.median(tick_ms), np.quantile(tick_ms, 0.99)) if tick_ms else (float("nan"),) * 2
+            a99 = np.quantile(alarm_ms, 0.99) if alarm_ms else float("nan")
+            minute = (time.monotonic() - started) / 60
+            intervals.append((minute, p99, a99))
+            print(f"{minute:6.1f} {rss:8.1f} {rss - first:+7.1f} {session.frames.qsize():6d} "
+                  f"{c.max_queue:6d} {c.dropped:8d} {c.clock_jumps:6d} {c.frames:8d} {p50:8.1f} {p99:8.1f} "
+                  f"{len(alarm_ms):6d} {a99:9.1f}", flush=True)
     finally:
         stop.set()
         thread.join(timeout=30)
@@ -104,6 +114,10 @@ def main() -> int:
     scored = result.counters.ticks
     print(f"ticks {scored} scored over {passes} pass(es): {scored / passes:.1f} a pass, {offline} offline "
           f"(the first and the last pass may be partial); {len(ticks)} kept; frames dropped {result.counters.dropped}")
+    if len(intervals) >= 2:
+        (m0, t0, a0), (m1, t1, a1) = intervals[0], intervals[-1]
+        print(f"latency p99 of the first interval (to minute {m0:.1f}) against the last (to {m1:.1f}): per tick "
+              f"{t0:.1f} -> {t1:.1f} ms, alarm line {a0:.1f} -> {a1:.1f} ms")
     if ticks:
         lat = np.array([t.latency_ns for t in ticks], float) / 1e6
         n = min(len(ticks), 600)  # about a minute of ticks at 10 Hz

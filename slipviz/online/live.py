@@ -351,6 +351,25 @@ class LiveSession:
         #: what the model reads, known before connecting; warmed up then, so the first frames do not queue behind it
         self._probe = OnlineDetector(detector, profile=profile, **online_options)
 
+    def latencies_since(self, ticks_seen: int, alarms_seen: int) -> tuple[list[float], list[float], int, int]:
+        """While it runs (from another thread), for a long session's monitor: the latencies in ms of the ticks
+        scored since `ticks_seen` were (message arrival to score; those the session still keeps) and of the alarm
+        lines since `alarms_seen` (arrival to the line), with the counts now."""
+        take = getattr(self, "_take", None)
+        if take is None:
+            return [], [], 0, 0
+        taken, alarms = take.taken, list(self._latency)
+        for _ in range(5):  # the session's thread appends meanwhile
+            try:
+                kept = list(take.result.ticks)
+                break
+            except RuntimeError:
+                continue
+        else:
+            kept = []
+        fresh = kept[len(kept) - min(len(kept), max(0, taken - ticks_seen)):]
+        return [t.latency_ns / 1e6 for t in fresh], alarms[alarms_seen:], taken, len(alarms)
+
     # ------------------------------------------------------------ the loop
 
     def run(self) -> LiveResult:
