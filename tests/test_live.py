@@ -240,6 +240,12 @@ def test_bad_input_is_one_line(model_file, tmp_path):
     assert proc.stderr.strip().splitlines()[-1].startswith(f"error: ws://127.0.0.1:{port}: no message came")
     assert run(["live", "http://robot:8765", "--model", str(model_file)]) == 2
     assert run(["serve", str(tmp_path / "nothing.bag")]) == 2
+    # --spawn with no display: the advice names live's own option (--record), not view's --save
+    env = {k: v for k, v in _env().items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    proc = subprocess.run([sys.executable, "-m", "slipviz", "live", f"ws://127.0.0.1:{port}", "--model", str(model_file),
+                           "--spawn"], capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert "use --record OUT" in proc.stderr and "--save" not in proc.stderr, proc.stderr
 
 
 def test_a_burst_faster_than_the_detector_is_dropped_and_counted_never_queued_without_bound(bags, model, tmp_path):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -181,13 +182,16 @@ def live_command(
     if spawn or connect is not None or serve_web:
         from slipviz.viz.output import RerunOutput
 
-        output = RerunOutput.choose(spawn=spawn, connect=connect, serve_web=serve_web, allowed=("spawn", "connect", "serve_web"))
+        with _live_advice():
+            output = RerunOutput.choose(spawn=spawn, connect=connect, serve_web=serve_web,
+                                        allowed=("spawn", "connect", "serve_web"))
     sink = None
     if output is not None or record is not None:
         from slipviz.viz.live import live_sink
 
-        sink, lines = live_sink(output, record.with_name(record.name + ".rrd") if record is not None else None,
-                                model_name=model.stem, images=not no_images, image_scale=image_scale)
+        with _live_advice():
+            sink, lines = live_sink(output, record.with_name(record.name + ".rrd") if record is not None else None,
+                                    model_name=model.stem, images=not no_images, image_scale=image_scale)
         for line in lines:
             out.print(line, markup=False, soft_wrap=True)
 
@@ -199,7 +203,8 @@ def live_command(
     session = LiveSession(url, detector, profile=topic_profile(profile), sink=sink, record=record, on_alarm=alarm,
                           say=lambda line: err.print(line, markup=False, soft_wrap=True), queue_size=queue_size,
                           give_up_s=give_up, publish_alarm=publish_alarm)
-    result = session.run()
+    with _live_advice():
+        result = session.run()
     counters = result.counters
     if result.replay is None:
         from slipviz.online.live import LiveError
@@ -219,3 +224,14 @@ def live_command(
     if sink is not None:
         for path in sink.files:
             out.print(f"wrote {path}", markup=False, soft_wrap=True)
+
+
+@contextmanager
+def _live_advice():
+    """The viewer's one-line errors advise `--save OUT`, which `live` calls `--record OUT`."""
+    from slipviz.viz.output import OutputError
+
+    try:
+        yield
+    except OutputError as exc:
+        raise OutputError(str(exc).replace("--save OUT", "--record OUT")) from None
