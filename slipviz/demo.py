@@ -114,10 +114,28 @@ def ensure_recordings(recordings: Path | None, work_dir: Path, notes: list[str])
     from slipviz.recordings.synth.generate import demo_plan, generate_set
 
     target = work_dir / "demo-recordings"
+    plan = demo_plan()
     if not (target / "manifest.json").exists():
         notes.append(f"{DEMO_RECORDINGS} not found here: generated the demo set into {target}")
-        generate_set(target, demo_plan(), "ros2-mcap", workers=0, command=f"slipviz synth {target} --demo")
+        generate_set(target, plan, "ros2-mcap", workers=0, command=f"slipviz synth {target} --demo")
+    if not (target / LABELS_NAME).exists():
+        exclude_failed(target / LABELS_NAME, plan)
     return target
+
+
+#: why the committed demo labels leave a failed trial out (recordings/demo/labels.toml)
+FAILED_REASON = "failed trial: the object stayed caught in the gripper"
+
+
+def exclude_failed(store_path: Path, plan) -> None:
+    """The labels the committed demo set carries: its failed trials (the object never fell) excluded. Without
+    them a generated set counts those trials as drops nobody could catch (the hybrid missed 4 of 6)."""
+    from slipviz.labels.store import LabelStore
+
+    store = LabelStore(store_path, user="slipviz-demo")
+    for spec in plan:
+        if spec.failed:
+            store.exclude(spec.trial_id, FAILED_REASON)
 
 
 def model_key(paths: list[Path], labels: Path | None, config: TrainConfig, split_trials: dict | None = None) -> str:
