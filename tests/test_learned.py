@@ -187,6 +187,28 @@ def test_a_drop_kind_nobody_labelled_still_fires_through_nap(hybrid):
     assert (learned_alone.score_samples(X, trial_id=tid)[slip] <= learned_alone.threshold_).mean() > 0.5
 
 
+def test_the_smallest_nap_share_still_fires_on_a_drop_kind_nobody_labelled(hybrid):
+    """The smallest NAP-channel share out-of-fold tuning may choose (0.15; 0.1 and 0.05 caught 0 of 8 here) still raises the microphone-only drops
+    through a NAP member, with the policy tuned on labelled kinds only."""
+    import copy
+
+    from slipviz.evaluation.experiment import SMALLER_NOVELTY_SHARES
+    from slipviz.evaluation.policy import Episodes, tune
+
+    small = copy.deepcopy(hybrid)
+    Xv, yv, tv = trials(8, 8, "ft")
+    small.set_novelty_share(min(SMALLER_NOVELTY_SHARES), {k: v[yv == 0] for k, v in Xv.items()}, tv[yv == 0])
+    X, y, tid = trials(8, 9, "mic")
+    t_drop = np.tile(np.arange(TICKS) - (TICKS - 5), 8) * 0.1
+    tv_drop = np.tile(np.arange(TICKS) - (TICKS - 5), 8) * 0.1
+    policy = tune(small.score_samples(Xv, trial_id=tv), tv, tv_drop, 1.0, estimate="tail", margin=0.5).policy
+    counts = Episodes(tid, t_drop).count(policy.alarms(small.score_samples(X, trial_id=tid), tid))
+    assert counts.detected >= 6, counts
+    surprises = small.member_surprises(X, tid)
+    fired = {small.channel({m: v[i] for m, v in surprises.items()}) for i in np.flatnonzero(y == 1)}
+    assert fired and "learned" not in fired
+
+
 def test_hybrid_round_trips_and_online_history_equals_offline(hybrid, tmp_path):
     X, _, tid = trials(2, 10, "ft")
     path = tmp_path / "hybrid.slipviz"
@@ -272,6 +294,38 @@ def test_test_labels_never_reach_training(tiny_table, monkeypatch, tmp_path, fol
         detector, _, _ = run(t, config, ("ft", "mic"))
         detector.save(tmp_path / f"{name}.slipviz")
     assert (tmp_path / "a.slipviz").read_bytes() == (tmp_path / "b.slipviz").read_bytes()
+
+
+def test_a_hybrid_tuned_out_of_fold_chooses_its_nap_share_there(tiny_table, tmp_path):
+    """Out of fold, a hybrid's NAP-channel share is chosen among novelty_share and the smaller shares: the one
+    whose policy detects the most out-of-fold drops (ties: the larger), set in the model with that policy, the
+    validation threshold refreshed, and kept through a save; without out-of-fold tuning it stays as given."""
+    from slipviz.evaluation.experiment import (TrainConfig, fit_detector, out_of_fold_scores, tune_policy_for)
+    from slipviz.evaluation.policy import tune
+    from slipviz.evaluation.split import make_split
+    from slipviz.model.fusion import apply_rule
+
+    table = tiny_table.with_modalities(("ft", "mic"))
+    config = TrainConfig(detector="hybrid", max_epochs=2, patience=1, learned=dict(SMALL_TREES), policy_folds=3)
+    assert config.novelty_shares() == (0.25, 0.15)
+    assert TrainConfig(novelty_share=0.1).novelty_shares() == (0.1,)
+    assert TrainConfig(choose_novelty_share=False).novelty_shares() == (0.25,)
+    split = make_split(table, "trial", 0)
+    detector = fit_detector(table, split, config, ("ft", "mic"))
+    tuned = tune_policy_for(detector, table, split, config)
+    rows, surprises = out_of_fold_scores(table, split, config, detector, 3, members=True)
+    found = {s: tune(apply_rule(detector.rule_, surprises, s), table.trial_id[rows], table.t_drop_s[rows],
+                     estimate="tail", margin=0.5).counts.detection_rate for s in config.novelty_shares()}
+    best = max(found.values())
+    assert detector.novelty_share == max(s for s, d in found.items() if d == best)
+    assert tuned.counts.detection_rate == best and "NAP share" in detector.alarm_policy_source_
+    assert detector.threshold_ == pytest.approx(np.quantile(detector.validation_scores_, 0.9))
+    detector.save(tmp_path / "h.slipviz")
+    assert load_model(tmp_path / "h.slipviz").novelty_share == detector.novelty_share
+    fixed = TrainConfig(**{**config.__dict__, "choose_novelty_share": False})
+    kept = fit_detector(table, split, fixed, ("ft", "mic"))
+    tune_policy_for(kept, table, split, fixed)
+    assert kept.novelty_share == 0.25 and "NAP share" not in kept.alarm_policy_source_
 
 
 def test_out_of_fold_scores_come_from_models_that_never_saw_the_trial(tiny_table, monkeypatch):

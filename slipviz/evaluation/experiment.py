@@ -44,6 +44,9 @@ MIN_TEST_TRIALS = 5
 #: the training and validation trials it needs (measured: docs/learning-from-labels.md, "Out-of-fold policy")
 AUTO_POLICY_FOLDS = 4
 MIN_FOLD_TRIALS = 40
+#: the smaller NAP-channel shares a hybrid's out-of-fold policy tuning may choose beside `TrainConfig.novelty_share`
+#: (measured: docs/learning-from-labels.md, "The NAP channel's share, chosen out of fold")
+SMALLER_NOVELTY_SHARES = (0.15,)
 
 
 @dataclass
@@ -91,6 +94,16 @@ class TrainConfig:
     #: (auto): `AUTO_POLICY_FOLDS` for a detector that learns from labels when the training and validation trials
     #: number at least `MIN_FOLD_TRIALS`, else 0 (`policy_folds_for`)
     policy_folds: int | None = None
+    #: a hybrid tuned out of fold: the NAP channel's share is chosen on the out-of-fold scores among
+    #: ``novelty_share`` and the `SMALLER_NOVELTY_SHARES` below it (most out-of-fold drops at the policy, ties to
+    #: the larger share); False: ``novelty_share`` as given
+    choose_novelty_share: bool = True
+
+    def novelty_shares(self) -> tuple[float, ...]:
+        """The NAP-channel shares out-of-fold tuning chooses among, largest first."""
+        if not self.choose_novelty_share:
+            return (float(self.novelty_share),)
+        return (float(self.novelty_share), *(s for s in SMALLER_NOVELTY_SHARES if s < float(self.novelty_share)))
 
     def __post_init__(self):
         if self.detector not in DETECTORS:
@@ -329,6 +342,9 @@ def tune_policy(detector: SlipDetector, table: FeatureTable, split: Split, budge
     if folds and folds > 1:
         if config is None:
             raise ModelError("alarm policy: out-of-fold tuning refits the detector; give the config it was trained with")
+        shares = config.novelty_shares() if is_hybrid(detector) else ()
+        if len(shares) > 1:
+            return _tune_hybrid_out_of_fold(detector, sub, split, budget_per_min, estimate, margin, folds, config, shares)
         rows, scores = out_of_fold_scores(sub, split, config, detector, folds)
         where = f"out-of-fold scores of {len(np.unique(sub.trial_id[rows]))} training and validation trials ({folds} folds)"
     else:
@@ -338,6 +354,38 @@ def tune_policy(detector: SlipDetector, table: FeatureTable, split: Split, budge
         where = "validation trials"
     tuned = tune(scores, sub.trial_id[rows], sub.t_drop_s[rows], budget_per_min=budget_per_min, estimate=estimate,
                  margin=margin)
+    how = "" if estimate == "empirical" else f", {margin:g} x the budget by the tail estimate of the normal scores"
+    detector.set_alarm_policy(tuned.policy, f"tuned on {where} for <= {budget_per_min:g} false alarms/min{how}")
+    return tuned
+
+
+def is_hybrid(detector) -> bool:
+    """A fused model with a learned member fused by a novelty rule (its NAP channel has a share)."""
+    return bool(getattr(detector, "has_members", False)) and str(getattr(detector, "rule_", "")).startswith("novelty:")
+
+
+def _tune_hybrid_out_of_fold(detector, sub, split, budget_per_min, estimate, margin, folds, config, shares):
+    """A hybrid's policy on out-of-fold scores, its NAP channel's share chosen there too: for each share the fold
+    models' member surprises are fused by ``detector``'s rule and a policy tuned; the share whose policy detects
+    the most out-of-fold drops is kept (ties: the larger share, the stronger NAP channel), set in ``detector``
+    (its validation scores and quantile threshold refreshed) with that policy. The rule is still the one the
+    validation trials chose; only the split of the false-alarm budget between the channels moves."""
+    from slipviz.evaluation.policy import tune
+    from slipviz.model.fusion import apply_rule
+
+    rows, surprises = out_of_fold_scores(sub, split, config, detector, folds, members=True)
+    tid, tdrop = sub.trial_id[rows], sub.t_drop_s[rows]
+    tried = []
+    for share in shares:
+        tuned = tune(apply_rule(detector.rule_, surprises, share), tid, tdrop, budget_per_min=budget_per_min,
+                     estimate=estimate, margin=margin)
+        tried.append((tuned.counts.detection_rate, share, tuned))
+    _, share, tuned = max(tried, key=lambda r: (r[0], r[1]))  # first of the best: the larger share
+    val = {m: v[split.val] for m, v in sub.features.items()}
+    with one_thread():
+        detector.set_novelty_share(share, val, sub.trial_id[split.val])
+    where = (f"out-of-fold scores of {len(np.unique(tid))} training and validation trials ({folds} folds), NAP share "
+             f"{share:g} of " + "/".join(f"{s:g}: {d:.1%}" for d, s, _ in tried) + " drops")
     how = "" if estimate == "empirical" else f", {margin:g} x the budget by the tail estimate of the normal scores"
     detector.set_alarm_policy(tuned.policy, f"tuned on {where} for <= {budget_per_min:g} false alarms/min{how}")
     return tuned
@@ -356,7 +404,7 @@ def seen_trials(split: Split, table: FeatureTable) -> list[str]:
 
 
 def out_of_fold_scores(table: FeatureTable, split: Split, config: "TrainConfig", detector, folds: int,
-                       ) -> tuple[np.ndarray, np.ndarray]:
+                       members: bool = False) -> tuple[np.ndarray, np.ndarray | dict[str, np.ndarray]]:
     """(rows, scores): every row (normal and slip window) of the split's training and validation trials, each
     trial scored by a model of ``config`` fitted without it, in table order. Never a test row.
 
@@ -365,7 +413,8 @@ def out_of_fold_scores(table: FeatureTable, split: Split, config: "TrainConfig",
     `fit_detector` fits one (a hybrid keeps ``detector``'s rule), then scores the fold's trials. Scores of
     different fold models are comparable because every score is calibrated on its own model's validation rows
     (a fused model's surprises) or is the same kind of log-odds (the learned detector); the policy tuned on
-    them is applied to ``detector``'s scores.
+    them is applied to ``detector``'s scores. ``members`` (a fused model): each member's calibrated surprise
+    instead of the fused score, {member: scores}.
     """
     from slipviz.evaluation.split import by_trial, trial_strata
 
@@ -384,6 +433,7 @@ def out_of_fold_scores(table: FeatureTable, split: Split, config: "TrainConfig",
         fixed["rule"] = detector.rule_
     fold_config = TrainConfig(**{**config.__dict__, "extra": fixed, "policy_folds": 0})
     scores = np.full(len(table), np.nan)
+    parts: dict[str, np.ndarray] = {}
     for f in range(folds):
         held = rows & (fold == f)
         if not held.any():
@@ -395,9 +445,15 @@ def out_of_fold_scores(table: FeatureTable, split: Split, config: "TrainConfig",
         train[rest], val[rest] = inner.train, inner.val
         fold_split = Split(train=train, val=val, test=np.zeros(len(table), bool), protocol="trial", seed=config.seed)
         model = fit_detector(table, fold_split, fold_config, detector.modalities)
+        held_rows = {m: v[held] for m, v in table.features.items()}
         with one_thread():
-            scores[held] = model.score_samples({m: v[held] for m, v in table.features.items()},
-                                               trial_id=table.trial_id[held])
+            if members:
+                for name, v in model.member_surprises(held_rows, trial_id=table.trial_id[held]).items():
+                    parts.setdefault(name, np.full(len(table), np.nan))[held] = v
+            else:
+                scores[held] = model.score_samples(held_rows, trial_id=table.trial_id[held])
+    if members:
+        return rows, {name: v[rows] for name, v in parts.items()}
     return rows, scores[rows]
 
 

@@ -419,6 +419,22 @@ class FusedDetector(Detector):
         self.threshold_history_ = [threshold_entry(self.threshold_, f"quantile {quantile} of validation fused surprise")]
         return self
 
+    def set_novelty_share(self, share: float, val_features: Mapping[str, Any], val_trial_id: Any | None = None,
+                          ) -> "FusedDetector":
+        """A hybrid's NAP-channel share, set after fitting (chosen by out-of-fold policy tuning): the validation
+        scores and the quantile threshold are refreshed from ``val_features`` (the normal validation rows fit
+        calibrated on), with a threshold history entry."""
+        self._check_fitted()
+        if not 0 < float(share) < 1:
+            raise ModelError(f"fusion: novelty_share {share!r} must lie in (0, 1)")
+        self.novelty_share = float(share)
+        self.validation_scores_ = self.score_samples(val_features, trial_id=val_trial_id)
+        quantile = float(self.detector_params.get("threshold_quantile", NAP_DEFAULTS["threshold_quantile"]))
+        self.threshold_ = float(np.quantile(self.validation_scores_, quantile))
+        self.threshold_history_.append(threshold_entry(
+            self.threshold_, f"quantile {quantile} of validation fused surprise, NAP share {share:g}"))
+        return self
+
     def _check_fitted(self) -> None:
         if not hasattr(self, "rule_"):
             raise ModelError("fusion: this detector is not fitted; call fit(...) first")
