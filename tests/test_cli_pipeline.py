@@ -85,7 +85,7 @@ def test_demo_trains_then_reuses_its_model(built, tmp_path, capsys):
             str(tmp_path / "w"), "--epochs", "2", "--no-viewer"]
     assert run(args) == 0, capsys.readouterr().err
     first = capsys.readouterr().out
-    assert "(trained)" in first and "\ntrained on: " in first and "review:" in first
+    assert "(trained)" in first and first.startswith("trained on: ") and "review:" in first  # progress: stderr
     assert "AUROC" not in first.replace("frame AUROC and the ceiling: `slipviz demo --details`", "")
     rrd = tmp_path / "out" / "demo.rrd"
     ids = {entry.recording_id for entry in RrdReader(rrd).recordings()}

@@ -525,6 +525,9 @@ class _NoProgress:
 def _progress(verbose: bool, total: int):
     if not verbose:
         return _NoProgress()
+    from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    # on stderr, as every progress bar of the CLI: stdout carries the results (`slipviz demo > summary.txt`)
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    console=Console(stderr=True))
