@@ -84,7 +84,7 @@ def _sized_executable(window_size: tuple[int, int] | None) -> str | None:
     return str(wrapper)
 
 
-def _loaded_viewer(rrd_files: Sequence[Path | str], port: int, load_timeout_s: float,
+def _loaded_viewer(rrd_files: Sequence[Path | str], port: int | None, load_timeout_s: float,
                    window_size: tuple[int, int] | None = None, headless: bool = True, memory_limit: str = "75%"):
     """A fresh viewer (headless by default) with the files open and loaded (the caller quits it)."""
     if headless:
@@ -94,6 +94,12 @@ def _loaded_viewer(rrd_files: Sequence[Path | str], port: int, load_timeout_s: f
         headless_env()
     from rerun.experimental import ViewerClient
 
+    if port is None:  # a free port: a viewer left behind by a failed run on a fixed one answered the next
+        import socket
+
+        with socket.socket() as probe:
+            probe.bind(("127.0.0.1", 0))
+            port = probe.getsockname()[1]
     client = ViewerClient.spawn(headless=headless, port=port, hide_welcome_screen=True, memory_limit=memory_limit,
                                 executable_path=_sized_executable(window_size))
     try:
@@ -117,7 +123,7 @@ def snapshot(
     *,
     timeline: str | None = None,
     at: float | None = None,
-    port: int = 9877,
+    port: int | None = None,
     load_timeout_s: float = 60.0,
     settle_s: float = 1.0,
     window_size: tuple[int, int] | None = None,
@@ -160,7 +166,7 @@ def view_shots(
     times_s: Sequence[float],
     *,
     timeline: str = "drop_time",
-    port: int = 9878,
+    port: int | None = None,
     load_timeout_s: float = 60.0,
     settle_s: float = 0.8,
     window_size: tuple[int, int] | None = None,
