@@ -361,7 +361,7 @@ def tune_policy(detector: SlipDetector, table: FeatureTable, split: Split, budge
 
 def is_hybrid(detector) -> bool:
     """A fused model with a learned member fused by a novelty rule (its NAP channel has a share)."""
-    return bool(getattr(detector, "has_members", False)) and str(getattr(detector, "rule_", "")).startswith("novelty:")
+    return detector.has_members and detector.rule_.startswith("novelty:")
 
 
 def _tune_hybrid_out_of_fold(detector, sub, split, budget_per_min, estimate, margin, folds, config, shares):

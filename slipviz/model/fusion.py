@@ -413,11 +413,15 @@ class FusedDetector(Detector):
             self.rule_ = max(self.rule_table_, key=lambda r: r[1])[0]  # first of the best: candidate order
         else:
             self.rule_ = fallback
+        self.threshold_history_ = [self._validation_threshold(val_features, val_trial_id)]
+        return self
+
+    def _validation_threshold(self, val_features: Mapping[str, Any], val_trial_id: Any | None, why: str = "") -> dict:
+        """Score the normal validation rows, set ``threshold_`` at their quantile; its threshold history entry."""
         self.validation_scores_ = self.score_samples(val_features, trial_id=val_trial_id)
         quantile = float(self.detector_params.get("threshold_quantile", NAP_DEFAULTS["threshold_quantile"]))
         self.threshold_ = float(np.quantile(self.validation_scores_, quantile))
-        self.threshold_history_ = [threshold_entry(self.threshold_, f"quantile {quantile} of validation fused surprise")]
-        return self
+        return threshold_entry(self.threshold_, f"quantile {quantile} of validation fused surprise{why}")
 
     def set_novelty_share(self, share: float, val_features: Mapping[str, Any], val_trial_id: Any | None = None,
                           ) -> "FusedDetector":
@@ -428,11 +432,7 @@ class FusedDetector(Detector):
         if not 0 < float(share) < 1:
             raise ModelError(f"fusion: novelty_share {share!r} must lie in (0, 1)")
         self.novelty_share = float(share)
-        self.validation_scores_ = self.score_samples(val_features, trial_id=val_trial_id)
-        quantile = float(self.detector_params.get("threshold_quantile", NAP_DEFAULTS["threshold_quantile"]))
-        self.threshold_ = float(np.quantile(self.validation_scores_, quantile))
-        self.threshold_history_.append(threshold_entry(
-            self.threshold_, f"quantile {quantile} of validation fused surprise, NAP share {share:g}"))
+        self.threshold_history_.append(self._validation_threshold(val_features, val_trial_id, f", NAP share {share:g}"))
         return self
 
     def _check_fitted(self) -> None:
