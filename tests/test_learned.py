@@ -370,11 +370,16 @@ def test_out_of_fold_policy_is_automatic_for_detectors_that_learn_on_enough_tria
 
     for kind in ("learned", "hybrid"):
         config = TrainConfig(detector=kind)
-        assert config.policy_folds_for(MIN_FOLD_TRIALS) == AUTO_POLICY_FOLDS > 1
-        assert config.policy_folds_for(MIN_FOLD_TRIALS - 1) == 0  # the demo's 17 trials: validation alone
-        assert TrainConfig(detector=kind, policy_folds=0).policy_folds_for(500) == 0
-        assert TrainConfig(detector=kind, policy_folds=3).policy_folds_for(10) == 3
-    assert TrainConfig(detector="paper").policy_folds_for(500) == 0  # the paper's detector keeps its rule
+        assert config.policy_folds_for(MIN_FOLD_TRIALS // 2, MIN_FOLD_TRIALS // 2) == AUTO_POLICY_FOLDS > 1
+        assert config.policy_folds_for(290, 97) == AUTO_POLICY_FOLDS  # the four real tables pooled, 60/20/20
+        assert config.policy_folds_for(12, MIN_FOLD_TRIALS - 13) == 0  # the demo's 17 trials: validation alone
+        # few labelled training trials beside many validation ones (the learning curve's k = 5 .. 50): the fold
+        # models would learn from far more labels than the final model; validation alone
+        for k in (5, 10, 20, 50):
+            assert config.policy_folds_for(k, 97) == 0
+        assert TrainConfig(detector=kind, policy_folds=0).policy_folds_for(400, 100) == 0
+        assert TrainConfig(detector=kind, policy_folds=3).policy_folds_for(5, 5) == 3
+    assert TrainConfig(detector="paper").policy_folds_for(400, 100) == 0  # the paper's detector keeps its rule
     with pytest.raises(ModelError, match="--policy-folds 1"):
         TrainConfig(detector="learned", policy_folds=1)
 

@@ -92,7 +92,8 @@ class TrainConfig:
     #: a model of the same settings fitted without it), not on the validation trials alone: about 4x the minutes
     #: of normal operation, for this many extra fits (`out_of_fold_scores`); 0: validation trials alone; None
     #: (auto): `AUTO_POLICY_FOLDS` for a detector that learns from labels when the training and validation trials
-    #: number at least `MIN_FOLD_TRIALS`, else 0 (`policy_folds_for`)
+    #: number at least `MIN_FOLD_TRIALS` and the training trials are at least as many as the validation trials,
+    #: else 0 (`policy_folds_for`)
     policy_folds: int | None = None
     #: a hybrid tuned out of fold: the NAP channel's share is chosen on the out-of-fold scores among
     #: ``novelty_share`` and the `SMALLER_NOVELTY_SHARES` below it (most out-of-fold drops at the policy, ties to
@@ -139,15 +140,22 @@ class TrainConfig:
         if self.hidden_layer_sizes is not None:
             self.hidden_layer_sizes = tuple(int(w) for w in self.hidden_layer_sizes)
 
-    def policy_folds_for(self, n_trials: int) -> int:
-        """The folds the alarm policy is tuned with on a split whose training and validation trials number
-        ``n_trials``: ``policy_folds`` when given, else (auto) `AUTO_POLICY_FOLDS` for learned and hybrid detectors
-        on at least `MIN_FOLD_TRIALS` trials. Below that the fold models, each fitted on ~56 % of the trials, are
-        much weaker than the final one and their scores set the policy too high (the demo's 17 trials: 0/5 drops
-        instead of 5/5); the paper's detector keeps its old rule."""
+    def policy_folds_for(self, n_train: int, n_val: int) -> int:
+        """The folds the alarm policy is tuned with on a split of ``n_train`` training and ``n_val`` validation
+        trials: ``policy_folds`` when given, else (auto) `AUTO_POLICY_FOLDS` for learned and hybrid detectors
+        on at least `MIN_FOLD_TRIALS` trials of which at least half train, else 0 (the validation trials alone).
+
+        Each fold model is fitted on ~56 % of *all* these trials (training and validation), so its scores stand
+        for the final model's only when the final model trains on about as many: with fewer trials in all (the
+        demo's 17: 0/5 drops instead of 5/5) or few training trials beside many validation ones (5 labelled
+        training trials and ~96 validation trials: fold models learned from ~55) the fold models are much
+        stronger or weaker than the final one and the policy tuned on them does not suit it (the learning
+        curve at k = 5 / 10 / 20: 40 / 38 / 70 % of drops out of fold against 65 / 75 / 83 % on validation,
+        docs/learning-from-labels.md). The paper's detector keeps its old rule."""
         if self.policy_folds is not None:
             return int(self.policy_folds)
-        return AUTO_POLICY_FOLDS if self.detector != "paper" and n_trials >= MIN_FOLD_TRIALS else 0
+        enough = n_train + n_val >= MIN_FOLD_TRIALS and n_train >= n_val
+        return AUTO_POLICY_FOLDS if self.detector != "paper" and enough else 0
 
     def policy_tuning(self) -> tuple[str, float]:
         """(estimate, margin) the alarm policy is tuned with (`policy_estimate`)."""
@@ -393,8 +401,9 @@ def _tune_hybrid_out_of_fold(detector, sub, split, budget_per_min, estimate, mar
 
 def tune_policy_for(detector: SlipDetector, table: FeatureTable, split: Split, config: "TrainConfig"):
     """`tune_policy` as `train` tunes it: the config's budget, estimate, margin and (auto) folds."""
+    parts = split.trials(table.trial_id)
     return tune_policy(detector, table, split, config.max_false_alarms_per_min, *config.policy_tuning(),
-                       folds=config.policy_folds_for(len(seen_trials(split, table))), config=config)
+                       folds=config.policy_folds_for(len(parts["train"]), len(parts["validation"])), config=config)
 
 
 def seen_trials(split: Split, table: FeatureTable) -> list[str]:
