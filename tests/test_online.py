@@ -484,6 +484,47 @@ def test_camera_frames_integrated_ahead_give_the_same_ticks(bags, model):
     np.testing.assert_allclose(model.score_samples(rows, integrated=blocks), model.score_samples(rows), rtol=1e-6)
 
 
+def test_a_camera_hybrids_frames_are_worked_ahead_with_the_same_scores(bags, trials):
+    """A hybrid's camera frames: the hand_rgb member's whole score, early's branch and the learned member's branch
+    means computed when the frame arrives; every tick's score and member surprises equal those of the same ticks
+    with everything computed at the tick, and the tick runs neither the hand_rgb member nor a conv branch."""
+    from slipviz.engine import one_thread
+    from slipviz.model.fusion import FusedDetector
+
+    mods = ("hand_rgb", "ft")
+    table = assemble(trials, None, mods)
+    normal = table.label == 0
+    with one_thread():
+        det = FusedDetector(mods, seed=0, learned=dict(max_iter=20, min_samples_leaf=5), bottleneck=None, max_epochs=2,
+                            patience=1, batch_size=256).fit(
+            {m: v[normal] for m, v in table.features.items()}, {m: v[normal] for m, v in table.features.items()},
+            trial_id=table.trial_id[normal], val_trial_id=table.trial_id[normal],
+            labelled_features=table.features, labelled_label=table.label, labelled_trial_id=table.trial_id)
+        assert det.kind_ == "hybrid" and det.image_modalities_ == ("hand_rgb",)
+        block = det.integrated_block("hand_rgb", table.features["hand_rgb"][:3])
+        assert set(block) == {"hand_rgb", "early", "learned"} and block["hand_rgb"].shape == (3,)
+        messages = _messages(bags[0], det)
+        ahead = OnlineDetector(det, start_roles=["head_rgb"], batch_ticks=False)
+        plain = OnlineDetector(det, start_roles=["head_rgb"], batch_ticks=False, integrate_ahead=False)
+        hand = det.detectors_["hand_rgb"]
+        calls = []
+        real_score = hand.score_samples
+        hand.score_samples = lambda *a, **k: calls.append(1) or real_score(*a, **k)
+        try:
+            a = _feed(ahead, messages)
+            at_ticks = len(calls)
+            b = _feed(plain, messages)
+        finally:
+            del hand.score_samples
+    assert [t.stamp_ns for t in a] == [t.stamp_ns for t in b] and len(a) > 20
+    np.testing.assert_array_equal([t.score for t in a], [t.score for t in b])
+    for x, y in zip(a, b):
+        assert x.members == y.members and set(x.members) == set(det.detectors_)
+    # the hand member ran once per frame a tick took (as it arrived), the plain detector once per tick
+    assert ahead.counters.blocks_ahead >= ahead.counters.blocks_used // 2 and at_ticks <= ahead.counters.blocks_ahead + 3
+    assert len(calls) - at_ticks == len(b) and plain.counters.blocks_ahead == 0
+
+
 def test_an_integrated_block_of_the_wrong_shape_is_one_line(model):
     from slipviz.features.modalities import modality
     from slipviz.model.errors import ModelError
@@ -508,7 +549,8 @@ def test_a_fused_models_stalled_ticks_scored_ahead_keep_every_members_surprise(b
     # tail calibration amplifies to ~1e-4 of the fused score
     plain = OnlineDetector(det, start_roles=["head_rgb"], speculate_after_ns=None, batch_ticks=False)
     a, b = _feed(ahead, stalled), _feed(plain, stalled)
-    assert ahead.counters.speculations_used >= 1 and ahead.counters.blocks_ahead == 0  # fused: frames integrated by members
+    # fused: each frame's members' part (the hand_rgb member's whole score, early's branch) computed as it arrives
+    assert ahead.counters.speculations_used >= 1 and ahead.counters.blocks_ahead >= 1
     assert [t.stamp_ns for t in a] == [t.stamp_ns for t in b]
     np.testing.assert_allclose([t.score for t in a], [t.score for t in b], rtol=1e-5, atol=1e-6)
     for x, y in zip(a, b):

@@ -43,14 +43,20 @@ class Detector(AlarmPolicyMixin):
 
     def history_stream(self) -> Any | None:
         """A fresh per-trial stream for online scoring when a row's score depends on the trial's earlier ticks:
-        ``push(rows)`` (modality -> 1-row array, ticks in time order) returns keyword arguments for
-        ``score_samples``. None (the default): each row scores alone."""
+        ``push(rows, integrated=None)`` (modality -> 1-row array, ticks in time order; ``integrated``: this
+        tick's `integrated_block` per camera) returns keyword arguments for ``score_samples``. None (the
+        default): each row scores alone."""
         return None
 
     @property
     def image_modalities_(self) -> tuple[str, ...]:
         """Camera modalities whose expensive block the online detector may integrate ahead (`integrated_block`)."""
         return ()
+
+    def integrated_block(self, modality_name: str, rows: Any) -> Any:
+        """What the detector computes of a camera's frames alone (one of `image_modalities_`), ahead of the tick
+        that uses them; ``score_samples(..., integrated={camera: block})`` takes it as computed."""
+        raise ModelError(f"{type(self).__name__} computes nothing of {modality_name!r} ahead (no camera block)")
 
     @property
     def feature_shapes_(self) -> dict[str, tuple[int, ...]]:

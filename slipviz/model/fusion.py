@@ -447,43 +447,80 @@ class FusedDetector(Detector):
             shapes.update(det.feature_shapes_)
         return shapes
 
+    @property
+    def image_modalities_(self) -> tuple[str, ...]:
+        """The cameras some member computes something of per frame (`integrated_block`): worth doing ahead."""
+        self._check_fitted()
+        cameras = {m for det in self.detectors_.values() for m in det.image_modalities_}
+        return tuple(m for m in self.modalities if m in cameras)
+
+    def _scored_by_frame(self, name: str, modality_name: str) -> bool:
+        """Whether a member's score is a function of one camera's frame alone (a NAP member on that camera)."""
+        return name != LEARNED and tuple(self.detectors_[name].modalities) == (modality_name,)
+
+    def integrated_block(self, modality_name: str, rows: Any) -> dict[str, np.ndarray]:
+        """What the members take of one camera's frames, by member: the score of a member on that camera alone
+        (n,), the integrated block (n, width) or window values of any other member on it. Online, a frame's
+        block is computed once it has arrived, before the tick that uses it completes, and passed as
+        ``integrated`` ({camera: block}): the tick then runs only what needs its other sensors."""
+        if modality_name not in self.image_modalities_:
+            raise ModelError(f"fusion: {modality_name!r} is not one of its cameras {self.image_modalities_}")
+        out = {}
+        for name, det in self.detectors_.items():
+            if modality_name not in det.image_modalities_:
+                continue
+            if self._scored_by_frame(name, modality_name):
+                out[name] = np.asarray(det.score_samples({modality_name: rows}), np.float64)
+            else:
+                out[name] = det.integrated_block(modality_name, rows)
+        return out
+
+    def _member_blocks(self, integrated: Mapping[str, Mapping[str, np.ndarray]] | None, name: str) -> dict[str, np.ndarray]:
+        """One member's part of `integrated_block` outputs, {camera: its block}."""
+        return {m: blocks[name] for m, blocks in (integrated or {}).items() if name in blocks}
+
     def member_scores(
         self, features: Mapping[str, Any], trial_id: Any | None = None, *, relative_rows: Any | None = None,
-        windows: Any | None = None,
+        windows: Any | None = None, integrated: Mapping[str, Mapping[str, np.ndarray]] | None = None,
     ) -> dict[str, np.ndarray]:
         """Each member's own score (uncalibrated: NAP, or the learned member's log-odds), by member name.
 
         Members with history take it from ``trial_id`` (offline: whole trials in time order) or online from a
         `history_stream()`'s output for these rows: ``relative_rows`` (the context member), ``windows`` (the
-        learned member).
+        learned member). ``integrated``: `integrated_block` of cameras' frames computed before, {camera: block}.
         """
         if not hasattr(self, "detectors_"):
             raise ModelError("fusion: this detector is not fitted; call fit(...) first")
         inputs = self._member_inputs(features, trial_id, relative_rows)
         out = {}
         for name, det in self.detectors_.items():
+            blocks = self._member_blocks(integrated, name)
             if name == LEARNED:
-                out[name] = det.score_samples(inputs[name], trial_id=trial_id, windows=windows)
+                out[name] = det.score_samples(inputs[name], trial_id=trial_id, windows=windows, integrated=blocks)
+            elif blocks and self._scored_by_frame(name, next(iter(blocks))):
+                out[name] = blocks[next(iter(blocks))]
             else:
-                out[name] = det.score_samples(inputs[name])
+                out[name] = det.score_samples(inputs[name], integrated=blocks or None)
         return out
 
     def member_surprises(
         self, features: Mapping[str, Any], trial_id: Any | None = None, *, relative_rows: Any | None = None,
-        windows: Any | None = None,
+        windows: Any | None = None, integrated: Mapping[str, Mapping[str, np.ndarray]] | None = None,
     ) -> dict[str, np.ndarray]:
         """Each member's calibrated surprise, -log P(normal validation score >= s): which sensor fired."""
-        raw = self.member_scores(features, trial_id, relative_rows=relative_rows, windows=windows)
+        raw = self.member_scores(features, trial_id, relative_rows=relative_rows, windows=windows, integrated=integrated)
         return {name: self.calibrators_[name].surprise(s) for name, s in raw.items()}
 
     def score_samples(self, features: Mapping[str, Any], kind: str | None = None, *, trial_id: Any | None = None,
-                      relative_rows: Any | None = None, windows: Any | None = None) -> np.ndarray:
+                      relative_rows: Any | None = None, windows: Any | None = None,
+                      integrated: Mapping[str, Mapping[str, np.ndarray]] | None = None) -> np.ndarray:
         """Fused score (higher = more anomalous) by the chosen rule; ``kind`` None or "fused" (members score NAP)."""
         self._check_fitted()
         if kind not in (None, "fused"):
             raise ModelError(f"fusion: score kind {kind!r} is not available; a fused model scores the members' "
                              "calibrated NAP (kind None); see member_scores / member_surprises")
-        return self.fuse(self.member_surprises(features, trial_id, relative_rows=relative_rows, windows=windows))
+        return self.fuse(self.member_surprises(features, trial_id, relative_rows=relative_rows, windows=windows,
+                                               integrated=integrated))
 
     def side_scores(self, features: Mapping[str, Any], trial_id: Any | None = None) -> dict[str, np.ndarray]:
         """Each member's calibrated surprise, ``surprise_<member>`` (a fused model has no SAP of its own)."""
@@ -589,10 +626,13 @@ class FusedHistory:
         self.context = context
         self.learned = learned
 
-    def push(self, rows: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    def push(self, rows: Mapping[str, Any], integrated: Mapping[str, Mapping[str, np.ndarray]] | None = None) -> dict[str, np.ndarray]:
+        """``integrated``: the fused model's `integrated_block` of this tick's frames (the learned member's part
+        of them feeds its windows)."""
         out = {}
         if self.context is not None:
             out["relative_rows"] = self.context.push(rows[self.context_modality])
         if self.learned is not None:
-            out.update(self.learned.push(rows))
+            given = {m: blocks[LEARNED] for m, blocks in (integrated or {}).items() if LEARNED in blocks}
+            out.update(self.learned.push(rows, integrated=given))
         return out

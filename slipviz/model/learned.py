@@ -223,31 +223,61 @@ class LearnedDetector(Detector):
         """The modalities the scorer reads (those with a window)."""
         return learnable(self.modalities)
 
-    def _values(self, features: Mapping[str, Any], name: str) -> dict[str, np.ndarray]:
-        """Per modality, the (n, d) float64 values its window takes (the row, or a camera's branch channel means)."""
+    def _values(self, features: Mapping[str, Any], name: str,
+                given: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+        """Per modality, the (n, d) float64 values its window takes (the row, or a camera's branch channel means);
+        ``given``: cameras' values computed before (`integrated_block`), taken as they are."""
         if not isinstance(features, Mapping):
             raise ModelError(f"model input: {name} must be a dict of modality arrays, got {type(features).__name__}")
+        given = given or {}
         out: dict[str, np.ndarray] = {}
         n_rows = None
         for m in self.inputs_:
             if m not in features:
                 raise ModelError(f"model input: {name} has no {m!r} (keys: {sorted(features)}); "
                                  f"compute it or fit with modalities without it")
-            raw = np.asarray(features[m])
-            rows = raw.astype(np.float32) / 255.0 if raw.dtype == np.uint8 else np.asarray(raw, np.float32)
-            expected = tuple(self.feature_shapes_.get(m, modality(m).row_shape(self.ft_mode)))
-            if rows.ndim < 1 or rows.shape[1:] != expected:
-                raise ModelError(f"model input: {name}[{m!r}] has shape {rows.shape}, expected (n, "
-                                 f"{', '.join(map(str, expected))}); check the feature extraction")
+            rows = self._checked_rows(features[m], m, name)
             if n_rows is not None and len(rows) != n_rows:
                 raise ModelError(f"model input: {name} modalities have different row counts ({n_rows} vs {len(rows)})")
-            if not np.isfinite(rows).all():
-                raise ModelError(f"model input: {name}[{m!r}] contains NaN or infinite values; clean or drop those rows")
             n_rows = len(rows)
-            out[m] = self._branch_means(m, rows) if modality(m).window == "branch" else rows.reshape(len(rows), -1).astype(np.float64)
+            if m in given:
+                out[m] = np.asarray(given[m], np.float64)
+                if out[m].shape != (n_rows, self._value_width(m)):
+                    raise ModelError(f"model input: the window values given for {m!r} have shape {out[m].shape}, "
+                                     f"expected ({n_rows}, {self._value_width(m)})")
+            elif modality(m).window == "branch":
+                out[m] = self._branch_means(m, rows)
+            else:
+                out[m] = rows.reshape(len(rows), -1).astype(np.float64)
         if not n_rows:
             raise ModelError(f"model input: {name} has no rows")
         return out
+
+    def _checked_rows(self, raw: Any, m: str, name: str) -> np.ndarray:
+        """One modality's rows as float32 (cameras' uint8 scaled to [0, 1]), their shape and values checked."""
+        raw = np.asarray(raw)
+        rows = raw.astype(np.float32) / 255.0 if raw.dtype == np.uint8 else np.asarray(raw, np.float32)
+        expected = tuple(self.feature_shapes_.get(m, modality(m).row_shape(self.ft_mode)))
+        if rows.ndim < 1 or rows.shape[1:] != expected:
+            raise ModelError(f"model input: {name}[{m!r}] has shape {rows.shape}, expected (n, "
+                             f"{', '.join(map(str, expected))}); check the feature extraction")
+        if not np.isfinite(rows).all():
+            raise ModelError(f"model input: {name}[{m!r}] contains NaN or infinite values; clean or drop those rows")
+        return rows
+
+    @property
+    def image_modalities_(self) -> tuple[str, ...]:
+        """The cameras whose window values (branch channel means) the online detector may compute per frame."""
+        self._check_fitted()
+        return tuple(m for m in self.inputs_ if modality(m).window == "branch")
+
+    def integrated_block(self, modality_name: str, rows: Any) -> np.ndarray:
+        """(n, channels) float64: what a camera's window takes of its frames (its branch's channel means),
+        computed online once a frame has arrived and passed to `history_stream().push` as ``integrated``."""
+        self._check_fitted()
+        if modality_name not in self.image_modalities_:
+            raise ModelError(f"learned: {modality_name!r} is not one of its cameras {self.image_modalities_}")
+        return self._branch_means(modality_name, self._checked_rows(rows, modality_name, "frame"))
 
     def _branch_means(self, name: str, rows: np.ndarray) -> np.ndarray:
         """(n, channels) float64: a camera frame's integration branch, averaged over its 8x8 grid."""
@@ -258,9 +288,10 @@ class LearnedDetector(Detector):
         return block.reshape(len(rows), self.branches_.branch_specs[self.branches_.modalities.index(name)].channels, -1) \
             .mean(dim=2).numpy().astype(np.float64)
 
-    def windows(self, features: Mapping[str, Any], trial_id: Any, name: str = "features") -> np.ndarray:
+    def windows(self, features: Mapping[str, Any], trial_id: Any, name: str = "features",
+                given: Mapping[str, np.ndarray] | None = None) -> np.ndarray:
         """The scorer's input rows offline: (n, F) float64 window features of whole trials (time order per trial)."""
-        values = self._values(features, name)
+        values = self._values(features, name, given)
         n = len(next(iter(values.values())))
         if trial_id is None or len(np.asarray(trial_id)) != n:
             raise ModelError(f"model input: a learned detector needs trial_id with the rows of {name} (one per row, "
@@ -376,17 +407,19 @@ class LearnedDetector(Detector):
             raise ModelError("learned: this detector is not fitted; call fit(...) or load a model file first")
 
     def score_samples(self, features: Mapping[str, Any] | None = None, kind: str | None = None, *,
-                      trial_id: Any | None = None, windows: Any | None = None) -> np.ndarray:
+                      trial_id: Any | None = None, windows: Any | None = None,
+                      integrated: Mapping[str, np.ndarray] | None = None) -> np.ndarray:
         """Slip score of each row (the trees' log-odds): float64 (n,), higher = more likely a slip.
 
         Offline: ``features`` with ``trial_id`` (whole trials in time order). Online: ``windows``, the rows a
-        `history_stream()` returned for these ticks (``features`` then unused).
+        `history_stream()` returned for these ticks (``features`` then unused; the frames' ``integrated`` values
+        went into those windows).
         """
         self._check_fitted()
         if kind not in (None, "learned"):
             raise ModelError(f"learned: score kind {kind!r} is not available; a learned detector scores its trees' "
                              "log-odds (kind None)")
-        X = np.asarray(windows, np.float64) if windows is not None else self.windows(features, trial_id)
+        X = np.asarray(windows, np.float64) if windows is not None else self.windows(features, trial_id, given=integrated)
         return self.trees_.decision_function(X)
 
     # -- persistence ------------------------------------------------------------
@@ -458,8 +491,9 @@ class TrialWindows:
         self.detector = detector
         self.streams = {m: WindowStream(detector.window_ticks) for m in detector.inputs_}
 
-    def push(self, rows: Mapping[str, Any]) -> dict[str, np.ndarray]:
-        values = self.detector._values(rows, "tick")
+    def push(self, rows: Mapping[str, Any], integrated: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+        """``integrated``: cameras' `integrated_block` of this tick's frames, computed when they arrived."""
+        values = self.detector._values(rows, "tick", given=integrated)
         return {"windows": np.concatenate([self.streams[m].push(values[m]) for m in self.streams], axis=1)}
 
     def reset(self) -> None:

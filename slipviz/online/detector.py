@@ -32,6 +32,10 @@ the offline features (features/extract.py) from what has arrived so far:
   push that brought it, when the stream's next frame is not due before the
   next tick (the frame that tick will take), so the tick's score runs the
   autoencoder and NAP only; the same block, computed at the tick otherwise.
+  For a fused or hybrid model a frame's block is everything its members take
+  of that camera alone (`FusedDetector.integrated_block`): the whole score of
+  a member on that camera, other members' conv branches, the learned
+  member's branch means; the tick runs what needs its other sensors.
 - a tick that waits only on a stream overdue by `speculate_after_ns` of
   stream time (a stalled camera: its next frame, due within ~70 ms, has not
   come) is scored ahead on what has arrived, one such tick per push, while
@@ -71,6 +75,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass, field
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
 
 import numpy as np
@@ -464,16 +469,19 @@ class OnlineDetector:
                frames: dict[str, list[int | None]]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Scores (n,) of the model inputs `features` (n rows each; `rows`: the same, one array a tick; `frames`:
         each camera's frame stamp a tick) and, for a fused model, each member's calibrated surprise."""
-        if self._block_modalities:
-            return np.asarray(self.detector.score_samples(features, integrated=self._integrated(rows, frames)), np.float64), {}
+        # the cameras' blocks of frames that arrived before their tick (integrated ahead), the others now
+        integrated = self._integrated(rows, frames) if self._block_modalities else {}
+        given = {"integrated": integrated} if integrated else {}
         history = {}
         if self._context is not None:  # each tick's rows into the trial's history, in time order
-            pushed = [self._context.push({name: v[i] for name, v in rows.items()}) for i in range(len(next(iter(rows.values()))))]
+            pushed = [self._context.push({name: v[i] for name, v in rows.items()},
+                                         integrated={name: block_rows(b, i, i + 1) for name, b in integrated.items()})
+                      for i in range(len(next(iter(rows.values()))))]
             history = {key: np.concatenate([p[key] for p in pushed]) for key in pushed[0]}
         if not self.detector.has_members:
-            return np.asarray(self.detector.score_samples(features, **history), np.float64), {}
+            return np.asarray(self.detector.score_samples(features, **given, **history), np.float64), {}
         # a fused model: its members' surprises, then the rule over them
-        surprises = self.detector.member_surprises(features, **history)
+        surprises = self.detector.member_surprises(features, **given, **history)
         members = {name: np.asarray(v, np.float64) for name, v in surprises.items()}
         return np.asarray(self.detector.fuse(surprises), np.float64), members
 
@@ -487,10 +495,10 @@ class OnlineDetector:
             if missing:
                 computed = self.detector.integrated_block(name, np.concatenate([rows[name][i] for i in missing]))
                 for j, i in enumerate(missing):
-                    blocks[i] = computed[j : j + 1]
+                    blocks[i] = block_rows(computed, j, j + 1)
                     if frames[name][i] is not None:
                         self._blocks[(name, frames[name][i])] = blocks[i]
-            out[name] = blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
+            out[name] = blocks[0] if len(blocks) == 1 else stack_blocks(blocks)
         return out
 
     def _emit(self, ticks: Sequence[tuple[int, tuple[str, ...]]], clock: tuple[int, int, int]) -> list[TickScore]:
@@ -546,6 +554,20 @@ class OnlineDetector:
                 members={name: float(v[i]) for name, v in members.items()}, stages=dict(stages),
             ))
         return out
+
+
+def block_rows(block: Any, start: int, stop: int) -> Any:
+    """Rows start:stop of a detector's camera block: an array (n, ...), or {part: array} (a fused model's)."""
+    if isinstance(block, Mapping):
+        return {key: value[start:stop] for key, value in block.items()}
+    return block[start:stop]
+
+
+def stack_blocks(blocks: Sequence[Any]) -> Any:
+    """Camera blocks of consecutive ticks, one after the other (`block_rows`' inverse)."""
+    if isinstance(blocks[0], Mapping):
+        return {key: np.concatenate([b[key] for b in blocks]) for key in blocks[0]}
+    return np.concatenate(blocks)
 
 
 def latency_percentiles(latencies_ns: Sequence[int]) -> dict[str, float]:
