@@ -484,10 +484,8 @@ def test_camera_frames_integrated_ahead_give_the_same_ticks(bags, model):
     np.testing.assert_allclose(model.score_samples(rows, integrated=blocks), model.score_samples(rows), rtol=1e-6)
 
 
-def test_a_camera_hybrids_frames_are_worked_ahead_with_the_same_scores(bags, trials):
-    """A hybrid's camera frames: the hand_rgb member's whole score, early's branch and the learned member's branch
-    means computed when the frame arrives; every tick's score and member surprises equal those of the same ticks
-    with everything computed at the tick, and the tick runs neither the hand_rgb member nor a conv branch."""
+@pytest.fixture(scope="module")
+def camera_hybrid(trials):
     from slipviz.engine import one_thread
     from slipviz.model.fusion import FusedDetector
 
@@ -495,13 +493,23 @@ def test_a_camera_hybrids_frames_are_worked_ahead_with_the_same_scores(bags, tri
     table = assemble(trials, None, mods)
     normal = table.label == 0
     with one_thread():
-        det = FusedDetector(mods, seed=0, learned=dict(max_iter=20, min_samples_leaf=5), bottleneck=None, max_epochs=2,
-                            patience=1, batch_size=256).fit(
+        return FusedDetector(mods, seed=0, learned=dict(max_iter=20, min_samples_leaf=5), bottleneck=None, max_epochs=2,
+                             patience=1, batch_size=256).fit(
             {m: v[normal] for m, v in table.features.items()}, {m: v[normal] for m, v in table.features.items()},
             trial_id=table.trial_id[normal], val_trial_id=table.trial_id[normal],
             labelled_features=table.features, labelled_label=table.label, labelled_trial_id=table.trial_id)
+
+
+def test_a_camera_hybrids_frames_are_worked_ahead_with_the_same_scores(bags, trials, camera_hybrid):
+    """A hybrid's camera frames: the hand_rgb member's whole score, early's branch and the learned member's branch
+    means computed when the frame arrives; every tick's score and member surprises equal those of the same ticks
+    with everything computed at the tick, and the tick runs neither the hand_rgb member nor a conv branch."""
+    from slipviz.engine import one_thread
+
+    det = camera_hybrid
+    with one_thread():
         assert det.kind_ == "hybrid" and det.image_modalities_ == ("hand_rgb",)
-        block = det.integrated_block("hand_rgb", table.features["hand_rgb"][:3])
+        block = det.integrated_block("hand_rgb", assemble(trials, None, det.modalities).features["hand_rgb"][:3])
         assert set(block) == {"hand_rgb", "early", "learned"} and block["hand_rgb"].shape == (3,)
         messages = _messages(bags[0], det)
         ahead = OnlineDetector(det, start_roles=["head_rgb"], batch_ticks=False)
@@ -523,6 +531,32 @@ def test_a_camera_hybrids_frames_are_worked_ahead_with_the_same_scores(bags, tri
     # the hand member ran once per frame a tick took (as it arrived), the plain detector once per tick
     assert ahead.counters.blocks_ahead >= ahead.counters.blocks_used // 2 and at_ticks <= ahead.counters.blocks_ahead + 3
     assert len(calls) - at_ticks == len(b) and plain.counters.blocks_ahead == 0
+
+
+def test_a_hybrids_stalled_ticks_are_scored_ahead_on_a_fork_of_its_history(bags, camera_hybrid):
+    """A model with history (the learned member's windows) scores a tick waiting on a stalled camera ahead, on a fork
+    of the trial's history: dropped frames -> those scores are emitted; frames that come late -> the ticks scored
+    ahead on the older frame, and every later one (their history moved), are scored afresh. Equal either way."""
+    from slipviz.engine import one_thread
+
+    messages = _messages(bags[0], camera_hybrid)
+    t0 = messages[0].stamp_ns
+    in_stall = lambda m: m.role == "hand_rgb" and t0 + 0.8e9 <= m.stamp_ns < t0 + 1.05e9  # noqa: E731
+    resume = next(m.bag_ns for m in messages if m.role == "hand_rgb" and m.stamp_ns >= t0 + 1.05e9)
+    late = sorted(messages, key=lambda m: resume - 1 if in_stall(m) else m.bag_ns)
+    for case, feed in (("dropped", [m for m in messages if not in_stall(m)]), ("late", late)):
+        with one_thread():
+            ahead = OnlineDetector(camera_hybrid, start_roles=["head_rgb"], batch_ticks=False)
+            plain = OnlineDetector(camera_hybrid, start_roles=["head_rgb"], batch_ticks=False, speculate_after_ns=None)
+            a, b = _feed(ahead, feed), _feed(plain, feed)
+        assert [t.stamp_ns for t in a] == [t.stamp_ns for t in b], case
+        np.testing.assert_array_equal([t.score for t in a], [t.score for t in b], err_msg=case)
+        assert [t.members for t in a] == [t.members for t in b] and [t.alarm for t in a] == [t.alarm for t in b]
+        assert ahead.counters.speculated_ticks >= 1 and plain.counters.speculated_ticks == 0, case
+        if case == "dropped":
+            assert ahead.counters.speculations_used == ahead.counters.speculated_ticks
+        else:
+            assert ahead.counters.speculations_used < ahead.counters.speculated_ticks
 
 
 def test_an_integrated_block_of_the_wrong_shape_is_one_line(model):

@@ -42,6 +42,12 @@ class RelativeStream:
     def reset(self) -> None:
         self._past: deque[np.ndarray] = deque(maxlen=self.lag)
 
+    def fork(self) -> "RelativeStream":
+        """A copy of the history so far that goes on on its own (a tick scored ahead pushes into a fork)."""
+        other = RelativeStream(self.lag)
+        other._past = self._past.copy()
+        return other
+
     def push(self, row: Any) -> np.ndarray:
         row = np.asarray(row, dtype=np.float64)
         if self._past:

@@ -83,6 +83,12 @@ class WindowStream:
         """A new trial: the next row starts a fresh window."""
         self._rows: deque[np.ndarray] = deque(maxlen=self.length)
 
+    def fork(self) -> "WindowStream":
+        """A copy of the window so far that goes on on its own (a tick scored ahead pushes into a fork)."""
+        other = WindowStream(self.length)
+        other._rows = self._rows.copy()
+        return other
+
     def push(self, row: Any) -> np.ndarray:
         row = np.asarray(row, dtype=np.float64).reshape(1, -1)
         if not self._rows:

@@ -626,6 +626,11 @@ class FusedHistory:
         self.context = context
         self.learned = learned
 
+    def fork(self) -> "FusedHistory":
+        """A copy of the trial's history so far that goes on on its own (a tick scored ahead pushes into a fork)."""
+        return FusedHistory(self.context_modality, self.context.fork() if self.context is not None else None,
+                            self.learned.fork() if self.learned is not None else None)
+
     def push(self, rows: Mapping[str, Any], integrated: Mapping[str, Mapping[str, np.ndarray]] | None = None) -> dict[str, np.ndarray]:
         """``integrated``: the fused model's `integrated_block` of this tick's frames (the learned member's part
         of them feeds its windows)."""

@@ -491,6 +491,13 @@ class TrialWindows:
         self.detector = detector
         self.streams = {m: WindowStream(detector.window_ticks) for m in detector.inputs_}
 
+    def fork(self) -> "TrialWindows":
+        """A copy of the trial's windows so far that goes on on its own (a tick scored ahead pushes into a fork)."""
+        other = TrialWindows.__new__(TrialWindows)
+        other.detector = self.detector
+        other.streams = {m: stream.fork() for m, stream in self.streams.items()}
+        return other
+
     def push(self, rows: Mapping[str, Any], integrated: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
         """``integrated``: cameras' `integrated_block` of this tick's frames, computed when they arrived."""
         values = self.detector._values(rows, "tick", given=integrated)

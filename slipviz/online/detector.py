@@ -48,7 +48,9 @@ the offline features (features/extract.py) from what has arrived so far:
   a learned or hybrid model's windows): the detector keeps its
   `history_stream()` for the trial (one OnlineDetector per trial) and feeds
   it every emitted tick's rows, as offline's windows are taken over the
-  trial's rows.
+  trial's rows. A tick of such a model scored ahead pushes its rows into a
+  fork of that history (`fork()`); used, the fork becomes the trial's
+  history; a tick scored afresh drops every later score ahead.
 
 Robustness (never raises on data; every case has a counter in `counters`):
 - a stamp not after its stream's previous one (clock going back, duplicate)
@@ -234,9 +236,11 @@ class OnlineDetector:
             self._role_streams[spec.role].append(self._streams[spec.name])
         # a model whose scores have history (context member, learned windows): this trial's, fed every tick's rows
         self._context = detector.history_stream()
-        # None: no tick scored ahead. A score with history depends on the ticks emitted before: never ahead
-        self.speculate_after_ns = None if speculate_after_ns is None or self._context is not None else int(speculate_after_ns)
-        self._ahead: dict[int, tuple[dict[str, np.ndarray], float, dict[str, float]]] = {}  # tick -> (rows, score, members)
+        # None: no tick scored ahead. A score with history is scored ahead on a fork of the history after the
+        # tick before it (emitted, or itself scored ahead): a chain that holds while each tick's rows hold
+        self.speculate_after_ns = None if speculate_after_ns is None else int(speculate_after_ns)
+        # tick -> (rows, score, members, the history fork after it or None)
+        self._ahead: dict[int, tuple[dict[str, np.ndarray], float, dict[str, float], Any]] = {}
         # a model that takes integrated blocks (SlipDetector): its camera modalities, integrated per frame once
         blocks = detector.image_modalities_ if integrate_ahead else ()
         self._block_modalities: tuple[str, ...] = tuple(m for m in blocks if isinstance(self._streams.get(m), SampleStream))
@@ -445,8 +449,11 @@ class OnlineDetector:
             if t not in self._ahead:
                 rows = {name: stream.peek(t)[0] for name, stream in self._streams.items()}
                 frames = {name: [stamp] for name, stamp in self._frame_stamps(t).items()}
-                scores, members = self._score(rows, {name: [v] for name, v in rows.items()}, frames)
-                self._ahead[t] = (rows, float(scores[0]), {name: float(v[0]) for name, v in members.items()})
+                history = None
+                if self._context is not None:  # the history after the tick before: emitted, or scored ahead
+                    history = (self._context if t == self._next else self._ahead[t - TICK_NS][3]).fork()
+                scores, members = self._score(rows, {name: [v] for name, v in rows.items()}, frames, history)
+                self._ahead[t] = (rows, float(scores[0]), {name: float(v[0]) for name, v in members.items()}, history)
                 self.counters.speculated_ticks += 1
                 return
             t += TICK_NS
@@ -466,15 +473,17 @@ class OnlineDetector:
         return self._alarms.push(score) if self._alarms is not None else bool(score > self.threshold)
 
     def _score(self, features: dict[str, np.ndarray], rows: dict[str, list[np.ndarray]],
-               frames: dict[str, list[int | None]]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+               frames: dict[str, list[int | None]], history_stream: Any = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         """Scores (n,) of the model inputs `features` (n rows each; `rows`: the same, one array a tick; `frames`:
-        each camera's frame stamp a tick) and, for a fused model, each member's calibrated surprise."""
+        each camera's frame stamp a tick) and, for a fused model, each member's calibrated surprise.
+        `history_stream`: the history the ticks go into (the trial's own by default; a fork when scored ahead)."""
+        history_stream = history_stream if history_stream is not None else self._context
         # the cameras' blocks of frames that arrived before their tick (integrated ahead), the others now
         integrated = self._integrated(rows, frames) if self._block_modalities else {}
         given = {"integrated": integrated} if integrated else {}
         history = {}
-        if self._context is not None:  # each tick's rows into the trial's history, in time order
-            pushed = [self._context.push({name: v[i] for name, v in rows.items()},
+        if history_stream is not None:  # each tick's rows into the trial's history, in time order
+            pushed = [history_stream.push({name: v[i] for name, v in rows.items()},
                                          integrated={name: block_rows(b, i, i + 1) for name, b in integrated.items()})
                       for i in range(len(next(iter(rows.values()))))]
             history = {key: np.concatenate([p[key] for p in pushed]) for key in pushed[0]}
@@ -523,13 +532,19 @@ class OnlineDetector:
         fresh = []  # ticks without a score ahead on exactly these rows
         for i, (t, _) in enumerate(ticks):
             ahead = self._ahead.pop(t, None)
-            if ahead is not None and all(np.array_equal(ahead[0][name], v[i]) for name, v in rows.items()):
+            # with history, a tick scored ahead holds only while every tick before it did (its history is theirs)
+            chained = self._context is None or not fresh
+            if chained and ahead is not None and all(np.array_equal(ahead[0][name], v[i]) for name, v in rows.items()):
                 scores[i] = ahead[1]
                 for name, value in ahead[2].items():
                     members.setdefault(name, np.zeros(len(ticks)))[i] = value
+                if ahead[3] is not None:
+                    self._context = ahead[3]  # the trial's history is now the fork that tick went into
                 self.counters.speculations_used += 1
             else:
                 fresh.append(i)
+        if fresh and self._context is not None:
+            self._ahead.clear()  # later ticks scored ahead went on from a history these ticks do not have
         if fresh:
             taken = {name: [v[i] for i in fresh] for name, v in rows.items()}
             features = {name: v[0] if len(v) == 1 else np.concatenate(v) for name, v in taken.items()}
