@@ -533,6 +533,29 @@ def test_a_camera_hybrids_frames_are_worked_ahead_with_the_same_scores(bags, tri
     assert len(calls) - at_ticks == len(b) and plain.counters.blocks_ahead == 0
 
 
+def test_a_learned_detectors_camera_means_are_worked_ahead_with_the_same_scores(bags, trials):
+    """A learned detector alone on a camera: each frame's branch means computed as it arrives feed its windows;
+    the scores equal those with the means computed at the tick."""
+    from slipviz.engine import one_thread
+    from slipviz.model.learned import LearnedDetector
+
+    mods = ("hand_rgb", "ft")
+    table = assemble(trials, None, mods)
+    normal = table.label == 0
+    with one_thread():
+        det = LearnedDetector(mods, max_iter=20, min_samples_leaf=5).fit(
+            table.features, table.label, trial_id=table.trial_id,
+            val_features={m: v[normal] for m, v in table.features.items()}, val_trial_id=table.trial_id[normal])
+        assert det.image_modalities_ == ("hand_rgb",)
+        messages = _messages(bags[0], det)
+        ahead = OnlineDetector(det, start_roles=["head_rgb"], batch_ticks=False)
+        plain = OnlineDetector(det, start_roles=["head_rgb"], batch_ticks=False, integrate_ahead=False)
+        a, b = _feed(ahead, messages), _feed(plain, messages)
+    assert [t.stamp_ns for t in a] == [t.stamp_ns for t in b] and len(a) > 20
+    np.testing.assert_array_equal([t.score for t in a], [t.score for t in b])
+    assert ahead.counters.blocks_ahead >= ahead.counters.blocks_used // 2 > 0 and plain.counters.blocks_used == 0
+
+
 def test_a_hybrids_stalled_ticks_are_scored_ahead_on_a_fork_of_its_history(bags, camera_hybrid):
     """A model with history (the learned member's windows) scores a tick waiting on a stalled camera ahead, on a fork
     of the trial's history: dropped frames -> those scores are emitted; frames that come late -> the ticks scored
