@@ -475,10 +475,6 @@ class FusedDetector(Detector):
                 out[name] = det.integrated_block(modality_name, rows)
         return out
 
-    def _member_blocks(self, integrated: Mapping[str, Mapping[str, np.ndarray]] | None, name: str) -> dict[str, np.ndarray]:
-        """One member's part of `integrated_block` outputs, {camera: its block}."""
-        return {m: blocks[name] for m, blocks in (integrated or {}).items() if name in blocks}
-
     def member_scores(
         self, features: Mapping[str, Any], trial_id: Any | None = None, *, relative_rows: Any | None = None,
         windows: Any | None = None, integrated: Mapping[str, Mapping[str, np.ndarray]] | None = None,
@@ -494,11 +490,12 @@ class FusedDetector(Detector):
         inputs = self._member_inputs(features, trial_id, relative_rows)
         out = {}
         for name, det in self.detectors_.items():
-            blocks = self._member_blocks(integrated, name)
+            blocks = member_blocks(integrated, name)
+            frame = next((m for m in blocks if self._scored_by_frame(name, m)), None)
             if name == LEARNED:
                 out[name] = det.score_samples(inputs[name], trial_id=trial_id, windows=windows, integrated=blocks)
-            elif blocks and self._scored_by_frame(name, next(iter(blocks))):
-                out[name] = blocks[next(iter(blocks))]
+            elif frame is not None:  # the member's whole score, worked when the frame arrived
+                out[name] = blocks[frame]
             else:
                 out[name] = det.score_samples(inputs[name], integrated=blocks or None)
         return out
@@ -618,6 +615,11 @@ def _member_class(name: str) -> type:
     return classes[name]
 
 
+def member_blocks(integrated: Mapping[str, Mapping[str, np.ndarray]] | None, name: str) -> dict[str, np.ndarray]:
+    """One member's part of `FusedDetector.integrated_block` outputs ({camera: block}), {camera: its block}."""
+    return {m: blocks[name] for m, blocks in (integrated or {}).items() if name in blocks}
+
+
 class FusedHistory:
     """One trial's history online for a fused model: ``push(rows)`` -> the keyword arguments of `member_surprises`."""
 
@@ -638,6 +640,5 @@ class FusedHistory:
         if self.context is not None:
             out["relative_rows"] = self.context.push(rows[self.context_modality])
         if self.learned is not None:
-            given = {m: blocks[LEARNED] for m, blocks in (integrated or {}).items() if LEARNED in blocks}
-            out.update(self.learned.push(rows, integrated=given))
+            out.update(self.learned.push(rows, integrated=member_blocks(integrated, LEARNED)))
         return out

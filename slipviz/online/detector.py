@@ -76,8 +76,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
 from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
 
 import numpy as np
@@ -241,7 +241,7 @@ class OnlineDetector:
         self.speculate_after_ns = None if speculate_after_ns is None else int(speculate_after_ns)
         # tick -> (rows, score, members, the history fork after it or None)
         self._ahead: dict[int, tuple[dict[str, np.ndarray], float, dict[str, float], Any]] = {}
-        # a model that takes integrated blocks (SlipDetector): its camera modalities, integrated per frame once
+        # a model that works camera frames ahead (`integrated_block`): its camera modalities, worked per frame once
         blocks = detector.image_modalities_ if integrate_ahead else ()
         self._block_modalities: tuple[str, ...] = tuple(m for m in blocks if isinstance(self._streams.get(m), SampleStream))
         self._blocks: dict[tuple[str, int], np.ndarray] = {}  # (modality, frame stamp) -> its integrated block (1, width)

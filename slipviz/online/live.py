@@ -355,7 +355,7 @@ class LiveSession:
         """While it runs (from another thread), for a long session's monitor: the latencies in ms of the ticks
         scored since `ticks_seen` were (message arrival to score; those the session still keeps) and of the alarm
         lines since `alarms_seen` (arrival to the line), with the counts now."""
-        take = getattr(self, "_take", None)
+        take = self._take
         if take is None:
             return [], [], 0, 0
         taken, alarms = take.taken, list(self._latency)
