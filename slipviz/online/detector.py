@@ -244,7 +244,8 @@ class OnlineDetector:
         # a model that works camera frames ahead (`integrated_block`): its camera modalities, worked per frame once
         blocks = detector.image_modalities_ if integrate_ahead else ()
         self._block_modalities: tuple[str, ...] = tuple(m for m in blocks if isinstance(self._streams.get(m), SampleStream))
-        self._blocks: dict[tuple[str, int], np.ndarray] = {}  # (modality, frame stamp) -> its integrated block (1, width)
+        # (modality, frame stamp) -> its block: an array (1, width), or {member: array} for a fused model
+        self._blocks: dict[tuple[str, int], Any] = {}
         self._next: int | None = None  # next tick to emit
         self._provisional: tuple[str, int] | None = None  # (role, stamp) of a lazy payload not decoded yet
         self._end = 0  # newest stamp of any grid role (the grid's end at flush)
