@@ -23,6 +23,7 @@ from slipviz.evaluation.split import make_split
 from slipviz.features.dataset import FEATURES_VERSION, assemble, load_trials, recording_fingerprint
 from slipviz.features.modalities import PAPER_MODALITIES
 from slipviz.model.contract import load_model
+from slipviz.model.learned import LearnedDetector
 from slipviz.errors import SlipvizError
 from slipviz.recordings.source import find_recordings
 
@@ -143,7 +144,9 @@ def model_key(paths: list[Path], labels: Path | None, config: TrainConfig, split
     settings = {**config.__dict__, "resolved": config.detector_kwargs(),  # a change of the defaults changes the key
                 "fitted_on": "one thread",  # models cached before fits were pinned to one thread are refitted
                 # a model cached under another split has trained on trials that are now test trials
-                "split": split_trials or {}}
+                "split": split_trials or {},
+                # the learned member's defaults (its windows) are not in the config: a change of them retrains
+                "learned_defaults": LearnedDetector().get_params()}
     h = hashlib.sha1(f"{__version__}|{FEATURES_VERSION}|{json.dumps(settings, sort_keys=True, default=str)}".encode())
     for p in paths:
         h.update(recording_fingerprint(p).encode())

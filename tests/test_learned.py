@@ -9,7 +9,7 @@ import io
 import numpy as np
 import pytest
 
-from slipviz.features.windows import WindowStream, history, window_features
+from slipviz.features.windows import WindowStream, history, trial_medians, trial_window_features, window_features
 from slipviz.model.contract import FrameDetector, load_model
 from slipviz.model.errors import ModelError
 from slipviz.model.fusion import FusedDetector
@@ -65,10 +65,31 @@ def test_windows_are_causal_and_start_each_trial_afresh():
 
 def test_window_stream_gives_the_offline_features_bit_for_bit():
     x = np.random.default_rng(1).normal(size=(25, 4))
-    offline = window_features(history(x, np.zeros(25), 30))
+    offline = trial_window_features(x, np.zeros(25), 30)
     stream = WindowStream(30)
     online = np.concatenate([stream.push(x[i]) for i in range(25)])
     np.testing.assert_array_equal(online, offline)
+
+
+def test_the_trial_median_is_causal_bounded_and_the_same_online():
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=(40, 3))
+    tid = np.repeat(["a", "b"], [25, 15])
+    medians = trial_medians(x, tid, 10)
+    np.testing.assert_array_equal(medians[4], np.median(x[:5], axis=0))  # the trial so far, no padding
+    np.testing.assert_array_equal(medians[20], np.median(x[11:21], axis=0))  # at most the last 10 ticks
+    np.testing.assert_array_equal(medians[25], x[25])  # trial b starts afresh
+    changed = x.copy()
+    changed[15:25] += 100.0  # the future of trial a
+    base, after = trial_window_features(x, tid, 8, 10), trial_window_features(changed, tid, 8, 10)
+    np.testing.assert_array_equal(base[:15], after[:15])
+    np.testing.assert_array_equal(base[25:], after[25:])
+    assert base.shape == (40, 3 * 7)
+    stream = WindowStream(8, 10)
+    online = np.concatenate([stream.push(x[i]) for i in range(25)])
+    np.testing.assert_array_equal(online, base[:25])
+    fork = stream.fork()
+    np.testing.assert_array_equal(fork.push(x[25]), stream.push(x[25]))
 
 
 # ---------------------------------------------------------------- the learned detector
@@ -457,6 +478,26 @@ def test_view_draws_the_hybrid_and_its_members(hybrid_cli, capsys):
     np.testing.assert_allclose(values, det.alarm_level_)
     style = RrdReader(target).stream().filter(content=E.detector_entity("hybrid", "threshold"), is_static=True).to_chunks()
     assert f"alarm level: {det.alarm_policy_.describe()}" in " ".join(str(c.to_record_batch().to_pylist()) for c in style)
+
+
+def test_learned_models_written_before_the_trial_median_still_load(tmp_path):
+    """A learned file from before the median feature (no median_ticks) loads as one without it and scores as saved."""
+    import json
+
+    from safetensors.numpy import save_file
+
+    from slipviz.model.io import HEADER_KEY, read_model_file
+
+    X, y, tid = trials(8, 12)
+    det = LearnedDetector(("ft", "mic"), median_ticks=0, **SMALL_TREES).fit(X, y, trial_id=tid)
+    det.save(tmp_path / "new.slipviz")
+    header, tensors = read_model_file(tmp_path / "new.slipviz")
+    del header["params"]["median_ticks"]
+    save_file(dict(tensors), str(tmp_path / "old.slipviz"), metadata={HEADER_KEY: json.dumps(header)})
+    back = load_model(tmp_path / "old.slipviz")
+    assert back.median_ticks == 0
+    np.testing.assert_array_equal(back.score_samples(X, trial_id=tid), det.score_samples(X, trial_id=tid))
+    assert LearnedDetector().median_ticks > 0  # new models take it
 
 
 def test_models_written_before_hybrids_still_load(tmp_path):

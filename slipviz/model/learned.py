@@ -3,9 +3,9 @@
 The paper's detector never sees a slip; the engineers who use slipviz label
 hundreds. This scorer learns from them: each tick becomes the causal window
 features of every modality that declares a window in the modality table
-(features/windows.py: the value now, its changes over 0.1-0.5 s, its spread
-and its distance from the last 3 s; cameras through the channel means of their
-seeded integration branch), and gradient-boosted trees
+(features/windows.py: the value now, its changes over 0.1-0.5 s, its spread,
+its distance from the last 1 s and from the trial's median so far; cameras
+through the channel means of their seeded integration branch), and gradient-boosted trees
 (scikit-learn's HistGradientBoostingClassifier) are fitted on the training
 trials' rows, label 1 in the slip window. The score is the trees' log-odds.
 
@@ -35,8 +35,8 @@ from typing import Any
 import numpy as np
 
 from slipviz.features.modalities import FT_MODES, MODALITIES, PAPER_MODALITIES, modality, ordered
-from slipviz.features.windows import (DEFAULT_WINDOW_TICKS, FEATURES_PER_VALUE, WindowStream, feature_names, history,
-                                     min_window_ticks, window_features)
+from slipviz.features.windows import (DEFAULT_MEDIAN_TICKS, DEFAULT_WINDOW_TICKS, WindowStream, feature_names,
+                                     features_per_value, min_window_ticks, trial_window_features)
 
 from .alarming import threshold_entry
 from .base import Detector
@@ -146,7 +146,10 @@ class LearnedDetector(Detector):
     seed : int
         Seeds the trees and the camera branches.
     window_ticks : int
-        Ticks of history each window holds (30 = 3 s).
+        Ticks of history each window holds (10 = 1 s).
+    median_ticks : int
+        The trial median each value is also taken from reaches back this many ticks (600 = 60 s); 0: no
+        median feature (models saved before it load so).
     max_iter, learning_rate, max_leaf_nodes, min_samples_leaf, l2_regularization
         HistGradientBoostingClassifier's settings (no early stopping: its internal split would cut trials).
     threshold_quantile : float
@@ -159,6 +162,7 @@ class LearnedDetector(Detector):
         ft_mode: str = "weight",
         seed: int = 0,
         window_ticks: int = DEFAULT_WINDOW_TICKS,
+        median_ticks: int = DEFAULT_MEDIAN_TICKS,
         max_iter: int = 200,
         learning_rate: float = 0.05,
         max_leaf_nodes: int = 31,
@@ -170,6 +174,7 @@ class LearnedDetector(Detector):
         self.ft_mode = ft_mode
         self.seed = seed
         self.window_ticks = window_ticks
+        self.median_ticks = median_ticks
         self.max_iter = max_iter
         self.learning_rate = learning_rate
         self.max_leaf_nodes = max_leaf_nodes
@@ -177,7 +182,7 @@ class LearnedDetector(Detector):
         self.l2_regularization = l2_regularization
         self.threshold_quantile = threshold_quantile
 
-    _PARAMS = ("modalities", "ft_mode", "seed", "window_ticks", "max_iter", "learning_rate", "max_leaf_nodes",
+    _PARAMS = ("modalities", "ft_mode", "seed", "window_ticks", "median_ticks", "max_iter", "learning_rate", "max_leaf_nodes",
                "min_samples_leaf", "l2_regularization", "threshold_quantile")
 
     def get_params(self, deep: bool = True) -> dict[str, Any]:
@@ -194,7 +199,8 @@ class LearnedDetector(Detector):
     score_name = "learned score"
 
     def __repr__(self) -> str:
-        return f"LearnedDetector(modalities={self.modalities!r}, seed={self.seed!r}, window_ticks={self.window_ticks!r})"
+        return (f"LearnedDetector(modalities={self.modalities!r}, seed={self.seed!r}, "
+                f"window_ticks={self.window_ticks!r}, median_ticks={self.median_ticks!r})")
 
     # -- settings and inputs --------------------------------------------------------
     def _validate_params(self) -> None:
@@ -212,7 +218,11 @@ class LearnedDetector(Detector):
         ticks = self.window_ticks
         if isinstance(ticks, bool) or not isinstance(ticks, int) or not min_window_ticks() <= ticks <= 600:
             raise ModelError(f"learned settings: window_ticks {ticks!r} must be a tick count in "
-                             f"{min_window_ticks()}..600 (30 = the last 3 s)")
+                             f"{min_window_ticks()}..600 (10 = the last 1 s)")
+        ticks = self.median_ticks
+        if isinstance(ticks, bool) or not isinstance(ticks, int) or not 0 <= ticks <= 36000:
+            raise ModelError(f"learned settings: median_ticks {ticks!r} must be a tick count in 0..36000 "
+                             "(600 = the trial's last 60 s, 0 = no median feature)")
         if not (isinstance(self.max_iter, int) and self.max_iter >= 1 and 0 < float(self.learning_rate) <= 1):
             raise ModelError("learned settings: max_iter must be >= 1 and learning_rate in (0, 1]")
         if not 0 < float(self.threshold_quantile) < 1:
@@ -296,7 +306,8 @@ class LearnedDetector(Detector):
         if trial_id is None or len(np.asarray(trial_id)) != n:
             raise ModelError(f"model input: a learned detector needs trial_id with the rows of {name} (one per row, "
                              "rows in time order per trial): its windows are each trial's last ticks")
-        return np.concatenate([window_features(history(v, trial_id, self.window_ticks)) for v in values.values()], axis=1)
+        return np.concatenate([trial_window_features(v, trial_id, self.window_ticks, self.median_ticks)
+                               for v in values.values()], axis=1)
 
     def history_stream(self) -> "TrialWindows":
         """A fresh per-trial stream: push each tick's rows (modality -> 1-row array, time order) and pass what it
@@ -307,7 +318,7 @@ class LearnedDetector(Detector):
     @property
     def feature_names_(self) -> list[str]:
         self._check_fitted()
-        return [n for m, w in self.value_widths_.items() for n in feature_names(m, w)]
+        return [n for m, w in self.value_widths_.items() for n in feature_names(m, w, self.median_ticks)]
 
     # -- estimator --------------------------------------------------------------
     def fit(
@@ -445,7 +456,8 @@ class LearnedDetector(Detector):
     def _restore(cls, header: dict[str, Any], tensors: dict[str, np.ndarray], prefix: str = "") -> "LearnedDetector":
         import torch
 
-        model = cls(**header["params"])
+        # a model saved before the median feature has no median_ticks: it was trained without one
+        model = cls(**{"median_ticks": 0, **header["params"]})
         model._validate_params()
         model.feature_shapes_ = {k: tuple(int(x) for x in v) for k, v in (header.get("feature_shapes") or {}).items()}
         model.branches_ = model._camera_branches()
@@ -458,7 +470,7 @@ class LearnedDetector(Detector):
             raise ValueError("the stored window widths are not the detector's")
         trees = header["trees"]
         model.trees_ = TreeEnsemble.from_tensors(tensors, prefix + "trees.", trees["baseline"], trees["depth"])
-        n_features = sum(model.value_widths_.values()) * FEATURES_PER_VALUE
+        n_features = sum(model.value_widths_.values()) * features_per_value(model.median_ticks)
         if int(model.trees_.feature.max()) >= n_features:
             raise ValueError("a tree splits on a window feature the detector does not compute")
         model.threshold_ = float(header["threshold"])
@@ -489,7 +501,7 @@ class TrialWindows:
 
     def __init__(self, detector: LearnedDetector):
         self.detector = detector
-        self.streams = {m: WindowStream(detector.window_ticks) for m in detector.inputs_}
+        self.streams = {m: WindowStream(detector.window_ticks, detector.median_ticks) for m in detector.inputs_}
 
     def fork(self) -> "TrialWindows":
         """A copy of the trial's windows so far that goes on on its own (a tick scored ahead pushes into a fork)."""
