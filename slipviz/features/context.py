@@ -13,15 +13,15 @@ from typing import Any
 
 import numpy as np
 
+from slipviz.features.windows import by_trial
+
 
 def relative(x: Any, trial_id: Any, lag: int = 5) -> np.ndarray:
     """(n, d) float32: each row minus the mean of the previous ``lag`` rows of the same trial."""
-    x = np.asarray(x, dtype=np.float64)
-    flat = x.reshape(len(x), -1)
-    trial_id = np.asarray(trial_id)
+    shape = np.shape(x)
+    flat, trials = by_trial(x, trial_id)
     out = np.zeros_like(flat)
-    for trial in dict.fromkeys(trial_id.tolist()):
-        rows = np.flatnonzero(trial_id == trial)
+    for rows in trials:
         v = flat[rows]
         csum = np.concatenate([np.zeros((1, v.shape[1])), np.cumsum(v, axis=0)])
         i = np.arange(len(v))
@@ -29,7 +29,7 @@ def relative(x: Any, trial_id: Any, lag: int = 5) -> np.ndarray:
         count = np.maximum(i - lo, 1)[:, None]
         past = np.where((i > 0)[:, None], (csum[i] - csum[lo]) / count, v[:1])
         out[rows] = v - past
-    return out.reshape(x.shape).astype(np.float32)
+    return out.reshape(shape).astype(np.float32)
 
 
 class RelativeStream:

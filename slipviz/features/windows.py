@@ -55,14 +55,18 @@ def min_window_ticks() -> int:
     return max(max(CHANGE_LAGS) + 1, SPREAD_TICKS)
 
 
+def by_trial(values: Any, trial_id: Any) -> tuple[np.ndarray, list[np.ndarray]]:
+    """(n, d) float64 rows and each trial's row indices, trials in order of first appearance."""
+    x = np.asarray(values, dtype=np.float64)
+    trial_id = np.asarray(trial_id)
+    return x.reshape(len(x), -1), [np.flatnonzero(trial_id == t) for t in dict.fromkeys(trial_id.tolist())]
+
+
 def history(values: Any, trial_id: Any, length: int = DEFAULT_WINDOW_TICKS) -> np.ndarray:
     """(n, length, d) float64: each row's last ``length`` rows of its own trial (rows in time order per trial)."""
-    x = np.asarray(values, dtype=np.float64)
-    x = x.reshape(len(x), -1)
-    trial_id = np.asarray(trial_id)
+    x, trials = by_trial(values, trial_id)
     out = np.empty((len(x), length, x.shape[1]))
-    for trial in dict.fromkeys(trial_id.tolist()):
-        rows = np.flatnonzero(trial_id == trial)
+    for rows in trials:
         v = x[rows]
         padded = np.concatenate([np.repeat(v[:1], length - 1, axis=0), v])
         out[rows] = sliding_window_view(padded, length, axis=0).transpose(0, 2, 1)
@@ -71,12 +75,9 @@ def history(values: Any, trial_id: Any, length: int = DEFAULT_WINDOW_TICKS) -> n
 
 def trial_medians(values: Any, trial_id: Any, ticks: int = DEFAULT_MEDIAN_TICKS) -> np.ndarray:
     """(n, d) float64: each row's median over its trial's rows so far, the last ``ticks`` at most (itself included)."""
-    x = np.asarray(values, dtype=np.float64)
-    x = x.reshape(len(x), -1)
-    trial_id = np.asarray(trial_id)
+    x, trials = by_trial(values, trial_id)
     out = np.empty_like(x)
-    for trial in dict.fromkeys(trial_id.tolist()):
-        rows = np.flatnonzero(trial_id == trial)
+    for rows in trials:
         v = x[rows]
         out[rows] = [np.median(v[max(0, i + 1 - ticks):i + 1], axis=0) for i in range(len(v))]
     return out
