@@ -121,13 +121,17 @@ class WindowStream:
     def reset(self) -> None:
         """A new trial: the next row starts a fresh window (and median)."""
         self._rows: deque[np.ndarray] = deque(maxlen=self.length)
-        self._seen: deque[np.ndarray] = deque(maxlen=max(self.median_ticks, 1))
+        # the rows the median takes, as a ring: stacking 600 rows a tick cost ~0.3 ms; the median of a multiset
+        # does not depend on the order, so the ring gives the offline bits
+        self._ring: np.ndarray | None = None
+        self._seen = 0
 
     def fork(self) -> "WindowStream":
         """A copy of the window so far that goes on on its own (a tick scored ahead pushes into a fork)."""
         other = WindowStream(self.length, self.median_ticks)
         other._rows = self._rows.copy()
-        other._seen = self._seen.copy()
+        other._ring = None if self._ring is None else self._ring.copy()
+        other._seen = self._seen
         return other
 
     def push(self, row: Any) -> np.ndarray:
@@ -137,6 +141,9 @@ class WindowStream:
         self._rows.append(row[0])
         medians = None
         if self.median_ticks:
-            self._seen.append(row[0])
-            medians = np.median(np.stack(self._seen), axis=0)[None]
+            if self._ring is None:
+                self._ring = np.empty((self.median_ticks, row.shape[1]))
+            self._ring[self._seen % self.median_ticks] = row[0]
+            self._seen += 1
+            medians = np.median(self._ring[:min(self._seen, self.median_ticks)], axis=0)[None]
         return window_features(np.stack(self._rows)[None], medians)
