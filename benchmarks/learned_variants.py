@@ -9,9 +9,12 @@
 Runs BENCHMARK (real_tables.py, unseen_sessions.py, learning_curve.py) in this process with one change to how
 `LearnedDetector` builds its window features or how `TrainConfig` tunes the alarm policy, so a variant is
 judged by the same splits, policy search and counting as the default. Nothing in slipviz changes and no model
-file is written: the variants exist only here (a model saved under one would not load). VARIANT:
+file is written: the variants exist only here (a model saved under one would not load). Every variant but
+``default`` starts from the learned member's windows before 2026-12-24 (3 s, no trial median: ``before``) and
+changes one thing, so the figures in the docs reproduce. VARIANT:
 
-* ``default``: slipviz as it is (the baseline of the comparison, run the same way);
+* ``default``: slipviz as it is now (1 s windows and the trial median, beside each modality);
+* ``before``: 3 s windows, no trial median (the default until 2026-12-24);
 * ``trial-median``: every window value also minus its running median since the trial began (the issue's
   baseline has this for the weight);
 * ``ft-trial-median``: the same for the F/T values only;
@@ -35,14 +38,17 @@ from pathlib import Path
 import numpy as np
 
 from slipviz.evaluation import experiment
-from slipviz.features.windows import CHANGE_LAGS, SPREAD_TICKS
+from slipviz.features.windows import feature_kinds, trial_medians
 from slipviz.model import learned
 
-#: window feature kinds in `window_features`' column order
-KINDS = ["now"] + [f"change{lag}" for lag in CHANGE_LAGS] + [f"std{SPREAD_TICKS}", "minus_mean"]
+#: the learned member's windows before 2026-12-24, on which every variant but ``default`` changes one thing
+BEFORE = {"window_ticks": 30, "median_ticks": 0}
+#: window feature kinds in `window_features`' column order, on that base
+KINDS = feature_kinds(BEFORE["median_ticks"])
 #: variant -> (modalities given a running-median column, {modality: kinds kept}, window ticks, policy)
 VARIANTS: dict[str, tuple[tuple[str, ...] | None, dict[str, list[str]], int | None, tuple[str, float] | None]] = {
     "default": ((), {}, None, None),
+    "before": ((), {}, None, None),
     "trial-median": (None, {}, None, None),
     "ft-trial-median": (("ft",), {}, None, None),
     "window-10": ((), {}, 10, None),
@@ -54,13 +60,9 @@ VARIANTS: dict[str, tuple[tuple[str, ...] | None, dict[str, list[str]], int | No
 
 
 def minus_running_median(values: np.ndarray, trial_id: np.ndarray) -> np.ndarray:
-    """(n, d): each row minus the median of its trial's rows so far (itself included); causal."""
-    out = np.empty_like(values)
-    for trial in dict.fromkeys(trial_id.tolist()):
-        rows = np.flatnonzero(trial_id == trial)
-        x = values[rows]
-        out[rows] = x - np.stack([np.median(x[: i + 1], axis=0) for i in range(len(x))])
-    return out
+    """(n, d): each row minus the median of its trial's rows so far (itself included, no bound); causal. The
+    columns go last, after every modality's window features (the library puts its median beside each one's)."""
+    return values - trial_medians(values, trial_id, ticks=max(len(values), 1))
 
 
 def combined(variant: str):
@@ -94,17 +96,20 @@ def install(variant: str) -> None:
                  if relative_to is None or m in relative_to]
         return np.concatenate([base[:, columns], *extra], axis=1)
 
+    if variant == "default":
+        return
     if relative_to is None or relative_to or kept:
         learned.LearnedDetector.windows = varied
-    if ticks is not None:
-        init = learned.LearnedDetector.__init__
-        learned.LearnedDetector.__init__ = lambda self, *a, **k: init(self, *a, **{"window_ticks": ticks, **k})
+    base = {**BEFORE, **({"window_ticks": ticks} if ticks is not None else {})}
+    init = learned.LearnedDetector.__init__
+    learned.LearnedDetector.__init__ = lambda self, *a, **k: init(self, *a, **{**base, **k})
     if policy is not None:
         experiment.TrainConfig.policy_tuning = lambda self: policy
 
 
 def main() -> int:
-    if len(sys.argv) < 3 or not all(part in VARIANTS for part in sys.argv[1].split("+")):
+    parts = sys.argv[1].split("+") if len(sys.argv) >= 3 else []
+    if not parts or not all(part in VARIANTS for part in parts) or ("default" in parts and len(parts) > 1):
         print(f"usage: learned_variants.py {{{','.join(VARIANTS)}}}[+...] BENCHMARK [ARGS...]", file=sys.stderr)
         return 2
     install(sys.argv[1])

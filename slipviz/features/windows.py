@@ -17,8 +17,9 @@ included and nothing after it:
 
 Before a trial's first tick the window is filled with that first tick (the
 trial "was" where it started), so the first rows have zero changes instead of
-values from another trial; the median takes only the ticks the trial has had. Offline (`history` over whole trials) and online
-(`WindowStream`, one tick at a time) build the same (n, length, d) float64
+values from another trial; the median takes only the ticks the trial has had.
+Offline (`history` over whole trials) and online (`WindowStream`, one tick at a
+time) build the same (n, length, d) float64
 windows and the same medians (`trial_medians`: the same rows through the same
 `np.median`) and run the same `window_features` on them, so a tick's features
 are the same bits either way.
@@ -103,11 +104,15 @@ def trial_window_features(values: Any, trial_id: Any, length: int = DEFAULT_WIND
     return window_features(history(values, trial_id, length), medians)
 
 
-def feature_names(prefix: str, width: int, median_ticks: int = 0) -> list[str]:
-    """Names of `window_features`' columns for one modality of ``width`` values (reports, importances)."""
+def feature_kinds(median_ticks: int = DEFAULT_MEDIAN_TICKS) -> list[str]:
+    """The kinds of `window_features`' column groups, in their order (each group is one column per value)."""
     kinds = ["now"] + [f"change{lag}" for lag in CHANGE_LAGS] + [f"std{SPREAD_TICKS}", "minus_mean"]
-    kinds += ["minus_trial_median"] if median_ticks else []
-    return [f"{prefix}[{i}].{kind}" for kind in kinds for i in range(width)]
+    return kinds + (["minus_trial_median"] if median_ticks else [])
+
+
+def feature_names(prefix: str, width: int, median_ticks: int = DEFAULT_MEDIAN_TICKS) -> list[str]:
+    """Names of `window_features`' columns for one modality of ``width`` values (reports, importances)."""
+    return [f"{prefix}[{i}].{kind}" for kind in feature_kinds(median_ticks) for i in range(width)]
 
 
 class WindowStream:
