@@ -15,6 +15,8 @@ changes one thing, so the figures in the docs reproduce. VARIANT:
 
 * ``default``: slipviz as it is now (1 s windows and the trial median, beside each modality);
 * ``before``: 3 s windows, no trial median (the default until 2026-12-24);
+* ``half-features``: each split of the trees chooses among a seeded half of the features (``max_features``
+  0.5), on the default (not on ``before``);
 * ``trial-median``: every window value also minus its running median since the trial began (the issue's
   baseline has this for the weight);
 * ``ft-trial-median``: the same for the F/T values only;
@@ -57,6 +59,8 @@ VARIANTS: dict[str, tuple[tuple[str, ...] | None, dict[str, list[str]], int | No
     "margin-0.75": ((), {}, None, ("tail", 0.75)),
     "empirical": ((), {}, None, ("empirical", 1.0)),
 }
+#: variants on the default (not on `BEFORE`): LearnedDetector settings
+ON_DEFAULT: dict[str, dict[str, float]] = {"half-features": {"max_features": 0.5}}
 
 
 def minus_running_median(values: np.ndarray, trial_id: np.ndarray) -> np.ndarray:
@@ -80,6 +84,10 @@ def combined(variant: str):
 
 
 def install(variant: str) -> None:
+    if variant in ON_DEFAULT:
+        init, settings = learned.LearnedDetector.__init__, ON_DEFAULT[variant]
+        learned.LearnedDetector.__init__ = lambda self, *a, **k: init(self, *a, **{**settings, **k})
+        return
     relative_to, kept, ticks, policy = combined(variant)
     windows = learned.LearnedDetector.windows
 
@@ -109,8 +117,11 @@ def install(variant: str) -> None:
 
 def main() -> int:
     parts = sys.argv[1].split("+") if len(sys.argv) >= 3 else []
-    if not parts or not all(part in VARIANTS for part in parts) or ("default" in parts and len(parts) > 1):
-        print(f"usage: learned_variants.py {{{','.join(VARIANTS)}}}[+...] BENCHMARK [ARGS...]", file=sys.stderr)
+    alone = {"default", *ON_DEFAULT}
+    if not parts or not all(part in VARIANTS or part in ON_DEFAULT for part in parts) or (
+            alone & set(parts) and len(parts) > 1):
+        print(f"usage: learned_variants.py {{{','.join([*VARIANTS, *ON_DEFAULT])}}}[+...] BENCHMARK [ARGS...] "
+              f"({', '.join(sorted(alone))} alone)", file=sys.stderr)
         return 2
     install(sys.argv[1])
     script = Path(sys.argv[2]).resolve()

@@ -481,7 +481,8 @@ def test_view_draws_the_hybrid_and_its_members(hybrid_cli, capsys):
 
 
 def test_learned_models_written_before_the_trial_median_still_load(tmp_path):
-    """A learned file from before the median feature (no median_ticks) loads as one without it and scores as saved."""
+    """A learned file from before the median feature (no median_ticks) and the feature share (no max_features)
+    loads as one without them and scores as saved."""
     import json
 
     from safetensors.numpy import save_file
@@ -492,12 +493,24 @@ def test_learned_models_written_before_the_trial_median_still_load(tmp_path):
     det = LearnedDetector(("ft", "mic"), median_ticks=0, **SMALL_TREES).fit(X, y, trial_id=tid)
     det.save(tmp_path / "new.slipviz")
     header, tensors = read_model_file(tmp_path / "new.slipviz")
-    del header["params"]["median_ticks"]
+    del header["params"]["median_ticks"], header["params"]["max_features"]
     save_file(dict(tensors), str(tmp_path / "old.slipviz"), metadata={HEADER_KEY: json.dumps(header)})
     back = load_model(tmp_path / "old.slipviz")
-    assert back.median_ticks == 0
+    assert back.median_ticks == 0 and back.max_features == 1.0
     np.testing.assert_array_equal(back.score_samples(X, trial_id=tid), det.score_samples(X, trial_id=tid))
     assert LearnedDetector().median_ticks > 0  # new models take it
+
+
+def test_the_feature_share_is_seeded_checked_and_changes_the_trees():
+    """max_features: the same seed gives the same trees, a share outside (0, 1] is one line, 1.0 is every feature."""
+    X, y, tid = trials(8, 12)
+    fit = lambda **kw: LearnedDetector(("ft", "mic"), **SMALL_TREES, **kw).fit(X, y, trial_id=tid)  # noqa: E731
+    a, b, every = fit(max_features=0.5), fit(max_features=0.5), fit(max_features=1.0)
+    np.testing.assert_array_equal(a.score_samples(X, trial_id=tid), b.score_samples(X, trial_id=tid))
+    assert not np.array_equal(a.score_samples(X, trial_id=tid), every.score_samples(X, trial_id=tid))
+    for bad in (0, 1.5, True, "half"):
+        with pytest.raises(ModelError, match="max_features"):
+            fit(max_features=bad)
 
 
 def test_models_written_before_hybrids_still_load(tmp_path):

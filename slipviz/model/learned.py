@@ -152,6 +152,11 @@ class LearnedDetector(Detector):
         median feature (models saved before it load so).
     max_iter, learning_rate, max_leaf_nodes, min_samples_leaf, l2_regularization
         HistGradientBoostingClassifier's settings (no early stopping: its internal split would cut trials).
+    max_features : float
+        The share of the window features each split may choose among, drawn with ``seed`` (1.0: every feature
+        at every split). 0.5 was measured against 1.0 and not kept (docs/learning-from-labels.md, "Half the
+        features at each split"): about one point more on the real tables, within their noise, and the demo's
+        hybrid misses 2 of its 5 drops.
     threshold_quantile : float
         ``threshold_`` = this quantile of the validation (else training) normal rows' scores, as the paper's.
     """
@@ -168,6 +173,7 @@ class LearnedDetector(Detector):
         max_leaf_nodes: int = 31,
         min_samples_leaf: int = 20,
         l2_regularization: float = 0.0,
+        max_features: float = 1.0,
         threshold_quantile: float = 0.9,
     ):
         self.modalities = tuple(modalities)
@@ -180,10 +186,11 @@ class LearnedDetector(Detector):
         self.max_leaf_nodes = max_leaf_nodes
         self.min_samples_leaf = min_samples_leaf
         self.l2_regularization = l2_regularization
+        self.max_features = max_features
         self.threshold_quantile = threshold_quantile
 
     _PARAMS = ("modalities", "ft_mode", "seed", "window_ticks", "median_ticks", "max_iter", "learning_rate", "max_leaf_nodes",
-               "min_samples_leaf", "l2_regularization", "threshold_quantile")
+               "min_samples_leaf", "l2_regularization", "max_features", "threshold_quantile")
 
     def get_params(self, deep: bool = True) -> dict[str, Any]:
         return {name: getattr(self, name) for name in self._PARAMS}
@@ -225,6 +232,10 @@ class LearnedDetector(Detector):
                              "(600 = the trial's last 60 s, 0 = no median feature)")
         if not (isinstance(self.max_iter, int) and self.max_iter >= 1 and 0 < float(self.learning_rate) <= 1):
             raise ModelError("learned settings: max_iter must be >= 1 and learning_rate in (0, 1]")
+        share = self.max_features
+        if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0 < float(share) <= 1:
+            raise ModelError(f"learned settings: max_features {share!r} must be a share in (0, 1] of the window "
+                             "features each split may choose among (1 = all)")
         if not 0 < float(self.threshold_quantile) < 1:
             raise ModelError(f"learned settings: threshold_quantile {self.threshold_quantile!r} must lie in (0, 1)")
 
@@ -356,7 +367,7 @@ class LearnedDetector(Detector):
         classifier = HistGradientBoostingClassifier(
             max_iter=self.max_iter, learning_rate=self.learning_rate, max_leaf_nodes=self.max_leaf_nodes,
             min_samples_leaf=self.min_samples_leaf, l2_regularization=self.l2_regularization,
-            early_stopping=False, random_state=self.seed,
+            max_features=float(self.max_features), early_stopping=False, random_state=self.seed,
         )
         # one OpenMP thread: on a busy 2-core robot PC (or CI) scikit-learn's thread team spun for minutes where
         # one thread fits in seconds, and the trees are the same either way
@@ -456,7 +467,8 @@ class LearnedDetector(Detector):
     def _restore(cls, header: dict[str, Any], tensors: dict[str, np.ndarray], prefix: str = "") -> "LearnedDetector":
         import torch
 
-        # a model saved before the median feature has no median_ticks: it was trained without one
+        # a model saved before the median feature has no median_ticks: it was trained without one (one saved
+        # before max_features, with every feature at every split: the default)
         model = cls(**{"median_ticks": 0, **header["params"]})
         model._validate_params()
         model.feature_shapes_ = {k: tuple(int(x) for x in v) for k, v in (header.get("feature_shapes") or {}).items()}
