@@ -1,0 +1,142 @@
+"""Does the learned scorer carry over to a real session it never saw? A quick stand-in, with ways to help it.
+
+    PYTHONPATH=. python benchmarks/session_transfer.py [--variants default,half-features] [--seeds 0,1]
+        [--fraction 0.6] [--root ../shared/real/hsr_yoo2021]
+
+Each of the authors' tables held out in turn. `LearnedDetector` (F/T + microphone, its default windows and
+trees) is fitted on a seeded ``--fraction`` of the other tables' trials (0.6: the share `slipviz train`'s split
+trains on), its alarm policy tuned as `train` tunes a learned detector's (tail estimate, margin 0.5, <= 1 false
+alarm a minute) on 4-fold out-of-fold scores of those trials, then applied to every trial of the held-out table.
+No validation split and no NAP members: minutes per variant where `unseen_sessions.py` takes tens, to choose what
+is worth measuring there. Printed per held-out table: frame AUROC, drops within 0.5 s and false alarms per minute
+at the policy, the ceiling (the best policy chosen on that table itself). VARIANT:
+
+* ``default``: the library's learned detector;
+* ``half-features``: each split of the trees among a seeded half of the features (``max_features`` 0.5);
+* ``regularised``: 15 leaves, at least 80 rows a leaf, L2 1;
+* ``bagging``: half-features, the held-out scores averaged over the final and the four fold models;
+* ``session-folds``: the policy tuned on leave-one-session-out scores (each training table scored by a model
+  fitted on the others) instead of the 4 folds;
+* ``session-quantile``: half-features, each held-out score less (its session's running 0.9 quantile of the
+  scores before it, until the trial's first alarm - the same quantile of the out-of-fold normal scores),
+  weighted in over the session's first 3000 ticks.
+
+Not a test; skips when the tables are absent; writes nothing derived from them. Figures:
+docs/learning-from-labels.md, "Half the features at each split, and other ways to carry over".
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+from sklearn.metrics import roc_auc_score
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from real_tables import ROOT, pooled  # noqa: E402
+
+from slipviz.evaluation.policy import Episodes, detection_at_budget, tune  # noqa: E402
+from slipviz.features.dataset import FeatureTable, table_from_authors  # noqa: E402
+from slipviz.model.learned import LearnedDetector  # noqa: E402
+
+SENSORS = ("ft", "mic")
+SETTINGS = {"half-features": {"max_features": 0.5}, "bagging": {"max_features": 0.5},
+            "session-quantile": {"max_features": 0.5},
+            "regularised": {"max_leaf_nodes": 15, "min_samples_leaf": 80, "l2_regularization": 1.0}}
+VARIANTS = ("default", "half-features", "regularised", "bagging", "session-folds", "session-quantile")
+FOLDS = 4
+
+
+def fitted(table: FeatureTable, rows: np.ndarray, variant: str, seed: int) -> LearnedDetector:
+    sub = table.select(rows & ((table.label == 0) | (table.label == 1)))
+    detector = LearnedDetector(SENSORS, seed=seed, **SETTINGS.get(variant, {}))
+    return detector.fit({m: sub.features[m] for m in SENSORS}, sub.label, trial_id=sub.trial_id)
+
+
+def scores(detector: LearnedDetector, table: FeatureTable, rows: np.ndarray | None = None) -> np.ndarray:
+    sub = table if rows is None else table.select(rows)
+    return detector.score_samples({m: sub.features[m] for m in SENSORS}, trial_id=sub.trial_id)
+
+
+def session_shifted(score: np.ndarray, table: FeatureTable, reference: float, threshold: float,
+                    level: float = 0.9, ramp: int = 3000, first: int = 300) -> np.ndarray:
+    """The scores less (the session's running ``level`` quantile of the scores before them - ``reference``),
+    trials in time order; a trial's rows from its first alarm on do not enter the quantile."""
+    out, seen = score.copy(), []
+    for trial in sorted(dict.fromkeys(table.trial_id.tolist())):
+        alarmed = False
+        for row in np.flatnonzero(table.trial_id == trial):
+            weight = min(1.0, len(seen) / ramp) if len(seen) >= first else 0.0
+            if weight:
+                out[row] = score[row] - weight * (np.quantile(seen, level) - reference)
+            alarmed = alarmed or out[row] > threshold
+            if not alarmed:
+                seen.append(score[row])
+    return out
+
+
+def held_out(tables: dict[str, FeatureTable], held: str, variant: str, seed: int, fraction: float) -> str:
+    names = [n for n in tables if n != held]
+    train = pooled([tables[n] for n in names])  # trial ids "i:..." by position in names
+    trials = np.array(list(dict.fromkeys(train.trial_id.tolist())))
+    rng = np.random.default_rng(seed + 11)
+    kept = rng.permutation(trials)[: int(round(fraction * len(trials)))]
+    fold_of = {t: i % FOLDS for i, t in enumerate(rng.permutation(kept))}
+    fold = np.array([fold_of.get(t, -1) for t in train.trial_id])
+    model = fitted(train, fold >= 0, variant, seed)
+    if variant == "session-folds":
+        session = np.array([t.split(":", 1)[0] for t in train.trial_id])
+        fold = np.where(fold >= 0, session.astype(int), -1)
+    oof, models = np.full(len(train), np.nan), []
+    for f in np.unique(fold[fold >= 0]):
+        models.append(fitted(train, (fold >= 0) & (fold != f), variant, seed))
+        oof[fold == f] = scores(models[-1], train, fold == f)
+    seen = fold >= 0
+    policy = tune(oof[seen], train.trial_id[seen], train.t_drop_s[seen], 1.0, estimate="tail", margin=0.5).policy
+    table = tables[held]
+    score = scores(model, table)
+    if variant == "bagging":
+        score = (score + sum(scores(m, table) for m in models)) / (1 + len(models))
+    if variant == "session-quantile":
+        normal = seen & (train.label == 0)
+        score = session_shifted(score, table, float(np.quantile(oof[normal], 0.9)), policy.threshold)
+    usable = (table.label == 0) | (table.label == 1)
+    auroc = roc_auc_score(table.label[usable] == 1, score[usable])
+    at = Episodes(table.trial_id, table.t_drop_s).count(policy.alarms(score, table.trial_id))
+    ceiling = detection_at_budget(score, table.trial_id, table.t_drop_s, 1.0)
+    return (f"{variant:16s} {seed:4d} {held:10s} {auroc:6.3f} {at.detection_rate:7.1%} {at.false_alarms_per_min:6.2f} "
+            f"{ceiling.detection_rate:7.1%}  {policy.describe()}")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--root", type=Path, default=ROOT)
+    parser.add_argument("--variants", default="default,half-features")
+    parser.add_argument("--seeds", default="0,1")
+    parser.add_argument("--fraction", type=float, default=0.6, help="share of the other tables' trials trained on")
+    args = parser.parse_args()
+    variants = args.variants.split(",")
+    unknown = sorted(set(variants) - set(VARIANTS))
+    if unknown:
+        print(f"unknown variant(s) {', '.join(unknown)}; use {', '.join(VARIANTS)}", file=sys.stderr)
+        return 2
+    paths = sorted(args.root.glob("data_sum*.csv"))
+    if len(paths) < 3:
+        print(f"skipped: fewer than three real tables under {args.root}")
+        return 0
+    warnings.simplefilter("ignore")
+    tables = {p.stem: table_from_authors(p) for p in paths}
+    print(f"{'variant':16s} {'seed':4s} {'held out':10s} {'AUROC':>6s} {'det.5s':>7s} {'FA/min':>6s} {'@1FA':>7s}  policy",
+          flush=True)
+    for variant in variants:
+        for seed in map(int, args.seeds.split(",")):
+            for held in tables:
+                print(held_out(tables, held, variant, seed, args.fraction), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
