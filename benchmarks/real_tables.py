@@ -60,6 +60,17 @@ AFTER_PARAMS: dict = {}
 AFTER_RECIPES = {"paper": {"bottleneck": 100}, "auto": {"bottleneck": None}}
 
 
+def authors_tables(root: Path, at_least: int) -> dict[str, FeatureTable] | None:
+    """The authors' data_sum*.csv tables under ``root`` by name (warnings off), or None (a skip line printed) when
+    there are fewer than ``at_least``: the benchmarks that hold tables out skip cleanly where they are absent."""
+    paths = sorted(root.glob("data_sum*.csv"))
+    if len(paths) < at_least:
+        print(f"skipped: fewer than {at_least} real tables under {root}")
+        return None
+    warnings.simplefilter("ignore")
+    return {p.stem: table_from_authors(p) for p in paths}
+
+
 def pooled(tables: list[FeatureTable]) -> FeatureTable:
     """Concatenate tables; trial ids get the file index so trials of different files never merge."""
     return concat_tables([

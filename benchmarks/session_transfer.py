@@ -29,17 +29,16 @@ from __future__ import annotations
 
 import argparse
 import sys
-import warnings
 from pathlib import Path
 
 import numpy as np
 from sklearn.metrics import roc_auc_score
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from real_tables import ROOT, pooled  # noqa: E402
+from real_tables import ROOT, authors_tables, pooled  # noqa: E402
 
 from slipviz.evaluation.policy import Episodes, detection_at_budget, tune  # noqa: E402
-from slipviz.features.dataset import FeatureTable, table_from_authors  # noqa: E402
+from slipviz.features.dataset import FeatureTable  # noqa: E402
 from slipviz.model.learned import LearnedDetector  # noqa: E402
 
 SENSORS = ("ft", "mic")
@@ -123,12 +122,9 @@ def main() -> int:
     if unknown:
         print(f"unknown variant(s) {', '.join(unknown)}; use {', '.join(VARIANTS)}", file=sys.stderr)
         return 2
-    paths = sorted(args.root.glob("data_sum*.csv"))
-    if len(paths) < 3:
-        print(f"skipped: fewer than three real tables under {args.root}")
+    tables = authors_tables(args.root, 3)
+    if tables is None:
         return 0
-    warnings.simplefilter("ignore")
-    tables = {p.stem: table_from_authors(p) for p in paths}
     print(f"{'variant':16s} {'seed':4s} {'held out':10s} {'AUROC':>6s} {'det.5s':>7s} {'FA/min':>6s} {'@1FA':>7s}  policy",
           flush=True)
     for variant in variants:

@@ -24,19 +24,18 @@ import argparse
 import dataclasses
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from learning_curve import baseline, baseline_features  # noqa: E402
-from real_tables import ROOT, SETS, fmt, pooled  # noqa: E402
+from real_tables import ROOT, SETS, authors_tables, fmt, pooled  # noqa: E402
 
 from slipviz.evaluation.experiment import TrainConfig, run  # noqa: E402
 from slipviz.evaluation.split import Split  # noqa: E402
 from slipviz.evaluation.unseen import evaluate_model  # noqa: E402
-from slipviz.features.dataset import concat_tables, table_from_authors  # noqa: E402
+from slipviz.features.dataset import concat_tables  # noqa: E402
 
 
 def baseline_unseen(train, split: Split, held, unseen, seed: int, xs: dict):
@@ -78,12 +77,9 @@ def main() -> int:
     parser.add_argument("--baseline", action=argparse.BooleanOptionalAction, default=True,
                         help="the issue's HGB baseline (benchmarks/learning_curve.py) on the same splits (budget 1/min)")
     args = parser.parse_args()
-    paths = sorted(args.root.glob("data_sum*.csv"))
-    if len(paths) < 2:
-        print(f"skipped: fewer than two real tables under {args.root}")
+    tables = authors_tables(args.root, 2)
+    if tables is None:
         return 0
-    warnings.simplefilter("ignore")
-    tables = {p.stem: table_from_authors(p) for p in paths}
     print(f"{'held out':10s} {'seed':4s} {'detector':8s} {'AUROC':>6s} {'det.5s':>6s} {'med s':>5s} {'FA/min':>6s} "
           f"{'min':>5s} {'@1FA':>6s} | {'own test det':>12s} {'FA/min':>6s} {'s':>5s}  policy", flush=True)
     xs: dict = {}  # the baseline's features per held-out table (the same for every seed)
