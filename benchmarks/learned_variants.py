@@ -83,10 +83,17 @@ def combined(variant: str):
     return relative_to, kept, ticks, policy
 
 
+def with_defaults(settings: dict) -> None:
+    """LearnedDetector's defaults changed to ``settings`` (what a caller passes still wins)."""
+    init = learned.LearnedDetector.__init__
+    learned.LearnedDetector.__init__ = lambda self, *a, **k: init(self, *a, **{**settings, **k})
+
+
 def install(variant: str) -> None:
+    if variant == "default":
+        return
     if variant in ON_DEFAULT:
-        init, settings = learned.LearnedDetector.__init__, ON_DEFAULT[variant]
-        learned.LearnedDetector.__init__ = lambda self, *a, **k: init(self, *a, **{**settings, **k})
+        with_defaults(ON_DEFAULT[variant])
         return
     relative_to, kept, ticks, policy = combined(variant)
     windows = learned.LearnedDetector.windows
@@ -104,13 +111,9 @@ def install(variant: str) -> None:
                  if relative_to is None or m in relative_to]
         return np.concatenate([base[:, columns], *extra], axis=1)
 
-    if variant == "default":
-        return
     if relative_to is None or relative_to or kept:
         learned.LearnedDetector.windows = varied
-    base = {**BEFORE, **({"window_ticks": ticks} if ticks is not None else {})}
-    init = learned.LearnedDetector.__init__
-    learned.LearnedDetector.__init__ = lambda self, *a, **k: init(self, *a, **{**base, **k})
+    with_defaults({**BEFORE, **({"window_ticks": ticks} if ticks is not None else {})})
     if policy is not None:
         experiment.TrainConfig.policy_tuning = lambda self: policy
 

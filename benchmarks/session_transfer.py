@@ -35,6 +35,7 @@ import numpy as np
 from sklearn.metrics import roc_auc_score
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from learned_variants import ON_DEFAULT  # noqa: E402
 from real_tables import ROOT, authors_tables, pooled  # noqa: E402
 
 from slipviz.evaluation.policy import Episodes, detection_at_budget, tune  # noqa: E402
@@ -42,8 +43,8 @@ from slipviz.features.dataset import FeatureTable  # noqa: E402
 from slipviz.model.learned import LearnedDetector  # noqa: E402
 
 SENSORS = ("ft", "mic")
-SETTINGS = {"half-features": {"max_features": 0.5}, "bagging": {"max_features": 0.5},
-            "session-quantile": {"max_features": 0.5},
+HALF = ON_DEFAULT["half-features"]  # the same setting learned_variants.py measures in the library
+SETTINGS = {"half-features": HALF, "bagging": HALF, "session-quantile": HALF,
             "regularised": {"max_leaf_nodes": 15, "min_samples_leaf": 80, "l2_regularization": 1.0}}
 VARIANTS = ("default", "half-features", "regularised", "bagging", "session-folds", "session-quantile")
 FOLDS = 4
