@@ -428,7 +428,7 @@ def test_frames_decoded_after_the_ticks_they_complete_give_the_same_ticks(bags, 
         for m in model.modalities:
             assert np.array_equal(x.features[m], y.features[m]), (x.stamp_ns, m)
     # which push scores a stalled tick or integrates a frame ahead differs (the undecodable frame's push emits ticks when lazy), not what
-    ahead = lambda c: replace(c, speculated_ticks=0, speculations_used=0, blocks_ahead=0, blocks_used=0)  # noqa: E731
+    ahead = lambda c: replace(c, speculated_ticks=0, speculations_used=0, blocks_ahead=0, blocks_used=0, blocks_at_tick=0)  # noqa: E731
     assert ahead(late.counters) == ahead(eager.counters) and late.counters.invalid == 1
 
 
@@ -482,6 +482,21 @@ def test_camera_frames_integrated_ahead_give_the_same_ticks(bags, model):
     rows = {m: np.concatenate([t.features[m] for t in a]) for m in model.modalities}
     blocks = {m: model.integrated_block(m, rows[m]) for m in model.image_modalities_}
     np.testing.assert_allclose(model.score_samples(rows, integrated=blocks), model.score_samples(rows), rtol=1e-6)
+
+
+def test_frames_are_integrated_ahead_for_every_tick_a_lagging_microphone_holds_back(bags, model):
+    """The microphone's chunks arrive 0.35 s late (a chunked stream holds the grid back): each camera frame is still
+    integrated when it arrives, for whichever pending tick will take it, not at the tick its chunk completes."""
+    messages = _messages(bags[0], model)
+    late = sorted(messages, key=lambda m: m.bag_ns + (350_000_000 if m.role == "audio" else 0))
+    ahead = OnlineDetector(model, start_roles=["head_rgb"], keep_features=True)
+    plain = OnlineDetector(model, start_roles=["head_rgb"], keep_features=True, integrate_ahead=False)
+    a, b = _feed(ahead, late), _feed(plain, late)
+    assert [t.stamp_ns for t in a] == [t.stamp_ns for t in b] and len(a) > 20
+    np.testing.assert_allclose([t.score for t in a], [t.score for t in b], rtol=1e-5, atol=1e-6)
+    # integrated for the next tick only, most of them were worked inside a tick's score (42 of 48 here)
+    assert ahead.counters.blocks_at_tick <= 0.1 * ahead.counters.blocks_ahead, ahead.counters
+    assert ahead.counters.blocks_ahead > 0 and plain.counters.blocks_ahead == 0
 
 
 @pytest.fixture(scope="module")

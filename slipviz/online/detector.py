@@ -165,6 +165,7 @@ class OnlineCounters:
     speculations_used: int = 0  # of those, emitted with that score (their rows had not changed)
     blocks_ahead: int = 0  # camera frames integrated before the tick that takes them
     blocks_used: int = 0  # a tick's camera blocks found integrated (ahead, or by an earlier scoring of the frame)
+    blocks_at_tick: int = 0  # a tick's camera blocks not ready: integrated inside its score, which waits for them
     stale_ticks: int = 0  # ticks with at least one stale modality
     skipped_ticks: int = 0  # not emitted: inside a forward clock jump beyond jump_ns
     reanchors: int = 0  # grid moved back after a clock reset
@@ -424,16 +425,26 @@ class OnlineDetector:
         return out
 
     def _integrate_ahead(self) -> None:
-        """Integrate the frame each camera would give the next tick now, unless a newer one is due before it."""
+        """Integrate now the frame each camera would give each pending tick, unless a newer one is due before it.
+
+        Why every pending tick, not only the next: a stream that arrives in chunks (the microphone) holds the grid
+        back while the cameras' frames for the ticks after it arrive; its chunk then completes several ticks at
+        once, and a frame integrated only for the next tick left the later ones to integrate theirs inside their
+        score (35 of 110 ticks of a demo replay, 3 ms each)."""
+        newest = max((self._streams[name].reaches_ns() or self._next for name in self._block_modalities), default=self._next)
         t = self._next
-        for name, stamp in self._frame_stamps(t).items():
-            if stamp is None or (name, stamp) in self._blocks:
-                continue
-            stream = self._streams[name]
-            if stream.period_ns is not None and stamp + stream.period_ns <= t:
-                continue  # the next frame is due by the tick and would replace this one
-            self._blocks[(name, stamp)] = self.detector.integrated_block(name, stream.row(t)[0])
-            self.counters.blocks_ahead += 1
+        for _ in range(MAX_BATCH):
+            if t > newest + TICK_NS:
+                break
+            for name, stamp in self._frame_stamps(t).items():
+                if stamp is None or (name, stamp) in self._blocks:
+                    continue
+                stream = self._streams[name]
+                if stream.period_ns is not None and stamp + stream.period_ns <= t:
+                    continue  # the next frame is due by the tick and would replace this one
+                self._blocks[(name, stamp)] = self.detector.integrated_block(name, stream.row(t)[0])
+                self.counters.blocks_ahead += 1
+            t += TICK_NS
 
     def _frame_stamps(self, t: int) -> dict[str, int | None]:
         """The stamp of the frame each camera gives tick t (None: none yet, the empty row)."""
@@ -502,6 +513,7 @@ class OnlineDetector:
             blocks = [self._blocks.get((name, stamp)) if stamp is not None else None for stamp in frames[name]]
             missing = [i for i, block in enumerate(blocks) if block is None]
             self.counters.blocks_used += len(blocks) - len(missing)
+            self.counters.blocks_at_tick += len(missing)
             if missing:
                 computed = self.detector.integrated_block(name, np.concatenate([rows[name][i] for i in missing]))
                 for j, i in enumerate(missing):
