@@ -21,7 +21,10 @@ possible, `--runs` times, interleaved, with
   speculate_after_ns: the ticks a resuming camera completes together then
   wait for the newest of them alone); and as it is, with each camera frame
   integrated (its conv branch run) once it has arrived ("+frames",
-  integrate_ahead: a tick's score runs the autoencoder and NAP only).
+  integrate_ahead: a tick's score runs the autoencoder and NAP only); and,
+  as it is, a fused model's widest member scored on a second thread while
+  the others score ("+members", parallel_members; no change for a model
+  without members).
 
 Latency per tick runs from the arrival of the message that completed the
 tick (before it is deserialised and decoded) to its score. Each figure is the
@@ -60,11 +63,12 @@ PAPER_MS = 29.3
 TARGET_P99_MS = 10.0
 #: online detector options compared, the baseline (the detector before them) first
 CONFIGS: dict[str, dict] = {
-    "before": dict(compute_ahead=False, batch_ticks=False, lazy_images=False, speculate_after_ns=None, integrate_ahead=False),
-    "ahead+batch": dict(compute_ahead=True, batch_ticks=True, lazy_images=False, speculate_after_ns=None, integrate_ahead=False),
-    "+lazy": dict(compute_ahead=True, batch_ticks=True, lazy_images=True, speculate_after_ns=None, integrate_ahead=False),
-    "+stall": dict(compute_ahead=True, batch_ticks=True, lazy_images=True, integrate_ahead=False),
-    "+frames": dict(compute_ahead=True, batch_ticks=True, lazy_images=True),
+    "before": dict(compute_ahead=False, batch_ticks=False, lazy_images=False, speculate_after_ns=None, integrate_ahead=False, parallel_members=False),
+    "ahead+batch": dict(compute_ahead=True, batch_ticks=True, lazy_images=False, speculate_after_ns=None, integrate_ahead=False, parallel_members=False),
+    "+lazy": dict(compute_ahead=True, batch_ticks=True, lazy_images=True, speculate_after_ns=None, integrate_ahead=False, parallel_members=False),
+    "+stall": dict(compute_ahead=True, batch_ticks=True, lazy_images=True, integrate_ahead=False, parallel_members=False),
+    "+frames": dict(compute_ahead=True, batch_ticks=True, lazy_images=True, parallel_members=False),
+    "+members": dict(compute_ahead=True, batch_ticks=True, lazy_images=True),
 }
 
 

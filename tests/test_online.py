@@ -548,6 +548,37 @@ def test_a_camera_hybrids_frames_are_worked_ahead_with_the_same_scores(bags, tri
     assert len(calls) - at_ticks == len(b) and plain.counters.blocks_ahead == 0
 
 
+def test_a_hybrids_widest_member_scores_on_the_worker_thread_with_the_same_scores(bags, camera_hybrid):
+    """At each tick the member with the widest input (early: camera + F/T) scores on the shared worker thread while
+    the others score on the caller's; every score and member surprise equals the one-thread detector's."""
+    import threading
+
+    from slipviz.engine import one_thread
+
+    det = camera_hybrid
+    widest = max((n for n in det.detectors_ if n != "learned"), key=lambda n: det.detectors_[n].n_features_in_)
+    assert widest == "early"
+    threads: dict[str, set[str]] = {name: set() for name in det.detectors_}
+    for name, member in det.detectors_.items():
+        member.score_samples = (lambda real, name: lambda *a, **k: threads[name].add(threading.current_thread().name)
+                                or real(*a, **k))(member.score_samples, name)
+    try:
+        with one_thread():
+            messages = _messages(bags[0], det)
+            a = _feed(OnlineDetector(det, start_roles=["head_rgb"]), messages)
+            seen = {name: set(v) for name, v in threads.items()}
+            b = _feed(OnlineDetector(det, start_roles=["head_rgb"], parallel_members=False), messages)
+    finally:
+        for member in det.detectors_.values():
+            del member.score_samples
+    assert [t.stamp_ns for t in a] == [t.stamp_ns for t in b] and len(a) > 20
+    np.testing.assert_array_equal([t.score for t in a], [t.score for t in b])
+    assert [t.members for t in a] == [t.members for t in b] and [t.alarm for t in a] == [t.alarm for t in b]
+    main = threading.current_thread().name
+    assert seen["early"] == {"slipviz-member_0"} and seen["ft"] == seen["learned"] == {main}, seen
+    assert threads["early"] == {"slipviz-member_0", main}  # the one-thread detector: early on the caller's too
+
+
 def test_a_learned_detectors_camera_means_are_worked_ahead_with_the_same_scores(bags, trials):
     """A learned detector alone on a camera: each frame's branch means computed as it arrives feed its windows;
     the scores equal those with the means computed at the tick."""

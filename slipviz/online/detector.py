@@ -35,7 +35,12 @@ the offline features (features/extract.py) from what has arrived so far:
   For a fused or hybrid model a frame's block is everything its members take
   of that camera alone (`FusedDetector.integrated_block`): the whole score of
   a member on that camera, other members' conv branches, the learned
-  member's branch means; the tick runs what needs its other sensors.
+  member's branch means; the tick runs what needs its other sensors. Frames
+  are integrated for every pending tick, not only the next: a microphone
+  chunk completes several ticks at once, after their frames have arrived.
+- a fused model's member with the widest input (the hybrid's early member,
+  whose weights dominate a tick) scores on one worker thread while the other
+  members score on the caller's (`parallel_members`); the same scores.
 - a tick that waits only on a stream overdue by `speculate_after_ns` of
   stream time (a stalled camera: its next frame, due within ~70 ms, has not
   come) is scored ahead on what has arrived, one such tick per push, while
@@ -75,9 +80,12 @@ Robustness (never raises on data; every case has a counter in `counters`):
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
+from functools import cache
 from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
 
 import numpy as np
@@ -204,6 +212,7 @@ class OnlineDetector:
         batch_ticks: bool = True,
         speculate_after_ns: int | None = DEFAULT_SPECULATE_AFTER_NS,
         integrate_ahead: bool = True,
+        parallel_members: bool = True,
     ):
         self.detector = detector
         self.modalities: tuple[str, ...] = ordered(detector.modalities)
@@ -247,6 +256,8 @@ class OnlineDetector:
         self._block_modalities: tuple[str, ...] = tuple(m for m in blocks if isinstance(self._streams.get(m), SampleStream))
         # (modality, frame stamp) -> its block: an array (1, width), or {member: array} for a fused model
         self._blocks: dict[tuple[str, int], Any] = {}
+        # a fused model's widest member scores on a second thread while the others score on this one
+        self._executor = member_executor() if parallel_members and detector.has_members else None
         self._next: int | None = None  # next tick to emit
         self._provisional: tuple[str, int] | None = None  # (role, stamp) of a lazy payload not decoded yet
         self._end = 0  # newest stamp of any grid role (the grid's end at flush)
@@ -502,7 +513,7 @@ class OnlineDetector:
         if not self.detector.has_members:
             return np.asarray(self.detector.score_samples(features, **given, **history), np.float64), {}
         # a fused model: its members' surprises, then the rule over them
-        surprises = self.detector.member_surprises(features, **given, **history)
+        surprises = self.detector.member_surprises(features, **given, **history, executor=self._executor)
         members = {name: np.asarray(v, np.float64) for name, v in surprises.items()}
         return np.asarray(self.detector.fuse(surprises), np.float64), members
 
@@ -582,6 +593,19 @@ class OnlineDetector:
                 members={name: float(v[i]) for name, v in members.items()}, stages=dict(stages),
             ))
         return out
+
+
+@cache
+def member_executor() -> ThreadPoolExecutor:
+    """The one worker thread every online detector shares for a fused model's widest member.
+
+    Why: at batch 1 that member's autoencoder and NAP read most of a tick's weights (the demo hybrid's early
+    member ~5 ms of ~8); torch leaves the GIL while it multiplies, so the other members score meanwhile."""
+    return ThreadPoolExecutor(max_workers=1, thread_name_prefix="slipviz-member")
+
+
+# a forked child (a process pool's worker) has no copy of the thread: it makes its own executor
+os.register_at_fork(after_in_child=member_executor.cache_clear)
 
 
 def block_rows(block: Any, start: int, stop: int) -> Any:
