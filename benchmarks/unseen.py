@@ -58,15 +58,19 @@ def main() -> int:
     parser.add_argument("dataset", type=Path)
     parser.add_argument("--by", default="object,condition")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--values", default=None,
+                        help="only these held-out values, comma-separated (a rerun of some: ~10 min each); skips the by-trial row")
     args = parser.parse_args()
+    only = None if args.values is None else set(args.values.split(","))
     warnings.filterwarnings("ignore")
     table = FeatureTable.load(args.dataset)
     mods = tuple(m for m in ("hand_rgb", "head_depth", "ft", "mic") if m in table.modalities)
     print(f"{'held out':28s} {'paper':>5s} {'hybrid':>6s} {'diff':>6s} {'':18s} at each one's policy", flush=True)
-    row("none (split by trial)", table, make_split(table, "trial", args.seed), args.seed, mods)
+    if only is None:
+        row("none (split by trial)", table, make_split(table, "trial", args.seed), args.seed, mods)
     for factor in args.by.split(","):
         values = getattr(table, factor)
-        for value in sorted(set(values.tolist())):
+        for value in sorted(set(values.tolist()) if only is None else set(values.tolist()) & only):
             row(f"{factor} {value}", table, leave_out(table, values, value, args.seed), args.seed, mods)
     return 0
 
