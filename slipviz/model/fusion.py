@@ -56,10 +56,9 @@ validation scores under ``calibrator.<name>.sorted``, and the rule.
 from __future__ import annotations
 
 import itertools
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -480,47 +479,62 @@ class FusedDetector(Detector):
     def member_scores(
         self, features: Mapping[str, Any], trial_id: Any | None = None, *, relative_rows: Any | None = None,
         windows: Any | None = None, integrated: Mapping[str, Mapping[str, np.ndarray]] | None = None,
-        executor: Executor | None = None,
+        executor: Executor | None = None, history: Callable[[], Mapping[str, Any]] | None = None,
     ) -> dict[str, np.ndarray]:
         """Each member's own score (uncalibrated: NAP, or the learned member's log-odds), by member name.
 
         Members with history take it from ``trial_id`` (offline: whole trials in time order) or online from a
         `history_stream()`'s output for these rows: ``relative_rows`` (the context member), ``windows`` (the
-        learned member). ``integrated``: `integrated_block` of cameras' frames computed before, {camera: block}.
-        ``executor``: the member with the widest input scores there while the others score on this thread (the
-        online detector's ticks); each member's own computation, so the same scores either way.
+        learned member), or ``history``, a call that pushes these rows into it and returns that output.
+        ``integrated``: `integrated_block` of cameras' frames computed before, {camera: block}.
+        ``executor``: the member with the widest input scores there while the others score on this thread, and
+        ``history`` is pushed meanwhile (the online detector's ticks); each member's own computation, so the
+        same scores either way.
         """
         if not hasattr(self, "detectors_"):
             raise ModelError("fusion: this detector is not fitted; call fit(...) first")
+        pending = None
+        if executor is not None:
+            widest = self._widest_member(integrated)
+            if widest is not None:
+                inputs = {m: features[m] for m in self.member_sets[widest] if m in features}
+                blocks = member_blocks(integrated, widest)
+                pending = widest, executor.submit(self.detectors_[widest].score_samples, inputs, integrated=blocks or None)
+        if history is not None:
+            pushed = history()
+            relative_rows, windows = pushed.get("relative_rows", relative_rows), pushed.get("windows", windows)
         inputs = self._member_inputs(features, trial_id, relative_rows)
-        ready, work = {}, {}
+        out = {}
         for name, det in self.detectors_.items():
             blocks = member_blocks(integrated, name)
             frame = next((m for m in blocks if self._scored_by_frame(name, m)), None)
+            if pending is not None and name == pending[0]:
+                continue
             if name == LEARNED:
-                work[name] = partial(det.score_samples, inputs[name], trial_id=trial_id, windows=windows, integrated=blocks)
+                out[name] = det.score_samples(inputs[name], trial_id=trial_id, windows=windows, integrated=blocks)
             elif frame is not None:  # the member's whole score, worked when the frame arrived
-                ready[name] = blocks[frame]
+                out[name] = blocks[frame]
             else:
-                work[name] = partial(det.score_samples, inputs[name], integrated=blocks or None)
-        heaviest = None
-        if executor is not None and len(work) > 1:
-            # at batch 1 the widest autoencoder reads most of the tick's weights (the trees, a fraction of a ms)
-            heaviest = max(work, key=lambda name: 0 if name == LEARNED else self.detectors_[name].n_features_in_)
-            pending = executor.submit(work.pop(heaviest))
-        ready.update({name: score() for name, score in work.items()})
-        if heaviest is not None:
-            ready[heaviest] = pending.result()
-        return {name: ready[name] for name in self.detectors_}
+                out[name] = det.score_samples(inputs[name], integrated=blocks or None)
+        if pending is not None:
+            out[pending[0]] = pending[1].result()
+        return {name: out[name] for name in self.detectors_}
+
+    def _widest_member(self, integrated: Mapping[str, Mapping[str, np.ndarray]] | None) -> str | None:
+        """The NAP member with the widest input that this call computes (not one scored when its frame arrived,
+        not the context member, which needs the history): at batch 1 it reads most of a tick's weights."""
+        names = [name for name in self.member_sets if name in self.detectors_
+                 and not any(self._scored_by_frame(name, m) for m in member_blocks(integrated, name))]
+        return max(names, key=lambda name: self.detectors_[name].n_features_in_, default=None)
 
     def member_surprises(
         self, features: Mapping[str, Any], trial_id: Any | None = None, *, relative_rows: Any | None = None,
         windows: Any | None = None, integrated: Mapping[str, Mapping[str, np.ndarray]] | None = None,
-        executor: Executor | None = None,
+        executor: Executor | None = None, history: Callable[[], Mapping[str, Any]] | None = None,
     ) -> dict[str, np.ndarray]:
         """Each member's calibrated surprise, -log P(normal validation score >= s): which sensor fired."""
         raw = self.member_scores(features, trial_id, relative_rows=relative_rows, windows=windows, integrated=integrated,
-                                 executor=executor)
+                                 executor=executor, history=history)
         return {name: self.calibrators_[name].surprise(s) for name, s in raw.items()}
 
     def score_samples(self, features: Mapping[str, Any], kind: str | None = None, *, trial_id: Any | None = None,

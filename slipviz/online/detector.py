@@ -504,16 +504,19 @@ class OnlineDetector:
         # the cameras' blocks of frames that arrived before their tick (integrated ahead), the others now
         integrated = self._integrated(rows, frames) if self._block_modalities else {}
         given = {"integrated": integrated} if integrated else {}
-        history = {}
-        if history_stream is not None:  # each tick's rows into the trial's history, in time order
+
+        def push_history() -> dict[str, np.ndarray]:  # each tick's rows into the trial's history, in time order
             pushed = [history_stream.push({name: v[i] for name, v in rows.items()},
                                          integrated={name: block_rows(b, i, i + 1) for name, b in integrated.items()})
                       for i in range(len(next(iter(rows.values()))))]
-            history = {key: np.concatenate([p[key] for p in pushed]) for key in pushed[0]}
+            return {key: np.concatenate([p[key] for p in pushed]) for key in pushed[0]}
+
         if not self.detector.has_members:
+            history = push_history() if history_stream is not None else {}
             return np.asarray(self.detector.score_samples(features, **given, **history), np.float64), {}
-        # a fused model: its members' surprises, then the rule over them
-        surprises = self.detector.member_surprises(features, **given, **history, executor=self._executor)
+        # a fused model: its members' surprises (the history pushed once its widest member is under way), then the rule
+        surprises = self.detector.member_surprises(features, **given, executor=self._executor,
+                                                   history=push_history if history_stream is not None else None)
         members = {name: np.asarray(v, np.float64) for name, v in surprises.items()}
         return np.asarray(self.detector.fuse(surprises), np.float64), members
 
