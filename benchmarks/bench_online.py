@@ -31,7 +31,8 @@ tick (before it is deserialised and decoded) to its score. Each figure is the
 median over the runs; ratios are against "model alone" (one row scored back
 to back, its camera frames integrated in the call: the floor of a tick that
 integrates them at its score, so "+frames" can go below it) measured in the same run. CPU ms
-per tick is the replay thread's CPU time over the ticks: work, which the load
+per tick is the replay thread's CPU time over the ticks ("+members": without the
+worker thread's share): work, which the load
 of other processes inflates less than wall time. The load average is printed
 before and after. The paper reports 29.3 ms per sample (12.0 integration +
 2.7 autoencoder + 14.6 NAP).
