@@ -11,6 +11,11 @@ tick of the long run with each: false alarms = alarm onsets of the stored policy
 that operation, per condition and in all. ``KIND@F`` in --detectors: the alarm policy tuned on out-of-fold scores
 of F folds of the training and validation trials (`TrainConfig.policy_folds`; ``@0``: on the validation trials
 alone; plain KIND: as `slipviz train` chooses). Not a test.
+
+Then what a lower rate would cost: the stored policy's rule (k of n, refractory) at the lowest threshold whose
+false alarms on the long run stay within 60, 10, 3 and 1 per hour, and the drops its own test trials catch there
+(within 0.5 s) at that threshold. The threshold is chosen on the long run itself, so these rows say what the
+ranking allows, not what a policy tuned on short trials could promise.
 """
 
 from __future__ import annotations
@@ -20,6 +25,8 @@ import sys
 import time
 import warnings
 from pathlib import Path
+
+from dataclasses import replace
 
 import numpy as np
 
@@ -42,6 +49,30 @@ def dataset(folder: Path, specs, cache: Path) -> FeatureTable:
     if not target.exists():
         build_dataset([folder], cache_dir=cache).save(target)
     return FeatureTable.load(target)
+
+
+#: false alarms per hour the trade-off rows aim at
+RATES_PER_HOUR = (60, 10, 3, 1)
+
+
+def tradeoff(policy, long_frame: dict, long_ep: Episodes, test_frame: dict, test_ep: Episodes) -> list[tuple]:
+    """(rate, threshold, false alarms per hour on the long run, drops caught / drops on the test trials) for each
+    rate of RATES_PER_HOUR: the policy's rule at the lowest threshold within that rate on the long run."""
+    normal = long_frame["nap"][long_ep.normal]
+    candidates = np.unique(np.concatenate([np.quantile(normal, np.linspace(0.9, 1.0, 1001)), [np.nextafter(normal.max(), np.inf)]]))
+    hours = long_ep.normal_min / 60
+    per_hour = []
+    for t in candidates:
+        at = replace(policy, threshold=float(t))
+        per_hour.append(long_ep.count(at.alarms(long_frame["nap"], long_frame["trial_id"])).false_alarms / hours)
+    per_hour = np.array(per_hour)
+    out = []
+    for rate in RATES_PER_HOUR:
+        within = np.flatnonzero(per_hour <= rate)
+        t = float(candidates[within[0]])
+        test = test_ep.count(replace(policy, threshold=t).alarms(test_frame["nap"], test_frame["trial_id"]))
+        out.append((rate, t, float(per_hour[within[0]]), test.detected, test.drops))
+    return out
 
 
 def main() -> int:
@@ -84,6 +115,14 @@ def main() -> int:
         at = result.policy_events() or {}
         print(f"{'':9s} (its own test trials: {at.get('detected')}/{at.get('drops')} drops, "
               f"{at.get('false_alarms_per_min', float('nan')):.2f} FA/min)", flush=True)
+        trained = score_table(detector, train)
+        test = {key: trained[key][trained["split"] == "test"] for key in ("nap", "trial_id", "t_drop_s")}
+        print(f"{'':9s} the same rule at lower rates (threshold chosen on the long run itself; stored: "
+              f"{detector.policy.threshold:.4g}):", flush=True)
+        for rate, t, got, caught, drops in tradeoff(detector.policy, frame, episodes, test,
+                                                     Episodes(test["trial_id"], test["t_drop_s"])):
+            print(f"{'':9s}   <= {rate:2d} / h: threshold {t:.4g}, {got:5.2f} / h on the long run, "
+                  f"test drops {caught}/{drops}", flush=True)
     return 0
 
 
