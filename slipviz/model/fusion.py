@@ -286,7 +286,7 @@ class FusedDetector(Detector):
     def _member_inputs(
         self, features: Mapping[str, Any], trial_id: Any | None, relative_rows: Any | None = None,
     ) -> dict[str, dict[str, np.ndarray]]:
-        inputs = {name: {m: features[m] for m in mods if m in features} for name, mods in self.member_sets.items()}
+        inputs = self._set_inputs(features)
         if self.learned is not None:
             inputs[LEARNED] = {m: features[m] for m in self.modalities if m in features}
         if self.context_lag and self.context_modality:
@@ -298,6 +298,10 @@ class FusedDetector(Detector):
                 relative_rows = relative(features[m], trial_id, self.context_lag)
             inputs[f"{m}_rel"] = {m: np.asarray(relative_rows)}
         return inputs
+
+    def _set_inputs(self, features: Mapping[str, Any]) -> dict[str, dict[str, np.ndarray]]:
+        """Each NAP member of `member_sets` -> its modalities' rows (no history needed)."""
+        return {name: {m: features[m] for m in mods if m in features} for name, mods in self.member_sets.items()}
 
     def history_stream(self) -> "FusedHistory | None":
         """A fresh per-trial stream of what the members with history take (the context member's relative rows,
@@ -497,9 +501,9 @@ class FusedDetector(Detector):
         if executor is not None:
             widest = self._widest_member(integrated)
             if widest is not None:
-                inputs = {m: features[m] for m in self.member_sets[widest] if m in features}
                 blocks = member_blocks(integrated, widest)
-                pending = widest, executor.submit(self.detectors_[widest].score_samples, inputs, integrated=blocks or None)
+                pending = widest, executor.submit(self.detectors_[widest].score_samples, self._set_inputs(features)[widest],
+                                                  integrated=blocks or None)
         if history is not None:
             pushed = history()
             relative_rows, windows = pushed.get("relative_rows", relative_rows), pushed.get("windows", windows)
