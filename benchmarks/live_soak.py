@@ -7,7 +7,9 @@ Foxglove SDK's server, real time unless --speed), and runs the live client in th
 (default: the demo's hybrid under .slipviz/, from `slipviz demo`) for --minutes. Every --every-s it prints
 this process's resident memory (RSS) and its growth since the first sample, the client's queue now and at
 most, frames dropped, clock jumps (one per pass of the loop), the frames received, and the latency of that
-interval's ticks (p50, p99: message arrival to score) and alarm lines (p99: message arrival to the line). At the end: ticks per
+interval's ticks (p50, p99: message arrival to score), the model call's share of them (score p50, p99: the
+`score` stage), the CPU this process and the server used (% of one core) and the hypervisor's steal (% of
+the host), and alarm lines (p99: message arrival to the line). At the end: ticks per
 pass against the ticks an offline replay of the bag gives (no tick lost), and per-tick latency (message
 arrival to score) p50 / p99 in the first and the last minute. Targets of issue "Live from the robot": RSS
 growth < 50 MB over an hour, no tick lost, no queue growth, latency p99 unchanged from the first minute to
@@ -17,6 +19,7 @@ the last.
 from __future__ import annotations
 
 import argparse
+import os
 import socket
 import subprocess
 import sys
@@ -33,6 +36,18 @@ def rss_mb() -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+def cpu_s(stat: str) -> float:
+    """User + system CPU seconds of a process, from its /proc/PID/stat."""
+    fields = Path(stat).read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def host_ticks() -> tuple[int, int]:
+    """(steal, total) jiffies of every CPU: the hypervisor's share of this host's time (/proc/stat)."""
+    values = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    return values[7], sum(values[:8])
 
 
 def free_port() -> int:
@@ -79,9 +94,11 @@ def main() -> int:
     print(f"model {model_path}, bag {bag.name} ({offline} ticks offline), {args.minutes:g} min at speed {args.speed:g}",
           flush=True)
     print(f"{'min':>6s} {'RSS MB':>8s} {'growth':>7s} {'queue':>6s} {'max q':>6s} {'dropped':>8s} {'jumps':>6s} "
-          f"{'frames':>8s} {'tick p50':>8s} {'tick p99':>8s} {'alarms':>6s} {'alarm p99':>9s}", flush=True)
+          f"{'frames':>8s} {'tick p50':>8s} {'tick p99':>8s} {'scr p50':>7s} {'scr p99':>7s} {'cpu %':>6s} "
+          f"{'srv %':>6s} {'steal':>6s} {'alarms':>6s} {'alarm p99':>9s}", flush=True)
     started = time.monotonic()
     thread.start()
+    clock, own, served, (steal, total) = time.monotonic(), cpu_s("/proc/self/stat"), cpu_s(f"/proc/{server.pid}/stat"), host_ticks()
     first = None
     seen_ticks = seen_alarms = 0
     intervals: list[tuple[float, float, float]] = []  # (minute, tick p99, alarm p99) of each interval
@@ -92,13 +109,22 @@ def main() -> int:
             first = rss if first is None else first
             c = session.counters
             # this interval's ticks and alarm lines only: the latency of the first minute against the last
-            tick_ms, alarm_ms, seen_ticks, seen_alarms = session.latencies_since(seen_ticks, seen_alarms)
+            ticks, alarm_ms, seen_ticks, seen_alarms = session.ticks_since(seen_ticks, seen_alarms)
+            tick_ms = [t.latency_ns / 1e6 for t in ticks]
+            score_ms = [t.stages.get("score", 0) / 1e6 for t in ticks]
             p50, p99 = (np.median(tick_ms), np.quantile(tick_ms, 0.99)) if tick_ms else (float("nan"),) * 2
+            s50, s99 = (np.median(score_ms), np.quantile(score_ms, 0.99)) if score_ms else (float("nan"),) * 2
+            now, own_now, served_now, (steal_now, total_now) = (time.monotonic(), cpu_s("/proc/self/stat"),
+                                                                 cpu_s(f"/proc/{server.pid}/stat"), host_ticks())
+            cpu, srv = (100 * (own_now - own) / (now - clock), 100 * (served_now - served) / (now - clock))
+            stolen = 100 * (steal_now - steal) / max(1, total_now - total)
+            clock, own, served, steal, total = now, own_now, served_now, steal_now, total_now
             a99 = np.quantile(alarm_ms, 0.99) if alarm_ms else float("nan")
             minute = (time.monotonic() - started) / 60
             intervals.append((minute, p99, a99))
             print(f"{minute:6.1f} {rss:8.1f} {rss - first:+7.1f} {session.frames.qsize():6d} "
                   f"{c.max_queue:6d} {c.dropped:8d} {c.clock_jumps:6d} {c.frames:8d} {p50:8.1f} {p99:8.1f} "
+                  f"{s50:7.1f} {s99:7.1f} {cpu:6.1f} {srv:6.1f} {stolen:6.2f} "
                   f"{len(alarm_ms):6d} {a99:9.1f}", flush=True)
     finally:
         stop.set()

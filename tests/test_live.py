@@ -267,6 +267,23 @@ def test_a_long_session_keeps_its_last_ticks_in_memory_and_counts_them_all(bags,
     assert len(replayed) == result.counters.ticks and replayed[-5:] == ticks(result.replay)
 
 
+def test_a_long_sessions_monitor_reads_the_ticks_since_it_last_looked(bags, model):
+    """`ticks_since` (benchmarks/live_soak.py's monitor): the kept ticks scored since a count, with where each
+    tick's latency went, and the count now."""
+    port = free_port()
+    server = start_server(bags["ros2-mcap"], port, "--speed", "2")
+    try:
+        session = LiveSession(f"ws://127.0.0.1:{port}", model, say=[].append, give_up_s=1.5, keep_ticks=5)
+        result = session.run()
+    finally:
+        stop(server)
+    scored = result.counters.ticks
+    fresh, _, taken, _ = session.ticks_since(scored - 3, 0)
+    assert taken == scored and [t.stamp_ns for t in fresh] == [t.stamp_ns for t in list(result.replay.ticks)[-3:]]
+    assert all(t.stages and sum(t.stages.values()) == t.latency_ns for t in fresh)
+    assert session.ticks_since(scored, 0)[0] == []
+
+
 def _messages(bag: Path):
     reader = open_reader([bag])
     try:

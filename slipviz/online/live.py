@@ -30,7 +30,7 @@ from typing import Any, Callable
 
 from slipviz.errors import SlipvizError, clean
 from slipviz.features.modalities import FEATURE_ROLES, GRID_ROLES
-from slipviz.online.detector import OnlineDetector
+from slipviz.online.detector import OnlineDetector, TickScore
 from slipviz.online.replay import (
     AlarmOnset,
     AudioStreamDecoder,
@@ -351,10 +351,10 @@ class LiveSession:
         #: what the model reads, known before connecting; warmed up then, so the first frames do not queue behind it
         self._probe = OnlineDetector(detector, profile=profile, **online_options)
 
-    def latencies_since(self, ticks_seen: int, alarms_seen: int) -> tuple[list[float], list[float], int, int]:
-        """While it runs (from another thread), for a long session's monitor: the latencies in ms of the ticks
-        scored since `ticks_seen` were (message arrival to score; those the session still keeps) and of the alarm
-        lines since `alarms_seen` (arrival to the line), with the counts now."""
+    def ticks_since(self, ticks_seen: int, alarms_seen: int) -> tuple[list[TickScore], list[float], int, int]:
+        """While it runs (from another thread), for a long session's monitor: the ticks scored since `ticks_seen`
+        (those the session still keeps; `latency_ns` runs from message arrival to score, `stages` say where it
+        went), the latencies in ms of the alarm lines since `alarms_seen` (arrival to the line), and the counts now."""
         take = self._take
         if take is None:
             return [], [], 0, 0
@@ -368,7 +368,7 @@ class LiveSession:
         else:
             kept = []
         fresh = kept[len(kept) - min(len(kept), max(0, taken - ticks_seen)):]
-        return [t.latency_ns / 1e6 for t in fresh], alarms[alarms_seen:], taken, len(alarms)
+        return fresh, alarms[alarms_seen:], taken, len(alarms)
 
     # ------------------------------------------------------------ the loop
 
