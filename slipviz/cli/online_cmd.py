@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from slipviz.cli.app import ImageScaleOption, ProfileOption, app, err, out, progress_bar, topic_profile
+from slipviz.cli.app import ImageScaleOption, MemberThreadOption, ProfileOption, app, err, out, progress_bar, topic_profile
 from slipviz.cli.detector_cmd import label_overrides
 from slipviz.errors import SlipvizError
 
@@ -54,6 +54,7 @@ def replay_command(
                                          "alarm policy fitted on the other one's scores (a warning says so)."),
     ] = None,
     profile: ProfileOption = None,
+    member_thread: MemberThreadOption = True,
 ) -> None:
     """Play bags through the online detector (no look-ahead) and stream sensors, NAP and alarms as they come."""
     from slipviz.model.contract import load_model
@@ -94,7 +95,7 @@ def replay_command(
         results = replay(
             found or paths, detector, None if fast else speed, sink, labels=records, profile=topic_profile(profile),
             on_alarm=lambda onset: out.print(_alarm_line(onset), markup=False, soft_wrap=True),
-            on_trial=lambda result: step(result.trial_id),
+            on_trial=lambda result: step(result.trial_id), parallel_members=member_thread,
         )
     from slipviz.online.replay import replay_summary, verdict
 
@@ -165,6 +166,7 @@ def live_command(
     no_images: Annotated[bool, typer.Option("--no-images", help="Leave the camera streams out of the viewer.")] = False,
     image_scale: ImageScaleOption = 1.0,
     profile: ProfileOption = None,
+    member_thread: MemberThreadOption = True,
 ) -> None:
     """Run the detector on a live robot: subscribe over the Foxglove bridge, print each alarm, show it in Rerun, record it."""
     from slipviz.model.contract import load_model
@@ -202,7 +204,7 @@ def live_command(
 
     session = LiveSession(url, detector, profile=topic_profile(profile), sink=sink, record=record, on_alarm=alarm,
                           say=lambda line: err.print(line, markup=False, soft_wrap=True), queue_size=queue_size,
-                          give_up_s=give_up, publish_alarm=publish_alarm)
+                          give_up_s=give_up, publish_alarm=publish_alarm, parallel_members=member_thread)
     with _live_advice():
         result = session.run()
     counters = result.counters
