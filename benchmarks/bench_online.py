@@ -19,12 +19,12 @@ possible, `--runs` times, interleaved, with
   after the ticks they complete ("+lazy"); with the ticks that wait on a
   stalled camera scored ahead while it is overdue ("+stall",
   speculate_after_ns: the ticks a resuming camera completes together then
-  wait for the newest of them alone); and as it is, with each camera frame
-  integrated (its conv branch run) once it has arrived ("+frames",
-  integrate_ahead: a tick's score runs the autoencoder and NAP only); and,
-  as it is, a fused model's widest member scored on a second thread while
-  the others score ("+members", parallel_members; no change for a model
-  without members).
+  wait for the newest of them alone); with each camera frame integrated (its
+  conv branch run) once it has arrived ("+frames", integrate_ahead: a tick's
+  score runs the autoencoder and NAP only: the detector as it is); and with
+  a fused model's widest member scored on a second thread while the others
+  score ("+members", the opt-in parallel_members; no change for a model
+  without members). "+frames" is the default.
 
 Latency per tick runs from the arrival of the message that completed the
 tick (before it is deserialised and decoded) to its score. Each figure is the
@@ -62,6 +62,8 @@ from slipviz.recordings.synth.generate import plan_trials, write_trial
 
 PAPER_MS = 29.3
 TARGET_P99_MS = 10.0
+#: the online detector's defaults, which the target is judged on
+DEFAULT_CONFIG = "+frames"
 #: online detector options compared, the baseline (the detector before them) first
 CONFIGS: dict[str, dict] = {
     "before": dict(compute_ahead=False, batch_ticks=False, lazy_images=False, speculate_after_ns=None, integrate_ahead=False, parallel_members=False),
@@ -69,7 +71,7 @@ CONFIGS: dict[str, dict] = {
     "+lazy": dict(compute_ahead=True, batch_ticks=True, lazy_images=True, speculate_after_ns=None, integrate_ahead=False, parallel_members=False),
     "+stall": dict(compute_ahead=True, batch_ticks=True, lazy_images=True, integrate_ahead=False, parallel_members=False),
     "+frames": dict(compute_ahead=True, batch_ticks=True, lazy_images=True, parallel_members=False),
-    "+members": dict(compute_ahead=True, batch_ticks=True, lazy_images=True),
+    "+members": dict(compute_ahead=True, batch_ticks=True, lazy_images=True, parallel_members=True),
 }
 
 
@@ -233,7 +235,7 @@ def main() -> None:
                 diff = float(np.max(np.abs(new["scores"] - base["scores"]) / np.maximum(np.abs(base["scores"]), 1e-12)))
                 print(f"{name:30} {mode:20} {config} vs before: same alarms {same}, scores within {diff:.1e} relative")
     main_model = next(iter(models))
-    rt = runs.get((main_model, "real time", list(CONFIGS)[-1]))
+    rt = runs.get((main_model, "real time", DEFAULT_CONFIG))
     if rt:
         p99 = median_of(rt, "p99")
         print(f"target p99 < {TARGET_P99_MS:.0f} ms at real time ({main_model}): {'met' if p99 < TARGET_P99_MS else 'NOT met'} "

@@ -286,9 +286,9 @@ def test_replay_logs_one_lane_per_member(late_model, tmp_path, capsys, one_torch
         assert count(E.detector_member_entity("late", member)) == ticks, member
 
 
-def test_replay_no_member_thread_keeps_one_thread_with_the_same_alarms(late_model, capsys, monkeypatch, one_torch_thread):
-    """`replay --no-member-thread` (a host with no free core) scores every member on the replay's thread and
-    prints the same alarms and verdicts as the default, which hands the widest member to a second thread."""
+def test_replay_member_thread_is_opt_in_with_the_same_alarms(late_model, capsys, monkeypatch, one_torch_thread):
+    """`replay` scores every member on its own thread unless `--member-thread` hands the widest member to a second
+    one; the alarms and verdicts printed are the same either way."""
     import importlib
 
     from slipviz.cli import run
@@ -306,13 +306,13 @@ def test_replay_no_member_thread_keeps_one_thread_with_the_same_alarms(late_mode
     work, model, _ = late_model
     bag = sorted((work / "bags").iterdir())[0]
     printed = {}
-    for flag in ("--member-thread", "--no-member-thread"):
-        code = run(["replay", str(bag), "--model", str(model), "--as-fast-as-possible", flag])
+    for flag in ("--member-thread", None):
+        code = run(["replay", str(bag), "--model", str(model), "--as-fast-as-possible", *([flag] if flag else [])])
         captured = capsys.readouterr()
         assert code == 0, captured.err
         printed[flag] = [line.split("latency")[0] for line in captured.out.splitlines()]
     assert asked == [True, False]
-    assert printed["--member-thread"] == printed["--no-member-thread"] and any("slips detected" in l for l in printed["--member-thread"])
+    assert printed["--member-thread"] == printed[None] and any("slips detected" in l for l in printed["--member-thread"])
 
 
 # ---------------------------------------------------------------- ablation: both fusions side by side

@@ -549,8 +549,9 @@ def test_a_camera_hybrids_frames_are_worked_ahead_with_the_same_scores(bags, tri
 
 
 def test_a_hybrids_widest_member_scores_on_the_worker_thread_with_the_same_scores(bags, camera_hybrid):
-    """At each tick the member with the widest input (early: camera + F/T) scores on the shared worker thread while
-    the others score on the caller's; every score and member surprise equals the one-thread detector's."""
+    """With `parallel_members` (opt-in) the member with the widest input (early: camera + F/T) scores on the shared
+    worker thread at each tick while the others score on the caller's; every score and member surprise equals the
+    one-thread detector's (the default)."""
     import threading
 
     from slipviz.engine import one_thread
@@ -565,9 +566,9 @@ def test_a_hybrids_widest_member_scores_on_the_worker_thread_with_the_same_score
     try:
         with one_thread():
             messages = _messages(bags[0], det)
-            a = _feed(OnlineDetector(det, start_roles=["head_rgb"]), messages)
+            a = _feed(OnlineDetector(det, start_roles=["head_rgb"], parallel_members=True), messages)
             seen = {name: set(v) for name, v in threads.items()}
-            b = _feed(OnlineDetector(det, start_roles=["head_rgb"], parallel_members=False), messages)
+            b = _feed(OnlineDetector(det, start_roles=["head_rgb"]), messages)  # the default: one thread
     finally:
         for member in det.detectors_.values():
             del member.score_samples

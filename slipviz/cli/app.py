@@ -221,12 +221,12 @@ ImageScaleOption = Annotated[float, typer.Option(
     "--image-scale", min=0.05, max=1.0,
     help="Shrink every camera frame by this factor (0.05-1), colour re-encoded as JPEG and depth as PNG: a quick "
          "look at large cameras, a smaller .rrd and less viewer memory. 1 (default) keeps the bag's own compressed frames.")]
-#: replay and live: a fused model's widest member on a second thread (OnlineDetector parallel_members)
+#: replay and live: a fused model's widest member on a second thread (OnlineDetector parallel_members), opt-in
 MemberThreadOption = Annotated[bool, typer.Option(
     "--member-thread/--no-member-thread",
     help="A fused model's widest member (the hybrid's early fusion) scores on a second thread while the others "
-         "score (default): faster where a core is free. --no-member-thread keeps one thread, which a host whose "
-         "cores are all busy does better. The scores are the same either way.")]
+         "score: at most ~0.6 ms faster a tick where a core is free and memory is not the limit, slower elsewhere "
+         "(docs/online.md). Default: one thread. The scores are the same either way.")]
 WorkersOption = Annotated[
     int, typer.Option("--workers", "-j", min=0, help="Worker processes (0: all cores); the results are identical for any number.")
 ]

@@ -54,7 +54,7 @@ def replay_command(
                                          "alarm policy fitted on the other one's scores (a warning says so)."),
     ] = None,
     profile: ProfileOption = None,
-    member_thread: MemberThreadOption = True,
+    member_thread: MemberThreadOption = False,
 ) -> None:
     """Play bags through the online detector (no look-ahead) and stream sensors, NAP and alarms as they come."""
     from slipviz.model.contract import load_model
@@ -166,7 +166,7 @@ def live_command(
     no_images: Annotated[bool, typer.Option("--no-images", help="Leave the camera streams out of the viewer.")] = False,
     image_scale: ImageScaleOption = 1.0,
     profile: ProfileOption = None,
-    member_thread: MemberThreadOption = True,
+    member_thread: MemberThreadOption = False,
 ) -> None:
     """Run the detector on a live robot: subscribe over the Foxglove bridge, print each alarm, show it in Rerun, record it."""
     from slipviz.model.contract import load_model

@@ -38,9 +38,11 @@ the offline features (features/extract.py) from what has arrived so far:
   member's branch means; the tick runs what needs its other sensors. Frames
   are integrated for every pending tick, not only the next: a microphone
   chunk completes several ticks at once, after their frames have arrived.
-- a fused model's member with the widest input (the hybrid's early member,
-  whose weights dominate a tick) scores on one worker thread while the other
-  members score on the caller's (`parallel_members`); the same scores.
+- opt-in (`parallel_members`, `--member-thread`): a fused model's member with
+  the widest input (the hybrid's early member, whose weights dominate a tick)
+  scores on one worker thread while the other members score on the caller's;
+  the same scores. Off by default: the members read memory, not compute, and
+  on two of three hosts measured the second thread made the tick slower.
 - a tick that waits only on a stream overdue by `speculate_after_ns` of
   stream time (a stalled camera: its next frame, due within ~70 ms, has not
   come) is scored ahead on what has arrived, one such tick per push, while
@@ -212,7 +214,7 @@ class OnlineDetector:
         batch_ticks: bool = True,
         speculate_after_ns: int | None = DEFAULT_SPECULATE_AFTER_NS,
         integrate_ahead: bool = True,
-        parallel_members: bool = True,
+        parallel_members: bool = False,
     ):
         self.detector = detector
         self.modalities: tuple[str, ...] = ordered(detector.modalities)
