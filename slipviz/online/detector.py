@@ -42,7 +42,7 @@ the offline features (features/extract.py) from what has arrived so far:
   the widest input (the hybrid's early member, whose weights dominate a tick)
   scores on one worker thread while the other members score on the caller's;
   the same scores. Off by default: the members read memory, not compute, and
-  on two of three hosts measured the second thread made the tick slower.
+  on a busy host and on a second, idle one the thread made the tick slower.
 - a tick that waits only on a stream overdue by `speculate_after_ns` of
   stream time (a stalled camera: its next frame, due within ~70 ms, has not
   come) is scored ahead on what has arrived, one such tick per push, while
