@@ -209,16 +209,17 @@ def test_a_drop_kind_nobody_labelled_still_fires_through_nap(hybrid):
 
 
 def test_the_smallest_nap_share_still_fires_on_a_drop_kind_nobody_labelled(hybrid):
-    """The smallest NAP-channel share out-of-fold tuning may choose (0.15; 0.1 and 0.05 caught 0 of 8 here) still raises the microphone-only drops
-    through a NAP member, with the policy tuned on labelled kinds only."""
+    """The smallest NAP-channel share `train` may choose by default (0.25 since 0.15 failed this check in 5 of 12
+    tuning draws under scikit-learn 1.9; 0.1 and 0.05 caught 0 of 8 here) still raises the microphone-only drops
+    through a NAP member, with the policy tuned on labelled kinds only. A share added to the default is checked."""
     import copy
 
-    from slipviz.evaluation.experiment import SMALLER_NOVELTY_SHARES
+    from slipviz.evaluation.experiment import TrainConfig
     from slipviz.evaluation.policy import Episodes, tune
 
     small = copy.deepcopy(hybrid)
     Xv, yv, tv = trials(8, 8, "ft")
-    small.set_novelty_share(min(SMALLER_NOVELTY_SHARES), {k: v[yv == 0] for k, v in Xv.items()}, tv[yv == 0])
+    small.set_novelty_share(min(TrainConfig(detector="hybrid").novelty_shares()), {k: v[yv == 0] for k, v in Xv.items()}, tv[yv == 0])
     X, y, tid = trials(8, 9, "mic")
     t_drop = np.tile(np.arange(TICKS) - (TICKS - 5), 8) * 0.1
     tv_drop = np.tile(np.arange(TICKS) - (TICKS - 5), 8) * 0.1
@@ -327,8 +328,9 @@ def test_a_hybrid_tuned_out_of_fold_chooses_its_nap_share_there(tiny_table, tmp_
     from slipviz.model.fusion import apply_rule
 
     table = tiny_table.with_modalities(("ft", "mic"))
-    config = TrainConfig(detector="hybrid", max_epochs=2, patience=1, learned=dict(SMALL_TREES), policy_folds=3)
-    assert config.novelty_shares() == (0.25, 0.15)
+    config = TrainConfig(detector="hybrid", max_epochs=2, patience=1, learned=dict(SMALL_TREES), policy_folds=3,
+                         smaller_novelty_shares=(0.15,))
+    assert config.novelty_shares() == (0.25, 0.15) and TrainConfig().novelty_shares() == (0.25,)
     assert TrainConfig(novelty_share=0.1).novelty_shares() == (0.1,)
     assert TrainConfig(choose_novelty_share=False).novelty_shares() == (0.25,)
     split = make_split(table, "trial", 0)

@@ -45,8 +45,10 @@ MIN_TEST_TRIALS = 5
 AUTO_POLICY_FOLDS = 4
 MIN_FOLD_TRIALS = 40
 #: the smaller NAP-channel shares a hybrid's out-of-fold policy tuning may choose beside `TrainConfig.novelty_share`
-#: (measured: docs/learning-from-labels.md, "The NAP channel's share, chosen out of fold")
-SMALLER_NOVELTY_SHARES = (0.15,)
+#: by default: none. 0.15 helped the pooled real tables but let a drop of a kind nobody labelled through in 5 of 12
+#: tuning draws of tests/test_learned.py's check under scikit-learn 1.9 (docs/learning-from-labels.md, "The NAP
+#: channel's share, chosen out of fold"); `TrainConfig.smaller_novelty_shares` offers it again
+SMALLER_NOVELTY_SHARES: tuple[float, ...] = ()
 
 
 @dataclass
@@ -96,15 +98,16 @@ class TrainConfig:
     #: else 0 (`policy_folds_for`)
     policy_folds: int | None = None
     #: a hybrid tuned out of fold: the NAP channel's share is chosen on the out-of-fold scores among
-    #: ``novelty_share`` and the `SMALLER_NOVELTY_SHARES` below it (most out-of-fold drops at the policy, ties to
+    #: ``novelty_share`` and the ``smaller_novelty_shares`` below it (most out-of-fold drops at the policy, ties to
     #: the larger share); False: ``novelty_share`` as given
     choose_novelty_share: bool = True
+    smaller_novelty_shares: tuple[float, ...] = SMALLER_NOVELTY_SHARES
 
     def novelty_shares(self) -> tuple[float, ...]:
         """The NAP-channel shares out-of-fold tuning chooses among, largest first."""
         if not self.choose_novelty_share:
             return (float(self.novelty_share),)
-        return (float(self.novelty_share), *(s for s in SMALLER_NOVELTY_SHARES if s < float(self.novelty_share)))
+        return (float(self.novelty_share), *(s for s in self.smaller_novelty_shares if s < float(self.novelty_share)))
 
     def __post_init__(self):
         if self.detector not in DETECTORS:
