@@ -50,6 +50,16 @@ def host_ticks() -> tuple[int, int]:
     return values[7], sum(values[:8])
 
 
+def usage(server_pid: int) -> tuple[float, float, float, int, int]:
+    """(monotonic clock, this process's CPU s, the server's CPU s, host steal jiffies, host jiffies) now."""
+    return (time.monotonic(), cpu_s("/proc/self/stat"), cpu_s(f"/proc/{server_pid}/stat"), *host_ticks())
+
+
+def median_p99(values: list[float]) -> tuple[float, float]:
+    """Median and 99th percentile, NaN for none."""
+    return (float(np.median(values)), float(np.quantile(values, 0.99))) if values else (float("nan"),) * 2
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -98,7 +108,7 @@ def main() -> int:
           f"{'srv %':>6s} {'steal':>6s} {'alarms':>6s} {'alarm p99':>9s}", flush=True)
     started = time.monotonic()
     thread.start()
-    clock, own, served, (steal, total) = time.monotonic(), cpu_s("/proc/self/stat"), cpu_s(f"/proc/{server.pid}/stat"), host_ticks()
+    before = usage(server.pid)
     first = None
     seen_ticks = seen_alarms = 0
     intervals: list[tuple[float, float, float]] = []  # (minute, tick p99, alarm p99) of each interval
@@ -112,13 +122,11 @@ def main() -> int:
             ticks, alarm_ms, seen_ticks, seen_alarms = session.ticks_since(seen_ticks, seen_alarms)
             tick_ms = [t.latency_ns / 1e6 for t in ticks]
             score_ms = [t.stages.get("score", 0) / 1e6 for t in ticks]
-            p50, p99 = (np.median(tick_ms), np.quantile(tick_ms, 0.99)) if tick_ms else (float("nan"),) * 2
-            s50, s99 = (np.median(score_ms), np.quantile(score_ms, 0.99)) if score_ms else (float("nan"),) * 2
-            now, own_now, served_now, (steal_now, total_now) = (time.monotonic(), cpu_s("/proc/self/stat"),
-                                                                 cpu_s(f"/proc/{server.pid}/stat"), host_ticks())
-            cpu, srv = (100 * (own_now - own) / (now - clock), 100 * (served_now - served) / (now - clock))
-            stolen = 100 * (steal_now - steal) / max(1, total_now - total)
-            clock, own, served, steal, total = now, own_now, served_now, steal_now, total_now
+            (p50, p99), (s50, s99) = median_p99(tick_ms), median_p99(score_ms)
+            now = usage(server.pid)
+            wall, own, served, steal, total = (b - a for a, b in zip(before, now))
+            cpu, srv, stolen = 100 * own / wall, 100 * served / wall, 100 * steal / max(1, total)
+            before = now
             a99 = np.quantile(alarm_ms, 0.99) if alarm_ms else float("nan")
             minute = (time.monotonic() - started) / 60
             intervals.append((minute, p99, a99))
@@ -148,8 +156,8 @@ def main() -> int:
         lat = np.array([t.latency_ns for t in ticks], float) / 1e6
         n = min(len(ticks), 600)  # about a minute of ticks at 10 Hz
         for name, part in (("first kept minute", lat[:n]), ("last minute", lat[-n:])):
-            print(f"per-tick latency, {name}: p50 {np.median(part):.1f} ms, p99 {np.quantile(part, 0.99):.1f} ms "
-                  f"({len(part)} ticks)")
+            p50, p99 = median_p99(list(part))
+            print(f"per-tick latency, {name}: p50 {p50:.1f} ms, p99 {p99:.1f} ms ({len(part)} ticks)")
     return 0
 
 

@@ -301,7 +301,11 @@ class FusedDetector(Detector):
 
     def _set_inputs(self, features: Mapping[str, Any]) -> dict[str, dict[str, np.ndarray]]:
         """Each NAP member of `member_sets` -> its modalities' rows (no history needed)."""
-        return {name: {m: features[m] for m in mods if m in features} for name, mods in self.member_sets.items()}
+        return {name: self._set_input(features, name) for name in self.member_sets}
+
+    def _set_input(self, features: Mapping[str, Any], name: str) -> dict[str, np.ndarray]:
+        """One NAP member's modalities' rows."""
+        return {m: features[m] for m in self.member_sets[name] if m in features}
 
     def history_stream(self) -> "FusedHistory | None":
         """A fresh per-trial stream of what the members with history take (the context member's relative rows,
@@ -502,7 +506,7 @@ class FusedDetector(Detector):
             widest = self._widest_member(integrated)
             if widest is not None:
                 blocks = member_blocks(integrated, widest)
-                pending = widest, executor.submit(self.detectors_[widest].score_samples, self._set_inputs(features)[widest],
+                pending = widest, executor.submit(self.detectors_[widest].score_samples, self._set_input(features, widest),
                                                   integrated=blocks or None)
         if history is not None:
             pushed = history()
