@@ -1,6 +1,6 @@
 """Online detector latency per tick, where it goes, and what computing ahead, batching and lazy frames save (not a test).
 
-    PYTHONPATH=. python benchmarks/bench_online.py [--trials 2] [--model M.slipviz] [--threads 1] [--runs 3]
+    PYTHONPATH=. python benchmarks/bench_online.py [--trials 2] [--model M.slipviz ...] [--threads 1] [--runs 3]
         [--no-paper] [--no-real-time]
 
 Generates `--trials` default-size trials (160x120 cameras, 5.5 s) and replays
@@ -156,7 +156,9 @@ def median_of(runs: list[dict], key: str, sub: str | None = None) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=2)
-    parser.add_argument("--model", type=Path, default=None, help="a trained detector; default: train a paper-size one briefly")
+    parser.add_argument("--model", type=Path, nargs="+", default=None,
+                        help="trained detectors, timed in the same runs (e.g. one trained with --precision float16 "
+                             "beside its float32 twin); default: train a paper-size one briefly")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--no-paper", action="store_true", help="skip the paper-scale detector")
@@ -171,7 +173,7 @@ def main() -> None:
         if args.model is not None:
             from slipviz.model.contract import load_model
 
-            models = {f"{args.model.parent.name[:18]}/{args.model.stem[:11]}": load_model(args.model)}
+            models = {f"{path.parent.name[:18]}/{path.stem[:18]}": load_model(path) for path in args.model}
         else:
             table = assemble(load_trials(bags))
             models = {"trained briefly (2 epochs)": SlipDetector(max_epochs=2).fit(table.features, table.features)}

@@ -438,6 +438,12 @@ def test_training_with_no_labelled_drop_is_one_line(labelled_cli, capsys, tmp_pa
         assert lines[-1].endswith("--detector paper") and "no labelled drop" in lines[-1], err
     code, _ = _train(tmp_path, "-o", str(tmp_path / "m.slipviz"), "--detector", "learnt")
     assert code == 2 and "--detector 'learnt'" in capsys.readouterr().err
+    # a precision the learned detector's trees cannot take: one line, before the dataset is read, no file
+    code, _ = _train(tmp_path, "-o", str(tmp_path / "p.slipviz"), "--detector", "learned", "--precision", "float16")
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert code != 0 and len(lines) == 1 and "--precision float16" in lines[0] and "hybrid" in lines[0], err
+    assert not (tmp_path / "p.slipviz").exists()
 
 
 def test_online_hybrid_scores_and_alarms_equal_offline(hybrid_cli, one_torch_thread):
@@ -453,6 +459,41 @@ def test_online_hybrid_scores_and_alarms_equal_offline(hybrid_cli, one_torch_thr
     np.testing.assert_array_equal(result.alarms, det.policy.alarms(result.scores))
     if not (np.abs(offline - det.policy.threshold) < 5e-3).any():
         np.testing.assert_array_equal(result.alarms, det.alarms(table.features, table.trial_id))
+
+
+def test_a_hybrid_trained_at_float16_scores_there_online_as_offline(hybrid_cli, one_torch_thread):
+    """`train --detector hybrid --precision float16`: every NAP member fits its statistics (hence the calibrators,
+    rule and policy) on float16 scores, the file says so, and the robot scores it online as offline."""
+    from test_fusion_product import online_and_offline
+
+    work, _ = hybrid_cli
+    code, text = _train(work, "-o", str(work / "hybrid16.slipviz"), "--detector", "hybrid", "--epochs", "2",
+                        "--precision", "float16")
+    assert code == 0, text
+    det, result, table, offline = online_and_offline(work, work / "hybrid16.slipviz")
+    assert det.kind_ == "hybrid" and det.nap_precision_ == "float16"
+    assert {m.detector_.inference_dtype for m in det._nap_members()} == {"float16"}
+    assert det.get_params()["inference_dtype"] == "float16" and "float16" in det.inference_dtypes
+    np.testing.assert_allclose(result.scores, offline, rtol=0, atol=5e-3)
+    np.testing.assert_array_equal(result.alarms, det.policy.alarms(result.scores))
+    # the float32 twin scores other numbers: the precision is really the members'
+    twin = load_model(work / "hybrid.slipviz").score_samples(table.features, trial_id=table.trial_id)
+    assert not np.array_equal(twin, offline)
+
+
+def test_replay_runs_a_float32_hybrid_at_float16_and_says_its_statistics_are_float32s(hybrid_cli, capsys):
+    from slipviz.cli import run
+
+    work, _ = hybrid_cli
+    bag = sorted((work / "bags").iterdir())[0]
+    capsys.readouterr()
+    code = run(["replay", str(bag), "--model", str(work / "hybrid.slipviz"), "--as-fast-as-possible",
+                "--precision", "float16"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    warning = [line for line in captured.err.splitlines() if "fitted on float32 scores" in line]
+    assert len(warning) == 1 and "--precision float16" in warning[0], captured.err
+    assert load_model(work / "hybrid.slipviz").nap_precision_ == "float32"  # the file is untouched
 
 
 def test_view_draws_the_hybrid_and_its_members(hybrid_cli, capsys):

@@ -256,6 +256,9 @@ def train(
     _check_training(epochs=1 if epochs is None else epochs, patience=patience, quantile=quantile)
     _check_recipe(recipe, batch_size, lr)
     _check_precision(precision)
+    if detector_kind == "learned" and precision != "float32":
+        raise SlipvizError(f"--precision {precision}: a learned detector's trees have no precision to choose (only NAP "
+                           "members do: --detector hybrid or paper); leave --precision out")
     sizes, width = _hidden_layer_sizes(hidden_layer_sizes), _bottleneck(bottleneck)
     shrinkage = None if nap_shrinkage is None else _nap_shrinkage(nap_shrinkage)
     check_output_file(model_out, "model", "model.slipviz")

@@ -282,6 +282,33 @@ class FusedDetector(Detector):
         """"hybrid" when a member learns from labelled drops (the paper's NAP members beside it), else "paper"."""
         return "hybrid" if self.learned is not None else "paper"
 
+    # -- scoring precision: the NAP members' (the learned member's trees have one precision) ----------
+    def _nap_members(self) -> list[SlipDetector]:
+        return [det for det in getattr(self, "detectors_", {}).values() if isinstance(det, SlipDetector)]
+
+    @property
+    def inference_dtypes(self) -> tuple[str, ...]:
+        """The precisions every NAP member offers (float32 alone before `fit`)."""
+        from .nap import INFERENCE_DTYPES
+
+        members = self._nap_members()
+        return tuple(name for name in INFERENCE_DTYPES if members and all(name in m.inference_dtypes for m in members)) \
+            or ("float32",)
+
+    def set_inference_dtype(self, name: str) -> None:
+        """Every NAP member scores at ``name``; the calibrators, rule and policy stay those of `nap_precision_`."""
+        super().set_inference_dtype(name)
+        for member in self._nap_members():
+            member.set_inference_dtype(name)
+        self.detector_params["inference_dtype"] = name
+
+    @property
+    def nap_precision_(self) -> str:
+        """The precision the members' NAP statistics, hence the calibrators, rule and policy, were fitted on
+        (one for all: the members are built with the same ``inference_dtype``)."""
+        fitted = {m.nap_precision_ for m in self._nap_members()}
+        return fitted.pop() if len(fitted) == 1 else "float32"
+
     # -- member inputs --------------------------------------------------------
     def _member_inputs(
         self, features: Mapping[str, Any], trial_id: Any | None, relative_rows: Any | None = None,
