@@ -17,6 +17,9 @@ at the policy, the ceiling (the best policy chosen on that table itself). VARIAN
 * ``bagging``: half-features, the held-out scores averaged over the final and the four fold models;
 * ``session-folds``: the policy tuned on leave-one-session-out scores (each training table scored by a model
   fitted on the others) instead of the 4 folds;
+* ``relative-only``: the window features without each value's level now (its "now" column set to 0, so no
+  split uses it): only changes, spreads and distances from the window's mean and the trial's median, which a
+  session whose load or microphone level sits elsewhere does not move;
 * ``session-quantile``: half-features, each held-out score less (its session's running 0.9 quantile of the
   scores before it, until the trial's first alarm - the same quantile of the out-of-fold normal scores),
   weighted in over the session's first 3000 ticks.
@@ -40,19 +43,34 @@ from real_tables import ROOT, authors_tables, pooled  # noqa: E402
 
 from slipviz.evaluation.policy import Episodes, detection_at_budget, tune  # noqa: E402
 from slipviz.features.dataset import FeatureTable  # noqa: E402
+from slipviz.features.windows import features_per_value  # noqa: E402
 from slipviz.model.learned import LearnedDetector  # noqa: E402
 
 SENSORS = ("ft", "mic")
 HALF = ON_DEFAULT["half-features"]  # the same setting learned_variants.py measures in the library
 SETTINGS = {"half-features": HALF, "bagging": HALF, "session-quantile": HALF,
             "regularised": {"max_leaf_nodes": 15, "min_samples_leaf": 80, "l2_regularization": 1.0}}
-VARIANTS = ("default", "half-features", "regularised", "bagging", "session-folds", "session-quantile")
+VARIANTS = ("default", "half-features", "regularised", "bagging", "session-folds", "session-quantile", "relative-only")
 FOLDS = 4
+
+
+class RelativeOnly(LearnedDetector):
+    """The learned detector without the level of any value now (its "now" window columns are 0)."""
+
+    def windows(self, features, trial_id, name="features", given=None) -> np.ndarray:
+        X = super().windows(features, trial_id, name, given).copy()
+        start = 0
+        for values in self._values(features, name, given).values():
+            width = int(np.prod(np.asarray(values).shape[1:]))
+            X[:, start:start + width] = 0.0  # the "now" group comes first in each modality's block
+            start += width * features_per_value(self.median_ticks)
+        return X
 
 
 def fitted(table: FeatureTable, rows: np.ndarray, variant: str, seed: int) -> LearnedDetector:
     sub = table.select(rows & ((table.label == 0) | (table.label == 1)))
-    detector = LearnedDetector(SENSORS, seed=seed, **SETTINGS.get(variant, {}))
+    kind = RelativeOnly if variant == "relative-only" else LearnedDetector
+    detector = kind(SENSORS, seed=seed, **SETTINGS.get(variant, {}))
     return detector.fit({m: sub.features[m] for m in SENSORS}, sub.label, trial_id=sub.trial_id)
 
 
