@@ -351,6 +351,46 @@ def test_a_hybrid_tuned_out_of_fold_chooses_its_nap_share_there(tiny_table, tmp_
     assert kept.novelty_share == 0.25 and "NAP share" not in kept.alarm_policy_source_
 
 
+def test_out_of_fold_learned_surprises_share_the_final_models_calibration(tiny_table, monkeypatch):
+    """Out of fold, the learned member's log-odds of every fold model go through the final model's calibrator
+    (one map for all folds, so the policy is tuned in the units it will run in); each NAP member's through its
+    fold model's own (NAP scores of different networks are not comparable); the fused score is that fold
+    model's rule over them."""
+    import slipviz.evaluation.experiment as experiment
+    from slipviz.evaluation.split import make_split
+
+    table = tiny_table.with_modalities(("ft", "mic"))
+    config = experiment.TrainConfig(detector="hybrid", max_epochs=2, patience=1, learned=dict(SMALL_TREES))
+    split = make_split(table, "trial", 0)
+    detector = experiment.fit_detector(table, split, config, ("ft", "mic"))
+    folds = []
+    real_fit = experiment.fit_detector
+
+    def fit_and_keep(*args, **kwargs):
+        folds.append(real_fit(*args, **kwargs))
+        return folds[-1]
+
+    monkeypatch.setattr(experiment, "fit_detector", fit_and_keep)
+    rows, surprises = experiment.out_of_fold_scores(table, split, config, detector, 3, members=True)
+    _, fused = experiment.out_of_fold_scores(table, split, config, detector, 3)
+    assert len(folds) == 6  # 3 fold models a call
+    seen = {m: v[rows] for m, v in table.features.items()}
+    mapped, fused_by = [], []
+    for model in folds[:3]:
+        raw = model.member_scores(seen, trial_id=table.trial_id[rows])
+        mine = experiment.fold_surprises(model, detector, seen, table.trial_id[rows])
+        np.testing.assert_array_equal(mine["learned"], detector.calibrators_["learned"].surprise(raw["learned"]))
+        for name in (n for n in raw if n != "learned"):
+            np.testing.assert_array_equal(mine[name], model.calibrators_[name].surprise(raw[name]))
+        mapped.append(mine["learned"])
+    for model in folds[3:]:
+        fused_by.append(model.fuse(experiment.fold_surprises(model, detector, seen, table.trial_id[rows])))
+    # every out-of-fold row is its fold model's log-odds through the final calibrator, and its fused score that
+    # fold model's rule over such surprises
+    assert np.all(np.min(np.abs(np.stack(mapped) - surprises["learned"]), axis=0) == 0)
+    assert np.all(np.min(np.abs(np.stack(fused_by) - fused), axis=0) < 1e-6)  # NAP: batch-size rounding
+
+
 def test_out_of_fold_scores_come_from_models_that_never_saw_the_trial(tiny_table, monkeypatch):
     """Each training and validation trial is scored by a fold model that neither trained nor validated on it;
     no test row is scored; the policy tuned on them says so."""

@@ -27,7 +27,7 @@ from slipviz.features.dataset import DatasetError, FeatureTable
 from slipviz.features.modalities import PAPER_MODALITIES
 from slipviz.model.defaults import DEFAULT_RECIPE, NAP_DEFAULTS, RECIPES
 from slipviz.model.errors import ModelError
-from slipviz.model.fusion import FusedDetector
+from slipviz.model.fusion import LEARNED, FusedDetector
 from slipviz.model.pipeline import SlipDetector
 
 
@@ -423,8 +423,9 @@ def out_of_fold_scores(table: FeatureTable, split: Split, config: "TrainConfig",
     The trials are dealt into ``folds`` folds along the split's strata (condition first). For each fold, the
     other trials are split 75 / 25 into training and validation by trial and a detector is fitted on them as
     `fit_detector` fits one (a hybrid keeps ``detector``'s rule), then scores the fold's trials. Scores of
-    different fold models are comparable because every score is calibrated on its own model's validation rows
-    (a fused model's surprises) or is the same kind of log-odds (the learned detector); the policy tuned on
+    different fold models are comparable because a NAP member's is calibrated on its own model's validation rows
+    and a learned member's log-odds by ``detector``'s calibrator (`fold_surprises`), and the learned detector's
+    are the same kind of log-odds; the policy tuned on
     them is applied to ``detector``'s scores. ``members`` (a fused model): each member's calibrated surprise
     instead of the fused score, {member: scores}.
     """
@@ -459,14 +460,27 @@ def out_of_fold_scores(table: FeatureTable, split: Split, config: "TrainConfig",
         model = fit_detector(table, fold_split, fold_config, detector.modalities)
         held_rows = {m: v[held] for m, v in table.features.items()}
         with one_thread():
+            if not detector.has_members:
+                scores[held] = model.score_samples(held_rows, trial_id=table.trial_id[held])
+                continue
+            surprises = fold_surprises(model, detector, held_rows, table.trial_id[held])
             if members:
-                for name, v in model.member_surprises(held_rows, trial_id=table.trial_id[held]).items():
+                for name, v in surprises.items():
                     parts.setdefault(name, np.full(len(table), np.nan))[held] = v
             else:
-                scores[held] = model.score_samples(held_rows, trial_id=table.trial_id[held])
+                scores[held] = model.fuse(surprises)
     if members:
         return rows, {name: v[rows] for name, v in parts.items()}
     return rows, scores[rows]
+
+
+def fold_surprises(model: FusedDetector, detector: FusedDetector, features, trial_id) -> dict[str, np.ndarray]:
+    """A fold model's member surprises for out-of-fold tuning: each NAP member's by the fold model's own calibrator
+    (NAP scores of different networks are not comparable), the learned member's log-odds by ``detector``'s (trees
+    fitted on the same kind of rows give comparable log-odds; a fold's calibrator, fitted on the ~15 % of trials
+    it holds for validation, moves them by its own noise: measured on the real tables, docs/learning-from-labels.md)."""
+    raw = model.member_scores(features, trial_id=trial_id)
+    return {name: (detector if name == LEARNED else model).calibrators_[name].surprise(v) for name, v in raw.items()}
 
 
 def score_rows(detector: SlipDetector, table: FeatureTable, mask: np.ndarray, condition: str, protocol: str,
