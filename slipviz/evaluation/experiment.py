@@ -479,8 +479,8 @@ def fold_surprises(model: FusedDetector, detector: FusedDetector, features, tria
     (NAP scores of different networks are not comparable), the learned member's log-odds by ``detector``'s (trees
     fitted on the same kind of rows give comparable log-odds; a fold's calibrator, fitted on the ~15 % of trials
     it holds for validation, moves them by its own noise: measured on the real tables, docs/learning-from-labels.md)."""
-    raw = model.member_scores(features, trial_id=trial_id)
-    return {name: (detector if name == LEARNED else model).calibrators_[name].surprise(v) for name, v in raw.items()}
+    final = {name: c for name, c in detector.calibrators_.items() if name == LEARNED}
+    return model.member_surprises(features, trial_id, calibrators=final)
 
 
 def score_rows(detector: SlipDetector, table: FeatureTable, mask: np.ndarray, condition: str, protocol: str,

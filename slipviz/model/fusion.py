@@ -292,8 +292,9 @@ class FusedDetector(Detector):
         from .nap import INFERENCE_DTYPES
 
         members = self._nap_members()
-        return tuple(name for name in INFERENCE_DTYPES if members and all(name in m.inference_dtypes for m in members)) \
-            or ("float32",)
+        if not members:
+            return ("float32",)
+        return tuple(name for name in INFERENCE_DTYPES if all(name in m.inference_dtypes for m in members))
 
     def set_inference_dtype(self, name: str) -> None:
         """Every NAP member scores at ``name``; the calibrators, rule and policy stay those of `nap_precision_`."""
@@ -566,11 +567,14 @@ class FusedDetector(Detector):
         self, features: Mapping[str, Any], trial_id: Any | None = None, *, relative_rows: Any | None = None,
         windows: Any | None = None, integrated: Mapping[str, Mapping[str, np.ndarray]] | None = None,
         executor: Executor | None = None, history: Callable[[], Mapping[str, Any]] | None = None,
+        calibrators: Mapping[str, TailCalibrator] | None = None,
     ) -> dict[str, np.ndarray]:
-        """Each member's calibrated surprise, -log P(normal validation score >= s): which sensor fired."""
+        """Each member's calibrated surprise, -log P(normal validation score >= s): which sensor fired.
+        ``calibrators``: members calibrated by these instead of this model's own (out-of-fold tuning)."""
         raw = self.member_scores(features, trial_id, relative_rows=relative_rows, windows=windows, integrated=integrated,
                                  executor=executor, history=history)
-        return {name: self.calibrators_[name].surprise(s) for name, s in raw.items()}
+        use = {**self.calibrators_, **(calibrators or {})}
+        return {name: use[name].surprise(s) for name, s in raw.items()}
 
     def score_samples(self, features: Mapping[str, Any], kind: str | None = None, *, trial_id: Any | None = None,
                       relative_rows: Any | None = None, windows: Any | None = None,
