@@ -147,8 +147,10 @@ def test_cli_live_prints_each_alarm_and_ctrl_c_leaves_a_whole_mcap_and_rrd(bags,
 
 
 def test_reconnects_after_the_server_is_killed_and_restarted(bags, model):
+    # Both servers wait for the client before they play, so it sees each pass from its start: the bag holds 459
+    # messages a pass, and 300 frames either side of the restart leave no loop wrap (its own clock jump) in the test.
     port = free_port()
-    server = start_server(bags["ros2-mcap"], port, "--loop", "--no-wait")
+    server = start_server(bags["ros2-mcap"], port, "--loop")
     said: list[str] = []
     session = LiveSession(f"ws://127.0.0.1:{port}", model, say=said.append, give_up_s=20)
     box = {}
@@ -156,30 +158,30 @@ def test_reconnects_after_the_server_is_killed_and_restarted(bags, model):
     thread.start()
     try:
         deadline = time.monotonic() + 20
-        while session.counters.frames < 400 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        while session.counters.frames < 300 and time.monotonic() < deadline:
+            time.sleep(0.02)
         before = session.counters.frames
-        assert before >= 400, said
+        assert before >= 300, said
         server.kill()
         server.wait(timeout=10)
         while not any(line.startswith("lost ") for line in said) and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(0.5)
-        server = start_server(bags["ros2-mcap"], port, "--loop", "--no-wait")
+        server = start_server(bags["ros2-mcap"], port, "--loop")
         back = time.monotonic()
         while session.counters.reconnects == 0 and time.monotonic() < deadline:
             time.sleep(0.02)
         reconnected_s = time.monotonic() - back
         ticks_before = len(session._take.result.ticks)
-        while session.counters.frames < before + 400 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        while session.counters.frames < before + 300 and time.monotonic() < deadline:
+            time.sleep(0.02)
     finally:
         session.stop.set()
         thread.join(timeout=30)
         stop(server)
     assert session.counters.reconnects == 1, said
     assert reconnected_s < 2.0
-    assert session.counters.frames >= before + 400
+    assert session.counters.frames >= before + 300
     assert sum(line.startswith("lost ") for line in said) == 1 and sum(line.startswith("reconnected ") for line in said) == 1
     assert sum(line.startswith("clock jumped back") for line in said) == 1  # the restarted server's clock: one line
     # scoring goes on after the reconnect (the restarted server's clock starts over: the detector resyncs)
