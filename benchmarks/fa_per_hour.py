@@ -34,6 +34,7 @@ from slipviz.evaluation.experiment import TrainConfig, run
 from slipviz.evaluation.policy import Episodes
 from slipviz.evaluation.scores import score_table
 from slipviz.features.dataset import FeatureTable, build_dataset
+from slipviz.model.fusion import firing_member
 from slipviz.recordings.synth.generate import generate_set, plan_trials
 from slipviz.recordings.synth.params import SynthParams
 
@@ -75,6 +76,14 @@ def tradeoff(policy, long_frame: dict, long_ep: Episodes, test_frame: dict, test
     return out
 
 
+def fired_by(detector, frame: dict, episodes: Episodes) -> str:
+    """A fused model's false alarms on the long run by the member whose weighted surprise made the alarm tick."""
+    surprises = {k.removeprefix("surprise_"): v for k, v in frame.items() if k.startswith("surprise_")}
+    fired = firing_member(detector.rule_, surprises, detector.novelty_share)
+    names, counts = np.unique(fired[frame["policy_alarm"].astype(bool) & episodes.normal], return_counts=True)
+    return ", ".join(f"{name} {n}" for n, name in sorted(zip(counts.tolist(), names.tolist()), reverse=True)) or "none"
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("out", type=Path)
@@ -112,6 +121,8 @@ def main() -> int:
             h = ep.normal_min / 60
             print(f"{kind:9s} {condition:12s} {h:6.2f} {counts.false_alarms:12d} {counts.false_alarms / h:9.2f}  "
                   f"{detector.policy.describe()}", flush=True)
+        if detector.has_members:
+            print(f"{'':9s} which channel raised them: {fired_by(detector, frame, episodes)}", flush=True)
         at = result.policy_events() or {}
         print(f"{'':9s} (its own test trials: {at.get('detected')}/{at.get('drops')} drops, "
               f"{at.get('false_alarms_per_min', float('nan')):.2f} FA/min)", flush=True)

@@ -18,6 +18,9 @@ For every table (each file, and the files pooled) x split protocol x sensor set:
   validation trials) with the recommended recipe (`AFTER_PARAMS`), and an
   `AlarmPolicy` tuned on the validation trials to the false-alarm budget.
 
+With --detectors hybrid, each row is followed by the training summary's line on what its NAP channel did on the
+scores its policy was tuned on (evaluation/nap_channel.py).
+
 Columns: frame AUROC / AP on the test rows; at the policy, drops detected within
 0.5 s, median / p90 delay (s after the drop), false alarms per minute of normal
 operation and the minutes counted over; "@1FA" = the best detection reachable on
@@ -161,7 +164,7 @@ def product(table: FeatureTable, kind: str, set_name: str, seed: int, budget: fl
     return {"variant": kind, "auroc": result.metrics()["auroc"], "ap": result.metrics()["auprc_ap"], **at,
             "at_1fa": ceiling.get("detection_rate"), "val_fa": tuning.get("false_alarms_per_min"),
             "policy": at.get("policy", ""), "rule": getattr(detector, "rule_", ""),
-            "seconds": time.perf_counter() - started}
+            "nap_channel": result.extra.get("nap_channel", {}).get("line"), "seconds": time.perf_counter() - started}
 
 
 def fmt(x, spec=".3f"):
@@ -213,6 +216,8 @@ def main() -> None:
                               f"{fmt(e.get('false_alarms_per_min'), '6.2f')} {fmt(e.get('val_fa'), '6.2f')} "
                               f"{fmt(e.get('normal_min'), '5.1f')} {fmt(e.get('at_1fa'), '6.1%')} {e['seconds']:5.1f}  "
                               f"{e['policy']} {e['rule']}", flush=True)
+                        if e["nap_channel"]:
+                            print(f"{'':12s} {e['nap_channel']}", flush=True)
         return
     print(header, flush=True)
     for name, table in tables.items():

@@ -622,3 +622,41 @@ def test_models_written_before_hybrids_still_load(tmp_path):
     back = load_model(old)
     assert back.kind_ == "paper" and list(back.detectors_) == list(det.detectors_)
     np.testing.assert_array_equal(back.score_samples(X), det.score_samples(X))
+
+
+def test_the_nap_channel_account_counts_each_alarm_by_the_channel_that_made_it():
+    """Three trials of 40 ticks, drops at tick 30: the learned member raises the first, a NAP member the second,
+    nobody the third; a NAP member's normal tick raises one false alarm. The account says so, and what the
+    low share would give (retuned the same way, on the same rows)."""
+    import dataclasses
+
+    from slipviz.evaluation.nap_channel import LOW_SHARE, account
+    from slipviz.evaluation.policy import tune
+    from slipviz.model.policy import AlarmPolicy
+
+    tid = np.repeat(["a", "b", "c"], 40)
+    t_drop = np.tile((np.arange(40) - 30) * 0.1, 3)
+    learned, ft = np.zeros(120), np.zeros(120)
+    learned[31] = 20.0  # trial a's drop, by the trees
+    ft[40 + 32] = 20.0  # trial b's drop, by the NAP member
+    ft[80 + 10] = 20.0  # trial c, long before its drop: a false alarm by the NAP member
+    surprises = {"learned": learned, "ft": ft}
+    retune = lambda scores: tune(scores, tid, t_drop, budget_per_min=3.0)  # noqa: E731
+    rule = "novelty:learned|ft"
+    fused = np.maximum(learned + np.log1p(-0.25), ft + np.log(0.25))
+    tuned = dataclasses.replace(retune(fused), policy=AlarmPolicy(threshold=5.0))  # one that lets the false alarm by
+    got = account(rule, 0.25, surprises, tid, t_drop, tuned, retune, "validation trials")
+    assert (got.drops, got.caught, got.caught_by_nap) == (3, 2, 1)
+    assert (got.false_alarms, got.false_alarms_by_nap) == (1, 1)
+    low = retune(np.maximum(learned + np.log1p(-LOW_SHARE), ft + np.log(LOW_SHARE)))
+    assert (got.caught_at_low_share, got.false_alarms_at_low_share) == (low.counts.detected, low.counts.false_alarms)
+    line = got.line()
+    assert line.startswith("NAP channel (share 0.25) on the validation trials: it raised 1 of the 2 drops")
+    assert "--novelty-share" not in line  # it raised a drop: no advice to turn it down
+    assert "at share" not in account(rule, LOW_SHARE, surprises, tid, t_drop, tuned, retune, "x").line()
+
+
+def test_train_hybrid_prints_what_its_nap_channel_did(hybrid_cli):
+    work, text = hybrid_cli
+    lines = [line for line in text.splitlines() if "NAP channel (share 0.25) on the validation trials" in line]
+    assert len(lines) == 1 and "drops the policy catches" in lines[0] and "false alarms" in lines[0], text

@@ -292,6 +292,8 @@ def train(
         out.print(f"  {training['learned_line']}", markup=False)
     if "rule" in training:
         out.print(f"  late fusion: {training['rule']}", markup=False)
+    if "nap_channel" in result.extra:
+        out.print(f"  {result.extra['nap_channel']['line']}", markup=False, soft_wrap=True)
     if training["warning"]:
         err.print(f"warning: {training['warning']}", markup=False, soft_wrap=True)
     _print_result(result)

@@ -12,7 +12,8 @@ threshold all come from training / validation rows.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -20,6 +21,7 @@ import numpy as np
 
 from slipviz.engine import one_thread
 from slipviz.errors import warn
+from slipviz.evaluation.nap_channel import account as nap_account
 from slipviz.evaluation.report import SENSOR_SETS, TABLE_FUSION, Result, result_filename, save_result
 from slipviz.evaluation.scores import side_scores
 from slipviz.evaluation.split import PROTOCOLS, Split, make_split
@@ -27,7 +29,7 @@ from slipviz.features.dataset import DatasetError, FeatureTable
 from slipviz.features.modalities import PAPER_MODALITIES
 from slipviz.model.defaults import DEFAULT_RECIPE, NAP_DEFAULTS, RECIPES
 from slipviz.model.errors import ModelError
-from slipviz.model.fusion import LEARNED, FusedDetector
+from slipviz.model.fusion import LEARNED, FusedDetector, apply_rule
 from slipviz.model.pipeline import SlipDetector
 
 
@@ -350,21 +352,34 @@ def tune_policy(detector: SlipDetector, table: FeatureTable, split: Split, budge
     from slipviz.evaluation.threshold import tuning_and_test_masks
 
     sub = table.with_modalities(detector.modalities)
+    hybrid = is_hybrid(detector)
+    surprises = None  # a hybrid's member surprises on the tuning rows, for its NAP channel's account
     if folds and folds > 1:
         if config is None:
             raise ModelError("alarm policy: out-of-fold tuning refits the detector; give the config it was trained with")
-        shares = config.novelty_shares() if is_hybrid(detector) else ()
+        shares = config.novelty_shares() if hybrid else ()
         if len(shares) > 1:
             return _tune_hybrid_out_of_fold(detector, sub, split, budget_per_min, estimate, margin, folds, config, shares)
-        rows, scores = out_of_fold_scores(sub, split, config, detector, folds)
+        rows, scores = out_of_fold_scores(sub, split, config, detector, folds, members=hybrid)
+        if hybrid:  # each fold model fuses by this rule and share: the same scores as its own fuse
+            surprises, scores = scores, apply_rule(detector.rule_, scores, detector.novelty_share)
         where = f"out-of-fold scores of {len(np.unique(sub.trial_id[rows]))} training and validation trials ({folds} folds)"
     else:
         rows, _ = tuning_and_test_masks(sub, split)
+        tuning = {m: v[rows] for m, v in sub.features.items()}
         with one_thread():  # the same scores as `slipviz score` (its tasks run on one thread)
-            scores = detector.score_samples({m: v[rows] for m, v in sub.features.items()}, trial_id=sub.trial_id[rows])
+            if hybrid:
+                surprises = detector.member_surprises(tuning, sub.trial_id[rows])
+                scores = detector.fuse(surprises)
+            else:
+                scores = detector.score_samples(tuning, trial_id=sub.trial_id[rows])
         where = "validation trials"
-    tuned = tune(scores, sub.trial_id[rows], sub.t_drop_s[rows], budget_per_min=budget_per_min, estimate=estimate,
-                 margin=margin)
+    retune = partial(tune, trial_id=sub.trial_id[rows], t_drop_s=sub.t_drop_s[rows], budget_per_min=budget_per_min,
+                     estimate=estimate, margin=margin)
+    tuned = retune(scores)
+    if surprises is not None:
+        tuned = replace(tuned, nap_channel=nap_account(detector.rule_, detector.novelty_share, surprises,
+                                                       sub.trial_id[rows], sub.t_drop_s[rows], tuned, retune, where))
     how = "" if estimate == "empirical" else f", {margin:g} x the budget by the tail estimate of the normal scores"
     detector.set_alarm_policy(tuned.policy, f"tuned on {where} for <= {budget_per_min:g} false alarms/min{how}")
     return tuned
@@ -382,21 +397,21 @@ def _tune_hybrid_out_of_fold(detector, sub, split, budget_per_min, estimate, mar
     (its validation scores and quantile threshold refreshed) with that policy. The rule is still the one the
     validation trials chose; only the split of the false-alarm budget between the channels moves."""
     from slipviz.evaluation.policy import tune
-    from slipviz.model.fusion import apply_rule
 
     rows, surprises = out_of_fold_scores(sub, split, config, detector, folds, members=True)
     tid, tdrop = sub.trial_id[rows], sub.t_drop_s[rows]
+    retune = partial(tune, trial_id=tid, t_drop_s=tdrop, budget_per_min=budget_per_min, estimate=estimate, margin=margin)
     tried = []
     for share in shares:
-        tuned = tune(apply_rule(detector.rule_, surprises, share), tid, tdrop, budget_per_min=budget_per_min,
-                     estimate=estimate, margin=margin)
+        tuned = retune(apply_rule(detector.rule_, surprises, share))
         tried.append((tuned.counts.detection_rate, share, tuned))
     _, share, tuned = max(tried, key=lambda r: (r[0], r[1]))  # first of the best: the larger share
     val = {m: v[split.val] for m, v in sub.features.items()}
     with one_thread():
         detector.set_novelty_share(share, val, sub.trial_id[split.val])
-    where = (f"out-of-fold scores of {len(np.unique(tid))} training and validation trials ({folds} folds), NAP share "
-             f"{share:g} of " + "/".join(f"{s:g}: {d:.1%}" for d, s, _ in tried) + " drops")
+    scored = f"out-of-fold scores of {len(np.unique(tid))} training and validation trials ({folds} folds)"
+    tuned = replace(tuned, nap_channel=nap_account(detector.rule_, share, surprises, tid, tdrop, tuned, retune, scored))
+    where = f"{scored}, NAP share {share:g} of " + "/".join(f"{s:g}: {d:.1%}" for d, s, _ in tried) + " drops"
     how = "" if estimate == "empirical" else f", {margin:g} x the budget by the tail estimate of the normal scores"
     detector.set_alarm_policy(tuned.policy, f"tuned on {where} for <= {budget_per_min:g} false alarms/min{how}")
     return tuned
@@ -545,6 +560,8 @@ def run(
     result = score_rows(detector, table, split.test, condition, config.protocol)
     if tuned is not None:
         result.extra["policy_tuning"] = {"validation": tuned.counts.as_dict(), "tradeoff": tuned.table}
+        if tuned.nap_channel is not None:
+            result.extra["nap_channel"] = tuned.nap_channel.as_dict() | {"line": tuned.nap_channel.line()}
     result.extra["split"] = split.describe(table.label)
     result.extra["training"] = training_summary(detector)
     result.extra["fusion"] = config.fusion

@@ -115,6 +115,8 @@ class Tuned:
     counts: EventCounts
     table: list[dict[str, Any]]  # the trade-off: best detection reachable per false-alarm rate
     budget_per_min: float
+    #: a hybrid's: what its NAP channel did on these scores (evaluation/nap_channel.py NapChannelAccount)
+    nap_channel: Any = None
 
     def format_table(self) -> str:
         lines = [f"{'FA/min':>7s} {'detected':>9s} {'median s':>9s} {'p90 s':>6s}  policy"]

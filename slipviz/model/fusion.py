@@ -203,6 +203,15 @@ def apply_rule(rule: str, surprises: Mapping[str, np.ndarray], novelty_share: fl
     return stack.sum(axis=0)
 
 
+def firing_member(rule: str, surprises: Mapping[str, Any], novelty_share: float = DEFAULT_NOVELTY_SHARE) -> np.ndarray:
+    """Per row, the member whose weighted surprise makes the fused score of ``rule`` (the channel that fired; the
+    first in `rule_members` order on a tie); 0-d for one tick's scalars."""
+    parts = rule_members(rule)
+    weight = novelty_weights(parts, novelty_share) if rule.startswith("novelty:") else dict.fromkeys(parts, 0.0)
+    weighted = np.stack([np.asarray(surprises[p], np.float64) + weight[p] for p in parts])
+    return np.asarray(parts)[weighted.argmax(axis=0)]
+
+
 class FusedDetector(Detector):
     """Per-modality detectors + the early-fused one, calibrated, combined by a rule chosen on validation."""
 
@@ -599,10 +608,7 @@ class FusedDetector(Detector):
     def channel(self, surprises: Mapping[str, float]) -> str:
         """Which member's weighted surprise makes the fused score of one tick (the channel that fired)."""
         self._check_fitted()
-        parts = rule_members(self.rule_)
-        novelty = self.rule_.startswith("novelty:")
-        weight = novelty_weights(parts, self.novelty_share) if novelty else dict.fromkeys(parts, 0.0)
-        return max(parts, key=lambda p: float(surprises[p]) + weight[p])
+        return str(firing_member(self.rule_, surprises, self.novelty_share))
 
     def describe(self) -> dict[str, Any]:
         self._check_fitted()

@@ -1,0 +1,74 @@
+"""What a hybrid's NAP channel did on the scores its alarm policy was tuned on, and what its share cost.
+
+A hybrid keeps ``novelty_share`` of the false-alarm budget for its NAP members so that a drop of a kind nobody
+labelled still alarms. Whether that channel earns its share on an engineer's own data is not visible from the
+test figures: on the authors' real F/T + microphone tables it raised none of the labelled drops on its own
+(docs/learning-from-labels.md), and its normal ticks pushed the policy's threshold up. `account` says so
+from the tuning scores: the drops the policy catches and the false alarms it raises, each by the channel whose
+weighted surprise made the alarm tick, and the drops a policy tuned the same way would catch at `LOW_SHARE`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from slipviz.evaluation.policy import Episodes, Tuned
+from slipviz.model.fusion import LEARNED, apply_rule, firing_member
+
+#: the share the account compares with: on the real tables it gives what the learned detector alone gives
+LOW_SHARE = 0.02
+
+
+@dataclass(frozen=True)
+class NapChannelAccount:
+    share: float
+    where: str  # what the policy was tuned on ("out-of-fold scores", "validation trials")
+    drops: int
+    caught: int
+    caught_by_nap: int  # of `caught`: the first alarm in the drop's window made by a NAP member
+    false_alarms: int
+    false_alarms_by_nap: int
+    low_share: float
+    caught_at_low_share: int
+    false_alarms_at_low_share: int
+
+    def line(self) -> str:
+        said = (f"NAP channel (share {self.share:g}) on the {self.where}: it raised {self.caught_by_nap} of the "
+                f"{self.caught} drops the policy catches (of {self.drops}) and {self.false_alarms_by_nap} of its "
+                f"{self.false_alarms} false alarms")
+        if self.share <= self.low_share:
+            return said
+        said += (f"; at share {self.low_share:g} the policy would catch {self.caught_at_low_share} with "
+                 f"{self.false_alarms_at_low_share} false alarms")
+        if self.caught_by_nap == 0 and self.caught_at_low_share > self.caught:
+            said += (f". It guards drop kinds nobody labelled; if every kind of drop is labelled, "
+                     f"--novelty-share {self.low_share:g} catches more of these")
+        return said
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def account(rule: str, share: float, surprises: Mapping[str, np.ndarray], trial_id: Any, t_drop_s: Any,
+            tuned: Tuned, retune: Callable[[np.ndarray], Tuned], where: str) -> NapChannelAccount:
+    """The account of a hybrid (``rule`` a novelty rule at ``share``) over its member ``surprises`` on the tuning
+    rows, whose policy is ``tuned``; ``retune(scores)`` tunes a policy the same way on other fused scores."""
+    by_nap = firing_member(rule, surprises, share) != LEARNED
+    episodes = Episodes(trial_id, t_drop_s)
+    alarm = tuned.policy.alarms(apply_rule(rule, surprises, share), trial_id).astype(bool)
+    hits = alarm & episodes.in_window
+    caught = caught_by_nap = 0
+    for rows in episodes.rows:
+        first = rows[hits[rows]]
+        if len(first):
+            caught += 1
+            caught_by_nap += int(by_nap[first[0]])
+    false = alarm & episodes.normal
+    low = retune(apply_rule(rule, surprises, LOW_SHARE))
+    return NapChannelAccount(
+        share=float(share), where=where, drops=int(episodes.drop_trials.sum()), caught=caught,
+        caught_by_nap=caught_by_nap, false_alarms=int(false.sum()), false_alarms_by_nap=int((false & by_nap).sum()),
+        low_share=LOW_SHARE, caught_at_low_share=low.counts.detected, false_alarms_at_low_share=low.counts.false_alarms)
