@@ -172,3 +172,23 @@ def test_no_viewer_control_says_so_in_one_line_and_falls_back(bags, tmp_path, mo
 
     with pytest.raises(ReviewError, match="not a rerun\\+http"):
         review(bags[:1], tmp_path / "l.toml", key_source=["q"], viewer="http://localhost:1")
+
+
+def test_the_viewers_private_folders_go_when_the_process_exits(tmp_path):
+    """The private XDG_RUNTIME_DIR and the window-size wrapper live in temporary folders: none is left behind."""
+    import os
+    import subprocess
+
+    env = {k: v for k, v in os.environ.items() if k != "XDG_RUNTIME_DIR"} | {"TMPDIR": str(tmp_path)}
+    code = ("from slipviz.viz.viewer import _size_wrapper, headless_env\n"
+            "import os\n"
+            "made = [headless_env(), os.path.dirname(_size_wrapper('/bin/true', 640, 480))]\n"
+            "assert _size_wrapper('/bin/true', 640, 480) == os.path.join(made[1], 'rerun')  # one per size\n"
+            "assert all(os.path.isdir(p) for p in made)\n"
+            "print(*made)\n")
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0, done.stderr
+    made = done.stdout.split()
+    assert len(made) == 2 and all(Path(p).parent == tmp_path for p in made)
+    assert list(tmp_path.iterdir()) == []

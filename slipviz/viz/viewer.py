@@ -7,6 +7,8 @@ lavapipe (software). XDG_RUNTIME_DIR must point at a private folder.
 
 from __future__ import annotations
 
+import atexit
+import functools
 import os
 import shutil
 import tempfile
@@ -55,12 +57,19 @@ def vulkan_available() -> tuple[bool, str]:
     return True, ", ".join(p.name for p in icds)
 
 
+def _private_dir(prefix: str) -> str:
+    """A 0700 temporary folder removed when this process exits (every run of a test suite left two behind)."""
+    path = tempfile.mkdtemp(prefix=prefix)
+    atexit.register(shutil.rmtree, path, ignore_errors=True)
+    return path
+
+
 def headless_env() -> str:
     """A private XDG_RUNTIME_DIR for the viewer (it refuses a shared or missing one)."""
     current = os.environ.get("XDG_RUNTIME_DIR")
     if current and Path(current).is_dir() and os.stat(current).st_uid == os.getuid():
         return current
-    private = tempfile.mkdtemp(prefix="slipviz-xdg-")
+    private = _private_dir("slipviz-xdg-")
     os.chmod(private, 0o700)
     os.environ["XDG_RUNTIME_DIR"] = private
     return private
@@ -78,7 +87,13 @@ def _sized_executable(window_size: tuple[int, int] | None) -> str | None:
     if rerun is None:
         raise ViewerUnavailable("the rerun viewer binary is not on PATH (pip install rerun-sdk)")
     width, height = (int(v) for v in window_size)
-    wrapper = Path(tempfile.mkdtemp(prefix="slipviz-rerun-")) / "rerun"  # private (0700), one per viewer
+    return _size_wrapper(rerun, width, height)
+
+
+@functools.cache
+def _size_wrapper(rerun: str, width: int, height: int) -> str:
+    """The script that starts `rerun` at one size: one per size and process, in a private folder."""
+    wrapper = Path(_private_dir("slipviz-rerun-")) / "rerun"
     wrapper.write_text(f'#!/bin/sh\nexec "{rerun}" --window-size {width}x{height} "$@"\n')
     wrapper.chmod(0o700)
     return str(wrapper)
