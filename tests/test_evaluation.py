@@ -155,8 +155,9 @@ def test_model_file_remembers_its_split(tiny_table, tmp_path):
     detector, _, split = run(tiny_table, TrainConfig(seed=2, protocol="paper", **FAST), ["ft"])
     detector.save(tmp_path / "m.slipviz")
     loaded = SlipDetector.load(tmp_path / "m.slipviz")
-    assert loaded.training_context_ == {"protocol": "paper", "seed": 2, "condition": "all",
-                                        "trials": split.trials(tiny_table.trial_id)}
+    context = dict(loaded.training_context_)
+    assert 0 < context.pop("longest_trial_s") <= float(tiny_table.t_s.max()) + 0.1 + 1e-9  # the span of its fitted rows
+    assert context == {"protocol": "paper", "seed": 2, "condition": "all", "trials": split.trials(tiny_table.trial_id)}
     # the paper protocol puts rows of every trial into training: the viewer marks each as trained on
     assert loaded.training_context_["trials"]["train"] == sorted(set(map(str, tiny_table.trial_id)))
     again, notes = model_split(tiny_table, loaded)  # no --protocol / --seed needed
@@ -248,3 +249,32 @@ def test_a_model_split_comes_from_its_stored_trials_on_a_dataset_that_changed(ti
     assert set(smaller.trial_id[rebuilt.val]) != set(trials["validation"])  # what the seed alone would have given
     column = split_column(detector, smaller)  # `slipviz score`'s split column: no "unknown" any more
     assert set(column) <= {"train", "validation", "test", "unused"} and "unknown" not in set(column)
+
+
+def test_evaluate_says_when_the_trials_run_longer_than_any_the_model_was_tuned_on(tiny_table):
+    """The model records how long its training and validation trials ran; `evaluate` on trials well past that
+    says, in one warning, that its alarm policy never saw carrying so long. Old models (no record) say nothing."""
+    import dataclasses
+    import warnings
+
+    from slipviz.evaluation.unseen import evaluate_model
+
+    detector, _, split = run(tiny_table, TrainConfig(seed=0, **FAST), ["ft", "mic"])
+    fitted = split.train | split.val
+    lengths = [np.ptp(tiny_table.t_s[fitted & (tiny_table.trial_id == t)]) for t in np.unique(tiny_table.trial_id[fitted])]
+    assert detector.training_context_["longest_trial_s"] == pytest.approx(max(lengths) + 0.1)
+
+    def said(table) -> list[str]:
+        renamed = dataclasses.replace(table, trial_id=np.array([f"new-{t}" for t in table.trial_id]),
+                                      drop_sources={f"new-{k}": v for k, v in table.drop_sources.items()})
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            evaluate_model(detector, renamed, "session.npz")
+        return [str(w.message) for w in caught if "never tuned" in str(w.message)]
+
+    assert said(tiny_table) == []
+    longer = dataclasses.replace(tiny_table, t_s=tiny_table.t_s * 3)  # the same ticks, three times the carrying
+    lines = said(longer)
+    assert len(lines) == 1 and lines[0].startswith("session.npz:") and "train on trials as long as the robot carries" in lines[0]
+    detector.training_context_.pop("longest_trial_s")  # a model saved before the record
+    assert said(longer) == []

@@ -31,6 +31,7 @@ from slipviz.model.defaults import DEFAULT_RECIPE, NAP_DEFAULTS, RECIPES
 from slipviz.model.errors import ModelError
 from slipviz.model.fusion import LEARNED, FusedDetector, apply_rule
 from slipviz.model.pipeline import SlipDetector
+from slipviz.model.policy import TICK_S
 
 
 _DEFAULTS = NAP_DEFAULTS  # written once, in model/defaults.py
@@ -269,6 +270,18 @@ def default_modalities(table: FeatureTable) -> tuple[str, ...]:
     return paper or table.modalities
 
 
+def longest_trial_s(table: FeatureTable, rows: np.ndarray) -> float:
+    """The longest trial among `rows`, first tick to last plus one tick, in seconds (0 with no row)."""
+    if not rows.any():
+        return 0.0
+    _, trial = np.unique(table.trial_id[rows], return_inverse=True)
+    t = np.asarray(table.t_s[rows], np.float64)
+    first, last = np.full(trial.max() + 1, np.inf), np.full(trial.max() + 1, -np.inf)
+    np.minimum.at(first, trial, t)
+    np.maximum.at(last, trial, t)
+    return float((last - first).max() + TICK_S)
+
+
 def fit_detector(
     table: FeatureTable,
     split: Split,
@@ -307,7 +320,10 @@ def _fit_detector(table, split, config, modalities, verbose, condition):
     val = {m: v[split.val] for m, v in sub.features.items()}
     # what the split was, so `slipviz threshold` can rebuild it from the model file alone
     context = {"protocol": split.protocol, "seed": split.seed, "condition": condition,
-               "trials": split.trials(table.trial_id)}  # the viewer marks a trial the model was fitted on
+               "trials": split.trials(table.trial_id),  # the viewer marks a trial the model was fitted on
+               # how long the trials it was fitted and tuned on ran: its alarm policy knows no carrying longer
+               # (`unseen.longer_than_trained` says so where the model meets longer trials)
+               "longest_trial_s": longest_trial_s(table, split.train | split.val)}
     labelled_in = {}
     if config.detector != "paper":
         # every row of the training trials, normal and slip (never a validation or test row): what a detector

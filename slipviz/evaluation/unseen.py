@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from slipviz.errors import warn
-from slipviz.evaluation.experiment import score_rows
+from slipviz.evaluation.experiment import longest_trial_s, score_rows
 from slipviz.evaluation.report import Result
 from slipviz.features.dataset import DatasetError, FeatureTable, listed
 
@@ -25,12 +25,31 @@ def seen_trials(detector, table: FeatureTable) -> list[str]:
     return [t for t in table.trials() if t in seen]
 
 
+#: trials this much longer than the longest the model was fitted and tuned on get a warning
+LONGER_THAN_TRAINED = 1.5
+
+
+def longer_than_trained(detector, table: FeatureTable, source: str = "dataset") -> str | None:
+    """A warning when `table`'s trials run well past the longest the model was fitted and tuned on: its alarm
+    policy was tuned on no carrying that long, and on generated data a learned member's false alarms rose past
+    it (docs/learning-from-labels.md, "When in a trial they come"); None when they do not, or the model predates
+    the record."""
+    trained = float((detector.training_context_ or {}).get("longest_trial_s") or 0.0)
+    longest = longest_trial_s(table, np.ones(len(table), bool))
+    if not trained or longest <= LONGER_THAN_TRAINED * trained:
+        return None
+    return warn(source, f"its trials run up to {longest:.0f} s, the model's training and validation trials at most "
+                f"{trained:.1f} s: its alarm policy was never tuned on carrying that long",
+                "expect more false alarms late in a trial; train on trials as long as the robot carries")
+
+
 def evaluate_model(detector, table: FeatureTable, source: str = "dataset") -> Result:
     """The model's test figures on the unseen trials of `table` (a `Result` of every such row, split "unseen")."""
     missing = [m for m in detector.modalities if m not in table.features]
     if missing:
         raise DatasetError(f"{source}: the model reads {', '.join(missing)}, which this dataset lacks "
                            f"(it has {', '.join(table.modalities)}); build it with those modalities")
+    longer_than_trained(detector, table, source)
     seen = seen_trials(detector, table)
     if seen:
         warn(source, f"{len(seen)} trial(s) trained or tuned this model ({listed(seen)})",
