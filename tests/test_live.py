@@ -352,3 +352,17 @@ def load_model_file(path: Path):
     from slipviz.model.contract import load_model
 
     return load_model(path)
+
+
+def test_a_session_longer_than_any_trial_the_model_was_tuned_on_gets_one_warning(bags, model):
+    """The 2.5 s bag against a model whose trials ran 0.5 s: one warning line once the session passes 0.75 s
+    (a new clock starts the count again but says nothing twice); a model with no record says nothing."""
+    import copy
+
+    short = copy.deepcopy(model)
+    short.training_context_ = {**model.training_context_, "longest_trial_s": 0.5}
+    _, said = serve_and_listen(bags["ros2-mcap"], short)
+    lines = [line for line in said if "longer than any trial the model was fitted and tuned on (0.5 s)" in line]
+    assert len(lines) == 1 and lines[0].startswith("warning: this session has run ") and "train on trials" in lines[0], said
+    _, said = serve_and_listen(bags["ros2-mcap"], model)  # fitted directly: no record of its trials' length
+    assert not any("longer than any trial" in line for line in said), said

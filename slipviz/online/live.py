@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from slipviz.errors import SlipvizError, clean
+from slipviz.evaluation.unseen import LONGER_THAN_TRAINED
 from slipviz.features.modalities import FEATURE_ROLES, GRID_ROLES
 from slipviz.online.detector import OnlineDetector, TickScore
 from slipviz.online.replay import (
@@ -345,6 +346,9 @@ class LiveSession:
         self._bag = None
         self._conns: dict[str, Any] = {}
         self._warned: set[str] = set()
+        self._clock_start_ns: int | None = None  # the first message time of the current clock
+        # its training and validation trials' longest: a session running well past it gets one warning
+        self._trained_s = float((getattr(detector, "training_context_", None) or {}).get("longest_trial_s") or 0.0)
         self._arrivals: dict[int, int] = {}  # tick stamp -> arrival of the frame whose push scored it (latency)
         self._latency: list[float] = []
         self._jump_said = -1e9
@@ -483,6 +487,7 @@ class LiveSession:
             self._jump_said = now
             self._new_clock()
         self._last_time[channel.topic] = log_time
+        self._check_session_length(log_time)
         if channel.role is None:  # the trial info: who the trial is, recorded for `view` and `label review`
             self._record(channel, log_time, payload)
             if not self._trial_info:
@@ -517,6 +522,16 @@ class LiveSession:
         self._arrival = arrival
         feed(message, self._online, self._take, self.sink, self._pushed)
 
+    def _check_session_length(self, log_time: int) -> None:
+        """One warning once the current clock has run well past the longest trial the model was tuned on."""
+        if self._clock_start_ns is None:
+            self._clock_start_ns = log_time
+        ran_s = (log_time - self._clock_start_ns) / 1e9
+        if self._trained_s and ran_s > LONGER_THAN_TRAINED * self._trained_s:
+            self._warn_once("longer than trained", f"this session has run {ran_s:.0f} s, longer than any trial the model "
+                            f"was fitted and tuned on ({self._trained_s:.1f} s): its alarm policy was never tuned on "
+                            "carrying that long; expect more false alarms (train on trials as long as the robot carries)")
+
     def _start(self, first_ns: int) -> None:
         info = self._trial_info
         trial_id = clean(info.get("trial_id"), 200) if info.get("trial_id") else f"live-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -548,6 +563,7 @@ class LiveSession:
         """The server's clock went back (a restarted robot, a looping bag): what is pending is scored, then a fresh
         detector takes the new clock; the ticks go on into the same result and viewer trial."""
         self._last_time.clear()
+        self._clock_start_ns = None
         if self._online is None:
             return
         finish(self._online, self._audio, self._take)
