@@ -59,16 +59,12 @@ def account(rule: str, share: float, surprises: Mapping[str, np.ndarray], trial_
     by_nap = firing_member(rule, surprises, share) != LEARNED
     episodes = Episodes(trial_id, t_drop_s)
     alarm = tuned.policy.alarms(apply_rule(rule, surprises, share), trial_id).astype(bool)
+    counts = episodes.count(alarm)
     hits = alarm & episodes.in_window
-    caught = caught_by_nap = 0
-    for rows in episodes.rows:
-        first = rows[hits[rows]]
-        if len(first):
-            caught += 1
-            caught_by_nap += int(by_nap[first[0]])
-    false = alarm & episodes.normal
-    low = retune(apply_rule(rule, surprises, LOW_SHARE))
+    # the first alarm in each caught drop's window: whose was it
+    caught_by_nap = sum(int(by_nap[rows[hits[rows]][0]]) for rows in episodes.rows if hits[rows].any())
+    low = retune(apply_rule(rule, surprises, LOW_SHARE)).counts
     return NapChannelAccount(
-        share=float(share), where=where, drops=int(episodes.drop_trials.sum()), caught=caught,
-        caught_by_nap=caught_by_nap, false_alarms=int(false.sum()), false_alarms_by_nap=int((false & by_nap).sum()),
-        low_share=LOW_SHARE, caught_at_low_share=low.counts.detected, false_alarms_at_low_share=low.counts.false_alarms)
+        share=float(share), where=where, drops=counts.drops, caught=counts.detected, caught_by_nap=caught_by_nap,
+        false_alarms=counts.false_alarms, false_alarms_by_nap=int((alarm & episodes.normal & by_nap).sum()),
+        low_share=LOW_SHARE, caught_at_low_share=low.detected, false_alarms_at_low_share=low.false_alarms)

@@ -27,20 +27,30 @@ def seen_trials(detector, table: FeatureTable) -> list[str]:
 
 #: trials this much longer than the longest the model was fitted and tuned on get a warning
 LONGER_THAN_TRAINED = 1.5
+#: what to do about it (`evaluate` and `live` say it the same way)
+LONGER_FIX = "expect more false alarms late in a trial; train on trials as long as the robot carries"
+
+
+def trained_trial_s(detector) -> float:
+    """How long the longest trial the model was fitted and tuned on ran (0: a model saved before the record)."""
+    return float((getattr(detector, "training_context_", None) or {}).get("longest_trial_s") or 0.0)
+
+
+def runs_longer_than_trained(trained_s: float, seconds: float) -> bool:
+    """Whether carrying for `seconds` lies well past `trained_s`, the longest trial a model's alarm policy was tuned
+    on (0: unknown): on generated data a learned member's false alarms rose past it (docs/learning-from-labels.md,
+    "When in a trial they come")."""
+    return bool(trained_s) and seconds > LONGER_THAN_TRAINED * trained_s
 
 
 def longer_than_trained(detector, table: FeatureTable, source: str = "dataset") -> str | None:
-    """A warning when `table`'s trials run well past the longest the model was fitted and tuned on: its alarm
-    policy was tuned on no carrying that long, and on generated data a learned member's false alarms rose past
-    it (docs/learning-from-labels.md, "When in a trial they come"); None when they do not, or the model predates
-    the record."""
-    trained = float((detector.training_context_ or {}).get("longest_trial_s") or 0.0)
-    longest = longest_trial_s(table, np.ones(len(table), bool))
-    if not trained or longest <= LONGER_THAN_TRAINED * trained:
+    """A warning when `table`'s trials run well past the longest the model was fitted and tuned on; None when
+    they do not, or the model predates the record."""
+    trained, longest = trained_trial_s(detector), longest_trial_s(table, np.ones(len(table), bool))
+    if not runs_longer_than_trained(trained, longest):
         return None
     return warn(source, f"its trials run up to {longest:.0f} s, the model's training and validation trials at most "
-                f"{trained:.1f} s: its alarm policy was never tuned on carrying that long",
-                "expect more false alarms late in a trial; train on trials as long as the robot carries")
+                f"{trained:.1f} s: its alarm policy was never tuned on carrying that long", LONGER_FIX)
 
 
 def evaluate_model(detector, table: FeatureTable, source: str = "dataset") -> Result:

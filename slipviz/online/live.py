@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from slipviz.errors import SlipvizError, clean
-from slipviz.evaluation.unseen import LONGER_THAN_TRAINED
+from slipviz.evaluation.unseen import LONGER_FIX, runs_longer_than_trained, trained_trial_s
 from slipviz.features.modalities import FEATURE_ROLES, GRID_ROLES
 from slipviz.online.detector import OnlineDetector, TickScore
 from slipviz.online.replay import (
@@ -347,8 +347,7 @@ class LiveSession:
         self._conns: dict[str, Any] = {}
         self._warned: set[str] = set()
         self._clock_start_ns: int | None = None  # the first message time of the current clock
-        # its training and validation trials' longest: a session running well past it gets one warning
-        self._trained_s = float((getattr(detector, "training_context_", None) or {}).get("longest_trial_s") or 0.0)
+        self._trained_s = trained_trial_s(detector)  # read once: the check runs on every message
         self._arrivals: dict[int, int] = {}  # tick stamp -> arrival of the frame whose push scored it (latency)
         self._latency: list[float] = []
         self._jump_said = -1e9
@@ -527,10 +526,10 @@ class LiveSession:
         if self._clock_start_ns is None:
             self._clock_start_ns = log_time
         ran_s = (log_time - self._clock_start_ns) / 1e9
-        if self._trained_s and ran_s > LONGER_THAN_TRAINED * self._trained_s:
+        if runs_longer_than_trained(self._trained_s, ran_s):
             self._warn_once("longer than trained", f"this session has run {ran_s:.0f} s, longer than any trial the model "
                             f"was fitted and tuned on ({self._trained_s:.1f} s): its alarm policy was never tuned on "
-                            "carrying that long; expect more false alarms (train on trials as long as the robot carries)")
+                            f"carrying that long; {LONGER_FIX}")
 
     def _start(self, first_ns: int) -> None:
         info = self._trial_info

@@ -109,6 +109,7 @@ def score_tracks(recording: Recording, detectors: Sequence[NamedDetector], label
     from slipviz.features.dataset import assemble
     from slipviz.features.extract import extract_trial
     from slipviz.evaluation.split import trial_role
+    from slipviz.model.fusion import firing_member
 
     trial = extract_trial(recording)
     # no drop: assemble keeps every tick instead of cropping after the slip window
@@ -125,7 +126,7 @@ def score_tracks(recording: Recording, detectors: Sequence[NamedDetector], label
             nap = np.asarray(det.score_samples(table.features, trial_id=table.trial_id), np.float64)
         policy = det.alarm_policy_  # the model's alarm rule, as online
         members = det.member_surprises(table.features, table.trial_id) if det.has_members else {}
-        fired_by = [det.channel({m: v[i] for m, v in members.items()}) for i in range(len(nap))] if members else None
+        fired_by = firing_member(det.rule_, members, det.novelty_share).tolist() if members else None
         # the line drawn is the level the stored policy raises alarms over, not the plain quantile threshold
         tracks.append(ScoreTrack(named.name, table.stamp_ns, nap, det.alarm_level_,
                                  None if policy is None else policy.alarms(nap), members,
