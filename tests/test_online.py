@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import replace
 from pathlib import Path
 
@@ -232,6 +233,27 @@ def test_cli_replay_saves_an_rrd_with_nap_rows(bags, model, tmp_path, capsys):
         shapes = {cv2.imdecode(np.asarray(v[0] if isinstance(v[0], list) else v, np.uint8), cv2.IMREAD_UNCHANGED).shape[:2]
                   for v in values}
         assert shapes == {(round(full[0] / 2), round(full[1] / 2))}, (role, shapes)
+
+
+def test_cli_replay_says_once_when_its_trials_run_longer_than_any_the_model_was_tuned_on(bags, model, tmp_path, capsys):
+    """Three 2.5 s bags against a model whose trials ran 1.0 s: one warning line for the replay, naming the bag
+    and what to do; the same model with no record of its trials' length says nothing."""
+    import copy
+
+    from slipviz.cli import run
+
+    short = copy.deepcopy(model)
+    short.training_context_ = {**(model.training_context_ or {}), "longest_trial_s": 1.0}
+    short.save(tmp_path / "short.slipviz")
+    model.save(tmp_path / "m.slipviz")
+    assert run(["replay", *map(str, bags), "--model", str(tmp_path / "short.slipviz"), "--as-fast-as-possible"]) == 0
+    lines = [line for line in capsys.readouterr().err.splitlines() if "never tuned on carrying that long" in line]
+    assert len(lines) == 1, lines
+    assert str(bags[0]) in lines[0] and re.search(r"runs 2\.\d s, longer than any trial the model was fitted and tuned "
+                                                  r"on \(1\.0 s\)", lines[0]), lines[0]
+    assert "train on trials as long as the robot carries" in lines[0]
+    assert run(["replay", *map(str, bags), "--model", str(tmp_path / "m.slipviz"), "--as-fast-as-possible"]) == 0
+    assert "never tuned" not in capsys.readouterr().err
 
 
 def test_cli_bad_input_is_one_line(bags, tmp_path, capsys):

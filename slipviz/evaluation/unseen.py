@@ -43,14 +43,20 @@ def runs_longer_than_trained(trained_s: float, seconds: float) -> bool:
     return bool(trained_s) and seconds > LONGER_THAN_TRAINED * trained_s
 
 
+def longer_problem(ran: str, trained_s: float) -> str:
+    """The one sentence `evaluate`, `replay` and `live` give for `ran` ("its trials run up to 62 s") past
+    `trained_s`."""
+    return (f"{ran}, longer than any trial the model was fitted and tuned on ({trained_s:.1f} s): its alarm policy "
+            "was never tuned on carrying that long")
+
+
 def longer_than_trained(detector, table: FeatureTable, source: str = "dataset") -> str | None:
     """A warning when `table`'s trials run well past the longest the model was fitted and tuned on; None when
     they do not, or the model predates the record."""
     trained, longest = trained_trial_s(detector), longest_trial_s(table, np.ones(len(table), bool))
     if not runs_longer_than_trained(trained, longest):
         return None
-    return warn(source, f"its trials run up to {longest:.0f} s, the model's training and validation trials at most "
-                f"{trained:.1f} s: its alarm policy was never tuned on carrying that long", LONGER_FIX)
+    return warn(source, longer_problem(f"its trials run up to {longest:.0f} s", trained), LONGER_FIX)
 
 
 def evaluate_model(detector, table: FeatureTable, source: str = "dataset") -> Result:

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from slipviz.errors import SlipvizError, clean
-from slipviz.evaluation.unseen import LONGER_FIX, runs_longer_than_trained, trained_trial_s
+from slipviz.evaluation.unseen import LONGER_FIX, longer_problem, runs_longer_than_trained, trained_trial_s
 from slipviz.features.modalities import FEATURE_ROLES, GRID_ROLES
 from slipviz.online.detector import OnlineDetector, TickScore
 from slipviz.online.replay import (
@@ -527,9 +527,8 @@ class LiveSession:
             self._clock_start_ns = log_time
         ran_s = (log_time - self._clock_start_ns) / 1e9
         if runs_longer_than_trained(self._trained_s, ran_s):
-            self._warn_once("longer than trained", f"this session has run {ran_s:.0f} s, longer than any trial the model "
-                            f"was fitted and tuned on ({self._trained_s:.1f} s): its alarm policy was never tuned on "
-                            f"carrying that long; {LONGER_FIX}")
+            self._warn_once("longer than trained", f"{longer_problem(f'this session has run {ran_s:.0f} s', self._trained_s)}; "
+                            f"{LONGER_FIX}")
 
     def _start(self, first_ns: int) -> None:
         info = self._trial_info

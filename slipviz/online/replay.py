@@ -24,6 +24,7 @@ import numpy as np
 
 from slipviz.evaluation.metrics import TrialEvent, event_summary, false_alarms_per_min, trial_events
 from slipviz.evaluation.split import trial_role
+from slipviz.evaluation.unseen import LONGER_FIX, longer_problem, runs_longer_than_trained, trained_trial_s
 from slipviz.features.sync import slip_labels
 from slipviz.online.detector import AudioChunk, LazyPayload, OnlineCounters, OnlineDetector, TickScore, latency_percentiles
 from slipviz.recordings import decoders as dec
@@ -204,12 +205,14 @@ def replay_recording(
     on_alarm: Callable[[AlarmOnset], None] | None = None,
     keep_features: bool = False,
     lazy_images: bool = True,
+    warn_longer: bool = True,
     **online_options,
 ) -> TrialReplay:
     """Play one bag through a fresh OnlineDetector; see the module doc.
 
     `label` (or the entry of `labels` for the bag's trial id) overrides the detected drop.
     `lazy_images` (without a sink): camera frames are decoded after the ticks their stamps complete.
+    `warn_longer`: a warning, before it plays, when the bag runs well past the longest trial the model was tuned on.
     """
     from slipviz.recordings.bag import BagRecording
 
@@ -228,6 +231,9 @@ def replay_recording(
         missing = [r for r in online.used_roles if r not in present]
         if missing:
             warn(path, f"trial {meta.trial_id} has no {', '.join(missing)} stream", "those modalities stay stale (zeros) in the replay")
+        trained_s = trained_trial_s(detector)
+        if warn_longer and runs_longer_than_trained(trained_s, meta.duration_s):
+            warn(path, longer_problem(f"trial {meta.trial_id} runs {meta.duration_s:.1f} s", trained_s), LONGER_FIX)
         result = TrialReplay(
             trial_id=meta.trial_id, path=str(path), meta=meta, drop_ns=drop_ns, drop_source=drop_source,
             excluded=bool(label is not None and label.excluded), modalities=online.modalities,
@@ -453,16 +459,18 @@ def replay(
         raise ReplayError(f"no bag found under {', '.join(str(p) for p in paths)}; pass ROS 1 / ROS 2 bags or folders of them")
     labels = labels or {}
     results: list[TrialReplay] = []
+    trained_s, warned_longer = trained_trial_s(detector), False  # one such warning a replay, not one a bag
     for path in found:
         try:
             result = replay_recording(path, detector, speed=speed, sink=sink, labels=labels, profile=profile,
-                                      on_alarm=on_alarm, **online_options)
+                                      on_alarm=on_alarm, warn_longer=not warned_longer, **online_options)
         except SlipvizError as exc:
             if len(found) == 1:
                 raise
             warn(path, f"not replayed ({exc})", "the other trials are replayed")
             continue
         results.append(result)
+        warned_longer = warned_longer or runs_longer_than_trained(trained_s, result.meta.duration_s)
         if on_trial is not None:
             on_trial(result)
     if not results:
