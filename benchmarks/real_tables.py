@@ -3,10 +3,13 @@
     PYTHONPATH=. python benchmarks/real_tables.py [--root ../shared/real/hsr_yoo2021] [--files 0,1,2,3]
         [--no-pooled] [--protocols trial,paper] [--sets ft,mic,ft+mic] [--seed 0] [--budget 1.0]
         [--recipe default|paper|rapp] [--no-after]
-    PYTHONPATH=. python benchmarks/real_tables.py --detectors paper,learned,hybrid --sets ft+mic --seeds 0,1
+    PYTHONPATH=. python benchmarks/real_tables.py --detectors paper,learned,hybrid --sets ft+mic --seeds 0,1 [--baseline]
 
 With --detectors: each kind exactly as `slipviz train --detector KIND` trains it (split by trial, alarm policy
-tuned on the validation trials), its test figures beside the validation false alarms per minute.
+tuned on the validation trials), its test figures beside the validation false alarms per minute. With --baseline
+(F/T + mic only), after them the issue's baseline (benchmarks/learning_curve.py: gradient-boosted trees on weight +
+13 MFCC with per-trial causal context, its threshold tuned on the same validation trials) on the same split,
+counted by the same code.
 
 For every table (each file, and the files pooled) x split protocol x sensor set:
 
@@ -150,25 +153,39 @@ def one(table: FeatureTable, protocol: str, set_name: str, seed: int, budget: fl
     return out
 
 
-def product(table: FeatureTable, kind: str, set_name: str, seed: int, budget: float) -> dict:
-    """`slipviz train --detector KIND` as it runs (split by trial, policy tuned on validation), its test figures."""
+def product(table: FeatureTable, kind: str, set_name: str, seed: int, budget: float) -> tuple[dict, tuple]:
+    """`slipviz train --detector KIND` as it runs (split by trial, policy tuned on validation), its test figures,
+    and (result, split) for a baseline on the same test rows."""
     from slipviz.evaluation.experiment import run
 
     started = time.perf_counter()
     config = TrainConfig(seed=seed, detector=kind, max_false_alarms_per_min=budget,
                          fusion="late" if kind == "hybrid" else "early")
-    detector, result, _ = run(table, config, SETS[set_name])
+    detector, result, split = run(table, config, SETS[set_name])
+    return figures_of(result, kind, budget, started, getattr(detector, "rule_", "")), (result, split)
+
+
+def figures_of(result, kind: str, budget: float, started: float, rule: str = "") -> dict:
+    """A test Result's row: frame AUROC / AP, the drops and false alarms at its policy, the ceiling."""
     at = result.policy_events() or {}
     ceiling = result.detection_at_budget(budget) or {}
     tuning = result.extra.get("policy_tuning", {}).get("validation", {})
     return {"variant": kind, "auroc": result.metrics()["auroc"], "ap": result.metrics()["auprc_ap"], **at,
             "at_1fa": ceiling.get("detection_rate"), "val_fa": tuning.get("false_alarms_per_min"),
-            "policy": at.get("policy", ""), "rule": getattr(detector, "rule_", ""),
+            "policy": at.get("policy", ""), "rule": rule,
             "nap_channel": result.extra.get("nap_channel", {}).get("line"), "seconds": time.perf_counter() - started}
 
 
 def fmt(x, spec=".3f"):
     return "   -" if x is None or (isinstance(x, float) and np.isnan(x)) else format(x, spec)
+
+
+def detector_line(name: str, seed: int, set_name: str, kind: str, e: dict) -> str:
+    return (f"{name:12s} {seed:4d} {set_name:7s} {kind:8s} {fmt(e['auroc'])} {fmt(e['ap'])} "
+            f"{fmt(e.get('detection_rate'), '6.1%')} {fmt(e.get('delay_median_s'), '5.2f')} "
+            f"{fmt(e.get('false_alarms_per_min'), '6.2f')} {fmt(e.get('val_fa'), '6.2f')} "
+            f"{fmt(e.get('normal_min'), '5.1f')} {fmt(e.get('at_1fa'), '6.1%')} {e['seconds']:5.1f}  "
+            f"{e['policy']} {e['rule']}")
 
 
 def main() -> None:
@@ -190,6 +207,8 @@ def main() -> None:
                         help="instead of before/after: `slipviz train --detector` kinds as they run, e.g. "
                              "paper,learned,hybrid (split by trial), with the validation FA/min beside the test's")
     parser.add_argument("--seeds", default=None, help="comma-separated split seeds (default: --seed)")
+    parser.add_argument("--baseline", action="store_true",
+                        help="with --detectors and ft+mic: the issue's HGB baseline on the same splits")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore")
@@ -206,18 +225,22 @@ def main() -> None:
         seeds = [int(x) for x in (args.seeds or str(args.seed)).split(",")]
         print(f"{'table':12s} {'seed':4s} {'sensors':7s} {'detector':8s} {'AUROC':>6s} {'AP':>6s} {'det.5s':>6s} "
               f"{'med s':>5s} {'FA/min':>6s} {'val FA':>6s} {'min':>5s} {'@1FA':>6s} {'s':>5s}  policy / rule", flush=True)
+        if args.baseline:
+            sys.path.insert(0, str(Path(__file__).resolve().parent))
+            from learning_curve import baseline, baseline_features
         for seed in seeds:
             for name, table in tables.items():
                 for set_name in args.sets.split(","):
                     for kind in args.detectors.split(","):
-                        e = product(table, kind, set_name, seed, args.budget)
-                        print(f"{name:12s} {seed:4d} {set_name:7s} {kind:8s} {fmt(e['auroc'])} {fmt(e['ap'])} "
-                              f"{fmt(e.get('detection_rate'), '6.1%')} {fmt(e.get('delay_median_s'), '5.2f')} "
-                              f"{fmt(e.get('false_alarms_per_min'), '6.2f')} {fmt(e.get('val_fa'), '6.2f')} "
-                              f"{fmt(e.get('normal_min'), '5.1f')} {fmt(e.get('at_1fa'), '6.1%')} {e['seconds']:5.1f}  "
-                              f"{e['policy']} {e['rule']}", flush=True)
+                        e, (result, split) = product(table, kind, set_name, seed, args.budget)
+                        print(detector_line(name, seed, set_name, kind, e), flush=True)
                         if e["nap_channel"]:
                             print(f"{'':12s} {e['nap_channel']}", flush=True)
+                    if args.baseline and set_name == "ft+mic":
+                        started = time.perf_counter()
+                        b = figures_of(baseline(baseline_features(table), table, split, seed, result), "baseline",
+                                       args.budget, started)
+                        print(detector_line(name, seed, set_name, "baseline", b), flush=True)
         return
     print(header, flush=True)
     for name, table in tables.items():
