@@ -76,6 +76,25 @@ def test_tail_calibrator_is_monotone_and_does_not_saturate():
     assert cal.surprise(np.array([np.median(val)]))[0] == pytest.approx(-np.log((1 + 250) / 501), abs=0.02)
 
 
+def test_a_mass_of_nearly_tied_scores_at_the_tail_quantile_does_not_shrink_the_tail():
+    """A tree ensemble's log-odds: most normal rows share nearly one value (a spread of 3e-4), a few lie above.
+    Fitted to the near-zero excesses, the exponential made the largest normal score 85 nats surprising and
+    muted the NAP channel; the tail now starts above the cluster, so no normal score is called rarer than a
+    few times what its rank says. Scores without such a cluster are calibrated as before."""
+    rng = np.random.default_rng(0)
+    tied = np.r_[-4.0 + rng.uniform(0, 3e-4, 820), np.linspace(-3.5, -1.0, 20)]
+    cal = TailCalibrator.fit(tied)
+    n = len(tied)
+    assert cal.u > -4.0 + 2.9e-4 and cal.beta > 0.3, cal.to_dict()
+    assert cal.surprise(np.array([tied.max()]))[0] <= np.log(n + 1) + 2.0
+    assert np.all(np.diff(cal.surprise(np.linspace(-4.1, 3.0, 300))) >= -1e-12)
+    smooth = rng.gamma(2.0, 1.0, 500)
+    plain = TailCalibrator.fit(smooth)
+    v = np.sort(np.log(smooth))  # positive scores are calibrated on their logarithm
+    u = float(np.quantile(v, 0.9))
+    assert plain.u == u and plain.beta == pytest.approx(float((v[v > u] - u).mean()))
+
+
 def test_relative_context_is_causal_and_streams_identically():
     rng = np.random.default_rng(1)
     x = rng.normal(0, 1, (40, 2))

@@ -208,6 +208,26 @@ def test_a_drop_kind_nobody_labelled_still_fires_through_nap(hybrid):
     assert (learned_alone.score_samples(X, trial_id=tid)[slip] <= learned_alone.threshold_).mean() > 0.5
 
 
+def test_nap_fires_on_a_drop_kind_nobody_labelled_over_draws_of_the_data():
+    """The check above on six draws of its training, validation and test trials, not only its own: the learned
+    member's tied log-odds once set the policy's threshold at 11-85 (the NAP channel then caught 0-2 of 8 in 5
+    of the 6 draws); with the tail fitted above the tie, at least 5 of 6 draws catch 6 or more."""
+    from slipviz.engine import one_thread
+    from slipviz.evaluation.policy import Episodes, tune
+
+    t_drop = np.tile(np.arange(TICKS) - (TICKS - 5), 8) * 0.1
+    caught = []
+    for draw in range(6):
+        X, y, tid = trials(16, 7 + 100 * draw, "ft")
+        Xv, yv, tv = trials(8, 8 + 100 * draw, "ft")
+        with one_thread():
+            fitted = _fit_hybrid(X, y, tid, Xv, yv, tv, y == 0, yv == 0)
+        policy = tune(fitted.score_samples(Xv, trial_id=tv), tv, t_drop, 1.0, estimate="tail", margin=0.5).policy
+        Xt, _, tt = trials(8, 9 + 100 * draw, "mic")
+        caught.append(Episodes(tt, t_drop).count(policy.alarms(fitted.score_samples(Xt, trial_id=tt), tt)).detected)
+    assert sum(c >= 6 for c in caught) >= 5, caught
+
+
 def test_the_smallest_nap_share_still_fires_on_a_drop_kind_nobody_labelled(hybrid):
     """The smallest NAP-channel share `train` may choose by default (0.25 since 0.15 failed this check in 5 of 12
     tuning draws under scikit-learn 1.9; 0.1 and 0.05 caught 0 of 8 here) still raises the microphone-only drops

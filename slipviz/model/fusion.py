@@ -76,6 +76,8 @@ from .errors import ModelError
 from .io import model_file_errors, read_model_file, write_model_file
 from .pipeline import SlipDetector
 
+#: excesses over u within this fraction of the largest count as tied with u (TailCalibrator.fit)
+TIE_SPAN = 0.01
 TAIL_QUANTILE = 0.9
 FUSION_RULES = ("single", "sum", "max", "novelty")
 #: the member trained on labelled drops (model/learned.py), when a fused model has one (a hybrid)
@@ -103,6 +105,12 @@ class TailCalibrator:
         v = np.sort(np.log(raw) if use_log else raw)
         u = float(np.quantile(v, tail_quantile))
         excess = v[v > u] - u
+        if len(excess) and np.mean(excess <= TIE_SPAN * excess.max()) > 0.5:
+            # most rows above u sit at it (a tree ensemble's log-odds: many normal rows share nearly one value): an
+            # exponential fitted to those near-zero excesses has a tiny scale, calls the largest normal score far
+            # rarer than its rank says and mutes every other channel; the tail starts above the cluster instead
+            u = float(v[v <= u + TIE_SPAN * excess.max()].max())
+            excess = v[v > u] - u
         spread = float(np.std(v)) or 1.0
         beta = float(excess.mean()) if len(excess) and excess.mean() > 0 else spread
         p0 = float(_empirical_tail(v, np.array([u]))[0])  # the tail starts where the empirical part ends: no jump at u
