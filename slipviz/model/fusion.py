@@ -15,7 +15,10 @@ validation rows* into a surprise, -log P(normal score >= s):
   when every score is positive), so the surprise keeps growing past the
   largest validation score instead of saturating (a saturated tail ties the
   strongest alarms of one sensor and wastes its ranking); it starts at the
-  empirical value at u, so the surprise is continuous there too.
+  empirical value at u, so the surprise is continuous there too. Where most
+  scores above u are nearly tied with it (a tree ensemble's log-odds), u
+  moves to the top of that cluster, so the tail is fitted to the scores that
+  really lie above it.
 
 A surprise is on the same scale for every sensor (a tail probability), so
 sums and maxima across sensors are meaningful. The fused score is one rule:
