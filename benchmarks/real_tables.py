@@ -228,6 +228,7 @@ def main() -> None:
         if args.baseline:
             sys.path.insert(0, str(Path(__file__).resolve().parent))
             from learning_curve import baseline, baseline_features
+        baseline_x: dict[str, np.ndarray] = {}
         for seed in seeds:
             for name, table in tables.items():
                 for set_name in args.sets.split(","):
@@ -238,7 +239,9 @@ def main() -> None:
                             print(f"{'':12s} {e['nap_channel']}", flush=True)
                     if args.baseline and set_name == "ft+mic":
                         started = time.perf_counter()
-                        b = figures_of(baseline(baseline_features(table), table, split, seed, result), "baseline",
+                        if name not in baseline_x:  # the same inputs at every seed
+                            baseline_x[name] = baseline_features(table)
+                        b = figures_of(baseline(baseline_x[name], table, split, seed, result), "baseline",
                                        args.budget, started)
                         print(detector_line(name, seed, set_name, "baseline", b), flush=True)
         return

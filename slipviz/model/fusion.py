@@ -108,11 +108,12 @@ class TailCalibrator:
         v = np.sort(np.log(raw) if use_log else raw)
         u = float(np.quantile(v, tail_quantile))
         excess = v[v > u] - u
-        if len(excess) and np.mean(excess <= TIE_SPAN * excess.max()) > 0.5:
+        tied = TIE_SPAN * excess.max() if len(excess) else 0.0
+        if len(excess) and np.mean(excess <= tied) > 0.5:
             # most rows above u sit at it (a tree ensemble's log-odds: many normal rows share nearly one value): an
             # exponential fitted to those near-zero excesses has a tiny scale, calls the largest normal score far
             # rarer than its rank says and mutes every other channel; the tail starts above the cluster instead
-            u = float(v[v <= u + TIE_SPAN * excess.max()].max())
+            u = float(v[v <= u + tied].max())
             excess = v[v > u] - u
         spread = float(np.std(v)) or 1.0
         beta = float(excess.mean()) if len(excess) and excess.mean() > 0 else spread
