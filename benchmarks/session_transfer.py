@@ -20,6 +20,9 @@ at the policy, the ceiling (the best policy chosen on that table itself). VARIAN
 * ``relative-only``: the window features without each value's level now (its "now" column set to 0, so no
   split uses it): only changes, spreads and distances from the window's mean and the trial's median, which a
   session whose load or microphone level sits elsewhere does not move;
+* ``gain-augmented``: the training trials twice more, each copy of a trial with its own seeded microphone gain
+  (MFCC 0 shifted by sqrt(128) x U(-8, 8) dB: 128 mel bands, orthonormal DCT) and F/T gain (x e^U(-ln 1.4, ln 1.4)),
+  so the trees meet sessions whose microphone or load sits elsewhere; the policy tuned on unaugmented rows;
 * ``session-quantile``: half-features, each held-out score less (its session's running 0.9 quantile of the
   scores before it, until the trial's first alarm - the same quantile of the out-of-fold normal scores),
   weighted in over the session's first 3000 ticks.
@@ -50,7 +53,11 @@ SENSORS = ("ft", "mic")
 HALF = ON_DEFAULT["half-features"]  # the same setting learned_variants.py measures in the library
 SETTINGS = {"half-features": HALF, "bagging": HALF, "session-quantile": HALF,
             "regularised": {"max_leaf_nodes": 15, "min_samples_leaf": 80, "l2_regularization": 1.0}}
-VARIANTS = ("default", "half-features", "regularised", "bagging", "session-folds", "session-quantile", "relative-only")
+VARIANTS = ("default", "half-features", "regularised", "bagging", "session-folds", "session-quantile", "relative-only",
+            "gain-augmented")
+#: gain-augmented: copies of each training trial, the microphone gain range (dB) and the F/T gain factor's bound
+COPIES, MIC_DB, FT_GAIN = 2, 8.0, 1.4
+C0_PER_DB = np.sqrt(128)  # MFCC 0 moves by sqrt(n_mels) per dB of gain (orthonormal DCT of the dB mel bands)
 FOLDS = 4
 
 
@@ -67,10 +74,34 @@ class RelativeOnly(LearnedDetector):
         return X
 
 
+def gain_augmented(sub: FeatureTable, seed: int) -> tuple[dict, np.ndarray, np.ndarray]:
+    """The rows of sub and COPIES more, each trial of a copy under its own microphone and F/T gain."""
+    rng = np.random.default_rng(seed + 1234)
+    ids = sub.trial_id.astype(str)
+    ft, mic = np.asarray(sub.features["ft"], float), np.asarray(sub.features["mic"], float)
+    fts, mics, labels, trial_ids = [ft], [mic], [sub.label], [ids]
+    for copy in range(COPIES):
+        ft_gain, mic_shift = np.ones(len(ids)), np.zeros(len(ids))
+        for trial in dict.fromkeys(ids.tolist()):
+            rows = ids == trial
+            ft_gain[rows] = np.exp(rng.uniform(-np.log(FT_GAIN), np.log(FT_GAIN)))
+            mic_shift[rows] = C0_PER_DB * rng.uniform(-MIC_DB, MIC_DB)
+        shifted = mic.copy()
+        shifted[:, 0] += mic_shift
+        fts.append(ft * ft_gain.reshape((-1,) + (1,) * (ft.ndim - 1)))
+        mics.append(shifted)
+        labels.append(sub.label)
+        trial_ids.append(np.char.add(ids, f"~gain{copy}"))
+    return {"ft": np.concatenate(fts), "mic": np.concatenate(mics)}, np.concatenate(labels), np.concatenate(trial_ids)
+
+
 def fitted(table: FeatureTable, rows: np.ndarray, variant: str, seed: int) -> LearnedDetector:
     sub = table.select(rows & ((table.label == 0) | (table.label == 1)))
     kind = RelativeOnly if variant == "relative-only" else LearnedDetector
     detector = kind(SENSORS, seed=seed, **SETTINGS.get(variant, {}))
+    if variant == "gain-augmented":
+        features, label, trial_id = gain_augmented(sub, seed)
+        return detector.fit(features, label, trial_id=trial_id)
     return detector.fit({m: sub.features[m] for m in SENSORS}, sub.label, trial_id=sub.trial_id)
 
 
