@@ -99,6 +99,8 @@ def report(name: str, detector, result, trained_on: FeatureTable, long_run: Feat
               f"{detector.policy.describe()}", flush=True)
     if detector.has_members:
         print(f"{'':9s} which channel raised them: {fired_by(detector, frame, episodes)}", flush=True)
+        again = ", ".join(f"{m} (tail x{c.beta:.2f})" for m, c in detector.recalibrators_.items()) or "none"
+        print(f"{'':9s} members recalibrated out of fold: {again}", flush=True)
     at = result.policy_events() or {}
     print(f"{'':9s} (its own test trials: {at.get('detected')}/{at.get('drops')} drops, "
           f"{at.get('false_alarms_per_min', float('nan')):.2f} FA/min)", flush=True)

@@ -95,6 +95,31 @@ def test_a_mass_of_nearly_tied_scores_at_the_tail_quantile_does_not_shrink_the_t
     assert plain.u == u and plain.beta == pytest.approx(float((v[v > u] - u).mean()))
 
 
+def test_only_members_wider_tailed_out_of_fold_than_calibrated_ones_are_recalibrated():
+    """Out of fold, a calibrated member's normal surprises have an exponential tail of scale ~1 (what -log of a
+    tail probability gives); a camera's NAP on trials it never saw had 2.4-4.4 and set the policy's threshold
+    at 15-27 (no drop caught). Only such a member is recalibrated, on them: its largest normal surprise comes
+    back to what its rank says; a calibrated one is left as it is, and the tail is fitted on the surprises
+    themselves, not their logarithm."""
+    from slipviz.model.fusion import RECALIBRATE_ABOVE, out_of_fold_recalibrators
+
+    rng = np.random.default_rng(0)
+    n = 4000
+    calibrated = rng.exponential(1.0, n)
+    wide = 4.0 * rng.exponential(1.0, n)
+    drop_rows = np.zeros(n, bool)
+    drop_rows[-40:] = True  # rows that are not normal: never part of the fit
+    wide[drop_rows] = 500.0
+    again = out_of_fold_recalibrators({"ft": calibrated, "hand_rgb": wide}, ~drop_rows)
+    assert list(again) == ["hand_rgb"] and not again["hand_rgb"].log
+    assert 3.0 < again["hand_rgb"].beta < 5.0 and RECALIBRATE_ABOVE < 3.0
+    assert wide[~drop_rows].max() > 25 and again["hand_rgb"].surprise(wide[~drop_rows]).max() < np.log(n) + 3
+    assert np.all(np.diff(again["hand_rgb"].surprise(np.linspace(0, 60, 200))) >= -1e-12)
+    assert out_of_fold_recalibrators({"ft": calibrated}, np.ones(n, bool), above=0.5)["ft"].beta == pytest.approx(1.0, abs=0.1)
+    with pytest.raises(ModelError):
+        TailCalibrator.fit(np.r_[0.0, 1.0, 2.0], log=True)
+
+
 def test_relative_context_is_causal_and_streams_identically():
     rng = np.random.default_rng(1)
     x = rng.normal(0, 1, (40, 2))

@@ -253,18 +253,24 @@ def test_the_smallest_nap_share_still_fires_on_a_drop_kind_nobody_labelled(hybri
 
 def test_hybrid_round_trips_and_online_history_equals_offline(hybrid, tmp_path):
     X, _, tid = trials(2, 10, "ft")
-    path = tmp_path / "hybrid.slipviz"
-    hybrid.save(path)
-    back = load_model(path)
+    back = saved_scores_as_offline_and_online(hybrid, X, tid, tmp_path / "hybrid.slipviz")
     assert back.rule_ == hybrid.rule_ and back.kind_ == "hybrid"
+
+
+def saved_scores_as_offline_and_online(model, X, tid, path):
+    """``model`` saved to ``path`` and loaded back: its scores offline as the model's, and one row at a time
+    through its history stream (online) as offline on the first trial; the loaded model."""
+    model.save(path)
+    back = load_model(path)
     offline = back.score_samples(X, trial_id=tid)
-    np.testing.assert_array_equal(offline, hybrid.score_samples(X, trial_id=tid))
+    np.testing.assert_array_equal(offline, model.score_samples(X, trial_id=tid))
     rows = np.flatnonzero(tid == tid[0])
     stream = back.history_stream()
     # one row at a time (online) against the batch (offline): NAP members differ by float rounding, the trees not
     online = [back.score_samples({m: v[i : i + 1] for m, v in X.items()},
                                  **stream.push({m: v[i : i + 1] for m, v in X.items()}))[0] for i in rows]
     np.testing.assert_allclose(online, offline[rows], rtol=0, atol=5e-3)
+    return back
 
 
 # ---------------------------------------------------------------- honest training, from the CLI
@@ -357,6 +363,8 @@ def test_a_hybrid_tuned_out_of_fold_chooses_its_nap_share_there(tiny_table, tmp_
     detector = fit_detector(table, split, config, ("ft", "mic"))
     tuned = tune_policy_for(detector, table, split, config)
     rows, surprises = out_of_fold_scores(table, split, config, detector, 3, members=True)
+    again = detector.recalibrators_  # members wider-tailed out of fold than calibrated ones, as tuning saw them
+    surprises = {m: again[m].surprise(v) if m in again else v for m, v in surprises.items()}
     found = {s: tune(apply_rule(detector.rule_, surprises, s), table.trial_id[rows], table.t_drop_s[rows],
                      estimate="tail", margin=0.5).counts.detection_rate for s in config.novelty_shares()}
     best = max(found.values())
@@ -369,6 +377,43 @@ def test_a_hybrid_tuned_out_of_fold_chooses_its_nap_share_there(tiny_table, tmp_
     kept = fit_detector(table, split, fixed, ("ft", "mic"))
     tune_policy_for(kept, table, split, fixed)
     assert kept.novelty_share == 0.25 and "NAP share" not in kept.alarm_policy_source_
+
+
+def test_a_member_wider_tailed_out_of_fold_is_recalibrated_in_the_model_that_runs(tiny_table, tmp_path, monkeypatch):
+    """Out-of-fold tuning recalibrates a member whose out-of-fold surprises are wider-tailed than calibrated ones
+    (here every member, the bar set to 0): the model itself scores through the second calibration (so the policy
+    runs in the units it was tuned in), its validation threshold refreshed and the policy's record naming it,
+    through a save and one row at a time as online; tuned again with no member over the bar, it scores as
+    before."""
+    import slipviz.model.fusion as fusion
+    from slipviz.evaluation.experiment import TrainConfig, fit_detector, training_summary, tune_policy_for
+    from slipviz.evaluation.split import make_split
+
+    table = tiny_table.with_modalities(("ft", "mic"))
+    config = TrainConfig(detector="hybrid", max_epochs=2, patience=1, learned=dict(SMALL_TREES), policy_folds=3)
+    split = make_split(table, "trial", 0)
+    detector = fit_detector(table, split, config, ("ft", "mic"))
+    test = {m: v[split.test] for m, v in table.features.items()}
+    tid = table.trial_id[split.test]
+    first = detector.member_surprises(test, tid)
+    monkeypatch.setattr(fusion, "RECALIBRATE_ABOVE", 0.0)
+    tune_policy_for(detector, table, split, config)
+    assert set(detector.recalibrators_) == set(detector.detectors_)
+    assert "recalibrated on them" in detector.alarm_policy_source_
+    assert "recalibrated out of fold" in str(detector.threshold_history_[-1])
+    assert training_summary(detector)["recalibration"].startswith("recalibrated out of fold: ")
+    assert detector.threshold_ == pytest.approx(np.quantile(detector.validation_scores_, 0.9))
+    again = detector.member_surprises(test, tid)
+    for name, values in first.items():
+        np.testing.assert_array_equal(again[name], detector.recalibrators_[name].surprise(values))
+    back = saved_scores_as_offline_and_online(detector, test, tid, tmp_path / "recalibrated.slipviz")
+    assert back.describe()["recalibration"] == detector.describe()["recalibration"]
+    monkeypatch.setattr(fusion, "RECALIBRATE_ABOVE", 1e9)
+    tune_policy_for(detector, table, split, config)
+    assert detector.recalibrators_ == {} and "recalibrated" not in detector.alarm_policy_source_
+    assert "recalibration" not in training_summary(detector)
+    for name, values in detector.member_surprises(test, tid).items():
+        np.testing.assert_array_equal(values, first[name])
 
 
 def test_out_of_fold_learned_surprises_share_the_final_models_calibration(tiny_table, monkeypatch):

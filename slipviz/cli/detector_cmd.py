@@ -292,6 +292,8 @@ def train(
         out.print(f"  {training['learned_line']}", markup=False)
     if "rule" in training:
         out.print(f"  late fusion: {training['rule']}", markup=False)
+    if "recalibration" in training:
+        out.print(f"  {training['recalibration']}", markup=False, soft_wrap=True)
     if "nap_channel" in result.extra:
         out.print(f"  {result.extra['nap_channel']['line']}", markup=False, soft_wrap=True)
     if training["warning"]:

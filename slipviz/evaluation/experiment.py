@@ -29,7 +29,7 @@ from slipviz.features.dataset import DatasetError, FeatureTable
 from slipviz.features.modalities import PAPER_MODALITIES
 from slipviz.model.defaults import DEFAULT_RECIPE, NAP_DEFAULTS, RECIPES
 from slipviz.model.errors import ModelError
-from slipviz.model.fusion import LEARNED, FusedDetector, apply_rule
+from slipviz.model.fusion import LEARNED, FusedDetector, apply_rule, out_of_fold_recalibrators
 from slipviz.model.pipeline import SlipDetector
 from slipviz.model.policy import TICK_S
 
@@ -210,6 +210,7 @@ def training_summary(detector: SlipDetector | FusedDetector) -> dict:
             "warning": "; ".join(f"{name}: {m['warning']}" for name, m in members.items() if m["warning"]),
             "whitening": "; ".join(f"{name}: {m['whitening']}" for name, m in nap_members.items()),
             "rule": detector.rule_,
+            **({"recalibration": recalibration_line(detector)} if detector.recalibrators_ else {}),
             "members": members,
             **({"learned": members["learned"]["learned"], "learned_line": members["learned"]["learned_line"]}
                if "learned" in members else {}),
@@ -239,6 +240,13 @@ def training_summary(detector: SlipDetector | FusedDetector) -> dict:
     elif ae.best_epoch_ == ae.n_epochs_ - 1 and ae.n_epochs_ == ae.max_epochs:
         summary["warning"] = "the kept epoch is the last: validation loss was still falling; more epochs may help"
     return summary
+
+
+def recalibration_line(detector: FusedDetector) -> str:
+    """Which members out-of-fold tuning calibrated once more, and how far off their first calibration was."""
+    names = ", ".join(f"{name} (x{c.beta:.2f})" for name, c in detector.recalibrators_.items())
+    return (f"recalibrated out of fold: {names}: on trials they never saw their normal surprises were that many "
+            "times as wide-tailed as calibrated ones, so they no longer set the threshold of every channel")
 
 
 def learned_line(summary: dict) -> str:
@@ -377,9 +385,11 @@ def tune_policy(detector: SlipDetector, table: FeatureTable, split: Split, budge
         if len(shares) > 1:
             return _tune_hybrid_out_of_fold(detector, sub, split, budget_per_min, estimate, margin, folds, config, shares)
         rows, scores = out_of_fold_scores(sub, split, config, detector, folds, members=hybrid)
-        if hybrid:  # each fold model fuses by this rule and share: the same scores as its own fuse
-            surprises, scores = scores, apply_rule(detector.rule_, scores, detector.novelty_share)
         where = f"out-of-fold scores of {len(np.unique(sub.trial_id[rows]))} training and validation trials ({folds} folds)"
+        if hybrid:  # each fold model fuses by this rule and share: the same scores as its own fuse
+            surprises, recalibrated = recalibrate_out_of_fold(detector, scores, sub, rows, split)
+            scores = apply_rule(detector.rule_, surprises, detector.novelty_share)
+            where += recalibrated
     else:
         rows, _ = tuning_and_test_masks(sub, split)
         tuning = {m: v[rows] for m, v in sub.features.items()}
@@ -415,6 +425,7 @@ def _tune_hybrid_out_of_fold(detector, sub, split, budget_per_min, estimate, mar
     from slipviz.evaluation.policy import tune
 
     rows, surprises = out_of_fold_scores(sub, split, config, detector, folds, members=True)
+    surprises, recalibrated = recalibrate_out_of_fold(detector, surprises, sub, rows, split)
     tid, tdrop = sub.trial_id[rows], sub.t_drop_s[rows]
     retune = partial(tune, trial_id=tid, t_drop_s=tdrop, budget_per_min=budget_per_min, estimate=estimate, margin=margin)
     tried = []
@@ -425,12 +436,30 @@ def _tune_hybrid_out_of_fold(detector, sub, split, budget_per_min, estimate, mar
     val = {m: v[split.val] for m, v in sub.features.items()}
     with one_thread():
         detector.set_novelty_share(share, val, sub.trial_id[split.val])
-    scored = f"out-of-fold scores of {len(np.unique(tid))} training and validation trials ({folds} folds)"
+    scored = f"out-of-fold scores of {len(np.unique(tid))} training and validation trials ({folds} folds){recalibrated}"
     tuned = replace(tuned, nap_channel=nap_account(detector.rule_, share, surprises, tid, tdrop, tuned, retune, scored))
     where = f"{scored}, NAP share {share:g} of " + "/".join(f"{s:g}: {d:.1%}" for d, s, _ in tried) + " drops"
     how = "" if estimate == "empirical" else f", {margin:g} x the budget by the tail estimate of the normal scores"
     detector.set_alarm_policy(tuned.policy, f"tuned on {where} for <= {budget_per_min:g} false alarms/min{how}")
     return tuned
+
+
+def recalibrate_out_of_fold(detector: FusedDetector, surprises: dict[str, np.ndarray], sub: FeatureTable,
+                            rows: np.ndarray, split: Split) -> tuple[dict[str, np.ndarray], str]:
+    """A hybrid's members whose out-of-fold normal surprises are far wider-tailed than calibrated ones
+    (`out_of_fold_recalibrators`) calibrated once more on them, in ``detector`` (its validation scores
+    refreshed): (the out-of-fold surprises so recalibrated, a note for the policy's record, "" when none)."""
+    from slipviz.evaluation.policy import Episodes
+
+    again = out_of_fold_recalibrators(surprises, Episodes(sub.trial_id[rows], sub.t_drop_s[rows]).normal)
+    if not again and not detector.recalibrators_:
+        return surprises, ""
+    with one_thread():
+        detector.set_recalibration(again, {m: v[split.val] for m, v in sub.features.items()}, sub.trial_id[split.val])
+    if not again:
+        return surprises, ""
+    names = ", ".join(f"{name} (tail x{c.beta:.1f})" for name, c in again.items())
+    return {m: again[m].surprise(v) if m in again else v for m, v in surprises.items()}, f", {names} recalibrated on them"
 
 
 def tune_policy_for(detector: SlipDetector, table: FeatureTable, split: Split, config: "TrainConfig"):

@@ -21,7 +21,15 @@ validation rows* into a surprise, -log P(normal score >= s):
   really lie above it.
 
 A surprise is on the same scale for every sensor (a tail probability), so
-sums and maxima across sensors are meaningful. The fused score is one rule:
+sums and maxima across sensors are meaningful. That holds on the trials a
+member was calibrated on; on trials it never saw, a member that generalises
+badly (a camera's NAP on a few trials of each object) can reach normal
+surprises of 15-27 where a calibrated one stays near log(n). Out-of-fold
+policy tuning measures that: a member whose out-of-fold normal surprises have
+an exponential tail more than `RECALIBRATE_ABOVE` times as wide as a
+calibrated surprise's (scale 1) is calibrated once more, on them
+(``recalibrators_``, `out_of_fold_recalibrators`), so its normal ticks stop
+setting the threshold every other member must clear. The fused score is one rule:
 a single member, or the max or the sum of the surprises of a subset of
 members. `fit` picks the rule with the highest AUROC on the tuning rows (the
 validation trials: normal rows and their slip rows; no test row); without
@@ -87,6 +95,11 @@ FUSION_RULES = ("single", "sum", "max", "novelty")
 LEARNED = "learned"
 #: a hybrid's share of the false-alarm rate kept for its NAP channel (the rest is the learned member's)
 DEFAULT_NOVELTY_SHARE = 0.25
+#: a member is recalibrated on its out-of-fold normal surprises when their tail is this many times as wide as a
+#: calibrated surprise's (exponential, scale 1). Measured out of fold: the real tables' F/T, microphone, early
+#: and learned members 0.75-1.29 (none over); on a generated 60-trial set with cameras those 0.79-1.39 and the
+#: camera and early members 1.36-5.03; 2.0 left 8 drops of 44 there that 1.5 catches (docs/learning-from-labels.md)
+RECALIBRATE_ABOVE = 1.5
 
 
 @dataclass(frozen=True)
@@ -100,11 +113,15 @@ class TailCalibrator:
     log: bool
 
     @classmethod
-    def fit(cls, scores: Any, tail_quantile: float = TAIL_QUANTILE) -> "TailCalibrator":
+    def fit(cls, scores: Any, tail_quantile: float = TAIL_QUANTILE, log: bool | None = None) -> "TailCalibrator":
+        """``log``: the tail on log scores (None: when every score is positive, as NAP's; False for surprises,
+        which are already on a log scale)."""
         raw = np.asarray(scores, dtype=np.float64)
         if raw.ndim != 1 or len(raw) < 2 or not np.isfinite(raw).all():
             raise ModelError("fusion: calibration needs at least 2 finite validation scores")
-        use_log = bool((raw > 0).all())
+        use_log = bool((raw > 0).all()) if log is None else bool(log)
+        if use_log and not (raw > 0).all():
+            raise ModelError("fusion: a log-scale calibration needs positive scores")
         v = np.sort(np.log(raw) if use_log else raw)
         u = float(np.quantile(v, tail_quantile))
         excess = v[v > u] - u
@@ -150,6 +167,22 @@ def _empirical_tail(sorted_scores: np.ndarray, s: np.ndarray) -> np.ndarray:
     n = len(sorted_scores)
     at_least = n - np.interp(s, sorted_scores, np.arange(n, dtype=np.float64), right=float(n))
     return (1.0 + at_least) / (n + 1.0)
+
+
+def out_of_fold_recalibrators(surprises: Mapping[str, Any], normal: Any, above: float | None = None,
+                              ) -> dict[str, TailCalibrator]:
+    """{member: a calibrator of its surprises} for each member whose out-of-fold ``surprises`` on the ``normal``
+    rows have an exponential tail wider than ``above`` (a calibrated surprise's is 1): its own validation rows
+    made it overconfident about trials it never saw. Members within ``above`` are left out: recalibrating a
+    calibrated member only moves it by the noise of its folds."""
+    above = RECALIBRATE_ABOVE if above is None else float(above)
+    normal = np.asarray(normal, bool)
+    out = {}
+    for name, values in surprises.items():
+        calibrator = TailCalibrator.fit(np.asarray(values, np.float64)[normal], log=False)
+        if calibrator.beta > above:
+            out[name] = calibrator
+    return out
 
 
 def candidate_rules(members: Sequence[str], sensors: Mapping[str, Sequence[str]] | None = None) -> list[str]:
@@ -419,6 +452,7 @@ class FusedDetector(Detector):
         tune_in = self._member_inputs(tune_features, tune_trial_id) if can_tune else None
         self.detectors_: dict[str, SlipDetector] = {}
         self.calibrators_: dict[str, TailCalibrator] = {}
+        self.recalibrators_: dict[str, TailCalibrator] = {}  # set by out-of-fold policy tuning (set_recalibration)
         self.member_recipe_: dict[str, str] = {}
         self.recipe_table_: dict[str, dict[str, float]] = {}
         for name, mods in self._member_modalities().items():
@@ -491,6 +525,21 @@ class FusedDetector(Detector):
             raise ModelError(f"fusion: novelty_share {share!r} must lie in (0, 1)")
         self.novelty_share = float(share)
         self.threshold_history_.append(self._validation_threshold(val_features, val_trial_id, f", NAP share {share:g}"))
+        return self
+
+    def set_recalibration(self, recalibrators: Mapping[str, TailCalibrator], val_features: Mapping[str, Any],
+                          val_trial_id: Any | None = None) -> "FusedDetector":
+        """Members calibrated once more on their out-of-fold surprises (`out_of_fold_recalibrators`), set by
+        out-of-fold policy tuning: the validation scores and the quantile threshold are refreshed, with a
+        threshold history entry naming them."""
+        self._check_fitted()
+        unknown = sorted(set(recalibrators) - set(self.detectors_))
+        if unknown:
+            raise ModelError(f"fusion: no member {', '.join(unknown)} to recalibrate")
+        self.recalibrators_ = dict(recalibrators)
+        names = ", ".join(f"{n} (tail x{c.beta:.2f})" for n, c in self.recalibrators_.items()) or "none"
+        self.threshold_history_.append(self._validation_threshold(val_features, val_trial_id,
+                                                                  f", recalibrated out of fold: {names}"))
         return self
 
     def _check_fitted(self) -> None:
@@ -590,12 +639,16 @@ class FusedDetector(Detector):
         executor: Executor | None = None, history: Callable[[], Mapping[str, Any]] | None = None,
         calibrators: Mapping[str, TailCalibrator] | None = None,
     ) -> dict[str, np.ndarray]:
-        """Each member's calibrated surprise, -log P(normal validation score >= s): which sensor fired.
+        """Each member's calibrated surprise, -log P(normal validation score >= s): which sensor fired; a member
+        in ``recalibrators_`` calibrated once more, on its out-of-fold surprises.
         ``calibrators``: members calibrated by these instead of this model's own (out-of-fold tuning)."""
         raw = self.member_scores(features, trial_id, relative_rows=relative_rows, windows=windows, integrated=integrated,
                                  executor=executor, history=history)
         use = {**self.calibrators_, **(calibrators or {})}
-        return {name: use[name].surprise(s) for name, s in raw.items()}
+        surprises = {name: use[name].surprise(s) for name, s in raw.items()}
+        for name, again in self.recalibrators_.items():
+            surprises[name] = again.surprise(surprises[name])
+        return surprises
 
     def score_samples(self, features: Mapping[str, Any], kind: str | None = None, *, trial_id: Any | None = None,
                       relative_rows: Any | None = None, windows: Any | None = None,
@@ -628,6 +681,7 @@ class FusedDetector(Detector):
             "rule": self.rule_, "member_recipe": self.member_recipe_, "recipe_table": self.recipe_table_, "members": {k: list(v) for k, v in self._member_modalities().items()},
             "rule_table": self.rule_table_,
             "calibration": {k: c.to_dict() for k, c in self.calibrators_.items()},
+            "recalibration": {k: c.to_dict() for k, c in self.recalibrators_.items()},
         }
 
     # -- persistence ------------------------------------------------------------
@@ -640,6 +694,8 @@ class FusedDetector(Detector):
             members[name]["class"] = type(det).__name__
             tensors.update({f"member.{name}.{k}": v for k, v in member_tensors.items()})
             tensors[f"calibrator.{name}.sorted"] = self.calibrators_[name].sorted_scores
+        for name, again in self.recalibrators_.items():
+            tensors[f"recalibrator.{name}.sorted"] = again.sorted_scores
         tensors["validation_scores"] = np.asarray(self.validation_scores_, np.float64)
         header = {
             "params": self.get_params(),
@@ -648,6 +704,7 @@ class FusedDetector(Detector):
             "member_recipe": self.member_recipe_,
             "recipe_table": self.recipe_table_,
             "calibrators": {name: c.to_dict() for name, c in self.calibrators_.items()},
+            "recalibrators": {name: c.to_dict() for name, c in self.recalibrators_.items()},
             "rule": self.rule_,
             "rule_table": [list(r) for r in self.rule_table_],
             "threshold": self.threshold_,
@@ -673,6 +730,12 @@ class FusedDetector(Detector):
                 restore = _member_class(header["members"][name].get("class", "SlipDetector"))._restore
                 model.detectors_[name] = restore(header["members"][name], tensors, prefix=f"member.{name}.")
                 model.calibrators_[name] = TailCalibrator.from_dict(header["calibrators"][name], tensors[f"calibrator.{name}.sorted"])
+            # files before out-of-fold recalibration have none: their members score as they did
+            stored = dict(header.get("recalibrators") or {})
+            if not set(stored) <= set(order):
+                raise ValueError("a recalibrated member is not one of the detector's")
+            model.recalibrators_ = {name: TailCalibrator.from_dict(c, tensors[f"recalibrator.{name}.sorted"])
+                                    for name, c in stored.items()}
             model.member_recipe_ = dict(header["member_recipe"])
             model.recipe_table_ = dict(header["recipe_table"])
             model.rule_table_ = [(str(r), float(a)) for r, a in header["rule_table"]]
