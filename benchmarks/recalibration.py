@@ -28,7 +28,7 @@ from slipviz.evaluation.split import make_split
 from slipviz.features.dataset import assemble, load_trials
 from slipviz.features.modalities import PAPER_MODALITIES
 from slipviz.labels.store import LabelStore
-from slipviz.model.fusion import RECALIBRATE_ABOVE, apply_rule, out_of_fold_recalibrators
+from slipviz.model.fusion import RECALIBRATE_ABOVE, apply_rule, out_of_fold_recalibrators, recalibrated
 from slipviz.recordings.source import find_recordings
 from slipviz.recordings.synth.generate import DEMO_FORMAT, DEMO_PARAMS, generate_set, plan_trials
 
@@ -66,13 +66,10 @@ def one_seed(table, seed: int, gates: list[str]) -> list[str]:
              ", ".join(f"{m} {c.beta:.2f}" for m, c in scales.items())]
     for gate in gates:
         again = {} if gate == "none" else out_of_fold_recalibrators(surprises, normal, above=float(gate))
-
-        def recalibrated(values: dict) -> dict:
-            return {m: again[m].surprise(v) if m in again else v for m, v in values.items()}
-
-        policy = tune(apply_rule(detector.rule_, recalibrated(surprises), detector.novelty_share), tid, tdrop,
+        policy = tune(apply_rule(detector.rule_, recalibrated(surprises, again), detector.novelty_share), tid, tdrop,
                       budget_per_min=1.0, estimate="tail", margin=0.5).policy
-        at = counted.count(policy.alarms(apply_rule(detector.rule_, recalibrated(tests), detector.novelty_share), ttid))
+        at = counted.count(policy.alarms(apply_rule(detector.rule_, recalibrated(tests, again), detector.novelty_share),
+                                         ttid))
         lines.append(f"  gate {gate:>4s}: {at.detected:2d}/{at.drops} drops, {at.false_alarms_per_min:5.2f} FA/min  "
                      f"{policy.describe()}  recalibrated: {', '.join(again) or 'none'}")
     return lines

@@ -351,7 +351,7 @@ def test_a_hybrid_tuned_out_of_fold_chooses_its_nap_share_there(tiny_table, tmp_
     from slipviz.evaluation.experiment import (TrainConfig, fit_detector, out_of_fold_scores, tune_policy_for)
     from slipviz.evaluation.policy import tune
     from slipviz.evaluation.split import make_split
-    from slipviz.model.fusion import apply_rule
+    from slipviz.model.fusion import apply_rule, recalibrated
 
     table = tiny_table.with_modalities(("ft", "mic"))
     config = TrainConfig(detector="hybrid", max_epochs=2, patience=1, learned=dict(SMALL_TREES), policy_folds=3,
@@ -363,8 +363,7 @@ def test_a_hybrid_tuned_out_of_fold_chooses_its_nap_share_there(tiny_table, tmp_
     detector = fit_detector(table, split, config, ("ft", "mic"))
     tuned = tune_policy_for(detector, table, split, config)
     rows, surprises = out_of_fold_scores(table, split, config, detector, 3, members=True)
-    again = detector.recalibrators_  # members wider-tailed out of fold than calibrated ones, as tuning saw them
-    surprises = {m: again[m].surprise(v) if m in again else v for m, v in surprises.items()}
+    surprises = recalibrated(surprises, detector.recalibrators_)  # as tuning saw them
     found = {s: tune(apply_rule(detector.rule_, surprises, s), table.trial_id[rows], table.t_drop_s[rows],
                      estimate="tail", margin=0.5).counts.detection_rate for s in config.novelty_shares()}
     best = max(found.values())

@@ -29,7 +29,7 @@ from slipviz.features.dataset import DatasetError, FeatureTable
 from slipviz.features.modalities import PAPER_MODALITIES
 from slipviz.model.defaults import DEFAULT_RECIPE, NAP_DEFAULTS, RECIPES
 from slipviz.model.errors import ModelError
-from slipviz.model.fusion import LEARNED, FusedDetector, apply_rule, out_of_fold_recalibrators
+from slipviz.model.fusion import LEARNED, FusedDetector, apply_rule, out_of_fold_recalibrators, recalibrated
 from slipviz.model.pipeline import SlipDetector
 from slipviz.model.policy import TICK_S
 
@@ -459,7 +459,7 @@ def recalibrate_out_of_fold(detector: FusedDetector, surprises: dict[str, np.nda
     if not again:
         return surprises, ""
     names = ", ".join(f"{name} (tail x{c.beta:.1f})" for name, c in again.items())
-    return {m: again[m].surprise(v) if m in again else v for m, v in surprises.items()}, f", {names} recalibrated on them"
+    return recalibrated(surprises, again), f", {names} recalibrated on them"
 
 
 def tune_policy_for(detector: SlipDetector, table: FeatureTable, split: Split, config: "TrainConfig"):

@@ -185,6 +185,12 @@ def out_of_fold_recalibrators(surprises: Mapping[str, Any], normal: Any, above: 
     return out
 
 
+def recalibrated(surprises: Mapping[str, Any], recalibrators: Mapping[str, TailCalibrator]) -> dict[str, np.ndarray]:
+    """``surprises`` with each member in ``recalibrators`` calibrated once more by it (the others as they are)."""
+    return {name: recalibrators[name].surprise(v) if name in recalibrators else np.asarray(v)
+            for name, v in surprises.items()}
+
+
 def candidate_rules(members: Sequence[str], sensors: Mapping[str, Sequence[str]] | None = None) -> list[str]:
     """"single:m" for each member, then "sum:a+b.." and "max:a+b.." for every subset of two or more.
 
@@ -645,10 +651,7 @@ class FusedDetector(Detector):
         raw = self.member_scores(features, trial_id, relative_rows=relative_rows, windows=windows, integrated=integrated,
                                  executor=executor, history=history)
         use = {**self.calibrators_, **(calibrators or {})}
-        surprises = {name: use[name].surprise(s) for name, s in raw.items()}
-        for name, again in self.recalibrators_.items():
-            surprises[name] = again.surprise(surprises[name])
-        return surprises
+        return recalibrated({name: use[name].surprise(s) for name, s in raw.items()}, self.recalibrators_)
 
     def score_samples(self, features: Mapping[str, Any], kind: str | None = None, *, trial_id: Any | None = None,
                       relative_rows: Any | None = None, windows: Any | None = None,
