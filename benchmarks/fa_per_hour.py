@@ -36,7 +36,7 @@ from slipviz.evaluation.experiment import TrainConfig, run
 from slipviz.evaluation.policy import Episodes
 from slipviz.evaluation.scores import score_table
 from slipviz.features.dataset import FeatureTable, build_dataset, concat_tables
-from slipviz.model.fusion import firing_member
+from slipviz.model.fusion import firing_member, recalibration_names
 from slipviz.recordings.synth.generate import generate_set, plan_trials
 from slipviz.recordings.synth.params import SynthParams
 
@@ -99,8 +99,8 @@ def report(name: str, detector, result, trained_on: FeatureTable, long_run: Feat
               f"{detector.policy.describe()}", flush=True)
     if detector.has_members:
         print(f"{'':9s} which channel raised them: {fired_by(detector, frame, episodes)}", flush=True)
-        again = ", ".join(f"{m} (tail x{c.beta:.2f})" for m, c in detector.recalibrators_.items()) or "none"
-        print(f"{'':9s} members recalibrated out of fold: {again}", flush=True)
+        print(f"{'':9s} members recalibrated out of fold: {recalibration_names(detector.recalibrators_) or 'none'}",
+              flush=True)
     at = result.policy_events() or {}
     print(f"{'':9s} (its own test trials: {at.get('detected')}/{at.get('drops')} drops, "
           f"{at.get('false_alarms_per_min', float('nan')):.2f} FA/min)", flush=True)

@@ -407,6 +407,15 @@ def test_a_member_wider_tailed_out_of_fold_is_recalibrated_in_the_model_that_run
         np.testing.assert_array_equal(again[name], detector.recalibrators_[name].surprise(values))
     back = saved_scores_as_offline_and_online(detector, test, tid, tmp_path / "recalibrated.slipviz")
     assert back.describe()["recalibration"] == detector.describe()["recalibration"]
+    # a file that names a second calibration it does not hold: one line naming the file, never a traceback
+    from slipviz.model.errors import ModelError
+    from slipviz.model.io import read_model_file, write_model_file
+
+    header, tensors = read_model_file(tmp_path / "recalibrated.slipviz")
+    del tensors[f"recalibrator.{next(iter(detector.recalibrators_))}.sorted"]
+    write_model_file(tmp_path / "broken.slipviz", "FusedDetector", header, tensors)
+    with pytest.raises(ModelError, match="broken.slipviz"):
+        load_model(tmp_path / "broken.slipviz")
     monkeypatch.setattr(fusion, "RECALIBRATE_ABOVE", 1e9)
     tune_policy_for(detector, table, split, config)
     assert detector.recalibrators_ == {} and "recalibrated" not in detector.alarm_policy_source_

@@ -29,7 +29,8 @@ from slipviz.features.dataset import DatasetError, FeatureTable
 from slipviz.features.modalities import PAPER_MODALITIES
 from slipviz.model.defaults import DEFAULT_RECIPE, NAP_DEFAULTS, RECIPES
 from slipviz.model.errors import ModelError
-from slipviz.model.fusion import LEARNED, FusedDetector, apply_rule, out_of_fold_recalibrators, recalibrated
+from slipviz.model.fusion import (LEARNED, FusedDetector, apply_rule, out_of_fold_recalibrators, recalibrated,
+                                  recalibration_names)
 from slipviz.model.pipeline import SlipDetector
 from slipviz.model.policy import TICK_S
 
@@ -244,9 +245,9 @@ def training_summary(detector: SlipDetector | FusedDetector) -> dict:
 
 def recalibration_line(detector: FusedDetector) -> str:
     """Which members out-of-fold tuning calibrated once more, and how far off their first calibration was."""
-    names = ", ".join(f"{name} (x{c.beta:.2f})" for name, c in detector.recalibrators_.items())
-    return (f"recalibrated out of fold: {names}: on trials they never saw their normal surprises were that many "
-            "times as wide-tailed as calibrated ones, so they no longer set the threshold of every channel")
+    return (f"recalibrated out of fold: {recalibration_names(detector.recalibrators_)}: on trials they never saw "
+            "their normal surprises were that many times as wide-tailed as calibrated ones, so they no longer set "
+            "the threshold of every channel")
 
 
 def learned_line(summary: dict) -> str:
@@ -458,8 +459,7 @@ def recalibrate_out_of_fold(detector: FusedDetector, surprises: dict[str, np.nda
         detector.set_recalibration(again, {m: v[split.val] for m, v in sub.features.items()}, sub.trial_id[split.val])
     if not again:
         return surprises, ""
-    names = ", ".join(f"{name} (tail x{c.beta:.1f})" for name, c in again.items())
-    return recalibrated(surprises, again), f", {names} recalibrated on them"
+    return recalibrated(surprises, again), f", {recalibration_names(again)} recalibrated on them"
 
 
 def tune_policy_for(detector: SlipDetector, table: FeatureTable, split: Split, config: "TrainConfig"):

@@ -185,6 +185,12 @@ def out_of_fold_recalibrators(surprises: Mapping[str, Any], normal: Any, above: 
     return out
 
 
+def recalibration_names(recalibrators: Mapping[str, TailCalibrator]) -> str:
+    """"member (tail xB.BB), ...": the members calibrated once more and how many times as wide their out-of-fold
+    tail was as a calibrated one's ("" for none)."""
+    return ", ".join(f"{name} (tail x{c.beta:.2f})" for name, c in recalibrators.items())
+
+
 def recalibrated(surprises: Mapping[str, Any], recalibrators: Mapping[str, TailCalibrator]) -> dict[str, np.ndarray]:
     """``surprises`` with each member in ``recalibrators`` calibrated once more by it (the others as they are)."""
     return {name: recalibrators[name].surprise(v) if name in recalibrators else np.asarray(v)
@@ -543,7 +549,7 @@ class FusedDetector(Detector):
         if unknown:
             raise ModelError(f"fusion: no member {', '.join(unknown)} to recalibrate")
         self.recalibrators_ = dict(recalibrators)
-        names = ", ".join(f"{n} (tail x{c.beta:.2f})" for n, c in self.recalibrators_.items()) or "none"
+        names = recalibration_names(self.recalibrators_) or "none"
         self.threshold_history_.append(self._validation_threshold(val_features, val_trial_id,
                                                                   f", recalibrated out of fold: {names}"))
         return self
