@@ -13,10 +13,13 @@ file is written: the variants exist only here (a model saved under one would not
 ``default`` starts from the learned member's windows before 2026-12-24 (3 s, no trial median: ``before``) and
 changes one thing, so the figures in the docs reproduce. VARIANT:
 
-* ``default``: slipviz as it is now (1 s windows and the trial median, beside each modality);
-* ``before``: 3 s windows, no trial median (the default until 2026-12-24);
+* ``default``: slipviz as it is now (1 s windows and the trial median, beside each modality, the features that
+  drift between recording periods left out);
+* ``before``: 3 s windows, no trial median, every feature kept (the default until 2026-12-24);
 * ``half-features``: each split of the trees chooses among a seeded half of the features (``max_features``
-  0.5), on the default (not on ``before``);
+  0.5), on the default of 2026-12-24 (not on ``before``; every feature kept, as when it was measured);
+* ``no-drift-cut``: every window feature kept, also those whose level drifts between the training trials'
+  recording periods (``drift_cut`` 0, the default until 2026-12-25), on the default;
 * ``trial-median``: every window value also minus its running median since the trial began (the issue's
   baseline has this for the weight);
 * ``ft-trial-median``: the same for the F/T values only;
@@ -44,7 +47,7 @@ from slipviz.features.windows import feature_kinds, trial_medians
 from slipviz.model import learned
 
 #: the learned member's windows before 2026-12-24, on which every variant but ``default`` changes one thing
-BEFORE = {"window_ticks": 30, "median_ticks": 0}
+BEFORE = {"window_ticks": 30, "median_ticks": 0, "drift_cut": 0.0}
 #: window feature kinds in `window_features`' column order, on that base
 KINDS = feature_kinds(BEFORE["median_ticks"])
 #: variant -> (modalities given a running-median column, {modality: kinds kept}, window ticks, policy)
@@ -60,7 +63,8 @@ VARIANTS: dict[str, tuple[tuple[str, ...] | None, dict[str, list[str]], int | No
     "empirical": ((), {}, None, ("empirical", 1.0)),
 }
 #: variants on the default (not on `BEFORE`): LearnedDetector settings
-ON_DEFAULT: dict[str, dict[str, float]] = {"half-features": {"max_features": 0.5}}
+ON_DEFAULT: dict[str, dict[str, float]] = {"half-features": {"max_features": 0.5, "drift_cut": 0.0},
+                                           "no-drift-cut": {"drift_cut": 0.0}}
 
 
 def minus_running_median(values: np.ndarray, trial_id: np.ndarray) -> np.ndarray:

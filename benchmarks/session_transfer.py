@@ -11,7 +11,11 @@ No validation split and no NAP members: minutes per variant where `unseen_sessio
 is worth measuring there. Printed per held-out table: frame AUROC, drops within 0.5 s and false alarms per minute
 at the policy, the ceiling (the best policy chosen on that table itself). VARIANT:
 
-* ``default``: the library's learned detector;
+* ``default``: the library's learned detector; since 2026-12-25 it leaves out the window features whose normal
+  level tells the training trials' recording periods apart (``drift_cut`` 0.05: the trials in recording order cut
+  into 4 periods, `evaluation.split.recording_periods`; the microphone's levels and spreads, at times the load's);
+* ``no-drift-cut``: every window feature kept (``drift_cut`` 0), the default before; every variant below changes
+  one thing on it, so the figures measured before reproduce:
 * ``half-features``: each split of the trees among a seeded half of the features (``max_features`` 0.5);
 * ``regularised``: 15 leaves, at least 80 rows a leaf, L2 1;
 * ``bagging``: half-features, the held-out scores averaged over the final and the four fold models;
@@ -45,6 +49,7 @@ from learned_variants import ON_DEFAULT  # noqa: E402
 from real_tables import ROOT, authors_tables, pooled  # noqa: E402
 
 from slipviz.evaluation.policy import Episodes, detection_at_budget, tune  # noqa: E402
+from slipviz.evaluation.split import recording_periods  # noqa: E402
 from slipviz.features.dataset import FeatureTable  # noqa: E402
 from slipviz.features.windows import features_per_value  # noqa: E402
 from slipviz.model.learned import LearnedDetector  # noqa: E402
@@ -54,7 +59,7 @@ HALF = ON_DEFAULT["half-features"]  # the same setting learned_variants.py measu
 SETTINGS = {"half-features": HALF, "bagging": HALF, "session-quantile": HALF,
             "regularised": {"max_leaf_nodes": 15, "min_samples_leaf": 80, "l2_regularization": 1.0}}
 VARIANTS = ("default", "half-features", "regularised", "bagging", "session-folds", "session-quantile", "relative-only",
-            "gain-augmented")
+            "gain-augmented", "no-drift-cut")
 #: gain-augmented: copies of each training trial, the microphone gain range (dB) and the F/T gain factor's bound
 COPIES, MIC_DB, FT_GAIN = 2, 8.0, 1.4
 C0_PER_DB = np.sqrt(128)  # MFCC 0 moves by sqrt(n_mels) per dB of gain (orthonormal DCT of the dB mel bands)
@@ -98,11 +103,13 @@ def gain_augmented(sub: FeatureTable, seed: int) -> tuple[dict, np.ndarray, np.n
 def fitted(table: FeatureTable, rows: np.ndarray, variant: str, seed: int) -> LearnedDetector:
     sub = table.select(rows & ((table.label == 0) | (table.label == 1)))
     kind = RelativeOnly if variant == "relative-only" else LearnedDetector
-    detector = kind(SENSORS, seed=seed, **SETTINGS.get(variant, {}))
+    settings = {} if variant == "default" else {"drift_cut": 0.0, **SETTINGS.get(variant, {})}
+    detector = kind(SENSORS, seed=seed, **settings)
     if variant == "gain-augmented":
         features, label, trial_id = gain_augmented(sub, seed)
         return detector.fit(features, label, trial_id=trial_id)
-    return detector.fit({m: sub.features[m] for m in SENSORS}, sub.label, trial_id=sub.trial_id)
+    return detector.fit({m: sub.features[m] for m in SENSORS}, sub.label, trial_id=sub.trial_id,
+                        periods=recording_periods(sub.trial_id, sub.stamp_ns))
 
 
 def scores(detector: LearnedDetector, table: FeatureTable, rows: np.ndarray | None = None) -> np.ndarray:

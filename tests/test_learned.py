@@ -557,6 +557,13 @@ def test_training_with_no_labelled_drop_is_one_line(labelled_cli, capsys, tmp_pa
     lines = [line for line in err.splitlines() if line.strip()]
     assert code != 0 and len(lines) == 1 and "--precision float16" in lines[0] and "hybrid" in lines[0], err
     assert not (tmp_path / "p.slipviz").exists()
+    # a drift cut outside [0, 1), or for the paper's detector, which has no window features: one line each
+    for args, said in ((("--detector", "learned", "--drift-cut", "1.5"), "--drift-cut 1.5 must be a share"),
+                       (("--drift-cut", "0.05"), "--detector learned or hybrid")):
+        code, _ = _train(tmp_path, "-o", str(tmp_path / "d.slipviz"), *args)
+        lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+        assert code != 0 and len(lines) == 1 and said in lines[0], lines
+    assert not (tmp_path / "d.slipviz").exists()
 
 
 def test_online_hybrid_scores_and_alarms_equal_offline(hybrid_cli, one_torch_thread):
@@ -667,6 +674,99 @@ def test_the_feature_share_is_seeded_checked_and_changes_the_trees():
     for bad in (0, 1.5, True, "half"):
         with pytest.raises(ModelError, match="max_features"):
             fit(max_features=bad)
+
+
+def test_recording_periods_follow_the_clock_then_the_table_order():
+    """Trials are dealt into 4 runs of recording time by their first stamp, ties (the authors' tables restart the
+    clock each trial) by where they come in the table; too few trials for 10 a period give none."""
+    from slipviz.evaluation.split import recording_periods
+
+    trial_id = np.repeat([f"t{i:02d}" for i in range(40)], 3)
+    later_first = np.repeat(np.arange(40)[::-1], 3) * 10**9  # the table lists the latest trial first
+    np.testing.assert_array_equal(recording_periods(trial_id, later_first), np.repeat(np.arange(4)[::-1], 30))
+    np.testing.assert_array_equal(recording_periods(trial_id, np.zeros(120, np.int64)), np.repeat(np.arange(4), 30))
+    assert recording_periods(trial_id[:117], later_first[:117]) is None  # 39 trials
+
+
+def drifting_trials():
+    """48 trials whose microphone's level (MFCC 0) steps up from one recording period to the next, as a session's
+    microphone gain or room does, while the load's fall marks each drop; with their recording periods."""
+    from slipviz.evaluation.split import recording_periods
+
+    X, y, tid = trials(48, 21)
+    periods = recording_periods(tid, np.zeros(len(tid), np.int64))
+    X["mic"][:, 0] += 4.0 * periods
+    return X, y, tid, periods
+
+
+def test_features_that_drift_between_recording_periods_are_left_out(tmp_path):
+    """drift_cut: the window features whose normal level tells the recording periods apart are named and no tree
+    splits on them; without periods, or at cut 0, every feature stays; the names survive a save; old files (no
+    drift_cut) load with every feature kept; a cut outside [0, 1) is one line."""
+    from slipviz.evaluation.experiment import learned_line
+
+    X, y, tid, periods = drifting_trials()
+
+    def fit(with_periods: bool = True, **settings) -> LearnedDetector:
+        return LearnedDetector(("ft", "mic"), **SMALL_TREES, **settings).fit(
+            X, y, trial_id=tid, periods=periods if with_periods else None)
+
+    screened = fit(drift_cut=0.05)
+    assert "mic[0].now" in screened.drifting_features_
+    # the load's level wanders too (a random walk over the whole set); its fall, which marks the drops, stays
+    assert "ft[0].change1" not in screened.drifting_features_
+    assert (screened.score_samples(X, trial_id=tid)[y == 1].min() > screened.score_samples(X, trial_id=tid)[y == 0].max())
+    assert screened.training_summary_["drifting_features"] == screened.drifting_features_
+    line = learned_line(screened.training_summary_)  # what `train` prints
+    assert f"left out {len(screened.drifting_features_)} window feature(s)" in line and "mic[0].now" in line
+    left_out = [screened.feature_names_.index(name) for name in screened.drifting_features_]
+    splits = screened.trees_.feature[~screened.trees_.is_leaf]
+    assert not np.isin(splits, left_out).any()
+    assert fit(drift_cut=0.05, with_periods=False).drifting_features_ == []
+    kept = fit(drift_cut=0.0)
+    assert kept.drifting_features_ == [] and np.isin(kept.trees_.feature[~kept.trees_.is_leaf], left_out).any()
+    screened.save(tmp_path / "m.slipviz")
+    back = load_model(tmp_path / "m.slipviz")
+    assert back.drifting_features_ == screened.drifting_features_ and back.drift_cut == 0.05
+    np.testing.assert_array_equal(back.score_samples(X, trial_id=tid), screened.score_samples(X, trial_id=tid))
+    for bad in (-0.1, 1.0, True, "0.05"):
+        with pytest.raises(ModelError, match="drift_cut"):
+            fit(drift_cut=bad)
+
+
+def test_learned_models_written_before_the_drift_cut_load_with_every_feature(tmp_path):
+    import json
+
+    from safetensors.numpy import save_file
+
+    from slipviz.model.io import HEADER_KEY, read_model_file
+
+    X, y, tid, _ = drifting_trials()
+    LearnedDetector(("ft", "mic"), **SMALL_TREES).fit(X, y, trial_id=tid).save(tmp_path / "new.slipviz")
+    header, tensors = read_model_file(tmp_path / "new.slipviz")
+    del header["params"]["drift_cut"], header["training_summary"]["drifting_features"]
+    save_file(dict(tensors), str(tmp_path / "old.slipviz"), metadata={HEADER_KEY: json.dumps(header)})
+    back = load_model(tmp_path / "old.slipviz")
+    assert back.drift_cut == 0.0 and back.drifting_features_ == []
+    assert LearnedDetector().drift_cut == 0.05  # new models screen
+
+
+def test_train_hands_the_learned_member_the_recording_periods(tiny_table, monkeypatch):
+    """`train`'s learned and hybrid detectors get each training row's recording period (here with one trial a
+    period, the tiny set being small), so their drift screen sees the training trials' order in time."""
+    from slipviz.evaluation import experiment
+    from slipviz.evaluation.experiment import TrainConfig, run
+    from slipviz.evaluation.split import recording_periods
+
+    monkeypatch.setattr(experiment, "recording_periods", lambda t, s: recording_periods(t, s, min_trials=1))
+    seen = []
+    fit = LearnedDetector.fit
+    monkeypatch.setattr(LearnedDetector, "fit", lambda self, *a, **k: seen.append(k.get("periods")) or fit(self, *a, **k))
+    table = tiny_table.with_modalities(("ft", "mic"))
+    for kind in ("learned", "hybrid"):
+        run(table, TrainConfig(detector=kind, max_epochs=2, patience=1, learned=dict(SMALL_TREES), policy_folds=0),
+            ("ft", "mic"))
+    assert len(seen) == 2 and all(p is not None and len(np.unique(p)) == 4 for p in seen)
 
 
 def test_models_written_before_hybrids_still_load(tmp_path):

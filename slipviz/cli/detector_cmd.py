@@ -238,6 +238,7 @@ def train(
     detector_kind: Annotated[str, typer.Option("--detector", help="'paper' (the unsupervised NAP, default; --fusion says early or late), 'learned' (gradient-boosted trees on the last 1 s of every sensor and its median over the trial so far, trained on the training trials' labelled drops) or 'hybrid' (the paper's NAP members + the learned one, late-fused by a rule the validation trials choose that always keeps a NAP channel, so a drop of a kind nobody labelled still fires). learned and hybrid need labelled drops and --protocol trial; validation trials tune, test trials are never seen.")] = "paper",
     novelty_share: Annotated[float, typer.Option("--novelty-share", help="With --detector hybrid: the share of the alarm policy's false-alarm rate kept for the NAP channel (the rest goes to the learned one).")] = 0.25,
     policy_folds: Annotated[Optional[int], typer.Option("--policy-folds", help="Tune the alarm policy on out-of-fold scores of every training and validation trial, each scored by a model fitted without it in FOLDS folds (FOLDS extra fits; 0: on the validation trials alone). Default: 4 for --detector learned / hybrid with at least 40 training and validation trials, else 0. Measured on the real tables: fewer splits over the false-alarm budget, about the same drops; on a small set (the demo's 17 trials) the fold models are weaker and the policy too cautious.", min=0, show_default=False)] = None,
+    drift_cut: Annotated[Optional[float], typer.Option("--drift-cut", help="With --detector learned / hybrid: leave out the window features whose normal level tells the training trials' recording periods apart (the trials in recording order, 4 periods of at least 10 trials) by more than this share of their variance and by more than chance: they follow the microphone, the room or a sensor's drift, not the drop, and a new session meets them elsewhere. 0 keeps every feature.", show_default=False)] = None,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing -o model file; the old one, with its threshold history and alarm policy, is kept as FILE.prev (its thresholds are on its own network's scale, so they are not copied into the new model).")] = False,
 ) -> None:
     """Train a detector (the paper's autoencoder on normal rows, or one that learns from labelled drops), set its
@@ -259,6 +260,15 @@ def train(
     if detector_kind == "learned" and precision != "float32":
         raise SlipvizError(f"--precision {precision}: a learned detector's trees have no precision to choose (only NAP "
                            "members do: --detector hybrid or paper); leave --precision out")
+    learned = {}
+    if drift_cut is not None:
+        if detector_kind == "paper":
+            raise SlipvizError(f"--drift-cut {drift_cut:g}: only a detector that learns from labels has window features "
+                               "to leave out; add --detector learned or hybrid, or leave --drift-cut out")
+        if not 0 <= drift_cut < 1:
+            raise SlipvizError(f"--drift-cut {drift_cut:g} must be a share in [0, 1) of a feature's variance (0 keeps "
+                               "every feature)")
+        learned["drift_cut"] = drift_cut
     sizes, width = _hidden_layer_sizes(hidden_layer_sizes), _bottleneck(bottleneck)
     shrinkage = None if nap_shrinkage is None else _nap_shrinkage(nap_shrinkage)
     check_output_file(model_out, "model", "model.slipviz")
@@ -273,7 +283,7 @@ def train(
     config = TrainConfig(seed=seed, protocol=protocol, recipe=recipe, max_epochs=epochs, patience=patience,
                          batch_size=batch_size, lr=lr, hidden_layer_sizes=sizes, threshold_quantile=quantile, fusion=fusion,
                          context_lag=context_lag, extra=extra, detector=detector_kind,
-                         novelty_share=novelty_share, policy_folds=policy_folds)  # checked before the dataset is read
+                         novelty_share=novelty_share, policy_folds=policy_folds, learned=learned)  # checked before the dataset is read
     table = _load_table(dataset)
     detector, result, _ = run(table, config, _modalities(modalities), condition, verbose=True)
     previous = keep_previous(model_out)

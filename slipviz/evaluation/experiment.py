@@ -24,7 +24,7 @@ from slipviz.errors import warn
 from slipviz.evaluation.nap_channel import account as nap_account
 from slipviz.evaluation.report import SENSOR_SETS, TABLE_FUSION, Result, result_filename, save_result
 from slipviz.evaluation.scores import side_scores
-from slipviz.evaluation.split import PROTOCOLS, Split, make_split
+from slipviz.evaluation.split import PROTOCOLS, Split, make_split, recording_periods
 from slipviz.features.dataset import DatasetError, FeatureTable
 from slipviz.features.modalities import PAPER_MODALITIES
 from slipviz.model.defaults import DEFAULT_RECIPE, NAP_DEFAULTS, RECIPES
@@ -254,8 +254,12 @@ def learned_line(summary: dict) -> str:
     """"learned from N labelled drops in K trials (sources)": what a model trained on labels learned from."""
     sources = summary.get("drop_sources") or {}
     said = ", ".join(f"{SOURCE_WORDS.get(k, k)} {v}" for k, v in sources.items())
+    drifting = summary.get("drifting_features") or []
+    named = ", ".join(drifting[:6]) + (f" and {len(drifting) - 6} more" if len(drifting) > 6 else "")
     return (f"learned from {summary['n_drops']} labelled drop(s) in {summary['n_trials']} training trial(s)"
-            + (f" (drop times: {said})" if said else ""))
+            + (f" (drop times: {said})" if said else "")
+            + (f"; left out {len(drifting)} window feature(s) whose level drifts between the training trials' "
+               f"recording periods: {named}" if drifting else ""))
 
 
 #: DROP_SOURCES in words: a drop time set by a detector (`label auto`, the reader) is no engineer's label
@@ -339,7 +343,8 @@ def _fit_detector(table, split, config, modalities, verbose, condition):
         # that learns from labels trains on (a copy the paper's detector does not need)
         labelled = np.isin(sub.trial_id, context["trials"]["train"]) & ~split.val & ~split.test
         labelled_in = {"features": {m: v[labelled] for m, v in sub.features.items()}, "label": sub.label[labelled],
-                       "trial_id": sub.trial_id[labelled]}
+                       "trial_id": sub.trial_id[labelled],
+                       "periods": recording_periods(sub.trial_id[labelled], sub.stamp_ns[labelled])}
     if config.detector == "learned":
         from slipviz.model.learned import LearnedDetector
 
@@ -347,7 +352,7 @@ def _fit_detector(table, split, config, modalities, verbose, condition):
                                    threshold_quantile=config.threshold_quantile)
         return detector.fit(labelled_in["features"], labelled_in["label"], trial_id=labelled_in["trial_id"],
                             val_features=val, val_trial_id=sub.trial_id[split.val], context=context,
-                            drop_sources=sub.drop_sources)
+                            drop_sources=sub.drop_sources, periods=labelled_in["periods"])
     if config.fusion == "late":
         from slipviz.evaluation.threshold import tuning_and_test_masks
 

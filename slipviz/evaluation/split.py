@@ -140,6 +140,32 @@ def trial_strata(table) -> np.ndarray:
     return np.array([f"{c}|{o}|{p}" for o, p, c in zip(table.object, table.pattern, table.condition)])
 
 
+#: `recording_periods`: the training trials are cut into this many periods of recording time, each of at least
+#: `MIN_TRIALS_PER_PERIOD` trials (fewer trials: no periods, so nothing is screened for drift)
+N_PERIODS, MIN_TRIALS_PER_PERIOD = 4, 10
+
+
+def recording_periods(trial_id, stamp_ns, n_periods: int = N_PERIODS,
+                      min_trials: int = MIN_TRIALS_PER_PERIOD) -> np.ndarray | None:
+    """Per row, which of ``n_periods`` consecutive periods of recording its trial belongs to (0 = earliest), or None
+    when there are fewer than ``n_periods * min_trials`` trials.
+
+    Trials are ordered by their first stamp, ties by where they come in the table (the authors' tables restart
+    the clock each trial and list trials in the order they were recorded), and dealt out in equal runs. What a
+    learned detector screens with it: a feature whose normal level tells the periods apart follows the
+    microphone, the room or the sensor's drift, not the drop, and does not carry over to a later session.
+    """
+    trial_id = np.asarray(trial_id).astype(str)
+    first: dict[str, tuple[int, int]] = {}
+    for row, (trial, stamp) in enumerate(zip(trial_id, np.asarray(stamp_ns))):
+        first.setdefault(trial, (int(stamp), row))
+    if len(first) < n_periods * min_trials:
+        return None
+    order = sorted(first, key=first.__getitem__)
+    period = {trial: i * n_periods // len(order) for i, trial in enumerate(order)}
+    return np.array([period[t] for t in trial_id], dtype=np.int16)
+
+
 def make_split(table, protocol: str = "trial", seed: int = 0) -> Split:
     """Split a FeatureTable by the named protocol."""
     if protocol == "trial":

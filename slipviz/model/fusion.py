@@ -436,6 +436,7 @@ class FusedDetector(Detector):
         labelled_label: Any | None = None,
         labelled_trial_id: Any | None = None,
         drop_sources: Mapping[str, str] | None = None,
+        labelled_periods: Any | None = None,
     ) -> "FusedDetector":
         """Members on the normal training rows (validation normal rows for early stopping and calibration).
 
@@ -446,7 +447,8 @@ class FusedDetector(Detector):
 
         A hybrid (``learned`` set) also needs ``labelled_features`` / ``labelled_label`` / ``labelled_trial_id``:
         the training trials' rows, normal and slip, in time order per trial: its learned member trains on them
-        (``drop_sources``: where each trial's drop time came from). Validation trials choose the rule, never train.
+        (``drop_sources``: where each trial's drop time came from; ``labelled_periods``: each row's recording period,
+        for its ``drift_cut``). Validation trials choose the rule, never train.
         """
         if val_features is None:
             raise ModelError("fusion: fit needs val_features (normal validation rows) to calibrate each member")
@@ -473,7 +475,8 @@ class FusedDetector(Detector):
 
                 det = LearnedDetector(modalities=mods, ft_mode=self.ft_mode, seed=self.seed, **self.learned)
                 det.fit({m: labelled_features[m] for m in mods}, labelled_label, trial_id=labelled_trial_id,
-                        val_features=val_in[name], val_trial_id=val_trial_id, context=context, drop_sources=drop_sources)
+                        val_features=val_in[name], val_trial_id=val_trial_id, context=context, drop_sources=drop_sources,
+                        periods=labelled_periods)
                 self.member_recipe_[name], self.detectors_[name] = "learned", det
                 self.calibrators_[name] = TailCalibrator.fit(det.score_samples(val_in[name], trial_id=val_trial_id))
                 continue

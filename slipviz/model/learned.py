@@ -134,6 +134,43 @@ def learnable(modalities: Sequence[str]) -> tuple[str, ...]:
     return tuple(m for m in ordered(modalities) if modality(m).window is not None)
 
 
+#: `LearnedDetector.drift_cut`'s default (docs/learning-from-labels.md, "Features that drift between recording
+#: periods"): on real sessions held out, more drops within the budget; on trials of the sessions it trained on, fewer
+DEFAULT_DRIFT_CUT = 0.05
+#: how many seeded reassignments of the trials to periods say what share of a feature's variance chance gives
+CHANCE_SHUFFLES = 19
+
+
+def drifting_columns(normal: np.ndarray, trial_id: np.ndarray, periods: np.ndarray | None, cut: float,
+                     seed: int = 0, shuffles: int = CHANCE_SHUFFLES) -> np.ndarray:
+    """Columns of ``normal`` (window features of normal rows) whose share of variance between the ``periods``'
+    means (eta^2) is over ``cut`` and over chance: over every one of ``shuffles`` seeded reassignments of the
+    trials to periods of the same sizes (a set of few trials tells its periods apart by which objects they
+    hold). None without periods, with one period or with ``cut`` 0."""
+    if periods is None or not cut or len(np.unique(periods)) < 2:
+        return np.zeros(0, dtype=np.int64)
+    values = np.nan_to_num(np.asarray(normal, np.float64))
+    variance = values.var(axis=0)
+    trials, row_trial = np.unique(np.asarray(trial_id).astype(str), return_inverse=True)
+    trial_period = np.zeros(len(trials), dtype=np.int64)
+    trial_period[row_trial] = np.asarray(periods)
+    sums = np.zeros((len(trials), values.shape[1]))
+    np.add.at(sums, row_trial, values)
+    counts = np.bincount(row_trial, minlength=len(trials)).astype(np.float64)
+    mean = values.mean(axis=0)
+
+    def between(assignment: np.ndarray) -> np.ndarray:
+        n = np.bincount(assignment, weights=counts)
+        means = np.stack([sums[assignment == k].sum(axis=0) for k in range(len(n))]) / np.maximum(n, 1)[:, None]
+        return (n[:, None] / len(values) * np.square(means - mean)).sum(axis=0)
+
+    rng = np.random.default_rng(seed)
+    chance = np.max([between(rng.permutation(trial_period)) for _ in range(shuffles)], axis=0)
+    observed = between(trial_period)
+    share = np.divide(observed, variance, out=np.zeros_like(observed), where=variance > 0)
+    return np.flatnonzero((share > cut) & (observed > chance))
+
+
 class LearnedDetector(Detector):
     """Gradient-boosted trees on causal windows of every modality, trained on the labelled slip windows.
 
@@ -157,6 +194,12 @@ class LearnedDetector(Detector):
         at every split). 0.5 was measured against 1.0 and not kept (docs/learning-from-labels.md, "Half the
         features at each split"): about one point more on the real tables, within their noise, and the demo's
         hybrid misses 2 of its 5 drops.
+    drift_cut : float
+        A window feature whose level on the training trials' normal rows is told apart by their recording period
+        (``fit``'s ``periods``) more than this (the share of its variance between the periods' means, eta^2) is
+        left out of the trees: it follows the microphone, the room or a sensor's drift, not the drop, and a
+        later session meets it elsewhere. 0: every feature kept (models saved before it). Without ``periods``
+        (fewer than 40 training trials: `evaluation.split.recording_periods`) nothing is left out.
     threshold_quantile : float
         ``threshold_`` = this quantile of the validation (else training) normal rows' scores, as the paper's.
     """
@@ -174,6 +217,7 @@ class LearnedDetector(Detector):
         min_samples_leaf: int = 20,
         l2_regularization: float = 0.0,
         max_features: float = 1.0,
+        drift_cut: float = DEFAULT_DRIFT_CUT,
         threshold_quantile: float = 0.9,
     ):
         self.modalities = tuple(modalities)
@@ -187,10 +231,11 @@ class LearnedDetector(Detector):
         self.min_samples_leaf = min_samples_leaf
         self.l2_regularization = l2_regularization
         self.max_features = max_features
+        self.drift_cut = drift_cut
         self.threshold_quantile = threshold_quantile
 
     _PARAMS = ("modalities", "ft_mode", "seed", "window_ticks", "median_ticks", "max_iter", "learning_rate", "max_leaf_nodes",
-               "min_samples_leaf", "l2_regularization", "max_features", "threshold_quantile")
+               "min_samples_leaf", "l2_regularization", "max_features", "drift_cut", "threshold_quantile")
 
     def get_params(self, deep: bool = True) -> dict[str, Any]:
         return {name: getattr(self, name) for name in self._PARAMS}
@@ -236,6 +281,10 @@ class LearnedDetector(Detector):
         if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0 < float(share) <= 1:
             raise ModelError(f"learned settings: max_features {share!r} must be a share in (0, 1] of the window "
                              "features each split may choose among (1 = all)")
+        cut = self.drift_cut
+        if isinstance(cut, bool) or not isinstance(cut, (int, float)) or not 0 <= float(cut) < 1:
+            raise ModelError(f"learned settings: drift_cut {cut!r} must be a share in [0, 1) of a feature's variance "
+                             "between recording periods (0 = keep every feature)")
         if not 0 < float(self.threshold_quantile) < 1:
             raise ModelError(f"learned settings: threshold_quantile {self.threshold_quantile!r} must lie in (0, 1)")
 
@@ -329,6 +378,9 @@ class LearnedDetector(Detector):
     @property
     def feature_names_(self) -> list[str]:
         self._check_fitted()
+        return self._window_feature_names()
+
+    def _window_feature_names(self) -> list[str]:
         return [n for m, w in self.value_widths_.items() for n in feature_names(m, w, self.median_ticks)]
 
     # -- estimator --------------------------------------------------------------
@@ -342,12 +394,14 @@ class LearnedDetector(Detector):
         val_trial_id: Any | None = None,
         context: Mapping[str, Any] | None = None,
         drop_sources: Mapping[str, str] | None = None,
+        periods: Any | None = None,
     ) -> "LearnedDetector":
         """Fit on the training trials' rows, normal (label 0) and slip (label 1), in time order per trial.
 
         ``val_features`` / ``val_trial_id``: normal validation rows, for ``threshold_``. ``drop_sources``: trial ->
         where its drop time came from (label store, `label auto`, authors' table), kept in ``training_summary_``.
-        A ModelError (`NO_LABEL_MESSAGE`) when no training row is a slip.
+        ``periods``: per row, the recording period of its trial (`evaluation.split.recording_periods`), for
+        ``drift_cut``. A ModelError (`NO_LABEL_MESSAGE`) when no training row is a slip.
         """
         from sklearn.ensemble import HistGradientBoostingClassifier
 
@@ -364,6 +418,13 @@ class LearnedDetector(Detector):
         X = self.windows(features, trial_id)
         if len(y) != len(X):
             raise ModelError(f"learned: {len(y)} labels for {len(X)} rows")
+        drifting = drifting_columns(X[y == 0], trial_id[y == 0], None if periods is None else np.asarray(periods)[y == 0],
+                                    float(self.drift_cut), seed=self.seed)
+        if len(drifting):
+            X = X.copy()
+            X[:, drifting] = 0.0  # a constant column: no tree splits on it, so scoring needs no mask
+        names = self._window_feature_names()
+        self.drifting_features_ = [names[i] for i in drifting]
         classifier = HistGradientBoostingClassifier(
             max_iter=self.max_iter, learning_rate=self.learning_rate, max_leaf_nodes=self.max_leaf_nodes,
             min_samples_leaf=self.min_samples_leaf, l2_regularization=self.l2_regularization,
@@ -386,6 +447,7 @@ class LearnedDetector(Detector):
             "n_rows": int(len(y)), "n_slip_rows": int(y.sum()), "n_trials": int(len(set(trial_id.tolist()))),
             "n_drops": len(slip_trials), "drop_sources": dict(sorted(Counter(sources.values()).items())),
             "n_features": int(X.shape[1]), "inputs": list(self.inputs_),
+            "drifting_features": list(self.drifting_features_),
         }
         if val_features is not None:
             normal = self.score_samples(val_features, trial_id=val_trial_id)
@@ -469,7 +531,7 @@ class LearnedDetector(Detector):
 
         # a model saved before the median feature has no median_ticks: it was trained without one (one saved
         # before max_features, with every feature at every split: the default)
-        model = cls(**{"median_ticks": 0, **header["params"]})
+        model = cls(**{"median_ticks": 0, "drift_cut": 0.0, **header["params"]})
         model._validate_params()
         model.feature_shapes_ = {k: tuple(int(x) for x in v) for k, v in (header.get("feature_shapes") or {}).items()}
         model.branches_ = model._camera_branches()
@@ -488,6 +550,7 @@ class LearnedDetector(Detector):
         model.threshold_ = float(header["threshold"])
         model.threshold_history_ = list(header["threshold_history"])
         model.training_summary_ = dict(header["training_summary"])
+        model.drifting_features_ = list(model.training_summary_.get("drifting_features", []))  # none before drift_cut
         model.training_context_ = dict(header.get("training_context") or {})
         model._restore_alarm_policy(header.get("alarm_policy"))
         return model
