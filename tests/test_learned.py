@@ -732,6 +732,8 @@ def test_features_that_drift_between_recording_periods_are_left_out(tmp_path):
     for bad in (-0.1, 1.0, True, "0.05"):
         with pytest.raises(ModelError, match="drift_cut"):
             fit(drift_cut=bad)
+    with pytest.raises(ModelError, match="recording periods for"):
+        LearnedDetector(("ft", "mic"), **SMALL_TREES).fit(X, y, trial_id=tid, periods=periods[:-1])
 
 
 def test_learned_models_written_before_the_drift_cut_load_with_every_feature(tmp_path):

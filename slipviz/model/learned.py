@@ -418,6 +418,8 @@ class LearnedDetector(Detector):
         X = self.windows(features, trial_id)
         if len(y) != len(X):
             raise ModelError(f"learned: {len(y)} labels for {len(X)} rows")
+        if periods is not None and len(np.asarray(periods)) != len(y):
+            raise ModelError(f"learned: {len(np.asarray(periods))} recording periods for {len(y)} rows (one per row)")
         drifting = drifting_columns(X[y == 0], trial_id[y == 0], None if periods is None else np.asarray(periods)[y == 0],
                                     float(self.drift_cut), seed=self.seed)
         if len(drifting):
