@@ -10,8 +10,8 @@ Runs BENCHMARK (real_tables.py, unseen_sessions.py, learning_curve.py) in this p
 `LearnedDetector` builds its window features or how `TrainConfig` tunes the alarm policy, so a variant is
 judged by the same splits, policy search and counting as the default. Nothing in slipviz changes and no model
 file is written: the variants exist only here (a model saved under one would not load). Every variant but
-``default`` starts from the learned member's windows before 2026-12-24 (3 s, no trial median: ``before``) and
-changes one thing, so the figures in the docs reproduce. VARIANT:
+``default`` starts from the learned member's windows before 2026-12-24 (3 s, no trial median, every feature kept:
+``before``) and changes one thing, so the figures in the docs reproduce. VARIANT:
 
 * ``default``: slipviz as it is now (1 s windows and the trial median, beside each modality, the features that
   drift between recording periods left out);
