@@ -265,9 +265,9 @@ def train(
         if detector_kind == "paper":
             raise SlipvizError(f"--drift-cut {drift_cut:g}: only a detector that learns from labels has window features "
                                "to leave out; add --detector learned or hybrid, or leave --drift-cut out")
-        if not 0 <= drift_cut < 1:
-            raise SlipvizError(f"--drift-cut {drift_cut:g} must be a share in [0, 1) of a feature's variance (0 keeps "
-                               "every feature)")
+        from slipviz.model.learned import check_drift_cut
+
+        check_drift_cut(drift_cut, "--drift-cut")
         learned["drift_cut"] = drift_cut
     sizes, width = _hidden_layer_sizes(hidden_layer_sizes), _bottleneck(bottleneck)
     shrinkage = None if nap_shrinkage is None else _nap_shrinkage(nap_shrinkage)

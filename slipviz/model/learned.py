@@ -141,12 +141,19 @@ DEFAULT_DRIFT_CUT = 0.05
 CHANCE_SHUFFLES = 19
 
 
+def check_drift_cut(cut: Any, name: str = "learned settings: drift_cut") -> None:
+    """A ModelError unless ``cut`` is a share in [0, 1) (``name`` says where it was given: a setting, an option)."""
+    if isinstance(cut, bool) or not isinstance(cut, (int, float)) or not 0 <= float(cut) < 1:
+        raise ModelError(f"{name} {cut!r} must be a share in [0, 1) of a feature's variance between recording periods "
+                         "(0 keeps every feature)")
+
+
 def drifting_columns(normal: np.ndarray, trial_id: np.ndarray, periods: np.ndarray | None, cut: float,
                      seed: int = 0, shuffles: int = CHANCE_SHUFFLES) -> np.ndarray:
     """Columns of ``normal`` (window features of normal rows) whose share of variance between the ``periods``'
     means (eta^2) is over ``cut`` and over chance: over every one of ``shuffles`` seeded reassignments of the
     trials to periods of the same sizes (a set of few trials tells its periods apart by which objects they
-    hold). None without periods, with one period or with ``cut`` 0."""
+    hold). None (an empty array) without periods, with one period or with ``cut`` 0."""
     if periods is None or not cut or len(np.unique(periods)) < 2:
         return np.zeros(0, dtype=np.int64)
     values = np.nan_to_num(np.asarray(normal, np.float64))
@@ -281,10 +288,7 @@ class LearnedDetector(Detector):
         if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0 < float(share) <= 1:
             raise ModelError(f"learned settings: max_features {share!r} must be a share in (0, 1] of the window "
                              "features each split may choose among (1 = all)")
-        cut = self.drift_cut
-        if isinstance(cut, bool) or not isinstance(cut, (int, float)) or not 0 <= float(cut) < 1:
-            raise ModelError(f"learned settings: drift_cut {cut!r} must be a share in [0, 1) of a feature's variance "
-                             "between recording periods (0 = keep every feature)")
+        check_drift_cut(self.drift_cut)
         if not 0 < float(self.threshold_quantile) < 1:
             raise ModelError(f"learned settings: threshold_quantile {self.threshold_quantile!r} must lie in (0, 1)")
 
@@ -418,9 +422,10 @@ class LearnedDetector(Detector):
         X = self.windows(features, trial_id)
         if len(y) != len(X):
             raise ModelError(f"learned: {len(y)} labels for {len(X)} rows")
-        if periods is not None and len(np.asarray(periods)) != len(y):
-            raise ModelError(f"learned: {len(np.asarray(periods))} recording periods for {len(y)} rows (one per row)")
-        drifting = drifting_columns(X[y == 0], trial_id[y == 0], None if periods is None else np.asarray(periods)[y == 0],
+        periods = None if periods is None else np.asarray(periods)
+        if periods is not None and len(periods) != len(y):
+            raise ModelError(f"learned: {len(periods)} recording periods for {len(y)} rows (one per row)")
+        drifting = drifting_columns(X[y == 0], trial_id[y == 0], None if periods is None else periods[y == 0],
                                     float(self.drift_cut), seed=self.seed)
         if len(drifting):
             X = X.copy()
