@@ -678,14 +678,16 @@ def test_the_feature_share_is_seeded_checked_and_changes_the_trees():
 
 def test_recording_periods_follow_the_clock_then_the_table_order():
     """Trials are dealt into 4 runs of recording time by their first stamp, ties (the authors' tables restart the
-    clock each trial) by where they come in the table; too few trials for 10 a period give none."""
+    clock each trial) by where they come in the table; too few trials for 25 a period (one of the authors'
+    tables' 72 training trials) give none."""
     from slipviz.evaluation.split import recording_periods
 
-    trial_id = np.repeat([f"t{i:02d}" for i in range(40)], 3)
-    later_first = np.repeat(np.arange(40)[::-1], 3) * 10**9  # the table lists the latest trial first
-    np.testing.assert_array_equal(recording_periods(trial_id, later_first), np.repeat(np.arange(4)[::-1], 30))
-    np.testing.assert_array_equal(recording_periods(trial_id, np.zeros(120, np.int64)), np.repeat(np.arange(4), 30))
-    assert recording_periods(trial_id[:117], later_first[:117]) is None  # 39 trials
+    trial_id = np.repeat([f"t{i:03d}" for i in range(100)], 3)
+    later_first = np.repeat(np.arange(100)[::-1], 3) * 10**9  # the table lists the latest trial first
+    np.testing.assert_array_equal(recording_periods(trial_id, later_first), np.repeat(np.arange(4)[::-1], 75))
+    np.testing.assert_array_equal(recording_periods(trial_id, np.zeros(300, np.int64)), np.repeat(np.arange(4), 75))
+    assert recording_periods(trial_id[:297], later_first[:297]) is None  # 99 trials
+    assert recording_periods(trial_id[:216], later_first[:216]) is None  # 72: one table's training trials
 
 
 def drifting_trials():
@@ -694,7 +696,7 @@ def drifting_trials():
     from slipviz.evaluation.split import recording_periods
 
     X, y, tid = trials(48, 21)
-    periods = recording_periods(tid, np.zeros(len(tid), np.int64))
+    periods = recording_periods(tid, np.zeros(len(tid), np.int64), min_trials=12)  # small trials, fast trees
     X["mic"][:, 0] += 4.0 * periods
     return X, y, tid, periods
 

@@ -141,8 +141,11 @@ def trial_strata(table) -> np.ndarray:
 
 
 #: `recording_periods`: the training trials are cut into this many periods of recording time, each of at least
-#: `MIN_TRIALS_PER_PERIOD` trials (fewer trials: no periods, so nothing is screened for drift)
-N_PERIODS, MIN_TRIALS_PER_PERIOD = 4, 10
+#: `MIN_TRIALS_PER_PERIOD` trials (fewer trials: no periods, so nothing is screened for drift). 25, i.e. 100
+#: training trials: on the authors' tables one table's 72 (18 a period) screened cost its own test drops and
+#: carried no better to the other tables, two tables' 146 (36 a period) carried better (docs/learning-from-labels.md,
+#: "How many trials the drift screen needs")
+N_PERIODS, MIN_TRIALS_PER_PERIOD = 4, 25
 
 
 def recording_periods(trial_id, stamp_ns, n_periods: int = N_PERIODS,

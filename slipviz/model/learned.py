@@ -206,7 +206,7 @@ class LearnedDetector(Detector):
         (``fit``'s ``periods``) more than this (the share of its variance between the periods' means, eta^2) is
         left out of the trees: it follows the microphone, the room or a sensor's drift, not the drop, and a
         later session meets it elsewhere. 0: every feature kept (models saved before it). Without ``periods``
-        (fewer than 40 training trials: `evaluation.split.recording_periods`) nothing is left out.
+        (fewer than 100 training trials: `evaluation.split.recording_periods`) nothing is left out.
     threshold_quantile : float
         ``threshold_`` = this quantile of the validation (else training) normal rows' scores, as the paper's.
     """
