@@ -319,6 +319,18 @@ def test_train_learned_and_hybrid_say_what_they_learned_from(hybrid_cli, capsys)
     assert run(["evaluate", "--model", str(work / "hybrid.slipviz"), str(work / "ds.npz")]) == 0
     captured = capsys.readouterr()
     assert "unseen trial(s)" in captured.out and "left out" in captured.err and "AUROC" in captured.out
+    assert "leave the range" not in captured.err
+    # a session whose microphone spreads wider: one warning line that says so, and the report as usual
+    import dataclasses
+
+    from slipviz.features.dataset import FeatureTable
+
+    table = FeatureTable.load(work / "ds.npz")
+    dataclasses.replace(table, features={**table.features, "mic": 4 * table.features["mic"]}).save(work / "louder.npz")
+    assert run(["evaluate", "--model", str(work / "hybrid.slipviz"), str(work / "louder.npz")]) == 0
+    captured = capsys.readouterr()
+    said = [line for line in captured.err.splitlines() if "leave the range" in line]
+    assert len(said) == 1 and "louder.npz" in said[0] and "retrain" in said[0] and "AUROC" in captured.out
 
 
 @pytest.mark.parametrize("folds", [0, 3])
@@ -753,6 +765,66 @@ def test_learned_models_written_before_the_drift_cut_load_with_every_feature(tmp
     back = load_model(tmp_path / "old.slipviz")
     assert back.drift_cut == 0.0 and back.drifting_features_ == []
     assert LearnedDetector().drift_cut == 0.05  # new models screen
+
+
+def test_a_session_outside_the_training_range_is_said(learned, tmp_path):
+    """The model keeps its training normal rows' range of every window feature; rows of a session whose microphone
+    spreads wider leave it far more often than its validation trials did, and the features are named; the record
+    survives a save, and models saved before it load with none."""
+    import json
+
+    from safetensors.numpy import save_file
+
+    from slipviz.evaluation.unseen import OUTSIDE_RATIO
+    from slipviz.model.io import HEADER_KEY, read_model_file
+
+    X, _, tid = trials(6, 3)
+    same = learned.outside_range(X, tid)
+    assert same.ratio < OUTSIDE_RATIO and 0 < learned.outside_reference_ < 0.05
+    wider = learned.outside_range({"ft": X["ft"], "mic": 4 * X["mic"]}, tid)
+    assert wider.ratio > OUTSIDE_RATIO > same.ratio
+    assert list(wider.features) and all(name.startswith("mic[") for name in wider.features)
+    assert list(wider.features.values()) == sorted(wider.features.values(), reverse=True)
+
+    learned.save(tmp_path / "m.slipviz")
+    back = load_model(tmp_path / "m.slipviz")
+    np.testing.assert_array_equal(back.normal_range_, learned.normal_range_)
+    assert back.outside_range({"ft": X["ft"], "mic": 4 * X["mic"]}, tid) == wider
+
+    header, tensors = read_model_file(tmp_path / "m.slipviz")
+    del tensors["normal_range"], header["outside_reference"]
+    save_file(tensors, str(tmp_path / "old.slipviz"), metadata={HEADER_KEY: json.dumps(header)})
+    assert load_model(tmp_path / "old.slipviz").outside_range(X, tid) is None
+
+
+def test_evaluate_warns_when_a_session_leaves_the_training_range(tiny_table):
+    """`evaluate_model` says in one warning when the dataset's window features leave the learned member's training
+    range more than OUTSIDE_RATIO times as often as the validation trials did (a model of one of the authors'
+    tables met 6.6-11x on the others, and 13-24 false alarms a minute), and records the ratio; not on the
+    model's own test trials, and never for the paper's detector."""
+    import dataclasses
+    import warnings
+
+    from slipviz.errors import RecordingWarning
+    from slipviz.evaluation.experiment import TrainConfig, run
+    from slipviz.evaluation.unseen import evaluate_model
+
+    table = tiny_table.with_modalities(("ft", "mic"))
+    for kind in ("learned", "hybrid"):
+        det, _, _ = run(table, TrainConfig(detector=kind, max_epochs=2, patience=1, learned=dict(SMALL_TREES),
+                                           policy_folds=0), ("ft", "mic"))
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RecordingWarning)
+            warnings.filterwarnings("ignore", ".*trained or tuned this model", RecordingWarning)
+            own = evaluate_model(det, table, source="own.npz")
+        assert own.extra["evaluation"]["outside_range"]["ratio"] < 4.0
+        louder = dataclasses.replace(table, features={**table.features, "mic": 4 * table.features["mic"]})
+        with pytest.warns(RecordingWarning, match=r"louder\.npz: its window features leave the range the model "
+                                                  r"learned on [0-9.]+x as often .* most: mic\["):
+            other = evaluate_model(det, louder, source="louder.npz")
+        assert other.extra["evaluation"]["outside_range"]["ratio"] > 4.0
+    paper, _, _ = run(table, TrainConfig(max_epochs=2, patience=1), ("ft", "mic"))
+    assert paper.outside_range(table.features, table.trial_id) is None
 
 
 def test_train_hands_the_learned_member_the_recording_periods(tiny_table, monkeypatch):

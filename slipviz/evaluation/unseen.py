@@ -59,6 +59,30 @@ def longer_than_trained(detector, table: FeatureTable, source: str = "dataset") 
     return warn(source, longer_problem(f"its trials run up to {longest:.0f} s", trained), LONGER_FIX)
 
 
+#: a dataset whose window features leave the model's training range this many times as often as its validation
+#: trials did gets a warning: on the authors' tables (models of 1, 2 or 3 tables, each judged on the others, seeds
+#: 0 and 1) 6 of the 7 judged tables over it had 3-23 false alarms a minute, 5 of the 49 under it 1.1-2.8
+#: (docs/learning-from-labels.md, "A session outside the range the model learned on")
+OUTSIDE_RATIO = 4.0
+OUTSIDE_FIX = "expect more false alarms than its policy was tuned for: label drops here and retrain with them"
+
+
+def outside_problem(outside) -> str:
+    """The sentence `evaluate` gives for a `learned.OutsideRange` over `OUTSIDE_RATIO`."""
+    most = ", ".join(f"{name} {share:.1%}" for name, share in list(outside.features.items())[:3])
+    return (f"its window features leave the range the model learned on {outside.ratio:.1f}x as often as on its "
+            f"validation trials ({outside.share:.2%} of values; most: {most})")
+
+
+def outside_trained_range(detector, table: FeatureTable, source: str = "dataset"):
+    """The model's `outside_range` on `table`, warned about when over `OUTSIDE_RATIO`; None for a model without a
+    record of its range (the paper's, or saved before the record)."""
+    outside = detector.outside_range(table.features, table.trial_id)
+    if outside is not None and outside.ratio > OUTSIDE_RATIO:
+        warn(source, outside_problem(outside), OUTSIDE_FIX)
+    return outside
+
+
 def evaluate_model(detector, table: FeatureTable, source: str = "dataset") -> Result:
     """The model's test figures on the unseen trials of `table` (a `Result` of every such row, split "unseen")."""
     missing = [m for m in detector.modalities if m not in table.features]
@@ -75,6 +99,10 @@ def evaluate_model(detector, table: FeatureTable, source: str = "dataset") -> Re
         raise DatasetError(f"{source}: every trial of this dataset trained or tuned the model; evaluate it on "
                            "recordings it never saw (another session)")
     result = score_rows(detector, table, keep, condition="all", protocol="trial")
+    outside = outside_trained_range(detector, table.select(keep), source)
     result.extra["evaluation"] = {"kind": "unseen", "source": str(source), "left_out": seen,
-                                  "trials": len(set(table.trial_id[keep].tolist()))}
+                                  "trials": len(set(table.trial_id[keep].tolist())),
+                                  "outside_range": None if outside is None else {
+                                      "share": outside.share, "reference": outside.reference,
+                                      "ratio": outside.ratio, "features": outside.features}}
     return result

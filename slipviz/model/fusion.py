@@ -673,6 +673,12 @@ class FusedDetector(Detector):
         return self.fuse(self.member_surprises(features, trial_id, relative_rows=relative_rows, windows=windows,
                                                integrated=integrated))
 
+    def outside_range(self, features: Mapping[str, Any], trial_id: Any) -> Any | None:
+        """The learned member's `outside_range` (None without one: a fused model of NAP members only)."""
+        self._check_fitted()
+        learned = self.detectors_.get(LEARNED)
+        return None if learned is None else learned.outside_range({m: features[m] for m in learned.inputs_}, trial_id)
+
     def side_scores(self, features: Mapping[str, Any], trial_id: Any | None = None) -> dict[str, np.ndarray]:
         """Each member's calibrated surprise, ``surprise_<member>`` (a fused model has no SAP of its own)."""
         return {f"surprise_{name}": v for name, v in self.member_surprises(features, trial_id).items()}

@@ -141,6 +141,27 @@ DEFAULT_DRIFT_CUT = 0.05
 CHANCE_SHUFFLES = 19
 
 
+#: a window feature's range on the training trials' normal rows: these quantiles of it (`LearnedDetector.outside_range`)
+NORMAL_RANGE_QUANTILES = (0.001, 0.999)
+#: the features `OutsideRange` names, most often outside first
+OUTSIDE_NAMED = 6
+
+
+@dataclass(frozen=True)
+class OutsideRange:
+    """How often a dataset's window features leave the range of the training trials' normal rows, counted on the
+    features the trees split on (what a model trained on one session meets on the next)."""
+
+    share: float  # of (tick, feature) cells outside the range
+    reference: float  # the same share on the validation trials' normal rows, when the model was fitted
+    features: dict[str, float]  # the features most often outside, and how often, largest first
+
+    @property
+    def ratio(self) -> float:
+        """How many times as often as on the validation trials."""
+        return self.share / max(self.reference, 1e-12)
+
+
 def check_drift_cut(cut: Any, name: str = "learned settings: drift_cut") -> None:
     """A ModelError unless ``cut`` is a share in [0, 1) (``name`` says where it was given: a setting, an option)."""
     if isinstance(cut, bool) or not isinstance(cut, (int, float)) or not 0 <= float(cut) < 1:
@@ -427,6 +448,7 @@ class LearnedDetector(Detector):
             raise ModelError(f"learned: {len(periods)} recording periods for {len(y)} rows (one per row)")
         drifting = drifting_columns(X[y == 0], trial_id[y == 0], None if periods is None else periods[y == 0],
                                     float(self.drift_cut), seed=self.seed)
+        windows = X
         if len(drifting):
             X = X.copy()
             X[:, drifting] = 0.0  # a constant column: no tree splits on it, so scoring needs no mask
@@ -456,12 +478,16 @@ class LearnedDetector(Detector):
             "n_features": int(X.shape[1]), "inputs": list(self.inputs_),
             "drifting_features": list(self.drifting_features_),
         }
+        self.normal_range_ = np.quantile(windows[y == 0], NORMAL_RANGE_QUANTILES, axis=0)
         if val_features is not None:
-            normal = self.score_samples(val_features, trial_id=val_trial_id)
+            val_windows = self.windows(val_features, val_trial_id)
+            normal = self.trees_.decision_function(val_windows)
             where = "validation"
         else:
+            val_windows = windows[y == 0]
             normal = self.trees_.decision_function(X[y == 0])
             where = "training"
+        self.outside_reference_ = self._outside(val_windows, 0.0).share
         self.threshold_ = float(np.quantile(normal, float(self.threshold_quantile)))
         self.threshold_history_ = [threshold_entry(self.threshold_, f"quantile {self.threshold_quantile} of {where} learned scores")]
         return self
@@ -513,6 +539,27 @@ class LearnedDetector(Detector):
         X = np.asarray(windows, np.float64) if windows is not None else self.windows(features, trial_id, given=integrated)
         return self.trees_.decision_function(X)
 
+    def outside_range(self, features: Mapping[str, Any], trial_id: Any) -> OutsideRange | None:
+        """How often these rows' window features (whole trials, time order per trial) leave the training trials'
+        normal range (`NORMAL_RANGE_QUANTILES`), against the validation trials; None for a model saved without it."""
+        self._check_fitted()
+        if self.normal_range_ is None:
+            return None
+        return self._outside(self.windows(features, trial_id), self.outside_reference_)
+
+    def _outside(self, windows: np.ndarray, reference: float) -> OutsideRange:
+        split_on = np.unique(self.trees_.feature[~self.trees_.is_leaf])
+        low, high = self.normal_range_[:, split_on]
+        values = np.asarray(windows, np.float64)[:, split_on]
+        outside = (values < low) | (values > high)  # a missing value (NaN) is outside neither bound
+        if not outside.size:
+            return OutsideRange(0.0, float(reference), {})
+        per_feature = outside.mean(axis=0)
+        names = self._window_feature_names()
+        most = [i for i in np.argsort(-per_feature, kind="stable")[:OUTSIDE_NAMED] if per_feature[i] > 0]
+        return OutsideRange(float(outside.mean()), float(reference),
+                            {names[split_on[i]]: float(per_feature[i]) for i in most})
+
     # -- persistence ------------------------------------------------------------
     def _state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         self._check_fitted()
@@ -528,6 +575,9 @@ class LearnedDetector(Detector):
             "alarm_policy": self._alarm_policy_header(),
         }
         tensors = self.trees_.tensors("trees.")
+        if self.normal_range_ is not None:
+            tensors["normal_range"] = np.ascontiguousarray(self.normal_range_)
+            header["outside_reference"] = self.outside_reference_
         if self.branches_ is not None:
             tensors.update({f"branches.{k}": v.numpy() for k, v in self.branches_.state_dict().items()})
         return header, tensors
@@ -559,6 +609,14 @@ class LearnedDetector(Detector):
         model.training_summary_ = dict(header["training_summary"])
         model.drifting_features_ = list(model.training_summary_.get("drifting_features", []))  # none before drift_cut
         model.training_context_ = dict(header.get("training_context") or {})
+        # models saved before the record of their training range have none: `outside_range` says nothing
+        model.normal_range_ = None
+        model.outside_reference_ = 0.0
+        if prefix + "normal_range" in tensors:
+            model.normal_range_ = np.asarray(tensors[prefix + "normal_range"], np.float64)
+            if model.normal_range_.shape != (len(NORMAL_RANGE_QUANTILES), n_features):
+                raise ValueError("the stored training range does not match the window features")
+            model.outside_reference_ = float(header["outside_reference"])
         model._restore_alarm_policy(header.get("alarm_policy"))
         return model
 
