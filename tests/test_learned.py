@@ -785,6 +785,10 @@ def test_a_session_outside_the_training_range_is_said(learned, tmp_path):
     assert wider.ratio > OUTSIDE_RATIO > same.ratio
     assert list(wider.features) and all(name.startswith("mic[") for name in wider.features)
     assert list(wider.features.values()) == sorted(wider.features.values(), reverse=True)
+    # validation rows that all fell inside: the ratio is taken against the floor, not against nothing
+    from slipviz.model.learned import OUTSIDE_REFERENCE_FLOOR, OutsideRange
+
+    assert OutsideRange(0.004, 0.0, {}).ratio == pytest.approx(0.004 / OUTSIDE_REFERENCE_FLOOR)
 
     learned.save(tmp_path / "m.slipviz")
     back = load_model(tmp_path / "m.slipviz")

@@ -145,6 +145,9 @@ CHANCE_SHUFFLES = 19
 NORMAL_RANGE_QUANTILES = (0.001, 0.999)
 #: the features `OutsideRange` names, most often outside first
 OUTSIDE_NAMED = 6
+#: the smallest reference share a ratio is taken against: half of what rows like the training ones give by
+#: construction (0.2 %), so a few validation rows that all fall inside do not make every later share look large
+OUTSIDE_REFERENCE_FLOOR = (1 - (NORMAL_RANGE_QUANTILES[1] - NORMAL_RANGE_QUANTILES[0])) / 2
 
 
 @dataclass(frozen=True)
@@ -158,8 +161,8 @@ class OutsideRange:
 
     @property
     def ratio(self) -> float:
-        """How many times as often as on the validation trials."""
-        return self.share / max(self.reference, 1e-12)
+        """How many times as often as on the validation trials (`OUTSIDE_REFERENCE_FLOOR` at least)."""
+        return self.share / max(self.reference, OUTSIDE_REFERENCE_FLOOR)
 
 
 def check_drift_cut(cut: Any, name: str = "learned settings: drift_cut") -> None:
