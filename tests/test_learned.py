@@ -331,6 +331,10 @@ def test_train_learned_and_hybrid_say_what_they_learned_from(hybrid_cli, capsys)
     captured = capsys.readouterr()
     said = [line for line in captured.err.splitlines() if "leave the range" in line]
     assert len(said) == 1 and "louder.npz" in said[0] and "retrain" in said[0] and "AUROC" in captured.out
+    # `score` says it too: an unlabelled session has no false alarms counted to tell
+    assert run(["score", str(work / "hybrid.slipviz"), str(work / "louder.npz"), "-o", str(work / "l.csv")]) == 0
+    captured = capsys.readouterr()
+    assert sum("leave the range" in line for line in captured.err.splitlines()) == 1 and (work / "l.csv").exists()
 
 
 @pytest.mark.parametrize("folds", [0, 3])

@@ -325,6 +325,7 @@ def score(
 ) -> None:
     """Score every frame of a dataset: NAP, SAP, reconstruction error and the alarm (each trial on its own, on all cores)."""
     from slipviz.evaluation.scores import check_scores_path, is_parquet_folder, score_table, write_scores
+    from slipviz.evaluation.unseen import outside_trained_range
     from slipviz.model.contract import load_model
 
     if not is_parquet_folder(out_path):
@@ -334,6 +335,7 @@ def score(
     table = _load_table(dataset)
     with progress_bar("Scoring", None) as step:
         frame = score_table(detector, table, engine=runner, on_progress=step, model_path=model)
+    outside_trained_range(detector, table, dataset)  # an unlabelled session has no false alarms counted to say so
     files = write_scores(frame, out_path)
     where = out_path if len(files) == 1 else f"{out_path} ({len(files)} Parquet partitions)"
     out.print(f"{where}: {len(frame['nap'])} frames, {int(frame['alarm'].sum())} over the threshold, "

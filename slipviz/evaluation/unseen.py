@@ -75,9 +75,14 @@ def outside_problem(outside) -> str:
 
 
 def outside_trained_range(detector, table: FeatureTable, source: str = "dataset"):
-    """The model's `outside_range` on `table`, warned about when over `OUTSIDE_RATIO`; None for a model without a
-    record of its range (the paper's, or saved before the record)."""
-    outside = detector.outside_range(table.features, table.trial_id)
+    """The model's `outside_range` on the trials of `table` it never trained or tuned on, warned about when over
+    `OUTSIDE_RATIO` (`evaluate`, `score`); None for a model without a record of its range (the paper's, or saved
+    before the record) or when every trial trained or tuned it."""
+    unseen = ~np.isin(table.trial_id, seen_trials(detector, table))
+    if not unseen.any():
+        return None
+    sub = table.select(unseen) if not unseen.all() else table
+    outside = detector.outside_range(sub.features, sub.trial_id)
     if outside is not None and outside.ratio > OUTSIDE_RATIO:
         warn(source, outside_problem(outside), OUTSIDE_FIX)
     return outside
@@ -99,7 +104,7 @@ def evaluate_model(detector, table: FeatureTable, source: str = "dataset") -> Re
         raise DatasetError(f"{source}: every trial of this dataset trained or tuned the model; evaluate it on "
                            "recordings it never saw (another session)")
     result = score_rows(detector, table, keep, condition="all", protocol="trial")
-    outside = outside_trained_range(detector, table.select(keep), source)
+    outside = outside_trained_range(detector, table, source)
     result.extra["evaluation"] = {"kind": "unseen", "source": str(source), "left_out": seen,
                                   "trials": len(set(table.trial_id[keep].tolist())),
                                   "outside_range": None if outside is None else {
