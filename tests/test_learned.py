@@ -805,6 +805,61 @@ def test_a_session_outside_the_training_range_is_said(learned, tmp_path):
     assert load_model(tmp_path / "old.slipviz").outside_range(X, tid) is None
 
 
+def test_the_online_range_counts_equal_offline_and_a_session_watch_says_it_once(learned):
+    """A trial's history stream counts, per feature the trees split on, the ticks outside the training range: the
+    same counts as offline windows (a fork counts on its own, a reset starts again); a session's `RangeWatch` sums
+    its trials and says one sentence once it has WATCH_TICKS ticks over OUTSIDE_RATIO, never for rows like the
+    training ones."""
+    from slipviz.evaluation.unseen import WATCH_TICKS, RangeWatch
+
+    X, _, tid = trials(16, 3)
+    wider = {"ft": X["ft"], "mic": 4 * X["mic"]}
+    said = {"same": [], "wider": []}
+    watches = {name: RangeWatch(learned, said[name].append) for name in said}
+    for trial in dict.fromkeys(tid.tolist()):
+        rows = np.flatnonzero(tid == trial)
+        for name, data in (("same", X), ("wider", wider)):
+            stream = learned.history_stream()
+            for i in rows:
+                stream.push({m: v[i : i + 1] for m, v in data.items()})
+                if i == rows[len(rows) // 2]:
+                    fork = stream.fork()
+                watches[name].update(stream, stream.outside_counts())
+            counts, ticks = stream.outside_counts()
+            offline = learned._outside_cells(learned.windows({m: v[rows] for m, v in data.items()}, tid[rows]))
+            np.testing.assert_array_equal(counts, offline.sum(axis=0))
+            assert ticks == len(rows) and fork.outside_counts()[1] == len(rows) // 2 + 1
+    assert len(tid) >= WATCH_TICKS
+    assert said["same"] == [] and len(said["wider"]) == 1 and "leave the range" in said["wider"][0]
+    assert learned.outside_report(*stream.outside_counts()) == learned.outside_range(
+        {m: v[rows] for m, v in wider.items()}, tid[rows])
+    stream.reset()
+    assert stream.outside_counts()[1] == 0 and not stream.outside_counts()[0].any()
+
+
+def test_replay_says_once_when_the_session_leaves_the_training_range(hybrid_cli, tmp_path, monkeypatch, capsys):
+    """`slipviz replay` of a session whose window features leave the hybrid's training range (here: a model whose
+    recorded range was narrowed to nothing) prints one warning line for the whole replay, not one a bag."""
+    from slipviz.cli import run
+    from slipviz.evaluation import unseen
+
+    work, _ = hybrid_cli
+    det = load_model(work / "hybrid.slipviz")
+    learned = det.detectors_["learned"]
+    middle = learned.normal_range_.mean(axis=0)
+    learned.normal_range_ = np.stack([middle, middle])
+    det.save(tmp_path / "narrow.slipviz")
+    monkeypatch.setattr(unseen, "WATCH_TICKS", 20)  # the tiny bags hold fewer ticks than a minute
+    capsys.readouterr()
+    for model, lines in ((work / "hybrid.slipviz", 0), (tmp_path / "narrow.slipviz", 1)):
+        code = run(["replay", str(work / "bags"), "--model", str(model), "--as-fast-as-possible"])
+        captured = capsys.readouterr()
+        assert code == 0, captured.err
+        said = [line for line in captured.err.splitlines() if "leave the range" in line]
+        assert len(said) == lines, captured.err
+        assert all(line.startswith("warning: replay: ") and "retrain" in line for line in said)
+
+
 def test_evaluate_warns_when_a_session_leaves_the_training_range(tiny_table):
     """`evaluate_model` says in one warning when the dataset's window features leave the learned member's training
     range more than OUTSIDE_RATIO times as often as the validation trials did (a model of one of the authors'

@@ -11,6 +11,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from slipviz.features.dataset import assemble, load_trials
@@ -366,3 +367,22 @@ def test_a_session_longer_than_any_trial_the_model_was_tuned_on_gets_one_warning
     assert len(lines) == 1 and lines[0].startswith("warning: this session has run ") and "train on trials" in lines[0], said
     _, said = serve_and_listen(bags["ros2-mcap"], model)  # fitted directly: no record of its trials' length
     assert not any("longer than any trial" in line for line in said), said
+
+
+def test_a_session_outside_the_range_the_model_learned_on_gets_one_line(bags, monkeypatch):
+    """A learned model whose recorded training range was narrowed to nothing, live on the bag: one warning line
+    (the session's ticks counted as they are scored), none from the same model with its own range."""
+    from slipviz.evaluation import unseen
+    from slipviz.model.learned import LearnedDetector
+
+    table = assemble(load_trials([bags["ros2-mcap"]]))
+    model = LearnedDetector(("ft", "mic"), max_iter=20, min_samples_leaf=2).fit(
+        {m: table.features[m] for m in ("ft", "mic")}, table.label, trial_id=table.trial_id)
+    monkeypatch.setattr(unseen, "WATCH_TICKS", 10)  # the tiny bag holds 2.5 s, not a minute
+    _, said = serve_and_listen(bags["ros2-mcap"], model)
+    assert not any("leave the range" in line for line in said), said
+    middle = model.normal_range_.mean(axis=0)
+    model.normal_range_ = np.stack([middle, middle])
+    _, said = serve_and_listen(bags["ros2-mcap"], model)
+    lines = [line for line in said if "leave the range" in line]
+    assert len(lines) == 1 and lines[0].startswith("warning: its window features leave the range") and "retrain" in lines[0], said

@@ -10,6 +10,8 @@ stay in, since they are unseen by it.
 
 from __future__ import annotations
 
+from typing import Any, Callable
+
 import numpy as np
 
 from slipviz.errors import warn
@@ -86,6 +88,42 @@ def outside_trained_range(detector, table: FeatureTable, source: str = "dataset"
     if outside is not None and outside.ratio > OUTSIDE_RATIO:
         warn(source, outside_problem(outside), OUTSIDE_FIX)
     return outside
+
+
+#: ticks a session must have had online before `RangeWatch` judges it (one minute at 10 Hz), and how often it
+#: judges it after that (every 5 s: the counting is per tick, the judging need not be)
+WATCH_TICKS, WATCH_EVERY_TICKS = 600, 50
+
+
+class RangeWatch:
+    """A session's ticks online (`replay`, `live`): their window features' out-of-range counts trial by trial, and
+    one sentence (`outside_problem`) to ``say`` once at least `WATCH_TICKS` ticks leave the range over
+    `OUTSIDE_RATIO` (the caller adds `OUTSIDE_FIX` in its own way: a warning, a printed line)."""
+
+    def __init__(self, detector, say: Callable[[str], None]):
+        self.detector, self.say = detector, say
+        self.said = False
+        self._done: tuple[np.ndarray, int] | None = None  # the trials before the current one, summed
+        self._trial: Any = None
+        self._current: tuple[np.ndarray, int] | None = None
+        self._judged = -1  # the last WATCH_EVERY_TICKS step judged
+
+    def update(self, trial: Any, counts: tuple[np.ndarray, int] | None) -> None:
+        """``counts``: `OnlineDetector.outside_counts()` of ``trial`` (any object, one per trial) so far."""
+        if counts is None or self.said:
+            return
+        if trial is not self._trial and self._current is not None:
+            self._done = self._current if self._done is None else (self._done[0] + self._current[0],
+                                                                   self._done[1] + self._current[1])
+        self._trial, self._current = trial, counts
+        outside, ticks = counts if self._done is None else (self._done[0] + counts[0], self._done[1] + counts[1])
+        if ticks < WATCH_TICKS or ticks // WATCH_EVERY_TICKS == self._judged:
+            return
+        self._judged = ticks // WATCH_EVERY_TICKS
+        report = self.detector.outside_report(outside, ticks)
+        if report is not None and report.ratio > OUTSIDE_RATIO:
+            self.said = True
+            self.say(outside_problem(report))
 
 
 def evaluate_model(detector, table: FeatureTable, source: str = "dataset") -> Result:

@@ -76,6 +76,10 @@ class Detector(AlarmPolicyMixin):
         a detector that learns from labels; None here: the paper's NAP score is itself the novelty measure."""
         return None
 
+    def outside_report(self, outside: np.ndarray, ticks: int) -> Any | None:
+        """`outside_range` of ticks counted online by `history_stream()` (``outside_counts()``); None here."""
+        return None
+
     def side_scores(self, features: Mapping[str, Any], trial_id: Any | None = None) -> dict[str, np.ndarray]:
         """Scores worth a column beside the detector's own (`slipviz score`); none by default."""
         return {}

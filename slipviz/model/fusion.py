@@ -679,6 +679,12 @@ class FusedDetector(Detector):
         learned = self.detectors_.get(LEARNED)
         return None if learned is None else learned.outside_range({m: features[m] for m in learned.inputs_}, trial_id)
 
+    def outside_report(self, outside: np.ndarray, ticks: int) -> Any | None:
+        """The learned member's `outside_report` of ticks counted online (None without one)."""
+        self._check_fitted()
+        learned = self.detectors_.get(LEARNED)
+        return None if learned is None else learned.outside_report(outside, ticks)
+
     def side_scores(self, features: Mapping[str, Any], trial_id: Any | None = None) -> dict[str, np.ndarray]:
         """Each member's calibrated surprise, ``surprise_<member>`` (a fused model has no SAP of its own)."""
         return {f"surprise_{name}": v for name, v in self.member_surprises(features, trial_id).items()}
@@ -799,6 +805,10 @@ class FusedHistory:
         """A copy of the trial's history so far that goes on on its own (a tick scored ahead pushes into a fork)."""
         return FusedHistory(self.context_modality, self.context.fork() if self.context is not None else None,
                             self.learned.fork() if self.learned is not None else None)
+
+    def outside_counts(self) -> tuple[np.ndarray, int] | None:
+        """The learned member's `TrialWindows.outside_counts` (None without a learned member)."""
+        return None if self.learned is None else self.learned.outside_counts()
 
     def push(self, rows: Mapping[str, Any], integrated: Mapping[str, Mapping[str, np.ndarray]] | None = None) -> dict[str, np.ndarray]:
         """``integrated``: the fused model's `integrated_block` of this tick's frames (the learned member's part

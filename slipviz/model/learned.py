@@ -468,7 +468,7 @@ class LearnedDetector(Detector):
 
         with threadpool_limits(limits=1, user_api="openmp"):
             classifier.fit(X, y)
-        self.trees_ = TreeEnsemble.from_classifier(classifier)
+        self._set_trees(TreeEnsemble.from_classifier(classifier))
         reference = classifier.decision_function(X[:256])
         if not np.allclose(self.trees_.decision_function(X[:256]), reference, rtol=1e-9, atol=1e-9):
             raise ModelError("learned: the stored trees do not reproduce the classifier (scikit-learn changed its "
@@ -550,17 +550,36 @@ class LearnedDetector(Detector):
             return None
         return self._outside(self.windows(features, trial_id), self.outside_reference_)
 
-    def _outside(self, windows: np.ndarray, reference: float) -> OutsideRange:
-        split_on = np.unique(self.trees_.feature[~self.trees_.is_leaf])
+    def outside_report(self, outside: np.ndarray, ticks: int) -> OutsideRange | None:
+        """`outside_range` of ticks counted online (`TrialWindows.outside_counts`, summed over trials): per feature
+        the trees split on, how many of ``ticks`` were outside; None for a model saved without a range."""
+        if self.normal_range_ is None:
+            return None
+        return self._report(np.asarray(outside, np.float64) / max(int(ticks), 1), self.outside_reference_)
+
+    def _set_trees(self, trees: TreeEnsemble) -> None:
+        self.trees_ = trees
+        # the window features the trees split on: the columns the training range is counted over (found once, an
+        # online tick counts its values against them)
+        self.split_on_ = np.unique(trees.feature[~trees.is_leaf])
+
+    def _outside_cells(self, windows: np.ndarray) -> np.ndarray:
+        """(n, features split on) bool: which window values lie outside the training normal range (a missing
+        value, NaN, outside neither bound)."""
+        split_on = self.split_on_
         low, high = self.normal_range_[:, split_on]
         values = np.asarray(windows, np.float64)[:, split_on]
-        outside = (values < low) | (values > high)  # a missing value (NaN) is outside neither bound
-        if not outside.size:
-            return OutsideRange(0.0, float(reference), {})
-        per_feature = outside.mean(axis=0)
-        names = self._window_feature_names()
+        return (values < low) | (values > high)
+
+    def _outside(self, windows: np.ndarray, reference: float) -> OutsideRange:
+        cells = self._outside_cells(windows)
+        return self._report(cells.mean(axis=0) if len(cells) else np.zeros(cells.shape[1]), reference)
+
+    def _report(self, per_feature: np.ndarray, reference: float) -> OutsideRange:
+        """The `OutsideRange` of each split-on feature's share of values outside."""
+        split_on, names = self.split_on_, self._window_feature_names()
         most = [i for i in np.argsort(-per_feature, kind="stable")[:OUTSIDE_NAMED] if per_feature[i] > 0]
-        return OutsideRange(float(outside.mean()), float(reference),
+        return OutsideRange(float(per_feature.mean()) if len(per_feature) else 0.0, float(reference),
                             {names[split_on[i]]: float(per_feature[i]) for i in most})
 
     # -- persistence ------------------------------------------------------------
@@ -603,7 +622,7 @@ class LearnedDetector(Detector):
         if {k: int(v) for k, v in header["value_widths"].items()} != model.value_widths_:
             raise ValueError("the stored window widths are not the detector's")
         trees = header["trees"]
-        model.trees_ = TreeEnsemble.from_tensors(tensors, prefix + "trees.", trees["baseline"], trees["depth"])
+        model._set_trees(TreeEnsemble.from_tensors(tensors, prefix + "trees.", trees["baseline"], trees["depth"]))
         n_features = sum(model.value_widths_.values()) * features_per_value(model.median_ticks)
         if int(model.trees_.feature.max()) >= n_features:
             raise ValueError("a tree splits on a window feature the detector does not compute")
@@ -645,19 +664,39 @@ class TrialWindows:
     def __init__(self, detector: LearnedDetector):
         self.detector = detector
         self.streams = {m: WindowStream(detector.window_ticks, detector.median_ticks) for m in detector.inputs_}
+        self._reset_counts()
+
+    def _reset_counts(self) -> None:
+        # per feature the trees split on, the ticks whose value was outside the training normal range (None: a model
+        # saved without one)
+        ranged = self.detector.normal_range_ is not None
+        self._outside = np.zeros(len(self.detector.split_on_), np.int64) if ranged else None
+        self._ticks = 0
 
     def fork(self) -> "TrialWindows":
         """A copy of the trial's windows so far that goes on on its own (a tick scored ahead pushes into a fork)."""
         other = TrialWindows.__new__(TrialWindows)
         other.detector = self.detector
         other.streams = {m: stream.fork() for m, stream in self.streams.items()}
+        other._outside = None if self._outside is None else self._outside.copy()
+        other._ticks = self._ticks
         return other
 
     def push(self, rows: Mapping[str, Any], integrated: Mapping[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
         """``integrated``: cameras' `integrated_block` of this tick's frames, computed when they arrived."""
         values = self.detector._values(rows, "tick", given=integrated)
-        return {"windows": np.concatenate([self.streams[m].push(values[m]) for m in self.streams], axis=1)}
+        windows = np.concatenate([self.streams[m].push(values[m]) for m in self.streams], axis=1)
+        if self._outside is not None:
+            self._outside += self.detector._outside_cells(windows)[0]
+            self._ticks += 1
+        return {"windows": windows}
+
+    def outside_counts(self) -> tuple[np.ndarray, int] | None:
+        """This trial's ticks so far and, per feature the trees split on, how many were outside the training normal
+        range (`LearnedDetector.outside_report` reads them); None for a model saved without a range."""
+        return None if self._outside is None else (self._outside.copy(), self._ticks)
 
     def reset(self) -> None:
         for stream in self.streams.values():
             stream.reset()
+        self._reset_counts()

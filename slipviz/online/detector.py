@@ -276,6 +276,11 @@ class OnlineDetector:
 
     # ------------------------------------------------------------ input
 
+    def outside_counts(self) -> tuple[np.ndarray, int] | None:
+        """The trial's ticks so far and how many were outside the training range, per feature the model's trees
+        split on (`Detector.outside_report` reads them); None for a model without a record of its range."""
+        return None if self._context is None else self._context.outside_counts()
+
     @property
     def started(self) -> bool:
         return self._next is not None

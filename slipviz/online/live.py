@@ -29,7 +29,8 @@ from pathlib import Path
 from typing import Any, Callable
 
 from slipviz.errors import SlipvizError, clean
-from slipviz.evaluation.unseen import LONGER_FIX, longer_problem, runs_longer_than_trained, trained_trial_s
+from slipviz.evaluation.unseen import (LONGER_FIX, OUTSIDE_FIX, RangeWatch, longer_problem, runs_longer_than_trained,
+                                        trained_trial_s)
 from slipviz.features.modalities import FEATURE_ROLES, GRID_ROLES
 from slipviz.online.detector import OnlineDetector, TickScore
 from slipviz.online.replay import (
@@ -348,6 +349,8 @@ class LiveSession:
         self._warned: set[str] = set()
         self._clock_start_ns: int | None = None  # the first message time of the current clock
         self._trained_s = trained_trial_s(detector)  # read once: the check runs on every message
+        # the session's out-of-range counts, across clocks: one line once it sits outside what the model learned on
+        self._watch = RangeWatch(detector, lambda problem: self._warn_once("outside range", f"{problem}; {OUTSIDE_FIX}"))
         self._arrivals: dict[int, int] = {}  # tick stamp -> arrival of the frame whose push scored it (latency)
         self._latency: list[float] = []
         self._jump_said = -1e9
@@ -553,7 +556,7 @@ class LiveSession:
             result.ticks = deque(maxlen=int(self.keep_ticks))
         self._online = online
         self._arrival = 0
-        self._take = TickTaker(online, result, self.sink, None, self._alarmed)
+        self._take = TickTaker(online, result, self.sink, None, self._alarmed, self._watch)
         if self.sink is not None:
             self.sink.begin(_LiveTrial(meta, self.profile), result)
 

@@ -24,7 +24,8 @@ import numpy as np
 
 from slipviz.evaluation.metrics import TrialEvent, event_summary, false_alarms_per_min, trial_events
 from slipviz.evaluation.split import trial_role
-from slipviz.evaluation.unseen import LONGER_FIX, longer_problem, runs_longer_than_trained, trained_trial_s
+from slipviz.evaluation.unseen import (LONGER_FIX, OUTSIDE_FIX, RangeWatch, longer_problem, runs_longer_than_trained,
+                                        trained_trial_s)
 from slipviz.features.sync import slip_labels
 from slipviz.online.detector import AudioChunk, LazyPayload, OnlineCounters, OnlineDetector, TickScore, latency_percentiles
 from slipviz.recordings import decoders as dec
@@ -206,6 +207,7 @@ def replay_recording(
     keep_features: bool = False,
     lazy_images: bool = True,
     warn_longer: bool = True,
+    watch: RangeWatch | None = None,
     **online_options,
 ) -> TrialReplay:
     """Play one bag through a fresh OnlineDetector; see the module doc.
@@ -213,6 +215,7 @@ def replay_recording(
     `label` (or the entry of `labels` for the bag's trial id) overrides the detected drop.
     `lazy_images` (without a sink): camera frames are decoded after the ticks their stamps complete.
     `warn_longer`: a warning, before it plays, when the bag runs well past the longest trial the model was tuned on.
+    `watch`: the replay's out-of-range counts (`unseen.RangeWatch`), which this bag's ticks go on.
     """
     from slipviz.recordings.bag import BagRecording
 
@@ -252,7 +255,8 @@ def replay_recording(
             sink.begin(recording, result)
         try:
             _play(recording, online=online, result=result, sink=sink, speed=speed, present=present, shown=shown, audio=audio,
-                  decode_roles=decode_roles, drop_ns=drop_ns, on_alarm=on_alarm, lazy=lazy_images and sink is None)
+                  decode_roles=decode_roles, drop_ns=drop_ns, on_alarm=on_alarm, lazy=lazy_images and sink is None,
+                  watch=watch)
         except BaseException:
             abort = getattr(sink, "abort", None)
             if abort is not None:
@@ -294,8 +298,9 @@ class TickTaker:
     that did not (the replay and the live client share it, so their alarms are made alike)."""
 
     def __init__(self, online, result: TrialReplay, sink: ReplaySink | None, drop_ns: int | None,
-                 on_alarm: Callable[[AlarmOnset], None] | None):
+                 on_alarm: Callable[[AlarmOnset], None] | None, watch: RangeWatch | None = None):
         self.online, self.result, self.sink, self.drop_ns, self.on_alarm = online, result, sink, drop_ns, on_alarm
+        self.watch = watch  # the session's out-of-range counts (`unseen.RangeWatch`), fed after each push's ticks
         self.previous_alarm = False
         self.taken = 0  # ticks taken (a live result may keep only the last of them)
 
@@ -316,11 +321,14 @@ class TickTaker:
                 if self.on_alarm is not None:
                     self.on_alarm(onset)
             self.previous_alarm = tick.alarm
+        if ticks and self.watch is not None:
+            self.watch.update(self.online, self.online.outside_counts())
 
 
-def _play(recording, *, online, result, sink, speed, present, shown, audio, decode_roles, drop_ns, on_alarm, lazy) -> None:
+def _play(recording, *, online, result, sink, speed, present, shown, audio, decode_roles, drop_ns, on_alarm, lazy,
+          watch) -> None:
     """The timed loop: read, pace, decode, push, collect."""
-    take = TickTaker(online, result, sink, drop_ns, on_alarm)
+    take = TickTaker(online, result, sink, drop_ns, on_alarm, watch)
     wall0 = time.perf_counter()
 
     def pace(bag_time: int, bag0: int) -> int:
@@ -460,10 +468,12 @@ def replay(
     labels = labels or {}
     results: list[TrialReplay] = []
     trained_s, warned_longer = trained_trial_s(detector), False  # one such warning a replay, not one a bag
+    # one for the whole replay: a session of short trials is judged on all its ticks
+    watch = RangeWatch(detector, lambda problem: warn("replay", problem, OUTSIDE_FIX))
     for path in found:
         try:
             result = replay_recording(path, detector, speed=speed, sink=sink, labels=labels, profile=profile,
-                                      on_alarm=on_alarm, warn_longer=not warned_longer, **online_options)
+                                      on_alarm=on_alarm, warn_longer=not warned_longer, watch=watch, **online_options)
         except SlipvizError as exc:
             if len(found) == 1:
                 raise
