@@ -66,7 +66,8 @@ def main() -> int:
     parser.add_argument("--min-trials-per-period", type=int, default=None,
                         help="the drift screen's minimum trials per recording period (default: the library's)")
     args = parser.parse_args()
-    tables = authors_tables(args.root, 3)
+    sizes = [int(size) for size in args.tables.split(",")]
+    tables = authors_tables(args.root, max(sizes) + 1)  # a model of N tables is judged on the others
     if tables is None:
         return 0
     if args.min_trials_per_period is not None:
@@ -74,11 +75,11 @@ def main() -> int:
         experiment.recording_periods = lambda trial_id, stamp_ns: recording_periods(trial_id, stamp_ns, min_trials=least)
     names = list(tables)
     cuts = [float(c) for c in args.drift_cuts.split(",")]
-    means: dict[tuple[int, float], list[tuple[float, float, float]]] = defaultdict(list)
+    means: dict[tuple[int, float], list[tuple[float, float, float, float]]] = defaultdict(list)
     owns: dict[tuple[int, float], list[float]] = defaultdict(list)
     print(f"{'tables':7s} {'seed':4s} {'cut':>5s} {'own det':>7s} {'FA/min':>6s} {'left':>4s} | each other table: "
           "det.5s FA/min [@1FA] x(outside the training range, against validation)", flush=True)
-    for size in map(int, args.tables.split(",")):
+    for size in sizes:
         for seed in map(int, args.seeds.split(",")):
             for chosen in itertools.combinations(range(len(names)), size):
                 train = pooled([tables[names[i]] for i in chosen])

@@ -788,6 +788,13 @@ def test_a_session_outside_the_training_range_is_said(learned, tmp_path):
     wider = learned.outside_range({"ft": X["ft"], "mic": 4 * X["mic"]}, tid)
     assert wider.ratio > OUTSIDE_RATIO > same.ratio
     assert list(wider.features) and all(name.startswith("mic[") for name in wider.features)
+    from slipviz.evaluation.unseen import outside_problem
+
+    assert wider.on == "validation" and "as often as on its validation trials" in outside_problem(wider)
+    # only the rows counted are counted (`evaluate` counts those not labelled a slip); the windows stay whole trials
+    first = tid == tid[0]
+    assert learned.outside_range(X, tid, counted=first) == learned.outside_range(
+        {m: v[first] for m, v in X.items()}, tid[first])
     assert list(wider.features.values()) == sorted(wider.features.values(), reverse=True)
     # validation rows that all fell inside: the ratio is taken against the floor, not against nothing
     from slipviz.model.learned import OUTSIDE_REFERENCE_FLOOR, OutsideRange
@@ -863,14 +870,14 @@ def test_replay_says_once_when_the_session_leaves_the_training_range(hybrid_cli,
 def test_evaluate_warns_when_a_session_leaves_the_training_range(tiny_table):
     """`evaluate_model` says in one warning when the dataset's window features leave the learned member's training
     range more than OUTSIDE_RATIO times as often as the validation trials did (a model of one of the authors'
-    tables met 6.6-11x on the others, and 13-24 false alarms a minute), and records the ratio; not on the
+    tables met 3.6-10.6x on the others, and 3-23 false alarms a minute), and records the ratio; not on the
     model's own test trials, and never for the paper's detector."""
     import dataclasses
     import warnings
 
     from slipviz.errors import RecordingWarning
     from slipviz.evaluation.experiment import TrainConfig, run
-    from slipviz.evaluation.unseen import evaluate_model
+    from slipviz.evaluation.unseen import OUTSIDE_RATIO, evaluate_model
 
     table = tiny_table.with_modalities(("ft", "mic"))
     for kind in ("learned", "hybrid"):
@@ -880,12 +887,12 @@ def test_evaluate_warns_when_a_session_leaves_the_training_range(tiny_table):
             warnings.simplefilter("error", RecordingWarning)
             warnings.filterwarnings("ignore", ".*trained or tuned this model", RecordingWarning)
             own = evaluate_model(det, table, source="own.npz")
-        assert own.extra["evaluation"]["outside_range"]["ratio"] < 4.0
+        assert own.extra["evaluation"]["outside_range"]["ratio"] < OUTSIDE_RATIO
         louder = dataclasses.replace(table, features={**table.features, "mic": 4 * table.features["mic"]})
         with pytest.warns(RecordingWarning, match=r"louder\.npz: its window features leave the range the model "
                                                   r"learned on [0-9.]+x as often .* most: mic\["):
             other = evaluate_model(det, louder, source="louder.npz")
-        assert other.extra["evaluation"]["outside_range"]["ratio"] > 4.0
+        assert other.extra["evaluation"]["outside_range"]["ratio"] > OUTSIDE_RATIO
     paper, _, _ = run(table, TrainConfig(max_epochs=2, patience=1), ("ft", "mic"))
     assert paper.outside_range(table.features, table.trial_id) is None
 

@@ -386,3 +386,4 @@ def test_a_session_outside_the_range_the_model_learned_on_gets_one_line(bags, mo
     _, said = serve_and_listen(bags["ros2-mcap"], model)
     lines = [line for line in said if "leave the range" in line]
     assert len(lines) == 1 and lines[0].startswith("warning: its window features leave the range") and "retrain" in lines[0], said
+    assert "as often as on its training trials" in lines[0]  # fitted without validation trials: said as it is

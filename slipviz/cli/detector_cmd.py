@@ -335,8 +335,8 @@ def score(
     table = _load_table(dataset)
     with progress_bar("Scoring", None) as step:
         frame = score_table(detector, table, engine=runner, on_progress=step, model_path=model)
-    outside_trained_range(detector, table, dataset)  # an unlabelled session has no false alarms counted to say so
     files = write_scores(frame, out_path)
+    outside_trained_range(detector, table, dataset)  # an unlabelled session has no false alarms counted to say so
     where = out_path if len(files) == 1 else f"{out_path} ({len(files)} Parquet partitions)"
     out.print(f"{where}: {len(frame['nap'])} frames, {int(frame['alarm'].sum())} over the threshold, "
               f"{int(frame['policy_alarm'].sum())} alarm(s) of the stored policy ({detector.policy.describe()})")

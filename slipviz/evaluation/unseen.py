@@ -61,11 +61,11 @@ def longer_than_trained(detector, table: FeatureTable, source: str = "dataset") 
     return warn(source, longer_problem(f"its trials run up to {longest:.0f} s", trained), LONGER_FIX)
 
 
-#: a dataset whose window features leave the model's training range this many times as often as its validation
-#: trials did gets a warning: on the authors' tables (models of 1, 2 or 3 tables, each judged on the others, seeds
-#: 0 and 1) 6 of the 7 judged tables over it had 3-23 false alarms a minute, 5 of the 49 under it 1.1-2.8
-#: (docs/learning-from-labels.md, "A session outside the range the model learned on")
-OUTSIDE_RATIO = 4.0
+#: a dataset whose normal rows' window features leave the model's training range this many times as often as its
+#: validation trials' did gets a warning: on the authors' tables (models of 1, 2 or 3 tables, each judged on the
+#: others, seeds 0 and 1) the 6 judged tables over it had 3.0-23.4 false alarms a minute, 5 of the 50 under it
+#: 1.1-2.8 (docs/learning-from-labels.md, "A session outside the range the model learned on")
+OUTSIDE_RATIO = 3.5
 OUTSIDE_FIX = "expect more false alarms than its policy was tuned for: label drops here and retrain with them"
 
 
@@ -73,18 +73,19 @@ def outside_problem(outside) -> str:
     """The sentence `evaluate` gives for a `learned.OutsideRange` over `OUTSIDE_RATIO`."""
     most = ", ".join(f"{name} {share:.1%}" for name, share in list(outside.features.items())[:3])
     return (f"its window features leave the range the model learned on {outside.ratio:.1f}x as often as on its "
-            f"validation trials ({outside.share:.2%} of values; most: {most})")
+            f"{outside.on} trials ({outside.share:.2%} of values; most: {most})")
 
 
 def outside_trained_range(detector, table: FeatureTable, source: str = "dataset"):
-    """The model's `outside_range` on the trials of `table` it never trained or tuned on, warned about when over
-    `OUTSIDE_RATIO` (`evaluate`, `score`); None for a model without a record of its range (the paper's, or saved
-    before the record) or when every trial trained or tuned it."""
+    """The model's `outside_range` on the trials of `table` it never trained or tuned on, counted on their rows
+    not labelled a slip (the reference is the validation trials' normal rows: a slip leaves the range by design),
+    warned about when over `OUTSIDE_RATIO` (`evaluate`, `score`); None for a model without a record of its range
+    (the paper's, or saved before the record) or when every trial trained or tuned it."""
     unseen = ~np.isin(table.trial_id, seen_trials(detector, table))
     if not unseen.any():
         return None
     sub = table.select(unseen) if not unseen.all() else table
-    outside = detector.outside_range(sub.features, sub.trial_id)
+    outside = detector.outside_range(sub.features, sub.trial_id, counted=sub.label != 1)
     if outside is not None and outside.ratio > OUTSIDE_RATIO:
         warn(source, outside_problem(outside), OUTSIDE_FIX)
     return outside

@@ -71,7 +71,7 @@ class Detector(AlarmPolicyMixin):
         """Each member's calibrated surprise (only a detector with members has them)."""
         raise ModelError(f"{type(self).__name__} has no members; its score is one channel")
 
-    def outside_range(self, features: Mapping[str, Any], trial_id: Any) -> Any | None:
+    def outside_range(self, features: Mapping[str, Any], trial_id: Any, counted: Any | None = None) -> Any | None:
         """How often these rows leave the range the model's labels were learned on (`learned.OutsideRange`), for
         a detector that learns from labels; None here: the paper's NAP score is itself the novelty measure."""
         return None

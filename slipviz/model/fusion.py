@@ -673,11 +673,12 @@ class FusedDetector(Detector):
         return self.fuse(self.member_surprises(features, trial_id, relative_rows=relative_rows, windows=windows,
                                                integrated=integrated))
 
-    def outside_range(self, features: Mapping[str, Any], trial_id: Any) -> Any | None:
+    def outside_range(self, features: Mapping[str, Any], trial_id: Any, counted: Any | None = None) -> Any | None:
         """The learned member's `outside_range` (None without one: a fused model of NAP members only)."""
         self._check_fitted()
         learned = self.detectors_.get(LEARNED)
-        return None if learned is None else learned.outside_range({m: features[m] for m in learned.inputs_}, trial_id)
+        return None if learned is None else learned.outside_range({m: features[m] for m in learned.inputs_}, trial_id,
+                                                                  counted)
 
     def outside_report(self, outside: np.ndarray, ticks: int) -> Any | None:
         """The learned member's `outside_report` of ticks counted online (None without one)."""

@@ -158,6 +158,7 @@ class OutsideRange:
     share: float  # of (tick, feature) cells outside the range
     reference: float  # the same share on the validation trials' normal rows, when the model was fitted
     features: dict[str, float]  # the features most often outside, and how often, largest first
+    on: str = "validation"  # the trials the reference was counted on ("training" for a model fitted without others)
 
     @property
     def ratio(self) -> float:
@@ -490,6 +491,7 @@ class LearnedDetector(Detector):
             val_windows = windows[y == 0]
             normal = self.trees_.decision_function(X[y == 0])
             where = "training"
+        self.outside_reference_on_ = where  # the trials whose normal rows give the reference share
         self.outside_reference_ = self._outside(val_windows, 0.0).share
         self.threshold_ = float(np.quantile(normal, float(self.threshold_quantile)))
         self.threshold_history_ = [threshold_entry(self.threshold_, f"quantile {self.threshold_quantile} of {where} learned scores")]
@@ -542,17 +544,21 @@ class LearnedDetector(Detector):
         X = np.asarray(windows, np.float64) if windows is not None else self.windows(features, trial_id, given=integrated)
         return self.trees_.decision_function(X)
 
-    def outside_range(self, features: Mapping[str, Any], trial_id: Any) -> OutsideRange | None:
+    def outside_range(self, features: Mapping[str, Any], trial_id: Any, counted: Any | None = None) -> OutsideRange | None:
         """How often these rows' window features (whole trials, time order per trial) leave the training trials'
-        normal range (`NORMAL_RANGE_QUANTILES`), against the validation trials; None for a model saved without it."""
+        normal range (`NORMAL_RANGE_QUANTILES`), against the validation trials' normal rows; ``counted``: the rows
+        to count (a boolean mask, e.g. the normal ones: a slip leaves the range by design), the windows still
+        over whole trials. None for a model saved without a range."""
         self._check_fitted()
         if self.normal_range_ is None:
             return None
-        return self._outside(self.windows(features, trial_id), self.outside_reference_)
+        windows = self.windows(features, trial_id)
+        return self._outside(windows if counted is None else windows[np.asarray(counted, bool)], self.outside_reference_)
 
     def outside_report(self, outside: np.ndarray, ticks: int) -> OutsideRange | None:
         """`outside_range` of ticks counted online (`TrialWindows.outside_counts`, summed over trials): per feature
         the trees split on, how many of ``ticks`` were outside; None for a model saved without a range."""
+        self._check_fitted()
         if self.normal_range_ is None:
             return None
         return self._report(np.asarray(outside, np.float64) / max(int(ticks), 1), self.outside_reference_)
@@ -580,7 +586,7 @@ class LearnedDetector(Detector):
         split_on, names = self.split_on_, self._window_feature_names()
         most = [i for i in np.argsort(-per_feature, kind="stable")[:OUTSIDE_NAMED] if per_feature[i] > 0]
         return OutsideRange(float(per_feature.mean()) if len(per_feature) else 0.0, float(reference),
-                            {names[split_on[i]]: float(per_feature[i]) for i in most})
+                            {names[split_on[i]]: float(per_feature[i]) for i in most}, self.outside_reference_on_)
 
     # -- persistence ------------------------------------------------------------
     def _state(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -600,6 +606,7 @@ class LearnedDetector(Detector):
         if self.normal_range_ is not None:
             tensors["normal_range"] = np.ascontiguousarray(self.normal_range_)
             header["outside_reference"] = self.outside_reference_
+            header["outside_reference_on"] = self.outside_reference_on_
         if self.branches_ is not None:
             tensors.update({f"branches.{k}": v.numpy() for k, v in self.branches_.state_dict().items()})
         return header, tensors
@@ -633,12 +640,13 @@ class LearnedDetector(Detector):
         model.training_context_ = dict(header.get("training_context") or {})
         # models saved before the record of their training range have none: `outside_range` says nothing
         model.normal_range_ = None
-        model.outside_reference_ = 0.0
+        model.outside_reference_, model.outside_reference_on_ = 0.0, "validation"
         if prefix + "normal_range" in tensors:
             model.normal_range_ = np.asarray(tensors[prefix + "normal_range"], np.float64)
             if model.normal_range_.shape != (len(NORMAL_RANGE_QUANTILES), n_features):
                 raise ValueError("the stored training range does not match the window features")
             model.outside_reference_ = float(header["outside_reference"])
+            model.outside_reference_on_ = str(header.get("outside_reference_on", "validation"))
         model._restore_alarm_policy(header.get("alarm_policy"))
         return model
 

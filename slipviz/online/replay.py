@@ -253,6 +253,8 @@ def replay_recording(
         decode_roles = set(present) | set(shown) if sink is not None else set(online.used_roles)
         if sink is not None:
             sink.begin(recording, result)
+        if result.role in ("train", "validation"):
+            watch = None  # in-sample: as offline, a trial that trained or tuned the model says nothing of the range
         try:
             _play(recording, online=online, result=result, sink=sink, speed=speed, present=present, shown=shown, audio=audio,
                   decode_roles=decode_roles, drop_ns=drop_ns, on_alarm=on_alarm, lazy=lazy_images and sink is None,
@@ -321,7 +323,8 @@ class TickTaker:
                 if self.on_alarm is not None:
                     self.on_alarm(onset)
             self.previous_alarm = tick.alarm
-        if ticks and self.watch is not None:
+        # the ticks before the drop: the reference is normal operation, and a slip leaves the range by design
+        if ticks and self.watch is not None and (self.drop_ns is None or ticks[-1].stamp_ns < self.drop_ns):
             self.watch.update(self.online, self.online.outside_counts())
 
 
