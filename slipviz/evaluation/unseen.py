@@ -104,7 +104,7 @@ class RangeWatch:
     def __init__(self, detector, say: Callable[[str], None]):
         self.detector, self.say = detector, say
         self.said = False
-        self._done: tuple[np.ndarray, int] | None = None  # the trials before the current one, summed
+        self._done: tuple[Any, int] = (0, 0)  # the trials before the current one: outside counts and ticks, summed
         self._trial: Any = None
         self._current: tuple[np.ndarray, int] | None = None
         self._judged = -1  # the last WATCH_EVERY_TICKS step judged
@@ -114,10 +114,9 @@ class RangeWatch:
         if counts is None or self.said:
             return
         if trial is not self._trial and self._current is not None:
-            self._done = self._current if self._done is None else (self._done[0] + self._current[0],
-                                                                   self._done[1] + self._current[1])
+            self._done = (self._done[0] + self._current[0], self._done[1] + self._current[1])
         self._trial, self._current = trial, counts
-        outside, ticks = counts if self._done is None else (self._done[0] + counts[0], self._done[1] + counts[1])
+        outside, ticks = self._done[0] + counts[0], self._done[1] + counts[1]
         if ticks < WATCH_TICKS or ticks // WATCH_EVERY_TICKS == self._judged:
             return
         self._judged = ticks // WATCH_EVERY_TICKS

@@ -492,7 +492,8 @@ class LearnedDetector(Detector):
             normal = self.trees_.decision_function(X[y == 0])
             where = "training"
         self.outside_reference_on_ = where  # the trials whose normal rows give the reference share
-        self.outside_reference_ = self._outside(val_windows, 0.0).share
+        cells = self._outside_cells(val_windows)
+        self.outside_reference_ = float(cells.mean()) if cells.size else 0.0  # no rows, or trees that never split
         self.threshold_ = float(np.quantile(normal, float(self.threshold_quantile)))
         self.threshold_history_ = [threshold_entry(self.threshold_, f"quantile {self.threshold_quantile} of {where} learned scores")]
         return self
