@@ -192,3 +192,24 @@ def test_the_viewers_private_folders_go_when_the_process_exits(tmp_path):
     made = done.stdout.split()
     assert len(made) == 2 and all(Path(p).parent == tmp_path for p in made)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.skipif(not AVAILABLE, reason=f"headless viewer unavailable: {WHY}")
+def test_a_headless_viewer_leaves_no_temporary_folder_behind(tmp_path):
+    """The viewer makes a rerun-data-PID folder in TMPDIR and keeps it on quit: a headless one gets a private TMPDIR."""
+    import os
+    import subprocess
+
+    code = ("import rerun as rr, sys\n"
+            "from slipviz.viz.viewer import _loaded_viewer\n"
+            "rr.init('leftovers'); rr.save(sys.argv[1]); rr.log('a', rr.Scalars(1.0)); rr.disconnect()\n"
+            "_loaded_viewer([sys.argv[1]], None, 30).quit()\n")
+    work = tmp_path / "work"
+    temp = tmp_path / "temp"
+    work.mkdir()
+    temp.mkdir()
+    env = {k: v for k, v in os.environ.items() if k != "XDG_RUNTIME_DIR"} | {"TMPDIR": str(temp)}
+    done = subprocess.run([sys.executable, "-c", code, str(work / "one.rrd")], env=env, capture_output=True,
+                          text=True, timeout=180, cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert list(temp.iterdir()) == []

@@ -169,7 +169,7 @@ class ViewerCursor:
 
     @classmethod
     def spawn(cls, *, headless: bool = False, port: int = 9876, **kwargs) -> "ViewerCursor":
-        from slipviz.viz.viewer import ViewerUnavailable, headless_env, vulkan_available
+        from slipviz.viz.viewer import ViewerUnavailable, headless_env, viewer_temp_dir, vulkan_available
 
         ok, why = vulkan_available()
         if not ok:
@@ -182,7 +182,8 @@ class ViewerCursor:
         from rerun.experimental import ViewerClient
 
         try:
-            client = ViewerClient.spawn(headless=headless, port=port, hide_welcome_screen=True)
+            with viewer_temp_dir(headless):
+                client = ViewerClient.spawn(headless=headless, port=port, hide_welcome_screen=True)
         except Exception as exc:  # no display, port taken, binary missing: all mean "no viewer control"
             raise ViewerUnavailable(f"the viewer did not start ({type(exc).__name__}: {exc})") from None
         return cls(client, owned=True, **kwargs)

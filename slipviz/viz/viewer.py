@@ -8,6 +8,7 @@ lavapipe (software). XDG_RUNTIME_DIR must point at a private folder.
 from __future__ import annotations
 
 import atexit
+import contextlib
 import functools
 import os
 import shutil
@@ -75,6 +76,33 @@ def headless_env() -> str:
     return private
 
 
+@contextlib.contextmanager
+def viewer_temp_dir(headless: bool = True):
+    """TMPDIR for a viewer spawned inside: a private folder for a headless one, which dies with this process.
+
+    The viewer makes a rerun-data-PID folder in TMPDIR and leaves it on quit (every run of the test suite left
+    28 in /tmp); a detached, visible viewer outlives this process and keeps the usual TMPDIR.
+    """
+    if not headless:
+        yield
+        return
+    previous = os.environ.get("TMPDIR")
+    os.environ["TMPDIR"] = _shared_private_dir("slipviz-viewer-tmp-")
+    try:
+        yield
+    finally:
+        if previous is None:
+            os.environ.pop("TMPDIR", None)
+        else:
+            os.environ["TMPDIR"] = previous
+
+
+@functools.cache
+def _shared_private_dir(prefix: str) -> str:
+    """One private folder per prefix and process (removed when it exits)."""
+    return _private_dir(prefix)
+
+
 #: the screens a review must work on: a laptop's and a desktop's
 SCREEN_SIZES: tuple[tuple[int, int], ...] = ((1366, 768), (1920, 1080))
 
@@ -115,8 +143,9 @@ def _loaded_viewer(rrd_files: Sequence[Path | str], port: int | None, load_timeo
         with socket.socket() as probe:
             probe.bind(("127.0.0.1", 0))
             port = probe.getsockname()[1]
-    client = ViewerClient.spawn(headless=headless, port=port, hide_welcome_screen=True, memory_limit=memory_limit,
-                                executable_path=_sized_executable(window_size))
+    with viewer_temp_dir(headless):
+        client = ViewerClient.spawn(headless=headless, port=port, hide_welcome_screen=True, memory_limit=memory_limit,
+                                    executable_path=_sized_executable(window_size))
     try:
         client.open([str(Path(p).resolve()) for p in rrd_files])
         deadline = time.monotonic() + load_timeout_s
