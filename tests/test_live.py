@@ -387,3 +387,26 @@ def test_a_session_outside_the_range_the_model_learned_on_gets_one_line(bags, mo
     lines = [line for line in said if "leave the range" in line]
     assert len(lines) == 1 and lines[0].startswith("warning: its window features leave the range") and "retrain" in lines[0], said
     assert "as often as on its training trials" in lines[0]  # fitted without validation trials: said as it is
+
+
+def test_cli_live_keeps_an_earlier_sessions_recording(model, model_file, tmp_path):
+    """A live recording cannot be made again: `--record` onto one (the bag or its .rrd) is refused before anything
+    connects, and the library refuses it too unless told to replace it."""
+    out = tmp_path / "session"
+    out.mkdir()
+    (out / "kept.mcap").write_bytes(b"an earlier session")
+    proc = subprocess.run([sys.executable, "-m", "slipviz", "live", "ws://127.0.0.1:9", "--model", str(model_file),
+                           "--record", str(out)], capture_output=True, text=True, env=_env(), timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert "a recording is already there" in proc.stderr and "--force" in proc.stderr
+    assert "Traceback" not in proc.stderr and (out / "kept.mcap").read_bytes() == b"an earlier session"
+    rrd_only = tmp_path / "other"
+    rrd_only.with_name("other.rrd").write_bytes(b"an earlier review")
+    proc = subprocess.run([sys.executable, "-m", "slipviz", "live", "ws://127.0.0.1:9", "--model", str(model_file),
+                           "--record", str(rrd_only)], capture_output=True, text=True, env=_env(), timeout=120)
+    assert proc.returncode == 2 and "other.rrd: a recording is already there" in proc.stderr, proc.stderr
+    from slipviz.online.live import LiveError
+
+    with pytest.raises(LiveError, match="already there"):
+        LiveSession("ws://127.0.0.1:9", model, record=out)
+    assert LiveSession("ws://127.0.0.1:9", model, record=out, replace_record=True).record == out  # asked: allowed

@@ -167,14 +167,17 @@ def live_command(
     image_scale: ImageScaleOption = 1.0,
     profile: ProfileOption = None,
     member_thread: MemberThreadOption = False,
+    force: Annotated[bool, typer.Option("--force", help="Replace a recording already at --record OUT (OUT and OUT.rrd).")] = False,
 ) -> None:
     """Run the detector on a live robot: subscribe over the Foxglove bridge, print each alarm, show it in Rerun, record it."""
     from slipviz.model.contract import load_model
-    from slipviz.online.live import LiveSession
+    from slipviz.online.live import LiveSession, check_new_recording
 
     if record is not None:
         from slipviz.atomic import check_output_file
 
+        if not force:
+            check_new_recording(record, record.with_name(record.name + ".rrd"))
         check_output_file(record.with_name(record.name + ".rrd"), "live recording", "live")
     detector = load_model(model)
     import torch
@@ -204,7 +207,8 @@ def live_command(
 
     session = LiveSession(url, detector, profile=topic_profile(profile), sink=sink, record=record, on_alarm=alarm,
                           say=lambda line: err.print(line, markup=False, soft_wrap=True), queue_size=queue_size,
-                          give_up_s=give_up, publish_alarm=publish_alarm, parallel_members=member_thread)
+                          give_up_s=give_up, publish_alarm=publish_alarm, parallel_members=member_thread,
+                          replace_record=force)
     with _live_advice():
         result = session.run()
     counters = result.counters

@@ -317,6 +317,15 @@ class _LiveTrial:
         self.meta, self.profile = meta, profile
 
 
+def check_new_recording(*paths: Path) -> None:
+    """LiveError when a recording is already at one of `paths`: what arrived in an earlier session cannot arrive
+    again, so it is replaced only when asked (`--force`)."""
+    for path in map(Path, paths):
+        if path.exists():
+            raise LiveError(f"{path}: a recording is already there (an earlier session's, which cannot be recorded "
+                            "again); give another --record path, or --force to replace it")
+
+
 class LiveSession:
     """One session of `slipviz live`: connect, subscribe, score, log, record; see the module doc."""
 
@@ -324,9 +333,11 @@ class LiveSession:
                  record: Path | None = None, on_alarm: Callable[[AlarmOnset, int], None] | None = None,
                  say: Callable[[str], None] = print, queue_size: int = 4096, give_up_s: float = 30.0,
                  stop: threading.Event | None = None, publish_alarm: str | None = None,
-                 keep_ticks: int | None = KEEP_TICKS, **online_options):
+                 keep_ticks: int | None = KEEP_TICKS, replace_record: bool = False, **online_options):
         if not url.startswith(("ws://", "wss://")):
             raise LiveError(f"{url}: not a WebSocket URL; give ws://HOST:PORT (foxglove_bridge listens on 8765)")
+        if record is not None and not replace_record:
+            check_new_recording(record)
         self.url, self.detector, self.profile, self.sink, self.record = url, detector, profile, sink, record
         self.on_alarm, self.say, self.give_up_s = on_alarm, say, give_up_s
         self.online_options = online_options
