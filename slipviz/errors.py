@@ -68,9 +68,14 @@ def one_line(text: object, limit: int = MAX_LINE) -> str:
     return clean(text, limit)
 
 
+#: the longest advice a line keeps whole: the commands it names run to ~180 characters, and cutting one in the
+#: middle (`sl ... ld MODEL`) leaves nothing to copy
+MAX_FIX = 240
+
+
 def format_problem(path: Path | str, problem: str, fix: str, topic: str | None = None) -> str:
     where = clean(path, 160) + (f" [{clean(topic, 100)}]" if topic else "")
-    fix = clean(fix, 160)
+    fix = clean(fix, MAX_FIX)
     problem = clean(problem, max(80, MAX_LINE - 10 - len(where) - len(fix)))
     return f"{where}: {problem}; {fix}"
 

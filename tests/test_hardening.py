@@ -402,6 +402,17 @@ def test_format_problem_caps_and_escapes():
     assert one_line("a\nb\x1b[31mred") == "a b\\x1b[31mred"
 
 
+def test_the_command_an_advice_names_is_never_cut():
+    """The longest advice (the policy that never fires: ~180 characters with its command) stays whole, and the line
+    with it still fits the CLI's cap; cut at 160, it read `sl ... ld MODEL`."""
+    from slipviz.errors import MAX_LINE, format_problem
+
+    fix = ("their alarms at the policy are none; give them more validation trials, or tune a budget with "
+           "`slipviz threshold MODEL --dataset DS --max-false-alarms-per-min F --apply`")
+    text = format_problem("results/" + "r" * 100 + ".json", "the alarm policy never fires " + "x" * 300, fix)
+    assert text.endswith(fix) and len(text) <= MAX_LINE
+
+
 def test_sqlite_file_named_bag_is_a_short_line(sqlite_bag, tmp_path, capsys):
     import shutil
 
