@@ -146,6 +146,12 @@ def test_auto_proposes_and_applies(store: Path, tmp_path: Path, capsys):
     assert LabelStore(store).get(tid).drop_s == pytest.approx(0.4, abs=1e-6)
 
 
+def test_auto_on_a_folder_without_recordings_is_an_error_and_writes_nothing(store: Path, tmp_path: Path, capsys):
+    (tmp_path / "empty").mkdir()
+    code, out, err = _run(capsys, "label", "auto", str(tmp_path / "empty"), "--apply", "--store", str(store))
+    assert code == 2 and "no recordings found under" in err and not store.exists()
+
+
 def test_set_with_recording_takes_its_start(store: Path, tmp_path: Path, capsys):
     pytest.importorskip("slipviz.recordings.authors")
     from slipviz.recordings.source import open_recording

@@ -198,7 +198,10 @@ def auto(
     engine: EngineOption = "local",
     address: AddressOption = None,
 ) -> None:
-    """Propose drop times detected in recordings (opened on all cores) and show how they differ from the stored labels."""
+    """Propose drop times detected in recordings (opened on all cores) and show how they differ from the stored labels.
+
+    Exit code 2 when any recording cannot be opened; the others are still proposed (and, with --apply, written).
+    """
     from slipviz.labels.auto import apply as apply_proposals
     from slipviz.labels.auto import open_metas, propose
 

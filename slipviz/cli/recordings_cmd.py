@@ -23,14 +23,14 @@ def inspect(
     Exit code 2 when any path cannot be read; the others are still reported.
     """
     from slipviz.recordings.inspect import inspect_recording, render_inspection
-    from slipviz.recordings.source import find_recordings
+    from slipviz.recordings.source import find_recordings, no_recordings
 
     topic_profile = load_profile(profile)
     summaries: list[dict] = []
     failed = 0
     found = find_recordings(paths)
     if not found:
-        raise SlipvizError(f"no recordings found under {', '.join(map(str, paths))}; give bags, ROS 2 bag folders or the authors' trial folders")
+        raise no_recordings(paths)
     for path in found:
         try:
             summary = inspect_recording(path, topic_profile)

@@ -511,7 +511,7 @@ def build_dataset(
     (or `workers` local processes) decodes the recordings, see load_trials.
     `condition` names the condition of table rows (their CSV does not say it).
     """
-    from slipviz.recordings.source import find_recordings  # lazy: the reader pulls rosbags in
+    from slipviz.recordings.source import find_recordings, no_recordings  # lazy: the reader pulls rosbags in
 
     paths = [Path(p) for p in paths]
     if ft_mode not in FT_MODES:  # before any recording is decoded
@@ -528,7 +528,7 @@ def build_dataset(
                            "table CSVs, whose rows do not say it")
     found = find_recordings(paths)
     if not found:
-        raise DatasetError(f"no recordings found under {', '.join(map(str, paths))}; give bags or trial folders")
+        raise no_recordings(paths, DatasetError)
     step = (lambda name: on_progress(name, len(found))) if on_progress else None
     trials = load_trials(found, cache_dir=cache_dir, profile=profile, on_progress=step, workers=workers, engine=engine)
     refuse_duplicate_trials(trials)

@@ -116,10 +116,12 @@ def _open_meta(job: tuple) -> TrialMeta | str:
 
 def open_metas(paths: Iterable[Path | str], profile=None, engine=None) -> tuple[list[TrialMeta], list[str]]:
     """TrialMeta of each recording (folders expand), opened by `engine`'s workers (default: here), in order;
-    one that cannot be opened gives an error line and is skipped."""
+    one that cannot be opened gives an error line and is skipped; paths that hold no recording are an error."""
     from slipviz.engine import SERIAL, run_tasks
-    from slipviz.recordings.source import find_recordings
+    from slipviz.recordings.source import find_recordings, no_recordings
 
-    opened = run_tasks(_open_meta, [(path, profile) for path in find_recordings(paths)], engine or SERIAL,
-                       min_items_per_worker=2)
+    found = find_recordings(paths)
+    if not found:
+        raise no_recordings(paths)
+    opened = run_tasks(_open_meta, [(path, profile) for path in found], engine or SERIAL, min_items_per_worker=2)
     return [m for m in opened if not isinstance(m, str)], [m for m in opened if isinstance(m, str)]

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Iterable, Sequence
 
-from slipviz.errors import RecordingError
+from slipviz.errors import RecordingError, SlipvizError
 from slipviz.recordings.profile import HSR, TopicProfile
 from slipviz.recordings.types import Recording
 
@@ -59,6 +59,12 @@ def open_recording(path: Path | str | Sequence[Path | str], profile: TopicProfil
             "pass a bag or trial inside it, or use find_recordings to expand the folder",
         )
     raise RecordingError(path, f"unknown recording type {path.suffix or '(no suffix)'!r}", "pass a .bag, .mcap or .db3 file, a ROS 2 bag folder or an authors' trial folder")
+
+
+def no_recordings(paths: Iterable[Path | str], error: type[SlipvizError] = SlipvizError) -> SlipvizError:
+    """The one line for paths that hold no recording (an empty folder, a folder of other files)."""
+    return error(f"no recordings found under {', '.join(map(str, paths))}; give bags, ROS 2 bag folders or the "
+                 "authors' trial folders")
 
 
 def find_recordings(paths: Iterable[Path | str]) -> list[Path]:
