@@ -41,6 +41,10 @@ def test_set_exclude_list_undo_history(store: Path, capsys):
     assert code == 2 and "did you mean 't1'" in err
     assert _run(capsys, "label", "set", "t2", "--stamp", "1700000000500000000", "--store", s, "--force")[0] == 0
     assert _run(capsys, "label", "exclude", "t2", "--reason", "toy caught", "--store", s)[0] == 0
+    # so is excluding a trial this store has never seen: the one meant would stay in the dataset
+    code, _, err = _run(capsys, "label", "exclude", "t22", "--reason", "toy caught", "--store", s)
+    assert code == 2 and "did you mean 't2'" in err and "--force" in err and len(err.strip().splitlines()) == 1
+    assert "t22" not in LabelStore(store).all()
 
     code, out, _ = _run(capsys, "label", "list", "--json", "--store", s)
     listed = json.loads(out)

@@ -53,7 +53,7 @@ def set_drop(
 ) -> None:
     """Set a trial's drop time by hand (source "manual").
 
-    Example: slipviz label set book-forward-moving-000 --drop-at 4.82 --recording recordings/demo/book-forward-moving-000
+    Example: slipviz label set book-rotation-standing-000-s2021 --drop-at 4.82 --recording recordings/demo/book-rotation-standing-000-s2021
     """
     labels = LabelStore(store)
     meta = None
@@ -81,9 +81,13 @@ def exclude(
     trial: TrialArg,
     reason: Annotated[str, typer.Option("--reason", help="Why the trial is unusable (e.g. 'toy caught in the gripper').")],
     store: StoreOption = DEFAULT_STORE,
+    force: Annotated[bool, typer.Option("--force", help="Exclude it even if the store has never seen this trial id.")] = False,
 ) -> None:
     """Leave a trial out of datasets (its drop time is kept)."""
-    _describe(LabelStore(store).exclude(trial, reason), f"{trial}: excluded")
+    labels = LabelStore(store)
+    if not force:
+        labels.check_known(trial)
+    _describe(labels.exclude(trial, reason), f"{trial}: excluded")
 
 
 @label_app.command()

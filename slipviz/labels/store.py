@@ -142,6 +142,18 @@ class LabelStore:
 
     # ----------------------------------------------------------------- changes
 
+    def check_known(self, trial_id: str, known: dict | None = None,
+                    fix: str = "check the id with `slipviz label list`, or --force to store it anyway") -> None:
+        """Refuse (LabelError) a trial id this store has never seen when it knows others: a typo would make a label
+        that nothing ever reports (and leave the trial meant in the dataset)."""
+        known = self.all() if known is None else known
+        if known and trial_id not in known:
+            import difflib
+
+            close = difflib.get_close_matches(trial_id, list(known), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise LabelError(self.path, f"trial {trial_id!r} is not one of the {len(known)} trials in this store{hint}", fix)
+
     def check_drop(self, trial_id: str, *, drop_s: float | None = None, stamp_ns: int | None = None,
                    meta: TrialMeta | None = None) -> None:
         """Refuse (LabelError) what would poison a dataset: a drop for a trial id this store has never seen
@@ -149,13 +161,8 @@ class LabelStore:
         the recording it is given with, or of the recording the store learnt the trial's start and end from
         (a real slip would become "all normal")."""
         known = self.all()
-        if meta is None and known and trial_id not in known:  # a store that knows its trials: a new id is likely a typo
-            import difflib
-
-            close = difflib.get_close_matches(trial_id, list(known), n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise LabelError(self.path, f"trial {trial_id!r} is not one of the {len(known)} trials in this store{hint}",
-                             "pass --recording PATH to check the id and the drop, or --force to label it anyway")
+        if meta is None:
+            self.check_known(trial_id, known, "pass --recording PATH to check the id and the drop, or --force to label it anyway")
         record = known.get(trial_id)
         # a store written before it learnt ends (or a trial labelled without its recording) has no end: no check
         start, end = (meta.start_ns, meta.end_ns) if meta is not None else (
