@@ -472,3 +472,22 @@ def test_metadata_types_and_topics_that_are_numbers(tmp_path, capsys):
     meta.write_text(re.sub(r"(\n\s+name): .*", r"\1: 5", text, count=1))
     code, err = _cli(capsys, "inspect", path)
     assert code in (0, 2)
+
+
+@pytest.mark.parametrize("command", ["score", "evaluate", "triage"])
+def test_a_dataset_of_the_other_ft_mode_is_one_line_naming_it_and_the_build(small_model, tiny_trials, tmp_path, capsys,
+                                                                            command):
+    """A model that reads F/T as the weight, given a dataset built with --ft wrench: the file and the build that
+    fits, before any scoring (it said "features['ft'] has shape (438, 6), expected (n, 1)", no file, no fix)."""
+    from slipviz.features.dataset import assemble
+
+    dataset = tmp_path / "wrench.npz"
+    assemble(tiny_trials, ft_mode="wrench").save(dataset)
+    args = {"score": ["score", small_model, dataset, "-o", tmp_path / "s.csv"],
+            "evaluate": ["evaluate", "--model", small_model, dataset],
+            "triage": ["triage", dataset, "--model", small_model]}[command]
+    code, err = _cli(capsys, *args)
+    assert code == 2 and "Traceback" not in err
+    assert f"{dataset}: the model reads F/T as 'weight', this dataset holds it as 'wrench'" in err
+    assert "--ft weight" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "s.csv").exists()

@@ -165,7 +165,7 @@ def test_cli_bad_input_is_one_line_before_any_work(work, tmp_path, capsys):
         (["triage", str(ds), "-m", str(model), "-r", str(folder / "bags"), "--save", str(tmp_path / "q.txt")],
          "ending in .rrd"),
         (["triage", str(tmp_path / "none.npz"), "-m", str(model)], "none.npz"),
-        (["triage", str(ds), "-m", str(model), "-r", str(tmp_path)], "none of the recordings"),
+        (["triage", str(ds), "-m", str(model), "-r", str(tmp_path)], "no recordings found under"),  # an empty folder
         (["label", "review", "--queue", str(tmp_path / "none.json"), "--no-viewer"], "queue not found"),
         (["label", "review", "--no-viewer"], "--queue"),
     ]

@@ -334,7 +334,7 @@ def score(
     detector = load_model(model)
     table = _load_table(dataset)
     with progress_bar("Scoring", None) as step:
-        frame = score_table(detector, table, engine=runner, on_progress=step, model_path=model)
+        frame = score_table(detector, table, engine=runner, on_progress=step, model_path=model, source=str(dataset))
     files = write_scores(frame, out_path)
     outside_trained_range(detector, table, dataset)  # an unlabelled session has no false alarms counted to say so
     where = out_path if len(files) == 1 else f"{out_path} ({len(files)} Parquet partitions)"

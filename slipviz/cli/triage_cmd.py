@@ -51,7 +51,7 @@ def triage_command(
     table = FeatureTable.load(dataset)
     with progress_bar("Scoring", None) as step:
         ranked, problems = triage_dataset(table, detector, recordings=recordings or (), profile=topic_profile(profile),
-                                          engine=runner, model_path=model, on_progress=step)
+                                          engine=runner, model_path=model, on_progress=step, source=str(dataset))
     for line in problems:
         err.print(f"warning: {line}", markup=False, soft_wrap=True)
     queued = [t for t in ranked if t.findings][: top or None]

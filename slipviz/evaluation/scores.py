@@ -78,7 +78,7 @@ def _score_trials(detector, trials: list[dict[str, np.ndarray]]) -> list[dict[st
 
 
 def score_table(detector, table: FeatureTable, engine=None, on_progress=None,
-                model_path: Path | str | None = None) -> dict[str, np.ndarray]:
+                model_path: Path | str | None = None, source: str = "dataset") -> dict[str, np.ndarray]:
     """Columns: trial, split, stamp, times, label, NAP / SAP / reconstruction scores (a fused model: per-member
     surprises), alarm (each tick over the threshold) and policy_alarm (each onset of the stored alarm policy).
 
@@ -86,12 +86,12 @@ def score_table(detector, table: FeatureTable, engine=None, on_progress=None,
     loading the model once: from `model_path` when given, a file every node
     must see, else sent to it; default: here), then the trials are concatenated
     in order: the scores are the same for any number of workers.
-    `on_progress(trial, total)` after each task.
+    `on_progress(trial, total)` after each task. A table the model cannot read is a DatasetError naming `source`.
     """
     from slipviz.engine import SERIAL, run_tasks, shared
     from slipviz.model.contract import load_model
 
-    sub = table.with_modalities(detector.modalities)
+    sub = table.for_model(detector, source)
     split = split_column(detector, sub)  # first: a model whose training context is foreign fails before any scoring
     runs = trial_runs(sub.trial_id)
     chunks = [runs[i : i + TRIALS_PER_TASK] for i in range(0, len(runs), TRIALS_PER_TASK)]

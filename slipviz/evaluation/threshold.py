@@ -267,7 +267,7 @@ def analyse(
             raise ThresholdError(f"no rows of condition {condition!r} in this dataset")
     split, warnings = model_split(table, detector, protocol, seed)
     split_matches = not warnings
-    sub = table.with_modalities(detector.modalities)
+    sub = table.for_model(detector)
     tuning_mask, test_mask = tuning_and_test_masks(sub, split)
     if not tuning_mask.any() or not split.val.any():
         raise ThresholdError("the split leaves no validation rows in this dataset; add trials or check --protocol")

@@ -192,7 +192,8 @@ def triage(
 
 
 def triage_dataset(table: FeatureTable, detector, *, recordings: Sequence[Path | str] = (), profile=None,
-                   engine=None, model_path: Path | str | None = None, on_progress=None) -> tuple[list[TrialTriage], list[str]]:
+                   engine=None, model_path: Path | str | None = None, on_progress=None,
+                   source: str = "dataset") -> tuple[list[TrialTriage], list[str]]:
     """Score `table` with `detector` and rank its trials (see `triage`); with `recordings`, each trial's drop is
     compared with the one detected in its recording, and the queue knows where each trial is.
 
@@ -201,6 +202,7 @@ def triage_dataset(table: FeatureTable, detector, *, recordings: Sequence[Path |
     from slipviz.evaluation.scores import score_table
     from slipviz.labels.auto import open_metas
 
+    table.for_model(detector, source)  # before the recordings open: a table the model cannot read is said first
     detected = paths = None
     problems: list[str] = []
     if recordings:
@@ -217,7 +219,7 @@ def triage_dataset(table: FeatureTable, detector, *, recordings: Sequence[Path |
         if absent:
             problems.append(f"{len(absent)} dataset trial(s) not among the recordings (e.g. {absent[0]}): "
                             "their labels are not compared and they cannot be viewed")
-    scores = score_table(detector, table, engine=engine, on_progress=on_progress, model_path=model_path)
+    scores = score_table(detector, table, engine=engine, on_progress=on_progress, model_path=model_path, source=source)
     ranked = triage(table, scores, tick_s=detector.policy.tick_s, detected_drops=detected, paths=paths)
     return ranked, problems
 

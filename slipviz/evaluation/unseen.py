@@ -128,10 +128,7 @@ class RangeWatch:
 
 def evaluate_model(detector, table: FeatureTable, source: str = "dataset") -> Result:
     """The model's test figures on the unseen trials of `table` (a `Result` of every such row, split "unseen")."""
-    missing = [m for m in detector.modalities if m not in table.features]
-    if missing:
-        raise DatasetError(f"{source}: the model reads {', '.join(missing)}, which this dataset lacks "
-                           f"(it has {', '.join(table.modalities)}); build it with those modalities")
+    table.for_model(detector, source)
     longer_than_trained(detector, table, source)
     seen = seen_trials(detector, table)
     if seen:

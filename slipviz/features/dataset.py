@@ -294,6 +294,21 @@ class FeatureTable:
     def trials(self) -> list[str]:
         return list(dict.fromkeys(self.trial_id.tolist()))
 
+    def for_model(self, detector, source: str = "dataset") -> "FeatureTable":
+        """The columns `detector` reads (its ``modalities``, its F/T as ``ft_mode``), or DatasetError naming
+        `source` and the build that gives them: a table of the other F/T mode failed deep inside the model
+        ("features['ft'] has shape (438, 6), expected (n, 1)")."""
+        modalities = tuple(detector.modalities)
+        missing = [m for m in modalities if m not in self.features]
+        if missing:
+            raise DatasetError(f"{source}: the model reads {', '.join(missing)}, which this dataset lacks "
+                               f"(it has {', '.join(self.modalities)}); build it with those modalities")
+        ft_mode = getattr(detector, "ft_mode", self.ft_mode)
+        if "ft" in modalities and ft_mode != self.ft_mode:
+            raise DatasetError(f"{source}: the model reads F/T as {ft_mode!r}, this dataset holds it as "
+                               f"{self.ft_mode!r}; build it with `slipviz dataset build ... --ft {ft_mode}`")
+        return self.with_modalities(modalities)
+
     def with_modalities(self, modalities: Sequence[str]) -> "FeatureTable":
         missing = [m for m in modalities if m not in self.features]
         if missing:
