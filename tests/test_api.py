@@ -88,6 +88,7 @@ def test_training_summary_states_steps_and_warns_at_the_first_or_last_epoch(tiny
     assert "the kept epoch is the first" in training_summary(model)["warning"]
     ae.best_epoch_, ae.n_epochs_ = 2, 3
     assert "the kept epoch is the last" in training_summary(model)["warning"]
+    assert training_summary(model)["best_epoch"] == 3  # counted from 1 where it is printed: "3 epoch(s) ... kept epoch 3"
     ae.best_epoch_ = -1  # batchnorm_stats="exact" keeps the initial network when no epoch beat it
     assert "the initial, untrained one" in training_summary(model)["warning"]
     ae.best_epoch_ = 1

@@ -491,3 +491,10 @@ def test_a_dataset_of_the_other_ft_mode_is_one_line_naming_it_and_the_build(smal
     assert f"{dataset}: the model reads F/T as 'weight', this dataset holds it as 'wrench'" in err
     assert "--ft weight" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "s.csv").exists()
+
+
+def test_evaluate_given_a_dataset_without_model_says_to_add_it(tiny_table, tmp_path, capsys):
+    dataset = tmp_path / "ds.npz"
+    tiny_table.save(dataset)
+    code, err = _cli(capsys, "evaluate", dataset)
+    assert code == 2 and f"{dataset}: is a dataset, not a result file" in err and "--model MODEL" in err

@@ -224,7 +224,7 @@ def training_summary(detector: SlipDetector | FusedDetector) -> dict:
         "epochs": ae.n_epochs_,
         "steps_per_epoch": steps_per_epoch,
         "steps": steps_per_epoch * ae.n_epochs_,
-        "best_epoch": ae.best_epoch_,
+        "best_epoch": ae.best_epoch_ + 1,  # counted from 1, as "N epoch(s)" and the progress bar count (0: the initial network)
         "best_val_loss": float(min(ae.val_loss_)) if ae.val_loss_ else float("nan"),
         "seconds": ae.training_seconds_,
         "input_dim": detector.n_features_in_,

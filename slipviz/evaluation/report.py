@@ -459,6 +459,9 @@ def load_result(path: Path | str) -> Result:
         arrays, header = load_npz(Path(path))
     except Exception:
         raise SlipvizError(f"{path}: not a slipviz result file; rerun `slipviz ablate` or `slipviz train --result`") from None
+    if "ft_mode" in header and "protocol" not in header:  # `evaluate ds.npz`, the --model forgotten
+        raise SlipvizError(f"{path}: is a dataset, not a result file; judge a model on it with "
+                           f"`slipviz evaluate --model MODEL {path}`")
     try:
         extra = dict(header.get("extra", {}))
         extra["scores"] = {k[len("score__") :]: v for k, v in arrays.items() if k.startswith("score__")}
