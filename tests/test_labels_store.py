@@ -152,6 +152,13 @@ def test_recover_without_journal_says_what_to_do(store: LabelStore):
         store.recover()
 
 
+def test_recover_of_a_store_that_is_not_there_creates_nothing(tmp_path):
+    store = LabelStore(tmp_path / "typo.toml")
+    with pytest.raises(LabelError, match="nothing to recover"):
+        store.recover()
+    assert list(tmp_path.iterdir()) == []  # no stray .lock beside a mistyped --store
+
+
 def test_missing_store_replays_from_journal(store: LabelStore):
     store.set_drop("a", drop_s=1.0)
     store.set_drop("b", drop_s=2.0)

@@ -344,6 +344,9 @@ class LabelStore:
 
     def recover(self) -> RecoverResult:
         """Rebuild the store from its journal; a store that differs is kept aside first."""
+        if not self.path.exists() and not self.journal.path.exists():  # before the lock: no stray .lock for a typo
+            raise LabelError(self.path, f"nothing to recover: neither the store nor its journal {self.journal.path.name} "
+                             "is here", "check --store or $SLIPVIZ_LABELS")
         with self.lock.hold():
             remove_stale_temps(self.path)
             self.journal.repair_tail()
