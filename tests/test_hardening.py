@@ -498,3 +498,8 @@ def test_evaluate_given_a_dataset_without_model_says_to_add_it(tiny_table, tmp_p
     tiny_table.save(dataset)
     code, err = _cli(capsys, "evaluate", dataset)
     assert code == 2 and f"{dataset}: is a dataset, not a result file" in err and "--model MODEL" in err
+
+
+def test_train_names_a_missing_dataset_before_an_existing_model(small_model, tmp_path, capsys):
+    code, err = _cli(capsys, "train", tmp_path / "nothere.npz", "-o", small_model)
+    assert code == 2 and "nothere.npz: dataset not found" in err and "already there" not in err

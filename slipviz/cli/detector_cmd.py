@@ -271,6 +271,8 @@ def train(
         learned["drift_cut"] = drift_cut
     sizes, width = _hidden_layer_sizes(hidden_layer_sizes), _bottleneck(bottleneck)
     shrinkage = None if nap_shrinkage is None else _nap_shrinkage(nap_shrinkage)
+    if not dataset.exists():  # the input first: a mistyped dataset is the mistake to name, not the model already there
+        _load_table(dataset)
     check_output_file(model_out, "model", "model.slipviz")
     check_replace(model_out, force)
     if result_out:
