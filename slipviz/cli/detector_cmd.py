@@ -271,9 +271,9 @@ def train(
         learned["drift_cut"] = drift_cut
     sizes, width = _hidden_layer_sizes(hidden_layer_sizes), _bottleneck(bottleneck)
     shrinkage = None if nap_shrinkage is None else _nap_shrinkage(nap_shrinkage)
-    if not dataset.exists():  # the input first: a mistyped dataset is the mistake to name, not the model already there
-        _load_table(dataset)
     check_output_file(model_out, "model", "model.slipviz")
+    if not dataset.exists():  # before the refusal below: a mistyped dataset is the mistake to name, not the model there
+        _load_table(dataset)
     check_replace(model_out, force)
     if result_out:
         check_output_file(result_out, "result", "result.npz")
@@ -320,7 +320,7 @@ def train(
 def score(
     model: Annotated[Path, typer.Argument(help="Model file.")],
     dataset: Annotated[Path, typer.Argument(help="Dataset (.npz) to score.")],
-    out_path: Annotated[str, typer.Option("--out", "-o", help="Per-frame scores: .csv, .parquet, or a folder (DIR/) of Parquet partitions; a split column says which rows the model trained on (train), tuned on (validation), never saw (test) or left out (unused: slip rows of training trials).")] = "scores.csv",
+    out_path: Annotated[str, typer.Option("--out", "-o", help="Per-frame scores: .csv, .parquet, or a folder (DIR/) of Parquet partitions; a split column says which rows the model trained on (train), tuned on (validation), never saw (test) or left out (unused: slip rows of training trials); other: another condition than the model's; unknown: the dataset is not the one the model was trained on, so no row's split is known.")] = "scores.csv",
     workers: WorkersOption = 0,
     engine: EngineOption = "local",
     address: AddressOption = None,

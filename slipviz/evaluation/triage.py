@@ -208,7 +208,8 @@ def triage_dataset(table: FeatureTable, detector, *, recordings: Sequence[Path |
     if recordings:
         metas, problems = open_metas(recordings, profile=profile, engine=engine)
         if not metas:
-            raise TriageError(f"none of the recordings under {', '.join(map(str, recordings))} opened; "
+            why = f" ({problems[0]})" if len(problems) == 1 else f" ({len(problems)} failed, the first: {problems[0]})" if problems else ""
+            raise TriageError(f"none of the recordings under {', '.join(map(str, recordings))} opened{why}; "
                               "pass the bags or trial folders the dataset was built from")
         detected = {m.trial_id: (m.drop_ns, m.drop_source) for m in metas}
         paths = {m.trial_id: str(m.source) for m in metas}

@@ -228,7 +228,8 @@ def load_trials(
         i, path, _ = todo[j]
         trial, problem = outcome
         if problem is not None:
-            warn(path, f"skipped: {problem[0]}", problem[1])
+            if len(paths) > 1:  # one recording: the error below is its one line, not a warning and the same again
+                warn(path, f"skipped: {problem[0]}", problem[1])
             problems.append(problem[2])
         results[i] = trial
         if on_progress:

@@ -100,6 +100,8 @@ def read_model_file(
     holds, before anything is allocated from it.
     """
     path = Path(path)
+    if path.is_dir():
+        raise ModelError(f"{path}: is a folder, not a model file; give the .slipviz file `slipviz train -o` wrote")
     if not path.is_file():
         raise ModelError(f"{path}: no such model file; train one with `slipviz train` or check the path")
     try:
