@@ -33,10 +33,11 @@ from dataclasses import replace
 import numpy as np
 
 from slipviz.evaluation.experiment import TrainConfig, run
+from slipviz.evaluation.nap_channel import false_alarms_by_member
 from slipviz.evaluation.policy import Episodes
 from slipviz.evaluation.scores import score_table
 from slipviz.features.dataset import FeatureTable, build_dataset, concat_tables
-from slipviz.model.fusion import firing_member, recalibration_names
+from slipviz.model.fusion import recalibration_names
 from slipviz.recordings.synth.generate import generate_set, plan_trials
 from slipviz.recordings.synth.params import SynthParams
 
@@ -81,9 +82,8 @@ def tradeoff(policy, long_frame: dict, long_ep: Episodes, test_frame: dict, test
 def fired_by(detector, frame: dict, episodes: Episodes) -> str:
     """A fused model's false alarms on the long run by the member whose weighted surprise made the alarm tick."""
     surprises = {k.removeprefix("surprise_"): v for k, v in frame.items() if k.startswith("surprise_")}
-    fired = firing_member(detector.rule_, surprises, detector.novelty_share)
-    names, counts = np.unique(fired[frame["policy_alarm"].astype(bool) & episodes.normal], return_counts=True)
-    return ", ".join(f"{name} {n}" for n, name in sorted(zip(counts.tolist(), names.tolist()), reverse=True)) or "none"
+    by = false_alarms_by_member(detector.rule_, detector.novelty_share, surprises, frame["policy_alarm"], episodes)
+    return ", ".join(f"{name} {n}" for name, n in by.items()) or "none"
 
 
 def report(name: str, detector, result, trained_on: FeatureTable, long_run: FeatureTable, episodes: Episodes) -> None:

@@ -331,10 +331,20 @@ def test_train_learned_and_hybrid_say_what_they_learned_from(hybrid_cli, capsys)
     captured = capsys.readouterr()
     said = [line for line in captured.err.splitlines() if "leave the range" in line]
     assert len(said) == 1 and "louder.npz" in said[0] and "retrain" in said[0] and "AUROC" in captured.out
+    evaluated = captured.out
     # `score` says it too: an unlabelled session has no false alarms counted to tell
     assert run(["score", str(work / "hybrid.slipviz"), str(work / "louder.npz"), "-o", str(work / "l.csv")]) == 0
     captured = capsys.readouterr()
     assert sum("leave the range" in line for line in captured.err.splitlines()) == 1 and (work / "l.csv").exists()
+    # its false alarms at the policy, by the member that raised each: they add up, and the report names them
+    from slipviz.evaluation.unseen import evaluate_model
+
+    louder = evaluate_model(load_model(work / "hybrid.slipviz"), FeatureTable.load(work / "louder.npz"))
+    by = louder.extra["policy"]["false_alarms_by"]
+    assert sum(by.values()) == louder.policy_events()["false_alarms"] and set(by) <= set(det.detectors_)
+    policy_lines = [line for line in evaluated.splitlines() if "at the alarm policy" in line]
+    assert len(policy_lines) == 1
+    assert by and ("(by " + ", ".join(f"{m} {n}" for m, n in by.items()) + ")") in policy_lines[0]  # e.g. early 7, mic 2, learned 1
 
 
 @pytest.mark.parametrize("folds", [0, 3])

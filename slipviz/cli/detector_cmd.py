@@ -97,7 +97,9 @@ def _print_result(result) -> None:
     )
     at = result.policy_events()
     if at is not None:
-        out.print(f"  at the alarm policy ({at['policy']}): {policy_line(at)}", markup=False)
+        by = (result.extra.get("policy") or {}).get("false_alarms_by")
+        by = f" (by {', '.join(f'{name} {n}' for name, n in by.items())})" if by else ""
+        out.print(f"  at the alarm policy ({at['policy']}): {policy_line(at)}{by}", markup=False, soft_wrap=True)
     ceiling = result.detection_at_budget(1.0)
     if ceiling is not None:
         out.print(f"  {ceiling_line(ceiling)}", markup=False)

@@ -21,7 +21,7 @@ import numpy as np
 
 from slipviz.engine import one_thread
 from slipviz.errors import warn
-from slipviz.evaluation.nap_channel import account as nap_account
+from slipviz.evaluation.nap_channel import account as nap_account, false_alarms_by_member
 from slipviz.evaluation.report import SENSOR_SETS, TABLE_FUSION, Result, result_filename, save_result
 from slipviz.evaluation.scores import side_scores
 from slipviz.evaluation.split import PROTOCOLS, Split, make_split, recording_periods
@@ -561,6 +561,13 @@ def score_rows(detector: SlipDetector, table: FeatureTable, mask: np.ndarray, co
     if detector.alarm_policy_ is not None:
         extra["policy"] = {"rule": detector.alarm_policy_.to_dict(), "describe": detector.alarm_policy_.describe(),
                            "source": detector.alarm_policy_source_}
+        if detector.has_members and extra_scores and protocol == "trial":
+            from slipviz.evaluation.policy import Episodes
+
+            surprises = {k.removeprefix("surprise_"): v for k, v in extra["scores"].items() if k.startswith("surprise_")}
+            extra["policy"]["false_alarms_by"] = false_alarms_by_member(
+                detector.rule_, detector.novelty_share, surprises, detector.alarm_policy_.alarms(score, sub.trial_id),
+                Episodes(sub.trial_id, sub.t_drop_s))
     return Result(
         modalities=tuple(detector.modalities),
         condition=condition,

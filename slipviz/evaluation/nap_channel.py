@@ -52,6 +52,15 @@ class NapChannelAccount:
         return asdict(self)
 
 
+def false_alarms_by_member(rule: str, share: float, surprises: Mapping[str, np.ndarray], alarm: np.ndarray,
+                           episodes: Episodes) -> dict[str, int]:
+    """A fused model's false alarms (alarm onsets of normal operation) by the member whose weighted surprise made
+    the alarm tick, most first: which sensor a session's false alarms come from, and so what to do about them."""
+    fired = firing_member(rule, surprises, share)
+    names, counts = np.unique(fired[np.asarray(alarm, bool) & episodes.normal], return_counts=True)
+    return {name: int(n) for n, name in sorted(zip(counts.tolist(), names.tolist()), reverse=True)}
+
+
 def account(rule: str, share: float, surprises: Mapping[str, np.ndarray], trial_id: Any, t_drop_s: Any,
             tuned: Tuned, retune: Callable[[np.ndarray], Tuned], where: str) -> NapChannelAccount:
     """The account of a hybrid (``rule`` a novelty rule at ``share``) over its member ``surprises`` on the tuning
