@@ -410,3 +410,37 @@ def test_cli_live_keeps_an_earlier_sessions_recording(model, model_file, tmp_pat
     with pytest.raises(LiveError, match="already there"):
         LiveSession("ws://127.0.0.1:9", model, record=out)
     assert LiveSession("ws://127.0.0.1:9", model, record=out, replace_record=True).record == out  # asked: allowed
+
+
+def test_a_new_clock_starts_a_new_recorded_bag_and_each_replays_as_it_ran(bags, model, tmp_path):
+    """A looping bag (or a restarted robot) sends the clock back: the session's recording goes on in OUT-2, OUT-3, ...,
+    one clock a bag, so each bag replays tick for tick to what live scored on that clock (one bag holding both
+    clocks replayed as one long trial with a 'stale' gap)."""
+    port = free_port()
+    server = start_server(bags["ros2-mcap"], port, "--loop", "--speed", "4")
+    said: list[str] = []
+    out = tmp_path / "session"
+    session = LiveSession(f"ws://127.0.0.1:{port}", model, record=out, say=said.append, give_up_s=5)
+    box = {}
+    thread = threading.Thread(target=lambda: box.update(result=session.run()))
+    thread.start()
+    try:
+        deadline = time.monotonic() + 30
+        while session.counters.clock_jumps < 2 and time.monotonic() < deadline:  # three clocks
+            time.sleep(0.05)
+    finally:
+        session.stop.set()
+        thread.join(timeout=60)
+        stop(server)
+    result = box["result"]
+    assert len(result.records) >= 2 and result.record == result.records[0] == out, (result.records, said)
+    assert result.records[1] == tmp_path / "session-2"
+    assert any("the recording goes on in session-2" in line for line in said), said
+    replayed = []
+    for bag in result.records:
+        recording = BagRecording(bag)
+        stamps = recording.stamps("wrench")
+        assert stamps.size and (np.diff(stamps) > 0).all()  # one clock a bag
+        assert recording.meta.trial_id == result.replay.trial_id  # each bag says who the trial is
+        replayed += ticks(replay_recording(bag, model, speed=None))
+    assert replayed == ticks(result.replay)

@@ -225,8 +225,8 @@ def live_command(
         f"{counters.reconnects} reconnects{f', {counters.published} alarms published' if publish_alarm else ''}; tick latency median {_ms(lat['median_ms'])} / p99 {_ms(lat['p99_ms'])} ms",
         markup=False, soft_wrap=True,
     )
-    if result.record is not None:
-        out.print(f"wrote {result.record}", markup=False, soft_wrap=True)
+    for bag in result.records:
+        out.print(f"wrote {bag}", markup=False, soft_wrap=True)
     if sink is not None:
         for path in sink.files:
             out.print(f"wrote {path}", markup=False, soft_wrap=True)

@@ -305,9 +305,11 @@ def alarm_payload(alarm: dict, encoding: str) -> bytes:
 class LiveResult:
     replay: TrialReplay | None
     counters: LiveCounters
-    record: Path | None = None
+    record: Path | None = None  # the first bag written (`records[0]`)
     stopped_by: str = ""  # "Ctrl-C", or why the server is gone
     latency_ms: list = field(default_factory=list)  # frame arrival to alarm line, per alarm
+    #: every bag written, one per clock: OUT, then OUT-2, OUT-3, ... after each clock jump (each replays as it ran)
+    records: list = field(default_factory=list)
 
 
 class _LiveTrial:
@@ -357,6 +359,9 @@ class LiveSession:
         self._last_time: dict[str, int] = {}
         self._bag = None
         self._conns: dict[str, Any] = {}
+        self._records: list[Path] = []  # the bags written so far, one per clock
+        self._trial_info_frame: tuple | None = None  # (channel, payload): opens every later clock's bag too
+        self.replace_record = replace_record
         self._warned: set[str] = set()
         self._clock_start_ns: int | None = None  # the first message time of the current clock
         self._trained_s = trained_trial_s(detector)  # read once: the check runs on every message
@@ -494,14 +499,18 @@ class LiveSession:
         last = self._last_time.get(channel.topic)
         if last is not None and log_time < last - CLOCK_JUMP_NS:
             self.counters.clock_jumps += 1  # per topic; said once per jump (every topic's clock jumps with it)
+            recording = self._bag is not None
+            self._new_clock()
             now = time.monotonic()
             if now - self._jump_said > JUMP_SAID_S:
-                self.say(f"clock jumped back {(last - log_time) / 1e9:.1f} s ({channel.topic}): a new clock; the detector starts over")
+                bag = f"; the recording goes on in {self._next_bag_path().name}" if recording else ""
+                self.say(f"clock jumped back {(last - log_time) / 1e9:.1f} s ({channel.topic}): a new clock; the detector "
+                         f"starts over{bag}")
             self._jump_said = now
-            self._new_clock()
         self._last_time[channel.topic] = log_time
         self._check_session_length(log_time)
         if channel.role is None:  # the trial info: who the trial is, recorded for `view` and `label review`
+            self._trial_info_frame = (channel, payload)
             self._record(channel, log_time, payload)
             if not self._trial_info:
                 try:
@@ -576,6 +585,7 @@ class LiveSession:
         detector takes the new clock; the ticks go on into the same result and viewer trial."""
         self._last_time.clear()
         self._clock_start_ns = None
+        self._close_bag()  # one clock a bag: a bag whose clock goes back replays as something else than what ran
         if self._online is None:
             return
         finish(self._online, self._audio, self._take)
@@ -621,15 +631,39 @@ class LiveSession:
 
     # ------------------------------------------------------------ recording
 
+    def _next_bag_path(self) -> Path:
+        """Where the next clock's bag goes: OUT first, then OUT-2, OUT-3, ... (past any an earlier session left
+        there, unless it is to be replaced)."""
+        n = len(self._records) + 1
+        path = self.record if n == 1 else self.record.with_name(f"{self.record.name}-{n}")
+        while n > 1 and path.exists() and not self.replace_record:
+            n += 1
+            path = self.record.with_name(f"{self.record.name}-{n}")
+        return path
+
+    def _close_bag(self) -> None:
+        if self._bag is not None:
+            self._bag.__exit__(None, None, None)
+            self._records.append(Path(self._bag.final))
+            self._bag = None
+            self._conns = {}
+
     def _record(self, channel: Channel, log_time: int, payload: bytes) -> None:
         if self.record is None:
             return
         if self._bag is None:
             from slipviz.recordings.synth.writer import AtomicBag
 
-            self.record.parent.mkdir(parents=True, exist_ok=True)
-            self._bag = AtomicBag(self.record.parent, self.record.name, "ros2-mcap")
+            path = self._next_bag_path()
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._bag = AtomicBag(path.parent, path.name, "ros2-mcap")
             self._bag.__enter__()
+            info = self._trial_info_frame
+            if self._records and info is not None and info[0] is not channel:  # a later clock: who the trial is, again
+                self._write(info[0], log_time, info[1])
+        self._write(channel, log_time, payload)
+
+    def _write(self, channel: Channel, log_time: int, payload: bytes) -> None:
         conn = self._conns.get(channel.topic)
         if conn is None:
             conn = self._bag.connection(channel.topic, channel.msgtype, channel.store)
@@ -648,12 +682,9 @@ class LiveSession:
                 self.sink.end(result)
         if self._take is not None:
             self.counters.ticks = self._take.taken
-        written = None
-        if self._bag is not None:
-            self._bag.__exit__(None, None, None)
-            written = self._bag.final
-            self._bag = None
-        return LiveResult(result, self.counters, written, stopped_by, self._latency)
+        self._close_bag()
+        written = self._records[0] if self._records else None
+        return LiveResult(result, self.counters, written, stopped_by, self._latency, list(self._records))
 
     def _abort(self) -> None:
         if self._bag is not None:
