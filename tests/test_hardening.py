@@ -503,3 +503,10 @@ def test_evaluate_given_a_dataset_without_model_says_to_add_it(tiny_table, tmp_p
 def test_train_names_a_missing_dataset_before_an_existing_model(small_model, tmp_path, capsys):
     code, err = _cli(capsys, "train", tmp_path / "nothere.npz", "-o", small_model)
     assert code == 2 and "nothere.npz: dataset not found" in err and "already there" not in err
+
+
+def test_modalities_that_name_none_are_refused_not_read_as_all(tiny_table, tmp_path, capsys):
+    dataset = tmp_path / "ds.npz"
+    tiny_table.save(dataset)
+    code, err = _cli(capsys, "train", dataset, "-o", tmp_path / "m.slipviz", "--modalities", "")
+    assert code == 2 and "names no modality" in err and not (tmp_path / "m.slipviz").exists()

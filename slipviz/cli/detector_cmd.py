@@ -33,11 +33,16 @@ def label_overrides(path: Path | None) -> dict:
 
 
 def _modalities(text: str | None) -> tuple[str, ...] | None:
-    if not text:
+    """--modalities: None when not given; given but naming none (``""``, ``","``) is a mistake, not "all of them"."""
+    if text is None:
         return None
-    from slipviz.features.modalities import parse_modalities
+    from slipviz.features.modalities import REGISTERED, parse_modalities
 
-    return parse_modalities(text) or None
+    names = parse_modalities(text)
+    if not names:
+        raise SlipvizError(f"--modalities {text!r} names no modality; give some of {', '.join(s.name for s in REGISTERED)} "
+                           "(comma-separated), or leave the option out for the default")
+    return names
 
 
 @dataset_app.command("build")
