@@ -74,8 +74,10 @@ MAX_FIX = 240
 
 
 def format_problem(path: Path | str, problem: str, fix: str, topic: str | None = None) -> str:
-    where = clean(path, 160) + (f" [{clean(topic, 100)}]" if topic else "")
     fix = clean(fix, MAX_FIX)
+    # the path gives way first: 80 characters of the problem and the whole advice always fit the line
+    where = clean(path, max(40, min(160, MAX_LINE - 10 - 80 - len(fix))))
+    where += f" [{clean(topic, 100)}]" if topic else ""
     problem = clean(problem, max(80, MAX_LINE - 10 - len(where) - len(fix)))
     return f"{where}: {problem}; {fix}"
 

@@ -409,8 +409,9 @@ def test_the_command_an_advice_names_is_never_cut():
 
     fix = ("their alarms at the policy are none; give them more validation trials, or tune a budget with "
            "`slipviz threshold MODEL --dataset DS --max-false-alarms-per-min F --apply`")
-    text = format_problem("results/" + "r" * 100 + ".json", "the alarm policy never fires " + "x" * 300, fix)
-    assert text.endswith(fix) and len(text) <= MAX_LINE
+    for path in ("results/" + "r" * 100 + ".json", "/" + "p" * 300 + "/result.json"):
+        text = format_problem(path, "the alarm policy never fires " + "x" * 300, fix)
+        assert text.endswith(fix) and len(text) <= MAX_LINE, text
 
 
 def test_sqlite_file_named_bag_is_a_short_line(sqlite_bag, tmp_path, capsys):
@@ -474,7 +475,7 @@ def test_metadata_types_and_topics_that_are_numbers(tmp_path, capsys):
     assert code in (0, 2)
 
 
-@pytest.mark.parametrize("command", ["score", "evaluate", "triage"])
+@pytest.mark.parametrize("command", ["score", "evaluate", "triage", "threshold"])
 def test_a_dataset_of_the_other_ft_mode_is_one_line_naming_it_and_the_build(small_model, tiny_trials, tmp_path, capsys,
                                                                             command):
     """A model that reads F/T as the weight, given a dataset built with --ft wrench: the file and the build that
@@ -483,9 +484,12 @@ def test_a_dataset_of_the_other_ft_mode_is_one_line_naming_it_and_the_build(smal
 
     dataset = tmp_path / "wrench.npz"
     assemble(tiny_trials, ft_mode="wrench").save(dataset)
+    weight = tmp_path / "weight.npz"
+    assemble(tiny_trials).save(weight)
     args = {"score": ["score", small_model, dataset, "-o", tmp_path / "s.csv"],
-            "evaluate": ["evaluate", "--model", small_model, dataset],
-            "triage": ["triage", dataset, "--model", small_model]}[command]
+            "evaluate": ["evaluate", "--model", small_model, weight, dataset],  # two tables: each named before they join
+            "triage": ["triage", dataset, "--model", small_model],
+            "threshold": ["threshold", small_model, "--dataset", dataset, "--quantile", "0.9"]}[command]
     code, err = _cli(capsys, *args)
     assert code == 2 and "Traceback" not in err
     assert f"{dataset}: the model reads F/T as 'weight', this dataset holds it as 'wrench'" in err

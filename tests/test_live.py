@@ -428,6 +428,7 @@ def test_a_new_clock_starts_a_new_recorded_bag_and_each_replays_as_it_ran(bags, 
         deadline = time.monotonic() + 30
         while session.counters.clock_jumps < 2 and time.monotonic() < deadline:  # three clocks
             time.sleep(0.05)
+        time.sleep(0.5)  # the third clock's first audio chunk (the bag plays at 4x)
     finally:
         session.stop.set()
         thread.join(timeout=60)
@@ -437,10 +438,23 @@ def test_a_new_clock_starts_a_new_recorded_bag_and_each_replays_as_it_ran(bags, 
     assert result.records[1] == tmp_path / "session-2"
     assert any("the recording goes on in session-2" in line for line in said), said
     replayed = []
-    for bag in result.records:
+    for n, bag in enumerate(result.records, start=1):
         recording = BagRecording(bag)
         stamps = recording.stamps("wrench")
         assert stamps.size and (np.diff(stamps) > 0).all()  # one clock a bag
-        assert recording.meta.trial_id == result.replay.trial_id  # each bag says who the trial is
+        # each bag says who the trial is, as a trial of its own (datasets refuse one id in two bags), and how its
+        # audio is coded (the server sends both once a clock, before the jump shows on another topic)
+        assert recording.meta.trial_id == result.replay.trial_id + ("" if n == 1 else f"-{n}")
+        assert {"audio_info", "audio"} <= set(recording.streams), (bag, recording.streams)
         replayed += ticks(replay_recording(bag, model, speed=None))
     assert replayed == ticks(result.replay)
+    # a session recording there again: refused for any of its bags, and --force replaces all of them
+    from slipviz.online.live import LiveError
+
+    import shutil
+
+    shutil.rmtree(out)
+    with pytest.raises(LiveError, match="session-2: a recording is already there"):
+        LiveSession("ws://127.0.0.1:9", model, record=out)
+    LiveSession("ws://127.0.0.1:9", model, record=out, replace_record=True, say=said.append)
+    assert not any(p.name.startswith("session-") for p in tmp_path.iterdir()) and "removed" in said[-1]

@@ -166,6 +166,8 @@ def test_cli_bad_input_is_one_line_before_any_work(work, tmp_path, capsys):
          "ending in .rrd"),
         (["triage", str(tmp_path / "none.npz"), "-m", str(model)], "none.npz"),
         (["triage", str(ds), "-m", str(model), "-r", str(tmp_path)], "no recordings found under"),  # an empty folder
+        (["triage", str(ds), "-m", str(model), "-r", str(tmp_path / "bgas")], "opened (" + str(tmp_path / "bgas") +
+         ": path does not exist"),  # a typo: why none opened
         (["label", "review", "--queue", str(tmp_path / "none.json"), "--no-viewer"], "queue not found"),
         (["label", "review", "--no-viewer"], "--queue"),
     ]

@@ -327,7 +327,7 @@ def train(
 def score(
     model: Annotated[Path, typer.Argument(help="Model file.")],
     dataset: Annotated[Path, typer.Argument(help="Dataset (.npz) to score.")],
-    out_path: Annotated[str, typer.Option("--out", "-o", help="Per-frame scores: .csv, .parquet, or a folder (DIR/) of Parquet partitions; a split column says which rows the model trained on (train), tuned on (validation), never saw (test) or left out (unused: slip rows of training trials); other: another condition than the model's; unknown: the dataset is not the one the model was trained on, so no row's split is known.")] = "scores.csv",
+    out_path: Annotated[str, typer.Option("--out", "-o", help="Per-frame scores: .csv, .parquet, or a folder (DIR/) of Parquet partitions; a split column says which rows the model trained on (train), tuned on (validation), never saw (test) or left out (unused: slip rows of training trials); other: another condition than the model's; unknown: the model's split cannot be rebuilt on this dataset (another dataset, or a model without its training context).")] = "scores.csv",
     workers: WorkersOption = 0,
     engine: EngineOption = "local",
     address: AddressOption = None,
@@ -429,7 +429,8 @@ def _evaluate_model(model: Path, datasets: list[Path], result_out: Path | None) 
         check_output_file(result_out, "result", "result.npz")
     detector = load_model(model)
     tables = [_load_table(path) for path in datasets]
-    table = tables[0] if len(tables) == 1 else concat_tables([t.with_modalities(detector.modalities) for t in tables])
+    fitted = [t.for_model(detector, str(path)) for t, path in zip(tables, datasets)]  # each named before they join
+    table = tables[0] if len(tables) == 1 else concat_tables(fitted)
     result = evaluate_model(detector, table, source=", ".join(map(str, datasets)))
     ev = result.extra["evaluation"]
     out.print(f"{model} ({detector.kind_} detector) on {ev['trials']} unseen trial(s) of {ev['source']}:", markup=False)

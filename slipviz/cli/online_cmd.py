@@ -158,7 +158,8 @@ def live_command(
     record: Annotated[
         Optional[Path],
         typer.Option("--record", help="Keep what arrived: OUT as a ROS 2 MCAP bag folder and OUT.rrd beside it, "
-                                      "finished whole on Ctrl-C or when the server is gone (for `view` and `label review`)."),
+                                      "finished whole on Ctrl-C or when the server is gone (for `view` and `label review`); "
+                                      "after each clock jump a new bag OUT-2, OUT-3, ..., each its own trial."),
     ] = None,
     publish_alarm: Annotated[Optional[str], typer.Option("--publish-alarm", help="Send each alarm back through the bridge on this topic (std_msgs/String holding its JSON), so the robot can react.")] = None,
     give_up: Annotated[float, typer.Option("--give-up-after", min=0.0, help="Stop when no server answers for this many seconds (reconnecting until then).")] = 30.0,
@@ -167,7 +168,7 @@ def live_command(
     image_scale: ImageScaleOption = 1.0,
     profile: ProfileOption = None,
     member_thread: MemberThreadOption = False,
-    force: Annotated[bool, typer.Option("--force", help="Replace a recording already at --record OUT (OUT and OUT.rrd).")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Replace a recording already at --record OUT (OUT, OUT-2, ... and OUT.rrd).")] = False,
 ) -> None:
     """Run the detector on a live robot: subscribe over the Foxglove bridge, print each alarm, show it in Rerun, record it."""
     from slipviz.model.contract import load_model

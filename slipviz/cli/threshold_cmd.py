@@ -44,7 +44,7 @@ def threshold_command(
     detector = load_model(model)
     table = FeatureTable.load(dataset)
     result = analyse(detector, table, quantile=quantile, fpr=fpr, best_f1_on=best_f1_on, protocol=protocol, seed=seed,
-                     condition=condition, max_false_alarms_per_min=max_fa)
+                     condition=condition, max_false_alarms_per_min=max_fa, source=str(dataset))
     if apply:
         check_apply(result, model, force=force)  # refused: that one line, not a table and a warning before it
     for line in result.warnings:

@@ -238,8 +238,10 @@ def analyse(
     condition: str | None = None,
     quantiles: Sequence[float] = QUANTILES,
     max_false_alarms_per_min: float | None = None,
+    source: str = "dataset",
 ) -> ThresholdAnalysis:
-    """Candidates and one chosen threshold; exactly one of quantile / fpr / best_f1_on picks it."""
+    """Candidates and one chosen threshold; exactly one of quantile / fpr / best_f1_on picks it. `source` names the
+    dataset in the one line a table the model cannot read gives."""
     if max_false_alarms_per_min is not None:
         if not (max_false_alarms_per_min >= 0 and math.isfinite(max_false_alarms_per_min)):
             raise ThresholdError(f"--max-false-alarms-per-min {max_false_alarms_per_min} must be a number >= 0 (e.g. 1)")
@@ -267,7 +269,7 @@ def analyse(
             raise ThresholdError(f"no rows of condition {condition!r} in this dataset")
     split, warnings = model_split(table, detector, protocol, seed)
     split_matches = not warnings
-    sub = table.for_model(detector)
+    sub = table.for_model(detector, source)
     tuning_mask, test_mask = tuning_and_test_masks(sub, split)
     if not tuning_mask.any() or not split.val.any():
         raise ThresholdError("the split leaves no validation rows in this dataset; add trials or check --protocol")

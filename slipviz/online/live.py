@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import queue
+import re
 import struct
 import threading
 import time
@@ -319,13 +320,33 @@ class _LiveTrial:
         self.meta, self.profile = meta, profile
 
 
-def check_new_recording(*paths: Path) -> None:
-    """LiveError when a recording is already at one of `paths`: what arrived in an earlier session cannot arrive
-    again, so it is replaced only when asked (`--force`)."""
-    for path in map(Path, paths):
+def later_bags(record: Path) -> list[Path]:
+    """The bags a session recording at `record` wrote after its first clock: ``OUT-2``, ``OUT-3``, ..."""
+    record = Path(record)
+    if not record.parent.is_dir():
+        return []
+    return sorted((p for p in record.parent.iterdir() if re.fullmatch(re.escape(record.name) + r"-[0-9]+", p.name)),
+                  key=lambda p: int(p.name.rsplit("-", 1)[1]))
+
+
+def check_new_recording(record: Path, *others: Path) -> None:
+    """LiveError when a recording is already at `record` (or its later clocks' bags, or `others`): what arrived in
+    an earlier session cannot arrive again, so it is replaced only when asked (`--force`)."""
+    for path in [Path(record), *later_bags(record), *map(Path, others)]:
         if path.exists():
             raise LiveError(f"{path}: a recording is already there (an earlier session's, which cannot be recorded "
                             "again); give another --record path, or --force to replace it")
+
+
+def remove_later_bags(record: Path) -> list[Path]:
+    """An earlier session's ``OUT-2``, ``OUT-3``, ... removed (``--force``: its recording is being replaced, and a
+    left-over later clock would read as part of the new one)."""
+    import shutil
+
+    gone = later_bags(record)
+    for path in gone:
+        shutil.rmtree(path) if path.is_dir() else path.unlink()
+    return gone
 
 
 class LiveSession:
@@ -340,6 +361,9 @@ class LiveSession:
             raise LiveError(f"{url}: not a WebSocket URL; give ws://HOST:PORT (foxglove_bridge listens on 8765)")
         if record is not None and not replace_record:
             check_new_recording(record)
+        elif record is not None:
+            for path in remove_later_bags(record):
+                say(f"removed {path}: the earlier session's recording is replaced (--force)")
         self.url, self.detector, self.profile, self.sink, self.record = url, detector, profile, sink, record
         self.on_alarm, self.say, self.give_up_s = on_alarm, say, give_up_s
         self.online_options = online_options
@@ -360,7 +384,9 @@ class LiveSession:
         self._bag = None
         self._conns: dict[str, Any] = {}
         self._records: list[Path] = []  # the bags written so far, one per clock
-        self._trial_info_frame: tuple | None = None  # (channel, payload): opens every later clock's bag too
+        #: topic -> (channel, payload) of what a server sends once per clock (the trial info, the audio format): the
+        #: latest opens every later clock's bag too, since it may arrive before the jump is seen on another topic
+        self._once_per_clock: dict[str, tuple] = {}
         self.replace_record = replace_record
         self._warned: set[str] = set()
         self._clock_start_ns: int | None = None  # the first message time of the current clock
@@ -510,7 +536,7 @@ class LiveSession:
         self._last_time[channel.topic] = log_time
         self._check_session_length(log_time)
         if channel.role is None:  # the trial info: who the trial is, recorded for `view` and `label review`
-            self._trial_info_frame = (channel, payload)
+            self._once_per_clock[channel.topic] = (channel, payload)
             self._record(channel, log_time, payload)
             if not self._trial_info:
                 try:
@@ -522,6 +548,7 @@ class LiveSession:
         if self._online is None:
             self._start(log_time)
         if kind_of(role).name == "audio_info":
+            self._once_per_clock[channel.topic] = (channel, payload)
             self._record(channel, log_time, payload)
             self._audio_info(channel, payload)
             return
@@ -642,11 +669,10 @@ class LiveSession:
         return path
 
     def _close_bag(self) -> None:
-        if self._bag is not None:
-            self._bag.__exit__(None, None, None)
-            self._records.append(Path(self._bag.final))
-            self._bag = None
-            self._conns = {}
+        bag, self._bag, self._conns = self._bag, None, {}  # detached first: a Ctrl-C while it closes does not close it twice
+        if bag is not None:
+            bag.__exit__(None, None, None)
+            self._records.append(Path(bag.final))
 
     def _record(self, channel: Channel, log_time: int, payload: bytes) -> None:
         if self.record is None:
@@ -658,17 +684,28 @@ class LiveSession:
             path.parent.mkdir(parents=True, exist_ok=True)
             self._bag = AtomicBag(path.parent, path.name, "ros2-mcap")
             self._bag.__enter__()
-            info = self._trial_info_frame
-            if self._records and info is not None and info[0] is not channel:  # a later clock: who the trial is, again
-                self._write(info[0], log_time, info[1])
-        self._write(channel, log_time, payload)
+            if self._records:  # a later clock: what the server sent once, again (the trial info as a trial of its own)
+                for topic, (once, data) in self._once_per_clock.items():
+                    if once is not channel:
+                        self._write(once, log_time, data, trial_suffix=f"-{len(self._records) + 1}")
+        self._write(channel, log_time, payload, trial_suffix=f"-{len(self._records) + 1}" if self._records else "")
 
-    def _write(self, channel: Channel, log_time: int, payload: bytes) -> None:
+    def _write(self, channel: Channel, log_time: int, payload: bytes, trial_suffix: str = "") -> None:
+        data = channel.as_cdr(payload)
+        if trial_suffix and channel.role is None:  # each bag its own trial: a second bag of one id is refused by datasets
+            try:
+                message = channel.deserialize(payload)
+                info = json.loads(message.data)
+                info["trial_id"] = f"{info['trial_id']}{trial_suffix}"
+                data = bytes(channel.store.serialize_cdr(type(message)(data=json.dumps(info, sort_keys=True)),
+                                                         channel.msgtype))
+            except Exception:  # not the trial info slipviz writes (or not decodable): kept as it came
+                pass
         conn = self._conns.get(channel.topic)
         if conn is None:
             conn = self._bag.connection(channel.topic, channel.msgtype, channel.store)
             self._conns[channel.topic] = conn
-        self._bag.write(conn, log_time, channel.as_cdr(payload))
+        self._bag.write(conn, log_time, data)
 
     # ------------------------------------------------------------ the end
 
@@ -687,9 +724,11 @@ class LiveSession:
         return LiveResult(result, self.counters, written, stopped_by, self._latency, list(self._records))
 
     def _abort(self) -> None:
-        if self._bag is not None:
-            self._bag.__exit__(LiveError, LiveError("aborted"), None)
-            self._bag = None
+        bag, self._bag = self._bag, None
+        if bag is not None:
+            bag.__exit__(LiveError, LiveError("aborted"), None)
+        if self._records:  # the earlier clocks' bags were finished whole: kept, and said, since the session failed
+            self.say(f"kept {', '.join(map(str, self._records))} (the clocks before the failure, whole)")
         abort = getattr(self.sink, "abort", None)
         if abort is not None:
             abort()
