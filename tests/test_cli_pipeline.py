@@ -163,7 +163,7 @@ def test_bad_requests_fail_before_any_training(built, capsys, tmp_path):
         (["train", ds, "--protocol", "bogus"], "unknown split protocol 'bogus'"),
         (["ablate", ds, "-o", str(work / "x"), "--protocols", "trial,bogus"], "unknown split protocol 'bogus'"),
         (["ablate", ds, "-o", str(work / "x"), "--conditions", "standnig"], "no rows of condition 'standnig'"),
-        (["evaluate", ds], "not a slipviz result file"),  # an .npz, but a dataset
+        (["evaluate", ds], "is a dataset, not a result file"),  # an .npz, but a dataset: --model forgotten
         (["train", str(result)], "not a slipviz dataset file"),  # an .npz, but a result
         (["train", ds, "--precision", "int4"], "--precision 'int4' is not one of float32, bfloat16, float16, int8"),
         (["train", ds, "--fusion", "lat"], "--fusion 'lat': use one of early, late"),

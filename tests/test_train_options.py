@@ -79,7 +79,7 @@ def test_train_options_reach_the_model_and_the_summary(built, capsys):
     assert ae.autoencoder_.widths[1:] == [48, 12]
     steps_per_epoch = math.ceil(ae.n_train_ / 32)
     assert f"{ae.n_epochs_ * steps_per_epoch} gradient steps ({steps_per_epoch} per epoch)" in text, text
-    assert f"kept epoch {ae.best_epoch_}" in text
+    assert f"kept epoch {ae.best_epoch_ + 1}" in text  # counted from 1, as the epochs are
     # the paper's recipe: batch 7000 is one step per epoch here, bottleneck 100 as it is
     paper = work / "paper.slipviz"
     assert run(["train", str(work / "ds.npz"), "-o", str(paper), "--modalities", "ft,mic", "--recipe", "paper",
