@@ -330,7 +330,7 @@ def test_live_streams_to_a_running_viewer_and_keeps_the_same_stream_as_rrd(bags,
     grpc_port = free_port()
     viewer = subprocess.Popen([sys.executable, "-c", "import sys, time, rerun as rr; rr.init('viewer'); "
                                f"print(rr.serve_grpc(grpc_port={grpc_port}), flush=True); time.sleep(120)"],
-                              stdout=subprocess.PIPE, text=True, env=_env())
+                              stdout=subprocess.PIPE, text=True, env={**_env(), "TMPDIR": str(tmp_path)})
     url = viewer.stdout.readline().strip()
     port = free_port()
     server = start_server(bags["ros2-mcap"], port, "--speed", "2")

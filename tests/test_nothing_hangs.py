@@ -133,7 +133,10 @@ def headless_viewer():
     headless_env()
     from rerun.experimental import ViewerClient
 
-    client = ViewerClient.spawn(headless=True, port=_free_port(), hide_welcome_screen=True)
+    from slipviz.viz.viewer import viewer_temp_dir
+
+    with viewer_temp_dir():  # as the library spawns it: its rerun-data folder goes when the run ends
+        client = ViewerClient.spawn(headless=True, port=_free_port(), hide_welcome_screen=True)
     yield client
     import warnings
 

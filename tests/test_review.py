@@ -66,7 +66,10 @@ def test_review_loop_in_a_real_headless_viewer(bags, tmp_path):
     headless_env()
     from rerun.experimental import ViewerClient
 
-    client = ViewerClient.spawn(headless=True, port=9893, hide_welcome_screen=True)
+    from slipviz.viz.viewer import viewer_temp_dir
+
+    with viewer_temp_dir():  # as the library spawns it: its rerun-data folder goes when the run ends
+        client = ViewerClient.spawn(headless=True, port=9893, hide_welcome_screen=True)
     seen = {}
 
     def keys():
