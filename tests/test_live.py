@@ -257,8 +257,13 @@ def test_a_burst_faster_than_the_detector_is_dropped_and_counted_never_queued_wi
     assert counters.dropped > 0 and counters.max_queue <= 4
     assert sum("messages are dropped" in line for line in said) == 1
     assert counters.frames == counters.dropped + sum(1 for _ in _messages(result.record))
-    # what was scored is what was recorded: the replay of the recording still gives the live ticks
-    assert ticks(result.replay) == ticks(replay_recording(result.record, model, speed=None))
+    # what was scored is what was recorded: the replay of the recording still gives the live ticks. Under a burst
+    # the ticks a push completes depend on when the messages arrived (a lagging stream is forced after a wait), so
+    # live may score them in other batches than the replay does, and float32 matrix products round by batch size:
+    # the same ticks and alarms, the scores to ~1e-6 (a CI run gave 1.5540378 against 1.5540385)
+    live, again = ticks(result.replay), ticks(replay_recording(result.record, model, speed=None))
+    assert [(t, alarm) for t, _, alarm in live] == [(t, alarm) for t, _, alarm in again]
+    assert np.allclose([s for _, s, _ in live], [s for _, s, _ in again], rtol=1e-5, atol=1e-9)
 
 
 def test_a_long_session_keeps_its_last_ticks_in_memory_and_counts_them_all(bags, model, tmp_path):
