@@ -422,7 +422,7 @@ def test_a_new_clock_starts_a_new_recorded_bag_and_each_replays_as_it_ran(bags, 
     one clock a bag, so each bag replays tick for tick to what live scored on that clock (one bag holding both
     clocks replayed as one long trial with a 'stale' gap)."""
     port = free_port()
-    server = start_server(bags["ros2-mcap"], port, "--loop", "--speed", "4")
+    server = start_server(bags["ros2-mcap"], port, "--loop", "--speed", "2")  # as the equality test: no burst
     said: list[str] = []
     out = tmp_path / "session"
     session = LiveSession(f"ws://127.0.0.1:{port}", model, record=out, say=said.append, give_up_s=5)
@@ -433,7 +433,7 @@ def test_a_new_clock_starts_a_new_recorded_bag_and_each_replays_as_it_ran(bags, 
         deadline = time.monotonic() + 30
         while session.counters.clock_jumps < 2 and time.monotonic() < deadline:  # three clocks
             time.sleep(0.05)
-        time.sleep(0.5)  # the third clock's first audio chunk (the bag plays at 4x)
+        time.sleep(0.8)  # the third clock's first audio chunk
     finally:
         session.stop.set()
         thread.join(timeout=60)
