@@ -430,7 +430,7 @@ def _evaluate_model(model: Path, datasets: list[Path], result_out: Path | None) 
     detector = load_model(model)
     tables = [_load_table(path) for path in datasets]
     fitted = [t.for_model(detector, str(path)) for t, path in zip(tables, datasets)]  # each named before they join
-    table = tables[0] if len(tables) == 1 else concat_tables(fitted)
+    table = fitted[0] if len(fitted) == 1 else concat_tables(fitted)
     result = evaluate_model(detector, table, source=", ".join(map(str, datasets)))
     ev = result.extra["evaluation"]
     out.print(f"{model} ({detector.kind_} detector) on {ev['trials']} unseen trial(s) of {ev['source']}:", markup=False)

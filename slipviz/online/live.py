@@ -387,7 +387,6 @@ class LiveSession:
         #: topic -> (channel, payload) of what a server sends once per clock (the trial info, the audio format): the
         #: latest opens every later clock's bag too, since it may arrive before the jump is seen on another topic
         self._once_per_clock: dict[str, tuple] = {}
-        self.replace_record = replace_record
         self._warned: set[str] = set()
         self._clock_start_ns: int | None = None  # the first message time of the current clock
         self._trained_s = trained_trial_s(detector)  # read once: the check runs on every message
@@ -659,14 +658,10 @@ class LiveSession:
     # ------------------------------------------------------------ recording
 
     def _next_bag_path(self) -> Path:
-        """Where the next clock's bag goes: OUT first, then OUT-2, OUT-3, ... (past any an earlier session left
-        there, unless it is to be replaced)."""
+        """Where the next clock's bag goes: OUT first, then OUT-2, OUT-3, ... (an earlier session's were refused or,
+        with `replace_record`, removed when the session began)."""
         n = len(self._records) + 1
-        path = self.record if n == 1 else self.record.with_name(f"{self.record.name}-{n}")
-        while n > 1 and path.exists() and not self.replace_record:
-            n += 1
-            path = self.record.with_name(f"{self.record.name}-{n}")
-        return path
+        return self.record if n == 1 else self.record.with_name(f"{self.record.name}-{n}")
 
     def _close_bag(self) -> None:
         bag, self._bag, self._conns = self._bag, None, {}  # detached first: a Ctrl-C while it closes does not close it twice
@@ -677,6 +672,7 @@ class LiveSession:
     def _record(self, channel: Channel, log_time: int, payload: bytes) -> None:
         if self.record is None:
             return
+        suffix = f"-{len(self._records) + 1}" if self._records else ""  # a later clock's bag: its own trial id
         if self._bag is None:
             from slipviz.recordings.synth.writer import AtomicBag
 
@@ -685,10 +681,10 @@ class LiveSession:
             self._bag = AtomicBag(path.parent, path.name, "ros2-mcap")
             self._bag.__enter__()
             if self._records:  # a later clock: what the server sent once, again (the trial info as a trial of its own)
-                for topic, (once, data) in self._once_per_clock.items():
+                for once, data in self._once_per_clock.values():
                     if once is not channel:
-                        self._write(once, log_time, data, trial_suffix=f"-{len(self._records) + 1}")
-        self._write(channel, log_time, payload, trial_suffix=f"-{len(self._records) + 1}" if self._records else "")
+                        self._write(once, log_time, data, trial_suffix=suffix)
+        self._write(channel, log_time, payload, trial_suffix=suffix)
 
     def _write(self, channel: Channel, log_time: int, payload: bytes, trial_suffix: str = "") -> None:
         data = channel.as_cdr(payload)
