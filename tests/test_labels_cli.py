@@ -149,6 +149,14 @@ def test_auto_proposes_and_applies(store: Path, tmp_path: Path, capsys):
     assert json.loads(out)[0]["difference_s"] == pytest.approx(-0.15, abs=1e-6)
     assert LabelStore(store).get(tid).drop_s == pytest.approx(0.4, abs=1e-6)
 
+    # nothing left to write: no undo hint, since `undo` would revert the change of the command before
+    code, out, _ = _run(capsys, "label", "auto", str(trial), "--apply", "--store", str(store))
+    assert code == 0 and "nothing written" in out and "undo" not in out
+
+    # a trial whose start and end the store knows: a time that is no time is still one line (it was a traceback)
+    code, _, err = _run(capsys, "label", "set", tid, "--drop-at", "nan", "--store", str(store))
+    assert code == 2 and len(_error_lines(err)) == 1 and "not a time after the start" in err and "Traceback" not in err
+
 
 def test_auto_on_a_folder_without_recordings_is_an_error_and_writes_nothing(store: Path, tmp_path: Path, capsys):
     (tmp_path / "empty").mkdir()

@@ -235,7 +235,9 @@ def auto(
     note = err if as_json else out  # keep stdout pure JSON
     if apply:
         changes = apply_proposals(labels, proposals)
-        note.print(f"{store}: wrote {len(changes)} change(s); `slipviz label undo` reverts them", markup=False, soft_wrap=True)
+        # with nothing written, `undo` would revert an earlier command's change: no hint then
+        note.print(f"{store}: wrote {len(changes)} change(s); `slipviz label undo` reverts them" if changes else
+                   f"{store}: nothing written: no proposal changes what it holds", markup=False, soft_wrap=True)
     elif any(p.writes_drop for p in proposals):
         note.print("nothing written: add --apply to store the new/update rows", markup=False, soft_wrap=True)
     if problems:

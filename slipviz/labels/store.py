@@ -154,12 +154,22 @@ class LabelStore:
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise LabelError(self.path, f"trial {trial_id!r} is not one of the {len(known)} trials in this store{hint}", fix)
 
+    def _check_drop_values(self, trial_id: str, drop_s: float | None, stamp_ns: int | None) -> None:
+        """Refuse a drop time that is no time at all (NaN, negative, past any recording) or a stamp out of range."""
+        if drop_s is not None and (not math.isfinite(drop_s) or drop_s < 0 or drop_s > MAX_DROP_S):
+            raise LabelError(self.path, f"trial {trial_id!r}: drop time {drop_s:.6g} s is not a time after the start within a recording",
+                             f"give seconds from the recording start (0 to {MAX_DROP_S:.0f})")
+        if stamp_ns is not None and not 0 <= stamp_ns <= INT64_MAX:
+            raise LabelError(self.path, f"trial {trial_id!r}: stamp {str(stamp_ns)[:40]} is not a ROS stamp",
+                             f"give a ROS stamp in ns (0 to {INT64_MAX})")
+
     def check_drop(self, trial_id: str, *, drop_s: float | None = None, stamp_ns: int | None = None,
                    meta: TrialMeta | None = None) -> None:
         """Refuse (LabelError) what would poison a dataset: a drop for a trial id this store has never seen
         when no recording vouches for it (a typo makes a label nothing ever reports), and a drop outside
         the recording it is given with, or of the recording the store learnt the trial's start and end from
         (a real slip would become "all normal")."""
+        self._check_drop_values(trial_id, drop_s, stamp_ns)
         known = self.all()
         if meta is None:
             self.check_known(trial_id, known, "pass --recording PATH to check the id and the drop, or --force to label it anyway")
@@ -193,12 +203,7 @@ class LabelStore:
         _check_source(self.path, source)
         if drop_s is None and stamp_ns is None:
             raise LabelError(self.path, f"trial {trial_id!r}: no drop time given", "give seconds from the start or a stamp")
-        if drop_s is not None and (not math.isfinite(drop_s) or drop_s < 0 or drop_s > MAX_DROP_S):
-            raise LabelError(self.path, f"trial {trial_id!r}: drop time {drop_s:.6g} s is not a time after the start within a recording",
-                             f"give seconds from the recording start (0 to {MAX_DROP_S:.0f})")
-        if stamp_ns is not None and not 0 <= stamp_ns <= INT64_MAX:
-            raise LabelError(self.path, f"trial {trial_id!r}: stamp {str(stamp_ns)[:40]} is not a ROS stamp",
-                             f"give a ROS stamp in ns (0 to {INT64_MAX})")
+        self._check_drop_values(trial_id, drop_s, stamp_ns)
 
         def change(before: LabelRecord | None) -> LabelRecord:
             base = before or LabelRecord(trial_id=trial_id)
