@@ -504,6 +504,17 @@ def test_evaluate_given_a_dataset_without_model_says_to_add_it(tiny_table, tmp_p
     assert code == 2 and f"{dataset}: is a dataset, not a result file" in err and "--model MODEL" in err
 
 
+def test_evaluate_refuses_a_trial_given_twice(small_model, tiny_table, tmp_path, capsys):
+    """The same dataset twice, or a copy beside it, counted every drop and minute twice (a new user's sweep)."""
+    dataset, copy = tmp_path / "ds.npz", tmp_path / "copy.npz"
+    tiny_table.save(dataset)
+    tiny_table.save(copy)
+    for args in ([dataset, dataset], [dataset, copy]):
+        code, err = _cli(capsys, "evaluate", "--model", small_model, *args)
+        assert code == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1
+        assert f"{args[1]}: trial {tiny_table.trials()[0]} is also in {dataset}; give each dataset once" in err
+
+
 def test_train_names_a_missing_dataset_before_an_existing_model(small_model, tmp_path, capsys):
     code, err = _cli(capsys, "train", tmp_path / "nothere.npz", "-o", small_model)
     assert code == 2 and "nothere.npz: dataset not found" in err and "already there" not in err

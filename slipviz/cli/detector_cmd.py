@@ -422,13 +422,14 @@ def _evaluate_model(model: Path, datasets: list[Path], result_out: Path | None) 
     """`evaluate --model`: each dataset scored whole by the model, its figures at the stored policy."""
     from slipviz.evaluation.report import save_result
     from slipviz.evaluation.unseen import evaluate_model
-    from slipviz.features.dataset import concat_tables
+    from slipviz.features.dataset import concat_tables, refuse_shared_trials
     from slipviz.model.contract import load_model
 
     if result_out:
         check_output_file(result_out, "result", "result.npz")
     detector = load_model(model)
     tables = [_load_table(path) for path in datasets]
+    refuse_shared_trials(tables, datasets, "give each dataset once (a trial twice would count its drops and minutes twice)")
     fitted = [t.for_model(detector, str(path)) for t, path in zip(tables, datasets)]  # each named before they join
     table = fitted[0] if len(fitted) == 1 else concat_tables(fitted)
     result = evaluate_model(detector, table, source=", ".join(map(str, datasets)))

@@ -573,12 +573,7 @@ def tables_from_authors(
     if condition is not None and condition not in CONDITIONS:
         raise DatasetError(f"--condition {condition!r} is not one of {', '.join(CONDITIONS)}")
     tables = [table_from_authors(p, frames_root) for p in paths]
-    seen: dict[str, Path] = {}
-    for path, table in zip(map(Path, paths), tables):
-        for tid in table.trials():
-            if tid in seen:
-                raise DatasetError(f"{path}: trial {tid} is also in {seen[tid]}; give each episode once")
-            seen[tid] = path
+    refuse_shared_trials(tables, paths, "give each episode once")
     common = [m for m in tables[0].modalities if all(m in t.modalities for t in tables)]
     if not common:
         raise DatasetError(f"the tables {', '.join(map(str, paths))} share no modality")
@@ -586,6 +581,17 @@ def tables_from_authors(
     if condition is not None:
         table = dataclasses.replace(table, condition=np.full(len(table), condition))
     return relabel_table(table, labels) if labels else table
+
+
+def refuse_shared_trials(tables: Sequence[FeatureTable], names: Sequence[Path | str], fix: str) -> None:
+    """DatasetError when a trial id is in two of the tables: one trial counted twice would leak between train
+    and test, or count its drops and minutes twice in a judgement."""
+    seen: dict[str, Path | str] = {}
+    for name, table in zip(names, tables):
+        for tid in table.trials():
+            if tid in seen:
+                raise DatasetError(f"{name}: trial {tid} is also in {seen[tid]}; {fix}")
+            seen[tid] = name
 
 
 def concat_tables(tables: Sequence[FeatureTable]) -> FeatureTable:
