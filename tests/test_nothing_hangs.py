@@ -97,6 +97,18 @@ def test_connect_to_an_address_nobody_listens_on_is_one_line_at_once(command, ba
     assert elapsed < 5.0, elapsed  # it used to wait in the stream's flush and close for ~20 s
 
 
+@pytest.mark.timeout(60)
+def test_label_review_connect_to_nobody_offers_only_what_review_has(bag, tmp_path, capsys):
+    """`label review` has no --spawn or --save: the line said to use them."""
+    from slipviz.cli import run
+
+    url = f"rerun+http://127.0.0.1:{_free_port()}/proxy"
+    code = run(["label", "review", str(bag), "--store", str(tmp_path / "labels.toml"), "--connect", url])
+    line = _one_error_line(capsys.readouterr().err)
+    assert code == 2 and "connection refused" in line and line.endswith("or leave --connect out"), line
+    assert "--spawn" not in line and "--save" not in line
+
+
 @pytest.mark.viewer
 @pytest.mark.timeout(60)
 @pytest.mark.skipif(RERUN is None, reason="the rerun viewer binary is not installed")

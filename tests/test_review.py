@@ -148,6 +148,18 @@ def test_label_review_cli_no_viewer_from_stdin(bags, tmp_path, monkeypatch, caps
     assert len(errors) == 1 and errors[-1].startswith("error:")
 
 
+def test_label_review_without_a_viewer_says_how_to_type_a_time(bags, tmp_path, monkeypatch, capsys):
+    """Typed straight in, 4.95 read as the key '4' (a new user's sweep): now it says to press d first; and a
+    review that changed nothing gives no undo hint (undo would revert the command before)."""
+    store = tmp_path / "labels.toml"
+    monkeypatch.setattr(sys, "stdin", io.StringIO("4.95\nq\n"))
+    assert run(["label", "review", str(bags[0]), "--store", str(store), "--no-viewer"]) == 0
+    captured = capsys.readouterr()
+    assert "press d first, then type the drop time" in captured.err and "unknown key" not in captured.err
+    assert "drop at cursor" not in captured.err  # there is no cursor without a viewer
+    assert "0 change(s) in this review" in captured.out and "undo" not in captured.out
+
+
 def test_terminal_keys_single_keypress_from_a_tty():
     import os
     import pty

@@ -278,8 +278,9 @@ def review(
     viewer = None if no_viewer else (connect or "spawn")  # spawn falls back to typed times without a display
     result = run_review(paths, store, viewer=viewer, models=model or (), images=not no_images, profile=topic_profile(profile),
                         say=lambda line: err.print(line, markup=False, soft_wrap=True), notes=notes)
-    out.print(f"{store}: {result.changes} change(s) in this review ({result.viewer}); `slipviz label undo` reverts the latest",
-              markup=False, soft_wrap=True)
+    # with no change, `undo` would revert an earlier command's: no hint then
+    out.print(f"{store}: {result.changes} change(s) in this review ({result.viewer})"
+              + ("; `slipviz label undo` reverts the latest" if result.changes else ""), markup=False, soft_wrap=True)
 
 
 def _queue_paths(queue: Path) -> tuple[list[Path], dict[str, str]]:

@@ -302,7 +302,9 @@ class RerunOutput:
             if not str(connect).startswith(("rerun+http://", "rerun+https://", "rerun://")):
                 raise OutputError(f"--connect {connect!r}: not a viewer URL; give rerun+http://HOST:PORT/proxy")
             output = cls("connect", url=str(connect))
-            output.check_viewer()  # before any work: a dead address is said at once, not after the trials are logged
+            others = [k for k in offered.split(" | ") if not k.startswith("--connect")]
+            # before any work: a dead address is said at once, not after the trials are logged
+            output.check_viewer(f"use {' or '.join(others)}" if others else "leave --connect out")
         if output.kind not in allowed:
             raise OutputError(f"{OPTION_NAMES[output.kind]} is not an output of this command; use {offered}")
         output.check_fits(trials, allowed)
@@ -338,13 +340,14 @@ class RerunOutput:
             return self.path / "compare.rrd"
         raise OutputError(f"{OPTION_NAMES[self.kind]} saves no file")
 
-    def check_viewer(self) -> None:
-        """--connect: something accepts connections at the URL's address within seconds (OutputError otherwise)."""
+    def check_viewer(self, instead: str = "use --spawn or --save OUT") -> None:
+        """--connect: something accepts connections at the URL's address within seconds (OutputError otherwise,
+        ending with `instead`: what else the command can do)."""
         host, port = viewer_address(self.url)
         why = refusal(host, port)
         if why is not None:
             raise OutputError(f"--connect {self.url}: no viewer answers at {host}:{port} ({why}); start one there "
-                              f"(`rerun --port {port}`) or use --spawn or --save OUT")
+                              f"(`rerun --port {port}`) or {instead}")
 
     def start_viewer(self) -> None:
         """Before any work: --spawn starts its viewer (or finds one on its port), --connect checks its address.

@@ -39,6 +39,8 @@ from slipviz.viz.rrdfile import APPLICATION_ID, new_stream, release_streams
 from slipviz.viz.view import load_detectors, score_tracks
 
 KEY_HELP = "d drop at cursor · x exclude · n next · p previous · u undo · q quit"
+#: without a viewer there is no cursor: d asks for the time
+TYPED_KEY_HELP = "d then type the drop time · x exclude · n next · p previous · u undo · q quit"
 WAIT_FOR_VIEWER_S = 15.0
 
 
@@ -380,7 +382,7 @@ def open_cursor(viewer, *, detectors=(), images: bool = True, audio: bool = True
             return ViewerCursor.connect(viewer, **options)
         return ViewerCursor(viewer, **options)  # a ViewerClient
     except ViewerUnavailable as exc:
-        say(f"no viewer control ({exc}); type each drop time in seconds from the start instead")
+        say(f"no viewer control ({exc}); press d and type each drop time in seconds from the start instead")
         return PromptCursor()
 
 
@@ -418,6 +420,7 @@ def review(
     trials = [ReviewTrial(Path(p)) for p in found]
     cursor = open_cursor(viewer, detectors=detectors, images=images, audio=audio, say=say)
     result = ReviewResult(viewer=cursor.description)
+    key_help = TYPED_KEY_HELP if isinstance(cursor, PromptCursor) else KEY_HELP
 
     def lanes_of(trial: ReviewTrial) -> LaneLabel:
         record = labels.get(trial.trial_id)
@@ -446,7 +449,7 @@ def review(
                 close()
         note = (notes or {}).get(trial.trial_id)
         say(f"trial {index + 1}/{len(trials)} {trial.trial_id}: {_describe(lanes)}"
-            + (f" (triage: {note})" if note else "") + f"   [{KEY_HELP}]")
+            + (f" (triage: {note})" if note else "") + f"   [{key_help}]")
 
     def record(key: str, trial: ReviewTrial, text: str) -> None:
         result.actions.append(ReviewAction(key, trial.trial_id, text))
@@ -502,8 +505,10 @@ def review(
                         continue
                     index += step
                     show(index)
+                elif key.isdigit() and isinstance(cursor, PromptCursor):
+                    say(f"press d first, then type the drop time: {key_help}")
                 elif key:
-                    say(f"unknown key {key!r}: {KEY_HELP}")
+                    say(f"unknown key {key!r}: {key_help}")
             except SlipvizError as exc:  # one line, then the loop goes on
                 say(f"error: {exc}")
     finally:
