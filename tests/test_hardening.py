@@ -525,3 +525,13 @@ def test_modalities_that_name_none_are_refused_not_read_as_all(tiny_table, tmp_p
     tiny_table.save(dataset)
     code, err = _cli(capsys, "train", dataset, "-o", tmp_path / "m.slipviz", "--modalities", "")
     assert code == 2 and "names no modality" in err and not (tmp_path / "m.slipviz").exists()
+
+
+def test_a_dataset_whose_every_trial_is_excluded_says_so(tiny_trials):
+    """It said "see the warnings above" with no warning above (a new user's sweep)."""
+    from slipviz.features.dataset import DatasetError, assemble
+    from slipviz.recordings.types import TrialLabel
+
+    labels = {t.meta.trial_id: TrialLabel(t.meta.trial_id, excluded=True, reason="gripper failed") for t in tiny_trials}
+    with pytest.raises(DatasetError, match=rf"all {len(tiny_trials)} trial\(s\) are excluded by the labels; include some"):
+        assemble(tiny_trials, labels)

@@ -469,7 +469,12 @@ def assemble(
             }
         )
     if not parts:
-        raise DatasetError("no trial is left after labels and modality checks; see the warnings above")
+        by_label = sum(1 for t in trials if (lab := labels.get(t.meta.trial_id)) is not None and lab.excluded)
+        if by_label == len(trials):
+            raise DatasetError(f"all {len(trials)} trial(s) are excluded by the labels; include some "
+                               "(`slipviz label include TRIAL`) or build without --labels")
+        raise DatasetError(f"no trial is left: {by_label} of {len(trials)} excluded by the labels, the others lack a "
+                           "modality (the warnings above); check their topics or choose --modalities")
     cat = lambda key: np.concatenate([p[key] for p in parts])  # noqa: E731
     return FeatureTable(
         features={m: np.concatenate([p["features"][m] for p in parts]) for m in modalities},
