@@ -183,3 +183,14 @@ def test_set_with_recording_takes_its_start(store: Path, tmp_path: Path, capsys)
     code, _, err = _run(capsys, "label", "set", "other", "--drop-at", "0.5", "--recording", str(trial),
                         "--store", str(store))
     assert code == 2 and "not 'other'" in _error_lines(err)[0]
+
+
+def test_a_binary_file_given_as_the_store_is_not_a_store_to_recover(tmp_path: Path, capsys):
+    """`--labels ds.npz` said "not UTF-8 text; run `slipviz label recover`" and left ds.npz.lock beside it."""
+    dataset = tmp_path / "ds.npz"
+    np.savez(dataset, x=np.arange(100))
+    before = dataset.read_bytes()
+    code, _, err = _run(capsys, "label", "list", "--store", str(dataset))
+    assert code == 2 and len(_error_lines(err)) == 1 and "is not a label store (binary data" in err
+    assert "recover" not in err and dataset.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds.npz"]  # no lock, no journal

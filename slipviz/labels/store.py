@@ -89,9 +89,27 @@ class LabelStore:
         if self.path.is_dir():  # before anything is created beside it (a lock, a journal)
             raise LabelError(self.path, "is a directory, not a label store", "give a .toml file with --store")
         self.journal = Journal(self.path.with_name(self.path.name + ".journal.jsonl"))
+        self._check_not_another_file()
         self.lock = StoreLock(self.path, lock_timeout_s)
         self.user = user or current_user()
         self._txn: _Transaction | None = None
+
+    def _check_not_another_file(self) -> None:
+        """A binary file with no journal beside it was never a label store (a dataset or a model given for
+        --labels): said before a lock is made beside it, and not as a store to recover."""
+        if self.journal.path.exists() or not self.path.is_file():
+            return
+        with open(self.path, "rb") as f:
+            head = f.read(4096)
+        try:
+            head.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            binary = exc.start < len(head) - 4  # not a multi-byte character cut at the end of the head
+        else:
+            binary = False
+        if binary or b"\0" in head:
+            raise LabelError(self.path, "is not a label store (binary data, not the TOML text slipviz writes)",
+                             "give the label store's path (e.g. labels.toml), or a new path to start one")
 
     def __repr__(self) -> str:
         return f"LabelStore({str(self.path)!r})"
