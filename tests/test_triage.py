@@ -113,7 +113,7 @@ def work(bags, tmp_path_factory):
 
 
 @pytest.mark.timeout(240)
-def test_cli_json_save_and_review_walk_one_queue(work, capsys):
+def test_cli_json_save_and_review_walk_one_queue(work, capsys, monkeypatch):
     from slipviz.cli import run
     from slipviz.viz.viewer import queue_order, trial_ids
 
@@ -130,7 +130,8 @@ def test_cli_json_save_and_review_walk_one_queue(work, capsys):
     assert all(t["label_offset_s"] == 0.0 for t in trials if t["has_drop"])  # labels are the detected drops here
 
     queue_rrd = folder / "out" / "queue.rrd"
-    assert run(["triage", str(ds), "-m", str(model), "-r", str(bags), "--top", "3", "--save", str(queue_rrd)]) == 0
+    monkeypatch.chdir(folder)  # the recordings given relative to here, the review run from elsewhere (below)
+    assert run(["triage", str(ds), "-m", str(model), "-r", "bags", "--top", "3", "--save", str(queue_rrd)]) == 0
     shown = capsys.readouterr().out
     top = [t["trial_id"] for t in trials[:3]]
     assert "worst first" in shown and top[0] in shown
@@ -138,6 +139,8 @@ def test_cli_json_save_and_review_walk_one_queue(work, capsys):
     assert queue_order([queue_rrd]) == top  # ... and their ranks: `slipviz open` starts at the worst
     queue_json = queue_rrd.with_suffix(".json")
     assert [t["trial_id"] for t in read_queue(queue_json)] == top
+    assert all(Path(t["path"]).is_absolute() for t in read_queue(queue_json))  # they held only where triage ran
+    monkeypatch.chdir(folder / "out")
 
     # the review walks the queue in its order, saying why each trial is there
     import io

@@ -295,6 +295,9 @@ def _queue_paths(queue: Path) -> tuple[list[Path], dict[str, str]]:
         raise TriageError(f"{queue}: trial {missing[0]} has no recording path ({len(missing)} in all); "
                           "rerun `slipviz triage` with --recordings DIR")
     gone = [t["path"] for t in trials if not Path(t["path"]).exists()]
+    if gone and not Path(gone[0]).is_absolute():  # a queue written before its paths were absolute
+        raise TriageError(f"{queue}: recording {gone[0]} is not here ({len(gone)} in all): its path is relative to "
+                          "the folder triage ran in; run the review there, or rerun `slipviz triage`")
     if gone:
         raise TriageError(f"{queue}: recording {gone[0]} is gone ({len(gone)} in all); rerun `slipviz triage` "
                           "with --recordings where they are now")

@@ -212,7 +212,8 @@ def triage_dataset(table: FeatureTable, detector, *, recordings: Sequence[Path |
             raise TriageError(f"none of the recordings under {', '.join(map(str, recordings))} opened{why}; "
                               "pass the bags or trial folders the dataset was built from")
         detected = {m.trial_id: (m.drop_ns, m.drop_source) for m in metas}
-        paths = {m.trial_id: str(m.source) for m in metas}
+        # absolute: `label review --queue` runs from any folder (relative paths held only where triage ran)
+        paths = {m.trial_id: str(Path(m.source).resolve()) for m in metas}
         absent = [t for t in table.trials() if t not in paths]
         if len(absent) == len(table.trials()):
             raise TriageError(f"none of the dataset's {len(absent)} trials is among the recordings given "
