@@ -417,6 +417,31 @@ def test_cli_live_keeps_an_earlier_sessions_recording(model, model_file, tmp_pat
     assert LiveSession("ws://127.0.0.1:9", model, record=out, replace_record=True).record == out  # asked: allowed
 
 
+def test_a_new_trial_on_a_clock_that_goes_on_is_a_bag_of_its_own(model, tmp_path):
+    """`serve A B` with B recorded after A: the clock goes forward, only the trial info says a new trial began. One
+    bag held both trials as one long one (with A's id and a 'longer than any trial' warning); now each is its own
+    bag with its own id, and each replays to what live scored on it."""
+    specs = sorted(plan_trials(2, objects=["book"], seed=23, params=TINY_PARAMS), key=lambda spec: spec.start_ns)
+    folder = tmp_path / "bags"
+    first, second = (folder / write_trial(spec, folder, "ros2-mcap").path for spec in specs)
+    assert BagRecording(first).meta.end_ns < BagRecording(second).meta.start_ns  # forward: no clock jump back
+    port = free_port()
+    server = start_server(first, port, str(second), "--speed", "2")
+    try:
+        result, said = run_live(f"ws://127.0.0.1:{port}", model, record=tmp_path / "session")
+    finally:
+        stop(server)
+    assert result.records == [tmp_path / "session", tmp_path / "session-2"], said
+    assert any(line.startswith(f"a new trial from the server ({specs[1].trial_id})") and line.endswith(
+        "the recording goes on in session-2") for line in said), said
+    assert not any("longer than any" in line for line in said), said
+    assert [BagRecording(bag).meta.trial_id for bag in result.records] == [spec.trial_id for spec in specs]  # no suffix
+    replayed = []
+    for bag in result.records:
+        replayed += ticks(replay_recording(bag, model, speed=None))
+    assert replayed == ticks(result.replay)
+
+
 def test_a_new_clock_starts_a_new_recorded_bag_and_each_replays_as_it_ran(bags, model, tmp_path):
     """A looping bag (or a restarted robot) sends the clock back: the session's recording goes on in OUT-2, OUT-3, ...,
     one clock a bag, so each bag replays tick for tick to what live scored on that clock (one bag holding both
@@ -451,6 +476,7 @@ def test_a_new_clock_starts_a_new_recorded_bag_and_each_replays_as_it_ran(bags, 
         # audio is coded (the server sends both once a clock, before the jump shows on another topic)
         assert recording.meta.trial_id == result.replay.trial_id + ("" if n == 1 else f"-{n}")
         assert {"audio_info", "audio"} <= set(recording.streams), (bag, recording.streams)
+        assert not [w for w in recording.warnings if "duplicate" in str(w)], recording.warnings  # carried over once
         replayed += ticks(replay_recording(bag, model, speed=None))
     assert replayed == ticks(result.replay)
     # a session recording there again: refused for any of its bags, and --force replaces all of them

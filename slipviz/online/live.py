@@ -380,6 +380,10 @@ class LiveSession:
         self._pushed: set[str] = set()
         self._decode_roles: set[str] = set()
         self._trial_info: dict = {}
+        self._clock_trial: str | None = None  # the trial id the server gave on this clock (a new one: a new trial)
+        self._ids_in_bags: set[str] = set()  # trial ids the earlier bags hold: a bag of one again gets a suffix
+        self._ids_in_bag: set[str] = set()
+        self._carried: dict[str, bytes] = {}  # topic -> what was carried over into the current bag, not yet sent again
         self._last_time: dict[str, int] = {}
         self._bag = None
         self._conns: dict[str, Any] = {}
@@ -522,10 +526,14 @@ class LiveSession:
 
     def _frame(self, channel: Channel, log_time: int, payload: bytes, arrival: int) -> None:
         last = self._last_time.get(channel.topic)
+        # a message the server sends once a clock, again no later than before: the next clock's (a loop shows its
+        # jump on the other topics later) or a resend; carried into the next clock's bag, never twice into this one
+        repeat = last is not None and log_time <= last
         if last is not None and log_time < last - CLOCK_JUMP_NS:
             self.counters.clock_jumps += 1  # per topic; said once per jump (every topic's clock jumps with it)
             recording = self._bag is not None
             self._new_clock()
+            repeat = False  # the first of the new clock
             now = time.monotonic()
             if now - self._jump_said > JUMP_SAID_S:
                 bag = f"; the recording goes on in {self._next_bag_path().name}" if recording else ""
@@ -535,20 +543,29 @@ class LiveSession:
         self._last_time[channel.topic] = log_time
         self._check_session_length(log_time)
         if channel.role is None:  # the trial info: who the trial is, recorded for `view` and `label review`
+            info = _trial_info_of(channel, payload)
+            trial = info.get("trial_id") if info is not None else None
+            if trial is not None and self._clock_trial is not None and trial != self._clock_trial:
+                # another trial on a clock that went on (forward, as `serve A B` plays B): one bag, one trial
+                recording = self._bag is not None
+                self._new_clock()
+                bag = f"; the recording goes on in {self._next_bag_path().name}" if recording else ""
+                self.say(f"a new trial from the server ({clean(str(trial), 80)}): the detector starts over{bag}")
+            if trial is not None and self._clock_trial is None:
+                self._clock_trial = trial
             self._once_per_clock[channel.topic] = (channel, payload)
-            self._record(channel, log_time, payload)
-            if not self._trial_info:
-                try:
-                    self._trial_info = json.loads(channel.deserialize(payload).data)
-                except Exception:
-                    pass
+            if not repeat:
+                self._record(channel, log_time, payload)
+            if not self._trial_info and info is not None:
+                self._trial_info = info
             return
         role = channel.role
         if self._online is None:
             self._start(log_time)
         if kind_of(role).name == "audio_info":
             self._once_per_clock[channel.topic] = (channel, payload)
-            self._record(channel, log_time, payload)
+            if not repeat:
+                self._record(channel, log_time, payload)
             self._audio_info(channel, payload)
             return
         if role == "audio" and self._audio is None:
@@ -611,6 +628,7 @@ class LiveSession:
         detector takes the new clock; the ticks go on into the same result and viewer trial."""
         self._last_time.clear()
         self._clock_start_ns = None
+        self._clock_trial = None
         self._close_bag()  # one clock a bag: a bag whose clock goes back replays as something else than what ran
         if self._online is None:
             return
@@ -668,11 +686,12 @@ class LiveSession:
         if bag is not None:
             bag.__exit__(None, None, None)
             self._records.append(Path(bag.final))
+            self._ids_in_bags |= self._ids_in_bag
+            self._ids_in_bag = set()
 
     def _record(self, channel: Channel, log_time: int, payload: bytes) -> None:
         if self.record is None:
             return
-        suffix = f"-{len(self._records) + 1}" if self._records else ""  # a later clock's bag: its own trial id
         if self._bag is None:
             from slipviz.recordings.synth.writer import AtomicBag
 
@@ -680,23 +699,27 @@ class LiveSession:
             path.parent.mkdir(parents=True, exist_ok=True)
             self._bag = AtomicBag(path.parent, path.name, "ros2-mcap")
             self._bag.__enter__()
+            self._carried = {}
             if self._records:  # a later clock: what the server sent once, again (the trial info as a trial of its own)
                 for once, data in self._once_per_clock.values():
                     if once is not channel:
-                        self._write(once, log_time, data, trial_suffix=suffix)
-        self._write(channel, log_time, payload, trial_suffix=suffix)
+                        self._write(once, log_time, data)
+                        self._carried[once.topic] = data
+        if self._carried.pop(channel.topic, None) == payload:
+            return  # the server sent it again on this clock, as carried over: once in the bag (twice read as duplicates)
+        self._write(channel, log_time, payload)
 
-    def _write(self, channel: Channel, log_time: int, payload: bytes, trial_suffix: str = "") -> None:
+    def _write(self, channel: Channel, log_time: int, payload: bytes) -> None:
         data = channel.as_cdr(payload)
-        if trial_suffix and channel.role is None:  # each bag its own trial: a second bag of one id is refused by datasets
-            try:
+        info = _trial_info_of(channel, payload) if channel.role is None else None
+        if info is not None and isinstance(info.get("trial_id"), str):
+            trial = info["trial_id"]
+            if trial in self._ids_in_bags:  # each bag its own trial: a second bag of one id is refused by datasets
+                info["trial_id"] = f"{trial}-{len(self._records) + 1}"
                 message = channel.deserialize(payload)
-                info = json.loads(message.data)
-                info["trial_id"] = f"{info['trial_id']}{trial_suffix}"
                 data = bytes(channel.store.serialize_cdr(type(message)(data=json.dumps(info, sort_keys=True)),
                                                          channel.msgtype))
-            except Exception:  # not the trial info slipviz writes (or not decodable): kept as it came
-                pass
+            self._ids_in_bag.add(trial)
         conn = self._conns.get(channel.topic)
         if conn is None:
             conn = self._bag.connection(channel.topic, channel.msgtype, channel.store)
@@ -728,3 +751,12 @@ class LiveSession:
         abort = getattr(self.sink, "abort", None)
         if abort is not None:
             abort()
+
+
+def _trial_info_of(channel: Channel, payload: bytes) -> dict | None:
+    """The JSON object of a trial info message (slipviz's own topic); None for anything else or what cannot be read."""
+    try:
+        info = json.loads(channel.deserialize(payload).data)
+    except Exception:
+        return None
+    return info if isinstance(info, dict) else None
