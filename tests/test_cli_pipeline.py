@@ -31,7 +31,12 @@ def test_train_score_and_errors(built, capsys):
     rows = list(csv.DictReader(open(work / "s.csv")))
     assert {"trial_id", "split", "nap", "sap", "recon", "threshold", "alarm", "label"} <= set(rows[0])
     splits = {r["split"] for r in rows}
-    assert {"train", "test"} <= splits <= {"train", "validation", "test", "unused"}
+    assert {"train", "test"} <= splits <= {"train", "validation", "test"}  # split by trial: no row left "unused"
+    part = {}
+    for r in rows:  # each trial's rows, slip rows too, in one part (they were "unused" in training trials, a sweep saw)
+        part.setdefault(r["trial_id"], set()).add(r["split"])
+    assert all(len(parts) == 1 for parts in part.values()), part
+    assert any(r["label"] == "1" and r["split"] == "train" for r in rows)
     assert run(["score", str(model), str(work / "ds.npz"), "-o", str(work / "s.parquet")]) == 0
     assert pq.read_table(work / "s.parquet").num_rows == len(rows)
     capsys.readouterr()

@@ -327,7 +327,7 @@ def train(
 def score(
     model: Annotated[Path, typer.Argument(help="Model file.")],
     dataset: Annotated[Path, typer.Argument(help="Dataset (.npz) to score.")],
-    out_path: Annotated[str, typer.Option("--out", "-o", help="Per-frame scores: .csv, .parquet, or a folder (DIR/) of Parquet partitions; a split column says which rows the model trained on (train), tuned on (validation), never saw (test) or left out (unused: slip rows of training trials); other: another condition than the model's; unknown: the model's split cannot be rebuilt on this dataset (another dataset, or a model without its training context).")] = "scores.csv",
+    out_path: Annotated[str, typer.Option("--out", "-o", help="Per-frame scores: .csv, .parquet, or a folder (DIR/) of Parquet partitions; a split column says which rows the model trained on (train), tuned on (validation), never saw (test) or left out (unused: with --protocol paper, slip rows outside its test rows; split by trial, each row is in its trial's part); other: another condition than the model's; unknown: the model's split cannot be rebuilt on this dataset (another dataset, or a model without its training context).")] = "scores.csv",
     workers: WorkersOption = 0,
     engine: EngineOption = "local",
     address: AddressOption = None,
