@@ -406,12 +406,12 @@ def test_the_command_an_advice_names_is_never_cut():
     """The longest advice (the policy that never fires: ~180 characters with its command) stays whole, and the line
     with it still fits the CLI's cap; cut at 160, it read `sl ... ld MODEL`."""
     from slipviz.errors import MAX_LINE, format_problem
+    from slipviz.evaluation.report import MODEL_FIX, NO_MODEL_FIX
 
-    fix = ("their alarms at the policy are none; give them more validation trials, or tune a budget with "
-           "`slipviz threshold MODEL --dataset DS --max-false-alarms-per-min F --apply`")
-    for path in ("results/" + "r" * 100 + ".json", "/" + "p" * 300 + "/result.json"):
-        text = format_problem(path, "the alarm policy never fires " + "x" * 300, fix)
-        assert text.endswith(fix) and len(text) <= MAX_LINE, text
+    for fix in (MODEL_FIX, NO_MODEL_FIX):
+        for path in ("results/" + "r" * 100 + ".json", "/" + "p" * 300 + "/result.json"):
+            text = format_problem(path, "the alarm policy never fires " + "x" * 300, fix)
+            assert text.endswith(fix) and len(text) <= MAX_LINE, text
 
 
 def test_sqlite_file_named_bag_is_a_short_line(sqlite_bag, tmp_path, capsys):

@@ -254,7 +254,7 @@ def train(
     An existing model file is replaced only with --force, and kept as FILE.prev (replacing an older .prev).
     """
     from slipviz.evaluation.experiment import DETECTORS, FUSIONS, TrainConfig, run
-    from slipviz.evaluation.report import save_result, warn_silent_policies
+    from slipviz.evaluation.report import MODEL_FIX, save_result, warn_silent_policies
     from slipviz.model.io import check_replace, keep_previous
 
     _check_protocols([protocol])
@@ -318,7 +318,7 @@ def train(
     if training["warning"]:
         err.print(f"warning: {training['warning']}", markup=False, soft_wrap=True)
     _print_result(result)
-    warn_silent_policies([result], model_out)
+    warn_silent_policies([result], model_out, MODEL_FIX)
     if result_out:
         save_result(result, result_out)
 

@@ -396,7 +396,15 @@ _RESULT_ARRAYS = ("score", "label", "trial_id", "object", "pattern", "row_condit
 CONDITION_ORDER = ("standing", "moving", "disturbance", "all")
 
 
-def warn_silent_policies(results: Sequence[Result], where: Path | str) -> str | None:
+#: what to do about a policy that never fires: with the model file at hand (train) ...
+MODEL_FIX = ("its alarms at the policy are none; give it more validation trials, or tune a budget with "
+             "`slipviz threshold MODEL --dataset DS --max-false-alarms-per-min F --apply`")
+#: ... and where no model file is kept (ablate's results, evaluate's report)
+NO_MODEL_FIX = ("give them more validation trials, or train the one you need and tune it: "
+                "`slipviz threshold MODEL --dataset DS --max-false-alarms-per-min F --apply`")
+
+
+def warn_silent_policies(results: Sequence[Result], where: Path | str, fix: str = NO_MODEL_FIX) -> str | None:
     """One warning line (and its text) naming the models whose alarm policy never fires, or None.
 
     Their detection figures at the policy are zeros by construction, not a measurement: said where the
@@ -409,9 +417,7 @@ def warn_silent_policies(results: Sequence[Result], where: Path | str) -> str | 
     silent = [f"{r.row_name} [{r.condition}]" for r in results if r.policy_never_fires()]
     if not silent:
         return None
-    return warn(where, f"the alarm policy of {len(silent)} model(s) {NEVER_FIRES}: {listed(silent)}",
-                "their alarms at the policy are none; give them more validation trials, or tune a budget with "
-                "`slipviz threshold MODEL --dataset DS --max-false-alarms-per-min F --apply`")
+    return warn(where, f"the alarm policy of {len(silent)} model(s) {NEVER_FIRES}: {listed(silent)}", fix)
 
 
 def evaluate_results(paths: Sequence[Path | str], out_dir: Path | str) -> tuple[list[Result], dict[str, Path]]:
