@@ -524,3 +524,26 @@ def test_people_walk_nearer_or_farther_and_swing_their_legs():
     assert len(walking) > 10 and len(sliding) > 10
     assert walking.max() > 1.5 * walking.min()  # feet apart, then passing each other
     assert sliding.max() - sliding.min() <= 1  # synth 4's rigid legs
+
+
+def test_a_set_cut_short_keeps_its_settings_so_other_settings_are_refused(tmp_path, monkeypatch, capsys):
+    """Interrupted before its manifest, a rerun with another resolution and format was accepted into the same folder:
+    one trial id as an MCAP folder and a ROS 1 bag at two resolutions (a new user's sweep)."""
+    import slipviz.recordings.synth.generate as generate
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    out = tmp_path / "set"
+    monkeypatch.setattr(generate, "run_tasks", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        generate_set(out, plan_trials(2, seed=5, params=SynthParams(width=32, height=24)))
+    monkeypatch.undo()
+    assert json.loads((out / "manifest.json").read_text())["trials"] == []
+    code = run(["synth", str(out), "-n", "2", "--seed", "5", "--resolution", "64x48", "-j", "1"])
+    err = capsys.readouterr().err
+    assert code == 2 and "a run cut short began this set with other settings (width, height differ)" in err, err
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json"]
+    # the same settings complete the set
+    manifest = generate_set(out, plan_trials(2, seed=5, params=SynthParams(width=32, height=24)), workers=1)
+    assert len(manifest["trials"]) == 2 and manifest["total_bytes"] > 0

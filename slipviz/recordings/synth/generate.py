@@ -402,6 +402,12 @@ def generate_set(
     if earlier is not None:  # before any bag is written: a refused set changes nothing
         check_addition(out_dir / "manifest.json", earlier, specs, settings)
     out_dir.mkdir(parents=True, exist_ok=True)
+    if earlier is None:
+        # the settings first, with no trial yet: a run cut short leaves them, so a rerun with other settings is
+        # refused (it mixed two resolutions under one id) and one with the same settings completes the set
+        write_json_atomic(out_dir / "manifest.json", {
+            "generator": GENERATOR_VERSION, "command": command, "format": fmt, "params": settings["params"],
+            **({"with": settings["with"]} if extra else {}), "trials": [], "total_bytes": 0})
     jobs = [(spec, str(out_dir), fmt, extra) for spec in specs]
     step = (lambda i, result: on_trial(result)) if on_trial else None
     results: list[TrialResult] = run_tasks(_work, jobs, engine or Engine(workers=workers or 0), on_result=step)
@@ -441,8 +447,16 @@ def check_addition(path: Path, earlier: dict, specs: Sequence[TrialSpec], settin
     regenerated in place: its bytes come out the same."""
     differ = [key for key in (*settings, *({"with"} & set(earlier) - set(settings))) if earlier.get(key) != settings.get(key)]
     if differ:
-        raise SynthError(f"{path}: its {len(earlier['trials'])} trials were generated with another "
-                         f"{' and '.join(differ)}; give another folder for this set, or the same settings to add to it")
+        named = []
+        for key in differ:  # the parameters by name: "params" alone does not say what to change
+            was, now = earlier.get(key), settings.get(key)
+            named += ([k for k in {**was, **now} if was.get(k) != now.get(k)] if isinstance(was, dict) and isinstance(now, dict)
+                      else [key])
+        n = len(earlier["trials"])
+        what = (f"its {n} trial(s) were generated with other settings" if n else
+                "a run cut short began this set with other settings")
+        raise SynthError(f"{path}: {what} ({', '.join(named)} differ); give another folder for this set, or the same "
+                         "settings to add to it")
     known = {t["trial_id"]: t for t in earlier["trials"]}
     clash = [spec.trial_id for spec in specs
              if spec.trial_id in known and known[spec.trial_id].get("truth") != _as_json(_truth(spec))]
