@@ -112,6 +112,18 @@ def check_output_file(path: Path | str, what: str = "output", example: str = "ou
     return path
 
 
+def check_output_folder(path: Path | str, what: str = "output") -> Path:
+    """`path` as a Path if a folder can hold the output there (it exists as one, or can be made); else SlipvizError
+    with one line. Call before any work: errno text after an hour's work says little and loses it."""
+    from slipviz.errors import SlipvizError
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise SlipvizError(f"{path}: exists and is not a folder; give a folder (new or existing) for the {what}")
+    check_output_file(path / "probe", what)  # the nearest existing folder on the way: there, and writable
+    return path
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write `data` to a temp file beside `path`, fsync it, os.replace it over `path`, fsync the dir."""
     path = check_output_file(path, probe=False)

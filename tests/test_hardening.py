@@ -535,3 +535,16 @@ def test_a_dataset_whose_every_trial_is_excluded_says_so(tiny_trials):
     labels = {t.meta.trial_id: TrialLabel(t.meta.trial_id, excluded=True, reason="gripper failed") for t in tiny_trials}
     with pytest.raises(DatasetError, match=rf"all {len(tiny_trials)} trial\(s\) are excluded by the labels; include some"):
         assemble(tiny_trials, labels)
+
+
+def test_a_report_or_a_set_where_a_file_is_is_refused_before_any_work(tmp_path, capsys):
+    """`evaluate RESULTS -o FILE` said "File exists; check the path ..." after the report was built, and
+    `synth FILE` gave errno text (a new user's sweep): now one line naming the folder wanted, first."""
+    taken = tmp_path / "taken.txt"
+    taken.write_text("mine")
+    for args in (["evaluate", tmp_path / "no-results", "-o", taken], ["synth", taken, "-n", "1"],
+                 ["evaluate", tmp_path / "no-results", "-o", taken / "sub"]):
+        code, err = _cli(capsys, *args)
+        assert code == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+        assert f"{taken}: " in err and ("is not a folder" in err or "is not a directory" in err), err
+    assert taken.read_text() == "mine"

@@ -401,8 +401,10 @@ def evaluate(
     if model is not None:
         _evaluate_model(model, results, result_out)
         return
+    from slipviz.atomic import check_output_folder
     from slipviz.evaluation.report import evaluate_results
 
+    check_output_folder(out_dir, "report")  # before the results are read: a file or a read-only folder at -o
     rerun_file = None
     if rerun_out is not None:
         from slipviz.viz.output import RerunOutput

@@ -753,7 +753,9 @@ def ablate(
 
 def ablate_to(out_dir: Path | str, table: FeatureTable, config: TrainConfig, **options) -> list[Result]:
     """`ablate`, each result saved under out_dir as soon as it exists (a later failure loses nothing finished)."""
-    out_dir = Path(out_dir)
+    from slipviz.atomic import check_output_folder
+
+    out_dir = check_output_folder(out_dir, "results")
     ablation_plan(table, options.get("sensor_sets"), options.get("conditions"), options.get("protocols", ("trial", "paper")))
     out_dir.mkdir(parents=True, exist_ok=True)
     return ablate(table, config, on_result=lambda r: save_result(r, out_dir / result_filename(r)), **options)

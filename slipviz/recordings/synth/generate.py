@@ -30,7 +30,7 @@ from slipviz.recordings.synth.writer import FORMATS, AtomicBag, Messages, bag_na
 from slipviz.recordings.messages import COMPRESSED_IMAGE, KINDS, SYNTH_KINDS, SynthContext
 from slipviz.recordings.typestore import TRIAL_INFO_TOPIC, TRIAL_INFO_TYPE
 from slipviz.recordings.types import CONDITIONS, OBJECTS, PATTERNS
-from slipviz.atomic import atomic_write_bytes
+from slipviz.atomic import atomic_write_bytes, check_output_folder
 from slipviz.engine import Engine, run_tasks
 
 HAND_TOPIC = HSR_TOPICS["hand_rgb"][0]
@@ -393,6 +393,7 @@ def generate_set(
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise SynthError(f"{out_dir}: exists and is not a folder; give a folder for the generated bags")
+    check_output_folder(out_dir, "generated bags")
     params = specs[0].params if specs else SynthParams()
     extra = check_extra(extra)
     settings = _as_json({"generator": GENERATOR_VERSION, "format": fmt, "params": asdict(params)})
