@@ -189,6 +189,34 @@ def test_reconnects_after_the_server_is_killed_and_restarted(bags, model):
     assert ticks_before > 5 and len(box["result"].replay.ticks) > ticks_before + 2
 
 
+def test_a_server_that_comes_up_after_live_starts_is_a_first_connect_not_a_reconnect(bags, model):
+    """Started before its server, live said "lost ... reconnecting", then "reconnected", and counted a reconnect
+    (a new user's sweep): it had never been connected."""
+    port = free_port()
+    said: list[str] = []
+    session = LiveSession(f"ws://127.0.0.1:{port}", model, say=said.append, give_up_s=20)
+    thread = threading.Thread(target=session.run)
+    thread.start()
+    server = None
+    try:
+        deadline = time.monotonic() + 20
+        while not said and time.monotonic() < deadline:
+            time.sleep(0.02)
+        server = start_server(bags["ros2-mcap"], port, "--loop")
+        while session.counters.frames < 50 and time.monotonic() < deadline:
+            time.sleep(0.02)
+    finally:
+        session.stop.set()
+        thread.join(timeout=30)
+        if server is not None:
+            stop(server)
+    assert session.counters.frames >= 50 and session.counters.reconnects == 0, said
+    assert said[0].startswith(f"warning: ws://127.0.0.1:{port}: no server answers yet") and said[0].endswith("trying again")
+    assert sum("no server answers yet" in line for line in said) == 1  # once, however many tries
+    assert any(line.startswith("connected to ") for line in said), said
+    assert not any(line.startswith(("lost ", "reconnected ")) for line in said), said
+
+
 def _corrupt_copy(bag: Path, out_dir: Path, every: int = 10) -> tuple[Path, int]:
     """The bag again as a ROS 2 MCAP, every `every`-th wrench message cut to 7 bytes; returns it and how many."""
     reader = open_reader([bag])

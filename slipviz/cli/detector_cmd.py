@@ -91,8 +91,9 @@ def _print_result(result) -> None:
     ev = result.events()
     events = (
         "events need whole trials (split by trial)" if ev is None else
-        f"detected {ev['detected']}/{ev['trials']} trials, median delay {ev['delay_median_s']:.2f} s, "
-        f"{ev['false_alarms_per_min']:.2f} false alarms/min"
+        f"detected {ev['detected']}/{ev['trials']} trials, "
+        + (f"median delay {ev['delay_median_s']:.2f} s, " if ev["detected"] else "no delay to report, ")
+        + f"{ev['false_alarms_per_min']:.2f} false alarms/min"
     )
     out.print(
         f"{result.row_name} [{result.protocol} split, {result.condition}]: AUROC {m['auroc']:.4f}  "

@@ -221,7 +221,7 @@ def live_command(
     lat = result.replay.latency
     malformed = sum(counters.malformed.values())
     out.print(
-        f"stopped ({result.stopped_by}): {counters.ticks} ticks, {len(result.replay.onsets)} alarms; "
+        f"stopped ({result.stopped_by}): {counters.ticks} ticks, {len(result.replay.onsets)} alarm(s); "
         f"{counters.frames} messages, {counters.dropped} dropped (queue full), {malformed} malformed, "
         f"{counters.reconnects} reconnects{f', {counters.published} alarms published' if publish_alarm else ''}; tick latency median {_ms(lat['median_ms'])} / p99 {_ms(lat['p99_ms'])} ms",
         markup=False, soft_wrap=True,

@@ -399,6 +399,7 @@ class LiveSession:
         self._arrivals: dict[int, int] = {}  # tick stamp -> arrival of the frame whose push scored it (latency)
         self._latency: list[float] = []
         self._jump_said = -1e9
+        self._was_connected = False  # a first connection that fails is "not yet", not "lost"
         #: what the model reads, known before connecting; warmed up then, so the first frames do not queue behind it
         self._probe = OnlineDetector(detector, profile=profile, **online_options)
 
@@ -486,13 +487,17 @@ class LiveSession:
         kind = event[0]
         if kind == "connected":
             _, subprotocol, lost_at = event
-            if lost_at is None:
+            if lost_at is None or not self._was_connected:  # a server not up yet at first is no reconnect
                 self.say(f"connected to {self.url} ({subprotocol})")
             else:
                 self.counters.reconnects += 1
                 self.say(f"reconnected to {self.url} after {time.monotonic() - lost_at:.1f} s")
+            self._was_connected = True
         elif kind == "lost":
-            self.say(f"lost {self.url} ({event[1]}); reconnecting")
+            if self._was_connected:
+                self.say(f"lost {self.url} ({event[1]}); reconnecting")
+            else:
+                self._warn_once("not yet", f"{self.url}: no server answers yet ({event[1]}); trying again")
         elif kind == "advertise":
             _, roles, problems = event
             for line in problems:
