@@ -47,6 +47,11 @@ def test_train_score_and_errors(built, capsys):
     assert run(["train", str(work / "ds.npz"), "--modalities", "thermal"]) == 2
     assert "unknown modality" in capsys.readouterr().err
     assert run(["score", str(work / "s.csv"), str(work / "ds.npz")]) == 2
+    capsys.readouterr()
+    assert run(["score", str(work / "ds.npz"), str(model)]) == 2  # the two swapped: said so, not "SafetensorError"
+    err = capsys.readouterr().err
+    assert "ds.npz: is a .npz (a dataset or a result), not a model file" in err and "slipviz score MODEL DATASET" in err
+    assert len(err.strip().splitlines()) == 1
 
 
 def test_train_at_a_precision_saves_it_with_statistics_of_its_own(built, capsys):

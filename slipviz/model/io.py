@@ -90,6 +90,14 @@ def model_file_errors(path: Path | str):
         raise ModelError(f"{path}: model file is incomplete or inconsistent ({exc.__class__.__name__}); retrain it") from None
 
 
+def _starts_with(path: Path, magic: bytes) -> bool:
+    try:
+        with open(path, "rb") as f:
+            return f.read(len(magic)) == magic
+    except OSError:
+        return False
+
+
 def read_model_file(
     path: Path | str, expected_class: str | None = None, with_tensors: bool = True
 ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -118,8 +126,12 @@ def read_model_file(
             tensors = {name: handle.get_tensor(name) for name in handle.keys()} if with_tensors else {}
     except ModelError:
         raise
-    except Exception as exc:  # safetensors raises several types for damaged files
-        raise ModelError(f"{path}: not a readable model file ({type(exc).__name__}); retrain or copy it again") from None
+    except Exception:  # safetensors raises several types for damaged files
+        if _starts_with(path, b"PK\x03\x04"):  # a zip: numpy's .npz, which slipviz writes for datasets and results
+            raise ModelError(f"{path}: is a .npz (a dataset or a result), not a model file; give the .slipviz file "
+                             "`slipviz train -o` wrote (commands take the model first: `slipviz score MODEL DATASET`)") from None
+        raise ModelError(f"{path}: not a readable model file (damaged or not written by slipviz); retrain or copy "
+                         "it again") from None
     if with_tensors:
         check_tensors(path, header, tensors)
     return header, tensors
