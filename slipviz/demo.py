@@ -75,8 +75,10 @@ TARGET_MEDIAN_DELAY_S = 0.2
 
 
 def normal_time(minutes: float) -> str:
-    """Minutes of normal operation as an engineer reads them: seconds under two minutes."""
-    return f"{minutes * 60:.0f} s" if minutes < 2 else f"{minutes:.1f} min"
+    """Minutes of normal operation as an engineer reads them: seconds under two minutes (tenths under one, so a
+    rate per minute can be checked against it)."""
+    seconds = minutes * 60
+    return f"{seconds:.1f} s" if seconds < 60 else f"{seconds:.0f} s" if minutes < 2 else f"{minutes:.1f} min"
 
 
 def events_line(at: dict) -> str:
