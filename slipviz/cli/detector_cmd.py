@@ -333,7 +333,12 @@ def score(
     engine: EngineOption = "local",
     address: AddressOption = None,
 ) -> None:
-    """Score every frame of a dataset: NAP, SAP, reconstruction error and the alarm (each trial on its own, on all cores)."""
+    """Score every frame of a dataset: NAP, SAP, reconstruction error and the alarm (each trial on its own, on all cores).
+
+    Times: stamp_ns is each 10 Hz tick's ROS stamp; t_s counts from the trial's first tick (up to 0.1 s after the
+    recording starts), t_drop_s from the drop. To label a drop seen here exactly, give its stamp:
+    `slipviz label set TRIAL --stamp STAMP_NS` (--drop-at counts from the recording start).
+    """
     from slipviz.evaluation.scores import check_scores_path, is_parquet_folder, score_table, write_scores
     from slipviz.evaluation.unseen import outside_trained_range
     from slipviz.model.contract import load_model
