@@ -114,11 +114,13 @@ def ensure_recordings(recordings: Path | None, work_dir: Path, notes: list[str])
         return Path(recordings)
     if DEMO_RECORDINGS.exists():
         return DEMO_RECORDINGS
-    from slipviz.recordings.synth.generate import demo_plan, generate_set
+    from slipviz.recordings.synth.generate import demo_plan, earlier_manifest, generate_set
 
     target = work_dir / "demo-recordings"
     plan = demo_plan()
-    if not (target / "manifest.json").exists():
+    earlier = earlier_manifest(target)
+    listed = {t["trial_id"] for t in earlier["trials"]} if earlier is not None else set()
+    if not {spec.trial_id for spec in plan} <= listed:  # none yet, or a run cut short: generate_set completes it
         notes.append(f"{DEMO_RECORDINGS} not found here: generated the demo set into {target}")
         generate_set(target, plan, "ros2-mcap", workers=0, command=f"slipviz synth {target} --demo")
     if not (target / LABELS_NAME).exists():

@@ -470,6 +470,47 @@ def test_a_new_trial_on_a_clock_that_goes_on_is_a_bag_of_its_own(model, tmp_path
     assert replayed == ticks(result.replay)
 
 
+def test_two_trials_looped_are_a_bag_a_pass_each_with_its_own_audio_format(model, tmp_path):
+    """`serve A B --loop`, B at another audio rate: B is a new trial (a bag, its own audio format: it kept A's), the
+    wrap back to A a clock jump (it read as a new trial and counted no jump), and A's bag again holds only A's."""
+    import dataclasses
+
+    first_spec, second_spec = sorted(plan_trials(2, objects=["book"], seed=23, params=TINY_PARAMS), key=lambda s: s.start_ns)
+    second_spec = dataclasses.replace(second_spec, params=dataclasses.replace(TINY_PARAMS, audio_rate=8_000))
+    folder = tmp_path / "bags"
+    first, second = (folder / write_trial(spec, folder, "ros2-mcap").path for spec in (first_spec, second_spec))
+    port = free_port()
+    server = start_server(first, port, str(second), "--loop", "--speed", "2")
+    said: list[str] = []
+    session = LiveSession(f"ws://127.0.0.1:{port}", model, record=tmp_path / "session", say=said.append, give_up_s=5)
+    box = {}
+    thread = threading.Thread(target=lambda: box.update(result=session.run()))
+    thread.start()
+    try:
+        deadline = time.monotonic() + 40
+        while session.counters.clock_jumps < 1 and time.monotonic() < deadline:  # A, B, then A again
+            time.sleep(0.05)
+        time.sleep(0.8)
+    finally:
+        session.stop.set()
+        thread.join(timeout=60)
+        stop(server)
+    result = box["result"]
+    assert result.records[:3] == [tmp_path / "session", tmp_path / "session-2", tmp_path / "session-3"], said
+    assert sum(line.startswith("a new trial from the server") for line in said) == 1, said  # B; the wrap is a jump
+    assert any(line.startswith("clock jumped back") for line in said), said
+    ids = [first_spec.trial_id, second_spec.trial_id, f"{first_spec.trial_id}-3"]
+    rates = [16_000, 8_000, 16_000]
+    replayed = []
+    for bag, trial_id, rate in zip(result.records, ids, rates):
+        recording = BagRecording(bag)
+        assert recording.meta.trial_id == trial_id
+        assert recording.audio_format().sample_rate == rate, bag
+        assert not [w for w in recording.warnings if "duplicate" in str(w)], recording.warnings
+        replayed += ticks(replay_recording(bag, model, speed=None))
+    assert replayed == ticks(result.replay)
+
+
 def test_a_new_clock_starts_a_new_recorded_bag_and_each_replays_as_it_ran(bags, model, tmp_path):
     """A looping bag (or a restarted robot) sends the clock back: the session's recording goes on in OUT-2, OUT-3, ...,
     one clock a bag, so each bag replays tick for tick to what live scored on that clock (one bag holding both

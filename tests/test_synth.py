@@ -531,19 +531,47 @@ def test_a_set_cut_short_keeps_its_settings_so_other_settings_are_refused(tmp_pa
     one trial id as an MCAP folder and a ROS 1 bag at two resolutions (a new user's sweep)."""
     import slipviz.recordings.synth.generate as generate
 
-    def interrupted(*args, **kwargs):
+    def cut_short_after_one(fn, items, engine=None, *, on_result=None, **options):
+        on_result(0, fn(list(items)[0]))  # the first trial written, then Ctrl-C
         raise KeyboardInterrupt
 
+    def cut_short_before_any(*args, **options):
+        raise KeyboardInterrupt
+
+    specs = plan_trials(2, seed=5, params=SynthParams(width=32, height=24))
     out = tmp_path / "set"
-    monkeypatch.setattr(generate, "run_tasks", interrupted)
+    monkeypatch.setattr(generate, "run_tasks", cut_short_before_any)
     with pytest.raises(KeyboardInterrupt):
-        generate_set(out, plan_trials(2, seed=5, params=SynthParams(width=32, height=24)))
+        generate_set(out, specs)
+    assert list(out.iterdir()) == []  # nothing written: the folder is not held to those settings
+    monkeypatch.setattr(generate, "run_tasks", cut_short_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        generate_set(out, specs)
     monkeypatch.undo()
     assert json.loads((out / "manifest.json").read_text())["trials"] == []
+    written = sorted(p.name for p in out.iterdir())
+    assert len(written) == 2  # the manifest and the first trial's bag
     code = run(["synth", str(out), "-n", "2", "--seed", "5", "--resolution", "64x48", "-j", "1"])
     err = capsys.readouterr().err
     assert code == 2 and "a run cut short began this set with other settings (width, height differ)" in err, err
-    assert sorted(p.name for p in out.iterdir()) == ["manifest.json"]
+    assert sorted(p.name for p in out.iterdir()) == written
     # the same settings complete the set
-    manifest = generate_set(out, plan_trials(2, seed=5, params=SynthParams(width=32, height=24)), workers=1)
+    manifest = generate_set(out, specs, workers=1)
     assert len(manifest["trials"]) == 2 and manifest["total_bytes"] > 0
+
+
+def test_the_demo_completes_a_generated_set_that_was_cut_short(tmp_path, monkeypatch):
+    """The settings go into manifest.json before the first trial: a demo stopped while it generated its set left a
+    manifest, and every later demo took the set as there (a review caught it)."""
+    import slipviz.demo as demo
+    import slipviz.recordings.synth.generate as generate
+
+    monkeypatch.setattr(demo, "DEMO_RECORDINGS", tmp_path / "no-checkout-here")
+    target = tmp_path / "work" / "demo-recordings"
+    target.mkdir(parents=True)
+    (target / "manifest.json").write_text(json.dumps({"trials": []}))  # what a cut-short run leaves
+    calls = []
+    monkeypatch.setattr(generate, "generate_set", lambda out, plan, *a, **k: calls.append((out, len(plan))))
+    notes: list[str] = []
+    assert demo.ensure_recordings(None, tmp_path / "work", notes) == target
+    assert calls == [(target, len(generate.demo_plan()))] and "generated the demo set" in notes[0]

@@ -437,8 +437,8 @@ def _evaluate_model(model: Path, datasets: list[Path], result_out: Path | None) 
         check_output_file(result_out, "result", "result.npz")
     detector = load_model(model)
     tables = [_load_table(path) for path in datasets]
-    refuse_shared_trials(tables, datasets, "give each dataset once (a trial twice would count its drops and minutes twice)")
     fitted = [t.for_model(detector, str(path)) for t, path in zip(tables, datasets)]  # each named before they join
+    refuse_shared_trials(fitted, datasets, "give each dataset once (a trial twice would count its drops and minutes twice)")
     table = fitted[0] if len(fitted) == 1 else concat_tables(fitted)
     result = evaluate_model(detector, table, source=", ".join(map(str, datasets)))
     ev = result.extra["evaluation"]

@@ -470,7 +470,7 @@ def assemble(
         )
     if not parts:
         by_label = sum(1 for t in trials if (lab := labels.get(t.meta.trial_id)) is not None and lab.excluded)
-        if by_label == len(trials):
+        if trials and by_label == len(trials):
             raise DatasetError(f"all {len(trials)} trial(s) are excluded by the labels; include some "
                                "(`slipviz label include TRIAL`) or build without --labels")
         raise DatasetError(f"no trial is left: {by_label} of {len(trials)} excluded by the labels, the others lack a "

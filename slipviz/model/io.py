@@ -127,7 +127,7 @@ def read_model_file(
     except ModelError:
         raise
     except Exception:  # safetensors raises several types for damaged files
-        if _starts_with(path, b"PK\x03\x04"):  # a zip: numpy's .npz, which slipviz writes for datasets and results
+        if path.suffix.lower() == ".npz" and _starts_with(path, b"PK\x03\x04"):  # slipviz's datasets and results
             raise ModelError(f"{path}: is a .npz (a dataset or a result), not a model file; give the .slipviz file "
                              "`slipviz train -o` wrote (commands take the model first: `slipviz score MODEL DATASET`)") from None
         raise ModelError(f"{path}: not a readable model file (damaged or not written by slipviz); retrain or copy "

@@ -381,6 +381,7 @@ class LiveSession:
         self._decode_roles: set[str] = set()
         self._trial_info: dict = {}
         self._clock_trial: str | None = None  # the trial id the server gave on this clock (a new one: a new trial)
+        self._last_trial: str | None = None  # the last trial id the server gave, on any clock
         self._ids_in_bags: set[str] = set()  # trial ids the earlier bags hold: a bag of one again gets a suffix
         self._ids_in_bag: set[str] = set()
         self._carried: dict[str, bytes] = {}  # topic -> what was carried over into the current bag, not yet sent again
@@ -550,14 +551,20 @@ class LiveSession:
         if channel.role is None:  # the trial info: who the trial is, recorded for `view` and `label review`
             info = _trial_info_of(channel, payload)
             trial = info.get("trial_id") if info is not None else None
-            if trial is not None and self._clock_trial is not None and trial != self._clock_trial:
-                # another trial on a clock that went on (forward, as `serve A B` plays B): one bag, one trial
-                recording = self._bag is not None
-                self._new_clock()
-                bag = f"; the recording goes on in {self._next_bag_path().name}" if recording else ""
-                self.say(f"a new trial from the server ({clean(str(trial), 80)}): the detector starts over{bag}")
-            if trial is not None and self._clock_trial is None:
-                self._clock_trial = trial
+            if trial is not None and self._last_trial is not None and trial != self._last_trial:
+                if self._clock_trial is not None:
+                    # another trial on a clock that went on (forward, as `serve A B` plays B): one bag, one trial
+                    recording = self._bag is not None
+                    self._new_clock()
+                    self._last_time[channel.topic] = self._clock_start_ns = log_time  # B's clock: a wrap back shows
+                    bag = f"; the recording goes on in {self._next_bag_path().name}" if recording else ""
+                    self.say(f"a new trial from the server ({clean(str(trial), 80)}): the detector starts over{bag}")
+                # what the server sent once for the trial before (its audio format) is not this one's: it sends its own
+                self._once_per_clock.clear()
+                self._audio = None
+            if trial is not None:
+                self._last_trial = trial
+                self._clock_trial = self._clock_trial or trial
             self._once_per_clock[channel.topic] = (channel, payload)
             if not repeat:
                 self._record(channel, log_time, payload)
@@ -629,8 +636,9 @@ class LiveSession:
             self.sink.begin(_LiveTrial(meta, self.profile), result)
 
     def _new_clock(self) -> None:
-        """The server's clock went back (a restarted robot, a looping bag): what is pending is scored, then a fresh
-        detector takes the new clock; the ticks go on into the same result and viewer trial."""
+        """The server's clock went back (a restarted robot, a looping bag) or a new trial began on it: what is
+        pending is scored, then a fresh detector takes the new clock; the ticks go on into the same result and
+        viewer trial, the recording into a new bag."""
         self._last_time.clear()
         self._clock_start_ns = None
         self._clock_trial = None
@@ -649,7 +657,9 @@ class LiveSession:
         latency_ns = time.perf_counter_ns() - self._arrival if self._arrival else 0
         self._latency.append(latency_ns / 1e6)
         if self.publish_alarm is not None:
-            alarm = {"trial_id": onset.trial_id, "stamp_ns": onset.stamp_ns, "score": onset.score, "channel": onset.channel}
+            # the trial the server says is on now (the session's one result keeps the first trial's id)
+            alarm = {"trial_id": self._clock_trial or onset.trial_id, "stamp_ns": onset.stamp_ns, "score": onset.score,
+                     "channel": onset.channel}
             if self._receiver.send_alarm(alarm):
                 self.counters.published += 1
         if self.on_alarm is not None:

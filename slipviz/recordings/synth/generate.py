@@ -390,10 +390,7 @@ def generate_set(
     `engine`, whose nodes must all see out_dir) and a manifest.json; returns the manifest (trials in spec order)."""
     if fmt not in FORMATS:
         raise SynthError(f"unknown format {fmt!r}; use one of {', '.join(FORMATS)}")
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise SynthError(f"{out_dir}: exists and is not a folder; give a folder for the generated bags")
-    check_output_folder(out_dir, "generated bags")
+    out_dir = check_output_folder(out_dir, "generated bags")
     params = specs[0].params if specs else SynthParams()
     extra = check_extra(extra)
     settings = _as_json({"generator": GENERATOR_VERSION, "format": fmt, "params": asdict(params)})
@@ -410,8 +407,19 @@ def generate_set(
             "generator": GENERATOR_VERSION, "command": command, "format": fmt, "params": settings["params"],
             **({"with": settings["with"]} if extra else {}), "trials": [], "total_bytes": 0})
     jobs = [(spec, str(out_dir), fmt, extra) for spec in specs]
-    step = (lambda i, result: on_trial(result)) if on_trial else None
-    results: list[TrialResult] = run_tasks(_work, jobs, engine or Engine(workers=workers or 0), on_result=step)
+    done = []
+
+    def step(i: int, result: TrialResult) -> None:
+        done.append(i)
+        if on_trial:
+            on_trial(result)
+
+    try:
+        results: list[TrialResult] = run_tasks(_work, jobs, engine or Engine(workers=workers or 0), on_result=step)
+    except BaseException:
+        if earlier is None and not done:  # nothing written: the folder is not held to this run's settings
+            (out_dir / "manifest.json").unlink(missing_ok=True)
+        raise
     manifest = {"generator": GENERATOR_VERSION, "command": command, "format": fmt, "params": settings["params"],
                 **({"with": settings["with"]} if extra else {}), "trials": _as_json([asdict(r) for r in results])}
     if earlier is not None:
@@ -456,8 +464,8 @@ def check_addition(path: Path, earlier: dict, specs: Sequence[TrialSpec], settin
         n = len(earlier["trials"])
         what = (f"its {n} trial(s) were generated with other settings" if n else
                 "a run cut short began this set with other settings")
-        raise SynthError(f"{path}: {what} ({', '.join(named)} differ); give another folder for this set, or the same "
-                         "settings to add to it")
+        raise SynthError(f"{path}: {what} ({', '.join(named)} {'differs' if len(named) == 1 else 'differ'}); give "
+                         "another folder for this set, the same settings to add to it, or remove the folder to start over")
     known = {t["trial_id"]: t for t in earlier["trials"]}
     clash = [spec.trial_id for spec in specs
              if spec.trial_id in known and known[spec.trial_id].get("truth") != _as_json(_truth(spec))]
