@@ -548,3 +548,22 @@ def test_a_report_or_a_set_where_a_file_is_is_refused_before_any_work(tmp_path, 
         assert code == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
         assert f"{taken}: " in err and ("is not a folder" in err or "is not a directory" in err), err
     assert taken.read_text() == "mine"
+
+
+def test_dataset_build_counts_a_skipped_recording_in_its_summary(tiny_bags, tmp_path, capsys):
+    """One unreadable bag among good ones is skipped with a warning (exit 0, the rest is usable); the summary said
+    nothing of it (a new user's sweep)."""
+    from slipviz.features.dataset import FeatureTable, build_dataset
+
+    broken = tmp_path / "trunc.mcap"
+    whole = next(tiny_bags[0].glob("*.mcap")) if tiny_bags[0].is_dir() else tiny_bags[0]
+    broken.write_bytes(whole.read_bytes()[:2000])
+    skipped: list[Path] = []
+    with pytest.warns(RecordingWarning, match="trunc.mcap: skipped: cannot open"):
+        build_dataset([*tiny_bags[:2], broken], workers=1, on_skip=skipped.append)
+    assert skipped == [broken]
+    code = run(["dataset", "build", *map(str, (*tiny_bags[:2], broken)), "-o", str(tmp_path / "ds.npz"),
+                "--cache", str(tmp_path / "cache"), "-j", "1"])
+    summary = " ".join(capsys.readouterr().out.split())
+    assert code == 0 and "from 2 trials" in summary and "; 1 recording(s) skipped as unusable (warned above)" in summary
+    assert len(FeatureTable.load(tmp_path / "ds.npz").trials()) == 2

@@ -63,20 +63,23 @@ def dataset_build(
     """Decode recordings into 10 Hz features with labels; cached, so only changed recordings are decoded again.
 
     The authors' synchronised table CSVs (id, mfcc00.., cur_hand_weight, data_dir, now_timegap, label) are read as
-    they are, several at once; --labels applies to them too.
+    they are, several at once; --labels applies to them too. A recording that cannot be opened is skipped with a
+    warning and counted in the summary when the others make a dataset (exit 0); none usable is an error (exit 2).
     """
     from slipviz.features.dataset import build_dataset
 
     check_output_file(out_path, "dataset", "dataset.npz")
     runner = engine_of(workers, engine, address)
+    skipped: list[Path] = []
     with progress_bar("Features", None) as step:
         table = build_dataset(paths, cache_dir=cache, labels=label_overrides(labels), modalities=_modalities(modalities),
                               ft_mode=ft, frames_root=frames, profile=topic_profile(profile), on_progress=step,
-                              engine=runner, condition=condition)
+                              engine=runner, condition=condition, on_skip=skipped.append)
     table.save(out_path)
     out.print(
         f"{out_path}: {len(table)} samples ({int(table.label.sum())} slip) from {len(table.trials())} trials, "
         f"modalities {', '.join(table.modalities)}, {len(table.excluded)} excluded"
+        + (f"; {len(skipped)} recording(s) skipped as unusable (warned above)" if skipped else "")
     )
 
 

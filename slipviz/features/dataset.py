@@ -198,6 +198,7 @@ def load_trials(
     on_progress: Callable[[str], None] | None = None,
     workers: int = 1,
     engine: Engine | None = None,
+    on_skip: Callable[[Path], None] | None = None,
 ) -> list[TrialFeatures]:
     """Full-grid features of each recording, from the cache when it is current.
 
@@ -206,7 +207,7 @@ def load_trials(
     must all see `cache_dir`); the result is identical to one worker: the same
     arrays in the given order, the same cache entries (written atomically) and
     the same warnings. A recording that cannot be used is skipped with a
-    warning; none usable -> DatasetError.
+    warning (and `on_skip(path)`); none usable -> DatasetError.
     """
     engine = engine or Engine(workers=workers)
     cache = FeatureCache(cache_dir) if cache_dir else None
@@ -231,6 +232,8 @@ def load_trials(
             if len(paths) > 1:  # one recording: the error below is its one line, not a warning and the same again
                 warn(path, f"skipped: {problem[0]}", problem[1])
             problems.append(problem[2])
+            if on_skip:
+                on_skip(path)
         results[i] = trial
         if on_progress:
             on_progress(path.name)
@@ -524,12 +527,13 @@ def build_dataset(
     workers: int = 1,
     condition: str | None = None,
     engine: Engine | None = None,
+    on_skip: Callable[[Path], None] | None = None,
 ) -> FeatureTable:
     """What `slipviz dataset build` does: recordings (or the authors' table CSVs) -> one FeatureTable.
 
     `modalities` default: every modality all trials share (opt-in ones only
-    when named). `on_progress(name, total)` runs after each recording; `engine`
-    (or `workers` local processes) decodes the recordings, see load_trials.
+    when named). `on_progress(name, total)` runs after each recording, `on_skip(path)` for each skipped as
+    unusable; `engine` (or `workers` local processes) decodes the recordings, see load_trials.
     `condition` names the condition of table rows (their CSV does not say it).
     """
     from slipviz.recordings.source import find_recordings, no_recordings  # lazy: the reader pulls rosbags in
@@ -551,7 +555,8 @@ def build_dataset(
     if not found:
         raise no_recordings(paths, DatasetError)
     step = (lambda name: on_progress(name, len(found))) if on_progress else None
-    trials = load_trials(found, cache_dir=cache_dir, profile=profile, on_progress=step, workers=workers, engine=engine)
+    trials = load_trials(found, cache_dir=cache_dir, profile=profile, on_progress=step, workers=workers, engine=engine,
+                         on_skip=on_skip)
     refuse_duplicate_trials(trials)
     if modalities is None:
         modalities = default_dataset_modalities(set.intersection(*(set(t.modalities) for t in trials)))
