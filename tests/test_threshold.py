@@ -211,6 +211,7 @@ def test_threshold_cli_tunes_and_applies_an_alarm_policy(trained, tmp_path, caps
     assert run(argv) == 0
     text = capsys.readouterr().out
     assert "chosen policy" in text and "FA/min" in text and "test trials at it" in text
+    assert "add --apply to save the chosen alarm policy" in " ".join(text.split())  # not "threshold": a policy is chosen
     assert SlipDetector.load(model).alarm_policy_ is None  # not applied
     assert run(argv + ["--apply"]) == 0
     stored = SlipDetector.load(model).alarm_policy_

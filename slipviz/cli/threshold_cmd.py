@@ -97,4 +97,5 @@ def threshold_command(
             out.print(f"{model}: threshold {_g(result.chosen.threshold)} saved (was {_g(result.current.threshold)}; "
                       f"{len(detector.threshold_history_)} entries in its history)", markup=False, soft_wrap=True)
     else:
-        out.print("nothing written: add --apply to save the chosen threshold in the model", markup=False)
+        chosen = "alarm policy" if result.policy is not None else "threshold"
+        out.print(f"nothing written: add --apply to save the chosen {chosen} in the model", markup=False)
