@@ -116,7 +116,7 @@ def test_synth_refuses_other_settings_or_an_id_standing_for_another_trial(tmp_pa
     capsys.readouterr()
     assert run(["synth", str(out), "--trials", "1", "--seed", "3", *SYNTH, "--duration", "3.0"]) == 2
     line = _one_line(capsys.readouterr().err)
-    assert "manifest.json" in line and "(duration_s differ)" in line and "another folder" in line  # which setting, by name
+    assert "manifest.json" in line and "(duration_s differs)" in line and "another folder" in line  # which setting, by name
     # --failed-fraction 1 makes the first trial fail: the same id, another trial
     assert run(["synth", str(out), "--trials", "2", "--seed", "1", *SYNTH, "--failed-fraction", "0.5"]) == 2
     line = _one_line(capsys.readouterr().err)
