@@ -82,6 +82,11 @@ def format_problem(path: Path | str, problem: str, fix: str, topic: str | None =
     return f"{where}: {problem}; {fix}"
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (systemd, `docker stop`, a supervisor), raised where Ctrl-C would be: the same clean stop, every
+    atomic write finished or removed and a live recording closed whole."""
+
+
 def warn(path: Path | str, problem: str, fix: str, topic: str | None = None) -> str:
     """Emit a RecordingWarning and return its text (callers also keep it in lists)."""
     text = format_problem(path, problem, fix, topic)

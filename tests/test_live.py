@@ -110,7 +110,10 @@ def test_live_equals_the_replay_of_what_it_recorded(bags, model, tmp_path, fmt):
     assert result.replay.trial_id == original.trial_id  # the trial info topic travels too
 
 
-def test_cli_live_prints_each_alarm_and_ctrl_c_leaves_a_whole_mcap_and_rrd(bags, model_file, tmp_path):
+@pytest.mark.parametrize("stop_signal, said", [(signal.SIGINT, "Ctrl-C"), (signal.SIGTERM, "SIGTERM")])
+def test_cli_live_prints_each_alarm_and_ctrl_c_leaves_a_whole_mcap_and_rrd(bags, model_file, tmp_path, stop_signal, said):
+    """Ctrl-C, and SIGTERM (what systemd, `docker stop` and supervisors send: it left only temp files, a sweep saw),
+    finish the recording whole."""
     from rerun.chunk import RrdReader
 
     from slipviz.viz import entities as E
@@ -124,7 +127,7 @@ def test_cli_live_prints_each_alarm_and_ctrl_c_leaves_a_whole_mcap_and_rrd(bags,
         first = live.stderr.readline()  # once connected (the model loaded and warmed up), ...
         assert first.startswith("connected to ws://"), first + live.stderr.read()
         time.sleep(6)  # ... the bag (2.5 s of bag time) plays about twice through
-        live.send_signal(signal.SIGINT)
+        live.send_signal(stop_signal)
         stdout, stderr = live.communicate(timeout=60)
     finally:
         stop(server)
@@ -132,7 +135,8 @@ def test_cli_live_prints_each_alarm_and_ctrl_c_leaves_a_whole_mcap_and_rrd(bags,
             live.kill()
     assert live.returncode == 0, stderr
     assert "Traceback" not in stderr
-    assert "stopped (Ctrl-C)" in stdout and f"wrote {out}" in stdout
+    assert f"stopped ({said})" in stdout and f"wrote {out}" in stdout
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp file left beside it
     # the bag is whole (its metadata written, every message readable) and replays to the alarms live printed
     recording = BagRecording(out)
     assert recording.stamps("wrench").size > 100

@@ -183,18 +183,35 @@ def run(argv: list[str] | None = None) -> int:
         raise
     code = code if isinstance(code, int) else 0  # typer.Exit(n) comes back as a return value here
     if code == INTERRUPTED:  # Typer turns Ctrl-C into Exit(130) without a word
-        err.print("interrupted (Ctrl-C): stopped; files are written whole or not at all, so nothing half-written is left",
+        by = "SIGTERM" if _terminated else "Ctrl-C"
+        err.print(f"interrupted ({by}): stopped; files are written whole or not at all, so nothing half-written is left",
                   markup=False, soft_wrap=True)
+        return TERMINATED if _terminated else code
     return code
 
 
-#: the exit status of a command stopped by Ctrl-C (128 + SIGINT)
+#: the exit status of a command stopped by Ctrl-C (128 + SIGINT) or by SIGTERM (128 + 15)
 INTERRUPTED = 130
+TERMINATED = 143
+_terminated = False
+
+
+def _terminate(signum, frame) -> None:
+    """SIGTERM stops a command as Ctrl-C does (a KeyboardInterrupt in the main thread): no write is left
+    half-done, and a live recording is closed whole (it was lost, only temp files left)."""
+    global _terminated
+    from slipviz.errors import Terminated
+
+    _terminated = True
+    raise Terminated
 
 
 def main() -> None:
+    import signal
+
+    signal.signal(signal.SIGTERM, _terminate)  # the command line only: a caller of `run` keeps its own handling
     code = run()
-    if code == INTERRUPTED:
+    if code in (INTERRUPTED, TERMINATED):
         # Everything the interrupted command was writing has been cleaned up while the KeyboardInterrupt
         # unwound; what is left is the interpreter's own exit, which joins the stopped worker pool's thread,
         # and that thread can wait forever on a result a killed worker half-sent. Ctrl-C must always end.

@@ -158,7 +158,7 @@ def live_command(
     record: Annotated[
         Optional[Path],
         typer.Option("--record", help="Keep what arrived: OUT as a ROS 2 MCAP bag folder and OUT.rrd beside it, "
-                                      "finished whole on Ctrl-C or when the server is gone (for `view` and `label review`); "
+                                      "finished whole on Ctrl-C, on SIGTERM (systemd, docker stop) or when the server is gone (for `view` and `label review`); "
                                       "after each clock jump or new trial from the server a new bag OUT-2, OUT-3, ..., each its own trial."),
     ] = None,
     publish_alarm: Annotated[Optional[str], typer.Option("--publish-alarm", help="Send each alarm back through the bridge on this topic (std_msgs/String holding its JSON), so the robot can react.")] = None,

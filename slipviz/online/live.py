@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from slipviz.errors import SlipvizError, clean
+from slipviz.errors import SlipvizError, Terminated, clean
 from slipviz.evaluation.unseen import (LONGER_FIX, OUTSIDE_FIX, RangeWatch, longer_problem, runs_longer_than_trained,
                                         trained_trial_s)
 from slipviz.features.modalities import FEATURE_ROLES, GRID_ROLES
@@ -435,8 +435,8 @@ class LiveSession:
         try:
             try:
                 stopped_by = self._loop()
-            except KeyboardInterrupt:
-                stopped_by = "Ctrl-C"
+            except KeyboardInterrupt as exc:
+                stopped_by = "SIGTERM" if isinstance(exc, Terminated) else "Ctrl-C"
             self.stop.set()
             receiver.join(timeout=2.0)
             self._events()
