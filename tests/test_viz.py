@@ -367,6 +367,10 @@ def test_open_names_a_mistyped_trial_and_refuses_without_display(saved, tmp_path
         (["open", str(tmp_path / "missing.rrd")], "no such file"),
         (["open", str(path), "--trial", "viztest-001"], "did you mean 'viztest-0001'"),
         (["open", str(path)], "no display here"),
+        # a typo in the size: said as itself, before the display (it was hidden behind "no display", or with one,
+        # "transport error; check the path ... free space" after the viewer failed to start)
+        (["open", str(path), "--memory-limit", "4XB"], "--memory-limit '4XB' is not a size"),
+        (["open", str(path), "--memory-limit", "150%"], "at most 100%"),
     ]
     for args, expected in cases:
         assert run(args) == 2, args

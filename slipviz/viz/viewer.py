@@ -297,6 +297,16 @@ def drop_time_offset_s(rrd_file: Path | str, trial: str | None = None) -> float:
     return 0.0
 
 
+def check_memory_limit(text: str) -> None:
+    """ViewerUnavailable (one line) unless `text` is a size the viewer takes: 4GiB, 500MB, 50% (of this machine's)."""
+    import re
+
+    match = re.fullmatch(r"\s*(\d+(?:\.\d+)?)\s*(%|B|[kKMGT]i?B)\s*", text)
+    if match is None or (match.group(2) == "%" and not 0 < float(match.group(1)) <= 100):
+        raise ViewerUnavailable(f"--memory-limit {text!r} is not a size; give e.g. 4GiB, 500MB or 50% (of this machine's "
+                                "memory, at most 100%)")
+
+
 def open_review(
     rrd_files: Sequence[Path | str],
     *,
@@ -335,6 +345,7 @@ def open_review(
         hint = f"did you mean {close[0]!r}? " if close else ""
         raise ViewerUnavailable(f"--trial {trial!r} is not in {', '.join(map(str, rrd_files))}; {hint}"
                                 f"it holds {len(ids)} trial(s), e.g. {ids[0]!r}")
+    check_memory_limit(memory_limit)  # before the display: a typo is said as itself, not as a viewer that failed
     if not headless and not has_display():
         raise ViewerUnavailable("no display here (DISPLAY / WAYLAND_DISPLAY unset); copy the .rrd to a machine with one, "
                                 "or serve it: `rerun --serve-web FILE.rrd` and forward ports 9090 and 9876 over SSH")
