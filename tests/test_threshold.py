@@ -130,14 +130,23 @@ def test_threshold_cli_table_plot_apply(trained, tmp_path, capsys):
     assert SlipDetector.load(model).threshold_ == detector.threshold_  # not applied
     assert run(["threshold", str(model), "--dataset", str(root / "data.npz"), "--best-f1-on", "validation", "--apply"]) == 0
     assert len(SlipDetector.load(model).threshold_history_) == 2
+    capsys.readouterr()
     for argv, needle in (
         (["threshold", str(model), "--dataset", str(root / "data.npz"), "--quantile", "2"], "strictly between"),
         (["threshold", str(tmp_path / "none.slipviz"), "--dataset", str(root / "data.npz"), "--quantile", "0.9"], "no such model"),
         (["threshold", str(model), "--dataset", str(tmp_path / "none.npz"), "--quantile", "0.9"], "dataset not found"),
+        # the plot's path, before the table (it was printed whole, then the path refused; a .jpg got PNG bytes)
+        (["threshold", str(model), "--dataset", str(root / "data.npz"), "--quantile", "0.9", "--plot", str(tmp_path)],
+         "ending in .png"),
+        (["threshold", str(model), "--dataset", str(root / "data.npz"), "--quantile", "0.9", "--plot",
+          str(tmp_path / "t.jpg")], "the plot is a PNG"),
     ):
         code = run(argv)
-        errors = capsys.readouterr().err.strip().splitlines()
+        captured = capsys.readouterr()
+        errors = captured.err.strip().splitlines()
         assert code == 2 and len(errors) == 1 and errors[0].startswith("error:") and needle in errors[0], (argv, errors)
+        assert "NAP thr" not in captured.out  # refused before any table
+    assert not (tmp_path / "t.jpg").exists()
 
 
 def test_apply_with_another_datasets_split_is_refused_unless_forced(trained, tmp_path, capsys):

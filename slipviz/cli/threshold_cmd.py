@@ -41,6 +41,13 @@ def threshold_command(
     from slipviz.features.dataset import FeatureTable
     from slipviz.model.contract import load_model
 
+    if plot is not None:  # before any work: the table was printed, then the path refused
+        from slipviz.atomic import check_output_file
+        from slipviz.errors import SlipvizError
+
+        if plot.suffix.lower() != ".png":
+            raise SlipvizError(f"--plot {plot}: the plot is a PNG; give a file name ending in .png")
+        check_output_file(plot, "plot", "threshold.png")
     detector = load_model(model)
     table = FeatureTable.load(dataset)
     result = analyse(detector, table, quantile=quantile, fpr=fpr, best_f1_on=best_f1_on, protocol=protocol, seed=seed,
