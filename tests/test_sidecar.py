@@ -123,11 +123,17 @@ def test_sidecar_bad_input_is_one_line(saved, tmp_path, capsys):
     bag, big, meta, _, _ = saved
     store = tmp_path / "labels.toml"
     LabelStore(store).set_drop(meta.trial_id, drop_s=1.0, meta=meta)
+    other = tmp_path / "other.toml"  # a store that labels another trial only
+    LabelStore(other).set_drop("another-trial", drop_s=1.0)
     cases = [
         (["label", "sidecar", "other-trial", "--rrd", str(big), "--out", str(tmp_path / "s.rrd"), "--store", str(store)], "not trial"),
         (["label", "sidecar", meta.trial_id, "--rrd", str(tmp_path / "nope.rrd"), "--out", str(tmp_path / "s.rrd"), "--store", str(store)], "no such .rrd"),
         (["label", "sidecar", meta.trial_id, "--rrd", str(big), "--out", str(big), "--store", str(store)], "saved recording itself"),
-        (["label", "sidecar", meta.trial_id, "--rrd", str(big), "--out", str(tmp_path / "s.rrd"), "--store", str(tmp_path / "empty.toml")], "nothing to write"),
+        # a store that is not there is said as such (it read "nothing to write"), one without the trial's label names
+        # the trial, and a folder for the output is said before anything is written
+        (["label", "sidecar", meta.trial_id, "--rrd", str(big), "--out", str(tmp_path / "s.rrd"), "--store", str(tmp_path / "empty.toml")], "no label store there"),
+        (["label", "sidecar", meta.trial_id, "--rrd", str(big), "--out", str(tmp_path / "s.rrd"), "--store", str(other)], "has no drop time or exclusion"),
+        (["label", "sidecar", meta.trial_id, "--rrd", str(big), "--out", str(tmp_path), "--store", str(store)], "is a directory"),
     ]
     for argv, needle in cases:
         code = run(argv)

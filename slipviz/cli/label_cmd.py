@@ -315,6 +315,9 @@ def sidecar(
     """A small .rrd that updates a saved trial in the viewer: open both, `rerun SAVED.rrd SIDE.rrd`."""
     from slipviz.viz.sidecar import trial_sidecar
 
+    if not store.exists() and not model:  # said as itself: "nothing to write" did not say the store is not there
+        raise LabelError(store, "no label store there, and no --model: the sidecar would draw nothing",
+                         "give the label store with --store (or SLIPVIZ_LABELS), or a model with --model")
     result = trial_sidecar(trial, rrd, out_path, store=store if store.exists() else None, models=model or ())
     parts = [f"{entity} {rows} rows" for entity, rows in result.lanes.items()]
     parts += [f"{name} threshold {value:.6g} ({alarms} alarm ticks)" for name, (value, alarms) in result.thresholds.items()]

@@ -236,12 +236,16 @@ def write_sidecar(
     who: str = "",
 ) -> SidecarResult:
     """Write a sidecar .rrd (atomically) that merges into `saved_rrd` in the viewer; see the module doc."""
+    from slipviz.atomic import check_output_file
+
     saved_rrd, out = Path(saved_rrd), Path(out)
     thresholds = dict(thresholds or {})
-    if label is None and not thresholds:
-        raise SidecarError(f"{out}: nothing to write; give a label (a trial in the label store) or a model's threshold")
+    # the output's own mistakes first: they hold whatever the label store says
     if out.resolve() == saved_rrd.resolve():
         raise SidecarError(f"{out}: is the saved recording itself; a sidecar goes into a new file (e.g. {saved_rrd.stem}.labels.rrd)")
+    check_output_file(out, "sidecar", f"{saved_rrd.stem}.labels.rrd")
+    if label is None and not thresholds:
+        raise SidecarError(f"{out}: nothing to write; give a label (a trial in the label store) or a model's threshold")
     saved = read_saved(saved_rrd)
     for name, value in thresholds.items():
         if name not in saved.nap:
