@@ -264,6 +264,17 @@ def test_cli_bad_input_is_one_line(bags, tmp_path, capsys):
     assert code == 2 and err.count("\n") == 1 and "Traceback" not in err
     code = run(["replay", str(bags[0]), "--model", "x", "--speed", "0"])
     assert code == 2
+    capsys.readouterr()
+    # both pacings given: refused, not one silently dropped (a new user's sweep); inf is no pacing of a bag either
+    for args, needle in ((["--speed", "3", "--as-fast-as-possible"], "exclude each other"),
+                         (["--speed", "inf"], "must be a number above 0")):
+        code = run(["replay", str(bags[0]), "--model", "x", *args])
+        err = capsys.readouterr().err
+        assert code == 2 and needle in err and err.count("\n") == 1 and "Traceback" not in err, err
+    from slipviz.online.serve import ServeError, serve
+
+    with pytest.raises(ServeError, match="must be a number above 0"):
+        serve([bags[0]], speed=float("inf"))
 
 
 def test_online_alarms_follow_the_models_policy_exactly_as_offline(bags, trials, model):

@@ -35,7 +35,7 @@ def _ms(value: float) -> str:
 def replay_command(
     paths: Annotated[list[Path], typer.Argument(help="Bags (ROS 1 .bag, ROS 2 folders / .mcap / .db3) or folders of them.")],
     model: Annotated[Path, typer.Option("--model", "-m", help="Trained detector file (from `slipviz train` or `slipviz demo`).")],
-    speed: Annotated[float, typer.Option("--speed", help="Bag time per wall time: 1.0 is real time, 2.0 twice as fast.")] = 1.0,
+    speed: Annotated[Optional[float], typer.Option("--speed", help="Bag time per wall time: 1.0 (default) is real time, 2.0 twice as fast.", show_default=False)] = None,
     fast: Annotated[bool, typer.Option("--as-fast-as-possible", help="No pacing: play each bag as fast as it can be read and scored.")] = False,
     spawn: Annotated[bool, typer.Option("--spawn", help="Stream live to a native Rerun viewer (started if none runs).")] = False,
     save: Annotated[
@@ -61,8 +61,11 @@ def replay_command(
     from slipviz.online.replay import replay
     from slipviz.recordings.source import find_recordings
 
-    if not fast and not speed > 0:
-        raise ReplayOptionError(f"--speed {speed} must be above 0; use --as-fast-as-possible for no pacing")
+    if fast and speed is not None:  # both accepted, the one silently dropped
+        raise ReplayOptionError(f"--speed {speed:g} and --as-fast-as-possible exclude each other; give one of them")
+    speed = 1.0 if speed is None else speed
+    if not fast and not (speed > 0 and math.isfinite(speed)):
+        raise ReplayOptionError(f"--speed {speed} must be a number above 0; use --as-fast-as-possible for no pacing")
     if save is not None and save.suffix == ".rrd":
         from slipviz.atomic import check_output_file
 

@@ -11,6 +11,7 @@ Messages go out in bag-time order, paced at `speed` x real time.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -109,8 +110,8 @@ def serve(
     """
     import foxglove
 
-    if not speed > 0:
-        raise ServeError(f"--speed {speed} must be above 0 (1.0 is real time)")
+    if not (speed > 0 and math.isfinite(speed)):  # inf: every message at once, a burst and not a bag's pacing
+        raise ServeError(f"--speed {speed} must be a number above 0 (1.0 is real time)")
     found = [p for p in find_recordings(paths) if not is_authors_trial(p)]
     if not found:
         raise ServeError(f"no bag found under {', '.join(str(p) for p in paths)}; pass ROS 1 / ROS 2 bags or folders of them")
