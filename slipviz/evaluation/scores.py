@@ -37,12 +37,11 @@ def split_column(detector, table: FeatureTable) -> np.ndarray:
         return column.astype(str)
     part = np.full(int(rows.sum()), "unused", dtype=object)  # the paper split leaves no normal row unused; trial splits neither
     part[split.train], part[split.val], part[split.test] = "train", "validation", "test"
-    trials = split.trials(table.trial_id[rows])
-    if all(not set(trials[a]) & set(trials[b]) for a, b in (("train", "validation"), ("train", "test"), ("validation", "test"))):
+    if split.protocol != "paper":
         # split by trial: a slip row is in its trial's part (a learned detector fitted the training trials' slip
         # rows, the policy was tuned on the validation trials' drops); the paper's per-row split keeps "unused"
-        of_trial = {t: name for name, ids in trials.items() for t in ids}
         ids = table.trial_id[rows]
+        of_trial = {t: name for name, trial_ids in split.trials(ids).items() for t in trial_ids}
         unused = np.flatnonzero(part == "unused")
         part[unused] = [of_trial.get(str(ids[i]), "unused") for i in unused]
     column[:] = "other"
